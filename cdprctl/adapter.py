@@ -172,7 +172,8 @@ class Camera(ABC):
         """The newest measurement of the servoed tag, or None when it is not seen."""
         m = self._measure()
         # a NaN or inf anywhere makes the sum non-finite: such a detection is no detection
-        if m is not None and not math.isfinite(float(m.cTo.sum()) + float(m.center_xy.sum()) + float(m.center_px.sum())):
+        if m is not None and not math.isfinite(
+                sum(map(sum, m.cTo.tolist())) + sum(m.center_xy.tolist()) + sum(m.center_px.tolist())):
             return None
         return m
 

@@ -28,6 +28,26 @@ def compute_features(cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray) -
     return s, cdRc, tu
 
 
+def servo_features(cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(s, L_s)`` of one measurement: :func:`compute_features` and :func:`interaction_matrix` in one pass.
+
+    What the control loop runs every step, written out in scalars (the two
+    reference functions give the same values; a test holds them equal).
+    """
+    (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz), _ = cTo.tolist()
+    cTo_inv = np.array([
+        [r00, r10, r20, -(r00 * tx + r10 * ty + r20 * tz)],
+        [r01, r11, r21, -(r01 * tx + r11 * ty + r21 * tz)],
+        [r02, r12, r22, -(r02 * tx + r12 * ty + r22 * tz)],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
+    (c00, c01, c02, X), (c10, c11, c12, Y), (c20, c21, c22, Z), _ = (cdTo @ cTo_inv).tolist()
+    tu = se3.theta_u_of(c00, c01, c02, c10, c11, c12, c20, c21, c22)
+    x, y = center_xy.tolist()
+    s = np.array([X, Y, Z, x, y, tu[2]])
+    return s, _interaction(c00, c01, c02, c10, c11, c12, c20, c21, c22, tu, x, y, tz)
+
+
 def final_features(desired_center_xy: np.ndarray) -> np.ndarray:
     """``s*_fin = [0, 0, 0, x_o*, y_o*, 0]``."""
     return np.array([0.0, 0.0, 0.0, float(desired_center_xy[0]), float(desired_center_xy[1]), 0.0])
@@ -38,9 +58,9 @@ def sinc(x: float) -> float:
     return 1.0 - x * x / 6.0 if abs(x) < 1e-6 else math.sin(x) / x
 
 
-def _l_omega_terms(tu: np.ndarray) -> tuple[float, float, float, float, float]:
+def _l_omega_terms(tu: np.ndarray | tuple[float, float, float]) -> tuple[float, float, float, float, float]:
     """``(u_x, u_y, u_z, θ/2, 1 − sinc θ / sinc²(θ/2))`` for ``L_ω``; θ = 0 gives zeros."""
-    x, y, z = float(tu[0]), float(tu[1]), float(tu[2])
+    x, y, z = tu if isinstance(tu, tuple) else (float(tu[0]), float(tu[1]), float(tu[2]))
     theta = math.sqrt(x * x + y * y + z * z)
     if theta < 1e-12:
         return 0.0, 0.0, 0.0, 0.0, 0.0
@@ -63,6 +83,12 @@ def l_omega(tu: np.ndarray) -> np.ndarray:
 def interaction_matrix(cdRc: np.ndarray, tu: np.ndarray, x: float, y: float, Z: float) -> np.ndarray:
     """The 6×6 interaction matrix ``L_s`` of eq. 9 (top-left block ``c*Rc``, not ``cRc``)."""
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = cdRc.tolist()
+    return _interaction(r00, r01, r02, r10, r11, r12, r20, r21, r22, tu, x, y, Z)
+
+
+def _interaction(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float,
+                 r20: float, r21: float, r22: float, tu, x: float, y: float, Z: float) -> np.ndarray:
+    """:func:`interaction_matrix` from the entries of ``c*Rc`` (row by row)."""
     iz = 1.0 / Z
     # third row of L_ω: e_z + θ/2 (−u_y, u_x, 0) + c (u_z u_x, u_z u_y, u_z² − 1), as [u]×² = uuᵀ − I
     ux, uy, uz, h, c = _l_omega_terms(tu)

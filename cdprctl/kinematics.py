@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import lapack
 
-from . import se3
 
 _ONES3 = np.ones(3)
 
@@ -24,8 +23,16 @@ class CableGeometry:
     def __init__(self, exit_points: np.ndarray, anchor_points: np.ndarray):
         self.a = np.ascontiguousarray(exit_points, dtype=float)
         self.b = np.ascontiguousarray(anchor_points, dtype=float)
-        self.m = len(self.a)
-        self._skew_b = np.array([se3.skew(p) for p in self.b])  # b_i × u = [b_i]× u
+        self.m = m = len(self.a)
+        # With pTb = bTp⁻¹ and w_i = pRb a_i + ptb, the unnormalised rows [d_i, b_i × d_i] (d_i = b_i − w_i)
+        # are affine in the 12 entries of pTb[:3]: rows = [vec(pTb[:3]), 1] @ K, K built once here.
+        a_h = np.hstack([self.a, np.ones((m, 1))])
+        K = np.zeros((13, 6 * m))
+        for j in range(12):
+            w = a_h @ np.eye(12)[j].reshape(3, 4).T  # w_i for a unit entry of pTb[:3]
+            K[j] = np.hstack([-w, -np.cross(self.b, w)]).ravel()
+        K[12] = np.hstack([self.b, np.zeros((m, 3))]).ravel()
+        self._K = K
 
     def vectors(self, bTp: np.ndarray) -> np.ndarray:
         """Vectors ``A_i B_i`` expressed in the platform frame (m×3), eq. 2."""
@@ -42,14 +49,18 @@ class CableGeometry:
         return self.jacobian_and_lengths(bTp)[0]
 
     def jacobian_and_lengths(self, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(A, l)`` at one pose, sharing the cable vectors."""
-        d = self.vectors(bTp)
+        """``(A, l)`` at one pose: one matrix product for the unnormalised rows, then the lengths."""
+        (r00, r01, r02, x), (r10, r11, r12, y), (r20, r21, r22, z), _ = bTp.tolist()
+        rows = (np.array([
+            r00, r10, r20, -(r00 * x + r10 * y + r20 * z),
+            r01, r11, r21, -(r01 * x + r11 * y + r21 * z),
+            r02, r12, r22, -(r02 * x + r12 * y + r22 * z),
+            1.0,
+        ]) @ self._K).reshape(self.m, 6)
+        d = rows[:, :3]
         lengths = np.sqrt((d * d) @ _ONES3)
-        u = d / lengths[:, None]
-        A = np.empty((self.m, 6))
-        A[:, :3] = u
-        A[:, 3:] = (self._skew_b @ u[:, :, None])[:, :, 0]
-        return A, lengths
+        rows /= lengths[:, None]
+        return rows, lengths
 
 
 def cable_vectors(bTp: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

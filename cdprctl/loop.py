@@ -182,7 +182,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                                               f"{t - fresh_at:.2f} s old")
                     meas = None
             if meas is not None:
-                s, cdRc, tu = features.compute_features(meas.cTo, cdTo, meas.center_xy)
+                s, L_hat = features.servo_features(meas.cTo, cdTo, meas.center_xy)
                 if last_s is not None:
                     jump = float(np.abs(s - last_s).max())
                     if jump > safety.max_feature_jump:
@@ -243,8 +243,6 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
             else:
                 above_since = None
 
-            L_hat = features.interaction_matrix(cdRc, tu, float(meas.center_xy[0]), float(meas.center_xy[1]),
-                                                float(meas.cTo[2, 3]))
             out = last_out = ctrl.step(t_plan, s, L_hat)
             A_hat = cables_hat.jacobian(bTp_hat)
             twist_hat = Ad_hat @ out.camera_velocity

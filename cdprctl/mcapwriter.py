@@ -17,7 +17,9 @@ everything logged before it survives a crash of the process.
 from __future__ import annotations
 
 import struct
+import sys
 import zlib
+from array import array
 from typing import BinaryIO
 
 import zstandard
@@ -32,7 +34,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -44,12 +45,24 @@ MAGIC = b"\x89MCAP0\r\n"
 # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ").pack
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
+# opcode, record length, channel id, byte length of the (log time, offset) pairs that follow
+_INDEX_HEAD = struct.Struct("<BQHI").pack
+_LITTLE_ENDIAN = sys.byteorder == "little"
+
+
+def _message_index(channel_id: int, records: array) -> bytes:
+    """A MessageIndex record from a flat ``array('Q')`` of (log time, offset) pairs, packed in one go."""
+    if not _LITTLE_ENDIAN:
+        records = array("Q", records)
+        records.byteswap()
+    n = len(records) * 8
+    return _INDEX_HEAD(Opcode.MESSAGE_INDEX, 2 + 4 + n, channel_id, n) + records.tobytes()
 
 
 class McapWriter:
     """Write an MCAP file to a binary stream: ``start``, register, ``add_message``…, ``finish``."""
 
-    def __init__(self, stream: BinaryIO, *, chunk_size: int = 256 * 1024, compression_level: int = 3):
+    def __init__(self, stream: BinaryIO, *, chunk_size: int = 256 * 1024, compression_level: int = 1):
         self._stream = stream
         self._chunk_size = chunk_size
         self._zstd = zstandard.ZstdCompressor(level=compression_level)
@@ -67,7 +80,7 @@ class McapWriter:
 
     def _reset_chunk(self) -> None:
         self._buf = bytearray()
-        self._index: dict[int, list[tuple[int, int]]] = {}
+        self._index: dict[int, array] = {}  # per channel: log time, offset, log time, offset…
         self._chunk_start = 1 << 64
         self._chunk_end = 0
         self._chunk_messages = 0
@@ -108,8 +121,9 @@ class McapWriter:
         buf = self._buf
         index = self._index.get(channel_id)
         if index is None:
-            index = self._index[channel_id] = []
-        index.append((log_time, len(buf)))
+            index = self._index[channel_id] = array("Q")
+        index.append(log_time)
+        index.append(len(buf))
         buf += _MESSAGE_HEAD(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id, 0, log_time, publish_time)
         buf += data
         self._counts[channel_id] += 1
@@ -141,8 +155,7 @@ class McapWriter:
         index_bytes = bytearray()
         for channel_id, records in self._index.items():
             offsets[channel_id] = index_start + len(index_bytes)
-            MessageIndex(channel_id=channel_id, records=records).write(self._rb)
-            index_bytes += self._rb.end()
+            index_bytes += _message_index(channel_id, records)
         self._stream.write(index_bytes)
         self._stream.flush()
         self._chunk_indexes.append(ChunkIndex(

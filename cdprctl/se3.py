@@ -33,14 +33,18 @@ def rotation_from_axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
 
 def rotation_from_theta_u(tu: np.ndarray) -> np.ndarray:
     """Rodrigues' formula: the rotation whose θu vector is ``tu``."""
-    x, y, z = float(tu[0]), float(tu[1]), float(tu[2])
+    return np.array(rotation_rows_from_theta_u(float(tu[0]), float(tu[1]), float(tu[2])))
+
+
+def rotation_rows_from_theta_u(x: float, y: float, z: float) -> list[list[float]]:
+    """:func:`rotation_from_theta_u` of θu = (x, y, z), as nested lists (rows)."""
     theta2 = x * x + y * y + z * z
     if theta2 < 1e-16:
         a, b = 1.0, 0.5
     else:
         theta = math.sqrt(theta2)
         a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta2
-    return np.array(_rodrigues(x, y, z, a, b))
+    return _rodrigues(x, y, z, a, b)
 
 
 def _rodrigues(x: float, y: float, z: float, a: float, b: float) -> list[list[float]]:
@@ -56,23 +60,31 @@ def _rodrigues(x: float, y: float, z: float, a: float, b: float) -> list[list[fl
 def theta_u(R: np.ndarray) -> np.ndarray:
     """The θu (axis times angle, angle in [0, π]) vector of rotation ``R``."""
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (row[:3] for row in R.tolist()[:3])
+    return np.array(theta_u_of(r00, r01, r02, r10, r11, r12, r20, r21, r22))
+
+
+def theta_u_of(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float,
+               r20: float, r21: float, r22: float) -> tuple[float, float, float]:
+    """:func:`theta_u` of the rotation with these entries (row by row), as three floats."""
     cos_t = max(-1.0, min(1.0, 0.5 * (r00 + r11 + r22 - 1.0)))
     theta = math.acos(cos_t)
-    w = np.array([r21 - r12, r02 - r20, r10 - r01])
-    sin_t = math.sin(theta)
+    wx, wy, wz = r21 - r12, r02 - r20, r10 - r01
     if theta < 1e-6:
-        return 0.5 * w  # θ/(2 sin θ) → 1/2
+        return 0.5 * wx, 0.5 * wy, 0.5 * wz  # θ/(2 sin θ) → 1/2
     if math.pi - theta > 1e-4:
-        return w * (theta / (2.0 * sin_t))
+        k = theta / (2.0 * math.sin(theta))
+        return wx * k, wy * k, wz * k
     # Near π the antisymmetric part vanishes: take the axis from R + I = 2 u uᵀ
     # (up to the 1 - cos θ factor), sign fixed by the antisymmetric part.
+    R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
     B = 0.5 * (R + R.T) - cos_t * _EYE3  # = (1 - cos θ) u uᵀ
     i = int(np.argmax(np.diag(B)))
     u = B[:, i] / math.sqrt(max(B[i, i], 1e-300))
     u /= math.sqrt(float(u @ u))
-    if float(u @ w) < 0.0:
+    if float(u @ np.array([wx, wy, wz])) < 0.0:
         u = -u
-    return u * theta
+    x, y, z = (u * theta).tolist()
+    return x, y, z
 
 
 def pose_to_matrix(pose: np.ndarray | list[float]) -> np.ndarray:
@@ -129,7 +141,8 @@ def exp_map(twist: np.ndarray, dt: float) -> np.ndarray:
     ``T · exp_map(v, dt)`` (right multiplication, eq. 33). Written out in
     scalars: it runs twice per control step.
     """
-    vx, vy, vz, x, y, z = (float(c) * dt for c in (twist.tolist() if isinstance(twist, np.ndarray) else twist))
+    vx, vy, vz, x, y, z = twist.tolist() if isinstance(twist, np.ndarray) else (float(c) for c in twist)
+    vx, vy, vz, x, y, z = vx * dt, vy * dt, vz * dt, x * dt, y * dt, z * dt
     theta2 = x * x + y * y + z * z
     if theta2 < 1e-16:
         a, b, c = 1.0, 0.5, 1.0 / 6.0  # sin θ/θ, (1 − cos θ)/θ², (θ − sin θ)/θ³

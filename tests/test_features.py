@@ -69,6 +69,20 @@ def test_compute_features(seed):
     np.testing.assert_allclose(s[5], rv[2], atol=1e-10)
 
 
+@pytest.mark.parametrize("angle", [None, 0.0, 1e-7, 1e-3, 1.0, 3.0, math.pi - 1e-6, math.pi])
+def test_servo_features_equal_the_reference_functions(angle):
+    """What the loop runs (one pass) gives compute_features' s and interaction_matrix's L_s."""
+    rng = np.random.default_rng(7 if angle is None else int(angle * 1e6) % 1000)
+    for _ in range(5):
+        cTo = _random_cTo(rng, angle=angle) if angle is not None else _random_cTo(rng)
+        center = rng.uniform(-0.5, 0.5, 2)
+        s, L = features.servo_features(cTo, CD_T_O, center)
+        s_ref, cdRc, tu = features.compute_features(cTo, CD_T_O, center)
+        L_ref = features.interaction_matrix(cdRc, tu, float(center[0]), float(center[1]), float(cTo[2, 3]))
+        np.testing.assert_allclose(s, s_ref, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(L, L_ref, rtol=0, atol=1e-15)
+
+
 def test_features_zero_at_goal_and_final_features():
     s = _s_of(CD_T_O)
     s_fin = features.final_features(np.array([0.0, 0.0]))

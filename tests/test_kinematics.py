@@ -103,3 +103,22 @@ def test_wrench_matrix():
     W = kinematics.wrench_matrix(A)
     assert W.shape == (6, 8)
     np.testing.assert_array_equal(W, -A.T)
+
+
+@pytest.mark.parametrize("m", [4, 6, 8, 12])
+def test_jacobian_and_lengths_for_any_cable_count(m):
+    """The one-product form of (A, l): lengths are base-frame distances, A matches finite differences."""
+    rng = np.random.default_rng(m)
+    a = rng.uniform([-0.6, -0.6, 1.0], [0.6, 0.6, 1.2], (m, 3))
+    b = rng.uniform(-0.05, 0.05, (m, 3))
+    T = _pose(rng)
+    A, lengths = kinematics.CableGeometry(a, b).jacobian_and_lengths(T)
+    R, t = T[:3, :3], T[:3, 3]
+    np.testing.assert_allclose(lengths, np.linalg.norm(a - (b @ R.T + t), axis=1), atol=1e-14)
+    h = 1e-5
+    for j in range(6):
+        e = np.zeros(6)
+        e[j] = 1.0
+        lp = kinematics.cable_lengths(T @ expm(_hat(e) * h), a, b)
+        lm = kinematics.cable_lengths(T @ expm(-_hat(e) * h), a, b)
+        np.testing.assert_allclose(A[:, j], (lp - lm) / (2 * h), atol=1e-8)

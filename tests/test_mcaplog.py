@@ -351,3 +351,43 @@ def test_read_config_without_attachment(tmp_path):
         w.finish()
     with pytest.raises(ValueError, match="config.yaml"):
         read_config(path)
+
+
+def test_message_indexes_point_at_their_messages(tmp_path):
+    """Every MessageIndex entry, read with mcap's stream reader, points at a message of its channel
+    and log time inside the chunk before it; each chunk's indexes list all of its messages."""
+    import struct
+
+    import zstandard
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path / "log.mcap"
+    with RunLog(path, config_yaml=CONFIG, chunk_size=4096, flush_interval_s=None) as log:
+        for k in range(200):
+            log.control(0.05 * k, **CTRL)
+            log.estimate(0.05 * k, bTp=T_B)
+    chunks, checked = 0, 0
+    with open(path, "rb") as f:
+        chunk_data, chunk_messages, indexed = None, 0, 0
+        for record in StreamReader(f, emit_chunks=True).records:
+            if isinstance(record, Chunk):
+                if chunk_data is not None:
+                    assert indexed == chunk_messages
+                chunks += 1
+                chunk_data = zstandard.ZstdDecompressor().decompress(record.data, max_output_size=record.uncompressed_size)
+                chunk_messages, indexed, pos = 0, 0, 0
+                while pos < len(chunk_data):
+                    opcode, length = struct.unpack_from("<BQ", chunk_data, pos)
+                    chunk_messages += opcode == 0x05
+                    pos += 9 + length
+            elif isinstance(record, MessageIndex):
+                times = [t for t, _ in record.records]
+                assert times == sorted(times)
+                for log_time, offset in record.records:
+                    opcode, _, channel_id, _, t = struct.unpack_from("<BQHIQ", chunk_data, offset)
+                    assert (opcode, channel_id, t) == (0x05, record.channel_id, log_time)
+                    checked += 1
+                indexed += len(record.records)
+        assert indexed == chunk_messages
+    assert chunks > 5 and checked == 400

@@ -135,7 +135,7 @@ def test_speed_limit_clips_and_says_so(tmp_path):
 
 def test_a_failure_inside_the_loop_is_a_safe_stop_with_its_reason(tmp_path, monkeypatch):
     calls = {"n": 0}
-    real = features.interaction_matrix
+    real = features.servo_features
 
     def failing(*args):
         calls["n"] += 1
@@ -143,7 +143,7 @@ def test_a_failure_inside_the_loop_is_a_safe_stop_with_its_reason(tmp_path, monk
             raise np.linalg.LinAlgError("singular matrix")
         return real(*args)
 
-    monkeypatch.setattr(features, "interaction_matrix", failing)
+    monkeypatch.setattr(features, "servo_features", failing)
     out, msgs = _run(tmp_path)
     m = out.metrics
     assert m["status"] == "aborted"

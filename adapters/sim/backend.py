@@ -19,6 +19,8 @@ from cdprctl.config import RunConfig
 
 from .config import SimConfig
 
+_NOISE_BLOCK = 64  # frames of measurement noise drawn at once
+
 
 class SimPlant:
     """True state of the simulated CDPR and its time integration."""
@@ -35,6 +37,7 @@ class SimPlant:
         self.width, self.height = k.width_px, k.height_px
         self._f, self._c = np.array([k.fx, k.fy]), np.array([k.cx, k.cy])
         self._cTo, self._cTo_t = np.eye(4), math.nan
+        self._noise: list[list[float]] = []
         self._kin, self._kin_t = (np.empty((0, 6)), np.empty(0)), math.nan
         self.half_size = 0.5 * robot.tag.size_m
         self.tag_id = robot.tag.id
@@ -94,12 +97,23 @@ class SimPlant:
         """Pixel coordinates of camera-frame points (n×3)."""
         return p_c[:, :2] / p_c[:, 2:3] * self._f + self._c
 
+    def _sense(self) -> None:
+        """True bTc, cTo (and its rows) and the tag centre (px), computed once per plant time."""
+        if self._cTo_t == self.t:
+            return
+        self._bTc = self.bTp @ self.pTc
+        self._cTo = se3.inverse(self._bTc) @ self.bTo
+        rows = self._cTo_rows = self._cTo.tolist()
+        x, y, z = rows[0][3], rows[1][3], rows[2][3]
+        if z > 1e-12:
+            self._center = (self.fx * x / z + self.cx, self.fy * y / z + self.cy)
+        else:  # the tag is behind the camera: no centre
+            self._center = (math.nan, math.nan)
+        self._cTo_t = self.t
+
     def true_cTo(self) -> np.ndarray:
         """True pose of the tag in the camera frame (computed once per plant time, with bTc)."""
-        if self._cTo_t != self.t:
-            self._bTc = self.camera_pose()
-            self._cTo = se3.inverse(self._bTc) @ self.bTo
-            self._cTo_t = self.t
+        self._sense()
         return self._cTo
 
     def kinematics(self) -> tuple[np.ndarray, np.ndarray]:
@@ -109,9 +123,9 @@ class SimPlant:
             self._kin_t = self.t
         return self._kin
 
-    def in_view(self, cTo: np.ndarray) -> bool:
+    def in_view(self, cTo: np.ndarray | list) -> bool:
         """True when all four tag corners are in front of the camera and inside the image."""
-        (r00, r01, _, t0), (r10, r11, _, t1), (r20, r21, _, t2), _ = cTo.tolist()
+        (r00, r01, _, t0), (r10, r11, _, t1), (r20, r21, _, t2), _ = cTo if isinstance(cTo, list) else cTo.tolist()
         h = self.half_size
         umax, vmax = self.width - 1, self.height - 1
         for a, b in ((-h, h), (h, h), (h, -h), (-h, -h)):
@@ -124,32 +138,50 @@ class SimPlant:
                 return False
         return True
 
+    def _noise_row(self) -> list[float]:
+        """The next frame's 8 noise samples (3 translation, 3 θu, 2 centre), each scaled by its σ.
+
+        Drawn in blocks: a Generator's stream is the same drawn 8 at a time or
+        8·k at once, so a seed gives the same noise either way.
+        """
+        if not self._noise:
+            self._noise = (self.rng.standard_normal((_NOISE_BLOCK, 8)) * self.sigmas).tolist()
+            self._noise.reverse()
+        return self._noise.pop()
+
     def measure(self) -> TagMeasurement | None:
         """A noisy tag measurement, or None when the tag is not fully in view."""
-        cTo = self.true_cTo()
-        if not self.in_view(cTo):
+        self._sense()
+        rows = self._cTo_rows
+        if not self.in_view(rows):
             return None
-        x, y, z = cTo[0, 3], cTo[1, 3], cTo[2, 3]
-        u, v = self.fx * x / z + self.cx, self.fy * y / z + self.cy
-        meas = cTo.copy()
+        u, v = self._center
         if self.noisy:
             # one draw per frame, always the same count, so runs stay reproducible
-            n = (self.rng.standard_normal(8) * self.sigmas).tolist()
-            meas[0, 3], meas[1, 3], meas[2, 3] = x + n[0] * z, y + n[1] * z, z + n[2] * z
-            meas[:3, :3] = se3.rotation_from_theta_u(n[3:6]) @ cTo[:3, :3]
+            n = self._noise_row()
+            x, y, z = rows[0][3], rows[1][3], rows[2][3]
+            # meas = N·cTo with N = [Rn, d]: rotation Rn·R, translation Rn·t + d = t + n·z
+            R = se3.rotation_rows_from_theta_u(n[3], n[4], n[5])
+            t = (x + n[0] * z, y + n[1] * z, z + n[2] * z)
+            for i in range(3):
+                Ri = R[i]
+                Ri.append(t[i] - (Ri[0] * x + Ri[1] * y + Ri[2] * z))
+            R.append([0.0, 0.0, 0.0, 1.0])
+            meas = np.array(R) @ self._cTo
             u, v = u + n[6], v + n[7]
-        center_xy = np.array([(u - self.cx) / self.fx, (v - self.cy) / self.fy])
-        return TagMeasurement(self.t, self.tag_id, meas, center_xy, np.array([u, v]))
+        else:
+            meas = self._cTo.copy()
+        centers = np.array([((u - self.cx) / self.fx, (v - self.cy) / self.fy), (u, v)])
+        return TagMeasurement(self.t, self.tag_id, meas, centers[0], centers[1])
 
     def truth(self) -> Truth:
         """Ground truth now."""
-        cTo = self.true_cTo()
-        x, y, z = cTo[0, 3], cTo[1, 3], cTo[2, 3]
+        self._sense()
         return Truth(
             bTp=self.bTp,  # replaced, never modified in place, by the plant
             bTc=self._bTc,
             bTo=self.bTo,
-            tag_center_px=np.array([self.fx * x / z + self.cx, self.fy * y / z + self.cy]),
+            tag_center_px=np.array(self._center),
             cable_lengths=self.kinematics()[1],
         )
 
