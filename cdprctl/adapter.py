@@ -95,8 +95,9 @@ class Winches(ABC):
         v = np.asarray(cable_velocities, dtype=float)
         if v.shape != (self.n_cables,):
             raise SafetyStop(f"cable velocity command of shape {v.shape} for {self.n_cables} cables")
-        ratio = float((np.abs(v) * self._inv_max_speed).max())  # NaN or inf in v propagates here
-        if not math.isfinite(ratio):
+        ratios = (v * self._inv_max_speed).tolist()
+        ratio = max(map(abs, ratios))
+        if not math.isfinite(ratio + sum(ratios)):  # the sum carries a NaN that max() may skip
             raise SafetyStop("non-finite cable velocity command")
         self.last_clipped = ratio > 1.0
         self.last_scale = 1.0

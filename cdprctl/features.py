@@ -35,12 +35,7 @@ def servo_features(cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray) -> 
     reference functions give the same values; a test holds them equal).
     """
     (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz), _ = cTo.tolist()
-    cTo_inv = np.array([
-        [r00, r10, r20, -(r00 * tx + r10 * ty + r20 * tz)],
-        [r01, r11, r21, -(r01 * tx + r11 * ty + r21 * tz)],
-        [r02, r12, r22, -(r02 * tx + r12 * ty + r22 * tz)],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
+    cTo_inv = se3.inverse_of(r00, r01, r02, tx, r10, r11, r12, ty, r20, r21, r22, tz)
     (c00, c01, c02, X), (c10, c11, c12, Y), (c20, c21, c22, Z), _ = (cdTo @ cTo_inv).tolist()
     tu = se3.theta_u_of(c00, c01, c02, c10, c11, c12, c20, c21, c22)
     x, y = center_xy.tolist()
@@ -93,10 +88,10 @@ def _interaction(r00: float, r01: float, r02: float, r10: float, r11: float, r12
     # third row of L_ω: e_z + θ/2 (−u_y, u_x, 0) + c (u_z u_x, u_z u_y, u_z² − 1), as [u]×² = uuᵀ − I
     ux, uy, uz, h, c = _l_omega_terms(tu)
     return np.array([
-        [r00, r01, r02, 0.0, 0.0, 0.0],
-        [r10, r11, r12, 0.0, 0.0, 0.0],
-        [r20, r21, r22, 0.0, 0.0, 0.0],
-        [-iz, 0.0, x * iz, x * y, -(1.0 + x * x), y],
-        [0.0, -iz, y * iz, 1.0 + y * y, -x * y, -x],
-        [0.0, 0.0, 0.0, -h * uy + c * uz * ux, h * ux + c * uz * uy, 1.0 + c * (uz * uz - 1.0)],
-    ])
+        r00, r01, r02, 0.0, 0.0, 0.0,
+        r10, r11, r12, 0.0, 0.0, 0.0,
+        r20, r21, r22, 0.0, 0.0, 0.0,
+        -iz, 0.0, x * iz, x * y, -(1.0 + x * x), y,
+        0.0, -iz, y * iz, 1.0 + y * y, -x * y, -x,
+        0.0, 0.0, 0.0, -h * uy + c * uz * ux, h * ux + c * uz * uy, 1.0 + c * (uz * uz - 1.0),
+    ]).reshape(6, 6)

@@ -168,7 +168,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                 trace.camera_position.append(cam_pos)
             else:
                 log.transforms(tl, [("base", "platform_estimate", est_pose)])
-            if box is not None and not _inside(bTp_hat[:3, 3], box.min_m, box.max_m):
+            if box is not None and not _inside(est_pose["position"], box.min_m, box.max_m):
                 p = bTp_hat[:3, 3]
                 raise SafetyStop(f"platform pose estimate ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m left the workspace box")
 
@@ -184,7 +184,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
             if meas is not None:
                 s, L_hat = features.servo_features(meas.cTo, cdTo, meas.center_xy)
                 if last_s is not None:
-                    jump = float(np.abs(s - last_s).max())
+                    jump = max(map(abs, (s - last_s).tolist()))
                     if jump > safety.max_feature_jump:
                         log.log(tl, "WARNING", f"measurement rejected: features jumped {jump:.3g} "
                                               f"(limit {safety.max_feature_jump:g})")
@@ -282,8 +282,9 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                       interrupted, winches.clipped_count)
 
 
-def _inside(p: np.ndarray, lo: list[float], hi: list[float]) -> bool:
-    return lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]
+def _inside(p: dict[str, float], lo: list[float], hi: list[float]) -> bool:
+    """Whether the position ``{x, y, z}`` (a :func:`~cdprctl.mcaplog.pose` position) is inside the box."""
+    return lo[0] <= p["x"] <= hi[0] and lo[1] <= p["y"] <= hi[1] and lo[2] <= p["z"] <= hi[2]
 
 
 def _goal_camera_position(bTc_hat: np.ndarray, cTo: np.ndarray, cdTo: np.ndarray) -> np.ndarray:

@@ -126,12 +126,19 @@ def matrix_to_pose(T: np.ndarray) -> np.ndarray:
 def inverse(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid transform, using Rᵀ."""
     (r00, r01, r02, x), (r10, r11, r12, y), (r20, r21, r22, z), _ = T.tolist()
+    return inverse_of(r00, r01, r02, x, r10, r11, r12, y, r20, r21, r22, z)
+
+
+def inverse_of(r00: float, r01: float, r02: float, x: float, r10: float, r11: float, r12: float, y: float,
+               r20: float, r21: float, r22: float, z: float) -> np.ndarray:
+    """:func:`inverse` of the rigid transform with these first three rows."""
+    # a flat list and a reshape build the array faster than nested lists
     return np.array([
-        [r00, r10, r20, -(r00 * x + r10 * y + r20 * z)],
-        [r01, r11, r21, -(r01 * x + r11 * y + r21 * z)],
-        [r02, r12, r22, -(r02 * x + r12 * y + r22 * z)],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
+        r00, r10, r20, -(r00 * x + r10 * y + r20 * z),
+        r01, r11, r21, -(r01 * x + r11 * y + r21 * z),
+        r02, r12, r22, -(r02 * x + r12 * y + r22 * z),
+        0.0, 0.0, 0.0, 1.0,
+    ]).reshape(4, 4)
 
 
 def exp_map(twist: np.ndarray, dt: float) -> np.ndarray:
@@ -150,13 +157,14 @@ def exp_map(twist: np.ndarray, dt: float) -> np.ndarray:
         theta = math.sqrt(theta2)
         s, co = math.sin(theta), math.cos(theta)
         a, b, c = s / theta, (1.0 - co) / theta2, (theta - s) / (theta2 * theta)
-    R = _rodrigues(x, y, z, a, b)
-    V = _rodrigues(x, y, z, b, c)
-    R[0].append(V[0][0] * vx + V[0][1] * vy + V[0][2] * vz)
-    R[1].append(V[1][0] * vx + V[1][1] * vy + V[1][2] * vz)
-    R[2].append(V[2][0] * vx + V[2][1] * vy + V[2][2] * vz)
-    R.append([0.0, 0.0, 0.0, 1.0])
-    return np.array(R)
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _rodrigues(x, y, z, a, b)
+    (v00, v01, v02), (v10, v11, v12), (v20, v21, v22) = _rodrigues(x, y, z, b, c)
+    return np.array([
+        r00, r01, r02, v00 * vx + v01 * vy + v02 * vz,
+        r10, r11, r12, v10 * vx + v11 * vy + v12 * vz,
+        r20, r21, r22, v20 * vx + v21 * vy + v22 * vz,
+        0.0, 0.0, 0.0, 1.0,
+    ]).reshape(4, 4)
 
 
 def twist_transform(aTb: np.ndarray) -> np.ndarray:

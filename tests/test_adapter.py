@@ -102,11 +102,12 @@ def test_command_of_the_wrong_shape_is_a_safety_stop(cmd):
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 @pytest.mark.parametrize("others", [0.01, 5.0])  # within and above the limit
-def test_non_finite_command_is_a_safety_stop_and_nothing_is_sent(bad, others):
+@pytest.mark.parametrize("where", [0, 2, 3])  # first, middle, last: a NaN must not hide behind max()
+def test_non_finite_command_is_a_safety_stop_and_nothing_is_sent(bad, others, where):
     w = RecWinches()
     w.enable()
     cmd = np.full(4, others)
-    cmd[2] = bad
+    cmd[where] = bad
     with pytest.raises(SafetyStop):
         w.command(cmd)
     assert w.sent == []

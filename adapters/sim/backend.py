@@ -44,6 +44,7 @@ class SimPlant:
         self.dt = task.dt_s / cfg.substeps
         self.control_dt = task.dt_s
         self.tau = robot.cables.winch_lag_s if cfg.lag else 0.0
+        self._lag_h, self._lag = math.nan, (0.0, 0.0)  # step length and its (decay, mean factor)
         self.max_speed = robot.cables.max_speed_m_s
         n = cfg.noise
         self.sigmas = np.array([n.translation_rel] * 3 + [math.radians(n.rotation_deg)] * 3 + [n.center_px] * 2)
@@ -72,14 +73,17 @@ class SimPlant:
         cmd = self.cmd
         if self.reversed_from is not None and self.t >= self.reversed_from - 1e-9:
             cmd = -cmd
-        if float(np.abs(cmd).max()) > self.max_speed:  # the drives' own limit
+        if max(map(abs, cmd.tolist())) > self.max_speed:  # the drives' own limit
             cmd = np.clip(cmd, -self.max_speed, self.max_speed)
         if self.tau > 0.0:
             # exact first-order response over h: end velocity and mean velocity
-            decay = math.exp(-h / self.tau)
-            v0 = self.velocities
-            v_end = cmd + (v0 - cmd) * decay
-            v_mean = cmd + (v0 - cmd) * (self.tau / h) * (1.0 - decay)
+            if h != self._lag_h:
+                decay = math.exp(-h / self.tau)
+                self._lag_h, self._lag = h, (decay, (self.tau / h) * (1.0 - decay))
+            decay, mean_factor = self._lag
+            lag = self.velocities - cmd
+            v_end = cmd + lag * decay
+            v_mean = cmd + lag * mean_factor
         else:
             v_end = v_mean = cmd
         A = self.kinematics()[0]
@@ -161,13 +165,13 @@ class SimPlant:
             n = self._noise_row()
             x, y, z = rows[0][3], rows[1][3], rows[2][3]
             # meas = N·cTo with N = [Rn, d]: rotation Rn·R, translation Rn·t + d = t + n·z
-            R = se3.rotation_rows_from_theta_u(n[3], n[4], n[5])
-            t = (x + n[0] * z, y + n[1] * z, z + n[2] * z)
-            for i in range(3):
-                Ri = R[i]
-                Ri.append(t[i] - (Ri[0] * x + Ri[1] * y + Ri[2] * z))
-            R.append([0.0, 0.0, 0.0, 1.0])
-            meas = np.array(R) @ self._cTo
+            (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = se3.rotation_rows_from_theta_u(n[3], n[4], n[5])
+            meas = np.array([
+                a00, a01, a02, x + n[0] * z - (a00 * x + a01 * y + a02 * z),
+                a10, a11, a12, y + n[1] * z - (a10 * x + a11 * y + a12 * z),
+                a20, a21, a22, z + n[2] * z - (a20 * x + a21 * y + a22 * z),
+                0.0, 0.0, 0.0, 1.0,
+            ]).reshape(4, 4) @ self._cTo
             u, v = u + n[6], v + n[7]
         else:
             meas = self._cTo.copy()
