@@ -24,14 +24,20 @@ class CableGeometry:
         self.a = np.ascontiguousarray(exit_points, dtype=float)
         self.b = np.ascontiguousarray(anchor_points, dtype=float)
         self.m = m = len(self.a)
-        # With pTb = bTp⁻¹ and w_i = pRb a_i + ptb, the unnormalised rows [d_i, b_i × d_i] (d_i = b_i − w_i)
-        # are affine in the 12 entries of pTb[:3]: rows = [vec(pTb[:3]), 1] @ K, K built once here.
+        # Everything per step comes from one product f @ K, f = [vec(pTb[:3]), 1, btp, |btp|²] (17 entries,
+        # pTb = bTp⁻¹). With w_i = pRb a_i + ptb and d_i = b_i − w_i (eq. 2), the unnormalised rows
+        # [d_i, b_i × d_i] = [b_i − w_i, −b_i × w_i] are affine in vec(pTb[:3]), and
+        # l_i² = |b_i|² + |a_i|² − 2 b_i·w_i − 2 a_i·btp + |btp|² is affine in f.
         a_h = np.hstack([self.a, np.ones((m, 1))])
-        K = np.zeros((13, 6 * m))
+        K = np.zeros((17, 7 * m))
         for j in range(12):
             w = a_h @ np.eye(12)[j].reshape(3, 4).T  # w_i for a unit entry of pTb[:3]
-            K[j] = np.hstack([-w, -np.cross(self.b, w)]).ravel()
-        K[12] = np.hstack([self.b, np.zeros((m, 3))]).ravel()
+            K[j, :6 * m] = np.hstack([-w, -np.cross(self.b, w)]).ravel()
+            K[j, 6 * m:] = -2.0 * self.b[:, j // 4] * a_h[:, j % 4]
+        K[12, :6 * m] = np.hstack([self.b, np.zeros((m, 3))]).ravel()
+        K[12, 6 * m:] = (self.a * self.a).sum(axis=1) + (self.b * self.b).sum(axis=1)
+        K[13:16, 6 * m:] = -2.0 * self.a.T
+        K[16, 6 * m:] = 1.0
         self._K = K
 
     def vectors(self, bTp: np.ndarray) -> np.ndarray:
@@ -49,16 +55,17 @@ class CableGeometry:
         return self.jacobian_and_lengths(bTp)[0]
 
     def jacobian_and_lengths(self, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(A, l)`` at one pose: one matrix product for the unnormalised rows, then the lengths."""
+        """``(A, l)`` at one pose, from one matrix product (see the constructor)."""
         (r00, r01, r02, x), (r10, r11, r12, y), (r20, r21, r22, z), _ = bTp.tolist()
-        rows = (np.array([
+        m6 = 6 * self.m
+        out = np.array([
             r00, r10, r20, -(r00 * x + r10 * y + r20 * z),
             r01, r11, r21, -(r01 * x + r11 * y + r21 * z),
             r02, r12, r22, -(r02 * x + r12 * y + r22 * z),
-            1.0,
-        ]) @ self._K).reshape(self.m, 6)
-        d = rows[:, :3]
-        lengths = np.sqrt((d * d) @ _ONES3)
+            1.0, x, y, z, x * x + y * y + z * z,
+        ]) @ self._K
+        lengths = np.sqrt(out[m6:])
+        rows = out[:m6].reshape(self.m, 6)
         rows /= lengths[:, None]
         return rows, lengths
 
@@ -84,7 +91,9 @@ def platform_twist(A: np.ndarray, cable_velocities: np.ndarray) -> np.ndarray:
     Solved through the normal equations by Cholesky, equal to the Moore–Penrose
     pseudo-inverse for the full-column-rank A of a working CDPR.
     """
-    _, x, info = lapack.dposv(A.T @ A, A.T @ cable_velocities)
+    At = A.T
+    # AᵀA is symmetric: its transpose is the Fortran-ordered array LAPACK takes without a copy
+    _, x, info = lapack.dposv((At @ A).T, At @ cable_velocities, overwrite_a=1)
     if info != 0:
         raise np.linalg.LinAlgError("cable Jacobian A is rank deficient (singular pose)")
     return x

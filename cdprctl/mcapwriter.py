@@ -53,6 +53,7 @@ MAGIC = b"\x89MCAP0\r\n"
 # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ").pack
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
+_OP_MESSAGE = int(Opcode.MESSAGE)  # a plain int: struct packs it without going through IntEnum
 # opcode, record length, channel id, byte length of the (log time, offset) pairs that follow
 _INDEX_HEAD = struct.Struct("<BQHI").pack
 _LITTLE_ENDIAN = sys.byteorder == "little"
@@ -93,9 +94,6 @@ class McapWriter:
     def _reset_chunk(self) -> None:
         self._buf = bytearray()
         self._index: dict[int, array] = {}  # per channel: log time, offset, log time, offset…
-        self._chunk_start = 1 << 64
-        self._chunk_end = 0
-        self._chunk_messages = 0
 
     def _emit(self, record) -> None:
         """Write one record (outside any chunk) straight to the stream."""
@@ -133,17 +131,13 @@ class McapWriter:
         buf = self._buf
         index = self._index.get(channel_id)
         if index is None:
+            if channel_id not in self._counts:
+                raise ValueError(f"MCAP channel id {channel_id} is not registered")
             index = self._index[channel_id] = array("Q")
-        index.append(log_time)
-        index.append(len(buf))
-        buf += _MESSAGE_HEAD(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id, 0, log_time, publish_time)
+        # counts and the chunk's time range are taken from the indexes when the chunk closes
+        index.extend((log_time, len(buf)))
+        buf += _MESSAGE_HEAD(_OP_MESSAGE, _MESSAGE_FIXED + len(data), channel_id, 0, log_time, publish_time)
         buf += data
-        self._counts[channel_id] += 1
-        self._chunk_messages += 1
-        if log_time < self._chunk_start:
-            self._chunk_start = log_time
-        if log_time > self._chunk_end:
-            self._chunk_end = log_time
         if len(buf) >= self._chunk_size:
             self._close_chunk(wait=False)
 
@@ -165,10 +159,16 @@ class McapWriter:
         inflight = self._inflight
         while inflight and (wait or inflight[0][0].done()):
             self._write_chunk(*inflight.popleft())
-        if self._chunk_messages == 0 and not self._buf:
+        if not self._buf:
             return
-        start = self._chunk_start if self._chunk_messages else 0
-        end = self._chunk_end if self._chunk_messages else 0
+        start, end = 1 << 64, 0
+        for channel_id, records in self._index.items():
+            self._counts[channel_id] += len(records) // 2
+            times = records[0::2]
+            start, end = min(start, min(times)), max(end, max(times))
+        has_messages = bool(self._index)
+        if not has_messages:
+            start = 0
         data = self._buf
         if self._pool is not None and not wait:
             inflight.append((self._pool.submit(self._compress, data), self._index, start, end, len(data)))
@@ -178,7 +178,7 @@ class McapWriter:
             done.set_result((compressed, crc))
             self._write_chunk(done, self._index, start, end, len(data))
         self._chunks += 1
-        if self._chunk_messages:
+        if has_messages:
             if self._start_time < 0 or start < self._start_time:
                 self._start_time = start
             self._end_time = max(self._end_time, end)

@@ -157,12 +157,14 @@ def exp_map(twist: np.ndarray, dt: float) -> np.ndarray:
         theta = math.sqrt(theta2)
         s, co = math.sin(theta), math.cos(theta)
         a, b, c = s / theta, (1.0 - co) / theta2, (theta - s) / (theta2 * theta)
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _rodrigues(x, y, z, a, b)
-    (v00, v01, v02), (v10, v11, v12), (v20, v21, v22) = _rodrigues(x, y, z, b, c)
+    # R = I + a [w]× + b [w]×²; translation V v = v + b (w × v) + c (w × (w × v))
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    px, py, pz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx
+    qx, qy, qz = y * pz - z * py, z * px - x * pz, x * py - y * px
     return np.array([
-        r00, r01, r02, v00 * vx + v01 * vy + v02 * vz,
-        r10, r11, r12, v10 * vx + v11 * vy + v12 * vz,
-        r20, r21, r22, v20 * vx + v21 * vy + v22 * vz,
+        1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y, vx + b * px + c * qx,
+        b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x, vy + b * py + c * qy,
+        b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy), vz + b * pz + c * qz,
         0.0, 0.0, 0.0, 1.0,
     ]).reshape(4, 4)
 
@@ -188,7 +190,10 @@ def quaternion_xyzw(R: np.ndarray) -> list[float]:
 
 def quaternion_from_rows(rows: list[list[float]]) -> list[float]:
     """:func:`quaternion_xyzw` of a rotation given as nested lists (``R.tolist()``, 3×3 or 4×4)."""
-    (m00, m01, m02, *_), (m10, m11, m12, *_), (m20, m21, m22, *_) = rows[:3]
+    r0, r1, r2 = rows[0], rows[1], rows[2]
+    m00, m01, m02 = r0[0], r0[1], r0[2]
+    m10, m11, m12 = r1[0], r1[1], r1[2]
+    m20, m21, m22 = r2[0], r2[1], r2[2]
     tr = m00 + m11 + m22
     if tr > 0.0:
         s = 2.0 * math.sqrt(tr + 1.0)
