@@ -134,13 +134,22 @@ class VisualServo:
 
     def step(self, t: float, s: np.ndarray, L_hat: np.ndarray) -> ControlOutput:
         """The camera twist for features ``s`` at time ``t`` given the estimated ``L̂_s``."""
-        s_star, s_star_dot = self.reference(t)
-        e = s - s_star
-        if isinstance(self.gain, AdaptiveGain) and self.gain.norm == "velocity_inf":
-            lam = self.gain(float(np.max(np.abs(solve6(L_hat, e)))))
+        # the reference (:meth:`reference`) written out, with ṡ* = 0 as None: this runs every step
+        trajectory = self.trajectory
+        if trajectory is None or t >= trajectory.t_full:  # s* = s*_fin, ṡ* = 0
+            s_star, s_star_dot = (self.s_fin if trajectory is None else trajectory.s_fin), None
         else:
-            lam = self.gain(math.sqrt(float(e @ e)))
-        v = solve6(L_hat, -lam * e + s_star_dot)
+            s_star, s_star_dot = trajectory.s_init + t * trajectory.velocity, trajectory.velocity
+        e = s - s_star
+        gain = self.gain
+        if isinstance(gain, ConstantGain):  # the norm of e is not needed
+            lam = gain.value
+        elif gain.norm == "velocity_inf":
+            lam = gain(float(np.max(np.abs(solve6(L_hat, e)))))
+        else:
+            lam = gain(math.sqrt(e @ e))
+        r = -lam * e
+        v = solve6(L_hat, r if s_star_dot is None else r + s_star_dot)
         return ControlOutput(v, e, s_star, lam)
 
     def converged(self, t: float, s: np.ndarray, threshold: float) -> bool:

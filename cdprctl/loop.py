@@ -225,7 +225,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                     goal_cam = _goal_camera_position(bTp_hat @ pTc_hat, meas.cTo, cdTo)
             t_plan = t - t_start - held
             d = s - s_fin
-            err_norm = math.sqrt(float(d @ d))
+            err_norm = math.sqrt(d @ d)
 
             if ctrl.finished(t_plan, err_norm, threshold):
                 status, reason = "converged", f"||s - s*_fin|| = {err_norm:.3g} < {threshold:g}"

@@ -175,7 +175,7 @@ class SimPlant:
             u, v = u + n[6], v + n[7]
         else:
             meas = self._cTo.copy()
-        centers = np.array([((u - self.cx) / self.fx, (v - self.cy) / self.fy), (u, v)])
+        centers = np.array([(u - self.cx) / self.fx, (v - self.cy) / self.fy, u, v]).reshape(2, 2)
         return TagMeasurement(self.t, self.tag_id, meas, centers[0], centers[1])
 
     def truth(self) -> Truth:
