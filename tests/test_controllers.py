@@ -231,10 +231,17 @@ def test_step_law_classic_and_tracking():
     np.testing.assert_allclose(L @ out.camera_velocity, -out.gain * e, atol=1e-12)
     assert out.gain == pytest.approx(controllers.AdaptiveGain(2.0, 0.4, 30.0)(np.linalg.norm(e)))
     tr = controllers.tracking(S_FIN, 2.0, t_full=4.0)
-    tr.start(s)
-    out = tr.step(1.0, s, L)
-    s_star, sd = tr.reference(1.0)
-    np.testing.assert_allclose(L @ out.camera_velocity, -2.0 * (s - s_star) + sd, atol=1e-12)
+    s0 = s + 0.1
+    tr.start(s0)
+    for t in (0.0, 1.0, 3.999, 4.0, 5.0):  # on the plan, and after it (s* = s*_fin, ṡ* = 0)
+        f = min(t, 4.0) / 4.0
+        s_star = s0 + f * (S_FIN - s0)  # the straight line of Algorithm 1, written here
+        sd = (S_FIN - s0) / 4.0 if t < 4.0 else np.zeros(6)
+        out = tr.step(t, s, L)
+        np.testing.assert_allclose(out.s_star, s_star, atol=1e-14)
+        np.testing.assert_allclose(out.error, s - s_star, atol=1e-14)
+        assert out.gain == 2.0
+        np.testing.assert_allclose(L @ out.camera_velocity, -2.0 * (s - s_star) + sd, atol=1e-12)
 
 
 def test_velocity_inf_gain_norm():
