@@ -147,7 +147,7 @@ class VisualServo:
         elif gain.norm == "velocity_inf":
             lam = gain(float(np.max(np.abs(solve6(L_hat, e)))))
         else:
-            lam = gain(math.sqrt(e @ e))
+            lam = gain(math.sqrt(e.dot(e)))
         r = -lam * e
         v = solve6(L_hat, r if s_star_dot is None else r + s_star_dot)
         return ControlOutput(v, e, s_star, lam)

@@ -20,5 +20,5 @@ class PoseEstimator:
 
     def update(self, platform_twist: np.ndarray, dt: float) -> np.ndarray:
         """Advance by a body twist (F_p) held for ``dt``; returns the new estimate."""
-        self.bTp = self.bTp @ se3.exp_map(platform_twist, dt)
+        self.bTp = self.bTp.dot(se3.exp_map(platform_twist, dt))
         return self.bTp

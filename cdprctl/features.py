@@ -36,7 +36,7 @@ def servo_features(cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray) -> 
     """
     (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz), _ = cTo.tolist()
     cTo_inv = se3.inverse_of(r00, r01, r02, tx, r10, r11, r12, ty, r20, r21, r22, tz)
-    (c00, c01, c02, X), (c10, c11, c12, Y), (c20, c21, c22, Z), _ = (cdTo @ cTo_inv).tolist()
+    (c00, c01, c02, X), (c10, c11, c12, Y), (c20, c21, c22, Z), _ = cdTo.dot(cTo_inv).tolist()
     tu = se3.theta_u_of(c00, c01, c02, c10, c11, c12, c20, c21, c22)
     x, y = center_xy.tolist()
     s = np.array([X, Y, Z, x, y, tu[2]])

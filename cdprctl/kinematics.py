@@ -63,7 +63,7 @@ class CableGeometry:
             r01, r11, r21, -(r01 * x + r11 * y + r21 * z),
             r02, r12, r22, -(r02 * x + r12 * y + r22 * z),
             1.0, x, y, z, x * x + y * y + z * z,
-        ]) @ self._K
+        ]).dot(self._K)  # .dot: half the call cost of @ on arrays this small
         lengths = np.sqrt(out[m6:])
         rows = out[:m6].reshape(self.m, 6)
         rows /= lengths[:, None]
@@ -93,7 +93,7 @@ def platform_twist(A: np.ndarray, cable_velocities: np.ndarray) -> np.ndarray:
     """
     At = A.T
     # AᵀA is symmetric: its transpose is the Fortran-ordered array LAPACK takes without a copy
-    _, x, info = lapack.dposv((At @ A).T, At @ cable_velocities, overwrite_a=1)
+    _, x, info = lapack.dposv(At.dot(A).T, At.dot(cable_velocities), overwrite_a=1)
     if info != 0:
         raise np.linalg.LinAlgError("cable Jacobian A is rank deficient (singular pose)")
     return x

@@ -225,7 +225,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                     goal_cam = _goal_camera_position(bTp_hat @ pTc_hat, meas.cTo, cdTo)
             t_plan = t - t_start - held
             d = s - s_fin
-            err_norm = math.sqrt(d @ d)
+            err_norm = math.sqrt(d.dot(d))  # .dot: half the call cost of @ on small arrays
 
             if ctrl.finished(t_plan, err_norm, threshold):
                 status, reason = "converged", f"||s - s*_fin|| = {err_norm:.3g} < {threshold:g}"
@@ -245,8 +245,8 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
 
             out = last_out = ctrl.step(t_plan, s, L_hat)
             A_hat = cables_hat.jacobian(bTp_hat)
-            twist_hat = Ad_hat @ out.camera_velocity
-            sent = winches.command(A_hat @ twist_hat)  # l̇ = Â Â_d v_c (eq. 17 / 20)
+            twist_hat = Ad_hat.dot(out.camera_velocity)
+            sent = winches.command(A_hat.dot(twist_hat))  # l̇ = Â Â_d v_c (eq. 17 / 20)
             if winches.last_clipped != clipping:
                 clipping = winches.last_clipped
                 log.log(tl, "WARNING" if clipping else "INFO",

@@ -76,7 +76,7 @@ class HilPlant(SimPlant):
         v_mean *= self._scale
         v_end *= self._scale
         A = self.kinematics()[0]
-        self.bTp = self.bTp @ se3.exp_map(kinematics.platform_twist(A, v_mean), h)
+        self.bTp = self.bTp.dot(se3.exp_map(kinematics.platform_twist(A, v_mean), h))
         self.lengths = self.lengths + v_mean * h
         self.velocities = v_end
 

@@ -88,7 +88,7 @@ class SimPlant:
             v_end = v_mean = cmd
         A = self.kinematics()[0]
         twist = kinematics.platform_twist(A, v_mean)
-        self.bTp = self.bTp @ se3.exp_map(twist, h)
+        self.bTp = self.bTp.dot(se3.exp_map(twist, h))  # .dot: half the call cost of @ on 4×4
         self.lengths = self.lengths + v_mean * h
         self.velocities = v_end
 
@@ -105,8 +105,8 @@ class SimPlant:
         """True bTc, cTo (and its rows) and the tag centre (px), computed once per plant time."""
         if self._cTo_t == self.t:
             return
-        self._bTc = self.bTp @ self.pTc
-        self._cTo = se3.inverse(self._bTc) @ self.bTo
+        self._bTc = self.bTp.dot(self.pTc)
+        self._cTo = se3.inverse(self._bTc).dot(self.bTo)
         rows = self._cTo_rows = self._cTo.tolist()
         x, y, z = rows[0][3], rows[1][3], rows[2][3]
         if z > 1e-12:
@@ -171,7 +171,7 @@ class SimPlant:
                 a10, a11, a12, y + n[1] * z - (a10 * x + a11 * y + a12 * z),
                 a20, a21, a22, z + n[2] * z - (a20 * x + a21 * y + a22 * z),
                 0.0, 0.0, 0.0, 1.0,
-            ]).reshape(4, 4) @ self._cTo
+            ]).reshape(4, 4).dot(self._cTo)
             u, v = u + n[6], v + n[7]
         else:
             meas = self._cTo.copy()
