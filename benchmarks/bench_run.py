@@ -4,17 +4,20 @@
 
 Measures, on this machine, in one process:
 
-- control step: features, interaction matrix, control law, Jacobian and
-  cable velocities for one measurement (what runs every 50 ms on hardware);
+- control step: features and interaction matrix, control law, Jacobian and
+  cable velocities for one measurement, as the run loop calls them (what
+  runs every 50 ms on hardware);
 - simulated step: one full iteration of the run loop on the simulated robot,
-  controller + plant + MCAP logging, from the difference of two run lengths
-  (so setup and teardown cancel out);
-- the same without per-step logging, and the MCAP message path with
-  cdprctl's writer against ``mcap.writer.Writer``, side by side as ratios;
+  controller + plant + MCAP logging, from the difference of a 10-step and a
+  1000-step run (so setup and teardown cancel out);
+- side by side, as ratios: the same without per-step logging, and the MCAP
+  message path with cdprctl's writer against ``mcap.writer.Writer``;
 - one default run (``cdprctl run``'s defaults: tracking, no perturbation),
   wall time end to end.
 
-Every figure is the best of ``--repeat`` repetitions.
+Every figure is the best of ``--repeat`` repetitions; the short and long
+runs of a step figure are interleaved, so a slow spell of the machine hits
+both.
 """
 
 from __future__ import annotations
@@ -62,21 +65,21 @@ def control_step_us(repeat: int) -> float:
     Ad = se3.twist_transform(model.pTc)
     cdTo = se3.pose_to_matrix(cfg.task.desired_tag_pose_camera)
     ctrl = build_controller(cfg, features.final_features(cfg.task.desired_center))
-    s0, _, _ = features.compute_features(meas.cTo, cdTo, meas.center_xy)
+    s0, _ = features.servo_features(meas.cTo, cdTo, meas.center_xy)
     ctrl.start(s0)
     bTp = model.bTp_initial
 
     def step():
-        s, cdRc, tu = features.compute_features(meas.cTo, cdTo, meas.center_xy)
-        L = features.interaction_matrix(cdRc, tu, float(meas.center_xy[0]), float(meas.center_xy[1]), float(meas.cTo[2, 3]))
+        s, L = features.servo_features(meas.cTo, cdTo, meas.center_xy)
         out = ctrl.step(1.0, s, L)
-        return cables.jacobian(bTp) @ (Ad @ out.camera_velocity)
+        return cables.jacobian(bTp).dot(Ad.dot(out.camera_velocity))
 
     n = 20000
     return min(timeit.repeat(step, number=n, repeat=repeat)) / n * 1e6
 
 
 def _run(cfg, out: Path) -> tuple[int, float]:
+    """One run: (iterations, wall s)."""
     from cdprctl import experiment
 
     shutil.rmtree(out, ignore_errors=True)
@@ -86,23 +89,29 @@ def _run(cfg, out: Path) -> tuple[int, float]:
 
 
 def sim_step_us(repeat: int, tmp: Path, logging: bool = True) -> float:
-    """µs per run-loop iteration on the simulated robot (difference of a 10- and a 1000-step run)."""
+    """µs per run-loop iteration on the simulated robot: a 10- against a 1000-step run.
+
+    ``logging=False`` stubs out the per-step log messages.
+    """
     from cdprctl import config, mcaplog
 
-    saved = {}
+    saved: dict = {}
     if not logging:
         for name in ("control", "truth", "estimate", "transforms"):
             saved[name] = getattr(mcaplog.RunLog, name)
             setattr(mcaplog.RunLog, name, lambda self, *a, **k: None)
     try:
-        res = []
+        cfgs = []
         for horizon in (0.5, 50.0):
             cfg = config.build(controller="tracking", perturbation="V2", seed=1)
             cfg.task.stop.timeout_s = horizon
             cfg.task.tracking.t_full_s = horizon
-            best = min((_run(cfg, tmp / "step") for _ in range(repeat)), key=lambda r: r[1])
-            res.append(best)
-        (n1, t1), (n2, t2) = res
+            cfgs.append(cfg)
+        runs: list[list[tuple[int, float]]] = [[], []]
+        for _ in range(repeat):
+            for i, cfg in enumerate(cfgs):
+                runs[i].append(_run(cfg, tmp / "step"))
+        (n1, t1), (n2, t2) = [(r[0][0], min(x[1] for x in r)) for r in runs]
         return (t2 - t1) / (n2 - n1) * 1e6
     finally:
         for name, fn in saved.items():
@@ -154,7 +163,7 @@ def default_run_s(repeat: int, tmp: Path) -> tuple[float, int]:
 def main() -> None:
     """Run every benchmark and print a table (and optionally write JSON)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:

@@ -217,7 +217,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
             last_s, last_center = s, meas.center_px
             if truth is None:
                 trace.tag_center_px.append(meas.center_px)
-                trace.camera_position.append((bTp_hat @ pTc_hat)[:3, 3])
+                trace.camera_position.append(bTp_hat.dot(pTc_hat)[:3, 3])
             if t_start is None:
                 ctrl.start(s)
                 t_start = t

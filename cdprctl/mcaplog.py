@@ -331,7 +331,6 @@ class RunLog:
             self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         except OSError as e:
             raise type(e)(e.errno, f"cannot create MCAP log ({e.strerror})", self.path) from e
-        w: McapWriter | None = None
         try:
             w = McapWriter(self._file, chunk_size=chunk_size)
             self._writer: McapWriter | None = w
@@ -354,11 +353,7 @@ class RunLog:
             self.add_channel("/log", "foxglove.Log", LOG_SCHEMA)
         except BaseException:
             self._writer = None
-            try:
-                if w is not None:
-                    w.close()
-            finally:
-                self._file.close()
+            self._file.close()
             raise
         ch = self._channels
         self._ch_control = ch["/cdpr/control"]

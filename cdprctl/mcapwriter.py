@@ -12,12 +12,6 @@ with ``mcap.reader`` in the tests.
 
 :meth:`McapWriter.flush_chunk` closes the open chunk and flushes the file:
 everything logged before it survives a crash of the process.
-
-A chunk that fills up is compressed on a background thread (zstd and crc32
-release the GIL) while the next one fills, and written, in order, at a
-later chunk boundary; :meth:`McapWriter.flush_chunk` and
-:meth:`McapWriter.finish` wait for it. The bytes written are the same as
-with ``background=False``.
 """
 
 from __future__ import annotations
@@ -26,8 +20,6 @@ import struct
 import sys
 import zlib
 from array import array
-from collections import deque
-from concurrent.futures import Future, ThreadPoolExecutor
 from typing import BinaryIO
 
 import zstandard
@@ -71,12 +63,8 @@ def _message_index(channel_id: int, records: array) -> bytes:
 class McapWriter:
     """Write an MCAP file to a binary stream: ``start``, register, ``add_message``…, ``finish``."""
 
-    def __init__(self, stream: BinaryIO, *, chunk_size: int = 256 * 1024, compression_level: int = 1,
-                 background: bool = True):
+    def __init__(self, stream: BinaryIO, *, chunk_size: int = 256 * 1024, compression_level: int = 1):
         self._stream = stream
-        # a full chunk is compressed on this thread (zstd and crc32 release the GIL) while the next one fills
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-compress") if background else None
-        self._inflight: deque[tuple[Future, dict[int, array], int, int, int]] = deque()
         self._chunk_size = chunk_size
         self._zstd = zstandard.ZstdCompressor(level=compression_level)
         self._rb = RecordBuilder()
@@ -135,30 +123,20 @@ class McapWriter:
                 raise ValueError(f"MCAP channel id {channel_id} is not registered")
             index = self._index[channel_id] = array("Q")
         # counts and the chunk's time range are taken from the indexes when the chunk closes
-        index.extend((log_time, len(buf)))
+        index.append(log_time)
+        index.append(len(buf))
         buf += _MESSAGE_HEAD(_OP_MESSAGE, _MESSAGE_FIXED + len(data), channel_id, 0, log_time, publish_time)
         buf += data
         if len(buf) >= self._chunk_size:
-            self._close_chunk(wait=False)
+            self._close_chunk()
 
     def flush_chunk(self) -> None:
-        """Close the open chunk, write it (and any chunk still being compressed) with its message indexes, flush."""
-        self._close_chunk(wait=True)
+        """Close the open chunk, write it with its message indexes, and flush the stream."""
+        self._close_chunk()
         self._stream.flush()
 
-    def _compress(self, data: bytearray) -> tuple[bytes, int]:
-        """The compressed chunk and the CRC of its records (runs on the compression thread)."""
-        return self._zstd.compress(data), zlib.crc32(data)
-
-    def _close_chunk(self, wait: bool) -> None:
-        """Close the open chunk and compress it: in the background unless ``wait``, then write it.
-
-        Chunks compressed in the background are written, in order, once done
-        (without waiting), and all of them before a ``wait`` close returns.
-        """
-        inflight = self._inflight
-        while inflight and (wait or inflight[0][0].done()):
-            self._write_chunk(*inflight.popleft())
+    def _close_chunk(self) -> None:
+        """Close the open chunk: compress it and write it with its message indexes."""
         if not self._buf:
             return
         start, end = 1 << 64, 0
@@ -169,14 +147,7 @@ class McapWriter:
         has_messages = bool(self._index)
         if not has_messages:
             start = 0
-        data = self._buf
-        if self._pool is not None and not wait:
-            inflight.append((self._pool.submit(self._compress, data), self._index, start, end, len(data)))
-        else:
-            compressed, crc = self._compress(data)
-            done: Future = Future()
-            done.set_result((compressed, crc))
-            self._write_chunk(done, self._index, start, end, len(data))
+        self._write_chunk(self._buf, self._index, start, end)
         self._chunks += 1
         if has_messages:
             if self._start_time < 0 or start < self._start_time:
@@ -184,11 +155,11 @@ class McapWriter:
             self._end_time = max(self._end_time, end)
         self._reset_chunk()
 
-    def _write_chunk(self, result: Future, index: dict[int, array], start: int, end: int, size: int) -> None:
-        """Write one compressed chunk and its message indexes to the stream."""
-        compressed, crc = result.result()
-        chunk = Chunk(message_start_time=start, message_end_time=end, uncompressed_size=size,
-                      uncompressed_crc=crc, compression="zstd", data=compressed)
+    def _write_chunk(self, data: bytearray, index: dict[int, array], start: int, end: int) -> None:
+        """Compress one chunk's records and write the chunk and its message indexes to the stream."""
+        compressed = self._zstd.compress(data)
+        chunk = Chunk(message_start_time=start, message_end_time=end, uncompressed_size=len(data),
+                      uncompressed_crc=zlib.crc32(data), compression="zstd", data=compressed)
         offset = self._stream.tell()
         chunk.write(self._rb)
         chunk_bytes = self._rb.end()
@@ -203,7 +174,7 @@ class McapWriter:
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=start, message_end_time=end, chunk_start_offset=offset,
             chunk_length=len(chunk_bytes), message_index_offsets=offsets, message_index_length=len(index_bytes),
-            compression="zstd", compressed_size=len(compressed), uncompressed_size=size))
+            compression="zstd", compressed_size=len(compressed), uncompressed_size=len(data)))
 
     def add_attachment(self, *, log_time: int, create_time: int, name: str, media_type: str, data: bytes) -> None:
         """Write an attachment (after closing the open chunk) and index it."""
@@ -228,12 +199,6 @@ class McapWriter:
 
     def finish(self) -> None:
         """Last chunk, data end, summary (with offsets), footer and magic. Does not close the stream."""
-        try:
-            self._finish()
-        finally:
-            self.close()
-
-    def _finish(self) -> None:
         self.flush_chunk()
         self._emit(DataEnd(data_section_crc=0))
         summary_start = self._stream.tell()
@@ -270,9 +235,3 @@ class McapWriter:
         self._emit(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc))
         self._stream.write(MAGIC)
         self._stream.flush()
-
-    def close(self) -> None:
-        """Stop the compression thread (a chunk still in flight is dropped: call :meth:`finish` first); idempotent."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None

@@ -392,29 +392,3 @@ def test_message_indexes_point_at_their_messages(tmp_path):
         assert indexed == chunk_messages
     assert chunks > 5 and checked == 400
 
-
-def test_background_compression_writes_the_same_bytes(tmp_path):
-    """Chunks compressed on the writer's thread come out byte for byte as compressed inline."""
-    import io
-
-    from cdprctl.mcapwriter import McapWriter
-
-    rng = np.random.default_rng(0)
-    payloads = [orjson.dumps({"v": rng.normal(size=8)}, option=orjson.OPT_SERIALIZE_NUMPY) for _ in range(3000)]
-    files = []
-    for background in (True, False):
-        out = io.BytesIO()
-        w = McapWriter(out, chunk_size=8192, background=background)
-        w.start(profile="", library="test")
-        ch = w.register_channel("/a", "json", w.register_schema("a", "jsonschema", b"{}"))
-        for i, p in enumerate(payloads):
-            w.add_message(ch, i, p, i)
-            if i == 1500:
-                w.flush_chunk()  # an explicit flush in the middle waits for the chunks in flight
-        w.finish()
-        files.append(out.getvalue())
-    assert files[0] == files[1]
-    summary = make_reader(io.BytesIO(files[0])).get_summary()
-    assert len(summary.chunk_indexes) > 20
-    assert [orjson.loads(m.data) for _, _, m in make_reader(io.BytesIO(files[0])).iter_messages()] == \
-        [orjson.loads(p) for p in payloads]
