@@ -88,12 +88,13 @@ def jacobian(bTp: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def platform_twist(A: np.ndarray, cable_velocities: np.ndarray) -> np.ndarray:
     """``A⁺ l̇``: the platform twist (in F_p) that best explains cable velocities (eq. 16).
 
-    Solved through the normal equations by Cholesky, equal to the Moore–Penrose
+    Solved through the normal equations, equal to the Moore–Penrose
     pseudo-inverse for the full-column-rank A of a working CDPR.
     """
     At = A.T
-    # AᵀA is symmetric: its transpose is the Fortran-ordered array LAPACK takes without a copy
-    _, x, info = lapack.dposv(At.dot(A).T, At.dot(cable_velocities), overwrite_a=1)
+    # AᵀA is symmetric: its transpose is the Fortran-ordered array LAPACK takes without a copy. LU
+    # (dgesv, which the control law also calls every step) measured faster in the loop than Cholesky.
+    _, _, x, info = lapack.dgesv(At.dot(A).T, At.dot(cable_velocities), overwrite_a=1)
     if info != 0:
         raise np.linalg.LinAlgError("cable Jacobian A is rank deficient (singular pose)")
     return x

@@ -122,3 +122,11 @@ def test_jacobian_and_lengths_for_any_cable_count(m):
         lp = kinematics.cable_lengths(T @ expm(_hat(e) * h), a, b)
         lm = kinematics.cable_lengths(T @ expm(-_hat(e) * h), a, b)
         np.testing.assert_allclose(A[:, j], (lp - lm) / (2 * h), atol=1e-8)
+
+
+def test_platform_twist_of_a_rank_deficient_jacobian_raises():
+    """A Jacobian that loses a column (a singular pose) is an error, not a silent twist."""
+    A = np.random.default_rng(3).normal(size=(8, 6))
+    A[:, 4] = 0.0
+    with pytest.raises(np.linalg.LinAlgError):
+        kinematics.platform_twist(A, np.ones(8))
