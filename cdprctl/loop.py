@@ -11,6 +11,7 @@ or Ctrl-C ends in a safe stop of the winches before the loop returns.
 from __future__ import annotations
 
 import math
+import operator
 import traceback
 from dataclasses import dataclass, field
 from typing import Callable
@@ -104,6 +105,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     pTc_hat = model.pTc
     cdTo = se3.pose_to_matrix(task.desired_tag_pose_camera)
     s_fin = features.final_features(task.desired_center)
+    s_fin_list = s_fin.tolist()
     ctrl = build_controller(run, s_fin)
     threshold, timeout = task.stop.threshold, task.stop.timeout_s
     k_int = run.robot.camera.intrinsics
@@ -124,6 +126,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     goal_cam = np.full(3, math.nan)
     t_start: float | None = None  # time of the first valid measurement: the plan starts there
     last_s: np.ndarray | None = None
+    last_s_list: list[float] = []
     last_out: controllers.ControlOutput | None = None
     last_center = np.full(2, math.nan)
     last_meas_t, fresh_at = -math.inf, 0.0
@@ -183,8 +186,9 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                     meas = None
             if meas is not None:
                 s, L_hat = features.servo_features(meas.cTo, cdTo, meas.center_xy)
+                s_list = s.tolist()  # the two norms below on floats: cheaper than numpy on 6 entries
                 if last_s is not None:
-                    jump = max(map(abs, (s - last_s).tolist()))
+                    jump = max(map(abs, map(operator.sub, s_list, last_s_list)))
                     if jump > safety.max_feature_jump:
                         log.log(tl, "WARNING", f"measurement rejected: features jumped {jump:.3g} "
                                               f"(limit {safety.max_feature_jump:g})")
@@ -214,7 +218,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
             if lost_since is not None:
                 log.log(tl, "INFO", f"tag measurement back after {t - lost_since:.2f} s")
                 lost_since = None
-            last_s, last_center = s, meas.center_px
+            last_s, last_s_list, last_center = s, s_list, meas.center_px
             if truth is None:
                 trace.tag_center_px.append(meas.center_px)
                 trace.camera_position.append(bTp_hat.dot(pTc_hat)[:3, 3])
@@ -224,8 +228,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                 if truth is None:
                     goal_cam = _goal_camera_position(bTp_hat @ pTc_hat, meas.cTo, cdTo)
             t_plan = t - t_start - held
-            d = s - s_fin
-            err_norm = math.sqrt(d.dot(d))  # .dot: half the call cost of @ on small arrays
+            err_norm = math.dist(s_list, s_fin_list)
 
             if ctrl.finished(t_plan, err_norm, threshold):
                 status, reason = "converged", f"||s - s*_fin|| = {err_norm:.3g} < {threshold:g}"
