@@ -27,7 +27,8 @@ class CableGeometry:
         # Everything per step comes from one product f @ K, f = [vec(pTb[:3]), 1, btp, |btp|²] (17 entries,
         # pTb = bTp⁻¹). With w_i = pRb a_i + ptb and d_i = b_i − w_i (eq. 2), the unnormalised rows
         # [d_i, b_i × d_i] = [b_i − w_i, −b_i × w_i] are affine in vec(pTb[:3]), and
-        # l_i² = |b_i|² + |a_i|² − 2 b_i·w_i − 2 a_i·btp + |btp|² is affine in f.
+        # l_i² = |b_i|² + |a_i|² − 2 b_i·w_i − 2 a_i·btp + |btp|² is affine in f. Its relative rounding
+        # error is ≈ eps·(|a_i|² + |b_i|² + |btp|²)/l_i²: 1e-15 at ACROBOT's scale, 2e-12 for a 1 cm cable.
         a_h = np.hstack([self.a, np.ones((m, 1))])
         K = np.zeros((17, 7 * m))
         for j in range(12):
@@ -88,13 +89,13 @@ def jacobian(bTp: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def platform_twist(A: np.ndarray, cable_velocities: np.ndarray) -> np.ndarray:
     """``A⁺ l̇``: the platform twist (in F_p) that best explains cable velocities (eq. 16).
 
-    Solved through the normal equations, equal to the Moore–Penrose
+    Solved through the normal equations by Cholesky, equal to the Moore–Penrose
     pseudo-inverse for the full-column-rank A of a working CDPR.
     """
     At = A.T
-    # AᵀA is symmetric: its transpose is the Fortran-ordered array LAPACK takes without a copy. LU
-    # (dgesv, which the control law also calls every step) measured faster in the loop than Cholesky.
-    _, _, x, info = lapack.dgesv(At.dot(A).T, At.dot(cable_velocities), overwrite_a=1)
+    # AᵀA is symmetric: its transpose is the Fortran-ordered array LAPACK takes without a copy.
+    # Cholesky, not LU: it fails on a numerically rank-deficient A far more often (a safer test).
+    _, x, info = lapack.dposv(At.dot(A).T, At.dot(cable_velocities), overwrite_a=1)
     if info != 0:
         raise np.linalg.LinAlgError("cable Jacobian A is rank deficient (singular pose)")
     return x

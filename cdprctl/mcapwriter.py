@@ -128,7 +128,7 @@ class McapWriter:
         buf += _MESSAGE_HEAD(_OP_MESSAGE, _MESSAGE_FIXED + len(data), channel_id, 0, log_time, publish_time)
         buf += data
         if len(buf) >= self._chunk_size:
-            self._close_chunk()
+            self.flush_chunk()
 
     def flush_chunk(self) -> None:
         """Close the open chunk, write it with its message indexes, and flush the stream."""

@@ -392,3 +392,25 @@ def test_message_indexes_point_at_their_messages(tmp_path):
         assert indexed == chunk_messages
     assert chunks > 5 and checked == 400
 
+
+
+def test_a_chunk_closed_on_size_is_on_disk(tmp_path):
+    """When a chunk fills up it is written and the file flushed: a process killed then loses nothing before it."""
+    import os
+
+    from cdprctl.mcapwriter import McapWriter
+
+    path = tmp_path / "x.mcap"
+    with open(path, "wb") as f:
+        w = McapWriter(f, chunk_size=2048)
+        w.start(profile="", library="test")
+        ch = w.register_channel("/a", "json", w.register_schema("a", "jsonschema", b"{}"))
+        closed = 0
+        for i in range(400):
+            before = w._chunks
+            w.add_message(ch, i, orjson.dumps({"i": i, "pad": "x" * 40}), i)
+            if w._chunks != before:
+                closed += 1
+                assert os.path.getsize(path) == f.tell()
+        w.finish()
+    assert closed > 5

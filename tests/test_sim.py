@@ -201,6 +201,21 @@ def expected_cTo(cfg, bTp=None) -> np.ndarray:
     return np.linalg.inv(bTp @ pTc) @ bTo
 
 
+def test_tag_behind_the_camera_is_not_measured_and_its_true_centre_is_the_pinhole_projection():
+    """No detection, and the truth keeps a finite (mirrored) centre, so the run's metrics stay numbers."""
+    cfg = make_cfg()
+    cfg.task.tag_pose_base = [0.30, 0.25, 1.0, 0.0, 0.0, 0.0]  # above the platform: behind the camera
+    be = create(cfg)
+    cTo = expected_cTo(cfg)
+    assert cTo[2, 3] < 0
+    assert be.camera.measure() is None
+    k = cfg.robot.camera.intrinsics
+    X, Y, Z = cTo[:3, 3]
+    c = be.truth().tag_center_px
+    assert np.all(np.isfinite(c))
+    np.testing.assert_allclose(c, [k.fx * X / Z + k.cx, k.fy * Y / Z + k.cy], rtol=1e-12)
+
+
 def test_noise_free_measurement_is_the_true_tag_pose_and_its_projection():
     cfg, be = make()
     k = cfg.robot.camera.intrinsics

@@ -109,10 +109,12 @@ class SimPlant:
         self._cTo = se3.inverse(self._bTc).dot(self.bTo)
         rows = self._cTo_rows = self._cTo.tolist()
         x, y, z = rows[0][3], rows[1][3], rows[2][3]
-        if z > 1e-12:
+        if z != 0.0:  # behind the camera (z < 0) the pinhole still projects, mirrored
             self._center = (self.fx * x / z + self.cx, self.fy * y / z + self.cy)
-        else:  # the tag is behind the camera: no centre
-            self._center = (math.nan, math.nan)
+        else:  # in the camera's plane: at infinity, as numpy's division gives
+            with np.errstate(divide="ignore", invalid="ignore"):
+                self._center = (float(np.float64(self.fx * x) / 0.0 + self.cx),
+                                float(np.float64(self.fy * y) / 0.0 + self.cy))
         self._cTo_t = self.t
 
     def true_cTo(self) -> np.ndarray:
