@@ -36,6 +36,18 @@ def _pose(rng: np.random.Generator) -> np.ndarray:
     return T
 
 
+def _jacobian_fd(T: np.ndarray, a: np.ndarray, b: np.ndarray, h: float = 1e-5) -> np.ndarray:
+    """dl/dξ for body twists ξ (T ← T·expm(ξ^)), by central differences of the directly computed lengths."""
+    cols = []
+    for j in range(6):
+        e = np.zeros(6)
+        e[j] = 1.0
+        lp = kinematics.cable_lengths(T @ expm(_hat(e) * h), a, b)
+        lm = kinematics.cable_lengths(T @ expm(-_hat(e) * h), a, b)
+        cols.append((lp - lm) / (2 * h))
+    return np.array(cols).T
+
+
 CASES = [(seed, k) for seed in range(4) for k in range(3)]
 
 
@@ -67,13 +79,7 @@ def test_jacobian_finite_differences(seed, k):
     T = _pose(rng)
     A = kinematics.jacobian(T, a, b)
     assert A.shape == (8, 6)
-    h = 1e-5
-    for j in range(6):
-        e = np.zeros(6)
-        e[j] = 1.0
-        lp = kinematics.cable_lengths(T @ expm(_hat(e) * h), a, b)
-        lm = kinematics.cable_lengths(T @ expm(-_hat(e) * h), a, b)
-        np.testing.assert_allclose(A[:, j], (lp - lm) / (2 * h), atol=1e-8)
+    np.testing.assert_allclose(A, _jacobian_fd(T, a, b), atol=1e-8)
 
 
 def test_jacobian_well_conditioned_geometry():
@@ -115,13 +121,7 @@ def test_jacobian_and_lengths_for_any_cable_count(m):
     A, lengths = kinematics.CableGeometry(a, b).jacobian_and_lengths(T)
     R, t = T[:3, :3], T[:3, 3]
     np.testing.assert_allclose(lengths, np.linalg.norm(a - (b @ R.T + t), axis=1), atol=1e-14)
-    h = 1e-5
-    for j in range(6):
-        e = np.zeros(6)
-        e[j] = 1.0
-        lp = kinematics.cable_lengths(T @ expm(_hat(e) * h), a, b)
-        lm = kinematics.cable_lengths(T @ expm(-_hat(e) * h), a, b)
-        np.testing.assert_allclose(A[:, j], (lp - lm) / (2 * h), atol=1e-8)
+    np.testing.assert_allclose(A, _jacobian_fd(T, a, b), atol=1e-8)
 
 
 def test_platform_twist_of_a_rank_deficient_jacobian_raises():
