@@ -74,9 +74,6 @@ class McapWriter:
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
         self._counts: dict[int, int] = {}
-        self._start_time = -1
-        self._end_time = 0
-        self._chunks = 0
         self._reset_chunk()
 
     def _reset_chunk(self) -> None:
@@ -132,31 +129,20 @@ class McapWriter:
 
     def flush_chunk(self) -> None:
         """Close the open chunk, write it with its message indexes, and flush the stream."""
-        self._close_chunk()
+        if self._buf:
+            self._write_chunk()
+            self._reset_chunk()
         self._stream.flush()
 
-    def _close_chunk(self) -> None:
-        """Close the open chunk: compress it and write it with its message indexes."""
-        if not self._buf:
-            return
-        start, end = 1 << 64, 0
-        for channel_id, records in self._index.items():
-            self._counts[channel_id] += len(records) // 2
-            times = records[0::2]
-            start, end = min(start, min(times)), max(end, max(times))
-        has_messages = bool(self._index)
-        if not has_messages:
-            start = 0
-        self._write_chunk(self._buf, self._index, start, end)
-        self._chunks += 1
-        if has_messages:
-            if self._start_time < 0 or start < self._start_time:
-                self._start_time = start
-            self._end_time = max(self._end_time, end)
-        self._reset_chunk()
-
-    def _write_chunk(self, data: bytearray, index: dict[int, array], start: int, end: int) -> None:
-        """Compress one chunk's records and write the chunk and its message indexes to the stream."""
+    def _write_chunk(self) -> None:
+        """Compress the open chunk's records; write the chunk and its message indexes, index it, count."""
+        data, index = self._buf, self._index
+        start = end = 0  # a chunk of schemas and channels only has no time range
+        if index:
+            start = min(min(records[0::2]) for records in index.values())
+            end = max(max(records[0::2]) for records in index.values())
+            for channel_id, records in index.items():
+                self._counts[channel_id] += len(records) // 2
         compressed = self._zstd.compress(data)
         chunk = Chunk(message_start_time=start, message_end_time=end, uncompressed_size=len(data),
                       uncompressed_crc=zlib.crc32(data), compression="zstd", data=compressed)
@@ -213,11 +199,13 @@ class McapWriter:
                 groups.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + begin,
                                             group_length=rb.count - begin))
 
+        timed = [c for c in self._chunk_indexes if c.message_index_offsets]  # the chunks holding messages
         stats = Statistics(
             message_count=sum(self._counts.values()), schema_count=len(self._schemas),
             channel_count=len(self._channels), attachment_count=len(self._attachment_indexes),
-            metadata_count=len(self._metadata_indexes), chunk_count=self._chunks,
-            message_start_time=max(self._start_time, 0), message_end_time=self._end_time,
+            metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+            message_start_time=min((c.message_start_time for c in timed), default=0),
+            message_end_time=max((c.message_end_time for c in timed), default=0),
             channel_message_counts=dict(self._counts))
         group(Opcode.SCHEMA, self._schemas)
         group(Opcode.CHANNEL, self._channels)

@@ -407,9 +407,9 @@ def test_a_chunk_closed_on_size_is_on_disk(tmp_path):
         ch = w.register_channel("/a", "json", w.register_schema("a", "jsonschema", b"{}"))
         closed = 0
         for i in range(400):
-            before = w._chunks
+            before = len(w._chunk_indexes)
             w.add_message(ch, i, orjson.dumps({"i": i, "pad": "x" * 40}), i)
-            if w._chunks != before:
+            if len(w._chunk_indexes) != before:
                 closed += 1
                 assert os.path.getsize(path) == f.tell()
         w.finish()
