@@ -15,32 +15,36 @@ import numpy as np
 from . import se3
 
 
+def _relative(cTo: np.ndarray, cdTo: np.ndarray) -> tuple[list[list[float]], tuple[float, float, float], float]:
+    """The first three rows of ``c*Tc = c*To · (cTo)⁻¹``, θu of ``c*Rc`` and the tag depth ``Z`` in the camera."""
+    (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz), _ = cTo.tolist()
+    rows = cdTo.dot(se3.inverse_of(r00, r01, r02, tx, r10, r11, r12, ty, r20, r21, r22, tz)).tolist()[:3]
+    (c00, c01, c02, _), (c10, c11, c12, _), (c20, c21, c22, _) = rows
+    return rows, se3.theta_u_of(c00, c01, c02, c10, c11, c12, c20, c21, c22), tz
+
+
 def compute_features(cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return ``(s, c*Rc, θu)`` from the measured tag pose and centre.
 
     ``cdTo`` is the desired tag pose in the desired camera frame ``c*To``;
     ``c*Tc = c*To · (cTo)⁻¹``.
     """
-    cdTc = cdTo @ se3.inverse(cTo)
-    cdRc = cdTc[:3, :3]
-    tu = se3.theta_u(cdRc)
-    s = np.array([cdTc[0, 3], cdTc[1, 3], cdTc[2, 3], center_xy[0], center_xy[1], tu[2]])
-    return s, cdRc, tu
+    rows, tu, _ = _relative(cTo, cdTo)
+    s = np.array([rows[0][3], rows[1][3], rows[2][3], float(center_xy[0]), float(center_xy[1]), tu[2]])
+    return s, np.array([r[:3] for r in rows]), np.array(tu)
 
 
 def servo_features(cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(s, L_s)`` of one measurement: :func:`compute_features` and :func:`interaction_matrix` in one pass.
+    """``(s, L_s)`` of one measurement, as the control loop needs them every step.
 
-    What the control loop runs every step, written out in scalars (the two
-    reference functions give the same values; a test holds them equal).
+    The same as :func:`compute_features` followed by :func:`interaction_matrix`,
+    without building ``c*Rc`` and θu as arrays in between.
     """
-    (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz), _ = cTo.tolist()
-    cTo_inv = se3.inverse_of(r00, r01, r02, tx, r10, r11, r12, ty, r20, r21, r22, tz)
-    (c00, c01, c02, X), (c10, c11, c12, Y), (c20, c21, c22, Z), _ = cdTo.dot(cTo_inv).tolist()
-    tu = se3.theta_u_of(c00, c01, c02, c10, c11, c12, c20, c21, c22)
+    rows, tu, Z = _relative(cTo, cdTo)
+    (c00, c01, c02, X), (c10, c11, c12, Y), (c20, c21, c22, Zc) = rows
     x, y = center_xy.tolist()
-    s = np.array([X, Y, Z, x, y, tu[2]])
-    return s, _interaction(c00, c01, c02, c10, c11, c12, c20, c21, c22, tu, x, y, tz)
+    s = np.array([X, Y, Zc, x, y, tu[2]])
+    return s, _interaction(c00, c01, c02, c10, c11, c12, c20, c21, c22, tu, x, y, Z)
 
 
 def final_features(desired_center_xy: np.ndarray) -> np.ndarray:

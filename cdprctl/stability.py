@@ -81,8 +81,7 @@ CRITERIA = ("pi", "camera")
 
 def goal_interaction_matrix(cdTo: np.ndarray, center_xy: tuple[float, float] | np.ndarray) -> np.ndarray:
     """``L_s`` at the goal relation: the tag seen at ``cTo = c*To`` with centre ``o*`` (see module doc)."""
-    s, cdRc, tu = features.compute_features(cdTo, cdTo, np.asarray(center_xy, dtype=float))
-    return features.interaction_matrix(cdRc, tu, float(center_xy[0]), float(center_xy[1]), float(cdTo[2, 3]))
+    return features.servo_features(cdTo, cdTo, np.asarray(center_xy, dtype=float))[1]
 
 
 def margin(Pi: np.ndarray) -> np.ndarray:

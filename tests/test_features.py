@@ -104,10 +104,9 @@ def _fd_interaction(cTo: np.ndarray, h: float = 1e-6) -> np.ndarray:
 
 
 def _module_L(cTo: np.ndarray) -> np.ndarray:
+    """L_s as the control loop computes it (servo_features), at the projected tag centre."""
     cto = cTo[:3, 3]
-    x, y, Z = cto[0] / cto[2], cto[1] / cto[2], cto[2]
-    _, cdRc, tu = features.compute_features(cTo, CD_T_O, np.array([x, y]))
-    return features.interaction_matrix(cdRc, tu, x, y, Z)
+    return features.servo_features(cTo, CD_T_O, np.array([cto[0] / cto[2], cto[1] / cto[2]]))[1]
 
 
 @pytest.mark.parametrize("seed", range(15))
