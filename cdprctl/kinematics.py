@@ -43,13 +43,11 @@ class CableGeometry:
 
     def vectors(self, bTp: np.ndarray) -> np.ndarray:
         """Vectors ``A_i B_i`` expressed in the platform frame (m×3), eq. 2."""
-        # p b_i − pRb (b a_i − b t_p); row-wise (a − t) R gives the rows Rᵀ (a_i − t)
-        return self.b - (self.a - bTp[:3, 3]) @ bTp[:3, :3]
+        return cable_vectors(bTp, self.a, self.b)
 
     def lengths(self, bTp: np.ndarray) -> np.ndarray:
         """Cable lengths ``l_i`` (m), eq. 1."""
-        d = self.vectors(bTp)
-        return np.sqrt((d * d) @ _ONES3)
+        return cable_lengths(bTp, self.a, self.b)
 
     def jacobian(self, bTp: np.ndarray) -> np.ndarray:
         """Forward Jacobian A (m×6) with ``l̇ = A · pv_p``, rows ``[u_iᵀ, (b_i × u_i)ᵀ]`` (eq. 5)."""
@@ -73,12 +71,14 @@ class CableGeometry:
 
 def cable_vectors(bTp: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Vectors ``A_i B_i`` expressed in the platform frame (m×3), eq. 2."""
-    return CableGeometry(a, b).vectors(bTp)
+    # p b_i − pRb (b a_i − b t_p); row-wise (a − t) R gives the rows Rᵀ (a_i − t)
+    return b - (a - bTp[:3, 3]) @ bTp[:3, :3]
 
 
 def cable_lengths(bTp: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cable lengths ``l_i`` (m), eq. 1."""
-    return CableGeometry(a, b).lengths(bTp)
+    """Cable lengths ``l_i`` (m), eq. 1 (directly, not through :class:`CableGeometry`'s product)."""
+    d = cable_vectors(bTp, a, b)
+    return np.sqrt((d * d) @ _ONES3)
 
 
 def jacobian(bTp: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -35,7 +35,6 @@ class SimPlant:
         k = robot.camera.intrinsics
         self.fx, self.fy, self.cx, self.cy = k.fx, k.fy, k.cx, k.cy
         self.width, self.height = k.width_px, k.height_px
-        self._f, self._c = np.array([k.fx, k.fy]), np.array([k.cx, k.cy])
         self._cTo, self._cTo_t = np.eye(4), math.nan
         self._noise: list[list[float]] = []
         self._kin, self._kin_t = (np.empty((0, 6)), np.empty(0)), math.nan
@@ -93,14 +92,6 @@ class SimPlant:
         self.velocities = v_end
 
     # -- sensing
-    def camera_pose(self) -> np.ndarray:
-        """True bTc."""
-        return self.bTp @ self.pTc
-
-    def project(self, p_c: np.ndarray) -> np.ndarray:
-        """Pixel coordinates of camera-frame points (n×3)."""
-        return p_c[:, :2] / p_c[:, 2:3] * self._f + self._c
-
     def _sense(self) -> None:
         """True bTc, cTo (and its rows) and the tag centre (px), computed once per plant time."""
         if self._cTo_t == self.t:
@@ -109,12 +100,11 @@ class SimPlant:
         self._cTo = se3.inverse(self._bTc).dot(self.bTo)
         rows = self._cTo_rows = self._cTo.tolist()
         x, y, z = rows[0][3], rows[1][3], rows[2][3]
-        if z != 0.0:  # behind the camera (z < 0) the pinhole still projects, mirrored
+        # the pinhole projection, mirrored behind the camera (z < 0), at infinity in its plane (z = 0)
+        if z != 0.0:
             self._center = (self.fx * x / z + self.cx, self.fy * y / z + self.cy)
-        else:  # in the camera's plane: at infinity, as numpy's division gives
-            with np.errstate(divide="ignore", invalid="ignore"):
-                self._center = (float(np.float64(self.fx * x) / 0.0 + self.cx),
-                                float(np.float64(self.fy * y) / 0.0 + self.cy))
+        else:
+            self._center = (self.fx * x * math.inf + self.cx, self.fy * y * math.inf + self.cy)
         self._cTo_t = self.t
 
     def true_cTo(self) -> np.ndarray:
@@ -129,9 +119,9 @@ class SimPlant:
             self._kin_t = self.t
         return self._kin
 
-    def in_view(self, cTo: np.ndarray | list) -> bool:
-        """True when all four tag corners are in front of the camera and inside the image."""
-        (r00, r01, _, t0), (r10, r11, _, t1), (r20, r21, _, t2), _ = cTo if isinstance(cTo, list) else cTo.tolist()
+    def in_view(self, cTo_rows: list[list[float]]) -> bool:
+        """True when all four tag corners are in front of the camera and inside the image (``cTo.tolist()``)."""
+        (r00, r01, _, t0), (r10, r11, _, t1), (r20, r21, _, t2), _ = cTo_rows
         h = self.half_size
         umax, vmax = self.width - 1, self.height - 1
         for a, b in ((-h, h), (h, h), (h, -h), (-h, -h)):
