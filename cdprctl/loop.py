@@ -114,7 +114,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     estimator = PoseEstimator(model.bTp_initial)
     truth_fn = backend.truth
     winches, camera, clock = backend.winches, backend.camera, backend.clock
-    hold = np.zeros(winches.n_cables)
+    hold, no_twist = np.zeros(winches.n_cables), np.zeros(6)
     trace = Trace()
     status, reason = "aborted", "not started"
     interrupted = False
@@ -207,7 +207,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                 if last_out is not None:
                     held += dt
                     log.control(tl, s=last_s, s_star=last_out.s_star, error=last_out.error, gain=0.0,
-                                camera_velocity_cmd=np.zeros(6), cable_velocity_cmd=sent,
+                                camera_velocity_cmd=no_twist, cable_velocity_cmd=sent,
                                 tag_center_px=last_center, clipped=False, holding=True)
                 if on_step is not None:
                     on_step(k, t, err_norm)
@@ -220,13 +220,14 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                 lost_since = None
             last_s, last_s_list, last_center = s, s_list, meas.center_px
             if truth is None:
+                bTc_hat = bTp_hat.dot(pTc_hat)
                 trace.tag_center_px.append(meas.center_px)
-                trace.camera_position.append(bTp_hat.dot(pTc_hat)[:3, 3])
+                trace.camera_position.append(bTc_hat[:3, 3])
             if t_start is None:
                 ctrl.start(s)
                 t_start = t
                 if truth is None:
-                    goal_cam = _goal_camera_position(bTp_hat @ pTc_hat, meas.cTo, cdTo)
+                    goal_cam = _goal_camera_position(bTc_hat, meas.cTo, cdTo)
             t_plan = t - t_start - held
             err_norm = math.dist(s_list, s_fin_list)
 
