@@ -40,8 +40,8 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 import numpy as np
 
 from .errors import InputError
-from .experiment import STALE_FILES, prepare_out_dir
-from .sweep import FAILED, RunRecord, _execute
+from .experiment import RUN_FILES, atomic_write, clear_run_folder, prepare_out_dir
+from .sweep import FAILED, RunRecord, _execute, error_text
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from distributed import Client
@@ -51,8 +51,6 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 
 #: The optional extra that brings Dask in.
 EXTRA = 'pip install "cdprctl[dask]"'
-#: The files of a run folder that a task sends back, metrics.json (the "finished" mark) last.
-RUN_FILES: tuple[str, ...] = ("config.yaml", "log.mcap", "metrics.json")
 #: Retries of a task that raises (Dask's ``retries=``) by default.
 DEFAULT_RETRIES = 2
 #: Poses per workspace-map task by default.
@@ -121,40 +119,16 @@ def run_remote(cfg: RunConfig, name: str) -> tuple[tuple[str, dict[str, Any] | N
     return result, files, f"{socket.gethostname()}:{os.getpid()}"
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
-    """Write a file through a temporary file and a rename, with a plain open()'s permissions."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_run_files(run_dir: Path, files: dict[str, bytes]) -> None:
     """Write a run folder from a task's files, as :func:`cdprctl.experiment.run_experiment` leaves it.
 
     Stale files of an earlier run are removed first; ``metrics.json`` is
     written last, so a folder interrupted here is not taken as finished.
     """
-    run_dir.mkdir(parents=True, exist_ok=True)
-    for stale in STALE_FILES:
-        (run_dir / stale).unlink(missing_ok=True)
-    for stale in run_dir.glob("fig*.png"):
-        stale.unlink()
+    clear_run_folder(run_dir)
     for name in RUN_FILES:
         if name in files:
-            _write_bytes(run_dir / name, files[name])
-
-
-def _error(exc: BaseException) -> str:
-    """One-line error text, as a local sweep records it."""
-    return " ".join(f"{type(exc).__name__}: {exc}".split())
+            atomic_write(run_dir / name, files[name])
 
 
 def _failed(error: str) -> tuple[str, None, str, float, float]:
@@ -194,7 +168,7 @@ class DaskRunner:
                 prepare_out_dir(rec.run.config, out_dir / rec.run.name, force=True)
                 ready.append(rec)
             except InputError as exc:
-                refused.append((rec, _failed(_error(exc))))
+                refused.append((rec, _failed(error_text(exc))))
         tag = uuid.uuid4().hex[:8]
         futures: dict[Any, RunRecord] = {}
         queue = list(reversed(ready))
@@ -220,9 +194,9 @@ class DaskRunner:
                     self.where[rec.run.name] = where
                     write_run_files(out_dir / rec.run.name, files)
                 except KilledWorker as exc:
-                    res = _failed(f"worker died while running it: {_error(exc)}")
+                    res = _failed(f"worker died while running it: {error_text(exc)}")
                 except Exception as exc:  # noqa: BLE001 - the task raised after its retries, or the write failed
-                    res = _failed(_error(exc))
+                    res = _failed(error_text(exc))
                 fut.release()
                 finish(rec, res)
                 if queue:

@@ -55,15 +55,15 @@ def sanitize(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "run"
 
 
-def atomic_write(path: Path, text: str) -> None:
-    """Write a file through a temporary file and a rename, so it is never seen half-written."""
+def atomic_write(path: Path, data: str | bytes) -> None:
+    """Write text (UTF-8) or bytes through a temporary file and a rename, so it is never seen half-written."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         umask = os.umask(0)
         os.umask(umask)
         os.fchmod(fd, 0o666 & ~umask)  # as a plain open() would: mkstemp makes it 0600
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode("utf-8") if isinstance(data, str) else data)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -127,6 +127,17 @@ def _json_safe(value: Any) -> Any:
 
 
 STALE_FILES = ("log.mcap", "metrics.json", "config.yaml", "report.md", "log.recovered.mcap")
+#: What a run writes in its folder, in writing order: metrics.json, the "finished" mark, last.
+RUN_FILES: tuple[str, ...] = ("config.yaml", "log.mcap", "metrics.json")
+
+
+def clear_run_folder(out_dir: Path) -> None:
+    """Create ``out_dir`` and remove what an earlier run (and its report) left in it."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in STALE_FILES:
+        (out_dir / stale).unlink(missing_ok=True)
+    for stale in out_dir.glob("fig*.png"):
+        stale.unlink()
 
 
 def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = False,
@@ -140,11 +151,7 @@ def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = Fal
     with stop_on_signals() as stop:
         backend = adapter.create(cfg)
         try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            for stale in STALE_FILES:
-                (out_dir / stale).unlink(missing_ok=True)
-            for stale in out_dir.glob("fig*.png"):
-                stale.unlink()
+            clear_run_folder(out_dir)
             config_yaml = cfg.to_yaml()
             atomic_write(out_dir / "config.yaml", config_yaml)
             with RunLog(out_dir / "log.mcap", config_yaml=config_yaml, epoch_ns=backend.clock.epoch_ns,

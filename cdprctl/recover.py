@@ -19,7 +19,7 @@ from mcap.stream_reader import StreamReader
 
 from . import __version__
 from .errors import InputError
-from .mcapwriter import McapWriter
+from .mcapwriter import MAGIC, McapWriter
 
 
 @dataclass
@@ -52,7 +52,7 @@ def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) 
         raise InputError("the output must differ from the damaged log", file=out, field="--out")
     with open(src, "rb") as f:
         head = f.read(8)
-    if head != b"\x89MCAP0\r\n":
+    if head != MAGIC:
         raise InputError("not an MCAP file (no MCAP magic)", file=src)
 
     schemas: dict[int, Schema] = {}

@@ -26,14 +26,13 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import InputError
-from .experiment import atomic_write, sanitize
+from .experiment import RUN_FILES, atomic_write, sanitize
+from .mcapwriter import MAGIC as MCAP_MAGIC
 from .metrics import distance_to_segment
-from .sweep import AGGREGATED, METRICS, PAPER_GROUPS, SUMMARY, aggregate, ratios, read_summary
+from .sweep import FAILED, METRICS, PAPER_GROUPS, PENDING, SUMMARY, aggregate, ratios, read_summary
 
 REPORT = "report.md"
 FIG7 = "fig7_deviations.png"
-RUN_FILES = ("config.yaml", "metrics.json", "log.mcap")
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 @dataclass
@@ -151,7 +150,7 @@ def load_trajectory(run_dir: Path) -> Trajectory:
 
 def _row_from_run(run_dir: Path, name: str) -> tuple[dict[str, Any], str | None]:
     """A summary-like row from a run folder's metrics.json (and what is wrong with it, if anything)."""
-    row: dict[str, Any] = {"run": name, "controller": "?", "perturbation": "?", "seed": -1, "status": "failed",
+    row: dict[str, Any] = {"run": name, "controller": "?", "perturbation": "?", "seed": -1, "status": FAILED,
                            **{c: None for c in METRICS}, "iterations": None, "duration_s": None,
                            "final_error_norm": None, "stop_reason": "", "error": ""}
     try:
@@ -204,10 +203,10 @@ def collect(path: Path) -> tuple[str, list[dict[str, Any]], list[str], dict[str,
     for row in rows:
         if row["run"] in problems:
             continue
-        if row["status"] == "failed":
+        if row["status"] == FAILED:
             problems[row["run"]] = f"the run failed: {row.get('error') or 'no metrics'}"
             continue
-        if row["status"] == "pending":
+        if row["status"] == PENDING:
             problems[row["run"]] = "not run yet (interrupted sweep)"
             continue
         run_dir = path if kind == "run" else path / row["run"]
@@ -468,7 +467,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
         raise InputError("exists and is not a folder", file=out_dir, field="--out")
     out_dir.mkdir(parents=True, exist_ok=True)
     figures: list[Path] = []
-    ok_rows = [r for r in rows if r["status"] not in ("failed", "pending")]
+    ok_rows = [r for r in rows if r["status"] not in (FAILED, PENDING)]
     agg = aggregate(rows, settings)
     seeds = sorted({r["seed"] for r in ok_rows})
 
@@ -547,5 +546,5 @@ def _seed_text(seeds: Sequence[int]) -> str:
     return ", ".join(map(str, seeds)) or "none"
 
 
-__all__ = ["AGGREGATED", "Report", "Trajectory", "check_log", "collect", "load_trajectory", "plot_deviations",
+__all__ = ["Report", "Trajectory", "check_log", "collect", "load_trajectory", "plot_deviations",
            "plot_trajectories", "write_report"]

@@ -292,7 +292,6 @@ class SweepResult:
     records: list[RunRecord]
     wall_s: float
     jobs: int
-    interrupted: bool = False
 
     @property
     def summary_path(self) -> Path:
@@ -331,8 +330,13 @@ def _execute(cfg: RunConfig, out_dir: str) -> tuple[str, dict[str, Any] | None, 
         outcome = run_experiment(cfg, Path(out_dir), force=True)
         status, metrics, error = str(outcome.metrics["status"]), outcome.metrics, ""
     except Exception as exc:  # noqa: BLE001 - recorded in summary.csv, the sweep goes on
-        status, metrics, error = FAILED, None, " ".join(f"{type(exc).__name__}: {exc}".split())
+        status, metrics, error = FAILED, None, error_text(exc)
     return status, metrics, error, time.process_time() - c0, time.perf_counter() - w0
+
+
+def error_text(exc: BaseException) -> str:
+    """A failure as one line (``Type: message``, whitespace collapsed), as summary.csv records it."""
+    return " ".join(f"{type(exc).__name__}: {exc}".split())
 
 
 def finished_metrics(run_dir: Path, planned_yaml: str) -> dict[str, Any] | None:
@@ -434,7 +438,7 @@ def run_sweep(plan: SweepPlan, out_dir: Path, *, jobs: int | None = None,
             _run_pool(todo, out_dir, min(jobs, len(todo)), started, finish)
     except KeyboardInterrupt:
         interrupted = True
-    result = SweepResult(out_dir, plan, records, time.perf_counter() - t0, jobs, interrupted)
+    result = SweepResult(out_dir, plan, records, time.perf_counter() - t0, jobs)
     write_tables(result)
     if interrupted:
         raise KeyboardInterrupt
@@ -465,9 +469,9 @@ def _run_pool(todo: list[RunRecord], out_dir: Path, jobs: int, started: Callable
                 try:
                     res = fut.result()
                 except BrokenProcessPool as exc:
-                    res = (FAILED, None, f"worker process died: {exc}", math.nan, math.nan)
+                    res = (FAILED, None, " ".join(f"worker process died: {exc}".split()), math.nan, math.nan)
                 except Exception as exc:  # noqa: BLE001 - e.g. a result that does not unpickle
-                    res = (FAILED, None, f"{type(exc).__name__}: {exc}", math.nan, math.nan)
+                    res = (FAILED, None, error_text(exc), math.nan, math.nan)
                 finish(rec, res)
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)

@@ -176,3 +176,27 @@ def test_the_full_default_matrix(monkeypatch, cli, tmp_path):
         c, t = groups[("classic", p)], groups[("tracking", p)]
         for col in ("image_dev_mean_px_mean", "camera_dev_mean_m_mean", "camera_dev_max_m_mean"):
             assert float(t[col]) * 3 < float(c[col]), (p, col)
+
+
+def test_aggregate_statistics_against_the_statistics_module():
+    """mean, sample std and max over the runs with metrics: failed, pending and NaN values left out."""
+    import math
+    import statistics
+
+    vals = [3.0, 1.5, 4.25, 2.0, 9.5]
+    rows_ = [{"controller": "tracking", "perturbation": "V1", "status": "converged",
+              **{c: v * (i + 1) for i, c in enumerate(sweep.AGGREGATED)}} for v in vals]
+    rows_[2]["image_dev_mean_px"] = math.nan  # a metric that could not be computed
+    rows_ += [{"controller": "tracking", "perturbation": "V1", "status": s, **{c: 1e9 for c in sweep.AGGREGATED}}
+              for s in (sweep.FAILED, sweep.PENDING)]
+    rows_.append({"controller": "classic", "perturbation": "V1", "status": "timeout",
+                  **{c: 7.0 for c in sweep.AGGREGATED}})
+    tracking, classic = sweep.aggregate(rows_, [])
+    assert (tracking["runs"], tracking["ok"], tracking["failed"], tracking["pending"]) == (7, 5, 1, 1)
+    for i, col in enumerate(sweep.AGGREGATED):
+        xs = [v * (i + 1) for k, v in enumerate(vals) if not (col == "image_dev_mean_px" and k == 2)]
+        assert tracking[f"{col}_mean"] == pytest.approx(statistics.fmean(xs))
+        assert tracking[f"{col}_std"] == pytest.approx(statistics.stdev(xs))
+        assert tracking[f"{col}_max"] == max(xs)
+    assert classic["ok"] == 1 and classic["image_dev_max_px_mean"] == 7.0
+    assert math.isnan(classic["image_dev_max_px_std"])  # one run: no sample std
