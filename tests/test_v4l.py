@@ -136,6 +136,17 @@ class FakeCapture:
         self.released = True
 
 
+def test_frames_at_another_size_than_the_intrinsics_are_refused(video, robot):
+    """A requested size (adapters.v4l.width/height) that frames match is not enough: K must be for that size."""
+    from cdprctl.errors import AdapterError
+
+    k = robot.camera.intrinsics.model_copy(update={"width_px": 1280, "height_px": 720})
+    cfg = V4LConfig(device=str(video), fps=40.0, detector="aruco-subpix",
+                    width=robot.camera.intrinsics.width_px, height=robot.camera.intrinsics.height_px)
+    with pytest.raises(AdapterError, match="intrinsics are for 1280x720"):
+        v4l.V4LCamera(cfg, k, robot.tag)
+
+
 def test_driver_ignoring_the_requested_size_is_an_adapter_error(monkeypatch, tmp_path):
     made = []
     monkeypatch.setattr(v4l, "capture_factory", lambda *a: made.append(FakeCapture()) or made[-1])

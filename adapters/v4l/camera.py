@@ -195,9 +195,10 @@ class V4LCamera(Camera):
             raise AdapterError(f"{cfg.device}: no frame within {cfg.first_frame_timeout_s:g} s"
                                + (f" ({self.reader.error})" if self.reader.error else ""))
         h, w = first.image.shape[:2]
-        if (w, h) != (width, height):
+        if (w, h) != (intrinsics.width_px, intrinsics.height_px):  # K is only valid at its own image size
             self.close()
-            raise AdapterError(f"{cfg.device}: frames are {w}x{h}, the camera profile says {width}x{height}")
+            raise AdapterError(f"{cfg.device}: frames are {w}x{h}, the profile's intrinsics are for "
+                               f"{intrinsics.width_px}x{intrinsics.height_px}")
         try:
             self.estimator = vision.TagPoseEstimator.from_intrinsics(intrinsics, tag.size_m, tag.id, cfg.detector)
         except ImportError as exc:
