@@ -229,6 +229,7 @@ class CanopenWinches(Winches):
         self.cfg, self.network, self.clock, self.dt, self.settle = cfg, network, clock, dt, settle
         self.csv = cfg.mode == "csv"
         self.links: list[DriveLink] = []
+        self._cache_command_constants()
         self._log: Any = None
         self._notes: list[tuple[float, str, str]] = []  # (t, level, text) for /log, written by the loop thread
         self._notes_lock = threading.Lock()
@@ -314,6 +315,14 @@ class CanopenWinches(Winches):
             node.emcy.add_callback(lambda err, link=link: self._on_emcy(link, err))
             net.subscribe(od.tpdo1_cob(dcfg.node_id), lambda i, d, ts, link=link: self._on_tpdo1(link, d))
             net.subscribe(od.tpdo2_cob(dcfg.node_id), lambda i, d, ts, link=link: self._on_tpdo2(link, d))
+        self._cache_command_constants()
+
+    def _cache_command_constants(self) -> None:
+        """What every command needs, built once per drive set: directions, m per count, limits, COB-IDs."""
+        self._signs = np.array([link.sign for link in self.links])
+        self._m_per_count = np.array([link.m_per_count for link in self.links])
+        self._limit_counts = np.array([link.limit_counts for link in self.links], dtype=np.int64)
+        self._rpdo_cobs = [od.rpdo1_cob(link.cfg.node_id) for link in self.links]
 
     def _probe_and_configure(self) -> None:
         for link in self.links:
@@ -496,26 +505,14 @@ class CanopenWinches(Winches):
         pack = od.RPDO1_STRUCT.pack
         send = self.network.send_message
         try:
-            for link, c in zip(self.links, counts.tolist()):
-                send(od.rpdo1_cob(link.cfg.node_id), pack(controlword, c))
+            for cob, c in zip(self._rpdo_cobs, counts.tolist()):
+                send(cob, pack(controlword, c))
             if self.csv:
                 send(0x80, b"")  # SYNC: the drives act on the new targets and answer with TPDOs
         except Exception as exc:  # noqa: BLE001 - any failure to send is a bus error: stop
             reason = f"CAN bus error while sending: {type(exc).__name__}: {exc}"
             self.flag_fault(reason)
             raise SafetyStop(reason) from None
-
-    @property
-    def _signs(self) -> np.ndarray:
-        return np.array([link.sign for link in self.links])
-
-    @property
-    def _m_per_count(self) -> np.ndarray:
-        return np.array([link.m_per_count for link in self.links])
-
-    @property
-    def _limit_counts(self) -> np.ndarray:
-        return np.array([link.limit_counts for link in self.links], dtype=np.int64)
 
     def _read(self) -> WinchState:
         lengths, velocities = np.empty(self.n_cables), np.empty(self.n_cables)
