@@ -151,3 +151,40 @@ def test_positive_margin_means_decreasing_error(setup, criterion):
         else:
             grew_with_negative += int(not dec[-1])
     assert grew_with_negative > 0  # a negative margin does let the norm grow in its worst direction
+
+
+def test_pi_is_the_error_rate_of_one_step_of_the_servo_loop(setup):
+    """ė = −λ Π e: Π against a finite difference of what the run loop does with a perturbed model.
+
+    The camera twist from the measured features (L_s⁻¹), the cable velocities through the perturbed
+    estimate and hand-eye (Â Â_d), the true platform twist A⁺ l̇ and the exponential map moving the true
+    pose; the features are re-measured after 1 µs.
+    """
+    a, b, pTc, _, cdTo = setup
+    task = profiles.load_task("paper")
+    bTo = se3.pose_to_matrix(task.tag_pose_base)
+    s_fin = features.final_features(np.array(task.desired_center))
+
+    def measured(bTp):
+        cTo = se3.inverse(bTp @ pTc) @ bTo
+        return features.servo_features(cTo, cdTo, cTo[:2, 3] / cTo[2, 3])
+
+    d = stability.sample_perturbations(8, pose_translation_m=0.1, pose_rotation_rad=math.radians(8),
+                                       hand_eye_translation_m=0.02, hand_eye_rotation_rad=math.radians(15),
+                                       exit_point_m=0.005, anchor_point_m=0.005, seed=1)
+    lam, dt = 1.0, 1e-6
+    bTp = se3.pose_to_matrix([0.31, 0.24, 0.13, 2, -3, 4])
+    s, L = measured(bTp)
+    e = s - s_fin
+    Pi = stability.StabilityModel(a, b, pTc, L).pi(bTp[None, :3, :3], bTp[None, :3, 3], d)[0]
+    A = kinematics.jacobian(bTp, a, b)
+    for k in range(d.n):
+        bTp_hat, pTc_hat = bTp.copy(), pTc.copy()
+        bTp_hat[:3, :3], bTp_hat[:3, 3] = d.pose_R[k] @ bTp[:3, :3], bTp[:3, 3] + d.pose_t[k]
+        pTc_hat[:3, :3], pTc_hat[:3, 3] = d.hand_eye_R[k] @ pTc[:3, :3], pTc[:3, 3] + d.hand_eye_t[k]
+        A_hat = kinematics.jacobian(bTp_hat, a + d.exit_offsets[k], b + d.anchor_offsets[k])
+        l_dot = A_hat @ se3.twist_transform(pTc_hat) @ (-lam * np.linalg.solve(L, e))
+        s_next, _ = measured(bTp @ se3.exp_map(kinematics.platform_twist(A, l_dot), dt))
+        e_dot = (s_next - s) / dt
+        predicted = -lam * Pi[k] @ e
+        assert np.abs(e_dot - predicted).max() <= 1e-5 * np.abs(predicted).max()
