@@ -84,7 +84,6 @@ class CameraImageLog:
         if self.enabled:
             log.add_channel(IMAGE_TOPIC, "foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA)
             log.add_channel(ANNOTATIONS_TOPIC, "foxglove.ImageAnnotations", IMAGE_ANNOTATIONS_SCHEMA)
-        self.written = 0
 
     def due(self, t: float) -> bool:
         """True when an image at ``t`` should be logged."""
@@ -114,4 +113,3 @@ class CameraImageLog:
                           "text": f"id {o.measurement.tag_id}  reproj {o.reprojection_error_px:.2f} px",
                           "font_size": 12.0, "text_color": _GREEN, "background_color": _CLEAR})
         self.log.write(ANNOTATIONS_TOPIC, t, {"circles": [], "points": points, "texts": texts})
-        self.written += 1

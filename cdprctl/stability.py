@@ -237,7 +237,6 @@ class StabilityModel:
         self.criterion = criterion
         self.a = np.asarray(exit_points, dtype=float)
         self.b = np.asarray(anchor_points, dtype=float)
-        self.m = len(self.a)
         self.pTc = np.asarray(pTc, dtype=float)
         self.L = np.asarray(L, dtype=float)
         self.L_hat = self.L if L_hat is None else np.asarray(L_hat, dtype=float)

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -275,15 +275,3 @@ def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
     if not all(math.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
         raise ValueError("fx and fy must be positive and all values finite")
     return vals  # type: ignore[return-value]
-
-
-def draw(image: np.ndarray, observations: Sequence[Observation]) -> np.ndarray:
-    """A BGR copy of ``image`` with each tag's outline, centre and id drawn."""
-    out = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image.copy()
-    for o in observations:
-        pts = np.rint(o.corners_px).astype(np.int32).reshape(-1, 1, 2)
-        cv2.polylines(out, [pts], True, (0, 255, 0), 1, cv2.LINE_AA)
-        c = tuple(int(round(v)) for v in o.measurement.center_px)
-        cv2.drawMarker(out, c, (0, 0, 255), cv2.MARKER_CROSS, 10, 1)
-        cv2.putText(out, str(o.measurement.tag_id), c, cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 0, 0), 1)
-    return out

@@ -55,7 +55,6 @@ class RenderCamera(SimCamera):
         self.estimator = vision.TagPoseEstimator(self.renderer.K, np.zeros(0), 2.0 * plant.half_size, plant.tag_id,
                                                  vision.TagDetector(cfg.detector))
         self.images: CameraImageLog | None = None
-        self.last_observation: vision.Observation | None = None
 
     def attach_log(self, log: Any) -> None:
         """Log the rendered images at the configured rate."""
@@ -70,7 +69,6 @@ class RenderCamera(SimCamera):
         except ValueError:  # the tag is behind the camera
             return None
         obs = self.estimator.observe(frame.image, plant.t)
-        self.last_observation = obs
         if self.images is not None:
             self.images.write(plant.t, frame.image, [obs] if obs is not None else [])
         return None if obs is None else obs.measurement

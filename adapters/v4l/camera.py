@@ -124,7 +124,6 @@ class FrameReader:
         self._frame: Frame | None = None
         self._stop = threading.Event()
         self.error: str | None = None
-        self.frames_read = 0
         self._thread = threading.Thread(target=self._run, name=f"cdprctl-{name}-reader", daemon=True)
         self._thread.start()
 
@@ -147,7 +146,6 @@ class FrameReader:
             seq += 1
             with self._cond:
                 self._frame = Frame(img, now, seq)
-                self.frames_read = seq
                 self._cond.notify_all()
             if self.pace:
                 next_t = max(next_t + self.pace, now - self.pace)
