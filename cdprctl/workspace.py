@@ -390,8 +390,8 @@ def evaluate(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *,
     if "sfw" in kinds or "fc" in kinds:
         A = stability.jacobians(model.exit_points, model.anchor_points, rotations, positions)
         wg = gravity_wrench(rotations, model.mass, model.com)
-        out.sfw = sfw_feasible(A, wg, model.tension_min, model.tension_max)
         out.sfw_slack = sfw_slack(A, wg, model.tension_min, model.tension_max)
+        out.sfw = out.sfw_slack >= -_tolerance(model.tension_max)  # balanced within the bounds ⇔ slack ≥ 0
     if "csw" in kinds or "fc" in kinds:
         b = bounds or BoundsProfile(name="none")
         d = perturbations_for(b, len(model.exit_points), samples)

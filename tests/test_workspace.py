@@ -48,6 +48,9 @@ def test_fast_sfw_agrees_with_linprog_on_1000_random_poses(robot_model):
     # the slack itself against the slack LP
     for k in range(0, 1000, 5):
         assert slack[k] == pytest.approx(ws.sfw_slack_lp(A[k], wg[k], m.tension_min, m.tension_max), abs=1e-6)
+    # the maps' SFW (taken from the slack) against the LP too
+    in_map = ws.evaluate(m, t, R, kinds=("sfw",)).sfw
+    assert (in_map != lp).sum() <= 2 and np.all(np.abs(slack[in_map != lp]) < BOUNDARY_TOL_N)
 
 
 def test_gravity_wrench_balances_with_forces_computed_in_the_base_frame(robot_model):
