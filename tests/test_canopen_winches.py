@@ -262,6 +262,20 @@ def test_frame_bits_at_1_mbit():
     # 8-byte standard data frame: 108 bits unstuffed + up to 24 stuff bits + 3 interframe bits
     assert frame_bits(8) == 44 + 64 + (34 + 64 - 1) // 4 + 3
     assert frame_bits(0) == 44 + 8 + 3
+    # the published worst cases (Davis et al., "CAN schedulability analysis: refuted, revisited and
+    # revised", 2007: g + 8s + 13 + ⌊(g + 8s − 1)/4⌋ with g = 34 / 54), which include the 3-bit interframe space
+    assert (frame_bits(8), frame_bits(0), frame_bits(8, extended=True), frame_bits(0, extended=True)) == (135, 55, 160, 80)
+
+
+def test_encoder_counts_to_cable_length_and_speed_with_an_offset_and_a_reversed_drum():
+    """l = offset + direction · counts · 2π r / (gear · counts/rev), worked by hand."""
+    cfg = DriveConfig(node_id=1, drum_radius_m=0.02, gear_ratio=10, counts_per_rev=4096, direction=-1,
+                      length_offset_m=1.5, speed_limit_m_s=0.2)
+    link = DriveLink(canopen.RemoteNode(1, od.drive_od(1)), 1, cfg, 0.1)
+    per_count = 2 * np.pi * 0.02 / (10 * 4096)  # 3.06796e-6 m
+    assert link.length(1000) == pytest.approx(1.5 - 1000 * per_count, abs=1e-15)  # 1.49693204 m
+    assert link.length(-40960) == pytest.approx(1.5 + 2 * np.pi * 0.02, abs=1e-12)  # one drum turn paid out
+    assert link.speed(4096) == pytest.approx(-4096 * per_count, abs=1e-15)
 
 
 # ------------------------------------------------------- units, read-backs, errors
