@@ -91,3 +91,17 @@ def test_look_at_pose_has_the_requested_tilt_and_distance():
     np.testing.assert_allclose(np.linalg.norm(T[:3, 3]), 0.3)
     n_cam = T[:3, 2]  # tag normal in the camera frame, toward the camera
     assert np.degrees(np.arccos(-n_cam[2])) == pytest.approx(40, abs=1e-9)
+
+
+def test_project_equals_opencv_project_points():
+    """The renderer's pinhole projection, the ground truth of the vision tests, against cv2.projectPoints."""
+    rng = np.random.default_rng(4)
+    K = render.camera_matrix(600.0, 610.0, 319.5, 239.5)
+    for _ in range(20):
+        cTo = np.eye(4)
+        cTo[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * 0.5).as_matrix()
+        cTo[:3, 3] = [rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), rng.uniform(0.1, 0.6)]
+        pts = rng.uniform(-0.03, 0.03, (12, 3))
+        rvec, _ = cv2.Rodrigues(cTo[:3, :3])
+        ref, _ = cv2.projectPoints(pts, rvec, cTo[:3, 3], K, np.zeros(5))
+        np.testing.assert_allclose(render.project(K, cTo, pts), ref[:, 0, :], atol=1e-9)
