@@ -24,15 +24,14 @@ from typing import Any
 import can
 import numpy as np
 
-from cdprctl import kinematics, se3
 from cdprctl.adapter import Backend, Clock
 from cdprctl.errors import SafetyStop
-from cdprctl_adapters.sim.backend import SimCamera, SimPlant
+from cdprctl_adapters.sim.backend import SimCamera, SimPlant, plant_rng
 from cdprctl_adapters.sim.config import SimConfig
 
 from .config import DriveConfig, FaultSpec, HilConfig
 from .emulator import DriveBus, EmulatedDrive
-from .winches import CanopenWinches, check_cable_count
+from .winches import CanopenWinches, _quiet_stop, check_cable_count
 from .bus import LoggedNetwork
 
 #: Quick stop of an emulated drive: velocity decays with this time constant (s).
@@ -51,8 +50,8 @@ class HilPlant(SimPlant):
     """
 
     def __init__(self, run: Any, cfg: HilConfig, rng: np.random.Generator):
-        super().__init__(run, SimConfig(noise=cfg.noise, lag=cfg.lag, substeps=cfg.substeps), rng)
-        self.tau = 0.0
+        # the drives' lag, not the plant's: lag off here
+        super().__init__(run, SimConfig(noise=cfg.noise, lag=False, substeps=cfg.substeps), rng)
         self.drives: list[tuple[EmulatedDrive | None, DriveConfig]] = []
         self.scheduled: list[FaultSpec] = []
         self.on_fault: Any = None
@@ -63,7 +62,8 @@ class HilPlant(SimPlant):
         self.drives = drives
         self._scale = np.array([d.direction * d.m_per_count for _, d in drives])
 
-    def _step(self, h: float) -> None:
+    def _cable_velocities(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """The drives' mean and end velocities over the next ``h`` s (m/s), after firing the faults now due."""
         if self.scheduled:
             due = [f for f in self.scheduled if f.at_s <= self.t + 1e-9]
             for f in due:
@@ -73,12 +73,7 @@ class HilPlant(SimPlant):
         for i, (drive, _) in enumerate(self.drives):
             if drive is not None:
                 v_mean[i], v_end[i] = drive.advance(h)
-        v_mean *= self._scale
-        v_end *= self._scale
-        A = self.kinematics()[0]
-        self.bTp = self.bTp.dot(se3.exp_map(kinematics.platform_twist(A, v_mean), h))
-        self.lengths = self.lengths + v_mean * h
-        self.velocities = v_end
+        return v_mean * self._scale, v_end * self._scale
 
 
 class HilClock(Clock):
@@ -151,8 +146,7 @@ def _inject(fault: FaultSpec, drives: dict[int, EmulatedDrive], master_bus: can.
 def create(run: Any, cfg: HilConfig) -> Backend:
     """Build the hil robot for a run: plant, eight emulated drives on a fresh virtual bus, the real winch backend."""
     check_cable_count(run, cfg)
-    rng = np.random.default_rng(np.random.SeedSequence(run.seed).spawn(2)[1])  # as the sim: same noise
-    plant = HilPlant(run, cfg, rng)
+    plant = HilPlant(run, cfg, plant_rng(run.seed))  # as the sim: same noise
     channel = cfg.channel or f"cdprctl-hil-{uuid.uuid4().hex[:12]}"
     tau = run.robot.cables.winch_lag_s if cfg.lag else 0.0
     faults = {(f.kind, f.node_id): f for f in cfg.faults}
@@ -179,19 +173,15 @@ def create(run: Any, cfg: HilConfig) -> Backend:
         drive_bus.close()
         raise
     clock = HilClock(plant, master, drive_bus.network, run.realtime)
-    by_id = {dr.id: dr for dr in present}
     plant.scheduled = [f for f in cfg.faults if f.kind in ("emcy", "heartbeat_stop", "bus_error", "rx_error")]
-    plant.on_fault = lambda f: _inject(f, by_id, master.bus)
+    plant.on_fault = lambda f: _inject(f, drive_bus.drives, master.bus)
     winches = CanopenWinches(cfg, master, clock, run.task.dt_s, run.robot.cables.max_speed_m_s,
                              settle=clock.advance)
     drive_bus.boot()
     try:
         winches.connect()
     except BaseException:
-        try:
-            winches.stop()
-        except Exception:  # noqa: BLE001 - the connect error is the one to report
-            pass
+        _quiet_stop(winches)
         drive_bus.close()
         raise
     return Backend(name="hil", winches=winches, camera=SimCamera(plant), clock=clock, truth=plant.truth,

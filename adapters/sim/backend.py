@@ -69,6 +69,15 @@ class SimPlant:
         self.t = t  # no drift: the plant is exactly at the time asked for
 
     def _step(self, h: float) -> None:
+        v_mean, v_end = self._cable_velocities(h)
+        A = self.kinematics()[0]
+        twist = kinematics.platform_twist(A, v_mean)
+        self.bTp = self.bTp.dot(se3.exp_map(twist, h))  # .dot: half the call cost of @ on 4×4
+        self.lengths = self.lengths + v_mean * h
+        self.velocities = v_end
+
+    def _cable_velocities(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and end cable velocities over the next ``h`` s: the command, the drives' limit, the winch lag."""
         cmd = self.cmd
         if self.reversed_from is not None and self.t >= self.reversed_from - 1e-9:
             cmd = -cmd
@@ -81,15 +90,8 @@ class SimPlant:
                 self._lag_h, self._lag = h, (decay, (self.tau / h) * (1.0 - decay))
             decay, mean_factor = self._lag
             lag = self.velocities - cmd
-            v_end = cmd + lag * decay
-            v_mean = cmd + lag * mean_factor
-        else:
-            v_end = v_mean = cmd
-        A = self.kinematics()[0]
-        twist = kinematics.platform_twist(A, v_mean)
-        self.bTp = self.bTp.dot(se3.exp_map(twist, h))  # .dot: half the call cost of @ on 4×4
-        self.lengths = self.lengths + v_mean * h
-        self.velocities = v_end
+            return cmd + lag * mean_factor, cmd + lag * decay
+        return cmd, cmd
 
     # -- sensing
     def _sense(self) -> None:
@@ -250,10 +252,14 @@ class SimClock(Clock):
                 time.sleep(delay)
 
 
+def plant_rng(seed: int) -> np.random.Generator:
+    """The measurement-noise stream of a run's plant (every plant backend draws from this one)."""
+    return np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[1])
+
+
 def create(run: RunConfig, cfg: SimConfig) -> Backend:
     """Build the simulated backend for a run (seeded from ``run.seed``)."""
-    rng = np.random.default_rng(np.random.SeedSequence(run.seed).spawn(2)[1])
-    plant = SimPlant(run, cfg, rng)
+    plant = SimPlant(run, cfg, plant_rng(run.seed))
     camera: Camera = SimCamera(plant, cfg.faults)
     if cfg.render.enabled:
         from .render_camera import RenderCamera
