@@ -305,7 +305,58 @@ class PerturbationProfile(StrictModel):
     geometry: GeometryOffset = Field(default_factory=GeometryOffset)
 
 
-MODELS: dict[str, type[StrictModel]] = {"robot": RobotProfile, "task": TaskProfile, "perturbation": PerturbationProfile}
+# ------------------------------------------------------------ workspace bounds
+
+
+class Magnitudes(StrictModel):
+    """Bound magnitudes of one rigid offset: translation along and rotation about any axis."""
+
+    translation_m: NonNegative = 0.0
+    rotation_deg: Annotated[float, Field(ge=0, le=180, allow_inf_nan=False)] = 0.0
+
+
+class GeometryBounds(StrictModel):
+    """Each exit / anchor point moved this far in a direction of its own (seeded)."""
+
+    exit_point_m: NonNegative = 0.0
+    anchor_point_m: NonNegative = 0.0
+
+
+class OrientationSet(StrictModel):
+    """The platform orientations every position is checked at (module doc)."""
+
+    max_rotation_deg: Annotated[float, Field(ge=0, le=180, allow_inf_nan=False)] = 0.0
+    axes: Annotated[int, Field(ge=1)] = 20
+    levels: Annotated[int, Field(ge=1)] = 1
+    base_deg: Vec3 = Field(default=[0.0, 0.0, 0.0], description="[rx, ry, rz] deg, R = Rx·Ry·Rz")
+
+
+class BoundsProfile(StrictModel):
+    """Perturbation bounds D of eq. 31 with the orientation set and sampling of a workspace map."""
+
+    name: str
+    description: str = ""
+    pose_estimate: Magnitudes = Field(default_factory=Magnitudes,
+                                      description="error of the platform pose estimate bT^p (initial pose / dead reckoning)")
+    hand_eye: Magnitudes = Field(default_factory=Magnitudes, description="error of the hand-eye estimate pT^c")
+    geometry: GeometryBounds = Field(default_factory=GeometryBounds)
+    orientations: OrientationSet = Field(default_factory=OrientationSet)
+    samples: Annotated[int, Field(ge=1)] = Field(default=256, description="perturbation directions sampled (Halton)")
+    seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of the geometry directions")
+    criterion: Literal["pi", "camera"] = Field(
+        default="pi", description="pi: sym(Π) > 0 (eq. 27 literally); camera: sym(L_s⁻¹ Π L_s) > 0 (see cdprctl.stability)")
+    tension_min_n: NonNegative | None = Field(default=None, description="overrides the robot's cables.tension_min_n")
+    tension_max_n: Positive | None = Field(default=None, description="overrides the robot's cables.tension_max_n")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> BoundsProfile:
+        if self.tension_min_n is not None and self.tension_max_n is not None and self.tension_max_n <= self.tension_min_n:
+            raise ValueError("tension_max_n must be larger than tension_min_n")
+        return self
+
+
+MODELS: dict[str, type[StrictModel]] = {"robot": RobotProfile, "task": TaskProfile, "perturbation": PerturbationProfile,
+                                        "bounds": BoundsProfile}  # bounds: the workspace maps' (not a run's)
 
 
 # ------------------------------------------------------------------- loading
@@ -439,6 +490,8 @@ def detect_kind(data: Any) -> str | None:
         return "robot"
     if {"dt_s", "initial_platform_pose", "stop", "tracking"} & keys:
         return "task"
+    if {"pose_estimate", "orientations", "samples", "criterion"} & keys:  # before perturbation: shares hand_eye
+        return "bounds"
     if {"initial_pose", "hand_eye", "geometry"} & keys:
         return "perturbation"
     return None

@@ -38,14 +38,15 @@ import itertools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import Field, ValidationError, model_validator
+from pydantic import ValidationError
 
 from . import se3, stability
 from .errors import InputError, ProfileError
-from .profiles import NonNegative, Positive, StrictModel, Vec3, read_yaml, shipped_dir, validation_error
+from .profiles import (BoundsProfile, GeometryBounds, Magnitudes, OrientationSet, read_yaml, resolve_path,
+                       shipped_names, validate)
 
 GRAVITY = 9.81
 DEFAULT_GRID = "-0.45:0.45:10,-0.45:0.45:10,0.05:1.05:11"
@@ -55,75 +56,18 @@ KINDS = ("sfw", "csw", "fc")
 # ------------------------------------------------------------------ profile
 
 
-class Magnitudes(StrictModel):
-    """Bound magnitudes of one rigid offset: translation along and rotation about any axis."""
-
-    translation_m: NonNegative = 0.0
-    rotation_deg: Annotated[float, Field(ge=0, le=180, allow_inf_nan=False)] = 0.0
-
-
-class GeometryBounds(StrictModel):
-    """Each exit / anchor point moved this far in a direction of its own (seeded)."""
-
-    exit_point_m: NonNegative = 0.0
-    anchor_point_m: NonNegative = 0.0
-
-
-class OrientationSet(StrictModel):
-    """The platform orientations every position is checked at (module doc)."""
-
-    max_rotation_deg: Annotated[float, Field(ge=0, le=180, allow_inf_nan=False)] = 0.0
-    axes: Annotated[int, Field(ge=1)] = 20
-    levels: Annotated[int, Field(ge=1)] = 1
-    base_deg: Vec3 = Field(default=[0.0, 0.0, 0.0], description="[rx, ry, rz] deg, R = Rx·Ry·Rz")
-
-
-class BoundsProfile(StrictModel):
-    """Perturbation bounds D of eq. 31 with the orientation set and sampling of a workspace map."""
-
-    name: str
-    description: str = ""
-    pose_estimate: Magnitudes = Field(default_factory=Magnitudes,
-                                      description="error of the platform pose estimate bT^p (initial pose / dead reckoning)")
-    hand_eye: Magnitudes = Field(default_factory=Magnitudes, description="error of the hand-eye estimate pT^c")
-    geometry: GeometryBounds = Field(default_factory=GeometryBounds)
-    orientations: OrientationSet = Field(default_factory=OrientationSet)
-    samples: Annotated[int, Field(ge=1)] = Field(default=256, description="perturbation directions sampled (Halton)")
-    seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of the geometry directions")
-    criterion: Literal["pi", "camera"] = Field(
-        default="pi", description="pi: sym(Π) > 0 (eq. 27 literally); camera: sym(L_s⁻¹ Π L_s) > 0 (see cdprctl.stability)")
-    tension_min_n: NonNegative | None = Field(default=None, description="overrides the robot's cables.tension_min_n")
-    tension_max_n: Positive | None = Field(default=None, description="overrides the robot's cables.tension_max_n")
-
-    @model_validator(mode="after")
-    def _ordered(self) -> BoundsProfile:
-        if self.tension_min_n is not None and self.tension_max_n is not None and self.tension_max_n <= self.tension_min_n:
-            raise ValueError("tension_max_n must be larger than tension_min_n")
-        return self
-
-
 def shipped_bounds() -> list[str]:
     """Names of the shipped bounds profiles."""
-    d = shipped_dir("bounds")
-    return sorted(p.stem for p in d.glob("*.yaml")) if d.is_dir() else []
+    return shipped_names("bounds")
 
 
 def load_bounds(name_or_path: str | Path) -> BoundsProfile:
     """A bounds profile by shipped name (``none``, ``fig5b``, ``fig5c``) or path; errors name file and field."""
-    text = str(name_or_path)
-    path = shipped_dir("bounds") / f"{text}.yaml"
-    if "/" in text or text.endswith((".yaml", ".yml")) or not path.is_file():
-        path = Path(text)
-        if not path.exists() and path.suffix not in (".yaml", ".yml") and "/" not in text:
-            raise ProfileError(f"unknown bounds profile '{text}' (shipped: {', '.join(shipped_bounds())}; "
-                               "or give a path to a .yaml file)", field="--bounds")
-    data = read_yaml(path)
-    if not isinstance(data, dict):
-        raise ProfileError(f"expected a mapping of bounds profile fields, got {type(data).__name__}", file=path)
     try:
-        return BoundsProfile.model_validate(data)
-    except ValidationError as exc:
-        raise validation_error(exc, path) from None
+        path = resolve_path("bounds", name_or_path)
+    except ProfileError as exc:
+        raise ProfileError(exc.detail, field="--bounds") from None
+    return validate("bounds", read_yaml(path), file=path)  # type: ignore[return-value]
 
 
 def bounds_from_perturbation(perturbation: Any, criterion: str = "camera") -> BoundsProfile:

@@ -208,3 +208,21 @@ def test_shipped_bounds_profiles_load():
     assert (b.pose_estimate.translation_m, b.pose_estimate.rotation_deg, b.hand_eye.translation_m, b.hand_eye.rotation_deg) == (0.05, 10, 0.01, 3)
     assert (c.pose_estimate.translation_m, c.pose_estimate.rotation_deg, c.hand_eye.rotation_deg, c.orientations.max_rotation_deg) == (0.19, 8.5, 30, 30)
     assert b.orientations.max_rotation_deg == 0
+
+
+def test_bounds_profiles_go_through_the_profiles_commands(cli, tmp_path):
+    """validate detects a bounds file by its fields, show --kind bounds prints one, a bad field exits 2 naming it."""
+    from cdprctl.profiles import shipped_dir
+
+    for name in ("fig5b", "fig5c"):
+        code, out, _ = cli("profiles", "validate", shipped_dir("bounds") / f"{name}.yaml")
+        assert code == 0 and f"bounds profile '{name}'" in out
+    # a file of defaults only (name, description) fits several kinds: --kind says which
+    code, out, _ = cli("profiles", "validate", "--kind", "bounds", shipped_dir("bounds") / "none.yaml")
+    assert code == 0 and "bounds profile 'none'" in out
+    code, out, _ = cli("profiles", "show", "--kind", "bounds", "fig5c")
+    assert code == 0 and "max_rotation_deg: 30.0" in out
+    bad = tmp_path / "b.yaml"
+    bad.write_text("name: b\npose_estimate: {translation_m: -1}\n")
+    code, _, err = cli("profiles", "validate", bad)
+    assert code == 2 and "pose_estimate.translation_m" in err and "Traceback" not in err

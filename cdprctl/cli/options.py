@@ -43,6 +43,7 @@ class ProfileKind(str, Enum):
     robot = "robot"
     task = "task"
     perturbation = "perturbation"
+    bounds = "bounds"
 
 
 class FileKind(str, Enum):
@@ -51,6 +52,7 @@ class FileKind(str, Enum):
     robot = "robot"
     task = "task"
     perturbation = "perturbation"
+    bounds = "bounds"
     run = "run"
 
 
