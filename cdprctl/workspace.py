@@ -411,7 +411,8 @@ def compute_map(model: RobotModel, grid: Grid, orientations: OrientationSet, bou
     kinds = KINDS if kind == "fc" else (kind,)
     res = (evaluator or evaluate)(model, P, R, kinds=kinds, bounds=bounds, samples=samples)
     n = perturbations_for(bounds, len(model.exit_points), samples).n if kind != "sfw" else 0
-    return WorkspaceMap(grid, Rs, kind, bounds, res, n)
+    # the map records the orientation set it was computed with (figures and summary read it from there)
+    return WorkspaceMap(grid, Rs, kind, bounds.model_copy(update={"orientations": orientations}), res, n)
 
 
 def check_pose(model: RobotModel, pose: list[float], bounds: BoundsProfile, samples: int | None = None) -> dict[str, Any]:
