@@ -21,13 +21,14 @@ Injectable faults: :meth:`~EmulatedDrive.inject_emcy`,
 
 from __future__ import annotations
 
-import math
 import struct
 import threading
 import time
 
 import canopen
 from canopen.sdo import SdoAbortedError
+
+from cdprctl_adapters.sim.backend import lag_factors
 
 from . import cia402, od
 from .bus import LoggedNetwork
@@ -357,9 +358,9 @@ class EmulatedDrive(canopen.LocalNode):
             v0 = self.velocity
             tau = {State.OPERATION_ENABLED: self.tau, State.QUICK_STOP_ACTIVE: self.quick_stop_tau}.get(self.state, 0.0)
             if tau > 0.0 and h > 0.0:
-                decay = math.exp(-h / tau)
+                decay, mean_factor = lag_factors(h, tau)
                 v_end = goal + (v0 - goal) * decay
-                v_mean = goal + (v0 - goal) * (tau / h) * (1.0 - decay)
+                v_mean = goal + (v0 - goal) * mean_factor
             else:
                 v_end = v_mean = goal
             self.position += v_mean * h

@@ -22,6 +22,16 @@ from .config import SimConfig
 _NOISE_BLOCK = 64  # frames of measurement noise drawn at once
 
 
+def lag_factors(h: float, tau: float) -> tuple[float, float]:
+    """``(e^(−h/τ), τ/h·(1 − e^(−h/τ)))``: a first-order lag followed exactly over ``h`` from ``v0`` to a goal.
+
+    End velocity ``goal + (v0 − goal)·first``, mean over the step
+    ``goal + (v0 − goal)·second`` (the winches here, the emulated drives).
+    """
+    decay = math.exp(-h / tau)
+    return decay, (tau / h) * (1.0 - decay)
+
+
 class SimPlant:
     """True state of the simulated CDPR and its time integration."""
 
@@ -86,8 +96,7 @@ class SimPlant:
         if self.tau > 0.0:
             # exact first-order response over h: end velocity and mean velocity
             if h != self._lag_h:
-                decay = math.exp(-h / self.tau)
-                self._lag_h, self._lag = h, (decay, (self.tau / h) * (1.0 - decay))
+                self._lag_h, self._lag = h, lag_factors(h, self.tau)
             decay, mean_factor = self._lag
             lag = self.velocities - cmd
             return cmd + lag * mean_factor, cmd + lag * decay
