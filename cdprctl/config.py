@@ -58,17 +58,17 @@ def build(*, robot: str | Path = "acrobot", task: str | Path = "paper", perturba
         raise ProfileError("seed must be a non-negative integer", field="--seed")
     from . import adapter as adapters
 
-    r = _load_option(load_robot, robot, "--robot")
+    r = load_option(load_robot, robot, "--robot")
     cfg = RunConfig(controller=controller, seed=seed, adapter=adapter, realtime=realtime, robot=r,
-                    task=_load_option(load_task, task, "--task"),
-                    perturbation=_load_option(load_perturbation, perturbation, "--perturbation"))
+                    task=load_option(load_task, task, "--task"),
+                    perturbation=load_option(load_perturbation, perturbation, "--perturbation"))
     # fail before any run starts when the backend is unknown or its config is wrong
     resolved = adapters.resolve_config(r.adapters, adapter)
     cfg.robot.adapters[adapter] = resolved.model_dump(mode="json")
     return cfg
 
 
-def _load_option(loader: Any, value: str | Path, option: str) -> Any:
+def load_option(loader: Any, value: str | Path, option: str) -> Any:
     """Load one profile; an error that names neither file nor field (an unknown name) names the option."""
     try:
         return loader(value)

@@ -44,9 +44,9 @@ import numpy as np
 from pydantic import ValidationError
 
 from . import se3, stability
-from .errors import InputError, ProfileError
-from .profiles import (BoundsProfile, GeometryBounds, Magnitudes, OrientationSet, read_yaml, resolve_path,
-                       shipped_names, validate)
+from .config import load_option
+from .errors import InputError
+from .profiles import BoundsProfile, GeometryBounds, Magnitudes, OrientationSet, load, shipped_names
 
 GRAVITY = 9.81
 DEFAULT_GRID = "-0.45:0.45:10,-0.45:0.45:10,0.05:1.05:11"
@@ -63,11 +63,7 @@ def shipped_bounds() -> list[str]:
 
 def load_bounds(name_or_path: str | Path) -> BoundsProfile:
     """A bounds profile by shipped name (``none``, ``fig5b``, ``fig5c``) or path; errors name file and field."""
-    try:
-        path = resolve_path("bounds", name_or_path)
-    except ProfileError as exc:
-        raise ProfileError(exc.detail, field="--bounds") from None
-    return validate("bounds", read_yaml(path), file=path)  # type: ignore[return-value]
+    return load_option(lambda name: load("bounds", name), name_or_path, "--bounds")
 
 
 def bounds_from_perturbation(perturbation: Any, criterion: str = "camera") -> BoundsProfile:

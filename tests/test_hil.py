@@ -479,20 +479,6 @@ def robot_file(tmp_path, edit) -> Path:
     return path
 
 
-@pytest.fixture
-def cli(capsys, monkeypatch):
-    monkeypatch.delenv("CDPRCTL_DEBUG", raising=False)
-
-    def call(*args):
-        capsys.readouterr()
-        with pytest.raises(SystemExit) as info:
-            main([str(a) for a in args])
-        out, err = capsys.readouterr()
-        return info.value.code or 0, out, err
-
-    return call
-
-
 def _set(path, value):
     def edit(adapters):
         node = adapters

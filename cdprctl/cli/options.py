@@ -9,6 +9,7 @@ must stay fast and must not load numpy, OpenCV or the backends.
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any, Optional
@@ -141,3 +142,8 @@ SchemaOutOpt = Annotated[
     Optional[Path],
     typer.Option("--out", "-o", metavar="FILE", help="Write the schema to FILE instead of standard output."),
 ]
+
+
+def fmt_number(v: Any, fmt: str) -> str:
+    """``format(v, fmt)``, or ``n/a`` for a missing or NaN metric (the summaries' numbers)."""
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)

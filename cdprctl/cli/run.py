@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ from .options import (
     SeedOpt,
     TaskOpt,
     YesOpt,
+    fmt_number,
 )
 from .vision import RenderOpt, apply_render
 
@@ -162,10 +162,6 @@ def _check_workspace(cfg: Any, yes: bool) -> None:
                          field="--yes")
 
 
-def _num(v: Any, fmt: str) -> str:
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
-
-
 def _summary(m: dict[str, Any], out_dir: Path, log_path: Path) -> None:
     status = str(m.get("status"))
     color = typer.colors.GREEN if status == "converged" else typer.colors.RED
@@ -174,9 +170,9 @@ def _summary(m: dict[str, Any], out_dir: Path, log_path: Path) -> None:
     typer.echo(f"                 {m.get('controller')} controller, perturbation {m.get('perturbation')}, "
                f"seed {m.get('seed')}, adapter {m.get('adapter')}")
     typer.echo("status           " + typer.style(status, fg=color, bold=True) + f" ({m.get('stop_reason')})")
-    typer.echo(f"iterations       {m.get('iterations')} in {_num(m.get('duration_s'), '.2f')} s")
-    typer.echo(f"image deviation  max {_num(img.get('max'), '.3g')} px   mean {_num(img.get('mean'), '.3g')} px"
+    typer.echo(f"iterations       {m.get('iterations')} in {fmt_number(m.get('duration_s'), '.2f')} s")
+    typer.echo(f"image deviation  max {fmt_number(img.get('max'), '.3g')} px   mean {fmt_number(img.get('mean'), '.3g')} px"
                f"   ({m.get('metric_source')})")
-    typer.echo(f"camera deviation max {_num(cam.get('max'), '.3g')} m   mean {_num(cam.get('mean'), '.3g')} m")
+    typer.echo(f"camera deviation max {fmt_number(cam.get('max'), '.3g')} m   mean {fmt_number(cam.get('mean'), '.3g')} m")
     typer.echo(f"log              {log_path}")
     typer.echo(f"metrics          {out_dir / 'metrics.json'}")

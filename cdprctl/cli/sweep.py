@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from pathlib import Path
@@ -10,7 +9,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from .options import DEFAULTS, RobotOpt, TaskOpt
+from .options import DEFAULTS, RobotOpt, TaskOpt, fmt_number
 
 ControllersOpt = Annotated[
     Optional[list[str]],
@@ -161,10 +160,6 @@ class _Progress:
         self._bar.update(self._task, advance=1, note=f"{self._failed} failed" if self._failed else "")
 
 
-def _num(v: Any, fmt: str) -> str:
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
-
-
 def _summary(result: Any, lib: Any) -> None:
     """Counts, per-group means and the files written."""
     n = len(result.records)
@@ -180,8 +175,8 @@ def _summary(result: Any, lib: Any) -> None:
     typer.echo(head)
     for a in lib.aggregate(rows, cols):
         line = f"  {a['group']:<5} {a['controller']:<10} {a['perturbation']:<12}" + "".join(f" {a[c]:>10}" for c in cols)
-        line += (f"   {_num(a['image_dev_max_px_mean'], '7.2f')} / {_num(a['image_dev_mean_px_mean'], '6.2f')}"
-                 f"   {_num(a['camera_dev_max_m_mean'] * 1e3, '6.2f')} / {_num(a['camera_dev_mean_m_mean'] * 1e3, '6.2f')}")
+        line += (f"   {fmt_number(a['image_dev_max_px_mean'], '7.2f')} / {fmt_number(a['image_dev_mean_px_mean'], '6.2f')}"
+                 f"   {fmt_number(a['camera_dev_max_m_mean'] * 1e3, '6.2f')} / {fmt_number(a['camera_dev_mean_m_mean'] * 1e3, '6.2f')}")
         typer.echo(line)
     for r in result.records:
         if r.status == "failed":

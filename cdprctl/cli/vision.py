@@ -105,12 +105,13 @@ def detect(
 
     from .. import vision
     from ..errors import InputError
+    from ..config import load_option
     from ..profiles import load_robot
     from ..se3 import quaternion_xyzw
 
     if detector not in vision.DETECTORS:
         raise InputError(f"unknown detector '{detector}' (one of {', '.join(vision.DETECTORS)})", field="--detector")
-    prof = load_robot(robot or "acrobot")
+    prof = load_option(load_robot, robot or "acrobot", "--robot")
     k = prof.camera.intrinsics
     if intrinsics is not None:
         try:

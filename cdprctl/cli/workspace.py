@@ -30,7 +30,7 @@ TensionOpt = Annotated[
 
 def _setup(robot: str | None, task: str | None, bounds: str | None, tension: str | None):
     from .. import profiles, workspace
-    from ..config import _load_option
+    from ..config import load_option
     from ..errors import InputError
 
     b = workspace.load_bounds(bounds or "none")
@@ -44,8 +44,8 @@ def _setup(robot: str | None, task: str | None, bounds: str | None, tension: str
         if hi <= lo:
             raise InputError(f"inverted tension bounds {tension!r} (need MIN < MAX)", field="--tension")
         b = b.model_copy(update={"tension_min_n": lo, "tension_max_n": hi})
-    r = _load_option(profiles.load_robot, robot or "acrobot", "--robot")
-    t = _load_option(profiles.load_task, task or "paper", "--task")
+    r = load_option(profiles.load_robot, robot or "acrobot", "--robot")
+    t = load_option(profiles.load_task, task or "paper", "--task")
     return b, workspace.RobotModel.from_profiles(r, t, b)
 
 
