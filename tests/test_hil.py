@@ -21,7 +21,6 @@ from conftest import interrupt_run
 import yaml
 
 from cdprctl import adapter, config, experiment
-from cdprctl.cli.app import main
 from cdprctl.errors import AdapterError, SafetyStop
 from cdprctl_adapters.canopen import cia402
 from cdprctl_adapters.canopen.cia402 import State
