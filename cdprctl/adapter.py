@@ -154,8 +154,10 @@ class Winches(ABC):
 class TagMeasurement:
     """One detection of the tag: its pose in the camera frame and its centre.
 
-    ``center_xy`` is normalized (X/Z, Y/Z); ``center_px`` in pixels with
-    OpenCV's pixel-centre convention. ``image`` is optional (encoded or raw).
+    ``center_xy`` is normalized (X/Z, Y/Z); ``center_px`` is ``K · center_xy``
+    in pixels, OpenCV's pixel-centre convention: the ideal pinhole pixel, which
+    with lens distortion is not where the centre lies in the raw image.
+    ``image`` is optional (encoded or raw).
     """
 
     t: float

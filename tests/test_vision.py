@@ -302,3 +302,21 @@ def test_calibrate_with_a_charuco_board_recovers_a_known_camera(tmp_path):
     assert i["fx"] == pytest.approx(520.0, rel=0.01) and i["fy"] == pytest.approx(515.0, rel=0.01)
     assert i["cx"] == pytest.approx(322.0, abs=3) and i["cy"] == pytest.approx(236.0, abs=3)
     assert float(text.split("RMS reprojection error ")[1].split()[0]) < 0.3
+
+
+def test_ippe_drops_the_previous_frames_solution_when_it_no_longer_fits():
+    """Continuity loses when the solution nearest the previous pose reprojects far worse than the other."""
+    T = render.look_at_pose(0.3, 35, 60)
+    obj = vision.object_points(0.04)
+    corners = render.project(K, T, obj)  # noise-free: the true pose reprojects to ~0 px
+    _, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, corners.reshape(4, 1, 2), K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    wrong = int(np.argmax(np.ravel(errs)))
+    assert np.ravel(errs)[wrong] > 1.0
+    W = np.eye(4)
+    W[:3, :3], W[:3, 3] = cv2.Rodrigues(rvecs[wrong])[0], np.ravel(tvecs[wrong])
+    est = vision.TagPoseEstimator(K, np.zeros(0), 0.04, 0)
+    first = est.pose(vision.Detection(0, render.project(K, W, obj)), t=0.0)  # a frame of the twin pose
+    assert rot_err_deg(first.measurement.cTo[:3, :3], W[:3, :3]) < 1.0
+    now = est.pose(vision.Detection(0, corners), t=0.05)
+    assert rot_err_deg(now.measurement.cTo[:3, :3], T[:3, :3]) < 0.5
+    assert now.reprojection_error_px < 0.01
