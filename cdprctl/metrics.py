@@ -1,4 +1,11 @@
-"""Deviation metrics (DESIGN §7): how far the tag centre and the camera strayed from straight lines."""
+"""Deviation metrics: how far the tag centre and the camera strayed from straight lines.
+
+Image deviation (px): distance of the tag centre ``(u, v)`` at each step from
+the segment between its first position and the desired one. 3D deviation (m):
+distance of the camera position in F_b from the segment between its first
+position and the goal ``bTc* = bTo · (c*To)⁻¹``. Both as max and mean over the
+run, from ground truth where the backend has it (``metric_source``).
+"""
 
 from __future__ import annotations
 
@@ -30,7 +37,7 @@ def run_metrics(*, status: str, stop_reason: str, controller: str, perturbation:
                 tag_center_px: np.ndarray, desired_center_px: np.ndarray,
                 camera_position: np.ndarray, goal_camera_position: np.ndarray, metric_source: str,
                 extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The ``metrics.json`` document of a run (DESIGN §8)."""
+    """The ``metrics.json`` document of a run (its keys are listed in the README, *What a run is*)."""
     tag_center_px = np.asarray(tag_center_px, dtype=float)
     camera_position = np.asarray(camera_position, dtype=float)
     if len(tag_center_px):

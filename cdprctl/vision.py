@@ -10,11 +10,12 @@ Detectors (:data:`DETECTORS`):
 
 Every detector's corners are brought to one convention before the pose:
 OpenCV's pixel-centre convention (pixel ``(u, v)`` covers ``[u±0.5]×[v±0.5]``)
-and the ``SOLVEPNP_IPPE_SQUARE`` order of DESIGN §2 (top-left, top-right,
+and the ``SOLVEPNP_IPPE_SQUARE`` order (docs/conventions.md: top-left, top-right,
 bottom-right, bottom-left of the upright tag: ``(-s/2, s/2), (s/2, s/2),
 (s/2, -s/2), (-s/2, -s/2)``). The constant offsets in :data:`CORNER_OFFSET_PX`
 are what rendered images with exact corners measure for each detector
-(``tests/test_vision.py::test_corner_offset_measured`` measures them again).
+(``tests/test_vision.py::test_half_pixel_convention_is_measured_and_corrected``
+measures them again).
 
 The pose is ``solvePnP`` with ``SOLVEPNP_IPPE_SQUARE`` on the profile's
 intrinsics and distortion. IPPE returns two poses (a planar target is

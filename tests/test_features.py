@@ -124,6 +124,23 @@ def test_interaction_matrix_finite_differences_angles(angle):
         np.testing.assert_allclose(_module_L(cTo), _fd_interaction(cTo), atol=1e-6)
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_paper_printed_top_left_block_fails_finite_differences(seed):
+    """Pins the block correction: eq. 9 prints cRc (the identity) where c*Rc belongs."""
+    rng = np.random.default_rng(2000 + seed)
+    cTo = _random_cTo(rng, angle=0.6)
+    fd = _fd_interaction(cTo)
+    L = _module_L(cTo)
+    printed = L.copy()
+    printed[:3, :3] = np.eye(3)
+    cdRc = CD_T_O[:3, :3] @ cTo[:3, :3].T
+    # the printed block misses the derivative of c*t_c by c*Rc − I ...
+    assert np.max(np.abs(printed - fd)) > 0.5 * np.max(np.abs(cdRc - np.eye(3)))
+    # ... which the module's block does not
+    np.testing.assert_allclose(L[:3, :3], fd[:3, :3], atol=1e-6)
+    np.testing.assert_allclose(L[:3, :3], cdRc, atol=1e-12)
+
+
 # --------------------------------------------------------------------------- L_omega
 def _fd_l_omega(cdRc: np.ndarray, h: float = 1e-6) -> np.ndarray:
     M = np.zeros((3, 3))
