@@ -55,10 +55,18 @@ def main(argv: list[str] | None = None) -> int:
 
     def on_step(k: int, t: float, err: float) -> None:
         stamps.append(time.perf_counter())
+        if (k + 1) % PROGRESS_EVERY == 0:  # one short line per 5 s of run: negligible next to a 50 ms period
+            _progress(f"cycle {k + 1}/{args.cycles}")
 
     load0 = os.getloadavg()
+    _progress(f"{args.cycles} control periods at {1 / dt:g} Hz in real time (about {args.cycles * dt:.0f} s), "
+              f"mode {args.mode}")
     with tempfile.TemporaryDirectory() as tmp:
         out = experiment.run_experiment(cfg, Path(tmp) / "run", on_step=on_step)
+        if out.metrics["status"] == "timeout":
+            _progress("run ended by its timeout, as intended (the stop threshold is out of reach); reading the log")
+        else:
+            _progress(f"run ended early: {out.metrics['status']} ({out.metrics['stop_reason']}); reading the log")
         msgs = read_messages(out.log_path)
     load1 = os.getloadavg()
 
@@ -94,6 +102,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.json is not None:
         args.json.write_text(text + "\n")
     return 0
+
+
+PROGRESS_EVERY = 100  # control periods between progress lines
+
+
+def _progress(text: str) -> None:
+    """A progress line on standard error (the figures go to standard output)."""
+    sys.stderr.write(f"bench_hil: {text}\n")
+    sys.stderr.flush()
 
 
 def _kind(can_id: int) -> str:

@@ -406,7 +406,17 @@ def resolve_config(robot_adapters: dict[str, dict[str, Any]], name: str) -> Base
     if name in robot_adapters:
         return validate_config(name, robot_adapters[name])
     if name in available():
-        return config_model(name).model_validate({"kind": name})
+        from pydantic import ValidationError
+
+        try:
+            return config_model(name).model_validate({"kind": name})
+        except ValidationError as exc:  # the kind has settings without defaults: they must come from the profile
+            missing = sorted({".".join(str(p) for p in e["loc"]) for e in exc.errors() if e["type"] == "missing"})
+            sections = sorted(n for n, d in robot_adapters.items() if isinstance(d, dict) and d.get("kind", n) == name)
+            hint = (f"; use --adapter {' or '.join(sections)} (kind {name})" if sections
+                    else f"; add a section of kind {name} under 'adapters' in the robot profile")
+            raise ProfileError(f"backend kind '{name}' has no section in the robot profile and needs settings "
+                               f"({', '.join(missing) or 'see its schema'}){hint}", field="--adapter") from None
     known = sorted(set(robot_adapters) | set(available()))
     raise ProfileError(f"unknown adapter '{name}' (known: {', '.join(known)})", field="--adapter")
 

@@ -14,6 +14,7 @@ the image and its annotations at the configured rate.
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -61,9 +62,12 @@ def open_capture(source: str, *, fourcc: str | None = None, width: int | None = 
     requested FOURCC, size or frame rate (read back after setting).
     """
     device = is_device(source)
+    # an index N opens /dev/videoN through V4L2: name that node in the messages
+    node = f"/dev/video{source}" if source.isdigit() and sys.platform.startswith("linux") else source
     if device:
-        if not source.isdigit() and not os.path.exists(source):
-            raise AdapterError(f"camera device {source} does not exist (is the camera plugged in? see 'v4l2-ctl --list-devices')")
+        if node.startswith("/dev/") and not os.path.exists(node):
+            name = source if node == source else f"{source} ({node})"
+            raise AdapterError(f"camera device {name} does not exist (is the camera plugged in? see 'v4l2-ctl --list-devices')")
         cap = capture_factory(int(source) if source.isdigit() else source, cv2.CAP_V4L2)
     else:
         if "%" not in source and not Path(source).is_file():
@@ -71,8 +75,13 @@ def open_capture(source: str, *, fourcc: str | None = None, width: int | None = 
         cap = capture_factory(source, cv2.CAP_ANY)
     if not cap.isOpened():
         cap.release()
-        raise AdapterError(f"{source}: cannot be opened as a camera or video"
-                           + (" (busy or no permission?)" if device else " (not a video OpenCV can decode)"))
+        if not device:
+            why = "not a video OpenCV can decode"
+        elif node.startswith("/dev/") and not os.access(node, os.R_OK | os.W_OK):
+            why = f"no read/write permission on {node}: is your user in its group, e.g. 'video'?"
+        else:
+            why = "the device exists but does not open: in use by another program, or not a capture device"
+        raise AdapterError(f"{source}: cannot be opened as a camera or video ({why})")
     if device:
         # FOURCC first: the sizes a driver accepts depend on the format
         if fourcc:

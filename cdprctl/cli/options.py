@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Annotated, Any, Optional
 
 import typer
+import typer.core
 
 # Defaults of the profile options. They are applied in the command, not in the
 # option declarations, so that a command can tell "not given" from "given the
@@ -29,8 +30,33 @@ DEFAULTS: dict[str, Any] = {
 }
 
 
+#: ``-h`` as well as ``--help``; click passes it down to every subcommand's context.
+CONTEXT_SETTINGS: dict[str, Any] = {"help_option_names": ["-h", "--help"]}
+
+
+def _argument_type_unless_named(display_type: Any) -> Any:
+    """Typer's ``<type>`` label of an argument's help line, left out where a metavar already names it.
+
+    Typer prints the Python annotation next to each argument (``IMAGES... <list[str]>``,
+    ``PATH <path>``); an argument with a metavar has its help say what it takes.
+    """
+
+    def label(self: Any, ctx: Any) -> str:
+        return "" if self.metavar is not None else display_type(self, ctx)
+
+    label.__doc__ = display_type.__doc__
+    return label
+
+
+if not getattr(typer.core.TyperArgument.display_type, "_cdprctl", False):
+    typer.core.TyperArgument.display_type = (  # type: ignore[method-assign]
+        _argument_type_unless_named(typer.core.TyperArgument.display_type))
+    typer.core.TyperArgument.display_type._cdprctl = True  # type: ignore[attr-defined]
+
+
 def typer_factory(help: str, **kwargs: Any) -> typer.Typer:
     """A Typer app or command group with the settings every cdprctl group shares."""
+    kwargs.setdefault("context_settings", CONTEXT_SETTINGS)
     kwargs.setdefault("no_args_is_help", True)
     kwargs.setdefault("pretty_exceptions_enable", False)
     kwargs.setdefault("add_completion", False)

@@ -109,7 +109,7 @@ def validate_files(
 
 @profiles_cli.command("schema")
 def schema(
-    kind: Annotated[FileKind, typer.Argument(metavar="KIND", case_sensitive=False, help="robot, task, perturbation or run.")],
+    kind: Annotated[FileKind, typer.Argument(metavar="KIND", case_sensitive=False, help="robot, task, perturbation, bounds or run.")],
     out: SchemaOutOpt = None,
 ) -> None:
     """Print the JSON Schema of a profile kind or of a run config.
@@ -162,7 +162,7 @@ def _yaml(data: Any) -> str:
 
 
 def json_schema(kind: str) -> dict[str, Any]:
-    """JSON Schema of ``kind`` (robot, task, perturbation or run), with the backends' configs for robots."""
+    """JSON Schema of ``kind`` (robot, task, perturbation, bounds or run), with the backends' configs for robots."""
     from pydantic.json_schema import models_json_schema
 
     from .. import adapter

@@ -49,6 +49,8 @@ def _iter_frames(source: str, fourcc: str | None, size: tuple[int, int] | None, 
 
     p = Path(source)
     if p.is_dir():
+        if fourcc is not None:
+            raise InputError("applies to cameras and video files, not to an image folder", field="--fourcc")
         files = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
         if not files:
             raise InputError("no image files in this folder", file=source)
@@ -56,12 +58,26 @@ def _iter_frames(source: str, fourcc: str | None, size: tuple[int, int] | None, 
             img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
             if img is None:
                 raise InputError("not an image file OpenCV can read", file=f)
+            if size is not None and (img.shape[1], img.shape[0]) != size:
+                raise InputError(f"image is {img.shape[1]}x{img.shape[0]}, not the {size[0]}x{size[1]} of --size",
+                                 file=f)
             yield k, img
         return
-    from cdprctl_adapters.v4l.camera import open_capture
+    from cdprctl_adapters.v4l.camera import fourcc_str, open_capture
 
-    cap, _ = open_capture(source, fourcc=fourcc, width=size[0] if size else None, height=size[1] if size else None,
-                          fps=fps)
+    cap, device = open_capture(source, fourcc=fourcc, width=size[0] if size else None,
+                               height=size[1] if size else None, fps=fps)
+    if not device:  # a file: its format is what it is; a request it does not meet is reported, not ignored
+        problems = []
+        got_fourcc = fourcc_str(cap.get(cv2.CAP_PROP_FOURCC))
+        if fourcc is not None and got_fourcc.upper() != fourcc.upper():
+            problems.append(f"its codec is {got_fourcc!r}, not the {fourcc!r} of --fourcc")
+        got_fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        if fps is not None and abs(got_fps - fps) > 0.01 * fps:
+            problems.append(f"it is {got_fps:g} fps, not the {fps:g} of --fps")
+        if problems:
+            cap.release()
+            raise InputError("; ".join(problems) + " (leave the option out to take the file as it is)", file=source)
     try:
         k = 0
         while True:
@@ -87,12 +103,12 @@ def detect(
     intrinsics: Annotated[Optional[str], typer.Option("--intrinsics", metavar="FX,FY,CX,CY", help="Pinhole intrinsics (px). Default: the robot profile's (with its distortion).")] = None,
     tag_size: Annotated[Optional[float], typer.Option("--tag-size", metavar="M", help="Black-square side (m). Default: the robot profile's.")] = None,
     tag_id: Annotated[Optional[int], typer.Option("--tag-id", metavar="N", help="Only this tag id. Default: every tag.")] = None,
-    detector: Annotated[str, typer.Option("--detector", metavar=DETECTOR_NAMES, help="Tag detector. Default: pupil.")] = "pupil",
+    detector: Annotated[str, typer.Option("--detector", metavar=DETECTOR_NAMES, help="Tag detector (docs/vision.md compares them).")] = "pupil",
     out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="FILE.csv", help="Write the CSV here instead of standard output.")] = None,
     frames: Annotated[Optional[int], typer.Option("--frames", "-n", metavar="N", min=1, help="Stop after N frames (a camera runs until Ctrl-C otherwise).")] = None,
-    size: Annotated[Optional[str], typer.Option("--size", metavar="WxH", help="Frame size to request from a camera (checked on any source).")] = None,
-    fourcc: Annotated[Optional[str], typer.Option("--fourcc", metavar="CODE", help="Pixel format to request from a camera, e.g. MJPG.")] = None,
-    fps: Annotated[Optional[float], typer.Option("--fps", metavar="HZ", help="Frame rate to request from a camera.")] = None,
+    size: Annotated[Optional[str], typer.Option("--size", metavar="WxH", help="Frame size to request from a camera; checked against a video file's or every image of a folder.")] = None,
+    fourcc: Annotated[Optional[str], typer.Option("--fourcc", metavar="CODE", help="Pixel format to request from a camera, e.g. MJPG; checked against a video file's codec.")] = None,
+    fps: Annotated[Optional[float], typer.Option("--fps", metavar="HZ", help="Frame rate to request from a camera; checked against a video file's; the frame times of an image folder (30 Hz without it).")] = None,
     robot: RobotOpt = None,
 ) -> None:
     """Detect AprilTags (36h11) and their poses, one CSV row per tag and frame.
@@ -170,7 +186,7 @@ def detect(
 
 
 def calibrate(
-    images: Annotated[list[str], typer.Argument(metavar="IMAGES...", help="Image files or folders of images.")],
+    images: Annotated[list[str], typer.Argument(metavar="IMAGE", help="Image files or folders of images.")],
     board: Annotated[str, typer.Option("--board", "-b", metavar="SPEC", help="chessboard:COLSxROWS:SQUARE (inner corners, m) or charuco:COLSxROWS:SQUARE:MARKER[:DICT] (squares, m).")],
     out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="FILE.yaml", help="Write the camera profile section (camera.intrinsics) here.")] = None,
 ) -> None:
