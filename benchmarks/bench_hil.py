@@ -46,8 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     from cdprctl.mcaplog import read_messages
     from cdprctl_adapters.canopen.bus import frame_bits
 
-    cfg = config.build(adapter="hil", realtime=True)
-    cfg.robot.adapters["hil"]["mode"] = args.mode
+    cfg = config.build(adapter="hil", realtime=True).with_adapter_settings("hil", {"mode": args.mode})
     dt = cfg.task.dt_s
     cfg.task.stop.threshold = 1e-12  # never converges: the run lasts --cycles periods
     cfg.task.stop.timeout_s = (args.cycles - 0.5) * dt

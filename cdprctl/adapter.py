@@ -1,35 +1,35 @@
-"""The adapter interface: winches, camera, clock and ground truth, and the backend registry.
+"""The adapter interface: winches, camera, clock and ground truth, the backend, and :func:`create`.
 
 Safety lives here, in the public methods of the base classes (as python-can's
 ``BusABC.send`` wraps ``_send``): command checks and clipping, idempotent
 stops. A backend implements only the small private methods.
 
-Backends are found by name: the built-in table below plus the entry-point
-group ``cdprctl.adapters`` (each entry point loads an :class:`AdapterSpec`).
-Nothing here imports a backend until it is asked for, so ``cdprctl --help``
-never loads OpenCV or canopen.
+Backends are found by name through :mod:`cdprctl.registry` (its lookup
+functions are re-exported here); nothing imports a backend until
+:func:`create` asks for it, so ``cdprctl --help`` never loads OpenCV or canopen.
 """
 
 from __future__ import annotations
 
-import importlib
 import math
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from .errors import AdapterError, ProfileError, SafetyStop
+from .errors import SafetyStop
+from .registry import ENTRY_POINT_GROUP, AdapterSpec, available, config_model, resolve_config, spec, validate_config
 
 if TYPE_CHECKING:
-    from pydantic import BaseModel
-
     from .config import RunConfig
 
-ENTRY_POINT_GROUP = "cdprctl.adapters"
+__all__ = [
+    "WinchState", "Winches", "TagMeasurement", "Camera", "Clock", "WallClock", "Truth", "Backend", "create",
+    # the registry's lookups, for backends and callers that know only this module
+    "ENTRY_POINT_GROUP", "AdapterSpec", "available", "spec", "config_model", "resolve_config", "validate_config",
+]
 
 
 # ------------------------------------------------------------------ winches
@@ -291,129 +291,9 @@ class Backend:
 # ----------------------------------------------------------------- registry
 
 
-@dataclass(frozen=True)
-class AdapterSpec:
-    """How to find a backend: its config model and its factory, as ``module:attribute`` strings.
-
-    The factory is called as ``factory(run_config, adapter_config)`` and
-    returns a :class:`Backend`.
-    """
-
-    kind: str
-    config: str
-    factory: str
-    description: str = ""
-
-
-BUILTIN: dict[str, AdapterSpec] = {
-    "sim": AdapterSpec(
-        "sim",
-        config="cdprctl_adapters.sim.config:SimConfig",
-        factory="cdprctl_adapters.sim.backend:create",
-        description="simulated robot: kinematic plant, winch lag and limits, noisy tag measurements",
-    ),
-    "canopen": AdapterSpec(
-        "canopen",
-        config="cdprctl_adapters.canopen.config:CanopenConfig",
-        factory="cdprctl_adapters.canopen.winches:create",
-        description="CiA 402 winch drives over CANopen on a python-can bus (real motion)",
-    ),
-    "hil": AdapterSpec(
-        "hil",
-        config="cdprctl_adapters.canopen.config:HilConfig",
-        factory="cdprctl_adapters.canopen.hil:create",
-        description="simulated robot whose winches are emulated CiA 402 drives on a virtual CAN bus",
-    ),
-    "v4l": AdapterSpec(
-        "v4l",
-        config="cdprctl_adapters.v4l.config:V4LConfig",
-        factory="cdprctl_adapters.v4l.camera:create",
-        description="V4L2 camera or video file with AprilTag detection; simulated winches (camera on the bench)",
-    ),
-}
-
-
-def _load(ref: str) -> Any:
-    module, _, attr = ref.partition(":")
-    try:
-        return getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as exc:
-        raise AdapterError(f"cannot load {ref}: {exc}") from None
-
-
-_plugins: tuple[Any, dict[str, AdapterSpec]] | None = None  # (the entry_points used, what it found)
-
-
-def available() -> dict[str, AdapterSpec]:
-    """All known backend kinds: built-in ones and those of installed packages.
-
-    The entry points are scanned once per process (a scan costs milliseconds
-    and a run asks several times).
-    """
-    global _plugins
-    if _plugins is None or _plugins[0] is not entry_points:
-        found: dict[str, AdapterSpec] = {}
-        for ep in entry_points(group=ENTRY_POINT_GROUP):
-            if ep.name in BUILTIN or ep.name in found:
-                continue
-            try:
-                spec = ep.load()
-            except Exception as exc:  # noqa: BLE001 - reported as what it is
-                raise AdapterError(f"adapter plugin '{ep.name}' ({ep.value}) does not load: {exc}") from None
-            if not isinstance(spec, AdapterSpec):
-                raise AdapterError(f"adapter plugin '{ep.name}' ({ep.value}) is not an AdapterSpec")
-            found[ep.name] = spec
-        _plugins = (entry_points, found)
-    return {**BUILTIN, **_plugins[1]}
-
-
-def spec(kind: str) -> AdapterSpec:
-    """The spec of a backend kind, or an error listing the known ones."""
-    specs = available()
-    if kind not in specs:
-        raise ProfileError(f"unknown adapter '{kind}' (known: {', '.join(sorted(specs))})")
-    return specs[kind]
-
-
-def config_model(kind: str) -> type[BaseModel]:
-    """The pydantic model of a backend kind's configuration."""
-    return _load(spec(kind).config)
-
-
-def validate_config(name: str, data: Any, file: Any = None) -> BaseModel:
-    """Validate one ``adapters.NAME`` entry of a robot profile (its ``kind`` defaults to NAME)."""
-    from pydantic import ValidationError
-
-    from .profiles import validation_error
-
-    if not isinstance(data, dict):
-        raise ProfileError("expected a mapping", file=file, field=f"adapters.{name}")
-    kind = data.get("kind", name)
-    if not isinstance(kind, str):
-        raise ProfileError(f"must be a backend name, got {type(kind).__name__}", file=file, field=f"adapters.{name}.kind")
-    try:
-        model = config_model(kind)
-    except ProfileError as exc:
-        raise ProfileError(exc.detail, file=file, field=f"adapters.{name}.kind") from None
-    try:
-        return model.model_validate({**data, "kind": kind})
-    except ValidationError as exc:
-        raise validation_error(exc, file, prefix=("adapters", name)) from None
-
-
-def resolve_config(robot_adapters: dict[str, dict[str, Any]], name: str) -> BaseModel:
-    """The configuration the robot profile gives backend ``name``, or that kind's defaults."""
-    if name in robot_adapters:
-        return validate_config(name, robot_adapters[name])
-    if name in available():
-        return config_model(name).model_validate({"kind": name})
-    known = sorted(set(robot_adapters) | set(available()))
-    raise ProfileError(f"unknown adapter '{name}' (known: {', '.join(known)})", field="--adapter")
-
-
 def create(run: RunConfig, name: str | None = None) -> Backend:
     """Build the backend a run config names (or the one called ``name``, e.g. a camera to pair with winches)."""
     cfg = resolve_config(run.robot.adapters, run.adapter if name is None else name)
-    factory = _load(spec(getattr(cfg, "kind")).factory)
-    return factory(run, cfg)
-
+    factory = spec(getattr(cfg, "kind")).load_factory()
+    backend: Backend = factory(run, cfg)
+    return backend

@@ -10,12 +10,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import Field
+from pydantic import BaseModel, Field, ValidationError
 
 from . import __version__
+from .errors import ProfileError, validation_error
 from .profiles import (
     PerturbationProfile,
-    ProfileError,
     RobotProfile,
     SafeDumper,
     StrictModel,
@@ -24,9 +24,8 @@ from .profiles import (
     load_robot,
     load_task,
     read_yaml,
-    validate,
-    validation_error,
 )
+from .registry import resolve_config, validate_section
 
 ControllerName = Literal["classic", "tracking"]
 CONTROLLERS: tuple[str, ...] = ("classic", "tracking")
@@ -44,6 +43,20 @@ class RunConfig(StrictModel):
     task: TaskProfile
     perturbation: PerturbationProfile
 
+    def adapter_config(self, name: str | None = None) -> BaseModel:
+        """The typed configuration of backend ``name`` (default: the run's), or that kind's defaults."""
+        return resolve_config(self.robot.adapters, self.adapter if name is None else name)
+
+    def with_adapter_settings(self, name: str, changes: dict[str, Any]) -> RunConfig:
+        """A copy whose ``adapters.NAME`` section has ``changes`` (top-level keys) merged in, validated again."""
+        data = {**self.adapter_config(name).model_dump(mode="json"), **changes}
+        try:
+            section = validate_section(name, data)
+        except ValidationError as exc:
+            raise validation_error(exc, None, prefix=("adapters",)) from None
+        robot = self.robot.model_copy(update={"adapters": {**self.robot.adapters, name: section}})
+        return self.model_copy(update={"robot": robot})
+
     def to_yaml(self) -> str:
         """YAML text of the resolved config (floats written to round-trip exactly)."""
         return yaml.dump(self.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
@@ -56,16 +69,14 @@ def build(*, robot: str | Path = "acrobot", task: str | Path = "paper", perturba
         raise ProfileError(f"unknown controller '{controller}' (one of {', '.join(CONTROLLERS)})", field="--controller")
     if seed < 0:
         raise ProfileError("seed must be a non-negative integer", field="--seed")
-    from . import adapter as adapters
-
     r = load_option(load_robot, robot, "--robot")
-    cfg = RunConfig(controller=controller, seed=seed, adapter=adapter, realtime=realtime, robot=r,
-                    task=load_option(load_task, task, "--task"),
-                    perturbation=load_option(load_perturbation, perturbation, "--perturbation"))
-    # fail before any run starts when the backend is unknown or its config is wrong
-    resolved = adapters.resolve_config(r.adapters, adapter)
-    cfg.robot.adapters[adapter] = resolved.model_dump(mode="json")
-    return cfg
+    t = load_option(load_task, task, "--task")
+    p = load_option(load_perturbation, perturbation, "--perturbation")
+    # fail before any run starts when the backend is unknown; the config records its settings in full
+    if adapter not in r.adapters:
+        r = r.model_copy(update={"adapters": {**r.adapters, adapter: resolve_config(r.adapters, adapter)}})
+    return RunConfig(controller=controller, seed=seed, adapter=adapter, realtime=realtime, robot=r, task=t,
+                     perturbation=p)
 
 
 def load_option(loader: Any, value: str | Path, option: str) -> Any:
@@ -85,12 +96,6 @@ def load_run_config(path: str | Path) -> RunConfig:
     if not isinstance(data, dict):
         raise ProfileError("expected a run config mapping", file=path)
     try:
-        cfg = RunConfig.model_validate(data)
-    except Exception as exc:
-        from pydantic import ValidationError
-
-        if isinstance(exc, ValidationError):
-            raise validation_error(exc, path) from None
-        raise
-    validate("robot", data["robot"], file=path)  # adapter sections, with their own messages
-    return cfg
+        return RunConfig.model_validate(data)
+    except ValidationError as exc:
+        raise validation_error(exc, path) from None

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from pydantic import ValidationError
 
 
 class CdprctlError(Exception):
@@ -31,6 +35,35 @@ class InputError(CdprctlError):
 
 class ProfileError(InputError):
     """A profile that does not load: unknown name, malformed YAML, schema violation."""
+
+
+def format_loc(loc: tuple[Any, ...]) -> str:
+    """Dotted field path from a pydantic error location (list indices as [i])."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            text = str(part)
+            if not text.isprintable() or not text:  # a key with a newline must not break the one-line error
+                text = repr(text)
+            out += ("." if out else "") + text
+    return out or "(top level)"
+
+
+def validation_error(exc: ValidationError, file: str | Path | None, prefix: tuple[Any, ...] = ()) -> ProfileError:
+    """The first error of a pydantic ValidationError as one ProfileError line (with a count of the rest)."""
+    errors = exc.errors(include_url=False)
+    first = errors[0]
+    msg = first["msg"]
+    if first["type"] == "missing":
+        msg = "required field is missing"
+    elif first["type"] == "extra_forbidden":
+        msg = "unknown field"
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, "):]
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    return ProfileError(msg + more, file=file, field=format_loc(prefix + tuple(first["loc"])))
 
 
 class AdapterError(CdprctlError):

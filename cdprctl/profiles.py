@@ -17,9 +17,9 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import ProfileError
+from .errors import ProfileError, validation_error
+from .registry import AdapterConfig, validate_sections
 
-KINDS = ("robot", "task", "perturbation")
 MAX_ITERATIONS = 2e6  # a run longer than this is a typo in timeout_s or dt_s
 
 # libyaml's safe loader and dumper where PyYAML has them: the same documents, 5-8x faster
@@ -151,10 +151,13 @@ class RobotProfile(StrictModel):
     workspace: WorkspaceBox | None = Field(
         default=None, description="abort when the platform pose estimate leaves this box (none: no check)"
     )
-    adapters: dict[str, dict[str, Any]] = Field(
+    adapters: dict[str, AdapterConfig] = Field(
         default_factory=dict,
-        description="backend name -> its configuration (selected by 'kind'); see cdprctl.adapter",
+        description="backend name -> its configuration, the model of its 'kind' (default: the name); "
+                    "see cdprctl.registry",
     )
+
+    _typed_adapters = field_validator("adapters", mode="before")(validate_sections)
 
     @model_validator(mode="after")
     def _assumptions_name_fields(self) -> RobotProfile:
@@ -357,6 +360,7 @@ class BoundsProfile(StrictModel):
 
 MODELS: dict[str, type[StrictModel]] = {"robot": RobotProfile, "task": TaskProfile, "perturbation": PerturbationProfile,
                                         "bounds": BoundsProfile}  # bounds: the workspace maps' (not a run's)
+KINDS: tuple[str, ...] = tuple(MODELS)  #: every profile kind, in listing order
 
 
 # ------------------------------------------------------------------- loading
@@ -412,35 +416,6 @@ def read_yaml(path: Path) -> Any:
         raise ProfileError(f"malformed YAML: {text}", file=path) from None
 
 
-def format_loc(loc: tuple[Any, ...]) -> str:
-    """Dotted field path from a pydantic error location (list indices as [i])."""
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            text = str(part)
-            if not text.isprintable() or not text:  # a key with a newline must not break the one-line error
-                text = repr(text)
-            out += ("." if out else "") + text
-    return out or "(top level)"
-
-
-def validation_error(exc: ValidationError, file: str | Path | None, prefix: tuple[Any, ...] = ()) -> ProfileError:
-    """The first error of a pydantic ValidationError as one ProfileError line (with a count of the rest)."""
-    errors = exc.errors(include_url=False)
-    first = errors[0]
-    msg = first["msg"]
-    if first["type"] == "missing":
-        msg = "required field is missing"
-    elif first["type"] == "extra_forbidden":
-        msg = "unknown field"
-    if msg.startswith("Value error, "):
-        msg = msg[len("Value error, "):]
-    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-    return ProfileError(msg + more, file=file, field=format_loc(prefix + tuple(first["loc"])))
-
-
 def validate(kind: str, data: Any, file: str | Path | None = None) -> StrictModel:
     """Validate already-parsed data as a profile of ``kind``."""
     model = MODELS[kind]
@@ -450,16 +425,11 @@ def validate(kind: str, data: Any, file: str | Path | None = None) -> StrictMode
         profile = model.model_validate(data)
     except ValidationError as exc:
         raise validation_error(exc, file) from None
-    if isinstance(profile, RobotProfile):
-        from . import adapter
-
-        for name, cfg in list(profile.adapters.items()):  # stored resolved, defaults filled in
-            profile.adapters[name] = adapter.validate_config(name, cfg, file=file).model_dump(mode="json")
     return profile
 
 
 def load(kind: str, name_or_path: str | Path) -> StrictModel:
-    """Load a profile of ``kind`` ("robot", "task", "perturbation") by shipped name or path."""
+    """Load a profile of ``kind`` (one of :data:`KINDS`) by shipped name or path."""
     path = resolve_path(kind, name_or_path)
     return validate(kind, read_yaml(path), file=path)
 

@@ -24,10 +24,9 @@ if os.environ.get("CI"):
 
 
 def ideal(cfg: config.RunConfig) -> config.RunConfig:
-    """The same run with measurement noise and winch lag switched off."""
-    cfg.robot.adapters["sim"]["noise"] = {"center_px": 0.0, "translation_rel": 0.0, "rotation_deg": 0.0}
-    cfg.robot.adapters["sim"]["lag"] = False
-    return cfg
+    """A copy of the run config with measurement noise and winch lag switched off."""
+    return cfg.with_adapter_settings(
+        "sim", {"noise": {"center_px": 0.0, "translation_rel": 0.0, "rotation_deg": 0.0}, "lag": False})
 
 
 @pytest.fixture(scope="session")
@@ -41,7 +40,7 @@ def run_cache(tmp_path_factory):
         if key not in cache:
             cfg = config.build(controller=controller, perturbation=perturbation, seed=seed)
             if ideal_sim:
-                ideal(cfg)
+                cfg = ideal(cfg)
             out = root / "-".join(str(k) for k in key)
             cache[key] = experiment.run_experiment(cfg, out)
         return cache[key]

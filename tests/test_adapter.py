@@ -1,4 +1,4 @@
-"""Tests of cdprctl.adapter: the safety of the Winches and Camera base classes, Backend.close, the registry."""
+"""Tests of cdprctl.adapter and cdprctl.registry: the Winches and Camera base classes' safety, Backend.close, the registry."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from pydantic import BaseModel, ConfigDict
 
-from cdprctl import adapter, config
+from cdprctl import adapter, config, registry
 from cdprctl.adapter import (
     AdapterSpec,
     Backend,
@@ -318,18 +318,18 @@ def test_validate_config_of_a_non_mapping():
 
 
 def test_resolve_config_gives_profile_values_or_the_kind_defaults():
-    got = adapter.resolve_config({"sim": {"substeps": 7, "lag": False}}, "sim")
+    got = adapter.resolve_config(registry.validate_sections({"sim": {"substeps": 7, "lag": False}}), "sim")
     assert got.substeps == 7 and got.lag is False
     d = adapter.resolve_config({}, "sim")  # registered but absent from the profile
     assert d.kind == "sim" and d.lag is True and d.substeps == 1
     assert (d.noise.center_px, d.noise.translation_rel, d.noise.rotation_deg) == (0.1, 0.001, 0.03)
     with pytest.raises(ProfileError) as ei:
-        adapter.resolve_config({"mine": {"kind": "sim"}}, "nosuch")
+        adapter.resolve_config(registry.validate_sections({"mine": {"kind": "sim"}}), "nosuch")
     assert "mine" in str(ei.value) and "sim" in str(ei.value)
 
 
 def test_resolve_config_of_a_profile_name_with_another_kind():
-    got = adapter.resolve_config({"fast": {"kind": "sim", "substeps": 3}}, "fast")
+    got = adapter.resolve_config(registry.validate_sections({"fast": {"kind": "sim", "substeps": 3}}), "fast")
     assert got.kind == "sim" and got.substeps == 3
 
 
@@ -351,7 +351,7 @@ def _patch_entry_points(monkeypatch, eps):
         groups.append(kw.get("group"))
         return [e for e in eps if kw.get("group") == adapter.ENTRY_POINT_GROUP]
 
-    monkeypatch.setattr(adapter, "entry_points", fake)
+    monkeypatch.setattr(registry, "entry_points", fake)
     return groups
 
 
@@ -390,8 +390,7 @@ def test_entry_point_backend_is_discovered_and_used(plugin):
         adapter.validate_config("fake", {"gian": 2.0})
     assert ei.value.field == "adapters.fake.gian"
 
-    cfg = config.build(controller="classic", seed=0, adapter="fake")
-    cfg.robot.adapters["fake"]["gain"] = 4.0
+    cfg = config.build(controller="classic", seed=0, adapter="fake").with_adapter_settings("fake", {"gain": 4.0})
     be = adapter.create(cfg)
     assert be.name == "fake"
     run, acfg = plugin.mod.created[-1]
@@ -434,3 +433,66 @@ def test_a_flagged_fault_stops_enable_before_any_drive_is_touched():
     assert not w.enabled and w.events == []
     w.stop()  # nothing was enabled: no command goes out
     assert w.events == ["disable"]
+
+
+
+# ----------------------------------------------------- configuration layers
+
+
+def _imports(module: str) -> set[str]:
+    """The cdprctl modules ``module`` imports anywhere in its file (functions too), but not for type checking."""
+    import ast
+    import importlib.util
+
+    path = importlib.util.find_spec(module).origin
+    tree = ast.parse(open(path, encoding="utf-8").read())
+    typing_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
+                   and getattr(node.test, "id", "") == "TYPE_CHECKING" for n in ast.walk(node)}
+    package = module.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
+        if isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join(filter(None, [package.rsplit(".", node.level - 1)[0] if node.level > 1 else package,
+                                              node.module]))
+            found |= {base, *(f"{base}.{a.name}" for a in node.names)}
+        elif isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+    def is_module(name: str) -> bool:
+        try:
+            return importlib.util.find_spec(name) is not None
+        except ModuleNotFoundError:  # a name imported from a module, not a module
+            return False
+
+    return {m for m in found if m.startswith("cdprctl.") and is_module(m)} - {module}
+
+
+def test_registry_is_a_leaf_and_the_configuration_layers_have_no_cycle():
+    assert _imports("cdprctl.errors") == set()
+    assert _imports("cdprctl.registry") == {"cdprctl.errors"}
+    assert "cdprctl.adapter" not in _imports("cdprctl.profiles") | _imports("cdprctl.config")
+    assert "cdprctl.config" not in _imports("cdprctl.profiles") | _imports("cdprctl.registry")
+    assert "cdprctl.profiles" not in _imports("cdprctl.registry") | _imports("cdprctl.adapter")
+
+
+def test_profile_sections_are_the_typed_configs_of_their_kind():
+    from cdprctl_adapters.canopen.config import CanopenConfig, HilConfig
+    from cdprctl_adapters.sim.config import SimConfig
+    from cdprctl_adapters.v4l.config import V4LConfig
+
+    sections = config.build(adapter="hil").robot.adapters
+    assert {n: type(s) for n, s in sections.items()} == {
+        "sim": SimConfig, "acrobot": CanopenConfig, "v4l": V4LConfig, "hil": HilConfig}
+    assert sections["acrobot"].camera == "v4l" and sections["acrobot"].drives[7].direction == -1
+
+
+def test_with_adapter_settings_validates_and_leaves_the_original_alone():
+    cfg = config.build()
+    lagless = cfg.with_adapter_settings("sim", {"lag": False})
+    assert lagless.robot.adapters["sim"].lag is False and cfg.robot.adapters["sim"].lag is True
+    with pytest.raises(ProfileError) as ei:
+        cfg.with_adapter_settings("sim", {"substeps": 0})
+    assert ei.value.field == "adapters.sim.substeps"

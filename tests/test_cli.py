@@ -363,7 +363,8 @@ def test_profiles_list(cli):
 def test_profiles_show_prints_the_resolved_profile(cli, kind, name):
     from cdprctl.profiles import load, validate
 
-    code, out, _ = cli("profiles", "show", name)
+    several = sum(name in shipped_names(k) for k in KINDS) > 1  # 'none': a perturbation and bounds
+    code, out, _ = cli("profiles", "show", name, *(["--kind", kind] if several else []))
     assert code == 0
     assert out.startswith(f"# {kind} profile '{name}'")
     assert validate(kind, yaml.safe_load(out)) == load(kind, name)

@@ -33,9 +33,7 @@ COUNTS_PER_M = 10 * 4096 / (2 * np.pi * 0.02)
 
 
 def hil_cfg(**changes) -> config.RunConfig:
-    cfg = config.build(adapter="hil")
-    cfg.robot.adapters["hil"].update(changes)
-    return cfg
+    return config.build(adapter="hil").with_adapter_settings("hil", changes)
 
 
 def run(cfg, tmp_path, name="r", **kw) -> experiment.RunOutcome:

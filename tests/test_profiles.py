@@ -55,6 +55,11 @@ def test_shipped_profile_loads(kind, name):
     assert detect_kind(shipped_data(kind, name)) in (kind, None)  # 'none' has no distinctive field
 
 
+def test_kinds_are_the_models_bounds_included():
+    assert KINDS == tuple(profiles.MODELS) == ("robot", "task", "perturbation", "bounds")
+    assert shipped_names("bounds") == ["fig5b", "fig5c", "none"]
+
+
 def test_load_by_path_equals_load_by_name():
     assert load_robot(shipped_dir("robot") / "acrobot.yaml") == load_robot("acrobot")
 
@@ -248,8 +253,8 @@ def test_run_config_round_trip_keeps_awkward_floats(tmp_path):
 
 def test_build_fills_in_the_adapter_config():
     cfg = build(adapter="sim")
-    assert cfg.robot.adapters["sim"]["kind"] == "sim"
-    assert "noise" in cfg.robot.adapters["sim"]
+    assert cfg.robot.adapters["sim"].kind == "sim"
+    assert "noise" in cfg.robot.adapters["sim"].model_dump()
 
 
 @pytest.mark.parametrize("kwargs,field", [

@@ -15,8 +15,7 @@ def _run(tmp_path, faults=(), controller="classic", lag=False, workspace=True, *
     cfg = ideal(config.build(controller=controller))
     if not workspace:
         cfg.robot.workspace = None
-    cfg.robot.adapters["sim"]["lag"] = lag
-    cfg.robot.adapters["sim"]["faults"] = list(faults)
+    cfg = cfg.with_adapter_settings("sim", {"lag": lag, "faults": list(faults)})
     for key, value in task_changes.items():
         obj = cfg.task
         *path, last = key.split("__")

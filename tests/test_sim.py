@@ -27,11 +27,8 @@ NOISE_OFF = {"center_px": 0.0, "translation_rel": 0.0, "rotation_deg": 0.0}
 def make_cfg(*, seed: int = 0, noise: dict | None = None, lag: bool = False, substeps: int = 1,
              realtime: bool = False, perturbation: str = "none"):
     cfg = config.build(controller="classic", perturbation=perturbation, seed=seed, realtime=realtime)
-    sim = cfg.robot.adapters["sim"]
-    sim["noise"] = dict(NOISE_OFF if noise is None else noise)
-    sim["lag"] = lag
-    sim["substeps"] = substeps
-    return cfg
+    return cfg.with_adapter_settings(
+        "sim", {"noise": dict(NOISE_OFF if noise is None else noise), "lag": lag, "substeps": substeps})
 
 
 def make(**kw):

@@ -233,4 +233,4 @@ def test_run_render_flag_needs_a_sim_backend_and_sets_render(tmp_path, capsys):
     from cdprctl.cli.vision import apply_render
 
     cfg = apply_render(config.build(), True)
-    assert cfg.robot.adapters["sim"]["render"]["enabled"] is True
+    assert cfg.robot.adapters["sim"].render.enabled is True

@@ -254,8 +254,8 @@ def test_closed_loop_with_rendered_images_converges_close_to_ideal(tmp_path):
     results = {}
     for render_on in (False, True):
         cfg = config.build(controller="tracking", perturbation="none", seed=0)
-        cfg.robot.adapters["sim"]["render"] = {"enabled": render_on, "detector": "pupil" if has_pupil() else "aruco-subpix",
-                                               "image_log_rate_hz": 1.0}
+        cfg = cfg.with_adapter_settings("sim", {"render": {
+            "enabled": render_on, "detector": "pupil" if has_pupil() else "aruco-subpix", "image_log_rate_hz": 1.0}})
         results[render_on] = experiment.run_experiment(cfg, tmp_path / f"r{int(render_on)}").metrics
     ideal, rendered = results[False], results[True]
     assert rendered["status"] == "converged" and ideal["status"] == "converged"

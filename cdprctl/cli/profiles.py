@@ -1,4 +1,4 @@
-"""``cdprctl profiles``: list, show, validate and describe robot, task and perturbation profiles."""
+"""``cdprctl profiles``: list, show, validate and describe robot, task, perturbation and bounds profiles."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import typer
 from .options import FileKind, FileKindOpt, ProfileKindOpt, SchemaOutOpt, typer_factory
 
 profiles_cli = typer_factory(
-    help="List, show and validate robot, task and perturbation profiles; print their JSON Schema.",
+    help="List, show and validate robot, task, perturbation and bounds profiles; print their JSON Schema.",
     short_help="List, show, validate profiles; JSON Schema.",
 )
 
@@ -69,13 +69,7 @@ def show(
         typer.echo(f"# run config ({path})")
         typer.echo(cfg.to_yaml(), nl=False)
         return
-    profile = validate(k, read_yaml(path), file=path)
-    data = profile.model_dump(mode="json")
-    if k == "robot":
-        from .. import adapter
-
-        data["adapters"] = {n: adapter.validate_config(n, c, file=path).model_dump(mode="json")
-                            for n, c in profile.adapters.items()}  # type: ignore[attr-defined]
+    data = validate(k, read_yaml(path), file=path).model_dump(mode="json")
     typer.echo(f"# {k} profile '{data.get('name')}' ({path}), defaults filled in")
     typer.echo(_yaml(data), nl=False)
 
@@ -109,7 +103,7 @@ def validate_files(
 
 @profiles_cli.command("schema")
 def schema(
-    kind: Annotated[FileKind, typer.Argument(metavar="KIND", case_sensitive=False, help="robot, task, perturbation or run.")],
+    kind: Annotated[FileKind, typer.Argument(metavar="KIND", case_sensitive=False, help="robot, task, perturbation, bounds or run.")],
     out: SchemaOutOpt = None,
 ) -> None:
     """Print the JSON Schema of a profile kind or of a run config.
@@ -136,7 +130,12 @@ def schema(
 
 
 def _kind_of(data: Any, path: Path) -> str:
-    """The kind of a parsed file: from its fields, else the one kind it validates as."""
+    """The kind of a parsed file: from its fields, else the one kind it validates as.
+
+    A file that validates as several kinds (``name`` and ``description``
+    only) takes the kind its folder is named after, as the shipped profiles
+    lie in ``<kind>/``; otherwise the caller must give ``--kind``.
+    """
     from ..errors import ProfileError
     from ..profiles import KINDS, detect_kind, validate
 
@@ -152,6 +151,11 @@ def _kind_of(data: Any, path: Path) -> str:
         fits.append(k)
     if len(fits) == 1:
         return fits[0]
+    folder = path.resolve().parent.name
+    if folder in fits:
+        return folder
+    if fits:
+        raise ProfileError(f"valid as a {' and as a '.join(fits)} profile; give --kind", file=path, field="--kind")
     raise ProfileError("cannot tell the kind of profile from its fields; give --kind", file=path, field="--kind")
 
 
@@ -165,7 +169,7 @@ def json_schema(kind: str) -> dict[str, Any]:
     """JSON Schema of ``kind`` (robot, task, perturbation or run), with the backends' configs for robots."""
     from pydantic.json_schema import models_json_schema
 
-    from .. import adapter
+    from .. import registry
     from ..config import RunConfig
     from ..profiles import MODELS, RobotProfile
 
@@ -173,7 +177,7 @@ def json_schema(kind: str) -> dict[str, Any]:
     if top is not RunConfig and top is not RobotProfile:
         return {"$schema": "https://json-schema.org/draft/2020-12/schema", **top.model_json_schema()}
 
-    backends = {name: adapter.config_model(name) for name in sorted(adapter.available())}
+    backends = {name: registry.config_model(name) for name in sorted(registry.available())}
     models = list(dict.fromkeys([top, RobotProfile, *backends.values()]))
     refs, doc = models_json_schema([(m, "validation") for m in models])
     defs: dict[str, Any] = doc["$defs"]

@@ -122,10 +122,9 @@ def _clear_progress() -> None:
 
 def _confirm_motion(cfg: Any, yes: bool) -> None:
     """Before real motion: show the plan and the limits and ask, unless --yes (no terminal: refuse, exit 2)."""
-    from ..adapter import resolve_config
     from ..errors import InputError
 
-    adapter_cfg = resolve_config(cfg.robot.adapters, cfg.adapter)
+    adapter_cfg = cfg.adapter_config()
     if not getattr(adapter_cfg, "needs_confirmation", False) or yes:
         return
     if not (sys.stdin.isatty() and sys.stderr.isatty()):
@@ -150,14 +149,13 @@ def _check_workspace(cfg: Any, yes: bool) -> None:
 
     On a backend that moves real hardware, refuse unless --yes.
     """
-    from ..adapter import resolve_config
     from ..errors import InputError
     from ..workspace import check_run_poses
 
     warnings = check_run_poses(cfg)
     for w in warnings:
         typer.echo(f"cdprctl: warning: {w}", err=True)
-    if warnings and not yes and getattr(resolve_config(cfg.robot.adapters, cfg.adapter), "needs_confirmation", False):
+    if warnings and not yes and getattr(cfg.adapter_config(), "needs_confirmation", False):
         raise InputError("start or goal pose outside the FC workspace on real hardware; pass --yes to run anyway",
                          field="--yes")
 

@@ -27,17 +27,16 @@ CSV_COLUMNS = ["frame", "tag_id", "center_u", "center_v", "x", "y", "z", "qx", "
 
 
 def apply_render(cfg: Any, render: bool) -> Any:
-    """Switch rendered-image simulation on in a built run config (the sim adapter only)."""
+    """The built run config with rendered-image simulation switched on (the sim adapter only)."""
     if not render:
         return cfg
     from ..errors import InputError
 
-    sim = cfg.robot.adapters.get(cfg.adapter)
-    if not isinstance(sim, dict) or sim.get("kind", cfg.adapter) != "sim":
+    sim = cfg.adapter_config()
+    if getattr(sim, "kind", None) != "sim":
         raise InputError(f"--render needs a simulated backend (adapter '{cfg.adapter}' is not kind sim)",
                          field="--render")
-    sim["render"] = {**(sim.get("render") or {}), "enabled": True}
-    return cfg
+    return cfg.with_adapter_settings(cfg.adapter, {"render": {**sim.render.model_dump(mode="json"), "enabled": True}})
 
 
 def _iter_frames(source: str, fourcc: str | None, size: tuple[int, int] | None, fps: float | None):
