@@ -14,7 +14,9 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass, field
+from types import TracebackType
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
@@ -257,7 +259,13 @@ class Truth:
 
 @dataclass
 class Backend:
-    """Everything a run needs from the world, as one adapter provides it."""
+    """Everything a run needs from the world, as one adapter provides it.
+
+    A context manager (as python-can's ``BusABC``): leaving the ``with`` block
+    closes it. :meth:`close` is idempotent. A composed backend (winches of one
+    adapter, the camera of another) lists the backends it took its parts from
+    in ``parts``; closing it closes each of them too, every device once.
+    """
 
     name: str
     winches: Winches
@@ -265,7 +273,15 @@ class Backend:
     clock: Clock
     truth: Callable[[], Truth] | None = None
     close_hooks: list[Callable[[], None]] = field(default_factory=list)
+    parts: list[Backend] = field(default_factory=list)
     closed: bool = False
+
+    def __enter__(self) -> Backend:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
 
     def attach_log(self, log: Any) -> None:
         """Hand the run's log to the winches and the camera."""
@@ -273,19 +289,41 @@ class Backend:
         self.camera.attach_log(log)
 
     def close(self) -> None:
-        """Stop the winches and release every device, once (errors do not stop the rest)."""
-        if self.closed:
-            return
-        self.closed = True
+        """Stop the winches and release every device, once; errors do not stop the rest, the first is raised.
+
+        Order: this backend's winches (zero velocity, disable), its camera,
+        its close hooks, then every part's. A device taken from a part (the
+        composed backend's camera) is the part's to close, once.
+        """
         errors: list[BaseException] = []
-        for fn in [self.winches.stop, self.camera.close, *self.close_hooks]:
+        for fn in list(self._closers()):
             try:
                 fn()
             except BaseException as exc:  # noqa: BLE001 - every device must get its close call
                 errors.append(exc)
-        self.close_hooks = []
         if errors:
             raise errors[0]
+
+    def _devices(self) -> Iterator[object]:
+        yield self.winches
+        yield self.camera
+        for part in self.parts:
+            yield from part._devices()
+
+    def _closers(self) -> Iterator[Callable[[], None]]:
+        """The close calls not yet made, marking this backend and its parts closed."""
+        if self.closed:
+            return
+        self.closed = True
+        of_parts = {id(d) for part in self.parts for d in part._devices()}
+        if id(self.winches) not in of_parts:
+            yield self.winches.stop
+        if id(self.camera) not in of_parts and self.camera is not self.winches:
+            yield self.camera.close
+        hooks, self.close_hooks = self.close_hooks, []
+        yield from hooks
+        for part in self.parts:
+            yield from part._closers()
 
 
 # ----------------------------------------------------------------- registry

@@ -149,8 +149,7 @@ def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = Fal
     """
     out_dir = prepare_out_dir(cfg, out, force)
     with stop_on_signals() as stop:
-        backend = adapter.create(cfg)
-        try:
+        with adapter.create(cfg) as backend:  # closing again after the loop's own safe stop is a no-op
             clear_run_folder(out_dir)
             config_yaml = cfg.to_yaml()
             atomic_write(out_dir / "config.yaml", config_yaml)
@@ -160,8 +159,6 @@ def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = Fal
                                   "seed": str(cfg.seed), "adapter": cfg.adapter}) as log:
                 backend.attach_log(log)
                 result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
-        finally:
-            backend.close()  # a no-op after the loop's own close; here for failures before the loop
         metrics = run_metrics(
             status=result.status, stop_reason=result.stop_reason, controller=cfg.controller,
             perturbation=cfg.perturbation.name, seed=cfg.seed, adapter=cfg.adapter,

@@ -436,6 +436,73 @@ def test_a_flagged_fault_stops_enable_before_any_drive_is_touched():
 
 
 
+# ------------------------------------------------------- composed backends
+
+
+class Part:
+    """A device that records its close calls and may raise on the first one."""
+
+    def __init__(self, log: list, name: str, fail: bool = False):
+        self.log, self.name, self.fail = log, name, fail
+
+    def stop(self):
+        self.close()
+
+    def close(self):
+        self.log.append(self.name)
+        if self.fail:
+            self.fail = False
+            raise RuntimeError(f"{self.name} failed")
+
+
+def composed(log: list, fail: str = "") -> tuple[Backend, Backend]:
+    """A camera backend's camera paired with other winches, as the canopen factory pairs them."""
+    cam = Backend("v4l", Part(log, "v4l winches", fail == "v4l winches"), Part(log, "camera", fail == "camera"),
+                  FakeClock(), close_hooks=[lambda: log.append("camera hook")])
+    both = Backend("acrobot", Part(log, "can winches", fail == "can winches"), cam.camera, FakeClock(), parts=[cam])
+    return both, cam
+
+
+def test_backend_is_a_context_manager_that_closes_on_error():
+    w, cam = RecWinches(), FakeCamera()
+    with pytest.raises(KeyError):
+        with Backend("t", w, cam, FakeClock()) as be:
+            w.enable()
+            raise KeyError("inside")
+    assert be.closed and cam.closed == 1 and w.enabled is False and w.events[-1] == "disable"
+
+
+def test_composed_backend_closes_every_part_once():
+    log: list = []
+    both, cam = composed(log)
+    with both:
+        pass
+    assert log == ["can winches", "v4l winches", "camera", "camera hook"]  # the shared camera once, by its owner
+    assert both.closed and cam.closed
+    both.close()
+    cam.close()
+    assert len(log) == 4
+
+
+@pytest.mark.parametrize("fail", ["can winches", "camera", "v4l winches"])
+def test_composed_backend_closes_the_rest_when_a_part_raises(fail):
+    log: list = []
+    both, cam = composed(log, fail)
+    with pytest.raises(RuntimeError, match=fail):
+        both.close()
+    assert sorted(log) == sorted(["can winches", "camera", "v4l winches", "camera hook"])
+    both.close()  # idempotent: nothing is closed twice, the error is not raised again
+    assert len(log) == 4
+
+
+def test_a_part_closed_first_is_not_closed_again_by_the_whole():
+    log: list = []
+    both, cam = composed(log)
+    cam.close()
+    both.close()
+    assert log == ["v4l winches", "camera", "camera hook", "can winches"]
+
+
 # ----------------------------------------------------- configuration layers
 
 

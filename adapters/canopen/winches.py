@@ -701,7 +701,7 @@ def create(run: Any, cfg: CanopenConfig) -> Backend:
     if use_origin is not None:  # one time base for the whole log: the winches' clock
         use_origin(winches.clock.origin)
     return Backend(name=run.adapter, winches=winches, camera=cam_backend.camera, clock=winches.clock,
-                   truth=None, close_hooks=list(cam_backend.close_hooks))
+                   truth=None, parts=[cam_backend])
 
 
 def check(run: Any) -> list[DriveReport]:
