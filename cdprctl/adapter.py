@@ -1,35 +1,37 @@
-"""The adapter interface: winches, camera, clock and ground truth, and the backend registry.
+"""The adapter interface: winches, camera, clock and ground truth, the backend, and :func:`create`.
 
 Safety lives here, in the public methods of the base classes (as python-can's
 ``BusABC.send`` wraps ``_send``): command checks and clipping, idempotent
 stops. A backend implements only the small private methods.
 
-Backends are found by name: the built-in table below plus the entry-point
-group ``cdprctl.adapters`` (each entry point loads an :class:`AdapterSpec`).
-Nothing here imports a backend until it is asked for, so ``cdprctl --help``
-never loads OpenCV or canopen.
+Backends are found by name through :mod:`cdprctl.registry` (its lookup
+functions are re-exported here); nothing imports a backend until
+:func:`create` asks for it, so ``cdprctl --help`` never loads OpenCV or canopen.
 """
 
 from __future__ import annotations
 
-import importlib
 import math
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
+from types import TracebackType
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from .errors import AdapterError, ProfileError, SafetyStop
+from .errors import SafetyStop
+from .registry import ENTRY_POINT_GROUP, AdapterSpec, available, config_model, resolve_config, spec, validate_config
 
 if TYPE_CHECKING:
-    from pydantic import BaseModel
-
     from .config import RunConfig
 
-ENTRY_POINT_GROUP = "cdprctl.adapters"
+__all__ = [
+    "WinchState", "Winches", "TagMeasurement", "Camera", "Clock", "WallClock", "Truth", "Backend", "create",
+    # the registry's lookups, for backends and callers that know only this module
+    "ENTRY_POINT_GROUP", "AdapterSpec", "available", "spec", "config_model", "resolve_config", "validate_config",
+]
 
 
 # ------------------------------------------------------------------ winches
@@ -257,7 +259,13 @@ class Truth:
 
 @dataclass
 class Backend:
-    """Everything a run needs from the world, as one adapter provides it."""
+    """Everything a run needs from the world, as one adapter provides it.
+
+    A context manager (as python-can's ``BusABC``): leaving the ``with`` block
+    closes it. :meth:`close` is idempotent. A composed backend (winches of one
+    adapter, the camera of another) lists the backends it took its parts from
+    in ``parts``; closing it closes each of them too, every device once.
+    """
 
     name: str
     winches: Winches
@@ -265,7 +273,15 @@ class Backend:
     clock: Clock
     truth: Callable[[], Truth] | None = None
     close_hooks: list[Callable[[], None]] = field(default_factory=list)
+    parts: list[Backend] = field(default_factory=list)
     closed: bool = False
+
+    def __enter__(self) -> Backend:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
 
     def attach_log(self, log: Any) -> None:
         """Hand the run's log to the winches and the camera."""
@@ -273,157 +289,49 @@ class Backend:
         self.camera.attach_log(log)
 
     def close(self) -> None:
-        """Stop the winches and release every device, once (errors do not stop the rest)."""
-        if self.closed:
-            return
-        self.closed = True
+        """Stop the winches and release every device, once; errors do not stop the rest, the first is raised.
+
+        Order: this backend's winches (zero velocity, disable), its camera,
+        its close hooks, then every part's. A device taken from a part (the
+        composed backend's camera) is the part's to close, once.
+        """
         errors: list[BaseException] = []
-        for fn in [self.winches.stop, self.camera.close, *self.close_hooks]:
+        for fn in list(self._closers()):
             try:
                 fn()
             except BaseException as exc:  # noqa: BLE001 - every device must get its close call
                 errors.append(exc)
-        self.close_hooks = []
         if errors:
             raise errors[0]
+
+    def _devices(self) -> Iterator[object]:
+        yield self.winches
+        yield self.camera
+        for part in self.parts:
+            yield from part._devices()
+
+    def _closers(self) -> Iterator[Callable[[], None]]:
+        """The close calls not yet made, marking this backend and its parts closed."""
+        if self.closed:
+            return
+        self.closed = True
+        of_parts = {id(d) for part in self.parts for d in part._devices()}
+        if id(self.winches) not in of_parts:
+            yield self.winches.stop
+        if id(self.camera) not in of_parts and self.camera is not self.winches:
+            yield self.camera.close
+        hooks, self.close_hooks = self.close_hooks, []
+        yield from hooks
+        for part in self.parts:
+            yield from part._closers()
 
 
 # ----------------------------------------------------------------- registry
 
 
-@dataclass(frozen=True)
-class AdapterSpec:
-    """How to find a backend: its config model and its factory, as ``module:attribute`` strings.
-
-    The factory is called as ``factory(run_config, adapter_config)`` and
-    returns a :class:`Backend`.
-    """
-
-    kind: str
-    config: str
-    factory: str
-    description: str = ""
-
-
-BUILTIN: dict[str, AdapterSpec] = {
-    "sim": AdapterSpec(
-        "sim",
-        config="cdprctl_adapters.sim.config:SimConfig",
-        factory="cdprctl_adapters.sim.backend:create",
-        description="simulated robot: kinematic plant, winch lag and limits, noisy tag measurements",
-    ),
-    "canopen": AdapterSpec(
-        "canopen",
-        config="cdprctl_adapters.canopen.config:CanopenConfig",
-        factory="cdprctl_adapters.canopen.winches:create",
-        description="CiA 402 winch drives over CANopen on a python-can bus (real motion)",
-    ),
-    "hil": AdapterSpec(
-        "hil",
-        config="cdprctl_adapters.canopen.config:HilConfig",
-        factory="cdprctl_adapters.canopen.hil:create",
-        description="simulated robot whose winches are emulated CiA 402 drives on a virtual CAN bus",
-    ),
-    "v4l": AdapterSpec(
-        "v4l",
-        config="cdprctl_adapters.v4l.config:V4LConfig",
-        factory="cdprctl_adapters.v4l.camera:create",
-        description="V4L2 camera or video file with AprilTag detection; simulated winches (camera on the bench)",
-    ),
-}
-
-
-def _load(ref: str) -> Any:
-    module, _, attr = ref.partition(":")
-    try:
-        return getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as exc:
-        raise AdapterError(f"cannot load {ref}: {exc}") from None
-
-
-_plugins: tuple[Any, dict[str, AdapterSpec]] | None = None  # (the entry_points used, what it found)
-
-
-def available() -> dict[str, AdapterSpec]:
-    """All known backend kinds: built-in ones and those of installed packages.
-
-    The entry points are scanned once per process (a scan costs milliseconds
-    and a run asks several times).
-    """
-    global _plugins
-    if _plugins is None or _plugins[0] is not entry_points:
-        found: dict[str, AdapterSpec] = {}
-        for ep in entry_points(group=ENTRY_POINT_GROUP):
-            if ep.name in BUILTIN or ep.name in found:
-                continue
-            try:
-                spec = ep.load()
-            except Exception as exc:  # noqa: BLE001 - reported as what it is
-                raise AdapterError(f"adapter plugin '{ep.name}' ({ep.value}) does not load: {exc}") from None
-            if not isinstance(spec, AdapterSpec):
-                raise AdapterError(f"adapter plugin '{ep.name}' ({ep.value}) is not an AdapterSpec")
-            found[ep.name] = spec
-        _plugins = (entry_points, found)
-    return {**BUILTIN, **_plugins[1]}
-
-
-def spec(kind: str) -> AdapterSpec:
-    """The spec of a backend kind, or an error listing the known ones."""
-    specs = available()
-    if kind not in specs:
-        raise ProfileError(f"unknown adapter '{kind}' (known: {', '.join(sorted(specs))})")
-    return specs[kind]
-
-
-def config_model(kind: str) -> type[BaseModel]:
-    """The pydantic model of a backend kind's configuration."""
-    return _load(spec(kind).config)
-
-
-def validate_config(name: str, data: Any, file: Any = None) -> BaseModel:
-    """Validate one ``adapters.NAME`` entry of a robot profile (its ``kind`` defaults to NAME)."""
-    from pydantic import ValidationError
-
-    from .profiles import validation_error
-
-    if not isinstance(data, dict):
-        raise ProfileError("expected a mapping", file=file, field=f"adapters.{name}")
-    kind = data.get("kind", name)
-    if not isinstance(kind, str):
-        raise ProfileError(f"must be a backend name, got {type(kind).__name__}", file=file, field=f"adapters.{name}.kind")
-    try:
-        model = config_model(kind)
-    except ProfileError as exc:
-        raise ProfileError(exc.detail, file=file, field=f"adapters.{name}.kind") from None
-    try:
-        return model.model_validate({**data, "kind": kind})
-    except ValidationError as exc:
-        raise validation_error(exc, file, prefix=("adapters", name)) from None
-
-
-def resolve_config(robot_adapters: dict[str, dict[str, Any]], name: str) -> BaseModel:
-    """The configuration the robot profile gives backend ``name``, or that kind's defaults."""
-    if name in robot_adapters:
-        return validate_config(name, robot_adapters[name])
-    if name in available():
-        from pydantic import ValidationError
-
-        try:
-            return config_model(name).model_validate({"kind": name})
-        except ValidationError as exc:  # the kind has settings without defaults: they must come from the profile
-            missing = sorted({".".join(str(p) for p in e["loc"]) for e in exc.errors() if e["type"] == "missing"})
-            sections = sorted(n for n, d in robot_adapters.items() if isinstance(d, dict) and d.get("kind", n) == name)
-            hint = (f"; use --adapter {' or '.join(sections)} (kind {name})" if sections
-                    else f"; add a section of kind {name} under 'adapters' in the robot profile")
-            raise ProfileError(f"backend kind '{name}' has no section in the robot profile and needs settings "
-                               f"({', '.join(missing) or 'see its schema'}){hint}", field="--adapter") from None
-    known = sorted(set(robot_adapters) | set(available()))
-    raise ProfileError(f"unknown adapter '{name}' (known: {', '.join(known)})", field="--adapter")
-
-
 def create(run: RunConfig, name: str | None = None) -> Backend:
     """Build the backend a run config names (or the one called ``name``, e.g. a camera to pair with winches)."""
     cfg = resolve_config(run.robot.adapters, run.adapter if name is None else name)
-    factory = _load(spec(getattr(cfg, "kind")).factory)
-    return factory(run, cfg)
-
+    factory = spec(getattr(cfg, "kind")).load_factory()
+    backend: Backend = factory(run, cfg)
+    return backend
