@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from cdprctl import config, experiment
-    from cdprctl.mcaplog import read_messages
+    from cdprctl.runlog import read_messages
     from cdprctl_adapters.canopen.bus import frame_bits
 
     cfg = config.build(adapter="hil", realtime=True)

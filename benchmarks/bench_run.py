@@ -93,13 +93,14 @@ def sim_step_us(repeat: int, tmp: Path, logging: bool = True) -> float:
 
     ``logging=False`` stubs out the per-step log messages.
     """
-    from cdprctl import config, mcaplog
+    from cdprctl import config
+    from cdprctl.runlog import topics
 
     saved: dict = {}
     if not logging:
-        for name in ("control", "truth", "estimate", "transforms"):
-            saved[name] = getattr(mcaplog.RunLog, name)
-            setattr(mcaplog.RunLog, name, lambda self, *a, **k: None)
+        for cls in (topics.ControlTopic, topics.TruthTopic, topics.EstimateTopic, topics.TransformsTopic):
+            saved[cls] = cls.__call__
+            cls.__call__ = lambda self, *a, **k: None  # type: ignore[method-assign]
     try:
         cfgs = []
         for horizon in (0.5, 50.0):
@@ -114,8 +115,8 @@ def sim_step_us(repeat: int, tmp: Path, logging: bool = True) -> float:
         (n1, t1), (n2, t2) = [(r[0][0], min(x[1] for x in r)) for r in runs]
         return (t2 - t1) / (n2 - n1) * 1e6
     finally:
-        for name, fn in saved.items():
-            setattr(mcaplog.RunLog, name, fn)
+        for cls, fn in saved.items():
+            cls.__call__ = fn
 
 
 def message_path_us(repeat: int) -> tuple[float, float]:
@@ -123,7 +124,7 @@ def message_path_us(repeat: int) -> tuple[float, float]:
     import orjson
     from mcap.writer import Writer
 
-    from cdprctl.mcapwriter import McapWriter
+    from cdprctl.runlog.writer import McapWriter
 
     s = np.linspace(0.0, 1.0, 6)
     payload = orjson.dumps({"t": 1.0, "s": s, "s_star": s, "error": s, "gain": 1.0, "camera_velocity_cmd": s,

@@ -24,7 +24,7 @@ from . import adapter
 from .config import RunConfig
 from .errors import InputError
 from .loop import LoopResult, StopRequest, run_loop
-from .mcaplog import RunLog
+from .runlog import RunLog
 from .metrics import run_metrics
 
 DEFAULT_RUNS_DIR = Path("runs")

@@ -2,7 +2,7 @@
 ``/camera/annotations`` (``foxglove.ImageAnnotations``: tag outline, centre and id).
 
 :class:`CameraImageLog` is written from a camera's ``_measure()``, i.e. from the
-control-loop thread (:class:`~cdprctl.mcaplog.RunLog` is not thread-safe).
+control-loop thread (:class:`~cdprctl.runlog.RunLog` is not thread-safe).
 Images are throttled to ``rate_hz``; annotations go with every logged image.
 """
 
@@ -15,44 +15,14 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
+from .runlog.schemas import COMPRESSED_IMAGE_SCHEMA, IMAGE_ANNOTATIONS_SCHEMA
+
+__all__ = ["ANNOTATIONS_TOPIC", "COMPRESSED_IMAGE_SCHEMA", "FRAME_ID", "IMAGE_ANNOTATIONS_SCHEMA", "IMAGE_TOPIC",
+           "CameraImageLog", "encode_jpeg"]
+
 IMAGE_TOPIC = "/camera/image"
 ANNOTATIONS_TOPIC = "/camera/annotations"
 FRAME_ID = "camera"
-
-_TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
-                                          "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
-_COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
-_POINT2 = {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}}}
-
-#: JSON Schema of ``foxglove.CompressedImage`` (``data`` base64 in JSON encoding).
-COMPRESSED_IMAGE_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.CompressedImage",
-    "description": "A compressed image",
-    "type": "object",
-    "properties": {
-        "timestamp": _TIME,
-        "frame_id": {"type": "string"},
-        "data": {"type": "string", "contentEncoding": "base64"},
-        "format": {"type": "string"},
-    },
-}
-
-#: JSON Schema of ``foxglove.ImageAnnotations`` (the parts written here: points and texts).
-IMAGE_ANNOTATIONS_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.ImageAnnotations",
-    "description": "Array of annotations for a 2D image",
-    "type": "object",
-    "properties": {
-        "circles": {"type": "array", "items": {"type": "object"}},
-        "points": {"type": "array", "items": {"type": "object", "properties": {
-            "timestamp": _TIME, "type": {"type": "integer"}, "points": {"type": "array", "items": _POINT2},
-            "outline_color": _COLOR, "outline_colors": {"type": "array", "items": _COLOR},
-            "fill_color": _COLOR, "thickness": {"type": "number"}}}},
-        "texts": {"type": "array", "items": {"type": "object", "properties": {
-            "timestamp": _TIME, "position": _POINT2, "text": {"type": "string"}, "font_size": {"type": "number"},
-            "text_color": _COLOR, "background_color": _COLOR}}},
-    },
-}
 
 _LINE_LOOP, _POINTS = 2, 1
 _GREEN = {"r": 0.0, "g": 1.0, "b": 0.0, "a": 1.0}
@@ -79,7 +49,7 @@ class CameraImageLog:
         self.rate_hz = float(rate_hz)
         self.quality = int(quality)
         self._next_t = -math.inf
-        self._epoch_ns = int(getattr(log, "epoch_ns", getattr(log, "_epoch_ns", 0)))
+        self._epoch_ns = int(getattr(log, "epoch_ns", 0))
         self.enabled = self.rate_hz > 0 and log is not None
         if self.enabled:
             log.add_channel(IMAGE_TOPIC, "foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA)

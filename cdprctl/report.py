@@ -27,7 +27,7 @@ import numpy as np
 
 from .errors import InputError
 from .experiment import RUN_FILES, atomic_write, sanitize
-from .mcapwriter import MAGIC as MCAP_MAGIC
+from .runlog.writer import MAGIC as MCAP_MAGIC
 from .metrics import distance_to_segment
 from .sweep import FAILED, METRICS, PAPER_GROUPS, PENDING, SUMMARY, aggregate, ratios, read_summary
 
@@ -116,7 +116,7 @@ def load_trajectory(run_dir: Path) -> Trajectory:
     """Read a run's log and config into a :class:`Trajectory`; raises ValueError if unusable."""
     from . import se3
     from .config import load_run_config
-    from .mcaplog import read_messages
+    from .runlog import read_messages
 
     try:
         cfg = load_run_config(run_dir / "config.yaml")

@@ -9,7 +9,7 @@ import pytest
 from mcap.reader import make_reader
 
 from cdprctl import config, experiment
-from cdprctl.mcaplog import read_config, read_messages
+from cdprctl.runlog import read_config, read_messages
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:

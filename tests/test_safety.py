@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cdprctl import config, experiment, features
-from cdprctl.mcaplog import read_messages
+from cdprctl.runlog import read_messages
 
 from conftest import ideal
 

@@ -13,7 +13,7 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from cdprctl.mcaplog import read_messages
+from cdprctl.runlog import read_messages
 from cdprctl.profiles import shipped_dir
 
 

@@ -263,7 +263,7 @@ def test_closed_loop_with_rendered_images_converges_close_to_ideal(tmp_path):
     assert abs(rendered["image_deviation_px"]["max"] - ideal["image_deviation_px"]["max"]) < 1.0
     assert abs(rendered["camera_deviation_m"]["max"] - ideal["camera_deviation_m"]["max"]) < 0.003
     assert abs(rendered["iterations"] - ideal["iterations"]) <= 0.25 * ideal["iterations"]
-    from cdprctl.mcaplog import read_messages
+    from cdprctl.runlog import read_messages
 
     msgs = read_messages(tmp_path / "r1" / "log.mcap")
     assert msgs["/camera/image"] and msgs["/camera/image"][0]["format"] == "jpeg"

@@ -14,7 +14,7 @@ def recover(
                                                 help="Where to write (default: LOG's stem + .recovered.mcap).")] = None,
 ) -> None:
     """Copy every complete chunk of LOG into a readable, indexed MCAP file."""
-    from ..recover import recover as recover_log
+    from ..runlog.recover import recover as recover_log
 
     r = recover_log(log, out)
     span = (r.last_time_ns - r.first_time_ns) / 1e9 if r.messages else 0.0

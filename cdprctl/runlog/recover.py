@@ -17,9 +17,9 @@ from pathlib import Path
 from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from . import __version__
-from .errors import InputError
-from .mcapwriter import MAGIC, McapWriter
+from .. import __version__
+from ..errors import InputError
+from .writer import MAGIC, McapWriter
 
 
 @dataclass
@@ -90,7 +90,7 @@ def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) 
                 if isinstance(rec, Message):
                     if rec.channel_id not in channel_ids:
                         continue
-                    w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time)
+                    w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
                     first = rec.log_time if n_msg == 0 else min(first, rec.log_time)
                     last = max(last, rec.log_time)
                     n_msg += 1

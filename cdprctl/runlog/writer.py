@@ -111,7 +111,13 @@ class McapWriter:
         self._buf += self._rb.end()
         return channel.id
 
-    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
+    def add_channel(self, topic: str, schema_name: str, schema: bytes) -> int:
+        """Register a JSON channel with its JSON Schema (the :class:`~cdprctl.runlog.topics.Sink` interface)."""
+        return self.register_channel(topic=topic, message_encoding="json",
+                                     schema_id=self.register_schema(name=schema_name, encoding="jsonschema",
+                                                                    data=schema))
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
         """Append one message to the open chunk (closed and written when it reaches chunk_size)."""
         buf = self._buf
         index = self._index.get(channel_id)
@@ -122,7 +128,7 @@ class McapWriter:
         # counts and the chunk's time range are taken from the indexes when the chunk closes
         index.append(log_time)
         index.append(len(buf))
-        buf += _MESSAGE_HEAD(_OP_MESSAGE, _MESSAGE_FIXED + len(data), channel_id, 0, log_time, publish_time)
+        buf += _MESSAGE_HEAD(_OP_MESSAGE, _MESSAGE_FIXED + len(data), channel_id, sequence, log_time, publish_time)
         buf += data
         if len(buf) >= self._chunk_size:
             self.flush_chunk()

@@ -1,4 +1,4 @@
-"""Tests for cdprctl.mcaplog: real MCAP files read back with the mcap reader."""
+"""Tests for cdprctl.runlog: real MCAP files read back with the mcap reader."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
 import cdprctl
-from cdprctl.mcaplog import LOG_LEVELS, RunLog, read_config, read_messages
+from cdprctl.runlog import LOG_LEVELS, RunLog, read_config, read_messages
 
 CONFIG = "robot:\n  name: cdpr-8\ntask:\n  gain: 0.5\n"
 META = {"controller": "pbvs", "seed": "7"}
@@ -398,7 +398,7 @@ def test_a_chunk_closed_on_size_is_on_disk(tmp_path):
     """When a chunk fills up it is written and the file flushed: a process killed then loses nothing before it."""
     import os
 
-    from cdprctl.mcapwriter import McapWriter
+    from cdprctl.runlog.writer import McapWriter
 
     path = tmp_path / "x.mcap"
     with open(path, "wb") as f:
@@ -414,3 +414,61 @@ def test_a_chunk_closed_on_size_is_on_disk(tmp_path):
                 assert os.path.getsize(path) == f.tell()
         w.finish()
     assert closed > 5
+
+
+class _FakeSink:
+    """A second sink that records what the topics hand it (a live view would send it on)."""
+
+    def __init__(self):
+        self.channels: dict[int, tuple[str, str, bytes]] = {}
+        self.messages: list[tuple[str, int, int, dict]] = []
+
+    def add_channel(self, topic, schema_name, schema):
+        cid = 100 + len(self.channels)
+        self.channels[cid] = (topic, schema_name, schema)
+        return cid
+
+    def add_message(self, channel_id, log_time, data, publish_time, sequence):
+        assert publish_time == log_time
+        self.messages.append((self.channels[channel_id][0], sequence, log_time, orjson.loads(data)))
+
+
+def test_a_second_sink_gets_every_channel_and_the_same_messages(tmp_path):
+    path = tmp_path / "log.mcap"
+    sink = _FakeSink()
+    with RunLog(path, config_yaml=CONFIG, epoch_ns=7) as log:
+        log.log(0.0, "INFO", "before the sink")
+        log.attach_sink(sink)
+        can = log.add_channel("/can/frames", "cdprctl.CanFrame", {"type": "object"})
+        log.control(0.05, **CTRL)
+        log.estimate(0.05, bTp=T_B)
+        can.publish(0.06, {"t": 0.06, "id": 1})
+        log.log(0.1, "INFO", "after")
+    topics = [c[0] for c in sink.channels.values()]
+    assert topics == ["/cdpr/control", "/sim/truth", "/cdpr/estimate", "/tf", "/log", "/can/frames"]
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    schemas = {summary.channels[c].topic: summary.schemas[summary.channels[c].schema_id] for c in summary.channels}
+    for topic, name, schema in sink.channels.values():
+        assert schemas[topic].name == name and schemas[topic].data == schema
+    from_file = read_messages(path)
+    assert [m[0] for m in sink.messages] == ["/cdpr/control", "/cdpr/estimate", "/can/frames", "/log"]
+    assert sink.messages[0][3] == from_file["/cdpr/control"][0]
+    assert sink.messages[2][3] == from_file["/can/frames"][0]
+    assert sink.messages[3][3]["message"] == "after" and len(from_file["/log"]) == 2
+    assert sink.messages[1][2] == 7 + 50_000_000
+
+
+def test_topic_objects_are_the_publishing_path(tmp_path):
+    path = tmp_path / "log.mcap"
+    with RunLog(path, config_yaml=CONFIG) as log:
+        assert log.topic("/cdpr/control") is log.control
+        with pytest.raises(KeyError, match="not registered"):
+            log.topic("/nope")
+        log.topic("/log").publish(0.5, {"timestamp": {"sec": 0, "nsec": 0}, "level": 2, "message": "raw",
+                                        "name": "x", "file": "", "line": 0})
+    assert read_messages(path)["/log"][0]["message"] == "raw"
+    with pytest.raises(ValueError, match="closed"):
+        log.add_channel("/late", "x", {})
+    with pytest.raises(ValueError, match="closed"):
+        log.attach_sink(_FakeSink())
