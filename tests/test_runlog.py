@@ -472,3 +472,38 @@ def test_topic_objects_are_the_publishing_path(tmp_path):
         log.add_channel("/late", "x", {})
     with pytest.raises(ValueError, match="closed"):
         log.attach_sink(_FakeSink())
+
+
+def test_sequences_count_up_per_channel(run_file):
+    """Each channel numbers its messages 1, 2, 3… (0 means "not set" in MCAP), read back by mcap's reader."""
+    seqs: dict[str, list[int]] = {}
+    with open(run_file, "rb") as f:
+        for _s, ch, msg in make_reader(f).iter_messages(log_time_order=False):
+            seqs.setdefault(ch.topic, []).append(msg.sequence)
+    assert seqs == {"/log": [1, 2], "/cdpr/control": [1, 2, 3], "/sim/truth": [1, 2, 3],
+                    "/cdpr/estimate": [1, 2, 3], "/tf": [1, 2, 3]}
+
+
+def test_a_second_sink_sees_the_same_sequence_numbers(tmp_path):
+    sink = _FakeSink()
+    with RunLog(tmp_path / "log.mcap", config_yaml=CONFIG) as log:
+        log.attach_sink(sink)
+        for k in range(3):
+            log.estimate(0.05 * k, bTp=T_A)
+        log.log(0.2, "INFO", "x")
+    assert [(m[0], m[1]) for m in sink.messages] == [("/cdpr/estimate", 1), ("/cdpr/estimate", 2),
+                                                     ("/cdpr/estimate", 3), ("/log", 1)]
+
+
+def test_recover_keeps_the_sequence_numbers(tmp_path):
+    from cdprctl.runlog.recover import recover
+
+    src = _write_run(tmp_path / "log.mcap")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(src.read_bytes()[:-200])  # summary and footer lost
+    recover(cut, tmp_path / "r.mcap")
+    with open(tmp_path / "r.mcap", "rb") as f:
+        got = [(ch.topic, m.sequence) for _s, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    with open(src, "rb") as f:
+        want = [(ch.topic, m.sequence) for _s, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert got == want and {s for _t, s in got} == {1, 2, 3}

@@ -1,7 +1,7 @@
 """Topic objects: one per channel, the log's single publishing path.
 
 A :class:`Topic` stamps a message with its log time, gives it the channel's
-next sequence number, serialises it once with ``orjson`` and hands the bytes
+next sequence number (1, 2, 3…; MCAP reads 0 as "not numbered"), serialises it once with ``orjson`` and hands the bytes
 to every attached :class:`Sink` (the MCAP file; later also a WebSocket
 server). The typed topics (:class:`ControlTopic`, :class:`TruthTopic`,
 :class:`EstimateTopic`, :class:`TransformsTopic`, :class:`LogTopic`) only
@@ -119,7 +119,7 @@ class Topic:
         if outputs is None:
             raise ValueError("RunLog is closed")
         data = _dumps(message, default=_default, option=_OPT)
-        sequence = 0
+        self.sequence = sequence = self.sequence + 1
         for add, channel_id in outputs:
             add(channel_id, ns, data, ns, sequence)
 
