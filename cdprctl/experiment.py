@@ -22,6 +22,7 @@ from typing import Any, Callable, Iterator
 
 from . import adapter
 from .config import RunConfig
+from .durable import fsync_dir
 from .errors import InputError
 from .loop import LoopResult, StopRequest, run_loop
 from .runlog import RunLog
@@ -56,7 +57,11 @@ def sanitize(name: str) -> str:
 
 
 def atomic_write(path: Path, data: str | bytes) -> None:
-    """Write text (UTF-8) or bytes through a temporary file and a rename, so it is never seen half-written."""
+    """Write text (UTF-8) or bytes through a temporary file and a rename, so it is never seen half-written.
+
+    The temporary file is synced before the rename and the folder after it,
+    so after a power cut ``path`` holds either the old or the new content.
+    """
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         umask = os.umask(0)
@@ -64,10 +69,18 @@ def atomic_write(path: Path, data: str | bytes) -> None:
         os.fchmod(fd, 0o666 & ~umask)  # as a plain open() would: mkstemp makes it 0600
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode("utf-8") if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    fsync_dir(path.parent)
+
+
+def log_is_durable(cfg: RunConfig) -> bool:
+    """Whether the run's log is synced chunk by chunk: on real hardware (any adapter but ``sim``)."""
+    return cfg.adapter != "sim"
 
 
 def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False) -> Path:
@@ -155,7 +168,7 @@ def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = Fal
             config_yaml = cfg.to_yaml()
             atomic_write(out_dir / "config.yaml", config_yaml)
             with RunLog(out_dir / "log.mcap", config_yaml=config_yaml, epoch_ns=backend.clock.epoch_ns,
-                        flush_interval_s=0.5 if backend.clock.paced else None,
+                        flush_interval_s=0.5 if backend.clock.paced else None, durable=log_is_durable(cfg),
                         metadata={"controller": cfg.controller, "perturbation": cfg.perturbation.name,
                                   "seed": str(cfg.seed), "adapter": cfg.adapter}) as log:
                 backend.attach_log(log)

@@ -7,6 +7,7 @@ import time
 from typing import Any, TypeVar
 
 from .. import __version__
+from ..durable import fsync_dir
 from .schemas import CONTROL_SCHEMA, ESTIMATE_SCHEMA, FRAME_TRANSFORMS_SCHEMA, LOG_SCHEMA, TRUTH_SCHEMA
 from .topics import ControlTopic, EstimateTopic, LogTopic, Sink, Topic, TransformsTopic, TruthTopic
 from .writer import McapWriter
@@ -48,6 +49,9 @@ class RunLog:
         the file when this much wall time has passed, so a killed process
         loses at most that much of its log (see ``cdprctl recover``); None:
         on chunk size only (what an unpaced simulation uses).
+    :param durable: ``fsync`` the file at every flush and its folder once it
+        is created, so a power cut loses at most the open chunk (hardware
+        runs; a simulation does not need it).
 
     Use as a context manager, or call :meth:`close`; after a crash inside a
     ``with`` block the file is still finished and readable.
@@ -68,6 +72,7 @@ class RunLog:
         chunk_size: int = 256 * 1024,
         epoch_ns: int = 0,
         flush_interval_s: float | None = 0.5,
+        durable: bool = False,
     ) -> None:
         if not isinstance(config_yaml, str):
             raise TypeError(f"config_yaml must be str, got {type(config_yaml).__name__}")
@@ -86,7 +91,7 @@ class RunLog:
         except OSError as e:
             raise type(e)(e.errno, f"cannot create MCAP log ({e.strerror})", self.path) from e
         try:
-            w = McapWriter(self._file, chunk_size=chunk_size)
+            w = McapWriter(self._file, chunk_size=chunk_size, durable=durable)
             self._writer: McapWriter | None = w
             w.start(profile="", library=f"cdprctl {__version__}")
             w.add_attachment(create_time=self.epoch_ns, log_time=self.epoch_ns, name=CONFIG_ATTACHMENT,
@@ -94,6 +99,9 @@ class RunLog:
             w.add_metadata(CONFIG_METADATA, {CONFIG_ATTACHMENT: config_yaml})
             if metadata is not None:
                 w.add_metadata(RUN_METADATA, dict(metadata))
+            w.flush_chunk()  # header, attachment and metadata on disk (and synced when durable)…
+            if durable:
+                fsync_dir(os.path.dirname(os.path.abspath(self.path)))  # …and the file's name in its folder
             self._sinks.append(w)
             self.control = self._add(ControlTopic("/cdpr/control", "cdprctl.Control", CONTROL_SCHEMA,
                                                   epoch_ns=self.epoch_ns))

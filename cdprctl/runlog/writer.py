@@ -11,11 +11,14 @@ attachment and metadata indexes, and summary offsets. Files are read back
 with ``mcap.reader`` in the tests.
 
 :meth:`McapWriter.flush_chunk` closes the open chunk and flushes the file:
-everything logged before it survives a crash of the process.
+everything logged before it survives a crash of the process. With
+``durable=True`` it also ``fsync``-s the file, so it survives a power cut
+too (hardware runs; see ``benchmarks/bench_log_sync.py`` for the cost).
 """
 
 from __future__ import annotations
 
+import os
 import struct
 import sys
 import zlib
@@ -61,10 +64,17 @@ def _message_index(channel_id: int, records: array) -> bytes:
 
 
 class McapWriter:
-    """Write an MCAP file to a binary stream: ``start``, register, ``add_message``…, ``finish``."""
+    """Write an MCAP file to a binary stream: ``start``, register, ``add_message``…, ``finish``.
 
-    def __init__(self, stream: BinaryIO, *, chunk_size: int = 256 * 1024, compression_level: int = 1):
+    ``durable``: every flush (:meth:`flush_chunk`, :meth:`finish`) that
+    wrote something also ``os.fsync``-s the stream's file descriptor.
+    """
+
+    def __init__(self, stream: BinaryIO, *, chunk_size: int = 256 * 1024, compression_level: int = 1,
+                 durable: bool = False):
         self._stream = stream
+        self.durable = durable
+        self._synced_to = 0  # stream position covered by the last fsync
         self._chunk_size = chunk_size
         self._zstd = zstandard.ZstdCompressor(level=compression_level)
         self._rb = RecordBuilder()
@@ -134,11 +144,23 @@ class McapWriter:
             self.flush_chunk()
 
     def flush_chunk(self) -> None:
-        """Close the open chunk, write it with its message indexes, and flush the stream."""
+        """Close the open chunk, write it with its message indexes, and flush the stream (and sync it if durable)."""
+        self._close_chunk()
+        self._flush()
+
+    def _close_chunk(self) -> None:
+        """Write the open chunk, if it holds anything, and start a new one."""
         if self._buf:
             self._write_chunk()
             self._reset_chunk()
-        self._stream.flush()
+
+    def _flush(self) -> None:
+        """Flush the stream; when durable and anything was written since the last sync, ``fsync`` it."""
+        stream = self._stream
+        stream.flush()
+        if self.durable and stream.tell() != self._synced_to:
+            os.fsync(stream.fileno())
+            self._synced_to = stream.tell()
 
     def _write_chunk(self) -> None:
         """Compress the open chunk's records; write the chunk and its message indexes, index it, count."""
@@ -170,7 +192,7 @@ class McapWriter:
 
     def add_attachment(self, *, log_time: int, create_time: int, name: str, media_type: str, data: bytes) -> None:
         """Write an attachment (after closing the open chunk) and index it."""
-        self.flush_chunk()
+        self._close_chunk()
         offset = self._stream.tell()
         Attachment(log_time=log_time, create_time=create_time, name=name, media_type=media_type,
                    data=data).write(self._rb)
@@ -182,7 +204,7 @@ class McapWriter:
 
     def add_metadata(self, name: str, metadata: dict[str, str]) -> None:
         """Write a metadata record (after closing the open chunk) and index it."""
-        self.flush_chunk()
+        self._close_chunk()
         offset = self._stream.tell()
         Metadata(name=name, metadata=dict(metadata)).write(self._rb)
         rec = self._rb.end()
@@ -228,4 +250,4 @@ class McapWriter:
         self._stream.write(summary)
         self._emit(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc))
         self._stream.write(MAGIC)
-        self._stream.flush()
+        self._flush()
