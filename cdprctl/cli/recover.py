@@ -12,11 +12,16 @@ def recover(
     log: Annotated[Path, typer.Argument(metavar="LOG", help="The MCAP file a killed run left.")],
     out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="FILE",
                                                 help="Where to write (default: LOG's stem + .recovered.mcap).")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing regular file at the output path.")] = False,
 ) -> None:
-    """Copy every complete chunk of LOG into a readable, indexed MCAP file."""
+    """Copy every complete chunk of LOG into a readable, indexed MCAP file.
+
+    An existing output is refused unless --force, and never replaced when it
+    is not a regular file.
+    """
     from ..runlog.recover import recover as recover_log
 
-    r = recover_log(log, out)
+    r = recover_log(log, out, force=force)
     span = (r.last_time_ns - r.first_time_ns) / 1e9 if r.messages else 0.0
     typer.echo(f"recovered        {r.output}")
     typer.echo(f"messages         {r.messages} on {r.channels} channels, {span:.2f} s of log time")

@@ -10,7 +10,10 @@ that does not read back, and writes them into a new, finished file.
 
 from __future__ import annotations
 
+import errno
 import os
+import stat
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +21,7 @@ from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from .. import __version__
+from ..durable import fsync_dir
 from ..errors import InputError
 from .writer import MAGIC, McapWriter
 
@@ -38,11 +42,58 @@ class RecoveryReport:
     last_time_ns: int
 
 
-def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) -> RecoveryReport:
+def _check_output(out: Path, force: bool) -> None:
+    """Refuse an existing ``out`` unless ``force``, and anything there that is not a regular file (a symlink neither)."""
+    try:
+        st = os.lstat(out)
+    except FileNotFoundError:
+        return
+    except OSError as e:
+        raise _write_error(e, out) from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a symbolic link" if stat.S_ISLNK(st.st_mode) else "a folder" if stat.S_ISDIR(st.st_mode)
+                else "a special file")
+        raise InputError(f"exists and is {kind}, not a regular file; refusing to replace it", file=out,
+                         field="--out")
+    if not force:
+        raise InputError("exists; use --force to replace it", file=out, field="--out")
+
+
+def _place(tmp: Path, out: Path, force: bool) -> None:
+    """Move the finished ``tmp`` to ``out``: without ``force`` by a hard link, which never replaces anything."""
+    if force:
+        _check_output(out, force)  # still a regular file (or gone) right before the rename
+        os.replace(tmp, out)
+        return
+    try:
+        os.link(tmp, out)  # FileExistsError if something appeared at out meanwhile
+    except OSError as e:
+        if e.errno not in (errno.EPERM, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EXDEV):
+            raise
+        _check_output(out, force)  # a file system without hard links: check, then rename
+        os.replace(tmp, out)
+    else:
+        tmp.unlink()
+
+
+def _write_error(e: OSError, out: Path) -> InputError:
+    """One line naming ``out`` for an output that cannot be written."""
+    reason = {errno.ENOENT: "its folder does not exist", errno.ENOTDIR: "a parent is not a folder"}.get(
+        e.errno, e.strerror or type(e).__name__)
+    return InputError(f"cannot be written ({reason})", file=out, field="--out")
+
+
+def recover(source: str | os.PathLike[str], output: str | os.PathLike[str] | None = None, *,
+            force: bool = False) -> RecoveryReport:
     """Copy every readable record of ``source`` into a finished MCAP at ``output``.
 
-    ``output`` defaults to ``<source stem>.recovered.mcap`` beside it. Raises
-    :class:`InputError` when the source is missing or is not MCAP at all.
+    ``output`` defaults to ``<source stem>.recovered.mcap`` beside it. An
+    existing ``output`` is refused unless ``force``, and is never replaced
+    when it is not a regular file (a symbolic link, a device, a FIFO, a
+    folder). The new file is written beside ``output`` under a temporary
+    name, synced, and renamed into place; on any failure nothing is left.
+    Raises :class:`InputError` when the source is missing or is not MCAP at
+    all, or the output is refused or cannot be written.
     """
     src = Path(source)
     if not src.is_file():
@@ -50,6 +101,7 @@ def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) 
     out = Path(output) if output is not None else src.with_name(src.stem + ".recovered.mcap")
     if out.resolve() == src.resolve():
         raise InputError("the output must differ from the damaged log", file=out, field="--out")
+    _check_output(out, force)
     with open(src, "rb") as f:
         head = f.read(8)
     if head != MAGIC:
@@ -75,12 +127,16 @@ def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) 
         except Exception as exc:  # noqa: BLE001 - a truncated or corrupt tail ends the recovery there
             stopped_at = f"{type(exc).__name__}: {exc}"
 
-    tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        fd, tmp_name = tempfile.mkstemp(dir=out.parent, prefix=".recover-", suffix=".mcap.tmp")
+    except OSError as e:
+        raise _write_error(e, out) from None
+    tmp = Path(tmp_name)
     n_msg = n_att = n_meta = 0
     first, last = 0, 0
     try:
-        with open(tmp, "wb") as f:
-            w = McapWriter(f)
+        with os.fdopen(fd, "wb") as f:
+            w = McapWriter(f, durable=True)
             w.start(profile="", library=f"cdprctl {__version__} (recovered)")
             schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in sorted(schemas.items())}
             channel_ids = {cid: w.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0),
@@ -102,8 +158,23 @@ def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) 
                     w.add_metadata(rec.name, rec.metadata)
                     n_meta += 1
             w.finish()
-        os.replace(tmp, out)
+        os.chmod(tmp, 0o666 & ~_umask())  # as a plain open() would: mkstemp makes it 0600
+        _place(tmp, out, force)
+        fsync_dir(out.parent)
+    except FileExistsError:
+        tmp.unlink(missing_ok=True)
+        raise InputError("exists; use --force to replace it", file=out, field="--out") from None
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise _write_error(e, out) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return RecoveryReport(src, out, n_msg, len(channels), n_att, n_meta, complete, stopped_at, first, last)
+
+
+def _umask() -> int:
+    """The process's umask (read by setting and restoring it)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
