@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import se3
+from . import se3, seeds
 from .profiles import PerturbationProfile, PoseOffset, RobotProfile, TaskProfile
 
 
@@ -48,7 +48,7 @@ def random_offsets(rng: np.random.Generator, n: int, distance: float) -> np.ndar
 
 def controller_model(robot: RobotProfile, task: TaskProfile, perturbation: PerturbationProfile, seed: int) -> ControllerModel:
     """The estimates a controller starts from; geometry directions are drawn from ``seed``."""
-    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])
+    rng = seeds.generator(seed, seeds.RunStream.MODEL_ERRORS)
     a = np.array(robot.geometry.exit_points_m, dtype=float)
     b = np.array(robot.geometry.anchor_points_m, dtype=float)
     g = perturbation.geometry

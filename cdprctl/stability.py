@@ -71,7 +71,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import features, se3
+from . import features, se3, seeds
 
 
 CRITERIA = ("pi", "camera")
@@ -174,7 +174,7 @@ def sample_perturbations(n: int, *, pose_translation_m: float = 0.0, pose_rotati
     exit_off = anchor_off = None
     if geometric:
         # one stream per point set, sample-major: n samples are the first n of 2n (nested sets)
-        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2)]
+        streams = [seeds.generator(seed, s) for s in (seeds.SampleStream.EXIT_POINTS, seeds.SampleStream.ANCHOR_POINTS)]
         g = np.stack([r.normal(size=(n, m, 3)) for r in streams])
         g /= np.linalg.norm(g, axis=-1, keepdims=True)
         exit_off, anchor_off = exit_point_m * g[0], anchor_point_m * g[1]

@@ -196,9 +196,9 @@ def test_sim_winches_apply_the_same_safety():
     cmd = np.array([1.0, -0.5, 0, 0, 0, 0, 0, 0.25])
     out = be.winches.command(cmd)
     np.testing.assert_allclose(out, cmd * vmax, rtol=1e-15)
-    np.testing.assert_array_equal(be.camera.plant.cmd, out)
+    np.testing.assert_array_equal(be.winches.plant.cmd, out)
     be.close()
-    np.testing.assert_array_equal(be.camera.plant.cmd, np.zeros(8))
+    np.testing.assert_array_equal(be.winches.plant.cmd, np.zeros(8))
     assert be.winches.enabled is False
 
 

@@ -561,7 +561,7 @@ def test_hw_check_reports_every_drive_and_moves_nothing(cli):
     from cdprctl_adapters.sim.backend import SimPlant
     from cdprctl_adapters.sim.config import SimConfig
 
-    lengths = SimPlant(cfg, SimConfig(), np.random.default_rng()).lengths
+    lengths = SimPlant(cfg, SimConfig()).lengths
     np.testing.assert_allclose([r["length_m"] for r in reports], lengths, atol=1e-5)
 
 

@@ -87,7 +87,7 @@ def tag_corners_px(cTo: np.ndarray, half: float, fx, fy, cx, cy) -> np.ndarray:
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_cable_velocities_of_a_twist_move_the_pose_by_its_exponential(seed):
     cfg, be = make(lag=False, substeps=1)
-    plant = be.camera.plant
+    plant = be.camera.sensor.plant
     a, b = geometry(cfg)
     T0 = plant.bTp.copy()
     np.testing.assert_allclose(T0, pose_T(cfg.task.initial_platform_pose), atol=1e-12)
@@ -115,11 +115,11 @@ def test_cable_velocities_of_a_twist_move_the_pose_by_its_exponential(seed):
 
 def test_zero_command_keeps_the_pose():
     cfg, be = make(lag=False)
-    T0 = be.camera.plant.bTp.copy()
+    T0 = be.camera.sensor.plant.bTp.copy()
     be.winches.enable()
     be.winches.command(np.zeros(8))
     be.clock.wait_until(1.0)
-    np.testing.assert_allclose(be.camera.plant.bTp, T0, atol=1e-15)
+    np.testing.assert_allclose(be.camera.sensor.plant.bTp, T0, atol=1e-15)
 
 
 # --------------------------------------------------------------- winch lag
@@ -162,7 +162,7 @@ def test_winch_lag_off_follows_the_command_at_once():
 
 def test_plant_clips_each_drive_at_its_speed_limit():
     cfg, be = make(lag=False)
-    plant = be.camera.plant
+    plant = be.camera.sensor.plant
     vmax = cfg.robot.cables.max_speed_m_s
     l0 = be.winches.read().lengths.copy()
     cmd = np.array([0.5, -0.5, 0.1, -0.05, 0.0, 3 * vmax, 0.02, -0.01])
@@ -178,7 +178,7 @@ def test_plant_clips_each_drive_at_its_speed_limit():
 
 def test_plant_speed_limit_also_bounds_the_lagged_velocity():
     cfg, be = make(lag=True, substeps=5)
-    plant = be.camera.plant
+    plant = be.camera.sensor.plant
     vmax = cfg.robot.cables.max_speed_m_s
     tau = cfg.robot.cables.winch_lag_s
     cmd = np.zeros(8)
@@ -236,7 +236,7 @@ def test_at_the_paper_goal_the_camera_sees_the_desired_tag_pose():
     # DESIGN §5: with the acrobot hand-eye the goal bpp* puts the camera at c*po* = [0, 0, 0.09, -180, 0, -180]
     cfg = make_cfg()
     be = create(cfg)
-    plant = be.camera.plant
+    plant = be.camera.sensor.plant
     plant.bTp = pose_T(cfg.task.goal_platform_pose)  # before any measurement of this plant
     m = be.camera.measure()
     assert m is not None
@@ -252,13 +252,13 @@ def test_noise_free_measurement_after_motion_tracks_the_true_pose():
     be.clock.wait_until(0.3)
     m = be.camera.measure()
     assert m is not None and m.t == pytest.approx(0.3)
-    np.testing.assert_allclose(m.cTo, expected_cTo(cfg, be.camera.plant.bTp), atol=1e-12)
+    np.testing.assert_allclose(m.cTo, expected_cTo(cfg, be.camera.sensor.plant.bTp), atol=1e-12)
 
 
 @pytest.mark.parametrize("shift", [[5.0, 0.0, 0.0], [0.0, -5.0, 0.0], [0.0, 0.0, -1.0]])
 def test_tag_out_of_the_image_gives_no_measurement(shift):
     cfg, be = make()
-    plant = be.camera.plant
+    plant = be.camera.sensor.plant
     T = plant.bTp.copy()
     T[:3, 3] += shift
     plant.bTp = T  # fresh plant: nothing cached yet
@@ -267,7 +267,7 @@ def test_tag_out_of_the_image_gives_no_measurement(shift):
 
 def test_tag_behind_the_camera_gives_no_measurement():
     cfg, be = make()
-    plant = be.camera.plant
+    plant = be.camera.sensor.plant
     # platform upside down at the same place: the camera looks up, the tag is behind it
     plant.bTp = plant.bTp @ pose_T([0, 0, 0, 180, 0, 0])
     cTo = expected_cTo(cfg, plant.bTp)
@@ -310,7 +310,7 @@ def test_a_corner_just_outside_the_image_gives_no_measurement(side, margin_px, v
     assert inside.sum() == (4 if visible else 3 if psi_deg else 2)
 
     be = create(cfg)
-    be.camera.plant.bTp = _platform_pose_for(cfg, cTo)  # fresh plant: nothing cached yet
+    be.camera.sensor.plant.bTp = _platform_pose_for(cfg, cTo)  # fresh plant: nothing cached yet
     m = be.camera.measure()
     if visible:
         assert m is not None
@@ -388,7 +388,7 @@ def test_sim_clock_advances_the_plant():
     assert be.clock.now() == 0.0
     w0 = time.perf_counter()
     be.clock.wait_until(0.35)
-    assert be.camera.plant.t == pytest.approx(0.35, abs=1e-12)
+    assert be.camera.sensor.plant.t == pytest.approx(0.35, abs=1e-12)
     assert be.clock.now() == pytest.approx(0.35, abs=1e-12)
     be.clock.wait_until(2.0)
     assert be.clock.now() == pytest.approx(2.0, abs=1e-12)
@@ -402,7 +402,7 @@ def test_sim_clock_realtime_paces_at_wall_time():
     cfg, be = make(realtime=True)
     be.clock.wait_until(0.1)
     elapsed = time.perf_counter() - w0
-    assert be.camera.plant.t == pytest.approx(0.1, abs=1e-12)
+    assert be.camera.sensor.plant.t == pytest.approx(0.1, abs=1e-12)
     assert elapsed >= 0.1 - 1e-3
     assert elapsed < 1.0
 
@@ -419,7 +419,7 @@ def test_truth_is_consistent_with_the_profile_geometry():
     for t in (0.0, 0.25):
         be.clock.wait_until(t)
         tr = be.truth()
-        bTp = be.camera.plant.bTp
+        bTp = be.camera.sensor.plant.bTp
         np.testing.assert_array_equal(tr.bTp, bTp)
         np.testing.assert_allclose(tr.bTc, tr.bTp @ pTc, atol=1e-14)
         np.testing.assert_allclose(tr.bTo, pose_T(cfg.task.tag_pose_base), atol=1e-14)

@@ -26,8 +26,11 @@ import numpy as np
 
 from cdprctl.adapter import Backend, Clock
 from cdprctl.errors import SafetyStop
-from cdprctl_adapters.sim.backend import SimCamera, SimPlant, plant_rng
+from cdprctl.seeds import RunStream, generator
+from cdprctl_adapters.sim.camera import SimCamera
 from cdprctl_adapters.sim.config import SimConfig
+from cdprctl_adapters.sim.plant import SimPlant
+from cdprctl_adapters.sim.sensor import TagSensor
 
 from .config import DriveConfig, FaultSpec, HilConfig
 from .emulator import DriveBus, EmulatedDrive
@@ -49,9 +52,9 @@ class HilPlant(SimPlant):
     plant's. Scheduled faults fire when the plant time reaches them.
     """
 
-    def __init__(self, run: Any, cfg: HilConfig, rng: np.random.Generator):
+    def __init__(self, run: Any, cfg: HilConfig):
         # the drives' lag, not the plant's: lag off here
-        super().__init__(run, SimConfig(noise=cfg.noise, lag=False, substeps=cfg.substeps), rng)
+        super().__init__(run, SimConfig(lag=False, substeps=cfg.substeps))
         self.drives: list[tuple[EmulatedDrive | None, DriveConfig]] = []
         self.scheduled: list[FaultSpec] = []
         self.on_fault: Any = None
@@ -146,7 +149,7 @@ def _inject(fault: FaultSpec, drives: dict[int, EmulatedDrive], master_bus: can.
 def create(run: Any, cfg: HilConfig) -> Backend:
     """Build the hil robot for a run: plant, eight emulated drives on a fresh virtual bus, the real winch backend."""
     check_cable_count(run, cfg)
-    plant = HilPlant(run, cfg, plant_rng(run.seed))  # as the sim: same noise
+    plant = HilPlant(run, cfg)
     channel = cfg.channel or f"cdprctl-hil-{uuid.uuid4().hex[:12]}"
     tau = run.robot.cables.winch_lag_s if cfg.lag else 0.0
     faults = {(f.kind, f.node_id): f for f in cfg.faults}
@@ -184,5 +187,6 @@ def create(run: Any, cfg: HilConfig) -> Backend:
         _quiet_stop(winches)
         drive_bus.close()
         raise
-    return Backend(name="hil", winches=winches, camera=SimCamera(plant), clock=clock, truth=plant.truth,
+    camera = SimCamera(TagSensor(plant, run.robot, cfg.noise, generator(run.seed, RunStream.MEASUREMENT_NOISE)))
+    return Backend(name="hil", winches=winches, camera=camera, clock=clock, truth=plant.truth,
                    close_hooks=[drive_bus.close])

@@ -252,7 +252,7 @@ def create(run: Any, cfg: V4LConfig) -> Any:
     from cdprctl_adapters.sim.config import SimConfig
 
     camera = V4LCamera(cfg, run.robot.camera.intrinsics, run.robot.tag)
-    plant = SimPlant(run, SimConfig(lag=False), np.random.default_rng(run.seed))
+    plant = SimPlant(run, SimConfig(lag=False))
     wall = WallClock()
     camera.use_time_origin(wall.origin)
 
