@@ -197,3 +197,18 @@ def test_metrics_json_is_strict_json_when_nothing_was_measured(tmp_path):
     assert "NaN" not in text
     m = json.loads(text)
     assert m["status"] == "aborted" and m["final_error_norm"] is None
+
+
+def test_a_camera_latency_below_the_stale_limit_is_not_a_stale_camera(tmp_path):
+    cfg = ideal(config.build(controller="tracking"))
+    assert cfg.task.safety.max_measurement_age_s == 0.25
+    cfg.robot.adapters["sim"]["latency_s"] = 0.15
+    out = experiment.run_experiment(cfg, tmp_path / "run")
+    msgs = read_messages(out.log_path)
+    assert out.metrics["status"] == "converged", out.metrics["stop_reason"]
+    assert not any("stale" in line or "holding still" in line for line in _log_lines(msgs))
+    # the loop did see old frames: the same run without latency converges on another path
+    cfg0 = ideal(config.build(controller="tracking"))
+    out0 = experiment.run_experiment(cfg0, tmp_path / "run0")
+    assert out0.metrics["iterations"] != out.metrics["iterations"] or \
+        out0.metrics["image_deviation_px"] != out.metrics["image_deviation_px"]

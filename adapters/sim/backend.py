@@ -71,10 +71,12 @@ def create(run: RunConfig, cfg: SimConfig) -> Backend:
     if cfg.render.enabled:
         from .render_camera import RenderedSensor  # OpenCV and the detectors only when rendering
 
-        camera = SimCamera(RenderedSensor(plant, cfg.render, run.robot, generator(run.seed, RunStream.IMAGE_NOISE)),
+        camera = SimCamera(RenderedSensor(plant, cfg.render, run.robot, generator(run.seed, RunStream.IMAGE_NOISE),
+                                          cfg.latency_s),
                            faults)
     else:
-        camera = SimCamera(TagSensor(plant, run.robot, cfg.noise, generator(run.seed, RunStream.MEASUREMENT_NOISE)),
+        camera = SimCamera(TagSensor(plant, run.robot, cfg.noise, generator(run.seed, RunStream.MEASUREMENT_NOISE),
+                                     cfg.latency_s),
                            faults)
     return Backend(
         name="sim",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer
 
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
@@ -70,6 +70,11 @@ class RenderConfig(BaseModel):
     image_log_rate_hz: NonNegative = Field(default=2.0, description="rate of /camera/image in the log; 0: none")
 
 
+#: fields added after runs were published, left out of a resolved config while they are off: the
+#: config.yaml (and the log that embeds it) of every run that does not use them stays byte for byte the same
+OMITTED_WHEN_OFF: dict[str, object] = {"latency_s": 0.0}
+
+
 class SimConfig(BaseModel):
     """The simulated robot: a kinematic plant that holds the truth (DESIGN §6)."""
 
@@ -79,5 +84,15 @@ class SimConfig(BaseModel):
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
     lag: bool = Field(default=True, description="winches follow commands through the robot's first-order lag")
     substeps: Annotated[int, Field(ge=1, le=100)] = Field(default=1, description="plant integration steps per control period")
+    latency_s: NonNegative = Field(default=0.0, description=(
+        "camera latency: the frame delivered at t is the one exposed at t - latency_s, with that time stamp"))
     render: RenderConfig = Field(default_factory=RenderConfig, description="rendered-image simulation (off by default)")
     faults: list[Fault] = Field(default_factory=list, description="faults to inject, for testing the safety logic")
+
+    @model_serializer(mode="wrap")
+    def _omit_off(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+        data = handler(self)
+        for name, off in OMITTED_WHEN_OFF.items():
+            if name in data and data[name] == off:
+                del data[name]
+        return data
