@@ -22,6 +22,7 @@ class RunStream(IntEnum):
     MODEL_ERRORS = 0  #: the controller's geometry errors (directions of the perturbed points)
     MEASUREMENT_NOISE = 1  #: the simulated tag detector's noise
     IMAGE_NOISE = 2  #: the rendered images' pixel noise
+    ENCODER_NOISE = 3  #: the simulated winches' length readings
 
 
 class SampleStream(IntEnum):

@@ -14,6 +14,7 @@ from cdprctl.seeds import RunStream, generator
 
 from .camera import SimCamera
 from .config import SimConfig
+from .encoders import Encoders
 from .faults import camera_faults
 from .plant import SimPlant, lag_factors
 from .sensor import TagSensor
@@ -22,11 +23,12 @@ __all__ = ["SimCamera", "SimClock", "SimPlant", "SimWinches", "create", "lag_fac
 
 
 class SimWinches(Winches):
-    """Winches of the simulated plant."""
+    """Winches of the simulated plant; :meth:`read` gives the encoders' lengths (exact without ``encoders``)."""
 
-    def __init__(self, plant: SimPlant, max_speed_m_s: float):
+    def __init__(self, plant: SimPlant, max_speed_m_s: float, encoders: Encoders | None = None):
         super().__init__(max_speed_m_s, plant.m)
         self.plant = plant
+        self.encoders = encoders
 
     def _enable(self) -> None:
         pass
@@ -35,7 +37,9 @@ class SimWinches(Winches):
         self.plant.cmd = cable_velocities.copy()
 
     def _read(self) -> WinchState:
-        return WinchState(self.plant.t, self.plant.lengths.copy(), self.plant.velocities.copy())
+        p = self.plant
+        lengths = p.lengths.copy() if self.encoders is None else self.encoders.read(p.lengths)
+        return WinchState(p.t, lengths, p.velocities.copy())
 
     def _disable(self) -> None:
         self.plant.cmd = np.zeros(self.plant.m)
@@ -67,6 +71,7 @@ def create(run: RunConfig, cfg: SimConfig) -> Backend:
     """Build the simulated backend for a run (its random streams from ``run.seed``)."""
     plant = SimPlant(run, cfg)
     faults = camera_faults(cfg.faults, run.task.dt_s)
+    encoders = Encoders(cfg.encoders, plant.m, generator(run.seed, RunStream.ENCODER_NOISE))
     camera: Camera
     if cfg.render.enabled:
         from .render_camera import RenderedSensor  # OpenCV and the detectors only when rendering
@@ -80,7 +85,7 @@ def create(run: RunConfig, cfg: SimConfig) -> Backend:
                            faults)
     return Backend(
         name="sim",
-        winches=SimWinches(plant, run.robot.cables.max_speed_m_s),
+        winches=SimWinches(plant, run.robot.cables.max_speed_m_s, encoders),
         camera=camera,
         clock=SimClock(plant, run.realtime),
         truth=plant.truth,

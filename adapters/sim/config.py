@@ -72,7 +72,17 @@ class RenderConfig(BaseModel):
 
 #: fields added after runs were published, left out of a resolved config while they are off: the
 #: config.yaml (and the log that embeds it) of every run that does not use them stays byte for byte the same
-OMITTED_WHEN_OFF: dict[str, object] = {"latency_s": 0.0}
+OMITTED_WHEN_OFF: dict[str, object] = {"latency_s": 0.0, "encoders": {"offset_m": 0.0, "noise_m": 0.0}}
+
+
+class EncoderConfig(BaseModel):
+    """What the simulated winches' encoders report: the cable paid out by each drum, plus an offset and noise."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    offset_m: float | list[float] = Field(default=0.0, description=(
+        "added to every reading: one value for all cables or one per cable (a length calibration error)"))
+    noise_m: NonNegative = Field(default=0.0, description="Gaussian noise of each reading, 1 sigma")
 
 
 class SimConfig(BaseModel):
@@ -86,6 +96,7 @@ class SimConfig(BaseModel):
     substeps: Annotated[int, Field(ge=1, le=100)] = Field(default=1, description="plant integration steps per control period")
     latency_s: NonNegative = Field(default=0.0, description=(
         "camera latency: the frame delivered at t is the one exposed at t - latency_s, with that time stamp"))
+    encoders: EncoderConfig = Field(default_factory=EncoderConfig, description="the winches' length readings")
     render: RenderConfig = Field(default_factory=RenderConfig, description="rendered-image simulation (off by default)")
     faults: list[Fault] = Field(default_factory=list, description="faults to inject, for testing the safety logic")
 
