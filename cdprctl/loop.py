@@ -11,10 +11,9 @@ or Ctrl-C ends in a safe stop of the winches before the loop returns.
 from __future__ import annotations
 
 import math
-import operator
 import traceback
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -25,6 +24,8 @@ from .errors import Interrupted, SafetyStop
 from .estimation import PoseEstimator
 from .mcaplog import RunLog, pose
 from .model import ControllerModel, controller_model
+from .planclock import PlanClock
+from .safety import SafetyMonitor
 
 
 @dataclass
@@ -83,11 +84,12 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
              stop: StopRequest | None = None) -> LoopResult:
     """Run one experiment on ``backend``, logging to ``log``. Always leaves the winches stopped.
 
-    Safety (task ``safety`` settings, robot ``workspace``): a missing,
-    stale or rejected measurement holds the robot still (zero cable
-    velocity, the tracking plan paused) up to ``tag_loss_timeout_s``; a
-    measurement whose features jump more than ``max_feature_jump`` is
-    rejected; one whose timestamp has not advanced for
+    Safety (task ``safety`` settings, robot ``workspace``, checked by a
+    :class:`~cdprctl.safety.SafetyMonitor`): a missing, stale or rejected
+    measurement holds the robot still (zero cable velocity, the plan's
+    :class:`~cdprctl.planclock.PlanClock` paused) up to
+    ``tag_loss_timeout_s``; a measurement whose features jump more than
+    ``max_feature_jump`` is rejected; one whose timestamp has not advanced for
     ``max_measurement_age_s`` is stale; an error norm that stays
     ``divergence_margin`` above its best for ``divergence_time_s`` aborts; so
     does a pose estimate outside the workspace box. ``stop`` (truthy when a
@@ -98,7 +100,6 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     """
     task = run.task
     dt = task.dt_s
-    safety = task.safety
     model: ControllerModel = controller_model(run.robot, task, run.perturbation, run.seed)
     cables_hat = kinematics.CableGeometry(model.exit_points, model.anchor_points)
     Ad_hat = se3.twist_transform(model.pTc)
@@ -110,8 +111,9 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     threshold, timeout = task.stop.threshold, task.stop.timeout_s
     k_int = run.robot.camera.intrinsics
     desired_center_px = np.array([k_int.fx * s_fin[3] + k_int.cx, k_int.fy * s_fin[4] + k_int.cy])
-    box = run.robot.workspace
     estimator = PoseEstimator(model.bTp_initial)
+    monitor = SafetyMonitor(task.safety, run.robot.workspace, run.robot.tag.id, log)
+    plan = PlanClock()
     truth_fn = backend.truth
     winches, camera, clock = backend.winches, backend.camera, backend.clock
     hold, no_twist = np.zeros(winches.n_cables), np.zeros(6)
@@ -124,16 +126,9 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     t0 = 0.0
     err_norm = math.nan
     goal_cam = np.full(3, math.nan)
-    t_start: float | None = None  # time of the first valid measurement: the plan starts there
     last_s: np.ndarray | None = None
-    last_s_list: list[float] = []
     last_out: controllers.ControlOutput | None = None
     last_center = np.full(2, math.nan)
-    last_meas_t, fresh_at = -math.inf, 0.0
-    lost_since: float | None = None
-    held = 0.0  # time the plan was paused while holding still
-    best_norm, above_since = math.inf, None
-    clipping = False
 
     log.log(0.0, "INFO", f"start: controller={run.controller} perturbation={run.perturbation.name} "
                          f"seed={run.seed} adapter={run.adapter}")
@@ -149,123 +144,75 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
             tl = t0 + t
             if stop:
                 raise Interrupted(stop.reason)
+            # 1. measure (and log the state first: every sample the metrics use is in the log)
             meas = camera.measure()
             truth = truth_fn() if truth_fn is not None else None
             bTp_hat = estimator.bTp
-            # state first: every sample the metrics use is in the log, the last one included
             est_pose = pose(bTp_hat)
             log.estimate(tl, bTp=est_pose)
-            if k == 0:  # rigid frames once: Foxglove keeps the latest transform of each pair
-                static = [("platform_estimate", "camera_estimate", pTc_hat)]
-                if truth is not None:
-                    static += [("platform", "camera", se3.inverse(truth.bTp) @ truth.bTc), ("base", "tag", truth.bTo)]
-                    goal_cam = (truth.bTo @ se3.inverse(cdTo))[:3, 3]
-                log.transforms(tl, static)
-            if truth is not None:
-                true_pose = pose(truth.bTp)
-                cam_pos = truth.bTc[:3, 3].copy()  # contiguous: logged and kept for the metrics
-                log.truth(tl, bTp=true_pose, camera_position_base=cam_pos,
-                          tag_center_px=truth.tag_center_px, cable_lengths=truth.cable_lengths)
-                log.transforms(tl, [("base", "platform", true_pose), ("base", "platform_estimate", est_pose)])
-                trace.tag_center_px.append(truth.tag_center_px)
-                trace.camera_position.append(cam_pos)
-            else:
-                log.transforms(tl, [("base", "platform_estimate", est_pose)])
-            if box is not None and not _inside(est_pose["position"], box.min_m, box.max_m):
-                p = bTp_hat[:3, 3]
-                raise SafetyStop(f"platform pose estimate ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m left the workspace box")
-
-            s = None
-            if meas is not None:
-                if meas.t > last_meas_t:
-                    last_meas_t, fresh_at = meas.t, t
-                if t - fresh_at >= safety.max_measurement_age_s:
-                    if lost_since is None:
-                        log.log(tl, "WARNING", f"stale measurement: the camera's newest frame is "
-                                              f"{t - fresh_at:.2f} s old")
-                    meas = None
-            if meas is not None:
+            if k == 0:
+                goal_cam = _log_static_frames(log, tl, pTc_hat, truth, cdTo, goal_cam)
+            _log_truth(log, tl, est_pose, truth, trace)
+            monitor.check_workspace(est_pose["position"])
+            s = L_hat = None
+            if meas is not None and monitor.fresh(t, tl, meas):
                 s, L_hat = features.servo_features(meas.cTo, cdTo, meas.center_xy)
-                s_list = s.tolist()  # the two norms below on floats: cheaper than numpy on 6 entries
-                if last_s is not None:
-                    jump = max(map(abs, map(operator.sub, s_list, last_s_list)))
-                    if jump > safety.max_feature_jump:
-                        log.log(tl, "WARNING", f"measurement rejected: features jumped {jump:.3g} "
-                                              f"(limit {safety.max_feature_jump:g})")
-                        s = None
+                s_list = s.tolist()
+                if not monitor.plausible(tl, s_list):
+                    s = None
+
             if s is None:  # hold still, pause the plan
-                if lost_since is None:
-                    lost_since = t
-                    log.log(tl, "WARNING", "no valid tag measurement: holding still")
-                if t - lost_since >= safety.tag_loss_timeout_s:
-                    raise SafetyStop(f"tag {run.robot.tag.id} not detected for {t - lost_since:.2f} s "
-                                     f"(limit {safety.tag_loss_timeout_s:g} s)")
+                monitor.hold(t, tl)
                 if t >= timeout:
                     status, reason = "timeout", f"no convergence within {timeout:g} s (tag not seen)"
                     break
                 sent = winches.command(hold)
                 if last_out is not None:
-                    held += dt
+                    plan.pause(dt)
                     log.control(tl, s=last_s, s_star=last_out.s_star, error=last_out.error, gain=0.0,
                                 camera_velocity_cmd=no_twist, cable_velocity_cmd=sent,
                                 tag_center_px=last_center, clipped=False, holding=True)
-                if on_step is not None:
-                    on_step(k, t, err_norm)
-                k += 1
-                log.tick()
-                clock.wait_until(t0 + k * dt)
-                continue
-            if lost_since is not None:
-                log.log(tl, "INFO", f"tag measurement back after {t - lost_since:.2f} s")
-                lost_since = None
-            last_s, last_s_list, last_center = s, s_list, meas.center_px
-            if truth is None:
-                bTc_hat = bTp_hat.dot(pTc_hat)
-                trace.tag_center_px.append(meas.center_px)
-                trace.camera_position.append(bTc_hat[:3, 3])
-            if t_start is None:
-                ctrl.start(s)
-                t_start = t
-                if truth is None:
-                    goal_cam = _goal_camera_position(bTc_hat, meas.cTo, cdTo)
-            t_plan = t - t_start - held
-            err_norm = math.dist(s_list, s_fin_list)
-
-            if ctrl.finished(t_plan, err_norm, threshold):
-                status, reason = "converged", f"||s - s*_fin|| = {err_norm:.3g} < {threshold:g}"
-                break
-            if t >= timeout:
-                status, reason = "timeout", f"no convergence within {timeout:g} s (||s - s*_fin|| = {err_norm:.3g})"
-                break
-            if err_norm < best_norm:
-                best_norm, above_since = err_norm, None
-            elif err_norm > best_norm + safety.divergence_margin:
-                above_since = t if above_since is None else above_since
-                if t - above_since >= safety.divergence_time_s:
-                    raise SafetyStop(f"diverging: ||s - s*_fin|| = {err_norm:.3g}, above its best {best_norm:.3g} "
-                                     f"by more than {safety.divergence_margin:g} for {t - above_since:.2f} s")
             else:
-                above_since = None
+                monitor.accept(t, tl, s_list)
+                last_s, last_center = s, meas.center_px
+                if truth is None:
+                    bTc_hat = bTp_hat.dot(pTc_hat)
+                    trace.tag_center_px.append(meas.center_px)
+                    trace.camera_position.append(bTc_hat[:3, 3])
+                if not plan.started:
+                    ctrl.start(s)
+                    plan.start(t)
+                    if truth is None:
+                        goal_cam = _goal_camera_position(bTc_hat, meas.cTo, cdTo)
+                t_plan = plan.plan_time(t)
+                err_norm = math.dist(s_list, s_fin_list)
+                if ctrl.finished(t_plan, err_norm, threshold):
+                    status, reason = "converged", f"||s - s*_fin|| = {err_norm:.3g} < {threshold:g}"
+                    break
+                if t >= timeout:
+                    status, reason = "timeout", f"no convergence within {timeout:g} s (||s - s*_fin|| = {err_norm:.3g})"
+                    break
+                monitor.check_progress(t, err_norm)
 
-            out = last_out = ctrl.step(t_plan, s, L_hat)
-            A_hat = cables_hat.jacobian(bTp_hat)
-            # ndarray.dot, not @: half the call cost on arrays this small, and it releases the GIL around
-            # BLAS, so a backend's CAN threads run during the step (hil: p99 period jitter 0.7–2.6 ms
-            # over six runs, against 1.6–3.0 ms and three missed periods with np.matmul)
-            twist_hat = Ad_hat.dot(out.camera_velocity)
-            sent = winches.command(A_hat.dot(twist_hat))  # l̇ = Â Â_d v_c (eq. 17 / 20)
-            if winches.last_clipped != clipping:
-                clipping = winches.last_clipped
-                log.log(tl, "WARNING" if clipping else "INFO",
-                        "cable velocity command clipped to the speed limit" if clipping else "cable velocities within limits again")
-
-            log.control(tl, s=s, s_star=out.s_star, error=out.error, gain=out.gain,
-                        camera_velocity_cmd=out.camera_velocity, cable_velocity_cmd=sent,
-                        tag_center_px=meas.center_px, clipped=clipping)
+                # 2. control
+                out = last_out = ctrl.step(t_plan, s, L_hat)
+                A_hat = cables_hat.jacobian(bTp_hat)
+                # ndarray.dot, not @: half the call cost on arrays this small, and it releases the GIL around
+                # BLAS, so a backend's CAN threads run during the step (hil: p99 period jitter 0.7–2.6 ms
+                # over six runs, against 1.6–3.0 ms and three missed periods with np.matmul)
+                twist_hat = Ad_hat.dot(out.camera_velocity)
+                # 3. command: l̇ = Â Â_d v_c (eq. 17 / 20)
+                sent = winches.command(A_hat.dot(twist_hat))
+                clipping = monitor.note_clipping(tl, winches.last_clipped)
+                # 4. log
+                log.control(tl, s=s, s_star=out.s_star, error=out.error, gain=out.gain,
+                            camera_velocity_cmd=out.camera_velocity, cable_velocity_cmd=sent,
+                            tag_center_px=meas.center_px, clipped=clipping)
+                # eq. 33 with the twist actually sent: Â⁺ l̇ = Â_d v_c scaled as the command was
+                estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
+            # 5. wait
             if on_step is not None:
                 on_step(k, t, err_norm)
-            # eq. 33 with the twist actually sent: Â⁺ l̇ = Â_d v_c scaled as the command was
-            estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
             k += 1
             log.tick()
             clock.wait_until(t0 + k * dt)
@@ -289,9 +236,29 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                       interrupted, winches.clipped_count)
 
 
-def _inside(p: dict[str, float], lo: list[float], hi: list[float]) -> bool:
-    """Whether the position ``{x, y, z}`` (a :func:`~cdprctl.mcaplog.pose` position) is inside the box."""
-    return lo[0] <= p["x"] <= hi[0] and lo[1] <= p["y"] <= hi[1] and lo[2] <= p["z"] <= hi[2]
+def _log_static_frames(log: RunLog, tl: float, pTc_hat: np.ndarray, truth: Any, cdTo: np.ndarray,
+                       goal_cam: np.ndarray) -> np.ndarray:
+    """Rigid frames, once: Foxglove keeps the latest transform of each pair. Returns the goal camera position."""
+    static = [("platform_estimate", "camera_estimate", pTc_hat)]
+    if truth is not None:
+        static += [("platform", "camera", se3.inverse(truth.bTp) @ truth.bTc), ("base", "tag", truth.bTo)]
+        goal_cam = (truth.bTo @ se3.inverse(cdTo))[:3, 3]
+    log.transforms(tl, static)
+    return goal_cam
+
+
+def _log_truth(log: RunLog, tl: float, est_pose: dict, truth: Any, trace: Trace) -> None:
+    """The truth where the backend has it (kept in ``trace`` for the metrics), and the poses' frames."""
+    if truth is not None:
+        true_pose = pose(truth.bTp)
+        cam_pos = truth.bTc[:3, 3].copy()  # contiguous: logged and kept for the metrics
+        log.truth(tl, bTp=true_pose, camera_position_base=cam_pos,
+                  tag_center_px=truth.tag_center_px, cable_lengths=truth.cable_lengths)
+        log.transforms(tl, [("base", "platform", true_pose), ("base", "platform_estimate", est_pose)])
+        trace.tag_center_px.append(truth.tag_center_px)
+        trace.camera_position.append(cam_pos)
+    else:
+        log.transforms(tl, [("base", "platform_estimate", est_pose)])
 
 
 def _goal_camera_position(bTc_hat: np.ndarray, cTo: np.ndarray, cdTo: np.ndarray) -> np.ndarray:
