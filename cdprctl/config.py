@@ -7,12 +7,12 @@ simulated run reproduces bit for bit.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import yaml
-from pydantic import Field
+from pydantic import Field, field_validator
 
-from . import __version__
+from . import __version__, controllers
 from .profiles import (
     PerturbationProfile,
     ProfileError,
@@ -28,21 +28,27 @@ from .profiles import (
     validation_error,
 )
 
-ControllerName = Literal["classic", "tracking"]
-CONTROLLERS: tuple[str, ...] = ("classic", "tracking")
+CONTROLLERS: tuple[str, ...] = controllers.names()
 
 
 class RunConfig(StrictModel):
     """Everything that determines a run."""
 
     cdprctl_version: str = __version__
-    controller: ControllerName
+    controller: str = Field(description="a registered controller (cdprctl.controllers.names())")
     seed: int = Field(ge=0)
     adapter: str = "sim"
     realtime: bool = False
     robot: RobotProfile
     task: TaskProfile
     perturbation: PerturbationProfile
+
+    @field_validator("controller")
+    @classmethod
+    def _registered(cls, v: str) -> str:
+        if v not in controllers.names():
+            raise ValueError(f"unknown controller '{v}' (one of {', '.join(controllers.names())})")
+        return v
 
     def to_yaml(self) -> str:
         """YAML text of the resolved config (floats written to round-trip exactly)."""
@@ -52,8 +58,9 @@ class RunConfig(StrictModel):
 def build(*, robot: str | Path = "acrobot", task: str | Path = "paper", perturbation: str | Path = "none",
           controller: str = "tracking", seed: int = 0, adapter: str = "sim", realtime: bool = False) -> RunConfig:
     """Resolve profile names or paths into a run config; errors are ProfileErrors."""
-    if controller not in CONTROLLERS:
-        raise ProfileError(f"unknown controller '{controller}' (one of {', '.join(CONTROLLERS)})", field="--controller")
+    if controller not in controllers.names():
+        raise ProfileError(f"unknown controller '{controller}' (one of {', '.join(controllers.names())})",
+                           field="--controller")
     if seed < 0:
         raise ProfileError("seed must be a non-negative integer", field="--seed")
     from . import adapter as adapters

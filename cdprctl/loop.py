@@ -69,14 +69,8 @@ class StopRequest:
 
 
 def build_controller(run: RunConfig, s_fin: np.ndarray) -> controllers.VisualServo:
-    """The controller a run config names, with the task's gains and plan."""
-    task = run.task
-    if run.controller == "classic":
-        g = task.classic
-        return controllers.classic(s_fin, controllers.AdaptiveGain(g.lambda_0, g.lambda_inf, g.slope_0, g.norm))
-    tr = task.tracking
-    avg = np.array(tr.average_velocity) if tr.average_velocity is not None else None
-    return controllers.tracking(s_fin, tr.gain, t_full=tr.t_full_s, average_velocity=avg)
+    """The controller a run config names, with the settings of its task-profile section."""
+    return controllers.build(run.controller, run.task, s_fin)
 
 
 def run_loop(run: RunConfig, backend: Backend, log: RunLog,

@@ -200,6 +200,33 @@ class TrackingSettings(StrictModel):
         return self
 
 
+class SmoothSettings(StrictModel):
+    """The smooth controller: a shaped plan (cdprctl.plans), constant gain, optional clamped integral action."""
+
+    shape: Literal["linear", "quintic", "trapezoid", "depth"] = Field(
+        default="depth", description="plan shape sigma(t/t_full); depth: slows down as the tag comes close"
+    )
+    accel_fraction: Annotated[float, Field(gt=0, le=0.5, allow_inf_nan=False)] = Field(
+        default=0.25, description="trapezoid: fraction of t_full spent accelerating (and as much decelerating)"
+    )
+    depth_k: FiniteFloat | None = Field(
+        default=None, description="depth: sigma = (1 - exp(-k q))/(1 - exp(-k)); default k = ln(Z_init/Z*) measured at the start"
+    )
+    gain: Positive = 4.0
+    integral_gain: NonNegative = Field(default=0.0, description="k_i of the integral of the tracking error (0: off)")
+    integral_limit: Positive = Field(default=0.05, description="anti-windup: each component of k_i * integral within +-this")
+    t_full_s: Positive | None = Field(default=7.0, description="duration of the planned feature trajectory")
+    average_velocity: Annotated[list[Positive], Field(min_length=6, max_length=6)] | None = Field(
+        default=None, description="eq. 22: t_full = max |e_n| / v_n, per feature (set t_full_s: null)"
+    )
+
+    @model_validator(mode="after")
+    def _one_duration(self) -> SmoothSettings:
+        if (self.t_full_s is None) == (self.average_velocity is None):
+            raise ValueError("give exactly one of t_full_s and average_velocity")
+        return self
+
+
 class SafetySettings(StrictModel):
     """What the run loop tolerates before it stops the robot (README: Safety and failure behaviour)."""
 
@@ -240,6 +267,7 @@ class TaskProfile(StrictModel):
     )
     classic: ClassicSettings = Field(default_factory=ClassicSettings)
     tracking: TrackingSettings
+    smooth: SmoothSettings = Field(default_factory=SmoothSettings)
     stop: StopSettings
     safety: SafetySettings = Field(default_factory=SafetySettings)
 

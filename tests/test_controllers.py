@@ -299,3 +299,98 @@ def test_pose_estimator_right_composition():
         np.testing.assert_allclose(est.bTp, T, atol=1e-12)
     # the initial pose passed in is not mutated
     assert not np.allclose(T0, est.bTp)
+
+
+# --------------------------------------------------------------- smooth and the registry
+
+
+def _smooth(**kw):
+    kw.setdefault("t_full", 4.0)
+    kw.setdefault("depth_k", 1.6)
+    return controllers.Smooth(S_FIN, kw.pop("gain", 2.0), **kw)
+
+
+def test_registry_names_sections_and_build():
+    from cdprctl import config
+
+    assert controllers.names()[:3] == ("classic", "tracking", "smooth")
+    task = config.build().task
+    for name in controllers.names():
+        cls = controllers.controller_class(name)
+        assert cls.name == name and hasattr(task, cls.section)
+        ctrl = controllers.build(name, task, S_FIN)
+        assert isinstance(ctrl, cls)
+    assert controllers.build("smooth", task, S_FIN).gain.value == task.smooth.gain
+    with pytest.raises(KeyError, match="one of classic, tracking, smooth"):
+        controllers.controller_class("pid")
+    with pytest.raises(ValueError, match="already registered"):
+        controllers.register(type("Again", (controllers.VisualServo,), {"name": "classic", "section": "classic"}))
+
+
+def test_smooth_with_the_linear_shape_is_tracking_bit_for_bit():
+    rng = np.random.default_rng(8)
+    L = rng.normal(size=(6, 6)) + 3 * np.eye(6)
+    s0 = S_FIN + rng.normal(size=6) * 0.1
+    tr, sm = controllers.tracking(S_FIN, 2.0, t_full=4.0), _smooth(shape="linear")
+    tr.start(s0)
+    sm.start(s0)
+    for t in (0.0, 0.05, 2.0, 3.95, 4.0, 6.0):
+        s = s0 + rng.normal(size=6) * 0.01
+        a, b = tr.step(t, s, L), sm.step(t, s, L)
+        assert a.camera_velocity.tobytes() == b.camera_velocity.tobytes()
+        assert a.s_star.tobytes() == b.s_star.tobytes()
+
+
+@pytest.mark.parametrize("shape", ["quintic", "trapezoid", "depth"])
+def test_smooth_step_law_follows_its_shape(shape):
+    rng = np.random.default_rng(9)
+    L = rng.normal(size=(6, 6)) + 3 * np.eye(6)
+    s0 = S_FIN + rng.normal(size=6) * 0.1
+    sm = _smooth(shape=shape, gain=3.0)
+    sm.start(s0)
+    h = 1e-6
+    for t in (0.5, 2.0, 3.5):
+        s = s0 + rng.normal(size=6) * 0.01
+        out = sm.step(t, s, L)
+        s_star = sm.reference(t)[0]
+        sd = (sm.reference(t + h)[0] - sm.reference(t - h)[0]) / (2 * h)
+        np.testing.assert_allclose(L @ out.camera_velocity, -3.0 * (s - s_star) + sd, atol=1e-6)
+
+
+def test_depth_shape_k_from_the_measured_distance():
+    s0 = S_FIN.copy()
+    s0[:3] = [0.1, -0.2, -0.3]  # camera 0.3 m further up (and aside) in the goal camera frame
+    tag = np.array([0.0, 0.0, 0.09])
+    sm = controllers.Smooth(S_FIN, 2.0, shape="depth", t_full=5.0, tag_in_goal=tag)
+    sm.start(s0)
+    expected = math.log(np.linalg.norm(tag - s0[:3]) / 0.09)
+    assert sm.trajectory.shape.k == pytest.approx(expected)
+    with pytest.raises(ValueError, match="depth shape needs"):
+        controllers.Smooth(S_FIN, 2.0, shape="depth", t_full=5.0)
+
+
+def _ramp_loop(ctrl, scale=0.7, t_end=6.0, dt=0.01):
+    """Features driven by ṡ = scale·v (a constant model error: L̂ = I, L = scale·I)."""
+    s = ctrl.s_fin + 0.2
+    ctrl.start(s)
+    errs, t = [], 0.0
+    while t < t_end:
+        out = ctrl.step(t, s, np.eye(6))
+        errs.append(out.error.copy())
+        s = s + scale * out.camera_velocity * dt
+        t += dt
+    return np.array(errs), ctrl
+
+
+def test_integral_action_removes_the_ramp_lag_and_is_clamped():
+    # without integral action the tracking error on the constant-speed part is −(1 − k)·c/(k·λ)
+    c = -0.2 / 8.0
+    e_p, _ = _ramp_loop(_smooth(shape="linear", t_full=8.0, gain=2.0))
+    lag = -(1 - 0.7) * c / (0.7 * 2.0)
+    np.testing.assert_allclose(e_p[500], lag, rtol=0.02)
+    e_i, ctrl = _ramp_loop(_smooth(shape="linear", t_full=8.0, gain=2.0, integral_gain=2.0, integral_limit=1.0))
+    assert np.max(np.abs(e_i[500])) < 0.05 * abs(lag)
+    # anti-windup: a tight limit caps k_i·I, and the lag returns in part
+    e_c, ctrl_c = _ramp_loop(_smooth(shape="linear", t_full=8.0, gain=2.0, integral_gain=2.0, integral_limit=0.002))
+    assert np.max(np.abs(2.0 * ctrl_c.integral)) <= 0.002 + 1e-15
+    assert np.max(np.abs(e_i[500])) < np.max(np.abs(e_c[500])) < np.max(np.abs(e_p[500]))

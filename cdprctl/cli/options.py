@@ -72,8 +72,9 @@ TaskOpt = Annotated[
 ]
 ControllerOpt = Annotated[
     Optional[str],
-    typer.Option("--controller", metavar="classic|tracking",
-                 help="Control law: classic 2.5D VS (adaptive gain) or 2.5D VS with trajectory tracking. "
+    typer.Option("--controller", metavar="classic|tracking|smooth",
+                 help="Control law: classic 2.5D VS (adaptive gain), 2.5D VS with trajectory tracking, or "
+                      "smooth (tracking a depth-aware plan, docs/beyond.md). "
                       f"Default: {DEFAULTS['controller']}."),
 ]
 PerturbationOpt = Annotated[

@@ -13,7 +13,7 @@ from .options import DEFAULTS, RobotOpt, TaskOpt, fmt_number
 
 ControllersOpt = Annotated[
     Optional[list[str]],
-    typer.Option("--controller", metavar="classic|tracking",
+    typer.Option("--controller", metavar="classic|tracking|smooth",
                  help="Control law to sweep; repeat for several. Default: classic and tracking."),
 ]
 PerturbationsOpt = Annotated[

@@ -22,6 +22,13 @@ tracking:
   # the paper sets t_full to the classic run's execution time; the classic
   # controller takes 8.8 s under V1 and V2 in the acrobot simulation
   t_full_s: 9.0
+smooth:
+  # beyond the paper (docs/beyond.md): a plan that slows down as the tag
+  # comes close, so the tracking lag stays a few pixels all the way
+  shape: depth
+  gain: 4.0
+  integral_gain: 0.0
+  t_full_s: 7.0
 stop:
   threshold: 0.002
   timeout_s: 60.0
