@@ -179,10 +179,6 @@ class SimPlant:
             v = self._view = self.view_of(self.bTp, self.t)
         return v
 
-    def true_cTo(self) -> np.ndarray:
-        """True pose of the tag in the camera frame now."""
-        return self.view().cTo
-
     def kinematics(self) -> tuple[np.ndarray, np.ndarray]:
         """True ``(A, l)`` at the current pose (computed once per plant time)."""
         if self._kin_t != self.t:

@@ -82,10 +82,6 @@ class TagSensor:
     def attach_log(self, log: Any) -> None:
         """Nothing to log (the ideal detector has no images)."""
 
-    def in_view(self, cTo_rows: list[list[float]]) -> bool:
-        """True when all four tag corners are in front of the camera and inside the image (``cTo.tolist()``)."""
-        return self.pinhole.sees_square(cTo_rows, self.half_size)
-
     def _noise_row(self) -> list[float]:
         """The next frame's 8 noise samples (3 translation, 3 θu, 2 centre), each scaled by its σ.
 
