@@ -44,7 +44,7 @@ def raises_profile_error(kind: str, data: Any, file: Path) -> ProfileError:
 def test_every_kind_ships_profiles():
     assert shipped_names("robot") == ["acrobot"]
     assert shipped_names("task") == ["paper"]
-    assert shipped_names("perturbation") == ["V1", "V2", "none"]
+    assert shipped_names("perturbation") == ["V1", "V2", "V2x2", "none"]
 
 
 @pytest.mark.parametrize("kind,name", [(k, n) for k in KINDS for n in shipped_names(k)])
