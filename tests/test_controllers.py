@@ -388,7 +388,7 @@ def test_integral_action_removes_the_ramp_lag_and_is_clamped():
     e_p, _ = _ramp_loop(_smooth(shape="linear", t_full=8.0, gain=2.0))
     lag = -(1 - 0.7) * c / (0.7 * 2.0)
     np.testing.assert_allclose(e_p[500], lag, rtol=0.02)
-    e_i, ctrl = _ramp_loop(_smooth(shape="linear", t_full=8.0, gain=2.0, integral_gain=2.0, integral_limit=1.0))
+    e_i, _ = _ramp_loop(_smooth(shape="linear", t_full=8.0, gain=2.0, integral_gain=2.0, integral_limit=1.0))
     assert np.max(np.abs(e_i[500])) < 0.05 * abs(lag)
     # anti-windup: a tight limit caps k_i·I, and the lag returns in part
     e_c, ctrl_c = _ramp_loop(_smooth(shape="linear", t_full=8.0, gain=2.0, integral_gain=2.0, integral_limit=0.002))
