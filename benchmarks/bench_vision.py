@@ -64,7 +64,7 @@ def main() -> None:
           f"{a.frames} frames per scene")
     print("\n| detector | ms 640×480 | × fastest | ms 1280×720 | × fastest | target met (≤10 ms, p95 ≤2 mm @0.3 m) |")
     print("|---|---:|---:|---:|---:|:---:|")
-    for d, m640, m720, s, s3 in rows:
+    for d, m640, m720, _, s3 in rows:
         ok = m640 <= 10.0 and s3["t_p95_mm"] <= 2.0
         print(f"| {d} | {m640:.2f} | {m640 / fast640:.2f} | {m720:.2f} | {m720 / fast720:.2f} | {'yes' if ok else 'no'} |")
     print("\nAccuracy, 0.09–0.6 m, tilt ≤ 40°, blur σ ≤ 1.2 px, noise σ ≤ 4 (translation mm, rotation deg):\n")

@@ -21,9 +21,11 @@ def distance_to_segment(points: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> n
     d = np.asarray(p1, dtype=float) - p0
     dd = float(d @ d)
     if dd == 0.0:
-        return np.linalg.norm(points - p0, axis=1)
+        out: np.ndarray = np.linalg.norm(points - p0, axis=1)
+        return out
     s = np.clip((points - p0) @ d / dd, 0.0, 1.0)
-    return np.linalg.norm(points - (p0 + s[:, None] * d), axis=1)
+    out = np.linalg.norm(points - (p0 + s[:, None] * d), axis=1)
+    return out
 
 
 def deviation(points: np.ndarray, start: np.ndarray, goal: np.ndarray) -> dict[str, float]:

@@ -51,8 +51,11 @@ def test_points_fit_the_published_frame_and_platform(shipped):
 @pytest.mark.parametrize("which,expected", [("initial_platform_pose", 0.079), ("goal_platform_pose", 0.086)])
 def test_jacobian_is_well_conditioned_at_the_papers_poses(shipped, which, expected):
     robot, task = shipped
-    A = kinematics.jacobian(se3.pose_to_matrix(getattr(task, which)),
-                            np.array(robot.geometry.exit_points_m), np.array(robot.geometry.anchor_points_m))
+    A = kinematics.jacobian(
+        se3.pose_to_matrix(getattr(task, which)),
+        np.array(robot.geometry.exit_points_m),
+        np.array(robot.geometry.anchor_points_m),
+    )
     assert np.linalg.svd(A, compute_uv=False).min() == pytest.approx(expected, abs=0.001)
 
 

@@ -53,10 +53,13 @@ def test_detect_refuses_fourcc_on_an_image_folder(cli, tag_folder):
     assert code == 2 and "--fourcc" in err and "image folder" in err
 
 
-@pytest.mark.parametrize("option,value,needle", [
-    ("--fps", "30", "20 fps, not the 30 of --fps"),
-    ("--fourcc", "YUYV", "codec is 'MJPG', not the 'YUYV' of --fourcc"),
-])
+@pytest.mark.parametrize(
+    "option,value,needle",
+    [
+        ("--fps", "30", "20 fps, not the 30 of --fps"),
+        ("--fourcc", "YUYV", "codec is 'MJPG', not the 'YUYV' of --fourcc"),
+    ],
+)
 def test_detect_reports_fps_and_fourcc_a_video_file_does_not_have(cli, tag_video, tmp_path, option, value, needle):
     out = tmp_path / "t.csv"
     code, _, err = cli("detect", tag_video, option, value, "--detector", "aruco-subpix", "--out", out)
@@ -66,8 +69,20 @@ def test_detect_reports_fps_and_fourcc_a_video_file_does_not_have(cli, tag_video
 
 def test_detect_accepts_what_a_video_file_has(cli, tag_video, tmp_path):
     out = tmp_path / "t.csv"
-    code, _, err = cli("detect", tag_video, "--fps", "20", "--fourcc", "mjpg", "--size", "640x480",
-                       "--detector", "aruco-subpix", "--out", out)
+    code, _, err = cli(
+        "detect",
+        tag_video,
+        "--fps",
+        "20",
+        "--fourcc",
+        "mjpg",
+        "--size",
+        "640x480",
+        "--detector",
+        "aruco-subpix",
+        "--out",
+        out,
+    )
     assert code == 0, err
     assert len(out.read_text().splitlines()) == 4
 

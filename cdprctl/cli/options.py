@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import typer
 import typer.core
@@ -86,36 +86,36 @@ class FileKind(str, Enum):
 # ------------------------------------------------------------ profile options
 
 RobotOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option("--robot", "-r", metavar="NAME|FILE",
                  help="Robot profile: a shipped name (see 'cdprctl profiles list') or a YAML file. "
                       f"Default: {DEFAULTS['robot']}."),
 ]
 TaskOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option("--task", "-t", metavar="NAME|FILE",
                  help=f"Task profile: a shipped name or a YAML file. Default: {DEFAULTS['task']}."),
 ]
 ControllerOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option("--controller", metavar="classic|tracking",
                  help="Control law: classic 2.5D VS (adaptive gain) or 2.5D VS with trajectory tracking. "
                       f"Default: {DEFAULTS['controller']}."),
 ]
 PerturbationOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option("--perturbation", "-p", metavar="none|V1|V2|FILE",
                  help="Perturbation set: how the controller's model differs from the truth. "
                       f"Default: {DEFAULTS['perturbation']}."),
 ]
 SeedOpt = Annotated[
-    Optional[int],
+    int | None,
     typer.Option("--seed", "-s", metavar="INT",
                  help="Seed of every random draw (noise, geometry perturbation): same seed, same run. "
                       f"Default: {DEFAULTS['seed']}."),
 ]
 AdapterOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option("--adapter", "-a", metavar="NAME",
                  help="Backend that runs the experiment; its settings come from the robot profile's 'adapters'. "
                       f"Default: {DEFAULTS['adapter']}."),
@@ -124,7 +124,7 @@ AdapterOpt = Annotated[
 # --------------------------------------------------------------- run options
 
 OutOpt = Annotated[
-    Optional[Path],
+    Path | None,
     typer.Option("--out", "-o", metavar="DIR",
                  help="Run folder to write (log.mcap, metrics.json, config.yaml). "
                       "Default: runs/<time>-<controller>-<perturbation>-s<seed>."),
@@ -138,7 +138,7 @@ RealtimeOpt = Annotated[
     typer.Option("--realtime", help="Pace a simulation at wall-clock time (results are the same)."),
 ]
 ConfigOpt = Annotated[
-    Optional[Path],
+    Path | None,
     typer.Option("--config", "-c", metavar="FILE",
                  help="Rerun a run folder's config.yaml. It fixes robot, task, controller, perturbation, "
                       "seed and adapter: giving any of those options with it is an error (exit 2)."),
@@ -157,15 +157,15 @@ JsonOpt = Annotated[
 # ----------------------------------------------------------- profile helpers
 
 ProfileKindOpt = Annotated[
-    Optional[ProfileKind],
+    ProfileKind | None,
     typer.Option("--kind", "-k", case_sensitive=False, help="Profile kind (default: found from the name)."),
 ]
 FileKindOpt = Annotated[
-    Optional[FileKind],
+    FileKind | None,
     typer.Option("--kind", "-k", case_sensitive=False, help="Kind of file (default: detected from its fields)."),
 ]
 SchemaOutOpt = Annotated[
-    Optional[Path],
+    Path | None,
     typer.Option("--out", "-o", metavar="FILE", help="Write the schema to FILE instead of standard output."),
 ]
 

@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import csv
 import sys
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import typer
 
@@ -40,7 +41,8 @@ def apply_render(cfg: Any, render: bool) -> Any:
     return cfg
 
 
-def _iter_frames(source: str, fourcc: str | None, size: tuple[int, int] | None, fps: float | None):
+def _iter_frames(source: str, fourcc: str | None, size: tuple[int, int] | None,
+                 fps: float | None) -> Iterator[tuple[int, Any]]:
     """(frame number, image) of an image folder (sorted files), a video file or a camera."""
     import cv2
 
@@ -92,7 +94,8 @@ def _iter_frames(source: str, fourcc: str | None, size: tuple[int, int] | None, 
         cap.release()
 
 
-def _chain(first: Any, rest: Any):
+def _chain(first: Any, rest: Iterator[Any]) -> Iterator[Any]:
+    """``first`` (unless None), then everything of ``rest``."""
     if first is not None:
         yield first
     yield from rest
@@ -100,15 +103,15 @@ def _chain(first: Any, rest: Any):
 
 def detect(
     source: Annotated[str, typer.Argument(metavar="SOURCE", help="Camera (/dev/videoN, /dev/v4l/by-id/…, index), video file or image folder.")],
-    intrinsics: Annotated[Optional[str], typer.Option("--intrinsics", metavar="FX,FY,CX,CY", help="Pinhole intrinsics (px). Default: the robot profile's (with its distortion).")] = None,
-    tag_size: Annotated[Optional[float], typer.Option("--tag-size", metavar="M", help="Black-square side (m). Default: the robot profile's.")] = None,
-    tag_id: Annotated[Optional[int], typer.Option("--tag-id", metavar="N", help="Only this tag id. Default: every tag.")] = None,
+    intrinsics: Annotated[str | None, typer.Option("--intrinsics", metavar="FX,FY,CX,CY", help="Pinhole intrinsics (px). Default: the robot profile's (with its distortion).")] = None,
+    tag_size: Annotated[float | None, typer.Option("--tag-size", metavar="M", help="Black-square side (m). Default: the robot profile's.")] = None,
+    tag_id: Annotated[int | None, typer.Option("--tag-id", metavar="N", help="Only this tag id. Default: every tag.")] = None,
     detector: Annotated[str, typer.Option("--detector", metavar=DETECTOR_NAMES, help="Tag detector (docs/vision.md compares them).")] = "pupil",
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="FILE.csv", help="Write the CSV here instead of standard output.")] = None,
-    frames: Annotated[Optional[int], typer.Option("--frames", "-n", metavar="N", min=1, help="Stop after N frames (a camera runs until Ctrl-C otherwise).")] = None,
-    size: Annotated[Optional[str], typer.Option("--size", metavar="WxH", help="Frame size to request from a camera; checked against a video file's or every image of a folder.")] = None,
-    fourcc: Annotated[Optional[str], typer.Option("--fourcc", metavar="CODE", help="Pixel format to request from a camera, e.g. MJPG; checked against a video file's codec.")] = None,
-    fps: Annotated[Optional[float], typer.Option("--fps", metavar="HZ", help="Frame rate to request from a camera; checked against a video file's; the frame times of an image folder (30 Hz without it).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.csv", help="Write the CSV here instead of standard output.")] = None,
+    frames: Annotated[int | None, typer.Option("--frames", "-n", metavar="N", min=1, help="Stop after N frames (a camera runs until Ctrl-C otherwise).")] = None,
+    size: Annotated[str | None, typer.Option("--size", metavar="WxH", help="Frame size to request from a camera; checked against a video file's or every image of a folder.")] = None,
+    fourcc: Annotated[str | None, typer.Option("--fourcc", metavar="CODE", help="Pixel format to request from a camera, e.g. MJPG; checked against a video file's codec.")] = None,
+    fps: Annotated[float | None, typer.Option("--fps", metavar="HZ", help="Frame rate to request from a camera; checked against a video file's; the frame times of an image folder (30 Hz without it).")] = None,
     robot: RobotOpt = None,
 ) -> None:
     """Detect AprilTags (36h11) and their poses, one CSV row per tag and frame.
@@ -120,8 +123,8 @@ def detect(
     import numpy as np
 
     from .. import vision
-    from ..errors import InputError
     from ..config import load_option
+    from ..errors import InputError
     from ..profiles import load_robot
     from ..se3 import quaternion_xyzw
 
@@ -188,7 +191,7 @@ def detect(
 def calibrate(
     images: Annotated[list[str], typer.Argument(metavar="IMAGE", help="Image files or folders of images.")],
     board: Annotated[str, typer.Option("--board", "-b", metavar="SPEC", help="chessboard:COLSxROWS:SQUARE (inner corners, m) or charuco:COLSxROWS:SQUARE:MARKER[:DICT] (squares, m).")],
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="FILE.yaml", help="Write the camera profile section (camera.intrinsics) here.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.yaml", help="Write the camera profile section (camera.intrinsics) here.")] = None,
 ) -> None:
     """Calibrate a camera: intrinsics and distortion from board images, RMS reprojection error reported.
 
