@@ -315,7 +315,7 @@ BUILTIN: dict[str, AdapterSpec] = {
     "canopen": AdapterSpec(
         "canopen",
         config="cdprctl_adapters.canopen.config:CanopenConfig",
-        factory="cdprctl_adapters.canopen.winches:create",
+        factory="cdprctl_adapters.canopen.backend:create",
         description="CiA 402 winch drives over CANopen on a python-can bus (real motion)",
     ),
     "hil": AdapterSpec(

@@ -24,6 +24,7 @@ from cdprctl_adapters.canopen.bus import LoggedNetwork, frame_bits
 from cdprctl_adapters.canopen.cia402 import Cia402Error, State
 from cdprctl_adapters.canopen.config import DriveConfig, HilConfig
 from cdprctl.adapter import WallClock
+from cdprctl_adapters.canopen.monitor import Phase
 from cdprctl_adapters.canopen.winches import CanopenWinches, DriveLink
 
 H = bytes.fromhex
@@ -171,7 +172,8 @@ def winches_on(master, n=2, mode="csv", robot_max_speed=None) -> CanopenWinches:
                                        for i in range(1, n + 1)])
     w = CanopenWinches(cfg, master, WallClock(), 0.05, robot_max_speed)
     w.add_nodes()
-    w.enabled = w._running = True  # as after enable(), without a drive to enable
+    w.enabled = True  # as after enable(), without a drive to enable
+    w.life.phase = Phase.RUNNING
     return w
 
 
@@ -252,7 +254,7 @@ def test_heartbeat_loss_is_flagged_after_the_consumer_time(master, channel):
             time.sleep(0.002)
         waited = time.monotonic() - t_last
     finally:
-        w._watch_stop.set()
+        w.monitor.stop()
         peer.close()
     assert w.fault is not None and "drive 1 (cable 1): heartbeat lost" in w.fault
     assert 0.2 <= waited < 0.35  # drive_heartbeat_timeout_ms = 200, checked every 10 ms
@@ -375,3 +377,31 @@ def test_one_receive_error_does_not_make_later_sends_fail(master, channel):
     master.notifier.exception = can.CanOperationError("stored by hand")  # and check() reports, never raises
     master.check()
     assert master.notifier.exception is None
+
+
+class _SlowClock(WallClock):
+    """A clock whose reading takes 2 ms: it widens any window between a fault check and its recording."""
+
+    def now(self) -> float:
+        time.sleep(0.002)
+        return super().now()
+
+
+def test_a_fault_flagged_by_many_threads_at_once_is_recorded_once(master):
+    """The notifier, the watchdog and the loop may flag together: one fault, one ``fault:`` line, its time."""
+    cfg = HilConfig()
+    w = CanopenWinches(cfg, master, _SlowClock(), 0.05)
+    barrier = threading.Barrier(8)
+
+    def flag(i):
+        barrier.wait()
+        w.flag_fault(f"fault {i}")
+
+    threads = [threading.Thread(target=flag, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    lines = [text for _, _, text in w._notes if text.startswith("fault:")]
+    assert lines == [f"fault: {w.fault}"]
+    assert w.fault_t is not None and w.fault_t <= w._notes[0][0]

@@ -362,7 +362,7 @@ def test_a_second_ctrl_c_during_the_stop_does_not_cut_it_short():
         be.close()
     assert all(d.state is State.SWITCH_ON_DISABLED and d.transitions[-2:] == [11, 12] for d in drives)
     assert {n for n, cw, _ in rpdo_frames(w) if cw == 0x0000} == set(range(1, 9))  # disable voltage went out
-    assert w._hb_task.stopped and not w._watchdog.is_alive() and w.network.bus is None
+    assert w._hb_task.stopped and not w.monitor.thread.is_alive() and w.network.bus is None
     assert all(d.master_hb_timeout > 0 for d in drives)  # an incomplete stop leaves the consumers on
     assert any("waiting for the drives to stop: interrupted (KeyboardInterrupt)" in text for _, _, text in w._notes)
 

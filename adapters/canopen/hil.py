@@ -31,8 +31,8 @@ from cdprctl_adapters.sim.config import SimConfig
 
 from .config import DriveConfig, FaultSpec, HilConfig
 from .emulator import DriveBus, EmulatedDrive
-from .winches import CanopenWinches, _quiet_stop, check_cable_count
 from .bus import LoggedNetwork
+from .winches import CanopenWinches, check_cable_count, quiet_stop
 
 #: Quick stop of an emulated drive: velocity decays with this time constant (s).
 QUICK_STOP_TAU_S = 0.02
@@ -181,7 +181,7 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     try:
         winches.connect()
     except BaseException:
-        _quiet_stop(winches)
+        quiet_stop(winches)
         drive_bus.close()
         raise
     return Backend(name="hil", winches=winches, camera=SimCamera(plant), clock=clock, truth=plant.truth,

@@ -38,7 +38,7 @@ def check(
     from .options import DEFAULTS
 
     cfg = build(robot=robot or DEFAULTS["robot"], adapter=adapter or "acrobot")
-    from cdprctl_adapters.canopen.winches import check as check_drives
+    from cdprctl_adapters.canopen.backend import check as check_drives
 
     reports = check_drives(cfg)
     if json_:
