@@ -38,6 +38,15 @@ class DriveConfig(BaseModel):
     length_offset_m: float = Field(default=0.0, description="cable length at 0 counts (homing)")
     speed_limit_m_s: PositiveFloat = Field(description="cable speed limit; also written to the drive as max "
                                                        "motor speed 0x6080, in motor rpm")
+    quick_stop_option_code: Annotated[int, Field(ge=0, le=8)] = Field(
+        default=2, description="quick stop option code 0x605A, written and read back: 1-4 stop on a ramp and then "
+                               "go to SWITCH ON DISABLED (the drive drops its voltage itself, once stopped); 5-8 "
+                               "stop and stay in QUICK STOP ACTIVE, holding torque until this program disables "
+                               "the voltage (and let ENABLE OPERATION, transition 16, undo a quick stop the drive "
+                               "took itself); 2 = quick stop ramp 0x6085, then SWITCH ON DISABLED")
+    quick_stop_decel_m_s2: PositiveFloat = Field(
+        default=1.0, description="quick stop deceleration 0x6085 as cable m/s² (written in the drive's velocity "
+                                 "unit per second, counts/s² by default)")
 
     @property
     def m_per_count(self) -> float:
@@ -78,7 +87,20 @@ class BusSettings(BaseModel):
     state_timeout_s: Seconds = Field(default=0.5, description="each CiA 402 state transition")
     mode_timeout_s: Seconds = Field(default=0.3, description="modes of operation display (0x6061) to show the "
                                                              "mode written to 0x6060")
-    stop_timeout_s: Seconds = Field(default=0.3, description="quick stop until the drives report it done")
+    stop_timeout_s: Seconds = Field(default=1.0, description="the stop holds quick stop until every drive reports "
+                                                             "standstill, at most this long")
+    standstill_m_s: PositiveFloat = Field(default=1e-3, description="a drive slower than this (velocity actual "
+                                                                   "0x606C) is at standstill")
+    standstill_target_reached: bool = Field(
+        default=False, description="also take the statusword's target reached bit (10) in QUICK STOP ACTIVE as "
+                                   "standstill (for drives that set it when the quick stop is done)")
+    cut_voltage_while_moving: bool = Field(
+        default=False, description="after stop_timeout_s, disable the voltage of drives still moving too (only "
+                                   "for winches whose brake may engage on a turning drum); default: leave them "
+                                   "in quick stop, powered, and report it")
+    tpdo_timeout_periods: Annotated[int, Field(ge=1, le=100)] = Field(
+        default=2, description="TPDO watchdog: a drive whose TPDO1 has not arrived for this many control periods "
+                               "is a safety stop")
     comm_loss_reaction: Literal["fault", "disable_voltage", "quick_stop"] = Field(
         default="quick_stop",
         description="what a drive does on its own when this program's heartbeat is lost (abort connection "
@@ -139,6 +161,8 @@ ABORT_CONNECTION_CODES = {"fault": 1, "disable_voltage": 2, "quick_stop": 3}
 
 #: Faults of the bus, not of one drive.
 BUS_FAULTS = ("bus_error", "rx_error")
+#: Faults that fire at ``at_s`` (the others are the drive's from power-on).
+TIMED_FAULTS = ("emcy", "heartbeat_stop", "bus_error", "rx_error", "self_quick_stop", "nmt_drop", "silent_tpdo")
 
 
 class FaultSpec(BaseModel):
@@ -147,13 +171,19 @@ class FaultSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     kind: Literal["emcy", "heartbeat_stop", "refuse_enable", "slow_transitions", "absent", "bus_error",
-                  "rx_error", "mode_ignored"]
+                  "rx_error", "mode_ignored", "slow_quick_stop", "self_quick_stop", "nmt_drop", "silent_tpdo",
+                  "strict_cob_id", "fixed_mapping"]
     node_id: NodeId | None = Field(default=None, description="the drive (bus_error, rx_error: none)")
     at_s: float = Field(default=0.0, ge=0, description="run time of emcy, heartbeat_stop, bus_error (every "
-                                                       "later send fails: bus-off) and rx_error (one receive "
-                                                       "fails: a transient error)")
-    code: int = Field(default=0x2310, ge=0x1000, le=0xFFFF, description="EMCY error code (emcy)")
-    delay_s: float = Field(default=0.2, ge=0, description="delay of each state transition (slow_transitions)")
+                                                       "later send fails: bus-off), rx_error (one receive "
+                                                       "fails: a transient error), self_quick_stop (the drive's "
+                                                       "own stop input), nmt_drop (the drive goes to "
+                                                       "PRE-OPERATIONAL) and silent_tpdo (its TPDOs stop and it "
+                                                       "faults without an EMCY)")
+    code: int = Field(default=0x2310, ge=0x1000, le=0xFFFF, description="error code (emcy, silent_tpdo)")
+    delay_s: float = Field(default=0.2, ge=0, description="delay of each state transition (slow_transitions); "
+                                                          "slow_quick_stop: the quick stop takes this long from "
+                                                          "max motor speed, whatever 0x6085 says")
 
     @model_validator(mode="after")
     def _node_given(self) -> FaultSpec:

@@ -135,6 +135,21 @@ class DriveLink:
             if back != value:
                 raise AdapterError(f"{self.name}: 0x{index:04X}:{subindex} reads {back} after writing {value}")
 
+    def write_optional_raw(self, index: int, subindex: int, value: int, size: int) -> int | None:
+        """Write a PDO parameter by SDO and read it back; returns the abort code of a refused write, else None."""
+        try:
+            self.node.sdo.download(index, subindex, value.to_bytes(size, "little"))
+        except SdoAbortedError as exc:
+            return exc.code
+        except SdoCommunicationError:
+            raise AdapterError(f"{self.name} does not answer (SDO write 0x{index:04X}:{subindex})") from None
+        except can.CanError as exc:
+            raise AdapterError(f"CAN bus error writing {self.name}: {exc}") from None
+        back = self.read_raw(index, subindex)
+        if back != value:
+            raise AdapterError(f"{self.name}: 0x{index:04X}:{subindex} reads 0x{back:X} after writing 0x{value:X}")
+        return None
+
     def read_raw(self, index: int, subindex: int) -> int:
         """Read an unsigned 32-bit PDO parameter by SDO."""
         try:
@@ -198,6 +213,40 @@ def _floor_within(value: float, unit: float) -> int:
     while n > 0 and n * unit > value:
         n -= 1
     return n
+
+
+#: CiA 303-2 unit codes of 0x60A9 this backend converts from.
+UNIT_INCREMENTS, UNIT_REVOLUTION, UNIT_SECOND, UNIT_MINUTE = 0xB5, 0xB4, 0x03, 0x47
+
+
+def velocity_scale(si_unit: int, counts_per_rev: int, name: str) -> float:
+    """Drive velocity units per encoder count/s for an SI unit velocity 0x60A9 value.
+
+    0x60A9 holds (CiA 402 / CiA 303-2) the prefix exponent in bits 31-24
+    (signed), the numerator unit in 23-16 and the denominator unit in 15-8.
+    Increments per second (``inc/s``) and revolutions per minute (``rpm``),
+    with any prefix, convert; any other unit is refused with an
+    :class:`AdapterError` naming the drive.
+    """
+    prefix = (si_unit >> 24) & 0xFF
+    prefix = prefix - 256 if prefix >= 128 else prefix
+    num, den = (si_unit >> 16) & 0xFF, (si_unit >> 8) & 0xFF
+    if num == UNIT_INCREMENTS and den == UNIT_SECOND:
+        return 10.0 ** -prefix
+    if num == UNIT_REVOLUTION and den == UNIT_MINUTE:
+        return 60.0 / counts_per_rev * 10.0 ** -prefix
+    raise AdapterError(f"{name}: SI unit velocity 0x60A9 = 0x{si_unit:08X} (unit 0x{num:02X}/0x{den:02X}, prefix "
+                       f"10^{prefix}) is neither increments/s nor revolutions/min: set the drive's velocity unit "
+                       "to one of them")
+
+
+def interpolation_period(dt: float) -> tuple[int, int]:
+    """0x60C2 (value, index) with value · 10^index = dt s exactly, value <= 255; ValueError if none is."""
+    for exponent in (-3, -2, -1, 0, -4, -5, -6):
+        value = round(dt / 10.0 ** exponent)
+        if 1 <= value <= 255 and abs(value * 10.0 ** exponent - dt) <= 1e-9 * max(dt, 1e-9):
+            return value, exponent
+    raise ValueError(f"control period {dt:g} s has no interpolation time period 0x60C2 (value · 10^index)")
 
 
 class DriveSet:

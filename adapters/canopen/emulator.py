@@ -14,13 +14,27 @@ Time: motion advances only in :meth:`EmulatedDrive.advance` (the hil plant
 calls it with simulated time). Heartbeats, their monitoring and slow
 transitions run in wall time, as on a real drive.
 
+Quick stop: the drive brakes on the deceleration 0x6085 (counts/s²; with
+0x6085 = 0 on the first-order lag ``quick_stop_tau``), then, as its quick
+stop option code 0x605A says, goes to SWITCH ON DISABLED (1-4) or stays in
+QUICK STOP ACTIVE (5-8, where ENABLE OPERATION, transition 16, takes it back).
+Every entry into a state without torque is recorded with the velocity at
+that moment (:attr:`~EmulatedDrive.torque_off`).
+
 Injectable faults: :meth:`~EmulatedDrive.inject_emcy`,
-:meth:`~EmulatedDrive.stop_heartbeat`, ``refuse_enable``,
-``transition_delay_s``, ``ignore_mode``.
+:meth:`~EmulatedDrive.stop_heartbeat`, :meth:`~EmulatedDrive.self_quick_stop`
+(its own stop input), :meth:`~EmulatedDrive.drop_to_preoperational`,
+:meth:`~EmulatedDrive.go_silent` (TPDOs stop, FAULT without EMCY), and the
+attributes ``refuse_enable``, ``transition_delay_s``, ``ignore_mode``,
+``slow_quick_stop_s`` (a quick stop that takes this long from max motor speed,
+whatever 0x6085 says), ``strict_cob_id`` (TPDO COB-IDs without bit 30 are
+refused, 0x06090030) and ``fixed_mapping`` (read-only PDO mappings,
+0x06010002).
 """
 
 from __future__ import annotations
 
+import math
 import struct
 import threading
 import time
@@ -38,6 +52,10 @@ EMCY_HEARTBEAT = 0x8130  # CiA 301: life guard / heartbeat error
 EMCY_PROTOCOL = 0x8200
 _ABORT_VALUE_RANGE = 0x06090030
 _ABORT_PDO_LENGTH = 0x06040042
+_ABORT_READ_ONLY = 0x06010002
+#: States in which the motor produces no torque.
+_NO_TORQUE = (State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.FAULT,
+              State.NOT_READY_TO_SWITCH_ON)
 _COB_ID_NO_RTR = od.COB_ID_NO_RTR
 
 
@@ -59,8 +77,8 @@ class EmulatedDrive(canopen.LocalNode):
     """One emulated CiA 402 drive (velocity modes 3 and 9), position and velocity in encoder counts."""
 
     def __init__(self, node_id: int, *, tau_s: float = 0.0, position_counts: float = 0.0,
-                 counts_per_rev: int = 4096):
-        super().__init__(node_id, od.drive_od(node_id))
+                 counts_per_rev: int = 4096, si_unit_velocity: int | None = None):
+        super().__init__(node_id, od.drive_od(node_id, si_unit_velocity))
         self.counts_per_rev = counts_per_rev  # the drive knows its encoder: rpm <-> counts/s
         self.lock = threading.RLock()
         self.tau = tau_s
@@ -76,6 +94,12 @@ class EmulatedDrive(canopen.LocalNode):
         self.refuse_enable = False
         self.transition_delay_s = 0.0
         self.ignore_mode = False
+        self.slow_quick_stop_s = 0.0
+        self.strict_cob_id = False
+        self.fixed_mapping = False
+        self.tpdo_silent = False
+        #: (transition number, |velocity| counts/s) at every entry into a state without torque
+        self.torque_off: list[tuple[int, float]] = []
         self.heartbeat_stopped = False
         self.transitions: list[int] = []
         self._pending: tuple[float, State, int] | None = None
@@ -154,6 +178,9 @@ class EmulatedDrive(canopen.LocalNode):
                     raise SdoAbortedError(_ABORT_VALUE_RANGE)
             elif index == 0x1017 and self.heartbeat_stopped:
                 raise SdoAbortedError(0x08000020)  # cannot be stored: this drive's heartbeat is dead
+            elif index == 0x605A:
+                if not 0 <= struct.unpack_from("<h", data)[0] <= 8:
+                    raise SdoAbortedError(_ABORT_VALUE_RANGE)
             elif 0x1400 <= index <= 0x1A01:
                 self._check_pdo_write(index, subindex, data)
 
@@ -161,6 +188,11 @@ class EmulatedDrive(canopen.LocalNode):
         pdo = next((p for p in (*self._rpdos, *self._tpdos) if index in (p.comm, p.mapping)), None)
         if pdo is None:
             return
+        if index == pdo.mapping and self.fixed_mapping:
+            raise SdoAbortedError(_ABORT_READ_ONLY)
+        if (index == pdo.comm and subindex == 1 and pdo in self._tpdos and self.strict_cob_id
+                and not struct.unpack_from("<I", data)[0] & _COB_ID_NO_RTR):
+            raise SdoAbortedError(_ABORT_VALUE_RANGE)  # this drive allows no RTR: bit 30 must be written as 1
         if index == pdo.mapping and subindex == 0:
             count = data[0]
             bits = sum(self._stored(pdo.mapping, i) & 0xFF for i in range(1, count + 1))
@@ -221,6 +253,8 @@ class EmulatedDrive(canopen.LocalNode):
             return
         if new is State.OPERATION_ENABLED and self.refuse_enable:
             return
+        if number == 16 and not 5 <= self.quick_stop_option() <= 8:
+            return  # with option codes 0-4 a quick stop ends in SWITCH ON DISABLED, never back in OPERATION ENABLED
         if self.transition_delay_s > 0:
             self._pending = (time.monotonic() + self.transition_delay_s, new, number)
         else:
@@ -229,6 +263,8 @@ class EmulatedDrive(canopen.LocalNode):
     def _enter(self, new: State, number: int) -> None:
         if new is State.OPERATION_ENABLED and self.state is not State.OPERATION_ENABLED:
             self.target = 0  # a freshly enabled drive holds still until its first target
+        if new in _NO_TORQUE and self.state not in _NO_TORQUE:
+            self.torque_off.append((number, abs(self.velocity)))
         self.state = new
         self.transitions.append(number)
         if number == 15:
@@ -251,6 +287,29 @@ class EmulatedDrive(canopen.LocalNode):
             self.error_code = code
             self.error_register = register
         self.emcy.send(code, register)
+
+    def quick_stop_option(self) -> int:
+        """Quick stop option code 0x605A."""
+        return struct.unpack("<h", self.get_data(od.QUICK_STOP_OPTION, 0))[0]
+
+    def self_quick_stop(self) -> None:
+        """The drive's own quick stop input: OPERATION ENABLED to QUICK STOP ACTIVE (no command on the bus)."""
+        with self.lock:
+            if self.state is State.OPERATION_ENABLED:
+                self._enter(State.QUICK_STOP_ACTIVE, 11)
+
+    def drop_to_preoperational(self) -> None:
+        """The drive leaves NMT OPERATIONAL by itself: PDOs stop both ways, its 402 state and motion go on."""
+        self.nmt.state = "PRE-OPERATIONAL"
+
+    def go_silent(self, code: int) -> None:
+        """Its TPDOs stop (the heartbeat goes on) and it faults without sending an EMCY."""
+        with self.lock:
+            self.tpdo_silent = True
+            if self.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+                self._enter(State.FAULT_REACTION_ACTIVE, 13)
+                self._enter(State.FAULT, 14)
+            self.error_code, self.error_register = code, 0x01
 
     def stop_heartbeat(self) -> None:
         """The drive's heartbeat stops (and cannot be restarted)."""
@@ -332,10 +391,18 @@ class EmulatedDrive(canopen.LocalNode):
             self._actuate(fields)
 
     def _transmit(self, pdo: _Pdo) -> None:
+        if self.tpdo_silent:
+            return
         payload = b"".join(self.get_data(i, s)[:n] for i, s, n in pdo.entries)
         self.network.send_message(pdo.cob_id, payload)
 
     # ------------------------------------------------------------ motion
+
+    def _quick_stop_decel(self) -> float:
+        """The quick stop's deceleration (counts/s²; 0: the first-order lag instead)."""
+        if self.slow_quick_stop_s > 0.0:
+            return self.max_speed_counts() / self.slow_quick_stop_s
+        return float(self._stored(od.QUICK_STOP_DECEL, 0))
 
     def max_speed_counts(self) -> float:
         """Max motor speed 0x6080 (rpm) as an encoder velocity (counts/s)."""
@@ -345,8 +412,8 @@ class EmulatedDrive(canopen.LocalNode):
         """Integrate the drive over ``h`` s; returns (mean, end) velocity over the step in counts/s.
 
         Only OPERATION ENABLED follows the target; QUICK STOP ACTIVE brakes to
-        zero and then goes to SWITCH ON DISABLED (quick stop option 2); every
-        other state holds the motor at zero (brake).
+        zero and then, as 0x605A says, goes to SWITCH ON DISABLED or stays;
+        every other state holds the motor at zero (brake).
         """
         with self.lock:
             self._apply_pending()
@@ -356,8 +423,16 @@ class EmulatedDrive(canopen.LocalNode):
             else:
                 goal = 0.0
             v0 = self.velocity
+            decel = self._quick_stop_decel() if self.state is State.QUICK_STOP_ACTIVE else 0.0
             tau = {State.OPERATION_ENABLED: self.tau, State.QUICK_STOP_ACTIVE: self.quick_stop_tau}.get(self.state, 0.0)
-            if tau > 0.0 and h > 0.0:
+            if decel > 0.0 and h > 0.0:  # a linear ramp to zero
+                t_stop = abs(v0) / decel
+                if t_stop >= h:
+                    v_end = v0 - math.copysign(decel * h, v0)
+                    v_mean = 0.5 * (v0 + v_end)
+                else:
+                    v_end, v_mean = 0.0, 0.5 * v0 * t_stop / h
+            elif tau > 0.0 and h > 0.0:
                 decay, mean_factor = lag_factors(h, tau)
                 v_end = goal + (v0 - goal) * decay
                 v_mean = goal + (v0 - goal) * mean_factor
@@ -366,8 +441,9 @@ class EmulatedDrive(canopen.LocalNode):
             self.position += v_mean * h
             self.velocity = v_end
             if self.state is State.QUICK_STOP_ACTIVE and abs(v_end) < 1.0:
-                self.state = State.SWITCH_ON_DISABLED
-                self.transitions.append(12)
+                self.velocity = 0.0
+                if not 5 <= self.quick_stop_option() <= 8:  # 1-4: the drive disables itself once stopped
+                    self._enter(State.SWITCH_ON_DISABLED, 12)
             due = [p for p in self._tpdos if p.valid and p.trans_type >= 254 and p.event_ms > 0]
         for pdo in due:
             pdo.elapsed += h

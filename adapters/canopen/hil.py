@@ -17,6 +17,7 @@ time, as on hardware.
 
 from __future__ import annotations
 
+import struct
 import time
 import uuid
 from typing import Any
@@ -29,7 +30,8 @@ from cdprctl.errors import SafetyStop
 from cdprctl_adapters.sim.backend import SimCamera, SimPlant, plant_rng
 from cdprctl_adapters.sim.config import SimConfig
 
-from .config import DriveConfig, FaultSpec, HilConfig
+from . import od
+from .config import TIMED_FAULTS, DriveConfig, FaultSpec, HilConfig
 from .emulator import DriveBus, EmulatedDrive
 from .bus import LoggedNetwork
 from .winches import CanopenWinches, check_cable_count, quiet_stop
@@ -125,6 +127,12 @@ def _inject(fault: FaultSpec, drives: dict[int, EmulatedDrive], master_bus: can.
         drives[fault.node_id].inject_emcy(fault.code)
     elif fault.kind == "heartbeat_stop":
         drives[fault.node_id].stop_heartbeat()
+    elif fault.kind == "self_quick_stop":
+        drives[fault.node_id].self_quick_stop()
+    elif fault.kind == "nmt_drop":
+        drives[fault.node_id].drop_to_preoperational()
+    elif fault.kind == "silent_tpdo":
+        drives[fault.node_id].go_silent(fault.code)
     elif fault.kind == "bus_error":
         def broken(msg: can.Message, timeout: float | None = None) -> None:
             raise can.CanOperationError("transmit failed: bus-off (injected bus error)")
@@ -162,6 +170,12 @@ def create(run: Any, cfg: HilConfig) -> Backend:
         drive.ignore_mode = ("mode_ignored", d.node_id) in faults
         slow = faults.get(("slow_transitions", d.node_id))
         drive.transition_delay_s = slow.delay_s if slow is not None else 0.0
+        slow_stop = faults.get(("slow_quick_stop", d.node_id))
+        drive.slow_quick_stop_s = slow_stop.delay_s if slow_stop is not None else 0.0
+        drive.strict_cob_id = ("strict_cob_id", d.node_id) in faults
+        drive.fixed_mapping = ("fixed_mapping", d.node_id) in faults
+        if ("self_quick_stop", d.node_id) in faults:  # a stop input, and a factory option code that stays in it
+            drive.set_data(od.QUICK_STOP_OPTION, 0, struct.pack("<h", 6))
         drives.append((drive, d))
     plant.attach(drives)
     present = [dr for dr, _ in drives if dr is not None]
@@ -173,7 +187,7 @@ def create(run: Any, cfg: HilConfig) -> Backend:
         drive_bus.close()
         raise
     clock = HilClock(plant, master, drive_bus.network, run.realtime)
-    plant.scheduled = [f for f in cfg.faults if f.kind in ("emcy", "heartbeat_stop", "bus_error", "rx_error")]
+    plant.scheduled = [f for f in cfg.faults if f.kind in TIMED_FAULTS]
     plant.on_fault = lambda f: _inject(f, drive_bus.drives, master.bus)
     winches = CanopenWinches(cfg, master, clock, run.task.dt_s, run.robot.cables.max_speed_m_s,
                              settle=clock.advance)

@@ -63,6 +63,12 @@ class Lifecycle:
             self.fault_t = self.clock.now()
             return True
 
+    def amend(self, text: str) -> None:
+        """Add what was learnt about the fault since it was flagged (its drive's error code)."""
+        with self.lock:
+            if self.fault is not None:
+                self.fault = f"{self.fault}; {text}"
+
     def move(self, to: Phase, *, frm: tuple[Phase, ...] | None = None) -> Phase | None:
         """Go to ``to`` if the phase is one of ``frm`` (any, if None); returns the phase left, or None."""
         with self.lock:
@@ -88,7 +94,7 @@ class DriveMonitor:
     """
 
     def __init__(self, drives: DriveSet, cfg: BusSettings, dt: float, life: Lifecycle,
-                 flag: Callable[[str], None], on_stall: Callable[[float], None]):
+                 flag: Callable[[str], bool], on_stall: Callable[[float], None]):
         self.drives, self.cfg, self.dt, self.life = drives, cfg, dt, life
         self.flag, self.on_stall = flag, on_stall
         self.thread: threading.Thread | None = None
@@ -144,10 +150,10 @@ class DriveMonitor:
                 return
             # OPERATION ENABLED decodes only with the quick stop bit (5) set: quick stop not active
             if state is not State.OPERATION_ENABLED:
-                if state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
-                    self.faulted.append(link)
-                self.flag(f"{link.name} left OPERATION ENABLED: {state.value} "
-                          f"(statusword 0x{link.statusword:04X})")
+                first = self.flag(f"{link.name} left OPERATION ENABLED: {state.value} "
+                                  f"(statusword 0x{link.statusword:04X})")
+                if first and state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+                    self.faulted.append(link)  # the loop thread reads its error code 0x603F
 
     def _on_tpdo2(self, link: DriveLink, data: bytearray) -> None:
         if len(data) >= od.TPDO2_STRUCT.size:
@@ -177,6 +183,7 @@ class DriveMonitor:
         if not self._tpdo_armed:
             self._tpdo_armed = True
             self._tpdo_seen = [link.tpdo_count for link in self.drives]
+            self._tpdo_missed = [0] * len(self.drives)
             return
         for i, link in enumerate(self.drives):
             n = link.tpdo_count

@@ -4,7 +4,9 @@ The emulated drives serve it; the master reads and writes the same entries.
 Only what the backend touches is in it: identity, error register, heartbeat
 producer and consumer, one RPDO and two TPDOs with their mappings, and the
 402 objects of the velocity modes (max motor speed 0x6080 in rpm, as CiA 402
-defines it) and of the reaction to a lost master (0x6007).
+defines it, interpolation time period 0x60C2), of the quick stop (0x605A,
+0x6085) and of the reaction to a lost master (0x6007); the communication
+cycle period 0x1006; optionally the SI unit of velocity 0x60A9.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ DEVICE_TYPE_402 = 0x00020192  # CiA 402 servo drive (profile 402 in the low 16 b
 
 DEVICE_TYPE = 0x1000
 ERROR_REGISTER = 0x1001
+COMM_CYCLE_PERIOD = 0x1006
 CONSUMER_HEARTBEAT = 0x1016
 PRODUCER_HEARTBEAT = 0x1017
 RPDO1_COMM, RPDO1_MAP = 0x1400, 0x1600
@@ -29,9 +32,13 @@ CONTROLWORD = 0x6040
 STATUSWORD = 0x6041
 MODES_OF_OPERATION = 0x6060
 MODES_DISPLAY = 0x6061
+QUICK_STOP_OPTION = 0x605A
 POSITION_ACTUAL = 0x6064
 VELOCITY_ACTUAL = 0x606C
 MAX_MOTOR_SPEED = 0x6080
+QUICK_STOP_DECEL = 0x6085
+SI_UNIT_VELOCITY = 0x60A9
+INTERPOLATION_PERIOD = 0x60C2
 TARGET_VELOCITY = 0x60FF
 SUPPORTED_MODES = 0x6502
 
@@ -41,7 +48,9 @@ FORMATS: dict[tuple[int, int], str] = {
     (PRODUCER_HEARTBEAT, 0): "<H", (ABORT_CONNECTION, 0): "<h", (ERROR_CODE, 0): "<H", (CONTROLWORD, 0): "<H", (STATUSWORD, 0): "<H",
     (MODES_OF_OPERATION, 0): "<b", (MODES_DISPLAY, 0): "<b", (POSITION_ACTUAL, 0): "<i",
     (VELOCITY_ACTUAL, 0): "<i", (MAX_MOTOR_SPEED, 0): "<I", (TARGET_VELOCITY, 0): "<i",
-    (SUPPORTED_MODES, 0): "<I",
+    (SUPPORTED_MODES, 0): "<I", (COMM_CYCLE_PERIOD, 0): "<I", (QUICK_STOP_OPTION, 0): "<h",
+    (QUICK_STOP_DECEL, 0): "<I", (SI_UNIT_VELOCITY, 0): "<I", (INTERPOLATION_PERIOD, 1): "<B",
+    (INTERPOLATION_PERIOD, 2): "<b",
 }
 
 #: PDO mapping entries (index << 16 | subindex << 8 | bits).
@@ -118,8 +127,11 @@ def _mapping(name: str, index: int, entries: tuple[int, ...]) -> ODRecord:
     return rec
 
 
-def drive_od(node_id: int) -> ObjectDictionary:
-    """A fresh object dictionary of a CiA 402 velocity drive with node id ``node_id``."""
+def drive_od(node_id: int, si_unit_velocity: int | None = None) -> ObjectDictionary:
+    """A fresh object dictionary of a CiA 402 velocity drive with node id ``node_id``.
+
+    ``si_unit_velocity``: the drive has 0x60A9 with this value (by default it has no such object).
+    """
     od = ObjectDictionary()
     od.node_id = node_id
     od.add_object(_var("Device type", DEVICE_TYPE, 0, dt.UNSIGNED32, "ro", DEVICE_TYPE_402))
@@ -145,5 +157,15 @@ def drive_od(node_id: int) -> ObjectDictionary:
     od.add_object(_var("Velocity actual value", VELOCITY_ACTUAL, 0, dt.INTEGER32, "ro", 0))
     od.add_object(_var("Max motor speed", MAX_MOTOR_SPEED, 0, dt.UNSIGNED32, "rw", 0x7FFF_FFFF))
     od.add_object(_var("Target velocity", TARGET_VELOCITY, 0, dt.INTEGER32, "rw", 0))
+    od.add_object(_var("Communication cycle period", COMM_CYCLE_PERIOD, 0, dt.UNSIGNED32, "rw", 0))
+    od.add_object(_var("Quick stop option code", QUICK_STOP_OPTION, 0, dt.INTEGER16, "rw", 2))
+    od.add_object(_var("Quick stop deceleration", QUICK_STOP_DECEL, 0, dt.UNSIGNED32, "rw", 0))
+    ip = ODRecord("Interpolation time period", INTERPOLATION_PERIOD)
+    ip.add_member(_var("Highest sub-index supported", INTERPOLATION_PERIOD, 0, dt.UNSIGNED8, "const", 2))
+    ip.add_member(_var("Interpolation time period value", INTERPOLATION_PERIOD, 1, dt.UNSIGNED8, "rw", 1))
+    ip.add_member(_var("Interpolation time index", INTERPOLATION_PERIOD, 2, dt.INTEGER8, "rw", -3))
+    od.add_object(ip)
+    if si_unit_velocity is not None:
+        od.add_object(_var("SI unit velocity", SI_UNIT_VELOCITY, 0, dt.UNSIGNED32, "rw", si_unit_velocity))
     od.add_object(_var("Supported drive modes", SUPPORTED_MODES, 0, dt.UNSIGNED32, "ro", (1 << 2) | (1 << 8)))
     return od

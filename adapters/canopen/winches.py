@@ -46,8 +46,9 @@ from . import cia402, od
 from .bus import LoggedNetwork
 from .cia402 import Cia402Error, Command, State
 from .config import ABORT_CONNECTION_CODES, BusSettings
-from .drives import NMT_NAMES, NMT_OPERATIONAL, DriveLink, DriveReport, DriveSet
-from .monitor import STARTED, DriveMonitor, Lifecycle, Phase
+from .drives import (ABORT_READ_ONLY, NMT_NAMES, NMT_OPERATIONAL, DriveLink, DriveReport, DriveSet,
+                     interpolation_period, velocity_scale)
+from .monitor import STARTED, DriveMonitor, Lifecycle, Phase, emcy_text
 
 __all__ = ["CAN_FRAMES_TOPIC", "CAN_FRAME_SCHEMA", "CanopenWinches", "DriveLink", "DriveReport",
            "check_cable_count", "quiet_stop"]
@@ -108,6 +109,8 @@ class CanopenWinches(Winches):
         self._notes_lock = threading.Lock()
         self._hb_task: Any = None
         self._stop_from = Phase.NEW  # the phase the stop began in
+        self._moving: list[DriveLink] = []  # drives the stop found still moving at its end
+        self._unreadable: set[int] = set()  # cables whose drive the stop could not read
         self.stop_reason: str | None = None
         network.on_error = lambda text: self.flag_fault(f"CAN bus error: {text}")
 
@@ -133,10 +136,15 @@ class CanopenWinches(Winches):
         """The drives, in cable order."""
         return self.drives.links
 
-    def flag_fault(self, reason: str) -> None:
-        """Record a fault (any thread), once: the next command raises; the time and reason go to ``/log``."""
+    def flag_fault(self, reason: str) -> bool:
+        """Record a fault (any thread), once: the next command raises; the time and reason go to ``/log``.
+
+        True when this was the first fault (the one recorded).
+        """
         if self.life.flag(reason):
             self._note("ERROR", f"fault: {reason}")
+            return True
+        return False
 
     def _note(self, level: str, text: str) -> None:
         t = max(self.clock.now(), 0.0)
@@ -219,18 +227,19 @@ class CanopenWinches(Winches):
         link.write(od.PRODUCER_HEARTBEAT, 0, cfg.drive_heartbeat_ms)
         link.write(od.CONSUMER_HEARTBEAT, 1, cfg.master_node_id << 16 | cfg.master_heartbeat_timeout_ms)
         link.write(od.ABORT_CONNECTION, 0, ABORT_CONNECTION_CODES[cfg.comm_loss_reaction])
+        unit = link.read_optional(od.SI_UNIT_VELOCITY)
+        if unit is not None:
+            link.velocity_scale = velocity_scale(unit, link.cfg.counts_per_rev, link.name)
         sync_type = 1 if self.csv else 255
         event_ms = 0 if self.csv else max(1, round(self.dt * 1000))
-        pdos = ((od.RPDO1_COMM, od.RPDO1_MAP, od.rpdo1_cob(nid), od.RPDO1_ENTRIES, False),
-                (od.TPDO1_COMM, od.TPDO1_MAP, od.tpdo1_cob(nid), od.TPDO1_ENTRIES, True),
-                (od.TPDO2_COMM, od.TPDO2_MAP, od.tpdo2_cob(nid), od.TPDO2_ENTRIES, True))
-        for comm, mapping, cob, entries, is_tpdo in pdos:
-            # COB-ID bit 30 (no RTR) is the drive's to set: its read-back is ignored
+        # TPDO COB-IDs with bit 30 set (no RTR): drives that allow no RTR refuse them without it
+        pdos = ((od.RPDO1_COMM, od.RPDO1_MAP, od.rpdo1_cob(nid), od.RPDO1_ENTRIES, False, "RPDO1"),
+                (od.TPDO1_COMM, od.TPDO1_MAP, od.COB_ID_NO_RTR | od.tpdo1_cob(nid), od.TPDO1_ENTRIES, True, "TPDO1"),
+                (od.TPDO2_COMM, od.TPDO2_MAP, od.COB_ID_NO_RTR | od.tpdo2_cob(nid), od.TPDO2_ENTRIES, True, "TPDO2"))
+        for comm, mapping, cob, entries, is_tpdo, name in pdos:
+            # bit 30 of an RPDO's COB-ID is the drive's to set: its read-back is ignored
             link.write_raw(comm, 1, od.COB_ID_INVALID | cob, 4, ignore=od.COB_ID_NO_RTR)  # disable (CiA 301)
-            link.write_raw(mapping, 0, 0, 1)
-            for i, entry in enumerate(entries, start=1):
-                link.write_raw(mapping, i, entry, 4)
-            link.write_raw(mapping, 0, len(entries), 1)
+            self._map(link, mapping, entries, name)
             link.write_raw(comm, 2, sync_type, 1)
             if is_tpdo:
                 link.write_raw(comm, 5, event_ms, 2)
@@ -243,7 +252,32 @@ class CanopenWinches(Winches):
             raise AdapterError(f"{link.name}: speed limit {link.limit_m_s:g} m/s is below 1 motor rpm "
                                "(max motor speed 0x6080 is in rpm)")
         link.write(od.MAX_MOTOR_SPEED, 0, link.max_rpm)
+        link.write(od.QUICK_STOP_OPTION, 0, link.cfg.quick_stop_option_code)
+        link.write(od.QUICK_STOP_DECEL, 0, max(1, round(link.velocity_units(link.cfg.quick_stop_decel_m_s2))))
+        if self.csv:
+            try:
+                value, exponent = interpolation_period(self.dt)
+            except ValueError as exc:
+                raise AdapterError(f"{link.name}: {exc}") from None
+            link.write(od.INTERPOLATION_PERIOD, 2, exponent)
+            link.write(od.INTERPOLATION_PERIOD, 1, value)
+            link.write(od.COMM_CYCLE_PERIOD, 0, round(self.dt * 1e6))
         link.write(od.TARGET_VELOCITY, 0, 0)
+
+    @staticmethod
+    def _map(link: DriveLink, mapping: int, entries: tuple[int, ...], name: str) -> None:
+        """Map ``entries`` into a PDO, unless it maps exactly them already (a fixed, read-only mapping may)."""
+        count = link.read_raw(mapping, 0) & 0xFF
+        if count == len(entries) and all(link.read_raw(mapping, i) == e for i, e in enumerate(entries, start=1)):
+            return
+        if link.write_optional_raw(mapping, 0, 0, 1) == ABORT_READ_ONLY:
+            have = [f"0x{link.read_raw(mapping, i):08X}" for i in range(1, count + 1)]
+            want = [f"0x{e:08X}" for e in entries]
+            raise AdapterError(f"{link.name}: {name} mapping 0x{mapping:04X} is read-only and maps "
+                               f"[{', '.join(have)}], not [{', '.join(want)}]")
+        for i, entry in enumerate(entries, start=1):
+            link.write_raw(mapping, i, entry, 4)
+        link.write_raw(mapping, 0, len(entries), 1)
 
     # ------------------------------------------------------------ the loop watchdog
 
@@ -307,6 +341,27 @@ class CanopenWinches(Winches):
             self.monitor.arm()  # the loop watchdog is armed from here
             self.life.move(Phase.RUNNING, frm=(Phase.STARTING,))
         self.flush()
+
+    def command(self, cable_velocities: np.ndarray) -> np.ndarray:
+        """Check the TPDOs and name a FAULT's error code (loop thread), then command as every winch does."""
+        if self.life.phase is Phase.RUNNING:
+            self.monitor.check_tpdos()
+        self._name_error_codes()
+        return super().command(cable_velocities)
+
+    def _name_error_codes(self) -> None:
+        """Add the error code 0x603F (read by SDO) of each drive the monitor saw in FAULT to the fault."""
+        monitor = self.monitor
+        while monitor.faulted:
+            link = monitor.faulted.pop(0)
+            try:
+                code = link.read(od.ERROR_CODE)
+            except AdapterError as exc:
+                text = f"{link.name}: error code 0x603F unreadable ({exc})"
+            else:
+                text = f"{link.name}: error code 0x603F = {emcy_text(code)}"
+            self.life.amend(text)
+            self._note("ERROR", text)
 
     def _check_fault(self) -> None:
         if self.fault is not None:
@@ -409,9 +464,11 @@ class CanopenWinches(Winches):
 
         if started:
             zeros = np.zeros(self.n_cables)
+            self._moving, self._unreadable = [], set()
             attempt("quick stop", lambda: self._send_rpdos(int(Command.QUICK_STOP), zeros))
+            attempt("quick stop by SDO", self._quick_stop_by_sdo)
             attempt("waiting for the drives to stop", self._wait_stopped)
-            attempt("disable voltage", lambda: self._send_rpdos(int(Command.DISABLE_VOLTAGE), zeros))
+            attempt("disable voltage", self._disable_voltage)
             attempt("NMT pre-operational", lambda: self.network.nmt.send_command(0x80))
         consumers_on = bool(errors)
         if connected and not consumers_on:
@@ -433,15 +490,44 @@ class CanopenWinches(Winches):
         if errors:
             raise AdapterError(f"safe stop incomplete: {'; '.join(errors)}")
 
-    def _wait_stopped(self) -> None:
-        """Wait until every drive has stopped (quick stop done, or out of OPERATION ENABLED), drive by drive.
+    def _by_rpdo(self, link: DriveLink) -> bool:
+        """Whether RPDOs reach this drive: its heartbeat says OPERATIONAL and its TPDOs did not stop."""
+        return link.nmt_state == NMT_OPERATIONAL and (link.cable - 1) not in self.monitor.silent
 
-        A drive whose statusword or velocity cannot be read is reported and
-        no longer waited for; the others still are, up to ``stop_timeout_s``.
+    def _quick_stop_by_sdo(self) -> None:
+        """Quick stop by SDO to the drives RPDOs may not reach (not OPERATIONAL, or silent)."""
+        problems = []
+        for link in self.links:
+            if not self._by_rpdo(link):
+                try:
+                    link.write_controlword(int(Command.QUICK_STOP))
+                except AdapterError as exc:
+                    problems.append(str(exc))
+        if problems:
+            raise SafetyStop("; ".join(problems))
+
+    def _at_standstill(self, state: State, statusword: int, velocity_m_s: float) -> bool:
+        if abs(velocity_m_s) < self.cfg.standstill_m_s:
+            return True
+        return (self.cfg.standstill_target_reached and state is State.QUICK_STOP_ACTIVE
+                and bool(statusword & cia402.Bit.TARGET_REACHED))
+
+    def _wait_stopped(self) -> None:
+        """Hold quick stop until every drive reports standstill (0x606C, by SDO), at most ``stop_timeout_s``.
+
+        A drive still in OPERATION ENABLED did not take the quick stop: it
+        gets it again by SDO. A drive whose statusword or velocity cannot be
+        read is reported and no longer waited for; the others still are.
+        Those still moving at the end are kept in ``_moving``: their voltage
+        stays on unless ``cut_voltage_while_moving``.
         """
-        deadline = time.monotonic() + self.cfg.stop_timeout_s
+        cfg = self.cfg
+        clock = self.clock  # the run's time: on the hil robot the plant's, which the waiting advances
+        deadline = clock.now() + cfg.stop_timeout_s
         pending = list(self.links)
         failed: list[str] = []
+        speeds: dict[int, float] = {}
+        fault_noted: set[int] = set()
         step = min(self.dt, 0.01)
         while pending:
             still = []
@@ -452,21 +538,76 @@ class CanopenWinches(Winches):
                         state = cia402.decode(sw)
                     except Cia402Error as exc:
                         raise AdapterError(f"{link.name}: {exc}") from None
-                    moving = abs(link.speed(link.read(od.VELOCITY_ACTUAL))) >= STOPPED_M_S
+                    v = link.speed(link.read(od.VELOCITY_ACTUAL))
+                    if state is State.FAULT and link.cable not in fault_noted:
+                        fault_noted.add(link.cable)
+                        self._note("WARNING", f"{link.name} in FAULT, error code 0x603F = "
+                                              f"{emcy_text(link.read(od.ERROR_CODE))}")
+                    if state is State.OPERATION_ENABLED:
+                        link.write_controlword(int(Command.QUICK_STOP))  # not taken yet: again, by SDO
                 except AdapterError as exc:
                     failed.append(str(exc))
+                    self._unreadable.add(link.cable)
                     continue
-                if state is State.QUICK_STOP_ACTIVE and moving:
+                speeds[link.cable] = v
+                if state is State.OPERATION_ENABLED or state is State.FAULT_REACTION_ACTIVE:
                     still.append(link)
-                elif state is State.OPERATION_ENABLED:
-                    still.append(link)  # quick stop not taken yet
+                elif state is State.QUICK_STOP_ACTIVE and not self._at_standstill(state, sw, v):
+                    still.append(link)
             pending = still
-            if not pending or time.monotonic() >= deadline:
+            if not pending or clock.now() >= deadline - 1e-9:
                 break
             self.settle(step)
+        self._moving = pending
         problems = list(failed)
         if pending:
-            problems.append(", ".join(link.name for link in pending)
-                            + f" not stopped {self.cfg.stop_timeout_s:g} s after quick stop")
+            problems.append(", ".join(f"{link.name} still moving ({abs(speeds.get(link.cable, 0.0)):.3f} m/s)"
+                                      for link in pending)
+                            + f" {cfg.stop_timeout_s:g} s after quick stop")
         if problems:
             raise SafetyStop("; ".join(problems))
+
+    def _disable_voltage(self) -> None:
+        """Disable the voltage of every drive at standstill (RPDO, or SDO where RPDOs do not reach), confirmed by SDO.
+
+        A drive still moving keeps its voltage (and its quick stop) unless
+        ``cut_voltage_while_moving``.
+        """
+        moving = set() if self.cfg.cut_voltage_while_moving else {link.cable for link in self._moving}
+        targets = [link for link in self.links if link.cable not in moving]
+        by_rpdo = [link for link in targets if self._by_rpdo(link)]
+        self._send_controlword(int(Command.DISABLE_VOLTAGE), by_rpdo)
+        problems = []
+        for link in targets:
+            if link.cable in self._unreadable and link in by_rpdo:
+                continue  # reported by the wait already; the RPDO went out
+            try:
+                if link not in by_rpdo:
+                    link.write_controlword(int(Command.DISABLE_VOLTAGE))
+                state = cia402.decode(link.read(od.STATUSWORD))
+                if state in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
+                    link.write_controlword(int(Command.DISABLE_VOLTAGE))  # the RPDO did not reach it
+                    state = cia402.decode(link.read(od.STATUSWORD))
+                if state in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
+                    problems.append(f"{link.name} still in {state.value} after disable voltage")
+            except (AdapterError, Cia402Error) as exc:
+                problems.append(str(exc))
+        if moving:
+            problems.append(", ".join(link.name for link in self.links if link.cable in moving)
+                            + ": voltage left on, quick stop held (still moving; cut_voltage_while_moving is off)")
+        if problems:
+            raise SafetyStop("; ".join(problems))
+
+    def _send_controlword(self, controlword: int, links: list[DriveLink]) -> None:
+        """One RPDO (target 0) to each of ``links``, then SYNC in csv."""
+        pack = od.RPDO1_STRUCT.pack
+        send = self.network.send_message
+        try:
+            for link in links:
+                send(self.drives.rpdo_cobs[link.cable - 1], pack(controlword, 0))
+            if self.csv and links:
+                send(0x80, b"")
+        except Exception as exc:  # noqa: BLE001 - any failure to send is a bus error
+            reason = f"CAN bus error while sending: {type(exc).__name__}: {exc}"
+            self.flag_fault(reason)
+            raise SafetyStop(reason) from None
