@@ -203,7 +203,7 @@ def test_a_drive_that_will_not_enable_never_moves_anything(tmp_path):
     msgs = checked_log(out)
     assert not msgs["/cdpr/control"]
     assert all(f["target"] == 0 for f in rpdos(msgs["/can/frames"]))
-    # drives 1-4 were enabled before: they get the quick stop and the disable too
+    # the others were enabled (in parallel): they get the quick stop and the disable too
     assert {f["node"] for f in rpdos(msgs["/can/frames"]) if f["cw"] == 0} == set(range(1, 9))
 
 
@@ -296,7 +296,8 @@ def test_a_stop_after_a_partial_enable_enables_no_drive():
     assert drives[2].state is State.SWITCHED_ON
     drives[2].refuse_enable = False  # it was only slow: an ENABLE OPERATION now would enable it
     be.close()
-    assert [d.transitions for d in drives] == [[1, 2, 3, 4, 11, 12]] * 2 + [[1, 2, 3, 10]] + [[1]] * 5
+    # enabled in parallel: the seven others reached OPERATION ENABLED and were quick-stopped
+    assert [d.transitions for d in drives] == [[1, 2, 3, 4, 11, 12]] * 2 + [[1, 2, 3, 10]] + [[1, 2, 3, 4, 11, 12]] * 5
     quick = [f for f in rpdo_frames(w) if f[1] == 0x0002]
     assert {n for n, _, _ in quick} == set(range(1, 9)) and all(t == 0 for _, _, t in quick)
     assert not [f for f in rpdo_frames(w) if f[1] == 0x000F]  # no ENABLE OPERATION frame ever went out
@@ -325,23 +326,40 @@ def test_a_fault_before_enable_enables_no_drive():
     assert not rpdo_frames(w) and not [f for f in w.network.frames if f[1] == 0 and f[2][:1] == b"\x01"]
 
 
-def test_a_fault_during_enable_enables_no_further_drive(monkeypatch):
+def test_a_fault_during_enable_gives_no_drive_the_next_step(monkeypatch):
     be = adapter.create(hil_cfg())
     w = be.winches
     drives = [d for d, _ in drives_of(be)]
-    drive_to = cia402.drive_to
+    link2 = w.links[1]
+    write = link2.write_controlword
 
-    def drive_to_then_fault(link, *a, **k):
-        seen = drive_to(link, *a, **k)
-        if link.cfg.node_id == 2:
-            w.flag_fault("drive 5 (cable 5): EMCY 0x2310 (Current)")  # seen while drive 2 was enabled
-        return seen
+    def switch_on_then_fault(value):
+        write(value)
+        if value == 0x0007:
+            w.flag_fault("drive 5 (cable 5): EMCY 0x2310 (Current)")  # seen while switching on
 
-    monkeypatch.setattr(cia402, "drive_to", drive_to_then_fault)
+    monkeypatch.setattr(link2, "write_controlword", switch_on_then_fault)
     with pytest.raises(SafetyStop, match="drive 5 .*EMCY 0x2310"):
         w.enable()
     be.close()
-    assert [d.transitions for d in drives] == [[1, 2, 3, 4, 11, 12]] * 2 + [[1]] * 6
+    # every drive was switched on in the same step; none got ENABLE OPERATION (4), the stop disabled them (10)
+    assert [d.transitions for d in drives] == [[1, 2, 3, 10]] * 8
+
+
+def test_the_drives_are_enabled_in_parallel_one_sdo_round_per_step():
+    be = adapter.create(hil_cfg())
+    w = be.winches
+    try:
+        n0 = len(w.network.frames)
+        w.enable()
+        frames = list(w.network.frames)[n0:]
+    finally:
+        be.close()
+    # controlword writes by SDO (0x2B 0x40 0x60 00): 8 shutdowns, then 8 switch-ons, then 8 enable operations
+    writes = [(f[1] - 0x600, f[2][4]) for f in frames
+              if f[3] == "tx" and 0x601 <= f[1] <= 0x608 and f[2][:4] == bytes([0x2B, 0x40, 0x60, 0])]
+    assert [cw for _, cw in writes] == [0x06] * 8 + [0x07] * 8 + [0x0F] * 8
+    assert all(sorted(n for n, _ in writes[k:k + 8]) == list(range(1, 9)) for k in (0, 8, 16))
 
 
 def test_a_second_ctrl_c_during_the_stop_does_not_cut_it_short():

@@ -29,9 +29,10 @@ CUTS = (5, 8, 9, 10, 12)
 def run_hil(tmp_path, cli, monkeypatch, **section):
     """Run the hil robot with ``section`` merged into its adapter section → (code, metrics, msgs, drives, err)."""
     def edit(adapters):
-        # heartbeats run on the wall clock: generous timeouts, so a loaded machine does not trip them here
+        # heartbeats and the loop watchdog run on the wall clock: generous limits, so that a loaded
+        # machine does not trip them here (they have tests of their own)
         adapters["hil"].update({"drive_heartbeat_timeout_ms": 2000, "master_heartbeat_timeout_ms": 2000,
-                                **section})
+                                "loop_timeout_periods": 40, **section})
 
     backends = capture_backends(monkeypatch)
     robot = robot_file(tmp_path, edit)
@@ -231,3 +232,15 @@ def test_the_interpolation_period_is_exact():
     assert v * 10.0 ** e == pytest.approx(0.0125, rel=1e-12) and v <= 255
     with pytest.raises(ValueError):
         interpolation_period(1 / 3)
+
+
+def test_can_frames_share_the_control_messages_clock(tmp_path, cli, monkeypatch):
+    """Each period's RPDOs, SYNC and the drives' TPDO replies carry the control message's own time stamp."""
+    code, m, msgs, _, err = run_hil(tmp_path, cli, monkeypatch)
+    assert code == 0, err
+    frames = msgs["/can/frames"]
+    for c in msgs["/cdpr/control"][:40]:
+        at = [f for f in frames if abs(f["t"] - c["t"]) < 1e-9]
+        tx_rpdo = {f["id"] for f in at if f["dir"] == "tx" and 0x201 <= f["id"] <= 0x208}
+        rx_tpdo = {f["id"] for f in at if f["dir"] == "rx" and 0x181 <= f["id"] <= 0x188}
+        assert tx_rpdo == set(range(0x201, 0x209)) and rx_tpdo == set(range(0x181, 0x189)), c["t"]

@@ -7,7 +7,9 @@
   that an emulated drive executes (:func:`next_state`);
   :func:`path_to` is the shortest command sequence from a state to another.
 * :func:`drive_to` walks a drive there through any :class:`DriveAccess`,
-  checking every step against a named timeout; :func:`set_mode` writes the
+  checking every step against a named timeout; :func:`drive_all_to` walks
+  several drives in parallel, one controlword round and one polling round
+  per step for all of them; :func:`set_mode` writes the
   modes of operation (0x6060) and reads the display (0x6061) back. Every
   failure raises :class:`Cia402Error`: nothing is logged and carried on.
 """
@@ -18,7 +20,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum, IntEnum
-from typing import Protocol
+from typing import Callable, Protocol, Sequence
 
 
 class Cia402Error(Exception):
@@ -271,3 +273,76 @@ def set_mode(drive: DriveAccess, mode: int, timeout: float, poll: float = 0.002)
             raise Cia402Error(f"{drive.name}: modes of operation display (0x6061) shows {shown} "
                               f"{timeout:g} s after writing {mode} to 0x6060")
         time.sleep(poll)
+
+
+def wait_all(drives: Sequence[DriveAccess], goals: Sequence[State], timeout: float,
+             poll: float = 0.002) -> list[int]:
+    """Poll the statuswords of all ``drives`` round by round until each shows its goal; returns them.
+
+    The first drive that goes to FAULT, or is not there when the timeout
+    ends, raises :class:`Cia402Error` as :func:`wait_state` does.
+    """
+    deadline = time.monotonic() + timeout
+    words: list[int | None] = [None] * len(drives)
+    pending = list(range(len(drives)))
+    while True:
+        still = []
+        late = time.monotonic() >= deadline
+        for i in pending:
+            drive, goal = drives[i], goals[i]
+            sw = drive.read_statusword()
+            state = decode(sw)
+            if state is goal:
+                words[i] = sw
+                continue
+            if state in (State.FAULT, State.FAULT_REACTION_ACTIVE) and goal is not State.FAULT:
+                raise Cia402Error(f"{drive.name}: went to {state.value} (statusword 0x{sw:04X}) "
+                                  f"on the way to {goal.value}")
+            if late:
+                raise Cia402Error(f"{drive.name}: did not reach {goal.value} within {timeout:g} s; "
+                                  f"it is in {state.value} (statusword 0x{sw:04X})")
+            still.append(i)
+        pending = still
+        if not pending:
+            return [w for w in words if w is not None]
+        time.sleep(poll)
+
+
+def drive_all_to(drives: Sequence[DriveAccess], goal: State, timeouts: Timeouts = Timeouts(), *,
+                 reset_faults: bool = False, between: Callable[[], None] | None = None) -> list[list[int]]:
+    """Walk every drive to ``goal`` in parallel: per step one controlword to each, then one wait for all.
+
+    Each drive follows its own :func:`path_to` (drives found in different
+    states take different paths; step k sends each its k-th command). FAULT
+    is reset only if ``reset_faults``; NOT READY TO SWITCH ON and FAULT
+    REACTION ACTIVE are waited out. ``between()`` runs after every step (it
+    raises to stop before the next one). Returns the statuswords seen, per drive.
+    """
+    seen = [[d.read_statusword()] for d in drives]
+    states = [decode(s[0]) for s in seen]
+    for auto, then in ((State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED),
+                       (State.FAULT_REACTION_ACTIVE, State.FAULT)):
+        idx = [i for i, s in enumerate(states) if s is auto]
+        if idx:
+            for i, sw in zip(idx, wait_all([drives[i] for i in idx], [then] * len(idx), timeouts.state,
+                                           timeouts.poll)):
+                seen[i].append(sw)
+                states[i] = then
+    faulted = [i for i, s in enumerate(states) if s is State.FAULT and goal is not State.FAULT]
+    for i in faulted:
+        if not reset_faults:
+            raise Cia402Error(f"{drives[i].name}: is in FAULT (statusword 0x{seen[i][-1]:04X}); "
+                              "clear the cause and reset it (or set reset_faults)")
+        drives[i].write_controlword(0)  # fault reset acts on the rising edge of bit 7
+    paths = [path_to(s, goal) for s in states]
+    for step in range(max((len(p) for p in paths), default=0)):
+        active = [i for i, p in enumerate(paths) if len(p) > step]
+        for i in active:
+            drives[i].write_controlword(int(paths[i][step][0]))
+        words = wait_all([drives[i] for i in active], [paths[i][step][1] for i in active], timeouts.state,
+                         timeouts.poll)
+        for i, sw in zip(active, words):
+            seen[i].append(sw)
+        if between is not None:
+            between()
+    return seen

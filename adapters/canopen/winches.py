@@ -10,7 +10,8 @@ what it does when ours is lost (0x6007) — every value read back. A failure
 there is an :class:`~cdprctl.errors.AdapterError` (exit code 2, no motion).
 
 At the start of the run :meth:`~CanopenWinches.enable` starts the nodes (NMT)
-and walks each drive to OPERATION ENABLED, each transition checked against
+and walks the drives to OPERATION ENABLED in parallel (per step one
+controlword to each, then one wait for all), each transition checked against
 ``state_timeout_s``; a drive that does not get there, or a fault seen
 meanwhile, is a safety stop. While running, the :class:`~.monitor.DriveMonitor`
 flags every fault (see there); the next command raises
@@ -327,11 +328,12 @@ class CanopenWinches(Winches):
                     time.sleep(0.002)
             timeouts = cia402.Timeouts(state=cfg.state_timeout_s, mode=cfg.mode_timeout_s)
             self._check_fault()
-            for link in self.links:
-                seen = cia402.drive_to(link, State.OPERATION_ENABLED, timeouts, reset_faults=cfg.reset_faults)
+            # all drives in parallel, step by step; a fault seen meanwhile: no drive gets the next step
+            seen = cia402.drive_all_to(self.links, State.OPERATION_ENABLED, timeouts,
+                                       reset_faults=cfg.reset_faults, between=self._check_fault)
+            for link, words in zip(self.links, seen):
                 self._note("INFO", f"{link.name}: OPERATION ENABLED (statuswords "
-                                   f"{' '.join(f'0x{s:04X}' for s in seen)})")
-                self._check_fault()  # a fault seen meanwhile: enable no further drive
+                                   f"{' '.join(f'0x{s:04X}' for s in words)})")
         except Cia402Error as exc:
             raise SafetyStop(f"enable failed: {exc}") from None
         except AdapterError as exc:
