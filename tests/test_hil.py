@@ -22,7 +22,6 @@ import yaml
 
 from cdprctl import adapter, config, experiment
 from cdprctl.errors import AdapterError, SafetyStop
-from cdprctl_adapters.canopen import cia402
 from cdprctl_adapters.canopen.cia402 import State
 from cdprctl.mcaplog import read_messages
 from cdprctl.profiles import shipped_dir

@@ -12,9 +12,8 @@ import json
 import re
 import struct
 
-import numpy as np
 import pytest
-from test_hil import COUNTS_PER_M, DT, _set, capture_backends, drives_of, robot_file, rpdos
+from test_hil import COUNTS_PER_M, DT, capture_backends, drives_of, robot_file, rpdos
 
 from cdprctl.errors import AdapterError
 from cdprctl.mcaplog import read_messages
@@ -244,3 +243,39 @@ def test_can_frames_share_the_control_messages_clock(tmp_path, cli, monkeypatch)
         tx_rpdo = {f["id"] for f in at if f["dir"] == "tx" and 0x201 <= f["id"] <= 0x208}
         rx_tpdo = {f["id"] for f in at if f["dir"] == "rx" and 0x181 <= f["id"] <= 0x188}
         assert tx_rpdo == set(range(0x201, 0x209)) and rx_tpdo == set(range(0x181, 0x189)), c["t"]
+
+
+def test_cut_voltage_while_moving_disables_a_drive_still_turning(tmp_path, cli, monkeypatch):
+    code, m, _, drives, _ = run_hil(
+        tmp_path, cli, monkeypatch, stop_timeout_s=0.1, cut_voltage_while_moving=True,
+        faults=[{"kind": "slow_quick_stop", "node_id": 3, "delay_s": 5.0},
+                {"kind": "emcy", "node_id": 5, "at_s": 2.0}])
+    assert_aborted_naming(code, m, "drive 3 (cable 3) still moving")
+    assert "voltage left on" not in m["stop_reason"]
+    n, v = drives[2].torque_off[-1]
+    assert n == 12 and v > STANDSTILL_COUNTS  # asked for: cut while turning
+    assert drives[2].state is State.SWITCH_ON_DISABLED
+
+
+def test_the_emulated_quick_stop_ramp_integrates_exactly():
+    """Linear ramp on 0x6085: the step's mean velocity against a fine Euler integration of the same ramp."""
+    from cdprctl_adapters.canopen.emulator import EmulatedDrive
+
+    d = EmulatedDrive(9)
+    d.data_store.setdefault(0x6085, {})[0] = struct.pack("<I", 4000)  # counts/s²
+    d.state, d.velocity = State.QUICK_STOP_ACTIVE, 1000.0
+
+    def fine(v0, h, n=200_000):
+        x, v, dt = 0.0, v0, h / n
+        for _ in range(n):
+            v_next = max(v - 4000 * dt, 0.0)
+            x += 0.5 * (v + v_next) * dt
+            v = v_next
+        return x, v
+
+    for h in (0.2, 0.2):  # the second step ends the ramp inside the step
+        x_ref, v_ref = fine(d.velocity, h)
+        p0 = d.position
+        v_mean, v_end = d.advance(h)
+        assert d.position - p0 == pytest.approx(x_ref, abs=1e-6) and v_end == pytest.approx(v_ref, abs=1e-6)
+    assert d.state is State.SWITCH_ON_DISABLED and d.torque_off == [(12, 0.0)]  # option code 2, at standstill
