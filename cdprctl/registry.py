@@ -69,7 +69,7 @@ BUILTIN: dict[str, AdapterSpec] = {
     "canopen": AdapterSpec(
         "canopen",
         config="cdprctl_adapters.canopen.config:CanopenConfig",
-        factory="cdprctl_adapters.canopen.winches:create",
+        factory="cdprctl_adapters.canopen.backend:create",
         description="CiA 402 winch drives over CANopen on a python-can bus (real motion)",
     ),
     "hil": AdapterSpec(
@@ -197,6 +197,14 @@ def resolve_config(sections: Mapping[str, BaseModel], name: str) -> BaseModel:
     if name in sections:
         return sections[name]
     if name in available():
-        return config_model(name).model_validate({"kind": name})
+        try:
+            return config_model(name).model_validate({"kind": name})
+        except ValidationError as exc:  # the kind has settings without defaults: they must come from the profile
+            missing = sorted({".".join(str(p) for p in e["loc"]) for e in exc.errors() if e["type"] == "missing"})
+            kinds = sorted(n for n, section in sections.items() if getattr(section, "kind", n) == name)
+            hint = (f"; use --adapter {' or '.join(kinds)} (kind {name})" if kinds
+                    else f"; add a section of kind {name} under 'adapters' in the robot profile")
+            raise ProfileError(f"backend kind '{name}' has no section in the robot profile and needs settings "
+                               f"({', '.join(missing) or 'see its schema'}){hint}", field="--adapter") from None
     known = sorted(set(sections) | set(available()))
     raise ProfileError(f"unknown adapter '{name}' (known: {', '.join(known)})", field="--adapter")
