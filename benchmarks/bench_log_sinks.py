@@ -166,9 +166,9 @@ def reproducible(tmp: Path) -> tuple[bool, bool]:
 
 def main() -> None:
     """Run every measurement and print a table."""
-    import foxglove  # noqa: F401 - fail early with ImportError when the SDK is missing
-
     from importlib.metadata import version
+
+    import foxglove  # noqa: F401 - fail early with ImportError when the SDK is missing
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)

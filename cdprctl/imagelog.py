@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import base64
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import cv2
 import numpy as np

@@ -6,6 +6,7 @@ import os
 import stat
 
 import pytest
+
 from cdprctl.runlog import RunLog, read_messages
 
 
@@ -121,7 +122,7 @@ def test_unwritable_outputs_are_one_line_and_leave_nothing(_recover, cut_log, tm
 
 def test_a_write_failure_midway_leaves_nothing(_recover, cut_log, tmp_path, monkeypatch):
     """Disk full while writing the recovered file: one line, exit 2, no temporary file."""
-    import cdprctl.runlog.writer as writer
+    from cdprctl.runlog import writer
 
     def full(self):
         raise OSError(28, "No space left on device")

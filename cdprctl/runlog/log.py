@@ -8,8 +8,22 @@ from typing import Any, TypeVar
 
 from .. import __version__
 from ..durable import fsync_dir
-from .schemas import CONTROL_SCHEMA, ESTIMATE_SCHEMA, FRAME_TRANSFORMS_SCHEMA, LOG_SCHEMA, TRUTH_SCHEMA
-from .topics import ControlTopic, EstimateTopic, LogTopic, Sink, Topic, TransformsTopic, TruthTopic
+from .schemas import (
+    CONTROL_SCHEMA,
+    ESTIMATE_SCHEMA,
+    FRAME_TRANSFORMS_SCHEMA,
+    LOG_SCHEMA,
+    TRUTH_SCHEMA,
+)
+from .topics import (
+    ControlTopic,
+    EstimateTopic,
+    LogTopic,
+    Sink,
+    Topic,
+    TransformsTopic,
+    TruthTopic,
+)
 from .writer import McapWriter
 
 __all__ = ["CONFIG_ATTACHMENT", "CONFIG_METADATA", "RUN_METADATA", "RunLog"]

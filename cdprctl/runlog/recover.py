@@ -109,7 +109,7 @@ def recover(source: str | os.PathLike[str], output: str | os.PathLike[str] | Non
 
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    records: list = []
+    records: list[Message | Attachment | Metadata] = []
     complete, stopped_at = False, "end of file"
     with open(src, "rb") as f:
         reader = StreamReader(f, validate_crcs=True)

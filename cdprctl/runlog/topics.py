@@ -14,7 +14,8 @@ serialised natively by orjson, others go through ``tolist()``).
 
 from __future__ import annotations
 
-from typing import Any, Callable, Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 import orjson
@@ -59,7 +60,7 @@ class Sink(Protocol):
         ...
 
 
-def pose(T: np.ndarray | dict) -> dict[str, dict[str, float]]:
+def pose(T: np.ndarray | dict[str, Any]) -> dict[str, dict[str, float]]:
     """``{"position": {x,y,z}, "orientation": {x,y,z,w}}`` of a 4×4 transform (a dict passes through).
 
     The loop converts each pose once and hands the dict to every message
@@ -149,7 +150,7 @@ class TruthTopic(Topic):
 
     __slots__ = ()
 
-    def __call__(self, t: float, *, bTp: np.ndarray | dict, camera_position_base: Any, tag_center_px: Any,
+    def __call__(self, t: float, *, bTp: np.ndarray | dict[str, Any], camera_position_base: Any, tag_center_px: Any,
                  cable_lengths: Any) -> None:
         """Log the ground truth at ``t``.
 
@@ -169,7 +170,7 @@ class EstimateTopic(Topic):
 
     __slots__ = ()
 
-    def __call__(self, t: float, *, bTp: np.ndarray | dict) -> None:
+    def __call__(self, t: float, *, bTp: np.ndarray | dict[str, Any]) -> None:
         """Log the estimated 4×4 platform pose ``bTp`` (or a :func:`pose` dict) at ``t``."""
         self.publish(t, {"t": t, "platform_pose": pose(bTp)})
 
@@ -179,7 +180,7 @@ class TransformsTopic(Topic):
 
     __slots__ = ()
 
-    def __call__(self, t: float, frames: list[tuple[str, str, np.ndarray | dict]]) -> None:
+    def __call__(self, t: float, frames: list[tuple[str, str, np.ndarray | dict[str, Any]]]) -> None:
         """Log ``(parent_frame_id, child_frame_id, parentTchild)`` transforms (4×4 or :func:`pose` dicts).
 
         Written as one ``foxglove.FrameTransforms`` message, every transform
@@ -188,7 +189,7 @@ class TransformsTopic(Topic):
         ns = self._epoch_ns + round(t * 1e9)
         sec, nsec = divmod(ns, _NS)
         stamp = {"sec": sec, "nsec": nsec}
-        out = []
+        out: list[dict[str, Any]] = []
         append = out.append
         for parent, child, T in frames:
             p = pose(T)

@@ -23,7 +23,7 @@ import struct
 import sys
 import zlib
 from array import array
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import zstandard
 from mcap.data_stream import RecordBuilder
@@ -219,7 +219,7 @@ class McapWriter:
         rb = RecordBuilder()
         groups: list[SummaryOffset] = []
 
-        def group(opcode: int, records: list) -> None:
+        def group(opcode: int, records: list[Any]) -> None:
             begin = rb.count
             for r in records:
                 r.write(rb)
