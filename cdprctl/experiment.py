@@ -78,9 +78,18 @@ def atomic_write(path: Path, data: str | bytes) -> None:
     fsync_dir(path.parent)
 
 
+#: Adapters that move nothing real (a simulation, emulated drives on a virtual bus): their logs are not synced.
+EMULATED_ADAPTERS = frozenset({"sim", "hil"})
+
+
 def log_is_durable(cfg: RunConfig) -> bool:
-    """Whether the run's log is synced chunk by chunk: on real hardware (any adapter but ``sim``)."""
-    return cfg.adapter != "sim"
+    """Whether the run's log is synced chunk by chunk: on real hardware (any adapter but ``sim`` and ``hil``).
+
+    ``fsync`` runs in the control loop's thread (median 9.6 ms, worst 131 ms
+    per flush on a loaded disk, ``benchmarks/bench_log_sync.py``), which is
+    why emulated runs, whose timing the tests check, do without it.
+    """
+    return cfg.adapter not in EMULATED_ADAPTERS
 
 
 def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False) -> Path:

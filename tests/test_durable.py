@@ -97,9 +97,11 @@ def test_a_plain_log_never_syncs(tmp_path, events):
 
 
 def test_the_experiment_syncs_hardware_logs_only(tmp_path, events, monkeypatch):
+    from types import SimpleNamespace
+
     assert experiment.log_is_durable(config.build()) is False
-    hw = config.build(adapter="hil")
-    assert hw.adapter != "sim" and experiment.log_is_durable(hw) is True
+    assert experiment.log_is_durable(config.build(adapter="hil")) is False  # emulated drives
+    assert experiment.log_is_durable(SimpleNamespace(adapter="canopen")) is True
     cfg = config.build()
     cfg.task.stop.timeout_s = 0.2
     experiment.run_experiment(cfg, tmp_path / "run")
