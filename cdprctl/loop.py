@@ -22,7 +22,7 @@ from .adapter import Backend
 from .config import RunConfig
 from .errors import Interrupted, SafetyStop
 from .estimation import PoseEstimator
-from .mcaplog import RunLog, pose
+from .runlog import RunLog, pose
 from .model import ControllerModel, controller_model
 from .planclock import PlanClock
 from .safety import SafetyMonitor

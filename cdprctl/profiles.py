@@ -26,12 +26,14 @@ MAX_ITERATIONS = 2e6  # a run longer than this is a typo in timeout_s or dt_s
 SafeLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 SafeDumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+# Finite and within ±1e6: larger magnitudes are no physical quantity of a robot profile, and their squares
+# and products would overflow or make the geometry singular to working precision.
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
 Vec2 = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
 Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
 Pose6 = Annotated[list[FiniteFloat], Field(min_length=6, max_length=6, description="[x, y, z] m, [rx, ry, rz] deg, R = Rx·Ry·Rz")]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, le=1e6, allow_inf_nan=False)]
 
 
 class StrictModel(BaseModel):

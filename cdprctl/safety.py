@@ -14,7 +14,7 @@ import operator
 from typing import Any
 
 from .errors import SafetyStop
-from .mcaplog import RunLog
+from .runlog import RunLog
 from .profiles import SafetySettings, WorkspaceBox
 
 

@@ -16,7 +16,7 @@ import pytest
 from test_hil import COUNTS_PER_M, DT, capture_backends, drives_of, robot_file, rpdos
 
 from cdprctl.errors import AdapterError
-from cdprctl.mcaplog import read_messages
+from cdprctl.runlog import read_messages
 from cdprctl_adapters.canopen.cia402 import State
 from cdprctl_adapters.canopen.drives import interpolation_period, velocity_scale
 
