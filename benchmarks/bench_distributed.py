@@ -5,7 +5,7 @@
 Runs classic and tracking × none, V1, V2 × N seeds (default 5: 30 runs, with
 logs) twice into temporary folders: on 2 local worker processes
 (``run_sweep(jobs=2)``) and on a LocalCluster of 2 worker processes × 1
-thread (``runner=DaskRunner``; cluster start-up timed apart). Both must give
+thread (``executor=DaskExecutor``; cluster start-up timed apart). Both must give
 byte-identical sweep folders. Per back-end: sweep wall time, Σ run wall time
 measured inside the workers, and the overhead per task = (2 × sweep wall −
 Σ run wall) / runs, i.e. the worker time each run costs beyond the run
@@ -49,7 +49,7 @@ def main() -> None:
     from distributed import Client, LocalCluster
 
     from cdprctl import sweep
-    from cdprctl.distributed import DaskRunner
+    from cdprctl.sweep.dask_executor import DaskExecutor
 
     plan = sweep.plan_sweep(seeds=range(args.seeds))
     n = len(plan.runs)
@@ -64,7 +64,7 @@ def main() -> None:
             startup = time.perf_counter() - t0
             client.run(lambda: __import__("cdprctl.experiment"))  # imports on the workers, as a warm cluster has them
             t0 = time.perf_counter()
-            dask = sweep.run_sweep(plan, Path(d) / "dask", runner=DaskRunner(client), jobs=WORKERS)
+            dask = sweep.run_sweep(plan, Path(d) / "dask", executor=DaskExecutor(client))
             dask_wall = time.perf_counter() - t0
         identical = _same(Path(d) / "local", Path(d) / "dask")
         log_mb = sum(p.stat().st_size for p in (Path(d) / "dask").rglob("log.mcap")) / 1e6

@@ -4,22 +4,8 @@ Dask (the ``distributed`` package) is an optional extra, ``pip install
 "cdprctl[dask]"``, imported only when a scheduler is asked for: nothing in
 this module imports it at import time.
 
-Sweeps — one task per run. The task (:func:`run_remote`) runs the experiment
-into a temporary folder on the worker and returns the bytes of its three
-files (``config.yaml``, ``log.mcap``, ``metrics.json``) with the metrics;
-the client writes them into the sweep folder (:func:`write_run_files`), so
-workers need no shared file system and the run folders are byte-identical to
-a local sweep's with the same seeds. :class:`DaskRunner` plugs into
-:func:`cdprctl.sweep.run_sweep` (``runner=``), which plans, resumes (finished
-run folders are skipped) and writes ``summary.csv`` and ``aggregate.csv``
-exactly as for a local sweep.
-
-Failures — a task that raises is retried ``retries`` times (Dask's
-``retries=``); a worker that dies while running a task makes the scheduler
-run it again elsewhere, up to ``distributed.scheduler.allowed-failures``
-times (Dask's default: 3). A run that still fails is recorded ``failed`` with
-the reason and the others go on; running the sweep again on the same folder
-runs only what is missing.
+Sweeps — :class:`cdprctl.sweep.dask_executor.DaskExecutor` runs one task per
+run and uses :func:`connect` and :func:`import_distributed` from here.
 
 Workspace maps — :func:`block_evaluator` returns an evaluator for
 :func:`cdprctl.workspace.compute_map` that splits the poses into blocks, one
@@ -29,24 +15,16 @@ identical to the local one (every pose is computed independently).
 
 from __future__ import annotations
 
-import math
-import os
-import socket
-import tempfile
 import uuid
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 
 from .errors import InputError
-from .experiment import RUN_FILES, atomic_write, clear_run_folder, prepare_out_dir
-from .sweep import FAILED, RunRecord, _execute, error_text
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from distributed import Client
 
-    from .config import RunConfig
     from .workspace import BoundsProfile, PoseResults, RobotModel
 
 #: The optional extra that brings Dask in.
@@ -98,121 +76,6 @@ def total_threads(client: Client) -> int:
     """Worker threads of the cluster (at least 1): the parallelism a sweep reports."""
     info = client.scheduler_info()
     return max(1, sum(int(w.get("nthreads", 1)) for w in info.get("workers", {}).values()))
-
-
-# ------------------------------------------------------------------- sweeps
-
-
-def run_remote(cfg: RunConfig, name: str) -> tuple[tuple[str, dict[str, Any] | None, str, float, float],
-                                                    dict[str, bytes], str]:
-    """Run one experiment on a worker: ``(result, files, where)``; never raises for a failing run.
-
-    ``result`` is :func:`cdprctl.sweep._execute`'s (status, metrics, error,
-    cpu_s, wall_s); ``files`` maps each of :data:`RUN_FILES` that the run
-    wrote to its bytes (a failed run may leave only some); ``where`` is
-    ``host:pid`` of the worker process.
-    """
-    with tempfile.TemporaryDirectory(prefix="cdprctl-run-") as tmp:
-        run_dir = Path(tmp) / name
-        result = _execute(cfg, str(run_dir))
-        files = {f: (run_dir / f).read_bytes() for f in RUN_FILES if (run_dir / f).is_file()}
-    return result, files, f"{socket.gethostname()}:{os.getpid()}"
-
-
-def write_run_files(run_dir: Path, files: dict[str, bytes]) -> None:
-    """Write a run folder from a task's files, as :func:`cdprctl.experiment.run_experiment` leaves it.
-
-    Stale files of an earlier run are removed first; ``metrics.json`` is
-    written last, so a folder interrupted here is not taken as finished.
-    """
-    clear_run_folder(run_dir)
-    for name in RUN_FILES:
-        if name in files:
-            atomic_write(run_dir / name, files[name])
-
-
-def _failed(error: str) -> tuple[str, None, str, float, float]:
-    return FAILED, None, error, math.nan, math.nan
-
-
-class DaskRunner:
-    """Runs a sweep's runs on a Dask cluster: ``run_sweep(plan, out, runner=DaskRunner(client))``.
-
-    One task per run (:func:`run_remote`), submitted with ``retries`` (for a
-    task that raises; a lost worker is handled by the scheduler, see the
-    module doc). At most ``max_in_flight`` tasks are on the cluster at once
-    (default: all). ``where`` maps each run name to the ``host:pid`` that ran
-    it, once it has come back.
-    """
-
-    def __init__(self, client: Client, *, retries: int = DEFAULT_RETRIES, max_in_flight: int | None = None):
-        if retries < 0:
-            raise InputError("must not be negative", field="retries")
-        if max_in_flight is not None and max_in_flight < 1:
-            raise InputError("must be at least 1", field="--jobs")
-        self.client = client
-        self.retries = retries
-        self.max_in_flight = max_in_flight
-        self.where: dict[str, str] = {}
-
-    def __call__(self, todo: list[RunRecord], out_dir: Path, started: Callable[[], None],
-                 finish: Callable[[RunRecord, Any], None]) -> None:
-        """Run ``todo`` (the ``runner`` protocol of :func:`cdprctl.sweep.run_sweep`)."""
-        distributed = import_distributed()
-        from distributed.scheduler import KilledWorker
-
-        # a run folder the client cannot write fails here, with the local sweep's message
-        ready, refused = [], []
-        for rec in todo:
-            try:
-                prepare_out_dir(rec.run.config, out_dir / rec.run.name, force=True)
-                ready.append(rec)
-            except InputError as exc:
-                refused.append((rec, _failed(error_text(exc))))
-        tag = uuid.uuid4().hex[:8]
-        futures: dict[Any, RunRecord] = {}
-        queue = list(reversed(ready))
-        flow = distributed.as_completed()
-
-        def submit() -> None:
-            rec = queue.pop()
-            fut = self.client.submit(run_remote, rec.run.config, rec.run.name, key=f"cdprctl-run-{rec.run.name}-{tag}",
-                                     retries=self.retries, pure=False)
-            futures[fut] = rec
-            flow.add(fut)
-
-        try:
-            for _ in range(min(len(queue), self.max_in_flight or len(queue))):
-                submit()
-            started()
-            for rec, res in refused:
-                finish(rec, res)
-            for fut in flow:
-                rec = futures.pop(fut)
-                try:
-                    res, files, where = fut.result()
-                    self.where[rec.run.name] = where
-                    write_run_files(out_dir / rec.run.name, files)
-                except KilledWorker as exc:
-                    res = _failed(f"worker died while running it: {error_text(exc)}")
-                except Exception as exc:  # noqa: BLE001 - the task raised after its retries, or the write failed
-                    res = _failed(error_text(exc))
-                fut.release()
-                finish(rec, res)
-                if queue:
-                    submit()
-        except BaseException:
-            # Ctrl-C: runs already back still count; the rest stay pending and are cancelled
-            for fut, rec in list(futures.items()):
-                if fut.status == "finished":
-                    try:
-                        res, files, where = fut.result()
-                        write_run_files(out_dir / rec.run.name, files)
-                        finish(rec, res)
-                    except Exception:  # noqa: BLE001 - left pending, run again on resume
-                        pass
-            self.client.cancel(list(futures))
-            raise
 
 
 # ---------------------------------------------------------- workspace maps

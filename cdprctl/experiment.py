@@ -8,13 +8,12 @@ bad input leaves nothing behind.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import math
 import os
 import re
-import signal
 import tempfile
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,38 +80,51 @@ def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False) -> Pa
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError("exists and is not a folder", file=out, field="--out")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise InputError("folder is not empty (holds an earlier run?); use --force to overwrite", file=out, field="--out")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise InputError("folder is not empty (holds an earlier run?); use --force to overwrite", file=out,
+                             field="--out")
+        if not is_replaceable_run_folder(out):
+            raise InputError("is not a run folder (it holds other files than a run's); --force replaces only "
+                             "a run folder", file=out, field="--out")
     return out
 
 
+def _run_folder_entry(path: Path) -> bool:
+    """Whether ``path`` is something a run, its report or its recovery writes in a run folder."""
+    name = path.name
+    return path.is_file() and not path.is_symlink() and (
+        name in STALE_FILES or (name.startswith("fig") and name.endswith(".png"))
+        or (name.startswith(".") and name.endswith(".tmp")))  # an atomic write cut short
+
+
+def is_replaceable_run_folder(path: Path) -> bool:
+    """Whether ``--force`` may replace the folder: it holds a run's files and nothing else."""
+    entries = list(path.iterdir())
+    return any(p.name in RUN_FILES for p in entries) and all(_run_folder_entry(p) for p in entries)
+
+
 @contextlib.contextmanager
-def stop_on_signals() -> Iterator[StopRequest]:
-    """While a run is on, SIGINT, SIGTERM and SIGHUP request a safe stop (exit 130).
+def folder_lock(path: Path, what: str = "run folder") -> Iterator[None]:
+    """Hold an exclusive lock on the folder ``path`` (flock on the folder itself) for the block.
 
-    Only in the main thread (where Python delivers signals); SIGINT only when
-    it has Python's default handler (a sweep's workers ignore it and leave
-    Ctrl-C to the parent). The previous handlers come back afterwards.
+    A second cdprctl process writing into the same folder is refused with an
+    InputError (exit 2) instead of mixing its files with this one's. The lock
+    goes with the process: a killed writer leaves nothing to clean up.
     """
-    req = StopRequest()
-    if threading.current_thread() is not threading.main_thread():
-        yield req
-        return
-
-    def handler(signum: int, _frame: Any) -> None:
-        if req.reason is not None and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        req.reason = req.reason or signal.Signals(signum).name
-
-    sigs = [signal.SIGTERM, signal.SIGHUP]
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-        sigs.append(signal.SIGINT)
-    previous = {sig: signal.signal(sig, handler) for sig in sigs}
     try:
-        yield req
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError as exc:
+        raise InputError(f"cannot open the {what}: {exc.strerror}", file=path, field="--out") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise InputError(f"the {what} is in use by another cdprctl process (locked); "
+                             "wait for it to end or choose another --out", file=path, field="--out") from None
+        yield
     finally:
-        for sig, h in previous.items():
-            signal.signal(sig, h)
+        os.close(fd)  # releases the lock
 
 
 def _json_safe(value: Any) -> Any:
@@ -141,16 +153,22 @@ def clear_run_folder(out_dir: Path) -> None:
 
 
 def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = False,
-                   on_step: Callable[[int, float, float], None] | None = None) -> RunOutcome:
+                   on_step: Callable[[int, float, float], None] | None = None,
+                   stop: StopRequest | None = None) -> RunOutcome:
     """Run ``cfg`` and write its run folder; returns the outcome (raises KeyboardInterrupt after writing it).
 
-    Signals during the run (SIGINT, SIGTERM, SIGHUP) end it with a safe stop;
-    the folder is still written in full, then KeyboardInterrupt is raised.
+    ``stop``, once set (the CLI's entry point sets it on SIGINT, SIGTERM and
+    SIGHUP; a sweep's parent sets its workers'), ends the run with a safe
+    stop: the folder is still written in full, then KeyboardInterrupt is
+    raised. The run folder is locked while the run writes it.
     """
     out_dir = prepare_out_dir(cfg, out, force)
-    with stop_on_signals() as stop:
-        backend = adapter.create(cfg)
-        try:
+    stop = stop if stop is not None else StopRequest()
+    backend = adapter.create(cfg)  # first: a backend that cannot be made leaves no folder behind
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        with folder_lock(out_dir):
+            prepare_out_dir(cfg, out_dir, force)  # again under the lock: another writer may have been first
             clear_run_folder(out_dir)
             config_yaml = cfg.to_yaml()
             atomic_write(out_dir / "config.yaml", config_yaml)
@@ -160,18 +178,20 @@ def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = Fal
                                   "seed": str(cfg.seed), "adapter": cfg.adapter}) as log:
                 backend.attach_log(log)
                 result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
-        finally:
-            backend.close()  # a no-op after the loop's own close; here for failures before the loop
-        metrics = run_metrics(
-            status=result.status, stop_reason=result.stop_reason, controller=cfg.controller,
-            perturbation=cfg.perturbation.name, seed=cfg.seed, adapter=cfg.adapter,
-            iterations=result.iterations, duration_s=result.duration_s, final_error_norm=result.final_error_norm,
-            tag_center_px=result.trace.tag_center_px, desired_center_px=result.desired_center_px,
-            camera_position=result.trace.camera_position, goal_camera_position=result.goal_camera_position,
-            metric_source=result.metric_source, extra={"clipped_commands": result.clipped_commands},
-        )
-        metrics = _json_safe(metrics)
-        atomic_write(out_dir / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+            backend.close()  # a no-op after the loop's own close
+            metrics = run_metrics(
+                status=result.status, stop_reason=result.stop_reason, controller=cfg.controller,
+                perturbation=cfg.perturbation.name, seed=cfg.seed, adapter=cfg.adapter,
+                iterations=result.iterations, duration_s=result.duration_s,
+                final_error_norm=result.final_error_norm, tag_center_px=result.trace.tag_center_px,
+                desired_center_px=result.desired_center_px, camera_position=result.trace.camera_position,
+                goal_camera_position=result.goal_camera_position, metric_source=result.metric_source,
+                extra={"clipped_commands": result.clipped_commands},
+            )
+            metrics = _json_safe(metrics)
+            atomic_write(out_dir / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+    finally:
+        backend.close()  # for failures before the loop; idempotent
     outcome = RunOutcome(out_dir, metrics, result)
     if result.interrupted or stop:
         raise KeyboardInterrupt

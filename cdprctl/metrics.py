@@ -33,7 +33,7 @@ def run_metrics(*, status: str, stop_reason: str, controller: str, perturbation:
     """The ``metrics.json`` document of a run (DESIGN §8)."""
     tag_center_px = np.asarray(tag_center_px, dtype=float)
     camera_position = np.asarray(camera_position, dtype=float)
-    if len(tag_center_px):
+    if len(tag_center_px) >= 2:  # one sample (a run aborted at its first iteration) deviates from nothing
         img = deviation(tag_center_px, tag_center_px[0], desired_center_px)
         cam = deviation(camera_position, camera_position[0], goal_camera_position)
     else:

@@ -17,7 +17,6 @@ from the logs. A damaged or missing log or metrics file is listed under
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,10 +25,12 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import InputError
-from .experiment import RUN_FILES, atomic_write, sanitize
-from .mcapwriter import MAGIC as MCAP_MAGIC
+from .experiment import atomic_write, sanitize
 from .metrics import distance_to_segment
-from .sweep import FAILED, METRICS, PAPER_GROUPS, PENDING, SUMMARY, aggregate, ratios, read_summary
+from .runcheck import check_log, check_run, is_run_folder
+from .sweep.paper import METRICS, PAPER_GROUPS
+from .sweep.status import FAILED, PENDING
+from .sweep.tables import SUMMARY, aggregate, ratios, read_summary
 
 REPORT = "report.md"
 FIG7 = "fig7_deviations.png"
@@ -72,46 +73,6 @@ class Report:
 # ------------------------------------------------------------------- reading
 
 
-def is_run_folder(path: Path) -> bool:
-    """Whether ``path`` looks like a run folder (holds any of config.yaml, metrics.json, log.mcap)."""
-    return path.is_dir() and any((path / f).exists() for f in RUN_FILES)
-
-
-def check_log(path: Path, iterations: int | None = None) -> str | None:
-    """A cheap integrity check of a run's log: None when it looks whole, else what is wrong.
-
-    Reads the footer and the summary only (no messages): a truncated file has
-    neither; a log with fewer ``/sim/truth`` samples than the run's
-    iterations + 1 is incomplete.
-    """
-    from mcap.reader import make_reader
-
-    if not path.is_file():
-        return "log.mcap is missing"
-    try:
-        with open(path, "rb") as f:
-            f.seek(0, 2)
-            size = f.tell()
-            if size < 2 * len(MCAP_MAGIC):
-                return f"log.mcap is damaged ({size} bytes, too short for an MCAP file)"
-            f.seek(size - len(MCAP_MAGIC))
-            if f.read() != MCAP_MAGIC:
-                return "log.mcap is damaged (no MCAP end marker: truncated?)"
-            f.seek(0)
-            summary = make_reader(f).get_summary()
-    except Exception as exc:  # noqa: BLE001 - any reader failure means the file is unusable
-        return f"log.mcap is damaged ({type(exc).__name__}: {' '.join(str(exc).split())})"
-    if summary is None or summary.statistics is None:
-        return "log.mcap is damaged (no summary section)"
-    if iterations is not None:
-        counts = summary.statistics.channel_message_counts
-        truth = [cid for cid, ch in summary.channels.items() if ch.topic == "/sim/truth"]
-        n = sum(counts.get(cid, 0) for cid in truth)
-        if truth and n and n != iterations + 1:
-            return f"log.mcap is incomplete ({n} truth samples for {iterations} iterations)"
-    return None
-
-
 def load_trajectory(run_dir: Path) -> Trajectory:
     """Read a run's log and config into a :class:`Trajectory`; raises ValueError if unusable."""
     from . import se3
@@ -149,32 +110,35 @@ def load_trajectory(run_dir: Path) -> Trajectory:
 
 
 def _row_from_run(run_dir: Path, name: str) -> tuple[dict[str, Any], str | None]:
-    """A summary-like row from a run folder's metrics.json (and what is wrong with it, if anything)."""
+    """A summary-like row from a run folder (and what is wrong with it, if anything).
+
+    The run's files are checked as a sweep's resume checks them
+    (:func:`cdprctl.runcheck.check_run`); controller, perturbation and seed
+    come from config.yaml when metrics.json does not hold them (a killed run).
+    """
     row: dict[str, Any] = {"run": name, "controller": "?", "perturbation": "?", "seed": -1, "status": FAILED,
                            **{c: None for c in METRICS}, "iterations": None, "duration_s": None,
                            "final_error_norm": None, "stop_reason": "", "error": ""}
-    try:
-        m = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
-        if not isinstance(m, dict):
-            raise ValueError("not a JSON object")
-    except FileNotFoundError:
-        return row, "metrics.json is missing (the run did not finish)"
-    except (OSError, ValueError) as exc:
-        return row, f"metrics.json is damaged ({exc})"
-    row.update(controller=m.get("controller", "?"), perturbation=m.get("perturbation", "?"),
-               seed=m.get("seed", -1), status=m.get("status", "?"), iterations=m.get("iterations"),
-               duration_s=m.get("duration_s"), final_error_norm=m.get("final_error_norm"),
-               stop_reason=m.get("stop_reason", ""))
-    for col, (key, stat) in METRICS.items():
-        row[col] = (m.get(key) or {}).get(stat)
-    return row, None
+    check = check_run(run_dir)
+    if check.config is not None:
+        cfg = check.config
+        row.update(controller=cfg.controller, perturbation=cfg.perturbation.name, seed=cfg.seed)
+    m = check.metrics
+    if m is not None:
+        row.update(controller=m["controller"], perturbation=m["perturbation"], seed=m["seed"], status=m["status"],
+                   iterations=m["iterations"], duration_s=m["duration_s"], final_error_norm=m["final_error_norm"],
+                   stop_reason=m["stop_reason"])
+        for col, (key, stat) in METRICS.items():
+            row[col] = m[key][stat]
+    return row, check.problem
 
 
 def collect(path: Path) -> tuple[str, list[dict[str, Any]], list[str], dict[str, str]]:
     """Find the runs under ``path``: (kind, rows, setting columns, problems by run name).
 
     ``kind`` is ``run`` for a run folder, ``sweep`` for a folder with a
-    summary.csv, ``runs`` for a folder of run folders.
+    summary.csv, ``runs`` for a folder of run folders. Every run folder gets
+    the same check (:func:`cdprctl.runcheck.check_run`), whatever the kind.
     """
     path = Path(path)
     if not path.exists():
@@ -190,6 +154,15 @@ def collect(path: Path) -> tuple[str, list[dict[str, Any]], list[str], dict[str,
     if (path / SUMMARY).is_file():
         rows, settings = read_summary(path / SUMMARY)
         kind = "sweep"
+        for row in rows:
+            if row["status"] == FAILED:
+                problems[row["run"]] = f"the run failed: {row.get('error') or 'no metrics'}"
+            elif row["status"] == PENDING:
+                problems[row["run"]] = "not run yet (interrupted sweep)"
+            else:
+                problem = check_run(path / row["run"]).problem
+                if problem:
+                    problems[row["run"]] = problem
     else:
         rows, settings, kind = [], [], "runs"
         for sub in sorted(p for p in path.iterdir() if is_run_folder(p)):
@@ -200,19 +173,6 @@ def collect(path: Path) -> tuple[str, list[dict[str, Any]], list[str], dict[str,
     if not rows:
         raise InputError("no runs here (neither a run folder, nor a sweep folder with summary.csv, "
                          "nor a folder of run folders)", file=path)
-    for row in rows:
-        if row["run"] in problems:
-            continue
-        if row["status"] == FAILED:
-            problems[row["run"]] = f"the run failed: {row.get('error') or 'no metrics'}"
-            continue
-        if row["status"] == PENDING:
-            problems[row["run"]] = "not run yet (interrupted sweep)"
-            continue
-        run_dir = path if kind == "run" else path / row["run"]
-        problem = check_log(run_dir / "log.mcap", row.get("iterations"))
-        if problem:
-            problems[row["run"]] = problem
     return kind, rows, settings, problems
 
 
@@ -468,7 +428,8 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
     out_dir.mkdir(parents=True, exist_ok=True)
     figures: list[Path] = []
     ok_rows = [r for r in rows if r["status"] not in (FAILED, PENDING)]
-    agg = aggregate(rows, settings)
+    # a run whose controller or perturbation is unknown (no readable metrics or config) joins no group
+    agg = aggregate([r for r in rows if "?" not in (r["controller"], r["perturbation"])], settings)
     seeds = sorted({r["seed"] for r in ok_rows})
 
     lines = [f"# cdprctl report: {path.name or path}", ""]
@@ -546,5 +507,5 @@ def _seed_text(seeds: Sequence[int]) -> str:
     return ", ".join(map(str, seeds)) or "none"
 
 
-__all__ = ["Report", "Trajectory", "check_log", "collect", "load_trajectory", "plot_deviations",
+__all__ = ["Report", "Trajectory", "check_log", "collect", "is_run_folder", "load_trajectory", "plot_deviations",
            "plot_trajectories", "write_report"]

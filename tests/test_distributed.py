@@ -15,6 +15,7 @@ import cloudpickle  # noqa: E402 - a dependency of distributed
 
 from cdprctl import distributed as cd  # noqa: E402
 from cdprctl import sweep, workspace  # noqa: E402
+from cdprctl.sweep.dask_executor import DaskExecutor  # noqa: E402
 
 # the worker-killing helper below is sent to the workers by value: they cannot import this test module
 cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -23,18 +24,19 @@ MATRIX = dict(controllers=["classic", "tracking"], perturbations=["none", "V1"],
 GRID = "-0.3:0.3:4,-0.3:0.3:3,0.3:0.9:3"
 
 
-def _cluster(**config):
+def _cluster(scratch: Path, **config):
+    """A LocalCluster whose scratch (worker folders, the runs' temporary folders) is under ``scratch``."""
     import dask
 
-    with dask.config.set(config):
+    with dask.config.set({"temporary-directory": str(scratch), **config}):
         return distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                         dashboard_address="127.0.0.1:0")
 
 
 @pytest.fixture(scope="module")
-def cluster():
+def cluster(tmp_path_factory):
     """A two-worker LocalCluster on loopback and a client of it."""
-    with _cluster() as c, distributed.Client(c) as client:
+    with _cluster(tmp_path_factory.mktemp("dask")) as c, distributed.Client(c) as client:
         yield c, client
 
 
@@ -58,8 +60,8 @@ def same_tree(a: Path, b: Path) -> list[str]:
 def test_sweep_on_the_cluster_is_byte_identical_to_local(cluster, local_sweep, tmp_path):
     _, client = cluster
     out = tmp_path / "s"
-    runner = cd.DaskRunner(client)
-    result = sweep.run_sweep(sweep.plan_sweep(**MATRIX), out, runner=runner, jobs=2)
+    runner = DaskExecutor(client)
+    result = sweep.run_sweep(sweep.plan_sweep(**MATRIX), out, executor=runner, jobs=2)
     assert result.count("converged") == 8
     assert (out / "classic-V1-s1" / "log.mcap").stat().st_size > 1000
     assert same_tree(local_sweep, out) == []
@@ -67,7 +69,7 @@ def test_sweep_on_the_cluster_is_byte_identical_to_local(cluster, local_sweep, t
     pids = {w.rsplit(":", 1)[1] for w in runner.where.values()}
     assert len(runner.where) == 8 and str(os.getpid()) not in pids and len(pids) == 2
     # resuming on the cluster skips every finished run
-    again = sweep.run_sweep(sweep.plan_sweep(**MATRIX), out, runner=cd.DaskRunner(client))
+    again = sweep.run_sweep(sweep.plan_sweep(**MATRIX), out, executor=DaskExecutor(client))
     assert (again.executed, again.skipped) == (0, 8)
     assert same_tree(local_sweep, out) == []
 
@@ -79,7 +81,7 @@ def test_a_run_folder_the_client_cannot_write_is_recorded_failed(cluster, tmp_pa
     (out / "sweep.json").write_text("{}")
     (out / "tracking-none-s0").write_text("in the way")
     plan = sweep.plan_sweep(controllers=["classic", "tracking"], perturbations=["none"], seeds=[0])
-    result = sweep.run_sweep(plan, out, runner=cd.DaskRunner(client))
+    result = sweep.run_sweep(plan, out, executor=DaskExecutor(client))
     status = {r.run.name: r for r in result.records}
     assert status["tracking-none-s0"].status == "failed"
     assert "InputError" in status["tracking-none-s0"].error and "not a folder" in status["tracking-none-s0"].error
@@ -88,17 +90,17 @@ def test_a_run_folder_the_client_cannot_write_is_recorded_failed(cluster, tmp_pa
 
 def _die_on_next_run(marker: str) -> None:
     """In one worker: the next run kills the worker process mid-run (once, marked by a file)."""
-    import cdprctl.distributed as mod
+    import cdprctl.sweep.dask_executor as mod
 
-    real = mod._execute
+    real = mod.execute_run
 
-    def dying(cfg, out_dir):
+    def dying(cfg, out_dir, stop=None):
         if not os.path.exists(marker):
-            Path(marker).write_text(out_dir)
+            Path(marker).write_text(str(out_dir))
             os._exit(1)  # the worker process dies: no result, no goodbye
-        return real(cfg, out_dir)
+        return real(cfg, out_dir, stop)
 
-    mod._execute = dying
+    mod.execute_run = dying
 
 
 def _arm_one_worker(client, marker: Path) -> str:
@@ -112,8 +114,9 @@ def test_a_worker_lost_mid_sweep_is_retried(cluster, local_sweep, tmp_path):
     marker = tmp_path / "died"
     _arm_one_worker(client, marker)
     out = tmp_path / "s"
-    result = sweep.run_sweep(sweep.plan_sweep(**MATRIX), out, runner=cd.DaskRunner(client))
+    result = sweep.run_sweep(sweep.plan_sweep(**MATRIX), out, executor=DaskExecutor(client))
     assert marker.exists()  # a worker died in the middle of a run ...
+    assert Path(marker.read_text()).is_relative_to(tmp_path.parent)  # in Dask's scratch, not the system's temp
     assert result.count("converged") == 8  # ... and the scheduler ran it again on a worker alive
     assert same_tree(local_sweep, out) == []
     client.wait_for_workers(2, timeout=30)  # the nanny restarts the dead worker for the tests after
@@ -123,16 +126,16 @@ def test_a_worker_lost_without_allowed_failures_is_recorded_failed_and_resumed(l
     marker = tmp_path / "died"
     out = tmp_path / "s"
     plan = sweep.plan_sweep(**MATRIX)
-    with _cluster(**{"distributed.scheduler.allowed-failures": 0}) as c, distributed.Client(c) as client:
+    with _cluster(tmp_path / "dask", **{"distributed.scheduler.allowed-failures": 0}) as c, distributed.Client(c) as client:
         _arm_one_worker(client, marker)
-        first = sweep.run_sweep(plan, out, runner=cd.DaskRunner(client))
+        first = sweep.run_sweep(plan, out, executor=DaskExecutor(client))
         failed = [r for r in first.records if r.status == "failed"]
         assert marker.exists() and len(failed) >= 1
         assert all("worker died while running it: KilledWorker" in r.error for r in failed)
         assert first.count("converged") == 8 - len(failed)  # the others are not lost
         assert all(not (out / r.run.name / "metrics.json").exists() for r in failed)
         client.wait_for_workers(2, timeout=30)
-        again = sweep.run_sweep(plan, out, runner=cd.DaskRunner(client))
+        again = sweep.run_sweep(plan, out, executor=DaskExecutor(client))
     assert (again.executed, again.skipped) == (len(failed), 8 - len(failed))
     assert again.count("converged") == 8
     assert same_tree(local_sweep, out) == []

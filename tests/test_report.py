@@ -6,6 +6,7 @@ import csv
 import json
 import re
 import shutil
+import signal
 import struct
 import sys
 from pathlib import Path
@@ -15,7 +16,7 @@ import pytest
 
 from cdprctl import config, experiment, sweep
 from cdprctl.cli.app import main
-from cdprctl.report import check_log, load_trajectory, write_report
+from cdprctl.report import check_log, collect, load_trajectory, write_report
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -135,3 +136,84 @@ def test_no_runs_exits_2(tmp_path, monkeypatch, capsys, make):
     assert info.value.code == 2
     assert len(err.strip().splitlines()) == 1 and str(target) in err
     assert not (target / "report.md").exists()
+
+
+def test_a_signal_interrupted_run_is_whole_in_every_report(tmp_path):
+    """An interrupted loop writes one truth sample per iteration (not one more): not damaged, for RUN and FOLDER."""
+    from conftest import interrupt_run
+
+    runs = tmp_path / "runs"
+    out = runs / "r"
+    code, err = interrupt_run(["--realtime"], out, 0.5, signal.SIGTERM)
+    assert code == 130, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "aborted" and m["stop_reason"] == "interrupted by SIGTERM" and m["iterations"] > 0
+    assert check_log(out / "log.mcap", m["iterations"], aborted=True) is None
+    assert "incomplete" in check_log(out / "log.mcap", m["iterations"] + 1, aborted=True)
+    for target in (out, runs):
+        rep = write_report(target, tmp_path / f"rep-{target.name}")
+        assert rep.problems == {}, rep.problems
+        assert md_table(rep.report_path.read_text(), "Runs")[0]["log"] == "ok"
+
+
+def test_report_on_one_run_folder_checks_its_log(tmp_path):
+    out = experiment.run_experiment(config.build(controller="classic", seed=0), tmp_path / "run")
+    data = out.log_path.read_bytes()
+    out.log_path.write_bytes(data[: len(data) // 2])
+    rep = write_report(out.out_dir, tmp_path / "rep")
+    assert "log.mcap is damaged" in rep.problems["run"]
+    assert md_table(rep.report_path.read_text(), "Runs")[0]["log"] == "**problem**"
+
+
+@pytest.mark.parametrize("damage, problem", [
+    (lambda d: (d / "metrics.json").write_text(
+        (d / "metrics.json").read_text().replace('"iterations": ', '"iterations": "x", "_": ')),
+     "metrics.json is damaged (iterations is not a non-negative integer)"),
+    (lambda d: (d / "metrics.json").write_text("[1, 2]"), "metrics.json is damaged (not a JSON object)"),
+    (lambda d: (d / "config.yaml").write_text((d / "config.yaml").read_text().replace("seed: 0", "seed: zero")),
+     "config.yaml is damaged"),
+    (lambda d: (d / "config.yaml").write_text((d / "config.yaml").read_text().replace("seed: 0", "seed: 4")),
+     "metrics.json and config.yaml disagree on seed"),
+])
+def test_wrong_typed_or_disagreeing_files_are_problems(tmp_path, damage, problem):
+    out = experiment.run_experiment(config.build(controller="classic", seed=0), tmp_path / "run")
+    damage(out.out_dir)
+    for target in (out.out_dir, tmp_path):
+        rep = write_report(target, tmp_path / "rep")
+        assert problem in rep.problems["run"], rep.problems
+
+
+def test_a_killed_run_keeps_its_group_from_config_yaml(tmp_path):
+    """No metrics.json (killed): controller and seed come from config.yaml, and no '?' group row appears."""
+    for c in ("classic", "tracking"):
+        experiment.run_experiment(config.build(controller=c, perturbation="V1", seed=2), tmp_path / f"{c}")
+    (tmp_path / "tracking" / "metrics.json").unlink()
+    rep = write_report(tmp_path, tmp_path / "rep")
+    text = rep.report_path.read_text()
+    row = {r["run"]: r for r in md_table(text, "Runs")}["tracking"]
+    assert (row["controller"], row["perturbation"], row["seed"]) == ("tracking", "V1", "2")
+    assert "metrics.json is missing" in rep.problems["tracking"]
+    groups = md_table(text, "Deviations by group")
+    assert [(g["controller"], g["perturbation"]) for g in groups] == [("classic", "V1"), ("tracking", "V1")]
+    (tmp_path / "tracking" / "config.yaml").unlink()  # nothing says what it was: it joins no group
+    groups = md_table(write_report(tmp_path, tmp_path / "rep").report_path.read_text(), "Deviations by group")
+    assert [(g["controller"], g["perturbation"]) for g in groups] == [("classic", "V1")]
+
+
+def test_a_run_aborted_at_its_first_iteration_has_no_deviations(tmp_path):
+    """One sample deviates from nothing: null deviations, left out of the group means."""
+    cfg = config.build(controller="classic", seed=0)
+    box = cfg.robot.workspace  # a box that the start is outside of
+    box.min_m = [box.min_m[0] - 10.0, box.min_m[1], box.min_m[2]]
+    box.max_m = [box.max_m[0] - 10.0, box.max_m[1], box.max_m[2]]
+    out = experiment.run_experiment(cfg, tmp_path / "a")
+    assert out.metrics["status"] == "aborted" and "workspace box" in out.metrics["stop_reason"]
+    assert out.metrics["iterations"] == 0
+    assert out.metrics["image_deviation_px"] == {"max": None, "mean": None}
+    assert out.metrics["camera_deviation_m"] == {"max": None, "mean": None}
+    good = experiment.run_experiment(config.build(controller="classic", seed=0), tmp_path / "b")
+    assert collect(tmp_path / "a")[3] == {}  # whole: an aborted run with one sample
+    rows = [collect(tmp_path / d)[1][0] for d in ("a", "b")]
+    (agg,) = sweep.aggregate(rows, [])
+    assert agg["ok"] == 2
+    assert agg["image_dev_max_px_mean"] == good.metrics["image_deviation_px"]["max"]

@@ -165,8 +165,10 @@ def test_a_signal_mid_run_is_a_safe_stop_at_the_next_period(tmp_path):
         if k == 20:
             os.kill(os.getpid(), signal.SIGTERM)  # the handler only sets the stop request
 
-    with pytest.raises(KeyboardInterrupt):
-        experiment.run_experiment(cfg, tmp_path / "run", on_step=on_step)
+    from cdprctl.cli.signals import handle_signals, stop_request
+
+    with handle_signals(), stop_request() as stop, pytest.raises(KeyboardInterrupt):  # as the CLI's entry point
+        experiment.run_experiment(cfg, tmp_path / "run", on_step=on_step, stop=stop)
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["status"] == "aborted" and m["stop_reason"] == "interrupted by SIGTERM"
     assert m["iterations"] == 21  # stopped at the start of the next period, nothing cut in half

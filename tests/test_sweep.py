@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from cdprctl import config, experiment, sweep
+from cdprctl.errors import InputError
 
 SMALL = dict(controllers=["classic", "tracking"], perturbations=["none", "V1"], seeds=[0, 1],
              sets=["task.tracking.t_full_s=6,9"])
@@ -108,14 +109,16 @@ def test_a_failing_run_is_recorded_and_the_sweep_completes(tmp_path):
 
 
 def test_an_exception_in_process_is_recorded(tmp_path, monkeypatch):
-    real = sweep.run_experiment
+    from cdprctl.sweep import execute
+
+    real = execute.run_experiment
 
     def flaky(cfg, out, **kw):
         if cfg.seed == 1:
             raise RuntimeError("winch on fire\nsecond line")
         return real(cfg, out, **kw)
 
-    monkeypatch.setattr(sweep, "run_experiment", flaky)
+    monkeypatch.setattr(execute, "run_experiment", flaky)
     plan = sweep.plan_sweep(controllers=["classic"], perturbations=["none"], seeds=[0, 1, 2])
     result = sweep.run_sweep(plan, tmp_path / "s", jobs=1)
     assert [r.status for r in result.records] == ["converged", "failed", "converged"]
@@ -200,3 +203,137 @@ def test_aggregate_statistics_against_the_statistics_module():
         assert tracking[f"{col}_max"] == max(xs)
     assert classic["ok"] == 1 and classic["image_dev_max_px_mean"] == 7.0
     assert math.isnan(classic["image_dev_max_px_std"])  # one run: no sample std
+
+
+@pytest.mark.parametrize("what", ["sweep", "run"])
+def test_a_second_writer_of_a_locked_folder_is_refused(cli, tmp_path, what):
+    """While one process writes a sweep or run folder (it holds the lock), another is refused, exit 2."""
+    out = tmp_path / "x"
+    out.mkdir()
+    if what == "sweep":
+        (out / "sweep.json").write_text("{}")
+        args = ["sweep", "-q", "--out", out, "--controller", "classic", "-p", "none", "--seeds", "0"]
+    else:
+        args = ["run", "--out", out]
+    with experiment.folder_lock(out, f"{what} folder"):
+        code, _, err = cli(*args)
+    assert code == 2, err
+    assert len(err.strip().splitlines()) == 1 and "in use by another cdprctl process" in err and str(out) in err
+    assert sorted(p.name for p in out.iterdir()) == (["sweep.json"] if what == "sweep" else [])
+    code, _, err = cli(*args)  # once the other writer is gone
+    assert code == 0, err
+
+
+def test_a_sweeps_run_folder_locked_by_another_writer_fails_that_run(tmp_path):
+    plan = sweep.plan_sweep(controllers=["classic"], perturbations=["none"], seeds=[0, 1])
+    out = tmp_path / "s"
+    (out / "classic-none-s1").mkdir(parents=True)
+    (out / "sweep.json").write_text("{}")
+    with experiment.folder_lock(out / "classic-none-s1"):
+        result = sweep.run_sweep(plan, out, jobs=1)
+    assert [r.status for r in result.records] == ["converged", "failed"]
+    assert "in use by another cdprctl process" in result.records[1].error
+
+
+def test_reversed_seed_range_and_equal_values_are_refused(cli, tmp_path):
+    with pytest.raises(InputError, match="reversed range"):
+        sweep.parse_seeds("0,9-5")
+    assert sweep.parse_seeds("0,5-9") == [0, 5, 6, 7, 8, 9]
+    out = tmp_path / "s"
+    code, _, err = cli("sweep", "-q", "--out", out, "--seeds", "0,9-5")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--seeds: '9-5' is a reversed range" in err, err
+    code, _, err = cli("sweep", "-q", "--out", out, "--seeds", "0", "--set", "task.tracking.t_full_s=9,9.0,9e0")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "'9' and '9.0' are the same value" in err and not out.exists()
+
+
+def test_huge_matrices_are_refused_before_anything_is_built(cli, tmp_path):
+    out = tmp_path / "s"
+    code, _, err = cli("sweep", "-q", "--out", out, "--seeds", "0-999999999")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "1,000,000,000 runs planned" in err and "limit of 10,000" in err and "--max-runs" in err
+    code, _, err = cli("sweep", "-q", "--out", out, "--repeat", "1000000000")
+    assert code == 2 and "6,000,000,000 runs planned" in err, err
+    code, _, err = cli("sweep", "-q", "--out", out, "--seeds", "0-99", "--set", "task.tracking.t_full_s=6,9",
+                       "--controller", "tracking", "-p", "none", "--max-runs", "100")
+    assert code == 2 and "200 runs planned" in err and "limit of 100" in err, err
+    assert not out.exists()
+    plan = sweep.plan_sweep(controllers=["tracking"], perturbations=["none"], seeds=range(150), max_runs=150)
+    assert len(plan.runs) == 150
+
+
+def test_jobs_are_capped_at_the_cores_and_the_runs(tmp_path):
+    plan = sweep.plan_sweep(controllers=["classic"], perturbations=["none"], seeds=[0, 1])
+    result = sweep.run_sweep(plan, tmp_path / "s", jobs=100000)
+    assert result.jobs == min(2, sweep.default_jobs())
+    assert result.count("converged") == 2
+
+
+def test_robot_settings_are_sweep_axes(cli, tmp_path):
+    out = tmp_path / "s"
+    code, stdout, err = cli("sweep", "-q", "--out", out, "--controller", "classic", "-p", "V1", "--seeds", "0",
+                            "--set", "robot.cables.winch_lag_s=0.05,0.2", "--report")
+    assert code == 0, err
+    summary = rows(out / "summary.csv")
+    assert [r["robot.cables.winch_lag_s"] for r in summary] == ["0.05", "0.2"]
+    assert [r["run"] for r in summary] == ["classic-V1-winch_lag_s0.05-s0", "classic-V1-winch_lag_s0.2-s0"]
+    assert summary[0]["image_dev_max_px"] != summary[1]["image_dev_max_px"]  # the lag changes the run
+    for r, lag in zip(summary, (0.05, 0.2)):
+        cfg = config.load_run_config(out / r["run"] / "config.yaml")
+        assert cfg.robot.cables.winch_lag_s == lag
+    agg = rows(out / "aggregate.csv")
+    assert [a["robot.cables.winch_lag_s"] for a in agg] == ["0.05", "0.2"]
+    assert "winch_lag_s" in stdout
+    report = (out / "report.md").read_text()
+    assert "swept settings: robot.cables.winch_lag_s" in report
+    # checked before any run, like the task keys
+    bad = tmp_path / "bad"
+    for spec, message in [("robot.cables.winch_lag_s=0.1,-1", "robot.cables.winch_lag_s"),
+                          ("robot.cables.nope=1", "unknown robot setting 'robot.cables.nope'"),
+                          ("robot.adapters.sim.nope=1", "unknown robot setting 'robot.adapters.sim.nope'")]:
+        code, _, err = cli("sweep", "-q", "--out", bad, "--seeds", "0", "--set", spec)
+        assert code == 2 and len(err.strip().splitlines()) == 1 and message in err, (spec, err)
+    assert not bad.exists()
+
+
+def test_resume_reruns_runs_whose_files_are_not_whole(tmp_path):
+    """Intact metrics.json beside a damaged log, wrong types, a foreign config: not done, run again."""
+    plan = sweep.plan_sweep(controllers=["classic"], perturbations=["none"], seeds=[0, 1, 2, 3])
+    out = tmp_path / "s"
+    sweep.run_sweep(plan, out, jobs=1)
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    log = out / "classic-none-s0" / "log.mcap"
+    log.write_bytes(log.read_bytes()[:-100])
+    m = out / "classic-none-s1" / "metrics.json"
+    m.write_text(m.read_text().replace('"iterations": ', '"iterations": "many", "was": '))
+    m = out / "classic-none-s2" / "metrics.json"
+    m.write_text(m.read_text().replace('"seed": 2', '"seed": 7'))
+    again = sweep.run_sweep(plan, out, jobs=1)
+    assert sorted(r.run.name for r in again.records if not r.skipped) == [
+        "classic-none-s0", "classic-none-s1", "classic-none-s2"]
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before  # run again, byte-identical
+
+
+def test_force_replaces_only_a_run_folder(cli, tmp_path):
+    run_dir = tmp_path / "r"
+    code, _, err = cli("run", "--controller", "classic", "--out", run_dir)
+    assert code == 0, err
+    code, _, err = cli("report", run_dir)
+    assert code == 0 and (run_dir / "report.md").exists() and list(run_dir.glob("fig*.png")), err
+    code, _, err = cli("run", "--controller", "classic", "--out", run_dir, "--force")  # a run folder, reported
+    assert code == 0, err
+    assert sorted(p.name for p in run_dir.iterdir()) == ["config.yaml", "log.mcap", "metrics.json"]
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "config.yaml").write_text("my notes\n")
+    (mine / "thesis.tex").write_text("chapter 1\n")
+    sweep_dir = tmp_path / "s"
+    code, _, err = cli("sweep", "-q", "--out", sweep_dir, "--controller", "classic", "-p", "none", "--seeds", "0")
+    assert code == 0, err
+    for target in (mine, sweep_dir):
+        files = {p: p.read_bytes() for p in target.rglob("*") if p.is_file()}
+        code, _, err = cli("run", "--out", target, "--force")
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        assert "is not a run folder" in err and str(target) in err
+        assert {p: p.read_bytes() for p in target.rglob("*") if p.is_file()} == files

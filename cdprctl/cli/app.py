@@ -1,7 +1,7 @@
 """The ``cdprctl`` root command and the console entry point.
 
 :func:`main` is the one place where errors become messages and exit codes
-(DESIGN §8): 0 done; 1 the experiment ended badly; 2 bad input (usage,
+(DESIGN §8), and where signals are handled (:mod:`cdprctl.cli.signals`): 0 done; 1 the experiment ended badly; 2 bad input (usage,
 profile, file) as one line without traceback; 130 interrupted. Set
 ``CDPRCTL_DEBUG=1`` to see the traceback as well.
 
@@ -30,6 +30,7 @@ from . import vision as vision_cli
 from . import workspace as workspace_cli
 from . import sweep as sweep_cli
 from .options import typer_factory
+from .signals import handle_signals
 
 try:  # recent typer vendors click as typer._click; older releases use click itself
     from typer._click import exceptions as click_exceptions
@@ -107,7 +108,8 @@ def run_app(argv: Sequence[str] | None = None) -> int:
     """Run the CLI on ``argv`` (default ``sys.argv[1:]``) and return the exit code; never raises."""
     args = list(sys.argv[1:] if argv is None else argv)
     try:
-        rv = app(args=args, prog_name=PROG, standalone_mode=False)
+        with handle_signals():  # the one place that handles SIGINT, SIGTERM and SIGHUP
+            rv = app(args=args, prog_name=PROG, standalone_mode=False)
     except CdprctlError as exc:
         return _fail(f"error: {_one_line(str(exc))}", exc.exit_code, exc)
     except NoArgsIsHelpError as exc:
@@ -129,7 +131,6 @@ def run_app(argv: Sequence[str] | None = None) -> int:
         return _fail(f"internal error: {type(exc).__name__}: {_one_line(str(exc))}{hint}", 1, exc)
     # click returns an Exit's code in non-standalone mode; a command's own return value otherwise
     return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
-
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -24,6 +24,7 @@ from .options import (
     YesOpt,
     fmt_number,
 )
+from .signals import stop_request
 from .vision import RenderOpt, apply_render
 
 EXIT_CODES = {"converged": 0, "timeout": 1, "aborted": 1}
@@ -75,7 +76,9 @@ def run(
     out_dir = prepare_out_dir(cfg, out, force)
     _confirm_motion(cfg, yes)
     try:
-        outcome = run_experiment(cfg, out_dir, force=force, on_step=_progress() if not json_ else None)
+        with stop_request() as stop:
+            outcome = run_experiment(cfg, out_dir, force=force, on_step=_progress() if not json_ else None,
+                                     stop=stop)
     except KeyboardInterrupt:
         _clear_progress()
         if (out_dir / "config.yaml").exists():

@@ -32,12 +32,20 @@ SeedsOpt = Annotated[
 SetOpt = Annotated[
     Optional[list[str]],
     typer.Option("--set", metavar="task.KEY=V1,V2,...",
-                 help="Sweep a task setting over values, e.g. --set task.tracking.t_full_s=6,9,15 "
-                      "(values read as YAML; repeat for a product of axes). Checked before any run."),
+                 help="Sweep a task or robot setting over values, e.g. --set task.tracking.t_full_s=6,9,15 "
+                      "or --set robot.cables.winch_lag_s=0.05,0.2 (values read as YAML; repeat for a "
+                      "product of axes). Checked before any run."),
 ]
 JobsOpt = Annotated[
     Optional[int],
-    typer.Option("--jobs", "-j", metavar="N", min=1, help="Worker processes. Default: the number of cores."),
+    typer.Option("--jobs", "-j", metavar="N", min=1,
+                 help="Worker processes (at most the cores and the runs to do), or with --scheduler the runs "
+                      "on the cluster at once. Default: the number of cores."),
+]
+MaxRunsOpt = Annotated[
+    Optional[int],
+    typer.Option("--max-runs", metavar="N", min=1,
+                 help="Refuse a matrix of more runs than this (checked before anything runs). Default: 10000."),
 ]
 SweepOutOpt = Annotated[
     Optional[Path],
@@ -68,6 +76,7 @@ def sweep(
     scheduler: SchedulerOpt = None,
     quiet: QuietOpt = False,
     report: ReportOpt = False,
+    max_runs: MaxRunsOpt = None,
 ) -> None:
     """Run a matrix of simulated experiments: controllers x perturbations x settings x seeds.
 
@@ -81,29 +90,31 @@ def sweep(
     """
     from .. import sweep as lib
     from ..errors import InputError
+    from .signals import stop_request
 
+    limit = max_runs or lib.MAX_RUNS
     if repeat is not None and seeds is not None:
         raise InputError("give --repeat or --seeds, not both", field="--repeat, --seeds")
-    seed_list = lib.parse_seeds(seeds) if seeds is not None else list(range(repeat or lib.DEFAULT_REPEAT))
+    seed_list = lib.parse_seeds(seeds, limit) if seeds is not None else range(repeat or lib.DEFAULT_REPEAT)
     plan = lib.plan_sweep(controllers=controller or list(lib.DEFAULT_CONTROLLERS),
                           perturbations=perturbation or list(lib.DEFAULT_PERTURBATIONS),
                           seeds=seed_list, sets=set_ or [],
-                          robot=robot or DEFAULTS["robot"], task=task or DEFAULTS["task"])
+                          robot=robot or DEFAULTS["robot"], task=task or DEFAULTS["task"], max_runs=limit)
     out_dir = out if out is not None else Path("runs") / f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
     lib.prepare_sweep_dir(out_dir)
-    runner = client = None
+    executor = client = None
     if scheduler is not None:  # --jobs: at most that many runs on the cluster at once
         from .. import distributed
+        from ..sweep.dask_executor import DaskExecutor
 
         client = distributed.connect(scheduler)
-        runner = distributed.DaskRunner(client, max_in_flight=jobs)
-        jobs = jobs or distributed.total_threads(client)
+        executor = DaskExecutor(client, max_in_flight=jobs)
 
     progress = _Progress(enabled=not quiet and sys.stderr.isatty())
     try:
-        with progress:
+        with progress, stop_request() as stop:
             result = lib.run_sweep(plan, out_dir, jobs=jobs, on_start=progress.start, on_result=progress.advance,
-                                   runner=runner)
+                                   executor=executor, stop=stop)
     except KeyboardInterrupt:
         sys.stderr.write(f"cdprctl: sweep interrupted; summary.csv lists what finished. "
                          f"Resume with: cdprctl sweep ... --out {out_dir}\n")

@@ -1,0 +1,131 @@
+"""A real `cdprctl sweep` process and its workers, sent SIGTERM, SIGHUP and SIGKILL."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from cdprctl.profiles import shipped_dir
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the worker processes")
+
+
+def _slow_task(tmp_path: Path) -> Path:
+    """The paper's task with a 100 s plan: a tracking run takes seconds of CPU, long enough to be hit."""
+    data = yaml.safe_load((shipped_dir("task") / "paper.yaml").read_text())
+    data["stop"]["timeout_s"] = 120.0
+    data["tracking"]["t_full_s"] = 100.0
+    path = tmp_path / "slow.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _start(tmp_path: Path, seeds: str = "0-1") -> tuple[subprocess.Popen, Path, list[int]]:
+    """A two-worker sweep of slow tracking runs, once both workers are in a run."""
+    out = tmp_path / "s"
+    env = {k: v for k, v in os.environ.items() if k != "CDPRCTL_DEBUG"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cdprctl", "sweep", "-q", "--out", str(out), "--controller", "tracking",
+         "-p", "none", "--seeds", seeds, "--jobs", "2", "--task", str(_slow_task(tmp_path))],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    deadline = time.monotonic() + 60
+    while True:
+        logs = [p for p in out.glob("*/log.mcap") if p.stat().st_size > 0] if out.is_dir() else []
+        workers = _children(proc.pid)
+        if len(logs) >= 2 and len(workers) == 2:
+            break
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"sweep did not start: {proc.communicate()}")
+        time.sleep(0.05)
+    time.sleep(0.5)
+    return proc, out, workers
+
+
+def _rows(path: Path) -> dict[str, dict[str, str]]:
+    with open(path, newline="") as f:
+        return {r["run"]: r for r in csv.DictReader(f)}
+
+
+def _wait_gone(pids: list[int], timeout: float = 15.0) -> list[int]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and any(_alive(p) for p in pids):
+        time.sleep(0.05)
+    return [p for p in pids if _alive(p)]
+
+
+def test_sigterm_to_one_worker_fails_that_run_only(tmp_path):
+    proc, out, workers = _start(tmp_path, seeds="0-2")
+    try:
+        os.kill(workers[0], signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, (stdout, stderr)  # a failed run: not 130, the sweep was not cancelled
+    assert "Traceback" not in stderr
+    rows = _rows(out / "summary.csv")
+    failed = [r for r in rows.values() if r["status"] == "failed"]
+    assert len(failed) == 1 and "killed by SIGTERM" in failed[0]["error"], rows
+    assert {r["status"] for r in rows.values() if r["status"] != "failed"} <= {"converged", "timeout", "aborted"}
+    assert len(rows) == 3
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_or_sighup_to_the_sweep_is_ctrl_c(tmp_path, sig):
+    proc, out, workers = _start(tmp_path)
+    try:
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, (stdout, stderr)
+    assert "Traceback" not in stderr and "interrupted" in stderr
+    rows = _rows(out / "summary.csv")
+    assert [r["status"] for r in rows.values()] == ["pending", "pending"]
+    assert _wait_gone(workers) == []
+    # the runs cut short stopped safely, and a resume runs them again
+    again = subprocess.run([sys.executable, "-m", "cdprctl", "sweep", "-q", "--out", str(out), "--controller",
+                            "tracking", "-p", "none", "--seeds", "0-1", "--jobs", "2", "--task",
+                            str(tmp_path / "slow.yaml")], capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert "2 run now, 0 already done" in again.stdout
+
+
+def test_workers_die_with_a_killed_sweep(tmp_path):
+    proc, out, workers = _start(tmp_path)
+    proc.kill()
+    proc.communicate(timeout=30)
+    assert _wait_gone(workers) == []
