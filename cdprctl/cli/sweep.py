@@ -51,7 +51,7 @@ SweepOutOpt = Annotated[
     Optional[Path],
     typer.Option("--out", "-o", metavar="DIR",
                  help="Sweep folder. Default: runs/sweep-<time>. An earlier sweep's folder is resumed: "
-                      "runs whose metrics.json exists and whose config.yaml is unchanged are skipped."),
+                      "runs whose three files are whole and whose config.yaml is unchanged are skipped."),
 ]
 SchedulerOpt = Annotated[
     Optional[str],
