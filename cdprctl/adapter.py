@@ -66,7 +66,7 @@ class Winches(ABC):
         self._enable_tried = False
 
     def attach_log(self, log: Any) -> None:
-        """Called once with the run's :class:`~cdprctl.mcaplog.RunLog` before the loop starts.
+        """Called once with the run's :class:`~cdprctl.runlog.RunLog` before the loop starts.
 
         Backends that log their own traffic (``/can/frames``) register channels here.
         """
@@ -183,7 +183,7 @@ class Camera(ABC):
         return m
 
     def attach_log(self, log: Any) -> None:
-        """Called once with the run's :class:`~cdprctl.mcaplog.RunLog` before the loop starts.
+        """Called once with the run's :class:`~cdprctl.runlog.RunLog` before the loop starts.
 
         Cameras that log images (``/camera/image``) register channels here.
         """
