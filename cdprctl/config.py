@@ -23,9 +23,9 @@ from .profiles import (
     load_perturbation,
     load_robot,
     load_task,
-    read_yaml,
 )
 from .registry import resolve_config, validate_section
+from .yamlio import read_yaml
 
 ControllerName = Literal["classic", "tracking"]
 CONTROLLERS: tuple[str, ...] = ("classic", "tracking")

@@ -14,17 +14,16 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from .errors import ProfileError, validation_error
 from .registry import AdapterConfig, validate_sections
+from .yamlio import SafeDumper, read_yaml
 
 MAX_ITERATIONS = 2e6  # a run longer than this is a typo in timeout_s or dt_s
-
-# libyaml's safe loader and dumper where PyYAML has them: the same documents, 5-8x faster
-SafeLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
-SafeDumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+N_CABLES = 8  # the static-feasibility test every run makes (cdprctl.workspace) is written for 8 cables
+COINCIDENT_M = 1e-9  # exit points closer than this are one point
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vec2 = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
@@ -38,6 +37,12 @@ class StrictModel(BaseModel):
     """Base of every profile model: unknown fields and non-finite numbers are errors."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_default=True)
+
+
+def _located(loc: tuple[str | int, ...], message: str, value: Any) -> ValidationError:
+    """A validation error at ``loc`` below the field or model being validated (a list item, a section)."""
+    return ValidationError.from_exception_data("profile", [{
+        "type": PydanticCustomError("profile_check", "{message}", {"message": message}), "loc": loc, "input": value}])
 
 
 def _nonzero(v: list[float]) -> list[float]:
@@ -60,9 +65,20 @@ class Geometry(StrictModel):
         m, n = len(self.exit_points_m), len(self.anchor_points_m)
         if m != n:
             raise ValueError(f"{m} exit points for {n} anchor points: need one of each per cable")
-        if m < 6:
-            raise ValueError(f"{m} cables cannot control 6 degrees of freedom (need at least 6)")
+        if m != N_CABLES:
+            raise ValueError(f"{m} cables: cdprctl runs {N_CABLES}-cable robots (its static-feasibility test "
+                             f"needs {N_CABLES})")
         return self
+
+    @field_validator("exit_points_m")
+    @classmethod
+    def _distinct_exits(cls, points: list[list[float]]) -> list[list[float]]:
+        for i, p in enumerate(points):
+            for j in range(i):
+                if math.dist(p, points[j]) < COINCIDENT_M:
+                    raise _located((i,), f"the same point as exit_points_m[{j}]: two cables cannot leave one "
+                                         "point (the cable Jacobian is singular)", p)
+        return points
 
 
 class Platform(StrictModel):
@@ -158,6 +174,15 @@ class RobotProfile(StrictModel):
     )
 
     _typed_adapters = field_validator("adapters", mode="before")(validate_sections)
+
+    @model_validator(mode="after")
+    def _one_drive_per_cable(self) -> RobotProfile:
+        m = len(self.geometry.exit_points_m)
+        for name, section in self.adapters.items():
+            drives = getattr(section, "drives", None)
+            if isinstance(drives, list) and len(drives) != m:  # canopen, hil: one drive per cable
+                raise _located(("adapters", name, "drives"), f"{len(drives)} drives for {m} cables", len(drives))
+        return self
 
     @model_validator(mode="after")
     def _assumptions_name_fields(self) -> RobotProfile:
@@ -283,7 +308,7 @@ class PoseOffset(StrictModel):
 
     translation_m: NonNegative = 0.0
     translation_axis: Vec3 = [1.0, 0.0, 0.0]
-    rotation_deg: FiniteFloat = 0.0
+    rotation_deg: Annotated[float, Field(ge=-180, le=180, allow_inf_nan=False)] = 0.0
     rotation_axis: Vec3 = [0.0, 0.0, 1.0]
 
     _axes_nonzero = field_validator("translation_axis", "rotation_axis")(_nonzero)
@@ -389,31 +414,9 @@ def resolve_path(kind: str, name_or_path: str | Path) -> Path:
     if p.suffix in (".yaml", ".yml") or "/" in text or p.exists():
         return p
     names = ", ".join(shipped_names(kind)) or "none"
-    raise ProfileError(f"unknown {kind} profile '{text}' (shipped: {names}; or give a path to a .yaml file)")
-
-
-def read_yaml(path: Path) -> Any:
-    """Parse a YAML file with the safe loader; errors name the file and the line."""
-    if not path.exists():
-        raise ProfileError("no such file", file=path)
-    if path.is_dir():
-        raise ProfileError("is a directory, not a profile file", file=path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ProfileError(f"cannot read: {exc}", file=path) from None
-    try:
-        return yaml.load(text, Loader=SafeLoader)
-    except yaml.YAMLError as exc:
-        def at(mark: Any) -> str:
-            return f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
-
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        context = getattr(exc, "context", None)
-        text = f"{problem}{at(getattr(exc, 'problem_mark', None))}"
-        if context:
-            text = f"{context}{at(getattr(exc, 'context_mark', None))}: {text}"
-        raise ProfileError(f"malformed YAML: {text}", file=path) from None
+    others = [k for k in KINDS if k != kind and text in shipped_names(k)]
+    hint = "".join(f"; '{text}' is a shipped {k} profile: --kind {k}" for k in others)
+    raise ProfileError(f"unknown {kind} profile '{text}' (shipped: {names}; or give a path to a .yaml file{hint})")
 
 
 def validate(kind: str, data: Any, file: str | Path | None = None) -> StrictModel:

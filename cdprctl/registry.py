@@ -197,6 +197,14 @@ def resolve_config(sections: Mapping[str, BaseModel], name: str) -> BaseModel:
     if name in sections:
         return sections[name]
     if name in available():
-        return config_model(name).model_validate({"kind": name})
+        try:
+            return config_model(name).model_validate({"kind": name})
+        except ValidationError as exc:  # the kind has settings without defaults: they must come from the profile
+            missing = sorted({".".join(str(p) for p in e["loc"]) for e in exc.errors() if e["type"] == "missing"})
+            of_kind = sorted(n for n, s in sections.items() if getattr(s, "kind", None) == name)
+            hint = (f"; use --adapter {' or '.join(of_kind)} (kind {name})" if of_kind
+                    else f"; add a section of kind {name} under 'adapters' in the robot profile")
+            raise ProfileError(f"backend kind '{name}' has no section in the robot profile and needs settings "
+                               f"({', '.join(missing) or 'see its schema'}){hint}", field="--adapter") from None
     known = sorted(set(sections) | set(available()))
     raise ProfileError(f"unknown adapter '{name}' (known: {', '.join(known)})", field="--adapter")

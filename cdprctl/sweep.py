@@ -34,9 +34,10 @@ from pydantic import ValidationError
 from . import __version__
 from . import adapter
 from .config import CONTROLLERS, RunConfig, build
-from .errors import InputError
+from .errors import InputError, ProfileError
 from .experiment import atomic_write, run_experiment, sanitize
 from .profiles import TaskProfile, validation_error
+from .yamlio import parse_yaml
 
 #: Controllers, perturbations and repetitions of the paper's matrix (§VI-D, Fig. 7).
 DEFAULT_CONTROLLERS: tuple[str, ...] = ("classic", "tracking")
@@ -162,9 +163,9 @@ def parse_axis(spec: str, task: TaskProfile) -> Axis:
     values = []
     for text in texts:
         try:
-            values.append(yaml.safe_load(text))
-        except yaml.YAMLError:
-            raise InputError(f"cannot read value '{text}'", field=where) from None
+            values.append(parse_yaml(text))
+        except ProfileError as exc:
+            raise InputError(f"cannot read value '{text}': {exc.detail}", field=where) from None
     return Axis(path, tuple(values), tuple(texts))
 
 

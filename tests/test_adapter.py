@@ -563,3 +563,10 @@ def test_with_adapter_settings_validates_and_leaves_the_original_alone():
     with pytest.raises(ProfileError) as ei:
         cfg.with_adapter_settings("sim", {"substeps": 0})
     assert ei.value.field == "adapters.sim.substeps"
+
+
+def test_a_kind_without_defaults_and_without_a_section_names_the_sections_of_that_kind():
+    with pytest.raises(ProfileError) as ei:
+        config.build(adapter="canopen")
+    msg = str(ei.value)
+    assert ei.value.field == "--adapter" and "interface" in msg and "--adapter acrobot" in msg

@@ -39,7 +39,7 @@ def _assert_one_line_error(code: int, err: str, *needles: str) -> None:
 
 
 def test_corpus_is_not_empty():
-    assert len(ENTRIES) >= 12
+    assert len(ENTRIES) >= 22
 
 
 @pytest.mark.parametrize("path", ENTRIES, ids=[p.stem for p in ENTRIES])
@@ -187,3 +187,126 @@ def test_fuzzed_task_through_the_cli_is_one_line_exit_2_or_a_run(capsys, tmp_pat
         assert not out.exists()
     else:
         assert code in (0, 1) and (out / "metrics.json").exists()
+
+
+# ------------------------------------------------- the one YAML reader
+
+HOSTILE_SCALARS = {
+    "int-5000-digits": ("9" * 5000, "cannot read int value"),
+    "int-tag-not-a-number": ("!!int abc", "cannot read int value"),
+    "timestamp-not-a-date": ("!!timestamp not-a-date", "cannot read timestamp value"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_SCALARS))
+def test_a_scalar_whose_constructor_raises_is_malformed_yaml_with_its_line(tmp_path, case):
+    text, needle = HOSTILE_SCALARS[case]
+    path = tmp_path / "p.yaml"
+    path.write_text(f"name: p\ninitial_pose:\n  rotation_deg: {text}\n", encoding="utf-8")
+    with pytest.raises(ProfileError) as info:
+        read_yaml(path)
+    assert info.value.file == str(path)
+    assert needle in str(info.value) and "line 3" in str(info.value)
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_SCALARS))
+def test_hostile_scalars_are_one_line_exit_2_from_every_path(cli, baseline_config, tmp_path, case):
+    text, needle = HOSTILE_SCALARS[case]
+    pert = tmp_path / "pert.yaml"
+    pert.write_text(f"name: p\ninitial_pose:\n  rotation_deg: {text}\n", encoding="utf-8")
+    run_config = tmp_path / "config.yaml"
+    run_config.write_text(baseline_config.replace("seed: 0\n", f"seed: {text}\n", 1), encoding="utf-8")
+    assert run_config.read_text() != baseline_config
+    for args, names in [(["run", "--perturbation", pert], "pert.yaml"),
+                        (["profiles", "validate", pert], "pert.yaml"),
+                        (["profiles", "show", pert], "pert.yaml"),
+                        (["run", "--config", run_config], "config.yaml"),
+                        (["profiles", "validate", run_config], "config.yaml"),
+                        (["sweep", "--set", f"task.stop.timeout_s={text}", "--seeds", "0"], "--set")]:
+        out = tmp_path / "out"
+        code, stdout, err = cli(*args, "--out", out) if args[0] in ("run", "sweep") else cli(*args)
+        _assert_one_line_error(code, err, names, needle)
+        assert not out.exists()
+
+
+@pytest.fixture
+def baseline_config() -> str:
+    from cdprctl.config import build
+
+    return build(controller="classic").to_yaml()
+
+
+def test_duplicate_keys_are_refused_naming_the_key_and_both_lines(tmp_path):
+    path = tmp_path / "r.yaml"
+    path.write_text("name: r\nplatform:\n  mass_kg: 1.5\n  center_of_mass_m: [0, 0, 0]\n  mass_kg: 15\n", encoding="utf-8")
+    with pytest.raises(ProfileError) as info:
+        read_yaml(path)
+    assert "duplicate key 'mass_kg' (lines 3 and 5)" in str(info.value)
+    path.write_text("stop: {threshold: 1}\nname: t\nstop: {threshold: 2}\n", encoding="utf-8")
+    with pytest.raises(ProfileError, match="duplicate key 'stop' \\(lines 1 and 3\\)"):
+        read_yaml(path)
+
+
+def test_merge_keys_and_equal_keys_in_different_mappings_are_fine(tmp_path):
+    path = tmp_path / "m.yaml"
+    path.write_text("base: &b {x: 1, y: 2}\nover:\n  <<: *b\n  x: 3\nother: {x: 1}\n", encoding="utf-8")
+    assert read_yaml(path) == {"base": {"x": 1, "y": 2}, "over": {"x": 3, "y": 2}, "other": {"x": 1}}
+
+
+@pytest.mark.parametrize("device", ["/dev/zero", "/dev/urandom", "/dev/null"])
+def test_a_device_as_profile_is_refused_at_once(cli, tmp_path, device):
+    if not Path(device).exists():
+        pytest.skip(f"no {device}")
+    code, _, err = cli("run", "--robot", device, "--out", tmp_path / "out")
+    _assert_one_line_error(code, err, device, "a device, not a regular file")
+    code, _, err = cli("profiles", "validate", device)
+    _assert_one_line_error(code, err, device, "not a regular file")
+
+
+def test_a_file_over_the_size_cap_is_refused(cli, tmp_path):
+    from cdprctl.yamlio import MAX_FILE_BYTES
+
+    big = tmp_path / "big.yaml"
+    big.write_bytes(b"# " + b"x" * MAX_FILE_BYTES + b"\nname: p\n")
+    code, _, err = cli("run", "--perturbation", big, "--out", tmp_path / "out")
+    _assert_one_line_error(code, err, "big.yaml", "larger than")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("argv", [["run", "--task", "{fifo}", "--out", "{out}"], ["profiles", "validate", "{fifo}"],
+                                  ["run", "--config", "{fifo}", "--out", "{out}"]])
+def test_a_fifo_as_profile_is_refused_without_waiting_for_a_writer(tmp_path, argv):
+    import os
+    import subprocess
+    import sys
+
+    fifo = tmp_path / "task.yaml"
+    os.mkfifo(fifo)
+    args = [a.format(fifo=fifo, out=tmp_path / "out") for a in argv]
+    env = {k: v for k, v in os.environ.items() if k != "CDPRCTL_DEBUG"}
+    proc = subprocess.run([sys.executable, "-m", "cdprctl", *args], capture_output=True, text=True, timeout=60, env=env)
+    _assert_one_line_error(proc.returncode, proc.stderr, "task.yaml", "a FIFO, not a regular file")
+    assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------- validate and run agree
+
+AGREE = ["perturbation_rotation_over_180", "robot_coincident_exit_points", "robot_seven_cables"]
+
+
+@pytest.mark.parametrize("stem", AGREE)
+def test_profiles_validate_refuses_what_run_refuses(cli, stem):
+    path = CORPUS / f"{stem}.yaml"
+    _, needle = _expectation(path)
+    code, out, err = cli("profiles", "validate", path)
+    _assert_one_line_error(code, err, path.name, needle)
+    assert out == ""
+
+
+def test_a_hardware_section_needs_one_drive_per_cable(tmp_path):
+    data = copy.deepcopy(SHIPPED["robot"])
+    data["adapters"]["acrobot"]["drives"] = data["adapters"]["acrobot"]["drives"][:7]
+    path = tmp_path / "r.yaml"
+    with pytest.raises(ProfileError) as info:
+        validate("robot", data, file=path)
+    assert info.value.field == "adapters.acrobot.drives" and "7 drives for 8 cables" in str(info.value)

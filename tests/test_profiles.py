@@ -269,3 +269,30 @@ def test_build_errors_name_the_option(kwargs, field):
     with pytest.raises(ProfileError) as info:
         build(**kwargs)
     assert info.value.field == field
+
+
+# ------------------------------------------------------------ bounds kind
+
+
+def test_profiles_validate_calls_a_shipped_bounds_file_bounds(cli):
+    code, out, _ = cli("profiles", "validate", shipped_dir("bounds") / "none.yaml", shipped_dir("perturbation") / "none.yaml")
+    assert code == 0
+    assert out.splitlines() == [f"{shipped_dir('bounds') / 'none.yaml'}: ok (bounds profile 'none')",
+                                f"{shipped_dir('perturbation') / 'none.yaml'}: ok (perturbation profile 'none')"]
+
+
+def test_a_file_valid_as_two_kinds_elsewhere_needs_kind(cli, tmp_path):
+    path = tmp_path / "plain.yaml"
+    path.write_text("name: plain\ndescription: fits two kinds\n", encoding="utf-8")
+    code, _, err = cli("profiles", "validate", path)
+    assert code == 2 and "perturbation" in err and "bounds" in err and "--kind" in err
+    assert cli("profiles", "validate", path, "--kind", "bounds")[0] == 0
+
+
+def test_profiles_show_finds_bounds_and_refuses_to_guess_between_kinds(cli):
+    code, out, _ = cli("profiles", "show", "fig5b")
+    assert code == 0 and out.startswith("# bounds profile 'fig5b'")
+    code, out, err = cli("profiles", "show", "none")
+    assert code == 2 and out == "" and "--kind" in err and "perturbation" in err and "bounds" in err
+    code, _, err = cli("profiles", "show", "fig5b", "--kind", "perturbation")
+    assert code == 2 and "--kind bounds" in err

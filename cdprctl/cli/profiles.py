@@ -46,7 +46,8 @@ def show(
     """
     from ..config import load_run_config
     from ..errors import ProfileError
-    from ..profiles import KINDS, read_yaml, resolve_path, shipped_dir, shipped_names, validate
+    from ..profiles import KINDS, resolve_path, shipped_dir, shipped_names, validate
+    from ..yamlio import read_yaml
 
     if kind is not None:
         k, path = kind.value, resolve_path(kind.value, name)
@@ -85,7 +86,8 @@ def validate_files(
     its error (file and field) and exit code 2.
     """
     from ..config import load_run_config
-    from ..profiles import read_yaml, validate
+    from ..profiles import validate
+    from ..yamlio import read_yaml
 
     for file in files:
         path = Path(file)

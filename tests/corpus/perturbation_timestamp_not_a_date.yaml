@@ -1,0 +1,2 @@
+# --perturbation: cannot read timestamp value
+name: !!timestamp not-a-date
