@@ -201,8 +201,8 @@ def resolve_config(sections: Mapping[str, BaseModel], name: str) -> BaseModel:
             return config_model(name).model_validate({"kind": name})
         except ValidationError as exc:  # the kind has settings without defaults: they must come from the profile
             missing = sorted({".".join(str(p) for p in e["loc"]) for e in exc.errors() if e["type"] == "missing"})
-            kinds = sorted(n for n, section in sections.items() if getattr(section, "kind", n) == name)
-            hint = (f"; use --adapter {' or '.join(kinds)} (kind {name})" if kinds
+            of_kind = sorted(n for n, s in sections.items() if getattr(s, "kind", None) == name)
+            hint = (f"; use --adapter {' or '.join(of_kind)} (kind {name})" if of_kind
                     else f"; add a section of kind {name} under 'adapters' in the robot profile")
             raise ProfileError(f"backend kind '{name}' has no section in the robot profile and needs settings "
                                f"({', '.join(missing) or 'see its schema'}){hint}", field="--adapter") from None
