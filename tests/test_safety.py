@@ -203,7 +203,7 @@ def test_metrics_json_is_strict_json_when_nothing_was_measured(tmp_path):
 def test_a_camera_latency_below_the_stale_limit_is_not_a_stale_camera(tmp_path):
     cfg = ideal(config.build(controller="tracking"))
     assert cfg.task.safety.max_measurement_age_s == 0.25
-    cfg.robot.adapters["sim"]["latency_s"] = 0.15
+    cfg = cfg.with_adapter_settings("sim", {"latency_s": 0.15})
     out = experiment.run_experiment(cfg, tmp_path / "run")
     msgs = read_messages(out.log_path)
     assert out.metrics["status"] == "converged", out.metrics["stop_reason"]

@@ -177,7 +177,7 @@ def test_latency_is_in_the_resolved_config_only_when_set(tmp_path):
     assert "latency_s" not in config.build().to_yaml()  # the config.yaml of runs without latency is unchanged
     assert SimConfig().model_dump()["lag"] is True  # the other fields stay
     cfg = config.build()
-    cfg.robot.adapters["sim"]["latency_s"] = 0.15
+    cfg = cfg.with_adapter_settings("sim", {"latency_s": 0.15})
     text = cfg.to_yaml()
     assert "latency_s: 0.15" in text
     (tmp_path / "config.yaml").write_text(text)
