@@ -8,6 +8,9 @@
 - CSW: pose × perturbation checks per second (Π, its symmetric part's
   smallest eigenvalue, min over the perturbations) with fig5b's bounds, on 1
   thread and on every core (target ≥ 1e5 on 2 cores).
+- Refinement: seconds of a CSW map (fig5b and fig5c bounds, 256 samples, a
+  5×5×5 grid, the bounds' orientation sets) sampled only and with the worst
+  cases refined, and their ratio.
 
 Every figure is the best of three repetitions; other jobs on the machine slow it.
 """
@@ -65,6 +68,13 @@ def main() -> None:
     res["csw_checks_s_1_thread"] = checks / best(lambda: sm.worst(R, t, d, workers=1))
     res["csw_checks_s_all_cores"] = checks / best(lambda: sm.worst(R, t, d))
 
+    g = ws.parse_grid("-0.4:0.4:5,-0.4:0.4:5,0.1:0.9:5")
+    for name in ("fig5b", "fig5c"):
+        bb = ws.load_bounds(name)
+        res[f"map_{name}_sampled_s"] = best(lambda: ws.compute_map(m, g, bb.orientations, bb, "csw", refine=False), 1)
+        res[f"map_{name}_refined_s"] = best(lambda: ws.compute_map(m, g, bb.orientations, bb, "csw"), 1)
+        res[f"map_{name}_refine_cost"] = res[f"map_{name}_refined_s"] / res[f"map_{name}_sampled_s"]
+
     print(f"machine: {os.cpu_count()} cores")
     print(f"SFW feasibility  fast {res['sfw_fast_poses_s']:10.0f} poses/s   LP {res['sfw_lp_poses_s']:8.0f} poses/s"
           f"   ratio {res['sfw_fast_vs_lp']:6.0f}x  (target >= 50x)")
@@ -72,6 +82,9 @@ def main() -> None:
           f"   ratio {res['sfw_slack_vs_lp']:6.0f}x")
     print(f"CSW checks/s     1 thread {res['csw_checks_s_1_thread']:.3g}   all cores {res['csw_checks_s_all_cores']:.3g}"
           f"   (target >= 1e5 on 2 cores)")
+    for name in ("fig5b", "fig5c"):
+        print(f"CSW map {name} (125 positions)  sampled {res[f'map_{name}_sampled_s']:.2f} s   refined "
+              f"{res[f'map_{name}_refined_s']:.2f} s   ({res[f'map_{name}_refine_cost']:.2f}x)")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(res, f, indent=2)

@@ -219,11 +219,11 @@ class DaskRunner:
 
 
 def evaluate_block(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, kinds: tuple[str, ...],
-                   bounds: BoundsProfile | None, samples: int | None) -> PoseResults:
+                   bounds: BoundsProfile | None, samples: int | None, refine: bool = True) -> PoseResults:
     """One workspace-map task: :func:`cdprctl.workspace.evaluate` on a block of poses (on a worker)."""
     from .workspace import evaluate
 
-    return evaluate(model, positions, rotations, kinds=kinds, bounds=bounds, samples=samples)
+    return evaluate(model, positions, rotations, kinds=kinds, bounds=bounds, samples=samples, refine=refine)
 
 
 def blocks(n: int, size: int) -> list[tuple[int, int]]:
@@ -257,13 +257,13 @@ def block_evaluator(client: Client, block_poses: int = DEFAULT_BLOCK_POSES,
     blocks(1, block_poses)  # checks the size
 
     def evaluator(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *, kinds: tuple[str, ...],
-                  bounds: BoundsProfile | None = None, samples: int | None = None) -> PoseResults:
+                  bounds: BoundsProfile | None = None, samples: int | None = None, refine: bool = True) -> PoseResults:
         """Evaluate ``positions`` × ``rotations`` block by block on the cluster."""
         if len(positions) == 0:
-            return evaluate_block(model, positions, rotations, kinds, bounds, samples)
+            return evaluate_block(model, positions, rotations, kinds, bounds, samples, refine)
         m, b = client.scatter([model, bounds], broadcast=True, hash=False)
         tag = uuid.uuid4().hex[:8]
-        futures = [client.submit(evaluate_block, m, positions[lo:hi], rotations[lo:hi], kinds, b, samples,
+        futures = [client.submit(evaluate_block, m, positions[lo:hi], rotations[lo:hi], kinds, b, samples, refine,
                                  key=f"cdprctl-workspace-{lo}-{tag}", retries=retries, pure=False)
                    for lo, hi in blocks(len(positions), block_poses)]
         try:

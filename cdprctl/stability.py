@@ -68,13 +68,25 @@ import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from . import features, se3
+from .pointsets import axis_angle_batch, fibonacci_sphere, halton, sphere_points
 
+
+__all__ = ["axis_angle_batch", "fibonacci_sphere", "halton", "sphere_points"]  # re-exported from pointsets
 
 CRITERIA = ("pi", "camera")
+#: Refinement of the worst sample (:meth:`StabilityModel.refine`): first step, final step, iterations (rad).
+REFINE_STEP_RAD = 0.2
+REFINE_TOL_RAD = 1e-4
+REFINE_MAX_ITER = 30
+#: Forward-difference step of the refinement's gradient (rad on the direction spheres).
+FD_STEP_RAD = 1e-6
+#: Charts the refinement runs in one after the other (:meth:`StabilityModel._refine_block`).
+REFINE_STAGES = 3
 
 # ------------------------------------------------------------ single pose
 
@@ -99,7 +111,10 @@ class Perturbations:
 
     ``pose_R``/``hand_eye_R`` (n×3×3) premultiply the true rotation,
     ``pose_t``/``hand_eye_t`` (n×3) add to the true translation;
-    ``exit_offsets``/``anchor_offsets`` (n×m×3) add to the points, or None.
+    ``exit_offsets``/``anchor_offsets`` (n×m×3) add to the points, or None;
+    ``dirs`` (n×4×3) the unit directions they were built from
+    (:meth:`PerturbationBounds.build`). The sample axis may carry a leading
+    pose axis (P×n×…): one set of samples per pose, as the refinement uses.
     """
 
     pose_R: np.ndarray
@@ -108,45 +123,77 @@ class Perturbations:
     hand_eye_t: np.ndarray
     exit_offsets: np.ndarray | None = None
     anchor_offsets: np.ndarray | None = None
+    dirs: np.ndarray | None = None
 
     @property
     def n(self) -> int:
-        """Number of samples."""
-        return len(self.pose_t)
+        """Number of samples (the length of the last batch axis)."""
+        return self.pose_t.shape[-2]
+
+    def take(self, idx: np.ndarray) -> Perturbations:
+        """The samples ``idx`` (any integer array shape S) as a batch of shape S."""
+        pick = (lambda v: None if v is None else v[idx])
+        return Perturbations(self.pose_R[idx], self.pose_t[idx], self.hand_eye_R[idx], self.hand_eye_t[idx],
+                             pick(self.exit_offsets), pick(self.anchor_offsets), pick(self.dirs))
 
 
-def sphere_points(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Area-preserving map of the unit square to the unit sphere: ``z = 1 − 2u``, ``φ = 2πv``."""
-    z = 1.0 - 2.0 * u
-    r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
-    phi = 2.0 * math.pi * v
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+#: Order of the four direction components of a perturbation (rows of ``PerturbationBounds.magnitudes``).
+COMPONENTS = ("pose_translation", "pose_rotation", "hand_eye_translation", "hand_eye_rotation")
 
 
-def halton(n: int, dims: int) -> np.ndarray:
-    """Points 1…n of the unscrambled Halton sequence in ``dims`` dimensions (n×dims, in [0, 1))."""
-    from scipy.stats import qmc
+@dataclass(frozen=True)
+class PerturbationBounds:
+    """The bounds D of eq. 31: a magnitude per component; the unknowns are the directions (module doc).
 
-    eng = qmc.Halton(d=dims, scramble=False)
-    eng.fast_forward(1)
-    return eng.random(n)
+    ``magnitudes`` holds the four components of :data:`COMPONENTS` (m, rad);
+    ``exit_point_m`` / ``anchor_point_m`` move each of the ``m`` points in a
+    seeded direction of its own.
+    """
 
+    magnitudes: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    exit_point_m: float = 0.0
+    anchor_point_m: float = 0.0
+    m: int = 8
+    seed: int = 0
 
-def fibonacci_sphere(n: int) -> np.ndarray:
-    """``n`` near-uniform unit vectors (the Fibonacci lattice), deterministic."""
-    i = np.arange(n) + 0.5
-    return sphere_points(i / n, (i * (1.0 + math.sqrt(5.0)) / 2.0) % 1.0)
+    @property
+    def active(self) -> list[int]:
+        """Indices of the components with a non-zero bound (the sampled and refined ones)."""
+        return [i for i, v in enumerate(self.magnitudes) if v != 0.0]
 
+    @property
+    def geometric(self) -> bool:
+        """True when exit or anchor points are perturbed."""
+        return self.exit_point_m != 0.0 or self.anchor_point_m != 0.0
 
-def axis_angle_batch(axes: np.ndarray, angles: np.ndarray | float) -> np.ndarray:
-    """Rotations (n×3×3) of ``angles`` rad about unit ``axes`` (n×3), Rodrigues' formula."""
-    axes = np.asarray(axes, dtype=float)
-    ang = np.broadcast_to(np.asarray(angles, dtype=float), axes.shape[:-1])
-    K = np.zeros(axes.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -axes[..., 2], axes[..., 1], -axes[..., 0]
-    K = K - np.swapaxes(K, -1, -2)
-    s, c = np.sin(ang)[..., None, None], (1.0 - np.cos(ang))[..., None, None]
-    return np.eye(3) + s * K + c * (K @ K)
+    def build(self, dirs: np.ndarray, exit_offsets: np.ndarray | None = None,
+              anchor_offsets: np.ndarray | None = None) -> Perturbations:
+        """The perturbations of unit directions ``dirs`` (…×4×3, one per component) at the bound magnitudes."""
+        tm, rm, he_tm, he_rm = self.magnitudes
+        eye = np.broadcast_to(np.eye(3), dirs.shape[:-2] + (3, 3))
+        pose_R = axis_angle_batch(dirs[..., 1, :], rm) if rm else eye.copy()
+        he_R = axis_angle_batch(dirs[..., 3, :], he_rm) if he_rm else eye.copy()
+        return Perturbations(pose_R, tm * dirs[..., 0, :], he_R, he_tm * dirs[..., 2, :],
+                             exit_offsets, anchor_offsets, dirs)
+
+    def sample(self, n: int) -> Perturbations:
+        """``n`` perturbations, directions from the Halton design (module doc); 1 when nothing is perturbed."""
+        active = self.active
+        if not active and not self.geometric:
+            n = 1
+        dirs = np.zeros((n, 4, 3))
+        if active:
+            h = halton(n, 2 * len(active))
+            for j, comp in enumerate(active):
+                dirs[:, comp] = sphere_points(h[:, 2 * j], h[:, 2 * j + 1])
+        exit_off = anchor_off = None
+        if self.geometric:
+            # one stream per point set, sample-major: n samples are the first n of 2n (nested sets)
+            streams = [np.random.default_rng(s) for s in np.random.SeedSequence(self.seed).spawn(2)]
+            g = np.stack([r.normal(size=(n, self.m, 3)) for r in streams])
+            g /= np.linalg.norm(g, axis=-1, keepdims=True)
+            exit_off, anchor_off = self.exit_point_m * g[0], self.anchor_point_m * g[1]
+        return self.build(dirs, exit_off, anchor_off)
 
 
 def sample_perturbations(n: int, *, pose_translation_m: float = 0.0, pose_rotation_rad: float = 0.0,
@@ -158,28 +205,9 @@ def sample_perturbations(n: int, *, pose_translation_m: float = 0.0, pose_rotati
     Components with a zero bound are not sampled; with every bound zero the
     result is the single unperturbed sample.
     """
-    mags = [pose_translation_m, pose_rotation_rad, hand_eye_translation_m, hand_eye_rotation_rad]
-    active = [i for i, v in enumerate(mags) if v != 0.0]
-    geometric = exit_point_m != 0.0 or anchor_point_m != 0.0
-    if not active and not geometric:
-        n = 1
-    dirs = np.zeros((4, n, 3))
-    if active:
-        h = halton(n, 2 * len(active))
-        for j, comp in enumerate(active):
-            dirs[comp] = sphere_points(h[:, 2 * j], h[:, 2 * j + 1])
-    eye = np.broadcast_to(np.eye(3), (n, 3, 3))
-    pose_R = axis_angle_batch(dirs[1], pose_rotation_rad) if pose_rotation_rad else eye.copy()
-    he_R = axis_angle_batch(dirs[3], hand_eye_rotation_rad) if hand_eye_rotation_rad else eye.copy()
-    exit_off = anchor_off = None
-    if geometric:
-        # one stream per point set, sample-major: n samples are the first n of 2n (nested sets)
-        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2)]
-        g = np.stack([r.normal(size=(n, m, 3)) for r in streams])
-        g /= np.linalg.norm(g, axis=-1, keepdims=True)
-        exit_off, anchor_off = exit_point_m * g[0], anchor_point_m * g[1]
-    return Perturbations(pose_R, pose_translation_m * dirs[0], he_R, hand_eye_translation_m * dirs[2],
-                         exit_off, anchor_off)
+    bounds = PerturbationBounds((pose_translation_m, pose_rotation_rad, hand_eye_translation_m, hand_eye_rotation_rad),
+                                exit_point_m, anchor_point_m, m, seed)
+    return bounds.sample(n)
 
 
 # ------------------------------------------------------------------ batched
@@ -250,19 +278,24 @@ class StabilityModel:
     def pi(self, R: np.ndarray, t: np.ndarray, d: Perturbations) -> np.ndarray:
         """The tested matrix for every pose × perturbation: poses ``R`` (P×3×3), ``t`` (P×3) → P×K×6×6.
 
+        ``d`` is one sample set for all poses (K×…) or one per pose (P×K×…).
+
         Π itself for criterion ``"pi"``, ``L_s⁻¹ Π L_s`` for ``"camera"``.
         """
         A = jacobians(self.a, self.b, R, t)                           # P×m×6
         left = self._left @ pseudo_inverses(A)                        # P×6×m: L_s A_d⁻¹ A⁺
-        R_hat = np.einsum("kij,pjl->pkil", d.pose_R, R)               # bR̂p = R(u, θ)·bRp
-        t_hat = t[:, None, :] + d.pose_t[None]                        # bt̂p = btp + δu
+        if d.pose_R.ndim == 3:                                         # one sample set for every pose
+            R_hat = np.einsum("kij,pjl->pkil", d.pose_R, R)           # bR̂p = R(u, θ)·bRp
+        else:                                                          # a set per pose (P×K×3×3)
+            R_hat = np.einsum("pkij,pjl->pkil", d.pose_R, R)
+        t_hat = t[:, None, :] + d.pose_t                              # bt̂p = btp + δu
         a_hat = self.a if d.exit_offsets is None else self.a + d.exit_offsets      # (K×)m×3
         b_hat = self.b if d.anchor_offsets is None else self.b + d.anchor_offsets
         A_hat = jacobians(a_hat, b_hat, R_hat, t_hat)                 # P×K×m×6
         pR, pt = self.pTc[:3, :3], self.pTc[:3, 3]
-        Ad_hat = twist_transforms(d.hand_eye_R @ pR, pt + d.hand_eye_t)  # K×6×6
+        Ad_hat = twist_transforms(d.hand_eye_R @ pR, pt + d.hand_eye_t)  # (P×)K×6×6
         right = Ad_hat @ self._right                                  # Â_d L̂_s⁻¹
-        return left[:, None] @ A_hat @ right[None]
+        return left[:, None] @ A_hat @ right
 
     def margins(self, R: np.ndarray, t: np.ndarray, d: Perturbations) -> np.ndarray:
         """Margin (smallest eigenvalue of sym Π) for every pose × perturbation (P×K)."""
@@ -288,11 +321,138 @@ class StabilityModel:
             out_i[lo:hi] = np.argmin(mm, axis=1)
             out_m[lo:hi] = mm[np.arange(hi - lo), out_i[lo:hi]]
 
-        workers = workers or os.cpu_count() or 1
-        if workers == 1 or len(bounds) == 1:
-            for b in bounds:
-                job(b)
-        else:
-            with ThreadPoolExecutor(max_workers=workers) as ex:
-                list(ex.map(job, bounds))
+        _run(job, bounds, workers)
         return out_m, out_i
+
+    def refine(self, R: np.ndarray, t: np.ndarray, bounds: PerturbationBounds, d: Perturbations, idx: np.ndarray,
+               start: np.ndarray, *, step: float = REFINE_STEP_RAD, tol: float = REFINE_TOL_RAD,
+               max_iter: int = REFINE_MAX_ITER, chunk: int = 40_000,
+               workers: int | None = None) -> tuple[np.ndarray, Perturbations]:
+        """Per pose, a local minimum of the margin over the directions, from sample ``idx`` of ``d``.
+
+        ``start`` (P,) is the margin of that sample. The active directions
+        move on their spheres (geometry offsets stay those of the sample) by
+        a batched BFGS (:meth:`_refine_block`), steps at most ``step`` rad; a
+        pose stops when its step is below ``tol`` rad, when no step lowers
+        its margin, or after ``max_iter`` iterations. Returns the refined
+        margins (P,, never above ``start``) and the perturbations reaching
+        them (a batch of P).
+        """
+        P = len(t)
+        best = d.take(idx)
+        out_m = np.array(start, dtype=float)
+        active = bounds.active
+        if not active or P == 0 or best.dirs is None:
+            return out_m, best
+        dirs = best.dirs.copy()
+        per_pose = 2 * len(active) + 1
+        size = max(1, chunk // per_pose)
+        spans = [(i, min(i + size, P)) for i in range(0, P, size)]
+
+        def job(lo_hi: tuple[int, int]) -> None:
+            lo, hi = lo_hi
+            ex = None if best.exit_offsets is None else best.exit_offsets[lo:hi]
+            an = None if best.anchor_offsets is None else best.anchor_offsets[lo:hi]
+            out_m[lo:hi], dirs[lo:hi] = self._refine_block(R[lo:hi], t[lo:hi], bounds, active, dirs[lo:hi], ex, an,
+                                                           out_m[lo:hi], step, tol, max_iter)
+
+        _run(job, spans, workers)
+        return out_m, bounds.build(dirs, best.exit_offsets, best.anchor_offsets)
+
+    def _paired(self, R: np.ndarray, t: np.ndarray, bounds: PerturbationBounds, dirs: np.ndarray,
+                ex: np.ndarray | None, an: np.ndarray | None) -> np.ndarray:
+        """Margins of per-pose direction sets ``dirs`` (P×K×4×3) with per-pose geometry offsets (P×m×3)."""
+        K = dirs.shape[1]
+        rep = (lambda v: None if v is None else np.broadcast_to(v[:, None], (len(v), K) + v.shape[1:]))
+        return self.margins(R, t, bounds.build(dirs, rep(ex), rep(an)))
+
+    def _refine_block(self, R: np.ndarray, t: np.ndarray, bounds: PerturbationBounds, active: list[int],
+                      dirs: np.ndarray, ex: np.ndarray | None, an: np.ndarray | None, start: np.ndarray,
+                      step0: float, tol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`refine` on one block of poses: ``dirs`` (P×4×3) and margins ``start`` (P,) → refined.
+
+        BFGS in a chart of each pose's directions: ``ξ`` (2c coordinates) ↦
+        ``normalize(u₀ + ξ₁e₁ + ξ₂e₂)`` per component, ``e₁, e₂`` a basis of the
+        tangent plane at the chart's centre ``u₀``; forward-difference
+        gradients; a backtracking line search tried at four step lengths at
+        once. A chart covers a hemisphere and distorts far from its centre,
+        so the search runs in :data:`REFINE_STAGES` stages of ``max_iter``
+        iterations, each in a chart centred where the last one ended.
+        """
+        P, c = len(start), len(active)
+        n = 2 * c
+        f = np.array(start, dtype=float)
+        cur = dirs.copy()
+        fracs = np.array([1.0, 0.25, 1.0 / 16, 1.0 / 64])
+        for _stage in range(REFINE_STAGES):
+            u0 = cur[:, active]                                                # P×c×3
+            e1, e2 = tangent_basis(u0)
+            basis = np.stack([e1, e2], axis=2)                                 # P×c×2×3
+            x = np.zeros((P, n))
+            H = np.broadcast_to(np.eye(n) * step0 ** 2, (P, n, n)).copy()      # inverse Hessian, first step ≈ step0
+
+            def chart(live: np.ndarray, xs: np.ndarray) -> np.ndarray:
+                """Directions (L×K×4×3) at chart points ``xs`` (L×K×n) of poses ``live``."""
+                v = u0[live, None] + np.einsum("lkcj,lcjd->lkcd", xs.reshape(xs.shape[:2] + (c, 2)), basis[live])
+                out = np.repeat(cur[live, None], xs.shape[1], axis=1)
+                out[:, :, active] = v / np.linalg.norm(v, axis=-1, keepdims=True)
+                return out
+
+            def at(live: np.ndarray, xs: np.ndarray) -> np.ndarray:
+                sub = (lambda v: None if v is None else v[live])
+                return self._paired(R[live], t[live], bounds, chart(live, xs), sub(ex), sub(an))
+
+            def gradient(live: np.ndarray) -> np.ndarray:
+                return (at(live, x[live, None] + FD_STEP_RAD * np.eye(n)[None]) - f[live, None]) / FD_STEP_RAD
+
+            live = np.arange(P)
+            g = np.zeros((P, n))
+            g[live] = gradient(live)
+            for _ in range(max_iter):
+                if len(live) == 0:
+                    break
+                d = -np.einsum("lij,lj->li", H[live], g[live])                 # quasi-Newton direction
+                norm = np.linalg.norm(d, axis=1, keepdims=True)
+                d *= np.minimum(1.0, step0 / np.where(norm > 0, norm, 1.0))       # no step longer than step0
+                ft = at(live, x[live, None] + fracs[None, :, None] * d[:, None])  # L×4
+                slope = np.einsum("li,li->l", g[live], d)
+                armijo = (ft <= f[live, None] + 1e-4 * fracs[None] * slope[:, None]) & (ft < f[live, None])
+                k = np.argmax(armijo, axis=1)                                    # the longest step that decreases
+                moved = armijo[np.arange(len(live)), k]
+                s = fracs[k][:, None] * d
+                small = np.linalg.norm(d, axis=1) < tol
+                go = live[moved]
+                x[go] += s[moved]
+                f[go] = ft[moved, k[moved]]
+                g_old = g[go].copy()
+                if len(go):
+                    g[go] = gradient(go)
+                sk, yk = s[moved], g[go] - g_old
+                sy = np.einsum("li,li->l", sk, yk)
+                upd = sy > 1e-12
+                if upd.any():  # BFGS update of the inverse Hessian where the curvature condition holds
+                    gi, sk, yk, rho = go[upd], sk[upd], yk[upd], 1.0 / sy[upd]
+                    V = np.eye(n)[None] - rho[:, None, None] * sk[:, :, None] * yk[:, None, :]
+                    H[gi] = V @ H[gi] @ np.swapaxes(V, 1, 2) + rho[:, None, None] * sk[:, :, None] * sk[:, None, :]
+                live = live[moved & ~small]
+            cur = chart(np.arange(P), x[:, None])[:, 0]
+        return f, cur
+
+
+def tangent_basis(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (…×3 each) completing unit vectors ``u`` (…×3) to an orthonormal basis."""
+    helper = np.where(np.abs(u[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    e1 = helper - np.sum(helper * u, axis=-1, keepdims=True) * u
+    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+    return e1, np.cross(u, e1)
+
+
+def _run(job: Any, spans: list[tuple[int, int]], workers: int | None) -> None:
+    """``job`` on every span, on ``workers`` threads (default: the CPU count)."""
+    workers = workers or os.cpu_count() or 1
+    if workers == 1 or len(spans) == 1:
+        for s in spans:
+            job(s)
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as ex:
+            list(ex.map(job, spans))

@@ -28,8 +28,9 @@ applied at the centre of mass ``c``: ``w_g = [f, c × f]``.
 Orientation sets: a position belongs to a workspace when every orientation of
 the set does (the paper's Fig. 5c: "up to ±30° rotation about any axis").
 The set is the base orientation plus, for each of ``axes`` Fibonacci-sphere
-axes ``u`` and each level ``k = 1…levels``, ``R(u, k·θ/levels)·R_base``; an
-axis and its opposite both appear, so ±θ is covered.
+axes ``u`` and each level ``k = 1…levels``, ``R(u, ±k·θ/levels)·R_base``:
+both signs are listed explicitly (a Fibonacci sphere has no antipodal pairs,
+so the opposite axes are not in it), ``1 + 2·axes·levels`` rotations.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from . import se3, stability
+from . import pointsets, se3, stability
 from .config import load_option
 from .errors import InputError
 from .profiles import BoundsProfile, GeometryBounds, Magnitudes, OrientationSet, load, shipped_names
@@ -51,6 +52,8 @@ from .profiles import BoundsProfile, GeometryBounds, Magnitudes, OrientationSet,
 GRAVITY = 9.81
 DEFAULT_GRID = "-0.45:0.45:10,-0.45:0.45:10,0.05:1.05:11"
 KINDS = ("sfw", "csw", "fc")
+#: Largest grid coordinate accepted (m): beyond it an offset of a few cm is lost to rounding.
+MAX_COORD_M = 1e3
 
 
 # ------------------------------------------------------------------ profile
@@ -124,6 +127,8 @@ def parse_grid(text: str, option: str = "--grid") -> Grid:
             raise InputError(f"{name}: expected start:stop:count, got {part!r}", field=option) from None
         if not (math.isfinite(a) and math.isfinite(b)):
             raise InputError(f"{name}: bounds must be finite numbers, got {part!r}", field=option)
+        if max(abs(a), abs(b)) > MAX_COORD_M:
+            raise InputError(f"{name}: bounds must be within ±{MAX_COORD_M:g} m, got {part!r}", field=option)
         if n < 1:
             raise InputError(f"{name}: empty range {part!r} (count must be at least 1)", field=option)
         if n > 1 and b < a:
@@ -156,13 +161,14 @@ def parse_orientations(text: str, base: list[float] | None = None, option: str =
 
 
 def orientation_set(o: OrientationSet) -> np.ndarray:
-    """The rotations of an orientation set (k×3×3), the base orientation first."""
+    """The rotations of an orientation set (k×3×3), the base orientation first; ``R(u, −θ)`` is in it with ``R(u, θ)``."""
     R0 = se3.rotation_xyz(*(math.radians(v) for v in o.base_deg))
     out = [R0[None]]
     if o.max_rotation_deg > 0.0:
-        axes = stability.fibonacci_sphere(o.axes)
+        axes = pointsets.fibonacci_sphere(o.axes)
         for k in range(1, o.levels + 1):
-            out.append(stability.axis_angle_batch(axes, math.radians(o.max_rotation_deg) * k / o.levels) @ R0)
+            angle = math.radians(o.max_rotation_deg) * k / o.levels
+            out.append(pointsets.signed_axis_rotations(axes, angle) @ R0)
     return np.concatenate(out)
 
 
@@ -296,13 +302,17 @@ class RobotModel:
                    float(tmin), float(tmax))
 
 
+def perturbation_bounds(bounds: BoundsProfile, m: int) -> stability.PerturbationBounds:
+    """The perturbation bounds D of a bounds profile (magnitudes in m and rad)."""
+    return stability.PerturbationBounds(
+        (bounds.pose_estimate.translation_m, math.radians(bounds.pose_estimate.rotation_deg),
+         bounds.hand_eye.translation_m, math.radians(bounds.hand_eye.rotation_deg)),
+        exit_point_m=bounds.geometry.exit_point_m, anchor_point_m=bounds.geometry.anchor_point_m, m=m, seed=bounds.seed)
+
+
 def perturbations_for(bounds: BoundsProfile, m: int, samples: int | None = None) -> stability.Perturbations:
     """The sampled perturbation set of a bounds profile."""
-    return stability.sample_perturbations(
-        samples or bounds.samples,
-        pose_translation_m=bounds.pose_estimate.translation_m, pose_rotation_rad=math.radians(bounds.pose_estimate.rotation_deg),
-        hand_eye_translation_m=bounds.hand_eye.translation_m, hand_eye_rotation_rad=math.radians(bounds.hand_eye.rotation_deg),
-        exit_point_m=bounds.geometry.exit_point_m, anchor_point_m=bounds.geometry.anchor_point_m, m=m, seed=bounds.seed)
+    return perturbation_bounds(bounds, m).sample(samples or bounds.samples)
 
 
 @dataclass
@@ -324,8 +334,15 @@ class PoseResults:
 
 
 def evaluate(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *, kinds: tuple[str, ...] = KINDS,
-             bounds: BoundsProfile | None = None, samples: int | None = None) -> PoseResults:
-    """SFW and/or CSW at the given poses (positions P×3, rotations bRp P×3×3)."""
+             bounds: BoundsProfile | None = None, samples: int | None = None, refine: bool = True) -> PoseResults:
+    """SFW and/or CSW at the given poses (positions P×3, rotations bRp P×3×3).
+
+    CSW: the smallest margin over the sampled perturbations; with ``refine``
+    (the default) the worst sample of every pose with a positive margin is
+    refined to a local minimum (:meth:`cdprctl.stability.StabilityModel.refine`),
+    so a pose is in the CSW only if the refined worst case is positive too.
+    A negative sampled margin is reported as sampled (an upper bound).
+    """
     out = PoseResults(positions, rotations)
     if "sfw" in kinds or "fc" in kinds:
         A = stability.jacobians(model.exit_points, model.anchor_points, rotations, positions)
@@ -334,9 +351,14 @@ def evaluate(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *,
         out.sfw = out.sfw_slack >= -_tolerance(model.tension_max)  # balanced within the bounds ⇔ slack ≥ 0
     if "csw" in kinds or "fc" in kinds:
         b = bounds or BoundsProfile(name="none")
-        d = perturbations_for(b, len(model.exit_points), samples)
+        pb = perturbation_bounds(b, len(model.exit_points))
+        d = pb.sample(samples or b.samples)
         sm = stability.StabilityModel(model.exit_points, model.anchor_points, model.pTc, model.L, criterion=b.criterion)
         out.csw_margin, out.worst = sm.worst(rotations, positions, d)
+        if refine:  # a negative sampled margin is already out; refining it would not change the map
+            inside = np.flatnonzero(out.csw_margin > 0.0)
+            out.csw_margin[inside] = sm.refine(rotations[inside], positions[inside], pb, d, out.worst[inside],
+                                               out.csw_margin[inside])[0]
         out.csw = out.csw_margin > 0.0
     return out
 
@@ -352,6 +374,7 @@ class WorkspaceMap:
     results: PoseResults
     samples: int
     extra: dict[str, Any] = field(default_factory=dict)
+    refined: bool = True
 
     @property
     def n_orient(self) -> int:
@@ -374,7 +397,7 @@ class WorkspaceMap:
             "kind": self.kind, "bounds": self.bounds.name, "criterion": self.bounds.criterion,
             "grid": {"x": list(self.grid.axes[0]), "y": list(self.grid.axes[1]), "z": list(self.grid.axes[2])},
             "positions": n_pos, "orientations": self.n_orient, "perturbation_samples": self.samples,
-            "cell_volume_m3": cell, "workspaces": {},
+            "refined": self.refined, "cell_volume_m3": cell, "workspaces": {},
         }
         for name in ("sfw", "csw", "fc"):
             flags = self.per_position(name)
@@ -392,11 +415,12 @@ class WorkspaceMap:
 
 
 def compute_map(model: RobotModel, grid: Grid, orientations: OrientationSet, bounds: BoundsProfile, kind: str,
-                samples: int | None = None, evaluator: Any = None) -> WorkspaceMap:
+                samples: int | None = None, evaluator: Any = None, refine: bool = True) -> WorkspaceMap:
     """The map of ``kind`` (sfw, csw or fc — fc computes all three) over a grid × orientation set.
 
     ``evaluator`` (default :func:`evaluate`, same signature) computes the
-    poses, e.g. in blocks on a Dask cluster (:func:`cdprctl.distributed.block_evaluator`).
+    poses, e.g. in blocks on a Dask cluster (:func:`cdprctl.distributed.block_evaluator`);
+    ``refine`` as in :func:`evaluate`.
     """
     if kind not in KINDS:
         raise InputError(f"unknown workspace kind '{kind}' (one of {', '.join(KINDS)})", field="--kind")
@@ -405,28 +429,35 @@ def compute_map(model: RobotModel, grid: Grid, orientations: OrientationSet, bou
     P = np.repeat(pos, len(Rs), axis=0)
     R = np.tile(Rs, (len(pos), 1, 1))
     kinds = KINDS if kind == "fc" else (kind,)
-    res = (evaluator or evaluate)(model, P, R, kinds=kinds, bounds=bounds, samples=samples)
+    res = (evaluator or evaluate)(model, P, R, kinds=kinds, bounds=bounds, samples=samples, refine=refine)
     n = perturbations_for(bounds, len(model.exit_points), samples).n if kind != "sfw" else 0
     # the map records the orientation set it was computed with (figures and summary read it from there)
-    return WorkspaceMap(grid, Rs, kind, bounds.model_copy(update={"orientations": orientations}), res, n)
+    return WorkspaceMap(grid, Rs, kind, bounds.model_copy(update={"orientations": orientations}), res, n,
+                        refined=refine and kind != "sfw")
 
 
 def check_pose(model: RobotModel, pose: list[float], bounds: BoundsProfile, samples: int | None = None) -> dict[str, Any]:
-    """SFW / CSW / FC at one pose ``[x, y, z, rx_deg, ry_deg, rz_deg]``, with margins and the worst perturbation."""
+    """SFW / CSW / FC at one pose ``[x, y, z, rx_deg, ry_deg, rz_deg]``, with margins and the refined worst perturbation."""
     T = se3.pose_to_matrix(pose)
-    res = evaluate(model, T[None, :3, 3], T[None, :3, :3], bounds=bounds, samples=samples)
-    d = perturbations_for(bounds, len(model.exit_points), samples)
-    k = int(res.worst[0])
+    R, t = T[None, :3, :3], T[None, :3, 3]
+    res = evaluate(model, t, R, bounds=bounds, samples=samples, refine=False)
+    pb = perturbation_bounds(bounds, len(model.exit_points))
+    d = pb.sample(samples or bounds.samples)
+    sm = stability.StabilityModel(model.exit_points, model.anchor_points, model.pTc, model.L, criterion=bounds.criterion)
+    sampled = float(res.csw_margin[0])
+    refined, worst = sm.refine(R, t, pb, d, res.worst, res.csw_margin)
+    csw = bool(refined[0] > 0.0)
     return {
         "pose": [float(v) for v in pose], "bounds": bounds.name, "criterion": bounds.criterion,
         "sfw": bool(res.sfw[0]), "tension_slack_n": float(res.sfw_slack[0]),
-        "csw": bool(res.csw[0]), "stability_margin": float(res.csw_margin[0]), "fc": bool(res.fc[0]),
+        "csw": csw, "stability_margin": float(refined[0]), "sampled_stability_margin": sampled,
+        "fc": bool(res.sfw[0]) and csw,
         "perturbation_samples": d.n,
         "worst_perturbation": {
-            "pose_translation_m": d.pose_t[k].tolist(),
-            "pose_rotation_theta_u_deg": np.degrees(se3.theta_u(d.pose_R[k])).tolist(),
-            "hand_eye_translation_m": d.hand_eye_t[k].tolist(),
-            "hand_eye_rotation_theta_u_deg": np.degrees(se3.theta_u(d.hand_eye_R[k])).tolist(),
+            "pose_translation_m": worst.pose_t[0].tolist(),
+            "pose_rotation_theta_u_deg": np.degrees(se3.theta_u(worst.pose_R[0])).tolist(),
+            "hand_eye_translation_m": worst.hand_eye_t[0].tolist(),
+            "hand_eye_rotation_theta_u_deg": np.degrees(se3.theta_u(worst.hand_eye_R[0])).tolist(),
         },
     }
 

@@ -188,3 +188,54 @@ def test_pi_is_the_error_rate_of_one_step_of_the_servo_loop(setup):
         e_dot = (s_next - s) / dt
         predicted = -lam * Pi[k] @ e
         assert np.abs(e_dot - predicted).max() <= 1e-5 * np.abs(predicted).max()
+
+
+def _nelder_mead_truth(sm, R, t, pb, d, starts):
+    """The worst margin by scipy's Nelder–Mead in spherical coordinates from the ``starts`` worst samples of ``d``."""
+    from scipy.optimize import minimize
+
+    act = pb.active
+
+    def dirs(x):
+        out = np.zeros((1, 1, 4, 3))
+        for j, c in enumerate(act):
+            th, ph = x[2 * j], x[2 * j + 1]
+            out[0, 0, c] = [math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th)]
+        return out
+
+    f = lambda x: float(sm.margins(R, t, pb.build(dirs(x)[0]))[0, 0])  # noqa: E731
+    mm = sm.margins(R, t, d)[0]
+    best = math.inf
+    for k in np.argsort(mm)[:starts]:
+        x0 = []
+        for c in act:
+            u = d.dirs[k, c]
+            x0 += [math.acos(float(np.clip(u[2], -1, 1))), math.atan2(u[1], u[0])]
+        res = minimize(f, x0, method="Nelder-Mead", options=dict(xatol=1e-7, fatol=1e-10, maxiter=20000, maxfev=20000))
+        best = min(best, res.fun)
+    return best, float(mm.min())
+
+
+@pytest.mark.parametrize("name", ["fig5b", "fig5c"])
+def test_refined_worst_case_matches_an_optimisation_truth(setup, name):
+    """At the paper's initial pose the refined worst case of 256 samples is within 1e-3 of Nelder–Mead's optimum.
+
+    The sampled minimum (256 or even 4096 samples) is not: it over-estimates the margin.
+    """
+    from cdprctl import workspace as ws
+
+    a, b, pTc, L, _ = setup
+    bounds = ws.load_bounds(name)
+    pb = ws.perturbation_bounds(bounds, 8)
+    sm = stability.StabilityModel(a, b, pTc, L, criterion=bounds.criterion)
+    T = se3.pose_to_matrix(profiles.load_task("paper").initial_platform_pose)
+    R, t = T[None, :3, :3], T[None, :3, 3]
+    truth, dense = _nelder_mead_truth(sm, R, t, pb, pb.sample(4096), starts=3)
+    d = pb.sample(256)
+    sampled, idx = sm.worst(R, t, d)
+    refined, worst = sm.refine(R, t, pb, d, idx, sampled)
+    assert refined[0] <= sampled[0] and refined[0] <= dense + 1e-9
+    assert abs(refined[0] - truth) < 1e-3 < sampled[0] - truth
+    # the returned perturbation is on the bounds and reaches the refined margin
+    assert np.allclose(np.linalg.norm(worst.pose_t, axis=-1), bounds.pose_estimate.translation_m)
+    assert sm.margins(R, t, worst.take(np.array([[0]])))[0, 0] == pytest.approx(refined[0], abs=1e-12)

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 import yaml
 from scipy.optimize import linprog
 
@@ -112,7 +113,7 @@ def test_csw_converges_as_sampling_gets_denser(robot_model):
     counts = {}
     prev_margin = None
     for n in (8, 32, 128, 512, 1024):
-        wm = ws.compute_map(robot_model, g, b.orientations, b, "csw", samples=n)
+        wm = ws.compute_map(robot_model, g, b.orientations, b, "csw", samples=n, refine=False)
         counts[n] = int(wm.results.csw.sum())
         if prev_margin is not None:
             assert np.all(wm.results.csw_margin <= prev_margin + 1e-12)
@@ -123,11 +124,34 @@ def test_csw_converges_as_sampling_gets_denser(robot_model):
     assert counts[512] - counts[1024] <= 0.025 * 343                 # to 2.5 % of the grid by 512 → 1024
 
 
+def test_refined_csw_is_inside_the_sampled_one(robot_model):
+    """Refinement only lowers margins, only of poses inside the sampled CSW, and it does remove some at 64 samples."""
+    g = ws.parse_grid("-0.45:0.45:4,-0.45:0.45:4,0.05:1.05:4")
+    b = ws.load_bounds("fig5c").model_copy(update={"orientations": ws.OrientationSet()})
+    sampled = ws.compute_map(robot_model, g, b.orientations, b, "csw", samples=64, refine=False).results
+    refined = ws.compute_map(robot_model, g, b.orientations, b, "csw", samples=64).results
+    assert np.all(refined.csw_margin <= sampled.csw_margin)
+    assert np.array_equal(refined.csw_margin[~sampled.csw], sampled.csw_margin[~sampled.csw])
+    assert not np.any(refined.csw & ~sampled.csw) and refined.csw.sum() < sampled.csw.sum()
+
+
 def test_orientation_set_covers_plus_minus_theta():
     Rs = ws.orientation_set(ws.OrientationSet(max_rotation_deg=30, axes=20, levels=2))
-    assert len(Rs) == 41 and np.allclose(Rs[0], np.eye(3))
+    assert len(Rs) == 81 and np.allclose(Rs[0], np.eye(3))
     angles = sorted({round(math.degrees(np.linalg.norm(se3.theta_u(R))), 6) for R in Rs})
     assert angles == [0.0, 15.0, 30.0]
+
+
+@settings(max_examples=40, deadline=None)
+@given(theta=st.floats(1.0, 180.0), axes=st.integers(1, 40), levels=st.integers(1, 3),
+       base=st.lists(st.floats(-90.0, 90.0), min_size=3, max_size=3))
+def test_orientation_set_is_antipodally_symmetric(theta, axes, levels, base):
+    """R(u, θ)·R0 in the set ⇒ R(u, −θ)·R0 = (R·R0ᵀ)ᵀ·R0 in the set too."""
+    Rs = ws.orientation_set(ws.OrientationSet(max_rotation_deg=theta, axes=axes, levels=levels, base_deg=base))
+    R0 = Rs[0]
+    mirrored = np.swapaxes(Rs @ R0.T, -1, -2) @ R0
+    dist = np.linalg.norm(mirrored[:, None] - Rs[None], axis=(-2, -1)).min(axis=1)
+    assert np.all(dist < 1e-9)
 
 
 def test_check_run_poses_paper_task(tmp_path):
@@ -226,3 +250,68 @@ def test_bounds_profiles_go_through_the_profiles_commands(cli, tmp_path):
     bad.write_text("name: b\npose_estimate: {translation_m: -1}\n")
     code, _, err = cli("profiles", "validate", bad)
     assert code == 2 and "pose_estimate.translation_m" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["check", "--pose", "0,0,0.5,0,0,0", "--tension", "nan:inf"], "--tension"),
+    (["check", "--pose", "0,0,0.5,0,0,0", "--tension", "1:inf"], "--tension"),
+    (["check", "--pose", "1e308,0,0.5,0,0,0"], "--pose"),
+    (["check", "--pose", "0,0,0.5,1e300,0,0"], "--pose"),
+    (["map", "--grid", "1e300:1e300:1,0:1:2,0:1:2"], "--grid"),
+    (["map", "--grid", "0:1:10000,0:1:100,0:1:100"], "--max-checks"),
+    (["check", "--pose", "0,0,0.5,0,0,0", "--bounds", "fig5b", "--samples", "1000000000"], "--max-checks"),
+])
+def test_non_finite_huge_or_oversized_input_is_one_line_exit_2(cli, tmp_path, args, needle):
+    code, _, err = cli("workspace", *args, "--out" if args[0] == "map" else "--json", *([tmp_path / "m"] if args[0] == "map" else []))
+    assert code == 2 and needle in err and err.count("\n") == 1 and "Warning" not in err, err
+    assert not (tmp_path / "m").exists()
+
+
+def test_oversized_map_names_the_estimate_and_the_limit(cli, tmp_path):
+    code, _, err = cli("workspace", "map", "--grid", "0:1:1000,0:1:1000,0:1:100", "--out", tmp_path / "m")
+    assert code == 2 and "100000000 positions" in err and "2.56e+10 checks" in err and "limit 1e+09" in err
+
+
+SMALL_MAP = ["workspace", "map", "--kind", "sfw", "--grid", "-0.2:0.2:2,-0.2:0.2:2,0.3:0.5:2"]
+
+
+def test_an_existing_map_is_refused_without_force_and_replaced_with_it(cli, tmp_path):
+    out = tmp_path / "m"
+    assert cli(*SMALL_MAP, "--out", out)[0] == 0
+    first = (out / "summary.json").read_text()
+    code, _, err = cli(*SMALL_MAP, "--out", out)
+    assert code == 2 and str(out) in err and "--force" in err and (out / "summary.json").read_text() == first
+    code, _, err = cli(*SMALL_MAP, "--grid", "-0.2:0.2:3,-0.2:0.2:2,0.3:0.5:2", "--out", out, "--force")
+    assert code == 0, err
+    assert json.loads((out / "summary.json").read_text())["positions"] == 12
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]  # no staging folder left
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "mine.txt").write_text("x")
+    code, _, err = cli(*SMALL_MAP, "--out", other, "--force")
+    assert code == 2 and "not a workspace map" in err and (other / "mine.txt").exists()
+
+
+def test_an_unwritable_out_is_one_line_and_leaves_nothing(cli, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    code, _, err = cli(*SMALL_MAP, "--out", f / "sub" / "m")
+    assert code == 2 and str(f / "sub" / "m") in err and err.count("\n") == 1 and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_a_failed_map_leaves_no_folder(cli, tmp_path, monkeypatch):
+    def boom(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ws, "write_ply", boom)
+    code, _, err = cli(*SMALL_MAP, "--out", tmp_path / "a" / "b" / "m")
+    assert code == 2 and "No space left" in err and str(tmp_path / "a" / "b" / "m") in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_map_without_out_writes_under_runs(cli, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert cli(*SMALL_MAP)[0] == 0 and cli(*SMALL_MAP)[0] == 0
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["workspace-sfw-none", "workspace-sfw-none-2"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"]

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import math
+import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -22,6 +26,16 @@ SamplesOpt = Annotated[
     Optional[int],
     typer.Option("--samples", metavar="N", min=1, help="Perturbation directions to sample (default: the bounds profile's)."),
 ]
+MaxChecksOpt = Annotated[
+    int,
+    typer.Option("--max-checks", metavar="N", min=1,
+                 help="Refuse more pose x perturbation checks than this (memory and time grow with it)."),
+]
+#: Default of --max-checks: about an hour of checks on 2 cores, a few GB at most.
+MAX_CHECKS = 10**9
+#: Largest coordinate (m) and angle (deg) accepted on the command line.
+MAX_COORD_M = 1e3
+MAX_ANGLE_DEG = 1e4
 TensionOpt = Annotated[
     Optional[str],
     typer.Option("--tension", metavar="MIN:MAX", help="Cable tension bounds in N (default: the bounds, else the robot profile)."),
@@ -39,6 +53,8 @@ def _setup(robot: str | None, task: str | None, bounds: str | None, tension: str
             lo, hi = (float(v) for v in tension.split(":"))
         except ValueError:
             raise InputError(f"expected MIN:MAX in N, got {tension!r}", field="--tension") from None
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise InputError(f"tension bounds must be finite numbers, got {tension!r}", field="--tension")
         if lo < 0 or hi <= 0:
             raise InputError(f"tension bounds must not be negative, got {tension!r}", field="--tension")
         if hi <= lo:
@@ -64,8 +80,13 @@ def map_(
     tension: TensionOpt = None,
     robot: RobotOpt = None,
     task: TaskOpt = None,
-    out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="Folder to write.")] = Path("workspace"),
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="DIR",
+                                                help="Folder to write (default: runs/workspace-KIND-BOUNDS).")] = None,
+    force: Annotated[bool, typer.Option("--force", "-f", help="Replace an earlier map in DIR.")] = False,
+    max_checks: MaxChecksOpt = MAX_CHECKS,
     scheduler: SchedulerOpt = None,
+    refine: Annotated[bool, typer.Option("--refine/--no-refine",
+                                         help="Refine each pose's worst sample to a local worst case.")] = True,
 ) -> None:
     """Map a workspace over a grid; write points.csv, summary.json, workspace.ply and figures to DIR."""
     from .. import workspace
@@ -77,27 +98,34 @@ def map_(
     b, model = _setup(robot, task, bounds, tension)
     o = b.orientations if orientations is None else workspace.parse_orientations(orientations, b.orientations.base_deg)
     b = b.model_copy(update={"orientations": o})
-    if out.exists() and not out.is_dir():
-        raise InputError("exists and is not a folder", file=out)
+    n_samples = samples or b.samples
+    n_poses = math.prod(g.shape) * len(workspace.orientation_set(o))
+    if kind != "sfw":
+        _check_samples(n_samples, max_checks)
+    _check_size(n_poses * (1 if kind == "sfw" else n_samples), max_checks,
+                f"{math.prod(g.shape)} positions x {len(workspace.orientation_set(o))} orientations"
+                + ("" if kind == "sfw" else f" x {n_samples} perturbation samples"))
+    out = _map_folder(out, kind, b.name, force)
     client = evaluator = None
     if scheduler is not None:  # blocks of poses, one Dask task each
         from .. import distributed
 
         client = distributed.connect(scheduler)
         evaluator = distributed.block_evaluator(client)
-    out.mkdir(parents=True, exist_ok=True)
-    try:
-        wm = workspace.compute_map(model, g, o, b, kind, samples, evaluator=evaluator)
-    finally:
-        if client is not None:
-            client.close()
-    workspace.write_csv(wm, out / "points.csv")
-    n_ply = workspace.write_ply(wm, out / "workspace.ply")
-    figs = workspace.write_figures(wm, out)
-    s = wm.summary()
-    (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n", encoding="utf-8")
+    with _staging(out) as tmp:
+        try:
+            wm = workspace.compute_map(model, g, o, b, kind, samples, evaluator=evaluator, refine=refine)
+        finally:
+            if client is not None:
+                client.close()
+        workspace.write_csv(wm, tmp / "points.csv")
+        n_ply = workspace.write_ply(wm, tmp / "workspace.ply")
+        figs = [out / p.name for p in workspace.write_figures(wm, tmp)]
+        s = wm.summary()
+        (tmp / "summary.json").write_text(json.dumps(s, indent=2) + "\n", encoding="utf-8")
     typer.echo(f"workspace {kind}  bounds {b.name}  criterion {b.criterion}  {s['positions']} positions x "
-               f"{s['orientations']} orientations, {s['perturbation_samples']} perturbation samples")
+               f"{s['orientations']} orientations, {s['perturbation_samples']} perturbation samples"
+               + (", worst cases refined" if s["refined"] else ""))
     for name, w in s["workspaces"].items():
         vol = "n/a" if w["volume_m3"] is None else f"{w['volume_m3']:.4f} m^3"
         typer.echo(f"  {name:4s} {w['positions']:6d} positions  {100 * w['fraction']:5.1f} % of the grid  volume {vol}")
@@ -114,10 +142,9 @@ def check(
     robot: RobotOpt = None,
     task: TaskOpt = None,
     json_: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    max_checks: MaxChecksOpt = MAX_CHECKS,
 ) -> None:
     """Check one platform pose: in SFW, CSW and FC? With the tension slack, the stability margin and the worst perturbation."""
-    import math
-
     from .. import workspace
     from ..errors import InputError
 
@@ -127,7 +154,11 @@ def check(
         raise InputError(f"expected six numbers x,y,z,rx,ry,rz, got {pose!r}", field="--pose") from None
     if len(values) != 6 or not all(math.isfinite(v) for v in values):
         raise InputError(f"expected six finite numbers x,y,z,rx,ry,rz, got {pose!r}", field="--pose")
+    if max(map(abs, values[:3])) > MAX_COORD_M or max(map(abs, values[3:])) > MAX_ANGLE_DEG:
+        raise InputError(f"out of range: positions within ±{MAX_COORD_M:g} m, angles within ±{MAX_ANGLE_DEG:g} deg, "
+                         f"got {pose!r}", field="--pose")
     b, model = _setup(robot, task, bounds, tension)
+    _check_samples(samples or b.samples, max_checks)
     r = workspace.check_pose(model, values, b, samples)
     if json_:
         typer.echo(json.dumps(r, indent=2))
@@ -136,6 +167,94 @@ def check(
     typer.echo(f"pose {values}  bounds {b.name}  criterion {b.criterion}")
     typer.echo(f"  SFW {yes[r['sfw']]:3s}  tension slack {r['tension_slack_n']:.4g} N "
                f"(bounds {model.tension_min:g}-{model.tension_max:g} N)")
-    typer.echo(f"  CSW {yes[r['csw']]:3s}  stability margin {r['stability_margin']:.4g} "
-               f"over {r['perturbation_samples']} perturbation samples")
+    typer.echo(f"  CSW {yes[r['csw']]:3s}  stability margin {r['stability_margin']:.4g} (refined worst case; "
+               f"{r['sampled_stability_margin']:.4g} over {r['perturbation_samples']} perturbation samples)")
     typer.echo(f"  FC  {yes[r['fc']]}")
+
+
+def _check_samples(samples: int, limit: int) -> None:
+    """Refuse more perturbation samples than ``limit / 1000``: each is held in memory (~1 kB with its work arrays)."""
+    _check_size(samples * 1000, limit, f"{samples} perturbation samples (x 1000, their memory)")
+
+
+def _check_size(checks: int, limit: int, what: str) -> None:
+    """Refuse a computation of more than ``limit`` checks before anything is allocated."""
+    from ..errors import InputError
+
+    if checks > limit:
+        raise InputError(f"{what} = {checks:.3g} checks, more than the limit {limit:.3g}; "
+                         "raise it with --max-checks N", field="--max-checks")
+
+
+def _map_folder(out: Path | None, kind: str, bounds: str, force: bool) -> Path:
+    """The folder a map goes to (default under runs/), checked before anything is computed."""
+    from ..errors import InputError
+    from ..experiment import DEFAULT_RUNS_DIR
+
+    if out is None:
+        base = DEFAULT_RUNS_DIR / f"workspace-{kind}-{Path(bounds).stem}"
+        out, n = base, 1
+        while out.exists():
+            n += 1
+            out = base.with_name(f"{base.name}-{n}")
+    if out.exists() and not out.is_dir():
+        raise InputError("exists and is not a folder", file=out, field="--out")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise InputError("folder is not empty (holds an earlier map?); use --force to replace it",
+                             file=out, field="--out")
+        if not (out / "summary.json").is_file() or any(p.is_dir() for p in out.iterdir()):
+            raise InputError("not a workspace map folder; --force replaces only a map", file=out, field="--out")
+    return out
+
+
+class _staging:
+    """A hidden sibling folder the map is written into, renamed to ``out`` on success, removed otherwise.
+
+    Parent folders it had to create are removed again on failure, so a
+    failed map leaves nothing behind; errors name the path.
+    """
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.created: list[Path] = []
+        self.tmp: Path | None = None
+
+    def __enter__(self) -> Path:
+        from ..errors import InputError
+
+        missing = [p for p in [self.out.parent, *self.out.parent.parents] if not p.exists()]
+        try:
+            for p in reversed(missing):
+                p.mkdir()
+                self.created.append(p)
+            self.tmp = Path(tempfile.mkdtemp(dir=self.out.parent, prefix=f".{self.out.name}.", suffix=".tmp"))
+        except OSError as exc:
+            self._clean()
+            raise InputError(f"cannot write here ({exc.strerror or exc})", file=self.out, field="--out") from None
+        return self.tmp
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        from ..errors import InputError
+
+        if exc_type is None:
+            try:
+                if self.out.is_dir():
+                    shutil.rmtree(self.out)  # a map, checked by _map_folder
+                os.replace(self.tmp, self.out)  # type: ignore[arg-type]
+                return
+            except OSError as err:
+                self._clean()
+                raise InputError(f"cannot write the map ({err.strerror or err})", file=self.out, field="--out") from None
+        self._clean()
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write the map ({exc.strerror or exc})", file=self.out, field="--out") from None
+
+    def _clean(self) -> None:
+        if self.tmp is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+        for p in reversed(self.created):
+            try:
+                p.rmdir()
+            except OSError:
+                pass
