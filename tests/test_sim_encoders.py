@@ -14,11 +14,10 @@ from test_sim import NOISE_OFF
 
 def backend(encoders=None, seed=0, noise=None):
     cfg = config.build(controller="classic", seed=seed)
-    sim = cfg.robot.adapters["sim"]
-    sim["noise"] = dict(NOISE_OFF if noise is None else noise)
+    changes = {"noise": dict(NOISE_OFF if noise is None else noise)}
     if encoders is not None:
-        sim["encoders"] = encoders
-    return create(cfg)
+        changes["encoders"] = encoders
+    return create(cfg.with_adapter_settings("sim", changes))
 
 
 def moved(be, t=0.3):
@@ -32,7 +31,7 @@ def test_without_encoder_settings_the_winches_report_the_cable_paid_out():
     be = backend()
     paid_out = moved(be)
     np.testing.assert_array_equal(be.winches.read().lengths, paid_out)
-    assert "encoders" not in config.build().robot.adapters["sim"]  # and the run's config.yaml is unchanged
+    assert "encoders" not in config.build().robot.adapters["sim"].model_dump(mode="json")  # and the run's config.yaml is unchanged
 
 
 @pytest.mark.parametrize("offset", [0.0123, [0.001 * i - 0.003 for i in range(8)]])
@@ -79,5 +78,5 @@ def test_encoder_settings_are_in_the_resolved_config_when_set():
     cfg = cfg.with_adapter_settings("sim", {"encoders": {"offset_m": 0.002, "noise_m": 0.0}})
     from cdprctl_adapters.sim.config import SimConfig
 
-    dumped = SimConfig.model_validate(cfg.robot.adapters["sim"]).model_dump(mode="json")
+    dumped = cfg.robot.adapters["sim"].model_dump(mode="json")
     assert dumped["encoders"] == {"offset_m": 0.002, "noise_m": 0.0}

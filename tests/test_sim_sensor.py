@@ -83,12 +83,11 @@ def test_pose_history_forgets_what_can_no_longer_be_asked_for():
 
 def sim_cfg(latency_s=0.0, noise=None, lag=True, substeps=1, render=False, seed=0):
     cfg = config.build(controller="classic", seed=seed)
-    sim = cfg.robot.adapters["sim"]
-    sim["noise"] = dict(NOISE_OFF if noise is None else noise)
-    sim["lag"], sim["substeps"], sim["latency_s"] = lag, substeps, latency_s
+    changes = {"noise": dict(NOISE_OFF if noise is None else noise), "lag": lag, "substeps": substeps,
+               "latency_s": latency_s}
     if render:
-        sim["render"] = {"enabled": True, "noise": 0.0}
-    return cfg
+        changes["render"] = {"enabled": True, "noise": 0.0}
+    return cfg.with_adapter_settings("sim", changes)
 
 
 def drive(be, n, dt, times=None):
@@ -183,14 +182,13 @@ def test_latency_is_in_the_resolved_config_only_when_set(tmp_path):
     (tmp_path / "config.yaml").write_text(text)
     again = config.load_run_config(tmp_path / "config.yaml")
     assert SimConfig.model_validate(again.robot.adapters["sim"]).latency_s == 0.15
-    without = {k: v for k, v in cfg.robot.adapters["sim"].items() if k != "latency_s"}
+    without = {k: v for k, v in cfg.robot.adapters["sim"].model_dump(mode="json").items() if k != "latency_s"}
     assert SimConfig.model_validate(without).latency_s == 0.0
 
 
 def test_a_negative_latency_is_a_profile_error():
     from cdprctl.errors import ProfileError
 
-    cfg = sim_cfg(latency_s=-0.05)
     with pytest.raises(ProfileError) as ei:
-        create(cfg)
+        create(sim_cfg(latency_s=-0.05))
     assert ei.value.field == "adapters.sim.latency_s"
