@@ -54,9 +54,9 @@ def test_video_file_through_videocapture_gives_true_poses(video, robot):
         deadline = time.monotonic() + 3.0
         while time.monotonic() < deadline and cam.reader.error is None:
             m = cam.measure()
-            frame = cam.reader.newest()
-            if m is not None and frame.seq not in [s for s, _ in seen]:
-                seen.append((frame.seq, m))
+            seq = cam._last_seq  # the frame this measurement was made from (the reader may be one ahead by now)
+            if m is not None and seq not in [s for s, _ in seen]:
+                seen.append((seq, m))
             time.sleep(0.01)
         assert cam.reader.error == "end of stream"
         assert len(seen) >= N_FRAMES // 2  # paced at 40 fps, polled at ~100 Hz: most frames measured
