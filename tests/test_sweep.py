@@ -296,6 +296,25 @@ def test_robot_settings_are_sweep_axes(cli, tmp_path):
     assert not bad.exists()
 
 
+def test_settings_left_out_of_the_dump_while_off_are_sweep_axes():
+    """``adapters.sim.latency_s`` is not in a config dump while it is 0, yet it is a setting to sweep."""
+    plan = sweep.plan_sweep(controllers=["smooth"], perturbations=["V1"], seeds=[0],
+                            sets=["robot.adapters.sim.latency_s=0,0.1", "robot.adapters.sim.encoders.noise_m=0,1e-4"])
+    got = [(r.config.robot.adapters["sim"].latency_s, r.config.robot.adapters["sim"].encoders.noise_m)
+           for r in plan.runs]
+    assert got == [(0.0, 0.0), (0.0, 1e-4), (0.1, 0.0), (0.1, 1e-4)]
+    assert [r.settings["robot.adapters.sim.latency_s"] for r in plan.runs] == ["0", "0", "0.1", "0.1"]
+    with pytest.raises(InputError, match="'0.1' and '1e-1' are the same value"):
+        sweep.plan_sweep(controllers=["smooth"], perturbations=["V1"], seeds=[0],
+                         sets=["robot.adapters.sim.latency_s=0.1,1e-1"])
+    with pytest.raises(InputError, match="robot.adapters.sim.latency_s"):
+        sweep.plan_sweep(controllers=["smooth"], perturbations=["V1"], seeds=[0],
+                         sets=["robot.adapters.sim.latency_s=-0.1"])
+    with pytest.raises(InputError, match="unknown robot setting 'robot.adapters.sim.latency_s.x'"):
+        sweep.plan_sweep(controllers=["smooth"], perturbations=["V1"], seeds=[0],
+                         sets=["robot.adapters.sim.latency_s.x=1"])
+
+
 def test_resume_reruns_runs_whose_files_are_not_whole(tmp_path):
     """Intact metrics.json beside a damaged log, wrong types, a foreign config: not done, run again."""
     plan = sweep.plan_sweep(controllers=["classic"], perturbations=["none"], seeds=[0, 1, 2, 3])

@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence, Sized
 
 import yaml
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
+from pydantic_core import to_jsonable_python
 
 from ..registry import resolve_config
 from .. import adapter
@@ -105,16 +106,27 @@ def split_values(text: str) -> list[str]:
     return [p.strip() for p in parts]
 
 
+def _children(node: Any) -> dict[str, Any] | None:
+    """The settings under ``node``: a model's fields (all of them, also those its dump leaves out while
+    they are off, such as ``adapters.sim.latency_s``), a mapping's entries; None for a plain value."""
+    if isinstance(node, BaseModel):
+        return {name: getattr(node, name) for name in type(node).model_fields}
+    if isinstance(node, dict):
+        return node
+    return None
+
+
 def _lookup(tree: dict[str, Any], path: str, where: str) -> None:
-    """Check that the dotted ``path`` names a setting of ``tree`` (``{"task": ..., "robot": ...}``)."""
+    """Check that the dotted ``path`` names a setting of ``tree`` (``{"task": model, "robot": model}``)."""
     parts = path.split(".")
     node: Any = tree
     for i, part in enumerate(parts):
-        if not isinstance(node, dict) or part not in node:
-            known = ", ".join(sorted(node)) if isinstance(node, dict) else "none (not a section)"
+        children = _children(node)
+        if children is None or part not in children:
+            known = ", ".join(sorted(children)) if children is not None else "none (not a section)"
             prefix = ".".join(parts[:i])
             raise InputError(f"unknown {parts[0]} setting '{path}' ({prefix} has: {known})", field=where)
-        node = node[part]
+        node = children[part]
 
 
 def parse_axis(spec: str, base: RunConfig | TaskProfile) -> Axis:
@@ -131,10 +143,7 @@ def parse_axis(spec: str, base: RunConfig | TaskProfile) -> Axis:
     key, _, raw = spec.partition("=")
     key = key.strip()
     path = key if key.split(".", 1)[0] in SECTIONS and "." in key else f"task.{key}"
-    if isinstance(base, TaskProfile):
-        tree = {"task": base.model_dump(mode="json")}
-    else:
-        tree = {s: getattr(base, s).model_dump(mode="json") for s in SECTIONS}
+    tree: dict[str, Any] = {"task": base} if isinstance(base, TaskProfile) else {s: getattr(base, s) for s in SECTIONS}
     _lookup(tree, path, where)
     texts = split_values(raw)
     if not raw.strip() or any(t == "" for t in texts):
@@ -154,14 +163,8 @@ def _set_path(data: dict[str, Any], path: str, value: Any) -> None:
     parts = path.split(".")
     node = data
     for part in parts[:-1]:
-        node = node[part]
+        node = node.setdefault(part, {})  # a section the dump leaves out while it is off: its defaults
     node[parts[-1]] = copy.deepcopy(value)
-
-
-def _get_path(data: Any, path: str) -> Any:
-    for part in path.split("."):
-        data = data[part]
-    return data
 
 
 def with_settings(base: RunConfig, settings: Sequence[tuple[Axis, int]]) -> RunConfig:
@@ -193,12 +196,20 @@ def with_settings(base: RunConfig, settings: Sequence[tuple[Axis, int]]) -> RunC
     return base.model_copy(update=update, deep=True)
 
 
+def _setting(cfg: RunConfig, path: str) -> Any:
+    """The validated value of the setting at the dotted ``path`` (``robot.adapters.sim.latency_s``), as JSON data."""
+    node: Any = cfg
+    for part in path.split("."):
+        node = _children(node)[part]  # type: ignore[index]
+    return to_jsonable_python(node)
+
+
 def _check_distinct(axis: Axis, base: RunConfig) -> None:
     """Refuse values that are one value once read and validated (``9``, ``9.0``, ``9e0``)."""
     seen: dict[str, str] = {}
     for i, text in enumerate(axis.texts):
         cfg = with_settings(base, [(axis, i)])
-        value = _get_path({s: getattr(cfg, s).model_dump(mode="json") for s in SECTIONS}, axis.path)
+        value = _setting(cfg, axis.path)
         key = yaml.safe_dump(value)
         if key in seen:
             raise InputError(f"'{seen[key]}' and '{text}' are the same value ({value!r})",
