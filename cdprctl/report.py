@@ -180,8 +180,30 @@ def collect(path: Path) -> tuple[str, list[dict[str, Any]], list[str], dict[str,
 
 _PERTURBATION_COLORS = {"none": "#1f77b4", "V1": "#d62728", "V2": "#2ca02c"}
 _OTHER_COLORS = ["#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f"]
-_CONTROLLER_STYLE = {"classic": "--", "tracking": "-"}
-_CONTROLLER_SHADE = {"classic": 0.55, "tracking": 1.0}
+
+
+@dataclass(frozen=True)
+class _Look:
+    """How one controller's runs are drawn: trajectory line style and width, bar shade and hatch."""
+
+    linestyle: str
+    linewidth: float
+    shade: float
+    hatch: str | None
+    words: str  # the line style in the legend's title
+
+
+#: A look per shipped controller; any other registered controller gets ``_DEFAULT_LOOK``.
+_LOOKS = {
+    "classic": _Look("--", 1.6, 0.55, "//", "dashed"),
+    "tracking": _Look("-", 2.0, 1.0, None, "solid"),
+    "smooth": _Look(":", 2.2, 0.8, "..", "dotted"),
+}
+_DEFAULT_LOOK = _Look("-.", 1.6, 0.8, None, "dash-dot")
+
+
+def _look(controller: str) -> _Look:
+    return _LOOKS.get(controller, _DEFAULT_LOOK)
 
 
 def _colors(perturbations: Sequence[str]) -> dict[str, str]:
@@ -220,8 +242,8 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
     ax_img.add_patch(plt.Rectangle((0, 0), w, h, fill=False, edgecolor="0.3", linewidth=1.5))
     ideal_drawn = False
     for row, tr in runs:
-        style = dict(color=colors[row["perturbation"]], linestyle=_CONTROLLER_STYLE.get(row["controller"], "-."),
-                     linewidth=2.0 if row["controller"] == "tracking" else 1.6)
+        look = _look(row["controller"])
+        style = dict(color=colors[row["perturbation"]], linestyle=look.linestyle, linewidth=look.linewidth)
         label = _label(row)
         ideal = dict(color="black", linestyle=":", linewidth=1.8, zorder=5)
         ax_img.plot([tr.tag_px[0, 0], tr.desired_px[0]], [tr.tag_px[0, 1], tr.desired_px[1]],
@@ -280,8 +302,10 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
         ax_d3d.text(0.5, 0.5, "no ground truth in this log", transform=ax_d3d.transAxes, ha="center")
     # one legend of the runs for all four panels (same colours and styles everywhere)
     handles, labels = ax_dimg.get_legend_handles_labels()
+    shown = sorted({row["controller"] for row, _ in runs})
+    styles = ", ".join(f"{_look(c).words}: {c}" for c in shown)
     fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=10,
-               title="run (colour: perturbation; dashed: classic, solid: tracking)", title_fontsize=10)
+               title=f"run (colour: perturbation; {styles})", title_fontsize=10)
     fig.suptitle(title, fontsize=13)
     fig.tight_layout(rect=(0, 0.07, 1, 0.97))
     fig.savefig(path)
@@ -339,8 +363,7 @@ def plot_deviations(agg: Sequence[dict[str, Any]], settings: Sequence[str], path
                 es.append(0.0 if std is None or math.isnan(std) else std * scale)
                 cs.append(colors[cat[0]])
             ax.bar(xs, ys, width * 0.92, yerr=es, capsize=4, color=cs,
-                          alpha=_CONTROLLER_SHADE.get(c, 0.8), edgecolor="black", linewidth=0.6,
-                          hatch="//" if c == "classic" else None, label=c)
+                          alpha=_look(c).shade, edgecolor="black", linewidth=0.6, hatch=_look(c).hatch, label=c)
             for x, y, e, cat in zip(xs, ys, es, [cat for cat in cats if (c, *cat) in by_key]):
                 letter = by_key[(c, *cat)]["group"]
                 text = f"{letter}\n{y:.3g}" if letter else f"{y:.3g}"
