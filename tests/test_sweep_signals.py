@@ -11,21 +11,11 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 
-from cdprctl.profiles import shipped_dir
+
+from test_signals import _long_task as _slow_task  # the paper's task with a 100 s plan
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the worker processes")
-
-
-def _slow_task(tmp_path: Path) -> Path:
-    """The paper's task with a 100 s plan: a tracking run takes seconds of CPU, long enough to be hit."""
-    data = yaml.safe_load((shipped_dir("task") / "paper.yaml").read_text())
-    data["stop"]["timeout_s"] = 120.0
-    data["tracking"]["t_full_s"] = 100.0
-    path = tmp_path / "slow.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
 
 
 def _children(pid: int) -> list[int]:

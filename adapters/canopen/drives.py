@@ -95,27 +95,24 @@ class DriveLink:
     # SDO access; an SDO failure is an AdapterError naming the drive and the object
     def read(self, index: int, subindex: int = 0) -> int:
         """Read an object by SDO."""
+        value = self._upload(index, subindex, missing_ok=False)
+        assert value is not None
+        return value
+
+    def read_optional(self, index: int, subindex: int = 0) -> int | None:
+        """Read an object the drive may lack: None when it answers "object does not exist"."""
+        return self._upload(index, subindex, missing_ok=True)
+
+    def _upload(self, index: int, subindex: int, *, missing_ok: bool) -> int | None:
         try:
             return od.unpack(index, subindex, self.node.sdo.upload(index, subindex))
         except SdoCommunicationError:
             raise AdapterError(f"{self.name} does not answer (SDO read 0x{index:04X}:{subindex} got no reply "
                                f"within {self.sdo_timeout:g} s): check power, wiring, node id and bit rate") from None
         except SdoAbortedError as exc:
-            raise AdapterError(f"{self.name}: SDO read 0x{index:04X}:{subindex} refused: {exc}") from None
-        except can.CanError as exc:
-            raise AdapterError(f"CAN bus error reading {self.name}: {exc}") from None
-
-    def read_optional(self, index: int, subindex: int = 0) -> int | None:
-        """Read an object the drive may lack: None when it answers "object does not exist"."""
-        try:
-            return od.unpack(index, subindex, self.node.sdo.upload(index, subindex))
-        except SdoAbortedError as exc:
-            if exc.code == ABORT_NO_OBJECT:
+            if missing_ok and exc.code == ABORT_NO_OBJECT:
                 return None
             raise AdapterError(f"{self.name}: SDO read 0x{index:04X}:{subindex} refused: {exc}") from None
-        except SdoCommunicationError:
-            raise AdapterError(f"{self.name} does not answer (SDO read 0x{index:04X}:{subindex} got no reply "
-                               f"within {self.sdo_timeout:g} s)") from None
         except can.CanError as exc:
             raise AdapterError(f"CAN bus error reading {self.name}: {exc}") from None
 
