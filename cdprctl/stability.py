@@ -64,7 +64,6 @@ a low-discrepancy design) are seeded normal draws.
 
 from __future__ import annotations
 
-import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass

@@ -76,7 +76,6 @@ def test_one_offset_per_cable_or_one_for_all():
 def test_encoder_settings_are_in_the_resolved_config_when_set():
     cfg = config.build()
     cfg = cfg.with_adapter_settings("sim", {"encoders": {"offset_m": 0.002, "noise_m": 0.0}})
-    from cdprctl_adapters.sim.config import SimConfig
 
     dumped = cfg.robot.adapters["sim"].model_dump(mode="json")
     assert dumped["encoders"] == {"offset_m": 0.002, "noise_m": 0.0}
