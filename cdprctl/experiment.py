@@ -1,6 +1,6 @@
 """One experiment end to end: backend, run folder, log, loop, metrics.
 
-Run folder (DESIGN §8): ``log.mcap``, ``metrics.json``, ``config.yaml``.
+Run folder (README, "What a run is"): ``log.mcap``, ``metrics.json``, ``config.yaml``.
 Everything that can be checked is checked before the folder is created, so
 bad input leaves nothing behind.
 """

@@ -1,6 +1,6 @@
 """The controller's model of the robot: the profile's nominal values with the perturbation applied.
 
-The controller only ever sees estimates (DESIGN §4): geometry ``â_i``,
+The controller only ever sees estimates (docs/conventions.md, perturbations): geometry ``â_i``,
 ``b̂_i``, hand-eye ``pT̂c`` and the initial platform pose ``bT̂p(0)``. A
 perturbation profile says how they differ from the nominal values, which a
 simulated robot uses as the truth.

@@ -4,7 +4,7 @@ A profile is a YAML file, found by shipped name (``acrobot``, ``paper``,
 ``none``/``V1``/``V2``) or by path. Every failure to load becomes a
 :class:`~cdprctl.errors.ProfileError` naming the file and the field.
 Units are SI; fields ending in ``_deg`` are degrees; pose vectors are
-``[x, y, z, rx_deg, ry_deg, rz_deg]`` with R = Rx·Ry·Rz (DESIGN §2).
+``[x, y, z, rx_deg, ry_deg, rz_deg]`` with R = Rx·Ry·Rz (docs/conventions.md).
 """
 
 from __future__ import annotations
@@ -352,7 +352,7 @@ class GeometryOffset(StrictModel):
 
 
 class PerturbationProfile(StrictModel):
-    """How the controller's estimates differ from the truth (DESIGN §4)."""
+    """How the controller's estimates differ from the truth (docs/conventions.md, perturbations)."""
 
     name: str
     description: str = ""

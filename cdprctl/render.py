@@ -2,7 +2,7 @@
 
 The tag is drawn by :func:`cv2.aruco.generateImageMarker` (``DICT_APRILTAG_36h11``)
 and warped into the frame by the plane homography ``K·[r1 r2 t]`` of the
-camera pose ``cTo``. Conventions (DESIGN §2):
+camera pose ``cTo``. Conventions (docs/conventions.md):
 
 - tag frame: ViSP/OpenCV, z out of the tag toward the camera, x to the right
   of the upright tag image, y up; the black square spans ``[-s/2, s/2]²``

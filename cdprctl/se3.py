@@ -1,6 +1,6 @@
 """Rigid-body helpers: rotations, θu, the SE(3) exponential map, twist transforms.
 
-Conventions (DESIGN §2): ``aTb`` maps coordinates in frame b to frame a.
+Conventions (docs/conventions.md): ``aTb`` maps coordinates in frame b to frame a.
 Pose vectors are ``[x, y, z, rx, ry, rz]`` with metres and ViSP ``vpRxyzVector``
 angles, R = Rx(rx)·Ry(ry)·Rz(rz). Twists are ``(v, ω)`` body twists.
 Everything here is written for 3×3 / 4×4 inputs and called every control

@@ -29,7 +29,7 @@ is not part of the bounds. Under these choices ``Π = L_s M L_s⁻¹`` with
 ``M = A_d⁻¹ A⁺ Â Â_d``, and ``Π = I`` exactly (to rounding) without
 perturbation because ``A⁺A = I`` for a full-column-rank ``A``.
 
-Perturbation conventions (DESIGN §4, as :func:`cdprctl.model.offset_pose`):
+Perturbation conventions (docs/conventions.md, as :func:`cdprctl.model.offset_pose`):
 pose estimate ``bR̂p = R(u_r, θ)·bRp``, ``bt̂p = btp + δ·u_t`` (F_b); hand-eye
 ``pR̂c = R(u_r, θ)·pRc``, ``pt̂c = ptc + δ·u_t`` (F_p); geometry: each exit
 and anchor point moved ``δ`` in a direction of its own.

@@ -1,7 +1,7 @@
 """Tests of cdprctl.model (the perturbed controller model) and cdprctl.metrics (deviation from a segment).
 
 Expected values come from scipy rotations and the paper's numbers (§VI-D,
-DESIGN §4), or are computed by hand.
+docs/conventions.md), or are computed by hand.
 """
 
 from __future__ import annotations

@@ -230,7 +230,7 @@ def test_noise_free_measurement_is_the_true_tag_pose_and_its_projection():
 
 
 def test_at_the_paper_goal_the_camera_sees_the_desired_tag_pose():
-    # DESIGN §5: with the acrobot hand-eye the goal bpp* puts the camera at c*po* = [0, 0, 0.09, -180, 0, -180]
+    # docs/acrobot.md: with the acrobot hand-eye the goal bpp* puts the camera at c*po* = [0, 0, 0.09, -180, 0, -180]
     cfg = make_cfg()
     be = create(cfg)
     plant = be.camera.sensor.plant

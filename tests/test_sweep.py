@@ -35,7 +35,7 @@ def test_matrix_rows_and_columns(small):
     combos = {(r["controller"], r["perturbation"], r["task.tracking.t_full_s"], r["seed"]) for r in summary}
     assert len(combos) == 16
     assert {r["status"] for r in summary} == {"converged"}
-    for r in summary:  # every row has its run folder (DESIGN §8)
+    for r in summary:  # every row has its run folder
         assert {p.name for p in (small.out_dir / r["run"]).iterdir()} >= {"log.mcap", "metrics.json", "config.yaml"}
     agg = rows(small.aggregate_path)
     assert len(agg) == 8

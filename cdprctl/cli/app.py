@@ -1,7 +1,7 @@
 """The ``cdprctl`` root command and the console entry point.
 
 :func:`main` is the one place where errors become messages and exit codes
-(DESIGN §8), and where signals are handled (:mod:`cdprctl.cli.signals`): 0 done; 1 the experiment ended badly; 2 bad input (usage,
+(README, "What a run is"), and where signals are handled (:mod:`cdprctl.cli.signals`): 0 done; 1 the experiment ended badly; 2 bad input (usage,
 profile, file) as one line without traceback; 130 interrupted. Set
 ``CDPRCTL_DEBUG=1`` to see the traceback as well.
 

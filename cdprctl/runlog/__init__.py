@@ -1,4 +1,4 @@
-"""The run's MCAP log (DESIGN §8 "Contracts"): topics, writer, reader, recovery.
+"""The run's MCAP log (its topics are listed in the README): topics, writer, reader, recovery.
 
 One :class:`RunLog` writes one run's ``log.mcap``: JSON messages
 (``message_encoding="json"``) described by JSON Schemas

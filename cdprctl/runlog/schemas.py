@@ -1,7 +1,7 @@
 """JSON Schemas of the run log's topics (``schema encoding="jsonschema"``).
 
 Foxglove schemas are copied as Foxglove publishes them (the parts cdprctl
-writes); ``cdprctl.*`` schemas describe the contract topics of DESIGN §8.
+writes); ``cdprctl.*`` schemas describe the topics listed in the README.
 """
 
 from __future__ import annotations

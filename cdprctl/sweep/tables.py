@@ -52,7 +52,7 @@ def summary_row(rec: RunRecord, setting_columns: Sequence[str]) -> dict[str, Any
 
 
 def summary_columns(setting_columns: Sequence[str]) -> list[str]:
-    """Column order of summary.csv (DESIGN §8 columns first, then the settings, then the rest)."""
+    """Column order of summary.csv (the columns the README lists first, then the settings, then the rest)."""
     return ["run", "controller", "perturbation", "seed", *setting_columns, "status", *METRICS,
             "iterations", "duration_s", "final_error_norm", "stop_reason", "error"]
 
