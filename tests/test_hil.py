@@ -32,6 +32,9 @@ COUNTS_PER_M = 10 * 4096 / (2 * np.pi * 0.02)
 
 
 def hil_cfg(**changes) -> config.RunConfig:
+    # the emulated drives run in this process: a 500 ms master-heartbeat consumer keeps setup traffic on a
+    # busy machine from tripping drive 1 (armed first) before a test begins; tests of that timeout set their own
+    changes.setdefault("master_heartbeat_timeout_ms", 500)
     return config.build(adapter="hil").with_adapter_settings("hil", changes)
 
 
