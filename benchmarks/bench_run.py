@@ -52,9 +52,8 @@ def machine() -> str:
 
 def control_step_us(repeat: int) -> float:
     """µs for one controller evaluation on a realistic measurement."""
-    from cdprctl import config, features, kinematics, se3
+    from cdprctl import config, controllers, features, kinematics, se3
     from cdprctl.adapter import create
-    from cdprctl.loop import build_controller
     from cdprctl.model import controller_model
 
     cfg = config.build(controller="tracking", perturbation="V2", seed=1)
@@ -64,7 +63,7 @@ def control_step_us(repeat: int) -> float:
     cables = kinematics.CableGeometry(model.exit_points, model.anchor_points)
     Ad = se3.twist_transform(model.pTc)
     cdTo = se3.pose_to_matrix(cfg.task.desired_tag_pose_camera)
-    ctrl = build_controller(cfg, features.final_features(cfg.task.desired_center))
+    ctrl = controllers.build(cfg.controller, cfg.task, features.final_features(cfg.task.desired_center))
     s0, _ = features.servo_features(meas.cTo, cdTo, meas.center_xy)
     ctrl.start(s0)
     bTp = model.bTp_initial

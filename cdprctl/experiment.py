@@ -201,7 +201,6 @@ def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = Fal
                                   "seed": str(cfg.seed), "adapter": cfg.adapter}) as log:
                 backend.attach_log(log)
                 result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
-            backend.close()
             metrics = run_metrics(
                 status=result.status, stop_reason=result.stop_reason, controller=cfg.controller,
                 perturbation=cfg.perturbation.name, seed=cfg.seed, adapter=cfg.adapter,

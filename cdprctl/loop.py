@@ -68,11 +68,6 @@ class StopRequest:
         return self.reason is not None
 
 
-def build_controller(run: RunConfig, s_fin: np.ndarray) -> controllers.VisualServo:
-    """The controller a run config names, with the settings of its task-profile section."""
-    return controllers.build(run.controller, run.task, s_fin)
-
-
 def run_loop(run: RunConfig, backend: Backend, log: RunLog,
              on_step: Callable[[int, float, float], None] | None = None,
              stop: StopRequest | None = None) -> LoopResult:
@@ -101,7 +96,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     cdTo = se3.pose_to_matrix(task.desired_tag_pose_camera)
     s_fin = features.final_features(task.desired_center)
     s_fin_list = s_fin.tolist()
-    ctrl = build_controller(run, s_fin)
+    ctrl = controllers.build(run.controller, task, s_fin)
     threshold, timeout = task.stop.threshold, task.stop.timeout_s
     k_int = run.robot.camera.intrinsics
     desired_center_px = np.array([k_int.fx * s_fin[3] + k_int.cx, k_int.fy * s_fin[4] + k_int.cy])
