@@ -214,20 +214,27 @@ class ClassicSettings(StrictModel):
     )
 
 
+#: eq. 22's average speed of each of the six features (units of the feature per second)
+FeatureSpeeds = Annotated[list[Positive], Field(min_length=6, max_length=6)]
+
+
+def _one_plan_duration(settings: Any) -> Any:
+    """A planned controller's section gives its duration one way: ``t_full_s`` or ``average_velocity``."""
+    if (settings.t_full_s is None) == (settings.average_velocity is None):
+        raise ValueError("give exactly one of t_full_s and average_velocity")
+    return settings
+
+
 class TrackingSettings(StrictModel):
     """The trajectory-tracking controller: gain and planned duration (Algorithm 1)."""
 
     gain: Positive = 2.0
     t_full_s: Positive | None = Field(default=None, description="duration of the planned feature trajectory")
-    average_velocity: Annotated[list[Positive], Field(min_length=6, max_length=6)] | None = Field(
+    average_velocity: FeatureSpeeds | None = Field(
         default=None, description="eq. 22: t_full = max |e_n| / v_n, per feature"
     )
 
-    @model_validator(mode="after")
-    def _one_duration(self) -> TrackingSettings:
-        if (self.t_full_s is None) == (self.average_velocity is None):
-            raise ValueError("give exactly one of t_full_s and average_velocity")
-        return self
+    _one_duration = model_validator(mode="after")(_one_plan_duration)
 
 
 class SmoothSettings(StrictModel):
@@ -246,15 +253,11 @@ class SmoothSettings(StrictModel):
     integral_gain: NonNegative = Field(default=0.0, description="k_i of the integral of the tracking error (0: off)")
     integral_limit: Positive = Field(default=0.05, description="anti-windup: each component of k_i * integral within +-this")
     t_full_s: Positive | None = Field(default=7.0, description="duration of the planned feature trajectory")
-    average_velocity: Annotated[list[Positive], Field(min_length=6, max_length=6)] | None = Field(
+    average_velocity: FeatureSpeeds | None = Field(
         default=None, description="eq. 22: t_full = max |e_n| / v_n, per feature (set t_full_s: null)"
     )
 
-    @model_validator(mode="after")
-    def _one_duration(self) -> SmoothSettings:
-        if (self.t_full_s is None) == (self.average_velocity is None):
-            raise ValueError("give exactly one of t_full_s and average_velocity")
-        return self
+    _one_duration = model_validator(mode="after")(_one_plan_duration)
 
 
 class SafetySettings(StrictModel):
