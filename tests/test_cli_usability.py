@@ -6,6 +6,7 @@ import os
 
 import cv2
 import pytest
+from videos import write_tag_video
 
 from cdprctl import render
 from cdprctl_adapters.v4l import camera as v4l
@@ -14,14 +15,8 @@ from cdprctl_adapters.v4l import camera as v4l
 @pytest.fixture(scope="module")
 def tag_video(tmp_path_factory):
     """A 640×480 MJPG video at 20 fps of the tag 0.25 m away."""
-    path = tmp_path_factory.mktemp("video") / "tag.avi"
-    r = render.TagRenderer(fx=600, fy=600, cx=319.5, cy=239.5, width=640, height=480, tag_id=0, size_m=0.04)
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (640, 480))
-    assert w.isOpened()
-    for k in range(3):
-        w.write(cv2.cvtColor(r.render(render.look_at_pose(0.25, tilt_deg=10 + k)).image, cv2.COLOR_GRAY2BGR))
-    w.release()
-    return path
+    poses = (render.look_at_pose(0.25, tilt_deg=10 + k) for k in range(3))
+    return write_tag_video(tmp_path_factory.mktemp("video") / "tag.avi", poses)
 
 
 @pytest.fixture(scope="module")

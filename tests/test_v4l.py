@@ -13,6 +13,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+from videos import write_tag_video
 
 from cdprctl import render
 from cdprctl.cli.app import run_app
@@ -31,14 +32,7 @@ def truth_pose(k: int) -> np.ndarray:
 @pytest.fixture(scope="module")
 def video(tmp_path_factory):
     """An MJPG .avi of the tag at known poses, written with cv2.VideoWriter."""
-    path = tmp_path_factory.mktemp("video") / "tag.avi"
-    r = render.TagRenderer(fx=600, fy=600, cx=319.5, cy=239.5, width=640, height=480, tag_id=0, size_m=0.04)
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (640, 480))
-    assert w.isOpened()
-    for k in range(N_FRAMES):
-        w.write(cv2.cvtColor(r.render(truth_pose(k)).image, cv2.COLOR_GRAY2BGR))
-    w.release()
-    return path
+    return write_tag_video(tmp_path_factory.mktemp("video") / "tag.avi", (truth_pose(k) for k in range(N_FRAMES)))
 
 
 @pytest.fixture(scope="module")
