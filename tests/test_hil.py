@@ -32,9 +32,6 @@ COUNTS_PER_M = 10 * 4096 / (2 * np.pi * 0.02)
 
 
 def hil_cfg(**changes) -> config.RunConfig:
-    # the emulated drives run in this process: a 500 ms master-heartbeat consumer keeps setup traffic on a
-    # busy machine from tripping drive 1 (armed first) before a test begins; tests of that timeout set their own
-    changes.setdefault("master_heartbeat_timeout_ms", 500)
     return config.build(adapter="hil").with_adapter_settings("hil", changes)
 
 
@@ -416,8 +413,7 @@ def test_a_drive_that_cannot_be_read_during_the_stop_does_not_end_the_wait_for_t
 
 def test_a_stalled_loop_is_stopped_by_the_loop_watchdog():
     """No command for loop_timeout_periods periods: quick stop from the backend, heartbeat ended, fault (S5)."""
-    # 300 ms master heartbeat timeout: setup traffic on a busy machine must not trip a drive's consumer first
-    be = adapter.create(hil_cfg(loop_timeout_periods=3, master_heartbeat_timeout_ms=300))
+    be = adapter.create(hil_cfg(loop_timeout_periods=3))
     w = be.winches
     drives = [d for d, _ in drives_of(be)]
     w.enable()
@@ -436,7 +432,7 @@ def test_a_stalled_loop_is_stopped_by_the_loop_watchdog():
     while any(d.state is State.OPERATION_ENABLED for d in drives) and time.monotonic() < deadline:
         time.sleep(0.005)
     assert all(d.transitions[-1] == 11 for d in drives)  # the backend's quick stop reached them
-    time.sleep(0.5)  # > master_heartbeat_timeout_ms: each drive's own reaction fires too (EMCY 0x8130)
+    time.sleep(0.4)  # > master_heartbeat_timeout_ms: each drive's own reaction fires too (EMCY 0x8130)
     assert all(d.error_code == 0x8130 for d in drives)
     with pytest.raises(SafetyStop, match="control loop stalled"):
         w.command(np.full(8, 0.05))  # the loop wakes up: it may not command again

@@ -317,10 +317,15 @@ class EmulatedDrive(canopen.LocalNode):
         self.nmt.stop_heartbeat()
 
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        self.master_hb_last = time.monotonic()
+        # the frame's time on the bus (python-can's virtual bus stamps it with time.time() when sent), not
+        # when this process's listener thread gets to it: a real drive's consumer sees the frame on the wire
+        self.master_hb_last = timestamp
 
     def check_master_heartbeat(self, now: float) -> None:
-        """React when the master's heartbeat is missing longer than 0x1016 allows (once per loss)."""
+        """React when the master's heartbeat is missing longer than 0x1016 allows (once per loss).
+
+        ``now`` is on the clock of the bus's frame timestamps (``time.time()`` on the virtual bus).
+        """
         last = self.master_hb_last
         if (self.master_hb_timeout > 0 and last is not None and now - last > self.master_hb_timeout
                 and self.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE)):
@@ -479,7 +484,7 @@ class DriveBus:
 
     def _monitor(self) -> None:
         while not self._stop.wait(self._period):
-            now = time.monotonic()
+            now = time.time()  # the clock of the frames' timestamps
             for d in self.drives.values():
                 try:
                     d.check_master_heartbeat(now)

@@ -194,6 +194,8 @@ class CanopenWinches(Winches):
                 time.sleep(0.002)
         self.start_watchdog()
         self.flush()
+        if self.fault is not None:  # an EMCY or a lost heartbeat while configuring: the robot is not usable
+            raise AdapterError(f"a drive faulted while connecting: {self.fault}")
 
     def add_nodes(self) -> None:
         """Create one remote node per drive and subscribe the monitor to it (no traffic)."""
