@@ -17,7 +17,6 @@ from .errors import ProfileError, validation_error
 from .profiles import (
     PerturbationProfile,
     RobotProfile,
-    SafeDumper,
     StrictModel,
     TaskProfile,
     load_perturbation,
@@ -25,9 +24,7 @@ from .profiles import (
     load_task,
 )
 from .registry import resolve_config, validate_section
-from .yamlio import read_yaml
-
-CONTROLLERS: tuple[str, ...] = controllers.names()
+from .yamlio import SafeDumper, read_yaml
 
 
 class RunConfig(StrictModel):

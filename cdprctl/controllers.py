@@ -138,7 +138,7 @@ class VisualServo:
         if trajectory is None or t >= trajectory.t_full:  # s* = s*_fin, ṡ* = 0
             s_star, s_star_dot = (self.s_fin if trajectory is None else trajectory.s_fin), None
         else:
-            s_star, s_star_dot = trajectory.s_init + t * trajectory.velocity, trajectory.velocity
+            s_star, s_star_dot = trajectory.at(t)
         e = s - s_star
         gain = self.gain
         if isinstance(gain, ConstantGain):  # the norm of e is not needed
@@ -148,8 +148,12 @@ class VisualServo:
         else:
             lam = gain(math.sqrt(e.dot(e)))
         r = -lam * e
-        v = solve6(L_hat, r if s_star_dot is None else r + s_star_dot)
-        return ControlOutput(v, e, s_star, lam)
+        rhs = self._correct(t, e, r if s_star_dot is None else r + s_star_dot)
+        return ControlOutput(solve6(L_hat, rhs), e, s_star, lam)
+
+    def _correct(self, t: float, e: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """A law's extra term on ``−λ e + ṡ*`` at plan time ``t`` (none here; integral action in :class:`Smooth`)."""
+        return rhs
 
     def converged(self, t: float, s: np.ndarray, threshold: float) -> bool:
         """Stop test: ``‖s − s*_fin‖₂ < threshold``, and the plan finished for tracking."""
@@ -242,8 +246,12 @@ class Tracking(VisualServo):
     @classmethod
     def from_task(cls, settings: Any, task: TaskProfile, s_fin: np.ndarray) -> Tracking:
         """From the task's ``tracking:`` section."""
-        avg = np.array(settings.average_velocity) if settings.average_velocity is not None else None
-        return cls(s_fin, settings.gain, t_full=settings.t_full_s, average_velocity=avg)
+        return cls(s_fin, settings.gain, t_full=settings.t_full_s, average_velocity=_feature_speeds(settings))
+
+
+def _feature_speeds(settings: Any) -> np.ndarray | None:
+    """A planned section's eq. 22 average feature speeds as an array, or None when it gives t_full_s."""
+    return None if settings.average_velocity is None else np.array(settings.average_velocity)
 
 
 def tag_distance(s: np.ndarray, tag_in_goal: np.ndarray) -> float:
@@ -283,32 +291,31 @@ class Smooth(Tracking):
         self.tag_in_goal = None if tag_in_goal is None else np.asarray(tag_in_goal, dtype=float)
         self.integral_gain = float(integral_gain)
         self.integral_limit = float(integral_limit)
+        # anti-windup bound of the integral itself: |k_i·I| ≤ integral_limit per component
+        self._integral_bound = self.integral_limit / self.integral_gain if self.integral_gain > 0.0 else 0.0
         self.integral = np.zeros(6)
         self._t_last: float | None = None
 
     @classmethod
     def from_task(cls, settings: Any, task: TaskProfile, s_fin: np.ndarray) -> Smooth:
         """From the task's ``smooth:`` section; the depth shape's goal distance is ``desired_tag_pose_camera``'s."""
-        avg = np.array(settings.average_velocity) if settings.average_velocity is not None else None
-        ctrl = cls(s_fin, settings.gain, shape=settings.shape, t_full=settings.t_full_s, average_velocity=avg,
-                   accel_fraction=settings.accel_fraction, depth_k=settings.depth_k,
-                   tag_in_goal=np.array(task.desired_tag_pose_camera[:3], dtype=float),
+        return cls(s_fin, settings.gain, shape=settings.shape, t_full=settings.t_full_s,
+                   average_velocity=_feature_speeds(settings), accel_fraction=settings.accel_fraction,
+                   depth_k=settings.depth_k, tag_in_goal=np.array(task.desired_tag_pose_camera[:3], dtype=float),
                    integral_gain=settings.integral_gain, integral_limit=settings.integral_limit)
-        return ctrl
 
     def make_shape(self, s_init: np.ndarray) -> plans.Shape:
         """The plan shape for a start at ``s_init``."""
-        if self.shape_name == "quintic":
-            return plans.Quintic()
-        if self.shape_name == "trapezoid":
+        shape = plans.SHAPES[self.shape_name]
+        if shape is plans.Trapezoid:
             return plans.Trapezoid(self.accel_fraction)
-        if self.shape_name == "depth":
+        if shape is plans.DepthAware:
             if self.depth_k is not None:
                 return plans.DepthAware(self.depth_k)
             assert self.tag_in_goal is not None
             return plans.DepthAware.for_depths(tag_distance(s_init, self.tag_in_goal),
                                                float(np.linalg.norm(self.tag_in_goal)))
-        return plans.Linear()
+        return shape()
 
     def start(self, s_init: np.ndarray) -> None:
         """Plan the shaped reference from the first measured features; reset the integral."""
@@ -317,20 +324,16 @@ class Smooth(Tracking):
         self.integral = np.zeros(6)
         self._t_last = None
 
-    def step(self, t: float, s: np.ndarray, L_hat: np.ndarray) -> ControlOutput:
-        """The camera twist for features ``s`` at plan time ``t``."""
-        assert self.trajectory is not None, "start() first"
-        s_star, s_star_dot = self.trajectory.at(t)
-        e = s - s_star
-        lam = self.gain.value  # type: ignore[union-attr]
-        r = -lam * e + s_star_dot
+    def _correct(self, t: float, e: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """``− k_i·I`` with ``I = ∫ e dt`` over plan time, clamped (anti-windup)."""
         if self.integral_gain > 0.0:
             dt = 0.0 if self._t_last is None else t - self._t_last
-            lim = self.integral_limit / self.integral_gain
-            self.integral = np.clip(self.integral + e * dt, -lim, lim)
-            r = r - self.integral_gain * self.integral
+            integral = self.integral
+            integral += e * dt
+            integral.clip(-self._integral_bound, self._integral_bound, out=integral)
+            rhs = rhs - self.integral_gain * integral
         self._t_last = t
-        return ControlOutput(solve6(L_hat, r), e, s_star, lam)
+        return rhs
 
 
 def trajectory_time(s_init: np.ndarray, s_fin: np.ndarray, average_velocity: np.ndarray) -> float:
@@ -349,8 +352,6 @@ def tracking(s_fin: np.ndarray, gain: float, t_full: float | None = None,
 
     Give ``t_full`` (s) or ``average_velocity`` (eq. 22, one value per feature).
     """
-    if t_full is None and average_velocity is None:
-        raise ValueError("tracking needs t_full or average_velocity")
     return Tracking(s_fin, gain, t_full=t_full, average_velocity=average_velocity)
 
 

@@ -156,8 +156,8 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                     status, reason = "timeout", f"no convergence within {timeout:g} s (tag not seen)"
                     break
                 sent = winches.command(hold)
+                plan.pause(dt)  # a no-op before the plan started
                 if last_out is not None:
-                    plan.pause(dt)
                     log.control(tl, s=last_s, s_star=last_out.s_star, error=last_out.error, gain=0.0,
                                 camera_velocity_cmd=no_twist, cable_velocity_cmd=sent,
                                 tag_center_px=last_center, clipped=False, holding=True)

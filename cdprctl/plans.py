@@ -136,7 +136,8 @@ class DepthAware(Shape):
         return self.k * math.exp(-self.k * self._q._sigma(tau)) * dq / self._norm
 
 
-SHAPES: tuple[str, ...] = ("linear", "quintic", "trapezoid", "depth")
+#: The shapes by name (the task profile's ``smooth.shape``).
+SHAPES: dict[str, type[Shape]] = {cls.name: cls for cls in (Linear, Quintic, Trapezoid, DepthAware)}
 
 
 class LinearFeatureTrajectory:

@@ -19,7 +19,7 @@ from pydantic_core import PydanticCustomError
 
 from .errors import ProfileError, validation_error
 from .registry import AdapterConfig, validate_sections
-from .yamlio import SafeDumper, read_yaml
+from .yamlio import read_yaml
 
 MAX_ITERATIONS = 2e6  # a run longer than this is a typo in timeout_s or dt_s
 N_CABLES = 8  # the static-feasibility test every run makes (cdprctl.workspace) is written for 8 cables

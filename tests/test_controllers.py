@@ -393,4 +393,6 @@ def test_integral_action_removes_the_ramp_lag_and_is_clamped():
     # anti-windup: a tight limit caps k_i·I, and the lag returns in part
     e_c, ctrl_c = _ramp_loop(_smooth(shape="linear", t_full=8.0, gain=2.0, integral_gain=2.0, integral_limit=0.002))
     assert np.max(np.abs(2.0 * ctrl_c.integral)) <= 0.002 + 1e-15
+    # saturated (k_i·I = +limit): ṡ = k(−λe − limit + c) must equal c, so e = lag − limit/λ
+    np.testing.assert_allclose(e_c[500], lag - 0.002 / 2.0, rtol=0.01)
     assert np.max(np.abs(e_i[500])) < np.max(np.abs(e_c[500])) < np.max(np.abs(e_p[500]))

@@ -108,3 +108,11 @@ def test_linear_shape_is_the_papers_arithmetic_bit_for_bit():
     for t in (0.05, 1.0, 4.45):
         np.testing.assert_array_equal(traj.at(t)[0], s0 + t * c)
         np.testing.assert_array_equal(traj.at(t)[1], c)
+
+
+def test_the_profile_accepts_exactly_the_shipped_shapes():
+    from typing import get_args
+
+    from cdprctl.profiles import SmoothSettings
+
+    assert set(get_args(SmoothSettings.model_fields["shape"].annotation)) == set(plans.SHAPES)

@@ -10,8 +10,8 @@ import pytest
 import yaml
 from pydantic import BaseModel
 
-from cdprctl import profiles
-from cdprctl.config import CONTROLLERS, RunConfig, build, load_run_config
+from cdprctl import controllers, profiles
+from cdprctl.config import RunConfig, build, load_run_config
 from cdprctl.errors import ProfileError
 from cdprctl.profiles import (
     KINDS,
@@ -229,7 +229,7 @@ def test_models_forbid_extras_everywhere():
 # ---------------------------------------------------------- run config
 
 
-@pytest.mark.parametrize("controller", CONTROLLERS)
+@pytest.mark.parametrize("controller", controllers.names())
 @pytest.mark.parametrize("perturbation", shipped_names("perturbation"))
 def test_run_config_round_trip(tmp_path, controller, perturbation):
     cfg = build(controller=controller, perturbation=perturbation, seed=7)

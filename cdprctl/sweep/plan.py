@@ -21,7 +21,8 @@ from pydantic_core import to_jsonable_python
 
 from ..registry import resolve_config
 from .. import adapter
-from ..config import CONTROLLERS, RunConfig, build
+from .. import controllers as registered
+from ..config import RunConfig, build
 from ..errors import InputError, ProfileError
 from ..experiment import sanitize
 from ..profiles import RobotProfile, TaskProfile, validate, validation_error
@@ -274,8 +275,9 @@ def plan_sweep(*, controllers: Sequence[str] = DEFAULT_CONTROLLERS,
     if not controllers:
         raise InputError("no controller", field="--controller")
     for c in controllers:
-        if c not in CONTROLLERS:
-            raise InputError(f"unknown controller '{c}' (one of {', '.join(CONTROLLERS)})", field="--controller")
+        if c not in registered.names():
+            raise InputError(f"unknown controller '{c}' (one of {', '.join(registered.names())})",
+                             field="--controller")
     if len(set(controllers)) != len(controllers):
         raise InputError("a controller is given twice", field="--controller")
     if not perturbations:
