@@ -112,7 +112,7 @@ class Topic:
 
     def publish(self, t: float, message: Any) -> None:
         """Publish ``message`` (JSON-serialisable, numpy allowed) at ``t`` seconds since the run start."""
-        self.publish_ns(self._epoch_ns + round(t * 1e9), message)
+        self.publish_ns(self.time_ns(t), message)
 
     def publish_ns(self, ns: int, message: Any) -> None:
         """Publish ``message`` with log and publish time ``ns``: number, serialise once, write to every sink."""
@@ -186,7 +186,7 @@ class TransformsTopic(Topic):
         Written as one ``foxglove.FrameTransforms`` message, every transform
         stamped with ``t``.
         """
-        ns = self._epoch_ns + round(t * 1e9)
+        ns = self.time_ns(t)
         sec, nsec = divmod(ns, _NS)
         stamp = {"sec": sec, "nsec": nsec}
         out: list[dict[str, Any]] = []
@@ -213,7 +213,7 @@ class LogTopic(Topic):
             lvl = LOG_LEVELS[level.upper()]
         except (KeyError, AttributeError):
             raise ValueError(f"log level must be one of {', '.join(LOG_LEVELS)}, got {level!r}") from None
-        ns = self._epoch_ns + round(t * 1e9)
+        ns = self.time_ns(t)
         sec, nsec = divmod(ns, _NS)
         self.publish_ns(ns, {"timestamp": {"sec": sec, "nsec": nsec}, "level": lvl, "message": message,
                              "name": name, "file": "", "line": 0})
