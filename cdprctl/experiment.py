@@ -100,6 +100,12 @@ def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False) -> Pa
             n += 1
             out = base.with_name(f"{base.name}-{n}")
     out = Path(out)
+    check_out_dir(out, force)
+    return out
+
+
+def check_out_dir(out: Path, force: bool) -> None:
+    """Refuse a run folder that cannot be used: not a folder, or not empty without ``force``, or not a run's."""
     if out.exists() and not out.is_dir():
         raise InputError("exists and is not a folder", file=out, field="--out")
     if out.is_dir() and any(out.iterdir()):
@@ -109,7 +115,20 @@ def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False) -> Pa
         if not is_replaceable_run_folder(out):
             raise InputError("is not a run folder (it holds other files than a run's); --force replaces only "
                              "a run folder", file=out, field="--out")
-    return out
+
+
+@contextlib.contextmanager
+def open_run_folder(out_dir: Path, force: bool) -> Iterator[None]:
+    """Create ``out_dir``, lock it, check it again under the lock and clear an earlier run's files, for the block.
+
+    The check is repeated under the lock because another writer may have
+    been first since the caller chose the folder.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with folder_lock(out_dir):
+        check_out_dir(out_dir, force)
+        clear_run_folder(out_dir)
+        yield
 
 
 def _run_folder_entry(path: Path) -> bool:
@@ -160,18 +179,17 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-STALE_FILES = ("log.mcap", "metrics.json", "config.yaml", "report.md", "log.recovered.mcap")
 #: What a run writes in its folder, in writing order: metrics.json, the "finished" mark, last.
 RUN_FILES: tuple[str, ...] = ("config.yaml", "log.mcap", "metrics.json")
+#: A run's files and what its report and its recovery add beside them (figures ``fig*.png`` too).
+STALE_FILES = (*RUN_FILES, "report.md", "log.recovered.mcap")
 
 
 def clear_run_folder(out_dir: Path) -> None:
-    """Create ``out_dir`` and remove what an earlier run (and its report) left in it."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for stale in STALE_FILES:
-        (out_dir / stale).unlink(missing_ok=True)
-    for stale in out_dir.glob("fig*.png"):
-        stale.unlink()
+    """Remove from ``out_dir`` what an earlier run, its report, its recovery or a cut-short atomic write left."""
+    for entry in out_dir.iterdir():
+        if _run_folder_entry(entry):
+            entry.unlink()
 
 
 def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = False,
@@ -189,10 +207,7 @@ def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = Fal
     # the backend first: one that cannot be made leaves no folder behind; leaving the block closes it
     # (a no-op after the loop's own safe stop)
     with adapter.create(cfg) as backend:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        with folder_lock(out_dir):
-            prepare_out_dir(cfg, out_dir, force)  # again under the lock: another writer may have been first
-            clear_run_folder(out_dir)
+        with open_run_folder(out_dir, force):
             config_yaml = cfg.to_yaml()
             atomic_write(out_dir / "config.yaml", config_yaml)
             with RunLog(out_dir / "log.mcap", config_yaml=config_yaml, epoch_ns=backend.clock.epoch_ns,

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 from ..distributed import DEFAULT_RETRIES, import_distributed
 from ..errors import InputError
-from ..experiment import RUN_FILES, atomic_write, clear_run_folder, folder_lock, prepare_out_dir
+from ..experiment import RUN_FILES, atomic_write, open_run_folder, prepare_out_dir
 from ..loop import StopRequest
 from .execute import POLL_S, Executor, Finish, RunRecord, RunResult, Started, error_text, execute_run
 
@@ -69,9 +69,7 @@ def write_run_files(run_dir: Path, files: dict[str, bytes]) -> None:
     removed first; ``metrics.json`` is written last, so a folder interrupted
     here is not taken as finished.
     """
-    run_dir.mkdir(parents=True, exist_ok=True)
-    with folder_lock(run_dir):
-        clear_run_folder(run_dir)
+    with open_run_folder(run_dir, force=True):
         for name in RUN_FILES:
             if name in files:
                 atomic_write(run_dir / name, files[name])
