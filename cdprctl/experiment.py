@@ -13,7 +13,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +20,7 @@ from typing import Any, Callable, Iterator
 
 from . import adapter
 from .config import RunConfig
-from .durable import fsync_dir
+from .durable import atomic_output
 from .errors import InputError
 from .loop import LoopResult, StopRequest, run_loop
 from .runlog import RunLog
@@ -56,25 +55,9 @@ def sanitize(name: str) -> str:
 
 
 def atomic_write(path: Path, data: str | bytes) -> None:
-    """Write text (UTF-8) or bytes through a temporary file and a rename, so it is never seen half-written.
-
-    The temporary file is synced before the rename and the folder after it,
-    so after a power cut ``path`` holds either the old or the new content.
-    """
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)  # as a plain open() would: mkstemp makes it 0600
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.encode("utf-8") if isinstance(data, str) else data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
+    """Write text (UTF-8) or bytes so that ``path`` is never seen half-written, not even after a power cut."""
+    with atomic_output(path) as f:
+        f.write(data.encode("utf-8") if isinstance(data, str) else data)
 
 
 #: Adapters that move nothing real (a simulation, emulated drives on a virtual bus): their logs are not synced.

@@ -13,7 +13,6 @@ from __future__ import annotations
 import errno
 import os
 import stat
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from .. import __version__
-from ..durable import fsync_dir
+from ..durable import atomic_output
 from ..errors import InputError
 from .writer import MAGIC, McapWriter
 
@@ -127,15 +126,10 @@ def recover(source: str | os.PathLike[str], output: str | os.PathLike[str] | Non
         except Exception as exc:  # noqa: BLE001 - a truncated or corrupt tail ends the recovery there
             stopped_at = f"{type(exc).__name__}: {exc}"
 
-    try:
-        fd, tmp_name = tempfile.mkstemp(dir=out.parent, prefix=".recover-", suffix=".mcap.tmp")
-    except OSError as e:
-        raise _write_error(e, out) from None
-    tmp = Path(tmp_name)
     n_msg = n_att = n_meta = 0
     first, last = 0, 0
     try:
-        with os.fdopen(fd, "wb") as f:
+        with atomic_output(out, place=lambda tmp, dst: _place(tmp, dst, force), prefix=".recover-") as f:
             w = McapWriter(f, durable=True)
             w.start(profile="", library=f"cdprctl {__version__} (recovered)")
             schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in sorted(schemas.items())}
@@ -158,23 +152,8 @@ def recover(source: str | os.PathLike[str], output: str | os.PathLike[str] | Non
                     w.add_metadata(rec.name, rec.metadata)
                     n_meta += 1
             w.finish()
-        os.chmod(tmp, 0o666 & ~_umask())  # as a plain open() would: mkstemp makes it 0600
-        _place(tmp, out, force)
-        fsync_dir(out.parent)
     except FileExistsError:
-        tmp.unlink(missing_ok=True)
         raise InputError("exists; use --force to replace it", file=out, field="--out") from None
     except OSError as e:
-        tmp.unlink(missing_ok=True)
         raise _write_error(e, out) from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return RecoveryReport(src, out, n_msg, len(channels), n_att, n_meta, complete, stopped_at, first, last)
-
-
-def _umask() -> int:
-    """The process's umask (read by setting and restoring it)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
