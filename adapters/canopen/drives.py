@@ -93,19 +93,10 @@ class DriveLink:
         self.tpdo_count = 0
 
     # SDO access; an SDO failure is an AdapterError naming the drive and the object
-    def read(self, index: int, subindex: int = 0) -> int:
-        """Read an object by SDO."""
-        value = self._upload(index, subindex, missing_ok=False)
-        assert value is not None
-        return value
-
-    def read_optional(self, index: int, subindex: int = 0) -> int | None:
-        """Read an object the drive may lack: None when it answers "object does not exist"."""
-        return self._upload(index, subindex, missing_ok=True)
-
-    def _upload(self, index: int, subindex: int, *, missing_ok: bool) -> int | None:
+    def _upload(self, index: int, subindex: int, *, missing_ok: bool = False) -> bytes | None:
+        """The object's bytes; None when ``missing_ok`` and the drive answers "object does not exist"."""
         try:
-            return od.unpack(index, subindex, self.node.sdo.upload(index, subindex))
+            return bytes(self.node.sdo.upload(index, subindex))
         except SdoCommunicationError:
             raise AdapterError(f"{self.name} does not answer (SDO read 0x{index:04X}:{subindex} got no reply "
                                f"within {self.sdo_timeout:g} s): check power, wiring, node id and bit rate") from None
@@ -116,59 +107,59 @@ class DriveLink:
         except can.CanError as exc:
             raise AdapterError(f"CAN bus error reading {self.name}: {exc}") from None
 
-    def write(self, index: int, subindex: int, value: int, *, check: bool = True) -> None:
-        """Write an object by SDO and, if ``check``, read it back."""
+    def _download(self, index: int, subindex: int, data: bytes, shown: str, *, abort_ok: bool = False) -> int | None:
+        """Write the object's bytes (``shown`` names the value in errors); the abort code when ``abort_ok``."""
         try:
-            self.node.sdo.download(index, subindex, od.pack(index, subindex, value))
+            self.node.sdo.download(index, subindex, data)
         except SdoCommunicationError:
             raise AdapterError(f"{self.name} does not answer (SDO write 0x{index:04X}:{subindex} got no reply "
                                f"within {self.sdo_timeout:g} s)") from None
         except SdoAbortedError as exc:
-            raise AdapterError(f"{self.name}: SDO write of {value} to 0x{index:04X}:{subindex} refused: {exc}") from None
+            if abort_ok:
+                return int(exc.code)
+            raise AdapterError(f"{self.name}: SDO write of {shown} to 0x{index:04X}:{subindex} refused: {exc}") from None
         except can.CanError as exc:
             raise AdapterError(f"CAN bus error writing {self.name}: {exc}") from None
+        return None
+
+    def read(self, index: int, subindex: int = 0) -> int:
+        """Read an object by SDO."""
+        data = self._upload(index, subindex)
+        assert data is not None
+        return od.unpack(index, subindex, data)
+
+    def read_optional(self, index: int, subindex: int = 0) -> int | None:
+        """Read an object the drive may lack: None when it answers "object does not exist"."""
+        data = self._upload(index, subindex, missing_ok=True)
+        return None if data is None else od.unpack(index, subindex, data)
+
+    def write(self, index: int, subindex: int, value: int, *, check: bool = True) -> None:
+        """Write an object by SDO and, if ``check``, read it back."""
+        self._download(index, subindex, od.pack(index, subindex, value), str(value))
         if check:
             back = self.read(index, subindex)
             if back != value:
                 raise AdapterError(f"{self.name}: 0x{index:04X}:{subindex} reads {back} after writing {value}")
 
-    def write_optional_raw(self, index: int, subindex: int, value: int, size: int) -> int | None:
-        """Write a PDO parameter by SDO and read it back; returns the abort code of a refused write, else None."""
-        try:
-            self.node.sdo.download(index, subindex, value.to_bytes(size, "little"))
-        except SdoAbortedError as exc:
-            return exc.code
-        except SdoCommunicationError:
-            raise AdapterError(f"{self.name} does not answer (SDO write 0x{index:04X}:{subindex})") from None
-        except can.CanError as exc:
-            raise AdapterError(f"CAN bus error writing {self.name}: {exc}") from None
-        back = self.read_raw(index, subindex)
-        if back != value:
-            raise AdapterError(f"{self.name}: 0x{index:04X}:{subindex} reads 0x{back:X} after writing 0x{value:X}")
-        return None
-
     def read_raw(self, index: int, subindex: int) -> int:
-        """Read an unsigned 32-bit PDO parameter by SDO."""
-        try:
-            return int.from_bytes(self.node.sdo.upload(index, subindex), "little")
-        except SdoCommunicationError:
-            raise AdapterError(f"{self.name} does not answer (SDO read 0x{index:04X}:{subindex})") from None
-        except SdoAbortedError as exc:
-            raise AdapterError(f"{self.name}: SDO read 0x{index:04X}:{subindex} refused: {exc}") from None
-        except can.CanError as exc:
-            raise AdapterError(f"CAN bus error reading {self.name}: {exc}") from None
+        """Read an unsigned PDO parameter by SDO."""
+        data = self._upload(index, subindex)
+        assert data is not None
+        return int.from_bytes(data, "little")
 
     def write_raw(self, index: int, subindex: int, value: int, size: int, *, ignore: int = 0) -> None:
         """Write a PDO parameter by SDO and read it back (bits in ``ignore`` may read back either way)."""
-        try:
-            self.node.sdo.download(index, subindex, value.to_bytes(size, "little"))
-        except SdoCommunicationError:
-            raise AdapterError(f"{self.name} does not answer (SDO write 0x{index:04X}:{subindex})") from None
-        except SdoAbortedError as exc:
-            raise AdapterError(f"{self.name}: SDO write of 0x{value:X} to 0x{index:04X}:{subindex} "
-                               f"refused: {exc}") from None
-        except can.CanError as exc:
-            raise AdapterError(f"CAN bus error writing {self.name}: {exc}") from None
+        self._download(index, subindex, value.to_bytes(size, "little"), f"0x{value:X}")
+        self._check_raw(index, subindex, value, ignore)
+
+    def write_optional_raw(self, index: int, subindex: int, value: int, size: int) -> int | None:
+        """Write a PDO parameter by SDO and read it back; returns the abort code of a refused write, else None."""
+        code = self._download(index, subindex, value.to_bytes(size, "little"), f"0x{value:X}", abort_ok=True)
+        if code is None:
+            self._check_raw(index, subindex, value, 0)
+        return code
+
+    def _check_raw(self, index: int, subindex: int, value: int, ignore: int) -> None:
         back = self.read_raw(index, subindex)
         if (back ^ value) & ~ignore:
             raise AdapterError(f"{self.name}: 0x{index:04X}:{subindex} reads 0x{back:X} after writing 0x{value:X}")

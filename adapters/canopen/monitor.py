@@ -163,9 +163,7 @@ class DriveMonitor:
 
     def arm(self) -> None:
         """Start watching the loop and the TPDOs (the first command is due now)."""
-        self._tpdo_seen = [link.tpdo_count for link in self.drives]
-        self._tpdo_missed = [0] * len(self.drives)
-        self._tpdo_armed = False  # the first period has no reply due yet
+        self._tpdo_armed = False  # the first period has no reply due yet: check_tpdos takes its counts then
         self._last_command = time.monotonic()
 
     def commanded(self) -> None:

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterable
 from typing import Any, Callable
 
 import canopen
@@ -67,9 +68,6 @@ CAN_FRAME_SCHEMA: dict[str, Any] = {
     },
     "required": ["t", "id", "data", "dir"],
 }
-
-#: Below this cable speed (m/s) a quick-stopped drive counts as stopped.
-STOPPED_M_S = 1e-3
 
 
 def check_cable_count(run: Any, cfg: BusSettings) -> None:
@@ -305,11 +303,6 @@ class CanopenWinches(Winches):
             except SafetyStop:
                 pass  # flagged as a bus error; the drives stop on their heartbeat consumers
 
-    @property
-    def loop_stalled(self) -> bool:
-        """The loop watchdog stopped the drives."""
-        return self.life.phase is Phase.STALLED or self._stop_from is Phase.STALLED
-
     # ------------------------------------------------------------ the Winches API
 
     def _enable(self) -> None:
@@ -394,14 +387,23 @@ class CanopenWinches(Winches):
         self.flush()
 
     def _send_rpdos(self, controlword: int, cable_velocities: np.ndarray) -> None:
-        drives = self.drives
         pack = od.RPDO1_STRUCT.pack
+        self._send_frames((cob, pack(controlword, c))
+                          for cob, c in zip(self.drives.rpdo_cobs, self.drives.targets(cable_velocities)))
+
+    def _send_frames(self, frames: Iterable[tuple[int, bytes]]) -> None:
+        """Send RPDO frames ``(cob_id, data)``, then SYNC in csv (the drives act on them and answer with TPDOs).
+
+        Any failure to send is a bus error: flagged, and a SafetyStop.
+        """
         send = self.network.send_message
+        sent = False
         try:
-            for cob, c in zip(drives.rpdo_cobs, drives.targets(cable_velocities)):
-                send(cob, pack(controlword, c))
-            if self.csv:
-                send(0x80, b"")  # SYNC: the drives act on the new targets and answer with TPDOs
+            for cob, data in frames:
+                send(cob, data)
+                sent = True
+            if self.csv and sent:
+                send(0x80, b"")  # SYNC
         except Exception as exc:  # noqa: BLE001 - any failure to send is a bus error: stop
             reason = f"CAN bus error while sending: {type(exc).__name__}: {exc}"
             self.flag_fault(reason)
@@ -605,13 +607,5 @@ class CanopenWinches(Winches):
     def _send_controlword(self, controlword: int, links: list[DriveLink]) -> None:
         """One RPDO (target 0) to each of ``links``, then SYNC in csv."""
         pack = od.RPDO1_STRUCT.pack
-        send = self.network.send_message
-        try:
-            for link in links:
-                send(self.drives.rpdo_cobs[link.cable - 1], pack(controlword, 0))
-            if self.csv and links:
-                send(0x80, b"")
-        except Exception as exc:  # noqa: BLE001 - any failure to send is a bus error
-            reason = f"CAN bus error while sending: {type(exc).__name__}: {exc}"
-            self.flag_fault(reason)
-            raise SafetyStop(reason) from None
+        cobs = self.drives.rpdo_cobs
+        self._send_frames((cobs[link.cable - 1], pack(controlword, 0)) for link in links)
