@@ -18,9 +18,10 @@ from test_hil import COUNTS_PER_M, DT, capture_backends, drives_of, robot_file, 
 from cdprctl.errors import AdapterError
 from cdprctl.runlog import read_messages
 from cdprctl_adapters.canopen.cia402 import State
+from cdprctl_adapters.canopen.config import HilConfig
 from cdprctl_adapters.canopen.drives import interpolation_period, velocity_scale
 
-STANDSTILL_COUNTS = 1e-3 * COUNTS_PER_M  # standstill_m_s in counts/s
+STANDSTILL_COUNTS = HilConfig.model_fields["standstill_m_s"].default * COUNTS_PER_M  # in counts/s
 #: transitions by which a drive loses torque on the master's command or at the end of its own quick stop
 CUTS = (5, 8, 9, 10, 12)
 
