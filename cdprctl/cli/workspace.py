@@ -34,7 +34,6 @@ MaxChecksOpt = Annotated[
 #: Default of --max-checks: about an hour of checks on 2 cores, a few GB at most.
 MAX_CHECKS = 10**9
 #: Largest coordinate (m) and angle (deg) accepted on the command line.
-MAX_COORD_M = 1e3
 MAX_ANGLE_DEG = 1e4
 TensionOpt = Annotated[
     Optional[str],
@@ -45,7 +44,9 @@ TensionOpt = Annotated[
 def _setup(robot: str | None, task: str | None, bounds: str | None, tension: str | None):
     from .. import profiles, workspace
     from ..config import load_option
-    from ..errors import InputError
+    from pydantic import ValidationError
+
+    from ..errors import InputError, validation_error
 
     b = workspace.load_bounds(bounds or "none")
     if tension is not None:
@@ -53,13 +54,13 @@ def _setup(robot: str | None, task: str | None, bounds: str | None, tension: str
             lo, hi = (float(v) for v in tension.split(":"))
         except ValueError:
             raise InputError(f"expected MIN:MAX in N, got {tension!r}", field="--tension") from None
-        if not (math.isfinite(lo) and math.isfinite(hi)):
-            raise InputError(f"tension bounds must be finite numbers, got {tension!r}", field="--tension")
         if lo < 0 or hi <= 0:
             raise InputError(f"tension bounds must not be negative, got {tension!r}", field="--tension")
-        if hi <= lo:
-            raise InputError(f"inverted tension bounds {tension!r} (need MIN < MAX)", field="--tension")
-        b = b.model_copy(update={"tension_min_n": lo, "tension_max_n": hi})
+        try:  # the bounds profile's own rules (finite, within range, MIN < MAX)
+            b = type(b).model_validate({**b.model_dump(), "tension_min_n": lo, "tension_max_n": hi})
+        except ValidationError as exc:
+            err = validation_error(exc, None)
+            raise InputError(f"{err.field}: {err.detail} (got {tension!r})", field="--tension") from None
     r = load_option(profiles.load_robot, robot or "acrobot", "--robot")
     t = load_option(profiles.load_task, task or "paper", "--task")
     return b, workspace.RobotModel.from_profiles(r, t, b)
@@ -154,8 +155,8 @@ def check(
         raise InputError(f"expected six numbers x,y,z,rx,ry,rz, got {pose!r}", field="--pose") from None
     if len(values) != 6 or not all(math.isfinite(v) for v in values):
         raise InputError(f"expected six finite numbers x,y,z,rx,ry,rz, got {pose!r}", field="--pose")
-    if max(map(abs, values[:3])) > MAX_COORD_M or max(map(abs, values[3:])) > MAX_ANGLE_DEG:
-        raise InputError(f"out of range: positions within ±{MAX_COORD_M:g} m, angles within ±{MAX_ANGLE_DEG:g} deg, "
+    if max(map(abs, values[:3])) > workspace.MAX_COORD_M or max(map(abs, values[3:])) > MAX_ANGLE_DEG:
+        raise InputError(f"out of range: positions within ±{workspace.MAX_COORD_M:g} m, angles within ±{MAX_ANGLE_DEG:g} deg, "
                          f"got {pose!r}", field="--pose")
     b, model = _setup(robot, task, bounds, tension)
     _check_samples(samples or b.samples, max_checks)
