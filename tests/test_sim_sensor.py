@@ -192,3 +192,12 @@ def test_a_negative_latency_is_a_profile_error():
     with pytest.raises(ProfileError) as ei:
         create(sim_cfg(latency_s=-0.05))
     assert ei.value.field == "adapters.sim.latency_s"
+
+
+def test_a_second_sensor_with_a_longer_latency_shares_the_first_ones_history():
+    be = create(sim_cfg())
+    plant = be.winches.plant
+    first = plant.keep_history(0.05)
+    second = plant.keep_history(0.2)
+    assert second is first and first.span == 0.2  # the first sensor still queries what is being recorded
+    assert plant.keep_history(0.1) is first and first.span == 0.2

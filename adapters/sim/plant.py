@@ -121,8 +121,10 @@ class SimPlant:
 
     def keep_history(self, span_s: float) -> PoseHistory:
         """From now on, record the trajectory so that the true pose up to ``span_s`` ago can be asked for."""
-        if self.history is None or self.history.span < span_s:
+        if self.history is None:
             self.history = PoseHistory(self.bTp, span_s)
+        else:  # one history for every sensor: a longer span keeps what is recorded and drops less from now on
+            self.history.span = max(self.history.span, span_s)
         return self.history
 
     # -- dynamics
