@@ -43,13 +43,13 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
 
-    from cdprctl import profiles, stability, workspace as ws
+    from cdprctl import pointsets, profiles, stability, workspace as ws
 
     m = ws.RobotModel.from_profiles(profiles.load_robot("acrobot"), profiles.load_task("paper"))
     rng = np.random.default_rng(0)
     n = args.poses
     t = np.c_[rng.uniform(-0.45, 0.45, (n, 2)), rng.uniform(0.05, 1.05, n)]
-    R = stability.axis_angle_batch(stability.fibonacci_sphere(n), np.radians(rng.uniform(0, 30, n)))
+    R = pointsets.axis_angle_batch(pointsets.fibonacci_sphere(n), np.radians(rng.uniform(0, 30, n)))
     A = stability.jacobians(m.exit_points, m.anchor_points, R, t)
     wg = ws.gravity_wrench(R, m.mass, m.com)
     k = args.lp_poses

@@ -72,10 +72,7 @@ from typing import Any
 import numpy as np
 
 from . import features, se3, seeds
-from .pointsets import axis_angle_batch, fibonacci_sphere, halton, sphere_points
-
-
-__all__ = ["axis_angle_batch", "fibonacci_sphere", "halton", "sphere_points"]  # re-exported from pointsets
+from .pointsets import axis_angle_batch, halton, sphere_points
 
 CRITERIA = ("pi", "camera")
 #: Refinement of the worst sample (:meth:`StabilityModel.refine`): first step, final step, iterations (rad).

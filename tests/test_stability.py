@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from cdprctl import features, kinematics, model, profiles, se3, stability
+from cdprctl import features, kinematics, model, pointsets, profiles, se3, stability
 from cdprctl.profiles import PoseOffset
 
 
@@ -24,7 +24,7 @@ def setup():
 
 def random_poses(rng, n, max_deg=30.0):
     t = np.c_[rng.uniform(-0.35, 0.35, (n, 2)), rng.uniform(0.1, 0.8, n)]
-    R = stability.axis_angle_batch(stability.fibonacci_sphere(n)[rng.permutation(n)], np.radians(rng.uniform(0, max_deg, n)))
+    R = pointsets.axis_angle_batch(pointsets.fibonacci_sphere(n)[rng.permutation(n)], np.radians(rng.uniform(0, max_deg, n)))
     return R, t
 
 

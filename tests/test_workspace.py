@@ -12,7 +12,7 @@ from hypothesis import given, settings, strategies as st
 import yaml
 from scipy.optimize import linprog
 
-from cdprctl import config, profiles, se3, stability, workspace as ws
+from cdprctl import config, pointsets, profiles, se3, stability, workspace as ws
 
 BOUNDARY_TOL_N = 1e-6  # fast and LP may disagree only where the tension slack is within this of 0
 
@@ -27,7 +27,7 @@ def robot_model():
 
 def random_poses(rng, n):
     t = np.c_[rng.uniform(-0.5, 0.5, (n, 2)), rng.uniform(0.0, 1.1, n)]
-    R = stability.axis_angle_batch(stability.fibonacci_sphere(n)[rng.permutation(n)], np.radians(rng.uniform(0, 40, n)))
+    R = pointsets.axis_angle_batch(pointsets.fibonacci_sphere(n)[rng.permutation(n)], np.radians(rng.uniform(0, 40, n)))
     return R, t
 
 
