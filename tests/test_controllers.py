@@ -10,7 +10,7 @@ import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
-from cdprctl import controllers, features, kinematics, se3
+from cdprctl import controllers, features, kinematics, plans, se3
 from cdprctl.estimation import PoseEstimator
 from truth import hat as _hat
 
@@ -396,3 +396,23 @@ def test_integral_action_removes_the_ramp_lag_and_is_clamped():
     # saturated (k_i·I = +limit): ṡ = k(−λe − limit + c) must equal c, so e = lag − limit/λ
     np.testing.assert_allclose(e_c[500], lag - 0.002 / 2.0, rtol=0.01)
     assert np.max(np.abs(e_i[500])) < np.max(np.abs(e_c[500])) < np.max(np.abs(e_p[500]))
+
+
+@pytest.mark.parametrize("start, bound", [([0.0, 0.0, -0.359], 1e-9), ([0.1, -0.2, -0.3], 0.05)])
+def test_the_depth_plan_moves_the_camera_at_a_speed_proportional_to_its_distance_from_the_tag(start, bound):
+    """The geometry the depth shape is for: ‖d(c*t_c)/dt‖ ∝ the camera-to-tag distance, per unit of quintic progress.
+
+    The distance is computed here from the planned s*(t) and the tag's position in the goal camera frame; on
+    the optical axis the ratio is constant, off the axis (the plan is straight in c*t_c) within ``bound``.
+    """
+    tag_in_goal = np.array([0.0, 0.0, 0.09])
+    s_fin = np.array([0.0, 0.0, 0.0, 0.02, -0.01, 0.0])
+    ctrl = controllers.Smooth(s_fin, 2.0, shape="depth", t_full=5.0, tag_in_goal=tag_in_goal)
+    ctrl.start(np.array([*start, 0.1, 0.1, 0.2]))
+    quintic = plans.Quintic()
+    ratios = []
+    for t in np.linspace(0.2, 4.8, 24):
+        s_star, s_dot = ctrl.reference(t)
+        distance = np.linalg.norm(tag_in_goal - s_star[:3])
+        ratios.append(np.linalg.norm(s_dot[:3]) / (quintic.rate(t / 5.0) / 5.0 * distance))
+    assert np.ptp(ratios) / np.mean(ratios) < bound
