@@ -36,11 +36,15 @@ class Trace:
     camera_position: list[np.ndarray] = field(default_factory=list)
 
 
+#: How the loop ends a run (``LoopResult.status``, metrics.json ``status``).
+STATUSES: tuple[str, ...] = ("converged", "timeout", "aborted")
+
+
 @dataclass
 class LoopResult:
     """How the loop ended and what it saw."""
 
-    status: str  # converged | timeout | aborted
+    status: str  # one of STATUSES
     stop_reason: str
     iterations: int
     duration_s: float

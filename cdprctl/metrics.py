@@ -28,6 +28,10 @@ def distance_to_segment(points: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> n
     return out
 
 
+#: The deviation entries of metrics.json, each ``{max, mean}``: of the tag centre in the image (px), of the camera (m).
+DEVIATIONS: tuple[str, str] = ("image_deviation_px", "camera_deviation_m")
+
+
 def deviation(points: np.ndarray, start: np.ndarray, goal: np.ndarray) -> dict[str, float]:
     """``{max, mean}`` distance of a trajectory to the segment from ``start`` to ``goal``."""
     d = distance_to_segment(points, start, goal)
@@ -57,8 +61,7 @@ def run_metrics(*, status: str, stop_reason: str, controller: str, perturbation:
         "iterations": iterations,
         "duration_s": duration_s,
         "final_error_norm": final_error_norm,
-        "image_deviation_px": img,
-        "camera_deviation_m": cam,
+        **dict(zip(DEVIATIONS, (img, cam))),
         "metric_source": metric_source,
     }
     if extra:

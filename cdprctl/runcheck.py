@@ -17,12 +17,10 @@ from typing import Any
 
 from .errors import InputError
 from .experiment import RUN_FILES
+from .loop import STATUSES as LOOP_STATUSES
+from .metrics import DEVIATIONS
 from .runlog.writer import MAGIC as MCAP_MAGIC
 
-#: How the loop ends a run (metrics.json ``status``).
-LOOP_STATUSES: tuple[str, ...] = ("converged", "timeout", "aborted")
-#: The deviation entries of metrics.json and their statistics.
-DEVIATIONS: tuple[str, ...] = ("image_deviation_px", "camera_deviation_m")
 
 
 @dataclass

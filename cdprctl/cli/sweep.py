@@ -173,8 +173,11 @@ class _Progress:
 
 def _summary(result: Any, lib: Any) -> None:
     """Counts, per-group means and the files written."""
+    from ..loop import STATUSES
+    from ..sweep.status import FAILED
+
     n = len(result.records)
-    counts = ", ".join(f"{result.count(s)} {s}" for s in ("converged", "timeout", "aborted", "failed")
+    counts = ", ".join(f"{result.count(s)} {s}" for s in (*STATUSES, FAILED)
                        if result.count(s))
     typer.echo(f"sweep            {result.out_dir}")
     typer.echo(f"runs             {n} ({counts}); {result.executed} run now, {result.skipped} already done; "
