@@ -36,7 +36,7 @@ from typing import Any, Callable
 from .. import __version__
 from ..config import RunConfig
 from ..errors import InputError
-from ..experiment import folder_lock, run_experiment
+from ..experiment import atomic_write, folder_lock, run_experiment
 from ..loop import StopRequest
 from ..runcheck import check_run, was_interrupted
 from .plan import PlannedRun, SweepPlan
@@ -68,22 +68,36 @@ class RunResult:
 
 @dataclass
 class RunRecord:
-    """What became of one planned run."""
+    """What became of one planned run: its latest :class:`RunResult` (pending until it is run)."""
 
     run: PlannedRun
-    status: str  # converged | timeout | aborted | failed | pending
-    metrics: dict[str, Any] | None = None
-    error: str = ""
+    result: RunResult = RunResult(PENDING)
     skipped: bool = False  # finished in an earlier invocation (resumed)
-    cpu_s: float = math.nan  # CPU time of the worker process for this run
-    wall_s: float = math.nan
 
-    def apply(self, result: RunResult) -> None:
-        """Take the outcome of executing the run."""
-        self.status, self.metrics, self.error = result.status, result.metrics, result.error
-        self.cpu_s, self.wall_s = result.cpu_s, result.wall_s
-        if self.status == PENDING:
-            self.metrics = None  # interrupted: its folder is run again on resume
+    @property
+    def status(self) -> str:
+        """converged | timeout | aborted | failed | pending."""
+        return self.result.status
+
+    @property
+    def metrics(self) -> dict[str, Any] | None:
+        """The run's metrics; None when it failed or was interrupted (its folder is run again on resume)."""
+        return None if self.result.status == PENDING else self.result.metrics
+
+    @property
+    def error(self) -> str:
+        """Why it failed (one line), else ''."""
+        return self.result.error
+
+    @property
+    def cpu_s(self) -> float:
+        """CPU time of the worker process for this run."""
+        return self.result.cpu_s
+
+    @property
+    def wall_s(self) -> float:
+        """Wall time of the run in its worker."""
+        return self.result.wall_s
 
 
 @dataclass
@@ -424,15 +438,13 @@ def run_sweep(plan: SweepPlan, out_dir: Path, *, jobs: int | None = None,
     t0 = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
     with folder_lock(out_dir, "sweep folder"):
-        from ..experiment import atomic_write
-
         atomic_write(out_dir / MANIFEST, _manifest(plan))
-        records = [RunRecord(r, PENDING) for r in plan.runs]
+        records = [RunRecord(r) for r in plan.runs]
         todo: list[RunRecord] = []
         for rec in records:
             done = finished_metrics(out_dir / rec.run.name, rec.run.config)
             if done is not None:
-                rec.status, rec.metrics, rec.skipped = str(done["status"]), done, True
+                rec.result, rec.skipped = RunResult(str(done["status"]), done), True
             else:
                 todo.append(rec)
         if executor is None:
@@ -447,7 +459,7 @@ def run_sweep(plan: SweepPlan, out_dir: Path, *, jobs: int | None = None,
                         on_result(rec)
 
         def finish(rec: RunRecord, res: RunResult) -> None:
-            rec.apply(res)
+            rec.result = res
             if on_result is not None:
                 on_result(rec)
 
