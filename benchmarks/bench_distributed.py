@@ -62,7 +62,7 @@ def main() -> None:
         with LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True, host="127.0.0.1",
                           dashboard_address="127.0.0.1:0") as cluster, Client(cluster) as client:
             startup = time.perf_counter() - t0
-            client.run(lambda: __import__("cdprctl.experiment"))  # imports on the workers, as a warm cluster has them
+            client.run(lambda: __import__("cdprctl.runner.experiment"))  # imports on the workers, as a warm cluster has them
             t0 = time.perf_counter()
             dask = sweep.run_sweep(plan, Path(d) / "dask", executor=DaskExecutor(client))
             dask_wall = time.perf_counter() - t0

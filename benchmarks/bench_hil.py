@@ -42,8 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
 
-    from cdprctl import config, experiment
     from cdprctl.runlog import read_messages
+    from cdprctl.runner import experiment
+    from cdprctl.settings import config
     from cdprctl_adapters.canopen.bus import frame_bits
 
     cfg = config.build(adapter="hil", realtime=True).with_adapter_settings("hil", {"mode": args.mode})

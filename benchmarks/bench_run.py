@@ -52,9 +52,11 @@ def machine() -> str:
 
 def control_step_us(repeat: int) -> float:
     """µs for one controller evaluation on a realistic measurement."""
-    from cdprctl import config, controllers, features, kinematics, se3
     from cdprctl.adapter import create
-    from cdprctl.model import controller_model
+    from cdprctl.geometry import kinematics, se3
+    from cdprctl.servo import controllers, features
+    from cdprctl.servo.model import controller_model
+    from cdprctl.settings import config
 
     cfg = config.build(controller="tracking", perturbation="V2", seed=1)
     be = create(cfg)
@@ -79,7 +81,7 @@ def control_step_us(repeat: int) -> float:
 
 def _run(cfg, out: Path) -> tuple[int, float]:
     """One run: (iterations, wall s)."""
-    from cdprctl import experiment
+    from cdprctl.runner import experiment
 
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
@@ -92,8 +94,8 @@ def sim_step_us(repeat: int, tmp: Path, logging: bool = True) -> float:
 
     ``logging=False`` stubs out the per-step log messages.
     """
-    from cdprctl import config
     from cdprctl.runlog import topics
+    from cdprctl.settings import config
 
     saved: dict = {}
     if not logging:
@@ -154,7 +156,7 @@ def message_path_us(repeat: int) -> tuple[float, float]:
 
 def default_run_s(repeat: int, tmp: Path) -> tuple[float, int]:
     """Wall time of one default run (tracking, no perturbation) and its iterations."""
-    from cdprctl import config
+    from cdprctl.settings import config
 
     best = min((_run(config.build(), tmp / "default") for _ in range(repeat)), key=lambda r: r[1])
     return best[1], best[0]

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_vision.py [--frames 60] [--markdown]
 
-For each detector of cdprctl.vision.DETECTORS, on the same rendered frames
+For each detector of cdprctl.perception.vision.DETECTORS, on the same rendered frames
 (tag36h11, 4 cm, 600 px focal length at 640×480, scaled for 1280×720):
 
 - ms per frame for detection + IPPE pose at 640×480 and 1280×720 (median
@@ -24,8 +24,8 @@ import time
 
 import numpy as np
 
-from cdprctl import vision
-from cdprctl import vision_accuracy as va
+from cdprctl.perception import vision
+from cdprctl.perception import vision_accuracy as va
 
 
 def ms_per_frame(detector: str, frames: list[va.Frame], fx: float) -> float:

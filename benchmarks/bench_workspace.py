@@ -43,7 +43,9 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
 
-    from cdprctl import pointsets, profiles, stability, workspace as ws
+    from cdprctl import workspace as ws
+    from cdprctl.settings import profiles
+    from cdprctl.workspace import pointsets, stability
 
     m = ws.RobotModel.from_profiles(profiles.load_robot("acrobot"), profiles.load_task("paper"))
     rng = np.random.default_rng(0)

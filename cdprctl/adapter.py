@@ -4,7 +4,7 @@ Safety lives here, in the public methods of the base classes (as python-can's
 ``BusABC.send`` wraps ``_send``): command checks and clipping, idempotent
 stops. A backend implements only the small private methods.
 
-Backends are found by name through :mod:`cdprctl.registry` (its lookup
+Backends are found by name through :mod:`cdprctl.settings.registry` (its lookup
 functions are re-exported here); nothing imports a backend until
 :func:`create` asks for it, so ``cdprctl --help`` never loads OpenCV or canopen.
 """
@@ -22,10 +22,18 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 
 from .errors import SafetyStop
-from .registry import ENTRY_POINT_GROUP, AdapterSpec, available, config_model, resolve_config, spec, validate_config
+from .settings.registry import (
+    ENTRY_POINT_GROUP,
+    AdapterSpec,
+    available,
+    config_model,
+    resolve_config,
+    spec,
+    validate_config,
+)
 
 if TYPE_CHECKING:
-    from .config import RunConfig
+    from .settings.config import RunConfig
 
 __all__ = [
     "WinchState", "Winches", "TagMeasurement", "Camera", "Clock", "WallClock", "Truth", "Backend", "create",

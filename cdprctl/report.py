@@ -25,9 +25,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import InputError
-from .experiment import atomic_write, sanitize
-from .metrics import distance_to_segment
-from .runcheck import check_log, check_run, is_run_folder
+from .runner.experiment import atomic_write, sanitize
+from .runner.metrics import distance_to_segment
+from .runner.runcheck import check_log, check_run, is_run_folder
 from .sweep.paper import METRICS, PAPER_GROUPS
 from .sweep.status import FAILED, PENDING
 from .sweep.tables import SUMMARY, aggregate, ratios, read_summary
@@ -75,9 +75,9 @@ class Report:
 
 def load_trajectory(run_dir: Path) -> Trajectory:
     """Read a run's log and config into a :class:`Trajectory`; raises ValueError if unusable."""
-    from . import se3
-    from .config import load_run_config
+    from .geometry import se3
     from .runlog import read_messages
+    from .settings.config import load_run_config
 
     try:
         cfg = load_run_config(run_dir / "config.yaml")
@@ -113,7 +113,7 @@ def _row_from_run(run_dir: Path, name: str) -> tuple[dict[str, Any], str | None]
     """A summary-like row from a run folder (and what is wrong with it, if anything).
 
     The run's files are checked as a sweep's resume checks them
-    (:func:`cdprctl.runcheck.check_run`); controller, perturbation and seed
+    (:func:`cdprctl.runner.runcheck.check_run`); controller, perturbation and seed
     come from config.yaml when metrics.json does not hold them (a killed run).
     """
     row: dict[str, Any] = {"run": name, "controller": "?", "perturbation": "?", "seed": -1, "status": FAILED,
@@ -138,7 +138,7 @@ def collect(path: Path) -> tuple[str, list[dict[str, Any]], list[str], dict[str,
 
     ``kind`` is ``run`` for a run folder, ``sweep`` for a folder with a
     summary.csv, ``runs`` for a folder of run folders. Every run folder gets
-    the same check (:func:`cdprctl.runcheck.check_run`), whatever the kind.
+    the same check (:func:`cdprctl.runner.runcheck.check_run`), whatever the kind.
     """
     path = Path(path)
     if not path.exists():

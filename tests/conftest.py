@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
-from cdprctl import config, experiment
 from cdprctl.cli.app import main
-
+from cdprctl.runner import experiment
+from cdprctl.settings import config
 
 # CI replays a fixed set of fuzzed inputs (a landing must not depend on luck);
 # local runs keep exploring new ones.

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cdprctl import kinematics, profiles, se3
+from cdprctl.geometry import kinematics, se3
+from cdprctl.settings import profiles
 
 # Zake et al. 2020, §VI-D: the tag pose measured at the initial platform pose
 PAPER_MEASURED_CPO = [-0.022, 0.136, 0.449, -157.0, -18.0, -176.0]
@@ -18,7 +19,7 @@ def shipped():
 
 
 def _pose(p):
-    """4×4 from a pose vector, built with scipy (R = Rx·Ry·Rz, intrinsic XYZ) rather than cdprctl.se3."""
+    """4×4 from a pose vector, built with scipy (R = Rx·Ry·Rz, intrinsic XYZ) rather than cdprctl.geometry.se3."""
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("XYZ", p[3:], degrees=True).as_matrix()
     T[:3, 3] = p[:3]

@@ -1,4 +1,4 @@
-"""Tests of cdprctl.adapter and cdprctl.registry: the Winches and Camera base classes' safety, Backend.close, the registry."""
+"""Tests of cdprctl.adapter and cdprctl.settings.registry: the Winches and Camera base classes' safety, Backend.close, the registry."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from pydantic import BaseModel, ConfigDict
 
-from cdprctl import adapter, config, registry
+from cdprctl import adapter
 from cdprctl.adapter import (
     AdapterSpec,
     Backend,
@@ -22,6 +22,7 @@ from cdprctl.adapter import (
     WinchState,
 )
 from cdprctl.errors import AdapterError, ProfileError, SafetyStop
+from cdprctl.settings import config, registry
 
 # ------------------------------------------------------------------ fakes
 
@@ -539,10 +540,10 @@ def _imports(module: str) -> set[str]:
 
 def test_registry_is_a_leaf_and_the_configuration_layers_have_no_cycle():
     assert _imports("cdprctl.errors") == set()
-    assert _imports("cdprctl.registry") == {"cdprctl.errors"}
-    assert "cdprctl.adapter" not in _imports("cdprctl.profiles") | _imports("cdprctl.config")
-    assert "cdprctl.config" not in _imports("cdprctl.profiles") | _imports("cdprctl.registry")
-    assert "cdprctl.profiles" not in _imports("cdprctl.registry") | _imports("cdprctl.adapter")
+    assert _imports("cdprctl.settings.registry") == {"cdprctl.errors"}
+    assert "cdprctl.adapter" not in _imports("cdprctl.settings.profiles") | _imports("cdprctl.settings.config")
+    assert "cdprctl.settings.config" not in _imports("cdprctl.settings.profiles") | _imports("cdprctl.settings.registry")
+    assert "cdprctl.settings.profiles" not in _imports("cdprctl.settings.registry") | _imports("cdprctl.adapter")
 
 
 def test_profile_sections_are_the_typed_configs_of_their_kind():

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from cdprctl.cli.app import main
 from cdprctl.errors import ProfileError
-from cdprctl.profiles import read_yaml, shipped_dir, validate
+from cdprctl.settings.profiles import read_yaml, shipped_dir, validate
 
 CORPUS = Path(__file__).parent / "corpus"
 ENTRIES = sorted(p for p in CORPUS.glob("*.yaml"))
@@ -231,7 +231,7 @@ def test_hostile_scalars_are_one_line_exit_2_from_every_path(cli, baseline_confi
 
 @pytest.fixture
 def baseline_config() -> str:
-    from cdprctl.config import build
+    from cdprctl.settings.config import build
 
     return build(controller="classic").to_yaml()
 
@@ -264,7 +264,7 @@ def test_a_device_as_profile_is_refused_at_once(cli, tmp_path, device):
 
 
 def test_a_file_over_the_size_cap_is_refused(cli, tmp_path):
-    from cdprctl.yamlio import MAX_FILE_BYTES
+    from cdprctl.settings.yamlio import MAX_FILE_BYTES
 
     big = tmp_path / "big.yaml"
     big.write_bytes(b"# " + b"x" * MAX_FILE_BYTES + b"\nname: p\n")

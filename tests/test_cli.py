@@ -18,11 +18,10 @@ from typing import Any
 
 import pytest
 import yaml
-
 from conftest import interrupt_run
 
 from cdprctl import __version__
-from cdprctl.profiles import KINDS, shipped_dir, shipped_names
+from cdprctl.settings.profiles import KINDS, shipped_dir, shipped_names
 
 RUN_FILES = {"log.mcap", "metrics.json", "config.yaml"}
 
@@ -311,12 +310,12 @@ def test_debug_shows_the_traceback(tmp_path):
 
 
 def test_internal_error_is_one_line_exit_1(tmp_path, cli, monkeypatch):
-    import cdprctl.experiment
+    import cdprctl.runner.experiment
 
     def boom(*args, **kwargs):
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(cdprctl.experiment, "run_experiment", boom)
+    monkeypatch.setattr(cdprctl.runner.experiment, "run_experiment", boom)
     code, out, err = cli("run", "--out", tmp_path / "r")
     assert code == 1
     lines = err.strip().splitlines()
@@ -325,12 +324,12 @@ def test_internal_error_is_one_line_exit_1(tmp_path, cli, monkeypatch):
 
 
 def test_keyboard_interrupt_exits_130(tmp_path, cli, monkeypatch):
-    import cdprctl.experiment
+    import cdprctl.runner.experiment
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cdprctl.experiment, "run_experiment", interrupted)
+    monkeypatch.setattr(cdprctl.runner.experiment, "run_experiment", interrupted)
     code, _, err = cli("run", "--out", tmp_path / "r")
     assert code == 130
     assert "Traceback" not in err
@@ -361,7 +360,7 @@ def test_profiles_list(cli):
 
 @pytest.mark.parametrize("kind,name", [(k, n) for k in KINDS for n in shipped_names(k)])
 def test_profiles_show_prints_the_resolved_profile(cli, kind, name):
-    from cdprctl.profiles import load, validate
+    from cdprctl.settings.profiles import load, validate
 
     several = sum(name in shipped_names(k) for k in KINDS) > 1  # 'none': a perturbation and bounds
     code, out, _ = cli("profiles", "show", name, *(["--kind", kind] if several else []))
@@ -387,7 +386,7 @@ def test_profiles_show_with_kind_and_unknown(cli):
 
 
 def test_profiles_show_ambiguous_name_needs_kind(cli, monkeypatch):
-    import cdprctl.profiles as profiles
+    import cdprctl.settings.profiles as profiles
 
     real = profiles.shipped_names
     monkeypatch.setattr(profiles, "shipped_names", lambda kind: real(kind) + (["V1"] if kind == "task" else []))
@@ -490,8 +489,8 @@ def test_help_does_not_load_the_heavy_modules():
         "from cdprctl.cli.app import run_app\n"
         "assert run_app(['--help']) == 0\n"
         "assert run_app(['run', '--help']) == 0\n"
-        "print(sorted(m for m in ('numpy', 'cv2', 'canopen', 'scipy', 'mcap', 'cdprctl.experiment',"
-        " 'cdprctl.config', 'cdprctl.profiles') if m in sys.modules))\n"
+        "print(sorted(m for m in ('numpy', 'cv2', 'canopen', 'scipy', 'mcap', 'cdprctl.runner.experiment',"
+        " 'cdprctl.settings.config', 'cdprctl.settings.profiles') if m in sys.modules))\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr

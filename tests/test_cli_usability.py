@@ -8,7 +8,7 @@ import cv2
 import pytest
 from videos import write_tag_video
 
-from cdprctl import render
+from cdprctl.perception import render
 from cdprctl_adapters.v4l import camera as v4l
 
 

@@ -1,4 +1,4 @@
-"""Tests of cdprctl.controllers and cdprctl.estimation: gains, the planned reference,
+"""Tests of cdprctl.servo.controllers and cdprctl.servo.estimation: gains, the planned reference,
 and the closed loop on an ideal model (true L, twist applied exactly)."""
 
 from __future__ import annotations
@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
-
-from cdprctl import controllers, features, kinematics, plans, se3
-from cdprctl.estimation import PoseEstimator
 from truth import hat as _hat
+
+from cdprctl.geometry import kinematics, se3
+from cdprctl.servo import controllers, features, plans
+from cdprctl.servo.estimation import PoseEstimator
 
 CD_T_O = se3.pose_to_matrix([0, 0, 0.09, -180, 0, -180])
 S_FIN = features.final_features(np.array([0.0, 0.0]))
@@ -311,7 +312,7 @@ def _smooth(**kw):
 
 
 def test_registry_names_sections_and_build():
-    from cdprctl import config
+    from cdprctl.settings import config
 
     assert controllers.names()[:3] == ("classic", "tracking", "smooth")
     task = config.build().task

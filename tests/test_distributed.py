@@ -144,7 +144,7 @@ def test_a_worker_lost_without_allowed_failures_is_recorded_failed_and_resumed(l
 def test_workspace_map_in_blocks_is_identical_to_local(cluster, tmp_path):
     _, client = cluster
     b = workspace.load_bounds("fig5c")
-    from cdprctl import profiles
+    from cdprctl.settings import profiles
 
     model = workspace.RobotModel.from_profiles(profiles.load_robot("acrobot"), profiles.load_task("paper"), b)
     g = workspace.parse_grid(GRID)

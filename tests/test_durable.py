@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdprctl import config, experiment
 from cdprctl.runlog import RunLog, read_messages
+from cdprctl.runner import experiment
+from cdprctl.settings import config
 
 
 @pytest.fixture

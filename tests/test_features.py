@@ -1,4 +1,4 @@
-"""Tests of cdprctl.features: features from poses, and the interaction matrix by finite differences."""
+"""Tests of cdprctl.servo.features: features from poses, and the interaction matrix by finite differences."""
 
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
-
-from cdprctl import features, se3
 from truth import hat as _hat
+
+from cdprctl.geometry import se3
+from cdprctl.servo import features
 
 CD_T_O = se3.pose_to_matrix([0, 0, 0.09, -180, 0, -180])  # the paper's c*To
 

@@ -17,14 +17,16 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from conftest import interrupt_run
 import yaml
+from conftest import interrupt_run
 
-from cdprctl import adapter, config, experiment
+from cdprctl import adapter
 from cdprctl.errors import AdapterError, SafetyStop
-from cdprctl_adapters.canopen.cia402 import State
 from cdprctl.runlog import read_messages
-from cdprctl.profiles import shipped_dir
+from cdprctl.runner import experiment
+from cdprctl.settings import config
+from cdprctl.settings.profiles import shipped_dir
+from cdprctl_adapters.canopen.cia402 import State
 
 DT = 0.05
 LIMIT = 0.2
@@ -546,7 +548,7 @@ def test_the_real_robot_without_its_bus_exits_2(cli):
 def test_the_real_robot_needs_a_camera_adapter(tmp_path, cli):
     import yaml
 
-    from cdprctl.profiles import shipped_dir
+    from cdprctl.settings.profiles import shipped_dir
 
     data = yaml.safe_load((shipped_dir("robot") / "acrobot.yaml").read_text())
     data["adapters"]["acrobot"]["camera"] = None

@@ -1,4 +1,4 @@
-"""Tests of cdprctl.kinematics: lengths from the base-frame geometry, A by finite differences."""
+"""Tests of cdprctl.geometry.kinematics: lengths from the base-frame geometry, A by finite differences."""
 
 from __future__ import annotations
 
@@ -6,11 +6,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
-
-from cdprctl import kinematics
 from truth import hat as _hat
 
-
+from cdprctl.geometry import kinematics
 
 
 def _geometry(rng: np.random.Generator):

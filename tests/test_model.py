@@ -1,4 +1,4 @@
-"""Tests of cdprctl.model (the perturbed controller model) and cdprctl.metrics (deviation from a segment).
+"""Tests of cdprctl.servo.model (the perturbed controller model) and cdprctl.runner.metrics (deviation from a segment).
 
 Expected values come from scipy rotations and the paper's numbers (§VI-D,
 docs/conventions.md), or are computed by hand.
@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cdprctl import config, metrics, model
-from cdprctl.profiles import PoseOffset
+from cdprctl.runner import metrics
+from cdprctl.servo import model
+from cdprctl.settings import config
+from cdprctl.settings.profiles import PoseOffset
 
 
 def unit(v) -> np.ndarray:

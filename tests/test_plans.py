@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from cdprctl import plans
+from cdprctl.servo import plans
 
 SHAPES = [plans.Linear(), plans.Quintic(), plans.Trapezoid(0.25), plans.Trapezoid(0.5), plans.Trapezoid(0.1),
           plans.DepthAware(math.log(0.449 / 0.09)), plans.DepthAware(-0.7), plans.DepthAware(0.0)]
@@ -113,6 +113,6 @@ def test_linear_shape_is_the_papers_arithmetic_bit_for_bit():
 def test_the_profile_accepts_exactly_the_shipped_shapes():
     from typing import get_args
 
-    from cdprctl.profiles import SmoothSettings
+    from cdprctl.settings.profiles import SmoothSettings
 
     assert set(get_args(SmoothSettings.model_fields["shape"].annotation)) == set(plans.SHAPES)

@@ -5,10 +5,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from cdprctl import pointsets
+from cdprctl.workspace import pointsets
 
 
 @settings(max_examples=30, deadline=None)

@@ -10,10 +10,11 @@ import pytest
 import yaml
 from pydantic import BaseModel
 
-from cdprctl import controllers, profiles
-from cdprctl.config import RunConfig, build, load_run_config
 from cdprctl.errors import ProfileError
-from cdprctl.profiles import (
+from cdprctl.servo import controllers
+from cdprctl.settings import profiles
+from cdprctl.settings.config import RunConfig, build, load_run_config
+from cdprctl.settings.profiles import (
     KINDS,
     PerturbationProfile,
     RobotProfile,

@@ -1,4 +1,4 @@
-"""Tests of the tag renderer (cdprctl.render): geometry against the pinhole model, photometry, degradations."""
+"""Tests of the tag renderer (cdprctl.perception.render): geometry against the pinhole model, photometry, degradations."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cdprctl import render
+from cdprctl.perception import render
 
 W, H, F = 640, 480, 600.0
 

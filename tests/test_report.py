@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdprctl import config, experiment, sweep
+from cdprctl import sweep
 from cdprctl.cli.app import main
 from cdprctl.report import check_log, collect, load_trajectory, write_report
+from cdprctl.runner import experiment
+from cdprctl.settings import config
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

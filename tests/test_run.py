@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from cdprctl import config, experiment
 from cdprctl.runlog import read_config, read_messages
+from cdprctl.runner import experiment
+from cdprctl.settings import config
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    """Distance of one point to a segment, written independently of cdprctl.metrics."""
+    """Distance of one point to a segment, written independently of cdprctl.runner.metrics."""
     ab = b - a
     s = min(1.0, max(0.0, float(np.dot(p - a, ab) / np.dot(ab, ab))))
     return float(np.linalg.norm(p - (a + s * ab)))

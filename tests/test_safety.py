@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from cdprctl import config, experiment, features
-from cdprctl.runlog import read_messages
-
 from conftest import ideal
+
+from cdprctl.runlog import read_messages
+from cdprctl.runner import experiment
+from cdprctl.servo import features
+from cdprctl.settings import config
 
 
 def _run(tmp_path, faults=(), controller="classic", lag=False, workspace=True, **task_changes):

@@ -7,9 +7,9 @@ from types import SimpleNamespace
 import pytest
 
 from cdprctl.errors import SafetyStop
-from cdprctl.planclock import PlanClock
-from cdprctl.profiles import SafetySettings, WorkspaceBox
-from cdprctl.safety import SafetyMonitor
+from cdprctl.runner.safety import SafetyMonitor
+from cdprctl.servo.planclock import PlanClock
+from cdprctl.settings.profiles import SafetySettings, WorkspaceBox
 
 
 class Lines:

@@ -1,4 +1,4 @@
-"""Tests of cdprctl.se3 against independent references (scipy, expm/logm, numerical integration)."""
+"""Tests of cdprctl.geometry.se3 against independent references (scipy, expm/logm, numerical integration)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm, logm
 from scipy.spatial.transform import Rotation
-
-from cdprctl import se3
 from truth import hat as _hat
+
+from cdprctl.geometry import se3
 
 
 def _rng(seed: int = 0) -> np.random.Generator:

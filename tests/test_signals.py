@@ -14,7 +14,7 @@ import yaml
 from mcap.reader import make_reader
 
 from cdprctl.runlog import read_messages
-from cdprctl.profiles import shipped_dir
+from cdprctl.settings.profiles import shipped_dir
 
 
 def _summary_or_none(path: Path):

@@ -15,8 +15,8 @@ import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
-from cdprctl import config
 from cdprctl.adapter import create
+from cdprctl.settings import config
 
 NOISE_OFF = {"center_px": 0.0, "translation_rel": 0.0, "rotation_deg": 0.0}
 

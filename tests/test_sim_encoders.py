@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_sim import NOISE_OFF
 
-from cdprctl import config
 from cdprctl.adapter import create
 from cdprctl.errors import ProfileError
-
-from test_sim import NOISE_OFF
+from cdprctl.settings import config
 
 
 def backend(encoders=None, seed=0, noise=None):

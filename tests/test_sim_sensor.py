@@ -11,13 +11,12 @@ import math
 import numpy as np
 import pytest
 from scipy.linalg import expm, logm
+from test_sim import NOISE_OFF, hat, pose_T
 
-from cdprctl import config
 from cdprctl.adapter import create
+from cdprctl.settings import config
 from cdprctl_adapters.sim.pinhole import Pinhole
 from cdprctl_adapters.sim.plant import PoseHistory
-
-from test_sim import NOISE_OFF, hat, pose_T
 
 
 def test_pinhole_projects_as_the_formula_and_mirrors_behind_the_camera():

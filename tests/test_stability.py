@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from cdprctl import features, kinematics, model, pointsets, profiles, se3, stability
-from cdprctl.profiles import PoseOffset
+from cdprctl.geometry import kinematics, se3
+from cdprctl.servo import features, model
+from cdprctl.settings import profiles
+from cdprctl.settings.profiles import PoseOffset
+from cdprctl.workspace import pointsets, stability
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from cdprctl import config, experiment, sweep
+from cdprctl import sweep
 from cdprctl.errors import InputError
+from cdprctl.runner import experiment
+from cdprctl.settings import config
 
 SMALL = dict(controllers=["classic", "tracking"], perturbations=["none", "V1"], seeds=[0, 1],
              sets=["task.tracking.t_full_s=6,9"])

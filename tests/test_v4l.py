@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from videos import write_tag_video
 
-from cdprctl import render
 from cdprctl.cli.app import run_app
 from cdprctl.errors import AdapterError
-from cdprctl.profiles import load_robot
+from cdprctl.perception import render
+from cdprctl.settings.profiles import load_robot
 from cdprctl_adapters.v4l import camera as v4l
 from cdprctl_adapters.v4l.config import V4LConfig
 
@@ -223,8 +223,8 @@ def test_v4l_kind_is_registered_and_help_does_not_load_cv2():
 def test_run_render_flag_needs_a_sim_backend_and_sets_render(tmp_path, capsys):
     assert run_app(["run", "--render", "--adapter", "v4l", "--out", str(tmp_path / "x")]) == 2
     assert "--render" in capsys.readouterr().err
-    from cdprctl import config
     from cdprctl.cli.vision import apply_render
+    from cdprctl.settings import config
 
     cfg = apply_render(config.build(), True)
     assert cfg.robot.adapters["sim"].render.enabled is True

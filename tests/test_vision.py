@@ -1,8 +1,8 @@
-"""Tests of the tag pipeline (cdprctl.vision) against ground truth: corner convention, pose accuracy of
+"""Tests of the tag pipeline (cdprctl.perception.vision) against ground truth: corner convention, pose accuracy of
 every detector on rendered frames, IPPE ambiguity, several tags, no tag, distortion, calibration, and the
 closed loop with rendered images.
 
-Ground truth comes from cdprctl.render (exact projected corners of the rendered tag) and from
+Ground truth comes from cdprctl.perception.render (exact projected corners of the rendered tag) and from
 OpenCV's projectPoints; errors are computed here with numpy.
 """
 
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cdprctl import render, vision
-from cdprctl import vision_accuracy as va
+from cdprctl.perception import render, vision
+from cdprctl.perception import vision_accuracy as va
 
 K = render.camera_matrix(600.0, 600.0, 319.5, 239.5)
 ARUCO = [d for d in vision.DETECTORS if d != "pupil"]
@@ -249,7 +249,8 @@ def test_calibrate_bad_input_exits_2(tmp_path, capsys):
 
 
 def test_closed_loop_with_rendered_images_converges_close_to_ideal(tmp_path):
-    from cdprctl import config, experiment
+    from cdprctl.runner import experiment
+    from cdprctl.settings import config
 
     results = {}
     for render_on in (False, True):

@@ -8,11 +8,15 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
 import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.optimize import linprog
 
-from cdprctl import config, pointsets, profiles, se3, stability, workspace as ws
+from cdprctl import workspace as ws
+from cdprctl.geometry import se3
+from cdprctl.settings import config, profiles
+from cdprctl.workspace import pointsets, stability
 
 BOUNDARY_TOL_N = 1e-6  # fast and LP may disagree only where the tension slack is within this of 0
 
@@ -236,7 +240,7 @@ def test_shipped_bounds_profiles_load():
 
 def test_bounds_profiles_go_through_the_profiles_commands(cli, tmp_path):
     """validate detects a bounds file by its fields, show --kind bounds prints one, a bad field exits 2 naming it."""
-    from cdprctl.profiles import shipped_dir
+    from cdprctl.settings.profiles import shipped_dir
 
     for name in ("fig5b", "fig5c"):
         code, out, _ = cli("profiles", "validate", shipped_dir("bounds") / f"{name}.yaml")

@@ -1,4 +1,4 @@
-"""Reference constructions shared by the tests, written independently of cdprctl.se3."""
+"""Reference constructions shared by the tests, written independently of cdprctl.geometry.se3."""
 
 from __future__ import annotations
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cdprctl import render
+from cdprctl.perception import render
 
 
 def write_tag_video(path: Path, poses: Iterable[np.ndarray], fps: float = 20.0) -> Path:

@@ -9,8 +9,8 @@ import time
 import numpy as np
 
 from cdprctl.adapter import Backend, Camera, Clock, Winches, WinchState
-from cdprctl.config import RunConfig
 from cdprctl.seeds import RunStream, generator
+from cdprctl.settings.config import RunConfig
 
 from .camera import SimCamera
 from .config import SimConfig

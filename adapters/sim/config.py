@@ -63,7 +63,7 @@ class RenderConfig(BaseModel):
 
     enabled: bool = Field(default=False, description="render images and run the detector instead of the noisy ideal measurement")
     detector: Literal["aruco-none", "aruco-subpix", "aruco-contour", "aruco-apriltag", "pupil"] = Field(
-        default="pupil", description="tag detector (cdprctl.vision.DETECTORS)")
+        default="pupil", description="tag detector (cdprctl.perception.vision.DETECTORS)")
     blur_px: NonNegative = Field(default=0.5, description="Gaussian blur of the rendered image, sigma in px")
     noise: NonNegative = Field(default=2.0, description="Gaussian image noise, sigma in grey levels (0-255)")
     supersample: Annotated[int, Field(ge=1, le=8)] = Field(default=3, description="sub-pixels per pixel and axis")

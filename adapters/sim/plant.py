@@ -15,9 +15,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cdprctl import kinematics, se3
 from cdprctl.adapter import Truth
-from cdprctl.config import RunConfig
+from cdprctl.geometry import kinematics, se3
+from cdprctl.settings.config import RunConfig
 
 from .config import SimConfig
 from .faults import ReversedWinchesFault, reversal

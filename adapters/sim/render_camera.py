@@ -2,8 +2,8 @@
 
 Each :meth:`RenderedSensor.measure` renders the tag seen from the true
 ``cTo`` of the frame's exposure (:class:`~.sensor.Exposure`) with the
-profile's intrinsics (:mod:`cdprctl.render`), adds the configured blur and
-noise, and runs :class:`cdprctl.vision.TagPoseEstimator` on the image — the
+profile's intrinsics (:mod:`cdprctl.perception.render`), adds the configured blur and
+noise, and runs :class:`cdprctl.perception.vision.TagPoseEstimator` on the image — the
 same code a real camera goes through. The sim config's camera faults apply
 to these measurements as to the ideal ones (:class:`~.camera.SimCamera`).
 """
@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from cdprctl import render, vision
 from cdprctl.adapter import TagMeasurement
-from cdprctl.imagelog import CameraImageLog
+from cdprctl.perception import render, vision
+from cdprctl.runlog.imagelog import CameraImageLog
 
 from .config import RenderConfig
 from .plant import SimPlant

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from cdprctl import se3
 from cdprctl.adapter import TagMeasurement
+from cdprctl.geometry import se3
 
 from .config import NoiseConfig
 from .plant import SimPlant, TrueView

@@ -24,10 +24,10 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-from cdprctl import vision
 from cdprctl.adapter import Camera, TagMeasurement, WallClock
 from cdprctl.errors import AdapterError
-from cdprctl.imagelog import CameraImageLog
+from cdprctl.perception import vision
+from cdprctl.runlog.imagelog import CameraImageLog
 
 from .config import V4LConfig
 

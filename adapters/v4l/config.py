@@ -28,7 +28,7 @@ class V4LConfig(BaseModel):
     height: Optional[Annotated[int, Field(gt=0)]] = Field(default=None, description="frame height (px); default: the profile's intrinsics")
     fps: Optional[Positive] = Field(default=30.0, description="frame rate requested from the driver")
     detector: Literal["aruco-none", "aruco-subpix", "aruco-contour", "aruco-apriltag", "pupil"] = Field(
-        default="pupil", description="tag detector (cdprctl.vision.DETECTORS)")
+        default="pupil", description="tag detector (cdprctl.perception.vision.DETECTORS)")
     stale_after_s: Positive = Field(default=0.25, description="a newest frame older than this is stale: no measurement")
     first_frame_timeout_s: Positive = Field(default=3.0, description="how long to wait for the first frame")
     image_log_rate_hz: NonNegative = Field(default=2.0, description="rate of /camera/image in the log; 0: none")

@@ -34,7 +34,7 @@ def check(
     every drive is fine, 1 when one reports a fault or error, 2 when the
     profile is wrong or a drive does not answer.
     """
-    from ..config import build
+    from ..settings.config import build
     from .options import DEFAULTS
 
     cfg = build(robot=robot or DEFAULTS["robot"], adapter=adapter or "acrobot")

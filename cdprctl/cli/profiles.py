@@ -20,7 +20,7 @@ profiles_cli = typer_factory(
 @profiles_cli.command("list")
 def list_profiles() -> None:
     """List the shipped profiles of each kind, with descriptions."""
-    from ..profiles import KINDS, load, shipped_names
+    from ..settings.profiles import KINDS, load, shipped_names
 
     width = shutil.get_terminal_size((100, 24)).columns
     pad = max((len(n) for kind in KINDS for n in shipped_names(kind)), default=0)
@@ -44,10 +44,10 @@ def show(
     A shipped name is looked up in every kind; a name shipped under several
     kinds needs --kind. A file's kind is detected from its fields.
     """
-    from ..config import load_run_config
     from ..errors import ProfileError
-    from ..profiles import KINDS, resolve_path, shipped_dir, shipped_names, validate
-    from ..yamlio import read_yaml
+    from ..settings.config import load_run_config
+    from ..settings.profiles import KINDS, resolve_path, shipped_dir, shipped_names, validate
+    from ..settings.yamlio import read_yaml
 
     if kind is not None:
         k, path = kind.value, resolve_path(kind.value, name)
@@ -85,9 +85,9 @@ def validate_files(
     Prints 'FILE: ok (...)' for each file; stops at the first bad one with
     its error (file and field) and exit code 2.
     """
-    from ..config import load_run_config
-    from ..profiles import validate
-    from ..yamlio import read_yaml
+    from ..settings.config import load_run_config
+    from ..settings.profiles import validate
+    from ..settings.yamlio import read_yaml
 
     for file in files:
         path = Path(file)
@@ -139,7 +139,7 @@ def _kind_of(data: Any, path: Path) -> str:
     lie in ``<kind>/``; otherwise the caller must give ``--kind``.
     """
     from ..errors import ProfileError
-    from ..profiles import KINDS, detect_kind, validate
+    from ..settings.profiles import KINDS, detect_kind, validate
 
     kind = detect_kind(data)
     if kind is not None:
@@ -171,9 +171,9 @@ def json_schema(kind: str) -> dict[str, Any]:
     """JSON Schema of ``kind`` (robot, task, perturbation, bounds or run), with the backends' configs for robots."""
     from pydantic.json_schema import models_json_schema
 
-    from .. import registry
-    from ..config import RunConfig
-    from ..profiles import MODELS, RobotProfile
+    from ..settings import registry
+    from ..settings.config import RunConfig
+    from ..settings.profiles import MODELS, RobotProfile
 
     top = RunConfig if kind == FileKind.run.value else MODELS[kind]
     if top is not RunConfig and top is not RobotProfile:

@@ -52,9 +52,9 @@ def run(
     written up to the interruption). With --config, only --out, --force,
     --realtime, --yes and --json may be given.
     """
-    from ..config import build, load_run_config
     from ..errors import InputError
-    from ..experiment import prepare_out_dir, run_experiment
+    from ..runner.experiment import prepare_out_dir, run_experiment
+    from ..settings.config import build, load_run_config
 
     given = {"robot": robot, "task": task, "controller": controller, "perturbation": perturbation,
              "seed": seed, "adapter": adapter}

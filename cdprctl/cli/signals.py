@@ -19,7 +19,7 @@ import threading
 from typing import TYPE_CHECKING, Any, Iterator
 
 if TYPE_CHECKING:  # pragma: no cover - typing only; the loop (numpy) is imported when a command needs it
-    from ..loop import StopRequest
+    from ..runner.loop import StopRequest
 
 SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -63,7 +63,7 @@ def handle_signals() -> Iterator[None]:
 @contextlib.contextmanager
 def stop_request() -> Iterator[StopRequest]:
     """A stop request that the signals set for the duration of the block, instead of interrupting it."""
-    from ..loop import StopRequest
+    from ..runner.loop import StopRequest
 
     req = StopRequest()
     outer, _State.request = _State.request, req

@@ -154,8 +154,14 @@ class _Progress:
         if not self.enabled:
             return
         from rich.console import Console
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                                   TimeRemainingColumn)
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         self._bar = Progress(TextColumn("sweep"), BarColumn(), MofNCompleteColumn(), TextColumn("runs"),
                              TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
@@ -173,7 +179,7 @@ class _Progress:
 
 def _summary(result: Any, lib: Any) -> None:
     """Counts, per-group means and the files written."""
-    from ..loop import STATUSES
+    from ..runner.loop import STATUSES
     from ..sweep.status import FAILED
 
     n = len(result.records)

@@ -45,8 +45,8 @@ def _iter_frames(source: str, fourcc: str | None, size: tuple[int, int] | None,
     """(frame number, image) of an image folder (sorted files), a video file or a camera."""
     import cv2
 
-    from ..calibration import IMAGE_SUFFIXES
     from ..errors import InputError
+    from ..perception.calibration import IMAGE_SUFFIXES
 
     p = Path(source)
     if p.is_dir():
@@ -121,11 +121,11 @@ def detect(
     """
     import numpy as np
 
-    from .. import vision
-    from ..config import load_option
     from ..errors import InputError
-    from ..profiles import load_robot
-    from ..se3 import quaternion_xyzw
+    from ..geometry.se3 import quaternion_xyzw
+    from ..perception import vision
+    from ..settings.config import load_option
+    from ..settings.profiles import load_robot
 
     if detector not in vision.DETECTORS:
         raise InputError(f"unknown detector '{detector}' (one of {', '.join(vision.DETECTORS)})", field="--detector")
@@ -199,9 +199,9 @@ def calibrate(
     """
     import yaml
 
-    from ..calibration import calibrate as run_calibration
-    from ..calibration import expand_images, parse_board
     from ..errors import InputError
+    from ..perception.calibration import calibrate as run_calibration
+    from ..perception.calibration import expand_images, parse_board
 
     try:
         b = parse_board(board)

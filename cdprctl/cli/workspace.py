@@ -42,11 +42,12 @@ TensionOpt = Annotated[
 
 
 def _setup(robot: str | None, task: str | None, bounds: str | None, tension: str | None):
-    from .. import profiles, workspace
-    from ..config import load_option
     from pydantic import ValidationError
 
+    from .. import workspace
     from ..errors import InputError, validation_error
+    from ..settings import profiles
+    from ..settings.config import load_option
 
     b = workspace.load_bounds(bounds or "none")
     if tension is not None:
@@ -190,7 +191,7 @@ def _check_size(checks: int, limit: int, what: str) -> None:
 def _map_folder(out: Path | None, kind: str, bounds: str, force: bool) -> Path:
     """The folder a map goes to (default under runs/), checked before anything is computed."""
     from ..errors import InputError
-    from ..experiment import DEFAULT_RUNS_DIR
+    from ..runner.experiment import DEFAULT_RUNS_DIR
 
     if out is None:
         base = DEFAULT_RUNS_DIR / f"workspace-{kind}-{Path(bounds).stem}"

@@ -20,7 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 import orjson
 
-from ..se3 import quaternion_from_rows
+from ..geometry.se3 import quaternion_from_rows
 from .schemas import LOG_LEVELS
 
 __all__ = [

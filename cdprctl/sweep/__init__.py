@@ -7,7 +7,7 @@ run starts; :func:`run_sweep` then executes the plan on an executor (local
 worker processes by default). A run that raises, or whose worker dies, is
 recorded with status ``failed`` and its error message and the sweep goes on.
 Running the same plan again on the same folder resumes it: a run folder whose
-files are whole and agree (:func:`cdprctl.runcheck.check_run`) with the
+files are whole and agree (:func:`cdprctl.runner.runcheck.check_run`) with the
 planned ``config.yaml`` is not run again.
 
 Modules: :mod:`.paper` (the paper's matrix and figures), :mod:`.plan`

@@ -28,14 +28,14 @@ from typing import TYPE_CHECKING, Any
 
 from ..distributed import DEFAULT_RETRIES, import_distributed
 from ..errors import InputError
-from ..experiment import RUN_FILES, atomic_write, open_run_folder, prepare_out_dir
-from ..loop import StopRequest
+from ..runner.experiment import RUN_FILES, atomic_write, open_run_folder, prepare_out_dir
+from ..runner.loop import StopRequest
 from .execute import POLL_S, Executor, Finish, RunRecord, RunResult, Started, error_text, execute_run
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from distributed import Client
 
-    from ..config import RunConfig
+    from ..settings.config import RunConfig
 
 
 def _scratch_root() -> str | None:
@@ -51,7 +51,7 @@ def _scratch_root() -> str | None:
 def run_remote(cfg: RunConfig, name: str) -> tuple[RunResult, dict[str, bytes], str]:
     """Run one experiment on a worker: ``(result, files, where)``; never raises for a failing run.
 
-    ``files`` maps each of :data:`~cdprctl.experiment.RUN_FILES` that the run
+    ``files`` maps each of :data:`~cdprctl.runner.experiment.RUN_FILES` that the run
     wrote to its bytes (a failed run may leave only some); ``where`` is
     ``host:pid`` of the worker process.
     """
@@ -63,7 +63,7 @@ def run_remote(cfg: RunConfig, name: str) -> tuple[RunResult, dict[str, bytes], 
 
 
 def write_run_files(run_dir: Path, files: dict[str, bytes]) -> None:
-    """Write a run folder from a task's files, as :func:`cdprctl.experiment.run_experiment` leaves it.
+    """Write a run folder from a task's files, as :func:`cdprctl.runner.experiment.run_experiment` leaves it.
 
     The folder is locked while written; stale files of an earlier run are
     removed first; ``metrics.json`` is written last, so a folder interrupted

@@ -1,11 +1,11 @@
 """Executing a sweep plan: run results, the executor protocol, local worker processes, resume.
 
 :func:`run_sweep` locks the sweep folder, skips the runs whose folders are
-whole (:func:`cdprctl.runcheck.check_run`), hands the others to an
+whole (:func:`cdprctl.runner.runcheck.check_run`), hands the others to an
 :class:`Executor` (:class:`LocalExecutor` by default; a Dask cluster with
 :class:`cdprctl.sweep.dask_executor.DaskExecutor`) and writes the tables.
 
-Stopping: the caller passes a :class:`~cdprctl.loop.StopRequest` (the CLI's
+Stopping: the caller passes a :class:`~cdprctl.runner.loop.StopRequest` (the CLI's
 entry point sets it on SIGINT, SIGTERM and SIGHUP). Once it is set no run is
 started, the runs in progress end with a safe stop at their next iteration,
 the summary lists them ``pending`` and :func:`run_sweep` raises
@@ -34,11 +34,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .. import __version__
-from ..config import RunConfig
 from ..errors import InputError
-from ..experiment import atomic_write, folder_lock, run_experiment
-from ..loop import StopRequest
-from ..runcheck import check_run, was_interrupted
+from ..runner.experiment import atomic_write, folder_lock, run_experiment
+from ..runner.loop import StopRequest
+from ..runner.runcheck import check_run, was_interrupted
+from ..settings.config import RunConfig
 from .plan import PlannedRun, SweepPlan
 from .status import FAILED, PENDING
 from .tables import AGGREGATE, SUMMARY, write_tables
@@ -375,7 +375,7 @@ class LocalExecutor(Executor):
 def finished_metrics(run_dir: Path, planned: RunConfig) -> dict[str, Any] | None:
     """The metrics of a run folder that already holds this exact run, whole, else None.
 
-    Whole: :func:`cdprctl.runcheck.check_run` finds nothing wrong (config.yaml
+    Whole: :func:`cdprctl.runner.runcheck.check_run` finds nothing wrong (config.yaml
     the planned one, metrics.json of the right types and agreeing, log.mcap
     with its summary and every sample); a run cut short by a signal is not
     finished either.

@@ -19,14 +19,14 @@ import yaml
 from pydantic import BaseModel, ValidationError
 from pydantic_core import to_jsonable_python
 
-from ..registry import resolve_config
 from .. import adapter
-from .. import controllers as registered
-from ..config import RunConfig, build
 from ..errors import InputError, ProfileError
-from ..experiment import sanitize
-from ..profiles import RobotProfile, TaskProfile, validate, validation_error
-from ..yamlio import parse_yaml
+from ..runner.experiment import sanitize
+from ..servo import controllers as registered
+from ..settings.config import RunConfig, build
+from ..settings.profiles import RobotProfile, TaskProfile, validate, validation_error
+from ..settings.registry import resolve_config
+from ..settings.yamlio import parse_yaml
 from .paper import DEFAULT_CONTROLLERS, DEFAULT_PERTURBATIONS, DEFAULT_REPEAT
 
 #: Sections of the run config that ``--set`` can sweep.

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable, Sequence
 
 from ..errors import InputError
-from ..experiment import atomic_write
+from ..runner.experiment import atomic_write
 from .paper import AGGREGATED, METRICS, PAPER_GROUPS, RATIO_PAIR
 from .status import FAILED, PENDING
 

@@ -6,7 +6,7 @@ All compute the camera twist ``v_c = L̂_s⁻¹ (−λ e + ṡ*)`` with
 - classic: ``s* = s*_fin`` constant, ``ṡ* = 0``, adaptive gain λ(‖·‖) (eq. 34);
 - tracking: ``s*(t)`` moves on a straight line from ``s_init`` to ``s*_fin``
   in ``t_full`` then stays (Algorithm 1), constant gain λ;
-- smooth: the reference follows a :mod:`~cdprctl.plans` shape (by default
+- smooth: the reference follows a :mod:`~cdprctl.servo.plans` shape (by default
   one that slows down as the tag comes close), with optional integral
   action ``−k_i ∫e`` (clamped: anti-windup).
 
@@ -31,7 +31,7 @@ from . import plans
 from .plans import LinearFeatureTrajectory, ShapedFeatureTrajectory
 
 if TYPE_CHECKING:
-    from .profiles import TaskProfile
+    from ..settings.profiles import TaskProfile
 
 GainNorm = Literal["error_l2", "velocity_inf"]
 
@@ -265,7 +265,7 @@ def tag_distance(s: np.ndarray, tag_in_goal: np.ndarray) -> float:
 
 @register
 class Smooth(Tracking):
-    """Tracking with a shaped plan (:mod:`~cdprctl.plans`) and optional clamped integral action.
+    """Tracking with a shaped plan (:mod:`~cdprctl.servo.plans`) and optional clamped integral action.
 
     ``v_c = L̂_s⁻¹ (−λ e − k_i·I + ṡ*)`` with ``I = ∫ e dt`` over plan time
     (frozen while the robot holds still, as the plan is), each component of

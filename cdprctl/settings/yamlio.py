@@ -18,7 +18,7 @@ from typing import Any
 import yaml
 from yaml.constructor import ConstructorError
 
-from .errors import ProfileError
+from ..errors import ProfileError
 
 #: Largest YAML file read (bytes). The shipped robot profile is about 6 kB, a run's config.yaml about 10 kB.
 MAX_FILE_BYTES = 1 << 20

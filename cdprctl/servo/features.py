@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from . import se3
+from ..geometry import se3
 
 
 def _relative(cTo: np.ndarray, cdTo: np.ndarray) -> tuple[list[list[float]], tuple[float, float, float], float]:

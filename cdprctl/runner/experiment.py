@@ -18,12 +18,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from . import adapter
-from .config import RunConfig
-from .durable import atomic_output
-from .errors import InputError
+from .. import adapter
+from ..durable import atomic_output
+from ..errors import InputError
+from ..runlog import RunLog
+from ..settings.config import RunConfig
 from .loop import LoopResult, StopRequest, run_loop
-from .runlog import RunLog
 from .metrics import run_metrics
 
 DEFAULT_RUNS_DIR = Path("runs")

@@ -19,7 +19,7 @@ constraints are active: :func:`sfw_slack` evaluates the 560 triples.
 Both are checked against ``scipy.optimize.linprog`` (HiGHS) in the tests.
 
 CSW — the pose is in the CSW when the stability margin
-(:mod:`cdprctl.stability`) is positive for every sampled perturbation within
+(:mod:`cdprctl.workspace.stability`) is positive for every sampled perturbation within
 the bounds. FC — in both.
 
 The gravity wrench is expressed in F_p like A: force ``f = m·pRb·(0, 0, −g)``
@@ -44,10 +44,11 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from . import pointsets, se3, stability
-from .config import load_option
-from .errors import InputError
-from .profiles import BoundsProfile, GeometryBounds, Magnitudes, OrientationSet, load, shipped_names
+from ..errors import InputError
+from ..geometry import se3
+from ..settings.config import load_option
+from ..settings.profiles import BoundsProfile, GeometryBounds, Magnitudes, OrientationSet, load, shipped_names
+from . import pointsets, stability
 
 GRAVITY = 9.81
 DEFAULT_GRID = "-0.45:0.45:10,-0.45:0.45:10,0.05:1.05:11"
@@ -339,7 +340,7 @@ def evaluate(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *,
 
     CSW: the smallest margin over the sampled perturbations; with ``refine``
     (the default) the worst sample of every pose with a positive margin is
-    refined to a local minimum (:meth:`cdprctl.stability.StabilityModel.refine`),
+    refined to a local minimum (:meth:`cdprctl.workspace.stability.StabilityModel.refine`),
     so a pose is in the CSW only if the refined worst case is positive too.
     A negative sampled margin is reported as sampled (an upper bound).
     """

@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
-from .errors import ProfileError, validation_error
+from ..errors import ProfileError, validation_error
 from .registry import AdapterConfig, validate_sections
 from .yamlio import read_yaml
 
@@ -172,7 +172,7 @@ class RobotProfile(StrictModel):
     adapters: dict[str, AdapterConfig] = Field(
         default_factory=dict,
         description="backend name -> its configuration, the model of its 'kind' (default: the name); "
-                    "see cdprctl.registry",
+                    "see cdprctl.settings.registry",
     )
 
     _typed_adapters = field_validator("adapters", mode="before")(validate_sections)
@@ -238,7 +238,7 @@ class TrackingSettings(StrictModel):
 
 
 class SmoothSettings(StrictModel):
-    """The smooth controller: a shaped plan (cdprctl.plans), constant gain, optional clamped integral action."""
+    """The smooth controller: a shaped plan (cdprctl.servo.plans), constant gain, optional clamped integral action."""
 
     shape: Literal["linear", "quintic", "trapezoid", "depth"] = Field(
         default="depth", description="plan shape sigma(t/t_full); depth: slows down as the tag comes close"
@@ -405,7 +405,7 @@ class BoundsProfile(StrictModel):
     samples: Annotated[int, Field(ge=1)] = Field(default=256, description="perturbation directions sampled (Halton)")
     seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of the geometry directions")
     criterion: Literal["pi", "camera"] = Field(
-        default="pi", description="pi: sym(Π) > 0 (eq. 27 literally); camera: sym(L_s⁻¹ Π L_s) > 0 (see cdprctl.stability)")
+        default="pi", description="pi: sym(Π) > 0 (eq. 27 literally); camera: sym(L_s⁻¹ Π L_s) > 0 (see cdprctl.workspace.stability)")
     tension_min_n: NonNegative | None = Field(default=None, description="overrides the robot's cables.tension_min_n")
     tension_max_n: Positive | None = Field(default=None, description="overrides the robot's cables.tension_max_n")
 

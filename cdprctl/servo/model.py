@@ -13,8 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import se3, seeds
-from .profiles import PerturbationProfile, PoseOffset, RobotProfile, TaskProfile
+from .. import seeds
+from ..geometry import se3
+from ..settings.profiles import PerturbationProfile, PoseOffset, RobotProfile, TaskProfile
 
 
 @dataclass(frozen=True)

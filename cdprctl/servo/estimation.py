@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import se3
+from ..geometry import se3
 
 
 class PoseEstimator:

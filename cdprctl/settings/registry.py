@@ -25,7 +25,7 @@ from typing import Annotated, Any, Callable
 from pydantic import BaseModel, SerializeAsAny, TypeAdapter, ValidationError, WithJsonSchema
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from .errors import AdapterError, ProfileError, validation_error
+from ..errors import AdapterError, ProfileError, validation_error
 
 ENTRY_POINT_GROUP = "cdprctl.adapters"
 

@@ -17,14 +17,15 @@ from typing import Any, Callable
 
 import numpy as np
 
-from . import controllers, features, kinematics, se3
-from .adapter import Backend
-from .config import RunConfig
-from .errors import Interrupted, SafetyStop
-from .estimation import PoseEstimator
-from .runlog import RunLog, pose
-from .model import ControllerModel, controller_model
-from .planclock import PlanClock
+from ..adapter import Backend
+from ..errors import Interrupted, SafetyStop
+from ..geometry import kinematics, se3
+from ..runlog import RunLog, pose
+from ..servo import controllers, features
+from ..servo.estimation import PoseEstimator
+from ..servo.model import ControllerModel, controller_model
+from ..servo.planclock import PlanClock
+from ..settings.config import RunConfig
 from .safety import SafetyMonitor
 
 
@@ -78,9 +79,9 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     """Run one experiment on ``backend``, logging to ``log``. Always leaves the winches stopped.
 
     Safety (task ``safety`` settings, robot ``workspace``, checked by a
-    :class:`~cdprctl.safety.SafetyMonitor`): a missing, stale or rejected
+    :class:`~cdprctl.runner.safety.SafetyMonitor`): a missing, stale or rejected
     measurement holds the robot still (zero cable velocity, the plan's
-    :class:`~cdprctl.planclock.PlanClock` paused) up to
+    :class:`~cdprctl.servo.planclock.PlanClock` paused) up to
     ``tag_loss_timeout_s``; a measurement whose features jump more than
     ``max_feature_jump`` is rejected; one whose timestamp has not advanced for
     ``max_measurement_age_s`` is stale; an error norm that stays

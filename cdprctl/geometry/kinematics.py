@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import lapack
 
-
 _ONES3 = np.ones(3)
 
 class CableGeometry:

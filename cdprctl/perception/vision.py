@@ -33,7 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .adapter import TagMeasurement
+from ..adapter import TagMeasurement
 
 #: Detector option names, in the order the tables list them.
 DETECTORS: tuple[str, ...] = ("aruco-none", "aruco-subpix", "aruco-contour", "aruco-apriltag", "pupil")

@@ -29,7 +29,7 @@ is not part of the bounds. Under these choices ``Π = L_s M L_s⁻¹`` with
 ``M = A_d⁻¹ A⁺ Â Â_d``, and ``Π = I`` exactly (to rounding) without
 perturbation because ``A⁺A = I`` for a full-column-rank ``A``.
 
-Perturbation conventions (docs/conventions.md, as :func:`cdprctl.model.offset_pose`):
+Perturbation conventions (docs/conventions.md, as :func:`cdprctl.servo.model.offset_pose`):
 pose estimate ``bR̂p = R(u_r, θ)·bRp``, ``bt̂p = btp + δ·u_t`` (F_b); hand-eye
 ``pR̂c = R(u_r, θ)·pRc``, ``pt̂c = ptc + δ·u_t`` (F_p); geometry: each exit
 and anchor point moved ``δ`` in a direction of its own.
@@ -71,7 +71,9 @@ from typing import Any
 
 import numpy as np
 
-from . import features, se3, seeds
+from .. import seeds
+from ..geometry import se3
+from ..servo import features
 from .pointsets import axis_angle_batch, halton, sphere_points
 
 CRITERIA = ("pi", "camera")
@@ -212,7 +214,7 @@ def sample_perturbations(n: int, *, pose_translation_m: float = 0.0, pose_rotati
 def jacobians(exit_points: np.ndarray, anchor_points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Forward Jacobians (…×m×6) at poses ``(R, t)`` (…×3×3, …×3); points m×3 or …×m×3.
 
-    The batched form of :meth:`cdprctl.kinematics.CableGeometry.jacobian`.
+    The batched form of :meth:`cdprctl.geometry.kinematics.CableGeometry.jacobian`.
     """
     # rows of p b_i − pRb (b a_i − b t_p): (a − t) R row-wise gives Rᵀ (a − t)
     d = anchor_points - np.einsum("...mi,...ij->...mj", exit_points - t[..., None, :], R)
@@ -227,7 +229,7 @@ def jacobians(exit_points: np.ndarray, anchor_points: np.ndarray, R: np.ndarray,
 
 
 def twist_transforms(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Batched :func:`cdprctl.se3.twist_transform`: ``[[R, [t]× R], [0, R]]`` (…×6×6)."""
+    """Batched :func:`cdprctl.geometry.se3.twist_transform`: ``[[R, [t]× R], [0, R]]`` (…×6×6)."""
     M = np.zeros(R.shape[:-2] + (6, 6))
     M[..., :3, :3] = R
     M[..., 3:, 3:] = R

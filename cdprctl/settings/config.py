@@ -12,8 +12,9 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, Field, ValidationError, field_validator
 
-from . import __version__, controllers
-from .errors import ProfileError, validation_error
+from .. import __version__
+from ..errors import ProfileError, validation_error
+from ..servo import controllers
 from .profiles import (
     PerturbationProfile,
     RobotProfile,
@@ -31,7 +32,7 @@ class RunConfig(StrictModel):
     """Everything that determines a run."""
 
     cdprctl_version: str = __version__
-    controller: str = Field(description="a registered controller (cdprctl.controllers.names())")
+    controller: str = Field(description="a registered controller (cdprctl.servo.controllers.names())")
     seed: int = Field(ge=0)
     adapter: str = "sim"
     realtime: bool = False

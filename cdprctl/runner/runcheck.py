@@ -15,12 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .errors import InputError
+from ..errors import InputError
+from ..runlog.writer import MAGIC as MCAP_MAGIC
 from .experiment import RUN_FILES
 from .loop import STATUSES as LOOP_STATUSES
 from .metrics import DEVIATIONS
-from .runlog.writer import MAGIC as MCAP_MAGIC
-
 
 
 @dataclass
@@ -132,7 +131,7 @@ def read_metrics(path: Path) -> dict[str, Any]:
 
 def read_config(path: Path) -> Any:
     """A run's config.yaml as a RunConfig; ValueError says what is wrong."""
-    from .config import load_run_config
+    from ..settings.config import load_run_config
 
     if not path.is_file():
         raise ValueError("config.yaml is missing")

@@ -13,9 +13,9 @@ import math
 import operator
 from typing import Any
 
-from .errors import SafetyStop
-from .runlog import RunLog
-from .profiles import SafetySettings, WorkspaceBox
+from ..errors import SafetyStop
+from ..runlog import RunLog
+from ..settings.profiles import SafetySettings, WorkspaceBox
 
 
 class SafetyMonitor:

@@ -16,7 +16,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .runlog.schemas import COMPRESSED_IMAGE_SCHEMA, IMAGE_ANNOTATIONS_SCHEMA
+from .schemas import COMPRESSED_IMAGE_SCHEMA, IMAGE_ANNOTATIONS_SCHEMA
 
 __all__ = ["ANNOTATIONS_TOPIC", "COMPRESSED_IMAGE_SCHEMA", "FRAME_ID", "IMAGE_ANNOTATIONS_SCHEMA", "IMAGE_TOPIC",
            "CameraImageLog", "encode_jpeg"]
@@ -61,7 +61,7 @@ class CameraImageLog:
         return self.enabled and t >= self._next_t - 1e-9
 
     def write(self, t: float, image: np.ndarray, observations: Sequence[Any]) -> None:
-        """Log ``image`` and the outlines/centres of ``observations`` (:class:`~cdprctl.vision.Observation`) if due."""
+        """Log ``image`` and the outlines/centres of ``observations`` (:class:`~cdprctl.perception.vision.Observation`) if due."""
         if not self.due(t):
             return
         self._next_t = t + 1.0 / self.rate_hz

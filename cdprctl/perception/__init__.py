@@ -1,0 +1,1 @@
+"""The camera's side: tag detection and pose, rendered frames, calibration, accuracy checks."""

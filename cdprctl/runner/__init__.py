@@ -1,0 +1,1 @@
+"""Running one experiment: the loop, its safety monitor, the run folder, metrics and run checks."""
