@@ -13,7 +13,7 @@ from truth import hat as _hat
 
 from cdprctl.geometry import kinematics, se3
 from cdprctl.servo import controllers, features, plans
-from cdprctl.servo.estimation import PoseEstimator
+from cdprctl.servo.estimation import Integrate
 
 CD_T_O = se3.pose_to_matrix([0, 0, 0.09, -180, 0, -180])
 S_FIN = features.final_features(np.array([0.0, 0.0]))
@@ -290,7 +290,7 @@ def test_pose_estimator_right_composition():
     T0 = np.eye(4)
     T0[:3, :3] = Rotation.random(random_state=rng).as_matrix()
     T0[:3, 3] = rng.normal(size=3)
-    est = PoseEstimator(T0)
+    est = Integrate(T0)
     T = T0.copy()
     for _ in range(5):
         tw = rng.normal(size=6)

@@ -210,3 +210,23 @@ def quaternion_from_rows(rows: list[list[float]]) -> list[float]:
     if w < 0.0:
         x, y, z, w = -x, -y, -z, -w
     return [x, y, z, w]
+
+
+def log_map(T: np.ndarray) -> np.ndarray:
+    """The twist ``(v, ω)`` with ``exp_map(twist, 1) = T``: the inverse of :func:`exp_map` (rotation below π).
+
+    ``ω`` is the θu vector of the rotation; ``v = V⁻¹ t`` with
+    ``V = I + b[ω]× + c[ω]×²`` the matrix of :func:`exp_map`, whose inverse is
+    ``I − ½[ω]× + (1 − θ sin θ / (2(1 − cos θ)))/θ² · [ω]×²``.
+    """
+    w = theta_u(T[:3, :3])
+    t = T[:3, 3]
+    theta2 = float(w @ w)
+    W = skew(w)
+    if theta2 < 1e-12:
+        k = 1.0 / 12.0  # the limit of the coefficient below
+    else:
+        theta = math.sqrt(theta2)
+        k = (1.0 - theta * math.sin(theta) / (2.0 * (1.0 - math.cos(theta)))) / theta2
+    v = t - 0.5 * (W @ t) + k * (W @ (W @ t))
+    return np.concatenate([v, w])

@@ -4,8 +4,12 @@ One iteration at ``t = k·Δt``: take the newest tag measurement, compute the
 features, stop if converged or timed out, otherwise compute the camera twist,
 map it to cable velocities with the estimated model (``l̇ = Â Â_d v_c``), send
 them, log, advance the pose estimate by the twist actually sent (eq. 33) and
-wait for the next period. Any :class:`~cdprctl.errors.SafetyStop`, exception
-or Ctrl-C ends in a safe stop of the winches before the loop returns.
+wait for the next period. The task's ``estimator`` corrects the pose estimate
+with the cable lengths and the tag measurement at the start of each period
+(:mod:`~cdprctl.servo.estimation`; the paper's ``integrate`` does not), and
+``fused`` may also correct the hand-eye the twist mapping ``Â_d`` uses. Any
+:class:`~cdprctl.errors.SafetyStop`, exception or Ctrl-C ends in a safe stop
+of the winches before the loop returns.
 """
 
 from __future__ import annotations
@@ -21,8 +25,7 @@ from ..adapter import Backend
 from ..errors import Interrupted, SafetyStop
 from ..geometry import kinematics, se3
 from ..runlog import RunLog, pose
-from ..servo import controllers, features
-from ..servo.estimation import PoseEstimator
+from ..servo import controllers, estimation, features
 from ..servo.model import ControllerModel, controller_model
 from ..servo.planclock import PlanClock
 from ..settings.config import RunConfig
@@ -105,7 +108,8 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     threshold, timeout = task.stop.threshold, task.stop.timeout_s
     k_int = run.robot.camera.intrinsics
     desired_center_px = np.array([k_int.fx * s_fin[3] + k_int.cx, k_int.fy * s_fin[4] + k_int.cy])
-    estimator = PoseEstimator(model.bTp_initial)
+    estimator = estimation.build(task, model, lambda t, msg: log.log(t, "WARNING", msg))
+    read_winches = estimator.uses_winches
     monitor = SafetyMonitor(task.safety, run.robot.workspace, run.robot.tag.id, log)
     plan = PlanClock()
     truth_fn = backend.truth
@@ -141,7 +145,9 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
             # 1. measure (and log the state first: every sample the metrics use is in the log)
             meas = camera.measure()
             truth = truth_fn() if truth_fn is not None else None
-            bTp_hat = estimator.bTp
+            bTp_hat = estimator.correct(tl, winches.read() if read_winches else None, meas)
+            if estimator.corrects_hand_eye:
+                Ad_hat = se3.twist_transform(estimator.hand_eye)
             est_pose = pose(bTp_hat)
             log.estimate(tl, bTp=est_pose)
             if k == 0:
@@ -161,6 +167,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                     status, reason = "timeout", f"no convergence within {timeout:g} s (tag not seen)"
                     break
                 sent = winches.command(hold)
+                estimator.hold(dt)
                 plan.pause(dt)  # a no-op before the plan started
                 if last_out is not None:
                     log.control(tl, s=last_s, s_star=last_out.s_star, error=last_out.error, gain=0.0,

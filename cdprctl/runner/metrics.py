@@ -67,3 +67,27 @@ def run_metrics(*, status: str, stop_reason: str, controller: str, perturbation:
     if extra:
         doc.update(extra)
     return doc
+
+
+def _quaternion_angle(q1: dict[str, float], q2: dict[str, float]) -> float:
+    """The angle (rad) of the rotation between two unit quaternions given as ``{x, y, z, w}``."""
+    dot = abs(q1["x"] * q2["x"] + q1["y"] * q2["y"] + q1["z"] * q2["z"] + q1["w"] * q2["w"])
+    return 2.0 * float(np.arccos(min(1.0, dot)))
+
+
+def estimate_errors(estimates: list[dict[str, Any]], truths: list[dict[str, Any]]) -> np.ndarray:
+    """Rows ``(t, position error m, rotation error rad)`` of ``/cdpr/estimate`` against ``/sim/truth`` messages.
+
+    Samples are paired by their time stamp ``t``; a time found in only one of them is skipped.
+    """
+    truth_at = {m["t"]: m["platform_pose"] for m in truths}
+    rows = []
+    for m in estimates:
+        true = truth_at.get(m["t"])
+        if true is None:
+            continue
+        est = m["platform_pose"]
+        p, q = est["position"], true["position"]
+        rows.append((m["t"], float(np.linalg.norm([p["x"] - q["x"], p["y"] - q["y"], p["z"] - q["z"]])),
+                     _quaternion_angle(est["orientation"], true["orientation"])))
+    return np.array(rows).reshape(-1, 3)

@@ -14,7 +14,16 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    field_validator,
+    model_serializer,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError
 
 from ..errors import ProfileError, validation_error
@@ -285,6 +294,58 @@ class StopSettings(StrictModel):
     timeout_s: Positive
 
 
+#: the pose estimators (cdprctl.servo.estimation.names(); a test checks they agree)
+EstimatorName = Literal["integrate", "kinematics", "fused"]
+
+
+class KinematicsEstimatorSettings(StrictModel):
+    """The forward geometric model from the measured cable lengths (cdprctl.geometry.forward)."""
+
+    max_iterations: Annotated[int, Field(ge=1, le=1000)] = Field(
+        default=20, description="Levenberg-Marquardt iterations per solve at most")
+    step_tolerance: Positive = Field(
+        default=1e-9, description="converged when a step is shorter (norm of the twist, m and rad)")
+    max_rms_residual_m: Positive = Field(default=0.002, description=(
+        "a solution whose RMS length residual is above this is rejected (a slack cable, an encoder fault: "
+        "one cable off by 2 cm leaves 3-4 mm on the acrobot)"))
+    max_condition: Positive = Field(default=1e4, description=(
+        "a solution where cond(A) is above this is rejected (a pose the lengths do not pin down)"))
+
+
+class FusedEstimatorSettings(StrictModel):
+    """The error-state Kalman filter on SE(3) combining the cable-length pose and the camera's view of the tag.
+
+    The tag's base pose is the task's ``tag_pose_base``, taken as known; its
+    uncertainty belongs in the camera's sigmas. All sigmas are 1 sigma.
+    """
+
+    initial_translation_sigma_m: Positive = Field(default=0.2, description="initial pose estimate, per axis")
+    initial_rotation_sigma_deg: Positive = Field(default=10.0, description="initial pose estimate, per axis")
+    hand_eye_translation_sigma_m: NonNegative = Field(default=0.05, description=(
+        "hand-eye pTc, per axis: the filter estimates its error (0: taken as exact)"))
+    hand_eye_rotation_sigma_deg: NonNegative = Field(default=15.0, description="hand-eye pTc, per axis")
+    cable_length_sigma_m: Positive = Field(default=0.002, description=(
+        "each cable length against the model's geometry: encoder noise and geometry errors"))
+    camera_translation_sigma_m: Positive = Field(
+        default=0.002, description="camera position from the tag, per axis (F_c)")
+    camera_rotation_sigma_deg: Positive = Field(default=0.2, description="camera orientation from the tag, per axis")
+    process_translation_m_s: Positive = Field(default=0.02, description=(
+        "random walk of the pose about the integrated twist, per axis, m per square root of s"))
+    process_rotation_deg_s: Positive = Field(
+        default=2.0, description="the same for the orientation, deg per square root of s")
+    gate_chi2: Positive = Field(default=22.46, description=(
+        "a camera update whose normalized innovation squared exceeds this is rejected (6 dof, 0.999)"))
+    correct_hand_eye: bool = Field(default=True, description=(
+        "the controller maps camera twists to platform twists (A_d, eq. 15) with the filter's hand-eye estimate"))
+
+
+class EstimationSettings(StrictModel):
+    """Settings of the pose estimators that have any (the ``estimator`` field picks one)."""
+
+    kinematics: KinematicsEstimatorSettings = Field(default_factory=KinematicsEstimatorSettings)
+    fused: FusedEstimatorSettings = Field(default_factory=FusedEstimatorSettings)
+
+
 class TaskProfile(StrictModel):
     """An experiment: where the platform starts, where the tag is, what the camera must see."""
 
@@ -303,6 +364,20 @@ class TaskProfile(StrictModel):
     smooth: SmoothSettings = Field(default_factory=SmoothSettings)
     stop: StopSettings
     safety: SafetySettings = Field(default_factory=SafetySettings)
+    estimator: EstimatorName = Field(default="integrate", description=(
+        "the platform pose estimate: integrate (eq. 33, the paper), kinematics (forward model from the cable "
+        "lengths) or fused (cable lengths and camera, Kalman filter)"))
+    estimation: EstimationSettings = Field(default_factory=EstimationSettings)
+
+    @model_serializer(mode="wrap")
+    def _omit_default_estimator(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # added after runs were published: a run with the paper's estimator writes the config (and the
+        # log that embeds it) it wrote before, byte for byte; any other estimator records its settings
+        data: dict[str, Any] = handler(self)
+        if data.get("estimator") == "integrate" and self.estimation == EstimationSettings():
+            data.pop("estimator", None)
+            data.pop("estimation", None)
+        return data
 
     @model_validator(mode="after")
     def _bounded_run(self) -> TaskProfile:

@@ -1,0 +1,96 @@
+"""The forward geometric model: the platform pose from measured cable lengths.
+
+The inverse geometric model (:mod:`.kinematics`, eq. 1) gives the lengths
+``l(T)`` of a pose; the forward model inverts it in the least-squares sense,
+
+    T* = argmin_T  ½ Σ_i (l_i(T) − l_i^meas)²,
+
+by Levenberg–Marquardt on SE(3). A step is a body twist ``ξ`` (F_p) applied
+as ``T ← T·exp(ξ)`` (:func:`~.se3.exp_map`), so the residual's Jacobian is
+the cable Jacobian ``A(T)`` of eq. 5 itself (``l̇ = A·pv_p``). Each iteration
+solves ``(AᵀA + μ·diag(AᵀA)) ξ = −Aᵀ r``; ``μ = 0`` is the Gauss–Newton step,
+``μ`` grows when a step raises the cost and shrinks when one lowers it.
+Warm-started from the previous pose, one or two iterations suffice per
+control period.
+
+With eight cables and six unknowns the fit is overdetermined: the residual
+left at the optimum says how consistent the lengths are with the geometry,
+and the condition number of ``A`` how well the lengths pin the pose down.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import se3
+from .kinematics import CableGeometry
+
+
+@dataclass(frozen=True)
+class ForwardSolution:
+    """A forward-model solve: the pose, how it went, and the Jacobian at the pose."""
+
+    bTp: np.ndarray
+    converged: bool
+    iterations: int
+    rms_residual_m: float
+    condition: float
+    jacobian: np.ndarray
+
+
+def residual_and_jacobian(cables: CableGeometry, bTp: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(l(T) − l^meas, A(T))``: the residual and its derivative w.r.t. the body twist of ``T·exp(ξ)``."""
+    A, model_lengths = cables.jacobian_and_lengths(bTp)
+    return model_lengths - lengths, A
+
+
+def solve(
+    cables: CableGeometry,
+    lengths: np.ndarray,
+    bTp_guess: np.ndarray,
+    *,
+    max_iterations: int = 20,
+    step_tolerance: float = 1e-9,
+) -> ForwardSolution:
+    """The pose whose cable lengths best match ``lengths``, by Levenberg–Marquardt from ``bTp_guess``.
+
+    Converged when a step is shorter than ``step_tolerance`` (norm of the
+    twist, m and rad) or the residual is below 1e-12 m; ``converged`` is False
+    when ``max_iterations`` ran out first or a step failed (singular normal
+    equations). ``condition`` is ``σ_max/σ_min`` of ``A`` at the returned pose.
+    """
+    lengths = np.asarray(lengths, dtype=float)
+    T = np.array(bTp_guess, dtype=float)
+    r, A = residual_and_jacobian(cables, T, lengths)
+    cost = float(r @ r)
+    mu = 0.0
+    converged = cost < 1e-24
+    it = 0
+    while not converged and it < max_iterations:
+        it += 1
+        H = A.T @ A
+        g = A.T @ r
+        try:
+            step = -np.linalg.solve(H + mu * np.diag(np.diag(H)), g)
+        except np.linalg.LinAlgError:
+            break
+        if math.sqrt(float(step @ step)) < step_tolerance:
+            converged = True  # nothing left to move (at a non-zero residual the cost is flat to rounding here)
+            break
+        T_new = T.dot(se3.exp_map(step, 1.0))
+        r_new, A_new = residual_and_jacobian(cables, T_new, lengths)
+        cost_new = float(r_new @ r_new)
+        if cost_new <= cost * (1.0 + 1e-12):  # a rise at rounding level is no rise
+            T, r, A, cost = T_new, r_new, A_new, cost_new
+            mu = mu / 4.0 if mu > 1e-9 else 0.0
+            converged = cost < 1e-24
+        else:
+            mu = 1e-3 if mu == 0.0 else mu * 8.0
+            if mu > 1e12:
+                break
+    s = np.linalg.svd(A, compute_uv=False)
+    condition = float(s[0] / s[-1]) if s[-1] > 0.0 else math.inf
+    return ForwardSolution(T, converged, it, math.sqrt(cost / len(r)), condition, A)
