@@ -24,9 +24,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import lapack
 
 from . import se3
 from .kinematics import CableGeometry
+
+_DIAG6 = np.arange(6)
 
 
 @dataclass(frozen=True)
@@ -53,7 +56,7 @@ def solve(
     bTp_guess: np.ndarray,
     *,
     max_iterations: int = 20,
-    step_tolerance: float = 1e-9,
+    step_tolerance: float = 1e-6,
 ) -> ForwardSolution:
     """The pose whose cable lengths best match ``lengths``, by Levenberg–Marquardt from ``bTp_guess``.
 
@@ -71,12 +74,15 @@ def solve(
     it = 0
     while not converged and it < max_iterations:
         it += 1
-        H = A.T @ A
-        g = A.T @ r
-        try:
-            step = -np.linalg.solve(H + mu * np.diag(np.diag(H)), g)
-        except np.linalg.LinAlgError:
+        At = A.T
+        H = At.dot(A)
+        if mu > 0.0:
+            H[_DIAG6, _DIAG6] *= 1.0 + mu
+        # H is symmetric: its transpose is the Fortran-ordered array LAPACK takes without a copy
+        _, x, info = lapack.dposv(H.T, At.dot(r), overwrite_a=1)
+        if info != 0:  # not positive definite: A is rank deficient here
             break
+        step = -x
         if math.sqrt(float(step @ step)) < step_tolerance:
             converged = True  # nothing left to move (at a non-zero residual the cost is flat to rounding here)
             break
@@ -91,6 +97,6 @@ def solve(
             mu = 1e-3 if mu == 0.0 else mu * 8.0
             if mu > 1e12:
                 break
-    s = np.linalg.svd(A, compute_uv=False)
-    condition = float(s[0] / s[-1]) if s[-1] > 0.0 else math.inf
+    eig = np.linalg.eigvalsh(A.T.dot(A))  # the squared singular values of A, ascending
+    condition = math.sqrt(eig[-1] / eig[0]) if eig[0] > 0.0 else math.inf
     return ForwardSolution(T, converged, it, math.sqrt(cost / len(r)), condition, A)

@@ -304,10 +304,10 @@ class KinematicsEstimatorSettings(StrictModel):
     max_iterations: Annotated[int, Field(ge=1, le=1000)] = Field(
         default=20, description="Levenberg-Marquardt iterations per solve at most")
     step_tolerance: Positive = Field(
-        default=1e-9, description="converged when a step is shorter (norm of the twist, m and rad)")
-    max_rms_residual_m: Positive = Field(default=0.002, description=(
-        "a solution whose RMS length residual is above this is rejected (a slack cable, an encoder fault: "
-        "one cable off by 2 cm leaves 3-4 mm on the acrobot)"))
+        default=1e-6, description="converged when a step is shorter (norm of the twist, m and rad)")
+    max_rms_residual_m: Positive = Field(default=0.01, description=(
+        "a solution whose RMS length residual is above this is rejected (a slack cable, an encoder fault); "
+        "on the acrobot V2's 5 mm geometry errors leave up to 4 mm, one cable off by 5 cm 7-10 mm"))
     max_condition: Positive = Field(default=1e4, description=(
         "a solution where cond(A) is above this is rejected (a pose the lengths do not pin down)"))
 
