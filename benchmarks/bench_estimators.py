@@ -154,7 +154,7 @@ def estimator_cost() -> dict[str, float]:
     model = controller_model(cfg.robot, cfg.task, cfg.perturbation, 0)
     cables = kinematics.CableGeometry(cfg.robot.geometry.exit_points_m, cfg.robot.geometry.anchor_points_m)
     pTc, bTo = se3.pose_to_matrix(cfg.robot.camera.hand_eye), se3.pose_to_matrix(cfg.task.tag_pose_base)
-    twist, dt, n = np.array([0.02, 0.0, -0.01, 0.0, 0.035, 0.0]), cfg.task.dt_s, 1000
+    twist, dt, n = np.array([0.02, 0.0, -0.01, 0.0, 0.035, 0.0]), cfg.task.dt_s, 200
     poses = [se3.pose_to_matrix(cfg.task.initial_platform_pose)]
     for _ in range(n):
         poses.append(poses[-1] @ se3.exp_map(twist, dt))
@@ -207,7 +207,7 @@ def main() -> None:
         lines += table(results, c, seeds)
     lines += targets(results, controllers, seeds)
     lines.append(
-        "\nOne correct + update of the estimate, best of 5 × 1000 (µs): "
+        "\nOne correct + update of the estimate, best of 5 × 200 periods (µs): "
         + ", ".join(f"{k} {v:.1f}" for k, v in estimator_cost().items())
     )
     lines.append(f"{len(results)} runs in {wall:.0f} s")

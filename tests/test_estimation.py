@@ -273,6 +273,17 @@ def test_the_fused_filter_finds_v1s_hand_eye_and_the_controller_then_runs_as_wit
     assert m_v1["image_deviation_px"]["max"] < m_int["image_deviation_px"]["max"] / 5
 
 
+def test_without_correct_hand_eye_the_control_law_keeps_the_models_hand_eye(runs):
+    # the pose is as good, but the camera twist is mapped with V1's 18° wrong hand-eye: the trajectory is
+    # the one an exact pose gives (kinematics), far from the one with the filter's hand-eye
+    m_pose, errors, _ = runs("V1", "fused", fused={"correct_hand_eye": False})
+    m_kin, _, _ = runs("V1", "kinematics")
+    m_fused, _, _ = runs("V1", "fused")
+    assert _after(errors)[0] < 5.0
+    assert m_pose["image_deviation_px"]["max"] == pytest.approx(m_kin["image_deviation_px"]["max"], rel=0.05)
+    assert m_pose["image_deviation_px"]["max"] > 10 * m_fused["image_deviation_px"]["max"]
+
+
 def test_the_fused_filter_estimates_the_hand_eye_error(tmp_path):
     cfg = config.build(controller="classic", perturbation="V1", seed=3)
     model = controller_model(cfg.robot, cfg.task, cfg.perturbation, 3)

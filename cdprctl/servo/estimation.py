@@ -252,6 +252,9 @@ class Fused(PoseEstimator):
         self.pTc = np.array(pTc, dtype=float)
         self.bTo = np.array(bTo, dtype=float)
         self.E = np.eye(4)
+        # the last cable-length pose, advanced by the sent twists: the warm start of the next solve (the
+        # filter's pose is pulled off the lengths' optimum by the camera, and a solve from there takes longer)
+        self.cable_bTp = self.bTp.copy()
         deg = math.radians
         self.P = np.diag(
             np.array(
@@ -294,6 +297,7 @@ class Fused(PoseEstimator):
     def _predict(self, platform_twist: np.ndarray, dt: float) -> None:
         D = se3.exp_map(platform_twist, dt)
         self.bTp = self.bTp.dot(D)
+        self.cable_bTp = self.cable_bTp.dot(D)
         F = se3.twist_transform(se3.inverse(D))  # ξ' = Ad(D⁻¹) ξ: the error carried into the new body frame
         P = self.P
         P[:6, :] = F @ P[:6, :]
@@ -304,12 +308,11 @@ class Fused(PoseEstimator):
         """The Kalman update for residual ``r = Hδ + n``; returns r's normalized square (not applied above ``gate``)."""
         P = self.P
         PHt = P @ H.T
-        S = H @ PHt + R
-        S_inv_r = np.linalg.solve(S, r)
-        d2 = float(r @ S_inv_r)
+        S_inv = np.linalg.inv(H @ PHt + R)
+        d2 = float(r @ S_inv @ r)
         if gate is not None and d2 > gate:
             return d2
-        K = PHt @ np.linalg.inv(S)
+        K = PHt @ S_inv
         delta = K @ r
         self.bTp = self.bTp.dot(se3.exp_map(delta[:6], 1.0))
         self.E = self.E.dot(se3.exp_map(delta[6:], 1.0))
@@ -319,9 +322,12 @@ class Fused(PoseEstimator):
 
     def _correct(self, t: float, winches: WinchState | None, tag: TagMeasurement | None) -> None:
         if winches is not None:
-            sol, why = self.cable_pose.solve(winches.lengths, self.bTp)
+            sol, why = self.cable_pose.solve(winches.lengths, self.cable_bTp)
             self.cable_fallback.note(t, why)
-            if not why:
+            if why:
+                self.cable_bTp = self.bTp.copy()  # start the next solve afresh, from the filter's pose
+            else:
+                self.cable_bTp = sol.bTp
                 # the pose of the lengths, with covariance σ_l² (AᵀA)⁻¹ (the fit linearized at its optimum)
                 A = sol.jacobian
                 r = se3.log_map(se3.inverse(self.bTp) @ sol.bTp)
