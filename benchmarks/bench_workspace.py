@@ -45,6 +45,7 @@ def main() -> None:
 
     from cdprctl import workspace as ws
     from cdprctl.settings import profiles
+    from cdprctl.geometry import kinematics
     from cdprctl.workspace import pointsets, stability
 
     m = ws.RobotModel.from_profiles(profiles.load_robot("acrobot"), profiles.load_task("paper"))
@@ -52,7 +53,7 @@ def main() -> None:
     n = args.poses
     t = np.c_[rng.uniform(-0.45, 0.45, (n, 2)), rng.uniform(0.05, 1.05, n)]
     R = pointsets.axis_angle_batch(pointsets.fibonacci_sphere(n), np.radians(rng.uniform(0, 30, n)))
-    A = stability.jacobians(m.exit_points, m.anchor_points, R, t)
+    A = kinematics.jacobians(m.exit_points, m.anchor_points, R, t)
     wg = ws.gravity_wrench(R, m.mass, m.com)
     k = args.lp_poses
     res = {"cpus": os.cpu_count()}

@@ -70,6 +70,25 @@ def test_cable_vectors_point_from_exit_to_anchor_in_platform_frame(seed, k):
         np.testing.assert_allclose(R @ d[i], (R @ b[i] + t) - a[i], atol=1e-14)
 
 
+def test_batched_jacobians_and_the_loop_path_equal_finite_differences_pose_by_pose():
+    """One batch of poses (and of perturbed point sets): each slice equals the finite differences at that pose,
+    and the loop's per-step CableGeometry agrees with the batched kernel."""
+    rng = np.random.default_rng(7)
+    a, b = _geometry(rng)
+    T = np.array([_pose(rng) for _ in range(5)])
+    A = kinematics.jacobians(a, b, T[:, :3, :3], T[:, :3, 3])
+    assert A.shape == (5, 8, 6)
+    geometry = kinematics.CableGeometry(a, b)
+    for k in range(5):
+        np.testing.assert_allclose(A[k], _jacobian_fd(T[k], a, b), atol=1e-8)
+        np.testing.assert_allclose(geometry.jacobian(T[k]), A[k], atol=1e-12)
+    # per-pose point sets (…×m×3), as the workspace's perturbed models use them
+    da, db = rng.normal(scale=0.01, size=(2, 5, 8, 3))
+    A2 = kinematics.jacobians(a + da, b + db, T[:, :3, :3], T[:, :3, 3])
+    for k in range(5):
+        np.testing.assert_allclose(A2[k], _jacobian_fd(T[k], a + da[k], b + db[k]), atol=1e-8)
+
+
 @pytest.mark.parametrize("seed,k", CASES)
 def test_jacobian_finite_differences(seed, k):
     rng = np.random.default_rng(100 * seed + k)

@@ -245,6 +245,19 @@ def test_twist_transform_camera_to_platform():
             np.testing.assert_allclose(se3.twist_transform(pTc) @ cv_c, pv_p, atol=1e-8)
 
 
+def test_batched_twist_transforms_equal_the_single_pose_matrix_built_independently():
+    rng = _rng(11)
+    T = np.array([_random_T(rng) for _ in range(6)])
+    M = se3.twist_transforms(T[:, :3, :3], T[:, :3, 3])
+    assert M.shape == (6, 6, 6)
+    for k in range(6):
+        R, t = T[k, :3, :3], T[k, :3, 3]
+        tx = np.cross(t, np.eye(3)).T  # [t]×: column j is t × e_j
+        expected = np.block([[R, tx @ R], [np.zeros((3, 3)), R]])
+        np.testing.assert_allclose(M[k], expected, atol=1e-14)
+        np.testing.assert_array_equal(se3.twist_transform(T[k]), M[k])
+
+
 def test_twist_transform_finite_difference_with_point_velocity():
     """Same relation checked with central finite differences of the platform pose."""
     rng = _rng(15)

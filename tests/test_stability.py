@@ -94,7 +94,7 @@ def test_batched_pi_equals_direct_computation(setup):
 def test_batched_jacobians_match_kinematics(setup):
     a, b, *_ = setup
     R, t = random_poses(np.random.default_rng(4), 20)
-    J = stability.jacobians(a, b, R, t)
+    J = kinematics.jacobians(a, b, R, t)
     for k in range(20):
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R[k], t[k]

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog
 
 from cdprctl import workspace as ws
-from cdprctl.geometry import se3
+from cdprctl.geometry import kinematics, se3
 from cdprctl.settings import config, profiles
 from cdprctl.workspace import pointsets, stability
 
@@ -38,7 +38,7 @@ def random_poses(rng, n):
 def test_fast_sfw_agrees_with_linprog_on_1000_random_poses(robot_model):
     m = robot_model
     R, t = random_poses(np.random.default_rng(0), 1000)
-    A = stability.jacobians(m.exit_points, m.anchor_points, R, t)
+    A = kinematics.jacobians(m.exit_points, m.anchor_points, R, t)
     wg = ws.gravity_wrench(R, m.mass, m.com)
     fast = ws.sfw_feasible(A, wg, m.tension_min, m.tension_max)
     slack = ws.sfw_slack(A, wg, m.tension_min, m.tension_max)
@@ -62,7 +62,7 @@ def test_gravity_wrench_balances_with_forces_computed_in_the_base_frame(robot_mo
     """Independent of W = −Aᵀ: the LP's tensions, as forces along the cables in F_b, cancel the weight and its moment."""
     m = robot_model
     T = se3.pose_to_matrix([0.1, -0.05, 0.4, 10.0, -5.0, 20.0])
-    A = stability.jacobians(m.exit_points, m.anchor_points, T[None, :3, :3], T[None, :3, 3])[0]
+    A = kinematics.jacobians(m.exit_points, m.anchor_points, T[None, :3, :3], T[None, :3, 3])[0]
     wg = ws.gravity_wrench(T[None, :3, :3], m.mass, m.com)[0]
     res = linprog(np.zeros(8), A_eq=A.T, b_eq=wg, bounds=[(m.tension_min, m.tension_max)] * 8, method="highs")
     assert res.status == 0
@@ -80,7 +80,7 @@ def test_gravity_wrench_balances_with_forces_computed_in_the_base_frame(robot_mo
 def test_tension_bounds_shrink_the_sfw(robot_model):
     m = robot_model
     R, t = random_poses(np.random.default_rng(1), 400)
-    A = stability.jacobians(m.exit_points, m.anchor_points, R, t)
+    A = kinematics.jacobians(m.exit_points, m.anchor_points, R, t)
     wg = ws.gravity_wrench(R, m.mass, m.com)
     loose = ws.sfw_feasible(A, wg, 0.5, 80.0)
     tight = ws.sfw_feasible(A, wg, 5.0, 80.0)

@@ -49,7 +49,7 @@ class CableGeometry:
         return cable_lengths(bTp, self.a, self.b)
 
     def jacobian(self, bTp: np.ndarray) -> np.ndarray:
-        """Forward Jacobian A (m×6) with ``l̇ = A · pv_p``, rows ``[u_iᵀ, (b_i × u_i)ᵀ]`` (eq. 5)."""
+        """Forward Jacobian A (m×6), eq. 5: :func:`jacobians` at ``bTp``, from the one product below."""
         return self.jacobian_and_lengths(bTp)[0]
 
     def jacobian_and_lengths(self, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -80,9 +80,27 @@ def cable_lengths(bTp: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt((d * d) @ _ONES3)
 
 
+def jacobians(exit_points: np.ndarray, anchor_points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Forward Jacobians A (…×m×6) at poses ``bTp = (R, t)`` (…×3×3, …×3), eq. 5; points m×3 or …×m×3.
+
+    Rows ``[u_iᵀ, (b_i × u_i)ᵀ]`` with ``l̇ = A · pv_p``: the one definition of A. :func:`jacobian`
+    evaluates it at one pose; :class:`CableGeometry` is the per-step path of the loop, equal to it.
+    """
+    # rows of p b_i − pRb (b a_i − b t_p): (a − t) R row-wise gives Rᵀ (a − t)
+    d = anchor_points - np.einsum("...mi,...ij->...mj", exit_points - t[..., None, :], R)
+    u = d / np.sqrt(np.einsum("...i,...i->...", d, d))[..., None]
+    b = np.broadcast_to(anchor_points, u.shape)
+    J = np.empty(u.shape[:-1] + (6,))
+    J[..., :3] = u
+    J[..., 3] = b[..., 1] * u[..., 2] - b[..., 2] * u[..., 1]
+    J[..., 4] = b[..., 2] * u[..., 0] - b[..., 0] * u[..., 2]
+    J[..., 5] = b[..., 0] * u[..., 1] - b[..., 1] * u[..., 0]
+    return J
+
+
 def jacobian(bTp: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Forward Jacobian A (m×6), eq. 5 (see :meth:`CableGeometry.jacobian`)."""
-    return CableGeometry(a, b).jacobian(bTp)
+    """Forward Jacobian A (m×6) at one pose ``bTp`` (4×4), eq. 5: :func:`jacobians` of one pose."""
+    return jacobians(a, b, bTp[:3, :3], bTp[:3, 3])
 
 
 def platform_twist(A: np.ndarray, cable_velocities: np.ndarray) -> np.ndarray:

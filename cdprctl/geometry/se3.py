@@ -173,13 +173,20 @@ def twist_transform(aTb: np.ndarray) -> np.ndarray:
     """6×6 matrix mapping a twist expressed in frame b to the same motion in frame a.
 
     ``[[aRb, [atb]× aRb], [0, aRb]]`` — with ``aTb = pTc`` this is the paper's
-    ``A_d`` (eq. 15): ``pv_p = A_d · cv_c``.
+    ``A_d`` (eq. 15): ``pv_p = A_d · cv_c``. :func:`twist_transforms` of one pose.
     """
-    R = aTb[:3, :3]
-    M = np.zeros((6, 6))
-    M[:3, :3] = R
-    M[3:, 3:] = R
-    M[:3, 3:] = skew(aTb[:3, 3]) @ R
+    return twist_transforms(aTb[:3, :3], aTb[:3, 3])
+
+
+def twist_transforms(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``[[R, [t]× R], [0, R]]`` (…×6×6) for poses ``(R, t)`` (…×3×3, …×3): :func:`twist_transform` batched."""
+    M = np.zeros(R.shape[:-2] + (6, 6))
+    M[..., :3, :3] = R
+    M[..., 3:, 3:] = R
+    tx = np.zeros(R.shape[:-2] + (3, 3))
+    tx[..., 0, 1], tx[..., 0, 2], tx[..., 1, 2] = -t[..., 2], t[..., 1], -t[..., 0]
+    tx = tx - np.swapaxes(tx, -1, -2)
+    M[..., :3, 3:] = tx @ R
     return M
 
 

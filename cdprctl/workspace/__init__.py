@@ -45,7 +45,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from ..errors import InputError
-from ..geometry import se3
+from ..geometry import kinematics, se3
 from ..settings.config import load_option
 from ..settings.profiles import BoundsProfile, GeometryBounds, Magnitudes, OrientationSet, load, shipped_names
 from . import pointsets, stability
@@ -346,7 +346,7 @@ def evaluate(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *,
     """
     out = PoseResults(positions, rotations)
     if "sfw" in kinds or "fc" in kinds:
-        A = stability.jacobians(model.exit_points, model.anchor_points, rotations, positions)
+        A = kinematics.jacobians(model.exit_points, model.anchor_points, rotations, positions)
         wg = gravity_wrench(rotations, model.mass, model.com)
         out.sfw_slack = sfw_slack(A, wg, model.tension_min, model.tension_max)
         out.sfw = out.sfw_slack >= -_tolerance(model.tension_max)  # balanced within the bounds ⇔ slack ≥ 0

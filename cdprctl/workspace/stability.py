@@ -72,7 +72,7 @@ from typing import Any
 import numpy as np
 
 from .. import seeds
-from ..geometry import se3
+from ..geometry import kinematics, se3
 from ..servo import features
 from .pointsets import axis_angle_batch, halton, sphere_points
 
@@ -211,35 +211,6 @@ def sample_perturbations(n: int, *, pose_translation_m: float = 0.0, pose_rotati
 # ------------------------------------------------------------------ batched
 
 
-def jacobians(exit_points: np.ndarray, anchor_points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Forward Jacobians (…×m×6) at poses ``(R, t)`` (…×3×3, …×3); points m×3 or …×m×3.
-
-    The batched form of :meth:`cdprctl.geometry.kinematics.CableGeometry.jacobian`.
-    """
-    # rows of p b_i − pRb (b a_i − b t_p): (a − t) R row-wise gives Rᵀ (a − t)
-    d = anchor_points - np.einsum("...mi,...ij->...mj", exit_points - t[..., None, :], R)
-    u = d / np.sqrt(np.einsum("...i,...i->...", d, d))[..., None]
-    b = np.broadcast_to(anchor_points, u.shape)
-    J = np.empty(u.shape[:-1] + (6,))
-    J[..., :3] = u
-    J[..., 3] = b[..., 1] * u[..., 2] - b[..., 2] * u[..., 1]
-    J[..., 4] = b[..., 2] * u[..., 0] - b[..., 0] * u[..., 2]
-    J[..., 5] = b[..., 0] * u[..., 1] - b[..., 1] * u[..., 0]
-    return J
-
-
-def twist_transforms(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Batched :func:`cdprctl.geometry.se3.twist_transform`: ``[[R, [t]× R], [0, R]]`` (…×6×6)."""
-    M = np.zeros(R.shape[:-2] + (6, 6))
-    M[..., :3, :3] = R
-    M[..., 3:, 3:] = R
-    tx = np.zeros(R.shape[:-2] + (3, 3))
-    tx[..., 0, 1], tx[..., 0, 2], tx[..., 1, 2] = -t[..., 2], t[..., 1], -t[..., 0]
-    tx = tx - np.swapaxes(tx, -1, -2)
-    M[..., :3, 3:] = tx @ R
-    return M
-
-
 def pseudo_inverses(A: np.ndarray) -> np.ndarray:
     """``A⁺ = (AᵀA)⁻¹Aᵀ`` for a batch of full-column-rank Jacobians (…×m×6 → …×6×m)."""
     At = np.swapaxes(A, -1, -2)
@@ -280,7 +251,7 @@ class StabilityModel:
 
         Π itself for criterion ``"pi"``, ``L_s⁻¹ Π L_s`` for ``"camera"``.
         """
-        A = jacobians(self.a, self.b, R, t)                           # P×m×6
+        A = kinematics.jacobians(self.a, self.b, R, t)                           # P×m×6
         left = self._left @ pseudo_inverses(A)                        # P×6×m: L_s A_d⁻¹ A⁺
         if d.pose_R.ndim == 3:                                         # one sample set for every pose
             R_hat = np.einsum("kij,pjl->pkil", d.pose_R, R)           # bR̂p = R(u, θ)·bRp
@@ -289,9 +260,9 @@ class StabilityModel:
         t_hat = t[:, None, :] + d.pose_t                              # bt̂p = btp + δu
         a_hat = self.a if d.exit_offsets is None else self.a + d.exit_offsets      # (K×)m×3
         b_hat = self.b if d.anchor_offsets is None else self.b + d.anchor_offsets
-        A_hat = jacobians(a_hat, b_hat, R_hat, t_hat)                 # P×K×m×6
+        A_hat = kinematics.jacobians(a_hat, b_hat, R_hat, t_hat)                 # P×K×m×6
         pR, pt = self.pTc[:3, :3], self.pTc[:3, 3]
-        Ad_hat = twist_transforms(d.hand_eye_R @ pR, pt + d.hand_eye_t)  # (P×)K×6×6
+        Ad_hat = se3.twist_transforms(d.hand_eye_R @ pR, pt + d.hand_eye_t)  # (P×)K×6×6
         right = Ad_hat @ self._right                                  # Â_d L̂_s⁻¹
         return left[:, None] @ A_hat @ right
 
