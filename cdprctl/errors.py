@@ -72,6 +72,20 @@ class AdapterError(CdprctlError):
     exit_code = 2
 
 
+class StorageError(CdprctlError):
+    """An output could not be written: disk full, quota, file too large, read-only or failing storage.
+
+    Exit code 1 (the command ended badly; its input was fine). The message
+    names the file, which the operating system's error often does not.
+    """
+
+    def __init__(self, path: str | Path, exc: OSError):
+        self.path = str(path)
+        self.errno = exc.errno
+        reason = exc.strerror or str(exc) or type(exc).__name__
+        super().__init__(f"{self.path}: cannot write: {reason}".replace("\r", "\\r").replace("\n", "\\n"))
+
+
 class SafetyStop(CdprctlError):
     """Raised inside the run loop to end the experiment with a safe stop.
 

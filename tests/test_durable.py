@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cdprctl.errors import StorageError
 from cdprctl.runlog import RunLog, read_messages
 from cdprctl.runner import experiment
 from cdprctl.settings import config
@@ -49,7 +50,7 @@ def test_atomic_write_failure_leaves_nothing_and_syncs_no_folder(tmp_path, event
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(os, "replace", broken)
-    with pytest.raises(OSError):
+    with pytest.raises(StorageError, match=r"x\.json: cannot write: No space left on device"):
         experiment.atomic_write(tmp_path / "x.json", "{}")
     assert list(tmp_path.iterdir()) == []
     assert [e[0] for e in events] == ["fsync"]  # only the temporary file was synced

@@ -33,8 +33,8 @@ def _recover(cli):
     return run
 
 
-def _one_line_exit_2(code, output, *needles):
-    assert code == 2, output
+def _one_line_exit_2(code, output, *needles, exit_code=2):
+    assert code == exit_code, output
     lines = output.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in output, output
     for n in needles:
@@ -121,7 +121,7 @@ def test_unwritable_outputs_are_one_line_and_leave_nothing(_recover, cut_log, tm
 
 
 def test_a_write_failure_midway_leaves_nothing(_recover, cut_log, tmp_path, monkeypatch):
-    """Disk full while writing the recovered file: one line, exit 2, no temporary file."""
+    """Disk full while writing the recovered file: one line naming it, exit 1 (storage, not input), no temporary file."""
     from cdprctl.runlog import writer
 
     def full(self):
@@ -129,6 +129,6 @@ def test_a_write_failure_midway_leaves_nothing(_recover, cut_log, tmp_path, monk
 
     monkeypatch.setattr(writer.McapWriter, "finish", full)
     before = sorted(p.name for p in tmp_path.iterdir())
-    _one_line_exit_2(*_recover(cut_log, "--out", tmp_path / "r.mcap"), str(tmp_path / "r.mcap"),
-                     "No space left on device")
+    _one_line_exit_2(*_recover(cut_log, "--out", tmp_path / "r.mcap"), f"{tmp_path / 'r.mcap'}: cannot write",
+                     "No space left on device", exit_code=1)
     assert sorted(p.name for p in tmp_path.iterdir()) == before

@@ -11,6 +11,7 @@ from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
 import cdprctl
+from cdprctl.errors import StorageError
 from cdprctl.runlog import LOG_LEVELS, RunLog, read_config, read_messages
 
 CONFIG = "robot:\n  name: cdpr-8\ntask:\n  gain: 0.5\n"
@@ -333,11 +334,11 @@ def test_identical_runs_give_identical_files(tmp_path):
     assert a.read_bytes() == b.read_bytes()
 
 
-def test_missing_directory_raises_oserror(tmp_path):
+def test_missing_directory_is_a_storage_error_naming_the_log(tmp_path):
     path = tmp_path / "no" / "such" / "dir" / "log.mcap"
-    with pytest.raises(OSError, match="cannot create MCAP log") as info:
+    with pytest.raises(StorageError, match="cannot write: No such file or directory") as info:
         RunLog(path, config_yaml=CONFIG)
-    assert str(path) in str(info.value)
+    assert str(info.value).startswith(f"{path}: ")
     assert not path.parent.exists()
 
 

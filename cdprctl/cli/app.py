@@ -126,6 +126,9 @@ def run_app(argv: Sequence[str] | None = None) -> int:
         return _fail("interrupted", 130, exc)
     except EXITS as exc:
         return int(exc.exit_code)
+    except OSError as exc:  # an I/O failure no writer turned into a StorageError: still one line, naming what it can
+        where = f"{exc.filename}: " if exc.filename else ""
+        return _fail(f"error: {where}{exc.strerror or exc}", 1, exc)
     except Exception as exc:  # noqa: BLE001 - anything else is a bug: one line, code 1
         hint = "" if _debug() else " (set CDPRCTL_DEBUG=1 for the traceback)"
         return _fail(f"internal error: {type(exc).__name__}: {_one_line(str(exc))}{hint}", 1, exc)

@@ -7,7 +7,7 @@ import time
 from typing import Any, TypeVar
 
 from .. import __version__
-from ..durable import fsync_dir
+from ..durable import OutputFile, fsync_dir, write_error
 from .schemas import (
     CONTROL_SCHEMA,
     ESTIMATE_SCHEMA,
@@ -100,10 +100,7 @@ class RunLog:
         self._last_flush = time.monotonic()
         self._topics: dict[str, Topic] = {}
         self._sinks: list[Sink] = []
-        try:
-            self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        except OSError as e:
-            raise type(e)(e.errno, f"cannot create MCAP log ({e.strerror})", self.path) from e
+        self._file = OutputFile(self.path)  # any failure to write it is a StorageError naming it
         try:
             w = McapWriter(self._file, chunk_size=chunk_size, durable=durable)
             self._writer: McapWriter | None = w
@@ -115,7 +112,10 @@ class RunLog:
                 w.add_metadata(RUN_METADATA, dict(metadata))
             w.flush_chunk()  # header, attachment and metadata on disk (and synced when durable)…
             if durable:
-                fsync_dir(os.path.dirname(os.path.abspath(self.path)))  # …and the file's name in its folder
+                try:  # …and the file's name in its folder
+                    fsync_dir(os.path.dirname(os.path.abspath(self.path)))
+                except OSError as exc:
+                    raise write_error(self.path, exc) from None
             self._sinks.append(w)
             self.control = self._add(ControlTopic("/cdpr/control", "cdprctl.Control", CONTROL_SCHEMA,
                                                   epoch_ns=self.epoch_ns))

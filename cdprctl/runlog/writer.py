@@ -159,7 +159,11 @@ class McapWriter:
         stream = self._stream
         stream.flush()
         if self.durable and stream.tell() != self._synced_to:
-            os.fsync(stream.fileno())
+            sync = getattr(stream, "fsync", None)  # an OutputFile's names the file when it fails
+            if sync is not None:
+                sync()
+            else:
+                os.fsync(stream.fileno())
             self._synced_to = stream.tell()
 
     def _write_chunk(self) -> None:
