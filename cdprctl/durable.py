@@ -21,12 +21,21 @@ from typing import BinaryIO
 
 from .errors import StorageError
 
-__all__ = ["OutputFile", "atomic_output", "fsync_dir", "write_error"]
+__all__ = ["OutputFile", "atomic_output", "fsync_dir", "write_error", "writing"]
 
 
 def write_error(path: str | os.PathLike[str], exc: OSError) -> StorageError:
     """The :class:`StorageError` for a failure ``exc`` to write ``path``."""
     return StorageError(os.fspath(path), exc)
+
+
+@contextlib.contextmanager
+def writing(path: str | os.PathLike[str]) -> Iterator[None]:
+    """A block that writes ``path`` in place (a figure, a table): its OSError becomes a StorageError naming it."""
+    try:
+        yield
+    except OSError as exc:
+        raise write_error(path, exc) from None
 
 
 class OutputFile:

@@ -24,6 +24,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .durable import writing
 from .errors import InputError
 from .runner.experiment import atomic_write, sanitize
 from .runner.metrics import distance_to_segment
@@ -308,7 +309,8 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
                title=f"run (colour: perturbation; {styles})", title_fontsize=10)
     fig.suptitle(title, fontsize=13)
     fig.tight_layout(rect=(0, 0.07, 1, 0.97))
-    fig.savefig(path)
+    with writing(path):
+        fig.savefig(path)
     plt.close(fig)
 
 
@@ -379,7 +381,8 @@ def plot_deviations(agg: Sequence[dict[str, Any]], settings: Sequence[str], path
         ax.legend(title="controller", fontsize=8, title_fontsize=8, loc="upper left")
     fig.suptitle(title, fontsize=13)
     fig.tight_layout()
-    fig.savefig(path)
+    with writing(path):
+        fig.savefig(path)
     plt.close(fig)
 
 

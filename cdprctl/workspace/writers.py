@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..durable import writing
 from ..geometry import se3
 from .maps import WorkspaceMap
 
@@ -33,6 +34,11 @@ def _T(R: np.ndarray) -> np.ndarray:
 
 def write_csv(wm: WorkspaceMap, path: Path) -> None:
     """points.csv (flags as 0/1, margins with 6 significant digits, empty where not computed)."""
+    with writing(path):
+        _write_csv(wm, path)
+
+
+def _write_csv(wm: WorkspaceMap, path: Path) -> None:
     header, rows = points_table(wm)
     with path.open("w", encoding="utf-8") as f:
         f.write(",".join(header) + "\n")
@@ -61,7 +67,7 @@ def write_ply(wm: WorkspaceMap, path: Path) -> int:
 
     cmap = matplotlib.colormaps["viridis"]
     cols = (np.asarray(cmap((mv - lo) / (hi - lo) if hi > lo else np.zeros_like(mv)))[:, :3] * 255).astype(int)
-    with path.open("w", encoding="ascii") as f:
+    with writing(path), path.open("w", encoding="ascii") as f:
         f.write("ply\nformat ascii 1.0\n")
         f.write(f"comment cdprctl workspace {name} bounds {wm.bounds.name}; margin = {margin_name}\n")
         f.write(f"element vertex {len(pos)}\nproperty float x\nproperty float y\nproperty float z\n"
@@ -96,7 +102,8 @@ def write_figures(wm: WorkspaceMap, out: Path) -> list[Path]:
     fig.suptitle(f"ACROBOT workspaces — bounds '{wm.bounds.name}', {orient} (colour: height)", fontsize=12)
     fig.tight_layout(rect=(0, 0, 1, 0.93))
     p3 = out / "workspace_3d.png"
-    fig.savefig(p3, dpi=110)
+    with writing(p3):
+        fig.savefig(p3, dpi=110)
     plt.close(fig)
     paths.append(p3)
 
@@ -124,7 +131,8 @@ def write_figures(wm: WorkspaceMap, out: Path) -> list[Path]:
         fig.colorbar(im, ax=axes[0].tolist(), label=f"{label}\nblack line: 0", shrink=0.9)
         fig.suptitle(f"{label} — bounds '{wm.bounds.name}' (min over orientations; > 0 inside)", fontsize=12)
         path = out / f"slices_{mname}.png"
-        fig.savefig(path, dpi=100)
+        with writing(path):
+            fig.savefig(path, dpi=100)
         plt.close(fig)
         paths.append(path)
     return paths
