@@ -16,7 +16,7 @@ identical to the local one (every pose is computed independently).
 from __future__ import annotations
 
 import uuid
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -89,25 +89,6 @@ def evaluate_block(model: RobotModel, positions: np.ndarray, rotations: np.ndarr
     return evaluate(model, positions, rotations, kinds=kinds, bounds=bounds, samples=samples, refine=refine)
 
 
-def blocks(n: int, size: int) -> list[tuple[int, int]]:
-    """``[lo, hi)`` ranges covering ``0…n`` in order, each at most ``size`` long."""
-    if size < 1:
-        raise InputError("must be at least 1", field="block size")
-    return [(lo, min(lo + size, n)) for lo in range(0, n, size)]
-
-
-def concat_results(parts: Sequence[PoseResults], positions: np.ndarray, rotations: np.ndarray) -> PoseResults:
-    """The blocks' results joined in order into the results for all ``positions`` and ``rotations``."""
-    from .workspace import PoseResults
-
-    out = PoseResults(positions, rotations)
-    for name in ("sfw", "sfw_slack", "csw", "csw_margin", "worst"):
-        values = [getattr(p, name) for p in parts]
-        if values and all(v is not None for v in values):
-            setattr(out, name, np.concatenate(values))
-    return out
-
-
 def block_evaluator(client: Client, block_poses: int = DEFAULT_BLOCK_POSES,
                     retries: int = DEFAULT_RETRIES) -> Callable[..., PoseResults]:
     """An ``evaluator`` for :func:`cdprctl.workspace.compute_map` that runs blocks of poses on the cluster.
@@ -117,6 +98,8 @@ def block_evaluator(client: Client, block_poses: int = DEFAULT_BLOCK_POSES,
     raises. A block that still fails raises its error: a map with a hole is
     no map.
     """
+    from .workspace.maps import blocks, concat_results
+
     blocks(1, block_poses)  # checks the size
 
     def evaluator(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *, kinds: tuple[str, ...],

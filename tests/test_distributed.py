@@ -151,7 +151,7 @@ def test_workspace_map_in_blocks_is_identical_to_local(cluster, tmp_path):
     o = workspace.parse_orientations("10:4:1")
     local = workspace.compute_map(model, g, o, b, "fc", 24)
     remote = workspace.compute_map(model, g, o, b, "fc", 24, evaluator=cd.block_evaluator(client, block_poses=7))
-    assert len(cd.blocks(len(local.results.positions), 7)) > 10
+    assert len(workspace.blocks(len(local.results.positions), 7)) > 10
     for name in ("sfw", "sfw_slack", "csw", "csw_margin", "worst"):
         assert getattr(remote.results, name).tobytes() == getattr(local.results, name).tobytes(), name
     assert 0 < local.summary()["workspaces"]["fc"]["positions"] < 36  # a map with both answers in it

@@ -319,3 +319,50 @@ def test_map_without_out_writes_under_runs(cli, tmp_path, monkeypatch):
     assert cli(*SMALL_MAP)[0] == 0 and cli(*SMALL_MAP)[0] == 0
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["workspace-sfw-none", "workspace-sfw-none-2"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"]
+
+
+def test_the_progress_evaluator_gives_the_map_evaluate_gives_at_once():
+    m = ws.RobotModel.from_profiles(profiles.load_robot("acrobot"), profiles.load_task("paper"))
+    grid = ws.parse_grid("-0.3:0.3:3,-0.3:0.3:3,0.4:0.8:3")
+    o = ws.parse_orientations("20:4")
+    b = ws.load_bounds("fig5c")
+    seen = []
+    whole = ws.compute_map(m, grid, o, b, "fc", samples=64)
+    blocked = ws.compute_map(m, grid, o, b, "fc", samples=64,
+                             evaluator=ws.progress_evaluator(lambda done, total: seen.append((done, total)), 50))
+    n = len(whole.results.positions)
+    assert seen[-1] == (n, n) and len(seen) == -(-n // 50)
+    assert [d for d, _ in seen] == sorted(d for d, _ in seen)
+    for name in ("sfw", "sfw_slack", "csw", "csw_margin"):
+        np.testing.assert_array_equal(getattr(blocked.results, name), getattr(whole.results, name))
+
+
+def test_workspace_map_shows_progress_on_a_terminal_only(tmp_path):
+    """stderr on a pseudo-terminal: a progress bar of the poses; on a pipe: nothing. The same points.csv."""
+    import os
+    import pty
+    import subprocess
+    import sys
+
+    args = [sys.executable, "-m", "cdprctl", "workspace", "map", "--kind", "csw", "--bounds", "fig5c",
+            "--grid", "-0.3:0.3:3,-0.3:0.3:3,0.4:0.8:2", "--samples", "64"]
+    master, slave = pty.openpty()
+    p = subprocess.Popen([*args, "--out", str(tmp_path / "tty")], stdout=subprocess.PIPE, stderr=slave,
+                         env={**os.environ, "COLUMNS": "120"})
+    os.close(slave)
+    seen = b""
+    while True:
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        seen += chunk
+    p.wait(timeout=120)
+    os.close(master)
+    assert p.returncode == 0
+    assert b"workspace map" in seen and b"poses" in seen
+    piped = subprocess.run([*args, "--out", str(tmp_path / "pipe")], capture_output=True, text=True, timeout=120)
+    assert piped.returncode == 0 and piped.stderr == ""
+    assert (tmp_path / "tty" / "points.csv").read_bytes() == (tmp_path / "pipe" / "points.csv").read_bytes()

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Annotated, Optional
@@ -109,14 +111,19 @@ def map_(
                 + ("" if kind == "sfw" else f" x {n_samples} perturbation samples"))
     out = _map_folder(out, kind, b.name, force)
     client = evaluator = None
+    bar = contextlib.nullcontext()
     if scheduler is not None:  # blocks of poses, one Dask task each
         from .. import distributed
 
         client = distributed.connect(scheduler)
         evaluator = distributed.block_evaluator(client)
+    elif sys.stderr.isatty():  # blocks of poses in turn, with a progress bar (the same map)
+        bar = _PoseProgress(n_poses)
+        evaluator = workspace.progress_evaluator(bar.update)
     with _staging(out) as tmp:
         try:
-            wm = workspace.compute_map(model, g, o, b, kind, samples, evaluator=evaluator, refine=refine)
+            with bar:
+                wm = workspace.compute_map(model, g, o, b, kind, samples, evaluator=evaluator, refine=refine)
         finally:
             if client is not None:
                 client.close()
@@ -133,6 +140,30 @@ def map_(
         typer.echo(f"  {name:4s} {w['positions']:6d} positions  {100 * w['fraction']:5.1f} % of the grid  volume {vol}")
     typer.echo(f"wrote {out / 'points.csv'}, {out / 'summary.json'}, {out / 'workspace.ply'} ({n_ply} points), "
                + ", ".join(str(p) for p in figs))
+
+
+class _PoseProgress:
+    """A rich progress bar of the poses evaluated, with ETA, on stderr (shown only while the map is computed)."""
+
+    def __init__(self, total: int):
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self._bar = Progress(TextColumn("workspace map"), BarColumn(), MofNCompleteColumn(), TextColumn("poses"),
+                             TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                             console=Console(stderr=True), transient=True)
+        self._task = self._bar.add_task("map", total=total)
+
+    def __enter__(self) -> _PoseProgress:
+        self._bar.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._bar.stop()
+
+    def update(self, done: int, total: int) -> None:
+        """``done`` of ``total`` poses evaluated."""
+        self._bar.update(self._task, completed=done, total=total)
 
 
 @workspace_cli.command("check")

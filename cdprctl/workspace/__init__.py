@@ -13,17 +13,31 @@ evaluator use.
 from ..settings.profiles import BoundsProfile, OrientationSet
 from .bounds import bounds_from_perturbation, load_bounds, perturbation_bounds, perturbations_for, shipped_bounds
 from .grid import DEFAULT_GRID, MAX_COORD_M, Grid, orientation_set, parse_grid, parse_orientations
-from .maps import KINDS, PoseResults, RobotModel, WorkspaceMap, check_pose, check_run_poses, compute_map, evaluate
+from .maps import (
+    KINDS,
+    PoseResults,
+    RobotModel,
+    WorkspaceMap,
+    blocks,
+    check_pose,
+    check_run_poses,
+    compute_map,
+    concat_results,
+    evaluate,
+    progress_evaluator,
+)
 from .sfw import GRAVITY, gravity_wrench, sfw_feasible, sfw_lp, sfw_slack, sfw_slack_lp, tension_polygon
 from .writers import points_table, write_csv, write_figures, write_ply
 
 __all__ = [
     "BoundsProfile",
     "OrientationSet",
+    "blocks",
     "bounds_from_perturbation",
     "check_pose",
     "check_run_poses",
     "compute_map",
+    "concat_results",
     "DEFAULT_GRID",
     "evaluate",
     "GRAVITY",
@@ -39,6 +53,7 @@ __all__ = [
     "perturbations_for",
     "points_table",
     "PoseResults",
+    "progress_evaluator",
     "RobotModel",
     "sfw_feasible",
     "sfw_lp",

@@ -8,6 +8,7 @@ refined to a local minimum first. FC — in both. SFW as in :mod:`.sfw`.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -149,6 +150,42 @@ class WorkspaceMap:
             }
         out.update(self.extra)
         return out
+
+
+def blocks(n: int, size: int) -> list[tuple[int, int]]:
+    """``[lo, hi)`` ranges covering ``0…n`` in order, each at most ``size`` long."""
+    if size < 1:
+        raise InputError("must be at least 1", field="block size")
+    return [(lo, min(lo + size, n)) for lo in range(0, n, size)]
+
+
+def concat_results(parts: Sequence[PoseResults], positions: np.ndarray, rotations: np.ndarray) -> PoseResults:
+    """The blocks' results joined in order into the results for all ``positions`` and ``rotations``."""
+    out = PoseResults(positions, rotations)
+    for name in ("sfw", "sfw_slack", "csw", "csw_margin", "worst"):
+        values = [getattr(p, name) for p in parts]
+        if values and all(v is not None for v in values):
+            setattr(out, name, np.concatenate(values))
+    return out
+
+
+def progress_evaluator(report: Callable[[int, int], None], block_poses: int = 1024) -> Callable[..., PoseResults]:
+    """An ``evaluator`` for :func:`compute_map` that evaluates blocks of poses in turn, calling
+    ``report(done, total)`` after each: the same results as :func:`evaluate` at once, with progress."""
+    blocks(1, block_poses)  # checks the size
+
+    def evaluator(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *, kinds: tuple[str, ...],
+                  bounds: BoundsProfile | None = None, samples: int | None = None, refine: bool = True) -> PoseResults:
+        """Evaluate ``positions`` × ``rotations`` block by block."""
+        n = len(positions)
+        parts = []
+        for lo, hi in blocks(n, block_poses) or [(0, 0)]:
+            parts.append(evaluate(model, positions[lo:hi], rotations[lo:hi], kinds=kinds, bounds=bounds,
+                                  samples=samples, refine=refine))
+            report(hi, n)
+        return concat_results(parts, positions, rotations)
+
+    return evaluator
 
 
 def compute_map(model: RobotModel, grid: Grid, orientations: OrientationSet, bounds: BoundsProfile, kind: str,
