@@ -217,11 +217,34 @@ def test_a_drive_in_an_unknown_velocity_unit_is_refused_before_anything_moves(tm
     init = emulator.EmulatedDrive.__init__
 
     def in_m_per_s(self, node_id, **kw):
-        init(self, node_id, **kw, si_unit_velocity=0x00010300 if node_id == 2 else None)
+        init(self, node_id, **{**kw, "si_unit_velocity": 0x00010300 if node_id == 2 else None})
 
     monkeypatch.setattr(emulator.EmulatedDrive, "__init__", in_m_per_s)
     with pytest.raises(AdapterError, match=r"drive 2 \(cable 2\): SI unit velocity 0x60A9 = 0x00010300"):
         adapter.create(hil_cfg())
+
+
+#: 0x60A9 values: rpm, 0.001 rpm, 0.1 increments/s (CiA 303-2: power of ten, numerator, denominator)
+UNITS = {1: 0x00B44700, 2: 0xFDB44700, 3: 0xFFB50300, 5: 0xFDB44700}
+
+
+def test_drives_in_other_velocity_units_converge_as_drives_in_counts_do(tmp_path, cli, monkeypatch):
+    """Drives whose velocity objects are in rpm, 0.001 rpm or 0.1 inc/s (0x60A9) move the robot as counts/s
+    drives do: the same run within the velocity quantisation of the coarsest unit (1 rpm ≈ 0.2 mm/s)."""
+    (tmp_path / "counts").mkdir()
+    (tmp_path / "units").mkdir()
+    base_code, base, *_ = run_hil(tmp_path / "counts", cli, monkeypatch)
+    code, m, msgs, drives, err = run_hil(tmp_path / "units", cli, monkeypatch, faults=[
+        {"kind": "velocity_unit", "node_id": n, "si_unit": u} for n, u in UNITS.items()])
+    assert base_code == 0 and code == 0 and m["status"] == base["status"] == "converged", err
+    assert m["duration_s"] == pytest.approx(base["duration_s"], abs=0.11)  # within two periods
+    for key in ("image_deviation_px", "camera_deviation_m"):
+        assert m[key]["max"] == pytest.approx(base[key]["max"], rel=0.05), key
+    # the drives' own view: 0x606C in their unit, the commanded target converted back to counts/s
+    by_node = {d.id: d for d in drives}
+    assert by_node[1].velocity_unit_counts() == pytest.approx(4096 / 60)
+    assert by_node[3].velocity_unit_counts() == pytest.approx(0.1)
+    assert by_node[4].velocity_unit_counts() == 1.0
 
 
 def test_the_interpolation_period_is_exact():

@@ -172,7 +172,7 @@ class FaultSpec(BaseModel):
 
     kind: Literal["emcy", "heartbeat_stop", "refuse_enable", "slow_transitions", "absent", "bus_error",
                   "rx_error", "mode_ignored", "slow_quick_stop", "self_quick_stop", "nmt_drop", "silent_tpdo",
-                  "strict_cob_id", "fixed_mapping"]
+                  "strict_cob_id", "fixed_mapping", "velocity_unit"]
     node_id: NodeId | None = Field(default=None, description="the drive (bus_error, rx_error: none)")
     at_s: float = Field(default=0.0, ge=0, description="run time of emcy, heartbeat_stop, bus_error (every "
                                                        "later send fails: bus-off), rx_error (one receive "
@@ -184,6 +184,11 @@ class FaultSpec(BaseModel):
     delay_s: float = Field(default=0.2, ge=0, description="delay of each state transition (slow_transitions); "
                                                           "slow_quick_stop: the quick stop takes this long from "
                                                           "max motor speed, whatever 0x6085 says")
+
+    si_unit: int = Field(default=0x00B44700, ge=0, le=0xFFFFFFFF,
+                         description="velocity_unit: the drive's SI unit velocity 0x60A9 (CiA 303-2 codes; "
+                                     "default 0x00B44700, revolutions per minute), in which its velocity "
+                                     "objects then are")
 
     @model_validator(mode="after")
     def _node_given(self) -> FaultSpec:

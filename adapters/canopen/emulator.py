@@ -144,7 +144,7 @@ class EmulatedDrive(canopen.LocalNode):
             if index == 0x6064:
                 return int(round(self.position))
             if index == 0x606C:
-                return int(round(self.velocity))
+                return int(round(self.velocity / self.velocity_unit_counts()))
             if index == 0x603F:
                 return self.error_code
             if index == 0x1001:
@@ -159,7 +159,7 @@ class EmulatedDrive(canopen.LocalNode):
                 self._controlword(struct.unpack_from("<H", data)[0])
             elif index == 0x60FF:
                 if self.state is State.OPERATION_ENABLED:
-                    self.target = struct.unpack_from("<i", data)[0]
+                    self.target = struct.unpack_from("<i", data)[0] * self.velocity_unit_counts()
             elif index == 0x6060:
                 mode = struct.unpack_from("<b", data)[0]
                 if mode not in (cia402.Mode.PROFILE_VELOCITY, cia402.Mode.CYCLIC_SYNC_VELOCITY):
@@ -407,7 +407,28 @@ class EmulatedDrive(canopen.LocalNode):
         """The quick stop's deceleration (counts/s²; 0: the first-order lag instead)."""
         if self.slow_quick_stop_s > 0.0:
             return self.max_speed_counts() / self.slow_quick_stop_s
-        return float(self._stored(od.QUICK_STOP_DECEL, 0))
+        return float(self._stored(od.QUICK_STOP_DECEL, 0)) * self.velocity_unit_counts()  # velocity units/s
+
+    def velocity_unit_counts(self) -> float:
+        """Encoder counts/s in one unit of the velocity objects (0x60FF, 0x606C; 0x6085 per second).
+
+        Counts/s unless the drive has 0x60A9 (SI unit velocity, CiA 402 with
+        the CiA 303-2 codes: bits 31-24 the power of ten, signed; 23-16 the
+        numerator, 0xB5 increments or 0xB4 revolutions; 15-8 the
+        denominator, 0x03 second or 0x47 minute). A unit this drive cannot
+        relate to its encoder (a length, an angle) leaves its velocity
+        objects in counts/s: a master must refuse such a drive before moving it.
+        """
+        if 0x60A9 not in self.object_dictionary:
+            return 1.0
+        value = self._stored(0x60A9, 0)
+        power = struct.unpack("<b", bytes([value >> 24 & 0xFF]))[0]
+        numerator, denominator = value >> 16 & 0xFF, value >> 8 & 0xFF
+        per_numerator = {0xB5: 1.0, 0xB4: float(self.counts_per_rev)}.get(numerator)
+        per_second = {0x03: 1.0, 0x47: 1.0 / 60.0}.get(denominator)
+        if per_numerator is None or per_second is None:
+            return 1.0
+        return 10.0 ** power * per_numerator * per_second
 
     def max_speed_counts(self) -> float:
         """Max motor speed 0x6080 (rpm) as an encoder velocity (counts/s)."""

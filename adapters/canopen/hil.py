@@ -167,7 +167,9 @@ def create(run: Any, cfg: HilConfig) -> Backend:
             drives.append((None, d))
             continue
         counts = (plant.lengths[i] - d.length_offset_m) * d.direction / d.m_per_count
-        drive = EmulatedDrive(d.node_id, tau_s=tau, position_counts=counts, counts_per_rev=d.counts_per_rev)
+        unit = faults.get(("velocity_unit", d.node_id))
+        drive = EmulatedDrive(d.node_id, tau_s=tau, position_counts=counts, counts_per_rev=d.counts_per_rev,
+                              si_unit_velocity=None if unit is None else unit.si_unit)
         drive.quick_stop_tau = QUICK_STOP_TAU_S
         drive.refuse_enable = ("refuse_enable", d.node_id) in faults
         drive.ignore_mode = ("mode_ignored", d.node_id) in faults

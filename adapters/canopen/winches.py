@@ -77,6 +77,11 @@ def check_cable_count(run: Any, cfg: BusSettings) -> None:
         raise ProfileError(f"{len(cfg.drives)} drives for {m} cables", field=f"adapters.{run.adapter}.drives")
 
 
+def error_code_text(link: DriveLink) -> str:
+    """``error code 0x603F = 0x…: name`` of a drive, read by SDO (an AdapterError when it cannot be read)."""
+    return f"error code 0x603F = {emcy_text(link.read(od.ERROR_CODE))}"
+
+
 def quiet_stop(winches: CanopenWinches) -> None:
     """Stop winches whose connect failed, keeping the connect error the one reported."""
     try:
@@ -108,6 +113,7 @@ class CanopenWinches(Winches):
         self._notes_lock = threading.Lock()
         self._hb_task: Any = None
         self._stop_from = Phase.NEW  # the phase the stop began in
+        self._quick_stop_sent = False  # by the zero command of stop(): not sent again by the disable
         self._moving: list[DriveLink] = []  # drives the stop found still moving at its end
         self._unreadable: set[int] = set()  # cables whose drive the stop could not read
         self.stop_reason: str | None = None
@@ -352,11 +358,9 @@ class CanopenWinches(Winches):
         while monitor.faulted:
             link = monitor.faulted.pop(0)
             try:
-                code = link.read(od.ERROR_CODE)
+                text = f"{link.name}: {error_code_text(link)}"
             except AdapterError as exc:
                 text = f"{link.name}: error code 0x603F unreadable ({exc})"
-            else:
-                text = f"{link.name}: error code 0x603F = {emcy_text(code)}"
             self.life.amend(text)
             self._note("ERROR", text)
 
@@ -384,6 +388,7 @@ class CanopenWinches(Winches):
                 # state (one a failed enable left in READY TO SWITCH ON or SWITCHED ON goes to SWITCH ON
                 # DISABLED; one in QUICK STOP ACTIVE stays there)
                 self._send_rpdos(int(Command.QUICK_STOP), np.zeros(self.n_cables))
+                self._quick_stop_sent = True
         self.flush()
 
     def _send_rpdos(self, controlword: int, cable_velocities: np.ndarray) -> None:
@@ -471,7 +476,8 @@ class CanopenWinches(Winches):
         if started:
             zeros = np.zeros(self.n_cables)
             self._moving, self._unreadable = [], set()
-            attempt("quick stop", lambda: self._send_rpdos(int(Command.QUICK_STOP), zeros))
+            if not self._quick_stop_sent:  # the zero command of stop() is the quick stop, unless it failed
+                attempt("quick stop", lambda: self._send_rpdos(int(Command.QUICK_STOP), zeros))
             attempt("quick stop by SDO", self._quick_stop_by_sdo)
             attempt("waiting for the drives to stop", self._wait_stopped)
             attempt("disable voltage", self._disable_voltage)
@@ -547,8 +553,7 @@ class CanopenWinches(Winches):
                     v = link.speed(link.read(od.VELOCITY_ACTUAL))
                     if state is State.FAULT and link.cable not in fault_noted:
                         fault_noted.add(link.cable)
-                        self._note("WARNING", f"{link.name} in FAULT, error code 0x603F = "
-                                              f"{emcy_text(link.read(od.ERROR_CODE))}")
+                        self._note("WARNING", f"{link.name} in FAULT, {error_code_text(link)}")
                     if state is State.OPERATION_ENABLED:
                         link.write_controlword(int(Command.QUICK_STOP))  # not taken yet: again, by SDO
                 except AdapterError as exc:
@@ -591,8 +596,8 @@ class CanopenWinches(Winches):
                 if link not in by_rpdo:
                     link.write_controlword(int(Command.DISABLE_VOLTAGE))
                 state = cia402.decode(link.read(od.STATUSWORD))
-                if state in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
-                    link.write_controlword(int(Command.DISABLE_VOLTAGE))  # the RPDO did not reach it
+                if link in by_rpdo and state in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
+                    link.write_controlword(int(Command.DISABLE_VOLTAGE))  # the RPDO did not reach it: by SDO
                     state = cia402.decode(link.read(od.STATUSWORD))
                 if state in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
                     problems.append(f"{link.name} still in {state.value} after disable voltage")
