@@ -326,7 +326,7 @@ class Backend:
         of_parts = {id(d) for part in self.parts for d in part._devices()}
         if id(self.winches) not in of_parts:
             yield self.winches.stop
-        if id(self.camera) not in of_parts and self.camera is not self.winches:
+        if id(self.camera) not in of_parts and id(self.camera) != id(self.winches):  # one object may be both
             yield self.camera.close
         hooks, self.close_hooks = self.close_hooks, []
         yield from hooks

@@ -251,11 +251,12 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
                     label=None if ideal_drawn else "ideal straight line", **ideal)
         ax_img.plot(tr.tag_px[:, 0], tr.tag_px[:, 1], **style)
         ax_dimg.plot(tr.t, tr.image_deviation, label=label, **style)
-        if tr.camera is not None and tr.goal is not None:
+        deviation_3d = tr.camera_deviation
+        if tr.camera is not None and tr.goal is not None and deviation_3d is not None:
             ax_3d.plot([tr.camera[0, 0], tr.goal[0]], [tr.camera[0, 1], tr.goal[1]], [tr.camera[0, 2], tr.goal[2]],
                        label=None if ideal_drawn else "ideal straight line", **ideal)
             ax_3d.plot(tr.camera[:, 0], tr.camera[:, 1], tr.camera[:, 2], **style)
-            ax_d3d.plot(tr.t, tr.camera_deviation * 1e3, label=label, **style)
+            ax_d3d.plot(tr.t, deviation_3d * 1e3, label=label, **style)
         ideal_drawn = True
     tr0 = runs[0][1]
     marks = dict(color="black", linestyle="none")
@@ -278,7 +279,7 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
     ax_dimg.set_ylim(bottom=0)
     ax_dimg.grid(alpha=0.3)
 
-    if tr0.camera is not None:
+    if tr0.camera is not None and tr0.goal is not None:
         ax_3d.plot(*[[v] for v in tr0.camera[0]], "o", markersize=6, label="start", **marks)
         ax_3d.plot(*[[v] for v in tr0.goal], "X", markersize=9, label="goal bTc*", **marks)
         ax_3d.set_aspect("equal")  # straight lines look straight, distances compare

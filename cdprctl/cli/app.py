@@ -41,6 +41,10 @@ except ImportError:  # pragma: no cover - depends on the installed typer
 class _Never(Exception):
     """Stands in for an exception class this click does not have."""
 
+    def format_message(self) -> str:
+        """Never called: nothing raises this class."""
+        return str(self)
+
 
 ClickException = click_exceptions.ClickException
 UsageError = click_exceptions.UsageError  # BadParameter, NoSuchOption, MissingParameter, ...
@@ -114,10 +118,10 @@ def run_app(argv: Sequence[str] | None = None) -> int:
         return _fail(f"error: {_one_line(str(exc))}", exc.exit_code, exc)
     except NoArgsIsHelpError as exc:
         # a group called without a command: its help, on stderr, as click does
-        sys.stderr.write(exc.format_message().rstrip("\n") + "\n")
+        sys.stderr.write(str(exc.format_message()).rstrip("\n") + "\n")
         return 2
     except UsageError as exc:
-        hint = f" (see '{exc.ctx.command_path} --help')" if getattr(exc, "ctx", None) is not None else ""
+        hint = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
         message = _one_line(exc.format_message()).replace("Value error, ", "")
         return _fail(f"error: {message}{hint}", 2, exc)
     except ClickException as exc:

@@ -10,12 +10,16 @@ import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
 from .options import RobotOpt, TaskOpt, typer_factory
 from .sweep import SchedulerOpt
+
+if TYPE_CHECKING:  # typing only: the command imports the workspace maths when it runs
+    from ..settings.profiles import BoundsProfile
+    from ..workspace import RobotModel
 
 workspace_cli = typer_factory(help="Workspaces of paper §V: static feasible (SFW), control stability (CSW), FC = both.")
 
@@ -43,7 +47,8 @@ TensionOpt = Annotated[
 ]
 
 
-def _setup(robot: str | None, task: str | None, bounds: str | None, tension: str | None):
+def _setup(robot: str | None, task: str | None, bounds: str | None,
+           tension: str | None) -> tuple[BoundsProfile, RobotModel]:
     from pydantic import ValidationError
 
     from .. import workspace
@@ -111,15 +116,15 @@ def map_(
                 + ("" if kind == "sfw" else f" x {n_samples} perturbation samples"))
     out = _map_folder(out, kind, b.name, force)
     client = evaluator = None
-    bar = contextlib.nullcontext()
+    bar: contextlib.AbstractContextManager[object] = contextlib.nullcontext()
     if scheduler is not None:  # blocks of poses, one Dask task each
         from .. import distributed
 
         client = distributed.connect(scheduler)
         evaluator = distributed.block_evaluator(client)
     elif sys.stderr.isatty():  # blocks of poses in turn, with a progress bar (the same map)
-        bar = _PoseProgress(n_poses)
-        evaluator = workspace.progress_evaluator(bar.update)
+        progress = _PoseProgress(n_poses)
+        bar, evaluator = progress, workspace.progress_evaluator(progress.update)
     with _staging(out) as tmp:
         try:
             with bar:

@@ -11,7 +11,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import cv2
 import numpy as np
@@ -89,7 +89,7 @@ class Calibration:
     rejected: list[str] = field(default_factory=list)
     per_view_px: list[float] = field(default_factory=list)
 
-    def profile_section(self) -> dict:
+    def profile_section(self) -> dict[str, Any]:
         """The ``camera.intrinsics`` section of a robot profile."""
         return {"camera": {"intrinsics": {
             "width_px": self.width, "height_px": self.height,
@@ -113,7 +113,7 @@ def find_points(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray]
     """Board points seen in one image: (object points n×3, image points n×2), or None."""
     if board.kind == "chessboard":
         ok, corners = cv2.findChessboardCorners(gray, (board.cols, board.rows),
-                                                cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+                                                flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
         if not ok:
             return None
         corners = cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1),
@@ -123,7 +123,7 @@ def find_points(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray]
     ch_corners, ch_ids, _, _ = detector.detectBoard(gray)
     if ch_ids is None or len(ch_ids) < 6:
         return None
-    obj, img = board.charuco().matchImagePoints(ch_corners, ch_ids)
+    obj, img = board.charuco().matchImagePoints(ch_corners, ch_ids)  # type: ignore[call-overload]
     return obj.reshape(-1, 3), img.reshape(-1, 2)
 
 

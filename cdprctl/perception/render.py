@@ -105,7 +105,7 @@ class TagRenderer:
         Raises ValueError when a corner of the canvas is behind the camera.
         """
         cTo = np.asarray(cTo, dtype=float)
-        img = np.full((self.height, self.width), self.background, np.uint8)
+        img: np.ndarray = np.full((self.height, self.width), self.background, np.uint8)
         H = self.homography(cTo)
         c = self._canvas_size - 0.5
         quad = np.array([[-0.5, -0.5, 1.0], [c, -0.5, 1.0], [c, c, 1.0], [-0.5, c, 1.0]]) @ H.T

@@ -77,8 +77,8 @@ def _place(tmp: Path, out: Path, force: bool) -> None:
 
 def _write_error(e: OSError, out: Path) -> InputError:
     """One line naming ``out`` for an output that cannot be written."""
-    reason = {errno.ENOENT: "its folder does not exist", errno.ENOTDIR: "a parent is not a folder"}.get(
-        e.errno, e.strerror or type(e).__name__)
+    reasons = {errno.ENOENT: "its folder does not exist", errno.ENOTDIR: "a parent is not a folder"}
+    reason = reasons.get(e.errno or 0, e.strerror or type(e).__name__)
     return InputError(f"cannot be written ({reason})", file=out, field="--out")
 
 

@@ -23,7 +23,7 @@ import struct
 import sys
 import zlib
 from array import array
-from typing import Any, BinaryIO
+from typing import Any, Protocol
 
 import zstandard
 from mcap.data_stream import RecordBuilder
@@ -54,13 +54,22 @@ _INDEX_HEAD = struct.Struct("<BQHI").pack
 _LITTLE_ENDIAN = sys.byteorder == "little"
 
 
-def _message_index(channel_id: int, records: array) -> bytes:
+def _message_index(channel_id: int, records: array[int]) -> bytes:
     """A MessageIndex record from a flat ``array('Q')`` of (log time, offset) pairs, packed in one go."""
     if not _LITTLE_ENDIAN:
         records = array("Q", records)
         records.byteswap()
     n = len(records) * 8
     return _INDEX_HEAD(Opcode.MESSAGE_INDEX, 2 + 4 + n, channel_id, n) + records.tobytes()
+
+
+class Stream(Protocol):
+    """What the writer needs of its output: a binary file (or :class:`cdprctl.durable.OutputFile`)."""
+
+    def write(self, data: bytes | bytearray, /) -> int: ...
+    def flush(self) -> None: ...
+    def tell(self) -> int: ...
+    def fileno(self) -> int: ...
 
 
 class McapWriter:
@@ -70,7 +79,7 @@ class McapWriter:
     wrote something also ``os.fsync``-s the stream's file descriptor.
     """
 
-    def __init__(self, stream: BinaryIO, *, chunk_size: int = 256 * 1024, compression_level: int = 1,
+    def __init__(self, stream: Stream, *, chunk_size: int = 256 * 1024, compression_level: int = 1,
                  durable: bool = False):
         self._stream = stream
         self.durable = durable
@@ -88,9 +97,9 @@ class McapWriter:
 
     def _reset_chunk(self) -> None:
         self._buf = bytearray()
-        self._index: dict[int, array] = {}  # per channel: log time, offset, log time, offset…
+        self._index: dict[int, array[int]] = {}  # per channel: log time, offset, log time, offset…
 
-    def _emit(self, record) -> None:
+    def _emit(self, record: Any) -> None:
         """Write one record (outside any chunk) straight to the stream."""
         record.write(self._rb)
         self._stream.write(self._rb.end())

@@ -111,6 +111,7 @@ class VisualServo:
     def _plan_time(self, s_init: np.ndarray) -> float:
         t_full = self._t_full
         if t_full is None:
+            assert self._average_velocity is not None  # a plan has one or the other (is_tracking)
             t_full = trajectory_time(s_init, self.s_fin, self._average_velocity)
         return max(float(t_full), 1e-9)
 

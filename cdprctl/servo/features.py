@@ -86,7 +86,8 @@ def interaction_matrix(cdRc: np.ndarray, tu: np.ndarray, x: float, y: float, Z: 
 
 
 def _interaction(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float,
-                 r20: float, r21: float, r22: float, tu, x: float, y: float, Z: float) -> np.ndarray:
+                 r20: float, r21: float, r22: float, tu: np.ndarray | tuple[float, float, float], x: float, y: float,
+                 Z: float) -> np.ndarray:
     """:func:`interaction_matrix` from the entries of ``c*Rc`` (row by row)."""
     iz = 1.0 / Z
     # third row of L_ω: e_z + θ/2 (−u_y, u_x, 0) + c (u_z u_x, u_z u_y, u_z² − 1), as [u]×² = uuᵀ − I

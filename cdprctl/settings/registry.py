@@ -56,7 +56,7 @@ class AdapterSpec:
 
     def load_factory(self) -> Callable[[Any, Any], Any]:
         """The backend factory (imported on first use)."""
-        return _load(self.factory)  # type: ignore[no-any-return]
+        return _load(self.factory)
 
 
 BUILTIN: dict[str, AdapterSpec] = {

@@ -30,7 +30,7 @@ SafeDumper: Any = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 _MERGE_TAG = "tag:yaml.org,2002:merge"
 
 
-class StrictLoader(_BaseLoader):  # type: ignore[misc,valid-type]
+class StrictLoader(_BaseLoader):  # type: ignore[misc]
     """The safe loader, refusing duplicate mapping keys and reporting constructor failures as YAML errors."""
 
     def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:

@@ -203,7 +203,7 @@ class SharedStop(StopRequest):
         self._buf = buf
 
     @property
-    def reason(self) -> str | None:  # type: ignore[override]
+    def reason(self) -> str | None:
         """Why the parent asked to stop (a signal name), None until then."""
         raw = self._buf.value
         return raw.decode("utf-8", "replace") if raw else None

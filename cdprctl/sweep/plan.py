@@ -24,7 +24,8 @@ from ..errors import InputError, ProfileError
 from ..runner.experiment import sanitize
 from ..servo import controllers as registered
 from ..settings.config import RunConfig, build
-from ..settings.profiles import RobotProfile, TaskProfile, validate, validation_error
+from ..errors import validation_error
+from ..settings.profiles import RobotProfile, TaskProfile, validate
 from ..settings.registry import resolve_config
 from ..settings.yamlio import parse_yaml
 from .paper import DEFAULT_CONTROLLERS, DEFAULT_PERTURBATIONS, DEFAULT_REPEAT

@@ -127,6 +127,13 @@ class WorkspaceMap:
         v = v.reshape(-1, self.n_orient)
         return v.all(axis=1) if v.dtype == bool else v.min(axis=1)
 
+    def computed(self, name: str) -> np.ndarray:
+        """:meth:`per_position` of a result the map computed (a ValueError for one it did not)."""
+        v = self.per_position(name)
+        if v is None:
+            raise ValueError(f"the {self.kind} map has no {name}")
+        return v
+
     def summary(self) -> dict[str, Any]:
         """Counts, fractions of the grid and volumes of each computed workspace (positions in it for every orientation)."""
         n_pos = len(self.results.positions) // self.n_orient
@@ -215,6 +222,8 @@ def check_pose(model: RobotModel, pose: list[float], bounds: BoundsProfile, samp
     T = se3.pose_to_matrix(pose)
     R, t = T[None, :3, :3], T[None, :3, 3]
     res = evaluate(model, t, R, bounds=bounds, samples=samples, refine=False)
+    if res.sfw is None or res.sfw_slack is None or res.csw_margin is None or res.worst is None:
+        raise ValueError("evaluate left a workspace out")  # every kind was asked for
     pb = perturbation_bounds(bounds, len(model.exit_points))
     d = pb.sample(samples or bounds.samples)
     sm = stability.StabilityModel(model.exit_points, model.anchor_points, model.pTc, model.L, criterion=bounds.criterion)

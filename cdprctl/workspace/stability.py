@@ -130,7 +130,9 @@ class Perturbations:
 
     def take(self, idx: np.ndarray) -> Perturbations:
         """The samples ``idx`` (any integer array shape S) as a batch of shape S."""
-        pick = (lambda v: None if v is None else v[idx])
+        def pick(v: np.ndarray | None) -> np.ndarray | None:
+            return None if v is None else v[idx]
+
         return Perturbations(self.pose_R[idx], self.pose_t[idx], self.hand_eye_R[idx], self.hand_eye_t[idx],
                              pick(self.exit_offsets), pick(self.anchor_offsets), pick(self.dirs))
 
@@ -332,7 +334,9 @@ class StabilityModel:
                 ex: np.ndarray | None, an: np.ndarray | None) -> np.ndarray:
         """Margins of per-pose direction sets ``dirs`` (P×K×4×3) with per-pose geometry offsets (P×m×3)."""
         K = dirs.shape[1]
-        rep = (lambda v: None if v is None else np.broadcast_to(v[:, None], (len(v), K) + v.shape[1:]))
+        def rep(v: np.ndarray | None) -> np.ndarray | None:
+            return None if v is None else np.broadcast_to(v[:, None], (len(v), K) + v.shape[1:])
+
         return self.margins(R, t, bounds.build(dirs, rep(ex), rep(an)))
 
     def _refine_block(self, R: np.ndarray, t: np.ndarray, bounds: PerturbationBounds, active: list[int],
@@ -368,7 +372,9 @@ class StabilityModel:
                 return out
 
             def at(live: np.ndarray, xs: np.ndarray) -> np.ndarray:
-                sub = (lambda v: None if v is None else v[live])
+                def sub(v: np.ndarray | None) -> np.ndarray | None:
+                    return None if v is None else v[live]
+
                 return self._paired(R[live], t[live], bounds, chart(live, xs), sub(ex), sub(an))
 
             def gradient(live: np.ndarray) -> np.ndarray:

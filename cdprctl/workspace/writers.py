@@ -57,9 +57,9 @@ def _write_csv(wm: WorkspaceMap, path: Path) -> None:
 def write_ply(wm: WorkspaceMap, path: Path) -> int:
     """ASCII PLY of the positions in the map's workspace (every orientation), coloured by margin; returns the count."""
     name = wm.kind
-    flags = wm.per_position(name)
+    flags = wm.computed(name)
     margin_name = "sfw_slack" if name == "sfw" else "csw_margin"
-    margins = wm.per_position(margin_name)
+    margins = wm.computed(margin_name)
     pos = wm.results.positions[::wm.n_orient][flags]
     mv = margins[flags]
     lo, hi = (float(mv.min()), float(mv.max())) if len(mv) else (0.0, 1.0)
@@ -92,7 +92,7 @@ def write_figures(wm: WorkspaceMap, out: Path) -> list[Path]:
     fig = plt.figure(figsize=(5.2 * len(names), 5.4))
     for i, name in enumerate(names):
         ax = fig.add_subplot(1, len(names), i + 1, projection="3d")
-        f = wm.per_position(name)
+        f = wm.computed(name)
         p = pos[f]
         ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=p[:, 2], cmap="viridis", s=14, depthshade=True, vmin=z0, vmax=z1)
         ax.set(xlim=(x0, x1), ylim=(y0, y1), zlim=(z0, z1), xlabel="x (m)", ylabel="y (m)", zlabel="z (m)")
