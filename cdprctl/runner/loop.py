@@ -146,8 +146,8 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
             meas = camera.measure()
             truth = truth_fn() if truth_fn is not None else None
             bTp_hat = estimator.correct(tl, winches.read() if read_winches else None, meas)
-            if estimator.corrects_hand_eye:
-                Ad_hat = se3.twist_transform(estimator.hand_eye)
+            if estimator.corrects_hand_eye and (hand_eye := estimator.hand_eye) is not None:
+                Ad_hat = se3.twist_transform(hand_eye)
             est_pose = pose(bTp_hat)
             log.estimate(tl, bTp=est_pose)
             if k == 0:
