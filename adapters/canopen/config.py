@@ -8,7 +8,8 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, field_validator, model_serializer,
+                      model_validator)
 
 from cdprctl_adapters.sim.config import NoiseConfig
 
@@ -197,6 +198,10 @@ def _acrobot_drives() -> list[DriveConfig]:
                         direction=1 if i % 2 else -1, speed_limit_m_s=0.2) for i in range(1, 9)]
 
 
+#: HilConfig fields left out of a dump while they hold this default value.
+HIL_OMITTED_AT_DEFAULT: dict[str, object] = {"state_file": None, "homed": True, "wall_clock": False}
+
+
 class HilConfig(BusSettings):
     """The simulated robot whose winches are emulated CiA 402 drives on a python-can virtual bus.
 
@@ -214,6 +219,28 @@ class HilConfig(BusSettings):
     faults: list[FaultSpec] = Field(default_factory=list, description="faults to inject")
     confirm: bool = Field(default=False, description="ask for confirmation before motion, as real hardware "
                                                      "does (to rehearse the operator flow)")
+    state_file: str | None = Field(
+        default=None, description="JSON file that keeps the simulated robot between commands: its true platform "
+                                  "pose and every drive's position are read from it when the backend starts (if "
+                                  "it exists) and written when it closes, so each command finds the robot where "
+                                  "the last one left it, as on the real robot (default: every command starts a "
+                                  "fresh robot at the task's initial pose)")
+    homed: bool = Field(default=True, description="at power-on (no state file yet) every drive's position "
+                                                  "matches its length_offset_m; false: every drive starts at 0 "
+                                                  "counts, as incremental encoders do, and the lengths read are "
+                                                  "wrong until 'cdprctl hw set-lengths'")
+    wall_clock: bool = Field(default=False, description="stamp the log's times with the wall clock (Unix epoch), "
+                                                        "as on the real robot (default: from 0)")
+
+    @model_serializer(mode="wrap")
+    def _omit_defaults(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+        # fields added after the first release are written only when set: config.yaml of a run that does not
+        # use them stays the same byte for byte
+        data = handler(self)
+        for name, default in HIL_OMITTED_AT_DEFAULT.items():
+            if name in data and data[name] == default:
+                del data[name]
+        return data
 
     @property
     def needs_confirmation(self) -> bool:

@@ -12,21 +12,30 @@ Time: without ``--realtime`` the run is lock-stepped: each control period,
 :class:`HilClock` waits until both sides have received every frame the other
 sent (``bus settled``), advances the plant — and with it the drives — to the
 next period, and waits again. Heartbeats and their watchdogs run in wall
-time, as on hardware.
+time, as on hardware. With ``wall_clock`` the log's times are Unix epoch
+times, as on the robot.
+
+Between commands (``state_file``) the robot is kept in a JSON file: the true
+platform pose and every drive's position counts, read when the backend is
+made and written when it closes (:func:`load_state`, :func:`save_state`).
 """
 
 from __future__ import annotations
 
+import json
+import math
 import struct
 import time
 import uuid
+from pathlib import Path
 from typing import Any
 
 import can
 import numpy as np
 
 from cdprctl.adapter import Backend, Clock
-from cdprctl.errors import SafetyStop
+from cdprctl.durable import atomic_output
+from cdprctl.errors import ProfileError, SafetyStop
 from cdprctl.seeds import RunStream, generator
 from cdprctl_adapters.sim.camera import SimCamera
 from cdprctl_adapters.sim.config import SimConfig
@@ -154,10 +163,47 @@ def _inject(fault: FaultSpec, drives: dict[int, EmulatedDrive], master_bus: can.
         master_bus._recv_internal = flaky  # type: ignore[method-assign]
 
 
+#: Format version of the hil state file.
+STATE_VERSION = 1
+
+
+def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float]] | None:
+    """The true platform pose (4×4) and drive positions (counts) kept in ``path``, or None when it does not exist."""
+    if not path.exists():
+        return None
+    field = "adapters.hil.state_file"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        if data.get("version") != STATE_VERSION:
+            raise ValueError(f"version {data.get('version')!r}, expected {STATE_VERSION}")
+        bTp = np.array(data["platform_pose"], dtype=float)
+        counts = [float(c) for c in data["position_counts"]]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ProfileError(f"not a hil state file: {exc}", file=path, field=field) from None
+    if bTp.shape != (4, 4) or not np.isfinite(bTp).all() or len(counts) != n_cables \
+            or not all(map(math.isfinite, counts)):
+        raise ProfileError(f"not a hil state file: needs a 4x4 platform_pose and {n_cables} position_counts",
+                           file=path, field=field)
+    return bTp, counts
+
+
+def save_state(path: Path, plant: HilPlant) -> None:
+    """Write the plant's true pose and its drives' positions to ``path`` (atomically)."""
+    counts = [float(dr.position) if dr is not None else 0.0 for dr, _ in plant.drives]
+    doc = {"version": STATE_VERSION, "platform_pose": plant.bTp.tolist(), "position_counts": counts}
+    with atomic_output(path) as f:
+        f.write((json.dumps(doc, indent=1) + "\n").encode("utf-8"))
+
+
 def create(run: Any, cfg: HilConfig) -> Backend:
     """Build the hil robot for a run: plant, eight emulated drives on a fresh virtual bus, the real winch backend."""
     check_cable_count(run, cfg)
     plant = HilPlant(run, cfg)
+    state_file = Path(cfg.state_file) if cfg.state_file is not None else None
+    state = load_state(state_file, plant.m) if state_file is not None else None
+    if state is not None:  # the robot where the last command left it
+        plant.bTp = state[0]
+        plant.lengths = plant.cables.lengths(plant.bTp)
     channel = cfg.channel or f"cdprctl-hil-{uuid.uuid4().hex[:12]}"
     tau = run.robot.cables.winch_lag_s if cfg.lag else 0.0
     faults = {(f.kind, f.node_id): f for f in cfg.faults}
@@ -166,7 +212,12 @@ def create(run: Any, cfg: HilConfig) -> Backend:
         if ("absent", d.node_id) in faults:
             drives.append((None, d))
             continue
-        counts = (plant.lengths[i] - d.length_offset_m) * d.direction / d.m_per_count
+        if state is not None:
+            counts = state[1][i]
+        elif cfg.homed:
+            counts = (plant.lengths[i] - d.length_offset_m) * d.direction / d.m_per_count
+        else:  # incremental encoders at power-on
+            counts = 0.0
         drive = EmulatedDrive(d.node_id, tau_s=tau, position_counts=counts, counts_per_rev=d.counts_per_rev)
         drive.quick_stop_tau = QUICK_STOP_TAU_S
         drive.refuse_enable = ("refuse_enable", d.node_id) in faults
@@ -190,6 +241,8 @@ def create(run: Any, cfg: HilConfig) -> Backend:
         drive_bus.close()
         raise
     clock = HilClock(plant, master, drive_bus.network, run.realtime)
+    if cfg.wall_clock:
+        clock.epoch_ns = time.time_ns()
     plant.scheduled = [f for f in cfg.faults if f.kind in TIMED_FAULTS]
     plant.on_fault = lambda f: _inject(f, drive_bus.drives, master.bus)
     winches = CanopenWinches(cfg, master, clock, run.task.dt_s, run.robot.cables.max_speed_m_s,
@@ -202,5 +255,8 @@ def create(run: Any, cfg: HilConfig) -> Backend:
         drive_bus.close()
         raise
     camera = SimCamera(TagSensor(plant, run.robot, cfg.noise, generator(run.seed, RunStream.MEASUREMENT_NOISE)))
+    hooks = [drive_bus.close]
+    if state_file is not None:  # after the winches' stop, before the drives go away
+        hooks.insert(0, lambda: save_state(state_file, plant))
     return Backend(name="hil", winches=winches, camera=camera, clock=clock, truth=plant.truth,
-                   close_hooks=[drive_bus.close])
+                   close_hooks=hooks)

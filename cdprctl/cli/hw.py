@@ -1,23 +1,48 @@
-"""``cdprctl hw``: hardware helpers for the CAN winches (``canopen`` robot, ``hil`` emulation)."""
+"""``cdprctl hw``: the operator's session on the CAN winches (``canopen`` robot, ``hil`` emulation).
+
+``check`` reports the drives without moving them; ``set-lengths`` sets the
+cable length offsets from a known pose; ``goto`` moves the platform to a pose
+along a straight line; ``jog`` moves one cable or one axis for a moment. The
+commands' work is in :mod:`cdprctl.runner.session`; this module holds their
+options and output. Options shared by the moving commands (``goto``, ``jog``)
+are the ``Move*Opt`` aliases below, where options of a live view belong too.
+"""
 
 from __future__ import annotations
 
 import json
-from typing import Annotated, Optional
+import sys
+from pathlib import Path
+from typing import Annotated, Any, Optional
 
 import typer
 
-from .options import RobotOpt, typer_factory
+from .options import DEFAULTS, JsonOpt, RobotOpt, TaskOpt, YesOpt, typer_factory
 
 hw_cli = typer_factory(
-    help="Hardware helpers: check the CAN winch drives without moving them.",
-    short_help="Check the CAN winch drives (no motion).",
+    help="The operator's session on the winches: check the drives, set the cable lengths, go to a pose, jog.",
+    short_help="Check drives, set cable lengths, go to a pose, jog.",
 )
 
 HwAdapterOpt = Annotated[
     Optional[str],
     typer.Option("--adapter", "-a", metavar="acrobot|hil|NAME",
-                 help="CAN backend of the robot profile to check (kind canopen or hil). Default: acrobot."),
+                 help="Backend of the robot profile (kind canopen or hil for the CAN winches). Default: acrobot."),
+]
+PoseOpt = Annotated[
+    str,
+    typer.Option("--pose", metavar="X,Y,Z,RX,RY,RZ|initial|goal",
+                 help="Platform pose in the base frame (m, deg; R = Rx·Ry·Rz), or the task's initial or goal pose."),
+]
+MoveOutOpt = Annotated[
+    Optional[Path],
+    typer.Option("--out", "-o", metavar="DIR",
+                 help="Log the move to DIR (log.mcap, config.yaml, move.json); DIR must not exist or be empty. "
+                      "Default: no log."),
+]
+WallClockOpt = Annotated[
+    bool,
+    typer.Option("--wall-clock", help="hil: stamp the log with the wall clock (Unix epoch), as on the robot."),
 ]
 
 
@@ -59,3 +84,216 @@ def check(
         typer.echo(f"{len(reports)} drives answered; " + (f"{len(bad)} report a fault or error" if bad else "all ok"))
     if any(not r.ok for r in reports):
         raise typer.Exit(1)
+
+
+# ------------------------------------------------------------------ set-lengths
+
+
+@hw_cli.command("set-lengths")
+def set_lengths(
+    pose: PoseOpt,
+    write: Annotated[Path, typer.Option("--write", "-w", metavar="FILE",
+                                        help="Robot profile file to write (a full profile with the new offsets); "
+                                             "never a shipped profile.")],
+    adapter: HwAdapterOpt = None,
+    robot: RobotOpt = None,
+    task: TaskOpt = None,
+    force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite FILE if it exists.")] = False,
+    json_: JsonOpt = False,
+) -> None:
+    """Set the cable length offsets with the platform at a known pose; moves nothing.
+
+    Reads every drive's position, computes each cable's length at --pose from
+    the robot profile's geometry, and writes the robot profile with the new
+    length_offset_m of adapters.ADAPTER.drives to FILE. Use FILE as --robot
+    from then on. A pose outside the static feasible workspace is refused
+    (exit 2).
+    """
+    from ..runner.session import set_lengths as run_set_lengths
+
+    cfg = _config(robot, task, adapter)
+    r = run_set_lengths(cfg, pose, write, force)
+    if json_:
+        typer.echo(json.dumps({"pose": r.pose_label, "written": str(r.written),
+                               "read_lengths_m": r.read_lengths.tolist(), "pose_lengths_m": r.pose_lengths.tolist(),
+                               "old_offsets_m": r.old_offsets.tolist(), "new_offsets_m": r.new_offsets.tolist()},
+                              indent=2))
+        return
+    typer.echo(f"cable lengths at {r.pose_label}")
+    typer.echo(f"{'cable':>5} {'read m':>10} {'at pose m':>10} {'old offset':>11} {'new offset':>11} {'moved mm':>9}")
+    for i in range(len(r.new_offsets)):
+        typer.echo(f"{i + 1:>5} {r.read_lengths[i]:>10.5f} {r.pose_lengths[i]:>10.5f} {r.old_offsets[i]:>11.5f} "
+                   f"{r.new_offsets[i]:>11.5f} {r.moved[i] * 1000:>9.3f}")
+    if r.camera_error is not None:
+        typer.echo(f"the camera sees the platform {r.camera_error[0] * 1000:.1f} mm and {r.camera_error[1]:.2f} deg "
+                   "from that pose")
+    else:
+        typer.echo("the camera does not see the tag: the pose is not checked against it")
+    typer.echo(f"wrote {r.written}: use --robot {r.written} from now on")
+
+
+# --------------------------------------------------------------------- goto/jog
+
+
+@hw_cli.command("goto")
+def goto(
+    pose: PoseOpt,
+    adapter: HwAdapterOpt = None,
+    robot: RobotOpt = None,
+    task: TaskOpt = None,
+    out: MoveOutOpt = None,
+    wall_clock: WallClockOpt = False,
+    yes: YesOpt = False,
+    json_: Annotated[bool, typer.Option("--json", help="Print the move's summary (move.json) as JSON.")] = False,
+) -> None:
+    """Move the platform to --pose along a straight line (position linear, rotation geodesic).
+
+    The start is the pose the cable lengths fit. The move is planned in cable
+    lengths with a trapezoidal velocity profile under the robot profile's
+    motion.goto_speed_m_s and goto_accel_m_s2; every waypoint is checked
+    against the static feasible workspace and the workspace box before
+    anything moves, the plan is shown, and on real hardware confirmed (--yes
+    skips). Ctrl-C and any fault stop it safely. Exit code 0 when it reached
+    the pose, 1 on timeout or safety stop, 2 on bad input or a refused plan
+    (nothing moved), 130 when interrupted.
+    """
+    from ..runner.session import prepared_goto
+
+    cfg = _config(robot, task, adapter, wall_clock)
+    _check_out(out)
+    with prepared_goto(cfg, pose) as prep:
+        show_plan(cfg, prep, yes)
+        run_and_report(cfg, prep, out, json_)
+
+
+@hw_cli.command("jog")
+def jog(
+    velocity: Annotated[float, typer.Option("--velocity", "-v", metavar="V",
+                                            help="m/s for a cable or x|y|z, deg/s for rx|ry|rz.")],
+    cable: Annotated[Optional[int], typer.Option("--cable", metavar="N", help="Jog cable N (1-based).")] = None,
+    axis: Annotated[Optional[str], typer.Option("--axis", metavar="x|y|z|rx|ry|rz",
+                                                help="Jog the platform along or about this axis.")] = None,
+    frame: Annotated[str, typer.Option("--frame", metavar="camera|base",
+                                       help="Frame of --axis. Default: camera.")] = "camera",
+    duration: Annotated[float, typer.Option("--duration", "-d", metavar="S",
+                                            help="Seconds, at most the profile's motion.jog_max_duration_s "
+                                                 "(2 s at most). Default: 0.5.")] = 0.5,
+    adapter: HwAdapterOpt = None,
+    robot: RobotOpt = None,
+    task: TaskOpt = None,
+    out: MoveOutOpt = None,
+    wall_clock: WallClockOpt = False,
+    yes: YesOpt = False,
+    json_: Annotated[bool, typer.Option("--json", help="Print the move's summary as JSON.")] = False,
+) -> None:
+    """Move one cable, or the platform along one axis, for a moment (at most 2 s), ramped up and down.
+
+    The fastest cable stays under the profile's motion.jog_speed_m_s (a
+    faster --velocity is refused); the poses it passes are checked against
+    the static feasible workspace and the workspace box before it moves.
+    Ctrl-C and any fault stop it safely. Exit codes as for goto.
+    """
+    from ..runner.session import prepared_jog
+
+    cfg = _config(robot, task, adapter, wall_clock)
+    _check_out(out)
+    with prepared_jog(cfg, cable=cable, axis=axis, velocity=velocity, frame=frame, duration=duration) as prep:
+        show_plan(cfg, prep, yes)
+        run_and_report(cfg, prep, out, json_)
+
+
+# ------------------------------------------------------------------- helpers
+
+
+def _config(robot: str | None, task: str | None, adapter: str | None, wall_clock: bool = False) -> Any:
+    from ..errors import InputError
+    from ..settings.config import build
+
+    cfg = build(robot=robot or DEFAULTS["robot"], task=task or DEFAULTS["task"], adapter=adapter or "acrobot")
+    if wall_clock:
+        if getattr(cfg.adapter_config(), "kind", None) != "hil":
+            raise InputError("only for a hil backend (the robot's log always has the wall clock)",
+                             field="--wall-clock")
+        cfg = cfg.with_adapter_settings(cfg.adapter, {"wall_clock": True})
+    return cfg
+
+
+def _check_out(out: Path | None) -> None:
+    if out is not None:
+        from ..runner.session import check_move_folder
+
+        check_move_folder(out)
+
+
+def show_plan(cfg: Any, prep: Any, yes: bool) -> None:
+    """Print a move's plan on stderr and, on hardware that asks, confirm it (``--yes`` skips)."""
+    from ..errors import InputError
+    from ..runner.moves import pose_error, pose_text
+
+    plan = prep.plan
+    echo = lambda text: typer.echo(text, err=True)  # noqa: E731
+    echo(f"{plan.kind}: {prep.label}" if plan.kind == "goto" else plan.kind)
+    echo(f"  start (cable lengths)  {pose_text(prep.start)}  (fit within {prep.fit_residual_m * 1000:.3f} mm)")
+    if prep.camera_start is not None:
+        d, a = pose_error(prep.camera_start, prep.start)
+        echo(f"  start (camera)         {pose_text(prep.camera_start)}  ({d * 1000:.1f} mm, {a:.2f} deg off)")
+    end = plan.target if plan.target is not None else plan.poses[-1]
+    d, a = pose_error(end, prep.start)
+    echo(f"  end                    {pose_text(end)}  ({d * 1000:.1f} mm, {a:.2f} deg away)")
+    echo(f"  {plan.duration_s:.2f} s, fastest cable {plan.peak_speed_m_s:.4f} m/s (limit {plan.limit_speed_m_s:g}), "
+         f"acceleration {plan.peak_accel_m_s2:.4f} m/s^2 (limit {plan.limit_accel_m_s2:g}); "
+         f"{len(plan.lengths)} waypoints in the static feasible workspace (least tension slack "
+         f"{plan.sfw_slack_n.min():.3g} N) and the workspace box")
+    if not getattr(cfg.adapter_config(), "needs_confirmation", False) or yes:
+        return
+    if not (sys.stdin.isatty() and sys.stderr.isatty()):
+        raise InputError("moves real hardware and needs confirmation: run it in a terminal or pass --yes",
+                         field="--yes")
+    if not typer.confirm("Start the motion?", default=False, err=True):
+        echo("not started: nothing moved")
+        raise typer.Exit(1)
+
+
+
+def run_and_report(cfg: Any, prep: Any, out: Path | None, json_: bool) -> None:
+    """Run a prepared move with the signals' stop request and a status line; print the outcome, exit 0/1/130."""
+    from ..runner.moves import pose_text
+    from ..runner.session import move_summary, run_move
+    from .signals import stop_request
+    from .status import StatusLine
+
+    status = StatusLine.for_terminal()
+    try:
+        with stop_request() as stop:
+            result = run_move(prep, out=out, stop=stop, on_step=status)
+    finally:
+        if status is not None:
+            status.clear()
+    summary = move_summary(prep, result, prep.backend.clock.epoch_ns)
+    if json_:
+        typer.echo(json.dumps(summary, indent=2))
+    else:
+        color = typer.colors.GREEN if result.status == "done" else typer.colors.RED
+        typer.echo("status        " + typer.style(result.status, fg=color, bold=True) + f" ({result.stop_reason})")
+        typer.echo(f"duration      {result.duration_s:.2f} s ({result.iterations} periods); fastest command "
+                   f"{result.max_command_m_s:.4f} m/s; largest length error {result.max_tracking_error_m * 1000:.3f} mm")
+        for name in ("camera", "truth"):
+            e = summary.get(f"pose_error_{name}")
+            if e is not None:
+                typer.echo(f"pose ({name:<6})  {pose_text(_matrix(e['pose']))}: {e['position_m'] * 1000:.2f} mm, "
+                           f"{e['rotation_deg']:.3f} deg from the goal")
+        if "pose_error_camera" not in summary:
+            typer.echo("pose (camera)  tag not seen: no measured pose error")
+        if out is not None:
+            typer.echo(f"log           {out / 'log.mcap'}")
+    if result.interrupted:
+        raise KeyboardInterrupt
+    if result.status != "done":
+        raise typer.Exit(1)
+
+
+
+def _matrix(p: list[float]) -> Any:
+    from ..geometry import se3
+
+    return se3.pose_to_matrix(p)

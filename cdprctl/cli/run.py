@@ -25,6 +25,7 @@ from .options import (
     fmt_number,
 )
 from .signals import stop_request
+from .status import StatusLine
 from .vision import RenderOpt, apply_render
 
 EXIT_CODES = {"converged": 0, "timeout": 1, "aborted": 1}
@@ -75,16 +76,18 @@ def run(
     # fixed before the run, so an interruption can still say where the folder is
     out_dir = prepare_out_dir(cfg, out, force)
     _confirm_motion(cfg, yes)
+    status = StatusLine.for_terminal() if not json_ else None
     try:
         with stop_request() as stop:
-            outcome = run_experiment(cfg, out_dir, force=force, on_step=_progress() if not json_ else None,
-                                     stop=stop)
+            outcome = run_experiment(cfg, out_dir, force=force, on_step=status, stop=stop)
     except KeyboardInterrupt:
-        _clear_progress()
+        if status is not None:
+            status.clear()
         if (out_dir / "config.yaml").exists():
             sys.stderr.write(f"cdprctl: interrupted; the run folder holds the run up to then: {out_dir}\n")
         raise
-    _clear_progress()
+    if status is not None:
+        status.clear()
 
     if json_:
         typer.echo((outcome.out_dir / "metrics.json").read_text(encoding="utf-8"), nl=False)
@@ -96,32 +99,6 @@ def run(
 
 
 # ---------------------------------------------------------------- output
-
-_progress_shown = False
-
-
-def _progress():
-    """A one-line progress display on an interactive stderr, else nothing."""
-    if not sys.stderr.isatty():
-        return None
-
-    def show(k: int, t: float, err: float) -> None:
-        global _progress_shown
-        if k % 10 == 0:
-            _progress_shown = True
-            sys.stderr.write(f"\r  iteration {k:5d}  t = {t:7.2f} s  ||e|| = {err:.4g}   ")
-            sys.stderr.flush()
-
-    return show
-
-
-def _clear_progress() -> None:
-    global _progress_shown
-    if _progress_shown:
-        sys.stderr.write("\r" + " " * 60 + "\r")
-        sys.stderr.flush()
-        _progress_shown = False
-
 
 def _confirm_motion(cfg: Any, yes: bool) -> None:
     """Before real motion: show the plan and the limits and ask, unless --yes (no terminal: refuse, exit 2)."""

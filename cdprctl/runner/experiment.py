@@ -25,6 +25,7 @@ from ..runlog import RunLog
 from ..settings.config import RunConfig
 from .loop import LoopResult, StopRequest, run_loop
 from .metrics import run_metrics
+from .progress import Progress
 
 DEFAULT_RUNS_DIR = Path("runs")
 
@@ -72,6 +73,31 @@ def log_is_durable(cfg: RunConfig) -> bool:
     why emulated runs, whose timing the tests check, do without it.
     """
     return cfg.adapter not in EMULATED_ADAPTERS
+
+
+def start_time_fields(epoch_ns: int) -> dict[str, str]:
+    """A log's start (its time 0) as Unix ns and UTC ISO 8601 text, when its clock is the wall clock; else nothing.
+
+    A simulation's log counts from 0 (``epoch_ns = 0``, no start time), so
+    that the same run writes the same bytes; hardware, realtime and
+    ``--wall-clock`` runs record when they started (metrics.json, the
+    ``cdprctl.run`` metadata of the log, ``start_time_unix_ns`` in
+    config.yaml).
+    """
+    if not epoch_ns:
+        return {}
+    import datetime
+
+    utc = datetime.datetime.fromtimestamp(epoch_ns / 1e9, tz=datetime.timezone.utc)
+    return {"start_time_unix_ns": str(epoch_ns), "start_time_utc": utc.isoformat(timespec="milliseconds")}
+
+
+def start_time_json(epoch_ns: int) -> dict[str, Any]:
+    """:func:`start_time_fields` for a JSON document (metrics.json): the Unix time as an integer."""
+    fields: dict[str, Any] = start_time_fields(epoch_ns)
+    if fields:
+        fields["start_time_unix_ns"] = int(epoch_ns)
+    return fields
 
 
 def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False) -> Path:
@@ -176,7 +202,7 @@ def clear_run_folder(out_dir: Path) -> None:
 
 
 def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = False,
-                   on_step: Callable[[int, float, float], None] | None = None,
+                   on_step: Callable[[Progress], None] | None = None,
                    stop: StopRequest | None = None) -> RunOutcome:
     """Run ``cfg`` and write its run folder; returns the outcome (raises KeyboardInterrupt after writing it).
 
@@ -190,13 +216,17 @@ def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = Fal
     # the backend first: one that cannot be made leaves no folder behind; leaving the block closes it
     # (a no-op after the loop's own safe stop)
     with adapter.create(cfg) as backend:
+        epoch_ns = backend.clock.epoch_ns
+        # a config read back from an earlier run (--config) holds that run's start: this one has its own
+        cfg = cfg.model_copy(update={"start_time_unix_ns": epoch_ns or None})
+        started = start_time_fields(epoch_ns)
         with open_run_folder(out_dir, force):
             config_yaml = cfg.to_yaml()
             atomic_write(out_dir / "config.yaml", config_yaml)
-            with RunLog(out_dir / "log.mcap", config_yaml=config_yaml, epoch_ns=backend.clock.epoch_ns,
+            with RunLog(out_dir / "log.mcap", config_yaml=config_yaml, epoch_ns=epoch_ns,
                         flush_interval_s=0.5 if backend.clock.paced else None, durable=log_is_durable(cfg),
                         metadata={"controller": cfg.controller, "perturbation": cfg.perturbation.name,
-                                  "seed": str(cfg.seed), "adapter": cfg.adapter}) as log:
+                                  "seed": str(cfg.seed), "adapter": cfg.adapter, **started}) as log:
                 backend.attach_log(log)
                 result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
             metrics = run_metrics(
@@ -206,7 +236,7 @@ def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = Fal
                 final_error_norm=result.final_error_norm, tag_center_px=result.trace.tag_center_px,
                 desired_center_px=result.desired_center_px, camera_position=result.trace.camera_position,
                 goal_camera_position=result.goal_camera_position, metric_source=result.metric_source,
-                extra={"clipped_commands": result.clipped_commands},
+                extra={"clipped_commands": result.clipped_commands, **start_time_json(epoch_ns)},
             )
             metrics = _json_safe(metrics)
             atomic_write(out_dir / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")

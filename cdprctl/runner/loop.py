@@ -26,6 +26,7 @@ from ..servo.estimation import PoseEstimator
 from ..servo.model import ControllerModel, controller_model
 from ..servo.planclock import PlanClock
 from ..settings.config import RunConfig
+from .progress import Progress
 from .safety import SafetyMonitor
 
 
@@ -74,7 +75,7 @@ class StopRequest:
 
 
 def run_loop(run: RunConfig, backend: Backend, log: RunLog,
-             on_step: Callable[[int, float, float], None] | None = None,
+             on_step: Callable[[Progress], None] | None = None,
              stop: StopRequest | None = None) -> LoopResult:
     """Run one experiment on ``backend``, logging to ``log``. Always leaves the winches stopped.
 
@@ -88,7 +89,8 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     ``divergence_margin`` above its best for ``divergence_time_s`` aborts; so
     does a pose estimate outside the workspace box. ``stop`` (truthy when a
     signal asked for it, see :class:`StopRequest`) is
-    polled once per period. Every abort, exception and interruption ends in
+    polled once per period; ``on_step`` gets each period's
+    :class:`~cdprctl.runner.progress.Progress` (a status display). Every abort, exception and interruption ends in
     ``backend.close()`` (zero velocity, drives disabled) with the reason
     recorded.
     """
@@ -206,7 +208,9 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                 estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
             # 5. wait
             if on_step is not None:
-                on_step(k, t, err_norm)
+                held = s is None
+                on_step(Progress(k, t, err_norm, sent, winches.max_speed, gain=0.0 if held else out.gain,
+                                 clipped=not held and bool(winches.last_clipped), holding=held, fault=winches.fault))
             k += 1
             log.tick()
             clock.wait_until(t0 + k * dt)
@@ -219,7 +223,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     except Exception as exc:  # noqa: BLE001 - a failure in the loop is a safe stop with its reason, not a crash
         status, reason = "aborted", f"error: {type(exc).__name__}: {exc}"
         failure = traceback.format_exc()
-    close_error = _close(backend, log, t0 + t)  # first: on hardware every millisecond counts
+    close_error = close_backend(backend, log, t0 + t)  # first: on hardware every millisecond counts
     if failure:
         log.log(t0 + t, "ERROR", reason + "\n" + failure)
     if close_error:
@@ -260,12 +264,13 @@ def _goal_camera_position(bTc_hat: np.ndarray, cTo: np.ndarray, cdTo: np.ndarray
     return (bTc_hat @ cTo @ se3.inverse(cdTo))[:3, 3]
 
 
-def _close(backend: Backend, log: RunLog, t: float) -> str:
+def close_backend(backend: Backend, log: RunLog | None, t: float) -> str:
     """Stop and release the backend; returns what went wrong doing so ('' if nothing)."""
     try:
         backend.close()
     except BaseException as exc:  # noqa: BLE001 - recorded, and the log still gets finished
         msg = f"backend close failed: {type(exc).__name__}: {exc}"
-        log.log(t, "ERROR", msg)
+        if log is not None:
+            log.log(t, "ERROR", msg)
         return msg
     return ""

@@ -16,6 +16,7 @@ from .. import __version__
 from ..errors import ProfileError, validation_error
 from ..servo import controllers
 from .profiles import (
+    OmitAtDefault,
     PerturbationProfile,
     RobotProfile,
     StrictModel,
@@ -28,8 +29,10 @@ from .registry import resolve_config, validate_section
 from .yamlio import SafeDumper, read_yaml
 
 
-class RunConfig(StrictModel):
-    """Everything that determines a run."""
+class RunConfig(OmitAtDefault, StrictModel):
+    """Everything that determines a run (and, on a wall clock, when it started)."""
+
+    OMIT_AT_DEFAULT = ("start_time_unix_ns",)
 
     cdprctl_version: str = __version__
     controller: str = Field(description="a registered controller (cdprctl.servo.controllers.names())")
@@ -39,6 +42,10 @@ class RunConfig(StrictModel):
     robot: RobotProfile
     task: TaskProfile
     perturbation: PerturbationProfile
+    start_time_unix_ns: int | None = Field(
+        default=None, ge=0, description="when the run's log time 0 was, Unix epoch ns: runs whose log has the wall "
+                                        "clock (hardware, hil --wall-clock, realtime simulation); absent when the "
+                                        "log's times start at 0. Set by the run, not by its input")
 
     @field_validator("controller")
     @classmethod

@@ -12,9 +12,10 @@ from __future__ import annotations
 import math
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, ValidationError, field_validator,
+                      model_serializer, model_validator)
 from pydantic_core import PydanticCustomError
 
 from ..errors import ProfileError, validation_error
@@ -39,6 +40,28 @@ class StrictModel(BaseModel):
     """Base of every profile model: unknown fields and non-finite numbers are errors."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_default=True)
+
+
+class OmitAtDefault(BaseModel):
+    """Mixin: the fields named in ``OMIT_AT_DEFAULT`` are left out of a dump while they hold their default.
+
+    Fields added after the first release are listed here, so a ``config.yaml``
+    written for a profile that does not set them stays what it was byte for
+    byte (simulated runs reproduce exactly), and reading it back gives the
+    same model.
+    """
+
+    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ()
+
+    @model_serializer(mode="wrap")
+    def _omit_defaults(self, handler: SerializerFunctionWrapHandler) -> Any:
+        data = handler(self)
+        if isinstance(data, dict):
+            fields = type(self).model_fields
+            for name in self.OMIT_AT_DEFAULT:
+                if name in data and getattr(self, name) == fields[name].get_default(call_default_factory=True):
+                    del data[name]
+        return data
 
 
 def _located(loc: tuple[str | int, ...], message: str, value: Any) -> ValidationError:
@@ -152,8 +175,39 @@ class WorkspaceBox(StrictModel):
         return self
 
 
-class RobotProfile(StrictModel):
+class MotionLimits(StrictModel):
+    """Speeds, accelerations and tolerances of the operator's moves (``hw goto``, ``hw jog``, ``run --goto-start``).
+
+    Cable speeds and accelerations are of the fastest cable; the defaults
+    are a tenth of ACROBOT's experiment limit (``cables.max_speed_m_s``,
+    0.2 m/s), so a point-to-point move never gets near what an experiment
+    may command.
+    """
+
+    goto_speed_m_s: Positive = Field(default=0.02, description="goto: the fastest cable's speed on the plan's "
+                                                               "constant-speed part")
+    goto_accel_m_s2: Positive = Field(default=0.05, description="goto: the fastest cable's acceleration on the "
+                                                                "plan's ramps")
+    gain_per_s: Positive = Field(default=4.0, description="goto: cable length feedback gain (1/s) on top of the "
+                                                          "plan's velocity")
+    tolerance_m: Positive = Field(default=2e-5, description="goto ends once every cable is this close to its "
+                                                            "final length")
+    settle_timeout_s: Positive = Field(default=3.0, description="goto: longest wait for the tolerance after "
+                                                                "the plan's end (then it stops, status timeout)")
+    max_tracking_error_m: Positive = Field(default=0.01, description="goto and jog: safety stop when a cable "
+                                                                     "is this far from its planned length")
+    jog_speed_m_s: Positive = Field(default=0.02, description="jog: the fastest cable's speed may not exceed "
+                                                              "this")
+    jog_max_duration_s: Annotated[float, Field(gt=0, le=2.0, allow_inf_nan=False)] = Field(
+        default=2.0, description="jog: longest jog a command may ask for (at most 2 s)")
+    jog_accel_m_s2: Positive = Field(default=0.05, description="jog: the fastest cable's acceleration on its "
+                                                               "start and end ramps")
+
+
+class RobotProfile(OmitAtDefault, StrictModel):
     """A CDPR with its camera and tag: the truth a simulation uses, the model a controller starts from."""
+
+    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("motion",)
 
     name: str
     description: str = ""
@@ -174,6 +228,9 @@ class RobotProfile(StrictModel):
         description="backend name -> its configuration, the model of its 'kind' (default: the name); "
                     "see cdprctl.settings.registry",
     )
+    motion: MotionLimits = Field(default_factory=MotionLimits,
+                                 description="limits of the operator's moves (hw goto, hw jog), well below the "
+                                             "experiment's")
 
     _typed_adapters = field_validator("adapters", mode="before")(validate_sections)
 

@@ -1,0 +1,108 @@
+"""Cable lengths and poses for the operator's commands: forward kinematics and the drives' length offsets.
+
+The CAN winches turn encoder counts into cable lengths with each drive's
+``length_offset_m`` (``adapters.NAME.drives[i]``, see
+:class:`cdprctl_adapters.canopen.config.DriveConfig`): ``l = length_offset_m
++ direction · counts · m_per_count``. ``hw set-lengths`` puts the platform at a
+known pose, reads the lengths the drives give with the current offsets and
+moves each offset by the difference to the length the geometry gives at that
+pose (:func:`length_offsets`); :func:`write_profile_with_offsets` writes the
+result as a new robot profile.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from ..errors import InputError
+from ..geometry import kinematics, se3
+from ..settings.profiles import RobotProfile, shipped_dir
+from ..settings.yamlio import SafeDumper
+
+#: Gauss-Newton steps of :func:`forward_kinematics` at most.
+FK_ITERATIONS = 50
+
+
+@dataclass
+class FkResult:
+    """The pose whose cable lengths best fit measured ones, and how well they fit."""
+
+    bTp: np.ndarray
+    residual_m: float  #: largest |l(bTp) − l_measured| over the cables
+    iterations: int
+
+
+def forward_kinematics(cables: kinematics.CableGeometry, lengths: np.ndarray, guess: np.ndarray,
+                       tol_m: float = 1e-10) -> FkResult:
+    """The platform pose whose cable lengths are closest (least squares) to ``lengths``, from ``guess``.
+
+    Gauss-Newton on the pose: ``bTp ← bTp · exp(A⁺ (l − l(bTp)))``, the
+    platform-frame twist that moves the lengths toward the measured ones
+    (``l̇ = A · pv_p``, eq. 5). Stops when the step is below ``tol_m``.
+    """
+    bTp = np.array(guess, dtype=float)
+    target = np.asarray(lengths, dtype=float)
+    k = 0
+    for k in range(1, FK_ITERATIONS + 1):
+        A, l_now = cables.jacobian_and_lengths(bTp)
+        step = np.linalg.lstsq(A, target - l_now, rcond=None)[0]
+        bTp = bTp @ se3.exp_map(step, 1.0)
+        if not np.isfinite(bTp).all():
+            break
+        if float(np.abs(step).max()) < tol_m:
+            break
+    residual = float(np.abs(cables.lengths(bTp) - target).max()) if np.isfinite(bTp).all() else math.inf
+    return FkResult(bTp, residual, k)
+
+
+def length_offsets(current_offsets: np.ndarray, read_lengths: np.ndarray, pose_lengths: np.ndarray) -> np.ndarray:
+    """New ``length_offset_m`` per drive so that the drives read ``pose_lengths`` where they now read ``read_lengths``.
+
+    A length read is ``offset + direction · counts · m_per_count``: keeping
+    the counts, the offset moves by exactly the length's error.
+    """
+    return np.asarray(current_offsets, dtype=float) + (np.asarray(pose_lengths) - np.asarray(read_lengths))
+
+
+def check_profile_target(path: Path, force: bool) -> None:
+    """Refuse to write a robot profile over a shipped one, or over an existing file without ``force``."""
+    shipped = shipped_dir("robot").resolve()
+    target = path.resolve()
+    if target.parent == shipped or shipped in target.parents:
+        raise InputError("is a shipped profile: write the new lengths to a file of your own", file=path,
+                         field="--write")
+    if target.exists() and not force:
+        raise InputError("exists; use --force to overwrite it", file=path, field="--write")
+    if target.exists() and not target.is_file():
+        raise InputError("exists and is not a file", file=path, field="--write")
+    if not target.parent.is_dir():
+        raise InputError("its folder does not exist", file=path, field="--write")
+
+
+def profile_with_offsets(robot: RobotProfile, adapter: str, offsets: np.ndarray) -> RobotProfile:
+    """``robot`` with the drives of ``adapters.<adapter>`` given these length offsets (validated again)."""
+    data: dict[str, Any] = robot.model_dump(mode="json")
+    section = data["adapters"].get(adapter)
+    if section is None or "drives" not in section:
+        raise InputError(f"adapter '{adapter}' has no drives in the robot profile", field="--adapter")
+    for drive, offset in zip(section["drives"], offsets.tolist()):
+        drive["length_offset_m"] = float(offset)
+    return RobotProfile.model_validate(data)
+
+
+def write_profile_with_offsets(path: Path, robot: RobotProfile, adapter: str, offsets: np.ndarray,
+                               header: str) -> RobotProfile:
+    """Write ``robot`` with the new offsets to ``path`` (atomically) as a full robot profile; returns it."""
+    from .experiment import atomic_write
+
+    new = profile_with_offsets(robot, adapter, offsets)
+    text = yaml.dump(new.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
+    comment = "".join(f"# {line}\n" for line in header.splitlines())
+    atomic_write(path, comment + text)
+    return new

@@ -1,0 +1,243 @@
+"""The operator's commands on a backend: set the cable lengths, go to a pose, jog (``cdprctl hw …``, ``run --goto-start``).
+
+Each function takes a :class:`~cdprctl.settings.config.RunConfig` (robot,
+task, adapter), connects the backend, and checks everything it can before
+anything moves: poses against the static feasible workspace and the
+workspace box (:func:`~cdprctl.runner.moves.check_plan`), the cable lengths
+against the robot's geometry (they must fit a pose: set them first). Bad
+input is an :class:`~cdprctl.errors.InputError` (exit code 2, nothing moved,
+nothing written).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from .. import adapter
+from ..errors import InputError
+from ..geometry import kinematics, se3
+from ..settings.config import RunConfig
+from . import lengths as cable_lengths
+from . import moves
+from .loop import StopRequest
+from .motion import MoveResult, camera_pose, execute_move
+from .experiment import start_time_fields, start_time_json
+from .progress import Progress
+
+#: The cable lengths must fit a pose this well (m, largest cable) before a move is planned from them.
+MAX_FIT_RESIDUAL_M = 0.002
+#: What ``--pose`` takes besides six numbers.
+NAMED_POSES = ("initial", "goal")
+
+
+def parse_pose(text: str, cfg: RunConfig, option: str = "--pose") -> tuple[str, np.ndarray]:
+    """``initial``, ``goal`` (the task's platform poses) or ``X,Y,Z,RX,RY,RZ`` (m, deg) → (label, bTp)."""
+    name = text.strip().lower()
+    if name == "initial":
+        return f"the task's initial pose ({cfg.task.name})", se3.pose_to_matrix(cfg.task.initial_platform_pose)
+    if name == "goal":
+        return f"the task's goal pose ({cfg.task.name})", se3.pose_to_matrix(cfg.task.goal_platform_pose)
+    parts = [p.strip() for p in text.replace(" ", ",").split(",") if p.strip()]
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        values = []
+    if len(values) != 6 or not all(np.isfinite(values)):
+        raise InputError(f"'{text}' is not a pose: give X,Y,Z,RX,RY,RZ (m, deg) or one of "
+                         f"{', '.join(NAMED_POSES)}", field=option)
+    return "pose " + ",".join(f"{v:g}" for v in values), se3.pose_to_matrix(values)
+
+
+def cable_geometry(cfg: RunConfig) -> kinematics.CableGeometry:
+    """The robot profile's cable geometry (the operator's model of the robot)."""
+    g = cfg.robot.geometry
+    return kinematics.CableGeometry(g.exit_points_m, g.anchor_points_m)
+
+
+def _frames(cfg: RunConfig) -> tuple[np.ndarray, np.ndarray]:
+    return se3.pose_to_matrix(cfg.task.tag_pose_base), se3.pose_to_matrix(cfg.robot.camera.hand_eye)
+
+
+def drive_offsets(cfg: RunConfig) -> np.ndarray:
+    """The ``length_offset_m`` of every drive of the run's adapter; InputError when it has no drives."""
+    section = cfg.adapter_config()
+    drives = getattr(section, "drives", None)
+    if not isinstance(drives, list):
+        raise InputError(f"adapter '{cfg.adapter}' (kind {getattr(section, 'kind', '?')}) has no drives whose "
+                         "lengths could be set: use a CAN backend (canopen or hil)", field="--adapter")
+    return np.array([d.length_offset_m for d in drives])
+
+
+# ------------------------------------------------------------------ set-lengths
+
+
+@dataclass
+class SetLengths:
+    """What ``hw set-lengths`` found and wrote."""
+
+    pose_label: str
+    read_lengths: np.ndarray
+    pose_lengths: np.ndarray
+    old_offsets: np.ndarray
+    new_offsets: np.ndarray
+    written: Path
+    camera_error: tuple[float, float] | None  #: (m, deg) between the pose given and the pose the camera sees
+
+    @property
+    def moved(self) -> np.ndarray:
+        """How far each offset moved (m)."""
+        return self.new_offsets - self.old_offsets
+
+
+def set_lengths(cfg: RunConfig, pose_text: str, write: Path, force: bool) -> SetLengths:
+    """Read the drives at a known pose, compute each cable's length there, write the offsets to a new profile."""
+    label, bTp = parse_pose(pose_text, cfg)
+    old = drive_offsets(cfg)
+    cable_lengths.check_profile_target(write, force)
+    moves.check_waypoints(cfg.robot, bTp[None], "--pose")
+    pose_l = cable_geometry(cfg).lengths(bTp)
+    bTo, pTc = _frames(cfg)
+    with adapter.create(cfg) as backend:
+        read = backend.winches.read().lengths.copy()
+        seen = camera_pose(backend, bTo, pTc)
+    new = cable_lengths.length_offsets(old, read, pose_l)
+    header = (f"Robot profile '{cfg.robot.name}' with the cable length offsets of adapters.{cfg.adapter} set by\n"
+              f"'cdprctl hw set-lengths' at {label}: {moves.pose_text(bTp)}.")
+    cable_lengths.write_profile_with_offsets(write, cfg.robot, cfg.adapter, new, header)
+    cam_err = moves.pose_error(seen, bTp) if seen is not None else None
+    return SetLengths(label, read, pose_l, old, new, write, cam_err)
+
+
+# ------------------------------------------------------------------------ moves
+
+
+@dataclass
+class Prepared:
+    """A connected backend and a checked plan, before any motion."""
+
+    cfg: RunConfig  #: the config the backend was made from
+    backend: adapter.Backend
+    plan: moves.MovePlan
+    start: np.ndarray  #: the pose the cable lengths fit
+    fit_residual_m: float
+    camera_start: np.ndarray | None
+    label: str = ""
+    notes: list[str] = field(default_factory=list)
+
+
+def _start_pose(cfg: RunConfig, backend: adapter.Backend) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None]:
+    """(pose the lengths fit, residual, the lengths read, the camera's pose or None); InputError when they fit none."""
+    bTo, pTc = _frames(cfg)
+    read = backend.winches.read().lengths.copy()
+    seen = camera_pose(backend, bTo, pTc)
+    guess = seen if seen is not None else se3.pose_to_matrix(cfg.task.initial_platform_pose)
+    fit = cable_lengths.forward_kinematics(cable_geometry(cfg), read, guess)
+    if not fit.residual_m <= MAX_FIT_RESIDUAL_M:
+        raise InputError(f"the cable lengths the drives read fit no pose of the robot (largest residual "
+                         f"{fit.residual_m * 1000:.3g} mm > {MAX_FIT_RESIDUAL_M * 1000:g} mm): set them first with "
+                         "'cdprctl hw set-lengths'", field="--robot")
+    return fit.bTp, fit.residual_m, read, seen
+
+
+@contextlib.contextmanager
+def prepared_goto(cfg: RunConfig, target_text: str) -> Iterator[Prepared]:
+    """Connect, find the start pose from the cable lengths, plan and check the goto; the backend is closed after."""
+    label, target = parse_pose(target_text, cfg)
+    moves.check_waypoints(cfg.robot, target[None], "--pose")  # before connecting: a pose out of reach
+    with adapter.create(cfg) as backend:
+        start, residual, _, seen = _start_pose(cfg, backend)
+        plan = moves.plan_goto(cfg.robot, cfg.task.dt_s, start, target)
+        moves.check_plan(cfg.robot, plan, "--pose")
+        yield Prepared(cfg, backend, plan, start, residual, seen, label)
+
+
+@contextlib.contextmanager
+def prepared_jog(cfg: RunConfig, *, cable: int | None, axis: str | None, velocity: float, frame: str,
+                 duration: float) -> Iterator[Prepared]:
+    """Connect, check and plan a jog of one cable or along one axis; the backend is closed after."""
+    limits = cfg.robot.motion
+    m = len(cfg.robot.geometry.exit_points_m)
+    if (cable is None) == (axis is None):
+        raise InputError("give exactly one of --cable N and --axis x|y|z|rx|ry|rz", field="--cable/--axis")
+    if cable is not None and not 1 <= cable <= m:
+        raise InputError(f"cable {cable} does not exist (1..{m})", field="--cable")
+    if axis is not None and axis not in moves.AXES:
+        raise InputError(f"unknown axis '{axis}' (one of {', '.join(moves.AXES)})", field="--axis")
+    if frame not in ("camera", "base"):
+        raise InputError(f"unknown frame '{frame}' (camera or base)", field="--frame")
+    if not (0.0 < duration <= limits.jog_max_duration_s):
+        raise InputError(f"{duration:g} s is not in (0, {limits.jog_max_duration_s:g}] s (motion.jog_max_duration_s)",
+                         field="--duration")
+    if not np.isfinite(velocity) or velocity == 0.0:
+        raise InputError("must be a non-zero number", field="--velocity")
+    if cable is not None and abs(velocity) > limits.jog_speed_m_s:
+        raise InputError(f"{abs(velocity):g} m/s is above motion.jog_speed_m_s {limits.jog_speed_m_s:g} m/s",
+                         field="--velocity")
+    with adapter.create(cfg) as backend:
+        start, residual, read, seen = _start_pose(cfg, backend)
+        dt = cfg.task.dt_s
+        if cable is not None:
+            plan = moves.plan_jog_cable(cfg.robot, dt, start, read, cable, velocity, duration)
+        else:
+            v = np.radians(velocity) if axis in ("rx", "ry", "rz") else velocity
+            plan = moves.plan_jog_axis(cfg.robot, dt, start, axis, v, frame, duration)
+        moves.check_plan(cfg.robot, plan, "--velocity")
+        yield Prepared(cfg, backend, plan, start, residual, seen, plan.kind)
+
+
+def run_move(prepared: Prepared, *, out: Path | None = None, stop: StopRequest | None = None,
+             on_step: Callable[[Progress], None] | None = None) -> MoveResult:
+    """Execute a prepared move; with ``out``, log it to ``out/log.mcap`` (and config.yaml, move.json)."""
+    cfg = prepared.cfg
+    bTo, pTc = _frames(cfg)
+    backend, plan = prepared.backend, prepared.plan
+    if out is None:
+        return execute_move(backend, plan, cfg.robot.motion, stop=stop, on_step=on_step, bTo=bTo, pTc=pTc)
+    from ..runlog import RunLog
+    from .experiment import atomic_write, log_is_durable
+
+    out.mkdir(parents=True, exist_ok=True)
+    clock = backend.clock
+    config_yaml = cfg.model_copy(update={"start_time_unix_ns": clock.epoch_ns or None}).to_yaml()
+    atomic_write(out / "config.yaml", config_yaml)
+    with RunLog(out / "log.mcap", config_yaml=config_yaml, epoch_ns=clock.epoch_ns,
+                flush_interval_s=0.5 if clock.paced else None, durable=log_is_durable(cfg),
+                metadata={"command": plan.kind, "adapter": cfg.adapter, **start_time_fields(clock.epoch_ns)}) as log:
+        backend.attach_log(log)
+        result = execute_move(backend, plan, cfg.robot.motion, log=log, stop=stop, on_step=on_step, bTo=bTo, pTc=pTc)
+    atomic_write(out / "move.json", json.dumps(move_summary(prepared, result, clock.epoch_ns), indent=2) + "\n")
+    return result
+
+
+def check_move_folder(out: Path) -> None:
+    """Refuse a ``--out`` folder that exists and is not empty (a move's log never replaces anything)."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError("exists and is not an empty folder", file=out, field="--out")
+
+
+def move_summary(prepared: Prepared, result: MoveResult, epoch_ns: int = 0) -> dict[str, Any]:
+    """The move's plan and outcome as a JSON document (move.json, ``--json``)."""
+    plan = prepared.plan
+    doc: dict[str, Any] = {
+        "command": plan.kind, "target": prepared.label, "status": result.status, "stop_reason": result.stop_reason,
+        "start_pose_from_lengths": se3.matrix_to_pose(prepared.start).tolist(),
+        "planned_duration_s": plan.duration_s, "duration_s": result.duration_s, "iterations": result.iterations,
+        "planned_peak_speed_m_s": plan.peak_speed_m_s, "speed_limit_m_s": plan.limit_speed_m_s,
+        "max_command_m_s": result.max_command_m_s, "max_tracking_error_m": result.max_tracking_error_m,
+        "final_tracking_error_m": result.final_tracking_error_m, "clipped_commands": result.clipped_commands,
+        "min_sfw_slack_n": float(plan.sfw_slack_n.min()) if plan.sfw_slack_n.size else None,
+        **start_time_json(epoch_ns),
+    }
+    goal = plan.target if plan.target is not None else plan.poses[-1]
+    doc["goal_pose"] = se3.matrix_to_pose(goal).tolist()
+    for name, T in (("camera", result.camera_bTp), ("truth", result.truth_bTp)):
+        if T is not None:
+            d, a = moves.pose_error(T, goal)
+            doc[f"pose_error_{name}"] = {"position_m": d, "rotation_deg": a, "pose": se3.matrix_to_pose(T).tolist()}
+    return {k: v for k, v in doc.items() if v is not None}
