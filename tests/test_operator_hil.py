@@ -60,7 +60,7 @@ def motion_log(out: Path) -> dict:
     return msgs
 
 
-def test_set_lengths_then_goto_goal_and_back_returns_to_the_start(tmp_path, cli):
+def test_set_lengths_then_goto_goal_and_back_returns_to_the_start(tmp_path, cli, capsys):
     robot = hil_profile(tmp_path)
     # unhomed: the lengths read fit no pose, so a move is refused until they are set
     code, _, err = cli("hw", "goto", "--robot", robot, "-a", "hil", "--pose", "goal")
@@ -89,7 +89,7 @@ def test_set_lengths_then_goto_goal_and_back_returns_to_the_start(tmp_path, cli)
                          tmp_path / "g2", "--json")
     assert code == 0, out + err
     d, a = moves.pose_error(state_pose(tmp_path), T_INIT)
-    print(f"round trip: {d * 1000:.3f} mm, {a:.4f} deg from the start (truth)")
+    round_trip = f"round trip: {d * 1000:.3f} mm, {a:.4f} deg from the start (truth)"
     assert d < 1e-3 and a < 0.1
     summary = json.loads(out)
     assert summary["pose_error_truth"]["position_m"] == pytest.approx(d, abs=1e-9)
@@ -101,6 +101,8 @@ def test_set_lengths_then_goto_goal_and_back_returns_to_the_start(tmp_path, cli)
     assert code == 2 and "--pose" in err and "static feasible workspace" in err and "waypoint" in err
     assert len(err.strip().splitlines()) == 1 + 0 * len(out)
     np.testing.assert_array_equal(state_pose(tmp_path), before)
+    with capsys.disabled():
+        print(round_trip)
 
 
 def test_set_lengths_refusals(tmp_path, cli):
@@ -152,11 +154,11 @@ def test_a_stop_request_ends_a_goto_with_a_safe_stop(tmp_path, monkeypatch):
         if p.k == 40:
             stop.reason = "SIGINT"
 
-    with session.prepared_goto(cfg, "goal") as prep:
-        result = session.run_move(prep, out=tmp_path / "m", stop=stop, on_step=on_step)
+    result = session.run_move(session.prepare_goto(cfg, "goal"), out=tmp_path / "m", stop=stop, on_step=on_step)
     assert result.status == "aborted" and result.interrupted and "SIGINT" in result.stop_reason
     assert result.iterations == 41
-    assert all(s is not State.OPERATION_ENABLED for s in _drive_states(made[0]))
+    assert len(made) == 2  # one to read the lengths for the plan, one for the move
+    assert all(s is not State.OPERATION_ENABLED for s in _drive_states(made[-1]))
     msgs = read_messages(tmp_path / "m" / "log.mcap")  # finalized and readable
     assert any("stop: aborted" in m["message"] for m in msgs["/log"])
     # the state file holds where the stop left the robot: part of the way
@@ -252,3 +254,12 @@ def test_run_records_its_start_time_only_on_a_wall_clock(tmp_path):
     sim = experiment.run_experiment(cfg.model_copy(update={"adapter": "sim"}), tmp_path / "s")
     assert "start_time_unix_ns" not in sim.metrics
     assert "start_time" not in (tmp_path / "s" / "config.yaml").read_text()
+
+
+def test_run_goto_start_brings_the_platform_to_the_initial_pose_first(tmp_path, cli):
+    robot = hil_profile(tmp_path, homed=True)
+    code, _, err = cli("hw", "goto", "--robot", robot, "-a", "hil", "--pose", "goal")
+    assert code == 0, err
+    code, out, err = cli("run", "--robot", robot, "-a", "hil", "--goto-start", "--out", tmp_path / "r")
+    assert "at the initial pose" in err
+    assert code == 0 and "converged" in out, out + err

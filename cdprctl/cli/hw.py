@@ -157,13 +157,13 @@ def goto(
     the pose, 1 on timeout or safety stop, 2 on bad input or a refused plan
     (nothing moved), 130 when interrupted.
     """
-    from ..runner.session import prepared_goto
+    from ..runner.session import prepare_goto
 
     cfg = _config(robot, task, adapter, wall_clock)
     _check_out(out)
-    with prepared_goto(cfg, pose) as prep:
-        show_plan(cfg, prep, yes)
-        run_and_report(cfg, prep, out, json_)
+    prep = prepare_goto(cfg, pose)
+    show_plan(cfg, prep, yes)
+    run_and_report(cfg, prep, out, json_)
 
 
 @hw_cli.command("jog")
@@ -173,11 +173,12 @@ def jog(
     cable: Annotated[Optional[int], typer.Option("--cable", metavar="N", help="Jog cable N (1-based).")] = None,
     axis: Annotated[Optional[str], typer.Option("--axis", metavar="x|y|z|rx|ry|rz",
                                                 help="Jog the platform along or about this axis.")] = None,
-    frame: Annotated[str, typer.Option("--frame", metavar="camera|base",
-                                       help="Frame of --axis. Default: camera.")] = "camera",
-    duration: Annotated[float, typer.Option("--duration", "-d", metavar="S",
-                                            help="Seconds, at most the profile's motion.jog_max_duration_s "
-                                                 "(2 s at most). Default: 0.5.")] = 0.5,
+    frame: Annotated[Optional[str], typer.Option("--frame", metavar="camera|base",
+                                                 help="Frame of --axis. Default: camera.")] = None,
+    duration: Annotated[Optional[float], typer.Option("--duration", "-d", metavar="S",
+                                                      help="Seconds, at most the profile's "
+                                                           "motion.jog_max_duration_s (2 s at most). "
+                                                           "Default: 0.5.")] = None,
     adapter: HwAdapterOpt = None,
     robot: RobotOpt = None,
     task: TaskOpt = None,
@@ -193,13 +194,14 @@ def jog(
     the static feasible workspace and the workspace box before it moves.
     Ctrl-C and any fault stop it safely. Exit codes as for goto.
     """
-    from ..runner.session import prepared_jog
+    from ..runner.session import prepare_jog
 
     cfg = _config(robot, task, adapter, wall_clock)
     _check_out(out)
-    with prepared_jog(cfg, cable=cable, axis=axis, velocity=velocity, frame=frame, duration=duration) as prep:
-        show_plan(cfg, prep, yes)
-        run_and_report(cfg, prep, out, json_)
+    prep = prepare_jog(cfg, cable=cable, axis=axis, velocity=velocity, frame=frame or "camera",
+                       duration=0.5 if duration is None else duration)
+    show_plan(cfg, prep, yes)
+    run_and_report(cfg, prep, out, json_)
 
 
 # ------------------------------------------------------------------- helpers
@@ -269,7 +271,7 @@ def run_and_report(cfg: Any, prep: Any, out: Path | None, json_: bool) -> None:
     finally:
         if status is not None:
             status.clear()
-    summary = move_summary(prep, result, prep.backend.clock.epoch_ns)
+    summary = move_summary(prep, result, result.epoch_ns)
     if json_:
         typer.echo(json.dumps(summary, indent=2))
     else:

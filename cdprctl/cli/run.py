@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 
@@ -45,13 +45,18 @@ def run(
     yes: YesOpt = False,
     json_: JsonOpt = False,
     render: RenderOpt = False,
+    goto_start: Annotated[bool, typer.Option(
+        "--goto-start", help="First move the platform to the task's initial pose, as 'cdprctl hw goto --pose "
+                             "initial' does (plan shown, checked, confirmed on hardware), then run.")] = False,
 ) -> None:
     """Run one experiment; write log.mcap, metrics.json and config.yaml to its run folder.
 
     Exit code 0 when the run converged, 1 on timeout or safety stop, 2 on bad
     input (nothing is written then), 130 when interrupted (the folder is
     written up to the interruption). With --config, only --out, --force,
-    --realtime, --yes and --json may be given.
+    --realtime, --yes, --json and --goto-start may be given. With
+    --goto-start a move that does not reach the initial pose ends the command
+    (exit 1) before the run; the move is not logged.
     """
     from ..errors import InputError
     from ..runner.experiment import prepare_out_dir, run_experiment
@@ -75,6 +80,8 @@ def run(
 
     # fixed before the run, so an interruption can still say where the folder is
     out_dir = prepare_out_dir(cfg, out, force)
+    if goto_start:
+        _goto_start(cfg, yes)
     _confirm_motion(cfg, yes)
     status = StatusLine.for_terminal() if not json_ else None
     try:
@@ -99,6 +106,32 @@ def run(
 
 
 # ---------------------------------------------------------------- output
+
+def _goto_start(cfg: Any, yes: bool) -> None:
+    """Move to the task's initial pose (``hw goto --pose initial``); exit 1 if it does not get there."""
+    from ..runner.moves import pose_error
+    from ..runner.session import prepare_goto, run_move
+    from .hw import show_plan
+
+    prep = prepare_goto(cfg, "initial")
+    show_plan(cfg, prep, yes)
+    status = StatusLine.for_terminal()
+    try:
+        with stop_request() as stop:
+            result = run_move(prep, stop=stop, on_step=status)
+    finally:
+        if status is not None:
+            status.clear()
+    if result.interrupted:
+        raise KeyboardInterrupt
+    if result.status != "done":
+        typer.echo(f"cdprctl: --goto-start did not reach the initial pose: {result.status} ({result.stop_reason}); "
+                   "the run is not started", err=True)
+        raise typer.Exit(1)
+    seen = (f"; the camera sees it {pose_error(result.camera_bTp, prep.plan.target)[0] * 1000:.1f} mm away"
+            if result.camera_bTp is not None else "")
+    typer.echo(f"at the initial pose: {result.stop_reason}{seen}", err=True)
+
 
 def _confirm_motion(cfg: Any, yes: bool) -> None:
     """Before real motion: show the plan and the limits and ask, unless --yes (no terminal: refuse, exit 2)."""

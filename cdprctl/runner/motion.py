@@ -66,6 +66,7 @@ class MoveResult:
     interrupted: bool
     camera_bTp: np.ndarray | None = None  #: the platform pose from the last tag measurement, if the tag was seen
     truth_bTp: np.ndarray | None = None  #: the true pose (simulated backends)
+    epoch_ns: int = 0  #: the log's time 0 as Unix ns, when the backend's clock is the wall clock
 
 
 def camera_pose(backend: Backend, bTo: np.ndarray, pTc: np.ndarray) -> np.ndarray | None:

@@ -14,7 +14,6 @@ robot's workspace box at every waypoint before anything moves.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,10 +22,6 @@ from ..errors import InputError
 from ..geometry import kinematics, se3
 from ..settings.profiles import MotionLimits, RobotProfile
 
-#: Poses per SFW evaluation in :func:`check_waypoints` (each call holds the GIL a few ms).
-SFW_SLICE = 16
-#: Pause between two slices (s): long enough for a waiting thread to take the GIL.
-SFW_YIELD_S = 0.001
 #: Re-timings of a goto plan at most, to bring its discrete peaks under the limits.
 RETIME_ITERATIONS = 12
 
@@ -237,13 +232,7 @@ def check_waypoints(robot: RobotProfile, poses: np.ndarray, field_name: str = "-
 
     positions, rotations = poses[:, :3, 3], poses[:, :3, :3]
     model = RobotModel.from_profiles(robot, _NoTask)
-    # in slices: the drives are connected meanwhile, and one large numpy call would hold the GIL long enough
-    # (100 ms for 420 poses on a loaded machine) for the CAN threads to miss the drives' heartbeats
-    parts = []
-    for i in range(0, len(poses), SFW_SLICE):
-        parts.append(evaluate(model, positions[i:i + SFW_SLICE], rotations[i:i + SFW_SLICE], kinds=("sfw",)))
-        time.sleep(SFW_YIELD_S)  # hands the GIL to the CAN threads waiting for it
-    res = _Sfw(np.concatenate([r.sfw for r in parts]), np.concatenate([r.sfw_slack for r in parts]))
+    res = evaluate(model, positions, rotations, kinds=("sfw",))
     n = len(poses)
     where = (lambda i: f"at waypoint {i}/{n - 1} ") if n > 1 else (lambda i: "")
     bad = np.flatnonzero(~res.sfw)
@@ -268,12 +257,6 @@ def check_plan(robot: RobotProfile, plan: MovePlan, field_name: str = "--pose") 
     if plan.peak_speed_m_s > plan.limit_speed_m_s * (1 + 1e-9):
         raise InputError(f"the move's fastest cable would run at {plan.peak_speed_m_s:.4g} m/s, above the "
                          f"limit {plan.limit_speed_m_s:g} m/s (robot profile motion)", field=field_name)
-
-
-@dataclass
-class _Sfw:
-    sfw: np.ndarray
-    sfw_slack: np.ndarray
 
 
 class _NoTask:

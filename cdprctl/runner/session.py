@@ -1,26 +1,28 @@
 """The operator's commands on a backend: set the cable lengths, go to a pose, jog (``cdprctl hw …``, ``run --goto-start``).
 
 Each function takes a :class:`~cdprctl.settings.config.RunConfig` (robot,
-task, adapter), connects the backend, and checks everything it can before
-anything moves: poses against the static feasible workspace and the
-workspace box (:func:`~cdprctl.runner.moves.check_plan`), the cable lengths
-against the robot's geometry (they must fit a pose: set them first). Bad
+task, adapter) and checks everything it can before anything moves: poses
+against the static feasible workspace and the workspace box
+(:func:`~cdprctl.runner.moves.check_plan`), the cable lengths against the
+robot's geometry (they must fit a pose: set them first). A move connects
+once to read the lengths, is planned and checked with nothing connected
+(:func:`prepare_goto`, :func:`prepare_jog`), and connects again to run
+(:func:`run_move`), refusing to start if the lengths changed meanwhile. Bad
 input is an :class:`~cdprctl.errors.InputError` (exit code 2, nothing moved,
 nothing written).
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import numpy as np
 
 from .. import adapter
-from ..errors import InputError
+from ..errors import AdapterError, InputError
 from ..geometry import kinematics, se3
 from ..settings.config import RunConfig
 from . import lengths as cable_lengths
@@ -32,6 +34,8 @@ from .progress import Progress
 
 #: The cable lengths must fit a pose this well (m, largest cable) before a move is planned from them.
 MAX_FIT_RESIDUAL_M = 0.002
+#: The cable lengths may change by this much (m) between the plan and the move's start.
+MAX_START_CHANGE_M = 0.001
 #: What ``--pose`` takes besides six numbers.
 NAMED_POSES = ("initial", "goal")
 
@@ -119,16 +123,15 @@ def set_lengths(cfg: RunConfig, pose_text: str, write: Path, force: bool) -> Set
 
 @dataclass
 class Prepared:
-    """A connected backend and a checked plan, before any motion."""
+    """A checked plan and what it was planned from, before any motion (no backend is connected meanwhile)."""
 
-    cfg: RunConfig  #: the config the backend was made from
-    backend: adapter.Backend
+    cfg: RunConfig
     plan: moves.MovePlan
     start: np.ndarray  #: the pose the cable lengths fit
     fit_residual_m: float
     camera_start: np.ndarray | None
+    read_lengths: np.ndarray  #: the lengths the drives read when planning
     label: str = ""
-    notes: list[str] = field(default_factory=list)
 
 
 def _start_pose(cfg: RunConfig, backend: adapter.Backend) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None]:
@@ -145,22 +148,30 @@ def _start_pose(cfg: RunConfig, backend: adapter.Backend) -> tuple[np.ndarray, f
     return fit.bTp, fit.residual_m, read, seen
 
 
-@contextlib.contextmanager
-def prepared_goto(cfg: RunConfig, target_text: str) -> Iterator[Prepared]:
-    """Connect, find the start pose from the cable lengths, plan and check the goto; the backend is closed after."""
+def _read_start(cfg: RunConfig) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None]:
+    """Connect, read the lengths and the camera, disconnect (nothing enabled): :func:`_start_pose`'s values.
+
+    Planning and checking happen afterwards, with no drive connected: their
+    numerical work would otherwise compete with the CAN threads that keep
+    the heartbeats, and the operator may take any time over the plan.
+    """
+    with adapter.create(cfg) as backend:
+        return _start_pose(cfg, backend)
+
+
+def prepare_goto(cfg: RunConfig, target_text: str) -> Prepared:
+    """Find the start pose from the cable lengths, plan the goto and check it (module doc)."""
     label, target = parse_pose(target_text, cfg)
     moves.check_waypoints(cfg.robot, target[None], "--pose")  # before connecting: a pose out of reach
-    with adapter.create(cfg) as backend:
-        start, residual, _, seen = _start_pose(cfg, backend)
-        plan = moves.plan_goto(cfg.robot, cfg.task.dt_s, start, target)
-        moves.check_plan(cfg.robot, plan, "--pose")
-        yield Prepared(cfg, backend, plan, start, residual, seen, label)
+    start, residual, read, seen = _read_start(cfg)
+    plan = moves.plan_goto(cfg.robot, cfg.task.dt_s, start, target)
+    moves.check_plan(cfg.robot, plan, "--pose")
+    return Prepared(cfg, plan, start, residual, seen, read, label)
 
 
-@contextlib.contextmanager
-def prepared_jog(cfg: RunConfig, *, cable: int | None, axis: str | None, velocity: float, frame: str,
-                 duration: float) -> Iterator[Prepared]:
-    """Connect, check and plan a jog of one cable or along one axis; the backend is closed after."""
+def prepare_jog(cfg: RunConfig, *, cable: int | None, axis: str | None, velocity: float, frame: str,
+                duration: float) -> Prepared:
+    """Check and plan a jog of one cable or along one axis."""
     limits = cfg.robot.motion
     m = len(cfg.robot.geometry.exit_points_m)
     if (cable is None) == (axis is None):
@@ -179,24 +190,39 @@ def prepared_jog(cfg: RunConfig, *, cable: int | None, axis: str | None, velocit
     if cable is not None and abs(velocity) > limits.jog_speed_m_s:
         raise InputError(f"{abs(velocity):g} m/s is above motion.jog_speed_m_s {limits.jog_speed_m_s:g} m/s",
                          field="--velocity")
-    with adapter.create(cfg) as backend:
-        start, residual, read, seen = _start_pose(cfg, backend)
-        dt = cfg.task.dt_s
-        if cable is not None:
-            plan = moves.plan_jog_cable(cfg.robot, dt, start, read, cable, velocity, duration)
-        else:
-            v = np.radians(velocity) if axis in ("rx", "ry", "rz") else velocity
-            plan = moves.plan_jog_axis(cfg.robot, dt, start, axis, v, frame, duration)
-        moves.check_plan(cfg.robot, plan, "--velocity")
-        yield Prepared(cfg, backend, plan, start, residual, seen, plan.kind)
+    start, residual, read, seen = _read_start(cfg)
+    dt = cfg.task.dt_s
+    if cable is not None:
+        plan = moves.plan_jog_cable(cfg.robot, dt, start, read, cable, velocity, duration)
+    else:
+        v = np.radians(velocity) if axis in ("rx", "ry", "rz") else velocity
+        plan = moves.plan_jog_axis(cfg.robot, dt, start, axis, v, frame, duration)
+    moves.check_plan(cfg.robot, plan, "--velocity")
+    return Prepared(cfg, plan, start, residual, seen, read, plan.kind)
 
 
 def run_move(prepared: Prepared, *, out: Path | None = None, stop: StopRequest | None = None,
              on_step: Callable[[Progress], None] | None = None) -> MoveResult:
-    """Execute a prepared move; with ``out``, log it to ``out/log.mcap`` (and config.yaml, move.json)."""
-    cfg = prepared.cfg
+    """Connect, check that the cables are where they were planned from, execute; with ``out``, log the move.
+
+    ``out`` gets ``log.mcap``, ``config.yaml`` and ``move.json``. Lengths that
+    changed by more than :data:`MAX_START_CHANGE_M` since the plan are an
+    :class:`~cdprctl.errors.AdapterError` (exit 2, nothing moved).
+    """
+    with adapter.create(prepared.cfg) as backend:
+        change = float(np.abs(backend.winches.read().lengths - prepared.read_lengths).max())
+        if not change <= MAX_START_CHANGE_M:
+            raise AdapterError(f"the cable lengths changed by {change * 1000:.3g} mm since the move was planned "
+                               f"(limit {MAX_START_CHANGE_M * 1000:g} mm): nothing moved, plan it again")
+        result = _execute(prepared, backend, out, stop, on_step)
+    result.epoch_ns = backend.clock.epoch_ns
+    return result
+
+
+def _execute(prepared: Prepared, backend: adapter.Backend, out: Path | None, stop: StopRequest | None,
+             on_step: Callable[[Progress], None] | None) -> MoveResult:
+    cfg, plan = prepared.cfg, prepared.plan
     bTo, pTc = _frames(cfg)
-    backend, plan = prepared.backend, prepared.plan
     if out is None:
         return execute_move(backend, plan, cfg.robot.motion, stop=stop, on_step=on_step, bTo=bTo, pTc=pTc)
     from ..runlog import RunLog
