@@ -24,6 +24,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .durable import writing
 from .errors import InputError
 from .runner.experiment import atomic_write, sanitize
 from .runner.metrics import distance_to_segment
@@ -250,11 +251,12 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
                     label=None if ideal_drawn else "ideal straight line", **ideal)
         ax_img.plot(tr.tag_px[:, 0], tr.tag_px[:, 1], **style)
         ax_dimg.plot(tr.t, tr.image_deviation, label=label, **style)
-        if tr.camera is not None and tr.goal is not None:
+        deviation_3d = tr.camera_deviation
+        if tr.camera is not None and tr.goal is not None and deviation_3d is not None:
             ax_3d.plot([tr.camera[0, 0], tr.goal[0]], [tr.camera[0, 1], tr.goal[1]], [tr.camera[0, 2], tr.goal[2]],
                        label=None if ideal_drawn else "ideal straight line", **ideal)
             ax_3d.plot(tr.camera[:, 0], tr.camera[:, 1], tr.camera[:, 2], **style)
-            ax_d3d.plot(tr.t, tr.camera_deviation * 1e3, label=label, **style)
+            ax_d3d.plot(tr.t, deviation_3d * 1e3, label=label, **style)
         ideal_drawn = True
     tr0 = runs[0][1]
     marks = dict(color="black", linestyle="none")
@@ -277,7 +279,7 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
     ax_dimg.set_ylim(bottom=0)
     ax_dimg.grid(alpha=0.3)
 
-    if tr0.camera is not None:
+    if tr0.camera is not None and tr0.goal is not None:
         ax_3d.plot(*[[v] for v in tr0.camera[0]], "o", markersize=6, label="start", **marks)
         ax_3d.plot(*[[v] for v in tr0.goal], "X", markersize=9, label="goal bTc*", **marks)
         ax_3d.set_aspect("equal")  # straight lines look straight, distances compare
@@ -308,7 +310,8 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
                title=f"run (colour: perturbation; {styles})", title_fontsize=10)
     fig.suptitle(title, fontsize=13)
     fig.tight_layout(rect=(0, 0.07, 1, 0.97))
-    fig.savefig(path)
+    with writing(path):
+        fig.savefig(path)
     plt.close(fig)
 
 
@@ -379,7 +382,8 @@ def plot_deviations(agg: Sequence[dict[str, Any]], settings: Sequence[str], path
         ax.legend(title="controller", fontsize=8, title_fontsize=8, loc="upper left")
     fig.suptitle(title, fontsize=13)
     fig.tight_layout()
-    fig.savefig(path)
+    with writing(path):
+        fig.savefig(path)
     plt.close(fig)
 
 

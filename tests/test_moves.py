@@ -15,7 +15,6 @@ from cdprctl.runner import lengths, moves
 from cdprctl.runner.progress import Progress
 from cdprctl.settings import config
 from cdprctl.workspace import RobotModel, sfw_lp
-from cdprctl.workspace import stability
 
 CFG = config.build(adapter="hil")
 ROBOT, TASK = CFG.robot, CFG.task
@@ -65,7 +64,7 @@ def test_goto_plan_is_within_its_limits_and_ends_where_asked():
 def test_a_plan_through_an_infeasible_pose_is_refused_and_the_lp_agrees():
     goal = se3.pose_to_matrix([0.0, 0.0, 0.35, 0.0, 0.0, 120.0])
     model = RobotModel.from_profiles(ROBOT, moves._NoTask)
-    A_goal = stability.jacobians(model.exit_points, model.anchor_points, goal[None, :3, :3], goal[None, :3, 3])[0]
+    A_goal = kinematics.jacobians(model.exit_points, model.anchor_points, goal[None, :3, :3], goal[None, :3, 3])[0]
     from cdprctl.workspace import gravity_wrench
 
     assert sfw_lp(A_goal, gravity_wrench(goal[:3, :3], model.mass, model.com), model.tension_min, model.tension_max)
@@ -74,7 +73,7 @@ def test_a_plan_through_an_infeasible_pose_is_refused_and_the_lp_agrees():
         moves.check_plan(ROBOT, plan)
     i = int(str(info.value).split("waypoint ")[1].split("/")[0])
     T = plan.poses[i]
-    A = stability.jacobians(model.exit_points, model.anchor_points, T[None, :3, :3], T[None, :3, 3])[0]
+    A = kinematics.jacobians(model.exit_points, model.anchor_points, T[None, :3, :3], T[None, :3, 3])[0]
     assert not sfw_lp(A, gravity_wrench(T[:3, :3], model.mass, model.com), model.tension_min, model.tension_max)
     assert info.value.field == "--pose"
 
