@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from cdprctl.runlog import read_messages
     from cdprctl.runner import experiment
+    from cdprctl.runner.progress import Progress
     from cdprctl.settings import config
     from cdprctl_adapters.canopen.bus import frame_bits
 
@@ -53,10 +54,10 @@ def main(argv: list[str] | None = None) -> int:
     cfg.task.stop.timeout_s = (args.cycles - 0.5) * dt
     stamps: list[float] = []
 
-    def on_step(k: int, t: float, err: float) -> None:
+    def on_step(p: Progress) -> None:
         stamps.append(time.perf_counter())
-        if (k + 1) % PROGRESS_EVERY == 0:  # one short line per 5 s of run: negligible next to a 50 ms period
-            _progress(f"cycle {k + 1}/{args.cycles}")
+        if (p.k + 1) % PROGRESS_EVERY == 0:  # one short line per 5 s of run: negligible next to a 50 ms period
+            _progress(f"cycle {p.k + 1}/{args.cycles}")
 
     load0 = os.getloadavg()
     _progress(f"{args.cycles} control periods at {1 / dt:g} Hz in real time (about {args.cycles * dt:.0f} s), "

@@ -457,8 +457,8 @@ def test_emulated_drives_take_0x6080_in_rpm():
 
 
 def test_ctrl_c_is_a_safe_stop(tmp_path):
-    def interrupt(k, t, err):
-        if k == 30:
+    def interrupt(p):
+        if p.k == 30:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):

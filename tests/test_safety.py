@@ -161,8 +161,8 @@ def test_a_signal_mid_run_is_a_safe_stop_at_the_next_period(tmp_path):
 
     cfg = ideal(config.build(controller="classic"))
 
-    def on_step(k, t, err):
-        if k == 20:
+    def on_step(p):
+        if p.k == 20:
             os.kill(os.getpid(), signal.SIGTERM)  # the handler only sets the stop request
 
     from cdprctl.cli.signals import handle_signals, stop_request
