@@ -217,7 +217,8 @@ def test_jog_an_axis_and_a_cable(tmp_path, cli):
                         (["--axis", "q", "--velocity", "0.01"], "--axis"),
                         (["--velocity", "0.01"], "--cable/--axis"),
                         (["--cable", "9", "--velocity", "0.01"], "--cable"),
-                        (["--axis", "z", "--velocity", "0.5", "--frame", "base"], "--velocity")):
+                        (["--axis", "z", "--velocity", "0.5", "--frame", "base"], "--velocity"),
+                        (["--axis", "z", "--velocity", "0.01", "--out", tmp_path / "j"], "--out")):
         code, _, err = cli("hw", "jog", "--robot", robot, "-a", "hil", *args)
         assert code == 2 and field in err and len(err.strip().splitlines()) == 1, (args, err)
 
