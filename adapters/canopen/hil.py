@@ -43,9 +43,9 @@ from cdprctl_adapters.sim.plant import SimPlant
 from cdprctl_adapters.sim.sensor import TagSensor
 
 from . import od
+from .bus import LoggedNetwork
 from .config import TIMED_FAULTS, DriveConfig, FaultSpec, HilConfig
 from .emulator import DriveBus, EmulatedDrive
-from .bus import LoggedNetwork
 from .winches import CanopenWinches, check_cable_count, quiet_stop
 
 #: Quick stop of an emulated drive: velocity decays with this time constant (s).

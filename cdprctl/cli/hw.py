@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import typer
 
@@ -25,7 +25,7 @@ hw_cli = typer_factory(
 )
 
 HwAdapterOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option("--adapter", "-a", metavar="acrobot|hil|NAME",
                  help="Backend of the robot profile (kind canopen or hil for the CAN winches). Default: acrobot."),
 ]
@@ -35,7 +35,7 @@ PoseOpt = Annotated[
                  help="Platform pose in the base frame (m, deg; R = Rx·Ry·Rz), or the task's initial or goal pose."),
 ]
 MoveOutOpt = Annotated[
-    Optional[Path],
+    Path | None,
     typer.Option("--out", "-o", metavar="DIR",
                  help="Log the move to DIR (log.mcap, config.yaml, move.json); DIR must not exist or be empty. "
                       "Default: no log."),
@@ -170,12 +170,12 @@ def goto(
 def jog(
     velocity: Annotated[float, typer.Option("--velocity", "-v", metavar="V",
                                             help="m/s for a cable or x|y|z, deg/s for rx|ry|rz.")],
-    cable: Annotated[Optional[int], typer.Option("--cable", metavar="N", help="Jog cable N (1-based).")] = None,
-    axis: Annotated[Optional[str], typer.Option("--axis", metavar="x|y|z|rx|ry|rz",
+    cable: Annotated[int | None, typer.Option("--cable", metavar="N", help="Jog cable N (1-based).")] = None,
+    axis: Annotated[str | None, typer.Option("--axis", metavar="x|y|z|rx|ry|rz",
                                                 help="Jog the platform along or about this axis.")] = None,
-    frame: Annotated[Optional[str], typer.Option("--frame", metavar="camera|base",
+    frame: Annotated[str | None, typer.Option("--frame", metavar="camera|base",
                                                  help="Frame of --axis. Default: camera.")] = None,
-    duration: Annotated[Optional[float], typer.Option("--duration", "-d", metavar="S",
+    duration: Annotated[float | None, typer.Option("--duration", "-d", metavar="S",
                                                       help="Seconds, at most the profile's "
                                                            "motion.jog_max_duration_s (2 s at most). "
                                                            "Default: 0.5.")] = None,
@@ -233,7 +233,9 @@ def show_plan(cfg: Any, prep: Any, yes: bool) -> None:
     from ..runner.moves import pose_error, pose_text
 
     plan = prep.plan
-    echo = lambda text: typer.echo(text, err=True)  # noqa: E731
+    def echo(text: str) -> None:
+        typer.echo(text, err=True)
+
     echo(f"{plan.kind}: {prep.label}" if plan.kind == "goto" else plan.kind)
     echo(f"  start (cable lengths)  {pose_text(prep.start)}  (fit within {prep.fit_residual_m * 1000:.3f} mm)")
     if prep.camera_start is not None:

@@ -14,9 +14,10 @@ import math
 import os
 import re
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 from .. import adapter
 from ..durable import atomic_output
@@ -88,7 +89,7 @@ def start_time_fields(epoch_ns: int) -> dict[str, str]:
         return {}
     import datetime
 
-    utc = datetime.datetime.fromtimestamp(epoch_ns / 1e9, tz=datetime.timezone.utc)
+    utc = datetime.datetime.fromtimestamp(epoch_ns / 1e9, tz=datetime.UTC)
     return {"start_time_unix_ns": str(epoch_ns), "start_time_utc": utc.isoformat(timespec="milliseconds")}
 
 

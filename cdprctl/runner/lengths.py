@@ -48,17 +48,16 @@ def forward_kinematics(cables: kinematics.CableGeometry, lengths: np.ndarray, gu
     """
     bTp = np.array(guess, dtype=float)
     target = np.asarray(lengths, dtype=float)
-    k = 0
-    for k in range(1, FK_ITERATIONS + 1):
+    iterations = 0
+    while iterations < FK_ITERATIONS:
+        iterations += 1
         A, l_now = cables.jacobian_and_lengths(bTp)
         step = np.linalg.lstsq(A, target - l_now, rcond=None)[0]
         bTp = bTp @ se3.exp_map(step, 1.0)
-        if not np.isfinite(bTp).all():
-            break
-        if float(np.abs(step).max()) < tol_m:
+        if not np.isfinite(bTp).all() or float(np.abs(step).max()) < tol_m:
             break
     residual = float(np.abs(cables.lengths(bTp) - target).max()) if np.isfinite(bTp).all() else math.inf
-    return FkResult(bTp, residual, k)
+    return FkResult(bTp, residual, iterations)
 
 
 def length_offsets(current_offsets: np.ndarray, read_lengths: np.ndarray, pose_lengths: np.ndarray) -> np.ndarray:

@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import math
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -104,12 +105,12 @@ def execute_move(backend: Backend, plan: MovePlan, limits: MotionLimits, *, log:
     note("INFO", f"start: {plan.kind}, {n} periods of {dt:g} s, peak cable speed {plan.peak_speed_m_s:.4g} m/s")
     try:
         if stop:
-            raise Interrupted(stop.reason)
+            raise Interrupted(stop.reason or "a signal")
         winches.enable()
         t0 = clock.now()
         while True:
             if stop:
-                raise Interrupted(stop.reason)
+                raise Interrupted(stop.reason or "a signal")
             i = min(k, n)
             lengths = winches.read().lengths
             error = targets[i] - lengths
@@ -132,7 +133,7 @@ def execute_move(backend: Backend, plan: MovePlan, limits: MotionLimits, *, log:
             sent = winches.command(cmd)
             peak_cmd = max(peak_cmd, float(np.abs(sent).max()))
             tl = t0 + k * dt
-            if motion is not None:
+            if motion is not None and log is not None:
                 motion.publish(tl, {"t": tl, "planned_lengths": targets[i], "lengths": lengths,
                                     "cable_velocity_cmd": sent, "tracking_error_m": err,
                                     "clipped": bool(winches.last_clipped)})

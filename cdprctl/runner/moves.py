@@ -115,6 +115,12 @@ def interpolate(bTp0: np.ndarray, bTp1: np.ndarray, s: np.ndarray) -> np.ndarray
     return out
 
 
+def cable_geometry(robot: RobotProfile) -> kinematics.CableGeometry:
+    """The robot profile's cable geometry (exit and anchor points)."""
+    g = robot.geometry
+    return kinematics.CableGeometry(np.asarray(g.exit_points_m, dtype=float), np.asarray(g.anchor_points_m, dtype=float))
+
+
 def _lengths(cables: kinematics.CableGeometry, poses: np.ndarray) -> np.ndarray:
     return np.array([cables.lengths(T) for T in poses])
 
@@ -128,7 +134,7 @@ def plan_goto(robot: RobotProfile, dt: float, bTp0: np.ndarray, bTp1: np.ndarray
     curvature of ``l(s)`` adds to the acceleration).
     """
     limits: MotionLimits = robot.motion
-    cables = kinematics.CableGeometry(robot.geometry.exit_points_m, robot.geometry.anchor_points_m)
+    cables = cable_geometry(robot)
     fine = np.linspace(0.0, 1.0, 201)
     dl_ds = np.abs(np.diff(_lengths(cables, interpolate(bTp0, bTp1, fine)), axis=0)).max() * (len(fine) - 1)
     if dl_ds < 1e-9:  # already there
@@ -176,7 +182,7 @@ def plan_jog_axis(robot: RobotProfile, dt: float, bTp0: np.ndarray, axis: str, v
     about the platform origin along a fixed base axis.
     """
     limits = robot.motion
-    cables = kinematics.CableGeometry(robot.geometry.exit_points_m, robot.geometry.anchor_points_m)
+    cables = cable_geometry(robot)
     pTc = se3.pose_to_matrix(robot.camera.hand_eye)
     unit = np.zeros(6)
     unit[AXES[axis]] = 1.0
@@ -215,7 +221,7 @@ def plan_jog_cable(robot: RobotProfile, dt: float, bTp0: np.ndarray, lengths0: n
     from .lengths import forward_kinematics
 
     limits = robot.motion
-    cables = kinematics.CableGeometry(robot.geometry.exit_points_m, robot.geometry.anchor_points_m)
+    cables = cable_geometry(robot)
     speeds = velocity_ramp(velocity, limits.jog_accel_m_s2, duration, dt)
     lengths = np.repeat(np.asarray(lengths0, dtype=float)[None, :], len(speeds) + 1, axis=0)
     lengths[1:, cable - 1] += np.cumsum(speeds) * dt
@@ -233,13 +239,18 @@ def check_waypoints(robot: RobotProfile, poses: np.ndarray, field_name: str = "-
     positions, rotations = poses[:, :3, 3], poses[:, :3, :3]
     model = RobotModel.from_profiles(robot, _NoTask)
     res = evaluate(model, positions, rotations, kinds=("sfw",))
+    sfw, slack = res.sfw, res.sfw_slack
+    assert sfw is not None and slack is not None  # computed: kinds has "sfw"
     n = len(poses)
-    where = (lambda i: f"at waypoint {i}/{n - 1} ") if n > 1 else (lambda i: "")
-    bad = np.flatnonzero(~res.sfw)
+
+    def where(i: int) -> str:
+        return f"at waypoint {i}/{n - 1} " if n > 1 else ""
+
+    bad = np.flatnonzero(~sfw)
     if bad.size:
         i = int(bad[0])
         raise InputError(f"pose {_fmt(poses[i])} {where(i)}is outside the static feasible workspace (tension slack "
-                         f"{res.sfw_slack[i]:.3g} N): refused, nothing moved", field=field_name)
+                         f"{slack[i]:.3g} N): refused, nothing moved", field=field_name)
     box = robot.workspace
     if box is not None:
         lo, hi = np.array(box.min_m), np.array(box.max_m)
@@ -248,7 +259,7 @@ def check_waypoints(robot: RobotProfile, poses: np.ndarray, field_name: str = "-
             i = int(out[0])
             raise InputError(f"pose {_fmt(poses[i])} {where(i)}is outside the workspace box {box.min_m}..{box.max_m}: "
                              "refused, nothing moved", field=field_name)
-    return np.asarray(res.sfw_slack)
+    return np.asarray(slack)
 
 
 def check_plan(robot: RobotProfile, plan: MovePlan, field_name: str = "--pose") -> None:

@@ -15,9 +15,10 @@ nothing written).
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -27,9 +28,9 @@ from ..geometry import kinematics, se3
 from ..settings.config import RunConfig
 from . import lengths as cable_lengths
 from . import moves
+from .experiment import start_time_fields, start_time_json
 from .loop import StopRequest
 from .motion import MoveResult, camera_pose, execute_move
-from .experiment import start_time_fields, start_time_json
 from .progress import Progress
 
 #: The cable lengths must fit a pose this well (m, largest cable) before a move is planned from them.
@@ -60,8 +61,7 @@ def parse_pose(text: str, cfg: RunConfig, option: str = "--pose") -> tuple[str, 
 
 def cable_geometry(cfg: RunConfig) -> kinematics.CableGeometry:
     """The robot profile's cable geometry (the operator's model of the robot)."""
-    g = cfg.robot.geometry
-    return kinematics.CableGeometry(g.exit_points_m, g.anchor_points_m)
+    return moves.cable_geometry(cfg.robot)
 
 
 def _frames(cfg: RunConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -195,6 +195,7 @@ def prepare_jog(cfg: RunConfig, *, cable: int | None, axis: str | None, velocity
     if cable is not None:
         plan = moves.plan_jog_cable(cfg.robot, dt, start, read, cable, velocity, duration)
     else:
+        assert axis is not None  # one of the two, checked above
         v = np.radians(velocity) if axis in ("rx", "ry", "rz") else velocity
         plan = moves.plan_jog_axis(cfg.robot, dt, start, axis, v, frame, duration)
     moves.check_plan(cfg.robot, plan, "--velocity")
