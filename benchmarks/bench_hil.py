@@ -1,6 +1,7 @@
 """The hil loop in real time: period jitter, missed cycles, CAN frames per cycle, bus load at 1 Mbit/s.
 
     python benchmarks/bench_hil.py [--cycles 1000] [--mode csv|pv] [--json FILE]
+    python benchmarks/bench_hil.py --live all [--cycles 600] [--rounds 2]
 
 Runs ``cdprctl run --adapter hil --realtime`` in-process at the task's
 Δt = 50 ms (20 Hz) for ``--cycles`` control periods (the stop threshold is
@@ -17,6 +18,17 @@ after its command went out:
 
 Other processes on the machine disturb the figures; the load average is
 printed with them.
+
+With ``--live all`` the same measurement runs with the live view
+(``cdprctl run --live``, :mod:`cdprctl.live`) in three variants, side by
+side, ``--rounds`` times in rotating order: ``none`` (no server),
+``client`` (the server and a viewer in another process that subscribes to
+every topic and reads everything, as the Foxglove app does) and ``stalled``
+(a viewer that subscribes to every topic with a 4 KiB receive buffer and
+never reads). It prints each variant's figures (medians over the rounds)
+and the ratios of their p99 period jitter to ``none``'s; the targets are a
+ratio ≤ 1.2 with a reading viewer and no missed period with a stalled one.
+``--live none|client|stalled`` runs one variant.
 """
 
 from __future__ import annotations
@@ -26,12 +38,15 @@ import collections
 import json
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+LIVE_VARIANTS = ("none", "client", "stalled")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,34 +55,119 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cycles", type=int, default=1000)
     ap.add_argument("--mode", choices=["csv", "pv"], default="csv")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--live", choices=[*LIVE_VARIANTS, "all"], default=None,
+                    help="measure with the live view: one variant, or all three side by side")
+    ap.add_argument("--rounds", type=int, default=2, help="with --live all: rounds of the three variants")
+    ap.add_argument("--viewer", nargs=2, metavar=("URL", "read|stall"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.viewer:
+        return _viewer(*args.viewer)
+    if args.live != "all":
+        result = measure(args.cycles, args.mode, args.live)
+        result["target"] = "p99 jitter <= 2 ms, no missed cycle"
+        result["target_met"] = result["period_jitter_ms"]["p99"] <= 2.0 and result["missed_cycles"] == 0
+    else:
+        result = compare_live(args.cycles, args.mode, args.rounds)
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json is not None:
+        args.json.write_text(text + "\n")
+    return 0
 
+
+def compare_live(cycles: int, mode: str, rounds: int) -> dict:
+    """The three live variants, ``rounds`` times each in rotating order; medians and p99-jitter ratios."""
+    runs: dict[str, list[dict]] = {v: [] for v in LIVE_VARIANTS}
+    load0 = os.getloadavg()
+    for r in range(rounds):
+        order = LIVE_VARIANTS[r % 3:] + LIVE_VARIANTS[:r % 3]
+        for variant in order:
+            _progress(f"round {r + 1}/{rounds}: live {variant}")
+            runs[variant].append(measure(cycles, mode, variant))
+    load1 = os.getloadavg()
+
+    def med(variant: str, *keys: str) -> float:
+        vals = []
+        for res in runs[variant]:
+            v = res
+            for k in keys:
+                v = v[k]
+            vals.append(v)
+        return float(np.median(vals))
+
+    summary = {}
+    for v in LIVE_VARIANTS:
+        summary[v] = {
+            "period_jitter_ms_p50": med(v, "period_jitter_ms", "p50"),
+            "period_jitter_ms_p99": med(v, "period_jitter_ms", "p99"),
+            "period_jitter_ms_max": med(v, "period_jitter_ms", "max"),
+            "lateness_ms_max": med(v, "lateness_ms", "max"),
+            "missed_cycles_total": int(sum(res["missed_cycles"] for res in runs[v])),
+            "p99_per_round": [round(res["period_jitter_ms"]["p99"], 3) for res in runs[v]],
+            "live": [res.get("live") for res in runs[v]],
+        }
+    base = summary["none"]["period_jitter_ms_p99"]
+    ratios = {v: round(summary[v]["period_jitter_ms_p99"] / base, 3) for v in ("client", "stalled")}
+    per_round = {v: [round(a["period_jitter_ms"]["p99"] / b["period_jitter_ms"]["p99"], 3)
+                     for a, b in zip(runs[v], runs["none"], strict=True)] for v in ("client", "stalled")}
+    return {
+        "machine": runs["none"][0]["machine"],
+        "mode": mode,
+        "cycles_per_run": cycles,
+        "rounds": rounds,
+        "variants": summary,
+        "p99_jitter_ratio_to_none": ratios,
+        "p99_jitter_ratio_per_round": per_round,
+        "load_average_before_after": [round(load0[0], 2), round(load1[0], 2)],
+        "target": "p99 jitter ratio client/none <= 1.2; no missed cycle with a stalled viewer",
+        "target_met": ratios["client"] <= 1.2 and summary["stalled"]["missed_cycles_total"] == 0,
+    }
+
+
+def measure(cycles: int, mode: str, live: str | None = None) -> dict:
+    """One hil run of ``cycles`` periods in real time; ``live``: None/"none", "client" or "stalled"."""
     from cdprctl.runlog import read_messages
     from cdprctl.runner import experiment
+    from cdprctl.runner.loop import StopRequest
     from cdprctl.settings import config
     from cdprctl_adapters.canopen.bus import frame_bits
 
-    cfg = config.build(adapter="hil", realtime=True).with_adapter_settings("hil", {"mode": args.mode})
+    cfg = config.build(adapter="hil", realtime=True).with_adapter_settings("hil", {"mode": mode})
     dt = cfg.task.dt_s
     cfg.task.stop.threshold = 1e-12  # never converges: the run lasts --cycles periods
-    cfg.task.stop.timeout_s = (args.cycles - 0.5) * dt
+    cfg.task.stop.timeout_s = (cycles - 0.5) * dt
     stamps: list[float] = []
 
     def on_step(k: int, t: float, err: float) -> None:
         stamps.append(time.perf_counter())
         if (k + 1) % PROGRESS_EVERY == 0:  # one short line per 5 s of run: negligible next to a 50 ms period
-            _progress(f"cycle {k + 1}/{args.cycles}")
+            _progress(f"cycle {k + 1}/{cycles}")
 
+    server = viewer = None
+    sinks = []
+    if live in ("client", "stalled"):
+        from cdprctl.live import LiveServer
+
+        server = LiveServer("127.0.0.1:0", StopRequest())
+        sinks = [server.sink]
+        viewer = subprocess.Popen([sys.executable, __file__, "--viewer", server.url,
+                                   "read" if live == "client" else "stall"])
     load0 = os.getloadavg()
-    _progress(f"{args.cycles} control periods at {1 / dt:g} Hz in real time (about {args.cycles * dt:.0f} s), "
-              f"mode {args.mode}")
-    with tempfile.TemporaryDirectory() as tmp:
-        out = experiment.run_experiment(cfg, Path(tmp) / "run", on_step=on_step)
-        if out.metrics["status"] == "timeout":
-            _progress("run ended by its timeout, as intended (the stop threshold is out of reach); reading the log")
-        else:
-            _progress(f"run ended early: {out.metrics['status']} ({out.metrics['stop_reason']}); reading the log")
-        msgs = read_messages(out.log_path)
+    _progress(f"{cycles} control periods at {1 / dt:g} Hz in real time (about {cycles * dt:.0f} s), "
+              f"mode {mode}, live {live or 'none'}")
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            out = experiment.run_experiment(cfg, Path(tmp) / "run", on_step=on_step, log_sinks=sinks)
+            if out.metrics["status"] == "timeout":
+                _progress("run ended by its timeout, as intended (the stop threshold is out of reach); reading the log")
+            else:
+                _progress(f"run ended early: {out.metrics['status']} ({out.metrics['stop_reason']}); reading the log")
+            msgs = read_messages(out.log_path)
+    finally:
+        live_stats = server.close() if server is not None else None
+        if viewer is not None:
+            viewer.terminate()
+            viewer.wait(10)
     load1 = os.getloadavg()
 
     w = np.array(stamps)
@@ -82,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                    f"Python {platform.python_version()}",
-        "mode": args.mode,
+        "mode": mode,
+        "live": live or "none",
         "cycles": n,
         "status": out.metrics["status"],
         "period_jitter_ms": {"p50": float(np.percentile(jitter_ms, 50)), "p99": float(np.percentile(jitter_ms, 99)),
@@ -94,14 +195,54 @@ def main(argv: list[str] | None = None) -> int:
         "frames_per_cycle_by_kind": {k: round(v / (n - 1), 2) for k, v in sorted(kinds.items())},
         "bus_load_at_1Mbit_percent": round(100 * bits / span / 1e6, 2),
         "load_average_before_after": [round(load0[0], 2), round(load1[0], 2)],
-        "target": "p99 jitter <= 2 ms, no missed cycle",
     }
-    result["target_met"] = result["period_jitter_ms"]["p99"] <= 2.0 and missed == 0
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json is not None:
-        args.json.write_text(text + "\n")
-    return 0
+    if live_stats is not None:
+        result["live"] = {"variant": live, "published": live_stats.published, "dropped": live_stats.dropped,
+                          "throttled": live_stats.throttled, "unsubscribed": live_stats.unsubscribed}
+    return result
+
+
+def _viewer(url: str, how: str) -> int:
+    """A viewer process: subscribe to every advertised topic, then read everything (``read``) or nothing (``stall``).
+
+    Speaks the Foxglove WebSocket protocol directly (``websockets``); the
+    server starts with the run's first message, so it retries until then.
+    """
+    import socket
+
+    from websockets.sync.client import connect
+
+    host, port = url.removeprefix("ws://").rsplit(":", 1)
+    deadline = time.monotonic() + 30
+    while True:
+        sock = socket.socket()
+        if how == "stall":
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        try:
+            sock.connect((host, int(port)))
+            break
+        except ConnectionRefusedError:
+            sock.close()
+            if time.monotonic() > deadline:
+                return 1
+            time.sleep(0.05)
+    with connect(url, sock=sock, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], max_size=None,
+                 ping_interval=None) as ws:
+        subscribed: set[int] = set()
+        quiet_until = time.monotonic() + 1.0  # subscribe to what is advertised in the first second
+        while True:
+            try:
+                frame = ws.recv(timeout=0.2 if time.monotonic() < quiet_until else None)
+            except TimeoutError:
+                if how == "stall" and time.monotonic() >= quiet_until:
+                    time.sleep(3600)  # never read again; the parent terminates this process
+                continue
+            if isinstance(frame, str):
+                msg = json.loads(frame)
+                if msg.get("op") == "advertise":
+                    new = [c["id"] for c in msg["channels"] if c["id"] not in subscribed]
+                    subscribed.update(new)
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": i} for i in new]}))
 
 
 PROGRESS_EVERY = 100  # control periods between progress lines

@@ -29,7 +29,7 @@ from . import run as run_cli
 from . import vision as vision_cli
 from . import workspace as workspace_cli
 from . import sweep as sweep_cli
-from .options import typer_factory
+from .options import fill_optional_values, typer_factory
 from .signals import handle_signals
 
 try:  # recent typer vendors click as typer._click; older releases use click itself
@@ -106,7 +106,7 @@ def _fail(message: str, code: int, exc: BaseException | None = None) -> int:
 
 def run_app(argv: Sequence[str] | None = None) -> int:
     """Run the CLI on ``argv`` (default ``sys.argv[1:]``) and return the exit code; never raises."""
-    args = list(sys.argv[1:] if argv is None else argv)
+    args = fill_optional_values(list(sys.argv[1:] if argv is None else argv))
     try:
         with handle_signals():  # the one place that handles SIGINT, SIGTERM and SIGHUP
             rv = app(args=args, prog_name=PROG, standalone_mode=False)

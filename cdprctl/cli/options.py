@@ -155,6 +155,36 @@ JsonOpt = Annotated[
     typer.Option("--json", help="Print the metrics.json document instead of the summary."),
 ]
 
+#: Where ``--live`` given without a value listens (kept equal to cdprctl.live.DEFAULT_ADDRESS, which a test checks).
+LIVE_DEFAULT_ADDRESS = "127.0.0.1:8765"
+#: Options whose value may be left out (the typer parser cannot): :func:`fill_optional_values` puts in the default.
+OPTIONAL_VALUES: dict[str, str] = {"--live": LIVE_DEFAULT_ADDRESS}
+
+LiveOpt = Annotated[
+    str | None,
+    typer.Option("--live", metavar="[HOST:PORT]",
+                 help="Serve the run's log topics live to the Foxglove app (WebSocket) with a stop service "
+                      f"that ends the run as Ctrl-C does. Without a value: {LIVE_DEFAULT_ADDRESS}; port 0 picks "
+                      "a free one. Needs the extra [live] (pip install -e \".[live]\")."),
+]
+
+
+def fill_optional_values(args: list[str]) -> list[str]:
+    """``args`` with the default value put after each :data:`OPTIONAL_VALUES` option given without one.
+
+    An option is without a value when it is last or followed by another
+    option (``--live --yes``); ``--live=HOST:PORT`` and ``--live HOST:PORT``
+    pass unchanged, and nothing after ``--`` is touched.
+    """
+    out: list[str] = []
+    for i, arg in enumerate(args):
+        if arg == "--":
+            return out + args[i:]
+        out.append(arg)
+        if arg in OPTIONAL_VALUES and (i + 1 == len(args) or args[i + 1].startswith("-")):
+            out.append(OPTIONAL_VALUES[arg])
+    return out
+
 # ----------------------------------------------------------- profile helpers
 
 ProfileKindOpt = Annotated[

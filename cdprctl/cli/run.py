@@ -15,6 +15,7 @@ from .options import (
     ControllerOpt,
     ForceOpt,
     JsonOpt,
+    LiveOpt,
     OutOpt,
     PerturbationOpt,
     RealtimeOpt,
@@ -44,15 +45,18 @@ def run(
     yes: YesOpt = False,
     json_: JsonOpt = False,
     render: RenderOpt = False,
+    live: LiveOpt = None,
 ) -> None:
     """Run one experiment; write log.mcap, metrics.json and config.yaml to its run folder.
 
     Exit code 0 when the run converged, 1 on timeout or safety stop, 2 on bad
     input (nothing is written then), 130 when interrupted (the folder is
-    written up to the interruption). With --config, only --out, --force,
-    --realtime, --yes and --json may be given.
+    written up to the interruption) by a signal or by the live view's stop
+    service. With --config, only --out, --force, --realtime, --yes, --json
+    and --live may be given.
     """
     from ..errors import InputError
+    from ..live import check_live, serve_live
     from ..runner.experiment import prepare_out_dir, run_experiment
     from ..settings.config import build, load_run_config
 
@@ -70,15 +74,16 @@ def run(
         values = {name: DEFAULTS[name] if value is None else value for name, value in given.items()}
         cfg = build(**values, realtime=realtime)
     cfg = apply_render(cfg, render)
+    check_live(live)
     _check_workspace(cfg, yes)
 
     # fixed before the run, so an interruption can still say where the folder is
     out_dir = prepare_out_dir(cfg, out, force)
     _confirm_motion(cfg, yes)
     try:
-        with stop_request() as stop:
+        with stop_request() as stop, serve_live(live, stop) as view:
             outcome = run_experiment(cfg, out_dir, force=force, on_step=_progress() if not json_ else None,
-                                     stop=stop)
+                                     stop=stop, log_sinks=[view.sink] if view is not None else ())
     except KeyboardInterrupt:
         _clear_progress()
         if (out_dir / "config.yaml").exists():

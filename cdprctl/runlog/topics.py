@@ -2,8 +2,8 @@
 
 A :class:`Topic` stamps a message with its log time, gives it the channel's
 next sequence number (1, 2, 3…; MCAP reads 0 as "not numbered"), serialises it once with ``orjson`` and hands the bytes
-to every attached :class:`Sink` (the MCAP file; later also a WebSocket
-server). The typed topics (:class:`ControlTopic`, :class:`TruthTopic`,
+to every attached :class:`Sink` (the MCAP file, and a live view's
+:class:`~cdprctl.live.sink.LiveSink`). The typed topics (:class:`ControlTopic`, :class:`TruthTopic`,
 :class:`EstimateTopic`, :class:`TransformsTopic`, :class:`LogTopic`) only
 build their message dict and call :meth:`Topic.publish_ns`.
 

@@ -16,12 +16,12 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Sequence
 
 from .. import adapter
 from ..durable import atomic_output
 from ..errors import InputError
-from ..runlog import RunLog
+from ..runlog import RunLog, Sink
 from ..settings.config import RunConfig
 from .loop import LoopResult, StopRequest, run_loop
 from .metrics import run_metrics
@@ -177,13 +177,15 @@ def clear_run_folder(out_dir: Path) -> None:
 
 def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = False,
                    on_step: Callable[[int, float, float], None] | None = None,
-                   stop: StopRequest | None = None) -> RunOutcome:
+                   stop: StopRequest | None = None, log_sinks: Sequence[Sink] = ()) -> RunOutcome:
     """Run ``cfg`` and write its run folder; returns the outcome (raises KeyboardInterrupt after writing it).
 
     ``stop``, once set (the CLI's entry point sets it on SIGINT, SIGTERM and
-    SIGHUP; a sweep's parent sets its workers'), ends the run with a safe
-    stop: the folder is still written in full, then KeyboardInterrupt is
-    raised. The run folder is locked while the run writes it.
+    SIGHUP; a sweep's parent sets its workers'; a live view's stop service),
+    ends the run with a safe stop: the folder is still written in full, then
+    KeyboardInterrupt is raised. The run folder is locked while the run
+    writes it. ``log_sinks`` receive every message of the run log as well as
+    the file (a live view, :mod:`cdprctl.live`).
     """
     out_dir = prepare_out_dir(cfg, out, force)
     stop = stop if stop is not None else StopRequest()
@@ -197,6 +199,8 @@ def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = Fal
                         flush_interval_s=0.5 if backend.clock.paced else None, durable=log_is_durable(cfg),
                         metadata={"controller": cfg.controller, "perturbation": cfg.perturbation.name,
                                   "seed": str(cfg.seed), "adapter": cfg.adapter}) as log:
+                for sink in log_sinks:
+                    log.attach_sink(sink)
                 backend.attach_log(log)
                 result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
             metrics = run_metrics(
