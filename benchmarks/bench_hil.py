@@ -86,14 +86,16 @@ def compare_live(cycles: int, mode: str, rounds: int) -> dict:
             runs[variant].append(measure(cycles, mode, variant))
     load1 = os.getloadavg()
 
+    measured = {v: [res for res in runs[v] if "period_jitter_ms" in res] for v in LIVE_VARIANTS}
+
     def med(variant: str, *keys: str) -> float:
         vals = []
-        for res in runs[variant]:
+        for res in measured[variant]:
             v = res
             for k in keys:
                 v = v[k]
             vals.append(v)
-        return float(np.median(vals))
+        return float(np.median(vals)) if vals else float("nan")
 
     summary = {}
     for v in LIVE_VARIANTS:
@@ -102,26 +104,69 @@ def compare_live(cycles: int, mode: str, rounds: int) -> dict:
             "period_jitter_ms_p99": med(v, "period_jitter_ms", "p99"),
             "period_jitter_ms_max": med(v, "period_jitter_ms", "max"),
             "lateness_ms_max": med(v, "lateness_ms", "max"),
-            "missed_cycles_total": int(sum(res["missed_cycles"] for res in runs[v])),
-            "p99_per_round": [round(res["period_jitter_ms"]["p99"], 3) for res in runs[v]],
+            "missed_cycles_total": int(sum(res["missed_cycles"] for res in measured[v])),
+            "cycles_total": int(sum(res["cycles"] for res in runs[v])),
+            "p99_per_round": [round(res["period_jitter_ms"]["p99"], 3) if "period_jitter_ms" in res else None
+                              for res in runs[v]],
+            "ended_early": [f"round {i + 1}: {res['status']} ({res['stop_reason']})"
+                            for i, res in enumerate(runs[v]) if res["status"] != "timeout"],
             "live": [res.get("live") for res in runs[v]],
         }
+    _progress("control-thread cost of the live sink: unpaced simulated runs with and without it")
+    cost = live_cost_us()
     base = summary["none"]["period_jitter_ms_p99"]
     ratios = {v: round(summary[v]["period_jitter_ms_p99"] / base, 3) for v in ("client", "stalled")}
     per_round = {v: [round(a["period_jitter_ms"]["p99"] / b["period_jitter_ms"]["p99"], 3)
+                     if "period_jitter_ms" in a and "period_jitter_ms" in b else None
                      for a, b in zip(runs[v], runs["none"], strict=True)] for v in ("client", "stalled")}
     return {
-        "machine": runs["none"][0]["machine"],
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+                   f"Python {platform.python_version()}",
         "mode": mode,
         "cycles_per_run": cycles,
         "rounds": rounds,
         "variants": summary,
         "p99_jitter_ratio_to_none": ratios,
         "p99_jitter_ratio_per_round": per_round,
+        "live_sink_cost_per_message": cost,
         "load_average_before_after": [round(load0[0], 2), round(load1[0], 2)],
         "target": "p99 jitter ratio client/none <= 1.2; no missed cycle with a stalled viewer",
         "target_met": ratios["client"] <= 1.2 and summary["stalled"]["missed_cycles_total"] == 0,
     }
+
+
+def live_cost_us(n: int = 20000, repeat: int = 7) -> dict:
+    """What the live sink costs the control thread per message (µs, best of ``repeat`` × ``n`` calls).
+
+    ``add_message`` with a control-step payload (the bytes of one
+    ``/cdpr/control`` message), on a channel with a subscriber (queued) and
+    without (skipped); the publisher thread runs meanwhile and publishes into
+    nothing, as with a server and no SDK cost. A step logs 5 messages
+    (``/cdpr/estimate``, ``/sim/truth``, ``/tf``, ``/cdpr/control`` and about
+    34 ``/can/frames`` on hil, thinned before the queue).
+    """
+    import timeit
+
+    from cdprctl.live import LiveSink
+
+    payload = json.dumps({"t": 1.0, "s": [0.1] * 6, "s_star": [0.1] * 6, "error": [0.1] * 6, "gain": 0.4,
+                          "camera_velocity_cmd": [0.1] * 6, "cable_velocity_cmd": [0.1] * 8,
+                          "tag_center_px": [320.0, 240.0], "clipped": False, "holding": False}).encode()
+    out = {}
+    for name, subscribed in (("queued_us", True), ("unsubscribed_us", False)):
+        sink = LiveSink(lambda *_: None, queue_size=n + 1)
+        ch = sink.add_channel("/cdpr/control", "cdprctl.Control", b"{}")
+        if subscribed:
+            sink.subscribe(ch)
+        add = sink.add_message
+        def calls(add=add, ch=ch) -> None:  # noqa: ANN001
+            for i in range(n):
+                add(ch, i, payload, i, i)
+
+        best = min(timeit.repeat(calls, number=1, repeat=repeat))
+        sink.close()
+        out[name] = round(best / n * 1e6, 3)
+    return out
 
 
 def measure(cycles: int, mode: str, live: str | None = None) -> dict:
@@ -172,6 +217,9 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
 
     w = np.array(stamps)
     n = len(w)
+    if n < 3:  # ended (a safety stop on a stalled machine) before there was anything to measure
+        return {"live": live or "none", "cycles": n, "status": out.metrics["status"],
+                "stop_reason": out.metrics["stop_reason"]}
     jitter_ms = np.abs(np.diff(w) - dt) * 1e3
     late_ms = ((w - w[0]) - np.arange(n) * dt) * 1e3
     missed = int(np.sum(late_ms > dt * 1e3))
@@ -186,6 +234,7 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
         "live": live or "none",
         "cycles": n,
         "status": out.metrics["status"],
+        "stop_reason": out.metrics["stop_reason"],
         "period_jitter_ms": {"p50": float(np.percentile(jitter_ms, 50)), "p99": float(np.percentile(jitter_ms, 99)),
                              "max": float(jitter_ms.max())},
         "lateness_ms": {"p50": float(np.percentile(late_ms, 50)), "p99": float(np.percentile(late_ms, 99)),
@@ -210,6 +259,7 @@ def _viewer(url: str, how: str) -> int:
     """
     import socket
 
+    from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
     host, port = url.removeprefix("ws://").rsplit(":", 1)
@@ -226,16 +276,24 @@ def _viewer(url: str, how: str) -> int:
             if time.monotonic() > deadline:
                 return 1
             time.sleep(0.05)
-    with connect(url, sock=sock, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], max_size=None,
-                 ping_interval=None) as ws:
+    try:
+        _view(connect(url, sock=sock, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], max_size=None,
+                      ping_interval=None), how)
+    except ConnectionClosed:  # the run ended and its server went away
+        pass
+    return 0
+
+
+def _view(connection: object, how: str) -> None:
+    with connection as ws:  # type: ignore[attr-defined]
         subscribed: set[int] = set()
-        quiet_until = time.monotonic() + 1.0  # subscribe to what is advertised in the first second
+        settled = time.monotonic() + 1.0  # a stalled viewer subscribes to what is advertised in its first second
         while True:
+            if how == "stall" and time.monotonic() >= settled:
+                time.sleep(3600)  # never read again (websockets stops reading at 16 queued frames); terminated
             try:
-                frame = ws.recv(timeout=0.2 if time.monotonic() < quiet_until else None)
+                frame = ws.recv(timeout=0.2)
             except TimeoutError:
-                if how == "stall" and time.monotonic() >= quiet_until:
-                    time.sleep(3600)  # never read again; the parent terminates this process
                 continue
             if isinstance(frame, str):
                 msg = json.loads(frame)

@@ -48,7 +48,8 @@ def _log_messages(path: Path, topic: str) -> dict[int, bytes]:
 # ---------------------------------------------------------------- the command, end to end
 
 
-def test_run_live_serves_the_log_topics_and_the_stop_service_ends_it_as_ctrl_c(tmp_path):
+@pytest.mark.parametrize("adapter", ["sim", "hil"])
+def test_run_live_serves_the_log_topics_and_the_stop_service_ends_it_as_ctrl_c(tmp_path, adapter):
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [
@@ -63,6 +64,8 @@ def test_run_live_serves_the_log_topics_and_the_stop_service_ends_it_as_ctrl_c(t
             str(out),
             "--live",
             "127.0.0.1:0",
+            "--adapter",
+            adapter,
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -83,6 +86,8 @@ def test_run_live_serves_the_log_topics_and_the_stop_service_ends_it_as_ctrl_c(t
             "/log": "foxglove.Log",
             "/sim/truth": "cdprctl.Truth",
         }
+        if adapter == "hil":
+            topics["/can/frames"] = "cdprctl.CanFrame"
         client.wait_for(lambda: set(topics) <= set(client.channels), 30, "the log's channels")
         for topic, schema in topics.items():
             ch = client.channels[topic]
@@ -116,7 +121,9 @@ def test_run_live_serves_the_log_topics_and_the_stop_service_ends_it_as_ctrl_c(t
         schemas = {c.topic: s.data for s, c, _ in make_reader(f).iter_messages(topics=["/cdpr/control"])}
     assert json.loads(client.channels["/cdpr/control"]["schema"]) == json.loads(schemas["/cdpr/control"])
     logs = read_messages(out / "log.mcap")["/log"]
-    assert logs[-1]["message"] == f"stop: aborted: interrupted by {STOP_REASON}"
+    assert f"stop: aborted: interrupted by {STOP_REASON}" in [m["message"] for m in logs[-2:]]
+    if adapter == "hil":  # the drives' safe stop, as after Ctrl-C
+        assert any(m["name"] == "canopen" and m["message"].startswith("safe stop") for m in logs)
 
 
 def test_live_without_the_sdk_is_a_one_line_error_naming_the_extra(tmp_path, monkeypatch, capsys):
@@ -225,19 +232,23 @@ def test_only_subscribed_channels_are_queued_and_tf_is_resent_to_a_new_subscribe
 
 
 def test_can_frames_are_thinned_to_their_rate_by_log_time():
+    """hil's traffic: a burst of 34 frames within 2 ms every 50 ms; 100 frames/s of it get through, in every burst."""
     rec = _Recorder()
     sink = LiveSink(rec, queue_size=4096, interval_s=0.001, subscribed_only=False, throttle_hz={"/can/frames": 100.0})
     can = sink.add_channel("/can/frames", "cdprctl.CanFrame", b"{}")
     other = sink.add_channel("/log", "foxglove.Log", b"{}")
-    times = np.arange(0, 1_000_000_000, 1_000_000)  # 1000 frames over 1 s
+    ms = 1_000_000
+    times = [k * 50 * ms + j * ms // 17 for k in range(40) for j in range(34)]  # 2 s
     for i, t in enumerate(times):
-        sink.add_message(can, int(t), b"f", int(t), i + 1)
-        sink.add_message(other, int(t), b"l", int(t), i + 1)
+        sink.add_message(can, t, b"f", t, i + 1)
+        sink.add_message(other, t, b"l", t, i + 1)
     stats = sink.close()
-    got_can = [t for i, t, _ in rec.got if i == can]
-    assert len(got_can) == 100 and np.all(np.diff(got_can) >= 10_000_000)
-    assert sum(1 for i, _, _ in rec.got if i == other) == 1000
-    assert stats.throttled == 900
+    got = [t for i, t, _ in rec.got if i == can]
+    per_burst = np.bincount(np.array(got) // (50 * ms), minlength=40)
+    # the bucket starts full (10 frames), then refills 5 frames per 50 ms: 10 + 39 * 5
+    assert len(got) == 205 and per_burst[0] == 10 and set(per_burst[1:]) == {5}
+    assert sum(1 for i, _, _ in rec.got if i == other) == len(times)  # other topics are not thinned
+    assert stats.throttled == len(times) - 205
 
 
 def test_a_viewer_that_never_returns_does_not_slow_the_run_loop(tmp_path):

@@ -5,7 +5,8 @@
 every message the MCAP file receives, as the same serialised bytes. On the
 publishing (control-loop) thread it only does what costs nothing: it skips
 messages of channels no viewer subscribes to, thins throttled channels
-(``/can/frames``) by log time, and appends to a bounded queue that drops its
+(``/can/frames``) to a rate in log time (a token bucket that lets a
+period's burst through), and appends to a bounded queue that drops its
 oldest entry when full (counted in :attr:`LiveStats.dropped`). A publisher
 thread empties the queue every ``interval_s`` and hands each message to
 ``publish``; a slow ``publish`` (a stalled viewer) only makes the queue drop,
@@ -51,16 +52,34 @@ class LiveStats:
     errors: int = 0
 
 
+#: A throttled topic may send this many seconds' worth of messages at once (CAN frames come in bursts, one per period).
+THROTTLE_BURST_S = 0.1
+
+
 class _Channel:
-    __slots__ = ("first", "latched", "min_interval_ns", "next_ns", "subscribers", "topic")
+    __slots__ = ("capacity", "first", "last_ns", "latched", "rate_per_ns", "subscribers", "tokens", "topic")
 
     def __init__(self, topic: str, throttle_hz: float | None) -> None:
         self.topic = topic
         self.subscribers = 0
-        self.min_interval_ns = round(1e9 / throttle_hz) if throttle_hz else 0
-        self.next_ns = -1
+        # a token bucket in log time: ``throttle_hz`` tokens per second, at most THROTTLE_BURST_S of them saved
+        self.rate_per_ns = throttle_hz / 1e9 if throttle_hz else 0.0
+        self.capacity = max(1.0, throttle_hz * THROTTLE_BURST_S) if throttle_hz else 0.0
+        self.tokens = self.capacity
+        self.last_ns: int | None = None
         self.latched = topic in LATCHED_TOPICS
         self.first: tuple[int, bytes] | None = None
+
+    def take_token(self, log_time: int) -> bool:
+        """Whether a throttled message at ``log_time`` may go (spends a token)."""
+        if self.last_ns is not None and log_time > self.last_ns:
+            self.tokens = min(self.capacity, self.tokens + (log_time - self.last_ns) * self.rate_per_ns)
+        if self.last_ns is None or log_time > self.last_ns:
+            self.last_ns = log_time
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
 
 
 class LiveSink:
@@ -79,7 +98,8 @@ class LiveSink:
     :param interval_s: how often the publisher thread empties the queue; the
         loop itself never signals it, so a message costs the control thread one
         append under an uncontended lock.
-    :param throttle_hz: per-topic highest rate in messages per second of log time.
+    :param throttle_hz: per-topic highest mean rate in messages per second of log time
+        (bursts of up to ``THROTTLE_BURST_S`` of it pass at once).
     :param subscribed_only: queue only channels with a subscriber
         (:meth:`subscribe`); False queues everything (the tests' fake viewer).
     """
@@ -136,11 +156,9 @@ class LiveSink:
         if self._subscribed_only and not ch.subscribers:
             stats.unsubscribed += 1
             return
-        if ch.min_interval_ns:
-            if log_time < ch.next_ns:
-                stats.throttled += 1
-                return
-            ch.next_ns = log_time + ch.min_interval_ns
+        if ch.rate_per_ns and not ch.take_token(log_time):
+            stats.throttled += 1
+            return
         with self._lock:
             self._push(channel_id, log_time, data)
 
