@@ -174,6 +174,7 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     from cdprctl.runlog import read_messages
     from cdprctl.runner import experiment
     from cdprctl.runner.loop import StopRequest
+    from cdprctl.runner.progress import Progress
     from cdprctl.settings import config
     from cdprctl_adapters.canopen.bus import frame_bits
 
@@ -183,10 +184,10 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     cfg.task.stop.timeout_s = (cycles - 0.5) * dt
     stamps: list[float] = []
 
-    def on_step(k: int, t: float, err: float) -> None:
+    def on_step(p: Progress) -> None:
         stamps.append(time.perf_counter())
-        if (k + 1) % PROGRESS_EVERY == 0:  # one short line per 5 s of run: negligible next to a 50 ms period
-            _progress(f"cycle {k + 1}/{cycles}")
+        if (p.k + 1) % PROGRESS_EVERY == 0:  # one short line per 5 s of run: negligible next to a 50 ms period
+            _progress(f"cycle {p.k + 1}/{cycles}")
 
     server = viewer = None
     sinks = []

@@ -263,7 +263,7 @@ def test_a_viewer_that_never_returns_does_not_slow_the_run_loop(tmp_path):
     stamps: list[float] = []
     try:
         out = experiment.run_experiment(
-            cfg, tmp_path / "run", log_sinks=[sink], on_step=lambda k, t, e: stamps.append(time.perf_counter())
+            cfg, tmp_path / "run", log_sinks=[sink], on_step=lambda p: stamps.append(time.perf_counter())
         )
     finally:
         rec.release.set()

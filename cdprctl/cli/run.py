@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 
@@ -26,6 +26,7 @@ from .options import (
     fmt_number,
 )
 from .signals import stop_request
+from .status import StatusLine
 from .vision import RenderOpt, apply_render
 
 EXIT_CODES = {"converged": 0, "timeout": 1, "aborted": 1}
@@ -46,14 +47,19 @@ def run(
     json_: JsonOpt = False,
     render: RenderOpt = False,
     live: LiveOpt = None,
+    goto_start: Annotated[bool, typer.Option(
+        "--goto-start", help="First move the platform to the task's initial pose, as 'cdprctl hw goto --pose "
+                             "initial' does (plan shown, checked, confirmed on hardware), then run.")] = False,
 ) -> None:
     """Run one experiment; write log.mcap, metrics.json and config.yaml to its run folder.
 
     Exit code 0 when the run converged, 1 on timeout or safety stop, 2 on bad
     input (nothing is written then), 130 when interrupted (the folder is
     written up to the interruption) by a signal or by the live view's stop
-    service. With --config, only --out, --force, --realtime, --yes, --json
-    and --live may be given.
+    service. With --config, only --out, --force, --realtime, --yes, --json,
+    --live and --goto-start may be given. With --goto-start a move that does
+    not reach the initial pose ends the command (exit 1) before the run; the
+    move is not logged.
     """
     from ..errors import InputError
     from ..live import check_live, serve_live
@@ -79,17 +85,22 @@ def run(
 
     # fixed before the run, so an interruption can still say where the folder is
     out_dir = prepare_out_dir(cfg, out, force)
+    if goto_start:
+        _goto_start(cfg, yes)
     _confirm_motion(cfg, yes)
+    status = StatusLine.for_terminal() if not json_ else None
     try:
         with stop_request() as stop, serve_live(live, stop) as view:
-            outcome = run_experiment(cfg, out_dir, force=force, on_step=_progress() if not json_ else None,
-                                     stop=stop, log_sinks=[view.sink] if view is not None else ())
+            outcome = run_experiment(cfg, out_dir, force=force, on_step=status, stop=stop,
+                                     log_sinks=[view.sink] if view is not None else ())
     except KeyboardInterrupt:
-        _clear_progress()
+        if status is not None:
+            status.clear()
         if (out_dir / "config.yaml").exists():
             sys.stderr.write(f"cdprctl: interrupted; the run folder holds the run up to then: {out_dir}\n")
         raise
-    _clear_progress()
+    if status is not None:
+        status.clear()
 
     if json_:
         typer.echo((outcome.out_dir / "metrics.json").read_text(encoding="utf-8"), nl=False)
@@ -102,30 +113,30 @@ def run(
 
 # ---------------------------------------------------------------- output
 
-_progress_shown = False
+def _goto_start(cfg: Any, yes: bool) -> None:
+    """Move to the task's initial pose (``hw goto --pose initial``); exit 1 if it does not get there."""
+    from ..runner.moves import pose_error
+    from ..runner.session import prepare_goto, run_move
+    from .hw import show_plan
 
-
-def _progress():
-    """A one-line progress display on an interactive stderr, else nothing."""
-    if not sys.stderr.isatty():
-        return None
-
-    def show(k: int, t: float, err: float) -> None:
-        global _progress_shown
-        if k % 10 == 0:
-            _progress_shown = True
-            sys.stderr.write(f"\r  iteration {k:5d}  t = {t:7.2f} s  ||e|| = {err:.4g}   ")
-            sys.stderr.flush()
-
-    return show
-
-
-def _clear_progress() -> None:
-    global _progress_shown
-    if _progress_shown:
-        sys.stderr.write("\r" + " " * 60 + "\r")
-        sys.stderr.flush()
-        _progress_shown = False
+    prep = prepare_goto(cfg, "initial")
+    show_plan(cfg, prep, yes)
+    status = StatusLine.for_terminal()
+    try:
+        with stop_request() as stop:
+            result = run_move(prep, stop=stop, on_step=status)
+    finally:
+        if status is not None:
+            status.clear()
+    if result.interrupted:
+        raise KeyboardInterrupt
+    if result.status != "done":
+        typer.echo(f"cdprctl: --goto-start did not reach the initial pose: {result.status} ({result.stop_reason}); "
+                   "the run is not started", err=True)
+        raise typer.Exit(1)
+    seen = (f"; the camera sees it {pose_error(result.camera_bTp, prep.plan.target)[0] * 1000:.1f} mm away"
+            if result.camera_bTp is not None else "")
+    typer.echo(f"at the initial pose: {result.stop_reason}{seen}", err=True)
 
 
 def _confirm_motion(cfg: Any, yes: bool) -> None:
