@@ -15,6 +15,7 @@ from .options import (
     ControllerOpt,
     ForceOpt,
     JsonOpt,
+    LiveOpt,
     OutOpt,
     PerturbationOpt,
     RealtimeOpt,
@@ -45,6 +46,7 @@ def run(
     yes: YesOpt = False,
     json_: JsonOpt = False,
     render: RenderOpt = False,
+    live: LiveOpt = None,
     goto_start: Annotated[bool, typer.Option(
         "--goto-start", help="First move the platform to the task's initial pose, as 'cdprctl hw goto --pose "
                              "initial' does (plan shown, checked, confirmed on hardware), then run.")] = False,
@@ -53,12 +55,14 @@ def run(
 
     Exit code 0 when the run converged, 1 on timeout or safety stop, 2 on bad
     input (nothing is written then), 130 when interrupted (the folder is
-    written up to the interruption). With --config, only --out, --force,
-    --realtime, --yes, --json and --goto-start may be given. With
-    --goto-start a move that does not reach the initial pose ends the command
-    (exit 1) before the run; the move is not logged.
+    written up to the interruption) by a signal or by the live view's stop
+    service. With --config, only --out, --force, --realtime, --yes, --json,
+    --live and --goto-start may be given. With --goto-start a move that does
+    not reach the initial pose ends the command (exit 1) before the run; the
+    move is not logged.
     """
     from ..errors import InputError
+    from ..live import check_live, serve_live
     from ..runner.experiment import prepare_out_dir, run_experiment
     from ..settings.config import build, load_run_config
 
@@ -76,6 +80,7 @@ def run(
         values = {name: DEFAULTS[name] if value is None else value for name, value in given.items()}
         cfg = build(**values, realtime=realtime)
     cfg = apply_render(cfg, render)
+    check_live(live)
     _check_workspace(cfg, yes)
 
     # fixed before the run, so an interruption can still say where the folder is
@@ -85,8 +90,9 @@ def run(
     _confirm_motion(cfg, yes)
     status = StatusLine.for_terminal() if not json_ else None
     try:
-        with stop_request() as stop:
-            outcome = run_experiment(cfg, out_dir, force=force, on_step=status, stop=stop)
+        with stop_request() as stop, serve_live(live, stop) as view:
+            outcome = run_experiment(cfg, out_dir, force=force, on_step=status, stop=stop,
+                                     log_sinks=[view.sink] if view is not None else ())
     except KeyboardInterrupt:
         if status is not None:
             status.clear()
