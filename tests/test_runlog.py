@@ -81,6 +81,8 @@ def test_header_channels_schemas_and_encodings(run_file):
         "/cdpr/control": "cdprctl.Control",
         "/sim/truth": "cdprctl.Truth",
         "/cdpr/estimate": "cdprctl.Estimate",
+        "/cdpr/winches": "cdprctl.Winches",
+        "/camera/tag": "cdprctl.TagMeasurement",
         "/tf": "foxglove.FrameTransforms",
         "/log": "foxglove.Log",
     }
@@ -245,7 +247,8 @@ def test_no_run_metadata_when_not_given(tmp_path):
         names = [m.name for m in make_reader(f).iter_metadata()]
     assert names == ["cdprctl.config"]
     assert read_messages(path) == {t: [] for t in
-                                   ["/cdpr/control", "/sim/truth", "/cdpr/estimate", "/tf", "/log"]}
+                                   ["/cdpr/control", "/sim/truth", "/cdpr/estimate", "/cdpr/winches", "/camera/tag",
+                                    "/tf", "/log"]}
 
 
 def test_summary_message_counts(run_file):
@@ -253,7 +256,8 @@ def test_summary_message_counts(run_file):
         summary = make_reader(f).get_summary()
     stats = summary.statistics
     counts = {summary.channels[cid].topic: n for cid, n in stats.channel_message_counts.items()}
-    assert counts == {"/cdpr/control": 3, "/sim/truth": 3, "/cdpr/estimate": 3, "/tf": 3, "/log": 2}
+    assert counts == {"/cdpr/control": 3, "/sim/truth": 3, "/cdpr/estimate": 3, "/tf": 3, "/log": 2,
+                      "/cdpr/winches": 0, "/camera/tag": 0}
     assert stats.message_count == 14
     assert stats.attachment_count == 1
     assert stats.metadata_count == 2
@@ -445,7 +449,8 @@ def test_a_second_sink_gets_every_channel_and_the_same_messages(tmp_path):
         can.publish(0.06, {"t": 0.06, "id": 1})
         log.log(0.1, "INFO", "after")
     topics = [c[0] for c in sink.channels.values()]
-    assert topics == ["/cdpr/control", "/sim/truth", "/cdpr/estimate", "/tf", "/log", "/can/frames"]
+    assert topics == ["/cdpr/control", "/sim/truth", "/cdpr/estimate", "/cdpr/winches", "/camera/tag", "/tf", "/log",
+                      "/can/frames"]
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     schemas = {summary.channels[c].topic: summary.schemas[summary.channels[c].schema_id] for c in summary.channels}

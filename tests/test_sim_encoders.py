@@ -77,4 +77,4 @@ def test_encoder_settings_are_in_the_resolved_config_when_set():
     cfg = cfg.with_adapter_settings("sim", {"encoders": {"offset_m": 0.002, "noise_m": 0.0}})
 
     dumped = cfg.robot.adapters["sim"].model_dump(mode="json")
-    assert dumped["encoders"] == {"offset_m": 0.002, "noise_m": 0.0}
+    assert dumped["encoders"] == {"reads": "paid_out", "offset_m": 0.002, "noise_m": 0.0}

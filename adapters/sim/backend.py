@@ -9,8 +9,10 @@ import time
 import numpy as np
 
 from cdprctl.adapter import Backend, Camera, Clock, Winches, WinchState
+from cdprctl.errors import ProfileError
 from cdprctl.seeds import RunStream, generator
 from cdprctl.settings.config import RunConfig
+from cdprctl.settings.profiles import load_robot
 
 from .camera import SimCamera
 from .config import SimConfig
@@ -19,11 +21,12 @@ from .faults import camera_faults
 from .plant import SimPlant, lag_factors
 from .sensor import TagSensor
 
-__all__ = ["SimCamera", "SimClock", "SimPlant", "SimWinches", "create", "lag_factors"]
+__all__ = ["SimCamera", "SimClock", "SimPlant", "SimWinches", "create", "lag_factors", "true_run"]
 
 
 class SimWinches(Winches):
-    """Winches of the simulated plant; :meth:`read` gives the encoders' lengths (exact without ``encoders``)."""
+    """Winches of the simulated plant; :meth:`read` gives the encoders' lengths (the paid-out cable, exactly,
+    without ``encoders``; the geometric lengths at the true pose with ``reads: geometric``)."""
 
     def __init__(self, plant: SimPlant, max_speed_m_s: float, encoders: Encoders | None = None):
         super().__init__(max_speed_m_s, plant.m)
@@ -38,7 +41,10 @@ class SimWinches(Winches):
 
     def _read(self) -> WinchState:
         p = self.plant
-        lengths = p.lengths.copy() if self.encoders is None else self.encoders.read(p.lengths)
+        enc = self.encoders
+        if enc is None:
+            return WinchState(p.t, p.lengths.copy(), p.velocities.copy())
+        lengths = enc.read(p.kinematics()[1] if enc.geometric else p.lengths)
         return WinchState(p.t, lengths, p.velocities.copy())
 
     def _disable(self) -> None:
@@ -67,8 +73,30 @@ class SimClock(Clock):
                 time.sleep(delay)
 
 
+def true_run(run: RunConfig, cfg: SimConfig) -> RunConfig:
+    """The run as the simulated robot sees it: with ``cfg.truth`` set, its robot is that profile.
+
+    The true robot's geometry, cables, camera and tag then differ from the
+    model the controller is given (``run.robot``); the task, the noise and
+    everything else of ``cfg`` stay the run's. Without ``truth`` it is ``run``.
+    """
+    if cfg.truth is None:
+        return run
+    try:
+        truth = load_robot(cfg.truth)
+    except ProfileError as exc:
+        if exc.file is None and exc.field is None:  # an unknown name: say which field gave it
+            raise ProfileError(exc.detail, field="adapters.sim.truth") from None
+        raise
+    if len(truth.geometry.exit_points_m) != len(run.robot.geometry.exit_points_m):
+        raise ProfileError(f"the true robot '{cfg.truth}' has {len(truth.geometry.exit_points_m)} cables, the "
+                           f"model {len(run.robot.geometry.exit_points_m)}", field="adapters.sim.truth")
+    return run.model_copy(update={"robot": truth})
+
+
 def create(run: RunConfig, cfg: SimConfig) -> Backend:
-    """Build the simulated backend for a run (its random streams from ``run.seed``)."""
+    """Build the simulated backend for a run (its random streams from ``run.seed``; the robot ``cfg.truth``)."""
+    run = true_run(run, cfg)
     plant = SimPlant(run, cfg)
     faults = camera_faults(cfg.faults, run.task.dt_s)
     encoders = Encoders(cfg.encoders, plant.m, generator(run.seed, RunStream.ENCODER_NOISE))

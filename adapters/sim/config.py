@@ -72,7 +72,9 @@ class RenderConfig(BaseModel):
 
 #: fields added after runs were published, left out of a resolved config while they are off: the
 #: config.yaml (and the log that embeds it) of every run that does not use them stays byte for byte the same
-OMITTED_WHEN_OFF: dict[str, object] = {"latency_s": 0.0, "encoders": {"offset_m": 0.0, "noise_m": 0.0}}
+OMITTED_WHEN_OFF: dict[str, object] = {"latency_s": 0.0,
+                                        "encoders": {"reads": "paid_out", "offset_m": 0.0, "noise_m": 0.0},
+                                        "truth": None}
 
 
 class EncoderConfig(BaseModel):
@@ -80,6 +82,12 @@ class EncoderConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
+    reads: Literal["paid_out", "geometric"] = Field(default="paid_out", description=(
+        "paid_out: the cable each drum has paid out (the integral of the winch velocities); geometric: the "
+        "distance from exit to anchor point at the true pose, what a taut cable's encoder reads on a real "
+        "robot. The kinematic plant moves the platform by the least-squares twist of the eight cable velocities, "
+        "so a command outside the range of the true cable Jacobian makes the two drift apart (by about 1 mm "
+        "in a 6 s run); identification needs geometric"))
     offset_m: float | list[float] = Field(default=0.0, description=(
         "added to every reading: one value for all cables or one per cable (a length calibration error)"))
     noise_m: NonNegative = Field(default=0.0, description="Gaussian noise of each reading, 1 sigma")
@@ -91,6 +99,10 @@ class SimConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     kind: Literal["sim"] = "sim"
+    truth: str | None = Field(default=None, description=(
+        "the robot profile (shipped name or path) the simulated robot is built from: its geometry, cables, camera "
+        "and tag are the truth, while the controller's model comes from the profile holding this section; "
+        "none: the same profile is both"))
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
     lag: bool = Field(default=True, description="winches follow commands through the robot's first-order lag")
     substeps: Annotated[int, Field(ge=1, le=100)] = Field(default=1, description="plant integration steps per control period")

@@ -10,6 +10,8 @@ topic               schema                        topic object
 ``/cdpr/control``   ``cdprctl.Control``           :attr:`RunLog.control`
 ``/sim/truth``      ``cdprctl.Truth``             :attr:`RunLog.truth`
 ``/cdpr/estimate``  ``cdprctl.Estimate``          :attr:`RunLog.estimate`
+``/cdpr/winches``   ``cdprctl.Winches``           :attr:`RunLog.winches`
+``/camera/tag``     ``cdprctl.TagMeasurement``    :attr:`RunLog.tag`
 ``/tf``             ``foxglove.FrameTransforms``  :attr:`RunLog.transforms`
 ``/log``            ``foxglove.Log``              :attr:`RunLog.log`
 ==================  ============================  ==========================
@@ -85,7 +87,9 @@ from .schemas import (
     FRAME_TRANSFORMS_SCHEMA,
     LOG_LEVELS,
     LOG_SCHEMA,
+    TAG_SCHEMA,
     TRUTH_SCHEMA,
+    WINCHES_SCHEMA,
 )
 from .topics import Sink, Topic, pose
 from .writer import MAGIC, McapWriter
@@ -100,7 +104,9 @@ __all__ = [
     "LOG_SCHEMA",
     "MAGIC",
     "RUN_METADATA",
+    "TAG_SCHEMA",
     "TRUTH_SCHEMA",
+    "WINCHES_SCHEMA",
     "McapWriter",
     "RunLog",
     "Sink",

@@ -13,16 +13,20 @@ from .schemas import (
     ESTIMATE_SCHEMA,
     FRAME_TRANSFORMS_SCHEMA,
     LOG_SCHEMA,
+    TAG_SCHEMA,
     TRUTH_SCHEMA,
+    WINCHES_SCHEMA,
 )
 from .topics import (
     ControlTopic,
     EstimateTopic,
     LogTopic,
     Sink,
+    TagTopic,
     Topic,
     TransformsTopic,
     TruthTopic,
+    WinchesTopic,
 )
 from .writer import McapWriter
 
@@ -43,7 +47,8 @@ class RunLog:
 
     The stable topics are attributes, each a callable topic object:
     :attr:`control` (``/cdpr/control``), :attr:`truth` (``/sim/truth``),
-    :attr:`estimate` (``/cdpr/estimate``), :attr:`transforms` (``/tf``) and
+    :attr:`estimate` (``/cdpr/estimate``), :attr:`winches` (``/cdpr/winches``),
+    :attr:`tag` (``/camera/tag``), :attr:`transforms` (``/tf``) and
     :attr:`log` (``/log``). Backends add their own topics (e.g.
     ``/can/frames``) with :meth:`add_channel` and publish with
     :meth:`write` or the returned :class:`~cdprctl.runlog.topics.Topic`.
@@ -74,6 +79,8 @@ class RunLog:
     control: ControlTopic
     truth: TruthTopic
     estimate: EstimateTopic
+    winches: WinchesTopic
+    tag: TagTopic
     transforms: TransformsTopic
     log: LogTopic
 
@@ -122,6 +129,9 @@ class RunLog:
             self.truth = self._add(TruthTopic("/sim/truth", "cdprctl.Truth", TRUTH_SCHEMA, epoch_ns=self.epoch_ns))
             self.estimate = self._add(EstimateTopic("/cdpr/estimate", "cdprctl.Estimate", ESTIMATE_SCHEMA,
                                                     epoch_ns=self.epoch_ns))
+            self.winches = self._add(WinchesTopic("/cdpr/winches", "cdprctl.Winches", WINCHES_SCHEMA,
+                                                  epoch_ns=self.epoch_ns))
+            self.tag = self._add(TagTopic("/camera/tag", "cdprctl.TagMeasurement", TAG_SCHEMA, epoch_ns=self.epoch_ns))
             self.transforms = self._add(TransformsTopic("/tf", "foxglove.FrameTransforms", FRAME_TRANSFORMS_SCHEMA,
                                                         epoch_ns=self.epoch_ns))
             self.log = self._add(LogTopic("/log", "foxglove.Log", LOG_SCHEMA, epoch_ns=self.epoch_ns))

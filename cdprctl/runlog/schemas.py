@@ -16,7 +16,9 @@ __all__ = [
     "IMAGE_ANNOTATIONS_SCHEMA",
     "LOG_LEVELS",
     "LOG_SCHEMA",
+    "TAG_SCHEMA",
     "TRUTH_SCHEMA",
+    "WINCHES_SCHEMA",
 ]
 
 #: ``foxglove.LogLevel`` values by level name.
@@ -129,6 +131,37 @@ ESTIMATE_SCHEMA: dict[str, Any] = {
     "type": "object",
     "properties": {"t": _T, "platform_pose": _POSE},
     "required": ["t", "platform_pose"],
+}
+
+#: JSON Schema of ``/cdpr/winches`` (``cdprctl.Winches``).
+WINCHES_SCHEMA: dict[str, Any] = {
+    "title": "cdprctl.Winches",
+    "description": "Cable lengths and velocities as the winches report them (encoders), once per iteration",
+    "type": "object",
+    "properties": {
+        "t": _T,
+        "stamp": {"type": "number", "description": "Time of the reading on the run's clock (s)"},
+        "lengths": _numbers("Cable lengths the encoders report, one per cable (m)"),
+        "velocities": _numbers("Cable velocities the drives report, one per cable (m/s)"),
+    },
+    "required": ["t", "stamp", "lengths", "velocities"],
+}
+
+#: JSON Schema of ``/camera/tag`` (``cdprctl.TagMeasurement``).
+TAG_SCHEMA: dict[str, Any] = {
+    "title": "cdprctl.TagMeasurement",
+    "description": "One tag measurement as the camera delivered it, before any check of the run loop",
+    "type": "object",
+    "properties": {
+        "t": _T,
+        "stamp": {"type": "number", "description": "Exposure time of the frame on the run's clock (s)"},
+        "tag_id": {"type": "integer", "description": "Id of the tag measured"},
+        "tag_pose_camera": {**_POSE, "description": "cTo: the tag pose in the camera frame (position m, "
+                                                    "orientation x, y, z, w)"},
+        "center_xy": _numbers("Tag centre, normalized image coordinates (X/Z, Y/Z)", 2),
+        "center_px": _numbers("Tag centre, ideal pinhole pixel (u, v)", 2),
+    },
+    "required": ["t", "stamp", "tag_id", "tag_pose_camera", "center_xy", "center_px"],
 }
 
 #: JSON Schema of ``foxglove.FrameTransforms`` (as published by Foxglove).

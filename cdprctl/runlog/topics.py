@@ -28,9 +28,11 @@ __all__ = [
     "EstimateTopic",
     "LogTopic",
     "Sink",
+    "TagTopic",
     "Topic",
     "TransformsTopic",
     "TruthTopic",
+    "WinchesTopic",
     "pose",
 ]
 
@@ -173,6 +175,29 @@ class EstimateTopic(Topic):
     def __call__(self, t: float, *, bTp: np.ndarray | dict[str, Any]) -> None:
         """Log the estimated 4×4 platform pose ``bTp`` (or a :func:`pose` dict) at ``t``."""
         self.publish(t, {"t": t, "platform_pose": pose(bTp)})
+
+
+class WinchesTopic(Topic):
+    """``/cdpr/winches`` (``cdprctl.Winches``): what the winches report."""
+
+    __slots__ = ()
+
+    def __call__(self, t: float, *, stamp: float, lengths: Any, velocities: Any) -> None:
+        """Log one winch reading at ``t``: its own time ``stamp``, cable lengths (m) and velocities (m/s)."""
+        self.publish(t, {"t": t, "stamp": stamp, "lengths": lengths, "velocities": velocities})
+
+
+class TagTopic(Topic):
+    """``/camera/tag`` (``cdprctl.TagMeasurement``): a tag measurement as the camera delivered it."""
+
+    __slots__ = ()
+
+    def __call__(self, t: float, *, stamp: float, tag_id: int, cTo: np.ndarray | dict[str, Any], center_xy: Any,
+                 center_px: Any) -> None:
+        """Log one measurement at ``t``: exposure time ``stamp``, the tag pose ``cTo`` (4×4 or a :func:`pose`
+        dict) and its centre, normalized and in pixels."""
+        self.publish(t, {"t": t, "stamp": stamp, "tag_id": tag_id, "tag_pose_camera": pose(cTo),
+                         "center_xy": center_xy, "center_px": center_px})
 
 
 class TransformsTopic(Topic):

@@ -1,10 +1,10 @@
 """The run loop every backend goes through: measure, control, command, log, wait.
 
-One iteration at ``t = k·Δt``: take the newest tag measurement, compute the
-features, stop if converged or timed out, otherwise compute the camera twist,
+One iteration at ``t = k·Δt``: take the newest tag measurement (logged as
+it came, ``/camera/tag``), compute the features, stop if converged or timed out, otherwise compute the camera twist,
 map it to cable velocities with the estimated model (``l̇ = Â Â_d v_c``), send
-them, log, advance the pose estimate by the twist actually sent (eq. 33) and
-wait for the next period. Any :class:`~cdprctl.errors.SafetyStop`, exception
+them, log (with the winches' reading, ``/cdpr/winches``), advance the pose
+estimate by the twist actually sent (eq. 33) and wait for the next period. Any :class:`~cdprctl.errors.SafetyStop`, exception
 or Ctrl-C ends in a safe stop of the winches before the loop returns.
 """
 
@@ -141,6 +141,9 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
             # 1. measure (and log the state first: every sample the metrics use is in the log)
             meas = camera.measure()
             truth = truth_fn() if truth_fn is not None else None
+            if meas is not None:
+                log.tag(tl, stamp=meas.t, tag_id=meas.tag_id, cTo=meas.cTo, center_xy=meas.center_xy,
+                        center_px=meas.center_px)
             bTp_hat = estimator.bTp
             est_pose = pose(bTp_hat)
             log.estimate(tl, bTp=est_pose)
@@ -159,6 +162,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                 monitor.hold(t, tl)
                 if t >= timeout:
                     status, reason = "timeout", f"no convergence within {timeout:g} s (tag not seen)"
+                    _log_winches(log, tl, winches)
                     break
                 sent = winches.command(hold)
                 plan.pause(dt)  # a no-op before the plan started
@@ -182,9 +186,11 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                 err_norm = math.dist(s_list, s_fin_list)
                 if ctrl.finished(t_plan, err_norm, threshold):
                     status, reason = "converged", f"||s - s*_fin|| = {err_norm:.3g} < {threshold:g}"
+                    _log_winches(log, tl, winches)
                     break
                 if t >= timeout:
                     status, reason = "timeout", f"no convergence within {timeout:g} s (||s - s*_fin|| = {err_norm:.3g})"
+                    _log_winches(log, tl, winches)
                     break
                 monitor.check_progress(t, err_norm)
 
@@ -204,6 +210,8 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                             tag_center_px=meas.center_px, clipped=clipping)
                 # eq. 33 with the twist actually sent: Â⁺ l̇ = Â_d v_c scaled as the command was
                 estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
+            # the winches' reading, after the command went out: on CAN the first one may wait for SDO answers
+            _log_winches(log, tl, winches)
             # 5. wait
             if on_step is not None:
                 on_step(k, t, err_norm)
@@ -228,6 +236,12 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     source = "truth" if truth_fn is not None else "measured"
     return LoopResult(status, reason, k, t, err_norm, trace, source, goal_cam, desired_center_px,
                       interrupted, winches.clipped_count)
+
+
+def _log_winches(log: RunLog, tl: float, winches: Any) -> None:
+    """Log what the winches report now (``/cdpr/winches``)."""
+    reading = winches.read()
+    log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities)
 
 
 def _log_static_frames(log: RunLog, tl: float, pTc_hat: np.ndarray, truth: Any, cdTo: np.ndarray,
