@@ -22,6 +22,7 @@ import typer
 from .. import __version__
 from ..errors import CdprctlError
 from . import hw as hw_cli
+from . import identify as identify_cli
 from . import profiles as profiles_cli
 from . import recover as recover_cli
 from . import report as report_cli
@@ -83,6 +84,7 @@ app.add_typer(workspace_cli.workspace_cli, name="workspace")
 app.command(name="recover", short_help="Rebuild a readable MCAP from a killed run's log.")(recover_cli.recover)
 app.command(name="sweep", short_help="Run a matrix of simulated experiments into a sweep folder.")(sweep_cli.sweep)
 app.command(name="report", short_help="Write report.md and figures for a run or a sweep folder.")(report_cli.report)
+app.command(name="identify", short_help="Calibrate the geometry and hand-eye from run logs.")(identify_cli.identify)
 
 
 # ------------------------------------------------------------ entry point

@@ -1,0 +1,140 @@
+"""The samples a calibration uses, read from run logs: encoder lengths at the time of each tag measurement.
+
+A sample pairs one ``/camera/tag`` measurement with the ``/cdpr/winches``
+lengths interpolated to its exposure time (``stamp``), so a camera latency
+does not pair a frame with the lengths of a later pose. A log that cannot
+calibrate anything is refused with one line naming it (:class:`InputError`,
+exit 2): no such topics, no tag seen, one pose only, another robot's log.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..errors import InputError, validation_error
+from ..runlog import read_config
+from ..settings.config import RunConfig
+from ..settings.profiles import RobotProfile
+
+__all__ = ["LogSamples", "load_log", "pose_matrix"]
+
+#: a log whose encoder lengths span less than this (every cable) saw one pose only
+MIN_LENGTH_SPAN_M = 0.01
+
+
+def pose_matrix(p: dict) -> np.ndarray:
+    """4×4 transform of a logged ``foxglove.Pose`` (position + xyzw quaternion)."""
+    q, t = p["orientation"], p["position"]
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([q["x"], q["y"], q["z"], q["w"]]).as_matrix()
+    T[:3, 3] = [t["x"], t["y"], t["z"]]
+    return T
+
+
+@dataclass
+class LogSamples:
+    """One log's samples and what its run believed."""
+
+    path: Path
+    config: RunConfig
+    t: np.ndarray  #: exposure times (s), samples
+    lengths: np.ndarray  #: encoder lengths at those times, samples × cables (m)
+    cTo: np.ndarray  #: measured tag poses, samples × 4 × 4
+    bTp_start: np.ndarray | None  #: the pose the run believed it started from, if the tag was seen at the start
+    truth: np.ndarray | None = None  #: true platform poses at the samples (simulation only), samples × 4 × 4
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+    def thinned(self, max_samples: int | None) -> LogSamples:
+        """Every k-th sample so that at most ``max_samples`` remain (the first one always kept)."""
+        if max_samples is None or self.n <= max_samples:
+            return self
+        idx = np.unique(np.linspace(0, self.n - 1, max_samples).round().astype(int))
+        return LogSamples(self.path, self.config, self.t[idx], self.lengths[idx], self.cTo[idx], self.bTp_start,
+                          None if self.truth is None else self.truth[idx])
+
+
+def _read_topics(path: Path, topics: tuple[str, ...]) -> dict[str, list]:
+    """The messages of ``topics`` (each present channel gets a list, in log-time order), decoded from JSON."""
+    import orjson
+    from mcap.reader import make_reader
+
+    out: dict[str, list] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        if summary is not None:
+            for channel in summary.channels.values():
+                if channel.topic in topics:
+                    out.setdefault(channel.topic, [])
+        stamped: dict[str, list] = {}
+        for _schema, channel, message in reader.iter_messages(topics=list(topics), log_time_order=False):
+            stamped.setdefault(channel.topic, []).append((message.log_time, message.sequence, message.data))
+    for topic, items in stamped.items():
+        items.sort(key=lambda m: (m[0], m[1]))
+        out[topic] = [orjson.loads(d) for _, _, d in items]
+    return out
+
+
+def _run_config(text: str, path: Path) -> RunConfig:
+    """The run config a log stores."""
+    import yaml
+    from pydantic import ValidationError
+
+    data = yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+    if not isinstance(data, dict):
+        raise InputError("the log's config.yaml is not a run config", file=path)
+    try:
+        return RunConfig.model_validate(data)
+    except ValidationError as exc:
+        raise validation_error(exc, path, prefix=("config.yaml",)) from None
+
+
+def load_log(path: str | Path, robot: RobotProfile) -> LogSamples:
+    """Read one run log (a ``log.mcap`` or a run folder holding one) as samples for ``robot``."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "log.mcap"
+    if not path.is_file():
+        raise InputError("no such log", file=path)
+    try:
+        messages = _read_topics(path, ("/cdpr/winches", "/camera/tag", "/cdpr/estimate", "/sim/truth"))
+        config = _run_config(read_config(path), path)
+    except InputError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is one line of bad input
+        raise InputError(f"not a readable cdprctl run log ({type(exc).__name__}: {exc})", file=path) from None
+    winches, tags = messages.get("/cdpr/winches"), messages.get("/camera/tag")
+    if winches is None or tags is None:
+        raise InputError("the log has no /cdpr/winches or /camera/tag topic (written by an older cdprctl)", file=path)
+    if not winches:
+        raise InputError("no winch reading in the log", file=path)
+    m = len(robot.geometry.exit_points_m)
+    wt = np.array([w["stamp"] for w in winches])
+    wl = np.array([w["lengths"] for w in winches], dtype=float)
+    if wl.ndim != 2 or wl.shape[1] != m:
+        raise InputError(f"the log's winches report {wl.shape[-1] if wl.ndim == 2 else '?'} cables, the robot "
+                         f"profile has {m}: a log of another robot", file=path)
+    tags = [g for g in tags if g["tag_id"] == robot.tag.id]
+    if not tags:
+        raise InputError(f"the tag (id {robot.tag.id}) is never seen in the log", file=path)
+    t = np.array([g["stamp"] for g in tags])
+    lengths = np.stack([np.interp(t, wt, wl[:, i]) for i in range(m)], axis=1)
+    cTo = np.array([pose_matrix(g["tag_pose_camera"]) for g in tags])
+    estimates = messages.get("/cdpr/estimate") or []
+    bTp_start = None
+    if estimates and abs(t[0] - wt[0]) < 1e-9:  # the tag seen at the start: its pose is the run's start estimate
+        bTp_start = pose_matrix(estimates[0]["platform_pose"])
+    truth = None
+    if messages.get("/sim/truth"):
+        tt = np.array([s["t"] for s in messages["/sim/truth"]])
+        poses = {round(float(s["t"]), 9): s["platform_pose"] for s in messages["/sim/truth"]}
+        if np.allclose(t, np.interp(t, tt, tt)) and all(round(float(x), 9) in poses for x in t):
+            truth = np.array([pose_matrix(poses[round(float(x), 9)]) for x in t])
+    return LogSamples(path, config, t, lengths, cTo, bTp_start, truth)
