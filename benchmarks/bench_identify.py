@@ -32,8 +32,14 @@ def timed(folders, bel) -> dict:
     logs = [load_log(f, bel) for f in folders]
     t1 = time.perf_counter()
     res = identify(logs, bel)
-    return {"logs": len(folders), "samples": res.problem.N, "load_s": t1 - t0, "wall_s": time.perf_counter() - t0,
-            "cpu_s": time.process_time() - c0, "evaluations": res.solver["nfev"]}
+    return {
+        "logs": len(folders),
+        "samples": res.problem.N,
+        "load_s": t1 - t0,
+        "wall_s": time.perf_counter() - t0,
+        "cpu_s": time.process_time() - c0,
+        "evaluations": res.solver["nfev"],
+    }
 
 
 def main() -> None:
@@ -49,16 +55,19 @@ def main() -> None:
     ten = []
     for seed in range(5):
         for controller in ("classic", "tracking"):
-            cfg = RunConfig(controller=controller, seed=seed, robot=bel, task=task,
-                            perturbation=load_perturbation("none"))
+            cfg = RunConfig(
+                controller=controller, seed=seed, robot=bel, task=task, perturbation=load_perturbation("none")
+            )
             ten.append(run_experiment(cfg, args.out / f"paper-{controller}-s{seed}", force=True).out_dir)
     a = {"robot_time_s": robot_time, **timed(folders, bel)}
     paper_time = sum(json.loads((f / "metrics.json").read_text())["duration_s"] for f in ten)
     b = {"robot_time_s": paper_time, **timed(ten, bel)}
     for label, r, target in (("excitation", a, 10.0), ("ten paper logs", b, 60.0)):
-        print(f"{label:15s} {r['logs']:3d} logs, {r['robot_time_s']:6.1f} s of robot time, {r['samples']:5d} samples: "
-              f"identify {r['wall_s']:.2f} s wall ({r['load_s']:.2f} s reading the logs), {r['cpu_s']:.2f} s CPU, "
-              f"{r['evaluations']} evaluations; target < {target:g} s: {'met' if r['wall_s'] < target else 'MISSED'}")
+        print(
+            f"{label:15s} {r['logs']:3d} logs, {r['robot_time_s']:6.1f} s of robot time, {r['samples']:5d} samples: "
+            f"identify {r['wall_s']:.2f} s wall ({r['load_s']:.2f} s reading the logs), {r['cpu_s']:.2f} s CPU, "
+            f"{r['evaluations']} evaluations; target < {target:g} s: {'met' if r['wall_s'] < target else 'MISSED'}"
+        )
     (args.out / "bench.json").write_text(json.dumps({"excitation": a, "ten_logs": b}, indent=2) + "\n")
 
 

@@ -36,12 +36,16 @@ GEOMETRIC = {"encoders": {"reads": "geometric", "offset_m": 0.0, "noise_m": 0.0}
 
 
 def deviations(robot, task, controller: str, seed: int, out: Path) -> dict:
-    cfg = RunConfig(controller=controller, seed=seed, robot=robot, task=task,
-                    perturbation=load_perturbation("none"))
+    cfg = RunConfig(controller=controller, seed=seed, robot=robot, task=task, perturbation=load_perturbation("none"))
     m = run_experiment(cfg, out, force=True).metrics
-    return {"status": m["status"], "image_max_px": m["image_deviation_px"]["max"],
-            "image_mean_px": m["image_deviation_px"]["mean"], "camera_max_mm": m["camera_deviation_m"]["max"] * 1e3,
-            "camera_mean_mm": m["camera_deviation_m"]["mean"] * 1e3, "duration_s": m["duration_s"]}
+    return {
+        "status": m["status"],
+        "image_max_px": m["image_deviation_px"]["max"],
+        "image_mean_px": m["image_deviation_px"]["mean"],
+        "camera_max_mm": m["camera_deviation_m"]["max"] * 1e3,
+        "camera_mean_mm": m["camera_deviation_m"]["mean"] * 1e3,
+        "duration_s": m["duration_s"],
+    }
 
 
 def one_seed(seed: int, poses: int, out: Path) -> dict:
@@ -54,10 +58,16 @@ def one_seed(seed: int, poses: int, out: Path) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     res = identify([load_log(f, bel) for f in folders], bel)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    row = {"seed": seed, "robot_time_s": robot_time, "samples": res.problem.N, "identify_wall_s": wall,
-           "identify_cpu_s": cpu, **truth_errors(res, bel, truth),
-           "weak_directions": int(np.sum(res.data_singular_values < 1.0)),
-           "unseen_directions": int(np.sum(res.data_singular_values < 1e-6 * res.data_singular_values[0]))}
+    row = {
+        "seed": seed,
+        "robot_time_s": robot_time,
+        "samples": res.problem.N,
+        "identify_wall_s": wall,
+        "identify_cpu_s": cpu,
+        **truth_errors(res, bel, truth),
+        "weak_directions": int(np.sum(res.data_singular_values < 1.0)),
+        "unseen_directions": int(np.sum(res.data_singular_values < 1e-6 * res.data_singular_values[0])),
+    }
     ident = identified_profile(bel, res, [str(f) for f in folders], "benchmark")
     runs = {}
     for controller in ("classic", "tracking"):
@@ -78,30 +88,60 @@ def _seeds(text: str) -> list[int]:
 
 
 def tables(rows: list[dict]) -> str:
-    lines = ["| seed | robot time | samples | exit RMS (mm) | anchor RMS (mm) | hand-eye (mm, deg) | unseen / weak "
-             "directions | identify wall / CPU (s) |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| seed | robot time | samples | exit RMS (mm) | anchor RMS (mm) | hand-eye (mm, deg) | unseen / weak "
+        "directions | identify wall / CPU (s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['seed']} | {r['robot_time_s']:.1f} s | {r['samples']} | {r['exit_rms_mm_after']:.3f} | "
-                     f"{r['anchor_rms_mm_after']:.3f} | {r['hand_eye_mm_after']:.3f}, {r['hand_eye_deg_after']:.4f} | "
-                     f"{r['unseen_directions']} / {r['weak_directions']} | {r['identify_wall_s']:.1f} / "
-                     f"{r['identify_cpu_s']:.1f} |")
-    worst = {k: max(r[k] for r in rows) for k in ("exit_rms_mm_after", "anchor_rms_mm_after", "hand_eye_mm_after",
-                                                  "hand_eye_deg_after")}
-    lines.append(f"| worst | | | {worst['exit_rms_mm_after']:.3f} | {worst['anchor_rms_mm_after']:.3f} | "
-                 f"{worst['hand_eye_mm_after']:.3f}, {worst['hand_eye_deg_after']:.4f} | | |")
-    lines += ["", "| controller | model | image max / mean (px) | 3D max / mean (mm) | ratio to true model, "
-              "image max / mean, 3D max / mean (worst seed) |", "|---|---|---|---|---|"]
+        lines.append(
+            f"| {r['seed']} | {r['robot_time_s']:.1f} s | {r['samples']} | {r['exit_rms_mm_after']:.3f} | "
+            f"{r['anchor_rms_mm_after']:.3f} | {r['hand_eye_mm_after']:.3f}, {r['hand_eye_deg_after']:.4f} | "
+            f"{r['unseen_directions']} / {r['weak_directions']} | {r['identify_wall_s']:.1f} / "
+            f"{r['identify_cpu_s']:.1f} |"
+        )
+    worst = {
+        k: max(r[k] for r in rows)
+        for k in ("exit_rms_mm_after", "anchor_rms_mm_after", "hand_eye_mm_after", "hand_eye_deg_after")
+    }
+    lines.append(
+        f"| worst | | | {worst['exit_rms_mm_after']:.3f} | {worst['anchor_rms_mm_after']:.3f} | "
+        f"{worst['hand_eye_mm_after']:.3f}, {worst['hand_eye_deg_after']:.4f} | | |"
+    )
+    lines += [
+        "",
+        "| controller | model | image max / mean (px) | 3D max / mean (mm) | ratio to true model, "
+        "image max / mean, 3D max / mean (worst seed) |",
+        "|---|---|---|---|---|",
+    ]
     for c in ("classic", "tracking"):
         for model in ("none", "believed", "identified"):
-            vals = np.array([[r["runs"][c][model][k] for k in ("image_max_px", "image_mean_px", "camera_max_mm",
-                                                               "camera_mean_mm")] for r in rows])
-            base = np.array([[r["runs"][c]["none"][k] for k in ("image_max_px", "image_mean_px", "camera_max_mm",
-                                                                "camera_mean_mm")] for r in rows])
+            vals = np.array(
+                [
+                    [
+                        r["runs"][c][model][k]
+                        for k in ("image_max_px", "image_mean_px", "camera_max_mm", "camera_mean_mm")
+                    ]
+                    for r in rows
+                ]
+            )
+            base = np.array(
+                [
+                    [
+                        r["runs"][c]["none"][k]
+                        for k in ("image_max_px", "image_mean_px", "camera_max_mm", "camera_mean_mm")
+                    ]
+                    for r in rows
+                ]
+            )
             ratio = (vals / base).max(axis=0)
             name = {"none": "true (ACROBOT)", "believed": "believed (V2-like)", "identified": "identified"}[model]
             mean = vals.mean(axis=0)
-            lines.append(f"| {c} | {name} | {mean[0]:.2f} / {mean[1]:.2f} | {mean[2]:.2f} / {mean[3]:.2f} | "
-                         + ("—" if model == "none" else " / ".join(f"{v:.2f}" for v in ratio)) + " |")
+            lines.append(
+                f"| {c} | {name} | {mean[0]:.2f} / {mean[1]:.2f} | {mean[2]:.2f} / {mean[3]:.2f} | "
+                + ("—" if model == "none" else " / ".join(f"{v:.2f}" for v in ratio))
+                + " |"
+            )
     return "\n".join(lines)
 
 
@@ -116,10 +156,13 @@ def main() -> None:
     for seed in _seeds(args.seeds):
         rows.append(one_seed(seed, args.poses, args.out))
         r = rows[-1]
-        print(f"seed {seed}: exit {r['exit_rms_mm_after']:.3f} mm, anchor {r['anchor_rms_mm_after']:.3f} mm, hand-eye "
-              f"{r['hand_eye_mm_after']:.3f} mm {r['hand_eye_deg_after']:.4f} deg, "
-              f"robot time {r['robot_time_s']:.1f} s, "
-              f"identify {r['identify_wall_s']:.1f} s", flush=True)
+        print(
+            f"seed {seed}: exit {r['exit_rms_mm_after']:.3f} mm, anchor {r['anchor_rms_mm_after']:.3f} mm, hand-eye "
+            f"{r['hand_eye_mm_after']:.3f} mm {r['hand_eye_deg_after']:.4f} deg, "
+            f"robot time {r['robot_time_s']:.1f} s, "
+            f"identify {r['identify_wall_s']:.1f} s",
+            flush=True,
+        )
     (args.out / "targets.json").write_text(json.dumps(rows, indent=2) + "\n")
     text = tables(rows)
     (args.out / "targets.md").write_text(text + "\n")

@@ -35,9 +35,16 @@ def _T(rng, s=0.3):
 def _random_problem(seed=0, N=5):
     rng = np.random.default_rng(seed)
     m = 8
-    return Problem(lengths=rng.uniform(1, 2, (N, m)), cTo=np.array([_T(rng) for _ in range(N)]),
-                   a_ref=rng.normal(size=(m, 3)), b_ref=rng.normal(size=(m, 3)) * 0.05, pTc_ref=_T(rng),
-                   bTo_ref=_T(rng), bTp_ref=np.array([_T(rng) for _ in range(N)]), start=np.array([0, 3])), rng
+    return Problem(
+        lengths=rng.uniform(1, 2, (N, m)),
+        cTo=np.array([_T(rng) for _ in range(N)]),
+        a_ref=rng.normal(size=(m, 3)),
+        b_ref=rng.normal(size=(m, 3)) * 0.05,
+        pTc_ref=_T(rng),
+        bTo_ref=_T(rng),
+        bTp_ref=np.array([_T(rng) for _ in range(N)]),
+        start=np.array([0, 3]),
+    ), rng
 
 
 def test_the_jacobian_matches_finite_differences_for_every_kind_of_residual():
@@ -108,7 +115,7 @@ def test_the_projected_and_the_joint_solver_reach_the_same_minimum():
     # the joint solver's LSMR steps creep towards the minimum the projected one lands on
     cost_a, cost_b = a.residual_stats(a.x)["weighted_cost"], b.residual_stats(b.x)["weighted_cost"]
     assert cost_a <= cost_b * (1 + 1e-9) and cost_b == pytest.approx(cost_a, rel=1e-5)
-    np.testing.assert_allclose(a.x[:a.layout.n_global], b.x[:b.layout.n_global], atol=3e-5)
+    np.testing.assert_allclose(a.x[: a.layout.n_global], b.x[: b.layout.n_global], atol=3e-5)
 
 
 def test_the_projected_jacobian_is_the_schur_complement_of_the_joint_one():
@@ -116,8 +123,8 @@ def test_the_projected_jacobian_is_the_schur_complement_of_the_joint_one():
     logs = _synthetic_logs(truth, truth, n_poses=10)
     res = identify(logs, truth)
     P, L = res.problem, res.layout
-    red = Projected(P, res.x[L.n_global:].reshape(-1, 6))
-    Jr = red.jacobian(res.x[:L.n_global])
+    red = Projected(P, res.x[L.n_global :].reshape(-1, 6))
+    Jr = red.jacobian(res.x[: L.n_global])
     S_joint = marginal_information(P.jacobian(res.x), L)
     np.testing.assert_allclose(Jr.T @ Jr, S_joint, rtol=1e-6, atol=1e-6 * np.abs(S_joint).max())
 
@@ -144,8 +151,14 @@ def test_the_twelve_gauge_directions_change_no_measurement():
 @pytest.fixture(scope="module")
 def excitation(tmp_path_factory):
     truth, task = load_robot("acrobot"), load_task("paper")
-    bel = believed_robot(truth, "acrobot", load_perturbation("V2"), task, 1,
-                         sim_settings={"encoders": {"reads": "geometric", "offset_m": 0.003, "noise_m": 5e-5}})
+    bel = believed_robot(
+        truth,
+        "acrobot",
+        load_perturbation("V2"),
+        task,
+        1,
+        sim_settings={"encoders": {"reads": "geometric", "offset_m": 0.003, "noise_m": 5e-5}},
+    )
     out = tmp_path_factory.mktemp("excite")
     plan = plan_excitation(bel, task, 12, seed=1)
     folders = run_excitation(bel, task, plan, out, seed=1)
@@ -170,8 +183,9 @@ def test_identify_writes_a_valid_profile_and_its_report(excitation, tmp_path, ca
     believed = tmp_path / "believed.yaml"
     believed.write_text(yaml.safe_dump(bel.model_dump(mode="json")))
     target = tmp_path / "identified.yaml"
-    code = run_app(["identify", *map(str, folders), "--robot", str(believed), "--out", str(target),
-                    "--truth", "acrobot"])
+    code = run_app(
+        ["identify", *map(str, folders), "--robot", str(believed), "--out", str(target), "--truth", "acrobot"]
+    )
     assert code == 0, capsys.readouterr().err
     prof = load_robot(target)
     assert prof.adapters["sim"].truth == "acrobot"
@@ -183,8 +197,9 @@ def test_identify_writes_a_valid_profile_and_its_report(excitation, tmp_path, ca
     assert all(p["sigma"] > 0 for p in data["parameters"])
     assert "What the data cannot see" in (tmp_path / "identify.md").read_text()
     # the identified model on the true robot: a run of it goes through
-    assert run_app(["run", "--robot", str(target), "--controller", "classic", "--out", str(tmp_path / "r"),
-                    "--json"]) == 0
+    assert (
+        run_app(["run", "--robot", str(target), "--controller", "classic", "--out", str(tmp_path / "r"), "--json"]) == 0
+    )
 
 
 # ------------------------------------------------------------ bad logs
@@ -204,7 +219,8 @@ def _invoke_bad(tmp_path, capsys, logs, robot="acrobot"):
 
 def test_a_log_without_the_tag_is_refused(tmp_path, capsys):
     cfg = config.build(controller="classic").with_adapter_settings(
-        "sim", {"faults": [{"kind": "tag_loss", "start_s": 0.0, "duration_s": 5.0}]})
+        "sim", {"faults": [{"kind": "tag_loss", "start_s": 0.0, "duration_s": 5.0}]}
+    )
     run = experiment.run_experiment(cfg, tmp_path / "lost")
     msg = _invoke_bad(tmp_path, capsys, [run.out_dir])
     assert "never seen" in msg and str(run.log_path) in msg
@@ -244,5 +260,7 @@ def test_logs_with_different_tag_poses_are_refused(tmp_path):
     data["task"]["goal_platform_pose"][0] += 0.01
     b = experiment.run_experiment(config.RunConfig.model_validate(data), tmp_path / "b")
     with pytest.raises(InputError, match="one fixed tag"):
-        identify([load_log(a.out_dir, load_robot("acrobot")), load_log(b.out_dir, load_robot("acrobot"))],
-                 load_robot("acrobot"))
+        identify(
+            [load_log(a.out_dir, load_robot("acrobot")), load_log(b.out_dir, load_robot("acrobot"))],
+            load_robot("acrobot"),
+        )

@@ -39,7 +39,8 @@ def _required_keys_present(messages, schema):
 
 def test_sim_logs_every_winch_reading_and_every_tag_measurement(tmp_path):
     cfg = config.build(controller="classic").with_adapter_settings(
-        "sim", {"noise": dict(NOISE_OFF), "encoders": {"reads": "geometric", "offset_m": 0.0125, "noise_m": 0.0}})
+        "sim", {"noise": dict(NOISE_OFF), "encoders": {"reads": "geometric", "offset_m": 0.0125, "noise_m": 0.0}}
+    )
     out, msgs = _run(tmp_path, "r", cfg)
     winches, tags, truth = msgs["/cdpr/winches"], msgs["/camera/tag"], msgs["/sim/truth"]
     _required_keys_present(winches, WINCHES_SCHEMA)
@@ -73,7 +74,8 @@ def test_paid_out_readings_differ_from_the_geometric_ones_by_the_plants_drift(tm
 
 def test_a_lost_tag_logs_no_tag_measurement(tmp_path):
     cfg = config.build(controller="classic").with_adapter_settings(
-        "sim", {"faults": [{"kind": "tag_loss", "start_s": 1.0, "duration_s": 0.3}]})
+        "sim", {"faults": [{"kind": "tag_loss", "start_s": 1.0, "duration_s": 0.3}]}
+    )
     _, msgs = _run(tmp_path, "r", cfg)
     stamps = [m["stamp"] for m in msgs["/camera/tag"]]
     assert len(stamps) == len(msgs["/cdpr/winches"]) - 6

@@ -3,25 +3,32 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any
 
 import typer
 
 from .options import AdapterOpt, RobotOpt, SeedOpt, TaskOpt
 
-LogsArg = Annotated[Optional[list[Path]], typer.Argument(metavar="LOG...", show_default=False,
-                                                         help="Run logs (log.mcap or run folders) to calibrate from.")]
+LogsArg = Annotated[
+    list[Path] | None,
+    typer.Argument(metavar="LOG...", show_default=False, help="Run logs (log.mcap or run folders) to calibrate from."),
+]
 IdentifyOutOpt = Annotated[
-    Optional[Path],
-    typer.Option("--out", "-o", metavar="FILE|DIR",
-                 help="The identified robot profile to write (identify.md and identify.json go beside it); with "
-                      "--excite, the folder for the excitation runs."),
+    Path | None,
+    typer.Option(
+        "--out",
+        "-o",
+        metavar="FILE|DIR",
+        help="The identified robot profile to write (identify.md and identify.json go beside it); with "
+        "--excite, the folder for the excitation runs.",
+    ),
 ]
 
 
 def _sigma(name: str, default: float, help: str) -> object:
-    return typer.Option(f"--sigma-{name}", metavar="SIGMA", help=f"{help} Default: {default:g}.", min=0.0,
-                        show_default=False)
+    return typer.Option(
+        f"--sigma-{name}", metavar="SIGMA", help=f"{help} Default: {default:g}.", min=0.0, show_default=False
+    )
 
 
 def identify(
@@ -29,19 +36,32 @@ def identify(
     robot: RobotOpt = None,
     out: IdentifyOutOpt = None,
     force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite an existing output.")] = False,
-    excite: Annotated[bool, typer.Option("--excite", help="Run the excitation moves (one tracking run per pose) "
-                                                          "into --out instead of calibrating.")] = False,
+    excite: Annotated[
+        bool,
+        typer.Option(
+            "--excite", help="Run the excitation moves (one tracking run per pose) into --out instead of calibrating."
+        ),
+    ] = False,
     poses: Annotated[int, typer.Option("--poses", min=2, max=200, help="--excite: number of poses to visit.")] = 24,
     task: TaskOpt = None,
     adapter: AdapterOpt = None,
     seed: SeedOpt = None,
-    offsets: Annotated[bool, typer.Option("--offsets/--no-offsets",
-                                          help="Estimate one length offset per cable (encoders not homed).")] = True,
-    start_prior: Annotated[str, typer.Option("--start-prior", metavar="first|all|none",
-                                             help="Logs whose start pose (the run's initial estimate) is known: "
-                                                  "the first (the robot's home), all, or none.")] = "first",
-    max_samples: Annotated[Optional[int], typer.Option("--max-samples", min=10, metavar="N",
-                                                       help="Use at most N samples per log (evenly spread).")] = None,
+    offsets: Annotated[
+        bool, typer.Option("--offsets/--no-offsets", help="Estimate one length offset per cable (encoders not homed).")
+    ] = True,
+    start_prior: Annotated[
+        str,
+        typer.Option(
+            "--start-prior",
+            metavar="first|all|none",
+            help="Logs whose start pose (the run's initial estimate) is known: "
+            "the first (the robot's home), all, or none.",
+        ),
+    ] = "first",
+    max_samples: Annotated[
+        int | None,
+        typer.Option("--max-samples", min=10, metavar="N", help="Use at most N samples per log (evenly spread)."),
+    ] = None,
     sigma_length: Annotated[float, _sigma("length-m", 2e-4, "Encoder reading noise (m).")] = 2e-4,
     sigma_tag_rel: Annotated[float, _sigma("tag-rel", 1e-3, "Tag position noise, fraction of its depth.")] = 1e-3,
     sigma_tag_rot: Annotated[float, _sigma("tag-deg", 0.03, "Tag orientation noise (deg).")] = 0.03,
@@ -54,9 +74,14 @@ def identify(
     sigma_offset: Annotated[float, _sigma("offset-m", 0.05, "Prior: encoder offsets around 0 (m).")] = 0.05,
     sigma_start_m: Annotated[float, _sigma("start-m", 1e-3, "Prior: a known start pose, position (m).")] = 1e-3,
     sigma_start_deg: Annotated[float, _sigma("start-deg", 0.1, "Prior: a known start pose (deg).")] = 0.1,
-    truth: Annotated[Optional[str], typer.Option("--truth", metavar="NAME|FILE",
-                                                 help="A robot profile known to be the truth (simulation): the "
-                                                      "report compares against it.")] = None,
+    truth: Annotated[
+        str | None,
+        typer.Option(
+            "--truth",
+            metavar="NAME|FILE",
+            help="A robot profile known to be the truth (simulation): the report compares against it.",
+        ),
+    ] = None,
 ) -> None:
     """Calibrate exit points, anchor points and hand-eye from run logs; write the identified robot profile.
 
@@ -81,8 +106,16 @@ def identify(
     if excite:
         if logs:
             raise InputError("no logs with --excite (it makes them)", field="LOG")
-        _excite(believed, load_option(load_task, task or DEFAULTS["task"], "--task"), out, poses,
-                adapter or DEFAULTS["adapter"], seed if seed is not None else 0, force, robot or DEFAULTS["robot"])
+        _excite(
+            believed,
+            load_option(load_task, task or DEFAULTS["task"], "--task"),
+            out,
+            poses,
+            adapter or DEFAULTS["adapter"],
+            seed if seed is not None else 0,
+            force,
+            robot or DEFAULTS["robot"],
+        )
         return
     if not logs:
         raise InputError("give at least one log (or --excite)", field="LOG")
@@ -99,10 +132,20 @@ def identify(
     from ..identify.problem import Weights
     from ..identify.solve import identify as run_identify
 
-    weights = Weights(length_m=sigma_length, tag_rel=sigma_tag_rel, tag_deg=sigma_tag_rot, exit_m=sigma_exit,
-                      anchor_m=sigma_anchor, hand_eye_m=sigma_he_m, hand_eye_deg=sigma_he_deg,
-                      tag_pose_m=sigma_tp_m, tag_pose_deg=sigma_tp_deg, offset_m=sigma_offset,
-                      start_m=sigma_start_m, start_deg=sigma_start_deg)
+    weights = Weights(
+        length_m=sigma_length,
+        tag_rel=sigma_tag_rel,
+        tag_deg=sigma_tag_rot,
+        exit_m=sigma_exit,
+        anchor_m=sigma_anchor,
+        hand_eye_m=sigma_he_m,
+        hand_eye_deg=sigma_he_deg,
+        tag_pose_m=sigma_tp_m,
+        tag_pose_deg=sigma_tp_deg,
+        offset_m=sigma_offset,
+        start_m=sigma_start_m,
+        start_deg=sigma_start_deg,
+    )
     for name, value in weights.__dict__.items():
         if value <= 0.0:
             raise InputError("must be positive", field=f"--sigma-{name.replace('_', '-')}")
@@ -110,8 +153,11 @@ def identify(
     for g in samples:
         enc = getattr(g.config.adapter_config(), "encoders", None)
         if g.config.adapter == "sim" and enc is not None and enc.reads != "geometric":
-            typer.echo(f"cdprctl: warning: {g.path}: the simulated encoders read the paid-out cable, which drifts "
-                       "from the geometric length (set adapters.sim.encoders.reads: geometric)", err=True)
+            typer.echo(
+                f"cdprctl: warning: {g.path}: the simulated encoders read the paid-out cable, which drifts "
+                "from the geometric length (set adapters.sim.encoders.reads: geometric)",
+                err=True,
+            )
             break
     res = run_identify(samples, believed, weights, offsets=offsets, start_prior=start_prior)
     names = [str(p) for p in logs]
@@ -122,19 +168,25 @@ def identify(
     r0, r1 = data["residuals"]["before"], data["residuals"]["after"]
     typer.echo(f"samples          {res.problem.N} from {len(logs)} log(s)")
     typer.echo(f"cable residual   {r0['cable_rms_mm']:.3g} mm -> {r1['cable_rms_mm']:.3g} mm RMS")
-    typer.echo(f"tag residual     {r0['camera_translation_rms_mm']:.3g} mm, {r0['camera_rotation_rms_deg']:.3g} deg -> "
-               f"{r1['camera_translation_rms_mm']:.3g} mm, {r1['camera_rotation_rms_deg']:.3g} deg RMS")
+    typer.echo(
+        f"tag residual     {r0['camera_translation_rms_mm']:.3g} mm, {r0['camera_rotation_rms_deg']:.3g} deg -> "
+        f"{r1['camera_translation_rms_mm']:.3g} mm, {r1['camera_rotation_rms_deg']:.3g} deg RMS"
+    )
     typer.echo(f"weak directions  {len(data['weak_directions'])} (of which the 12 of the gauge; identify.md)")
     if "truth" in data:
         t = data["truth"]
-        typer.echo(f"vs truth         exit {t['exit_rms_mm_after']:.3g} mm, "
-                   f"anchor {t['anchor_rms_mm_after']:.3g} mm RMS, "
-                   f"hand-eye {t['hand_eye_mm_after']:.3g} mm {t['hand_eye_deg_after']:.3g} deg")
+        typer.echo(
+            f"vs truth         exit {t['exit_rms_mm_after']:.3g} mm, "
+            f"anchor {t['anchor_rms_mm_after']:.3g} mm RMS, "
+            f"hand-eye {t['hand_eye_mm_after']:.3g} mm {t['hand_eye_deg_after']:.3g} deg"
+        )
     for path in written:
         typer.echo(f"wrote            {path}")
 
 
-def _excite(believed, task, out: Path, n_poses: int, adapter: str, seed: int, force: bool, robot_arg: str) -> None:
+def _excite(
+    believed: Any, task: Any, out: Path, n_poses: int, adapter: str, seed: int, force: bool, robot_arg: str
+) -> None:
     from ..errors import InputError
     from ..identify.excite import plan_excitation, run_excitation
 
@@ -146,7 +198,7 @@ def _excite(believed, task, out: Path, n_poses: int, adapter: str, seed: int, fo
         resolve_config(believed.adapters, adapter)  # an unknown backend: its error, before anything moves
     plan = plan_excitation(believed, task, n_poses, seed=seed)
 
-    def shown(k: int, outcome) -> None:
+    def shown(k: int, outcome: Any) -> None:
         m = outcome.metrics
         typer.echo(f"move {k + 1:2d}/{len(plan.poses)}  {m['status']:<9} {m['duration_s']:5.2f} s  {outcome.out_dir}")
 

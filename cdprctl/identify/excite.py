@@ -29,9 +29,10 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from scipy.stats import qmc
@@ -62,8 +63,12 @@ class ExcitationPlan:
     log_det: list[float]  #: log det of the prior-scaled information after each pose added
 
     def to_json(self) -> dict[str, Any]:
-        return {"poses": self.poses, "candidates": self.candidates, "feasible": self.feasible,
-                "log_det_information": self.log_det}
+        return {
+            "poses": self.poses,
+            "candidates": self.candidates,
+            "feasible": self.feasible,
+            "log_det_information": self.log_det,
+        }
 
 
 def _sees_tag(robot: RobotProfile, cTo: np.ndarray, margin: float) -> bool:
@@ -92,8 +97,9 @@ def candidate_poses(robot: RobotProfile, task: TaskProfile, n: int = 2048, seed:
     keep = []
     box = robot.workspace
     for i, p in enumerate(poses):
-        if box is not None and not all(lo_ + BOX_MARGIN_M <= v <= hi_ - BOX_MARGIN_M
-                                       for v, lo_, hi_ in zip(p[:3], box.min_m, box.max_m)):
+        if box is not None and not all(
+            lo_ + BOX_MARGIN_M <= v <= hi_ - BOX_MARGIN_M for v, lo_, hi_ in zip(p[:3], box.min_m, box.max_m)
+        ):
             continue
         if _sees_tag(robot, se3.inverse(se3.pose_to_matrix(p) @ pTc) @ bTo, IMAGE_MARGIN_PX):
             keep.append(i)
@@ -121,7 +127,7 @@ def _information(robot: RobotProfile, task: TaskProfile, poses: np.ndarray) -> t
     Jd = J[: N * m + 6 * N].toarray() if N * (m + 6) * L.n < 4e7 else None
     infos = np.zeros((N, ng, ng))
     for k in range(N):
-        rows = np.r_[k * m:(k + 1) * m, N * m + 6 * k:N * m + 6 * k + 6]
+        rows = np.r_[k * m : (k + 1) * m, N * m + 6 * k : N * m + 6 * k + 6]
         block = Jd[rows] if Jd is not None else J[rows].toarray()
         Jg, Jp = block[:, :ng] * D[None], block[:, L.pose(k)]
         H = Jg.T @ Jg - Jg.T @ Jp @ np.linalg.solve(Jp.T @ Jp, Jp.T @ Jg)
@@ -130,15 +136,18 @@ def _information(robot: RobotProfile, task: TaskProfile, poses: np.ndarray) -> t
     return infos, prior
 
 
-def plan_excitation(robot: RobotProfile, task: TaskProfile, n_poses: int = 20, seed: int = 0,
-                    n_candidates: int = 1024) -> ExcitationPlan:
+def plan_excitation(
+    robot: RobotProfile, task: TaskProfile, n_poses: int = 20, seed: int = 0, n_candidates: int = 1024
+) -> ExcitationPlan:
     """Choose ``n_poses`` poses by greedy D-optimal design over the feasible candidates (module docstring)."""
     cands, drawn = candidate_poses(robot, task, n_candidates, seed)
     if len(cands) < n_poses:
         from ..errors import InputError
 
-        raise InputError(f"only {len(cands)} of {drawn} candidate poses are feasible and see the tag; "
-                         f"{n_poses} asked", field="--poses")
+        raise InputError(
+            f"only {len(cands)} of {drawn} candidate poses are feasible and see the tag; {n_poses} asked",
+            field="--poses",
+        )
     infos, total = _information(robot, task, cands)
     chosen: list[int] = []
     log_det = []
@@ -157,8 +166,10 @@ def plan_excitation(robot: RobotProfile, task: TaskProfile, n_poses: int = 20, s
     start = np.array(task.initial_platform_pose)
     left, order, here = list(chosen), [], start
     while left:
-        d = [np.linalg.norm(cands[k][:3] - here[:3]) + 0.3 * np.radians(np.linalg.norm(cands[k][3:] - here[3:]))
-             for k in left]
+        d = [
+            np.linalg.norm(cands[k][:3] - here[:3]) + 0.3 * np.radians(np.linalg.norm(cands[k][3:] - here[3:]))
+            for k in left
+        ]
         k = left.pop(int(np.argmin(d)))
         order.append(k)
         here = cands[k]
@@ -171,17 +182,30 @@ def move_task(task: TaskProfile, robot: RobotProfile, start: list[float], goal: 
     pTc, bTo = se3.pose_to_matrix(robot.camera.hand_eye), se3.pose_to_matrix(task.tag_pose_base)
     cdTo = se3.inverse(se3.pose_to_matrix(goal) @ pTc) @ bTo
     data = task.model_dump(mode="json")
-    data.update(name=f"excite-{k:02d}", description=f"excitation move {k}: to the tag's view from {goal}",
-                initial_platform_pose=[float(v) for v in start], goal_platform_pose=[float(v) for v in goal],
-                desired_tag_pose_camera=[float(v) for v in se3.matrix_to_pose(cdTo)], desired_tag_center=None)
+    data.update(
+        name=f"excite-{k:02d}",
+        description=f"excitation move {k}: to the tag's view from {goal}",
+        initial_platform_pose=[float(v) for v in start],
+        goal_platform_pose=[float(v) for v in goal],
+        desired_tag_pose_camera=[float(v) for v in se3.matrix_to_pose(cdTo)],
+        desired_tag_center=None,
+    )
     data["tracking"] = {"gain": task.tracking.gain, "t_full_s": MOVE_S, "average_velocity": None}
     data["stop"] = {"threshold": 0.005, "timeout_s": MOVE_S + SETTLE_S}
     return TaskProfile.model_validate(data)
 
 
-def run_excitation(robot: RobotProfile, task: TaskProfile, plan: ExcitationPlan, out: Path, *, adapter: str = "sim",
-                   seed: int = 0, robot_changes: Callable[[RunConfig], RunConfig] | None = None,
-                   on_move: Callable[[int, Any], None] | None = None) -> list[Path]:
+def run_excitation(
+    robot: RobotProfile,
+    task: TaskProfile,
+    plan: ExcitationPlan,
+    out: Path,
+    *,
+    adapter: str = "sim",
+    seed: int = 0,
+    robot_changes: Callable[[RunConfig], RunConfig] | None = None,
+    on_move: Callable[[int, Any], None] | None = None,
+) -> list[Path]:
     """Visit the plan's poses, one tracking run per move, into ``out/excite-NN``; returns the run folders.
 
     Each run starts from the previous run's final pose estimate (the first
@@ -198,15 +222,27 @@ def run_excitation(robot: RobotProfile, task: TaskProfile, plan: ExcitationPlan,
     folders, runs = [], []
     for k, goal in enumerate(plan.poses):
         t = move_task(task, robot, start, goal, k)
-        cfg = RunConfig(controller="tracking", seed=seed, adapter=adapter, robot=robot, task=t,
-                        perturbation=PerturbationProfile(name="none"))
+        cfg = RunConfig(
+            controller="tracking",
+            seed=seed,
+            adapter=adapter,
+            robot=robot,
+            task=t,
+            perturbation=PerturbationProfile(name="none"),
+        )
         if robot_changes is not None:
             cfg = robot_changes(cfg)
         folder = out / f"excite-{k:02d}"
         outcome = run_experiment(cfg, folder, force=True)
         folders.append(folder)
-        runs.append({"folder": folder.name, "status": outcome.metrics["status"],
-                     "duration_s": outcome.metrics["duration_s"], "goal": goal})
+        runs.append(
+            {
+                "folder": folder.name,
+                "status": outcome.metrics["status"],
+                "duration_s": outcome.metrics["duration_s"],
+                "goal": goal,
+            }
+        )
         if on_move is not None:
             on_move(k, outcome)
         if outcome.metrics["status"] == "aborted":  # a safety stop ends the excitation: the robot needs a look

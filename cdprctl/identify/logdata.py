@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -26,7 +27,7 @@ __all__ = ["LogSamples", "load_log", "pose_matrix"]
 MIN_LENGTH_SPAN_M = 0.01
 
 
-def pose_matrix(p: dict) -> np.ndarray:
+def pose_matrix(p: dict[str, Any]) -> np.ndarray:
     """4×4 transform of a logged ``foxglove.Pose`` (position + xyzw quaternion)."""
     q, t = p["orientation"], p["position"]
     T = np.eye(4)
@@ -56,16 +57,23 @@ class LogSamples:
         if max_samples is None or self.n <= max_samples:
             return self
         idx = np.unique(np.linspace(0, self.n - 1, max_samples).round().astype(int))
-        return LogSamples(self.path, self.config, self.t[idx], self.lengths[idx], self.cTo[idx], self.bTp_start,
-                          None if self.truth is None else self.truth[idx])
+        return LogSamples(
+            self.path,
+            self.config,
+            self.t[idx],
+            self.lengths[idx],
+            self.cTo[idx],
+            self.bTp_start,
+            None if self.truth is None else self.truth[idx],
+        )
 
 
-def _read_topics(path: Path, topics: tuple[str, ...]) -> dict[str, list]:
+def _read_topics(path: Path, topics: tuple[str, ...]) -> dict[str, list[Any]]:
     """The messages of ``topics`` (each present channel gets a list, in log-time order), decoded from JSON."""
     import orjson
     from mcap.reader import make_reader
 
-    out: dict[str, list] = {}
+    out: dict[str, list[Any]] = {}
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -73,7 +81,7 @@ def _read_topics(path: Path, topics: tuple[str, ...]) -> dict[str, list]:
             for channel in summary.channels.values():
                 if channel.topic in topics:
                     out.setdefault(channel.topic, [])
-        stamped: dict[str, list] = {}
+        stamped: dict[str, list[tuple[int, int, bytes]]] = {}
         for _schema, channel, message in reader.iter_messages(topics=list(topics), log_time_order=False):
             stamped.setdefault(channel.topic, []).append((message.log_time, message.sequence, message.data))
     for topic, items in stamped.items():
@@ -119,8 +127,11 @@ def load_log(path: str | Path, robot: RobotProfile) -> LogSamples:
     wt = np.array([w["stamp"] for w in winches])
     wl = np.array([w["lengths"] for w in winches], dtype=float)
     if wl.ndim != 2 or wl.shape[1] != m:
-        raise InputError(f"the log's winches report {wl.shape[-1] if wl.ndim == 2 else '?'} cables, the robot "
-                         f"profile has {m}: a log of another robot", file=path)
+        raise InputError(
+            f"the log's winches report {wl.shape[-1] if wl.ndim == 2 else '?'} cables, the robot "
+            f"profile has {m}: a log of another robot",
+            file=path,
+        )
     tags = [g for g in tags if g["tag_id"] == robot.tag.id]
     if not tags:
         raise InputError(f"the tag (id {robot.tag.id}) is never seen in the log", file=path)

@@ -41,13 +41,17 @@ def identified_profile(believed: RobotProfile, res: Identification, logs: list[s
     sa = sig[L.exit].reshape(-1, 3).max() * 1e3
     sb = sig[L.anchor].reshape(-1, 3).max() * 1e3
     sh = sig[L.hand_eye]
-    what = (f"identified by cdprctl identify on {date} from {len(logs)} log(s) ({src}), starting from "
-            f"profile '{believed.name}'")
+    what = (
+        f"identified by cdprctl identify on {date} from {len(logs)} log(s) ({src}), starting from "
+        f"profile '{believed.name}'"
+    )
     assumptions = dict(data.get("assumptions") or {})
     assumptions["geometry.exit_points_m"] = f"{what}; largest standard deviation {sa:.2g} mm per axis (identify.md)."
     assumptions["geometry.anchor_points_m"] = f"{what}; largest standard deviation {sb:.2g} mm per axis (identify.md)."
-    assumptions["camera.hand_eye"] = (f"{what}; standard deviation {sh[:3].max() * 1e3:.2g} mm, "
-                                      f"{math.degrees(sh[3:].max()):.2g} deg per axis (identify.md).")
+    assumptions["camera.hand_eye"] = (
+        f"{what}; standard deviation {sh[:3].max() * 1e3:.2g} mm, "
+        f"{math.degrees(sh[3:].max()):.2g} deg per axis (identify.md)."
+    )
     data["assumptions"] = assumptions
     data["description"] = (data.get("description") or "").rstrip() + f" Calibrated by cdprctl identify on {date}."
     return RobotProfile.model_validate(data)
@@ -64,41 +68,56 @@ def _directions(res: Identification) -> list[dict[str, Any]]:
             continue
         v = res.data_directions[:, j]
         order = np.argsort(-np.abs(v))[:4]
-        out.append({
-            "singular_value": float(sv[j]),
-            "seen": "not at all" if sv[j] < NULL_RELATIVE * top else "less than the prior",
-            "gauge_fraction": float(res.gauge_in_weak[j]),
-            "components": [{"parameter": names[i], "weight": float(v[i])} for i in order],
-        })
+        out.append(
+            {
+                "singular_value": float(sv[j]),
+                "seen": "not at all" if sv[j] < NULL_RELATIVE * top else "less than the prior",
+                "gauge_fraction": float(res.gauge_in_weak[j]),
+                "components": [{"parameter": names[i], "weight": float(v[i])} for i in order],
+            }
+        )
     return out
 
 
-def report_data(res: Identification, believed: RobotProfile, logs: list[str], date: str,
-                truth: RobotProfile | None = None) -> dict[str, Any]:
+def report_data(
+    res: Identification, believed: RobotProfile, logs: list[str], date: str, truth: RobotProfile | None = None
+) -> dict[str, Any]:
     """Everything the report holds, as JSON-ready data (``identify.json``)."""
     L, names = res.layout, res.layout.global_names()
     x0, x, sig = res.x_before, res.x, res.sigma()
     p0, p = res.params(x0), res.params()
-    believed_vals = np.concatenate([p0["a"].ravel(), p0["b"].ravel(), _pose(res.pTc(x0)), _pose(res.bTo(x0)),
-                                    p0["offsets"]])
+    believed_vals = np.concatenate(
+        [p0["a"].ravel(), p0["b"].ravel(), _pose(res.pTc(x0)), _pose(res.bTo(x0)), p0["offsets"]]
+    )
     ident_vals = np.concatenate([p["a"].ravel(), p["b"].ravel(), _pose(res.pTc()), _pose(res.bTo()), p["offsets"]])
     if not L.offsets:
-        believed_vals, ident_vals = believed_vals[:L.n_global], ident_vals[:L.n_global]
+        believed_vals, ident_vals = believed_vals[: L.n_global], ident_vals[: L.n_global]
     sig_out = sig.copy()
     for sl in (L.hand_eye, L.tag):
-        sig_out[sl.start + 3:sl.stop] = np.degrees(sig[sl.start + 3:sl.stop])
+        sig_out[sl.start + 3 : sl.stop] = np.degrees(sig[sl.start + 3 : sl.stop])
     params = []
     for i, name in enumerate(names):
         unit = "deg" if name.split(".")[-1] in ("rx", "ry", "rz") else "m"
-        params.append({"name": name, "unit": unit, "believed": float(believed_vals[i]),
-                       "identified": float(ident_vals[i]), "change": float(ident_vals[i] - believed_vals[i]),
-                       "sigma": float(sig_out[i])})
+        params.append(
+            {
+                "name": name,
+                "unit": unit,
+                "believed": float(believed_vals[i]),
+                "identified": float(ident_vals[i]),
+                "change": float(ident_vals[i] - believed_vals[i]),
+                "sigma": float(sig_out[i]),
+            }
+        )
     sv = res.data_singular_values
     nz = sv[sv > NULL_RELATIVE * sv[0]]
     out: dict[str, Any] = {
-        "date": date, "believed_profile": believed.name, "logs": logs,
-        "samples": int(res.problem.N), "solver": res.solver,
-        "weights": res.problem.weights.__dict__, "offsets_estimated": L.offsets,
+        "date": date,
+        "believed_profile": believed.name,
+        "logs": logs,
+        "samples": int(res.problem.N),
+        "solver": res.solver,
+        "weights": res.problem.weights.__dict__,
+        "offsets_estimated": L.offsets,
         "residuals": {"before": res.residual_stats(x0), "after": res.residual_stats(x)},
         "parameters": params,
         "conditioning": {
@@ -118,7 +137,10 @@ def report_data(res: Identification, believed: RobotProfile, logs: list[str], da
 def truth_errors(res: Identification, believed: RobotProfile, truth: RobotProfile) -> dict[str, float]:
     """Errors against a known truth (simulation): RMS over the exit and anchor points, hand-eye."""
     p = res.params()
-    rms = lambda e: float(np.sqrt(np.mean(np.sum(e**2, axis=1))))  # noqa: E731
+
+    def rms(e: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+
     a_t, b_t = np.array(truth.geometry.exit_points_m), np.array(truth.geometry.anchor_points_m)
     a_b, b_b = np.array(believed.geometry.exit_points_m), np.array(believed.geometry.anchor_points_m)
     T_t, T_b = se3.pose_to_matrix(truth.camera.hand_eye), se3.pose_to_matrix(believed.camera.hand_eye)
@@ -141,45 +163,71 @@ def report_markdown(data: dict[str, Any]) -> str:
     r0, r1 = data["residuals"]["before"], data["residuals"]["after"]
     c = data["conditioning"]
     lines = [
-        f"# Calibration of '{data['believed_profile']}' ({data['date']})", "",
+        f"# Calibration of '{data['believed_profile']}' ({data['date']})",
+        "",
         f"{data['samples']} samples from {len(data['logs'])} log(s): " + ", ".join(f"`{g}`" for g in data["logs"]),
-        "", f"Solver: {data['solver']['message']} ({data['solver']['nfev']} evaluations, "
-            f"{data['solver']['setup_s'] + data['solver']['solve_s']:.2f} s).", "",
-        "## Residuals (RMS)", "",
-        "| | cable length | tag position | tag orientation | weighted cost |", "|---|---|---|---|---|",
+        "",
+        f"Solver: {data['solver']['message']} ({data['solver']['nfev']} evaluations, "
+        f"{data['solver']['setup_s'] + data['solver']['solve_s']:.2f} s).",
+        "",
+        "## Residuals (RMS)",
+        "",
+        "| | cable length | tag position | tag orientation | weighted cost |",
+        "|---|---|---|---|---|",
         f"| believed profile | {r0['cable_rms_mm']:.3f} mm | {r0['camera_translation_rms_mm']:.3f} mm | "
         f"{r0['camera_rotation_rms_deg']:.4f}° | {r0['weighted_cost']:.4g} |",
         f"| identified | {r1['cable_rms_mm']:.3f} mm | {r1['camera_translation_rms_mm']:.3f} mm | "
-        f"{r1['camera_rotation_rms_deg']:.4f}° | {r1['weighted_cost']:.4g} |", "",
-        "Before: the believed geometry, hand-eye and tag pose, each pose fitted to its cable lengths.", "",
+        f"{r1['camera_rotation_rms_deg']:.4f}° | {r1['weighted_cost']:.4g} |",
+        "",
+        "Before: the believed geometry, hand-eye and tag pose, each pose fitted to its cable lengths.",
+        "",
     ]
     if "truth" in data:
         t = data["truth"]
-        lines += ["## Against the truth (simulation)", "", "| | exit points RMS | anchor points RMS | hand-eye |",
-                  "|---|---|---|---|",
-                  f"| believed | {t['exit_rms_mm_before']:.3f} mm | {t['anchor_rms_mm_before']:.3f} mm | "
-                  f"{t['hand_eye_mm_before']:.3f} mm, {t['hand_eye_deg_before']:.3f}° |",
-                  f"| identified | {t['exit_rms_mm_after']:.3f} mm | {t['anchor_rms_mm_after']:.3f} mm | "
-                  f"{t['hand_eye_mm_after']:.3f} mm, {t['hand_eye_deg_after']:.3f}° |", ""]
-    lines += ["## Parameters", "", "Rotations of the hand-eye and the tag pose as `[rx, ry, rz]` (R = Rx·Ry·Rz); "
-              "σ of a rotation: about each axis of its own frame.", "",
-              "| parameter | believed | identified | change | σ |", "|---|---|---|---|---|"]
+        lines += [
+            "## Against the truth (simulation)",
+            "",
+            "| | exit points RMS | anchor points RMS | hand-eye |",
+            "|---|---|---|---|",
+            f"| believed | {t['exit_rms_mm_before']:.3f} mm | {t['anchor_rms_mm_before']:.3f} mm | "
+            f"{t['hand_eye_mm_before']:.3f} mm, {t['hand_eye_deg_before']:.3f}° |",
+            f"| identified | {t['exit_rms_mm_after']:.3f} mm | {t['anchor_rms_mm_after']:.3f} mm | "
+            f"{t['hand_eye_mm_after']:.3f} mm, {t['hand_eye_deg_after']:.3f}° |",
+            "",
+        ]
+    lines += [
+        "## Parameters",
+        "",
+        "Rotations of the hand-eye and the tag pose as `[rx, ry, rz]` (R = Rx·Ry·Rz); "
+        "σ of a rotation: about each axis of its own frame.",
+        "",
+        "| parameter | believed | identified | change | σ |",
+        "|---|---|---|---|---|",
+    ]
     for q in data["parameters"]:
         u = q["unit"]
         bel = f"{q['believed']:.6f}" + (" m" if u == "m" else "°")
         idn = f"{q['identified']:.6f}" + (" m" if u == "m" else "°")
         lines.append(f"| {q['name']} | {bel} | {idn} | {_fmt(q['change'], u)} | {_fmt(q['sigma'], u)} |")
-    lines += ["", "## Conditioning", "",
-              f"Condition number of the weighted Jacobian with the priors (poses eliminated, each parameter scaled by "
-              f"its prior σ): {c['with_priors']:.4g}. Of the data alone, over the directions it sees: "
-              f"{c['data_only_seen_directions']:.4g}.", "",
-              "## What the data cannot see", "",
-              "Directions of the global parameters (prior-scaled) whose singular value in the data's weighted "
-              "Jacobian is below 1: the data pins them less than the prior does, so they stay near the believed "
-              "values. The gauge is the twelve motions of the base frame (the exit points and the tag together) "
-              "and of the platform frame (the anchor points and the camera together) that change no measurement; "
-              "the priors on the tag pose and the start pose fix them.", "",
-              "| singular value | seen | part in the gauge | largest components |", "|---|---|---|---|"]
+    lines += [
+        "",
+        "## Conditioning",
+        "",
+        f"Condition number of the weighted Jacobian with the priors (poses eliminated, each parameter scaled by "
+        f"its prior σ): {c['with_priors']:.4g}. Of the data alone, over the directions it sees: "
+        f"{c['data_only_seen_directions']:.4g}.",
+        "",
+        "## What the data cannot see",
+        "",
+        "Directions of the global parameters (prior-scaled) whose singular value in the data's weighted "
+        "Jacobian is below 1: the data pins them less than the prior does, so they stay near the believed "
+        "values. The gauge is the twelve motions of the base frame (the exit points and the tag together) "
+        "and of the platform frame (the anchor points and the camera together) that change no measurement; "
+        "the priors on the tag pose and the start pose fix them.",
+        "",
+        "| singular value | seen | part in the gauge | largest components |",
+        "|---|---|---|---|",
+    ]
     for d in data["weak_directions"]:
         comps = ", ".join(f"{e['parameter']} {e['weight']:+.2f}" for e in d["components"])
         lines.append(f"| {d['singular_value']:.3g} | {d['seen']} | {d['gauge_fraction']:.3f} | {comps} |")
@@ -202,9 +250,11 @@ def write_outputs(out: Path, profile: RobotProfile, data: dict[str, Any]) -> tup
     """Write the profile at ``out`` and ``identify.md`` / ``identify.json`` beside it, each atomically."""
     md, js = out.parent / "identify.md", out.parent / "identify.json"
     text = yaml.dump(profile.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
-    payloads = [(js, (json.dumps(_finite(data), indent=2, allow_nan=False, default=str) + "\n").encode()),
-                (md, report_markdown(data).encode()),
-                (out, ("# written by cdprctl identify (see identify.md beside it)\n" + text).encode())]
+    payloads = [
+        (js, (json.dumps(_finite(data), indent=2, allow_nan=False, default=str) + "\n").encode()),
+        (md, report_markdown(data).encode()),
+        (out, ("# written by cdprctl identify (see identify.md beside it)\n" + text).encode()),
+    ]
     for path, payload in payloads:
         with atomic_output(path) as f:
             f.write(payload)
@@ -213,4 +263,4 @@ def write_outputs(out: Path, profile: RobotProfile, data: dict[str, Any]) -> tup
 
 def today() -> str:
     """The date stamped on an identified profile (UTC)."""
-    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d")
+    return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d")

@@ -186,9 +186,12 @@ class Problem:
 
     def _global_prior_sigmas(self) -> np.ndarray:
         w, m = self.weights, self.m
-        s = [np.full(3 * m, w.exit_m), np.full(3 * m, w.anchor_m),
-             np.array([w.hand_eye_m] * 3 + [np.radians(w.hand_eye_deg)] * 3),
-             np.array([w.tag_pose_m] * 3 + [np.radians(w.tag_pose_deg)] * 3)]
+        s = [
+            np.full(3 * m, w.exit_m),
+            np.full(3 * m, w.anchor_m),
+            np.array([w.hand_eye_m] * 3 + [np.radians(w.hand_eye_deg)] * 3),
+            np.array([w.tag_pose_m] * 3 + [np.radians(w.tag_pose_deg)] * 3),
+        ]
         if self.offsets:
             s.append(np.full(m, w.offset_m))
         return np.concatenate(s)
@@ -201,8 +204,9 @@ class Problem:
     def row_kinds(self) -> np.ndarray:
         """Per residual row: 0 cable, 1 camera translation, 2 camera rotation, 3 prior, 4 start prior."""
         cam = np.tile([1, 1, 1, 2, 2, 2], self.N)
-        return np.concatenate([np.zeros(self.N * self.m, int), cam, np.full(self.layout.n_global, 3),
-                               np.full(6 * len(self.start), 4)])
+        return np.concatenate(
+            [np.zeros(self.N * self.m, int), cam, np.full(self.layout.n_global, 3), np.full(6 * len(self.start), 4)]
+        )
 
     # ------------------------------------------------------------ unpacking
 
@@ -212,15 +216,23 @@ class Problem:
         a = self.a_ref + x[L.exit].reshape(self.m, 3)
         b = self.b_ref + x[L.anchor].reshape(self.m, 3)
         he, tg = x[L.hand_eye], x[L.tag]
-        poses = x[L.n_global:].reshape(self.N, 6)
+        poses = x[L.n_global :].reshape(self.N, 6)
         Rc = self.pTc_ref[:3, :3] @ exp_so3(he[3:])
         Ro = self.bTo_ref[:3, :3] @ exp_so3(tg[3:])
         Rp = self.bTp_ref[:, :3, :3] @ exp_so3(poses[:, 3:])
         return {
-            "a": a, "b": b, "offsets": x[L.offset] if self.offsets else np.zeros(self.m),
-            "Rc": Rc, "tc": self.pTc_ref[:3, 3] + he[:3], "phi_c": he[3:],
-            "Ro": Ro, "to": self.bTo_ref[:3, 3] + tg[:3], "phi_o": tg[3:],
-            "Rp": Rp, "tp": self.bTp_ref[:, :3, 3] + poses[:, :3], "phi_p": poses[:, 3:],
+            "a": a,
+            "b": b,
+            "offsets": x[L.offset] if self.offsets else np.zeros(self.m),
+            "Rc": Rc,
+            "tc": self.pTc_ref[:3, 3] + he[:3],
+            "phi_c": he[3:],
+            "Ro": Ro,
+            "to": self.bTo_ref[:3, 3] + tg[:3],
+            "phi_o": tg[3:],
+            "Rp": Rp,
+            "tp": self.bTp_ref[:, :3, 3] + poses[:, :3],
+            "phi_p": poses[:, 3:],
         }
 
     @staticmethod
@@ -295,13 +307,13 @@ class Problem:
         RcT = Rc.T
         RcT_RpT = np.einsum("ij,kjl->kil", RcT, RpT)
         # translation: ∂/∂to = Rcᵀ Rpᵀ, ∂/∂tp = −Rcᵀ Rpᵀ, ∂/∂tc = −Rcᵀ, ∂/∂ω_p = Rcᵀ [q]×, ∂/∂ω_c = [t_pred]×
-        Jp[:, m:m + 3, :3] = -inv_t * RcT_RpT
-        Jp[:, m:m + 3, 3:] = inv_t * (RcT[None] @ _skew(q) @ Jr_p)
+        Jp[:, m : m + 3, :3] = -inv_t * RcT_RpT
+        Jp[:, m : m + 3, 3:] = inv_t * (RcT[None] @ _skew(q) @ Jr_p)
         # rotation: dR_pred = R_pred [w]×, d r_r = G w with G = ½ (tr(M) I − Mᵀ)
         G = 0.5 * (np.trace(M, axis1=1, axis2=2)[:, None, None] * np.eye(3) - np.transpose(M, (0, 2, 1)))
         G = G / self._r_sigma
         GRt = G @ np.transpose(R_pred, (0, 2, 1))
-        Jp[:, m + 3:, 3:] = -(GRt @ RcT[None]) @ Jr_p
+        Jp[:, m + 3 :, 3:] = -(GRt @ RcT[None]) @ Jr_p
         out["Jp"] = Jp
         if pose_only:
             return out
@@ -315,11 +327,11 @@ class Problem:
             Jg[:, i, L.offset.start + i] = s
         he, tg = L.hand_eye.start, L.tag.start
         Jr_c, Jr_o = right_jacobian(p["phi_c"]), right_jacobian(p["phi_o"])
-        Jg[:, m:m + 3, tg:tg + 3] = inv_t * RcT_RpT
-        Jg[:, m:m + 3, he:he + 3] = -inv_t * RcT[None]
-        Jg[:, m:m + 3, he + 3:he + 6] = inv_t * (_skew(t_pred) @ Jr_c[None])
-        Jg[:, m + 3:, tg + 3:tg + 6] = G @ Jr_o[None]
-        Jg[:, m + 3:, he + 3:he + 6] = -GRt @ Jr_c[None]
+        Jg[:, m : m + 3, tg : tg + 3] = inv_t * RcT_RpT
+        Jg[:, m : m + 3, he : he + 3] = -inv_t * RcT[None]
+        Jg[:, m : m + 3, he + 3 : he + 6] = inv_t * (_skew(t_pred) @ Jr_c[None])
+        Jg[:, m + 3 :, tg + 3 : tg + 6] = G @ Jr_o[None]
+        Jg[:, m + 3 :, he + 3 : he + 6] = -GRt @ Jr_c[None]
         out["Jg"] = Jg
         return out
 
@@ -328,13 +340,13 @@ class Problem:
         L, m = self.layout, self.m
         mask = np.zeros((m + 6, L.n_global), dtype=bool)
         for i in range(m):
-            mask[i, L.exit.start + 3 * i:L.exit.start + 3 * i + 3] = True
-            mask[i, L.anchor.start + 3 * i:L.anchor.start + 3 * i + 3] = True
+            mask[i, L.exit.start + 3 * i : L.exit.start + 3 * i + 3] = True
+            mask[i, L.anchor.start + 3 * i : L.anchor.start + 3 * i + 3] = True
             if self.offsets:
                 mask[i, L.offset.start + i] = True
         he, tg = L.hand_eye.start, L.tag.start
-        mask[m:m + 3, tg:tg + 3] = mask[m:m + 3, he:he + 6] = True
-        mask[m + 3:, tg + 3:tg + 6] = mask[m + 3:, he + 3:he + 6] = True
+        mask[m : m + 3, tg : tg + 3] = mask[m : m + 3, he : he + 6] = True
+        mask[m + 3 :, tg + 3 : tg + 6] = mask[m + 3 :, he + 3 : he + 6] = True
         return mask
 
     def _compute(self, x: np.ndarray, jacobian: bool) -> tuple[np.ndarray, sparse.csr_matrix | None]:
@@ -348,8 +360,9 @@ class Problem:
         if not jacobian:
             return r, None
         R = m + 6
-        row_of = np.concatenate([np.arange(N)[:, None] * m + np.arange(m), N * m + 6 * np.arange(N)[:, None]
-                                 + np.arange(6)], axis=1)  # N × R
+        row_of = np.concatenate(
+            [np.arange(N)[:, None] * m + np.arange(m), N * m + 6 * np.arange(N)[:, None] + np.arange(6)], axis=1
+        )  # N × R
         rr, cc = np.nonzero(self._global_pattern())
         kk = np.repeat(np.arange(N), len(rr))
         rr, cc = np.tile(rr, N), np.tile(cc, N)
@@ -371,6 +384,7 @@ class Problem:
             rows.append((base + 6 * k[:, None] + np.arange(6)).ravel())
             cols.append(L.pose(self.start).ravel())
             vals.append(np.broadcast_to(1.0 / self._start_sigma, (len(k), 6)).ravel())
-        J = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                              shape=(self.n_rows, L.n))
+        J = sparse.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(self.n_rows, L.n)
+        )
         return r, J

@@ -43,8 +43,9 @@ FOREIGN_HAND_EYE_SPREAD_M = 0.03
 FOREIGN_MODEL_M = 0.05
 
 
-def forward_kinematics(lengths: np.ndarray, a: np.ndarray, b: np.ndarray, offsets: np.ndarray, T0: np.ndarray,
-                       iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
+def forward_kinematics(
+    lengths: np.ndarray, a: np.ndarray, b: np.ndarray, offsets: np.ndarray, T0: np.ndarray, iterations: int = 12
+) -> tuple[np.ndarray, np.ndarray]:
     """Platform poses from cable lengths: Gauss–Newton on ``‖a_i − t − R b_i‖ = l_i − o_i`` for every sample.
 
     Vectorised over samples (``lengths`` samples × cables, ``T0`` samples × 4 × 4 starting poses); returns
@@ -110,30 +111,30 @@ def gauge_directions(problem: Problem, x: np.ndarray) -> tuple[list[str], np.nda
         e = np.eye(3)[j]
         g = np.zeros(L.n_global)
         g[L.exit] = np.tile(e, problem.m)
-        g[L.tag.start:L.tag.start + 3] = e
+        g[L.tag.start : L.tag.start + 3] = e
         out.append(g)
         names.append(f"base frame translation {axis}")
     for j, axis in enumerate("xyz"):
         e = np.eye(3)[j]
         g = np.zeros(L.n_global)
         g[L.exit] = np.cross(e, p["a"]).ravel()
-        g[L.tag.start:L.tag.start + 3] = np.cross(e, p["to"])
-        g[L.tag.start + 3:L.tag.stop] = Jr_inv_o @ p["Ro"].T @ e
+        g[L.tag.start : L.tag.start + 3] = np.cross(e, p["to"])
+        g[L.tag.start + 3 : L.tag.stop] = Jr_inv_o @ p["Ro"].T @ e
         out.append(g)
         names.append(f"base frame rotation {axis}")
     for j, axis in enumerate("xyz"):
         e = np.eye(3)[j]
         g = np.zeros(L.n_global)
         g[L.anchor] = np.tile(e, problem.m)
-        g[L.hand_eye.start:L.hand_eye.start + 3] = e
+        g[L.hand_eye.start : L.hand_eye.start + 3] = e
         out.append(g)
         names.append(f"platform frame translation {axis}")
     for j, axis in enumerate("xyz"):
         e = np.eye(3)[j]
         g = np.zeros(L.n_global)
         g[L.anchor] = np.cross(e, p["b"]).ravel()
-        g[L.hand_eye.start:L.hand_eye.start + 3] = np.cross(e, p["tc"])
-        g[L.hand_eye.start + 3:L.hand_eye.stop] = Jr_inv_c @ p["Rc"].T @ e
+        g[L.hand_eye.start : L.hand_eye.start + 3] = np.cross(e, p["tc"])
+        g[L.hand_eye.start + 3 : L.hand_eye.stop] = Jr_inv_c @ p["Rc"].T @ e
         out.append(g)
         names.append(f"platform frame rotation {axis}")
     return names, np.array(out)
@@ -155,7 +156,8 @@ class Projected:
         self.P = problem
         self.poses = poses.copy()
         self._key: bytes | None = None
-        self._r = self._J = None
+        self._r: np.ndarray | None = None
+        self._J: np.ndarray | None = None
         n = problem.N
         self._start_w = np.zeros((n, 6))
         if start_prior:
@@ -163,9 +165,7 @@ class Projected:
 
     def information(self, g: np.ndarray, priors: bool = True) -> np.ndarray:
         """``JᵀJ`` of the globals with the poses eliminated (the Schur complement), with or without the priors."""
-        self._solve(g)
-        J = self._J
-        assert J is not None
+        J = self.jacobian(g)
         if not priors:
             J = J[: self.P.N * (self.P.m + 6)]
         return J.T @ J
@@ -259,15 +259,24 @@ class Identification:
         cable = r[kinds == 0] * w.length_m
         cam_t = (r[kinds == 1].reshape(-1, 3) * P._t_sigma[:, None]).ravel()
         cam_r = r[kinds == 2] * P._r_sigma
-        return {"cable_rms_mm": float(np.sqrt(np.mean(cable**2)) * 1e3),
-                "camera_translation_rms_mm": float(np.sqrt(np.mean(cam_t**2)) * 1e3),
-                "camera_rotation_rms_deg": float(np.degrees(np.sqrt(np.mean(cam_r**2)))),
-                "weighted_cost": float(0.5 * r @ r)}
+        return {
+            "cable_rms_mm": float(np.sqrt(np.mean(cable**2)) * 1e3),
+            "camera_translation_rms_mm": float(np.sqrt(np.mean(cam_t**2)) * 1e3),
+            "camera_rotation_rms_deg": float(np.degrees(np.sqrt(np.mean(cam_r**2)))),
+            "weighted_cost": float(0.5 * r @ r),
+        }
 
 
-def identify(logs: list[LogSamples], robot: RobotProfile, weights: Weights | None = None, *,
-             offsets: bool = True, start_prior: str = "first", solver: str = "projected",
-             max_nfev: int = 100) -> Identification:
+def identify(
+    logs: list[LogSamples],
+    robot: RobotProfile,
+    weights: Weights | None = None,
+    *,
+    offsets: bool = True,
+    start_prior: str = "first",
+    solver: str = "projected",
+    max_nfev: int = 100,
+) -> Identification:
     """Calibrate ``robot`` (the believed profile) from ``logs``; see the module docstring and docs/identify.md.
 
     ``start_prior``: which logs' start pose is known (``first``: the first log's,
@@ -281,8 +290,11 @@ def identify(logs: list[LogSamples], robot: RobotProfile, weights: Weights | Non
     for g in logs:
         shift = float(np.max(np.linalg.norm(np.array(g.config.robot.geometry.exit_points_m) - believed_exits, axis=1)))
         if shift > FOREIGN_MODEL_M:
-            raise InputError(f"recorded with robot '{g.config.robot.name}', whose exit points lie up to "
-                             f"{shift * 1e3:.0f} mm from those of '{robot.name}': a log of another robot", file=g.path)
+            raise InputError(
+                f"recorded with robot '{g.config.robot.name}', whose exit points lie up to "
+                f"{shift * 1e3:.0f} mm from those of '{robot.name}': a log of another robot",
+                file=g.path,
+            )
     t_start = time.perf_counter()
     bTo = _common_tag_pose(logs)
     a = np.array(robot.geometry.exit_points_m, dtype=float)
@@ -290,39 +302,61 @@ def identify(logs: list[LogSamples], robot: RobotProfile, weights: Weights | Non
     pTc = se3.pose_to_matrix(robot.camera.hand_eye)
     lengths = np.concatenate([g.lengths for g in logs])
     if float(np.max(lengths.max(axis=0) - lengths.min(axis=0))) < MIN_LENGTH_SPAN_M:
-        raise InputError(f"the platform stays at one pose (no cable length changes by {MIN_LENGTH_SPAN_M * 1e3:g} mm "
-                         "or more): one pose cannot calibrate the robot",
-                         file=logs[0].path if len(logs) == 1 else None, field=None if len(logs) == 1 else "LOG")
+        raise InputError(
+            f"the platform stays at one pose (no cable length changes by {MIN_LENGTH_SPAN_M * 1e3:g} mm "
+            "or more): one pose cannot calibrate the robot",
+            file=logs[0].path if len(logs) == 1 else None,
+            field=None if len(logs) == 1 else "LOG",
+        )
     cTo = np.concatenate([g.cTo for g in logs])
     first = np.cumsum([0] + [g.n for g in logs[:-1]])
-    known = [i for i, g in enumerate(logs) if g.bTp_start is not None and
-             (start_prior == "all" or (start_prior == "first" and i == 0))]
+    known = [
+        i
+        for i, g in enumerate(logs)
+        if g.bTp_start is not None and (start_prior == "all" or (start_prior == "first" and i == 0))
+    ]
     # offsets from the known start (every cable's reading minus its believed length there)
     o = np.zeros(len(a))
-    if offsets and known:
-        g = logs[known[0]]
-        d = a - g.bTp_start[:3, 3] - b @ g.bTp_start[:3, :3].T
-        o = g.lengths[0] - np.linalg.norm(d, axis=1)
+    home = logs[known[0]].bTp_start if known else None
+    if offsets and home is not None:
+        d = a - home[:3, 3] - b @ home[:3, :3].T
+        o = logs[known[0]].lengths[0] - np.linalg.norm(d, axis=1)
     cam_pose = np.einsum("ij,kjl->kil", bTo, np.linalg.inv(cTo)) @ se3.inverse(pTc)
     poses, rms = forward_kinematics(lengths, a, b, o, cam_pose)
     for g, k0 in zip(logs, first):
-        fit = float(np.sqrt(np.mean(rms[k0:k0 + g.n] ** 2)))
+        fit = float(np.sqrt(np.mean(rms[k0 : k0 + g.n] ** 2)))
         if not math.isfinite(fit) or fit > FOREIGN_LOG_RMS_M:
-            raise InputError(f"the cable lengths do not fit the robot profile '{robot.name}' (RMS "
-                             f"{fit * 1e3:.0f} mm after fitting each pose): a log of another robot?", file=g.path)
+            raise InputError(
+                f"the cable lengths do not fit the robot profile '{robot.name}' (RMS "
+                f"{fit * 1e3:.0f} mm after fitting each pose): a log of another robot?",
+                file=g.path,
+            )
     hand_eyes = np.linalg.inv(poses) @ bTo[None] @ np.linalg.inv(cTo)  # one hand-eye per sample
     pTc_init = _mean_pose(hand_eyes)
     for g, k0 in zip(logs, first):
-        spread = float(np.sqrt(np.mean(np.sum((hand_eyes[k0:k0 + g.n, :3, 3] - pTc_init[:3, 3]) ** 2, axis=1))))
+        spread = float(np.sqrt(np.mean(np.sum((hand_eyes[k0 : k0 + g.n, :3, 3] - pTc_init[:3, 3]) ** 2, axis=1))))
         if spread > FOREIGN_HAND_EYE_SPREAD_M:
-            raise InputError(f"the camera's views do not fit the poses the cable lengths give (the hand-eye they "
-                             f"imply scatters by {spread * 1e3:.0f} mm RMS): a log of another robot?", file=g.path)
+            raise InputError(
+                f"the camera's views do not fit the poses the cable lengths give (the hand-eye they "
+                f"imply scatters by {spread * 1e3:.0f} mm RMS): a log of another robot?",
+                file=g.path,
+            )
     ref = poses.copy()
     start = np.array([first[i] for i in known], dtype=int)
     for i, k in zip(known, start):
         ref[k] = logs[i].bTp_start
-    P = Problem(lengths=lengths, cTo=cTo, a_ref=a, b_ref=b, pTc_ref=pTc, bTo_ref=bTo, bTp_ref=ref,
-                weights=weights, start=start, offsets=offsets)
+    P = Problem(
+        lengths=lengths,
+        cTo=cTo,
+        a_ref=a,
+        b_ref=b,
+        pTc_ref=pTc,
+        bTo_ref=bTo,
+        bTp_ref=ref,
+        weights=weights,
+        start=start,
+        offsets=offsets,
+    )
     L = P.layout
     x0 = np.zeros(L.n)
     if offsets:
@@ -331,26 +365,45 @@ def identify(logs: list[LogSamples], robot: RobotProfile, weights: Weights | Non
     for k in start:  # the fitted pose relative to the known start
         x0[L.pose(k)[:3]] = poses[k, :3, 3] - ref[k, :3, 3]
         x0[L.pose(k)[3:]] = log_so3(ref[k, :3, :3].T @ poses[k, :3, :3])
-    x_before[L.n_global:] = x0[L.n_global:]
-    x0[L.hand_eye.start:L.hand_eye.start + 3] = pTc_init[:3, 3] - pTc[:3, 3]
-    x0[L.hand_eye.start + 3:L.hand_eye.stop] = log_so3(pTc[:3, :3].T @ pTc_init[:3, :3])
+    x_before[L.n_global :] = x0[L.n_global :]
+    x0[L.hand_eye.start : L.hand_eye.start + 3] = pTc_init[:3, 3] - pTc[:3, 3]
+    x0[L.hand_eye.start + 3 : L.hand_eye.stop] = log_so3(pTc[:3, :3].T @ pTc_init[:3, :3])
     t_setup = time.perf_counter() - t_start
     if solver == "joint":  # every unknown at once: the sparse Jacobian, LSMR steps (slow on long logs)
-        sol = least_squares(P.residuals, x0, jac=P.jacobian, method="trf", tr_solver="lsmr", x_scale="jac",
-                            ftol=1e-12, xtol=1e-12, gtol=1e-10, max_nfev=max_nfev)
+        sol = least_squares(
+            P.residuals,
+            x0,
+            jac=P.jacobian,
+            method="trf",
+            tr_solver="lsmr",
+            x_scale="jac",
+            ftol=1e-12,
+            xtol=1e-12,
+            gtol=1e-10,
+            max_nfev=max_nfev,
+        )
         x = sol.x
     elif solver == "projected":
-        red = Projected(P, x0[L.n_global:].reshape(-1, 6))
+        red = Projected(P, x0[L.n_global :].reshape(-1, 6))
         # MINPACK's Levenberg–Marquardt (a QR of the dense projected Jacobian per iteration, single-threaded)
-        sol = least_squares(red.residuals, x0[:L.n_global], jac=red.jacobian, method="lm", x_scale="jac",
-                            ftol=1e-12, xtol=1e-12, gtol=1e-10, max_nfev=max_nfev)
+        sol = least_squares(
+            red.residuals,
+            x0[: L.n_global],
+            jac=red.jacobian,
+            method="lm",
+            x_scale="jac",
+            ftol=1e-12,
+            xtol=1e-12,
+            gtol=1e-10,
+            max_nfev=max_nfev,
+        )
         x = red.full(sol.x)
     else:
         raise ValueError(f"unknown solver {solver!r}")
     D = P.prior_sigmas
-    g = x[:L.n_global]
-    S_all = Projected(P, x[L.n_global:].reshape(-1, 6)).information(g) * np.outer(D, D)
-    S_data = Projected(P, x[L.n_global:].reshape(-1, 6), start_prior=False).information(g, priors=False)
+    g = x[: L.n_global]
+    S_all = Projected(P, x[L.n_global :].reshape(-1, 6)).information(g) * np.outer(D, D)
+    S_data = Projected(P, x[L.n_global :].reshape(-1, 6), start_prior=False).information(g, priors=False)
     S_data = S_data * np.outer(D, D)
     cov = np.linalg.inv(S_all) * np.outer(D, D)
     lam, V = np.linalg.eigh(0.5 * (S_data + S_data.T))
@@ -361,11 +414,20 @@ def identify(logs: list[LogSamples], robot: RobotProfile, weights: Weights | Non
     Gs = G / D[None]  # prior-scaled
     Q, _ = np.linalg.qr(Gs.T)
     in_gauge = np.linalg.norm(Q.T @ V, axis=0)
-    solver = {"nfev": int(sol.nfev), "njev": int(sol.njev or 0), "status": int(sol.status), "message": sol.message,
-              "samples": int(P.N), "parameters": int(L.n), "residuals": int(P.n_rows),
-              "setup_s": t_setup, "solve_s": time.perf_counter() - t_start - t_setup}
-    return Identification(P, logs, x_before, x, cov, sv, V, float(math.sqrt(ev_all.max() / ev_all.min())),
-                          names, in_gauge, solver)
+    report: dict[str, Any] = {
+        "nfev": int(sol.nfev),
+        "njev": int(sol.njev or 0),
+        "status": int(sol.status),
+        "message": sol.message,
+        "samples": int(P.N),
+        "parameters": int(L.n),
+        "residuals": int(P.n_rows),
+        "setup_s": t_setup,
+        "solve_s": time.perf_counter() - t_start - t_setup,
+    }
+    return Identification(
+        P, logs, x_before, x, cov, sv, V, float(math.sqrt(ev_all.max() / ev_all.min())), names, in_gauge, report
+    )
 
 
 def _common_tag_pose(logs: list[LogSamples]) -> np.ndarray:
@@ -373,6 +435,9 @@ def _common_tag_pose(logs: list[LogSamples]) -> np.ndarray:
     first = logs[0].config.task.tag_pose_base
     for g in logs[1:]:
         if max(abs(u - v) for u, v in zip(g.config.task.tag_pose_base, first)) > 1e-9:
-            raise InputError(f"the tag pose {g.config.task.tag_pose_base} differs from the first log's {first}: "
-                             "the calibration needs one fixed tag", file=g.path)
+            raise InputError(
+                f"the tag pose {g.config.task.tag_pose_base} differs from the first log's {first}: "
+                "the calibration needs one fixed tag",
+                file=g.path,
+            )
     return se3.pose_to_matrix(first)
