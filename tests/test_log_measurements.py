@@ -85,11 +85,15 @@ def test_a_lost_tag_logs_no_tag_measurement(tmp_path):
 def test_hil_logs_the_emulated_encoders(tmp_path):
     cfg = config.build(adapter="hil", controller="classic")
     _, msgs = _run(tmp_path, "hil", cfg)
-    lengths = np.array([w["lengths"] for w in msgs["/cdpr/winches"]])
+    lengths = np.array([w["lengths"] for w in msgs["/cdpr/winches"]], dtype=float)  # null (before a TPDO): NaN
     true_lengths = np.array([m["cable_lengths"] for m in msgs["/sim/truth"]])
     assert len(lengths) == len(true_lengths) and len(msgs["/camera/tag"]) == len(true_lengths)
-    np.testing.assert_allclose(lengths[0], true_lengths[0], atol=1e-5)  # encoder resolution: 1.5 µm of cable
-    assert np.abs(lengths - true_lengths).max() < 0.01
+    # the loop reads the TPDOs' values (no SDO transfer in its thread): the first reading may come before them
+    complete = np.flatnonzero(np.all(np.isfinite(lengths), axis=1))
+    assert len(complete) >= len(lengths) - 1 and complete[0] <= 1
+    k = complete[0]
+    np.testing.assert_allclose(lengths[k], true_lengths[k], atol=5e-3)  # the TPDOs: up to a period old
+    assert np.abs(lengths[complete] - true_lengths[complete]).max() < 0.01
 
 
 # ------------------------------------------------------------ the truth from another profile

@@ -9,6 +9,7 @@ exit 2): no such topics, no tag seen, one pose only, another robot's log.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -124,6 +125,9 @@ def load_log(path: str | Path, robot: RobotProfile) -> LogSamples:
     if not winches:
         raise InputError("no winch reading in the log", file=path)
     m = len(robot.geometry.exit_points_m)
+    winches = [w for w in winches if all(v is not None and math.isfinite(v) for v in w["lengths"])]
+    if not winches:  # a CAN reading before the drives' first TPDO is NaN (logged as null)
+        raise InputError("no complete winch reading in the log", file=path)
     wt = np.array([w["stamp"] for w in winches])
     wl = np.array([w["lengths"] for w in winches], dtype=float)
     if wl.ndim != 2 or wl.shape[1] != m:
