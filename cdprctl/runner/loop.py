@@ -1,10 +1,11 @@
 """The run loop every backend goes through: measure, control, command, log, wait.
 
 One iteration at ``t = k·Δt``: take the newest tag measurement (logged as
-it came, ``/camera/tag``), compute the features, stop if converged or timed out, otherwise compute the camera twist,
-map it to cable velocities with the estimated model (``l̇ = Â Â_d v_c``), send
-them, log (with the winches' reading, ``/cdpr/winches``), advance the pose
-estimate by the twist actually sent (eq. 33) and wait for the next period. Any :class:`~cdprctl.errors.SafetyStop`, exception
+it came, ``/camera/tag``), compute the features, stop if converged or timed
+out, otherwise compute the camera twist, map it to cable velocities with the
+estimated model (``l̇ = Â Â_d v_c``), send them, log (with the winches'
+reading, ``/cdpr/winches``), advance the pose estimate by the twist actually
+sent (eq. 33) and wait for the next period. Any :class:`~cdprctl.errors.SafetyStop`, exception
 or Ctrl-C ends in a safe stop of the winches before the loop returns.
 """
 
@@ -12,8 +13,9 @@ from __future__ import annotations
 
 import math
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -26,6 +28,7 @@ from ..servo.estimation import PoseEstimator
 from ..servo.model import ControllerModel, controller_model
 from ..servo.planclock import PlanClock
 from ..settings.config import RunConfig
+from .progress import Progress
 from .safety import SafetyMonitor
 
 
@@ -74,7 +77,7 @@ class StopRequest:
 
 
 def run_loop(run: RunConfig, backend: Backend, log: RunLog,
-             on_step: Callable[[int, float, float], None] | None = None,
+             on_step: Callable[[Progress], None] | None = None,
              stop: StopRequest | None = None) -> LoopResult:
     """Run one experiment on ``backend``, logging to ``log``. Always leaves the winches stopped.
 
@@ -88,7 +91,8 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     ``divergence_margin`` above its best for ``divergence_time_s`` aborts; so
     does a pose estimate outside the workspace box. ``stop`` (truthy when a
     signal asked for it, see :class:`StopRequest`) is
-    polled once per period. Every abort, exception and interruption ends in
+    polled once per period; ``on_step`` gets each period's
+    :class:`~cdprctl.runner.progress.Progress` (a status display). Every abort, exception and interruption ends in
     ``backend.close()`` (zero velocity, drives disabled) with the reason
     recorded.
     """
@@ -210,11 +214,13 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                             tag_center_px=meas.center_px, clipped=clipping)
                 # eq. 33 with the twist actually sent: Â⁺ l̇ = Â_d v_c scaled as the command was
                 estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
-            # the winches' reading, after the command went out: on CAN the first one may wait for SDO answers
+            # the winches' reading, after the command went out (the state the loop saw this period)
             _log_winches(log, tl, winches)
             # 5. wait
             if on_step is not None:
-                on_step(k, t, err_norm)
+                held = s is None
+                on_step(Progress(k, t, err_norm, sent, winches.max_speed, gain=0.0 if held else out.gain,
+                                 clipped=not held and bool(winches.last_clipped), holding=held, fault=winches.fault))
             k += 1
             log.tick()
             clock.wait_until(t0 + k * dt)
@@ -227,7 +233,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     except Exception as exc:  # noqa: BLE001 - a failure in the loop is a safe stop with its reason, not a crash
         status, reason = "aborted", f"error: {type(exc).__name__}: {exc}"
         failure = traceback.format_exc()
-    close_error = _close(backend, log, t0 + t)  # first: on hardware every millisecond counts
+    close_error = close_backend(backend, log, t0 + t)  # first: on hardware every millisecond counts
     if failure:
         log.log(t0 + t, "ERROR", reason + "\n" + failure)
     if close_error:
@@ -274,12 +280,13 @@ def _goal_camera_position(bTc_hat: np.ndarray, cTo: np.ndarray, cdTo: np.ndarray
     return (bTc_hat @ cTo @ se3.inverse(cdTo))[:3, 3]
 
 
-def _close(backend: Backend, log: RunLog, t: float) -> str:
+def close_backend(backend: Backend, log: RunLog | None, t: float) -> str:
     """Stop and release the backend; returns what went wrong doing so ('' if nothing)."""
     try:
         backend.close()
     except BaseException as exc:  # noqa: BLE001 - recorded, and the log still gets finished
         msg = f"backend close failed: {type(exc).__name__}: {exc}"
-        log.log(t, "ERROR", msg)
+        if log is not None:
+            log.log(t, "ERROR", msg)
         return msg
     return ""
