@@ -88,7 +88,7 @@ def test_hil_logs_the_emulated_encoders(tmp_path):
     lengths = np.array([w["lengths"] for w in msgs["/cdpr/winches"]], dtype=float)  # null (before a TPDO): NaN
     true_lengths = np.array([m["cable_lengths"] for m in msgs["/sim/truth"]])
     assert len(lengths) == len(true_lengths) and len(msgs["/camera/tag"]) == len(true_lengths)
-    # the loop reads the TPDOs' values (no SDO transfer in its thread): the first reading may come before them
+    # the loop reads after its command; a reading without complete values is tolerated once
     complete = np.flatnonzero(np.all(np.isfinite(lengths), axis=1))
     assert len(complete) >= len(lengths) - 1 and complete[0] <= 1
     k = complete[0]

@@ -33,8 +33,6 @@ control-loop thread; frames wait in :class:`~.bus.LoggedNetwork`'s deque).
 
 from __future__ import annotations
 
-import math
-
 import threading
 import time
 from collections.abc import Iterable
@@ -417,17 +415,11 @@ class CanopenWinches(Winches):
             raise SafetyStop(reason) from None
 
     def _read(self) -> WinchState:
-        """The TPDOs' latest values while running (NaN for a drive none has come from yet: no SDO
-        transfer in the control loop's thread), SDO reads otherwise."""
         running = self.life.phase is Phase.RUNNING
         lengths, velocities = np.empty(self.n_cables), np.empty(self.n_cables)
         for i, link in enumerate(self.links):
-            if running:
-                pos, vel = link.position, link.velocity
-                lengths[i] = math.nan if pos is None else link.length(pos)
-                velocities[i] = math.nan if vel is None else link.speed(vel) + 0.0
-                continue
-            pos, vel = link.read(od.POSITION_ACTUAL), link.read(od.VELOCITY_ACTUAL)
+            pos = link.position if running and link.position is not None else link.read(od.POSITION_ACTUAL)
+            vel = link.velocity if running and link.velocity is not None else link.read(od.VELOCITY_ACTUAL)
             lengths[i], velocities[i] = link.length(pos), link.speed(vel) + 0.0
         return WinchState(self.clock.now(), lengths, velocities)
 
