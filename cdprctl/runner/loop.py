@@ -1,15 +1,16 @@
 """The run loop every backend goes through: measure, control, command, log, wait.
 
-One iteration at ``t = k·Δt``: take the newest tag measurement, compute the
-features, stop if converged or timed out, otherwise compute the camera twist,
-map it to cable velocities with the estimated model (``l̇ = Â Â_d v_c``), send
-them, log, advance the pose estimate by the twist actually sent (eq. 33) and
-wait for the next period. The task's ``estimator`` corrects the pose estimate
-with the cable lengths and the tag measurement at the start of each period
-(:mod:`~cdprctl.servo.estimation`; the paper's ``integrate`` does not), and
-``fused`` may also correct the hand-eye the twist mapping ``Â_d`` uses. Any
-:class:`~cdprctl.errors.SafetyStop`, exception or Ctrl-C ends in a safe stop
-of the winches before the loop returns.
+One iteration at ``t = k·Δt``: take the newest tag measurement (logged as
+it came, ``/camera/tag``), compute the features, stop if converged or timed
+out, otherwise compute the camera twist, map it to cable velocities with the
+estimated model (``l̇ = Â Â_d v_c``), send them, log (with the winches'
+reading, ``/cdpr/winches``), advance the pose estimate by the twist actually
+sent (eq. 33) and wait for the next period. The task's ``estimator`` corrects
+the pose estimate with the cable lengths and the tag measurement at the start
+of each period (:mod:`~cdprctl.servo.estimation`; the paper's ``integrate``
+does not), and ``fused`` may also correct the hand-eye the twist mapping
+``Â_d`` uses. Any :class:`~cdprctl.errors.SafetyStop`, exception or Ctrl-C
+ends in a safe stop of the winches before the loop returns.
 """
 
 from __future__ import annotations
@@ -148,6 +149,9 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
             # 1. measure (and log the state first: every sample the metrics use is in the log)
             meas = camera.measure()
             truth = truth_fn() if truth_fn is not None else None
+            if meas is not None:
+                log.tag(tl, stamp=meas.t, tag_id=meas.tag_id, cTo=meas.cTo, center_xy=meas.center_xy,
+                        center_px=meas.center_px)
             bTp_hat = estimator.correct(tl, winches.read() if read_winches else None, meas)
             if estimator.corrects_hand_eye and (hand_eye := estimator.hand_eye) is not None:
                 Ad_hat = se3.twist_transform(hand_eye)
@@ -168,6 +172,7 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                 monitor.hold(t, tl)
                 if t >= timeout:
                     status, reason = "timeout", f"no convergence within {timeout:g} s (tag not seen)"
+                    _log_winches(log, tl, winches)
                     break
                 sent = winches.command(hold)
                 estimator.hold(dt)
@@ -192,9 +197,11 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                 err_norm = math.dist(s_list, s_fin_list)
                 if ctrl.finished(t_plan, err_norm, threshold):
                     status, reason = "converged", f"||s - s*_fin|| = {err_norm:.3g} < {threshold:g}"
+                    _log_winches(log, tl, winches)
                     break
                 if t >= timeout:
                     status, reason = "timeout", f"no convergence within {timeout:g} s (||s - s*_fin|| = {err_norm:.3g})"
+                    _log_winches(log, tl, winches)
                     break
                 monitor.check_progress(t, err_norm)
 
@@ -214,6 +221,8 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                             tag_center_px=meas.center_px, clipped=clipping)
                 # eq. 33 with the twist actually sent: Â⁺ l̇ = Â_d v_c scaled as the command was
                 estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
+            # the winches' reading, after the command went out (the state the loop saw this period)
+            _log_winches(log, tl, winches)
             # 5. wait
             if on_step is not None:
                 held = s is None
@@ -240,6 +249,12 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     source = "truth" if truth_fn is not None else "measured"
     return LoopResult(status, reason, k, t, err_norm, trace, source, goal_cam, desired_center_px,
                       interrupted, winches.clipped_count)
+
+
+def _log_winches(log: RunLog, tl: float, winches: Any) -> None:
+    """Log what the winches report now (``/cdpr/winches``)."""
+    reading = winches.read()
+    log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities)
 
 
 def _log_static_frames(log: RunLog, tl: float, pTc_hat: np.ndarray, truth: Any, cdTo: np.ndarray,
