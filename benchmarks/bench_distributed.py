@@ -36,8 +36,12 @@ def _same(a: Path, b: Path) -> bool:
 def _row(result, wall: float) -> dict[str, float]:
     run_wall = sum(r.wall_s for r in result.records)
     n = len(result.records)
-    return {"wall_s": wall, "sum_run_wall_s": run_wall, "converged": result.count("converged"),
-            "overhead_per_task_ms": 1e3 * (WORKERS * wall - run_wall) / n}
+    return {
+        "wall_s": wall,
+        "sum_run_wall_s": run_wall,
+        "converged": result.count("converged"),
+        "overhead_per_task_ms": 1e3 * (WORKERS * wall - run_wall) / n,
+    }
 
 
 def main() -> None:
@@ -59,10 +63,20 @@ def main() -> None:
         local_wall = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        with LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address="127.0.0.1:0") as cluster, Client(cluster) as client:
+        with (
+            LocalCluster(
+                n_workers=WORKERS,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address="127.0.0.1:0",
+            ) as cluster,
+            Client(cluster) as client,
+        ):
             startup = time.perf_counter() - t0
-            client.run(lambda: __import__("cdprctl.runner.experiment"))  # imports on the workers, as a warm cluster has them
+            client.run(
+                lambda: __import__("cdprctl.runner.experiment")
+            )  # imports on the workers, as a warm cluster has them
             t0 = time.perf_counter()
             dask = sweep.run_sweep(plan, Path(d) / "dask", executor=DaskExecutor(client))
             dask_wall = time.perf_counter() - t0
@@ -71,16 +85,24 @@ def main() -> None:
 
     res = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                   f"Python {platform.python_version()}, load average {os.getloadavg()[0]:.2f}",
-        "runs": n, "log_mb": log_mb, "identical": identical, "cluster_startup_s": startup,
-        "local": _row(local, local_wall), "dask": _row(dask, dask_wall),
+        f"Python {platform.python_version()}, load average {os.getloadavg()[0]:.2f}",
+        "runs": n,
+        "log_mb": log_mb,
+        "identical": identical,
+        "cluster_startup_s": startup,
+        "local": _row(local, local_wall),
+        "dask": _row(dask, dask_wall),
     }
     res["dask_minus_local_per_task_ms"] = res["dask"]["overhead_per_task_ms"] - res["local"]["overhead_per_task_ms"]
     print(f"machine: {res['machine']}")
     print(f"sweep: {n} runs ({log_mb:.1f} MB of logs), {WORKERS} workers; run folders identical: {identical}")
     print(f"{'':34s} {'local (2 processes)':>20s} {'Dask LocalCluster':>20s}")
-    for key, label, fmt in (("wall_s", "sweep wall time (s)", ".2f"), ("sum_run_wall_s", "Σ run wall in workers (s)", ".2f"),
-                            ("converged", "converged", "d"), ("overhead_per_task_ms", "overhead per task (ms)", ".1f")):
+    for key, label, fmt in (
+        ("wall_s", "sweep wall time (s)", ".2f"),
+        ("sum_run_wall_s", "Σ run wall in workers (s)", ".2f"),
+        ("converged", "converged", "d"),
+        ("overhead_per_task_ms", "overhead per task (ms)", ".1f"),
+    ):
         print(f"{label:34s} {format(res['local'][key], fmt):>20s} {format(res['dask'][key], fmt):>20s}")
     print(f"{'cluster start-up (s, not counted)':34s} {'':>20s} {startup:>20.2f}")
     print(f"Dask adds {res['dask_minus_local_per_task_ms']:.1f} ms per task over local processes")

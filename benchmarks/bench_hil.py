@@ -55,8 +55,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cycles", type=int, default=1000)
     ap.add_argument("--mode", choices=["csv", "pv"], default="csv")
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--live", choices=[*LIVE_VARIANTS, "all"], default=None,
-                    help="measure with the live view: one variant, or all three side by side")
+    ap.add_argument(
+        "--live",
+        choices=[*LIVE_VARIANTS, "all"],
+        default=None,
+        help="measure with the live view: one variant, or all three side by side",
+    )
     ap.add_argument("--rounds", type=int, default=2, help="with --live all: rounds of the three variants")
     ap.add_argument("--viewer", nargs=2, metavar=("URL", "read|stall"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -80,7 +84,7 @@ def compare_live(cycles: int, mode: str, rounds: int) -> dict:
     runs: dict[str, list[dict]] = {v: [] for v in LIVE_VARIANTS}
     load0 = os.getloadavg()
     for r in range(rounds):
-        order = LIVE_VARIANTS[r % 3:] + LIVE_VARIANTS[:r % 3]
+        order = LIVE_VARIANTS[r % 3 :] + LIVE_VARIANTS[: r % 3]
         for variant in order:
             _progress(f"round {r + 1}/{rounds}: live {variant}")
             runs[variant].append(measure(cycles, mode, variant))
@@ -106,22 +110,32 @@ def compare_live(cycles: int, mode: str, rounds: int) -> dict:
             "lateness_ms_max": med(v, "lateness_ms", "max"),
             "missed_cycles_total": int(sum(res["missed_cycles"] for res in measured[v])),
             "cycles_total": int(sum(res["cycles"] for res in runs[v])),
-            "p99_per_round": [round(res["period_jitter_ms"]["p99"], 3) if "period_jitter_ms" in res else None
-                              for res in runs[v]],
-            "ended_early": [f"round {i + 1}: {res['status']} ({res['stop_reason']})"
-                            for i, res in enumerate(runs[v]) if res["status"] != "timeout"],
+            "p99_per_round": [
+                round(res["period_jitter_ms"]["p99"], 3) if "period_jitter_ms" in res else None for res in runs[v]
+            ],
+            "ended_early": [
+                f"round {i + 1}: {res['status']} ({res['stop_reason']})"
+                for i, res in enumerate(runs[v])
+                if res["status"] != "timeout"
+            ],
             "live": [res.get("live") for res in runs[v]],
         }
     _progress("control-thread cost of the live sink: unpaced simulated runs with and without it")
     cost = live_cost_us()
     base = summary["none"]["period_jitter_ms_p99"]
     ratios = {v: round(summary[v]["period_jitter_ms_p99"] / base, 3) for v in ("client", "stalled")}
-    per_round = {v: [round(a["period_jitter_ms"]["p99"] / b["period_jitter_ms"]["p99"], 3)
-                     if "period_jitter_ms" in a and "period_jitter_ms" in b else None
-                     for a, b in zip(runs[v], runs["none"], strict=True)] for v in ("client", "stalled")}
+    per_round = {
+        v: [
+            round(a["period_jitter_ms"]["p99"] / b["period_jitter_ms"]["p99"], 3)
+            if "period_jitter_ms" in a and "period_jitter_ms" in b
+            else None
+            for a, b in zip(runs[v], runs["none"], strict=True)
+        ]
+        for v in ("client", "stalled")
+    }
     return {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                   f"Python {platform.python_version()}",
+        f"Python {platform.python_version()}",
         "mode": mode,
         "cycles_per_run": cycles,
         "rounds": rounds,
@@ -149,9 +163,20 @@ def live_cost_us(n: int = 20000, repeat: int = 7) -> dict:
 
     from cdprctl.live import LiveSink
 
-    payload = json.dumps({"t": 1.0, "s": [0.1] * 6, "s_star": [0.1] * 6, "error": [0.1] * 6, "gain": 0.4,
-                          "camera_velocity_cmd": [0.1] * 6, "cable_velocity_cmd": [0.1] * 8,
-                          "tag_center_px": [320.0, 240.0], "clipped": False, "holding": False}).encode()
+    payload = json.dumps(
+        {
+            "t": 1.0,
+            "s": [0.1] * 6,
+            "s_star": [0.1] * 6,
+            "error": [0.1] * 6,
+            "gain": 0.4,
+            "camera_velocity_cmd": [0.1] * 6,
+            "cable_velocity_cmd": [0.1] * 8,
+            "tag_center_px": [320.0, 240.0],
+            "clipped": False,
+            "holding": False,
+        }
+    ).encode()
     out = {}
     for name, subscribed in (("queued_us", True), ("unsubscribed_us", False)):
         sink = LiveSink(lambda *_: None, queue_size=n + 1)
@@ -159,6 +184,7 @@ def live_cost_us(n: int = 20000, repeat: int = 7) -> dict:
         if subscribed:
             sink.subscribe(ch)
         add = sink.add_message
+
         def calls(add=add, ch=ch) -> None:  # noqa: ANN001
             for i in range(n):
                 add(ch, i, payload, i, i)
@@ -196,11 +222,14 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
 
         server = LiveServer("127.0.0.1:0", StopRequest())
         sinks = [server.sink]
-        viewer = subprocess.Popen([sys.executable, __file__, "--viewer", server.url,
-                                   "read" if live == "client" else "stall"])
+        viewer = subprocess.Popen(
+            [sys.executable, __file__, "--viewer", server.url, "read" if live == "client" else "stall"]
+        )
     load0 = os.getloadavg()
-    _progress(f"{cycles} control periods at {1 / dt:g} Hz in real time (about {cycles * dt:.0f} s), "
-              f"mode {mode}, live {live or 'none'}")
+    _progress(
+        f"{cycles} control periods at {1 / dt:g} Hz in real time (about {cycles * dt:.0f} s), "
+        f"mode {mode}, live {live or 'none'}"
+    )
     try:
         with tempfile.TemporaryDirectory() as tmp:
             out = experiment.run_experiment(cfg, Path(tmp) / "run", on_step=on_step, log_sinks=sinks)
@@ -219,8 +248,12 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     w = np.array(stamps)
     n = len(w)
     if n < 3:  # ended (a safety stop on a stalled machine) before there was anything to measure
-        return {"live": live or "none", "cycles": n, "status": out.metrics["status"],
-                "stop_reason": out.metrics["stop_reason"]}
+        return {
+            "live": live or "none",
+            "cycles": n,
+            "status": out.metrics["status"],
+            "stop_reason": out.metrics["stop_reason"],
+        }
     jitter_ms = np.abs(np.diff(w) - dt) * 1e3
     late_ms = ((w - w[0]) - np.arange(n) * dt) * 1e3
     missed = int(np.sum(late_ms > dt * 1e3))
@@ -230,16 +263,22 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     bits = sum(frame_bits(len(f["data"]) // 2) for f in frames)
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                   f"Python {platform.python_version()}",
+        f"Python {platform.python_version()}",
         "mode": mode,
         "live": live or "none",
         "cycles": n,
         "status": out.metrics["status"],
         "stop_reason": out.metrics["stop_reason"],
-        "period_jitter_ms": {"p50": float(np.percentile(jitter_ms, 50)), "p99": float(np.percentile(jitter_ms, 99)),
-                             "max": float(jitter_ms.max())},
-        "lateness_ms": {"p50": float(np.percentile(late_ms, 50)), "p99": float(np.percentile(late_ms, 99)),
-                        "max": float(late_ms.max())},
+        "period_jitter_ms": {
+            "p50": float(np.percentile(jitter_ms, 50)),
+            "p99": float(np.percentile(jitter_ms, 99)),
+            "max": float(jitter_ms.max()),
+        },
+        "lateness_ms": {
+            "p50": float(np.percentile(late_ms, 50)),
+            "p99": float(np.percentile(late_ms, 99)),
+            "max": float(late_ms.max()),
+        },
         "missed_cycles": missed,
         "frames_per_cycle": round(len(frames) / (n - 1), 2),
         "frames_per_cycle_by_kind": {k: round(v / (n - 1), 2) for k, v in sorted(kinds.items())},
@@ -247,8 +286,13 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
         "load_average_before_after": [round(load0[0], 2), round(load1[0], 2)],
     }
     if live_stats is not None:
-        result["live"] = {"variant": live, "published": live_stats.published, "dropped": live_stats.dropped,
-                          "throttled": live_stats.throttled, "unsubscribed": live_stats.unsubscribed}
+        result["live"] = {
+            "variant": live,
+            "published": live_stats.published,
+            "dropped": live_stats.dropped,
+            "throttled": live_stats.throttled,
+            "unsubscribed": live_stats.unsubscribed,
+        }
     return result
 
 
@@ -278,8 +322,16 @@ def _viewer(url: str, how: str) -> int:
                 return 1
             time.sleep(0.05)
     try:
-        _view(connect(url, sock=sock, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], max_size=None,
-                      ping_interval=None), how)
+        _view(
+            connect(
+                url,
+                sock=sock,
+                subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
+                max_size=None,
+                ping_interval=None,
+            ),
+            how,
+        )
     except ConnectionClosed:  # the run ended and its server went away
         pass
     return 0
@@ -315,8 +367,16 @@ def _progress(text: str) -> None:
 
 def _kind(can_id: int) -> str:
     base = can_id & 0x780
-    return {0x000: "NMT", 0x080: "SYNC/EMCY", 0x180: "TPDO1", 0x200: "RPDO1", 0x280: "TPDO2", 0x580: "SDO rx",
-            0x600: "SDO tx", 0x700: "heartbeat"}.get(base, hex(base))
+    return {
+        0x000: "NMT",
+        0x080: "SYNC/EMCY",
+        0x180: "TPDO1",
+        0x200: "RPDO1",
+        0x280: "TPDO2",
+        0x580: "SDO rx",
+        0x600: "SDO tx",
+        0x700: "heartbeat",
+    }.get(base, hex(base))
 
 
 if __name__ == "__main__":

@@ -32,8 +32,18 @@ N = 20000
 
 def _control(i: int) -> dict:
     s = np.linspace(0.0, 1.0, 6) + i * 1e-6
-    return {"t": i * 0.05, "s": s, "s_star": s, "error": s, "gain": 1.0, "camera_velocity_cmd": s,
-            "cable_velocity_cmd": np.linspace(0, 1, 8), "tag_center_px": s[:2], "clipped": False, "holding": False}
+    return {
+        "t": i * 0.05,
+        "s": s,
+        "s_star": s,
+        "error": s,
+        "gain": 1.0,
+        "camera_velocity_cmd": s,
+        "cable_velocity_cmd": np.linspace(0, 1, 8),
+        "tag_center_px": s[:2],
+        "clipped": False,
+        "holding": False,
+    }
 
 
 def _fox(path_or_stream, chunk_size: int = 256 * 1024):
@@ -45,12 +55,18 @@ def _fox(path_or_stream, chunk_size: int = 256 * 1024):
     from foxglove.mcap import MCAPWriteOptions
 
     ctx = foxglove.Context()
-    w = foxglove.open_mcap(path_or_stream, allow_overwrite=True, context=ctx,
-                           writer_options=MCAPWriteOptions(chunk_size=chunk_size, compression_level=1,
-                                                           compression_threads=0))
-    ch = foxglove.Channel("/cdpr/control", message_encoding="json",
-                          schema=foxglove.Schema(name="cdprctl.Control", encoding="jsonschema", data=b"{}"),
-                          context=ctx)
+    w = foxglove.open_mcap(
+        path_or_stream,
+        allow_overwrite=True,
+        context=ctx,
+        writer_options=MCAPWriteOptions(chunk_size=chunk_size, compression_level=1, compression_threads=0),
+    )
+    ch = foxglove.Channel(
+        "/cdpr/control",
+        message_encoding="json",
+        schema=foxglove.Schema(name="cdprctl.Control", encoding="jsonschema", data=b"{}"),
+        context=ctx,
+    )
     return w, ch, ctx
 
 
@@ -180,10 +196,18 @@ def main() -> None:
         p_ours, p_fox, p_fox_dict = whole_path_us(args.repeat, tmp)
         (k1, r1), (k2, r2) = durability(tmp)
         same_ours, same_fox = reproducible(tmp)
-    res = {"foxglove_sdk": version("foxglove-sdk"), "writer_us_cdprctl": w_ours, "writer_us_foxglove": w_fox,
-           "path_us_cdprctl": p_ours, "path_us_foxglove_orjson": p_fox, "path_us_foxglove_dict": p_fox_dict,
-           "flushed_recovered_cdprctl": [k1, r1], "flushed_recovered_foxglove": [k2, r2],
-           "reproducible_cdprctl": same_ours, "reproducible_foxglove": same_fox}
+    res = {
+        "foxglove_sdk": version("foxglove-sdk"),
+        "writer_us_cdprctl": w_ours,
+        "writer_us_foxglove": w_fox,
+        "path_us_cdprctl": p_ours,
+        "path_us_foxglove_orjson": p_fox,
+        "path_us_foxglove_dict": p_fox_dict,
+        "flushed_recovered_cdprctl": [k1, r1],
+        "flushed_recovered_foxglove": [k2, r2],
+        "reproducible_cdprctl": same_ours,
+        "reproducible_foxglove": same_fox,
+    }
     print(f"foxglove-sdk {res['foxglove_sdk']}, {N} control messages")
     rows = [
         ("writer only, cdprctl McapWriter", f"{w_ours:6.2f} µs/message"),

@@ -40,8 +40,16 @@ def flush_us(folder: Path, durable: bool, flushes: int) -> list[float]:
         for _ in range(flushes):
             for _ in range(STEPS_PER_FLUSH):
                 t = step * STEP_S
-                log.control(t, s=s, s_star=s, error=s, gain=0.5, camera_velocity_cmd=s,
-                            cable_velocity_cmd=np.zeros(8), tag_center_px=s[:2])
+                log.control(
+                    t,
+                    s=s,
+                    s_star=s,
+                    error=s,
+                    gain=0.5,
+                    camera_velocity_cmd=s,
+                    cable_velocity_cmd=np.zeros(8),
+                    tag_center_px=s[:2],
+                )
                 log.estimate(t, bTp=T)
                 log.transforms(t, [("base", "platform_estimate", T)])
                 for node in range(8):
@@ -64,17 +72,23 @@ def main() -> None:
     with tempfile.TemporaryDirectory(dir=args.dir or Path.cwd(), prefix=".bench-log-sync-") as d:
         plain = flush_us(Path(d), False, args.flushes)
         synced = flush_us(Path(d), True, args.flushes)
-    res = {"flushes": args.flushes, "plain_median_us": statistics.median(plain),
-           "durable_median_us": statistics.median(synced),
-           "durable_p95_us": sorted(synced)[int(0.95 * len(synced))], "durable_max_us": max(synced)}
+    res = {
+        "flushes": args.flushes,
+        "plain_median_us": statistics.median(plain),
+        "durable_median_us": statistics.median(synced),
+        "durable_p95_us": sorted(synced)[int(0.95 * len(synced))],
+        "durable_max_us": max(synced),
+    }
     res["fsync_cost_us"] = res["durable_median_us"] - res["plain_median_us"]
     res["fsync_share_of_step"] = res["fsync_cost_us"] / (STEP_S * 1e6)
     print(f"{args.flushes} flushes of {STEPS_PER_FLUSH} steps at 20 Hz, in {args.dir or Path.cwd()}")
     print(f"  flush, no fsync (median)          {res['plain_median_us']:9.1f} µs")
     print(f"  flush + fsync (median)            {res['durable_median_us']:9.1f} µs")
     print(f"  flush + fsync (95th pct, max)     {res['durable_p95_us']:9.1f} µs, {res['durable_max_us']:.1f} µs")
-    print(f"  fsync per flush                   {res['fsync_cost_us']:9.1f} µs  "
-          f"({100 * res['fsync_share_of_step']:.2f} % of the 50 ms step it falls in, once per 10 steps)")
+    print(
+        f"  fsync per flush                   {res['fsync_cost_us']:9.1f} µs  "
+        f"({100 * res['fsync_share_of_step']:.2f} % of the 50 ms step it falls in, once per 10 steps)"
+    )
     if args.json:
         args.json.write_text(json.dumps(res, indent=2) + "\n")
 

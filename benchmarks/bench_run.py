@@ -128,9 +128,19 @@ def message_path_us(repeat: int) -> tuple[float, float]:
     from cdprctl.runlog.writer import McapWriter
 
     s = np.linspace(0.0, 1.0, 6)
-    payload = orjson.dumps({"t": 1.0, "s": s, "s_star": s, "error": s, "gain": 1.0, "camera_velocity_cmd": s,
-                            "cable_velocity_cmd": np.linspace(0, 1, 8), "tag_center_px": s[:2]},
-                           option=orjson.OPT_SERIALIZE_NUMPY)
+    payload = orjson.dumps(
+        {
+            "t": 1.0,
+            "s": s,
+            "s_star": s,
+            "error": s,
+            "gain": 1.0,
+            "camera_velocity_cmd": s,
+            "cable_velocity_cmd": np.linspace(0, 1, 8),
+            "tag_center_px": s[:2],
+        },
+        option=orjson.OPT_SERIALIZE_NUMPY,
+    )
     n = 20000
 
     def ours():
@@ -193,7 +203,10 @@ def main() -> None:
     rows = [
         ("control step (controller only)", f"{ctrl:8.1f} µs"),
         ("simulated step (controller + plant + log)", f"{full:8.1f} µs   ({full / 100.0:.2f} × the 100 µs target)"),
-        ("simulated step without per-step logging", f"{nolog:8.1f} µs   (logging = {100 * (full - nolog) / full:.0f} %)"),
+        (
+            "simulated step without per-step logging",
+            f"{nolog:8.1f} µs   (logging = {100 * (full - nolog) / full:.0f} %)",
+        ),
         ("MCAP message, cdprctl McapWriter", f"{ours:8.2f} µs"),
         ("MCAP message, mcap.writer.Writer", f"{lib:8.2f} µs   ({lib / ours:.1f} × cdprctl's)"),
         (f"default run, {iters} iterations, wall", f"{run_s * 1e3:8.1f} ms"),

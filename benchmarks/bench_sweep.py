@@ -44,13 +44,22 @@ def main() -> None:
     speedup = sum(run_wall) / wall
     res = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                   f"Python {platform.python_version()}, load average {os.getloadavg()[0]:.2f}",
-        "runs": len(result.records), "converged": result.count("converged"), "failed": result.count("failed"),
-        "jobs": args.jobs, "plan_s": plan_s, "sweep_wall_s": wall, "target_s": 10.0,
-        "sum_run_wall_s": sum(run_wall), "sum_run_cpu_s": sum(run_cpu),
-        "run_wall_ms_median": 1e3 * statistics.median(run_wall), "run_cpu_ms_median": 1e3 * statistics.median(run_cpu),
-        "speedup": speedup, "parallel_efficiency": speedup / args.jobs,
-        "overhead_s": wall - sum(run_wall) / args.jobs, "log_mb": log_bytes / 1e6,
+        f"Python {platform.python_version()}, load average {os.getloadavg()[0]:.2f}",
+        "runs": len(result.records),
+        "converged": result.count("converged"),
+        "failed": result.count("failed"),
+        "jobs": args.jobs,
+        "plan_s": plan_s,
+        "sweep_wall_s": wall,
+        "target_s": 10.0,
+        "sum_run_wall_s": sum(run_wall),
+        "sum_run_cpu_s": sum(run_cpu),
+        "run_wall_ms_median": 1e3 * statistics.median(run_wall),
+        "run_cpu_ms_median": 1e3 * statistics.median(run_cpu),
+        "speedup": speedup,
+        "parallel_efficiency": speedup / args.jobs,
+        "overhead_s": wall - sum(run_wall) / args.jobs,
+        "log_mb": log_bytes / 1e6,
     }
     print(f"machine: {res['machine']}")
     table = [

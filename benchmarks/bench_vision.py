@@ -60,20 +60,28 @@ def main() -> None:
         rows.append((d, ms_per_frame(d, full, 600.0), ms_per_frame(d, hd, 900.0), s, s3))
     fast640 = min(r[1] for r in rows)
     fast720 = min(r[2] for r in rows)
-    print(f"# {platform.processor() or platform.machine()}, python {platform.python_version()}, "
-          f"{a.frames} frames per scene")
+    print(
+        f"# {platform.processor() or platform.machine()}, python {platform.python_version()}, "
+        f"{a.frames} frames per scene"
+    )
     print("\n| detector | ms 640×480 | × fastest | ms 1280×720 | × fastest | target met (≤10 ms, p95 ≤2 mm @0.3 m) |")
     print("|---|---:|---:|---:|---:|:---:|")
     for d, m640, m720, _, s3 in rows:
         ok = m640 <= 10.0 and s3["t_p95_mm"] <= 2.0
-        print(f"| {d} | {m640:.2f} | {m640 / fast640:.2f} | {m720:.2f} | {m720 / fast720:.2f} | {'yes' if ok else 'no'} |")
+        print(
+            f"| {d} | {m640:.2f} | {m640 / fast640:.2f} | {m720:.2f} | {m720 / fast720:.2f} | {'yes' if ok else 'no'} |"
+        )
     print("\nAccuracy, 0.09–0.6 m, tilt ≤ 40°, blur σ ≤ 1.2 px, noise σ ≤ 4 (translation mm, rotation deg):\n")
-    print("| detector | detected | t median | t p95 | t max | r median | r p95 | r max | corner err median px | t p95 @0.3 m |")
+    print(
+        "| detector | detected | t median | t p95 | t max | r median | r p95 | r max | corner err median px | t p95 @0.3 m |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for d, _, _, s, s3 in rows:
-        print(f"| {d} | {100 * s['detected']:.0f} % | {s['t_med_mm']:.2f} | {s['t_p95_mm']:.2f} | {s['t_max_mm']:.2f} | "
-              f"{s['r_med_deg']:.3f} | {s['r_p95_deg']:.3f} | {s['r_max_deg']:.2f} | {s['corner_med_px']:.3f} | "
-              f"{s3['t_p95_mm']:.2f} |")
+        print(
+            f"| {d} | {100 * s['detected']:.0f} % | {s['t_med_mm']:.2f} | {s['t_p95_mm']:.2f} | {s['t_max_mm']:.2f} | "
+            f"{s['r_med_deg']:.3f} | {s['r_p95_deg']:.3f} | {s['r_max_deg']:.2f} | {s['corner_med_px']:.3f} | "
+            f"{s3['t_p95_mm']:.2f} |"
+        )
 
 
 if __name__ == "__main__":

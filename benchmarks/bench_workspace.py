@@ -44,8 +44,8 @@ def main() -> None:
     args = ap.parse_args()
 
     from cdprctl import workspace as ws
-    from cdprctl.settings import profiles
     from cdprctl.geometry import kinematics
+    from cdprctl.settings import profiles
     from cdprctl.workspace import pointsets, stability
 
     m = ws.RobotModel.from_profiles(profiles.load_robot("acrobot"), profiles.load_task("paper"))
@@ -59,8 +59,12 @@ def main() -> None:
     res = {"cpus": os.cpu_count()}
     res["sfw_fast_poses_s"] = n / best(lambda: ws.sfw_feasible(A, wg, m.tension_min, m.tension_max))
     res["sfw_slack_poses_s"] = n / best(lambda: ws.sfw_slack(A, wg, m.tension_min, m.tension_max))
-    res["sfw_lp_poses_s"] = k / best(lambda: [ws.sfw_lp(A[i], wg[i], m.tension_min, m.tension_max) for i in range(k)], 1)
-    res["sfw_slack_lp_poses_s"] = k / best(lambda: [ws.sfw_slack_lp(A[i], wg[i], m.tension_min, m.tension_max) for i in range(k)], 1)
+    res["sfw_lp_poses_s"] = k / best(
+        lambda: [ws.sfw_lp(A[i], wg[i], m.tension_min, m.tension_max) for i in range(k)], 1
+    )
+    res["sfw_slack_lp_poses_s"] = k / best(
+        lambda: [ws.sfw_slack_lp(A[i], wg[i], m.tension_min, m.tension_max) for i in range(k)], 1
+    )
     res["sfw_fast_vs_lp"] = res["sfw_fast_poses_s"] / res["sfw_lp_poses_s"]
     res["sfw_slack_vs_lp"] = res["sfw_slack_poses_s"] / res["sfw_slack_lp_poses_s"]
 
@@ -74,20 +78,30 @@ def main() -> None:
     g = ws.parse_grid("-0.4:0.4:5,-0.4:0.4:5,0.1:0.9:5")
     for name in ("fig5b", "fig5c"):
         bb = ws.load_bounds(name)
-        res[f"map_{name}_sampled_s"] = best(lambda: ws.compute_map(m, g, bb.orientations, bb, "csw", refine=False), 1)
-        res[f"map_{name}_refined_s"] = best(lambda: ws.compute_map(m, g, bb.orientations, bb, "csw"), 1)
+        res[f"map_{name}_sampled_s"] = best(
+            lambda bb=bb: ws.compute_map(m, g, bb.orientations, bb, "csw", refine=False), 1
+        )
+        res[f"map_{name}_refined_s"] = best(lambda bb=bb: ws.compute_map(m, g, bb.orientations, bb, "csw"), 1)
         res[f"map_{name}_refine_cost"] = res[f"map_{name}_refined_s"] / res[f"map_{name}_sampled_s"]
 
     print(f"machine: {os.cpu_count()} cores")
-    print(f"SFW feasibility  fast {res['sfw_fast_poses_s']:10.0f} poses/s   LP {res['sfw_lp_poses_s']:8.0f} poses/s"
-          f"   ratio {res['sfw_fast_vs_lp']:6.0f}x  (target >= 50x)")
-    print(f"SFW slack margin fast {res['sfw_slack_poses_s']:10.0f} poses/s   LP {res['sfw_slack_lp_poses_s']:8.0f} poses/s"
-          f"   ratio {res['sfw_slack_vs_lp']:6.0f}x")
-    print(f"CSW checks/s     1 thread {res['csw_checks_s_1_thread']:.3g}   all cores {res['csw_checks_s_all_cores']:.3g}"
-          f"   (target >= 1e5 on 2 cores)")
+    print(
+        f"SFW feasibility  fast {res['sfw_fast_poses_s']:10.0f} poses/s   LP {res['sfw_lp_poses_s']:8.0f} poses/s"
+        f"   ratio {res['sfw_fast_vs_lp']:6.0f}x  (target >= 50x)"
+    )
+    print(
+        f"SFW slack margin fast {res['sfw_slack_poses_s']:10.0f} poses/s   LP {res['sfw_slack_lp_poses_s']:8.0f} poses/s"
+        f"   ratio {res['sfw_slack_vs_lp']:6.0f}x"
+    )
+    print(
+        f"CSW checks/s     1 thread {res['csw_checks_s_1_thread']:.3g}   all cores {res['csw_checks_s_all_cores']:.3g}"
+        f"   (target >= 1e5 on 2 cores)"
+    )
     for name in ("fig5b", "fig5c"):
-        print(f"CSW map {name} (125 positions)  sampled {res[f'map_{name}_sampled_s']:.2f} s   refined "
-              f"{res[f'map_{name}_refined_s']:.2f} s   ({res[f'map_{name}_refine_cost']:.2f}x)")
+        print(
+            f"CSW map {name} (125 positions)  sampled {res[f'map_{name}_sampled_s']:.2f} s   refined "
+            f"{res[f'map_{name}_refined_s']:.2f} s   ({res[f'map_{name}_refine_cost']:.2f}x)"
+        )
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(res, f, indent=2)

@@ -14,10 +14,10 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -36,9 +36,23 @@ if TYPE_CHECKING:
     from .settings.config import RunConfig
 
 __all__ = [
-    "WinchState", "Winches", "TagMeasurement", "Camera", "Clock", "WallClock", "Truth", "Backend", "create",
+    "WinchState",
+    "Winches",
+    "TagMeasurement",
+    "Camera",
+    "Clock",
+    "WallClock",
+    "Truth",
+    "Backend",
+    "create",
     # the registry's lookups, for backends and callers that know only this module
-    "ENTRY_POINT_GROUP", "AdapterSpec", "available", "spec", "config_model", "resolve_config", "validate_config",
+    "ENTRY_POINT_GROUP",
+    "AdapterSpec",
+    "available",
+    "spec",
+    "config_model",
+    "resolve_config",
+    "validate_config",
 ]
 
 
@@ -186,7 +200,8 @@ class Camera(ABC):
         m = self._measure()
         # a NaN or inf anywhere makes the sum non-finite: such a detection is no detection
         if m is not None and not math.isfinite(
-                sum(map(sum, m.cTo.tolist())) + sum(m.center_xy.tolist()) + sum(m.center_px.tolist())):
+            sum(map(sum, m.cTo.tolist())) + sum(m.center_xy.tolist()) + sum(m.center_px.tolist())
+        ):
             return None
         return m
 
@@ -287,8 +302,9 @@ class Backend:
     def __enter__(self) -> Backend:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.close()
 
     def attach_log(self, log: Any) -> None:
@@ -340,6 +356,7 @@ class Backend:
 def create(run: RunConfig, name: str | None = None) -> Backend:
     """Build the backend a run config names (or the one called ``name``, e.g. a camera to pair with winches)."""
     cfg = resolve_config(run.robot.adapters, run.adapter if name is None else name)
-    factory = spec(getattr(cfg, "kind")).load_factory()
+    kind: str = cfg.kind  # type: ignore[attr-defined]  # every adapter section model has its kind
+    factory = spec(kind).load_factory()
     backend: Backend = factory(run, cfg)
     return backend

@@ -16,7 +16,8 @@ identical to the local one (every pose is computed independently).
 from __future__ import annotations
 
 import uuid
-from typing import TYPE_CHECKING, Any, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -51,7 +52,7 @@ def check_address(address: str) -> str:
     """A scheduler address ``tcp://HOST:PORT`` (or ``tls://``), checked; bad ones are InputErrors."""
     text = address.strip()
     scheme = next((s for s in _SCHEMES if text.startswith(s)), None)
-    host, _, port = text[len(scheme):].rpartition(":") if scheme else ("", "", "")
+    host, _, port = text[len(scheme) :].rpartition(":") if scheme else ("", "", "")
     if scheme is None or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise InputError(f"expected tcp://HOST:PORT, got {address!r}", field="--scheduler")
     return text
@@ -68,8 +69,9 @@ def connect(address: str, timeout: float | None = None) -> Client:
     try:
         return distributed.Client(address, timeout=timeout)
     except (OSError, TimeoutError) as exc:
-        raise InputError(f"cannot reach the Dask scheduler at {address} ({type(exc).__name__}: {exc})",
-                         field="--scheduler") from None
+        raise InputError(
+            f"cannot reach the Dask scheduler at {address} ({type(exc).__name__}: {exc})", field="--scheduler"
+        ) from None
 
 
 def total_threads(client: Client) -> int:
@@ -81,16 +83,24 @@ def total_threads(client: Client) -> int:
 # ---------------------------------------------------------- workspace maps
 
 
-def evaluate_block(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, kinds: tuple[str, ...],
-                   bounds: BoundsProfile | None, samples: int | None, refine: bool = True) -> PoseResults:
+def evaluate_block(
+    model: RobotModel,
+    positions: np.ndarray,
+    rotations: np.ndarray,
+    kinds: tuple[str, ...],
+    bounds: BoundsProfile | None,
+    samples: int | None,
+    refine: bool = True,
+) -> PoseResults:
     """One workspace-map task: :func:`cdprctl.workspace.evaluate` on a block of poses (on a worker)."""
     from .workspace import evaluate
 
     return evaluate(model, positions, rotations, kinds=kinds, bounds=bounds, samples=samples, refine=refine)
 
 
-def block_evaluator(client: Client, block_poses: int = DEFAULT_BLOCK_POSES,
-                    retries: int = DEFAULT_RETRIES) -> Callable[..., PoseResults]:
+def block_evaluator(
+    client: Client, block_poses: int = DEFAULT_BLOCK_POSES, retries: int = DEFAULT_RETRIES
+) -> Callable[..., PoseResults]:
     """An ``evaluator`` for :func:`cdprctl.workspace.compute_map` that runs blocks of poses on the cluster.
 
     The model and bounds are sent once (scattered); each block of at most
@@ -102,16 +112,37 @@ def block_evaluator(client: Client, block_poses: int = DEFAULT_BLOCK_POSES,
 
     blocks(1, block_poses)  # checks the size
 
-    def evaluator(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *, kinds: tuple[str, ...],
-                  bounds: BoundsProfile | None = None, samples: int | None = None, refine: bool = True) -> PoseResults:
+    def evaluator(
+        model: RobotModel,
+        positions: np.ndarray,
+        rotations: np.ndarray,
+        *,
+        kinds: tuple[str, ...],
+        bounds: BoundsProfile | None = None,
+        samples: int | None = None,
+        refine: bool = True,
+    ) -> PoseResults:
         """Evaluate ``positions`` × ``rotations`` block by block on the cluster."""
         if len(positions) == 0:
             return evaluate_block(model, positions, rotations, kinds, bounds, samples, refine)
         m, b = client.scatter([model, bounds], broadcast=True, hash=False)
         tag = uuid.uuid4().hex[:8]
-        futures = [client.submit(evaluate_block, m, positions[lo:hi], rotations[lo:hi], kinds, b, samples, refine,
-                                 key=f"cdprctl-workspace-{lo}-{tag}", retries=retries, pure=False)
-                   for lo, hi in blocks(len(positions), block_poses)]
+        futures = [
+            client.submit(
+                evaluate_block,
+                m,
+                positions[lo:hi],
+                rotations[lo:hi],
+                kinds,
+                b,
+                samples,
+                refine,
+                key=f"cdprctl-workspace-{lo}-{tag}",
+                retries=retries,
+                pure=False,
+            )
+            for lo, hi in blocks(len(positions), block_poses)
+        ]
         try:
             parts = client.gather(futures)
         finally:

@@ -107,8 +107,9 @@ def _umask() -> int:
 
 
 @contextlib.contextmanager
-def atomic_output(path: Path, place: Callable[[Path, Path], None] | None = None,
-                  prefix: str | None = None) -> Iterator[BinaryIO]:
+def atomic_output(
+    path: Path, place: Callable[[Path, Path], None] | None = None, prefix: str | None = None
+) -> Iterator[BinaryIO]:
     """A binary file to write ``path``'s new content to; ``path`` is only touched when the block succeeds.
 
     The temporary file lies in ``path``'s folder, gets the permissions a plain

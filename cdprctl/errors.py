@@ -61,7 +61,7 @@ def validation_error(exc: ValidationError, file: str | Path | None, prefix: tupl
     elif first["type"] == "extra_forbidden":
         msg = "unknown field"
     if msg.startswith("Value error, "):
-        msg = msg[len("Value error, "):]
+        msg = msg[len("Value error, ") :]
     more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
     return ProfileError(msg + more, file=file, field=format_loc(prefix + tuple(first["loc"])))
 

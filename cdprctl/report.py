@@ -18,9 +18,10 @@ from the logs. A damaged or missing log or metrics file is listed under
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -96,8 +97,10 @@ def load_trajectory(run_dir: Path) -> Trajectory:
         t = np.array([m["t"] for m in truth])
         px = np.array([m["tag_center_px"] for m in truth], dtype=float)
         cam = np.array([m["camera_position_base"] for m in truth], dtype=float)
-        goal = (se3.pose_to_matrix(cfg.task.tag_pose_base) @ se3.inverse(
-            se3.pose_to_matrix(cfg.task.desired_tag_pose_camera)))[:3, 3]
+        goal = (
+            se3.pose_to_matrix(cfg.task.tag_pose_base)
+            @ se3.inverse(se3.pose_to_matrix(cfg.task.desired_tag_pose_camera))
+        )[:3, 3]
     else:  # hardware: the measured tag centre only
         ctl = msgs.get("/cdpr/control") or []
         if not ctl:
@@ -117,18 +120,35 @@ def _row_from_run(run_dir: Path, name: str) -> tuple[dict[str, Any], str | None]
     (:func:`cdprctl.runner.runcheck.check_run`); controller, perturbation and seed
     come from config.yaml when metrics.json does not hold them (a killed run).
     """
-    row: dict[str, Any] = {"run": name, "controller": "?", "perturbation": "?", "seed": -1, "status": FAILED,
-                           **{c: None for c in METRICS}, "iterations": None, "duration_s": None,
-                           "final_error_norm": None, "stop_reason": "", "error": ""}
+    row: dict[str, Any] = {
+        "run": name,
+        "controller": "?",
+        "perturbation": "?",
+        "seed": -1,
+        "status": FAILED,
+        **{c: None for c in METRICS},
+        "iterations": None,
+        "duration_s": None,
+        "final_error_norm": None,
+        "stop_reason": "",
+        "error": "",
+    }
     check = check_run(run_dir)
     if check.config is not None:
         cfg = check.config
         row.update(controller=cfg.controller, perturbation=cfg.perturbation.name, seed=cfg.seed)
     m = check.metrics
     if m is not None:
-        row.update(controller=m["controller"], perturbation=m["perturbation"], seed=m["seed"], status=m["status"],
-                   iterations=m["iterations"], duration_s=m["duration_s"], final_error_norm=m["final_error_norm"],
-                   stop_reason=m["stop_reason"])
+        row.update(
+            controller=m["controller"],
+            perturbation=m["perturbation"],
+            seed=m["seed"],
+            status=m["status"],
+            iterations=m["iterations"],
+            duration_s=m["duration_s"],
+            final_error_norm=m["final_error_norm"],
+            stop_reason=m["stop_reason"],
+        )
         for col, (key, stat) in METRICS.items():
             row[col] = m[key][stat]
     return row, check.problem
@@ -172,8 +192,10 @@ def collect(path: Path) -> tuple[str, list[dict[str, Any]], list[str], dict[str,
             if problem:
                 problems[sub.name] = problem
     if not rows:
-        raise InputError("no runs here (neither a run folder, nor a sweep folder with summary.csv, "
-                         "nor a folder of run folders)", file=path)
+        raise InputError(
+            "no runs here (neither a run folder, nor a sweep folder with summary.csv, nor a folder of run folders)",
+            file=path,
+        )
     return kind, rows, settings, problems
 
 
@@ -247,14 +269,23 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
         style = dict(color=colors[row["perturbation"]], linestyle=look.linestyle, linewidth=look.linewidth)
         label = _label(row)
         ideal = dict(color="black", linestyle=":", linewidth=1.8, zorder=5)
-        ax_img.plot([tr.tag_px[0, 0], tr.desired_px[0]], [tr.tag_px[0, 1], tr.desired_px[1]],
-                    label=None if ideal_drawn else "ideal straight line", **ideal)
+        ax_img.plot(
+            [tr.tag_px[0, 0], tr.desired_px[0]],
+            [tr.tag_px[0, 1], tr.desired_px[1]],
+            label=None if ideal_drawn else "ideal straight line",
+            **ideal,
+        )
         ax_img.plot(tr.tag_px[:, 0], tr.tag_px[:, 1], **style)
         ax_dimg.plot(tr.t, tr.image_deviation, label=label, **style)
         deviation_3d = tr.camera_deviation
         if tr.camera is not None and tr.goal is not None and deviation_3d is not None:
-            ax_3d.plot([tr.camera[0, 0], tr.goal[0]], [tr.camera[0, 1], tr.goal[1]], [tr.camera[0, 2], tr.goal[2]],
-                       label=None if ideal_drawn else "ideal straight line", **ideal)
+            ax_3d.plot(
+                [tr.camera[0, 0], tr.goal[0]],
+                [tr.camera[0, 1], tr.goal[1]],
+                [tr.camera[0, 2], tr.goal[2]],
+                label=None if ideal_drawn else "ideal straight line",
+                **ideal,
+            )
             ax_3d.plot(tr.camera[:, 0], tr.camera[:, 1], tr.camera[:, 2], **style)
             ax_d3d.plot(tr.t, deviation_3d * 1e3, label=label, **style)
         ideal_drawn = True
@@ -306,8 +337,15 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
     handles, labels = ax_dimg.get_legend_handles_labels()
     shown = sorted({row["controller"] for row, _ in runs})
     styles = ", ".join(f"{_look(c).words}: {c}" for c in shown)
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=10,
-               title=f"run (colour: perturbation; {styles})", title_fontsize=10)
+    fig.legend(
+        handles,
+        labels,
+        loc="lower center",
+        ncol=min(len(labels), 6),
+        fontsize=10,
+        title=f"run (colour: perturbation; {styles})",
+        title_fontsize=10,
+    )
     fig.suptitle(title, fontsize=13)
     fig.tight_layout(rect=(0, 0.07, 1, 0.97))
     with writing(path):
@@ -326,8 +364,15 @@ def _zoom_inset(ax: Any, runs: Sequence[tuple[dict[str, Any], Trajectory]], w: i
     right = mid[0] < w / 2  # put the inset where the trajectories are not
     inset = ax.inset_axes([0.56, 0.05, 0.42, 0.6] if right else [0.02, 0.05, 0.42, 0.6])
     for line in ax.get_lines():
-        inset.plot(line.get_xdata(), line.get_ydata(), color=line.get_color(), linestyle=line.get_linestyle(),
-                   linewidth=line.get_linewidth(), marker=line.get_marker(), markersize=line.get_markersize())
+        inset.plot(
+            line.get_xdata(),
+            line.get_ydata(),
+            color=line.get_color(),
+            linestyle=line.get_linestyle(),
+            linewidth=line.get_linewidth(),
+            marker=line.get_marker(),
+            markersize=line.get_markersize(),
+        )
     inset.set_xlim(mid[0] - span / 2, mid[0] + span / 2)
     inset.set_ylim(mid[1] + span / 2, mid[1] - span / 2)
     inset.set_aspect("equal")
@@ -336,6 +381,7 @@ def _zoom_inset(ax: Any, runs: Sequence[tuple[dict[str, Any], Trajectory]], w: i
     inset.set_title("zoom (px)", fontsize=8)
     ax.indicate_inset_zoom(inset, edgecolor="0.4")
 
+
 def plot_deviations(agg: Sequence[dict[str, Any]], settings: Sequence[str], path: Path, title: str) -> None:
     """Fig. 7-like bar chart: per group, the mean over seeds of each deviation figure, std as error bars."""
     plt = _pyplot()
@@ -343,16 +389,17 @@ def plot_deviations(agg: Sequence[dict[str, Any]], settings: Sequence[str], path
     cats = list(dict.fromkeys((a["perturbation"], *(a[c] for c in settings)) for a in agg))
     colors = _colors(list(dict.fromkeys(a["perturbation"] for a in agg)))
     by_key = {(a["controller"], a["perturbation"], *(a[c] for c in settings)): a for a in agg}
-    panels = [("image_dev_max_px", "max image deviation", "px", 1.0),
-              ("image_dev_mean_px", "mean image deviation", "px", 1.0),
-              ("camera_dev_max_m", "max 3D deviation", "mm", 1e3),
-              ("camera_dev_mean_m", "mean 3D deviation", "mm", 1e3)]
+    panels = [
+        ("image_dev_max_px", "max image deviation", "px", 1.0),
+        ("image_dev_mean_px", "mean image deviation", "px", 1.0),
+        ("camera_dev_max_m", "max 3D deviation", "mm", 1e3),
+        ("camera_dev_mean_m", "mean 3D deviation", "mm", 1e3),
+    ]
     width = 0.8 / max(len(controllers), 1)
     if len(cats) <= 4:
         fig, axes = plt.subplots(2, 2, figsize=(max(11, 1.1 * len(cats) * len(controllers) + 3), 9), dpi=100)
     else:  # many groups: one panel per row, so that bars and labels keep their size
-        fig, axes = plt.subplots(4, 1, figsize=(min(22, max(12, 0.55 * len(cats) * len(controllers) + 2)), 15),
-                                 dpi=100)
+        fig, axes = plt.subplots(4, 1, figsize=(min(22, max(12, 0.55 * len(cats) * len(controllers) + 2)), 15), dpi=100)
     for ax, (col, name, unit, scale) in zip(axes.flat, panels):
         for j, c in enumerate(controllers):
             xs, ys, es, cs = [], [], [], []
@@ -365,13 +412,25 @@ def plot_deviations(agg: Sequence[dict[str, Any]], settings: Sequence[str], path
                 std = a[f"{col}_std"]
                 es.append(0.0 if std is None or math.isnan(std) else std * scale)
                 cs.append(colors[cat[0]])
-            ax.bar(xs, ys, width * 0.92, yerr=es, capsize=4, color=cs,
-                          alpha=_look(c).shade, edgecolor="black", linewidth=0.6, hatch=_look(c).hatch, label=c)
+            ax.bar(
+                xs,
+                ys,
+                width * 0.92,
+                yerr=es,
+                capsize=4,
+                color=cs,
+                alpha=_look(c).shade,
+                edgecolor="black",
+                linewidth=0.6,
+                hatch=_look(c).hatch,
+                label=c,
+            )
             for x, y, e, cat in zip(xs, ys, es, [cat for cat in cats if (c, *cat) in by_key]):
                 letter = by_key[(c, *cat)]["group"]
                 text = f"{letter}\n{y:.3g}" if letter else f"{y:.3g}"
-                ax.annotate(text, (x, y + e), xytext=(0, 2), textcoords="offset points", ha="center",
-                            va="bottom", fontsize=7.5)
+                ax.annotate(
+                    text, (x, y + e), xytext=(0, 2), textcoords="offset points", ha="center", va="bottom", fontsize=7.5
+                )
         ax.set_xticks(range(len(cats)))
         ax.set_xticklabels([_cat_label(cat, settings) for cat in cats], fontsize=9)
         ax.set_xlabel("perturbation" + "".join(f", {c.split('.')[-1]}" for c in settings))
@@ -409,10 +468,14 @@ def _pm(a: dict[str, Any], col: str, digits: int) -> str:
 
 
 #: Decimals in report.md: px to the thousandth, m to the hundredth of a millimetre.
-DIGITS = {"image_dev_max_px": 3, "image_dev_mean_px": 3, "camera_dev_max_m": 5, "camera_dev_mean_m": 5,
-          "duration_s": 2}
-_HEAD = {"image_dev_max_px": "image max (px)", "image_dev_mean_px": "image mean (px)",
-         "camera_dev_max_m": "3D max (m)", "camera_dev_mean_m": "3D mean (m)", "duration_s": "time (s)"}
+DIGITS = {"image_dev_max_px": 3, "image_dev_mean_px": 3, "camera_dev_max_m": 5, "camera_dev_mean_m": 5, "duration_s": 2}
+_HEAD = {
+    "image_dev_max_px": "image max (px)",
+    "image_dev_mean_px": "image mean (px)",
+    "camera_dev_max_m": "3D max (m)",
+    "camera_dev_mean_m": "3D mean (m)",
+    "duration_s": "time (s)",
+}
 
 
 def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
@@ -421,8 +484,9 @@ def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     return out
 
 
-def _representatives(rows: Sequence[dict[str, Any]], settings: Sequence[str], problems: dict[str, str],
-                     base: Path, kind: str) -> dict[tuple[str, ...], list[tuple[dict[str, Any], Trajectory]]]:
+def _representatives(
+    rows: Sequence[dict[str, Any]], settings: Sequence[str], problems: dict[str, str], base: Path, kind: str
+) -> dict[tuple[str, ...], list[tuple[dict[str, Any], Trajectory]]]:
     """Per settings combination, one readable run per (controller, perturbation): the lowest seed."""
     out: dict[tuple[str, ...], list[tuple[dict[str, Any], Trajectory]]] = {}
     chosen: set[tuple[str, ...]] = set()
@@ -462,28 +526,63 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
     lines = [f"# cdprctl report: {path.name or path}", ""]
     statuses = {s: sum(r["status"] == s for r in rows) for s in dict.fromkeys(r["status"] for r in rows)}
     what = "run folder" if kind == "run" else ("sweep" if kind == "sweep" else "folder of runs")
-    lines += [f"{what} `{path}`: {len(rows)} run{'s' if len(rows) != 1 else ''} "
-              f"({', '.join(f'{n} {s}' for s, n in statuses.items())})"
-              + (f"; swept settings: {', '.join(settings)}" if settings else "") + ".", ""]
+    lines += [
+        f"{what} `{path}`: {len(rows)} run{'s' if len(rows) != 1 else ''} "
+        f"({', '.join(f'{n} {s}' for s, n in statuses.items())})"
+        + (f"; swept settings: {', '.join(settings)}" if settings else "")
+        + ".",
+        "",
+    ]
     if problems:
-        lines += [f"**{len(problems)} run{'s' if len(problems) != 1 else ''} with problems** "
-                  "(see [Problems](#problems)); the others are reported.", ""]
+        lines += [
+            f"**{len(problems)} run{'s' if len(problems) != 1 else ''} with problems** "
+            "(see [Problems](#problems)); the others are reported.",
+            "",
+        ]
 
     if kind != "run" and ok_rows:
-        lines += ["## Deviations by group", "",
-                  f"Mean ± sample standard deviation (n − 1) over seeds (n = runs with metrics), and the maximum over seeds. "
-                  f"Seeds: {_seed_text(seeds)}. Groups A–F as in the paper's Fig. 7.", ""]
-        head = ["group", "controller", "perturbation", *[s.split(".")[-1] for s in settings], "n", "converged",
-                *[_HEAD[c] for c in METRICS], *[f"max {_HEAD[c]}" for c in METRICS], "time (s)"]
-        body = [[a["group"] or "–", a["controller"], a["perturbation"], *[a[s] for s in settings], a["ok"],
-                 a["converged"], *[_pm(a, c, DIGITS[c]) for c in METRICS],
-                 *[_n(a[f"{c}_max"], DIGITS[c]) for c in METRICS], _pm(a, "duration_s", 2)] for a in agg]
+        lines += [
+            "## Deviations by group",
+            "",
+            f"Mean ± sample standard deviation (n − 1) over seeds (n = runs with metrics), and the maximum over seeds. "
+            f"Seeds: {_seed_text(seeds)}. Groups A–F as in the paper's Fig. 7.",
+            "",
+        ]
+        head = [
+            "group",
+            "controller",
+            "perturbation",
+            *[s.split(".")[-1] for s in settings],
+            "n",
+            "converged",
+            *[_HEAD[c] for c in METRICS],
+            *[f"max {_HEAD[c]}" for c in METRICS],
+            "time (s)",
+        ]
+        body = [
+            [
+                a["group"] or "–",
+                a["controller"],
+                a["perturbation"],
+                *[a[s] for s in settings],
+                a["ok"],
+                a["converged"],
+                *[_pm(a, c, DIGITS[c]) for c in METRICS],
+                *[_n(a[f"{c}_max"], DIGITS[c]) for c in METRICS],
+                _pm(a, "duration_s", 2),
+            ]
+            for a in agg
+        ]
         lines += _table(head, body) + [""]
         rat = ratios(agg, settings)
         if rat:
-            lines += ["## Classic / tracking", "",
-                      "Ratio of the classic controller's mean deviation (over seeds) to the tracking "
-                      "controller's, per perturbation: above 1, tracking strays less.", ""]
+            lines += [
+                "## Classic / tracking",
+                "",
+                "Ratio of the classic controller's mean deviation (over seeds) to the tracking "
+                "controller's, per perturbation: above 1, tracking strays less.",
+                "",
+            ]
             head = ["perturbation", *[s.split(".")[-1] for s in settings], *[_HEAD[c] for c in METRICS]]
             body = [[r["perturbation"], *[r[s] for s in settings], *[_n(r[c], 2) for c in METRICS]] for r in rat]
             lines += _table(head, body) + [""]
@@ -492,9 +591,13 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
     if kind != "run" and ok_rows:
         fig7 = out_dir / FIG7
         n = len(seeds)
-        plot_deviations(agg, settings, fig7,
-                        f"Deviation from the ideal straight lines, per group (bars: mean over {n} seed"
-                        f"{'s' if n != 1 else ''}; error bars: ± 1 sample std)")
+        plot_deviations(
+            agg,
+            settings,
+            fig7,
+            f"Deviation from the ideal straight lines, per group (bars: mean over {n} seed"
+            f"{'s' if n != 1 else ''}; error bars: ± 1 sample std)",
+        )
         figures.append(fig7)
         lines += [f"![Fig. 7-like: deviations per group]({fig7.name})", ""]
     reps = _representatives(ok_rows, settings, problems, path, kind)
@@ -503,8 +606,11 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
         fig6 = out_dir / f"fig6_trajectories{sanitize(suffix) if suffix else ''}.png"
         seed_note = ", ".join(f"{_label(r)} seed {r['seed']}" for r, _ in runs) if kind != "run" else ""
         where = ", ".join(f"{s.split('.')[-1]} = {v}" for s, v in zip(settings, combo))
-        title = f"Trajectories ({runs[0][0]['run']})" if kind == "run" else \
-            "Trajectories, one run per group" + (f" ({where})" if where else "")
+        title = (
+            f"Trajectories ({runs[0][0]['run']})"
+            if kind == "run"
+            else "Trajectories, one run per group" + (f" ({where})" if where else "")
+        )
         plot_trajectories(runs, fig6, title)
         figures.append(fig6)
         lines += [f"![Fig. 6-like: trajectories{' ' + where if where else ''}]({fig6.name})", ""]
@@ -514,11 +620,33 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
         lines += ["No figure: no run has readable metrics and log.", ""]
 
     lines += ["## Runs", ""]
-    head = ["run", "controller", "perturbation", "seed", *[s.split(".")[-1] for s in settings], "status",
-            *[_HEAD[c] for c in METRICS], "iterations", "time (s)", "log"]
-    body = [[r["run"], r["controller"], r["perturbation"], r["seed"], *[r[s] for s in settings], r["status"],
-             *[_n(r[c], DIGITS[c]) for c in METRICS], r["iterations"] if r["iterations"] is not None else "n/a",
-             _n(r["duration_s"], 2), "**problem**" if r["run"] in problems else "ok"] for r in rows]
+    head = [
+        "run",
+        "controller",
+        "perturbation",
+        "seed",
+        *[s.split(".")[-1] for s in settings],
+        "status",
+        *[_HEAD[c] for c in METRICS],
+        "iterations",
+        "time (s)",
+        "log",
+    ]
+    body = [
+        [
+            r["run"],
+            r["controller"],
+            r["perturbation"],
+            r["seed"],
+            *[r[s] for s in settings],
+            r["status"],
+            *[_n(r[c], DIGITS[c]) for c in METRICS],
+            r["iterations"] if r["iterations"] is not None else "n/a",
+            _n(r["duration_s"], 2),
+            "**problem**" if r["run"] in problems else "ok",
+        ]
+        for r in rows
+    ]
     lines += _table(head, body) + [""]
     if problems:
         lines += ["## Problems", ""]
@@ -534,5 +662,14 @@ def _seed_text(seeds: Sequence[int]) -> str:
     return ", ".join(map(str, seeds)) or "none"
 
 
-__all__ = ["Report", "Trajectory", "check_log", "collect", "is_run_folder", "load_trajectory", "plot_deviations",
-           "plot_trajectories", "write_report"]
+__all__ = [
+    "Report",
+    "Trajectory",
+    "check_log",
+    "collect",
+    "is_run_folder",
+    "load_trajectory",
+    "plot_deviations",
+    "plot_trajectories",
+    "write_report",
+]

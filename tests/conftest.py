@@ -26,7 +26,8 @@ if os.environ.get("CI"):
 def ideal(cfg: config.RunConfig) -> config.RunConfig:
     """A copy of the run config with measurement noise and winch lag switched off."""
     return cfg.with_adapter_settings(
-        "sim", {"noise": {"center_px": 0.0, "translation_rel": 0.0, "rotation_deg": 0.0}, "lag": False})
+        "sim", {"noise": {"center_px": 0.0, "translation_rel": 0.0, "rotation_deg": 0.0}, "lag": False}
+    )
 
 
 @pytest.fixture(scope="session")
@@ -70,7 +71,10 @@ def interrupt_run(args: list[str], out_dir: Path, after_s: float, sig: int = sig
     env = {k: v for k, v in os.environ.items() if k != "CDPRCTL_DEBUG"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "cdprctl", "run", *args, "--out", str(out_dir)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
         # a runner started in the background may ignore SIGINT; the child must not
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )

@@ -297,13 +297,16 @@ def test_unknown_spec_lists_the_known_names():
     assert "nosuch" in str(ei.value) and "sim" in str(ei.value)
 
 
-@pytest.mark.parametrize("data, field", [
-    ({"kind": "sim", "bogus": 1}, "adapters.sim.bogus"),
-    ({"bogus": 1}, "adapters.sim.bogus"),
-    ({"noise": {"bogus": 1}}, "adapters.sim.noise.bogus"),
-    ({"substeps": 0}, "adapters.sim.substeps"),
-    ({"kind": "nosuch"}, "adapters.sim.kind"),
-])
+@pytest.mark.parametrize(
+    "data, field",
+    [
+        ({"kind": "sim", "bogus": 1}, "adapters.sim.bogus"),
+        ({"bogus": 1}, "adapters.sim.bogus"),
+        ({"noise": {"bogus": 1}}, "adapters.sim.noise.bogus"),
+        ({"substeps": 0}, "adapters.sim.substeps"),
+        ({"kind": "nosuch"}, "adapters.sim.kind"),
+    ],
+)
 def test_validate_config_names_the_field(data, field):
     with pytest.raises(ProfileError) as ei:
         adapter.validate_config("sim", data, file="robot.yaml")
@@ -374,7 +377,9 @@ def plugin(monkeypatch):
 
     mod.FakeConfig, mod.create, mod.created = FakeConfig, create, created
     monkeypatch.setitem(sys.modules, "fake_cdpr_plugin", mod)
-    spec = AdapterSpec("fake", config="fake_cdpr_plugin:FakeConfig", factory="fake_cdpr_plugin:create", description="test")
+    spec = AdapterSpec(
+        "fake", config="fake_cdpr_plugin:FakeConfig", factory="fake_cdpr_plugin:create", description="test"
+    )
     groups = _patch_entry_points(monkeypatch, [FakeEntryPoint("fake", "fake_cdpr_plugin:SPEC", lambda: spec)])
     return types.SimpleNamespace(mod=mod, spec=spec, groups=groups)
 
@@ -436,7 +441,6 @@ def test_a_flagged_fault_stops_enable_before_any_drive_is_touched():
     assert w.events == ["disable"]
 
 
-
 # ------------------------------------------------------- composed backends
 
 
@@ -458,8 +462,13 @@ class Part:
 
 def composed(log: list, fail: str = "") -> tuple[Backend, Backend]:
     """A camera backend's camera paired with other winches, as the canopen factory pairs them."""
-    cam = Backend("v4l", Part(log, "v4l winches", fail == "v4l winches"), Part(log, "camera", fail == "camera"),
-                  FakeClock(), close_hooks=[lambda: log.append("camera hook")])
+    cam = Backend(
+        "v4l",
+        Part(log, "v4l winches", fail == "v4l winches"),
+        Part(log, "camera", fail == "camera"),
+        FakeClock(),
+        close_hooks=[lambda: log.append("camera hook")],
+    )
     both = Backend("acrobot", Part(log, "can winches", fail == "can winches"), cam.camera, FakeClock(), parts=[cam])
     return both, cam
 
@@ -514,8 +523,12 @@ def _imports(module: str) -> set[str]:
 
     path = importlib.util.find_spec(module).origin
     tree = ast.parse(open(path, encoding="utf-8").read())
-    typing_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
-                   and getattr(node.test, "id", "") == "TYPE_CHECKING" for n in ast.walk(node)}
+    typing_only = {
+        id(n)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.If) and getattr(node.test, "id", "") == "TYPE_CHECKING"
+        for n in ast.walk(node)
+    }
     package = module.rpartition(".")[0]
     found = set()
     for node in ast.walk(tree):
@@ -524,11 +537,13 @@ def _imports(module: str) -> set[str]:
         if isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
-                base = ".".join(filter(None, [package.rsplit(".", node.level - 1)[0] if node.level > 1 else package,
-                                              node.module]))
+                base = ".".join(
+                    filter(None, [package.rsplit(".", node.level - 1)[0] if node.level > 1 else package, node.module])
+                )
             found |= {base, *(f"{base}.{a.name}" for a in node.names)}
         elif isinstance(node, ast.Import):
             found |= {a.name for a in node.names}
+
     def is_module(name: str) -> bool:
         try:
             return importlib.util.find_spec(name) is not None
@@ -542,7 +557,9 @@ def test_registry_is_a_leaf_and_the_configuration_layers_have_no_cycle():
     assert _imports("cdprctl.errors") == set()
     assert _imports("cdprctl.settings.registry") == {"cdprctl.errors"}
     assert "cdprctl.adapter" not in _imports("cdprctl.settings.profiles") | _imports("cdprctl.settings.config")
-    assert "cdprctl.settings.config" not in _imports("cdprctl.settings.profiles") | _imports("cdprctl.settings.registry")
+    assert "cdprctl.settings.config" not in _imports("cdprctl.settings.profiles") | _imports(
+        "cdprctl.settings.registry"
+    )
     assert "cdprctl.settings.profiles" not in _imports("cdprctl.settings.registry") | _imports("cdprctl.adapter")
 
 
@@ -553,7 +570,11 @@ def test_profile_sections_are_the_typed_configs_of_their_kind():
 
     sections = config.build(adapter="hil").robot.adapters
     assert {n: type(s) for n, s in sections.items()} == {
-        "sim": SimConfig, "acrobot": CanopenConfig, "v4l": V4LConfig, "hil": HilConfig}
+        "sim": SimConfig,
+        "acrobot": CanopenConfig,
+        "v4l": V4LConfig,
+        "hil": HilConfig,
+    }
     assert sections["acrobot"].camera == "v4l" and sections["acrobot"].drives[7].direction == -1
 
 

@@ -75,12 +75,18 @@ def test_output_folder_holding_a_run_is_not_overwritten(cli, tmp_path):
 
 # ---------------------------------------------------------------- fuzzing
 
-SHIPPED = {kind: yaml.safe_load((shipped_dir(kind) / f"{name}.yaml").read_text())
-           for kind, name in (("robot", "acrobot"), ("task", "paper"), ("perturbation", "V2"))}
+SHIPPED = {
+    kind: yaml.safe_load((shipped_dir(kind) / f"{name}.yaml").read_text())
+    for kind, name in (("robot", "acrobot"), ("task", "paper"), ("perturbation", "V2"))
+}
 
 leaf_values = st.one_of(
-    st.none(), st.booleans(), st.integers(-10**30, 10**30), st.floats(allow_nan=True, allow_infinity=True),
-    st.text(max_size=8), st.lists(st.floats(allow_nan=True), max_size=9),
+    st.none(),
+    st.booleans(),
+    st.integers(-(10**30), 10**30),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=8),
+    st.lists(st.floats(allow_nan=True), max_size=9),
     st.dictionaries(st.text(max_size=5), st.integers(), max_size=3),
 )
 
@@ -217,12 +223,14 @@ def test_hostile_scalars_are_one_line_exit_2_from_every_path(cli, baseline_confi
     run_config = tmp_path / "config.yaml"
     run_config.write_text(baseline_config.replace("seed: 0\n", f"seed: {text}\n", 1), encoding="utf-8")
     assert run_config.read_text() != baseline_config
-    for args, names in [(["run", "--perturbation", pert], "pert.yaml"),
-                        (["profiles", "validate", pert], "pert.yaml"),
-                        (["profiles", "show", pert], "pert.yaml"),
-                        (["run", "--config", run_config], "config.yaml"),
-                        (["profiles", "validate", run_config], "config.yaml"),
-                        (["sweep", "--set", f"task.stop.timeout_s={text}", "--seeds", "0"], "--set")]:
+    for args, names in [
+        (["run", "--perturbation", pert], "pert.yaml"),
+        (["profiles", "validate", pert], "pert.yaml"),
+        (["profiles", "show", pert], "pert.yaml"),
+        (["run", "--config", run_config], "config.yaml"),
+        (["profiles", "validate", run_config], "config.yaml"),
+        (["sweep", "--set", f"task.stop.timeout_s={text}", "--seeds", "0"], "--set"),
+    ]:
         out = tmp_path / "out"
         code, stdout, err = cli(*args, "--out", out) if args[0] in ("run", "sweep") else cli(*args)
         _assert_one_line_error(code, err, names, needle)
@@ -238,7 +246,9 @@ def baseline_config() -> str:
 
 def test_duplicate_keys_are_refused_naming_the_key_and_both_lines(tmp_path):
     path = tmp_path / "r.yaml"
-    path.write_text("name: r\nplatform:\n  mass_kg: 1.5\n  center_of_mass_m: [0, 0, 0]\n  mass_kg: 15\n", encoding="utf-8")
+    path.write_text(
+        "name: r\nplatform:\n  mass_kg: 1.5\n  center_of_mass_m: [0, 0, 0]\n  mass_kg: 15\n", encoding="utf-8"
+    )
     with pytest.raises(ProfileError) as info:
         read_yaml(path)
     assert "duplicate key 'mass_kg' (lines 3 and 5)" in str(info.value)
@@ -273,8 +283,14 @@ def test_a_file_over_the_size_cap_is_refused(cli, tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("argv", [["run", "--task", "{fifo}", "--out", "{out}"], ["profiles", "validate", "{fifo}"],
-                                  ["run", "--config", "{fifo}", "--out", "{out}"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["run", "--task", "{fifo}", "--out", "{out}"],
+        ["profiles", "validate", "{fifo}"],
+        ["run", "--config", "{fifo}", "--out", "{out}"],
+    ],
+)
 def test_a_fifo_as_profile_is_refused_without_waiting_for_a_writer(tmp_path, argv):
     import os
     import subprocess

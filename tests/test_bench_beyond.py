@@ -13,12 +13,23 @@ bench = importlib.util.module_from_spec(_spec)  # type: ignore[arg-type]
 _spec.loader.exec_module(bench)  # type: ignore[union-attr]
 
 
-def metrics(img_max: float, img_mean: float, cam_max: float, cam_mean: float, duration: float,
-            status: str = "converged", clipped: int = 0) -> dict:
+def metrics(
+    img_max: float,
+    img_mean: float,
+    cam_max: float,
+    cam_mean: float,
+    duration: float,
+    status: str = "converged",
+    clipped: int = 0,
+) -> dict:
     """A metrics.json with the fields the comparison reads."""
-    return {"status": status, "duration_s": duration, "clipped_commands": clipped,
-            "image_deviation_px": {"max": img_max, "mean": img_mean},
-            "camera_deviation_m": {"max": cam_max, "mean": cam_mean}}
+    return {
+        "status": status,
+        "duration_s": duration,
+        "clipped_commands": clipped,
+        "image_deviation_px": {"max": img_max, "mean": img_mean},
+        "camera_deviation_m": {"max": cam_max, "mean": cam_mean},
+    }
 
 
 def test_ratios_are_per_seed_and_the_worst_is_the_smallest():

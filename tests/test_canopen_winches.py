@@ -18,12 +18,12 @@ import canopen
 import numpy as np
 import pytest
 
+from cdprctl.adapter import WallClock
 from cdprctl.errors import AdapterError, SafetyStop
 from cdprctl_adapters.canopen import cia402, od
 from cdprctl_adapters.canopen.bus import LoggedNetwork, frame_bits
 from cdprctl_adapters.canopen.cia402 import Cia402Error, State
 from cdprctl_adapters.canopen.config import DriveConfig, HilConfig
-from cdprctl.adapter import WallClock
 from cdprctl_adapters.canopen.monitor import Phase
 from cdprctl_adapters.canopen.winches import CanopenWinches, DriveLink
 
@@ -99,10 +99,12 @@ def sdo_write_ok(index, sub):
 
 
 def test_set_mode_writes_0x6060_and_reads_0x6061_back(master, channel):
-    script = Script([
-        (0x603, H("2f60600009000000"), sdo_write_ok(0x6060, 0)),
-        (0x603, H("4061600000000000"), (0x583, H("4f61600009000000"))),
-    ])
+    script = Script(
+        [
+            (0x603, H("2f60600009000000"), sdo_write_ok(0x6060, 0)),
+            (0x603, H("4061600000000000"), (0x583, H("4f61600009000000"))),
+        ]
+    )
     peer = Peer(channel, script)
     try:
         cia402.set_mode(link_for(master), 9, timeout=0.2)
@@ -111,8 +113,12 @@ def test_set_mode_writes_0x6060_and_reads_0x6061_back(master, channel):
     assert not script.steps and not script.unexpected
     # both directions recorded, in order
     frames = [(d, i, data.hex()) for _, i, data, d in master.drain()]
-    assert frames == [("tx", 0x603, "2f60600009000000"), ("rx", 0x583, "6060600000000000"),
-                      ("tx", 0x603, "4061600000000000"), ("rx", 0x583, "4f61600009000000")]
+    assert frames == [
+        ("tx", 0x603, "2f60600009000000"),
+        ("rx", 0x583, "6060600000000000"),
+        ("tx", 0x603, "4061600000000000"),
+        ("rx", 0x583, "4f61600009000000"),
+    ]
 
 
 def test_a_drive_that_ignores_the_mode_is_caught_by_the_read_back(master, channel):
@@ -131,15 +137,25 @@ def test_a_drive_that_ignores_the_mode_is_caught_by_the_read_back(master, channe
 
 
 def test_enable_sends_shutdown_switch_on_enable_operation_checking_each_state(master, channel):
-    sw = lambda w: (0x583, struct.pack("<BHBH2x", 0x4B, 0x6041, 0, w))
+    def sw(w):
+        return (0x583, struct.pack("<BHBH2x", 0x4B, 0x6041, 0, w))
+
     read_sw = H("4041600000000000")
-    cw = lambda w: struct.pack("<BHBH2x", 0x2B, 0x6040, 0, w)
-    script = Script([
-        (0x603, read_sw, sw(0x0250)),
-        (0x603, cw(0x06), sdo_write_ok(0x6040, 0)), (0x603, read_sw, sw(0x0231)),
-        (0x603, cw(0x07), sdo_write_ok(0x6040, 0)), (0x603, read_sw, sw(0x0233)),
-        (0x603, cw(0x0F), sdo_write_ok(0x6040, 0)), (0x603, read_sw, sw(0x0637)),
-    ])
+
+    def cw(w):
+        return struct.pack("<BHBH2x", 0x2B, 0x6040, 0, w)
+
+    script = Script(
+        [
+            (0x603, read_sw, sw(0x0250)),
+            (0x603, cw(0x06), sdo_write_ok(0x6040, 0)),
+            (0x603, read_sw, sw(0x0231)),
+            (0x603, cw(0x07), sdo_write_ok(0x6040, 0)),
+            (0x603, read_sw, sw(0x0233)),
+            (0x603, cw(0x0F), sdo_write_ok(0x6040, 0)),
+            (0x603, read_sw, sw(0x0637)),
+        ]
+    )
     peer = Peer(channel, script)
     try:
         seen = cia402.drive_to(link_for(master), State.OPERATION_ENABLED)
@@ -150,7 +166,9 @@ def test_enable_sends_shutdown_switch_on_enable_operation_checking_each_state(ma
 
 
 def test_an_sdo_abort_is_an_error_naming_drive_and_object(master, channel):
-    abort = lambda can_id, data: [(0x583, struct.pack("<BHBI", 0x80, 0x6060, 0, 0x06090030))]
+    def abort(can_id, data):
+        return [(0x583, struct.pack("<BHBI", 0x80, 0x6060, 0, 0x06090030))]
+
     peer = Peer(channel, abort)
     try:
         with pytest.raises(AdapterError, match=r"drive 3 \(cable 1\): SDO write of 9 to 0x6060:0 refused"):
@@ -167,9 +185,20 @@ def test_a_drive_that_does_not_answer_is_reported_within_the_sdo_timeout(master,
 
 
 def winches_on(master, n=2, mode="csv", robot_max_speed=None) -> CanopenWinches:
-    cfg = HilConfig(mode=mode, drives=[DriveConfig(node_id=i, drum_radius_m=0.02, gear_ratio=10, counts_per_rev=4096,
-                                                   direction=1 if i == 1 else -1, speed_limit_m_s=0.2)
-                                       for i in range(1, n + 1)])
+    cfg = HilConfig(
+        mode=mode,
+        drives=[
+            DriveConfig(
+                node_id=i,
+                drum_radius_m=0.02,
+                gear_ratio=10,
+                counts_per_rev=4096,
+                direction=1 if i == 1 else -1,
+                speed_limit_m_s=0.2,
+            )
+            for i in range(1, n + 1)
+        ],
+    )
     w = CanopenWinches(cfg, master, WallClock(), 0.05, robot_max_speed)
     w.add_nodes()
     w.enabled = True  # as after enable(), without a drive to enable
@@ -187,8 +216,7 @@ def test_command_sends_one_rpdo_per_drive_then_sync_in_drive_units(master, chann
         peer.close()
     counts_per_m = 10 * 4096 / (2 * np.pi * 0.02)
     c1, c2 = round(0.1 * counts_per_m), round(-0.05 * counts_per_m)  # cable 2 winds the other way
-    assert peer.received == [(0x201, struct.pack("<Hi", 0x0F, c1)), (0x202, struct.pack("<Hi", 0x0F, c2)),
-                             (0x080, b"")]
+    assert peer.received == [(0x201, struct.pack("<Hi", 0x0F, c1)), (0x202, struct.pack("<Hi", 0x0F, c2)), (0x080, b"")]
     np.testing.assert_allclose(sent, [0.1, 0.05])
 
 
@@ -266,13 +294,25 @@ def test_frame_bits_at_1_mbit():
     assert frame_bits(0) == 44 + 8 + 3
     # the published worst cases (Davis et al., "CAN schedulability analysis: refuted, revisited and
     # revised", 2007: g + 8s + 13 + ⌊(g + 8s − 1)/4⌋ with g = 34 / 54), which include the 3-bit interframe space
-    assert (frame_bits(8), frame_bits(0), frame_bits(8, extended=True), frame_bits(0, extended=True)) == (135, 55, 160, 80)
+    assert (frame_bits(8), frame_bits(0), frame_bits(8, extended=True), frame_bits(0, extended=True)) == (
+        135,
+        55,
+        160,
+        80,
+    )
 
 
 def test_encoder_counts_to_cable_length_and_speed_with_an_offset_and_a_reversed_drum():
     """l = offset + direction · counts · 2π r / (gear · counts/rev), worked by hand."""
-    cfg = DriveConfig(node_id=1, drum_radius_m=0.02, gear_ratio=10, counts_per_rev=4096, direction=-1,
-                      length_offset_m=1.5, speed_limit_m_s=0.2)
+    cfg = DriveConfig(
+        node_id=1,
+        drum_radius_m=0.02,
+        gear_ratio=10,
+        counts_per_rev=4096,
+        direction=-1,
+        length_offset_m=1.5,
+        speed_limit_m_s=0.2,
+    )
     link = DriveLink(canopen.RemoteNode(1, od.drive_od(1)), 1, cfg, 0.1)
     per_count = 2 * np.pi * 0.02 / (10 * 4096)  # 3.06796e-6 m
     assert link.length(1000) == pytest.approx(1.5 - 1000 * per_count, abs=1e-15)  # 1.49693204 m

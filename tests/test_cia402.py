@@ -30,8 +30,9 @@ def test_a_statusword_of_no_state_raises():
         decode(0x0001)
 
 
-@pytest.mark.parametrize("start", [s for s in State if s not in (State.NOT_READY_TO_SWITCH_ON,
-                                                                   State.FAULT_REACTION_ACTIVE)])
+@pytest.mark.parametrize(
+    "start", [s for s in State if s not in (State.NOT_READY_TO_SWITCH_ON, State.FAULT_REACTION_ACTIVE)]
+)
 @pytest.mark.parametrize("goal", [State.OPERATION_ENABLED, State.SWITCH_ON_DISABLED])
 def test_master_paths_are_what_the_device_table_does(start, goal):
     """The master's command sequence, played through the device-side table, ends where it expects."""

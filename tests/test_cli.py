@@ -33,10 +33,13 @@ def cdprctl(*args: str | Path, env: dict[str, str] | None = None, timeout: float
     """``python -m cdprctl ARGS`` in a subprocess."""
     full_env = {k: v for k, v in os.environ.items() if k != "CDPRCTL_DEBUG"}
     full_env.update(env or {})
-    return subprocess.run([sys.executable, "-m", "cdprctl", *map(str, args)], capture_output=True, text=True,
-                          env=full_env, timeout=timeout)
-
-
+    return subprocess.run(
+        [sys.executable, "-m", "cdprctl", *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=full_env,
+        timeout=timeout,
+    )
 
 
 def shipped(kind: str, name: str) -> dict[str, Any]:
@@ -76,11 +79,20 @@ def test_default_run_converges_and_writes_the_run_folder(baseline):
     assert {p.name for p in out.iterdir()} == RUN_FILES
     m = metrics(out)
     assert (m["status"], m["controller"], m["perturbation"], m["seed"], m["adapter"]) == (
-        "converged", "tracking", "none", 0, "sim")
+        "converged",
+        "tracking",
+        "none",
+        0,
+        "sim",
+    )
     text = proc.stdout
     assert "converged" in text
-    for figure in (m["image_deviation_px"]["max"], m["image_deviation_px"]["mean"],
-                   m["camera_deviation_m"]["max"], m["camera_deviation_m"]["mean"]):
+    for figure in (
+        m["image_deviation_px"]["max"],
+        m["image_deviation_px"]["mean"],
+        m["camera_deviation_m"]["max"],
+        m["camera_deviation_m"]["mean"],
+    ):
         assert f"{figure:.3g}" in text
     assert str(out / "log.mcap") in text
     assert str(out / "metrics.json") in text
@@ -89,8 +101,20 @@ def test_default_run_converges_and_writes_the_run_folder(baseline):
 
 def test_metrics_json_has_the_contract_keys(baseline):
     m = metrics(baseline[1])
-    for key in ("status", "stop_reason", "controller", "perturbation", "seed", "adapter", "iterations",
-                "duration_s", "final_error_norm", "image_deviation_px", "camera_deviation_m", "metric_source"):
+    for key in (
+        "status",
+        "stop_reason",
+        "controller",
+        "perturbation",
+        "seed",
+        "adapter",
+        "iterations",
+        "duration_s",
+        "final_error_norm",
+        "image_deviation_px",
+        "camera_deviation_m",
+        "metric_source",
+    ):
         assert key in m
     assert set(m["image_deviation_px"]) == set(m["camera_deviation_m"]) == {"max", "mean"}
 
@@ -107,8 +131,9 @@ def test_rerun_from_config_reproduces_the_metrics(baseline, tmp_path, cli):
 def test_same_seed_same_metrics(tmp_path, cli):
     for name in ("a", "b", "c"):
         seed = "1" if name == "c" else "3"
-        code, _, err = cli("run", "--perturbation", "V2", "--controller", "classic", "--seed", seed,
-                           "--out", tmp_path / name)
+        code, _, err = cli(
+            "run", "--perturbation", "V2", "--controller", "classic", "--seed", seed, "--out", tmp_path / name
+        )
         assert code == 0, err
     assert metrics(tmp_path / "a") == metrics(tmp_path / "b")
     assert metrics(tmp_path / "a")["seed"] == 3
@@ -132,8 +157,9 @@ def test_timeout_exits_1_and_still_writes_the_folder(tmp_path, cli):
 
 
 def test_profile_options_clash_with_config(baseline, tmp_path, cli):
-    code, _, err = cli("run", "--config", baseline[1] / "config.yaml", "--seed", "1", "--robot", "acrobot",
-                       "--out", tmp_path / "r")
+    code, _, err = cli(
+        "run", "--config", baseline[1] / "config.yaml", "--seed", "1", "--robot", "acrobot", "--out", tmp_path / "r"
+    )
     assert code == 2
     line = one_error_line(err)
     assert "--seed" in line and "--robot" in line and "--config" in line
@@ -181,6 +207,7 @@ def _dt(value: float):
         data["dt_s"] = value
         f = dump(tmp / "task_dt.yaml", data)
         return ["--task", f], [str(f), "dt_s"]
+
     return make
 
 
@@ -191,6 +218,7 @@ def _non_finite(field: str, index: int, value: float):
         f = dump(tmp / "task_nonfinite.yaml", data)
         assert (".nan" if math.isnan(value) else ".inf") in f.read_text()
         return ["--task", f], [str(f), f"{field}[{index}]", "finite"]
+
     return make
 
 
@@ -289,12 +317,15 @@ def test_out_holding_a_run_real_process(baseline):
     assert "Traceback" not in proc.stderr
 
 
-@pytest.mark.parametrize("args", [
-    ["run", "--seed", "x"],
-    ["run", "--no-such-option"],
-    ["frobnicate"],
-    ["profiles", "schema", "controller"],
-])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["run", "--seed", "x"],
+        ["run", "--no-such-option"],
+        ["frobnicate"],
+        ["profiles", "schema", "controller"],
+    ],
+)
 def test_usage_errors_exit_2_with_one_line(cli, args):
     code, out, err = cli(*args)
     assert code == 2
@@ -408,8 +439,18 @@ def test_profiles_validate_shipped_and_run_config(cli, baseline):
     assert lines[-1].startswith(f"{baseline[1] / 'config.yaml'}: ok (run config")
 
 
-@pytest.mark.parametrize("case", ["malformed-yaml", "7-exit-points-for-8-anchors", "nan-in-pose", "zero-rotation-axis",
-                                  "unknown-field", "missing-file", "directory-as-profile"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "malformed-yaml",
+        "7-exit-points-for-8-anchors",
+        "nan-in-pose",
+        "zero-rotation-axis",
+        "unknown-field",
+        "missing-file",
+        "directory-as-profile",
+    ],
+)
 def test_profiles_validate_bad_file(cli, tmp_path, case):
     args, expected = BAD_INPUT[case](tmp_path)
     code, out, err = cli("profiles", "validate", args[1])
@@ -435,8 +476,10 @@ def _refs(node: Any) -> list[str]:
     return []
 
 
-@pytest.mark.parametrize("kind,title", [("robot", "RobotProfile"), ("task", "TaskProfile"),
-                                        ("perturbation", "PerturbationProfile"), ("run", "RunConfig")])
+@pytest.mark.parametrize(
+    "kind,title",
+    [("robot", "RobotProfile"), ("task", "TaskProfile"), ("perturbation", "PerturbationProfile"), ("run", "RunConfig")],
+)
 def test_profiles_schema(cli, kind, title):
     code, out, _ = cli("profiles", "schema", kind)
     assert code == 0

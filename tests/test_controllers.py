@@ -19,8 +19,6 @@ CD_T_O = se3.pose_to_matrix([0, 0, 0.09, -180, 0, -180])
 S_FIN = features.final_features(np.array([0.0, 0.0]))
 
 
-
-
 # --------------------------------------------------------------------------- gains
 def test_adaptive_gain_paper_values():
     g = controllers.AdaptiveGain(2.0, 0.4, 30.0)
@@ -175,7 +173,7 @@ def test_classic_closed_loop_decoupled_exponential_decay(seed):
     norms = [np.linalg.norm(e) for _, _, e, _ in hist]
     assert all(b < a for a, b in zip(norms, norms[1:])), "error norm must decrease monotonically"
     # ė = −λ e  ⇒  e(t) = r(t) e0: the same ratio on every component
-    for t, _, e, _ in hist[:: 50]:
+    for _t, _, e, _ in hist[::50]:
         r = np.linalg.norm(e) / np.linalg.norm(e0)
         np.testing.assert_allclose(e, r * e0, atol=2e-3 * np.linalg.norm(e0) + 1e-9)
         ratios = e / e0
@@ -183,9 +181,12 @@ def test_classic_closed_loop_decoupled_exponential_decay(seed):
     # the ratio follows the scalar ODE ṙ = −λ(r‖e0‖) r (integrated independently, RK4)
     r, t_prev, n0 = 1.0, 0.0, np.linalg.norm(e0)
     f = lambda rr: -gain(rr * n0) * rr  # noqa: E731
-    for t, _, e, _ in hist[1:301]:
+    for t, _, _e, _ in hist[1:301]:
         hh = t - t_prev
-        k1 = f(r); k2 = f(r + hh / 2 * k1); k3 = f(r + hh / 2 * k2); k4 = f(r + hh * k3)  # noqa: E702
+        k1 = f(r)
+        k2 = f(r + hh / 2 * k1)
+        k3 = f(r + hh / 2 * k2)
+        k4 = f(r + hh * k3)  # noqa: E702
         r += hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         t_prev = t
     assert np.linalg.norm(hist[300][2]) / n0 == pytest.approx(r, rel=0.02)

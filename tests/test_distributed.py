@@ -29,8 +29,9 @@ def _cluster(scratch: Path, **config):
     import dask
 
     with dask.config.set({"temporary-directory": str(scratch), **config}):
-        return distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                        dashboard_address="127.0.0.1:0")
+        return distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0"
+        )
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +127,10 @@ def test_a_worker_lost_without_allowed_failures_is_recorded_failed_and_resumed(l
     marker = tmp_path / "died"
     out = tmp_path / "s"
     plan = sweep.plan_sweep(**MATRIX)
-    with _cluster(tmp_path / "dask", **{"distributed.scheduler.allowed-failures": 0}) as c, distributed.Client(c) as client:
+    with (
+        _cluster(tmp_path / "dask", **{"distributed.scheduler.allowed-failures": 0}) as c,
+        distributed.Client(c) as client,
+    ):
         _arm_one_worker(client, marker)
         first = sweep.run_sweep(plan, out, executor=DaskExecutor(client))
         failed = [r for r in first.records if r.status == "failed"]
@@ -160,46 +164,46 @@ def test_workspace_map_in_blocks_is_identical_to_local(cluster, tmp_path):
     assert (tmp_path / "local.csv").read_bytes() == (tmp_path / "remote.csv").read_bytes()
 
 
-
-
 def test_cli_sweep_and_workspace_with_scheduler(cluster, monkeypatch, cli, tmp_path):
     c, _ = cluster
     args = ["--controller", "tracking", "-p", "V2", "--seeds", "3-4"]
     code, _, err = cli("sweep", "-q", "--out", str(tmp_path / "local"), *args, "--jobs", "2")
     assert code == 0, err
-    code, stdout, err = cli("sweep", "-q", "--out", str(tmp_path / "dask"), *args,
-                             "--scheduler", c.scheduler_address)
+    code, stdout, err = cli("sweep", "-q", "--out", str(tmp_path / "dask"), *args, "--scheduler", c.scheduler_address)
     assert code == 0, err
     assert "2 run now, 0 already done" in stdout and "on 2 jobs" in stdout
     assert same_tree(tmp_path / "local", tmp_path / "dask") == []
     wargs = ["--grid", GRID, "--bounds", "fig5c", "--orientations", "10:4:1", "--samples", "24"]
     code, _, err = cli("workspace", "map", *wargs, "--out", str(tmp_path / "wl"))
     assert code == 0, err
-    code, _, err = cli("workspace", "map", *wargs, "--out", str(tmp_path / "wd"),
-                        "--scheduler", c.scheduler_address)
+    code, _, err = cli("workspace", "map", *wargs, "--out", str(tmp_path / "wd"), "--scheduler", c.scheduler_address)
     assert code == 0, err
     for f in ("points.csv", "summary.json", "workspace.ply"):
         assert (tmp_path / "wl" / f).read_bytes() == (tmp_path / "wd" / f).read_bytes(), f
 
 
-@pytest.mark.parametrize("address, message", [
-    ("127.0.0.1:8786", "expected tcp://HOST:PORT"),
-    ("tcp://127.0.0.1", "expected tcp://HOST:PORT"),
-    ("tcp://127.0.0.1:1", "cannot reach the Dask scheduler at tcp://127.0.0.1:1"),
-])
+@pytest.mark.parametrize(
+    "address, message",
+    [
+        ("127.0.0.1:8786", "expected tcp://HOST:PORT"),
+        ("tcp://127.0.0.1", "expected tcp://HOST:PORT"),
+        ("tcp://127.0.0.1:1", "cannot reach the Dask scheduler at tcp://127.0.0.1:1"),
+    ],
+)
 def test_bad_scheduler_exits_2_before_any_run(monkeypatch, cli, tmp_path, address, message):
     monkeypatch.setattr(cd, "CONNECT_TIMEOUT_S", 1.0)
     out = tmp_path / "s"
-    code, _, err = cli("sweep", "-q", "--out", str(out), "--seeds", "0",
-                        "--scheduler", address)
+    code, _, err = cli("sweep", "-q", "--out", str(out), "--seeds", "0", "--scheduler", address)
     assert code == 2 and "--scheduler" in err and message in err, err
     assert "Traceback" not in err and not out.exists()
 
 
 def test_without_the_extra_scheduler_exits_2_naming_it(monkeypatch, cli, tmp_path):
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
-    for cmd in (["sweep", "-q", "--out", str(tmp_path / "s"), "--seeds", "0"],
-                ["workspace", "map", "--grid", GRID, "--out", str(tmp_path / "w")]):
+    for cmd in (
+        ["sweep", "-q", "--out", str(tmp_path / "s"), "--seeds", "0"],
+        ["workspace", "map", "--grid", GRID, "--out", str(tmp_path / "w")],
+    ):
         code, _, err = cli(*cmd, "--scheduler", "tcp://127.0.0.1:8786")
         assert code == 2, err
         assert 'Dask is not installed; install the optional extra: pip install "cdprctl[dask]"' in err

@@ -58,8 +58,16 @@ def test_atomic_write_failure_leaves_nothing_and_syncs_no_folder(tmp_path, event
 
 def _control(log, t):
     s = np.zeros(6)
-    log.control(t, s=s, s_star=s, error=s, gain=0.5, camera_velocity_cmd=s, cable_velocity_cmd=np.zeros(8),
-                tag_center_px=[1.0, 2.0])
+    log.control(
+        t,
+        s=s,
+        s_star=s,
+        error=s,
+        gain=0.5,
+        camera_velocity_cmd=s,
+        cable_velocity_cmd=np.zeros(8),
+        tag_center_px=[1.0, 2.0],
+    )
 
 
 def test_a_durable_log_syncs_each_flushed_chunk_after_writing_it(tmp_path, events):

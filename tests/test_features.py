@@ -16,8 +16,6 @@ from cdprctl.servo import features
 CD_T_O = se3.pose_to_matrix([0, 0, 0.09, -180, 0, -180])  # the paper's c*To
 
 
-
-
 def _so3(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
@@ -26,8 +24,9 @@ def _cTo_from_cdTc(cdTc: np.ndarray) -> np.ndarray:
     return np.linalg.inv(cdTc) @ CD_T_O
 
 
-def _random_cTo(rng: np.random.Generator, max_t: float = 0.3, max_deg: float = 40.0,
-                angle: float | None = None) -> np.ndarray:
+def _random_cTo(
+    rng: np.random.Generator, max_t: float = 0.3, max_deg: float = 40.0, angle: float | None = None
+) -> np.ndarray:
     """A current tag pose: the desired camera displaced by ≤ max_t and rotated by ≤ max_deg
     (or exactly ``angle`` rad), with the tag in front (Z > 0.05)."""
     while True:

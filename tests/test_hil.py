@@ -82,8 +82,11 @@ def drives_of(backend) -> list:
 
 def rpdo_frames(winches) -> list[tuple[int, int, int]]:
     """(node, controlword, target) of every RPDO the master sent (frames not yet drained to a log)."""
-    return [(f[1] - 0x200, *struct.unpack("<Hi", f[2])) for f in winches.network.frames
-            if f[3] == "tx" and 0x201 <= f[1] <= 0x27F]
+    return [
+        (f[1] - 0x200, *struct.unpack("<Hi", f[2]))
+        for f in winches.network.frames
+        if f[3] == "tx" and 0x201 <= f[1] <= 0x27F
+    ]
 
 
 def broken_send(msg, timeout=None):
@@ -197,8 +200,7 @@ def test_a_drive_that_will_not_enable_never_moves_anything(tmp_path):
     out = run(hil_cfg(faults=[{"kind": "refuse_enable", "node_id": 5}], state_timeout_s=0.1), tmp_path)
     m = out.metrics
     assert m["status"] == "aborted" and m["iterations"] == 0
-    assert ("drive 5 (cable 5): did not reach OPERATION ENABLED within 0.1 s; it is in SWITCHED ON"
-            in m["stop_reason"])
+    assert "drive 5 (cable 5): did not reach OPERATION ENABLED within 0.1 s; it is in SWITCHED ON" in m["stop_reason"]
     msgs = checked_log(out)
     assert not msgs["/cdpr/control"]
     assert all(f["target"] == 0 for f in rpdos(msgs["/can/frames"]))
@@ -207,8 +209,9 @@ def test_a_drive_that_will_not_enable_never_moves_anything(tmp_path):
 
 
 def test_too_slow_transitions_are_a_checked_timeout(tmp_path):
-    out = run(hil_cfg(faults=[{"kind": "slow_transitions", "node_id": 2, "delay_s": 0.3}], state_timeout_s=0.1),
-              tmp_path)
+    out = run(
+        hil_cfg(faults=[{"kind": "slow_transitions", "node_id": 2, "delay_s": 0.3}], state_timeout_s=0.1), tmp_path
+    )
     assert out.metrics["status"] == "aborted"
     assert "drive 2 (cable 2): did not reach READY TO SWITCH ON within 0.1 s" in out.metrics["stop_reason"]
 
@@ -219,7 +222,10 @@ def test_bus_error_mid_run_is_a_safe_stop_and_a_readable_log(tmp_path, monkeypat
     out = run(hil_cfg(faults=[{"kind": "rx_error", "at_s": 1.5}]), tmp_path)
     m = out.metrics
     assert m["status"] == "aborted"
-    assert m["stop_reason"] == "safety stop: CAN bus error: CanOperationError: receive failed (injected transient receive error)"
+    assert (
+        m["stop_reason"]
+        == "safety stop: CAN bus error: CanOperationError: receive failed (injected transient receive error)"
+    )
     msgs = checked_log(out)
     t_fault = fault_time(msgs)
     assert 1.45 <= t_fault <= 1.55
@@ -248,11 +254,14 @@ def test_bus_off_mid_run_is_a_safe_stop_and_a_readable_log(tmp_path):
     assert len(stop) == 1 and "failed" in stop[0] and "heartbeat consumers left on" in stop[0]
 
 
-@pytest.mark.parametrize("reaction, code, state, transitions", [
-    ("quick_stop", 3, State.SWITCH_ON_DISABLED, [11, 12]),
-    ("disable_voltage", 2, State.SWITCH_ON_DISABLED, [9]),
-    ("fault", 1, State.FAULT, [13, 14]),
-])
+@pytest.mark.parametrize(
+    "reaction, code, state, transitions",
+    [
+        ("quick_stop", 3, State.SWITCH_ON_DISABLED, [11, 12]),
+        ("disable_voltage", 2, State.SWITCH_ON_DISABLED, [9]),
+        ("fault", 1, State.FAULT, [13, 14]),
+    ],
+)
 def test_drives_stop_themselves_when_the_master_heartbeat_ends(reaction, code, state, transitions):
     """Bus-off: the master can send nothing, not even the stop; the drives' own reaction (0x6007) stops them."""
     be = adapter.create(hil_cfg(comm_loss_reaction=reaction))
@@ -276,7 +285,7 @@ def test_drives_stop_themselves_when_the_master_heartbeat_ends(reaction, code, s
         plant = be.truth.__self__
         plant.advance_to(plant.t + 0.2)  # quick stop brakes in plant time
         for d in drives:
-            assert d.state is state and d.transitions[-len(transitions):] == transitions, d.transitions
+            assert d.state is state and d.transitions[-len(transitions) :] == transitions, d.transitions
             assert d.error_code == 0x8130 and abs(d.velocity) < 1.0
     finally:
         be.close_hooks[0]()  # the drive bus; the winches are stopped already
@@ -311,8 +320,7 @@ def test_a_fault_before_enable_enables_no_drive():
     drives = [d for d, _ in drives_of(be)]
     peer = can.Bus(interface="virtual", channel=channel)
     try:
-        peer.send(can.Message(arbitration_id=0x088, data=struct.pack("<HB5s", 0x4210, 0x08, b""),
-                              is_extended_id=False))
+        peer.send(can.Message(arbitration_id=0x088, data=struct.pack("<HB5s", 0x4210, 0x08, b""), is_extended_id=False))
         deadline = time.monotonic() + 1
         while w.fault is None and time.monotonic() < deadline:
             time.sleep(0.002)
@@ -355,10 +363,13 @@ def test_the_drives_are_enabled_in_parallel_one_sdo_round_per_step():
     finally:
         be.close()
     # controlword writes by SDO (0x2B 0x40 0x60 00): 8 shutdowns, then 8 switch-ons, then 8 enable operations
-    writes = [(f[1] - 0x600, f[2][4]) for f in frames
-              if f[3] == "tx" and 0x601 <= f[1] <= 0x608 and f[2][:4] == bytes([0x2B, 0x40, 0x60, 0])]
+    writes = [
+        (f[1] - 0x600, f[2][4])
+        for f in frames
+        if f[3] == "tx" and 0x601 <= f[1] <= 0x608 and f[2][:4] == bytes([0x2B, 0x40, 0x60, 0])
+    ]
     assert [cw for _, cw in writes] == [0x06] * 8 + [0x07] * 8 + [0x0F] * 8
-    assert all(sorted(n for n, _ in writes[k:k + 8]) == list(range(1, 9)) for k in (0, 8, 16))
+    assert all(sorted(n for n, _ in writes[k : k + 8]) == list(range(1, 9)) for k in (0, 8, 16))
 
 
 def test_a_second_ctrl_c_during_the_stop_does_not_cut_it_short():
@@ -402,12 +413,18 @@ def test_a_drive_that_cannot_be_read_during_the_stop_does_not_end_the_wait_for_t
 
     monkeypatch.setattr(link3, "read", failing_read)
     n0 = len(w.network.frames)
-    with pytest.raises(AdapterError, match=r"safe stop incomplete: waiting for the drives to stop: SafetyStop: "
-                                           r"drive 3 \(cable 3\) does not answer[^;]*$"):
+    with pytest.raises(
+        AdapterError,
+        match=r"safe stop incomplete: waiting for the drives to stop: SafetyStop: "
+        r"drive 3 \(cable 3\) does not answer[^;]*$",
+    ):
         be.close()
     # the others were still polled (statusword by SDO) after drive 3 failed, until they had stopped
-    polled = {f[1] - 0x600 for f in list(w.network.frames)[n0:]
-              if 0x601 <= f[1] <= 0x608 and f[3] == "tx" and f[2][:4] == bytes([0x40, 0x41, 0x60, 0])}
+    polled = {
+        f[1] - 0x600
+        for f in list(w.network.frames)[n0:]
+        if 0x601 <= f[1] <= 0x608 and f[3] == "tx" and f[2][:4] == bytes([0x40, 0x41, 0x60, 0])
+    }
     assert polled == set(range(1, 9)) - {3}
     assert all(d.state is State.SWITCH_ON_DISABLED and abs(d.velocity) / COUNTS_PER_M < 1e-3 for d in drives)
     assert all(d.master_hb_timeout > 0 for d in drives)  # consumers left on: the stop had an error
@@ -504,18 +521,40 @@ def _set(path, value):
             del node[path[-1]]
         else:
             node[path[-1]] = value
+
     return edit
 
 
-@pytest.mark.parametrize("adapter, edit, message", [
-    ("acrobot", _set(["acrobot", "drives", 2, "node_id"], 0), "adapters.acrobot.drives[2].node_id: Input should be greater than or equal to 1"),
-    ("acrobot", _set(["acrobot", "drives", 2, "node_id"], 128), "less than or equal to 127"),
-    ("acrobot", _set(["acrobot", "drives", 5, "node_id"], 2), "node id 2 is used by cables 2 and 6"),
-    ("acrobot", _set(["acrobot", "interface"], None), "adapters.acrobot.interface: required field is missing"),
-    ("acrobot", _set(["acrobot", "bitrate"], 1_000), "not a CiA 301 bit rate"),
-    ("hil", _set(["hil", "drives"], [{"node_id": 1, "drum_radius_m": 0.02, "gear_ratio": 10,
-                                      "counts_per_rev": 4096, "speed_limit_m_s": 0.2}]), "1 drives for 8 cables"),
-])
+@pytest.mark.parametrize(
+    "adapter, edit, message",
+    [
+        (
+            "acrobot",
+            _set(["acrobot", "drives", 2, "node_id"], 0),
+            "adapters.acrobot.drives[2].node_id: Input should be greater than or equal to 1",
+        ),
+        ("acrobot", _set(["acrobot", "drives", 2, "node_id"], 128), "less than or equal to 127"),
+        ("acrobot", _set(["acrobot", "drives", 5, "node_id"], 2), "node id 2 is used by cables 2 and 6"),
+        ("acrobot", _set(["acrobot", "interface"], None), "adapters.acrobot.interface: required field is missing"),
+        ("acrobot", _set(["acrobot", "bitrate"], 1_000), "not a CiA 301 bit rate"),
+        (
+            "hil",
+            _set(
+                ["hil", "drives"],
+                [
+                    {
+                        "node_id": 1,
+                        "drum_radius_m": 0.02,
+                        "gear_ratio": 10,
+                        "counts_per_rev": 4096,
+                        "speed_limit_m_s": 0.2,
+                    }
+                ],
+            ),
+            "1 drives for 8 cables",
+        ),
+    ],
+)
 def test_bad_hardware_sections_exit_2_and_write_nothing(tmp_path, cli, adapter, edit, message):
     robot = robot_file(tmp_path, edit)
     code, _, err = cli("run", "--robot", robot, "--adapter", adapter, "--yes", "--out", tmp_path / "out")
@@ -572,8 +611,14 @@ def test_hw_check_reports_every_drive_and_moves_nothing(cli):
     assert code == 0, err
     reports = json.loads(out)
     assert [r["node_id"] for r in reports] == list(range(1, 9))
-    assert all(r["state"] == "SWITCH ON DISABLED" and r["nmt_state"] == "PRE-OPERATIONAL" and r["ok"]
-               and r["mode_display"] == 9 and r["velocity_m_s"] == 0.0 for r in reports)
+    assert all(
+        r["state"] == "SWITCH ON DISABLED"
+        and r["nmt_state"] == "PRE-OPERATIONAL"
+        and r["ok"]
+        and r["mode_display"] == 9
+        and r["velocity_m_s"] == 0.0
+        for r in reports
+    )
     cfg = config.build(adapter="hil")
     from cdprctl_adapters.sim.backend import SimPlant
     from cdprctl_adapters.sim.config import SimConfig

@@ -28,11 +28,18 @@ CUTS = (5, 8, 9, 10, 12)
 
 def run_hil(tmp_path, cli, monkeypatch, **section):
     """Run the hil robot with ``section`` merged into its adapter section → (code, metrics, msgs, drives, err)."""
+
     def edit(adapters):
         # heartbeats and the loop watchdog run on the wall clock: generous limits, so that a loaded
         # machine does not trip them here (they have tests of their own)
-        adapters["hil"].update({"drive_heartbeat_timeout_ms": 2000, "master_heartbeat_timeout_ms": 2000,
-                                "loop_timeout_periods": 40, **section})
+        adapters["hil"].update(
+            {
+                "drive_heartbeat_timeout_ms": 2000,
+                "master_heartbeat_timeout_ms": 2000,
+                "loop_timeout_periods": 40,
+                **section,
+            }
+        )
 
     backends = capture_backends(monkeypatch)
     robot = robot_file(tmp_path, edit)
@@ -49,8 +56,13 @@ def first_stop_frame(msgs, after: float) -> float:
     times = [f["t"] for f in rpdos(msgs["/can/frames"]) if f["cw"] == 0x0002 and f["t"] >= after - 1e-9]
     for f in msgs["/can/frames"]:
         data = bytes.fromhex(f["data"])
-        if (f["dir"] == "tx" and 0x601 <= f["id"] <= 0x67F and data[:4] == bytes([0x2B, 0x40, 0x60, 0])
-                and data[4:6] == b"\x02\x00" and f["t"] >= after - 1e-9):
+        if (
+            f["dir"] == "tx"
+            and 0x601 <= f["id"] <= 0x67F
+            and data[:4] == bytes([0x2B, 0x40, 0x60, 0])
+            and data[4:6] == b"\x02\x00"
+            and f["t"] >= after - 1e-9
+        ):
             times.append(f["t"])
     return min(times)
 
@@ -71,9 +83,12 @@ def assert_aborted_naming(code, metrics, drive_text):
 
 def test_a_slow_quick_stop_is_held_until_standstill_before_the_voltage_is_cut(tmp_path, cli, monkeypatch):
     code, m, msgs, drives, _ = run_hil(
-        tmp_path, cli, monkeypatch, stop_timeout_s=3.0,
-        faults=[{"kind": "slow_quick_stop", "node_id": 3, "delay_s": 2.0},
-                {"kind": "emcy", "node_id": 5, "at_s": 2.0}])
+        tmp_path,
+        cli,
+        monkeypatch,
+        stop_timeout_s=3.0,
+        faults=[{"kind": "slow_quick_stop", "node_id": 3, "delay_s": 2.0}, {"kind": "emcy", "node_id": 5, "at_s": 2.0}],
+    )
     assert_aborted_naming(code, m, "drive 5 (cable 5): EMCY 0x2310")
     assert first_stop_frame(msgs, 2.0) - 2.0 <= 2 * DT + 1e-9
     slow = drives[2]
@@ -84,9 +99,12 @@ def test_a_slow_quick_stop_is_held_until_standstill_before_the_voltage_is_cut(tm
 
 def test_a_quick_stop_longer_than_the_maximum_leaves_the_voltage_on_and_says_so(tmp_path, cli, monkeypatch):
     code, m, msgs, drives, _ = run_hil(
-        tmp_path, cli, monkeypatch, stop_timeout_s=0.1,
-        faults=[{"kind": "slow_quick_stop", "node_id": 3, "delay_s": 5.0},
-                {"kind": "emcy", "node_id": 5, "at_s": 2.0}])
+        tmp_path,
+        cli,
+        monkeypatch,
+        stop_timeout_s=0.1,
+        faults=[{"kind": "slow_quick_stop", "node_id": 3, "delay_s": 5.0}, {"kind": "emcy", "node_id": 5, "at_s": 2.0}],
+    )
     assert_aborted_naming(code, m, "drive 5 (cable 5)")
     assert "drive 3 (cable 3) still moving" in m["stop_reason"] and "0.1 s after quick stop" in m["stop_reason"]
     assert "drive 3 (cable 3): voltage left on, quick stop held" in m["stop_reason"]
@@ -98,8 +116,9 @@ def test_a_quick_stop_longer_than_the_maximum_leaves_the_voltage_on_and_says_so(
 
 
 def test_a_drive_that_quick_stops_by_itself_is_not_put_back_into_operation(tmp_path, cli, monkeypatch):
-    code, m, msgs, drives, _ = run_hil(tmp_path, cli, monkeypatch,
-                                       faults=[{"kind": "self_quick_stop", "node_id": 4, "at_s": 2.0}])
+    code, m, msgs, drives, _ = run_hil(
+        tmp_path, cli, monkeypatch, faults=[{"kind": "self_quick_stop", "node_id": 4, "at_s": 2.0}]
+    )
     # seen within a period: still braking (QUICK STOP ACTIVE) or, option code 2, already stopped and disabled
     assert_aborted_naming(code, m, "drive 4 (cable 4) left OPERATION ENABLED: ")
     assert re.search(r"OPERATION ENABLED: (QUICK STOP ACTIVE|SWITCH ON DISABLED) \(statusword", m["stop_reason"])
@@ -110,8 +129,9 @@ def test_a_drive_that_quick_stops_by_itself_is_not_put_back_into_operation(tmp_p
 
 
 def test_the_stop_reaches_a_drive_that_dropped_to_pre_operational_by_sdo(tmp_path, cli, monkeypatch):
-    code, m, msgs, drives, _ = run_hil(tmp_path, cli, monkeypatch,
-                                       faults=[{"kind": "nmt_drop", "node_id": 5, "at_s": 2.0}])
+    code, m, msgs, drives, _ = run_hil(
+        tmp_path, cli, monkeypatch, faults=[{"kind": "nmt_drop", "node_id": 5, "at_s": 2.0}]
+    )
     assert_aborted_naming(code, m, "drive 5 (cable 5)")
     assert first_stop_frame(msgs, 2.0) - 2.0 <= 4 * DT + 1e-9
     dropped = drives[4]
@@ -122,8 +142,9 @@ def test_the_stop_reaches_a_drive_that_dropped_to_pre_operational_by_sdo(tmp_pat
 
 
 def test_a_drive_whose_tpdos_stop_is_a_safe_stop_within_the_tpdo_watchdog(tmp_path, cli, monkeypatch):
-    code, m, msgs, drives, _ = run_hil(tmp_path, cli, monkeypatch,
-                                       faults=[{"kind": "silent_tpdo", "node_id": 2, "at_s": 2.0, "code": 0x7300}])
+    code, m, msgs, drives, _ = run_hil(
+        tmp_path, cli, monkeypatch, faults=[{"kind": "silent_tpdo", "node_id": 2, "at_s": 2.0, "code": 0x7300}]
+    )
     assert_aborted_naming(code, m, "drive 2 (cable 2): no TPDO for 2 control periods")
     assert first_stop_frame(msgs, 2.0) - 2.0 <= 4 * DT + 1e-9
     notes = [x["message"] for x in msgs["/log"] if x["name"] == "canopen"]
@@ -142,10 +163,15 @@ def test_a_drive_in_fault_names_its_error_code(tmp_path, cli, monkeypatch):
             self.error_code, self.error_register = code, register
 
     monkeypatch.setattr(emulator.EmulatedDrive, "inject_emcy", silent_fault)
-    code, m, msgs, drives, _ = run_hil(tmp_path, cli, monkeypatch,
-                                       faults=[{"kind": "emcy", "node_id": 6, "at_s": 2.0, "code": 0x3210}])
-    assert_aborted_naming(code, m, "drive 6 (cable 6) left OPERATION ENABLED: FAULT (statusword 0x0208); "
-                                   "drive 6 (cable 6): error code 0x603F = 0x3210 (")
+    code, m, msgs, drives, _ = run_hil(
+        tmp_path, cli, monkeypatch, faults=[{"kind": "emcy", "node_id": 6, "at_s": 2.0, "code": 0x3210}]
+    )
+    assert_aborted_naming(
+        code,
+        m,
+        "drive 6 (cable 6) left OPERATION ENABLED: FAULT (statusword 0x0208); "
+        "drive 6 (cable 6): error code 0x603F = 0x3210 (",
+    )
     assert first_stop_frame(msgs, 2.0) - 2.0 <= 2 * DT + 1e-9
 
 
@@ -154,8 +180,9 @@ def test_a_drive_in_fault_names_its_error_code(tmp_path, cli, monkeypatch):
 
 @pytest.mark.parametrize("kind", ["strict_cob_id", "fixed_mapping"])
 def test_stricter_drives_configure_and_converge(tmp_path, cli, monkeypatch, kind):
-    code, m, msgs, drives, err = run_hil(tmp_path, cli, monkeypatch,
-                                         faults=[{"kind": kind, "node_id": n} for n in range(1, 9)])
+    code, m, msgs, drives, err = run_hil(
+        tmp_path, cli, monkeypatch, faults=[{"kind": kind, "node_id": n} for n in range(1, 9)]
+    )
     assert code == 0 and m["status"] == "converged", err
 
 
@@ -173,17 +200,31 @@ def test_a_fixed_mapping_that_lacks_an_object_is_one_line_naming_drive_and_objec
     code, m, _, _, err = run_hil(tmp_path, cli, monkeypatch, faults=[{"kind": "fixed_mapping", "node_id": 7}])
     assert code == 2 and m is None
     assert len(err.strip().splitlines()) == 1
-    assert ("drive 7 (cable 7): TPDO1 mapping 0x1A00 is read-only and maps [0x60410010], not "
-            "[0x60410010, 0x60640020]") in err
+    assert (
+        "drive 7 (cable 7): TPDO1 mapping 0x1A00 is read-only and maps [0x60410010], not [0x60410010, 0x60640020]"
+    ) in err
 
 
 def test_csv_writes_the_interpolation_and_cycle_periods_and_the_quick_stop_settings(monkeypatch):
-    from cdprctl import adapter
     from test_hil import hil_cfg
 
-    cfg = hil_cfg(drives=[{"node_id": i, "drum_radius_m": 0.02, "gear_ratio": 10.0, "counts_per_rev": 4096,
-                           "direction": 1, "speed_limit_m_s": 0.2, "quick_stop_option_code": 6,
-                           "quick_stop_decel_m_s2": 0.5} for i in range(1, 9)])
+    from cdprctl import adapter
+
+    cfg = hil_cfg(
+        drives=[
+            {
+                "node_id": i,
+                "drum_radius_m": 0.02,
+                "gear_ratio": 10.0,
+                "counts_per_rev": 4096,
+                "direction": 1,
+                "speed_limit_m_s": 0.2,
+                "quick_stop_option_code": 6,
+                "quick_stop_decel_m_s2": 0.5,
+            }
+            for i in range(1, 9)
+        ]
+    )
     be = adapter.create(cfg)
     try:
         for d, _ in drives_of(be):
@@ -210,9 +251,10 @@ def test_si_unit_velocity_conversions():
 
 
 def test_a_drive_in_an_unknown_velocity_unit_is_refused_before_anything_moves(tmp_path, monkeypatch):
+    from test_hil import hil_cfg
+
     import cdprctl_adapters.canopen.emulator as emulator
     from cdprctl import adapter
-    from test_hil import hil_cfg
 
     init = emulator.EmulatedDrive.__init__
 
@@ -234,8 +276,12 @@ def test_drives_in_other_velocity_units_converge_as_drives_in_counts_do(tmp_path
     (tmp_path / "counts").mkdir()
     (tmp_path / "units").mkdir()
     base_code, base, *_ = run_hil(tmp_path / "counts", cli, monkeypatch)
-    code, m, msgs, drives, err = run_hil(tmp_path / "units", cli, monkeypatch, faults=[
-        {"kind": "velocity_unit", "node_id": n, "si_unit": u} for n, u in UNITS.items()])
+    code, m, msgs, drives, err = run_hil(
+        tmp_path / "units",
+        cli,
+        monkeypatch,
+        faults=[{"kind": "velocity_unit", "node_id": n, "si_unit": u} for n, u in UNITS.items()],
+    )
     assert base_code == 0 and code == 0 and m["status"] == base["status"] == "converged", err
     assert m["duration_s"] == pytest.approx(base["duration_s"], abs=0.11)  # within two periods
     for key in ("image_deviation_px", "camera_deviation_m"):
@@ -252,7 +298,7 @@ def test_the_interpolation_period_is_exact():
     assert interpolation_period(0.002) == (2, -3)
     assert interpolation_period(0.5) == (50, -2)
     v, e = interpolation_period(0.0125)
-    assert v * 10.0 ** e == pytest.approx(0.0125, rel=1e-12) and v <= 255
+    assert v * 10.0**e == pytest.approx(0.0125, rel=1e-12) and v <= 255
     with pytest.raises(ValueError):
         interpolation_period(1 / 3)
 
@@ -271,9 +317,13 @@ def test_can_frames_share_the_control_messages_clock(tmp_path, cli, monkeypatch)
 
 def test_cut_voltage_while_moving_disables_a_drive_still_turning(tmp_path, cli, monkeypatch):
     code, m, _, drives, _ = run_hil(
-        tmp_path, cli, monkeypatch, stop_timeout_s=0.1, cut_voltage_while_moving=True,
-        faults=[{"kind": "slow_quick_stop", "node_id": 3, "delay_s": 5.0},
-                {"kind": "emcy", "node_id": 5, "at_s": 2.0}])
+        tmp_path,
+        cli,
+        monkeypatch,
+        stop_timeout_s=0.1,
+        cut_voltage_while_moving=True,
+        faults=[{"kind": "slow_quick_stop", "node_id": 3, "delay_s": 5.0}, {"kind": "emcy", "node_id": 5, "at_s": 2.0}],
+    )
     assert_aborted_naming(code, m, "drive 3 (cable 3) still moving")
     assert "voltage left on" not in m["stop_reason"]
     n, v = drives[2].torque_off[-1]

@@ -114,9 +114,9 @@ def test_platform_twist(seed):
     A = kinematics.jacobian(_pose(rng), a, b)
     tw = rng.normal(size=6)
     np.testing.assert_allclose(kinematics.platform_twist(A, A @ tw), tw, atol=1e-10)
-    l = rng.normal(size=8)  # generically not in the range of A
-    assert np.linalg.norm(A @ np.linalg.pinv(A) @ l - l) > 1e-3
-    np.testing.assert_allclose(kinematics.platform_twist(A, l), np.linalg.pinv(A) @ l, atol=1e-10)
+    v = rng.normal(size=8)  # generically not in the range of A
+    assert np.linalg.norm(A @ np.linalg.pinv(A) @ v - v) > 1e-3
+    np.testing.assert_allclose(kinematics.platform_twist(A, v), np.linalg.pinv(A) @ v, atol=1e-10)
 
 
 def test_wrench_matrix():

@@ -49,7 +49,9 @@ def test_offset_pose_rotates_on_the_left_and_translates_along_the_unit_axis(seed
     T_before = T.copy()
     t_axis, r_axis = rng.uniform(-3, 3, 3), rng.uniform(-3, 3, 3)  # not normalized
     delta, theta = 0.13, 17.0
-    off = PoseOffset(translation_m=delta, translation_axis=t_axis.tolist(), rotation_deg=theta, rotation_axis=r_axis.tolist())
+    off = PoseOffset(
+        translation_m=delta, translation_axis=t_axis.tolist(), rotation_deg=theta, rotation_axis=r_axis.tolist()
+    )
     out = model.offset_pose(T, off)
 
     R_left = Rotation.from_rotvec(unit(r_axis) * math.radians(theta)).as_matrix()
@@ -63,11 +65,17 @@ def test_offset_pose_rotates_on_the_left_and_translates_along_the_unit_axis(seed
 
 def test_offset_pose_normalizes_its_axes():
     T = pose_T([0.1, 0.2, 0.3, 10, -20, 30])
-    a = model.offset_pose(T, PoseOffset(translation_m=0.2, translation_axis=[0, 5, 0], rotation_deg=30, rotation_axis=[0, 0, 0.1]))
-    b = model.offset_pose(T, PoseOffset(translation_m=0.2, translation_axis=[0, 1, 0], rotation_deg=30, rotation_axis=[0, 0, 1]))
+    a = model.offset_pose(
+        T, PoseOffset(translation_m=0.2, translation_axis=[0, 5, 0], rotation_deg=30, rotation_axis=[0, 0, 0.1])
+    )
+    b = model.offset_pose(
+        T, PoseOffset(translation_m=0.2, translation_axis=[0, 1, 0], rotation_deg=30, rotation_axis=[0, 0, 1])
+    )
     np.testing.assert_allclose(a, b, atol=1e-15)
     np.testing.assert_allclose(a[:3, 3], [0.1, 0.4, 0.3], atol=1e-15)
-    np.testing.assert_allclose(a[:3, :3], Rotation.from_euler("z", 30, degrees=True).as_matrix() @ T[:3, :3], atol=1e-14)
+    np.testing.assert_allclose(
+        a[:3, :3], Rotation.from_euler("z", 30, degrees=True).as_matrix() @ T[:3, :3], atol=1e-14
+    )
 
 
 def test_zero_offset_is_the_identity():
@@ -172,14 +180,17 @@ def test_v2_geometry_directions_are_uniform_over_seeds():
 # ----------------------------------------------------------------- metrics
 
 
-@pytest.mark.parametrize("point, expected", [
-    ((6.0, 3.0), math.sqrt(13.0)),  # beyond p1: distance to p1
-    ((-3.0, -4.0), 5.0),            # beyond p0: distance to p0
-    ((2.0, 0.0), 0.0),              # on the segment
-    ((0.0, 0.0), 0.0),              # an end point
-    ((1.0, 2.0), 2.0),              # perpendicular to the interior
-    ((3.0, -0.5), 0.5),
-])
+@pytest.mark.parametrize(
+    "point, expected",
+    [
+        ((6.0, 3.0), math.sqrt(13.0)),  # beyond p1: distance to p1
+        ((-3.0, -4.0), 5.0),  # beyond p0: distance to p0
+        ((2.0, 0.0), 0.0),  # on the segment
+        ((0.0, 0.0), 0.0),  # an end point
+        ((1.0, 2.0), 2.0),  # perpendicular to the interior
+        ((3.0, -0.5), 0.5),
+    ],
+)
 def test_distance_to_segment_2d(point, expected):
     d = metrics.distance_to_segment(np.array([point]), np.array([0.0, 0.0]), np.array([4.0, 0.0]))
     assert d.shape == (1,)
@@ -196,7 +207,9 @@ def test_distance_to_segment_3d_and_many_points():
 def test_distance_to_segment_does_not_depend_on_the_direction():
     pts = np.random.default_rng(0).normal(size=(50, 3))
     p0, p1 = np.array([0.1, -0.2, 0.3]), np.array([1.0, 0.5, -0.7])
-    np.testing.assert_allclose(metrics.distance_to_segment(pts, p0, p1), metrics.distance_to_segment(pts, p1, p0), atol=1e-15)
+    np.testing.assert_allclose(
+        metrics.distance_to_segment(pts, p0, p1), metrics.distance_to_segment(pts, p1, p0), atol=1e-15
+    )
 
 
 def test_distance_to_a_degenerate_segment_is_the_distance_to_the_point():
@@ -220,13 +233,36 @@ def test_deviation_max_and_mean():
 def test_run_metrics_measures_from_the_first_point_to_the_goal():
     px = np.array([[100.0, 100.0], [150.0, 110.0], [200.0, 100.0]])  # start (100,100), goal (200,100)
     cam = np.array([[0.0, 0.0, 1.0], [0.1, 0.02, 0.9], [0.2, 0.0, 0.8]])
-    doc = metrics.run_metrics(status="converged", stop_reason="threshold", controller="classic", perturbation="V1",
-                              seed=3, adapter="sim", iterations=3, duration_s=0.15, final_error_norm=1e-3,
-                              tag_center_px=px, desired_center_px=np.array([200.0, 100.0]),
-                              camera_position=cam, goal_camera_position=np.array([0.2, 0.0, 0.8]),
-                              metric_source="truth")
-    for key in ("status", "stop_reason", "controller", "perturbation", "seed", "adapter", "iterations", "duration_s",
-                "final_error_norm", "image_deviation_px", "camera_deviation_m", "metric_source"):
+    doc = metrics.run_metrics(
+        status="converged",
+        stop_reason="threshold",
+        controller="classic",
+        perturbation="V1",
+        seed=3,
+        adapter="sim",
+        iterations=3,
+        duration_s=0.15,
+        final_error_norm=1e-3,
+        tag_center_px=px,
+        desired_center_px=np.array([200.0, 100.0]),
+        camera_position=cam,
+        goal_camera_position=np.array([0.2, 0.0, 0.8]),
+        metric_source="truth",
+    )
+    for key in (
+        "status",
+        "stop_reason",
+        "controller",
+        "perturbation",
+        "seed",
+        "adapter",
+        "iterations",
+        "duration_s",
+        "final_error_norm",
+        "image_deviation_px",
+        "camera_deviation_m",
+        "metric_source",
+    ):
         assert key in doc
     assert doc["image_deviation_px"]["max"] == pytest.approx(10.0)
     assert doc["image_deviation_px"]["mean"] == pytest.approx(10.0 / 3)

@@ -149,8 +149,17 @@ def test_status_line_only_on_a_terminal():
 
     tty = Tty()
     line = StatusLine.for_terminal(tty)
-    p = Progress(10, 0.5, 0.0123, np.array([0.01, -0.15, 0.0]), np.full(3, 0.2), gain=0.4, clipped=True,
-                 holding=False, fault="drive 2: EMCY 0x2310")
+    p = Progress(
+        10,
+        0.5,
+        0.0123,
+        np.array([0.01, -0.15, 0.0]),
+        np.full(3, 0.2),
+        gain=0.4,
+        clipped=True,
+        holding=False,
+        fault="drive 2: EMCY 0x2310",
+    )
     line(p)
     text = tty.getvalue()
     assert text.startswith("\r") and "\n" not in text

@@ -54,8 +54,11 @@ def motion_log(out: Path) -> dict:
     msgs = read_messages(out / "log.mcap")
     for c in msgs["/cdpr/motion"]:
         assert max(abs(v) for v in c["cable_velocity_cmd"]) <= LIMIT + 1e-12
-    targets = [struct.unpack("<Hi", bytes.fromhex(f["data"]))[1] for f in msgs["/can/frames"]
-               if f["dir"] == "tx" and 0x201 <= f["id"] <= 0x27F]
+    targets = [
+        struct.unpack("<Hi", bytes.fromhex(f["data"]))[1]
+        for f in msgs["/can/frames"]
+        if f["dir"] == "tx" and 0x201 <= f["id"] <= 0x27F
+    ]
     assert targets and max(map(abs, targets)) <= int(LIMIT * COUNTS_PER_M)
     return msgs
 
@@ -85,8 +88,9 @@ def test_set_lengths_then_goto_goal_and_back_returns_to_the_start(tmp_path, cli,
     assert "pose (camera)" in out and "pose (truth )" in out
     assert len(msgs["/cdpr/motion"]) == summary["iterations"]
 
-    code, out, err = cli("hw", "goto", "--robot", set_robot, "-a", "hil", "--pose", "initial", "--out",
-                         tmp_path / "g2", "--json")
+    code, out, err = cli(
+        "hw", "goto", "--robot", set_robot, "-a", "hil", "--pose", "initial", "--out", tmp_path / "g2", "--json"
+    )
     assert code == 0, out + err
     d, a = moves.pose_error(state_pose(tmp_path), T_INIT)
     round_trip = f"round trip: {d * 1000:.3f} mm, {a:.4f} deg from the start (truth)"
@@ -111,8 +115,11 @@ def test_set_lengths_refusals(tmp_path, cli):
     cases = [
         (["--pose", "initial", "--write", shipped, "--force"], "--write", "shipped profile"),
         (["--pose", "1,2,3", "--write", tmp_path / "a.yaml"], "--pose", "not a pose"),
-        (["--pose", "0.107,-0.026,0.35,0,0,90", "--write", tmp_path / "a.yaml"], "--pose",
-         "outside the static feasible workspace"),
+        (
+            ["--pose", "0.107,-0.026,0.35,0,0,90", "--write", tmp_path / "a.yaml"],
+            "--pose",
+            "outside the static feasible workspace",
+        ),
         (["--pose", "initial", "--write", robot], "--write", "exists; use --force"),
     ]
     for args, field, text in cases:
@@ -181,9 +188,28 @@ def test_sigint_stops_a_goto_process(tmp_path):
     robot = hil_profile(tmp_path, homed=True)
     out = tmp_path / "g"
     env = {k: v for k, v in os.environ.items() if k != "CDPRCTL_DEBUG"}
-    proc = subprocess.Popen([sys.executable, "-m", "cdprctl", "hw", "goto", "--robot", str(robot), "-a", "hil",
-                             "--pose", "goal", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cdprctl",
+            "hw",
+            "goto",
+            "--robot",
+            str(robot),
+            "-a",
+            "hil",
+            "--pose",
+            "goal",
+            "--out",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         deadline = time.monotonic() + 60
         while not (out / "log.mcap").exists():
@@ -203,22 +229,41 @@ def test_sigint_stops_a_goto_process(tmp_path):
 
 def test_jog_an_axis_and_a_cable(tmp_path, cli):
     robot = hil_profile(tmp_path, homed=True)
-    code, out, err = cli("hw", "jog", "--robot", robot, "-a", "hil", "--axis", "x", "--frame", "base",
-                         "--velocity", "0.01", "--duration", "1", "--out", tmp_path / "j")
+    code, out, err = cli(
+        "hw",
+        "jog",
+        "--robot",
+        robot,
+        "-a",
+        "hil",
+        "--axis",
+        "x",
+        "--frame",
+        "base",
+        "--velocity",
+        "0.01",
+        "--duration",
+        "1",
+        "--out",
+        tmp_path / "j",
+    )
     assert code == 0, err
     moved = state_pose(tmp_path)[:3, 3] - T_INIT[:3, 3]
     assert 0.005 < moved[0] < 0.011 and abs(moved[1]) < 1e-3 and abs(moved[2]) < 1e-3
     motion_log(tmp_path / "j")
-    code, _, err = cli("hw", "jog", "--robot", robot, "-a", "hil", "--cable", "2", "--velocity", "-0.005",
-                       "--duration", "0.5")
+    code, _, err = cli(
+        "hw", "jog", "--robot", robot, "-a", "hil", "--cable", "2", "--velocity", "-0.005", "--duration", "0.5"
+    )
     assert code == 0, err
-    for args, field in ((["--cable", "2", "--velocity", "0.5"], "--velocity"),
-                        (["--axis", "x", "--velocity", "0.01", "--duration", "2.5"], "--duration"),
-                        (["--axis", "q", "--velocity", "0.01"], "--axis"),
-                        (["--velocity", "0.01"], "--cable/--axis"),
-                        (["--cable", "9", "--velocity", "0.01"], "--cable"),
-                        (["--axis", "z", "--velocity", "0.5", "--frame", "base"], "--velocity"),
-                        (["--axis", "z", "--velocity", "0.01", "--out", tmp_path / "j"], "--out")):
+    for args, field in (
+        (["--cable", "2", "--velocity", "0.5"], "--velocity"),
+        (["--axis", "x", "--velocity", "0.01", "--duration", "2.5"], "--duration"),
+        (["--axis", "q", "--velocity", "0.01"], "--axis"),
+        (["--velocity", "0.01"], "--cable/--axis"),
+        (["--cable", "9", "--velocity", "0.01"], "--cable"),
+        (["--axis", "z", "--velocity", "0.5", "--frame", "base"], "--velocity"),
+        (["--axis", "z", "--velocity", "0.01", "--out", tmp_path / "j"], "--out"),
+    ):
         code, _, err = cli("hw", "jog", "--robot", robot, "-a", "hil", *args)
         assert code == 2 and field in err and len(err.strip().splitlines()) == 1, (args, err)
 
@@ -226,8 +271,23 @@ def test_jog_an_axis_and_a_cable(tmp_path, cli):
 def test_wall_clock_stamps_the_log_with_unix_time(tmp_path, cli):
     robot = hil_profile(tmp_path, homed=True)
     before = time.time_ns()
-    code, _, err = cli("hw", "jog", "--robot", robot, "-a", "hil", "--axis", "z", "--velocity", "0.005",
-                       "--duration", "0.2", "--wall-clock", "--out", tmp_path / "w")
+    code, _, err = cli(
+        "hw",
+        "jog",
+        "--robot",
+        robot,
+        "-a",
+        "hil",
+        "--axis",
+        "z",
+        "--velocity",
+        "0.005",
+        "--duration",
+        "0.2",
+        "--wall-clock",
+        "--out",
+        tmp_path / "w",
+    )
     after = time.time_ns()
     assert code == 0, err
     from mcap.reader import make_reader
@@ -246,8 +306,9 @@ def test_run_records_its_start_time_only_on_a_wall_clock(tmp_path):
     from cdprctl.runner import experiment
 
     cfg = config.build(adapter="hil").with_adapter_settings("hil", {"wall_clock": True})
-    cfg = cfg.model_copy(update={"task": cfg.task.model_copy(update={
-        "stop": cfg.task.stop.model_copy(update={"timeout_s": 0.3})})})
+    cfg = cfg.model_copy(
+        update={"task": cfg.task.model_copy(update={"stop": cfg.task.stop.model_copy(update={"timeout_s": 0.3})})}
+    )
     before = time.time_ns()
     out = experiment.run_experiment(cfg, tmp_path / "r")
     assert before <= out.metrics["start_time_unix_ns"] <= time.time_ns()

@@ -10,8 +10,16 @@ from scipy.integrate import quad
 
 from cdprctl.servo import plans
 
-SHAPES = [plans.Linear(), plans.Quintic(), plans.Trapezoid(0.25), plans.Trapezoid(0.5), plans.Trapezoid(0.1),
-          plans.DepthAware(math.log(0.449 / 0.09)), plans.DepthAware(-0.7), plans.DepthAware(0.0)]
+SHAPES = [
+    plans.Linear(),
+    plans.Quintic(),
+    plans.Trapezoid(0.25),
+    plans.Trapezoid(0.5),
+    plans.Trapezoid(0.1),
+    plans.DepthAware(math.log(0.449 / 0.09)),
+    plans.DepthAware(-0.7),
+    plans.DepthAware(0.0),
+]
 IDS = ["linear", "quintic", "trap0.25", "trap0.5", "trap0.1", "depth-paper", "depth-neg", "depth0"]
 TAUS = np.linspace(0.013, 0.987, 57)
 

@@ -38,8 +38,10 @@ def test_sphere_points_are_unit_and_equal_area(n):
 
 
 @settings(max_examples=30, deadline=None)
-@given(axes=st.lists(st.lists(st.floats(-1, 1), min_size=3, max_size=3), min_size=1, max_size=10),
-       angle=st.floats(-math.pi, math.pi))
+@given(
+    axes=st.lists(st.lists(st.floats(-1, 1), min_size=3, max_size=3), min_size=1, max_size=10),
+    angle=st.floats(-math.pi, math.pi),
+)
 def test_axis_angle_batch_is_scipys_rotation_vector(axes, angle):
     u = np.array(axes, dtype=float)
     norms = np.linalg.norm(u, axis=1)

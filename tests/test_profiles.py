@@ -148,14 +148,17 @@ def test_none_perturbs_nothing():
 # ---------------------------------------------------------- rejected input
 
 
-@pytest.mark.parametrize("kind,name,where", [
-    ("robot", "acrobot", ()),
-    ("robot", "acrobot", ("cables",)),
-    ("task", "paper", ()),
-    ("task", "paper", ("stop",)),
-    ("perturbation", "V1", ()),
-    ("perturbation", "V1", ("hand_eye",)),
-])
+@pytest.mark.parametrize(
+    "kind,name,where",
+    [
+        ("robot", "acrobot", ()),
+        ("robot", "acrobot", ("cables",)),
+        ("task", "paper", ()),
+        ("task", "paper", ("stop",)),
+        ("perturbation", "V1", ()),
+        ("perturbation", "V1", ("hand_eye",)),
+    ],
+)
 def test_unknown_field_is_rejected(tmp_path, kind, name, where):
     data = shipped_data(kind, name)
     node = data
@@ -258,14 +261,17 @@ def test_build_fills_in_the_adapter_config():
     assert "noise" in cfg.robot.adapters["sim"].model_dump()
 
 
-@pytest.mark.parametrize("kwargs,field", [
-    ({"robot": "nosuch"}, "--robot"),
-    ({"task": "nosuch"}, "--task"),
-    ({"perturbation": "V3"}, "--perturbation"),
-    ({"controller": "pid"}, "--controller"),
-    ({"adapter": "nosuch"}, "--adapter"),
-    ({"seed": -1}, "--seed"),
-])
+@pytest.mark.parametrize(
+    "kwargs,field",
+    [
+        ({"robot": "nosuch"}, "--robot"),
+        ({"task": "nosuch"}, "--task"),
+        ({"perturbation": "V3"}, "--perturbation"),
+        ({"controller": "pid"}, "--controller"),
+        ({"adapter": "nosuch"}, "--adapter"),
+        ({"seed": -1}, "--seed"),
+    ],
+)
 def test_build_errors_name_the_option(kwargs, field):
     with pytest.raises(ProfileError) as info:
         build(**kwargs)
@@ -276,10 +282,14 @@ def test_build_errors_name_the_option(kwargs, field):
 
 
 def test_profiles_validate_calls_a_shipped_bounds_file_bounds(cli):
-    code, out, _ = cli("profiles", "validate", shipped_dir("bounds") / "none.yaml", shipped_dir("perturbation") / "none.yaml")
+    code, out, _ = cli(
+        "profiles", "validate", shipped_dir("bounds") / "none.yaml", shipped_dir("perturbation") / "none.yaml"
+    )
     assert code == 0
-    assert out.splitlines() == [f"{shipped_dir('bounds') / 'none.yaml'}: ok (bounds profile 'none')",
-                                f"{shipped_dir('perturbation') / 'none.yaml'}: ok (perturbation profile 'none')"]
+    assert out.splitlines() == [
+        f"{shipped_dir('bounds') / 'none.yaml'}: ok (bounds profile 'none')",
+        f"{shipped_dir('perturbation') / 'none.yaml'}: ok (perturbation profile 'none')",
+    ]
 
 
 def test_a_file_valid_as_two_kinds_elsewhere_needs_kind(cli, tmp_path):

@@ -129,6 +129,10 @@ def test_a_write_failure_midway_leaves_nothing(_recover, cut_log, tmp_path, monk
 
     monkeypatch.setattr(writer.McapWriter, "finish", full)
     before = sorted(p.name for p in tmp_path.iterdir())
-    _one_line_exit_2(*_recover(cut_log, "--out", tmp_path / "r.mcap"), f"{tmp_path / 'r.mcap'}: cannot write",
-                     "No space left on device", exit_code=1)
+    _one_line_exit_2(
+        *_recover(cut_log, "--out", tmp_path / "r.mcap"),
+        f"{tmp_path / 'r.mcap'}: cannot write",
+        "No space left on device",
+        exit_code=1,
+    )
     assert sorted(p.name for p in tmp_path.iterdir()) == before

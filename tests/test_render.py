@@ -13,8 +13,9 @@ W, H, F = 640, 480, 600.0
 
 
 def renderer(**kw):
-    return render.TagRenderer(fx=F, fy=F, cx=319.5, cy=239.5, width=W, height=H, tag_id=kw.pop("tag_id", 0),
-                              size_m=0.04, **kw)
+    return render.TagRenderer(
+        fx=F, fy=F, cx=319.5, cy=239.5, width=W, height=H, tag_id=kw.pop("tag_id", 0), size_m=0.04, **kw
+    )
 
 
 def pose(x, y, z, rotvec=(np.pi, 0.0, 0.0)):

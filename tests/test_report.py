@@ -59,11 +59,15 @@ def test_sweep_report_tables_equal_summary(sweep_dir, tmp_path):
         summary = {r["run"]: r for r in csv.DictReader(f)}
     table = md_table(text, "Runs")
     assert sorted(r["run"] for r in table) == sorted(summary)
-    cols = {"image max (px)": ("image_dev_max_px", 3), "image mean (px)": ("image_dev_mean_px", 3),
-            "3D max (m)": ("camera_dev_max_m", 5), "3D mean (m)": ("camera_dev_mean_m", 5)}
+    cols = {
+        "image max (px)": ("image_dev_max_px", 3),
+        "image mean (px)": ("image_dev_mean_px", 3),
+        "3D max (m)": ("camera_dev_max_m", 5),
+        "3D mean (m)": ("camera_dev_mean_m", 5),
+    }
     for row in table:
         for head, (col, digits) in cols.items():
-            assert float(row[head]) == pytest.approx(float(summary[row["run"]][col]), abs=0.51 * 10 ** -digits)
+            assert float(row[head]) == pytest.approx(float(summary[row["run"]][col]), abs=0.51 * 10**-digits)
     groups = md_table(text, "Deviations by group")
     assert [g["group"] for g in groups] == ["A", "B", "C", "D"]
     ratios = {r["perturbation"]: r for r in md_table(text, "Classic / tracking")}
@@ -167,16 +171,26 @@ def test_report_on_one_run_folder_checks_its_log(tmp_path):
     assert md_table(rep.report_path.read_text(), "Runs")[0]["log"] == "**problem**"
 
 
-@pytest.mark.parametrize("damage, problem", [
-    (lambda d: (d / "metrics.json").write_text(
-        (d / "metrics.json").read_text().replace('"iterations": ', '"iterations": "x", "_": ')),
-     "metrics.json is damaged (iterations is not a non-negative integer)"),
-    (lambda d: (d / "metrics.json").write_text("[1, 2]"), "metrics.json is damaged (not a JSON object)"),
-    (lambda d: (d / "config.yaml").write_text((d / "config.yaml").read_text().replace("seed: 0", "seed: zero")),
-     "config.yaml is damaged"),
-    (lambda d: (d / "config.yaml").write_text((d / "config.yaml").read_text().replace("seed: 0", "seed: 4")),
-     "metrics.json and config.yaml disagree on seed"),
-])
+@pytest.mark.parametrize(
+    "damage, problem",
+    [
+        (
+            lambda d: (d / "metrics.json").write_text(
+                (d / "metrics.json").read_text().replace('"iterations": ', '"iterations": "x", "_": ')
+            ),
+            "metrics.json is damaged (iterations is not a non-negative integer)",
+        ),
+        (lambda d: (d / "metrics.json").write_text("[1, 2]"), "metrics.json is damaged (not a JSON object)"),
+        (
+            lambda d: (d / "config.yaml").write_text((d / "config.yaml").read_text().replace("seed: 0", "seed: zero")),
+            "config.yaml is damaged",
+        ),
+        (
+            lambda d: (d / "config.yaml").write_text((d / "config.yaml").read_text().replace("seed: 0", "seed: 4")),
+            "metrics.json and config.yaml disagree on seed",
+        ),
+    ],
+)
 def test_wrong_typed_or_disagreeing_files_are_problems(tmp_path, damage, problem):
     out = experiment.run_experiment(config.build(controller="classic", seed=0), tmp_path / "run")
     damage(out.out_dir)

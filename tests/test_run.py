@@ -76,10 +76,12 @@ def test_same_seed_same_metrics_and_config_reproduces(tmp_path):
     ma, mb, mc = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in "abc")
     assert ma == mb == mc
     assert a.metrics == ma
+
     # and the logs hold the same messages, byte for byte
     def payloads(p):
         with open(p, "rb") as f:
             return [(ch.topic, msg.log_time, msg.data) for _, ch, msg in make_reader(f).iter_messages()]
+
     assert payloads(a.log_path) == payloads(c.log_path)
     # bit for bit: the whole run folder, the log file included
     for name in ("log.mcap", "metrics.json", "config.yaml"):
@@ -112,7 +114,16 @@ def test_log_read_back_recomputes_the_metrics(run_cache):
     assert np.mean(d_cam) == pytest.approx(m["camera_deviation_m"]["mean"], rel=1e-9)
     # the control topic carries what the contract names
     first = ctl[0]
-    assert {"t", "s", "s_star", "error", "gain", "camera_velocity_cmd", "cable_velocity_cmd", "tag_center_px"} <= first.keys()
+    assert {
+        "t",
+        "s",
+        "s_star",
+        "error",
+        "gain",
+        "camera_velocity_cmd",
+        "cable_velocity_cmd",
+        "tag_center_px",
+    } <= first.keys()
     assert len(first["cable_velocity_cmd"]) == 8
     assert max(abs(v) for m_ in ctl for v in m_["cable_velocity_cmd"]) <= cfg.robot.cables.max_speed_m_s + 1e-12
     logs = [m_["message"] for m_ in msgs["/log"]]

@@ -247,9 +247,9 @@ def test_no_run_metadata_when_not_given(tmp_path):
     with open(path, "rb") as f:
         names = [m.name for m in make_reader(f).iter_metadata()]
     assert names == ["cdprctl.config"]
-    assert read_messages(path) == {t: [] for t in
-                                   ["/cdpr/control", "/sim/truth", "/cdpr/estimate", "/cdpr/winches", "/camera/tag",
-                                    "/tf", "/log"]}
+    assert read_messages(path) == {
+        t: [] for t in ["/cdpr/control", "/sim/truth", "/cdpr/estimate", "/cdpr/winches", "/camera/tag", "/tf", "/log"]
+    }
 
 
 def test_summary_message_counts(run_file):
@@ -257,8 +257,15 @@ def test_summary_message_counts(run_file):
         summary = make_reader(f).get_summary()
     stats = summary.statistics
     counts = {summary.channels[cid].topic: n for cid, n in stats.channel_message_counts.items()}
-    assert counts == {"/cdpr/control": 3, "/sim/truth": 3, "/cdpr/estimate": 3, "/tf": 3, "/log": 2,
-                      "/cdpr/winches": 0, "/camera/tag": 0}
+    assert counts == {
+        "/cdpr/control": 3,
+        "/sim/truth": 3,
+        "/cdpr/estimate": 3,
+        "/tf": 3,
+        "/log": 2,
+        "/cdpr/winches": 0,
+        "/camera/tag": 0,
+    }
     assert stats.message_count == 14
     assert stats.attachment_count == 1
     assert stats.metadata_count == 2
@@ -380,7 +387,9 @@ def test_message_indexes_point_at_their_messages(tmp_path):
                 if chunk_data is not None:
                     assert indexed == chunk_messages
                 chunks += 1
-                chunk_data = zstandard.ZstdDecompressor().decompress(record.data, max_output_size=record.uncompressed_size)
+                chunk_data = zstandard.ZstdDecompressor().decompress(
+                    record.data, max_output_size=record.uncompressed_size
+                )
                 chunk_messages, indexed, pos = 0, 0, 0
                 while pos < len(chunk_data):
                     opcode, length = struct.unpack_from("<BQ", chunk_data, pos)
@@ -396,7 +405,6 @@ def test_message_indexes_point_at_their_messages(tmp_path):
                 indexed += len(record.records)
         assert indexed == chunk_messages
     assert chunks > 5 and checked == 400
-
 
 
 def test_a_chunk_closed_on_size_is_on_disk(tmp_path):
@@ -450,8 +458,16 @@ def test_a_second_sink_gets_every_channel_and_the_same_messages(tmp_path):
         can.publish(0.06, {"t": 0.06, "id": 1})
         log.log(0.1, "INFO", "after")
     topics = [c[0] for c in sink.channels.values()]
-    assert topics == ["/cdpr/control", "/sim/truth", "/cdpr/estimate", "/cdpr/winches", "/camera/tag", "/tf", "/log",
-                      "/can/frames"]
+    assert topics == [
+        "/cdpr/control",
+        "/sim/truth",
+        "/cdpr/estimate",
+        "/cdpr/winches",
+        "/camera/tag",
+        "/tf",
+        "/log",
+        "/can/frames",
+    ]
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     schemas = {summary.channels[c].topic: summary.schemas[summary.channels[c].schema_id] for c in summary.channels}
@@ -471,8 +487,9 @@ def test_topic_objects_are_the_publishing_path(tmp_path):
         assert log.topic("/cdpr/control") is log.control
         with pytest.raises(KeyError, match="not registered"):
             log.topic("/nope")
-        log.topic("/log").publish(0.5, {"timestamp": {"sec": 0, "nsec": 0}, "level": 2, "message": "raw",
-                                        "name": "x", "file": "", "line": 0})
+        log.topic("/log").publish(
+            0.5, {"timestamp": {"sec": 0, "nsec": 0}, "level": 2, "message": "raw", "name": "x", "file": "", "line": 0}
+        )
     assert read_messages(path)["/log"][0]["message"] == "raw"
     with pytest.raises(ValueError, match="closed"):
         log.add_channel("/late", "x", {})
@@ -486,8 +503,13 @@ def test_sequences_count_up_per_channel(run_file):
     with open(run_file, "rb") as f:
         for _s, ch, msg in make_reader(f).iter_messages(log_time_order=False):
             seqs.setdefault(ch.topic, []).append(msg.sequence)
-    assert seqs == {"/log": [1, 2], "/cdpr/control": [1, 2, 3], "/sim/truth": [1, 2, 3],
-                    "/cdpr/estimate": [1, 2, 3], "/tf": [1, 2, 3]}
+    assert seqs == {
+        "/log": [1, 2],
+        "/cdpr/control": [1, 2, 3],
+        "/sim/truth": [1, 2, 3],
+        "/cdpr/estimate": [1, 2, 3],
+        "/tf": [1, 2, 3],
+    }
 
 
 def test_a_second_sink_sees_the_same_sequence_numbers(tmp_path):
@@ -497,8 +519,12 @@ def test_a_second_sink_sees_the_same_sequence_numbers(tmp_path):
         for k in range(3):
             log.estimate(0.05 * k, bTp=T_A)
         log.log(0.2, "INFO", "x")
-    assert [(m[0], m[1]) for m in sink.messages] == [("/cdpr/estimate", 1), ("/cdpr/estimate", 2),
-                                                     ("/cdpr/estimate", 3), ("/log", 1)]
+    assert [(m[0], m[1]) for m in sink.messages] == [
+        ("/cdpr/estimate", 1),
+        ("/cdpr/estimate", 2),
+        ("/cdpr/estimate", 3),
+        ("/log", 1),
+    ]
 
 
 def test_recover_keeps_the_sequence_numbers(tmp_path):

@@ -212,5 +212,7 @@ def test_a_camera_latency_below_the_stale_limit_is_not_a_stale_camera(tmp_path):
     # the loop did see old frames: the same run without latency converges on another path
     cfg0 = ideal(config.build(controller="tracking"))
     out0 = experiment.run_experiment(cfg0, tmp_path / "run0")
-    assert out0.metrics["iterations"] != out.metrics["iterations"] or \
-        out0.metrics["image_deviation_px"] != out.metrics["image_deviation_px"]
+    assert (
+        out0.metrics["iterations"] != out.metrics["iterations"]
+        or out0.metrics["image_deviation_px"] != out.metrics["image_deviation_px"]
+    )

@@ -22,8 +22,6 @@ def _unit(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-
-
 def _vee(X: np.ndarray) -> np.ndarray:
     return np.array([X[0, 3], X[1, 3], X[2, 3], X[2, 1], X[0, 2], X[1, 0]])
 
@@ -58,7 +56,9 @@ def test_pose_to_matrix_matches_scipy():
     for _ in range(30):
         pose = np.concatenate([rng.uniform(-2, 2, 3), rng.uniform(-180, 180, 3)])
         T = se3.pose_to_matrix(pose)
-        np.testing.assert_allclose(T[:3, :3], Rotation.from_euler("XYZ", pose[3:], degrees=True).as_matrix(), atol=1e-13)
+        np.testing.assert_allclose(
+            T[:3, :3], Rotation.from_euler("XYZ", pose[3:], degrees=True).as_matrix(), atol=1e-13
+        )
         np.testing.assert_allclose(T[:3, 3], pose[:3], atol=0)
         np.testing.assert_allclose(T[3], [0, 0, 0, 1], atol=0)
 
@@ -66,16 +66,18 @@ def test_pose_to_matrix_matches_scipy():
 def test_matrix_to_pose_round_trip_away_from_gimbal_lock():
     rng = _rng(4)
     for _ in range(50):
-        pose = np.concatenate([rng.uniform(-2, 2, 3),
-                               rng.uniform(-179, 179, 1), rng.uniform(-85, 85, 1), rng.uniform(-179, 179, 1)])
+        pose = np.concatenate(
+            [rng.uniform(-2, 2, 3), rng.uniform(-179, 179, 1), rng.uniform(-85, 85, 1), rng.uniform(-179, 179, 1)]
+        )
         back = se3.matrix_to_pose(se3.pose_to_matrix(pose))
         np.testing.assert_allclose(back, pose, atol=1e-9)
         # and agrees with scipy's own decomposition of the same matrix
         T = np.eye(4)
         T[:3, :3] = Rotation.from_euler("XYZ", pose[3:], degrees=True).as_matrix()
         T[:3, 3] = pose[:3]
-        np.testing.assert_allclose(se3.matrix_to_pose(T)[3:],
-                                   Rotation.from_matrix(T[:3, :3]).as_euler("XYZ", degrees=True), atol=1e-9)
+        np.testing.assert_allclose(
+            se3.matrix_to_pose(T)[3:], Rotation.from_matrix(T[:3, :3]).as_euler("XYZ", degrees=True), atol=1e-9
+        )
 
 
 def test_matrix_to_pose_gimbal_lock_gives_same_rotation():

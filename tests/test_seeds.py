@@ -29,6 +29,10 @@ def test_streams_of_one_seed_differ_and_repeat():
 
 def test_the_spawn_indices_are_fixed():
     # renumbering a stream would change every published run: the indices are part of the reproduction
-    assert [(s.name, int(s)) for s in seeds.RunStream] == [("MODEL_ERRORS", 0), ("MEASUREMENT_NOISE", 1),
-                                                            ("IMAGE_NOISE", 2), ("ENCODER_NOISE", 3)]
+    assert [(s.name, int(s)) for s in seeds.RunStream] == [
+        ("MODEL_ERRORS", 0),
+        ("MEASUREMENT_NOISE", 1),
+        ("IMAGE_NOISE", 2),
+        ("ENCODER_NOISE", 3),
+    ]
     assert [(s.name, int(s)) for s in seeds.SampleStream] == [("EXIT_POINTS", 0), ("ANCHOR_POINTS", 1)]

@@ -38,7 +38,9 @@ def _start(tmp_path: Path) -> tuple[subprocess.Popen, Path]:
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "cdprctl", "run", "--realtime", "--task", str(_long_task(tmp_path)), "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     log = out / "log.mcap"
     deadline = time.monotonic() + 30
@@ -77,8 +79,12 @@ def test_after_sigkill_recover_returns_the_log_up_to_a_second_before(tmp_path):
     proc.communicate(timeout=30)
     log = out / "log.mcap"
     assert _summary_or_none(log) is None  # no footer: not readable as a finished file
-    res = subprocess.run([sys.executable, "-m", "cdprctl", "recover", str(log), "--out", str(tmp_path / "r.mcap")],
-                         capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [sys.executable, "-m", "cdprctl", "recover", str(log), "--out", str(tmp_path / "r.mcap")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 0, res.stderr
     assert "truncated" in res.stdout
     with open(tmp_path / "r.mcap", "rb") as f:

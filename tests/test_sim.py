@@ -24,11 +24,19 @@ NOISE_OFF = {"center_px": 0.0, "translation_rel": 0.0, "rotation_deg": 0.0}
 # ------------------------------------------------------------------ helpers
 
 
-def make_cfg(*, seed: int = 0, noise: dict | None = None, lag: bool = False, substeps: int = 1,
-             realtime: bool = False, perturbation: str = "none"):
+def make_cfg(
+    *,
+    seed: int = 0,
+    noise: dict | None = None,
+    lag: bool = False,
+    substeps: int = 1,
+    realtime: bool = False,
+    perturbation: str = "none",
+):
     cfg = config.build(controller="classic", perturbation=perturbation, seed=seed, realtime=realtime)
     return cfg.with_adapter_settings(
-        "sim", {"noise": dict(NOISE_OFF if noise is None else noise), "lag": lag, "substeps": substeps})
+        "sim", {"noise": dict(NOISE_OFF if noise is None else noise), "lag": lag, "substeps": substeps}
+    )
 
 
 def make(**kw):
@@ -302,8 +310,12 @@ def test_a_corner_just_outside_the_image_gives_no_measurement(side, margin_px, v
     corners = tag_corners_px(cTo, half, k.fx, k.fy, k.cx, k.cy)
     centre = [k.fx * cTo[0, 3] / Z + k.cx, k.fy * cTo[1, 3] / Z + k.cy]
     assert 50 < centre[0] < k.width_px - 50 and 50 < centre[1] < k.height_px - 50
-    inside = ((corners[:, 0] >= 0) & (corners[:, 0] <= k.width_px - 1)
-              & (corners[:, 1] >= 0) & (corners[:, 1] <= k.height_px - 1))
+    inside = (
+        (corners[:, 0] >= 0)
+        & (corners[:, 0] <= k.width_px - 1)
+        & (corners[:, 1] >= 0)
+        & (corners[:, 1] <= k.height_px - 1)
+    )
     assert inside.sum() == (4 if visible else 3 if psi_deg else 2)
 
     be = create(cfg)
@@ -339,8 +351,9 @@ def test_measurement_noise_has_the_configured_sigmas_and_no_bias():
 
     px = np.array([m.center_px for m in ms]) - px_true
     t = (np.array([m.cTo[:3, 3] for m in ms]) - cTo[:3, 3]) / Z  # relative to the depth
-    rot = np.array([(Rotation.from_matrix(m.cTo[:3, :3]) * Rotation.from_matrix(cTo[:3, :3]).inv()).as_rotvec()
-                    for m in ms])
+    rot = np.array(
+        [(Rotation.from_matrix(m.cTo[:3, :3]) * Rotation.from_matrix(cTo[:3, :3]).inv()).as_rotvec() for m in ms]
+    )
     sig_rot = math.radians(SIGMAS["rotation_deg"])
 
     for err, sigma in ((px, SIGMAS["center_px"]), (t, SIGMAS["translation_rel"]), (rot, sig_rot)):

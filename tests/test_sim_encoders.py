@@ -30,7 +30,9 @@ def test_without_encoder_settings_the_winches_report_the_cable_paid_out():
     be = backend()
     paid_out = moved(be)
     np.testing.assert_array_equal(be.winches.read().lengths, paid_out)
-    assert "encoders" not in config.build().robot.adapters["sim"].model_dump(mode="json")  # and the run's config.yaml is unchanged
+    assert "encoders" not in config.build().robot.adapters["sim"].model_dump(
+        mode="json"
+    )  # and the run's config.yaml is unchanged
 
 
 @pytest.mark.parametrize("offset", [0.0123, [0.001 * i - 0.003 for i in range(8)]])

@@ -98,8 +98,12 @@ def test_fault_order_decides_between_tag_loss_and_frozen_camera():
 
 
 def test_camera_faults_keep_their_order_and_skip_the_winch_fault():
-    specs = [Outlier(at_s=1.0), ReversedWinches(start_s=1.0), TagLoss(start_s=0.0, duration_s=1.0),
-             FrozenCamera(start_s=2.0)]
+    specs = [
+        Outlier(at_s=1.0),
+        ReversedWinches(start_s=1.0),
+        TagLoss(start_s=0.0, duration_s=1.0),
+        FrozenCamera(start_s=2.0),
+    ]
     kinds = [type(f) for f in faults.camera_faults(specs, 0.05)]
     assert kinds == [faults.OutlierFault, faults.TagLossFault, faults.FrozenCameraFault]
 

@@ -82,8 +82,12 @@ def test_pose_history_forgets_what_can_no_longer_be_asked_for():
 
 def sim_cfg(latency_s=0.0, noise=None, lag=True, substeps=1, render=False, seed=0):
     cfg = config.build(controller="classic", seed=seed)
-    changes = {"noise": dict(NOISE_OFF if noise is None else noise), "lag": lag, "substeps": substeps,
-               "latency_s": latency_s}
+    changes = {
+        "noise": dict(NOISE_OFF if noise is None else noise),
+        "lag": lag,
+        "substeps": substeps,
+        "latency_s": latency_s,
+    }
     if render:
         changes["render"] = {"enabled": True, "noise": 0.0}
     return cfg.with_adapter_settings("sim", changes)
@@ -148,6 +152,7 @@ def test_latency_leaves_the_truth_and_the_noise_stream_alone():
     dt = 0.05
     m0, m1 = drive(be0, 6, dt), drive(be1, 6, dt)
     np.testing.assert_array_equal(be0.truth().bTp, be1.truth().bTp)
+
     # the same noise draws frame by frame: the pixel offsets from the noise-free frames are the same
     def centres(ms):
         return np.array([m.center_px for m in ms])

@@ -27,7 +27,9 @@ def setup():
 
 def random_poses(rng, n, max_deg=30.0):
     t = np.c_[rng.uniform(-0.35, 0.35, (n, 2)), rng.uniform(0.1, 0.8, n)]
-    R = pointsets.axis_angle_batch(pointsets.fibonacci_sphere(n)[rng.permutation(n)], np.radians(rng.uniform(0, max_deg, n)))
+    R = pointsets.axis_angle_batch(
+        pointsets.fibonacci_sphere(n)[rng.permutation(n)], np.radians(rng.uniform(0, max_deg, n))
+    )
     return R, t
 
 
@@ -66,25 +68,45 @@ def _offset(t_vec, R):
     """The PoseOffset that reproduces a sampled (translation, rotation) pair."""
     tu = se3.theta_u(R)
     th, dn = float(np.linalg.norm(tu)), float(np.linalg.norm(t_vec))
-    return PoseOffset(translation_m=dn, translation_axis=list(t_vec / dn) if dn else [1, 0, 0],
-                      rotation_deg=math.degrees(th), rotation_axis=list(tu / th) if th else [0, 0, 1])
+    return PoseOffset(
+        translation_m=dn,
+        translation_axis=list(t_vec / dn) if dn else [1, 0, 0],
+        rotation_deg=math.degrees(th),
+        rotation_axis=list(tu / th) if th else [0, 0, 1],
+    )
 
 
 def test_batched_pi_equals_direct_computation(setup):
     a, b, pTc, L, _ = setup
     rng = np.random.default_rng(2)
     R, t = random_poses(rng, 7)
-    d = stability.sample_perturbations(5, pose_translation_m=0.19, pose_rotation_rad=math.radians(8.5),
-                                       hand_eye_translation_m=0.01, hand_eye_rotation_rad=math.radians(30),
-                                       exit_point_m=0.005, anchor_point_m=0.005, seed=3)
+    d = stability.sample_perturbations(
+        5,
+        pose_translation_m=0.19,
+        pose_rotation_rad=math.radians(8.5),
+        hand_eye_translation_m=0.01,
+        hand_eye_rotation_rad=math.radians(30),
+        exit_point_m=0.005,
+        anchor_point_m=0.005,
+        seed=3,
+    )
     sm = stability.StabilityModel(a, b, pTc, L)
     Pi = sm.pi(R, t, d)
     for p in range(len(t)):
         bTp = np.eye(4)
         bTp[:3, :3], bTp[:3, 3] = R[p], t[p]
         for k in range(d.n):
-            ref = direct_pi(a, b, pTc, L, bTp, _offset(d.pose_t[k], d.pose_R[k]), _offset(d.hand_eye_t[k], d.hand_eye_R[k]),
-                            d.exit_offsets[k], d.anchor_offsets[k])
+            ref = direct_pi(
+                a,
+                b,
+                pTc,
+                L,
+                bTp,
+                _offset(d.pose_t[k], d.pose_R[k]),
+                _offset(d.hand_eye_t[k], d.hand_eye_R[k]),
+                d.exit_offsets[k],
+                d.anchor_offsets[k],
+            )
             assert np.allclose(Pi[p, k], ref, atol=1e-9), (p, k)
             assert stability.margin(Pi[p, k]) == pytest.approx(np.linalg.eigvalsh(0.5 * (ref + ref.T))[0], abs=1e-9)
     cam = stability.StabilityModel(a, b, pTc, L, criterion="camera").pi(R, t, d)
@@ -102,8 +124,13 @@ def test_batched_jacobians_match_kinematics(setup):
 
 
 def test_sampling_is_on_the_bounds_and_nested():
-    d = stability.sample_perturbations(200, pose_translation_m=0.05, pose_rotation_rad=math.radians(10),
-                                       hand_eye_translation_m=0.01, hand_eye_rotation_rad=math.radians(3))
+    d = stability.sample_perturbations(
+        200,
+        pose_translation_m=0.05,
+        pose_rotation_rad=math.radians(10),
+        hand_eye_translation_m=0.01,
+        hand_eye_rotation_rad=math.radians(3),
+    )
     assert np.allclose(np.linalg.norm(d.pose_t, axis=1), 0.05)
     assert np.allclose(np.linalg.norm(d.hand_eye_t, axis=1), 0.01)
     angles = [np.linalg.norm(se3.theta_u(R)) for R in d.pose_R]
@@ -111,8 +138,13 @@ def test_sampling_is_on_the_bounds_and_nested():
     # directions cover the sphere: every octant hit
     octants = {tuple(v) for v in (d.pose_t > 0).astype(int)}
     assert len(octants) == 8
-    small = stability.sample_perturbations(50, pose_translation_m=0.05, pose_rotation_rad=math.radians(10),
-                                           hand_eye_translation_m=0.01, hand_eye_rotation_rad=math.radians(3))
+    small = stability.sample_perturbations(
+        50,
+        pose_translation_m=0.05,
+        pose_rotation_rad=math.radians(10),
+        hand_eye_translation_m=0.01,
+        hand_eye_rotation_rad=math.radians(3),
+    )
     assert np.array_equal(small.pose_t, d.pose_t[:50]) and np.array_equal(small.hand_eye_R, d.hand_eye_R[:50])
 
 
@@ -125,8 +157,12 @@ def test_positive_margin_means_decreasing_error(setup, criterion):
     sm = stability.StabilityModel(a, b, pTc, L, criterion=criterion)
     Pi_all, margins = [], []
     for scale in (0.05, 0.2, 1.0, 3.0):  # from tiny to large perturbations, so both signs occur
-        d = stability.sample_perturbations(20, pose_translation_m=0.19 * scale, pose_rotation_rad=math.radians(8.5 * scale),
-                                           hand_eye_rotation_rad=math.radians(30 * scale))
+        d = stability.sample_perturbations(
+            20,
+            pose_translation_m=0.19 * scale,
+            pose_rotation_rad=math.radians(8.5 * scale),
+            hand_eye_rotation_rad=math.radians(30 * scale),
+        )
         Pi_all.append(stability.StabilityModel(a, b, pTc, L).pi(R, t, d).reshape(-1, 6, 6))
         margins.append(sm.margins(R, t, d).ravel())
     Pi_all, margins = np.concatenate(Pi_all), np.concatenate(margins)
@@ -172,9 +208,16 @@ def test_pi_is_the_error_rate_of_one_step_of_the_servo_loop(setup):
         cTo = se3.inverse(bTp @ pTc) @ bTo
         return features.servo_features(cTo, cdTo, cTo[:2, 3] / cTo[2, 3])
 
-    d = stability.sample_perturbations(8, pose_translation_m=0.1, pose_rotation_rad=math.radians(8),
-                                       hand_eye_translation_m=0.02, hand_eye_rotation_rad=math.radians(15),
-                                       exit_point_m=0.005, anchor_point_m=0.005, seed=1)
+    d = stability.sample_perturbations(
+        8,
+        pose_translation_m=0.1,
+        pose_rotation_rad=math.radians(8),
+        hand_eye_translation_m=0.02,
+        hand_eye_rotation_rad=math.radians(15),
+        exit_point_m=0.005,
+        anchor_point_m=0.005,
+        seed=1,
+    )
     lam, dt = 1.0, 1e-6
     bTp = se3.pose_to_matrix([0.31, 0.24, 0.13, 2, -3, 4])
     s, L = measured(bTp)

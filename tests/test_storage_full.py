@@ -23,12 +23,18 @@ def _limit(max_bytes: int):
     def apply() -> None:
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (max_bytes, max_bytes))
+
     return apply
 
 
 def _cli(args: list[str], max_bytes: int | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=300,
-                          preexec_fn=None if max_bytes is None else _limit(max_bytes))
+    return subprocess.run(
+        [*CLI, *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=None if max_bytes is None else _limit(max_bytes),
+    )
 
 
 def test_a_run_whose_log_cannot_be_written_names_the_log_and_is_not_done(tmp_path):
@@ -65,14 +71,17 @@ def test_a_sweep_on_full_storage_records_each_failed_run_and_resumes_cleanly(tmp
 def test_an_atomic_write_that_cannot_finish_names_the_file_and_keeps_the_old_content(tmp_path):
     target = tmp_path / "metrics.json"
     target.write_text("old")
-    code = ("import sys; from pathlib import Path; from cdprctl.runner.experiment import atomic_write\n"
-            "from cdprctl.errors import StorageError\n"
-            "try:\n"
-            f"    atomic_write(Path({str(target)!r}), 'x' * 100_000)\n"
-            "except StorageError as exc:\n"
-            "    print(exc); sys.exit(3)\n")
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                       preexec_fn=_limit(10_000))
+    code = (
+        "import sys; from pathlib import Path; from cdprctl.runner.experiment import atomic_write\n"
+        "from cdprctl.errors import StorageError\n"
+        "try:\n"
+        f"    atomic_write(Path({str(target)!r}), 'x' * 100_000)\n"
+        "except StorageError as exc:\n"
+        "    print(exc); sys.exit(3)\n"
+    )
+    p = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, preexec_fn=_limit(10_000)
+    )
     assert p.returncode == 3, p.stderr
     assert p.stdout.strip() == f"{target}: cannot write: File too large"
     assert target.read_text() == "old"

@@ -13,8 +13,9 @@ from cdprctl.errors import InputError
 from cdprctl.runner import experiment
 from cdprctl.settings import config
 
-SMALL = dict(controllers=["classic", "tracking"], perturbations=["none", "V1"], seeds=[0, 1],
-             sets=["task.tracking.t_full_s=6,9"])
+SMALL = dict(
+    controllers=["classic", "tracking"], perturbations=["none", "V1"], seeds=[0, 1], sets=["task.tracking.t_full_s=6,9"]
+)
 
 
 def rows(path: Path) -> list[dict[str, str]]:
@@ -32,8 +33,18 @@ def small(tmp_path_factory) -> sweep.SweepResult:
 def test_matrix_rows_and_columns(small):
     summary = rows(small.summary_path)
     assert len(summary) == 16
-    assert list(summary[0])[:10] == ["run", "controller", "perturbation", "seed", "task.tracking.t_full_s", "status",
-                                     "image_dev_max_px", "image_dev_mean_px", "camera_dev_max_m", "camera_dev_mean_m"]
+    assert list(summary[0])[:10] == [
+        "run",
+        "controller",
+        "perturbation",
+        "seed",
+        "task.tracking.t_full_s",
+        "status",
+        "image_dev_max_px",
+        "image_dev_mean_px",
+        "camera_dev_max_m",
+        "camera_dev_mean_m",
+    ]
     combos = {(r["controller"], r["perturbation"], r["task.tracking.t_full_s"], r["seed"]) for r in summary}
     assert len(combos) == 16
     assert {r["status"] for r in summary} == {"converged"}
@@ -44,17 +55,26 @@ def test_matrix_rows_and_columns(small):
     assert {a["group"] for a in agg} == {"A", "B", "C", "D"}
     assert all(a["runs"] == a["ok"] == "2" for a in agg)
     # the aggregate is the statistics of the summary's rows
-    a = next(a for a in agg if a["controller"] == "tracking" and a["perturbation"] == "V1"
-             and a["task.tracking.t_full_s"] == "6")
-    xs = [float(r["image_dev_max_px"]) for r in summary if r["controller"] == "tracking"
-          and r["perturbation"] == "V1" and r["task.tracking.t_full_s"] == "6"]
+    a = next(
+        a
+        for a in agg
+        if a["controller"] == "tracking" and a["perturbation"] == "V1" and a["task.tracking.t_full_s"] == "6"
+    )
+    xs = [
+        float(r["image_dev_max_px"])
+        for r in summary
+        if r["controller"] == "tracking" and r["perturbation"] == "V1" and r["task.tracking.t_full_s"] == "6"
+    ]
     assert float(a["image_dev_max_px_mean"]) == pytest.approx(sum(xs) / 2)
     assert float(a["image_dev_max_px_max"]) == max(xs)
-    assert float(a["image_dev_max_px_std"]) == pytest.approx(abs(xs[0] - xs[1]) / 2 ** 0.5)
+    assert float(a["image_dev_max_px_std"]) == pytest.approx(abs(xs[0] - xs[1]) / 2**0.5)
 
 
 def test_the_axis_changes_tracking_only(small):
-    by = {(r["controller"], r["perturbation"], r["task.tracking.t_full_s"], r["seed"]): r for r in rows(small.summary_path)}
+    by = {
+        (r["controller"], r["perturbation"], r["task.tracking.t_full_s"], r["seed"]): r
+        for r in rows(small.summary_path)
+    }
     c6, c9 = by[("classic", "V1", "6", "0")], by[("classic", "V1", "9", "0")]
     t6, t9 = by[("tracking", "V1", "6", "0")], by[("tracking", "V1", "9", "0")]
     assert c6["image_dev_max_px"] == c9["image_dev_max_px"]  # the classic law has no t_full
@@ -87,7 +107,10 @@ def test_resume_skips_finished_runs(small, tmp_path):
     again = sweep.run_sweep(plan, out, jobs=2, on_result=seen.append)
     assert (again.executed, again.skipped) == (3, 3)
     assert sorted(r.run.name for r in again.records if not r.skipped) == [
-        "classic-V1-s1", "tracking-V1-s0", "tracking-V1-s2"]
+        "classic-V1-s1",
+        "tracking-V1-s0",
+        "tracking-V1-s2",
+    ]
     assert len(seen) == 6
     assert (out / "summary.csv").read_text() == before
 
@@ -104,7 +127,9 @@ def test_a_failing_run_is_recorded_and_the_sweep_completes(tmp_path):
     assert "InputError" in status["tracking-none-s0"]["error"]
     assert "not a folder" in status["tracking-none-s0"]["error"]
     assert status["tracking-none-s0"]["image_dev_max_px"] == ""
-    assert [status[n]["status"] for n in ("classic-none-s0", "classic-none-s1", "tracking-none-s1")] == ["converged"] * 3
+    assert [status[n]["status"] for n in ("classic-none-s0", "classic-none-s1", "tracking-none-s1")] == [
+        "converged"
+    ] * 3
     assert result.count("failed") == 1
     agg = {(a["controller"]): a for a in rows(out / "aggregate.csv")}
     assert (agg["tracking"]["ok"], agg["tracking"]["failed"]) == ("1", "1")
@@ -127,19 +152,20 @@ def test_an_exception_in_process_is_recorded(tmp_path, monkeypatch):
     assert result.records[1].error == "RuntimeError: winch on fire second line"
 
 
-
-
-@pytest.mark.parametrize("args, message", [
-    (["--controller", "pid"], "--controller: unknown controller 'pid'"),
-    (["--perturbation", "V3"], "--perturbation: unknown perturbation profile 'V3'"),
-    (["--perturbation", "V1", "--perturbation", "missing.yaml"], "missing.yaml: no such file"),
-    (["--set", "task.tracking.t_fulls=3"], "unknown task setting 'task.tracking.t_fulls'"),
-    (["--set", "task.tracking.t_full_s=9,-1"], "task.tracking.t_full_s: Input should be greater than 0"),
-    (["--set", "task.nope.x=1"], "unknown task setting 'task.nope.x'"),
-    (["--set", "t_full_s"], "expected task.SETTING=VALUE"),
-    (["--repeat", "2", "--seeds", "1,2"], "give --repeat or --seeds, not both"),
-    (["--seeds", "1,a"], "--seeds: '" + "a' is not a seed"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--controller", "pid"], "--controller: unknown controller 'pid'"),
+        (["--perturbation", "V3"], "--perturbation: unknown perturbation profile 'V3'"),
+        (["--perturbation", "V1", "--perturbation", "missing.yaml"], "missing.yaml: no such file"),
+        (["--set", "task.tracking.t_fulls=3"], "unknown task setting 'task.tracking.t_fulls'"),
+        (["--set", "task.tracking.t_full_s=9,-1"], "task.tracking.t_full_s: Input should be greater than 0"),
+        (["--set", "task.nope.x=1"], "unknown task setting 'task.nope.x'"),
+        (["--set", "t_full_s"], "expected task.SETTING=VALUE"),
+        (["--repeat", "2", "--seeds", "1,2"], "give --repeat or --seeds, not both"),
+        (["--seeds", "1,a"], "--seeds: '" + "a' is not a seed"),
+    ],
+)
 def test_bad_input_exits_2_before_any_run(monkeypatch, cli, tmp_path, args, message):
     out = tmp_path / "s"
     code, _, err = cli("sweep", "-q", "--out", str(out), *args)
@@ -151,13 +177,13 @@ def test_bad_input_exits_2_before_any_run(monkeypatch, cli, tmp_path, args, mess
 
 def test_cli_sweep_and_not_a_sweep_folder(monkeypatch, cli, tmp_path):
     out = tmp_path / "s"
-    code, stdout, _ = cli("sweep", "-q", "--out", str(out), "--controller", "tracking",
-                           "-p", "V2", "--seeds", "3-4", "--jobs", "2")
+    code, stdout, _ = cli(
+        "sweep", "-q", "--out", str(out), "--controller", "tracking", "-p", "V2", "--seeds", "3-4", "--jobs", "2"
+    )
     assert code == 0
     assert [r["run"] for r in rows(out / "summary.csv")] == ["tracking-V2-s3", "tracking-V2-s4"]
     assert "F     tracking   V2" in stdout
-    code, stdout, _ = cli("sweep", "-q", "--out", str(out), "--controller", "tracking",
-                           "-p", "V2", "--seeds", "3-4")
+    code, stdout, _ = cli("sweep", "-q", "--out", str(out), "--controller", "tracking", "-p", "V2", "--seeds", "3-4")
     assert code == 0 and "0 run now, 2 already done" in stdout
     other = tmp_path / "other"
     other.mkdir()
@@ -189,13 +215,23 @@ def test_aggregate_statistics_against_the_statistics_module():
     import statistics
 
     vals = [3.0, 1.5, 4.25, 2.0, 9.5]
-    rows_ = [{"controller": "tracking", "perturbation": "V1", "status": "converged",
-              **{c: v * (i + 1) for i, c in enumerate(sweep.AGGREGATED)}} for v in vals]
+    rows_ = [
+        {
+            "controller": "tracking",
+            "perturbation": "V1",
+            "status": "converged",
+            **{c: v * (i + 1) for i, c in enumerate(sweep.AGGREGATED)},
+        }
+        for v in vals
+    ]
     rows_[2]["image_dev_mean_px"] = math.nan  # a metric that could not be computed
-    rows_ += [{"controller": "tracking", "perturbation": "V1", "status": s, **{c: 1e9 for c in sweep.AGGREGATED}}
-              for s in (sweep.FAILED, sweep.PENDING)]
-    rows_.append({"controller": "classic", "perturbation": "V1", "status": "timeout",
-                  **{c: 7.0 for c in sweep.AGGREGATED}})
+    rows_ += [
+        {"controller": "tracking", "perturbation": "V1", "status": s, **{c: 1e9 for c in sweep.AGGREGATED}}
+        for s in (sweep.FAILED, sweep.PENDING)
+    ]
+    rows_.append(
+        {"controller": "classic", "perturbation": "V1", "status": "timeout", **{c: 7.0 for c in sweep.AGGREGATED}}
+    )
     tracking, classic = sweep.aggregate(rows_, [])
     assert (tracking["runs"], tracking["ok"], tracking["failed"], tracking["pending"]) == (7, 5, 1, 1)
     for i, col in enumerate(sweep.AGGREGATED):
@@ -256,8 +292,22 @@ def test_huge_matrices_are_refused_before_anything_is_built(cli, tmp_path):
     assert "1,000,000,000 runs planned" in err and "limit of 10,000" in err and "--max-runs" in err
     code, _, err = cli("sweep", "-q", "--out", out, "--repeat", "1000000000")
     assert code == 2 and "6,000,000,000 runs planned" in err, err
-    code, _, err = cli("sweep", "-q", "--out", out, "--seeds", "0-99", "--set", "task.tracking.t_full_s=6,9",
-                       "--controller", "tracking", "-p", "none", "--max-runs", "100")
+    code, _, err = cli(
+        "sweep",
+        "-q",
+        "--out",
+        out,
+        "--seeds",
+        "0-99",
+        "--set",
+        "task.tracking.t_full_s=6,9",
+        "--controller",
+        "tracking",
+        "-p",
+        "none",
+        "--max-runs",
+        "100",
+    )
     assert code == 2 and "200 runs planned" in err and "limit of 100" in err, err
     assert not out.exists()
     plan = sweep.plan_sweep(controllers=["tracking"], perturbations=["none"], seeds=range(150), max_runs=150)
@@ -273,8 +323,21 @@ def test_jobs_are_capped_at_the_cores_and_the_runs(tmp_path):
 
 def test_robot_settings_are_sweep_axes(cli, tmp_path):
     out = tmp_path / "s"
-    code, stdout, err = cli("sweep", "-q", "--out", out, "--controller", "classic", "-p", "V1", "--seeds", "0",
-                            "--set", "robot.cables.winch_lag_s=0.05,0.2", "--report")
+    code, stdout, err = cli(
+        "sweep",
+        "-q",
+        "--out",
+        out,
+        "--controller",
+        "classic",
+        "-p",
+        "V1",
+        "--seeds",
+        "0",
+        "--set",
+        "robot.cables.winch_lag_s=0.05,0.2",
+        "--report",
+    )
     assert code == 0, err
     summary = rows(out / "summary.csv")
     assert [r["robot.cables.winch_lag_s"] for r in summary] == ["0.05", "0.2"]
@@ -290,9 +353,11 @@ def test_robot_settings_are_sweep_axes(cli, tmp_path):
     assert "swept settings: robot.cables.winch_lag_s" in report
     # checked before any run, like the task keys
     bad = tmp_path / "bad"
-    for spec, message in [("robot.cables.winch_lag_s=0.1,-1", "robot.cables.winch_lag_s"),
-                          ("robot.cables.nope=1", "unknown robot setting 'robot.cables.nope'"),
-                          ("robot.adapters.sim.nope=1", "unknown robot setting 'robot.adapters.sim.nope'")]:
+    for spec, message in [
+        ("robot.cables.winch_lag_s=0.1,-1", "robot.cables.winch_lag_s"),
+        ("robot.cables.nope=1", "unknown robot setting 'robot.cables.nope'"),
+        ("robot.adapters.sim.nope=1", "unknown robot setting 'robot.adapters.sim.nope'"),
+    ]:
         code, _, err = cli("sweep", "-q", "--out", bad, "--seeds", "0", "--set", spec)
         assert code == 2 and len(err.strip().splitlines()) == 1 and message in err, (spec, err)
     assert not bad.exists()
@@ -300,21 +365,29 @@ def test_robot_settings_are_sweep_axes(cli, tmp_path):
 
 def test_settings_left_out_of_the_dump_while_off_are_sweep_axes():
     """``adapters.sim.latency_s`` is not in a config dump while it is 0, yet it is a setting to sweep."""
-    plan = sweep.plan_sweep(controllers=["smooth"], perturbations=["V1"], seeds=[0],
-                            sets=["robot.adapters.sim.latency_s=0,0.1", "robot.adapters.sim.encoders.noise_m=0,1e-4"])
-    got = [(r.config.robot.adapters["sim"].latency_s, r.config.robot.adapters["sim"].encoders.noise_m)
-           for r in plan.runs]
+    plan = sweep.plan_sweep(
+        controllers=["smooth"],
+        perturbations=["V1"],
+        seeds=[0],
+        sets=["robot.adapters.sim.latency_s=0,0.1", "robot.adapters.sim.encoders.noise_m=0,1e-4"],
+    )
+    got = [
+        (r.config.robot.adapters["sim"].latency_s, r.config.robot.adapters["sim"].encoders.noise_m) for r in plan.runs
+    ]
     assert got == [(0.0, 0.0), (0.0, 1e-4), (0.1, 0.0), (0.1, 1e-4)]
     assert [r.settings["robot.adapters.sim.latency_s"] for r in plan.runs] == ["0", "0", "0.1", "0.1"]
     with pytest.raises(InputError, match="'0.1' and '1e-1' are the same value"):
-        sweep.plan_sweep(controllers=["smooth"], perturbations=["V1"], seeds=[0],
-                         sets=["robot.adapters.sim.latency_s=0.1,1e-1"])
+        sweep.plan_sweep(
+            controllers=["smooth"], perturbations=["V1"], seeds=[0], sets=["robot.adapters.sim.latency_s=0.1,1e-1"]
+        )
     with pytest.raises(InputError, match="robot.adapters.sim.latency_s"):
-        sweep.plan_sweep(controllers=["smooth"], perturbations=["V1"], seeds=[0],
-                         sets=["robot.adapters.sim.latency_s=-0.1"])
+        sweep.plan_sweep(
+            controllers=["smooth"], perturbations=["V1"], seeds=[0], sets=["robot.adapters.sim.latency_s=-0.1"]
+        )
     with pytest.raises(InputError, match="unknown robot setting 'robot.adapters.sim.latency_s.x'"):
-        sweep.plan_sweep(controllers=["smooth"], perturbations=["V1"], seeds=[0],
-                         sets=["robot.adapters.sim.latency_s.x=1"])
+        sweep.plan_sweep(
+            controllers=["smooth"], perturbations=["V1"], seeds=[0], sets=["robot.adapters.sim.latency_s.x=1"]
+        )
 
 
 def test_resume_reruns_runs_whose_files_are_not_whole(tmp_path):
@@ -331,7 +404,10 @@ def test_resume_reruns_runs_whose_files_are_not_whole(tmp_path):
     m.write_text(m.read_text().replace('"seed": 2', '"seed": 7'))
     again = sweep.run_sweep(plan, out, jobs=1)
     assert sorted(r.run.name for r in again.records if not r.skipped) == [
-        "classic-none-s0", "classic-none-s1", "classic-none-s2"]
+        "classic-none-s0",
+        "classic-none-s1",
+        "classic-none-s2",
+    ]
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert after == before  # run again, byte-identical
 

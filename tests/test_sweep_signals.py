@@ -11,8 +11,6 @@ import time
 from pathlib import Path
 
 import pytest
-
-
 from test_signals import _long_task as _slow_task  # the paper's task with a 100 s plan
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the worker processes")
@@ -44,9 +42,29 @@ def _start(tmp_path: Path, seeds: str = "0-1") -> tuple[subprocess.Popen, Path, 
     out = tmp_path / "s"
     env = {k: v for k, v in os.environ.items() if k != "CDPRCTL_DEBUG"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "cdprctl", "sweep", "-q", "--out", str(out), "--controller", "tracking",
-         "-p", "none", "--seeds", seeds, "--jobs", "2", "--task", str(_slow_task(tmp_path))],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        [
+            sys.executable,
+            "-m",
+            "cdprctl",
+            "sweep",
+            "-q",
+            "--out",
+            str(out),
+            "--controller",
+            "tracking",
+            "-p",
+            "none",
+            "--seeds",
+            seeds,
+            "--jobs",
+            "2",
+            "--task",
+            str(_slow_task(tmp_path)),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.monotonic() + 60
@@ -107,9 +125,30 @@ def test_sigterm_or_sighup_to_the_sweep_is_ctrl_c(tmp_path, sig):
     assert [r["status"] for r in rows.values()] == ["pending", "pending"]
     assert _wait_gone(workers) == []
     # the runs cut short stopped safely, and a resume runs them again
-    again = subprocess.run([sys.executable, "-m", "cdprctl", "sweep", "-q", "--out", str(out), "--controller",
-                            "tracking", "-p", "none", "--seeds", "0-1", "--jobs", "2", "--task",
-                            str(tmp_path / "slow.yaml")], capture_output=True, text=True, timeout=300)
+    again = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cdprctl",
+            "sweep",
+            "-q",
+            "--out",
+            str(out),
+            "--controller",
+            "tracking",
+            "-p",
+            "none",
+            "--seeds",
+            "0-1",
+            "--jobs",
+            "2",
+            "--task",
+            str(tmp_path / "slow.yaml"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert again.returncode == 0, again.stderr
     assert "2 run now, 0 already done" in again.stdout
 

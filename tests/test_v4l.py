@@ -95,7 +95,10 @@ def test_images_and_annotations_are_logged_at_the_configured_rate(video, robot):
         assert m is not None
     finally:
         cam.close()
-    assert log.channels == {"/camera/image": "foxglove.CompressedImage", "/camera/annotations": "foxglove.ImageAnnotations"}
+    assert log.channels == {
+        "/camera/image": "foxglove.CompressedImage",
+        "/camera/annotations": "foxglove.ImageAnnotations",
+    }
     img = [msg for topic, _, msg in log.messages if topic == "/camera/image"][0]
     ann = [msg for topic, _, msg in log.messages if topic == "/camera/annotations"][0]
     decoded = cv2.imdecode(np.frombuffer(base64.b64decode(img["data"]), np.uint8), cv2.IMREAD_GRAYSCALE)
@@ -110,8 +113,12 @@ class FakeCapture:
     """A V4L2 driver that opens but ignores the requested size (and keeps YUYV)."""
 
     def __init__(self, *_):
-        self.props = {cv2.CAP_PROP_FRAME_WIDTH: 1280.0, cv2.CAP_PROP_FRAME_HEIGHT: 720.0, cv2.CAP_PROP_FPS: 30.0,
-                      cv2.CAP_PROP_FOURCC: float(cv2.VideoWriter_fourcc(*"MJPG"))}
+        self.props = {
+            cv2.CAP_PROP_FRAME_WIDTH: 1280.0,
+            cv2.CAP_PROP_FRAME_HEIGHT: 720.0,
+            cv2.CAP_PROP_FPS: 30.0,
+            cv2.CAP_PROP_FOURCC: float(cv2.VideoWriter_fourcc(*"MJPG")),
+        }
         self.released = False
 
     def isOpened(self):
@@ -135,8 +142,13 @@ def test_frames_at_another_size_than_the_intrinsics_are_refused(video, robot):
     from cdprctl.errors import AdapterError
 
     k = robot.camera.intrinsics.model_copy(update={"width_px": 1280, "height_px": 720})
-    cfg = V4LConfig(device=str(video), fps=40.0, detector="aruco-subpix",
-                    width=robot.camera.intrinsics.width_px, height=robot.camera.intrinsics.height_px)
+    cfg = V4LConfig(
+        device=str(video),
+        fps=40.0,
+        detector="aruco-subpix",
+        width=robot.camera.intrinsics.width_px,
+        height=robot.camera.intrinsics.height_px,
+    )
     with pytest.raises(AdapterError, match="intrinsics are for 1280x720"):
         v4l.V4LCamera(cfg, k, robot.tag)
 
@@ -171,16 +183,31 @@ def test_missing_device_and_unreadable_files_exit_2(tmp_path, capsys):
     assert run_app(["detect", str(tmp_path / "missing.avi")]) == 2
     assert "no such file" in capsys.readouterr().err
     with pytest.raises(AdapterError, match="does not exist"):
-        v4l.V4LCamera(V4LConfig(device="/dev/video-does-not-exist"), load_robot("acrobot").camera.intrinsics,
-                      load_robot("acrobot").tag)
+        v4l.V4LCamera(
+            V4LConfig(device="/dev/video-does-not-exist"),
+            load_robot("acrobot").camera.intrinsics,
+            load_robot("acrobot").tag,
+        )
 
 
 def test_detect_cli_on_video_and_folder_writes_true_poses(video, tmp_path):
     out = tmp_path / "det.csv"
     assert run_app(["detect", str(video), "--detector", "aruco-subpix", "--out", str(out)]) == 0
     rows = [line.split(",") for line in out.read_text().splitlines()]
-    assert rows[0] == ["frame", "tag_id", "center_u", "center_v", "x", "y", "z", "qx", "qy", "qz", "qw",
-                       "reprojection_error_px"]
+    assert rows[0] == [
+        "frame",
+        "tag_id",
+        "center_u",
+        "center_v",
+        "x",
+        "y",
+        "z",
+        "qx",
+        "qy",
+        "qz",
+        "qw",
+        "reprojection_error_px",
+    ]
     assert [int(r[0]) for r in rows[1:]] == list(range(N_FRAMES))
     for r in rows[1:]:
         T = truth_pose(int(r[0]))
@@ -196,8 +223,23 @@ def test_detect_cli_on_video_and_folder_writes_true_poses(video, tmp_path):
         cv2.imwrite(str(folder / f"f{k:03d}.png"), img)
     cap.release()
     out2 = tmp_path / "det2.csv"
-    assert run_app(["detect", str(folder), "--intrinsics", "600,600,319.5,239.5", "--tag-size", "0.04",
-                    "--tag-id", "0", "--out", str(out2)]) == 0
+    assert (
+        run_app(
+            [
+                "detect",
+                str(folder),
+                "--intrinsics",
+                "600,600,319.5,239.5",
+                "--tag-size",
+                "0.04",
+                "--tag-id",
+                "0",
+                "--out",
+                str(out2),
+            ]
+        )
+        == 0
+    )
     assert len(out2.read_text().splitlines()) == 4
 
 
@@ -213,8 +255,10 @@ def test_v4l_kind_is_registered_and_help_does_not_load_cv2():
 
     assert adapter.spec("v4l").config.endswith("V4LConfig")
     assert adapter.config_model("v4l").model_validate({"kind": "v4l", "device": "/dev/video2"}).device == "/dev/video2"
-    code = ("import sys; from cdprctl.cli.app import run_app; rc = run_app(['--help']); "
-            "assert 'cv2' not in sys.modules, 'cv2 imported'; sys.exit(rc)")
+    code = (
+        "import sys; from cdprctl.cli.app import run_app; rc = run_app(['--help']); "
+        "assert 'cv2' not in sys.modules, 'cv2 imported'; sys.exit(rc)"
+    )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     assert "detect" in res.stdout and "calibrate" in res.stdout

@@ -79,8 +79,11 @@ def test_pupil_corners_are_half_a_pixel_off_before_correction(frames):
 # p95 bounds from docs/vision.md's measurements with margin: they fail if a convention (offset,
 # corner order, frame) breaks, which costs millimetres to centimetres
 BOUNDS = {  # detector: (t_p95_mm, r_p95_deg)
-    "aruco-none": (25.0, 15.0), "aruco-subpix": (10.0, 2.5), "aruco-contour": (20.0, 2.5),
-    "aruco-apriltag": (4.0, 2.0), "pupil": (2.0, 1.0),
+    "aruco-none": (25.0, 15.0),
+    "aruco-subpix": (10.0, 2.5),
+    "aruco-contour": (20.0, 2.5),
+    "aruco-apriltag": (4.0, 2.0),
+    "pupil": (2.0, 1.0),
 }
 
 
@@ -255,8 +258,16 @@ def test_closed_loop_with_rendered_images_converges_close_to_ideal(tmp_path):
     results = {}
     for render_on in (False, True):
         cfg = config.build(controller="tracking", perturbation="none", seed=0)
-        cfg = cfg.with_adapter_settings("sim", {"render": {
-            "enabled": render_on, "detector": "pupil" if has_pupil() else "aruco-subpix", "image_log_rate_hz": 1.0}})
+        cfg = cfg.with_adapter_settings(
+            "sim",
+            {
+                "render": {
+                    "enabled": render_on,
+                    "detector": "pupil" if has_pupil() else "aruco-subpix",
+                    "image_log_rate_hz": 1.0,
+                }
+            },
+        )
         results[render_on] = experiment.run_experiment(cfg, tmp_path / f"r{int(render_on)}").metrics
     ideal, rendered = results[False], results[True]
     assert rendered["status"] == "converged" and ideal["status"] == "converged"
@@ -275,8 +286,9 @@ def test_calibrate_with_a_charuco_board_recovers_a_known_camera(tmp_path):
     from cdprctl.cli.app import run_app
 
     cols, rows, square, marker, ppsq = 7, 5, 0.04, 0.03, 60
-    board = cv2.aruco.CharucoBoard((cols, rows), square, marker,
-                                   cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    board = cv2.aruco.CharucoBoard(
+        (cols, rows), square, marker, cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    )
     flat = board.generateImage((cols * ppsq, rows * ppsq), marginSize=0, borderBits=1)
     m = square / ppsq  # board image pixel centre (i, j) -> board frame ((i + ½) m, (j + ½) m, 0), y down
     A = np.array([[m, 0.0, 0.5 * m], [0.0, m, 0.5 * m], [0.0, 0.0, 1.0]])
@@ -290,12 +302,15 @@ def test_calibrate_with_a_charuco_board_recovers_a_known_camera(tmp_path):
         T[:3, :3] = R.as_matrix()
         T[:3, 3] = R.apply([-cols * square / 2, -rows * square / 2, 0.0]) + [0.0, 0.0, rng.uniform(0.45, 0.55)]
         H = Kc @ np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]]) @ A
-        big = cv2.warpPerspective(flat, S @ H, (640 * s, 480 * s), flags=cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=255)
+        big = cv2.warpPerspective(
+            flat, S @ H, (640 * s, 480 * s), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=255
+        )
         cv2.imwrite(str(tmp_path / f"charuco{i:02d}.png"), cv2.resize(big, (640, 480), interpolation=cv2.INTER_AREA))
     out = tmp_path / "camera.yaml"
-    assert run_app(["calibrate", str(tmp_path), "--board", f"charuco:{cols}x{rows}:{square}:{marker}",
-                    "--out", str(out)]) == 0
+    assert (
+        run_app(["calibrate", str(tmp_path), "--board", f"charuco:{cols}x{rows}:{square}:{marker}", "--out", str(out)])
+        == 0
+    )
     import yaml
 
     text = out.read_text()

@@ -16,7 +16,7 @@ from scipy.optimize import linprog
 from cdprctl import workspace as ws
 from cdprctl.geometry import kinematics, se3
 from cdprctl.settings import config, profiles
-from cdprctl.workspace import pointsets, stability
+from cdprctl.workspace import pointsets
 
 BOUNDARY_TOL_N = 1e-6  # fast and LP may disagree only where the tension slack is within this of 0
 
@@ -25,8 +25,6 @@ BOUNDARY_TOL_N = 1e-6  # fast and LP may disagree only where the tension slack i
 def robot_model():
     r, t = profiles.load_robot("acrobot"), profiles.load_task("paper")
     return ws.RobotModel.from_profiles(r, t)
-
-
 
 
 def random_poses(rng, n):
@@ -69,7 +67,7 @@ def test_gravity_wrench_balances_with_forces_computed_in_the_base_frame(robot_mo
     anchors_b = (T[:3, :3] @ m.anchor_points.T).T + T[:3, 3]
     dirs = m.exit_points - anchors_b
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    forces = res.x[:, None] * dirs                                 # cables pull the anchors toward the exits
+    forces = res.x[:, None] * dirs  # cables pull the anchors toward the exits
     weight = np.array([0.0, 0.0, -m.mass * ws.GRAVITY])
     com_b = T[:3, :3] @ m.com + T[:3, 3]
     assert np.allclose(forces.sum(0) + weight, 0, atol=1e-8)
@@ -123,9 +121,9 @@ def test_csw_converges_as_sampling_gets_denser(robot_model):
             assert np.all(wm.results.csw_margin <= prev_margin + 1e-12)
         prev_margin = wm.results.csw_margin
     assert counts[8] >= counts[32] >= counts[128] >= counts[512] >= counts[1024]
-    assert counts[8] > counts[1024]                                  # sparse sampling does overestimate
-    assert counts[512] - counts[1024] < counts[128] - counts[512]     # the changes shrink
-    assert counts[512] - counts[1024] <= 0.025 * 343                 # to 2.5 % of the grid by 512 → 1024
+    assert counts[8] > counts[1024]  # sparse sampling does overestimate
+    assert counts[512] - counts[1024] < counts[128] - counts[512]  # the changes shrink
+    assert counts[512] - counts[1024] <= 0.025 * 343  # to 2.5 % of the grid by 512 → 1024
 
 
 def test_refined_csw_is_inside_the_sampled_one(robot_model):
@@ -147,8 +145,12 @@ def test_orientation_set_covers_plus_minus_theta():
 
 
 @settings(max_examples=40, deadline=None)
-@given(theta=st.floats(1.0, 180.0), axes=st.integers(1, 40), levels=st.integers(1, 3),
-       base=st.lists(st.floats(-90.0, 90.0), min_size=3, max_size=3))
+@given(
+    theta=st.floats(1.0, 180.0),
+    axes=st.integers(1, 40),
+    levels=st.integers(1, 3),
+    base=st.lists(st.floats(-90.0, 90.0), min_size=3, max_size=3),
+)
 def test_orientation_set_is_antipodally_symmetric(theta, axes, levels, base):
     """R(u, θ)·R0 in the set ⇒ R(u, −θ)·R0 = (R·R0ᵀ)ᵀ·R0 in the set too."""
     Rs = ws.orientation_set(ws.OrientationSet(max_rotation_deg=theta, axes=axes, levels=levels, base_deg=base))
@@ -170,10 +172,29 @@ def test_check_run_poses_paper_task(tmp_path):
 
 
 def test_map_writes_everything(cli, tmp_path):
-    code, out, err = cli("workspace", "map", "--kind", "fc", "--bounds", "fig5b", "--grid", "-0.3:0.3:3,-0.3:0.3:3,0.2:0.8:4",
-                         "--samples", "16", "--out", tmp_path)
+    code, out, err = cli(
+        "workspace",
+        "map",
+        "--kind",
+        "fc",
+        "--bounds",
+        "fig5b",
+        "--grid",
+        "-0.3:0.3:3,-0.3:0.3:3,0.2:0.8:4",
+        "--samples",
+        "16",
+        "--out",
+        tmp_path,
+    )
     assert code == 0, err
-    for f in ("points.csv", "summary.json", "workspace.ply", "workspace_3d.png", "slices_sfw_slack.png", "slices_csw_margin.png"):
+    for f in (
+        "points.csv",
+        "summary.json",
+        "workspace.ply",
+        "workspace_3d.png",
+        "slices_sfw_slack.png",
+        "slices_csw_margin.png",
+    ):
         assert (tmp_path / f).stat().st_size > 0
     rows = list(csv.DictReader((tmp_path / "points.csv").open()))
     assert list(rows[0])[:9] == ["x", "y", "z", "rx_deg", "ry_deg", "rz_deg", "sfw", "csw", "fc"]
@@ -193,12 +214,15 @@ def test_check_one_pose(cli):
     assert r["sfw"] and r["csw"] and r["fc"] and r["stability_margin"] > 0
 
 
-@pytest.mark.parametrize("grid, needle", [
-    ("0:1:0,0:1:2,0:1:2", "x: empty range"),
-    ("0:1:2,0.5:0.1:3,0:1:2", "y: inverted range"),
-    ("0:1:2,0:1:2,0.3:0.3:4", "z: empty range"),
-    ("0:1:2,0:1:2", "three ranges"),
-])
+@pytest.mark.parametrize(
+    "grid, needle",
+    [
+        ("0:1:0,0:1:2,0:1:2", "x: empty range"),
+        ("0:1:2,0.5:0.1:3,0:1:2", "y: inverted range"),
+        ("0:1:2,0:1:2,0.3:0.3:4", "z: empty range"),
+        ("0:1:2,0:1:2", "three ranges"),
+    ],
+)
 def test_bad_grid_exits_2(cli, grid, needle):
     code, out, err = cli("workspace", "map", "--grid", grid)
     assert code == 2
@@ -233,8 +257,18 @@ def test_unknown_bounds_name_and_kind_exit_2(cli):
 def test_shipped_bounds_profiles_load():
     assert set(ws.shipped_bounds()) >= {"none", "fig5b", "fig5c"}
     b, c = ws.load_bounds("fig5b"), ws.load_bounds("fig5c")
-    assert (b.pose_estimate.translation_m, b.pose_estimate.rotation_deg, b.hand_eye.translation_m, b.hand_eye.rotation_deg) == (0.05, 10, 0.01, 3)
-    assert (c.pose_estimate.translation_m, c.pose_estimate.rotation_deg, c.hand_eye.rotation_deg, c.orientations.max_rotation_deg) == (0.19, 8.5, 30, 30)
+    assert (
+        b.pose_estimate.translation_m,
+        b.pose_estimate.rotation_deg,
+        b.hand_eye.translation_m,
+        b.hand_eye.rotation_deg,
+    ) == (0.05, 10, 0.01, 3)
+    assert (
+        c.pose_estimate.translation_m,
+        c.pose_estimate.rotation_deg,
+        c.hand_eye.rotation_deg,
+        c.orientations.max_rotation_deg,
+    ) == (0.19, 8.5, 30, 30)
     assert b.orientations.max_rotation_deg == 0
 
 
@@ -256,17 +290,22 @@ def test_bounds_profiles_go_through_the_profiles_commands(cli, tmp_path):
     assert code == 2 and "pose_estimate.translation_m" in err and "Traceback" not in err
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["check", "--pose", "0,0,0.5,0,0,0", "--tension", "nan:inf"], "--tension"),
-    (["check", "--pose", "0,0,0.5,0,0,0", "--tension", "1:inf"], "--tension"),
-    (["check", "--pose", "1e308,0,0.5,0,0,0"], "--pose"),
-    (["check", "--pose", "0,0,0.5,1e300,0,0"], "--pose"),
-    (["map", "--grid", "1e300:1e300:1,0:1:2,0:1:2"], "--grid"),
-    (["map", "--grid", "0:1:10000,0:1:100,0:1:100"], "--max-checks"),
-    (["check", "--pose", "0,0,0.5,0,0,0", "--bounds", "fig5b", "--samples", "1000000000"], "--max-checks"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["check", "--pose", "0,0,0.5,0,0,0", "--tension", "nan:inf"], "--tension"),
+        (["check", "--pose", "0,0,0.5,0,0,0", "--tension", "1:inf"], "--tension"),
+        (["check", "--pose", "1e308,0,0.5,0,0,0"], "--pose"),
+        (["check", "--pose", "0,0,0.5,1e300,0,0"], "--pose"),
+        (["map", "--grid", "1e300:1e300:1,0:1:2,0:1:2"], "--grid"),
+        (["map", "--grid", "0:1:10000,0:1:100,0:1:100"], "--max-checks"),
+        (["check", "--pose", "0,0,0.5,0,0,0", "--bounds", "fig5b", "--samples", "1000000000"], "--max-checks"),
+    ],
+)
 def test_non_finite_huge_or_oversized_input_is_one_line_exit_2(cli, tmp_path, args, needle):
-    code, _, err = cli("workspace", *args, "--out" if args[0] == "map" else "--json", *([tmp_path / "m"] if args[0] == "map" else []))
+    code, _, err = cli(
+        "workspace", *args, "--out" if args[0] == "map" else "--json", *([tmp_path / "m"] if args[0] == "map" else [])
+    )
     assert code == 2 and needle in err and err.count("\n") == 1 and "Warning" not in err, err
     assert not (tmp_path / "m").exists()
 
@@ -328,8 +367,15 @@ def test_the_progress_evaluator_gives_the_map_evaluate_gives_at_once():
     b = ws.load_bounds("fig5c")
     seen = []
     whole = ws.compute_map(m, grid, o, b, "fc", samples=64)
-    blocked = ws.compute_map(m, grid, o, b, "fc", samples=64,
-                             evaluator=ws.progress_evaluator(lambda done, total: seen.append((done, total)), 50))
+    blocked = ws.compute_map(
+        m,
+        grid,
+        o,
+        b,
+        "fc",
+        samples=64,
+        evaluator=ws.progress_evaluator(lambda done, total: seen.append((done, total)), 50),
+    )
     n = len(whole.results.positions)
     assert seen[-1] == (n, n) and len(seen) == -(-n // 50)
     assert [d for d, _ in seen] == sorted(d for d, _ in seen)
@@ -344,11 +390,28 @@ def test_workspace_map_shows_progress_on_a_terminal_only(tmp_path):
     import subprocess
     import sys
 
-    args = [sys.executable, "-m", "cdprctl", "workspace", "map", "--kind", "csw", "--bounds", "fig5c",
-            "--grid", "-0.3:0.3:3,-0.3:0.3:3,0.4:0.8:2", "--samples", "64"]
+    args = [
+        sys.executable,
+        "-m",
+        "cdprctl",
+        "workspace",
+        "map",
+        "--kind",
+        "csw",
+        "--bounds",
+        "fig5c",
+        "--grid",
+        "-0.3:0.3:3,-0.3:0.3:3,0.4:0.8:2",
+        "--samples",
+        "64",
+    ]
     master, slave = pty.openpty()
-    p = subprocess.Popen([*args, "--out", str(tmp_path / "tty")], stdout=subprocess.PIPE, stderr=slave,
-                         env={**os.environ, "COLUMNS": "120"})
+    p = subprocess.Popen(
+        [*args, "--out", str(tmp_path / "tty")],
+        stdout=subprocess.PIPE,
+        stderr=slave,
+        env={**os.environ, "COLUMNS": "120"},
+    )
     os.close(slave)
     seen = b""
     while True:

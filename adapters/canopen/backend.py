@@ -7,7 +7,8 @@ camera adapter); the ``hil`` backend is built by :func:`.hil.create`;
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from cdprctl.adapter import Backend, Clock, WallClock
 from cdprctl.errors import AdapterError, ProfileError
@@ -25,8 +26,10 @@ def open_network(cfg: CanopenConfig, clock: Clock) -> LoggedNetwork:
     try:
         net.connect(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate)
     except Exception as exc:  # noqa: BLE001 - python-can raises many types for a missing interface
-        raise AdapterError(f"cannot open CAN interface '{cfg.interface}' channel '{cfg.channel}' at "
-                           f"{cfg.bitrate} bit/s: {type(exc).__name__}: {exc}") from None
+        raise AdapterError(
+            f"cannot open CAN interface '{cfg.interface}' channel '{cfg.channel}' at "
+            f"{cfg.bitrate} bit/s: {type(exc).__name__}: {exc}"
+        ) from None
     return net
 
 
@@ -49,8 +52,9 @@ def create(run: Any, cfg: CanopenConfig) -> Backend:
     from cdprctl import adapter
 
     if cfg.camera is None:
-        raise ProfileError("the canopen winches have no camera: name the camera adapter here",
-                           field=f"adapters.{run.adapter}.camera")
+        raise ProfileError(
+            "the canopen winches have no camera: name the camera adapter here", field=f"adapters.{run.adapter}.camera"
+        )
     cam_backend = adapter.create(run, cfg.camera)
     try:
         winches = connect_winches(run, cfg)
@@ -60,8 +64,14 @@ def create(run: Any, cfg: CanopenConfig) -> Backend:
     use_origin = getattr(cam_backend.camera, "use_time_origin", None)
     if use_origin is not None:  # one time base for the whole log: the winches' clock
         use_origin(winches.clock.origin)
-    return Backend(name=run.adapter, winches=winches, camera=cam_backend.camera, clock=winches.clock,
-                   truth=None, parts=[cam_backend])
+    return Backend(
+        name=run.adapter,
+        winches=winches,
+        camera=cam_backend.camera,
+        clock=winches.clock,
+        truth=None,
+        parts=[cam_backend],
+    )
 
 
 def check(run: Any) -> list[DriveReport]:
@@ -78,8 +88,9 @@ def check(run: Any) -> list[DriveReport]:
         winches = connect_winches(run, cfg)
         closer = winches.stop
     else:
-        raise ProfileError(f"adapter '{run.adapter}' is of kind '{kind}', not a CAN backend (canopen or hil)",
-                           field="--adapter")
+        raise ProfileError(
+            f"adapter '{run.adapter}' is of kind '{kind}', not a CAN backend (canopen or hil)", field="--adapter"
+        )
     try:
         assert isinstance(winches, CanopenWinches)
         return winches.check()

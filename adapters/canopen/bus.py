@@ -12,7 +12,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import can
 import canopen
@@ -90,8 +90,7 @@ class LoggedNetwork(canopen.Network):
 
     NOTIFIER_CYCLE = 0.05  # the notifier's receive timeout: how long disconnect may wait for its thread
 
-    def __init__(self, *, record: bool = True, time_fn: Callable[[], float] | None = None,
-                 max_frames: int = 1_000_000):
+    def __init__(self, *, record: bool = True, time_fn: Callable[[], float] | None = None, max_frames: int = 1_000_000):
         super().__init__()
         self.record = record
         self.frames: collections.deque[Frame] = collections.deque(maxlen=max_frames)

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import Enum, IntEnum
-from typing import Callable, Protocol, Sequence
+from typing import Protocol
 
 
 class Cia402Error(Exception):
@@ -227,16 +228,18 @@ def wait_state(drive: DriveAccess, goal: State, timeout: float, poll: float = 0.
         if state is goal:
             return sw
         if state in (State.FAULT, State.FAULT_REACTION_ACTIVE) and goal not in (State.FAULT,):
-            raise Cia402Error(f"{drive.name}: went to {state.value} (statusword 0x{sw:04X}) "
-                              f"on the way to {goal.value}")
+            raise Cia402Error(f"{drive.name}: went to {state.value} (statusword 0x{sw:04X}) on the way to {goal.value}")
         if time.monotonic() >= deadline:
-            raise Cia402Error(f"{drive.name}: did not reach {goal.value} within {timeout:g} s; "
-                              f"it is in {state.value} (statusword 0x{sw:04X})")
+            raise Cia402Error(
+                f"{drive.name}: did not reach {goal.value} within {timeout:g} s; "
+                f"it is in {state.value} (statusword 0x{sw:04X})"
+            )
         time.sleep(poll)
 
 
-def drive_to(drive: DriveAccess, goal: State, timeouts: Timeouts = Timeouts(), *,
-             reset_faults: bool = False) -> list[int]:
+def drive_to(
+    drive: DriveAccess, goal: State, timeouts: Timeouts = Timeouts(), *, reset_faults: bool = False
+) -> list[int]:
     """Walk a drive to ``goal`` one checked transition at a time; returns the statuswords seen.
 
     A drive in FAULT is reset only if ``reset_faults``; NOT READY TO SWITCH ON
@@ -252,8 +255,10 @@ def drive_to(drive: DriveAccess, goal: State, timeouts: Timeouts = Timeouts(), *
         state = State.FAULT
     if state is State.FAULT and goal is not State.FAULT:
         if not reset_faults:
-            raise Cia402Error(f"{drive.name}: is in FAULT (statusword 0x{seen[-1]:04X}); "
-                              "clear the cause and reset it (or set reset_faults)")
+            raise Cia402Error(
+                f"{drive.name}: is in FAULT (statusword 0x{seen[-1]:04X}); "
+                "clear the cause and reset it (or set reset_faults)"
+            )
         drive.write_controlword(0)  # fault reset acts on the rising edge of bit 7
     for cmd, expected in path_to(state, goal):
         drive.write_controlword(int(cmd))
@@ -270,13 +275,14 @@ def set_mode(drive: DriveAccess, mode: int, timeout: float, poll: float = 0.002)
         if shown == mode:
             return
         if time.monotonic() >= deadline:
-            raise Cia402Error(f"{drive.name}: modes of operation display (0x6061) shows {shown} "
-                              f"{timeout:g} s after writing {mode} to 0x6060")
+            raise Cia402Error(
+                f"{drive.name}: modes of operation display (0x6061) shows {shown} "
+                f"{timeout:g} s after writing {mode} to 0x6060"
+            )
         time.sleep(poll)
 
 
-def wait_all(drives: Sequence[DriveAccess], goals: Sequence[State], timeout: float,
-             poll: float = 0.002) -> list[int]:
+def wait_all(drives: Sequence[DriveAccess], goals: Sequence[State], timeout: float, poll: float = 0.002) -> list[int]:
     """Poll the statuswords of all ``drives`` round by round until each shows its goal; returns them.
 
     The first drive that goes to FAULT, or is not there when the timeout
@@ -296,11 +302,14 @@ def wait_all(drives: Sequence[DriveAccess], goals: Sequence[State], timeout: flo
                 words[i] = sw
                 continue
             if state in (State.FAULT, State.FAULT_REACTION_ACTIVE) and goal is not State.FAULT:
-                raise Cia402Error(f"{drive.name}: went to {state.value} (statusword 0x{sw:04X}) "
-                                  f"on the way to {goal.value}")
+                raise Cia402Error(
+                    f"{drive.name}: went to {state.value} (statusword 0x{sw:04X}) on the way to {goal.value}"
+                )
             if late:
-                raise Cia402Error(f"{drive.name}: did not reach {goal.value} within {timeout:g} s; "
-                                  f"it is in {state.value} (statusword 0x{sw:04X})")
+                raise Cia402Error(
+                    f"{drive.name}: did not reach {goal.value} within {timeout:g} s; "
+                    f"it is in {state.value} (statusword 0x{sw:04X})"
+                )
             still.append(i)
         pending = still
         if not pending:
@@ -308,8 +317,14 @@ def wait_all(drives: Sequence[DriveAccess], goals: Sequence[State], timeout: flo
         time.sleep(poll)
 
 
-def drive_all_to(drives: Sequence[DriveAccess], goal: State, timeouts: Timeouts = Timeouts(), *,
-                 reset_faults: bool = False, between: Callable[[], None] | None = None) -> list[list[int]]:
+def drive_all_to(
+    drives: Sequence[DriveAccess],
+    goal: State,
+    timeouts: Timeouts = Timeouts(),
+    *,
+    reset_faults: bool = False,
+    between: Callable[[], None] | None = None,
+) -> list[list[int]]:
     """Walk every drive to ``goal`` in parallel: per step one controlword to each, then one wait for all.
 
     Each drive follows its own :func:`path_to` (drives found in different
@@ -320,27 +335,31 @@ def drive_all_to(drives: Sequence[DriveAccess], goal: State, timeouts: Timeouts 
     """
     seen = [[d.read_statusword()] for d in drives]
     states = [decode(s[0]) for s in seen]
-    for auto, then in ((State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED),
-                       (State.FAULT_REACTION_ACTIVE, State.FAULT)):
+    for auto, then in (
+        (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED),
+        (State.FAULT_REACTION_ACTIVE, State.FAULT),
+    ):
         idx = [i for i, s in enumerate(states) if s is auto]
         if idx:
-            for i, sw in zip(idx, wait_all([drives[i] for i in idx], [then] * len(idx), timeouts.state,
-                                           timeouts.poll)):
+            for i, sw in zip(idx, wait_all([drives[i] for i in idx], [then] * len(idx), timeouts.state, timeouts.poll)):
                 seen[i].append(sw)
                 states[i] = then
     faulted = [i for i, s in enumerate(states) if s is State.FAULT and goal is not State.FAULT]
     for i in faulted:
         if not reset_faults:
-            raise Cia402Error(f"{drives[i].name}: is in FAULT (statusword 0x{seen[i][-1]:04X}); "
-                              "clear the cause and reset it (or set reset_faults)")
+            raise Cia402Error(
+                f"{drives[i].name}: is in FAULT (statusword 0x{seen[i][-1]:04X}); "
+                "clear the cause and reset it (or set reset_faults)"
+            )
         drives[i].write_controlword(0)  # fault reset acts on the rising edge of bit 7
     paths = [path_to(s, goal) for s in states]
     for step in range(max((len(p) for p in paths), default=0)):
         active = [i for i, p in enumerate(paths) if len(p) > step]
         for i in active:
             drives[i].write_controlword(int(paths[i][step][0]))
-        words = wait_all([drives[i] for i in active], [paths[i][step][1] for i in active], timeouts.state,
-                         timeouts.poll)
+        words = wait_all(
+            [drives[i] for i in active], [paths[i][step][1] for i in active], timeouts.state, timeouts.poll
+        )
         for i, sw in zip(active, words):
             seen[i].append(sw)
         if between is not None:

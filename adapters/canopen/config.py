@@ -44,17 +44,22 @@ class DriveConfig(BaseModel):
     counts_per_rev: Annotated[int, Field(gt=0)] = Field(description="encoder counts per motor turn")
     direction: Literal[1, -1] = Field(default=1, description="+1 if positive counts pay cable out (lengthen)")
     length_offset_m: float = Field(default=0.0, description="cable length at 0 counts (homing)")
-    speed_limit_m_s: PositiveFloat = Field(description="cable speed limit; also written to the drive as max "
-                                                       "motor speed 0x6080, in motor rpm")
+    speed_limit_m_s: PositiveFloat = Field(
+        description="cable speed limit; also written to the drive as max motor speed 0x6080, in motor rpm"
+    )
     quick_stop_option_code: Annotated[int, Field(ge=0, le=8)] = Field(
-        default=2, description="quick stop option code 0x605A, written and read back: 1-4 stop on a ramp and then "
-                               "go to SWITCH ON DISABLED (the drive drops its voltage itself, once stopped); 5-8 "
-                               "stop and stay in QUICK STOP ACTIVE, holding torque until this program disables "
-                               "the voltage (and let ENABLE OPERATION, transition 16, undo a quick stop the drive "
-                               "took itself); 2 = quick stop ramp 0x6085, then SWITCH ON DISABLED")
+        default=2,
+        description="quick stop option code 0x605A, written and read back: 1-4 stop on a ramp and then "
+        "go to SWITCH ON DISABLED (the drive drops its voltage itself, once stopped); 5-8 "
+        "stop and stay in QUICK STOP ACTIVE, holding torque until this program disables "
+        "the voltage (and let ENABLE OPERATION, transition 16, undo a quick stop the drive "
+        "took itself); 2 = quick stop ramp 0x6085, then SWITCH ON DISABLED",
+    )
     quick_stop_decel_m_s2: PositiveFloat = Field(
-        default=1.0, description="quick stop deceleration 0x6085 as cable m/s² (written in the drive's velocity "
-                                 "unit per second, counts/s² by default)")
+        default=1.0,
+        description="quick stop deceleration 0x6085 as cable m/s² (written in the drive's velocity "
+        "unit per second, counts/s² by default)",
+    )
 
     @property
     def m_per_count(self) -> float:
@@ -78,47 +83,62 @@ class BusSettings(BaseModel):
     mode: Literal["csv", "pv"] = Field(
         default="csv",
         description="csv: cyclic synchronous velocity (mode 9), SYNC every control period, synchronous PDOs; "
-                    "pv: profile velocity (mode 3), event-driven PDOs",
+        "pv: profile velocity (mode 3), event-driven PDOs",
     )
     master_node_id: NodeId = Field(default=127, description="node id of this program's heartbeat")
     drives: list[DriveConfig] = Field(min_length=1, description="one drive per cable, in cable order")
     master_heartbeat_ms: Millis = Field(default=50, description="period of this program's heartbeat")
     master_heartbeat_timeout_ms: Millis = Field(
-        default=200, description="drives fault when this program's heartbeat is missing this long (0x1016)")
+        default=200, description="drives fault when this program's heartbeat is missing this long (0x1016)"
+    )
     drive_heartbeat_ms: Millis = Field(default=50, description="drives' heartbeat period (0x1017)")
     drive_heartbeat_timeout_ms: Millis = Field(
-        default=200, description="safety stop when a drive's heartbeat is missing this long")
-    sdo_timeout_s: Seconds = Field(default=0.3, description="one SDO request; a drive that does not answer in "
-                                                            "time is reported as not answering")
-    boot_timeout_s: Seconds = Field(default=1.0, description="NMT start until every drive's heartbeat says "
-                                                             "OPERATIONAL")
+        default=200, description="safety stop when a drive's heartbeat is missing this long"
+    )
+    sdo_timeout_s: Seconds = Field(
+        default=0.3, description="one SDO request; a drive that does not answer in time is reported as not answering"
+    )
+    boot_timeout_s: Seconds = Field(default=1.0, description="NMT start until every drive's heartbeat says OPERATIONAL")
     state_timeout_s: Seconds = Field(default=0.5, description="each CiA 402 state transition")
-    mode_timeout_s: Seconds = Field(default=0.3, description="modes of operation display (0x6061) to show the "
-                                                             "mode written to 0x6060")
-    stop_timeout_s: Seconds = Field(default=1.0, description="the stop holds quick stop until every drive reports "
-                                                             "standstill, at most this long")
-    standstill_m_s: PositiveFloat = Field(default=1e-3, description="a drive slower than this (velocity actual "
-                                                                   "0x606C) is at standstill")
+    mode_timeout_s: Seconds = Field(
+        default=0.3, description="modes of operation display (0x6061) to show the mode written to 0x6060"
+    )
+    stop_timeout_s: Seconds = Field(
+        default=1.0, description="the stop holds quick stop until every drive reports standstill, at most this long"
+    )
+    standstill_m_s: PositiveFloat = Field(
+        default=1e-3, description="a drive slower than this (velocity actual 0x606C) is at standstill"
+    )
     standstill_target_reached: bool = Field(
-        default=False, description="also take the statusword's target reached bit (10) in QUICK STOP ACTIVE as "
-                                   "standstill (for drives that set it when the quick stop is done)")
+        default=False,
+        description="also take the statusword's target reached bit (10) in QUICK STOP ACTIVE as "
+        "standstill (for drives that set it when the quick stop is done)",
+    )
     cut_voltage_while_moving: bool = Field(
-        default=False, description="after stop_timeout_s, disable the voltage of drives still moving too (only "
-                                   "for winches whose brake may engage on a turning drum); default: leave them "
-                                   "in quick stop, powered, and report it")
+        default=False,
+        description="after stop_timeout_s, disable the voltage of drives still moving too (only "
+        "for winches whose brake may engage on a turning drum); default: leave them "
+        "in quick stop, powered, and report it",
+    )
     tpdo_timeout_periods: Annotated[int, Field(ge=1, le=100)] = Field(
-        default=2, description="TPDO watchdog: a drive whose TPDO1 has not arrived for this many control periods "
-                               "is a safety stop")
+        default=2,
+        description="TPDO watchdog: a drive whose TPDO1 has not arrived for this many control periods is a safety stop",
+    )
     comm_loss_reaction: Literal["fault", "disable_voltage", "quick_stop"] = Field(
         default="quick_stop",
         description="what a drive does on its own when this program's heartbeat is lost (abort connection "
-                    "option code 0x6007: fault = 1, disable_voltage = 2, quick_stop = 3), written and read back")
+        "option code 0x6007: fault = 1, disable_voltage = 2, quick_stop = 3), written and read back",
+    )
     loop_timeout_periods: Annotated[int, Field(ge=1, le=100)] = Field(
-        default=3, description="loop watchdog: when no command was sent for this many control periods, the "
-                               "backend sends quick stop itself and ends its heartbeat (the drives' 0x1016 "
-                               "consumer then trips too)")
-    reset_faults: bool = Field(default=False, description="fault-reset drives found in FAULT when enabling "
-                                                          "(default: refuse, an operator looks first)")
+        default=3,
+        description="loop watchdog: when no command was sent for this many control periods, the "
+        "backend sends quick stop itself and ends its heartbeat (the drives' 0x1016 "
+        "consumer then trips too)",
+    )
+    reset_faults: bool = Field(
+        default=False,
+        description="fault-reset drives found in FAULT when enabling (default: refuse, an operator looks first)",
+    )
 
     @field_validator("drives")
     @classmethod
@@ -148,8 +168,9 @@ class CanopenConfig(BusSettings):
     interface: str = Field(description="python-can interface, e.g. socketcan, pcan, kvaser")
     channel: str = Field(description="python-can channel, e.g. can0")
     bitrate: int = Field(default=1_000_000, description="bit/s")
-    camera: str | None = Field(default=None, description="name of the adapter whose camera runs use "
-                                                          "(the winches backend has none)")
+    camera: str | None = Field(
+        default=None, description="name of the adapter whose camera runs use (the winches backend has none)"
+    )
 
     @field_validator("bitrate")
     @classmethod
@@ -178,25 +199,51 @@ class FaultSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    kind: Literal["emcy", "heartbeat_stop", "refuse_enable", "slow_transitions", "absent", "bus_error",
-                  "rx_error", "mode_ignored", "slow_quick_stop", "self_quick_stop", "nmt_drop", "silent_tpdo",
-                  "strict_cob_id", "fixed_mapping", "velocity_unit"]
+    kind: Literal[
+        "emcy",
+        "heartbeat_stop",
+        "refuse_enable",
+        "slow_transitions",
+        "absent",
+        "bus_error",
+        "rx_error",
+        "mode_ignored",
+        "slow_quick_stop",
+        "self_quick_stop",
+        "nmt_drop",
+        "silent_tpdo",
+        "strict_cob_id",
+        "fixed_mapping",
+        "velocity_unit",
+    ]
     node_id: NodeId | None = Field(default=None, description="the drive (bus_error, rx_error: none)")
-    at_s: float = Field(default=0.0, ge=0, description="run time of emcy, heartbeat_stop, bus_error (every "
-                                                       "later send fails: bus-off), rx_error (one receive "
-                                                       "fails: a transient error), self_quick_stop (the drive's "
-                                                       "own stop input), nmt_drop (the drive goes to "
-                                                       "PRE-OPERATIONAL) and silent_tpdo (its TPDOs stop and it "
-                                                       "faults without an EMCY)")
+    at_s: float = Field(
+        default=0.0,
+        ge=0,
+        description="run time of emcy, heartbeat_stop, bus_error (every "
+        "later send fails: bus-off), rx_error (one receive "
+        "fails: a transient error), self_quick_stop (the drive's "
+        "own stop input), nmt_drop (the drive goes to "
+        "PRE-OPERATIONAL) and silent_tpdo (its TPDOs stop and it "
+        "faults without an EMCY)",
+    )
     code: int = Field(default=0x2310, ge=0x1000, le=0xFFFF, description="error code (emcy, silent_tpdo)")
-    delay_s: float = Field(default=0.2, ge=0, description="delay of each state transition (slow_transitions); "
-                                                          "slow_quick_stop: the quick stop takes this long from "
-                                                          "max motor speed, whatever 0x6085 says")
+    delay_s: float = Field(
+        default=0.2,
+        ge=0,
+        description="delay of each state transition (slow_transitions); "
+        "slow_quick_stop: the quick stop takes this long from "
+        "max motor speed, whatever 0x6085 says",
+    )
 
-    si_unit: int = Field(default=0x00B44700, ge=0, le=0xFFFFFFFF,
-                         description="velocity_unit: the drive's SI unit velocity 0x60A9 (CiA 303-2 codes; "
-                                     "default 0x00B44700, revolutions per minute), in which its velocity "
-                                     "objects then are")
+    si_unit: int = Field(
+        default=0x00B44700,
+        ge=0,
+        le=0xFFFFFFFF,
+        description="velocity_unit: the drive's SI unit velocity 0x60A9 (CiA 303-2 codes; "
+        "default 0x00B44700, revolutions per minute), in which its velocity "
+        "objects then are",
+    )
 
     @model_validator(mode="after")
     def _node_given(self) -> FaultSpec:
@@ -206,8 +253,17 @@ class FaultSpec(BaseModel):
 
 
 def _acrobot_drives() -> list[DriveConfig]:
-    return [DriveConfig(node_id=i, drum_radius_m=0.02, gear_ratio=10.0, counts_per_rev=4096,
-                        direction=1 if i % 2 else -1, speed_limit_m_s=0.2) for i in range(1, 9)]
+    return [
+        DriveConfig(
+            node_id=i,
+            drum_radius_m=0.02,
+            gear_ratio=10.0,
+            counts_per_rev=4096,
+            direction=1 if i % 2 else -1,
+            speed_limit_m_s=0.2,
+        )
+        for i in range(1, 9)
+    ]
 
 
 #: HilConfig fields left out of a dump while they hold this default value.
@@ -222,27 +278,37 @@ class HilConfig(BusSettings):
     """
 
     kind: Literal["hil"] = "hil"
-    drives: list[DriveConfig] = Field(default_factory=_acrobot_drives, min_length=1,
-                                      description="one emulated drive per cable, in cable order")
+    drives: list[DriveConfig] = Field(
+        default_factory=_acrobot_drives, min_length=1, description="one emulated drive per cable, in cable order"
+    )
     channel: str | None = Field(default=None, description="virtual bus channel (default: a fresh one per run)")
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
     lag: bool = Field(default=True, description="the drives' velocity loop has the robot's first-order lag")
     substeps: Annotated[int, Field(ge=1, le=100)] = Field(default=1, description="plant steps per control period")
     faults: list[FaultSpec] = Field(default_factory=list, description="faults to inject")
-    confirm: bool = Field(default=False, description="ask for confirmation before motion, as real hardware "
-                                                     "does (to rehearse the operator flow)")
+    confirm: bool = Field(
+        default=False,
+        description="ask for confirmation before motion, as real hardware does (to rehearse the operator flow)",
+    )
     state_file: str | None = Field(
-        default=None, description="JSON file that keeps the simulated robot between commands: its true platform "
-                                  "pose and every drive's position are read from it when the backend starts (if "
-                                  "it exists) and written when it closes, so each command finds the robot where "
-                                  "the last one left it, as on the real robot (default: every command starts a "
-                                  "fresh robot at the task's initial pose)")
-    homed: bool = Field(default=True, description="at power-on (no state file yet) every drive's position "
-                                                  "matches its length_offset_m; false: every drive starts at 0 "
-                                                  "counts, as incremental encoders do, and the lengths read are "
-                                                  "wrong until 'cdprctl hw set-lengths'")
-    wall_clock: bool = Field(default=False, description="stamp the log's times with the wall clock (Unix epoch), "
-                                                        "as on the real robot (default: from 0)")
+        default=None,
+        description="JSON file that keeps the simulated robot between commands: its true platform "
+        "pose and every drive's position are read from it when the backend starts (if "
+        "it exists) and written when it closes, so each command finds the robot where "
+        "the last one left it, as on the real robot (default: every command starts a "
+        "fresh robot at the task's initial pose)",
+    )
+    homed: bool = Field(
+        default=True,
+        description="at power-on (no state file yet) every drive's position "
+        "matches its length_offset_m; false: every drive starts at 0 "
+        "counts, as incremental encoders do, and the lengths read are "
+        "wrong until 'cdprctl hw set-lengths'",
+    )
+    wall_clock: bool = Field(
+        default=False,
+        description="stamp the log's times with the wall clock (Unix epoch), as on the real robot (default: from 0)",
+    )
 
     @model_serializer(mode="wrap")
     def _omit_defaults(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:

@@ -11,8 +11,9 @@ RPDO COB-IDs) built once, as arrays.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
-from typing import Any, Iterator
+from typing import Any
 
 import can
 import canopen
@@ -55,8 +56,12 @@ class DriveReport:
     @property
     def ok(self) -> bool:
         """No fault, no error code, no EMCY."""
-        return (self.state not in (State.FAULT.value, State.FAULT_REACTION_ACTIVE.value)
-                and not self.error_code and not self.error_register and not self.emcy)
+        return (
+            self.state not in (State.FAULT.value, State.FAULT_REACTION_ACTIVE.value)
+            and not self.error_code
+            and not self.error_register
+            and not self.emcy
+        )
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready fields."""
@@ -66,8 +71,14 @@ class DriveReport:
 class DriveLink:
     """The master's side of one drive: SDO access (a :class:`~.cia402.DriveAccess`) and its live state."""
 
-    def __init__(self, node: canopen.RemoteNode, cable: int, cfg: DriveConfig, sdo_timeout_s: float,
-                 limit_m_s: float | None = None):
+    def __init__(
+        self,
+        node: canopen.RemoteNode,
+        cable: int,
+        cfg: DriveConfig,
+        sdo_timeout_s: float,
+        limit_m_s: float | None = None,
+    ):
         self.node, self.cable, self.cfg = node, cable, cfg
         self.name = f"drive {cfg.node_id} (cable {cable})"
         node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
@@ -98,8 +109,10 @@ class DriveLink:
         try:
             return bytes(self.node.sdo.upload(index, subindex))
         except SdoCommunicationError:
-            raise AdapterError(f"{self.name} does not answer (SDO read 0x{index:04X}:{subindex} got no reply "
-                               f"within {self.sdo_timeout:g} s): check power, wiring, node id and bit rate") from None
+            raise AdapterError(
+                f"{self.name} does not answer (SDO read 0x{index:04X}:{subindex} got no reply "
+                f"within {self.sdo_timeout:g} s): check power, wiring, node id and bit rate"
+            ) from None
         except SdoAbortedError as exc:
             if missing_ok and exc.code == ABORT_NO_OBJECT:
                 return None
@@ -112,12 +125,16 @@ class DriveLink:
         try:
             self.node.sdo.download(index, subindex, data)
         except SdoCommunicationError:
-            raise AdapterError(f"{self.name} does not answer (SDO write 0x{index:04X}:{subindex} got no reply "
-                               f"within {self.sdo_timeout:g} s)") from None
+            raise AdapterError(
+                f"{self.name} does not answer (SDO write 0x{index:04X}:{subindex} got no reply "
+                f"within {self.sdo_timeout:g} s)"
+            ) from None
         except SdoAbortedError as exc:
             if abort_ok:
                 return int(exc.code)
-            raise AdapterError(f"{self.name}: SDO write of {shown} to 0x{index:04X}:{subindex} refused: {exc}") from None
+            raise AdapterError(
+                f"{self.name}: SDO write of {shown} to 0x{index:04X}:{subindex} refused: {exc}"
+            ) from None
         except can.CanError as exc:
             raise AdapterError(f"CAN bus error writing {self.name}: {exc}") from None
         return None
@@ -220,19 +237,21 @@ def velocity_scale(si_unit: int, counts_per_rev: int, name: str) -> float:
     prefix = prefix - 256 if prefix >= 128 else prefix
     num, den = (si_unit >> 16) & 0xFF, (si_unit >> 8) & 0xFF
     if num == UNIT_INCREMENTS and den == UNIT_SECOND:
-        return 10.0 ** -prefix
+        return 10.0**-prefix
     if num == UNIT_REVOLUTION and den == UNIT_MINUTE:
-        return 60.0 / counts_per_rev * 10.0 ** -prefix
-    raise AdapterError(f"{name}: SI unit velocity 0x60A9 = 0x{si_unit:08X} (unit 0x{num:02X}/0x{den:02X}, prefix "
-                       f"10^{prefix}) is neither increments/s nor revolutions/min: set the drive's velocity unit "
-                       "to one of them")
+        return 60.0 / counts_per_rev * 10.0**-prefix
+    raise AdapterError(
+        f"{name}: SI unit velocity 0x60A9 = 0x{si_unit:08X} (unit 0x{num:02X}/0x{den:02X}, prefix "
+        f"10^{prefix}) is neither increments/s nor revolutions/min: set the drive's velocity unit "
+        "to one of them"
+    )
 
 
 def interpolation_period(dt: float) -> tuple[int, int]:
     """0x60C2 (value, index) with value · 10^index = dt s exactly, value <= 255; ValueError if none is."""
     for exponent in (-3, -2, -1, 0, -4, -5, -6):
-        value = round(dt / 10.0 ** exponent)
-        if 1 <= value <= 255 and abs(value * 10.0 ** exponent - dt) <= 1e-9 * max(dt, 1e-9):
+        value = round(dt / 10.0**exponent)
+        if 1 <= value <= 255 and abs(value * 10.0**exponent - dt) <= 1e-9 * max(dt, 1e-9):
             return value, exponent
     raise ValueError(f"control period {dt:g} s has no interpolation time period 0x60C2 (value · 10^index)")
 

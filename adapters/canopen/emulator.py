@@ -54,8 +54,13 @@ _ABORT_VALUE_RANGE = 0x06090030
 _ABORT_PDO_LENGTH = 0x06040042
 _ABORT_READ_ONLY = 0x06010002
 #: States in which the motor produces no torque.
-_NO_TORQUE = (State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.FAULT,
-              State.NOT_READY_TO_SWITCH_ON)
+_NO_TORQUE = (
+    State.SWITCH_ON_DISABLED,
+    State.READY_TO_SWITCH_ON,
+    State.SWITCHED_ON,
+    State.FAULT,
+    State.NOT_READY_TO_SWITCH_ON,
+)
 _COB_ID_NO_RTR = od.COB_ID_NO_RTR
 
 
@@ -76,8 +81,15 @@ class _Pdo:
 class EmulatedDrive(canopen.LocalNode):
     """One emulated CiA 402 drive (velocity modes 3 and 9), position and velocity in encoder counts."""
 
-    def __init__(self, node_id: int, *, tau_s: float = 0.0, position_counts: float = 0.0,
-                 counts_per_rev: int = 4096, si_unit_velocity: int | None = None):
+    def __init__(
+        self,
+        node_id: int,
+        *,
+        tau_s: float = 0.0,
+        position_counts: float = 0.0,
+        counts_per_rev: int = 4096,
+        si_unit_velocity: int | None = None,
+    ):
         super().__init__(node_id, od.drive_od(node_id, si_unit_velocity))
         self.counts_per_rev = counts_per_rev  # the drive knows its encoder: rpm <-> counts/s
         self.lock = threading.RLock()
@@ -190,8 +202,13 @@ class EmulatedDrive(canopen.LocalNode):
             return
         if index == pdo.mapping and self.fixed_mapping:
             raise SdoAbortedError(_ABORT_READ_ONLY)
-        if (index == pdo.comm and subindex == 1 and pdo in self._tpdos and self.strict_cob_id
-                and not struct.unpack_from("<I", data)[0] & _COB_ID_NO_RTR):
+        if (
+            index == pdo.comm
+            and subindex == 1
+            and pdo in self._tpdos
+            and self.strict_cob_id
+            and not struct.unpack_from("<I", data)[0] & _COB_ID_NO_RTR
+        ):
             raise SdoAbortedError(_ABORT_VALUE_RANGE)  # this drive allows no RTR: bit 30 must be written as 1
         if index == pdo.mapping and subindex == 0:
             count = data[0]
@@ -327,8 +344,12 @@ class EmulatedDrive(canopen.LocalNode):
         ``now`` is on the clock of the bus's frame timestamps (``time.time()`` on the virtual bus).
         """
         last = self.master_hb_last
-        if (self.master_hb_timeout > 0 and last is not None and now - last > self.master_hb_timeout
-                and self.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE)):
+        if (
+            self.master_hb_timeout > 0
+            and last is not None
+            and now - last > self.master_hb_timeout
+            and self.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE)
+        ):
             self.master_hb_last = None
             self.communication_lost()
 
@@ -369,7 +390,7 @@ class EmulatedDrive(canopen.LocalNode):
             return
         fields, pos = [], 0
         for index, sub, n in pdo.entries:
-            fields.append((index, sub, bytes(data[pos:pos + n])))
+            fields.append((index, sub, bytes(data[pos : pos + n])))
             pos += n
         self.rpdo_received += 1
         if pdo.trans_type <= 240:
@@ -428,7 +449,7 @@ class EmulatedDrive(canopen.LocalNode):
         per_second = {0x03: 1.0, 0x47: 1.0 / 60.0}.get(denominator)
         if per_numerator is None or per_second is None:
             return 1.0
-        return 10.0 ** power * per_numerator * per_second
+        return 10.0**power * per_numerator * per_second
 
     def max_speed_counts(self) -> float:
         """Max motor speed 0x6080 (rpm) as an encoder velocity (counts/s)."""
@@ -486,8 +507,9 @@ class DriveBus:
     The monitor checks each drive's master-heartbeat consumer.
     """
 
-    def __init__(self, channel: str, drives: list[EmulatedDrive], interface: str = "virtual",
-                 monitor_period_s: float = 0.005):
+    def __init__(
+        self, channel: str, drives: list[EmulatedDrive], interface: str = "virtual", monitor_period_s: float = 0.005
+    ):
         self.network = LoggedNetwork(record=False)
         self.network.connect(interface=interface, channel=channel)
         self.drives = {d.id: d for d in drives}

@@ -109,8 +109,10 @@ class HilClock(Clock):
             m_tx, d_tx = m.tx_count, d.tx_count
             left = deadline - time.monotonic()
             if not (d.wait_rx(m_tx, max(left, 0.0)) and m.wait_rx(d_tx, max(deadline - time.monotonic(), 0.0))):
-                raise SafetyStop(f"hil: the virtual bus did not deliver within {SETTLE_TIMEOUT_S:g} s "
-                                 f"(sent {m_tx}/{d_tx}, received {d.rx_count}/{m.rx_count})")
+                raise SafetyStop(
+                    f"hil: the virtual bus did not deliver within {SETTLE_TIMEOUT_S:g} s "
+                    f"(sent {m_tx}/{d_tx}, received {d.rx_count}/{m.rx_count})"
+                )
             if m.tx_count == m_tx and d.tx_count == d_tx:
                 return
 
@@ -146,6 +148,7 @@ def _inject(fault: FaultSpec, drives: dict[int, EmulatedDrive], master_bus: can.
     elif fault.kind == "silent_tpdo":
         drives[fault.node_id].go_silent(fault.code)
     elif fault.kind == "bus_error":
+
         def broken(msg: can.Message, timeout: float | None = None) -> None:
             raise can.CanOperationError("transmit failed: bus-off (injected bus error)")
 
@@ -180,10 +183,15 @@ def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float]] | No
         counts = [float(c) for c in data["position_counts"]]
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ProfileError(f"not a hil state file: {exc}", file=path, field=field) from None
-    if bTp.shape != (4, 4) or not np.isfinite(bTp).all() or len(counts) != n_cables \
-            or not all(map(math.isfinite, counts)):
-        raise ProfileError(f"not a hil state file: needs a 4x4 platform_pose and {n_cables} position_counts",
-                           file=path, field=field)
+    if (
+        bTp.shape != (4, 4)
+        or not np.isfinite(bTp).all()
+        or len(counts) != n_cables
+        or not all(map(math.isfinite, counts))
+    ):
+        raise ProfileError(
+            f"not a hil state file: needs a 4x4 platform_pose and {n_cables} position_counts", file=path, field=field
+        )
     return bTp, counts
 
 
@@ -219,8 +227,13 @@ def create(run: Any, cfg: HilConfig) -> Backend:
         else:  # incremental encoders at power-on
             counts = 0.0
         unit = faults.get(("velocity_unit", d.node_id))
-        drive = EmulatedDrive(d.node_id, tau_s=tau, position_counts=counts, counts_per_rev=d.counts_per_rev,
-                              si_unit_velocity=None if unit is None else unit.si_unit)
+        drive = EmulatedDrive(
+            d.node_id,
+            tau_s=tau,
+            position_counts=counts,
+            counts_per_rev=d.counts_per_rev,
+            si_unit_velocity=None if unit is None else unit.si_unit,
+        )
         drive.quick_stop_tau = QUICK_STOP_TAU_S
         drive.refuse_enable = ("refuse_enable", d.node_id) in faults
         drive.ignore_mode = ("mode_ignored", d.node_id) in faults
@@ -247,8 +260,7 @@ def create(run: Any, cfg: HilConfig) -> Backend:
         clock.epoch_ns = time.time_ns()
     plant.scheduled = [f for f in cfg.faults if f.kind in TIMED_FAULTS]
     plant.on_fault = lambda f: _inject(f, drive_bus.drives, master.bus)
-    winches = CanopenWinches(cfg, master, clock, run.task.dt_s, run.robot.cables.max_speed_m_s,
-                             settle=clock.advance)
+    winches = CanopenWinches(cfg, master, clock, run.task.dt_s, run.robot.cables.max_speed_m_s, settle=clock.advance)
     drive_bus.boot()
     try:
         winches.connect()
@@ -260,5 +272,4 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     hooks = [drive_bus.close]
     if state_file is not None:  # after the winches' stop, before the drives go away
         hooks.insert(0, lambda: save_state(state_file, plant))
-    return Backend(name="hil", winches=winches, camera=camera, clock=clock, truth=plant.truth,
-                   close_hooks=hooks)
+    return Backend(name="hil", winches=winches, camera=camera, clock=clock, truth=plant.truth, close_hooks=hooks)

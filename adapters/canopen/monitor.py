@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from enum import Enum
-from typing import Callable
 
 from canopen.emcy import EmcyError
 
@@ -93,8 +93,15 @@ class DriveMonitor:
     by the loop after every command.
     """
 
-    def __init__(self, drives: DriveSet, cfg: BusSettings, dt: float, life: Lifecycle,
-                 flag: Callable[[str], bool], on_stall: Callable[[float], None]):
+    def __init__(
+        self,
+        drives: DriveSet,
+        cfg: BusSettings,
+        dt: float,
+        life: Lifecycle,
+        flag: Callable[[str], bool],
+        on_stall: Callable[[float], None],
+    ):
         self.drives, self.cfg, self.dt, self.life = drives, cfg, dt, life
         self.flag, self.on_stall = flag, on_stall
         self.thread: threading.Thread | None = None
@@ -133,8 +140,10 @@ class DriveMonitor:
     def _on_emcy(self, link: DriveLink, err: EmcyError) -> None:
         link.emcy.append(err)
         if err.code & 0xFF00:
-            self.flag(f"{link.name}: EMCY 0x{err.code:04X} ({err.get_desc() or 'unknown'}), "
-                      f"error register 0x{err.register:02X}")
+            self.flag(
+                f"{link.name}: EMCY 0x{err.code:04X} ({err.get_desc() or 'unknown'}), "
+                f"error register 0x{err.register:02X}"
+            )
 
     def _on_tpdo1(self, link: DriveLink, data: bytearray) -> None:
         if len(data) < od.TPDO1_STRUCT.size:
@@ -150,8 +159,9 @@ class DriveMonitor:
                 return
             # OPERATION ENABLED decodes only with the quick stop bit (5) set: quick stop not active
             if state is not State.OPERATION_ENABLED:
-                first = self.flag(f"{link.name} left OPERATION ENABLED: {state.value} "
-                                  f"(statusword 0x{link.statusword:04X})")
+                first = self.flag(
+                    f"{link.name} left OPERATION ENABLED: {state.value} (statusword 0x{link.statusword:04X})"
+                )
                 if first and state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                     self.faulted.append(link)  # the loop thread reads its error code 0x603F
 
@@ -191,8 +201,10 @@ class DriveMonitor:
             self._tpdo_missed[i] += 1
             if self._tpdo_missed[i] >= limit:
                 self.silent.add(i)
-                self.flag(f"{link.name}: no TPDO for {self._tpdo_missed[i]} control periods "
-                          f"(limit {limit}, {1000 * limit * self.dt:.0f} ms)")
+                self.flag(
+                    f"{link.name}: no TPDO for {self._tpdo_missed[i]} control periods "
+                    f"(limit {limit}, {1000 * limit * self.dt:.0f} ms)"
+                )
 
     # ------------------------------------------------------------ watchdog
 
@@ -214,8 +226,10 @@ class DriveMonitor:
             now = time.monotonic()
             for link in self.drives:
                 if link.hb_time is not None and now - link.hb_time > limit:
-                    self.flag(f"{link.name}: heartbeat lost (none for {1000 * (now - link.hb_time):.0f} ms, "
-                              f"limit {self.cfg.drive_heartbeat_timeout_ms} ms)")
+                    self.flag(
+                        f"{link.name}: heartbeat lost (none for {1000 * (now - link.hb_time):.0f} ms, "
+                        f"limit {self.cfg.drive_heartbeat_timeout_ms} ms)"
+                    )
             last = self._last_command
             if self.running and last is not None and now - last > loop_limit:
                 self.on_stall(now - last)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import struct
 
-from canopen.objectdictionary import ODArray, ODRecord, ODVariable, ObjectDictionary
+from canopen.objectdictionary import ObjectDictionary, ODArray, ODRecord, ODVariable
 from canopen.objectdictionary import datatypes as dt
 
 DEVICE_TYPE_402 = 0x00020192  # CiA 402 servo drive (profile 402 in the low 16 bits)
@@ -44,12 +44,26 @@ SUPPORTED_MODES = 0x6502
 
 #: Value formats of the entries read and written with SDO (struct codes, little endian).
 FORMATS: dict[tuple[int, int], str] = {
-    (DEVICE_TYPE, 0): "<I", (ERROR_REGISTER, 0): "<B", (CONSUMER_HEARTBEAT, 1): "<I",
-    (PRODUCER_HEARTBEAT, 0): "<H", (ABORT_CONNECTION, 0): "<h", (ERROR_CODE, 0): "<H", (CONTROLWORD, 0): "<H", (STATUSWORD, 0): "<H",
-    (MODES_OF_OPERATION, 0): "<b", (MODES_DISPLAY, 0): "<b", (POSITION_ACTUAL, 0): "<i",
-    (VELOCITY_ACTUAL, 0): "<i", (MAX_MOTOR_SPEED, 0): "<I", (TARGET_VELOCITY, 0): "<i",
-    (SUPPORTED_MODES, 0): "<I", (COMM_CYCLE_PERIOD, 0): "<I", (QUICK_STOP_OPTION, 0): "<h",
-    (QUICK_STOP_DECEL, 0): "<I", (SI_UNIT_VELOCITY, 0): "<I", (INTERPOLATION_PERIOD, 1): "<B",
+    (DEVICE_TYPE, 0): "<I",
+    (ERROR_REGISTER, 0): "<B",
+    (CONSUMER_HEARTBEAT, 1): "<I",
+    (PRODUCER_HEARTBEAT, 0): "<H",
+    (ABORT_CONNECTION, 0): "<h",
+    (ERROR_CODE, 0): "<H",
+    (CONTROLWORD, 0): "<H",
+    (STATUSWORD, 0): "<H",
+    (MODES_OF_OPERATION, 0): "<b",
+    (MODES_DISPLAY, 0): "<b",
+    (POSITION_ACTUAL, 0): "<i",
+    (VELOCITY_ACTUAL, 0): "<i",
+    (MAX_MOTOR_SPEED, 0): "<I",
+    (TARGET_VELOCITY, 0): "<i",
+    (SUPPORTED_MODES, 0): "<I",
+    (COMM_CYCLE_PERIOD, 0): "<I",
+    (QUICK_STOP_OPTION, 0): "<h",
+    (QUICK_STOP_DECEL, 0): "<I",
+    (SI_UNIT_VELOCITY, 0): "<I",
+    (INTERPOLATION_PERIOD, 1): "<B",
     (INTERPOLATION_PERIOD, 2): "<b",
 }
 
@@ -122,8 +136,9 @@ def _mapping(name: str, index: int, entries: tuple[int, ...]) -> ODRecord:
     rec = ODRecord(name, index)
     rec.add_member(_var("Number of mapped objects", index, 0, dt.UNSIGNED8, "rw", len(entries)))
     for i in range(1, 9):
-        rec.add_member(_var(f"Mapping entry {i}", index, i, dt.UNSIGNED32, "rw",
-                            entries[i - 1] if i <= len(entries) else 0))
+        rec.add_member(
+            _var(f"Mapping entry {i}", index, i, dt.UNSIGNED32, "rw", entries[i - 1] if i <= len(entries) else 0)
+        )
     return rec
 
 

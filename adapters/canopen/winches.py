@@ -35,8 +35,8 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterable
-from typing import Any, Callable
+from collections.abc import Callable, Iterable
+from typing import Any
 
 import canopen
 import numpy as np
@@ -48,12 +48,27 @@ from . import cia402, od
 from .bus import LoggedNetwork
 from .cia402 import Cia402Error, Command, State
 from .config import ABORT_CONNECTION_CODES, BusSettings
-from .drives import (ABORT_READ_ONLY, NMT_NAMES, NMT_OPERATIONAL, DriveLink, DriveReport, DriveSet,
-                     interpolation_period, velocity_scale)
+from .drives import (
+    ABORT_READ_ONLY,
+    NMT_NAMES,
+    NMT_OPERATIONAL,
+    DriveLink,
+    DriveReport,
+    DriveSet,
+    interpolation_period,
+    velocity_scale,
+)
 from .monitor import STARTED, DriveMonitor, Lifecycle, Phase, emcy_text
 
-__all__ = ["CAN_FRAMES_TOPIC", "CAN_FRAME_SCHEMA", "CanopenWinches", "DriveLink", "DriveReport",
-           "check_cable_count", "quiet_stop"]
+__all__ = [
+    "CAN_FRAMES_TOPIC",
+    "CAN_FRAME_SCHEMA",
+    "CanopenWinches",
+    "DriveLink",
+    "DriveReport",
+    "check_cable_count",
+    "quiet_stop",
+]
 
 CAN_FRAMES_TOPIC = "/can/frames"
 CAN_FRAME_SCHEMA: dict[str, Any] = {
@@ -97,8 +112,15 @@ class CanopenWinches(Winches):
     on hardware; the hil robot advances its simulated plant).
     """
 
-    def __init__(self, cfg: BusSettings, network: LoggedNetwork, clock: Clock, dt: float,
-                 robot_max_speed: float | None = None, settle: Callable[[float], None] = time.sleep):
+    def __init__(
+        self,
+        cfg: BusSettings,
+        network: LoggedNetwork,
+        clock: Clock,
+        dt: float,
+        robot_max_speed: float | None = None,
+        settle: Callable[[float], None] = time.sleep,
+    ):
         self.life = Lifecycle(clock)
         limits = np.array([d.speed_limit_m_s for d in cfg.drives])
         if robot_max_speed is not None:
@@ -184,8 +206,9 @@ class CanopenWinches(Winches):
         cfg = self.cfg
         net = self.network
         net.nmt.send_command(0x80)  # all nodes to PRE-OPERATIONAL: no PDO traffic while configuring
-        self._hb_task = net.send_periodic(0x700 + cfg.master_node_id, bytes([NMT_OPERATIONAL]),
-                                          cfg.master_heartbeat_ms / 1000.0)
+        self._hb_task = net.send_periodic(
+            0x700 + cfg.master_node_id, bytes([NMT_OPERATIONAL]), cfg.master_heartbeat_ms / 1000.0
+        )
         self.add_nodes()
         self.life.move(Phase.CONNECTED, frm=(Phase.NEW,))
         self._probe_and_configure()
@@ -193,8 +216,10 @@ class CanopenWinches(Winches):
         for link in self.links:
             while link.hb_time is None:
                 if time.monotonic() >= deadline:
-                    raise AdapterError(f"{link.name}: no heartbeat within {cfg.boot_timeout_s:g} s after "
-                                       f"setting 0x1017 to {cfg.drive_heartbeat_ms} ms")
+                    raise AdapterError(
+                        f"{link.name}: no heartbeat within {cfg.boot_timeout_s:g} s after "
+                        f"setting 0x1017 to {cfg.drive_heartbeat_ms} ms"
+                    )
                 time.sleep(0.002)
         self.start_watchdog()
         self.flush()
@@ -224,8 +249,10 @@ class CanopenWinches(Winches):
             supported = link.read(od.SUPPORTED_MODES)
             mode = cia402.Mode.CYCLIC_SYNC_VELOCITY if self.csv else cia402.Mode.PROFILE_VELOCITY
             if not supported >> (int(mode) - 1) & 1:
-                raise AdapterError(f"{link.name}: does not support mode {int(mode)} ({mode.name}); "
-                                   f"supported drive modes 0x{supported:08X}")
+                raise AdapterError(
+                    f"{link.name}: does not support mode {int(mode)} ({mode.name}); "
+                    f"supported drive modes 0x{supported:08X}"
+                )
             self._configure(link, mode)
         self.drives.refresh()
 
@@ -240,9 +267,11 @@ class CanopenWinches(Winches):
         sync_type = 1 if self.csv else 255
         event_ms = 0 if self.csv else max(1, round(self.dt * 1000))
         # TPDO COB-IDs with bit 30 set (no RTR): drives that allow no RTR refuse them without it
-        pdos = ((od.RPDO1_COMM, od.RPDO1_MAP, od.rpdo1_cob(nid), od.RPDO1_ENTRIES, False, "RPDO1"),
-                (od.TPDO1_COMM, od.TPDO1_MAP, od.COB_ID_NO_RTR | od.tpdo1_cob(nid), od.TPDO1_ENTRIES, True, "TPDO1"),
-                (od.TPDO2_COMM, od.TPDO2_MAP, od.COB_ID_NO_RTR | od.tpdo2_cob(nid), od.TPDO2_ENTRIES, True, "TPDO2"))
+        pdos = (
+            (od.RPDO1_COMM, od.RPDO1_MAP, od.rpdo1_cob(nid), od.RPDO1_ENTRIES, False, "RPDO1"),
+            (od.TPDO1_COMM, od.TPDO1_MAP, od.COB_ID_NO_RTR | od.tpdo1_cob(nid), od.TPDO1_ENTRIES, True, "TPDO1"),
+            (od.TPDO2_COMM, od.TPDO2_MAP, od.COB_ID_NO_RTR | od.tpdo2_cob(nid), od.TPDO2_ENTRIES, True, "TPDO2"),
+        )
         for comm, mapping, cob, entries, is_tpdo, name in pdos:
             # bit 30 of an RPDO's COB-ID is the drive's to set: its read-back is ignored
             link.write_raw(comm, 1, od.COB_ID_INVALID | cob, 4, ignore=od.COB_ID_NO_RTR)  # disable (CiA 301)
@@ -256,8 +285,10 @@ class CanopenWinches(Winches):
         except Cia402Error as exc:
             raise AdapterError(str(exc)) from None
         if link.max_rpm < 1:
-            raise AdapterError(f"{link.name}: speed limit {link.limit_m_s:g} m/s is below 1 motor rpm "
-                               "(max motor speed 0x6080 is in rpm)")
+            raise AdapterError(
+                f"{link.name}: speed limit {link.limit_m_s:g} m/s is below 1 motor rpm "
+                "(max motor speed 0x6080 is in rpm)"
+            )
         link.write(od.MAX_MOTOR_SPEED, 0, link.max_rpm)
         link.write(od.QUICK_STOP_OPTION, 0, link.cfg.quick_stop_option_code)
         link.write(od.QUICK_STOP_DECEL, 0, max(1, round(link.velocity_units(link.cfg.quick_stop_decel_m_s2))))
@@ -280,8 +311,10 @@ class CanopenWinches(Winches):
         if link.write_optional_raw(mapping, 0, 0, 1) == ABORT_READ_ONLY:
             have = [f"0x{link.read_raw(mapping, i):08X}" for i in range(1, count + 1)]
             want = [f"0x{e:08X}" for e in entries]
-            raise AdapterError(f"{link.name}: {name} mapping 0x{mapping:04X} is read-only and maps "
-                               f"[{', '.join(have)}], not [{', '.join(want)}]")
+            raise AdapterError(
+                f"{link.name}: {name} mapping 0x{mapping:04X} is read-only and maps "
+                f"[{', '.join(have)}], not [{', '.join(want)}]"
+            )
         for i, entry in enumerate(entries, start=1):
             link.write_raw(mapping, i, entry, 4)
         link.write_raw(mapping, 0, len(entries), 1)
@@ -300,8 +333,10 @@ class CanopenWinches(Winches):
             if self.life.move(Phase.STALLED, frm=(Phase.RUNNING,)) is None:
                 return
             n = self.cfg.loop_timeout_periods
-            self.flag_fault(f"control loop stalled: no command for {1000 * idle_s:.0f} ms (limit {n} control "
-                            f"periods, {1000 * n * self.dt:.0f} ms); quick stop sent, heartbeat ended")
+            self.flag_fault(
+                f"control loop stalled: no command for {1000 * idle_s:.0f} ms (limit {n} control "
+                f"periods, {1000 * n * self.dt:.0f} ms); quick stop sent, heartbeat ended"
+            )
             if self._hb_task is not None:
                 self._hb_task.stop()
             try:
@@ -313,8 +348,11 @@ class CanopenWinches(Winches):
 
     def _enable(self) -> None:
         if self.life.move(Phase.STARTING, frm=(Phase.CONNECTED,)) is None:
-            raise SafetyStop("winches enabled before connect()" if self.life.phase is Phase.NEW
-                             else f"winches enabled in phase {self.life.phase.value}")
+            raise SafetyStop(
+                "winches enabled before connect()"
+                if self.life.phase is Phase.NEW
+                else f"winches enabled in phase {self.life.phase.value}"
+            )
         cfg = self.cfg
         try:
             for link in self.links:
@@ -324,17 +362,21 @@ class CanopenWinches(Winches):
                 while link.nmt_state != NMT_OPERATIONAL:
                     if time.monotonic() >= deadline:
                         state = NMT_NAMES.get(link.nmt_state, link.nmt_state)
-                        raise SafetyStop(f"{link.name} did not report OPERATIONAL within {cfg.boot_timeout_s:g} s "
-                                         f"of NMT start (heartbeat says {state})")
+                        raise SafetyStop(
+                            f"{link.name} did not report OPERATIONAL within {cfg.boot_timeout_s:g} s "
+                            f"of NMT start (heartbeat says {state})"
+                        )
                     time.sleep(0.002)
             timeouts = cia402.Timeouts(state=cfg.state_timeout_s, mode=cfg.mode_timeout_s)
             self._check_fault()
             # all drives in parallel, step by step; a fault seen meanwhile: no drive gets the next step
-            seen = cia402.drive_all_to(self.links, State.OPERATION_ENABLED, timeouts,
-                                       reset_faults=cfg.reset_faults, between=self._check_fault)
+            seen = cia402.drive_all_to(
+                self.links, State.OPERATION_ENABLED, timeouts, reset_faults=cfg.reset_faults, between=self._check_fault
+            )
             for link, words in zip(self.links, seen):
-                self._note("INFO", f"{link.name}: OPERATION ENABLED (statuswords "
-                                   f"{' '.join(f'0x{s:04X}' for s in words)})")
+                self._note(
+                    "INFO", f"{link.name}: OPERATION ENABLED (statuswords {' '.join(f'0x{s:04X}' for s in words)})"
+                )
         except Cia402Error as exc:
             raise SafetyStop(f"enable failed: {exc}") from None
         except AdapterError as exc:
@@ -393,8 +435,9 @@ class CanopenWinches(Winches):
 
     def _send_rpdos(self, controlword: int, cable_velocities: np.ndarray) -> None:
         pack = od.RPDO1_STRUCT.pack
-        self._send_frames((cob, pack(controlword, c))
-                          for cob, c in zip(self.drives.rpdo_cobs, self.drives.targets(cable_velocities)))
+        self._send_frames(
+            (cob, pack(controlword, c)) for cob, c in zip(self.drives.rpdo_cobs, self.drives.targets(cable_velocities))
+        )
 
     def _send_frames(self, frames: Iterable[tuple[int, bytes]]) -> None:
         """Send RPDO frames ``(cob_id, data)``, then SYNC in csv (the drives act on them and answer with TPDOs).
@@ -433,13 +476,22 @@ class CanopenWinches(Winches):
             except Cia402Error:
                 state = "UNKNOWN"
             pos, vel = link.read(od.POSITION_ACTUAL), link.read(od.VELOCITY_ACTUAL)
-            reports.append(DriveReport(
-                cable=link.cable, node_id=link.cfg.node_id,
-                nmt_state=str(NMT_NAMES.get(link.nmt_state, link.nmt_state)), state=state, statusword=sw,
-                mode_display=link.read(od.MODES_DISPLAY), position_counts=pos, length_m=link.length(pos),
-                velocity_m_s=link.speed(vel) + 0.0, error_code=link.read(od.ERROR_CODE),
-                error_register=link.read(od.ERROR_REGISTER), emcy=[str(e) for e in link.emcy],
-            ))
+            reports.append(
+                DriveReport(
+                    cable=link.cable,
+                    node_id=link.cfg.node_id,
+                    nmt_state=str(NMT_NAMES.get(link.nmt_state, link.nmt_state)),
+                    state=state,
+                    statusword=sw,
+                    mode_display=link.read(od.MODES_DISPLAY),
+                    position_counts=pos,
+                    length_m=link.length(pos),
+                    velocity_m_s=link.speed(vel) + 0.0,
+                    error_code=link.read(od.ERROR_CODE),
+                    error_register=link.read(od.ERROR_REGISTER),
+                    emcy=[str(e) for e in link.emcy],
+                )
+            )
         return reports
 
     # ------------------------------------------------------------ the safe stop
@@ -485,16 +537,24 @@ class CanopenWinches(Winches):
         consumers_on = bool(errors)
         if connected and not consumers_on:
             for link in self.links:  # stop watching us before our heartbeat ends
-                attempt(f"{link.name}: heartbeat consumer off",
-                        lambda link=link: link.write(od.CONSUMER_HEARTBEAT, 1, 0, check=False))
+                attempt(
+                    f"{link.name}: heartbeat consumer off",
+                    lambda link=link: link.write(od.CONSUMER_HEARTBEAT, 1, 0, check=False),
+                )
         attempt("watchdog", self.monitor.stop)
         if self._hb_task is not None:
             self._hb_task.stop()
         level = "INFO" if self.fault is None and not errors else "WARNING"
-        self._note(level, f"safe stop ({reason}): target velocity 0, quick stop, voltage disabled"
-                          + (f"; failed: {'; '.join(errors)}" if errors else "")
-                          + ("; heartbeat consumers left on: the drives react (0x6007) when our heartbeat "
-                             "ends" if consumers_on and connected else ""))
+        self._note(
+            level,
+            f"safe stop ({reason}): target velocity 0, quick stop, voltage disabled"
+            + (f"; failed: {'; '.join(errors)}" if errors else "")
+            + (
+                "; heartbeat consumers left on: the drives react (0x6007) when our heartbeat ends"
+                if consumers_on and connected
+                else ""
+            ),
+        )
         attempt("log", self.flush)
         attempt("disconnect", self.network.disconnect)
         if interrupt is not None:
@@ -521,8 +581,11 @@ class CanopenWinches(Winches):
     def _at_standstill(self, state: State, statusword: int, velocity_m_s: float) -> bool:
         if abs(velocity_m_s) < self.cfg.standstill_m_s:
             return True
-        return (self.cfg.standstill_target_reached and state is State.QUICK_STOP_ACTIVE
-                and bool(statusword & cia402.Bit.TARGET_REACHED))
+        return (
+            self.cfg.standstill_target_reached
+            and state is State.QUICK_STOP_ACTIVE
+            and bool(statusword & cia402.Bit.TARGET_REACHED)
+        )
 
     def _wait_stopped(self) -> None:
         """Hold quick stop until every drive reports standstill (0x606C, by SDO), at most ``stop_timeout_s``.
@@ -572,9 +635,10 @@ class CanopenWinches(Winches):
         self._moving = pending
         problems = list(failed)
         if pending:
-            problems.append(", ".join(f"{link.name} still moving ({abs(speeds.get(link.cable, 0.0)):.3f} m/s)"
-                                      for link in pending)
-                            + f" {cfg.stop_timeout_s:g} s after quick stop")
+            problems.append(
+                ", ".join(f"{link.name} still moving ({abs(speeds.get(link.cable, 0.0)):.3f} m/s)" for link in pending)
+                + f" {cfg.stop_timeout_s:g} s after quick stop"
+            )
         if problems:
             raise SafetyStop("; ".join(problems))
 
@@ -604,8 +668,10 @@ class CanopenWinches(Winches):
             except (AdapterError, Cia402Error) as exc:
                 problems.append(str(exc))
         if moving:
-            problems.append(", ".join(link.name for link in self.links if link.cable in moving)
-                            + ": voltage left on, quick stop held (still moving; cut_voltage_while_moving is off)")
+            problems.append(
+                ", ".join(link.name for link in self.links if link.cable in moving)
+                + ": voltage left on, quick stop held (still moving; cut_voltage_while_moving is off)"
+            )
         if problems:
             raise SafetyStop("; ".join(problems))
 

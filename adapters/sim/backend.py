@@ -89,8 +89,11 @@ def true_run(run: RunConfig, cfg: SimConfig) -> RunConfig:
             raise ProfileError(exc.detail, field="adapters.sim.truth") from None
         raise
     if len(truth.geometry.exit_points_m) != len(run.robot.geometry.exit_points_m):
-        raise ProfileError(f"the true robot '{cfg.truth}' has {len(truth.geometry.exit_points_m)} cables, the "
-                           f"model {len(run.robot.geometry.exit_points_m)}", field="adapters.sim.truth")
+        raise ProfileError(
+            f"the true robot '{cfg.truth}' has {len(truth.geometry.exit_points_m)} cables, the "
+            f"model {len(run.robot.geometry.exit_points_m)}",
+            field="adapters.sim.truth",
+        )
     return run.model_copy(update={"robot": truth})
 
 
@@ -104,13 +107,15 @@ def create(run: RunConfig, cfg: SimConfig) -> Backend:
     if cfg.render.enabled:
         from .render_camera import RenderedSensor  # OpenCV and the detectors only when rendering
 
-        camera = SimCamera(RenderedSensor(plant, cfg.render, run.robot, generator(run.seed, RunStream.IMAGE_NOISE),
-                                          cfg.latency_s),
-                           faults)
+        camera = SimCamera(
+            RenderedSensor(plant, cfg.render, run.robot, generator(run.seed, RunStream.IMAGE_NOISE), cfg.latency_s),
+            faults,
+        )
     else:
-        camera = SimCamera(TagSensor(plant, run.robot, cfg.noise, generator(run.seed, RunStream.MEASUREMENT_NOISE),
-                                     cfg.latency_s),
-                           faults)
+        camera = SimCamera(
+            TagSensor(plant, run.robot, cfg.noise, generator(run.seed, RunStream.MEASUREMENT_NOISE), cfg.latency_s),
+            faults,
+        )
     return Backend(
         name="sim",
         winches=SimWinches(plant, run.robot.cables.max_speed_m_s, encoders),

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer
 
@@ -15,7 +15,9 @@ class NoiseConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     center_px: NonNegative = Field(default=0.1, description="tag centre, per image axis")
-    translation_rel: NonNegative = Field(default=0.001, description="tag position, per axis, as a fraction of its depth")
+    translation_rel: NonNegative = Field(
+        default=0.001, description="tag position, per axis, as a fraction of its depth"
+    )
     rotation_deg: NonNegative = Field(default=0.03, description="tag orientation, per axis")
 
 
@@ -53,7 +55,7 @@ class ReversedWinches(BaseModel):
     start_s: NonNegative
 
 
-Fault = Annotated[Union[TagLoss, Outlier, FrozenCamera, ReversedWinches], Field(discriminator="kind")]
+Fault = Annotated[TagLoss | Outlier | FrozenCamera | ReversedWinches, Field(discriminator="kind")]
 
 
 class RenderConfig(BaseModel):
@@ -61,9 +63,12 @@ class RenderConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    enabled: bool = Field(default=False, description="render images and run the detector instead of the noisy ideal measurement")
+    enabled: bool = Field(
+        default=False, description="render images and run the detector instead of the noisy ideal measurement"
+    )
     detector: Literal["aruco-none", "aruco-subpix", "aruco-contour", "aruco-apriltag", "pupil"] = Field(
-        default="pupil", description="tag detector (cdprctl.perception.vision.DETECTORS)")
+        default="pupil", description="tag detector (cdprctl.perception.vision.DETECTORS)"
+    )
     blur_px: NonNegative = Field(default=0.5, description="Gaussian blur of the rendered image, sigma in px")
     noise: NonNegative = Field(default=2.0, description="Gaussian image noise, sigma in grey levels (0-255)")
     supersample: Annotated[int, Field(ge=1, le=8)] = Field(default=3, description="sub-pixels per pixel and axis")
@@ -72,9 +77,11 @@ class RenderConfig(BaseModel):
 
 #: fields added after runs were published, left out of a resolved config while they are off: the
 #: config.yaml (and the log that embeds it) of every run that does not use them stays byte for byte the same
-OMITTED_WHEN_OFF: dict[str, object] = {"latency_s": 0.0,
-                                        "encoders": {"reads": "paid_out", "offset_m": 0.0, "noise_m": 0.0},
-                                        "truth": None}
+OMITTED_WHEN_OFF: dict[str, object] = {
+    "latency_s": 0.0,
+    "encoders": {"reads": "paid_out", "offset_m": 0.0, "noise_m": 0.0},
+    "truth": None,
+}
 
 
 class EncoderConfig(BaseModel):
@@ -82,14 +89,20 @@ class EncoderConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    reads: Literal["paid_out", "geometric"] = Field(default="paid_out", description=(
-        "paid_out: the cable each drum has paid out (the integral of the winch velocities); geometric: the "
-        "distance from exit to anchor point at the true pose, what a taut cable's encoder reads on a real "
-        "robot. The kinematic plant moves the platform by the least-squares twist of the eight cable velocities, "
-        "so a command outside the range of the true cable Jacobian makes the two drift apart (by about 1 mm "
-        "in a 6 s run); identification needs geometric"))
-    offset_m: float | list[float] = Field(default=0.0, description=(
-        "added to every reading: one value for all cables or one per cable (a length calibration error)"))
+    reads: Literal["paid_out", "geometric"] = Field(
+        default="paid_out",
+        description=(
+            "paid_out: the cable each drum has paid out (the integral of the winch velocities); geometric: the "
+            "distance from exit to anchor point at the true pose, what a taut cable's encoder reads on a real "
+            "robot. The kinematic plant moves the platform by the least-squares twist of the eight cable velocities, "
+            "so a command outside the range of the true cable Jacobian makes the two drift apart (by about 1 mm "
+            "in a 6 s run); identification needs geometric"
+        ),
+    )
+    offset_m: float | list[float] = Field(
+        default=0.0,
+        description=("added to every reading: one value for all cables or one per cable (a length calibration error)"),
+    )
     noise_m: NonNegative = Field(default=0.0, description="Gaussian noise of each reading, 1 sigma")
 
 
@@ -99,15 +112,25 @@ class SimConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     kind: Literal["sim"] = "sim"
-    truth: str | None = Field(default=None, description=(
-        "the robot profile (shipped name or path) the simulated robot is built from: its geometry, cables, camera "
-        "and tag are the truth, while the controller's model comes from the profile holding this section; "
-        "none: the same profile is both"))
+    truth: str | None = Field(
+        default=None,
+        description=(
+            "the robot profile (shipped name or path) the simulated robot is built from: its geometry, cables, camera "
+            "and tag are the truth, while the controller's model comes from the profile holding this section; "
+            "none: the same profile is both"
+        ),
+    )
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
     lag: bool = Field(default=True, description="winches follow commands through the robot's first-order lag")
-    substeps: Annotated[int, Field(ge=1, le=100)] = Field(default=1, description="plant integration steps per control period")
-    latency_s: NonNegative = Field(default=0.0, description=(
-        "camera latency: the frame delivered at t is the one exposed at t - latency_s, with that time stamp"))
+    substeps: Annotated[int, Field(ge=1, le=100)] = Field(
+        default=1, description="plant integration steps per control period"
+    )
+    latency_s: NonNegative = Field(
+        default=0.0,
+        description=(
+            "camera latency: the frame delivered at t is the one exposed at t - latency_s, with that time stamp"
+        ),
+    )
     encoders: EncoderConfig = Field(default_factory=EncoderConfig, description="the winches' length readings")
     render: RenderConfig = Field(default_factory=RenderConfig, description="rendered-image simulation (off by default)")
     faults: list[Fault] = Field(default_factory=list, description="faults to inject, for testing the safety logic")

@@ -9,9 +9,8 @@ command the plant's drives follow.
 
 from __future__ import annotations
 
-from abc import ABC
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable
 
 from cdprctl.adapter import TagMeasurement
 
@@ -27,7 +26,7 @@ class Replaced:
     measurement: TagMeasurement | None
 
 
-class CameraFault(ABC):
+class CameraFault:
     """A fault of the camera at plant time ``t``; by default it does nothing."""
 
     def replacement(self, t: float, last: TagMeasurement | None) -> Replaced | None:
@@ -103,5 +102,13 @@ def reversal(specs: Iterable[object]) -> ReversedWinchesFault | None:
     return ReversedWinchesFault(min(starts)) if starts else None
 
 
-__all__ = ["CameraFault", "FrozenCameraFault", "OutlierFault", "Replaced", "ReversedWinchesFault",
-           "TagLossFault", "camera_faults", "reversal"]
+__all__ = [
+    "CameraFault",
+    "FrozenCameraFault",
+    "OutlierFault",
+    "Replaced",
+    "ReversedWinchesFault",
+    "TagLossFault",
+    "camera_faults",
+    "reversal",
+]

@@ -43,8 +43,9 @@ class TrueView:
 
     __slots__ = ("t", "bTc", "cTo", "rows", "center")
 
-    def __init__(self, t: float, bTc: np.ndarray, cTo: np.ndarray, rows: list[list[float]],
-                 center: tuple[float, float]):
+    def __init__(
+        self, t: float, bTc: np.ndarray, cTo: np.ndarray, rows: list[list[float]], center: tuple[float, float]
+    ):
         self.t, self.bTc, self.cTo, self.rows, self.center = t, bTc, cTo, rows, center
 
 

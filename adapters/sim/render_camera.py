@@ -29,18 +29,29 @@ class RenderedSensor:
     ``rng`` is the image-noise stream (:attr:`cdprctl.seeds.RunStream.IMAGE_NOISE`).
     """
 
-    def __init__(self, plant: SimPlant, cfg: RenderConfig, robot: Any, rng: np.random.Generator,
-                 latency_s: float = 0.0):
+    def __init__(
+        self, plant: SimPlant, cfg: RenderConfig, robot: Any, rng: np.random.Generator, latency_s: float = 0.0
+    ):
         self.plant = plant
         self.exposure = Exposure(plant, latency_s)
         self.cfg = cfg
         self.rng = rng
         k, tag = robot.camera.intrinsics, robot.tag
-        self.renderer = render.TagRenderer(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width_px, height=k.height_px,
-                                           tag_id=tag.id, size_m=tag.size_m, supersample=cfg.supersample)
+        self.renderer = render.TagRenderer(
+            fx=k.fx,
+            fy=k.fy,
+            cx=k.cx,
+            cy=k.cy,
+            width=k.width_px,
+            height=k.height_px,
+            tag_id=tag.id,
+            size_m=tag.size_m,
+            supersample=cfg.supersample,
+        )
         # the rendered camera is an ideal pinhole: the estimator must not undistort
-        self.estimator = vision.TagPoseEstimator(self.renderer.K, np.zeros(0), tag.size_m, tag.id,
-                                                 vision.TagDetector(cfg.detector))
+        self.estimator = vision.TagPoseEstimator(
+            self.renderer.K, np.zeros(0), tag.size_m, tag.id, vision.TagDetector(cfg.detector)
+        )
         self.images: CameraImageLog | None = None
 
     @property

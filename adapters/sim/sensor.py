@@ -61,8 +61,9 @@ class TagSensor:
     reproducible.
     """
 
-    def __init__(self, plant: SimPlant, robot: Any, noise: NoiseConfig, rng: np.random.Generator,
-                 latency_s: float = 0.0):
+    def __init__(
+        self, plant: SimPlant, robot: Any, noise: NoiseConfig, rng: np.random.Generator, latency_s: float = 0.0
+    ):
         self.plant = plant
         self.exposure = Exposure(plant, latency_s)
         self.pinhole = plant.pinhole
@@ -106,12 +107,30 @@ class TagSensor:
             x, y, z = rows[0][3], rows[1][3], rows[2][3]
             # meas = N·cTo with N = [Rn, d]: rotation Rn·R, translation Rn·t + d = t + n·z
             (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = se3.rotation_rows_from_theta_u(n[3], n[4], n[5])
-            meas = np.array([
-                a00, a01, a02, x + n[0] * z - (a00 * x + a01 * y + a02 * z),
-                a10, a11, a12, y + n[1] * z - (a10 * x + a11 * y + a12 * z),
-                a20, a21, a22, z + n[2] * z - (a20 * x + a21 * y + a22 * z),
-                0.0, 0.0, 0.0, 1.0,
-            ]).reshape(4, 4).dot(view.cTo)
+            meas = (
+                np.array(
+                    [
+                        a00,
+                        a01,
+                        a02,
+                        x + n[0] * z - (a00 * x + a01 * y + a02 * z),
+                        a10,
+                        a11,
+                        a12,
+                        y + n[1] * z - (a10 * x + a11 * y + a12 * z),
+                        a20,
+                        a21,
+                        a22,
+                        z + n[2] * z - (a20 * x + a21 * y + a22 * z),
+                        0.0,
+                        0.0,
+                        0.0,
+                        1.0,
+                    ]
+                )
+                .reshape(4, 4)
+                .dot(view.cTo)
+            )
             u, v = u + n[6], v + n[7]
         else:
             meas = view.cTo.copy()

@@ -17,9 +17,10 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -53,8 +54,14 @@ def fourcc_str(code: float) -> str:
     return "".join(chr((c >> (8 * i)) & 0xFF) for i in range(4))
 
 
-def open_capture(source: str, *, fourcc: str | None = None, width: int | None = None, height: int | None = None,
-                 fps: float | None = None) -> tuple[Any, bool]:
+def open_capture(
+    source: str,
+    *,
+    fourcc: str | None = None,
+    width: int | None = None,
+    height: int | None = None,
+    fps: float | None = None,
+) -> tuple[Any, bool]:
     """Open ``source`` and apply the requested format; returns ``(capture, is_device)``.
 
     Raises :class:`AdapterError` for a missing device or file, a source
@@ -67,7 +74,9 @@ def open_capture(source: str, *, fourcc: str | None = None, width: int | None = 
     if device:
         if node.startswith("/dev/") and not os.path.exists(node):
             name = source if node == source else f"{source} ({node})"
-            raise AdapterError(f"camera device {name} does not exist (is the camera plugged in? see 'v4l2-ctl --list-devices')")
+            raise AdapterError(
+                f"camera device {name} does not exist (is the camera plugged in? see 'v4l2-ctl --list-devices')"
+            )
         cap = capture_factory(int(source) if source.isdigit() else source, cv2.CAP_V4L2)
     else:
         if "%" not in source and not Path(source).is_file():
@@ -190,8 +199,9 @@ class V4LCamera(Camera):
         self.cfg = cfg
         width = cfg.width or intrinsics.width_px
         height = cfg.height or intrinsics.height_px
-        self.capture, self.is_device = open_capture(cfg.device, fourcc=cfg.fourcc, width=width, height=height,
-                                                    fps=cfg.fps)
+        self.capture, self.is_device = open_capture(
+            cfg.device, fourcc=cfg.fourcc, width=width, height=height, fps=cfg.fps
+        )
         pace = 0.0
         if not self.is_device:
             pace = float(cfg.fps or self.capture.get(cv2.CAP_PROP_FPS) or 30.0)
@@ -199,13 +209,17 @@ class V4LCamera(Camera):
         first = self.reader.wait_first(cfg.first_frame_timeout_s)
         if first is None:
             self.close()
-            raise AdapterError(f"{cfg.device}: no frame within {cfg.first_frame_timeout_s:g} s"
-                               + (f" ({self.reader.error})" if self.reader.error else ""))
+            raise AdapterError(
+                f"{cfg.device}: no frame within {cfg.first_frame_timeout_s:g} s"
+                + (f" ({self.reader.error})" if self.reader.error else "")
+            )
         h, w = first.image.shape[:2]
         if (w, h) != (intrinsics.width_px, intrinsics.height_px):  # K is only valid at its own image size
             self.close()
-            raise AdapterError(f"{cfg.device}: frames are {w}x{h}, the profile's intrinsics are for "
-                               f"{intrinsics.width_px}x{intrinsics.height_px}")
+            raise AdapterError(
+                f"{cfg.device}: frames are {w}x{h}, the profile's intrinsics are for "
+                f"{intrinsics.width_px}x{intrinsics.height_px}"
+            )
         try:
             self.estimator = vision.TagPoseEstimator.from_intrinsics(intrinsics, tag.size_m, tag.id, cfg.detector)
         except ImportError as exc:
@@ -275,8 +289,9 @@ def create(run: Any, cfg: V4LConfig) -> Any:
             wall.wait_until(t)
             plant.advance_to(t)
 
-    return Backend(name="v4l", winches=SimWinches(plant, run.robot.cables.max_speed_m_s), camera=camera,
-                   clock=_Clock(), truth=None)
+    return Backend(
+        name="v4l", winches=SimWinches(plant, run.robot.cables.max_speed_m_s), camera=camera, clock=_Clock(), truth=None
+    )
 
 
 __all__ = ["V4LCamera", "FrameReader", "Frame", "open_capture", "create", "is_device", "fourcc_str"]

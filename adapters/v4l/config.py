@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -22,13 +22,20 @@ class V4LConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     kind: Literal["v4l"] = "v4l"
-    device: str = Field(default="/dev/video0", description="device node, by-id path, index, video file or image-sequence pattern")
-    fourcc: Optional[Annotated[str, Field(min_length=4, max_length=4)]] = Field(default="MJPG", description="pixel format")
-    width: Optional[Annotated[int, Field(gt=0)]] = Field(default=None, description="frame width (px); default: the profile's intrinsics")
-    height: Optional[Annotated[int, Field(gt=0)]] = Field(default=None, description="frame height (px); default: the profile's intrinsics")
-    fps: Optional[Positive] = Field(default=30.0, description="frame rate requested from the driver")
+    device: str = Field(
+        default="/dev/video0", description="device node, by-id path, index, video file or image-sequence pattern"
+    )
+    fourcc: Annotated[str, Field(min_length=4, max_length=4)] | None = Field(default="MJPG", description="pixel format")
+    width: Annotated[int, Field(gt=0)] | None = Field(
+        default=None, description="frame width (px); default: the profile's intrinsics"
+    )
+    height: Annotated[int, Field(gt=0)] | None = Field(
+        default=None, description="frame height (px); default: the profile's intrinsics"
+    )
+    fps: Positive | None = Field(default=30.0, description="frame rate requested from the driver")
     detector: Literal["aruco-none", "aruco-subpix", "aruco-contour", "aruco-apriltag", "pupil"] = Field(
-        default="pupil", description="tag detector (cdprctl.perception.vision.DETECTORS)")
+        default="pupil", description="tag detector (cdprctl.perception.vision.DETECTORS)"
+    )
     stale_after_s: Positive = Field(default=0.25, description="a newest frame older than this is stale: no measurement")
     first_frame_timeout_s: Positive = Field(default=3.0, description="how long to wait for the first frame")
     image_log_rate_hz: NonNegative = Field(default=2.0, description="rate of /camera/image in the log; 0: none")

@@ -15,7 +15,8 @@ from __future__ import annotations
 import os
 import sys
 import traceback
-from typing import Annotated, Sequence
+from collections.abc import Sequence
+from typing import Annotated
 
 import typer
 
@@ -27,9 +28,9 @@ from . import profiles as profiles_cli
 from . import recover as recover_cli
 from . import report as report_cli
 from . import run as run_cli
+from . import sweep as sweep_cli
 from . import vision as vision_cli
 from . import workspace as workspace_cli
-from . import sweep as sweep_cli
 from .options import fill_optional_values, typer_factory
 from .signals import handle_signals
 
@@ -60,7 +61,7 @@ app = typer_factory(
     name=PROG,
     help="Run 2.5D visual servoing experiments on cable-driven parallel robots (Zake et al., RA-L 2020).",
     epilog="Exit codes: 0 done, 1 the experiment ended badly (timeout, safety stop), "
-           "2 bad input, 130 interrupted. CDPRCTL_DEBUG=1 shows tracebacks.",
+    "2 bad input, 130 interrupted. CDPRCTL_DEBUG=1 shows tracebacks.",
 )
 
 
@@ -73,7 +74,8 @@ def _version(value: bool) -> None:
 @app.callback()
 def _root(
     version: Annotated[
-        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit."),
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit."),
     ] = False,
 ) -> None:
     pass
@@ -82,7 +84,9 @@ def _root(
 app.command(name="run", short_help="Run one experiment into a run folder.")(run_cli.run)
 app.add_typer(profiles_cli.profiles_cli, name="profiles")
 app.add_typer(hw_cli.hw_cli, name="hw")
-app.command(name="detect", short_help="Detect AprilTags and their poses in a camera, video or image folder.")(vision_cli.detect)
+app.command(name="detect", short_help="Detect AprilTags and their poses in a camera, video or image folder.")(
+    vision_cli.detect
+)
 app.command(name="calibrate", short_help="Camera intrinsics and distortion from board images.")(vision_cli.calibrate)
 app.add_typer(workspace_cli.workspace_cli, name="workspace")
 app.command(name="recover", short_help="Rebuild a readable MCAP from a killed run's log.")(recover_cli.recover)

@@ -26,19 +26,29 @@ hw_cli = typer_factory(
 
 HwAdapterOpt = Annotated[
     str | None,
-    typer.Option("--adapter", "-a", metavar="acrobot|hil|NAME",
-                 help="Backend of the robot profile (kind canopen or hil for the CAN winches). Default: acrobot."),
+    typer.Option(
+        "--adapter",
+        "-a",
+        metavar="acrobot|hil|NAME",
+        help="Backend of the robot profile (kind canopen or hil for the CAN winches). Default: acrobot.",
+    ),
 ]
 PoseOpt = Annotated[
     str,
-    typer.Option("--pose", metavar="X,Y,Z,RX,RY,RZ|initial|goal",
-                 help="Platform pose in the base frame (m, deg; R = Rx·Ry·Rz), or the task's initial or goal pose."),
+    typer.Option(
+        "--pose",
+        metavar="X,Y,Z,RX,RY,RZ|initial|goal",
+        help="Platform pose in the base frame (m, deg; R = Rx·Ry·Rz), or the task's initial or goal pose.",
+    ),
 ]
 MoveOutOpt = Annotated[
     Path | None,
-    typer.Option("--out", "-o", metavar="DIR",
-                 help="Log the move to DIR (log.mcap, config.yaml, move.json); DIR must not exist or be empty. "
-                      "Default: no log."),
+    typer.Option(
+        "--out",
+        "-o",
+        metavar="DIR",
+        help="Log the move to DIR (log.mcap, config.yaml, move.json); DIR must not exist or be empty. Default: no log.",
+    ),
 ]
 WallClockOpt = Annotated[
     bool,
@@ -69,8 +79,10 @@ def check(
     if json_:
         typer.echo(json.dumps([r.as_dict() for r in reports], indent=2))
     else:
-        typer.echo(f"{'cable':>5} {'node':>4}  {'NMT':<15} {'CiA 402 state':<22} {'status':>6} {'mode':>4}"
-                   f" {'length m':>9} {'vel m/s':>8}  errors")
+        typer.echo(
+            f"{'cable':>5} {'node':>4}  {'NMT':<15} {'CiA 402 state':<22} {'status':>6} {'mode':>4}"
+            f" {'length m':>9} {'vel m/s':>8}  errors"
+        )
         for r in reports:
             errors = []
             if r.error_code:
@@ -78,8 +90,10 @@ def check(
             if r.error_register:
                 errors.append(f"register 0x{r.error_register:02X}")
             errors += [f"EMCY {e}" for e in r.emcy]
-            typer.echo(f"{r.cable:>5} {r.node_id:>4}  {r.nmt_state:<15} {r.state:<22} 0x{r.statusword:04X}"
-                       f" {r.mode_display:>4} {r.length_m:>9.4f} {r.velocity_m_s:>8.4f}  {', '.join(errors) or '-'}")
+            typer.echo(
+                f"{r.cable:>5} {r.node_id:>4}  {r.nmt_state:<15} {r.state:<22} 0x{r.statusword:04X}"
+                f" {r.mode_display:>4} {r.length_m:>9.4f} {r.velocity_m_s:>8.4f}  {', '.join(errors) or '-'}"
+            )
         bad = [r for r in reports if not r.ok]
         typer.echo(f"{len(reports)} drives answered; " + (f"{len(bad)} report a fault or error" if bad else "all ok"))
     if any(not r.ok for r in reports):
@@ -92,9 +106,15 @@ def check(
 @hw_cli.command("set-lengths")
 def set_lengths(
     pose: PoseOpt,
-    write: Annotated[Path, typer.Option("--write", "-w", metavar="FILE",
-                                        help="Robot profile file to write (a full profile with the new offsets); "
-                                             "never a shipped profile.")],
+    write: Annotated[
+        Path,
+        typer.Option(
+            "--write",
+            "-w",
+            metavar="FILE",
+            help="Robot profile file to write (a full profile with the new offsets); never a shipped profile.",
+        ),
+    ],
     adapter: HwAdapterOpt = None,
     robot: RobotOpt = None,
     task: TaskOpt = None,
@@ -114,19 +134,32 @@ def set_lengths(
     cfg = _config(robot, task, adapter)
     r = run_set_lengths(cfg, pose, write, force)
     if json_:
-        typer.echo(json.dumps({"pose": r.pose_label, "written": str(r.written),
-                               "read_lengths_m": r.read_lengths.tolist(), "pose_lengths_m": r.pose_lengths.tolist(),
-                               "old_offsets_m": r.old_offsets.tolist(), "new_offsets_m": r.new_offsets.tolist()},
-                              indent=2))
+        typer.echo(
+            json.dumps(
+                {
+                    "pose": r.pose_label,
+                    "written": str(r.written),
+                    "read_lengths_m": r.read_lengths.tolist(),
+                    "pose_lengths_m": r.pose_lengths.tolist(),
+                    "old_offsets_m": r.old_offsets.tolist(),
+                    "new_offsets_m": r.new_offsets.tolist(),
+                },
+                indent=2,
+            )
+        )
         return
     typer.echo(f"cable lengths at {r.pose_label}")
     typer.echo(f"{'cable':>5} {'read m':>10} {'at pose m':>10} {'old offset':>11} {'new offset':>11} {'moved mm':>9}")
     for i in range(len(r.new_offsets)):
-        typer.echo(f"{i + 1:>5} {r.read_lengths[i]:>10.5f} {r.pose_lengths[i]:>10.5f} {r.old_offsets[i]:>11.5f} "
-                   f"{r.new_offsets[i]:>11.5f} {r.moved[i] * 1000:>9.3f}")
+        typer.echo(
+            f"{i + 1:>5} {r.read_lengths[i]:>10.5f} {r.pose_lengths[i]:>10.5f} {r.old_offsets[i]:>11.5f} "
+            f"{r.new_offsets[i]:>11.5f} {r.moved[i] * 1000:>9.3f}"
+        )
     if r.camera_error is not None:
-        typer.echo(f"the camera sees the platform {r.camera_error[0] * 1000:.1f} mm and {r.camera_error[1]:.2f} deg "
-                   "from that pose")
+        typer.echo(
+            f"the camera sees the platform {r.camera_error[0] * 1000:.1f} mm and {r.camera_error[1]:.2f} deg "
+            "from that pose"
+        )
     else:
         typer.echo("the camera does not see the tag: the pose is not checked against it")
     typer.echo(f"wrote {r.written}: use --robot {r.written} from now on")
@@ -168,17 +201,25 @@ def goto(
 
 @hw_cli.command("jog")
 def jog(
-    velocity: Annotated[float, typer.Option("--velocity", "-v", metavar="V",
-                                            help="m/s for a cable or x|y|z, deg/s for rx|ry|rz.")],
+    velocity: Annotated[
+        float, typer.Option("--velocity", "-v", metavar="V", help="m/s for a cable or x|y|z, deg/s for rx|ry|rz.")
+    ],
     cable: Annotated[int | None, typer.Option("--cable", metavar="N", help="Jog cable N (1-based).")] = None,
-    axis: Annotated[str | None, typer.Option("--axis", metavar="x|y|z|rx|ry|rz",
-                                                help="Jog the platform along or about this axis.")] = None,
-    frame: Annotated[str | None, typer.Option("--frame", metavar="camera|base",
-                                                 help="Frame of --axis. Default: camera.")] = None,
-    duration: Annotated[float | None, typer.Option("--duration", "-d", metavar="S",
-                                                      help="Seconds, at most the profile's "
-                                                           "motion.jog_max_duration_s (2 s at most). "
-                                                           "Default: 0.5.")] = None,
+    axis: Annotated[
+        str | None, typer.Option("--axis", metavar="x|y|z|rx|ry|rz", help="Jog the platform along or about this axis.")
+    ] = None,
+    frame: Annotated[
+        str | None, typer.Option("--frame", metavar="camera|base", help="Frame of --axis. Default: camera.")
+    ] = None,
+    duration: Annotated[
+        float | None,
+        typer.Option(
+            "--duration",
+            "-d",
+            metavar="S",
+            help="Seconds, at most the profile's motion.jog_max_duration_s (2 s at most). Default: 0.5.",
+        ),
+    ] = None,
     adapter: HwAdapterOpt = None,
     robot: RobotOpt = None,
     task: TaskOpt = None,
@@ -198,8 +239,14 @@ def jog(
 
     cfg = _config(robot, task, adapter, wall_clock)
     _check_out(out)
-    prep = prepare_jog(cfg, cable=cable, axis=axis, velocity=velocity, frame=frame or "camera",
-                       duration=0.5 if duration is None else duration)
+    prep = prepare_jog(
+        cfg,
+        cable=cable,
+        axis=axis,
+        velocity=velocity,
+        frame=frame or "camera",
+        duration=0.5 if duration is None else duration,
+    )
     show_plan(cfg, prep, yes)
     run_and_report(cfg, prep, out, json_)
 
@@ -214,8 +261,7 @@ def _config(robot: str | None, task: str | None, adapter: str | None, wall_clock
     cfg = build(robot=robot or DEFAULTS["robot"], task=task or DEFAULTS["task"], adapter=adapter or "acrobot")
     if wall_clock:
         if getattr(cfg.adapter_config(), "kind", None) != "hil":
-            raise InputError("only for a hil backend (the robot's log always has the wall clock)",
-                             field="--wall-clock")
+            raise InputError("only for a hil backend (the robot's log always has the wall clock)", field="--wall-clock")
         cfg = cfg.with_adapter_settings(cfg.adapter, {"wall_clock": True})
     return cfg
 
@@ -233,6 +279,7 @@ def show_plan(cfg: Any, prep: Any, yes: bool) -> None:
     from ..runner.moves import pose_error, pose_text
 
     plan = prep.plan
+
     def echo(text: str) -> None:
         typer.echo(text, err=True)
 
@@ -244,19 +291,21 @@ def show_plan(cfg: Any, prep: Any, yes: bool) -> None:
     end = plan.target if plan.target is not None else plan.poses[-1]
     d, a = pose_error(end, prep.start)
     echo(f"  end                    {pose_text(end)}  ({d * 1000:.1f} mm, {a:.2f} deg away)")
-    echo(f"  {plan.duration_s:.2f} s, fastest cable {plan.peak_speed_m_s:.4f} m/s (limit {plan.limit_speed_m_s:g}), "
-         f"acceleration {plan.peak_accel_m_s2:.4f} m/s^2 (limit {plan.limit_accel_m_s2:g}); "
-         f"{len(plan.lengths)} waypoints in the static feasible workspace (least tension slack "
-         f"{plan.sfw_slack_n.min():.3g} N) and the workspace box")
+    echo(
+        f"  {plan.duration_s:.2f} s, fastest cable {plan.peak_speed_m_s:.4f} m/s (limit {plan.limit_speed_m_s:g}), "
+        f"acceleration {plan.peak_accel_m_s2:.4f} m/s^2 (limit {plan.limit_accel_m_s2:g}); "
+        f"{len(plan.lengths)} waypoints in the static feasible workspace (least tension slack "
+        f"{plan.sfw_slack_n.min():.3g} N) and the workspace box"
+    )
     if not getattr(cfg.adapter_config(), "needs_confirmation", False) or yes:
         return
     if not (sys.stdin.isatty() and sys.stderr.isatty()):
-        raise InputError("moves real hardware and needs confirmation: run it in a terminal or pass --yes",
-                         field="--yes")
+        raise InputError(
+            "moves real hardware and needs confirmation: run it in a terminal or pass --yes", field="--yes"
+        )
     if not typer.confirm("Start the motion?", default=False, err=True):
         echo("not started: nothing moved")
         raise typer.Exit(1)
-
 
 
 def run_and_report(cfg: Any, prep: Any, out: Path | None, json_: bool) -> None:
@@ -279,13 +328,17 @@ def run_and_report(cfg: Any, prep: Any, out: Path | None, json_: bool) -> None:
     else:
         color = typer.colors.GREEN if result.status == "done" else typer.colors.RED
         typer.echo("status        " + typer.style(result.status, fg=color, bold=True) + f" ({result.stop_reason})")
-        typer.echo(f"duration      {result.duration_s:.2f} s ({result.iterations} periods); fastest command "
-                   f"{result.max_command_m_s:.4f} m/s; largest length error {result.max_tracking_error_m * 1000:.3f} mm")
+        typer.echo(
+            f"duration      {result.duration_s:.2f} s ({result.iterations} periods); fastest command "
+            f"{result.max_command_m_s:.4f} m/s; largest length error {result.max_tracking_error_m * 1000:.3f} mm"
+        )
         for name in ("camera", "truth"):
             e = summary.get(f"pose_error_{name}")
             if e is not None:
-                typer.echo(f"pose ({name:<6})  {pose_text(_matrix(e['pose']))}: {e['position_m'] * 1000:.2f} mm, "
-                           f"{e['rotation_deg']:.3f} deg from the goal")
+                typer.echo(
+                    f"pose ({name:<6})  {pose_text(_matrix(e['pose']))}: {e['position_m'] * 1000:.2f} mm, "
+                    f"{e['rotation_deg']:.3f} deg from the goal"
+                )
         if "pose_error_camera" not in summary:
             typer.echo("pose (camera)  tag not seen: no measured pose error")
         if out is not None:
@@ -294,7 +347,6 @@ def run_and_report(cfg: Any, prep: Any, out: Path | None, json_: bool) -> None:
         raise KeyboardInterrupt
     if result.status != "done":
         raise typer.Exit(1)
-
 
 
 def _matrix(p: list[float]) -> Any:

@@ -50,7 +50,8 @@ def _argument_type_unless_named(display_type: Any) -> Any:
 
 if not getattr(typer.core.TyperArgument.display_type, "_cdprctl", False):
     typer.core.TyperArgument.display_type = (  # type: ignore[method-assign]
-        _argument_type_unless_named(typer.core.TyperArgument.display_type))
+        _argument_type_unless_named(typer.core.TyperArgument.display_type)
+    )
     typer.core.TyperArgument.display_type._cdprctl = True  # type: ignore[attr-defined]
 
 
@@ -87,48 +88,75 @@ class FileKind(str, Enum):
 
 RobotOpt = Annotated[
     str | None,
-    typer.Option("--robot", "-r", metavar="NAME|FILE",
-                 help="Robot profile: a shipped name (see 'cdprctl profiles list') or a YAML file. "
-                      f"Default: {DEFAULTS['robot']}."),
+    typer.Option(
+        "--robot",
+        "-r",
+        metavar="NAME|FILE",
+        help="Robot profile: a shipped name (see 'cdprctl profiles list') or a YAML file. "
+        f"Default: {DEFAULTS['robot']}.",
+    ),
 ]
 TaskOpt = Annotated[
     str | None,
-    typer.Option("--task", "-t", metavar="NAME|FILE",
-                 help=f"Task profile: a shipped name or a YAML file. Default: {DEFAULTS['task']}."),
+    typer.Option(
+        "--task",
+        "-t",
+        metavar="NAME|FILE",
+        help=f"Task profile: a shipped name or a YAML file. Default: {DEFAULTS['task']}.",
+    ),
 ]
 ControllerOpt = Annotated[
     str | None,
-    typer.Option("--controller", metavar="classic|tracking|smooth",
-                 help="Control law: classic 2.5D VS (adaptive gain), 2.5D VS with trajectory tracking, or "
-                      "smooth (tracking a depth-aware plan, docs/beyond.md). "
-                      f"Default: {DEFAULTS['controller']}."),
+    typer.Option(
+        "--controller",
+        metavar="classic|tracking|smooth",
+        help="Control law: classic 2.5D VS (adaptive gain), 2.5D VS with trajectory tracking, or "
+        "smooth (tracking a depth-aware plan, docs/beyond.md). "
+        f"Default: {DEFAULTS['controller']}.",
+    ),
 ]
 PerturbationOpt = Annotated[
     str | None,
-    typer.Option("--perturbation", "-p", metavar="none|V1|V2|FILE",
-                 help="Perturbation set: how the controller's model differs from the truth. "
-                      f"Default: {DEFAULTS['perturbation']}."),
+    typer.Option(
+        "--perturbation",
+        "-p",
+        metavar="none|V1|V2|FILE",
+        help="Perturbation set: how the controller's model differs from the truth. "
+        f"Default: {DEFAULTS['perturbation']}.",
+    ),
 ]
 SeedOpt = Annotated[
     int | None,
-    typer.Option("--seed", "-s", metavar="INT",
-                 help="Seed of every random draw (noise, geometry perturbation): same seed, same run. "
-                      f"Default: {DEFAULTS['seed']}."),
+    typer.Option(
+        "--seed",
+        "-s",
+        metavar="INT",
+        help="Seed of every random draw (noise, geometry perturbation): same seed, same run. "
+        f"Default: {DEFAULTS['seed']}.",
+    ),
 ]
 AdapterOpt = Annotated[
     str | None,
-    typer.Option("--adapter", "-a", metavar="NAME",
-                 help="Backend that runs the experiment; its settings come from the robot profile's 'adapters'. "
-                      f"Default: {DEFAULTS['adapter']}."),
+    typer.Option(
+        "--adapter",
+        "-a",
+        metavar="NAME",
+        help="Backend that runs the experiment; its settings come from the robot profile's 'adapters'. "
+        f"Default: {DEFAULTS['adapter']}.",
+    ),
 ]
 
 # --------------------------------------------------------------- run options
 
 OutOpt = Annotated[
     Path | None,
-    typer.Option("--out", "-o", metavar="DIR",
-                 help="Run folder to write (log.mcap, metrics.json, config.yaml). "
-                      "Default: runs/<time>-<controller>-<perturbation>-s<seed>."),
+    typer.Option(
+        "--out",
+        "-o",
+        metavar="DIR",
+        help="Run folder to write (log.mcap, metrics.json, config.yaml). "
+        "Default: runs/<time>-<controller>-<perturbation>-s<seed>.",
+    ),
 ]
 ForceOpt = Annotated[
     bool,
@@ -140,15 +168,22 @@ RealtimeOpt = Annotated[
 ]
 ConfigOpt = Annotated[
     Path | None,
-    typer.Option("--config", "-c", metavar="FILE",
-                 help="Rerun a run folder's config.yaml. It fixes robot, task, controller, perturbation, "
-                      "seed and adapter: giving any of those options with it is an error (exit 2)."),
+    typer.Option(
+        "--config",
+        "-c",
+        metavar="FILE",
+        help="Rerun a run folder's config.yaml. It fixes robot, task, controller, perturbation, "
+        "seed and adapter: giving any of those options with it is an error (exit 2).",
+    ),
 ]
 YesOpt = Annotated[
     bool,
-    typer.Option("--yes", "-y",
-                 help="Answer yes to confirmation prompts. Only backends that move real hardware ask; "
-                      "in simulation this flag does nothing."),
+    typer.Option(
+        "--yes",
+        "-y",
+        help="Answer yes to confirmation prompts. Only backends that move real hardware ask; "
+        "in simulation this flag does nothing.",
+    ),
 ]
 JsonOpt = Annotated[
     bool,
@@ -162,10 +197,13 @@ OPTIONAL_VALUES: dict[str, str] = {"--live": LIVE_DEFAULT_ADDRESS}
 
 LiveOpt = Annotated[
     str | None,
-    typer.Option("--live", metavar="[HOST:PORT]",
-                 help="Serve the run's log topics live to the Foxglove app (WebSocket) with a stop service "
-                      f"that ends the run as Ctrl-C does. Without a value: {LIVE_DEFAULT_ADDRESS}; port 0 picks "
-                      "a free one. Needs the extra [live] (pip install -e \".[live]\")."),
+    typer.Option(
+        "--live",
+        metavar="[HOST:PORT]",
+        help="Serve the run's log topics live to the Foxglove app (WebSocket) with a stop service "
+        f"that ends the run as Ctrl-C does. Without a value: {LIVE_DEFAULT_ADDRESS}; port 0 picks "
+        'a free one. Needs the extra [live] (pip install -e ".[live]").',
+    ),
 ]
 
 
@@ -184,6 +222,7 @@ def fill_optional_values(args: list[str]) -> list[str]:
         if arg in OPTIONAL_VALUES and (i + 1 == len(args) or args[i + 1].startswith("-")):
             out.append(OPTIONAL_VALUES[arg])
     return out
+
 
 # ----------------------------------------------------------- profile helpers
 

@@ -54,8 +54,7 @@ def show(
     else:
         kinds = [k for k in KINDS if name in shipped_names(k)]
         if len(kinds) > 1:
-            raise ProfileError(f"'{name}' names a shipped {' and a '.join(kinds)} profile: choose one",
-                               field="--kind")
+            raise ProfileError(f"'{name}' names a shipped {' and a '.join(kinds)} profile: choose one", field="--kind")
         if kinds:
             k, path = kinds[0], shipped_dir(kinds[0]) / f"{name}.yaml"
         elif Path(name).suffix in (".yaml", ".yml") or "/" in name or Path(name).exists():
@@ -95,8 +94,10 @@ def validate_files(
         k = kind.value if kind is not None else _kind_of(data, path)
         if k == "run":
             cfg = load_run_config(path)
-            what = (f"run config: {cfg.controller}, robot '{cfg.robot.name}', task '{cfg.task.name}', "
-                    f"perturbation '{cfg.perturbation.name}', seed {cfg.seed}, adapter {cfg.adapter}")
+            what = (
+                f"run config: {cfg.controller}, robot '{cfg.robot.name}', task '{cfg.task.name}', "
+                f"perturbation '{cfg.perturbation.name}', seed {cfg.seed}, adapter {cfg.adapter}"
+            )
         else:
             profile = validate(k, data, file=path)
             what = f"{k} profile '{getattr(profile, 'name', '?')}'"
@@ -105,7 +106,9 @@ def validate_files(
 
 @profiles_cli.command("schema")
 def schema(
-    kind: Annotated[FileKind, typer.Argument(metavar="KIND", case_sensitive=False, help="robot, task, perturbation, bounds or run.")],
+    kind: Annotated[
+        FileKind, typer.Argument(metavar="KIND", case_sensitive=False, help="robot, task, perturbation, bounds or run.")
+    ],
     out: SchemaOutOpt = None,
 ) -> None:
     """Print the JSON Schema of a profile kind or of a run config.
@@ -191,7 +194,9 @@ def json_schema(kind: str) -> dict[str, Any]:
     entries = [{"$ref": refs[(m, "validation")]["$ref"]} for m in dict.fromkeys(backends.values())]
     adapters = robot["properties"]["adapters"]
     adapters["additionalProperties"] = entries[0] if len(entries) == 1 else {"anyOf": entries}
-    adapters["description"] = (adapters.get("description", "") + f" (known backends: {', '.join(backends)};"
-                               " an entry's 'kind' defaults to its name)").strip()
+    adapters["description"] = (
+        adapters.get("description", "") + f" (known backends: {', '.join(backends)};"
+        " an entry's 'kind' defaults to its name)"
+    ).strip()
     root = dict(defs.pop(name_of(top)))
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", **root, "$defs": defs}

@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
 
 def recover(
     log: Annotated[Path, typer.Argument(metavar="LOG", help="The MCAP file a killed run left.")],
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="FILE",
-                                                help="Where to write (default: LOG's stem + .recovered.mcap).")] = None,
-    force: Annotated[bool, typer.Option("--force", help="Replace an existing regular file at the output path.")] = False,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", metavar="FILE", help="Where to write (default: LOG's stem + .recovered.mcap)."),
+    ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace an existing regular file at the output path.")
+    ] = False,
 ) -> None:
     """Copy every complete chunk of LOG into a readable, indexed MCAP file.
 
@@ -26,4 +30,6 @@ def recover(
     typer.echo(f"recovered        {r.output}")
     typer.echo(f"messages         {r.messages} on {r.channels} channels, {span:.2f} s of log time")
     typer.echo(f"attachments      {r.attachments}, metadata records {r.metadata}")
-    typer.echo(f"source           {'complete' if r.complete else 'truncated'} ({r.stopped_at if not r.complete else 'footer read'})")
+    typer.echo(
+        f"source           {'complete' if r.complete else 'truncated'} ({r.stopped_at if not r.complete else 'footer read'})"
+    )

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
 PathArg = Annotated[Path, typer.Argument(metavar="PATH", help="A run folder or a sweep folder.")]
 ReportOutOpt = Annotated[
-    Optional[Path],
+    Path | None,
     typer.Option("--out", "-o", metavar="DIR", help="Write report.md and the PNGs here. Default: PATH."),
 ]
 
@@ -26,7 +26,9 @@ def report(path: PathArg, out: ReportOutOpt = None) -> None:
     rep = write_report(path, out)
     for name, problem in rep.problems.items():
         typer.echo(f"cdprctl: warning: {name}: {problem}", err=True)
-    typer.echo(f"report           {rep.report_path}  ({rep.runs} run{'s' if rep.runs != 1 else ''}, "
-               f"{len(rep.problems)} with problems)")
+    typer.echo(
+        f"report           {rep.report_path}  ({rep.runs} run{'s' if rep.runs != 1 else ''}, "
+        f"{len(rep.problems)} with problems)"
+    )
     for fig in rep.figures:
         typer.echo(f"figure           {fig}")

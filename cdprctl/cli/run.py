@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -47,9 +48,14 @@ def run(
     json_: JsonOpt = False,
     render: RenderOpt = False,
     live: LiveOpt = None,
-    goto_start: Annotated[bool, typer.Option(
-        "--goto-start", help="First move the platform to the task's initial pose, as 'cdprctl hw goto --pose "
-                             "initial' does (plan shown, checked, confirmed on hardware), then run.")] = False,
+    goto_start: Annotated[
+        bool,
+        typer.Option(
+            "--goto-start",
+            help="First move the platform to the task's initial pose, as 'cdprctl hw goto --pose "
+            "initial' does (plan shown, checked, confirmed on hardware), then run.",
+        ),
+    ] = False,
 ) -> None:
     """Run one experiment; write log.mcap, metrics.json and config.yaml to its run folder.
 
@@ -66,13 +72,20 @@ def run(
     from ..runner.experiment import prepare_out_dir, run_experiment
     from ..settings.config import build, load_run_config
 
-    given = {"robot": robot, "task": task, "controller": controller, "perturbation": perturbation,
-             "seed": seed, "adapter": adapter}
+    given: dict[str, Any] = {
+        "robot": robot,
+        "task": task,
+        "controller": controller,
+        "perturbation": perturbation,
+        "seed": seed,
+        "adapter": adapter,
+    }
     if config is not None:
         clash = [f"--{name}" for name, value in given.items() if value is not None] + (["--render"] if render else [])
         if clash:
-            raise InputError(f"cannot be given with --config {config} (the run config fixes them)",
-                             field=", ".join(clash))
+            raise InputError(
+                f"cannot be given with --config {config} (the run config fixes them)", field=", ".join(clash)
+            )
         cfg = load_run_config(config)
         if realtime and not cfg.realtime:
             cfg = cfg.model_copy(update={"realtime": True})
@@ -91,8 +104,9 @@ def run(
     status = StatusLine.for_terminal() if not json_ else None
     try:
         with stop_request() as stop, serve_live(live, stop) as view:
-            outcome = run_experiment(cfg, out_dir, force=force, on_step=status, stop=stop,
-                                     log_sinks=[view.sink] if view is not None else ())
+            outcome = run_experiment(
+                cfg, out_dir, force=force, on_step=status, stop=stop, log_sinks=[view.sink] if view is not None else ()
+            )
     except KeyboardInterrupt:
         if status is not None:
             status.clear()
@@ -113,6 +127,7 @@ def run(
 
 # ---------------------------------------------------------------- output
 
+
 def _goto_start(cfg: Any, yes: bool) -> None:
     """Move to the task's initial pose (``hw goto --pose initial``); exit 1 if it does not get there."""
     from ..runner.moves import pose_error
@@ -131,11 +146,18 @@ def _goto_start(cfg: Any, yes: bool) -> None:
     if result.interrupted:
         raise KeyboardInterrupt
     if result.status != "done":
-        typer.echo(f"cdprctl: --goto-start did not reach the initial pose: {result.status} ({result.stop_reason}); "
-                   "the run is not started", err=True)
+        typer.echo(
+            f"cdprctl: --goto-start did not reach the initial pose: {result.status} ({result.stop_reason}); "
+            "the run is not started",
+            err=True,
+        )
         raise typer.Exit(1)
-    seen = (f"; the camera sees it {pose_error(result.camera_bTp, prep.plan.target)[0] * 1000:.1f} mm away"
-            if result.camera_bTp is not None else "")
+    target = prep.plan.target if prep.plan.target is not None else prep.plan.poses[-1]
+    seen = (
+        f"; the camera sees it {pose_error(result.camera_bTp, target)[0] * 1000:.1f} mm away"
+        if result.camera_bTp is not None
+        else ""
+    )
     typer.echo(f"at the initial pose: {result.stop_reason}{seen}", err=True)
 
 
@@ -147,17 +169,26 @@ def _confirm_motion(cfg: Any, yes: bool) -> None:
     if not getattr(adapter_cfg, "needs_confirmation", False) or yes:
         return
     if not (sys.stdin.isatty() and sys.stderr.isatty()):
-        raise InputError("moves real hardware and needs confirmation: run it in a terminal or pass --yes",
-                         field="--yes")
+        raise InputError(
+            "moves real hardware and needs confirmation: run it in a terminal or pass --yes", field="--yes"
+        )
     task, cables = cfg.task, cfg.robot.cables
     limits = sorted({d.speed_limit_m_s for d in getattr(adapter_cfg, "drives", [])} | {cables.max_speed_m_s})
-    pose = lambda p: "[" + ", ".join(f"{v:.3f}" for v in p[:3]) + " m, " + ", ".join(f"{v:.1f}" for v in p[3:]) + " deg]"
-    typer.echo(f"adapter '{cfg.adapter}' moves the robot: {cfg.controller} controller, task '{task.name}', "
-               f"perturbation '{cfg.perturbation.name}'", err=True)
+
+    def pose(p: Sequence[float]) -> str:
+        return "[" + ", ".join(f"{v:.3f}" for v in p[:3]) + " m, " + ", ".join(f"{v:.1f}" for v in p[3:]) + " deg]"
+
+    typer.echo(
+        f"adapter '{cfg.adapter}' moves the robot: {cfg.controller} controller, task '{task.name}', "
+        f"perturbation '{cfg.perturbation.name}'",
+        err=True,
+    )
     typer.echo(f"  initial platform pose  {pose(task.initial_platform_pose)}", err=True)
     typer.echo(f"  goal platform pose     {pose(task.goal_platform_pose)}", err=True)
-    typer.echo(f"  cable speed limit      {min(limits):g} m/s; timeout {task.stop.timeout_s:g} s; "
-               "Ctrl-C stops safely", err=True)
+    typer.echo(
+        f"  cable speed limit      {min(limits):g} m/s; timeout {task.stop.timeout_s:g} s; Ctrl-C stops safely",
+        err=True,
+    )
     if not typer.confirm("Start the motion?", default=False, err=True):
         typer.echo("not started: nothing moved, nothing written", err=True)
         raise typer.Exit(1)
@@ -175,8 +206,9 @@ def _check_workspace(cfg: Any, yes: bool) -> None:
     for w in warnings:
         typer.echo(f"cdprctl: warning: {w}", err=True)
     if warnings and not yes and getattr(cfg.adapter_config(), "needs_confirmation", False):
-        raise InputError("start or goal pose outside the FC workspace on real hardware; pass --yes to run anyway",
-                         field="--yes")
+        raise InputError(
+            "start or goal pose outside the FC workspace on real hardware; pass --yes to run anyway", field="--yes"
+        )
 
 
 def _summary(m: dict[str, Any], out_dir: Path, log_path: Path) -> None:
@@ -184,12 +216,18 @@ def _summary(m: dict[str, Any], out_dir: Path, log_path: Path) -> None:
     color = typer.colors.GREEN if status == "converged" else typer.colors.RED
     img, cam = m.get("image_deviation_px", {}), m.get("camera_deviation_m", {})
     typer.echo(f"run              {out_dir}")
-    typer.echo(f"                 {m.get('controller')} controller, perturbation {m.get('perturbation')}, "
-               f"seed {m.get('seed')}, adapter {m.get('adapter')}")
+    typer.echo(
+        f"                 {m.get('controller')} controller, perturbation {m.get('perturbation')}, "
+        f"seed {m.get('seed')}, adapter {m.get('adapter')}"
+    )
     typer.echo("status           " + typer.style(status, fg=color, bold=True) + f" ({m.get('stop_reason')})")
     typer.echo(f"iterations       {m.get('iterations')} in {fmt_number(m.get('duration_s'), '.2f')} s")
-    typer.echo(f"image deviation  max {fmt_number(img.get('max'), '.3g')} px   mean {fmt_number(img.get('mean'), '.3g')} px"
-               f"   ({m.get('metric_source')})")
-    typer.echo(f"camera deviation max {fmt_number(cam.get('max'), '.3g')} m   mean {fmt_number(cam.get('mean'), '.3g')} m")
+    typer.echo(
+        f"image deviation  max {fmt_number(img.get('max'), '.3g')} px   mean {fmt_number(img.get('mean'), '.3g')} px"
+        f"   ({m.get('metric_source')})"
+    )
+    typer.echo(
+        f"camera deviation max {fmt_number(cam.get('max'), '.3g')} m   mean {fmt_number(cam.get('mean'), '.3g')} m"
+    )
     typer.echo(f"log              {log_path}")
     typer.echo(f"metrics          {out_dir / 'metrics.json'}")

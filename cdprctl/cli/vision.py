@@ -19,12 +19,27 @@ DETECTOR_NAMES = "aruco-none|aruco-subpix|aruco-contour|aruco-apriltag|pupil"
 
 RenderOpt = Annotated[
     bool,
-    typer.Option("--render", help="Simulation: render the tag from the true pose and run the real detector "
-                                  "in the loop (sets the sim adapter's render.enabled)."),
+    typer.Option(
+        "--render",
+        help="Simulation: render the tag from the true pose and run the real detector "
+        "in the loop (sets the sim adapter's render.enabled).",
+    ),
 ]
 
-CSV_COLUMNS = ["frame", "tag_id", "center_u", "center_v", "x", "y", "z", "qx", "qy", "qz", "qw",
-               "reprojection_error_px"]
+CSV_COLUMNS = [
+    "frame",
+    "tag_id",
+    "center_u",
+    "center_v",
+    "x",
+    "y",
+    "z",
+    "qx",
+    "qy",
+    "qz",
+    "qw",
+    "reprojection_error_px",
+]
 
 
 def apply_render(cfg: Any, render: bool) -> Any:
@@ -35,13 +50,15 @@ def apply_render(cfg: Any, render: bool) -> Any:
 
     sim = cfg.adapter_config()
     if getattr(sim, "kind", None) != "sim":
-        raise InputError(f"--render needs a simulated backend (adapter '{cfg.adapter}' is not kind sim)",
-                         field="--render")
+        raise InputError(
+            f"--render needs a simulated backend (adapter '{cfg.adapter}' is not kind sim)", field="--render"
+        )
     return cfg.with_adapter_settings(cfg.adapter, {"render": {**sim.render.model_dump(mode="json"), "enabled": True}})
 
 
-def _iter_frames(source: str, fourcc: str | None, size: tuple[int, int] | None,
-                 fps: float | None) -> Iterator[tuple[int, Any]]:
+def _iter_frames(
+    source: str, fourcc: str | None, size: tuple[int, int] | None, fps: float | None
+) -> Iterator[tuple[int, Any]]:
     """(frame number, image) of an image folder (sorted files), a video file or a camera."""
     import cv2
 
@@ -60,14 +77,16 @@ def _iter_frames(source: str, fourcc: str | None, size: tuple[int, int] | None,
             if img is None:
                 raise InputError("not an image file OpenCV can read", file=f)
             if size is not None and (img.shape[1], img.shape[0]) != size:
-                raise InputError(f"image is {img.shape[1]}x{img.shape[0]}, not the {size[0]}x{size[1]} of --size",
-                                 file=f)
+                raise InputError(
+                    f"image is {img.shape[1]}x{img.shape[0]}, not the {size[0]}x{size[1]} of --size", file=f
+                )
             yield k, img
         return
     from cdprctl_adapters.v4l.camera import fourcc_str, open_capture
 
-    cap, device = open_capture(source, fourcc=fourcc, width=size[0] if size else None,
-                               height=size[1] if size else None, fps=fps)
+    cap, device = open_capture(
+        source, fourcc=fourcc, width=size[0] if size else None, height=size[1] if size else None, fps=fps
+    )
     if not device:  # a file: its format is what it is; a request it does not meet is reported, not ignored
         problems = []
         got_fourcc = fourcc_str(cap.get(cv2.CAP_PROP_FOURCC))
@@ -101,16 +120,64 @@ def _chain(first: Any, rest: Iterator[Any]) -> Iterator[Any]:
 
 
 def detect(
-    source: Annotated[str, typer.Argument(metavar="SOURCE", help="Camera (/dev/videoN, /dev/v4l/by-id/…, index), video file or image folder.")],
-    intrinsics: Annotated[str | None, typer.Option("--intrinsics", metavar="FX,FY,CX,CY", help="Pinhole intrinsics (px). Default: the robot profile's (with its distortion).")] = None,
-    tag_size: Annotated[float | None, typer.Option("--tag-size", metavar="M", help="Black-square side (m). Default: the robot profile's.")] = None,
-    tag_id: Annotated[int | None, typer.Option("--tag-id", metavar="N", help="Only this tag id. Default: every tag.")] = None,
-    detector: Annotated[str, typer.Option("--detector", metavar=DETECTOR_NAMES, help="Tag detector (docs/vision.md compares them).")] = "pupil",
-    out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.csv", help="Write the CSV here instead of standard output.")] = None,
-    frames: Annotated[int | None, typer.Option("--frames", "-n", metavar="N", min=1, help="Stop after N frames (a camera runs until Ctrl-C otherwise).")] = None,
-    size: Annotated[str | None, typer.Option("--size", metavar="WxH", help="Frame size to request from a camera; checked against a video file's or every image of a folder.")] = None,
-    fourcc: Annotated[str | None, typer.Option("--fourcc", metavar="CODE", help="Pixel format to request from a camera, e.g. MJPG; checked against a video file's codec.")] = None,
-    fps: Annotated[float | None, typer.Option("--fps", metavar="HZ", help="Frame rate to request from a camera; checked against a video file's; the frame times of an image folder (30 Hz without it).")] = None,
+    source: Annotated[
+        str,
+        typer.Argument(
+            metavar="SOURCE", help="Camera (/dev/videoN, /dev/v4l/by-id/…, index), video file or image folder."
+        ),
+    ],
+    intrinsics: Annotated[
+        str | None,
+        typer.Option(
+            "--intrinsics",
+            metavar="FX,FY,CX,CY",
+            help="Pinhole intrinsics (px). Default: the robot profile's (with its distortion).",
+        ),
+    ] = None,
+    tag_size: Annotated[
+        float | None,
+        typer.Option("--tag-size", metavar="M", help="Black-square side (m). Default: the robot profile's."),
+    ] = None,
+    tag_id: Annotated[
+        int | None, typer.Option("--tag-id", metavar="N", help="Only this tag id. Default: every tag.")
+    ] = None,
+    detector: Annotated[
+        str, typer.Option("--detector", metavar=DETECTOR_NAMES, help="Tag detector (docs/vision.md compares them).")
+    ] = "pupil",
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", metavar="FILE.csv", help="Write the CSV here instead of standard output."),
+    ] = None,
+    frames: Annotated[
+        int | None,
+        typer.Option(
+            "--frames", "-n", metavar="N", min=1, help="Stop after N frames (a camera runs until Ctrl-C otherwise)."
+        ),
+    ] = None,
+    size: Annotated[
+        str | None,
+        typer.Option(
+            "--size",
+            metavar="WxH",
+            help="Frame size to request from a camera; checked against a video file's or every image of a folder.",
+        ),
+    ] = None,
+    fourcc: Annotated[
+        str | None,
+        typer.Option(
+            "--fourcc",
+            metavar="CODE",
+            help="Pixel format to request from a camera, e.g. MJPG; checked against a video file's codec.",
+        ),
+    ] = None,
+    fps: Annotated[
+        float | None,
+        typer.Option(
+            "--fps",
+            metavar="HZ",
+            help="Frame rate to request from a camera; checked against a video file's; the frame times of an image folder (30 Hz without it).",
+        ),
+    ] = None,
     robot: RobotOpt = None,
 ) -> None:
     """Detect AprilTags (36h11) and their poses, one CSV row per tag and frame.
@@ -167,17 +234,27 @@ def detect(
         writer.writerow(CSV_COLUMNS)
         for n, img in _chain(first, frames_it):
             if not warned and (img.shape[1], img.shape[0]) != (k.width_px, k.height_px):
-                sys.stderr.write(f"cdprctl: warning: frames are {img.shape[1]}x{img.shape[0]}, the profile's "
-                                 f"intrinsics are for {k.width_px}x{k.height_px}: give --intrinsics\n")
+                sys.stderr.write(
+                    f"cdprctl: warning: frames are {img.shape[1]}x{img.shape[0]}, the profile's "
+                    f"intrinsics are for {k.width_px}x{k.height_px}: give --intrinsics\n"
+                )
                 warned = True
             n_frames += 1
             # frames are a sequence at `fps` (default 30 Hz): consecutive ones resolve IPPE's ambiguity together
             for o in est.observe_all(img, n / (fps or 30.0)):
                 m = o.measurement
                 q = quaternion_xyzw(m.cTo[:3, :3])
-                writer.writerow([n, m.tag_id, f"{m.center_px[0]:.4f}", f"{m.center_px[1]:.4f}",
-                                 *(f"{v:.6f}" for v in m.cTo[:3, 3]), *(f"{v:.8f}" for v in q),
-                                 f"{o.reprojection_error_px:.4f}"])
+                writer.writerow(
+                    [
+                        n,
+                        m.tag_id,
+                        f"{m.center_px[0]:.4f}",
+                        f"{m.center_px[1]:.4f}",
+                        *(f"{v:.6f}" for v in m.cTo[:3, 3]),
+                        *(f"{v:.8f}" for v in q),
+                        f"{o.reprojection_error_px:.4f}",
+                    ]
+                )
                 n_rows += 1
             if frames is not None and n_frames >= frames:
                 break
@@ -189,8 +266,21 @@ def detect(
 
 def calibrate(
     images: Annotated[list[str], typer.Argument(metavar="IMAGE", help="Image files or folders of images.")],
-    board: Annotated[str, typer.Option("--board", "-b", metavar="SPEC", help="chessboard:COLSxROWS:SQUARE (inner corners, m) or charuco:COLSxROWS:SQUARE:MARKER[:DICT] (squares, m).")],
-    out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.yaml", help="Write the camera profile section (camera.intrinsics) here.")] = None,
+    board: Annotated[
+        str,
+        typer.Option(
+            "--board",
+            "-b",
+            metavar="SPEC",
+            help="chessboard:COLSxROWS:SQUARE (inner corners, m) or charuco:COLSxROWS:SQUARE:MARKER[:DICT] (squares, m).",
+        ),
+    ],
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out", "-o", metavar="FILE.yaml", help="Write the camera profile section (camera.intrinsics) here."
+        ),
+    ] = None,
 ) -> None:
     """Calibrate a camera: intrinsics and distortion from board images, RMS reprojection error reported.
 
@@ -214,14 +304,17 @@ def calibrate(
         cal = run_calibration(images, b)
     except ValueError as exc:
         raise InputError(str(exc)) from None
-    text = (f"# cdprctl calibrate: {len(cal.used)} images, board {board}, "
-            f"RMS reprojection error {cal.rms_px:.4f} px\n" + yaml.safe_dump(cal.profile_section(), sort_keys=False))
+    text = (
+        f"# cdprctl calibrate: {len(cal.used)} images, board {board}, "
+        f"RMS reprojection error {cal.rms_px:.4f} px\n" + yaml.safe_dump(cal.profile_section(), sort_keys=False)
+    )
     if out is not None:
         out.write_text(text, encoding="utf-8")
     else:
         typer.echo(text, nl=False)
     i = cal.profile_section()["camera"]["intrinsics"]
-    sys.stderr.write(f"cdprctl: board found in {len(cal.used)} of {len(cal.used) + len(cal.rejected)} images; "
-                     f"RMS reprojection error {cal.rms_px:.4f} px (worst view {max(cal.per_view_px):.4f} px); "
-                     f"fx {i['fx']:.2f} fy {i['fy']:.2f} cx {i['cx']:.2f} cy {i['cy']:.2f}"
-                     + (f" -> {out}" if out else "") + "\n")
+    sys.stderr.write(
+        f"cdprctl: board found in {len(cal.used)} of {len(cal.used) + len(cal.rejected)} images; "
+        f"RMS reprojection error {cal.rms_px:.4f} px (worst view {max(cal.per_view_px):.4f} px); "
+        f"fx {i['fx']:.2f} fy {i['fy']:.2f} cx {i['cx']:.2f} cy {i['cy']:.2f}" + (f" -> {out}" if out else "") + "\n"
+    )

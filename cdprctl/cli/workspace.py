@@ -10,7 +10,7 @@ import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Optional
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -24,31 +24,44 @@ if TYPE_CHECKING:  # typing only: the command imports the workspace maths when i
 workspace_cli = typer_factory(help="Workspaces of paper §V: static feasible (SFW), control stability (CSW), FC = both.")
 
 BoundsOpt = Annotated[
-    Optional[str],
-    typer.Option("--bounds", "-b", metavar="none|fig5b|fig5c|FILE",
-                 help="Perturbation bounds profile (and its orientation set and sampling). Default: none."),
+    str | None,
+    typer.Option(
+        "--bounds",
+        "-b",
+        metavar="none|fig5b|fig5c|FILE",
+        help="Perturbation bounds profile (and its orientation set and sampling). Default: none.",
+    ),
 ]
 SamplesOpt = Annotated[
-    Optional[int],
-    typer.Option("--samples", metavar="N", min=1, help="Perturbation directions to sample (default: the bounds profile's)."),
+    int | None,
+    typer.Option(
+        "--samples", metavar="N", min=1, help="Perturbation directions to sample (default: the bounds profile's)."
+    ),
 ]
 MaxChecksOpt = Annotated[
     int,
-    typer.Option("--max-checks", metavar="N", min=1,
-                 help="Refuse more pose x perturbation checks than this (memory and time grow with it)."),
+    typer.Option(
+        "--max-checks",
+        metavar="N",
+        min=1,
+        help="Refuse more pose x perturbation checks than this (memory and time grow with it).",
+    ),
 ]
 #: Default of --max-checks: about an hour of checks on 2 cores, a few GB at most.
 MAX_CHECKS = 10**9
 #: Largest coordinate (m) and angle (deg) accepted on the command line.
 MAX_ANGLE_DEG = 1e4
 TensionOpt = Annotated[
-    Optional[str],
-    typer.Option("--tension", metavar="MIN:MAX", help="Cable tension bounds in N (default: the bounds, else the robot profile)."),
+    str | None,
+    typer.Option(
+        "--tension", metavar="MIN:MAX", help="Cable tension bounds in N (default: the bounds, else the robot profile)."
+    ),
 ]
 
 
-def _setup(robot: str | None, task: str | None, bounds: str | None,
-           tension: str | None) -> tuple[BoundsProfile, RobotModel]:
+def _setup(
+    robot: str | None, task: str | None, bounds: str | None, tension: str | None
+) -> tuple[BoundsProfile, RobotModel]:
     from pydantic import ValidationError
 
     from .. import workspace
@@ -76,26 +89,42 @@ def _setup(robot: str | None, task: str | None, bounds: str | None,
 
 @workspace_cli.command("map")
 def map_(
-    kind: Annotated[str, typer.Option("--kind", "-k", metavar="sfw|csw|fc",
-                                      help="Which map; fc computes all three.")] = "fc",
+    kind: Annotated[
+        str, typer.Option("--kind", "-k", metavar="sfw|csw|fc", help="Which map; fc computes all three.")
+    ] = "fc",
     bounds: BoundsOpt = None,
-    grid: Annotated[Optional[str], typer.Option("--grid", "-g", metavar="x0:x1:n,y0:y1:n,z0:z1:n",
-                                                help="Positions (m), ends included. Default: -0.45:0.45:10,-0.45:0.45:10,0.05:1.05:11.")] = None,
-    orientations: Annotated[Optional[str], typer.Option(
-        "--orientations", metavar="const|DEG[:AXES[:LEVELS]]",
-        help="Orientation set every position must pass: constant, or rotations up to DEG about AXES "
-             "Fibonacci axes at LEVELS angles (default: the bounds profile's).")] = None,
+    grid: Annotated[
+        str | None,
+        typer.Option(
+            "--grid",
+            "-g",
+            metavar="x0:x1:n,y0:y1:n,z0:z1:n",
+            help="Positions (m), ends included. Default: -0.45:0.45:10,-0.45:0.45:10,0.05:1.05:11.",
+        ),
+    ] = None,
+    orientations: Annotated[
+        str | None,
+        typer.Option(
+            "--orientations",
+            metavar="const|DEG[:AXES[:LEVELS]]",
+            help="Orientation set every position must pass: constant, or rotations up to DEG about AXES "
+            "Fibonacci axes at LEVELS angles (default: the bounds profile's).",
+        ),
+    ] = None,
     samples: SamplesOpt = None,
     tension: TensionOpt = None,
     robot: RobotOpt = None,
     task: TaskOpt = None,
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="DIR",
-                                                help="Folder to write (default: runs/workspace-KIND-BOUNDS).")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", metavar="DIR", help="Folder to write (default: runs/workspace-KIND-BOUNDS)."),
+    ] = None,
     force: Annotated[bool, typer.Option("--force", "-f", help="Replace an earlier map in DIR.")] = False,
     max_checks: MaxChecksOpt = MAX_CHECKS,
     scheduler: SchedulerOpt = None,
-    refine: Annotated[bool, typer.Option("--refine/--no-refine",
-                                         help="Refine each pose's worst sample to a local worst case.")] = True,
+    refine: Annotated[
+        bool, typer.Option("--refine/--no-refine", help="Refine each pose's worst sample to a local worst case.")
+    ] = True,
 ) -> None:
     """Map a workspace over a grid; write points.csv, summary.json, workspace.ply and figures to DIR."""
     from .. import workspace
@@ -111,9 +140,12 @@ def map_(
     n_poses = math.prod(g.shape) * len(workspace.orientation_set(o))
     if kind != "sfw":
         _check_samples(n_samples, max_checks)
-    _check_size(n_poses * (1 if kind == "sfw" else n_samples), max_checks,
-                f"{math.prod(g.shape)} positions x {len(workspace.orientation_set(o))} orientations"
-                + ("" if kind == "sfw" else f" x {n_samples} perturbation samples"))
+    _check_size(
+        n_poses * (1 if kind == "sfw" else n_samples),
+        max_checks,
+        f"{math.prod(g.shape)} positions x {len(workspace.orientation_set(o))} orientations"
+        + ("" if kind == "sfw" else f" x {n_samples} perturbation samples"),
+    )
     out = _map_folder(out, kind, b.name, force)
     client = evaluator = None
     bar: contextlib.AbstractContextManager[object] = contextlib.nullcontext()
@@ -137,14 +169,18 @@ def map_(
         figs = [out / p.name for p in workspace.write_figures(wm, tmp)]
         s = wm.summary()
         (tmp / "summary.json").write_text(json.dumps(s, indent=2) + "\n", encoding="utf-8")
-    typer.echo(f"workspace {kind}  bounds {b.name}  criterion {b.criterion}  {s['positions']} positions x "
-               f"{s['orientations']} orientations, {s['perturbation_samples']} perturbation samples"
-               + (", worst cases refined" if s["refined"] else ""))
+    typer.echo(
+        f"workspace {kind}  bounds {b.name}  criterion {b.criterion}  {s['positions']} positions x "
+        f"{s['orientations']} orientations, {s['perturbation_samples']} perturbation samples"
+        + (", worst cases refined" if s["refined"] else "")
+    )
     for name, w in s["workspaces"].items():
         vol = "n/a" if w["volume_m3"] is None else f"{w['volume_m3']:.4f} m^3"
         typer.echo(f"  {name:4s} {w['positions']:6d} positions  {100 * w['fraction']:5.1f} % of the grid  volume {vol}")
-    typer.echo(f"wrote {out / 'points.csv'}, {out / 'summary.json'}, {out / 'workspace.ply'} ({n_ply} points), "
-               + ", ".join(str(p) for p in figs))
+    typer.echo(
+        f"wrote {out / 'points.csv'}, {out / 'summary.json'}, {out / 'workspace.ply'} ({n_ply} points), "
+        + ", ".join(str(p) for p in figs)
+    )
 
 
 class _PoseProgress:
@@ -152,11 +188,26 @@ class _PoseProgress:
 
     def __init__(self, total: int):
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
-        self._bar = Progress(TextColumn("workspace map"), BarColumn(), MofNCompleteColumn(), TextColumn("poses"),
-                             TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                             console=Console(stderr=True), transient=True)
+        self._bar = Progress(
+            TextColumn("workspace map"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("poses"),
+            TimeElapsedColumn(),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
+            console=Console(stderr=True),
+            transient=True,
+        )
         self._task = self._bar.add_task("map", total=total)
 
     def __enter__(self) -> _PoseProgress:
@@ -173,7 +224,9 @@ class _PoseProgress:
 
 @workspace_cli.command("check")
 def check(
-    pose: Annotated[str, typer.Option("--pose", metavar="x,y,z,rx,ry,rz", help="Platform pose bTp (m, deg; R = Rx·Ry·Rz).")],
+    pose: Annotated[
+        str, typer.Option("--pose", metavar="x,y,z,rx,ry,rz", help="Platform pose bTp (m, deg; R = Rx·Ry·Rz).")
+    ],
     bounds: BoundsOpt = None,
     samples: SamplesOpt = None,
     tension: TensionOpt = None,
@@ -193,8 +246,11 @@ def check(
     if len(values) != 6 or not all(math.isfinite(v) for v in values):
         raise InputError(f"expected six finite numbers x,y,z,rx,ry,rz, got {pose!r}", field="--pose")
     if max(map(abs, values[:3])) > workspace.MAX_COORD_M or max(map(abs, values[3:])) > MAX_ANGLE_DEG:
-        raise InputError(f"out of range: positions within ±{workspace.MAX_COORD_M:g} m, angles within ±{MAX_ANGLE_DEG:g} deg, "
-                         f"got {pose!r}", field="--pose")
+        raise InputError(
+            f"out of range: positions within ±{workspace.MAX_COORD_M:g} m, angles within ±{MAX_ANGLE_DEG:g} deg, "
+            f"got {pose!r}",
+            field="--pose",
+        )
     b, model = _setup(robot, task, bounds, tension)
     _check_samples(samples or b.samples, max_checks)
     r = workspace.check_pose(model, values, b, samples)
@@ -203,10 +259,14 @@ def check(
         return
     yes = {True: "yes", False: "NO"}
     typer.echo(f"pose {values}  bounds {b.name}  criterion {b.criterion}")
-    typer.echo(f"  SFW {yes[r['sfw']]:3s}  tension slack {r['tension_slack_n']:.4g} N "
-               f"(bounds {model.tension_min:g}-{model.tension_max:g} N)")
-    typer.echo(f"  CSW {yes[r['csw']]:3s}  stability margin {r['stability_margin']:.4g} (refined worst case; "
-               f"{r['sampled_stability_margin']:.4g} over {r['perturbation_samples']} perturbation samples)")
+    typer.echo(
+        f"  SFW {yes[r['sfw']]:3s}  tension slack {r['tension_slack_n']:.4g} N "
+        f"(bounds {model.tension_min:g}-{model.tension_max:g} N)"
+    )
+    typer.echo(
+        f"  CSW {yes[r['csw']]:3s}  stability margin {r['stability_margin']:.4g} (refined worst case; "
+        f"{r['sampled_stability_margin']:.4g} over {r['perturbation_samples']} perturbation samples)"
+    )
     typer.echo(f"  FC  {yes[r['fc']]}")
 
 
@@ -220,8 +280,10 @@ def _check_size(checks: int, limit: int, what: str) -> None:
     from ..errors import InputError
 
     if checks > limit:
-        raise InputError(f"{what} = {checks:.3g} checks, more than the limit {limit:.3g}; "
-                         "raise it with --max-checks N", field="--max-checks")
+        raise InputError(
+            f"{what} = {checks:.3g} checks, more than the limit {limit:.3g}; raise it with --max-checks N",
+            field="--max-checks",
+        )
 
 
 def _map_folder(out: Path | None, kind: str, bounds: str, force: bool) -> Path:
@@ -239,8 +301,9 @@ def _map_folder(out: Path | None, kind: str, bounds: str, force: bool) -> Path:
         raise InputError("exists and is not a folder", file=out, field="--out")
     if out.is_dir() and any(out.iterdir()):
         if not force:
-            raise InputError("folder is not empty (holds an earlier map?); use --force to replace it",
-                             file=out, field="--out")
+            raise InputError(
+                "folder is not empty (holds an earlier map?); use --force to replace it", file=out, field="--out"
+            )
         if not (out / "summary.json").is_file() or any(p.is_dir() for p in out.iterdir()):
             raise InputError("not a workspace map folder; --force replaces only a map", file=out, field="--out")
     return out
@@ -283,7 +346,9 @@ class _staging:
                 return
             except OSError as err:
                 self._clean()
-                raise InputError(f"cannot write the map ({err.strerror or err})", file=self.out, field="--out") from None
+                raise InputError(
+                    f"cannot write the map ({err.strerror or err})", file=self.out, field="--out"
+                ) from None
         self._clean()
         if isinstance(exc, OSError):
             raise InputError(f"cannot write the map ({exc.strerror or exc})", file=self.out, field="--out") from None

@@ -12,6 +12,7 @@ from scipy.linalg import lapack
 
 _ONES3 = np.ones(3)
 
+
 class CableGeometry:
     """Exit and anchor points of a CDPR, with the per-step kinematics evaluated at a pose.
 
@@ -32,12 +33,12 @@ class CableGeometry:
         K = np.zeros((17, 7 * m))
         for j in range(12):
             w = a_h @ np.eye(12)[j].reshape(3, 4).T  # w_i for a unit entry of pTb[:3]
-            K[j, :6 * m] = np.hstack([-w, -np.cross(self.b, w)]).ravel()
-            K[j, 6 * m:] = -2.0 * self.b[:, j // 4] * a_h[:, j % 4]
-        K[12, :6 * m] = np.hstack([self.b, np.zeros((m, 3))]).ravel()
-        K[12, 6 * m:] = (self.a * self.a).sum(axis=1) + (self.b * self.b).sum(axis=1)
-        K[13:16, 6 * m:] = -2.0 * self.a.T
-        K[16, 6 * m:] = 1.0
+            K[j, : 6 * m] = np.hstack([-w, -np.cross(self.b, w)]).ravel()
+            K[j, 6 * m :] = -2.0 * self.b[:, j // 4] * a_h[:, j % 4]
+        K[12, : 6 * m] = np.hstack([self.b, np.zeros((m, 3))]).ravel()
+        K[12, 6 * m :] = (self.a * self.a).sum(axis=1) + (self.b * self.b).sum(axis=1)
+        K[13:16, 6 * m :] = -2.0 * self.a.T
+        K[16, 6 * m :] = 1.0
         self._K = K
 
     def vectors(self, bTp: np.ndarray) -> np.ndarray:
@@ -56,12 +57,27 @@ class CableGeometry:
         """``(A, l)`` at one pose, from one matrix product (see the constructor)."""
         (r00, r01, r02, x), (r10, r11, r12, y), (r20, r21, r22, z), _ = bTp.tolist()
         m6 = 6 * self.m
-        out = np.array([
-            r00, r10, r20, -(r00 * x + r10 * y + r20 * z),
-            r01, r11, r21, -(r01 * x + r11 * y + r21 * z),
-            r02, r12, r22, -(r02 * x + r12 * y + r22 * z),
-            1.0, x, y, z, x * x + y * y + z * z,
-        ]).dot(self._K)  # .dot: half the call cost of @ on arrays this small
+        out = np.array(
+            [
+                r00,
+                r10,
+                r20,
+                -(r00 * x + r10 * y + r20 * z),
+                r01,
+                r11,
+                r21,
+                -(r01 * x + r11 * y + r21 * z),
+                r02,
+                r12,
+                r22,
+                -(r02 * x + r12 * y + r22 * z),
+                1.0,
+                x,
+                y,
+                z,
+                x * x + y * y + z * z,
+            ]
+        ).dot(self._K)  # .dot: half the call cost of @ on arrays this small
         lengths = np.sqrt(out[m6:])
         rows = out[:m6].reshape(self.m, 6)
         rows /= lengths[:, None]

@@ -63,8 +63,9 @@ def theta_u(R: np.ndarray) -> np.ndarray:
     return np.array(theta_u_of(r00, r01, r02, r10, r11, r12, r20, r21, r22))
 
 
-def theta_u_of(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float,
-               r20: float, r21: float, r22: float) -> tuple[float, float, float]:
+def theta_u_of(
+    r00: float, r01: float, r02: float, r10: float, r11: float, r12: float, r20: float, r21: float, r22: float
+) -> tuple[float, float, float]:
     """:func:`theta_u` of the rotation with these entries (row by row), as three floats."""
     cos_t = max(-1.0, min(1.0, 0.5 * (r00 + r11 + r22 - 1.0)))
     theta = math.acos(cos_t)
@@ -129,16 +130,42 @@ def inverse(T: np.ndarray) -> np.ndarray:
     return inverse_of(r00, r01, r02, x, r10, r11, r12, y, r20, r21, r22, z)
 
 
-def inverse_of(r00: float, r01: float, r02: float, x: float, r10: float, r11: float, r12: float, y: float,
-               r20: float, r21: float, r22: float, z: float) -> np.ndarray:
+def inverse_of(
+    r00: float,
+    r01: float,
+    r02: float,
+    x: float,
+    r10: float,
+    r11: float,
+    r12: float,
+    y: float,
+    r20: float,
+    r21: float,
+    r22: float,
+    z: float,
+) -> np.ndarray:
     """:func:`inverse` of the rigid transform with these first three rows."""
     # a flat list and a reshape build the array faster than nested lists
-    return np.array([
-        r00, r10, r20, -(r00 * x + r10 * y + r20 * z),
-        r01, r11, r21, -(r01 * x + r11 * y + r21 * z),
-        r02, r12, r22, -(r02 * x + r12 * y + r22 * z),
-        0.0, 0.0, 0.0, 1.0,
-    ]).reshape(4, 4)
+    return np.array(
+        [
+            r00,
+            r10,
+            r20,
+            -(r00 * x + r10 * y + r20 * z),
+            r01,
+            r11,
+            r21,
+            -(r01 * x + r11 * y + r21 * z),
+            r02,
+            r12,
+            r22,
+            -(r02 * x + r12 * y + r22 * z),
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        ]
+    ).reshape(4, 4)
 
 
 def exp_map(twist: np.ndarray, dt: float) -> np.ndarray:
@@ -161,12 +188,26 @@ def exp_map(twist: np.ndarray, dt: float) -> np.ndarray:
     xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
     px, py, pz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx
     qx, qy, qz = y * pz - z * py, z * px - x * pz, x * py - y * px
-    return np.array([
-        1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y, vx + b * px + c * qx,
-        b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x, vy + b * py + c * qy,
-        b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy), vz + b * pz + c * qz,
-        0.0, 0.0, 0.0, 1.0,
-    ]).reshape(4, 4)
+    return np.array(
+        [
+            1.0 - b * (yy + zz),
+            b * xy - a * z,
+            b * xz + a * y,
+            vx + b * px + c * qx,
+            b * xy + a * z,
+            1.0 - b * (xx + zz),
+            b * yz - a * x,
+            vy + b * py + c * qy,
+            b * xz - a * y,
+            b * yz + a * x,
+            1.0 - b * (xx + yy),
+            vz + b * pz + c * qz,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        ]
+    ).reshape(4, 4)
 
 
 def twist_transform(aTb: np.ndarray) -> np.ndarray:

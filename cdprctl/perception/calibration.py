@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -32,8 +33,10 @@ class Board:
 
     def object_points(self) -> np.ndarray:
         """Chessboard inner corners in the board frame (row by row), z = 0."""
-        return np.array([[i * self.square_m, j * self.square_m, 0.0] for j in range(self.rows) for i in range(self.cols)],
-                        np.float32)
+        return np.array(
+            [[i * self.square_m, j * self.square_m, 0.0] for j in range(self.rows) for i in range(self.cols)],
+            np.float32,
+        )
 
     def charuco(self) -> cv2.aruco.CharucoBoard:
         """The OpenCV ChArUco board."""
@@ -91,11 +94,19 @@ class Calibration:
 
     def profile_section(self) -> dict[str, Any]:
         """The ``camera.intrinsics`` section of a robot profile."""
-        return {"camera": {"intrinsics": {
-            "width_px": self.width, "height_px": self.height,
-            "fx": float(self.K[0, 0]), "fy": float(self.K[1, 1]), "cx": float(self.K[0, 2]), "cy": float(self.K[1, 2]),
-            "distortion": [float(v) for v in self.dist.ravel()[:5]],
-        }}}
+        return {
+            "camera": {
+                "intrinsics": {
+                    "width_px": self.width,
+                    "height_px": self.height,
+                    "fx": float(self.K[0, 0]),
+                    "fy": float(self.K[1, 1]),
+                    "cx": float(self.K[0, 2]),
+                    "cy": float(self.K[1, 2]),
+                    "distortion": [float(v) for v in self.dist.ravel()[:5]],
+                }
+            }
+        }
 
 
 def expand_images(paths: Sequence[str | Path]) -> list[Path]:
@@ -112,12 +123,14 @@ def expand_images(paths: Sequence[str | Path]) -> list[Path]:
 def find_points(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray] | None:
     """Board points seen in one image: (object points n×3, image points n×2), or None."""
     if board.kind == "chessboard":
-        ok, corners = cv2.findChessboardCorners(gray, (board.cols, board.rows),
-                                                flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        ok, corners = cv2.findChessboardCorners(
+            gray, (board.cols, board.rows), flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+        )
         if not ok:
             return None
-        corners = cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1),
-                                   (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4))
+        corners = cv2.cornerSubPix(
+            gray, corners, (5, 5), (-1, -1), (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+        )
         return board.object_points(), corners.reshape(-1, 2)
     detector = cv2.aruco.CharucoDetector(board.charuco())
     ch_corners, ch_ids, _, _ = detector.detectBoard(gray)

@@ -67,9 +67,22 @@ class TagRenderer:
     outside it; ``supersample`` the number of sub-pixels per pixel and axis.
     """
 
-    def __init__(self, *, fx: float, fy: float, cx: float, cy: float, width: int, height: int,
-                 tag_id: int = 0, size_m: float = 0.04, quiet_cells: float = 2.0, background: int = 128,
-                 supersample: int = 4, cell_px: int = 16):
+    def __init__(
+        self,
+        *,
+        fx: float,
+        fy: float,
+        cx: float,
+        cy: float,
+        width: int,
+        height: int,
+        tag_id: int = 0,
+        size_m: float = 0.04,
+        quiet_cells: float = 2.0,
+        background: int = 128,
+        supersample: int = 4,
+        cell_px: int = 16,
+    ):
         if not 0 <= tag_id < 587:
             raise ValueError(f"tag36h11 has ids 0..586, not {tag_id}")
         self.K = camera_matrix(fx, fy, cx, cy)
@@ -85,11 +98,13 @@ class TagRenderer:
         # canvas pixel (i, j) centre ↔ tag-frame point; the black square's outer edges are at
         # canvas coordinates q - 0.5 and q + n - 0.5
         m_per_px = self.size_m / n
-        self._canvas_to_tag = np.array([
-            [m_per_px, 0.0, (0.5 - q) * m_per_px - 0.5 * self.size_m],
-            [0.0, -m_per_px, 0.5 * self.size_m - (0.5 - q) * m_per_px],
-            [0.0, 0.0, 1.0],
-        ])
+        self._canvas_to_tag = np.array(
+            [
+                [m_per_px, 0.0, (0.5 - q) * m_per_px - 0.5 * self.size_m],
+                [0.0, -m_per_px, 0.5 * self.size_m - (0.5 - q) * m_per_px],
+                [0.0, 0.0, 1.0],
+            ]
+        )
         self._canvas_size = self.canvas.shape[1]
 
     def homography(self, cTo: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
@@ -98,8 +113,9 @@ class TagRenderer:
         P = np.column_stack([cTo[:3, 0], cTo[:3, 1], cTo[:3, 3]])
         return K @ P @ self._canvas_to_tag
 
-    def render(self, cTo: np.ndarray, *, blur_px: float = 0.0, noise: float = 0.0,
-               rng: np.random.Generator | None = None) -> Rendered:
+    def render(
+        self, cTo: np.ndarray, *, blur_px: float = 0.0, noise: float = 0.0, rng: np.random.Generator | None = None
+    ) -> Rendered:
         """The frame seen from ``cTo``: warped tag, then Gaussian blur (σ px) and noise (σ grey levels).
 
         Raises ValueError when a corner of the canvas is behind the camera.
@@ -120,8 +136,14 @@ class TagRenderer:
             s = self.ss
             # sub-pixel (a, b) of the ROI has centre (x0 + (a + 0.5)/s - 0.5, …) in image pixels
             S = np.array([[s, 0.0, s * (0.5 - x0) - 0.5], [0.0, s, s * (0.5 - y0) - 0.5], [0.0, 0.0, 1.0]])
-            roi = cv2.warpPerspective(self.canvas, S @ H, ((x1 - x0) * s, (y1 - y0) * s), flags=cv2.INTER_LINEAR,
-                                      borderMode=cv2.BORDER_CONSTANT, borderValue=self.background)
+            roi = cv2.warpPerspective(
+                self.canvas,
+                S @ H,
+                ((x1 - x0) * s, (y1 - y0) * s),
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=self.background,
+            )
             if s > 1:
                 roi = cv2.resize(roi, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
             img[y0:y1, x0:x1] = roi
@@ -136,8 +158,13 @@ class TagRenderer:
         return Rendered(img, cTo.copy(), corners, center)
 
 
-def look_at_pose(distance: float, tilt_deg: float = 0.0, azimuth_deg: float = 0.0, roll_deg: float = 0.0,
-                 offset_xy: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+def look_at_pose(
+    distance: float,
+    tilt_deg: float = 0.0,
+    azimuth_deg: float = 0.0,
+    roll_deg: float = 0.0,
+    offset_xy: tuple[float, float] = (0.0, 0.0),
+) -> np.ndarray:
     """A camera pose ``cTo`` at ``distance`` from the tag centre, the optical axis tilted by ``tilt_deg``
     from the tag normal toward ``azimuth_deg``, rotated ``roll_deg`` about the optical axis, and the tag
     centre shifted by ``offset_xy`` (m, camera frame) off the optical axis.
@@ -146,8 +173,10 @@ def look_at_pose(distance: float, tilt_deg: float = 0.0, azimuth_deg: float = 0.
 
     # camera looking straight down the tag normal, tag upright in the image: cRo = Rx(180°)
     cRo = np.diag([1.0, -1.0, -1.0])
-    tilt = Rotation.from_rotvec(math.radians(tilt_deg) * np.array([math.cos(math.radians(azimuth_deg)),
-                                                                   math.sin(math.radians(azimuth_deg)), 0.0]))
+    tilt = Rotation.from_rotvec(
+        math.radians(tilt_deg)
+        * np.array([math.cos(math.radians(azimuth_deg)), math.sin(math.radians(azimuth_deg)), 0.0])
+    )
     roll = Rotation.from_rotvec([0.0, 0.0, math.radians(roll_deg)])
     R = roll.as_matrix() @ tilt.as_matrix() @ cRo
     T = np.eye(4)
@@ -156,8 +185,17 @@ def look_at_pose(distance: float, tilt_deg: float = 0.0, azimuth_deg: float = 0.
     return T
 
 
-def render_chessboard(K: np.ndarray, cTb: np.ndarray, cols: int, rows: int, square_m: float, width: int,
-                      height: int, dist: np.ndarray | None = None, supersample: int = 3) -> tuple[np.ndarray, np.ndarray]:
+def render_chessboard(
+    K: np.ndarray,
+    cTb: np.ndarray,
+    cols: int,
+    rows: int,
+    square_m: float,
+    width: int,
+    height: int,
+    dist: np.ndarray | None = None,
+    supersample: int = 3,
+) -> tuple[np.ndarray, np.ndarray]:
     """A chessboard of ``cols × rows`` inner corners seen from ``cTb``: (image, true inner corners n×2).
 
     Board frame: origin at the first inner corner, x along a row, z out of
@@ -177,8 +215,9 @@ def render_chessboard(K: np.ndarray, cTb: np.ndarray, cols: int, rows: int, squa
     H = K @ np.column_stack([cTb[:3, 0], cTb[:3, 1], cTb[:3, 3]]) @ A
     s = supersample
     S = np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5], [0.0, 0.0, 1.0]])
-    big = cv2.warpPerspective(board, S @ H, (width * s, height * s), flags=cv2.INTER_LINEAR,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=180)
+    big = cv2.warpPerspective(
+        board, S @ H, (width * s, height * s), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=180
+    )
     img = cv2.resize(big, (width, height), interpolation=cv2.INTER_AREA)
     obj = np.array([[i * square_m, j * square_m, 0.0] for j in range(rows) for i in range(cols)])
     rvec, _ = cv2.Rodrigues(cTb[:3, :3])
@@ -188,9 +227,16 @@ def render_chessboard(K: np.ndarray, cTb: np.ndarray, cols: int, rows: int, squa
         # distorted pixel p_d shows the ideal pixel at undistort(p_d)
         u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
         pd = np.stack([u.ravel(), v.ravel()], 1).reshape(-1, 1, 2)
-        und = cv2.undistortPoints(pd, K, d, R=np.eye(3), P=K,
-                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6))
+        und = cv2.undistortPoints(
+            pd, K, d, R=np.eye(3), P=K, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6)
+        )
         mx, my = und.reshape(height, width, 2)[..., 0], und.reshape(height, width, 2)[..., 1]
-        img = cv2.remap(img, mx.astype(np.float32), my.astype(np.float32), cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=180)
+        img = cv2.remap(
+            img,
+            mx.astype(np.float32),
+            my.astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=180,
+        )
     return img, pts.reshape(-1, 2)

@@ -94,9 +94,13 @@ def _pupil_detector(module: Any, threads: int) -> Any:
     are created and destroyed repeatedly, so they are never destroyed.
     """
     if threads not in _PUPIL_CACHE:
-        _PUPIL_CACHE[threads] = module.Detector(families="tag36h11", nthreads=threads,
-                                                quad_decimate=APRILTAG_QUAD_DECIMATE, quad_sigma=PUPIL_QUAD_SIGMA,
-                                                refine_edges=1)
+        _PUPIL_CACHE[threads] = module.Detector(
+            families="tag36h11",
+            nthreads=threads,
+            quad_decimate=APRILTAG_QUAD_DECIMATE,
+            quad_sigma=PUPIL_QUAD_SIGMA,
+            refine_edges=1,
+        )
     return _PUPIL_CACHE[threads]
 
 
@@ -191,8 +195,9 @@ class TagPoseEstimator:
     _previous: dict[int, _Previous] = field(default_factory=dict, repr=False)
 
     @classmethod
-    def from_intrinsics(cls, intrinsics: Any, size_m: float, tag_id: int | None = None,
-                        detector: str | TagDetector = DEFAULT_DETECTOR) -> TagPoseEstimator:
+    def from_intrinsics(
+        cls, intrinsics: Any, size_m: float, tag_id: int | None = None, detector: str | TagDetector = DEFAULT_DETECTOR
+    ) -> TagPoseEstimator:
         """Build from a profile's ``camera.intrinsics`` (fx fy cx cy distortion)."""
         K = np.array([[intrinsics.fx, 0.0, intrinsics.cx], [0.0, intrinsics.fy, intrinsics.cy], [0.0, 0.0, 1.0]])
         det = detector if isinstance(detector, TagDetector) else TagDetector(detector)
@@ -229,8 +234,9 @@ class TagPoseEstimator:
     def pose(self, det: Detection, t: float = 0.0) -> Observation | None:
         """Pose of one detection; keeps it as the previous pose of its id."""
         img_pts = det.corners.reshape(4, 1, 2)
-        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(self._obj, img_pts, self.K, self.dist if self._has_dist else None,
-                                                    flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
+            self._obj, img_pts, self.K, self.dist if self._has_dist else None, flags=cv2.SOLVEPNP_IPPE_SQUARE
+        )
         if n == 0:
             return None
         sols = []

@@ -18,8 +18,15 @@ import numpy as np
 
 from .schemas import COMPRESSED_IMAGE_SCHEMA, IMAGE_ANNOTATIONS_SCHEMA
 
-__all__ = ["ANNOTATIONS_TOPIC", "COMPRESSED_IMAGE_SCHEMA", "FRAME_ID", "IMAGE_ANNOTATIONS_SCHEMA", "IMAGE_TOPIC",
-           "CameraImageLog", "encode_jpeg"]
+__all__ = [
+    "ANNOTATIONS_TOPIC",
+    "COMPRESSED_IMAGE_SCHEMA",
+    "FRAME_ID",
+    "IMAGE_ANNOTATIONS_SCHEMA",
+    "IMAGE_TOPIC",
+    "CameraImageLog",
+    "encode_jpeg",
+]
 
 IMAGE_TOPIC = "/camera/image"
 ANNOTATIONS_TOPIC = "/camera/annotations"
@@ -67,20 +74,50 @@ class CameraImageLog:
         self._next_t = t + 1.0 / self.rate_hz
         ns = self._epoch_ns + round(t * 1e9)
         stamp = {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-        self.log.write(IMAGE_TOPIC, t, {
-            "timestamp": stamp, "frame_id": FRAME_ID, "format": "jpeg",
-            "data": base64.b64encode(encode_jpeg(image, self.quality)).decode("ascii"),
-        })
+        self.log.write(
+            IMAGE_TOPIC,
+            t,
+            {
+                "timestamp": stamp,
+                "frame_id": FRAME_ID,
+                "format": "jpeg",
+                "data": base64.b64encode(encode_jpeg(image, self.quality)).decode("ascii"),
+            },
+        )
         points, texts = [], []
         for o in observations:
             c = o.corners_px
-            points.append({"timestamp": stamp, "type": _LINE_LOOP, "thickness": 2.0,
-                           "points": [{"x": float(x), "y": float(y)} for x, y in c],
-                           "outline_color": _GREEN, "outline_colors": [], "fill_color": _CLEAR})
+            points.append(
+                {
+                    "timestamp": stamp,
+                    "type": _LINE_LOOP,
+                    "thickness": 2.0,
+                    "points": [{"x": float(x), "y": float(y)} for x, y in c],
+                    "outline_color": _GREEN,
+                    "outline_colors": [],
+                    "fill_color": _CLEAR,
+                }
+            )
             u, v = (float(a) for a in o.measurement.center_px)
-            points.append({"timestamp": stamp, "type": _POINTS, "thickness": 6.0, "points": [{"x": u, "y": v}],
-                           "outline_color": _RED, "outline_colors": [], "fill_color": _RED})
-            texts.append({"timestamp": stamp, "position": {"x": u + 6.0, "y": v - 6.0},
-                          "text": f"id {o.measurement.tag_id}  reproj {o.reprojection_error_px:.2f} px",
-                          "font_size": 12.0, "text_color": _GREEN, "background_color": _CLEAR})
+            points.append(
+                {
+                    "timestamp": stamp,
+                    "type": _POINTS,
+                    "thickness": 6.0,
+                    "points": [{"x": u, "y": v}],
+                    "outline_color": _RED,
+                    "outline_colors": [],
+                    "fill_color": _RED,
+                }
+            )
+            texts.append(
+                {
+                    "timestamp": stamp,
+                    "position": {"x": u + 6.0, "y": v - 6.0},
+                    "text": f"id {o.measurement.tag_id}  reproj {o.reprojection_error_px:.2f} px",
+                    "font_size": 12.0,
+                    "text_color": _GREEN,
+                    "background_color": _CLEAR,
+                }
+            )
         self.log.write(ANNOTATIONS_TOPIC, t, {"circles": [], "points": points, "texts": texts})

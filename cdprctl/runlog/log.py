@@ -112,8 +112,13 @@ class RunLog:
             w = McapWriter(self._file, chunk_size=chunk_size, durable=durable)
             self._writer: McapWriter | None = w
             w.start(profile="", library=f"cdprctl {__version__}")
-            w.add_attachment(create_time=self.epoch_ns, log_time=self.epoch_ns, name=CONFIG_ATTACHMENT,
-                             media_type="application/yaml", data=config_yaml.encode("utf-8"))
+            w.add_attachment(
+                create_time=self.epoch_ns,
+                log_time=self.epoch_ns,
+                name=CONFIG_ATTACHMENT,
+                media_type="application/yaml",
+                data=config_yaml.encode("utf-8"),
+            )
             w.add_metadata(CONFIG_METADATA, {CONFIG_ATTACHMENT: config_yaml})
             if metadata is not None:
                 w.add_metadata(RUN_METADATA, dict(metadata))
@@ -124,16 +129,20 @@ class RunLog:
                 except OSError as exc:
                     raise write_error(self.path, exc) from None
             self._sinks.append(w)
-            self.control = self._add(ControlTopic("/cdpr/control", "cdprctl.Control", CONTROL_SCHEMA,
-                                                  epoch_ns=self.epoch_ns))
+            self.control = self._add(
+                ControlTopic("/cdpr/control", "cdprctl.Control", CONTROL_SCHEMA, epoch_ns=self.epoch_ns)
+            )
             self.truth = self._add(TruthTopic("/sim/truth", "cdprctl.Truth", TRUTH_SCHEMA, epoch_ns=self.epoch_ns))
-            self.estimate = self._add(EstimateTopic("/cdpr/estimate", "cdprctl.Estimate", ESTIMATE_SCHEMA,
-                                                    epoch_ns=self.epoch_ns))
-            self.winches = self._add(WinchesTopic("/cdpr/winches", "cdprctl.Winches", WINCHES_SCHEMA,
-                                                  epoch_ns=self.epoch_ns))
+            self.estimate = self._add(
+                EstimateTopic("/cdpr/estimate", "cdprctl.Estimate", ESTIMATE_SCHEMA, epoch_ns=self.epoch_ns)
+            )
+            self.winches = self._add(
+                WinchesTopic("/cdpr/winches", "cdprctl.Winches", WINCHES_SCHEMA, epoch_ns=self.epoch_ns)
+            )
             self.tag = self._add(TagTopic("/camera/tag", "cdprctl.TagMeasurement", TAG_SCHEMA, epoch_ns=self.epoch_ns))
-            self.transforms = self._add(TransformsTopic("/tf", "foxglove.FrameTransforms", FRAME_TRANSFORMS_SCHEMA,
-                                                        epoch_ns=self.epoch_ns))
+            self.transforms = self._add(
+                TransformsTopic("/tf", "foxglove.FrameTransforms", FRAME_TRANSFORMS_SCHEMA, epoch_ns=self.epoch_ns)
+            )
             self.log = self._add(LogTopic("/log", "foxglove.Log", LOG_SCHEMA, epoch_ns=self.epoch_ns))
         except BaseException:
             self._writer = None

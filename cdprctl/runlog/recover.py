@@ -50,10 +50,14 @@ def _check_output(out: Path, force: bool) -> None:
     except OSError as e:
         raise _write_error(e, out) from None
     if not stat.S_ISREG(st.st_mode):
-        kind = ("a symbolic link" if stat.S_ISLNK(st.st_mode) else "a folder" if stat.S_ISDIR(st.st_mode)
-                else "a special file")
-        raise InputError(f"exists and is {kind}, not a regular file; refusing to replace it", file=out,
-                         field="--out")
+        kind = (
+            "a symbolic link"
+            if stat.S_ISLNK(st.st_mode)
+            else "a folder"
+            if stat.S_ISDIR(st.st_mode)
+            else "a special file"
+        )
+        raise InputError(f"exists and is {kind}, not a regular file; refusing to replace it", file=out, field="--out")
     if not force:
         raise InputError("exists; use --force to replace it", file=out, field="--out")
 
@@ -82,8 +86,9 @@ def _write_error(e: OSError, out: Path) -> InputError:
     return InputError(f"cannot be written ({reason})", file=out, field="--out")
 
 
-def recover(source: str | os.PathLike[str], output: str | os.PathLike[str] | None = None, *,
-            force: bool = False) -> RecoveryReport:
+def recover(
+    source: str | os.PathLike[str], output: str | os.PathLike[str] | None = None, *, force: bool = False
+) -> RecoveryReport:
     """Copy every readable record of ``source`` into a finished MCAP at ``output``.
 
     ``output`` defaults to ``<source stem>.recovered.mcap`` beside it. An
@@ -133,9 +138,10 @@ def recover(source: str | os.PathLike[str], output: str | os.PathLike[str] | Non
             w = McapWriter(f, durable=True)
             w.start(profile="", library=f"cdprctl {__version__} (recovered)")
             schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in sorted(schemas.items())}
-            channel_ids = {cid: w.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0),
-                                                   c.metadata)
-                           for cid, c in sorted(channels.items())}
+            channel_ids = {
+                cid: w.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), c.metadata)
+                for cid, c in sorted(channels.items())
+            }
             for rec in records:
                 if isinstance(rec, Message):
                     if rec.channel_id not in channel_ids:
@@ -145,8 +151,13 @@ def recover(source: str | os.PathLike[str], output: str | os.PathLike[str] | Non
                     last = max(last, rec.log_time)
                     n_msg += 1
                 elif isinstance(rec, Attachment):
-                    w.add_attachment(log_time=rec.log_time, create_time=rec.create_time, name=rec.name,
-                                     media_type=rec.media_type, data=rec.data)
+                    w.add_attachment(
+                        log_time=rec.log_time,
+                        create_time=rec.create_time,
+                        name=rec.name,
+                        media_type=rec.media_type,
+                        data=rec.data,
+                    )
                     n_att += 1
                 else:
                     w.add_metadata(rec.name, rec.metadata)

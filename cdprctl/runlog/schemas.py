@@ -94,8 +94,14 @@ CONTROL_SCHEMA: dict[str, Any] = {
         "camera_velocity_cmd": _numbers("Commanded camera twist (v m/s, omega rad/s)", 6),
         "cable_velocity_cmd": _numbers("Commanded cable velocities, one per cable (m/s)"),
         "tag_center_px": _numbers("Measured tag centre in the image (u, v) px", 2),
-        "clipped": {"type": "boolean", "description": "True when the cable velocities were scaled down to the speed limit"},
-        "holding": {"type": "boolean", "description": "True when no valid measurement came: zero velocity sent, last features repeated"},
+        "clipped": {
+            "type": "boolean",
+            "description": "True when the cable velocities were scaled down to the speed limit",
+        },
+        "holding": {
+            "type": "boolean",
+            "description": "True when no valid measurement came: zero velocity sent, last features repeated",
+        },
     },
     "required": [
         "t",
@@ -156,8 +162,10 @@ TAG_SCHEMA: dict[str, Any] = {
         "t": _T,
         "stamp": {"type": "number", "description": "Exposure time of the frame on the run's clock (s)"},
         "tag_id": {"type": "integer", "description": "Id of the tag measured"},
-        "tag_pose_camera": {**_POSE, "description": "cTo: the tag pose in the camera frame (position m, "
-                                                    "orientation x, y, z, w)"},
+        "tag_pose_camera": {
+            **_POSE,
+            "description": "cTo: the tag pose in the camera frame (position m, orientation x, y, z, w)",
+        },
         "center_xy": _numbers("Tag centre, normalized image coordinates (X/Z, Y/Z)", 2),
         "center_px": _numbers("Tag centre, ideal pinhole pixel (u, v)", 2),
     },
@@ -230,8 +238,13 @@ LOG_SCHEMA: dict[str, Any] = {
 
 # ---------------------------------------------------------------- camera topics
 
-_IMG_TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
-                                          "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+_IMG_TIME = {
+    "type": "object",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+    },
+}
 _COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
 _POINT2 = {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}}}
 
@@ -255,12 +268,34 @@ IMAGE_ANNOTATIONS_SCHEMA: dict[str, Any] = {
     "type": "object",
     "properties": {
         "circles": {"type": "array", "items": {"type": "object"}},
-        "points": {"type": "array", "items": {"type": "object", "properties": {
-            "timestamp": _IMG_TIME, "type": {"type": "integer"}, "points": {"type": "array", "items": _POINT2},
-            "outline_color": _COLOR, "outline_colors": {"type": "array", "items": _COLOR},
-            "fill_color": _COLOR, "thickness": {"type": "number"}}}},
-        "texts": {"type": "array", "items": {"type": "object", "properties": {
-            "timestamp": _IMG_TIME, "position": _POINT2, "text": {"type": "string"}, "font_size": {"type": "number"},
-            "text_color": _COLOR, "background_color": _COLOR}}},
+        "points": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "timestamp": _IMG_TIME,
+                    "type": {"type": "integer"},
+                    "points": {"type": "array", "items": _POINT2},
+                    "outline_color": _COLOR,
+                    "outline_colors": {"type": "array", "items": _COLOR},
+                    "fill_color": _COLOR,
+                    "thickness": {"type": "number"},
+                },
+            },
+        },
+        "texts": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "timestamp": _IMG_TIME,
+                    "position": _POINT2,
+                    "text": {"type": "string"},
+                    "font_size": {"type": "number"},
+                    "text_color": _COLOR,
+                    "background_color": _COLOR,
+                },
+            },
+        },
     },
 }

@@ -132,19 +132,41 @@ class ControlTopic(Topic):
 
     __slots__ = ()
 
-    def __call__(self, t: float, *, s: Any, s_star: Any, error: Any, gain: float, camera_velocity_cmd: Any,
-                 cable_velocity_cmd: Any, tag_center_px: Any, clipped: bool = False, holding: bool = False) -> None:
+    def __call__(
+        self,
+        t: float,
+        *,
+        s: Any,
+        s_star: Any,
+        error: Any,
+        gain: float,
+        camera_velocity_cmd: Any,
+        cable_velocity_cmd: Any,
+        tag_center_px: Any,
+        clipped: bool = False,
+        holding: bool = False,
+    ) -> None:
         """Log one control iteration.
 
         ``s``, ``s_star``, ``error`` and ``camera_velocity_cmd`` have 6 entries,
         ``cable_velocity_cmd`` one per cable (m/s), ``tag_center_px`` is the
         measured (u, v) in pixels.
         """
-        self.publish(t, {
-            "t": t, "s": s, "s_star": s_star, "error": error, "gain": gain,
-            "camera_velocity_cmd": camera_velocity_cmd, "cable_velocity_cmd": cable_velocity_cmd,
-            "tag_center_px": tag_center_px, "clipped": clipped, "holding": holding,
-        })
+        self.publish(
+            t,
+            {
+                "t": t,
+                "s": s,
+                "s_star": s_star,
+                "error": error,
+                "gain": gain,
+                "camera_velocity_cmd": camera_velocity_cmd,
+                "cable_velocity_cmd": cable_velocity_cmd,
+                "tag_center_px": tag_center_px,
+                "clipped": clipped,
+                "holding": holding,
+            },
+        )
 
 
 class TruthTopic(Topic):
@@ -152,8 +174,15 @@ class TruthTopic(Topic):
 
     __slots__ = ()
 
-    def __call__(self, t: float, *, bTp: np.ndarray | dict[str, Any], camera_position_base: Any, tag_center_px: Any,
-                 cable_lengths: Any) -> None:
+    def __call__(
+        self,
+        t: float,
+        *,
+        bTp: np.ndarray | dict[str, Any],
+        camera_position_base: Any,
+        tag_center_px: Any,
+        cable_lengths: Any,
+    ) -> None:
         """Log the ground truth at ``t``.
 
         ``bTp`` is the 4×4 platform pose in the base frame (or a :func:`pose`
@@ -161,10 +190,16 @@ class TruthTopic(Topic):
         ``camera_position_base`` has 3 entries (m), ``tag_center_px`` 2 (px),
         ``cable_lengths`` one per cable (m).
         """
-        self.publish(t, {
-            "t": t, "platform_pose": pose(bTp), "camera_position_base": camera_position_base,
-            "tag_center_px": tag_center_px, "cable_lengths": cable_lengths,
-        })
+        self.publish(
+            t,
+            {
+                "t": t,
+                "platform_pose": pose(bTp),
+                "camera_position_base": camera_position_base,
+                "tag_center_px": tag_center_px,
+                "cable_lengths": cable_lengths,
+            },
+        )
 
 
 class EstimateTopic(Topic):
@@ -192,12 +227,22 @@ class TagTopic(Topic):
 
     __slots__ = ()
 
-    def __call__(self, t: float, *, stamp: float, tag_id: int, cTo: np.ndarray | dict[str, Any], center_xy: Any,
-                 center_px: Any) -> None:
+    def __call__(
+        self, t: float, *, stamp: float, tag_id: int, cTo: np.ndarray | dict[str, Any], center_xy: Any, center_px: Any
+    ) -> None:
         """Log one measurement at ``t``: exposure time ``stamp``, the tag pose ``cTo`` (4×4 or a :func:`pose`
         dict) and its centre, normalized and in pixels."""
-        self.publish(t, {"t": t, "stamp": stamp, "tag_id": tag_id, "tag_pose_camera": pose(cTo),
-                         "center_xy": center_xy, "center_px": center_px})
+        self.publish(
+            t,
+            {
+                "t": t,
+                "stamp": stamp,
+                "tag_id": tag_id,
+                "tag_pose_camera": pose(cTo),
+                "center_xy": center_xy,
+                "center_px": center_px,
+            },
+        )
 
 
 class TransformsTopic(Topic):
@@ -218,8 +263,15 @@ class TransformsTopic(Topic):
         append = out.append
         for parent, child, T in frames:
             p = pose(T)
-            append({"timestamp": stamp, "parent_frame_id": parent, "child_frame_id": child,
-                    "translation": p["position"], "rotation": p["orientation"]})
+            append(
+                {
+                    "timestamp": stamp,
+                    "parent_frame_id": parent,
+                    "child_frame_id": child,
+                    "translation": p["position"],
+                    "rotation": p["orientation"],
+                }
+            )
         self.publish_ns(ns, {"transforms": out})
 
 
@@ -240,5 +292,14 @@ class LogTopic(Topic):
             raise ValueError(f"log level must be one of {', '.join(LOG_LEVELS)}, got {level!r}") from None
         ns = self.time_ns(t)
         sec, nsec = divmod(ns, _NS)
-        self.publish_ns(ns, {"timestamp": {"sec": sec, "nsec": nsec}, "level": lvl, "message": message,
-                             "name": name, "file": "", "line": 0})
+        self.publish_ns(
+            ns,
+            {
+                "timestamp": {"sec": sec, "nsec": nsec},
+                "level": lvl,
+                "message": message,
+                "name": name,
+                "file": "",
+                "line": 0,
+            },
+        )

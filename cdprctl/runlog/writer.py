@@ -79,8 +79,9 @@ class McapWriter:
     wrote something also ``os.fsync``-s the stream's file descriptor.
     """
 
-    def __init__(self, stream: Stream, *, chunk_size: int = 256 * 1024, compression_level: int = 1,
-                 durable: bool = False):
+    def __init__(
+        self, stream: Stream, *, chunk_size: int = 256 * 1024, compression_level: int = 1, durable: bool = False
+    ):
         self._stream = stream
         self.durable = durable
         self._synced_to = 0  # stream position covered by the last fsync
@@ -119,11 +120,17 @@ class McapWriter:
         self._buf += self._rb.end()
         return schema.id
 
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
-                         metadata: dict[str, str] | None = None) -> int:
+    def register_channel(
+        self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str] | None = None
+    ) -> int:
         """Add a channel (written into the open chunk); returns its id."""
-        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=message_encoding,
-                          schema_id=schema_id, metadata=dict(metadata or {}))
+        channel = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata=dict(metadata or {}),
+        )
         self._channels.append(channel)
         self._counts[channel.id] = 0
         channel.write(self._rb)
@@ -132,9 +139,11 @@ class McapWriter:
 
     def add_channel(self, topic: str, schema_name: str, schema: bytes) -> int:
         """Register a JSON channel with its JSON Schema (the :class:`~cdprctl.runlog.topics.Sink` interface)."""
-        return self.register_channel(topic=topic, message_encoding="json",
-                                     schema_id=self.register_schema(name=schema_name, encoding="jsonschema",
-                                                                    data=schema))
+        return self.register_channel(
+            topic=topic,
+            message_encoding="json",
+            schema_id=self.register_schema(name=schema_name, encoding="jsonschema", data=schema),
+        )
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
         """Append one message to the open chunk (closed and written when it reaches chunk_size)."""
@@ -185,8 +194,14 @@ class McapWriter:
             for channel_id, records in index.items():
                 self._counts[channel_id] += len(records) // 2
         compressed = self._zstd.compress(data)
-        chunk = Chunk(message_start_time=start, message_end_time=end, uncompressed_size=len(data),
-                      uncompressed_crc=zlib.crc32(data), compression="zstd", data=compressed)
+        chunk = Chunk(
+            message_start_time=start,
+            message_end_time=end,
+            uncompressed_size=len(data),
+            uncompressed_crc=zlib.crc32(data),
+            compression="zstd",
+            data=compressed,
+        )
         offset = self._stream.tell()
         chunk.write(self._rb)
         chunk_bytes = self._rb.end()
@@ -198,22 +213,40 @@ class McapWriter:
             offsets[channel_id] = index_start + len(index_bytes)
             index_bytes += _message_index(channel_id, records)
         self._stream.write(index_bytes)
-        self._chunk_indexes.append(ChunkIndex(
-            message_start_time=start, message_end_time=end, chunk_start_offset=offset,
-            chunk_length=len(chunk_bytes), message_index_offsets=offsets, message_index_length=len(index_bytes),
-            compression="zstd", compressed_size=len(compressed), uncompressed_size=len(data)))
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=start,
+                message_end_time=end,
+                chunk_start_offset=offset,
+                chunk_length=len(chunk_bytes),
+                message_index_offsets=offsets,
+                message_index_length=len(index_bytes),
+                compression="zstd",
+                compressed_size=len(compressed),
+                uncompressed_size=len(data),
+            )
+        )
 
     def add_attachment(self, *, log_time: int, create_time: int, name: str, media_type: str, data: bytes) -> None:
         """Write an attachment (after closing the open chunk) and index it."""
         self._close_chunk()
         offset = self._stream.tell()
-        Attachment(log_time=log_time, create_time=create_time, name=name, media_type=media_type,
-                   data=data).write(self._rb)
+        Attachment(log_time=log_time, create_time=create_time, name=name, media_type=media_type, data=data).write(
+            self._rb
+        )
         rec = self._rb.end()
         self._stream.write(rec)
-        self._attachment_indexes.append(AttachmentIndex(
-            offset=offset, length=len(rec), log_time=log_time, create_time=create_time,
-            data_size=len(data), name=name, media_type=media_type))
+        self._attachment_indexes.append(
+            AttachmentIndex(
+                offset=offset,
+                length=len(rec),
+                log_time=log_time,
+                create_time=create_time,
+                data_size=len(data),
+                name=name,
+                media_type=media_type,
+            )
+        )
 
     def add_metadata(self, name: str, metadata: dict[str, str]) -> None:
         """Write a metadata record (after closing the open chunk) and index it."""
@@ -237,17 +270,22 @@ class McapWriter:
             for r in records:
                 r.write(rb)
             if records:
-                groups.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + begin,
-                                            group_length=rb.count - begin))
+                groups.append(
+                    SummaryOffset(group_opcode=opcode, group_start=summary_start + begin, group_length=rb.count - begin)
+                )
 
         timed = [c for c in self._chunk_indexes if c.message_index_offsets]  # the chunks holding messages
         stats = Statistics(
-            message_count=sum(self._counts.values()), schema_count=len(self._schemas),
-            channel_count=len(self._channels), attachment_count=len(self._attachment_indexes),
-            metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+            message_count=sum(self._counts.values()),
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=len(self._attachment_indexes),
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
             message_start_time=min((c.message_start_time for c in timed), default=0),
             message_end_time=max((c.message_end_time for c in timed), default=0),
-            channel_message_counts=dict(self._counts))
+            channel_message_counts=dict(self._counts),
+        )
         group(Opcode.SCHEMA, self._schemas)
         group(Opcode.CHANNEL, self._channels)
         group(Opcode.STATISTICS, [stats])

@@ -120,11 +120,15 @@ def check_out_dir(out: Path, force: bool) -> None:
         raise InputError("exists and is not a folder", file=out, field="--out")
     if out.is_dir() and any(out.iterdir()):
         if not force:
-            raise InputError("folder is not empty (holds an earlier run?); use --force to overwrite", file=out,
-                             field="--out")
+            raise InputError(
+                "folder is not empty (holds an earlier run?); use --force to overwrite", file=out, field="--out"
+            )
         if not is_replaceable_run_folder(out):
-            raise InputError("is not a run folder (it holds other files than a run's); --force replaces only "
-                             "a run folder", file=out, field="--out")
+            raise InputError(
+                "is not a run folder (it holds other files than a run's); --force replaces only a run folder",
+                file=out,
+                field="--out",
+            )
 
 
 @contextlib.contextmanager
@@ -144,9 +148,15 @@ def open_run_folder(out_dir: Path, force: bool) -> Iterator[None]:
 def _run_folder_entry(path: Path) -> bool:
     """Whether ``path`` is something a run, its report or its recovery writes in a run folder."""
     name = path.name
-    return path.is_file() and not path.is_symlink() and (
-        name in STALE_FILES or (name.startswith("fig") and name.endswith(".png"))
-        or (name.startswith(".") and name.endswith(".tmp")))  # an atomic write cut short
+    return (
+        path.is_file()
+        and not path.is_symlink()
+        and (
+            name in STALE_FILES
+            or (name.startswith("fig") and name.endswith(".png"))
+            or (name.startswith(".") and name.endswith(".tmp"))
+        )
+    )  # an atomic write cut short
 
 
 def is_replaceable_run_folder(path: Path) -> bool:
@@ -171,8 +181,11 @@ def folder_lock(path: Path, what: str = "run folder") -> Iterator[None]:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise InputError(f"the {what} is in use by another cdprctl process (locked); "
-                             "wait for it to end or choose another --out", file=path, field="--out") from None
+            raise InputError(
+                f"the {what} is in use by another cdprctl process (locked); wait for it to end or choose another --out",
+                file=path,
+                field="--out",
+            ) from None
         yield
     finally:
         os.close(fd)  # releases the lock
@@ -202,9 +215,15 @@ def clear_run_folder(out_dir: Path) -> None:
             entry.unlink()
 
 
-def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = False,
-                   on_step: Callable[[Progress], None] | None = None,
-                   stop: StopRequest | None = None, log_sinks: Sequence[Sink] = ()) -> RunOutcome:
+def run_experiment(
+    cfg: RunConfig,
+    out: Path | None = None,
+    *,
+    force: bool = False,
+    on_step: Callable[[Progress], None] | None = None,
+    stop: StopRequest | None = None,
+    log_sinks: Sequence[Sink] = (),
+) -> RunOutcome:
     """Run ``cfg`` and write its run folder; returns the outcome (raises KeyboardInterrupt after writing it).
 
     ``stop``, once set (the CLI's entry point sets it on SIGINT, SIGTERM and
@@ -226,21 +245,39 @@ def run_experiment(cfg: RunConfig, out: Path | None = None, *, force: bool = Fal
         with open_run_folder(out_dir, force):
             config_yaml = cfg.to_yaml()
             atomic_write(out_dir / "config.yaml", config_yaml)
-            with RunLog(out_dir / "log.mcap", config_yaml=config_yaml, epoch_ns=epoch_ns,
-                        flush_interval_s=0.5 if backend.clock.paced else None, durable=log_is_durable(cfg),
-                        metadata={"controller": cfg.controller, "perturbation": cfg.perturbation.name,
-                                  "seed": str(cfg.seed), "adapter": cfg.adapter, **started}) as log:
+            with RunLog(
+                out_dir / "log.mcap",
+                config_yaml=config_yaml,
+                epoch_ns=epoch_ns,
+                flush_interval_s=0.5 if backend.clock.paced else None,
+                durable=log_is_durable(cfg),
+                metadata={
+                    "controller": cfg.controller,
+                    "perturbation": cfg.perturbation.name,
+                    "seed": str(cfg.seed),
+                    "adapter": cfg.adapter,
+                    **started,
+                },
+            ) as log:
                 for sink in log_sinks:
                     log.attach_sink(sink)
                 backend.attach_log(log)
                 result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
             metrics = run_metrics(
-                status=result.status, stop_reason=result.stop_reason, controller=cfg.controller,
-                perturbation=cfg.perturbation.name, seed=cfg.seed, adapter=cfg.adapter,
-                iterations=result.iterations, duration_s=result.duration_s,
-                final_error_norm=result.final_error_norm, tag_center_px=result.trace.tag_center_px,
-                desired_center_px=result.desired_center_px, camera_position=result.trace.camera_position,
-                goal_camera_position=result.goal_camera_position, metric_source=result.metric_source,
+                status=result.status,
+                stop_reason=result.stop_reason,
+                controller=cfg.controller,
+                perturbation=cfg.perturbation.name,
+                seed=cfg.seed,
+                adapter=cfg.adapter,
+                iterations=result.iterations,
+                duration_s=result.duration_s,
+                final_error_norm=result.final_error_norm,
+                tag_center_px=result.trace.tag_center_px,
+                desired_center_px=result.desired_center_px,
+                camera_position=result.trace.camera_position,
+                goal_camera_position=result.goal_camera_position,
+                metric_source=result.metric_source,
                 extra={"clipped_commands": result.clipped_commands, **start_time_json(epoch_ns)},
             )
             metrics = _json_safe(metrics)

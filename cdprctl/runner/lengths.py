@@ -38,8 +38,9 @@ class FkResult:
     iterations: int
 
 
-def forward_kinematics(cables: kinematics.CableGeometry, lengths: np.ndarray, guess: np.ndarray,
-                       tol_m: float = 1e-10) -> FkResult:
+def forward_kinematics(
+    cables: kinematics.CableGeometry, lengths: np.ndarray, guess: np.ndarray, tol_m: float = 1e-10
+) -> FkResult:
     """The platform pose whose cable lengths are closest (least squares) to ``lengths``, from ``guess``.
 
     Gauss-Newton on the pose: ``bTp ← bTp · exp(A⁺ (l − l(bTp)))``, the
@@ -74,8 +75,9 @@ def check_profile_target(path: Path, force: bool) -> None:
     shipped = shipped_dir("robot").resolve()
     target = path.resolve()
     if target.parent == shipped or shipped in target.parents:
-        raise InputError("is a shipped profile: write the new lengths to a file of your own", file=path,
-                         field="--write")
+        raise InputError(
+            "is a shipped profile: write the new lengths to a file of your own", file=path, field="--write"
+        )
     if target.exists() and not force:
         raise InputError("exists; use --force to overwrite it", file=path, field="--write")
     if target.exists() and not target.is_file():
@@ -95,8 +97,9 @@ def profile_with_offsets(robot: RobotProfile, adapter: str, offsets: np.ndarray)
     return RobotProfile.model_validate(data)
 
 
-def write_profile_with_offsets(path: Path, robot: RobotProfile, adapter: str, offsets: np.ndarray,
-                               header: str) -> RobotProfile:
+def write_profile_with_offsets(
+    path: Path, robot: RobotProfile, adapter: str, offsets: np.ndarray, header: str
+) -> RobotProfile:
     """Write ``robot`` with the new offsets to ``path`` (atomically) as a full robot profile; returns it."""
     from .experiment import atomic_write
 

@@ -79,9 +79,13 @@ class StopRequest:
         return self.reason is not None
 
 
-def run_loop(run: RunConfig, backend: Backend, log: RunLog,
-             on_step: Callable[[Progress], None] | None = None,
-             stop: StopRequest | None = None) -> LoopResult:
+def run_loop(
+    run: RunConfig,
+    backend: Backend,
+    log: RunLog,
+    on_step: Callable[[Progress], None] | None = None,
+    stop: StopRequest | None = None,
+) -> LoopResult:
     """Run one experiment on ``backend``, logging to ``log``. Always leaves the winches stopped.
 
     Safety (task ``safety`` settings, robot ``workspace``, checked by a
@@ -132,11 +136,15 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
     last_out: controllers.ControlOutput | None = None
     last_center = np.full(2, math.nan)
 
-    log.log(0.0, "INFO", f"start: controller={run.controller} perturbation={run.perturbation.name} "
-                         f"seed={run.seed} adapter={run.adapter}")
+    log.log(
+        0.0,
+        "INFO",
+        f"start: controller={run.controller} perturbation={run.perturbation.name} "
+        f"seed={run.seed} adapter={run.adapter}",
+    )
     try:
         if stop:  # a signal during setup: do not even enable
-            raise Interrupted(stop.reason)
+            raise Interrupted(stop.reason or "a stop request")
         winches.enable()
         # a hardware clock counts from the backend's creation: the periods start after enabling,
         # and the log keeps that one time base (t0 = 0 in simulation)
@@ -145,13 +153,19 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
             t = k * dt
             tl = t0 + t
             if stop:
-                raise Interrupted(stop.reason)
+                raise Interrupted(stop.reason or "a stop request")
             # 1. measure (and log the state first: every sample the metrics use is in the log)
             meas = camera.measure()
             truth = truth_fn() if truth_fn is not None else None
             if meas is not None:
-                log.tag(tl, stamp=meas.t, tag_id=meas.tag_id, cTo=meas.cTo, center_xy=meas.center_xy,
-                        center_px=meas.center_px)
+                log.tag(
+                    tl,
+                    stamp=meas.t,
+                    tag_id=meas.tag_id,
+                    cTo=meas.cTo,
+                    center_xy=meas.center_xy,
+                    center_px=meas.center_px,
+                )
             bTp_hat = estimator.correct(tl, winches.read() if read_winches else None, meas)
             if estimator.corrects_hand_eye and (hand_eye := estimator.hand_eye) is not None:
                 Ad_hat = se3.twist_transform(hand_eye)
@@ -178,10 +192,20 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                 estimator.hold(dt)
                 plan.pause(dt)  # a no-op before the plan started
                 if last_out is not None:
-                    log.control(tl, s=last_s, s_star=last_out.s_star, error=last_out.error, gain=0.0,
-                                camera_velocity_cmd=no_twist, cable_velocity_cmd=sent,
-                                tag_center_px=last_center, clipped=False, holding=True)
+                    log.control(
+                        tl,
+                        s=last_s,
+                        s_star=last_out.s_star,
+                        error=last_out.error,
+                        gain=0.0,
+                        camera_velocity_cmd=no_twist,
+                        cable_velocity_cmd=sent,
+                        tag_center_px=last_center,
+                        clipped=False,
+                        holding=True,
+                    )
             else:
+                assert meas is not None and L_hat is not None  # s comes from a measurement, with its L_s
                 monitor.accept(t, tl, s_list)
                 last_s, last_center = s, meas.center_px
                 if truth is None:
@@ -216,9 +240,17 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
                 sent = winches.command(A_hat.dot(twist_hat))
                 clipping = monitor.note_clipping(tl, winches.last_clipped)
                 # 4. log
-                log.control(tl, s=s, s_star=out.s_star, error=out.error, gain=out.gain,
-                            camera_velocity_cmd=out.camera_velocity, cable_velocity_cmd=sent,
-                            tag_center_px=meas.center_px, clipped=clipping)
+                log.control(
+                    tl,
+                    s=s,
+                    s_star=out.s_star,
+                    error=out.error,
+                    gain=out.gain,
+                    camera_velocity_cmd=out.camera_velocity,
+                    cable_velocity_cmd=sent,
+                    tag_center_px=meas.center_px,
+                    clipped=clipping,
+                )
                 # eq. 33 with the twist actually sent: Â⁺ l̇ = Â_d v_c scaled as the command was
                 estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
             # the winches' reading, after the command went out (the state the loop saw this period)
@@ -226,8 +258,19 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
             # 5. wait
             if on_step is not None:
                 held = s is None
-                on_step(Progress(k, t, err_norm, sent, winches.max_speed, gain=0.0 if held else out.gain,
-                                 clipped=not held and bool(winches.last_clipped), holding=held, fault=winches.fault))
+                on_step(
+                    Progress(
+                        k,
+                        t,
+                        err_norm,
+                        sent,
+                        winches.max_speed,
+                        gain=0.0 if held else out.gain,
+                        clipped=not held and bool(winches.last_clipped),
+                        holding=held,
+                        fault=winches.fault,
+                    )
+                )
             k += 1
             log.tick()
             clock.wait_until(t0 + k * dt)
@@ -247,8 +290,9 @@ def run_loop(run: RunConfig, backend: Backend, log: RunLog,
         reason += f"; {close_error}"
     log.log(t0 + t, "INFO" if status == "converged" else "WARNING", f"stop: {status}: {reason}")
     source = "truth" if truth_fn is not None else "measured"
-    return LoopResult(status, reason, k, t, err_norm, trace, source, goal_cam, desired_center_px,
-                      interrupted, winches.clipped_count)
+    return LoopResult(
+        status, reason, k, t, err_norm, trace, source, goal_cam, desired_center_px, interrupted, winches.clipped_count
+    )
 
 
 def _log_winches(log: RunLog, tl: float, winches: Any) -> None:
@@ -257,10 +301,11 @@ def _log_winches(log: RunLog, tl: float, winches: Any) -> None:
     log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities)
 
 
-def _log_static_frames(log: RunLog, tl: float, pTc_hat: np.ndarray, truth: Any, cdTo: np.ndarray,
-                       goal_cam: np.ndarray) -> np.ndarray:
+def _log_static_frames(
+    log: RunLog, tl: float, pTc_hat: np.ndarray, truth: Any, cdTo: np.ndarray, goal_cam: np.ndarray
+) -> np.ndarray:
     """Rigid frames, once: Foxglove keeps the latest transform of each pair. Returns the goal camera position."""
-    static = [("platform_estimate", "camera_estimate", pTc_hat)]
+    static: list[tuple[str, str, np.ndarray | dict[str, Any]]] = [("platform_estimate", "camera_estimate", pTc_hat)]
     if truth is not None:
         static += [("platform", "camera", se3.inverse(truth.bTp) @ truth.bTc), ("base", "tag", truth.bTo)]
         goal_cam = (truth.bTo @ se3.inverse(cdTo))[:3, 3]
@@ -268,13 +313,18 @@ def _log_static_frames(log: RunLog, tl: float, pTc_hat: np.ndarray, truth: Any, 
     return goal_cam
 
 
-def _log_truth(log: RunLog, tl: float, est_pose: dict, truth: Any, trace: Trace) -> None:
+def _log_truth(log: RunLog, tl: float, est_pose: dict[str, Any], truth: Any, trace: Trace) -> None:
     """The truth where the backend has it (kept in ``trace`` for the metrics), and the poses' frames."""
     if truth is not None:
         true_pose = pose(truth.bTp)
         cam_pos = truth.bTc[:3, 3].copy()  # contiguous: logged and kept for the metrics
-        log.truth(tl, bTp=true_pose, camera_position_base=cam_pos,
-                  tag_center_px=truth.tag_center_px, cable_lengths=truth.cable_lengths)
+        log.truth(
+            tl,
+            bTp=true_pose,
+            camera_position_base=cam_pos,
+            tag_center_px=truth.tag_center_px,
+            cable_lengths=truth.cable_lengths,
+        )
         log.transforms(tl, [("base", "platform", true_pose), ("base", "platform_estimate", est_pose)])
         trace.tag_center_px.append(truth.tag_center_px)
         trace.camera_position.append(cam_pos)

@@ -38,11 +38,24 @@ def deviation(points: np.ndarray, start: np.ndarray, goal: np.ndarray) -> dict[s
     return {"max": float(d.max()), "mean": float(d.mean())}
 
 
-def run_metrics(*, status: str, stop_reason: str, controller: str, perturbation: str, seed: int, adapter: str,
-                iterations: int, duration_s: float, final_error_norm: float,
-                tag_center_px: np.ndarray, desired_center_px: np.ndarray,
-                camera_position: np.ndarray, goal_camera_position: np.ndarray, metric_source: str,
-                extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def run_metrics(
+    *,
+    status: str,
+    stop_reason: str,
+    controller: str,
+    perturbation: str,
+    seed: int,
+    adapter: str,
+    iterations: int,
+    duration_s: float,
+    final_error_norm: float,
+    tag_center_px: np.ndarray | list[np.ndarray],
+    desired_center_px: np.ndarray,
+    camera_position: np.ndarray | list[np.ndarray],
+    goal_camera_position: np.ndarray,
+    metric_source: str,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """The ``metrics.json`` document of a run (its keys are listed in the README, *What a run is*)."""
     tag_center_px = np.asarray(tag_center_px, dtype=float)
     camera_position = np.asarray(camera_position, dtype=float)
@@ -88,6 +101,11 @@ def estimate_errors(estimates: list[dict[str, Any]], truths: list[dict[str, Any]
             continue
         est = m["platform_pose"]
         p, q = est["position"], true["position"]
-        rows.append((m["t"], float(np.linalg.norm([p["x"] - q["x"], p["y"] - q["y"], p["z"] - q["z"]])),
-                     _quaternion_angle(est["orientation"], true["orientation"])))
+        rows.append(
+            (
+                m["t"],
+                float(np.linalg.norm([p["x"] - q["x"], p["y"] - q["y"], p["z"] - q["z"]])),
+                _quaternion_angle(est["orientation"], true["orientation"]),
+            )
+        )
     return np.array(rows).reshape(-1, 3)

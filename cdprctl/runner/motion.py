@@ -78,9 +78,17 @@ def camera_pose(backend: Backend, bTo: np.ndarray, pTc: np.ndarray) -> np.ndarra
     return bTo @ se3.inverse(meas.cTo) @ se3.inverse(pTc)
 
 
-def execute_move(backend: Backend, plan: MovePlan, limits: MotionLimits, *, log: RunLog | None = None,
-                 stop: StopRequest | None = None, on_step: Callable[[Progress], None] | None = None,
-                 bTo: np.ndarray | None = None, pTc: np.ndarray | None = None) -> MoveResult:
+def execute_move(
+    backend: Backend,
+    plan: MovePlan,
+    limits: MotionLimits,
+    *,
+    log: RunLog | None = None,
+    stop: StopRequest | None = None,
+    on_step: Callable[[Progress], None] | None = None,
+    bTo: np.ndarray | None = None,
+    pTc: np.ndarray | None = None,
+) -> MoveResult:
     """Run ``plan`` on ``backend`` (module doc); always leaves the winches stopped and the backend closed.
 
     With ``bTo`` and ``pTc`` the pose the camera sees after the stop is in
@@ -117,35 +125,71 @@ def execute_move(backend: Backend, plan: MovePlan, limits: MotionLimits, *, log:
             err = float(np.abs(error).max())
             peak_err = max(peak_err, err)
             if err > max_err:
-                raise SafetyStop(f"cable {int(np.argmax(np.abs(error))) + 1} is {err * 1000:.1f} mm from its planned "
-                                 f"length (limit {max_err * 1000:g} mm, motion.max_tracking_error_m)")
+                raise SafetyStop(
+                    f"cable {int(np.argmax(np.abs(error))) + 1} is {err * 1000:.1f} mm from its planned "
+                    f"length (limit {max_err * 1000:g} mm, motion.max_tracking_error_m)"
+                )
             if k >= n:
                 if not plan.settle or err <= tol:
-                    status, reason = "done", (f"every cable within {tol * 1000:g} mm of its final length"
-                                              if plan.settle else "jog complete")
+                    status, reason = (
+                        "done",
+                        (
+                            f"every cable within {tol * 1000:g} mm of its final length"
+                            if plan.settle
+                            else "jog complete"
+                        ),
+                    )
                     break
                 if k >= n + settle_periods:
-                    status, reason = "timeout", (f"cables not within {tol * 1000:g} mm of their final lengths "
-                                                 f"{limits.settle_timeout_s:g} s after the plan (largest error "
-                                                 f"{err * 1000:.3f} mm)")
+                    status, reason = (
+                        "timeout",
+                        (
+                            f"cables not within {tol * 1000:g} mm of their final lengths "
+                            f"{limits.settle_timeout_s:g} s after the plan (largest error "
+                            f"{err * 1000:.3f} mm)"
+                        ),
+                    )
                     break
             cmd = (np.asarray(feedforward[k]) if k < n else zero) + gain * error
             sent = winches.command(cmd)
             peak_cmd = max(peak_cmd, float(np.abs(sent).max()))
             tl = t0 + k * dt
             if motion is not None and log is not None:
-                motion.publish(tl, {"t": tl, "planned_lengths": targets[i], "lengths": lengths,
-                                    "cable_velocity_cmd": sent, "tracking_error_m": err,
-                                    "clipped": bool(winches.last_clipped)})
+                motion.publish(
+                    tl,
+                    {
+                        "t": tl,
+                        "planned_lengths": targets[i],
+                        "lengths": lengths,
+                        "cable_velocity_cmd": sent,
+                        "tracking_error_m": err,
+                        "clipped": bool(winches.last_clipped),
+                    },
+                )
                 log.estimate(tl, bTp=pose(plan.poses[i]))
                 truth = backend.truth() if backend.truth is not None else None
                 if truth is not None:
-                    log.truth(tl, bTp=pose(truth.bTp), camera_position_base=truth.bTc[:3, 3].copy(),
-                              tag_center_px=truth.tag_center_px, cable_lengths=truth.cable_lengths)
+                    log.truth(
+                        tl,
+                        bTp=pose(truth.bTp),
+                        camera_position_base=truth.bTc[:3, 3].copy(),
+                        tag_center_px=truth.tag_center_px,
+                        cable_lengths=truth.cable_lengths,
+                    )
                 log.tick()
             if on_step is not None:
-                on_step(Progress(k, k * dt, err, sent, winches.max_speed, clipped=bool(winches.last_clipped),
-                                 fault=winches.fault, error_unit="m"))
+                on_step(
+                    Progress(
+                        k,
+                        k * dt,
+                        err,
+                        sent,
+                        winches.max_speed,
+                        clipped=bool(winches.last_clipped),
+                        fault=winches.fault,
+                        error_unit="m",
+                    )
+                )
             k += 1
             clock.wait_until(t0 + k * dt)
     except SafetyStop as exc:
@@ -174,8 +218,9 @@ def execute_move(backend: Backend, plan: MovePlan, limits: MotionLimits, *, log:
         if extra:
             reason += f"; {extra}"
     note("INFO" if status == "done" else "WARNING", f"stop: {status}: {reason}")
-    return MoveResult(status, reason, k, k * dt, peak_cmd, peak_err, err, winches.clipped_count, interrupted,
-                      seen, truth_pose)
+    return MoveResult(
+        status, reason, k, k * dt, peak_cmd, peak_err, err, winches.clipped_count, interrupted, seen, truth_pose
+    )
 
 
 def _stop_winches(winches: Any) -> str:

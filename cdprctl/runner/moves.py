@@ -48,10 +48,10 @@ class Trapezoid:
         """Distance covered at times ``t`` (clipped to [0, duration])."""
         t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
         a, ta, tf, vp = self.a_max, self.t_acc, self.t_flat, self.v_peak
-        up = 0.5 * a * t ** 2
-        flat = 0.5 * a * ta ** 2 + vp * (t - ta)
+        up = 0.5 * a * t**2
+        flat = 0.5 * a * ta**2 + vp * (t - ta)
         tr = self.duration - t
-        down = self.distance - 0.5 * a * tr ** 2
+        down = self.distance - 0.5 * a * tr**2
         return np.where(t < ta, up, np.where(t < ta + tf, flat, down))
 
 
@@ -118,7 +118,9 @@ def interpolate(bTp0: np.ndarray, bTp1: np.ndarray, s: np.ndarray) -> np.ndarray
 def cable_geometry(robot: RobotProfile) -> kinematics.CableGeometry:
     """The robot profile's cable geometry (exit and anchor points)."""
     g = robot.geometry
-    return kinematics.CableGeometry(np.asarray(g.exit_points_m, dtype=float), np.asarray(g.anchor_points_m, dtype=float))
+    return kinematics.CableGeometry(
+        np.asarray(g.exit_points_m, dtype=float), np.asarray(g.anchor_points_m, dtype=float)
+    )
 
 
 def _lengths(cables: kinematics.CableGeometry, poses: np.ndarray) -> np.ndarray:
@@ -139,8 +141,9 @@ def plan_goto(robot: RobotProfile, dt: float, bTp0: np.ndarray, bTp1: np.ndarray
     dl_ds = np.abs(np.diff(_lengths(cables, interpolate(bTp0, bTp1, fine)), axis=0)).max() * (len(fine) - 1)
     if dl_ds < 1e-9:  # already there
         poses = interpolate(bTp0, bTp1, np.zeros(1))
-        return MovePlan("goto", dt, _lengths(cables, poses), poses, True, limits.goto_speed_m_s,
-                        limits.goto_accel_m_s2, target=bTp1)
+        return MovePlan(
+            "goto", dt, _lengths(cables, poses), poses, True, limits.goto_speed_m_s, limits.goto_accel_m_s2, target=bTp1
+        )
     v_s, a_s = limits.goto_speed_m_s / dl_ds, limits.goto_accel_m_s2 / dl_ds
     for _ in range(RETIME_ITERATIONS):
         profile = Trapezoid(1.0, v_s, a_s)
@@ -149,16 +152,20 @@ def plan_goto(robot: RobotProfile, dt: float, bTp0: np.ndarray, bTp1: np.ndarray
         s = profile.position(np.arange(n + 1) * dt * stretch)
         s[-1] = 1.0
         poses = interpolate(bTp0, bTp1, s)
-        plan = MovePlan("goto", dt, _lengths(cables, poses), poses, True, limits.goto_speed_m_s,
-                        limits.goto_accel_m_s2, target=bTp1)
+        plan = MovePlan(
+            "goto", dt, _lengths(cables, poses), poses, True, limits.goto_speed_m_s, limits.goto_accel_m_s2, target=bTp1
+        )
         over_v = plan.peak_speed_m_s / limits.goto_speed_m_s
         over_a = plan.peak_accel_m_s2 / limits.goto_accel_m_s2
         if over_v <= 1.0 + 1e-9 and over_a <= 1.0 + 1e-9:
             return plan
         v_s /= max(1.0, over_v) * 1.001
         a_s /= max(1.0, over_a) * 1.001
-    raise InputError(f"no plan within goto_speed_m_s {limits.goto_speed_m_s:g} and goto_accel_m_s2 "
-                     f"{limits.goto_accel_m_s2:g} after {RETIME_ITERATIONS} re-timings", field="motion")
+    raise InputError(
+        f"no plan within goto_speed_m_s {limits.goto_speed_m_s:g} and goto_accel_m_s2 "
+        f"{limits.goto_accel_m_s2:g} after {RETIME_ITERATIONS} re-timings",
+        field="motion",
+    )
 
 
 #: Axis names of ``hw jog --axis`` and the twist component each moves (v_x … ω_z).
@@ -173,8 +180,9 @@ def velocity_ramp(speed: float, accel: float, duration: float, dt: float) -> np.
     return speed * np.clip(ramp, 0.0, 1.0)
 
 
-def plan_jog_axis(robot: RobotProfile, dt: float, bTp0: np.ndarray, axis: str, velocity: float, frame: str,
-                  duration: float) -> MovePlan:
+def plan_jog_axis(
+    robot: RobotProfile, dt: float, bTp0: np.ndarray, axis: str, velocity: float, frame: str, duration: float
+) -> MovePlan:
     """Jog the platform along (or about) one axis of the camera or base frame at ``velocity`` (m/s or rad/s).
 
     The twist is constant in that frame: in the camera frame it moves with
@@ -188,16 +196,20 @@ def plan_jog_axis(robot: RobotProfile, dt: float, bTp0: np.ndarray, axis: str, v
     unit[AXES[axis]] = 1.0
     rate = _cable_rate(cables, bTp0, unit, frame, pTc)
     if rate * abs(velocity) > limits.jog_speed_m_s:
-        raise InputError(f"the fastest cable would run at {rate * abs(velocity):.4g} m/s, above "
-                         f"motion.jog_speed_m_s {limits.jog_speed_m_s:g} m/s", field="--velocity")
+        raise InputError(
+            f"the fastest cable would run at {rate * abs(velocity):.4g} m/s, above "
+            f"motion.jog_speed_m_s {limits.jog_speed_m_s:g} m/s",
+            field="--velocity",
+        )
     speeds = velocity_ramp(velocity, limits.jog_accel_m_s2 / max(rate, 1e-9), duration, dt)
     poses = [bTp0]
     for v in speeds.tolist():
         T = poses[-1]
         poses.append(T @ se3.exp_map(_platform_twist(unit * v, frame, T, pTc), dt))
     P = np.array(poses)
-    plan = MovePlan(f"jog {axis} ({frame} frame)", dt, _lengths(cables, P), P, False, limits.jog_speed_m_s,
-                    limits.jog_accel_m_s2)
+    plan = MovePlan(
+        f"jog {axis} ({frame} frame)", dt, _lengths(cables, P), P, False, limits.jog_speed_m_s, limits.jog_accel_m_s2
+    )
     return plan
 
 
@@ -209,14 +221,16 @@ def _platform_twist(twist: np.ndarray, frame: str, bTp: np.ndarray, pTc: np.ndar
     return np.concatenate([R.T @ twist[:3], R.T @ twist[3:]])
 
 
-def _cable_rate(cables: kinematics.CableGeometry, bTp: np.ndarray, unit: np.ndarray, frame: str,
-                pTc: np.ndarray) -> float:
+def _cable_rate(
+    cables: kinematics.CableGeometry, bTp: np.ndarray, unit: np.ndarray, frame: str, pTc: np.ndarray
+) -> float:
     """The fastest cable's speed per unit of axis velocity at ``bTp`` (m/s per m/s or per rad/s)."""
     return float(np.abs(cables.jacobian(bTp) @ _platform_twist(unit, frame, bTp, pTc)).max())
 
 
-def plan_jog_cable(robot: RobotProfile, dt: float, bTp0: np.ndarray, lengths0: np.ndarray, cable: int,
-                   velocity: float, duration: float) -> MovePlan:
+def plan_jog_cable(
+    robot: RobotProfile, dt: float, bTp0: np.ndarray, lengths0: np.ndarray, cable: int, velocity: float, duration: float
+) -> MovePlan:
     """Jog cable ``cable`` (1-based) at ``velocity`` m/s, the others held; poses: where the lengths fit best."""
     from .lengths import forward_kinematics
 
@@ -228,8 +242,9 @@ def plan_jog_cable(robot: RobotProfile, dt: float, bTp0: np.ndarray, lengths0: n
     poses = [bTp0]
     for row in lengths[1:]:
         poses.append(forward_kinematics(cables, row, poses[-1]).bTp)
-    return MovePlan(f"jog cable {cable}", dt, lengths, np.array(poses), False, limits.jog_speed_m_s,
-                    limits.jog_accel_m_s2)
+    return MovePlan(
+        f"jog cable {cable}", dt, lengths, np.array(poses), False, limits.jog_speed_m_s, limits.jog_accel_m_s2
+    )
 
 
 def check_waypoints(robot: RobotProfile, poses: np.ndarray, field_name: str = "--pose") -> np.ndarray:
@@ -249,16 +264,22 @@ def check_waypoints(robot: RobotProfile, poses: np.ndarray, field_name: str = "-
     bad = np.flatnonzero(~sfw)
     if bad.size:
         i = int(bad[0])
-        raise InputError(f"pose {_fmt(poses[i])} {where(i)}is outside the static feasible workspace (tension slack "
-                         f"{slack[i]:.3g} N): refused, nothing moved", field=field_name)
+        raise InputError(
+            f"pose {_fmt(poses[i])} {where(i)}is outside the static feasible workspace (tension slack "
+            f"{slack[i]:.3g} N): refused, nothing moved",
+            field=field_name,
+        )
     box = robot.workspace
     if box is not None:
         lo, hi = np.array(box.min_m), np.array(box.max_m)
         out = np.flatnonzero(((positions < lo) | (positions > hi)).any(axis=1))
         if out.size:
             i = int(out[0])
-            raise InputError(f"pose {_fmt(poses[i])} {where(i)}is outside the workspace box {box.min_m}..{box.max_m}: "
-                             "refused, nothing moved", field=field_name)
+            raise InputError(
+                f"pose {_fmt(poses[i])} {where(i)}is outside the workspace box {box.min_m}..{box.max_m}: "
+                "refused, nothing moved",
+                field=field_name,
+            )
     return np.asarray(slack)
 
 
@@ -266,8 +287,11 @@ def check_plan(robot: RobotProfile, plan: MovePlan, field_name: str = "--pose") 
     """Refuse (InputError, exit 2) a plan with a waypoint outside the SFW or the workspace box, or above its limits."""
     plan.sfw_slack_n = check_waypoints(robot, plan.poses, field_name)
     if plan.peak_speed_m_s > plan.limit_speed_m_s * (1 + 1e-9):
-        raise InputError(f"the move's fastest cable would run at {plan.peak_speed_m_s:.4g} m/s, above the "
-                         f"limit {plan.limit_speed_m_s:g} m/s (robot profile motion)", field=field_name)
+        raise InputError(
+            f"the move's fastest cable would run at {plan.peak_speed_m_s:.4g} m/s, above the "
+            f"limit {plan.limit_speed_m_s:g} m/s (robot profile motion)",
+            field=field_name,
+        )
 
 
 class _NoTask:

@@ -30,4 +30,8 @@ class Progress:
     def fastest(self) -> tuple[int, float, float]:
         """(cable number 1-based, |speed| m/s, its limit m/s) of the fastest commanded cable."""
         i = int(np.argmax(np.abs(self.sent))) if len(self.sent) else 0
-        return i + 1, float(abs(self.sent[i])) if len(self.sent) else 0.0, float(self.limits[i]) if len(self.limits) else 0.0
+        return (
+            i + 1,
+            float(abs(self.sent[i])) if len(self.sent) else 0.0,
+            float(self.limits[i]) if len(self.limits) else 0.0,
+        )

@@ -172,7 +172,8 @@ def check_run(run_dir: Path, planned: Any | None = None) -> RunCheck:
     want = {"controller": cfg.controller, "perturbation": cfg.perturbation.name, "seed": cfg.seed}
     for key, value in want.items():
         if metrics.get(key) != value:
-            return RunCheck(metrics, cfg, f"metrics.json and config.yaml disagree on {key} "
-                                          f"({metrics.get(key)!r} vs {value!r})")
+            return RunCheck(
+                metrics, cfg, f"metrics.json and config.yaml disagree on {key} ({metrics.get(key)!r} vs {value!r})"
+            )
     problem = check_log(run_dir / "log.mcap", metrics["iterations"], aborted=metrics["status"] == "aborted")
     return RunCheck(metrics, cfg, problem)

@@ -76,8 +76,11 @@ class SafetyMonitor:
         # on floats: cheaper than numpy on 6 entries
         jump = max(map(abs, map(operator.sub, s, last)))
         if jump > self.settings.max_feature_jump:
-            self.log.log(tl, "WARNING", f"measurement rejected: features jumped {jump:.3g} "
-                                        f"(limit {self.settings.max_feature_jump:g})")
+            self.log.log(
+                tl,
+                "WARNING",
+                f"measurement rejected: features jumped {jump:.3g} (limit {self.settings.max_feature_jump:g})",
+            )
             return False
         return True
 
@@ -88,8 +91,9 @@ class SafetyMonitor:
             self.log.log(tl, "WARNING", "no valid tag measurement: holding still")
         held = t - self.lost_since
         if held >= self.settings.tag_loss_timeout_s:
-            raise SafetyStop(f"tag {self.tag_id} not detected for {held:.2f} s "
-                             f"(limit {self.settings.tag_loss_timeout_s:g} s)")
+            raise SafetyStop(
+                f"tag {self.tag_id} not detected for {held:.2f} s (limit {self.settings.tag_loss_timeout_s:g} s)"
+            )
 
     def accept(self, t: float, tl: float, s: list[float]) -> None:
         """Features ``s`` are used at ``t``: end a hold and remember them for the outlier test."""
@@ -106,8 +110,10 @@ class SafetyMonitor:
             if self.above_since is None:
                 self.above_since = t
             if t - self.above_since >= self.settings.divergence_time_s:
-                raise SafetyStop(f"diverging: ||s - s*_fin|| = {err_norm:.3g}, above its best {self.best_norm:.3g} "
-                                 f"by more than {self.settings.divergence_margin:g} for {t - self.above_since:.2f} s")
+                raise SafetyStop(
+                    f"diverging: ||s - s*_fin|| = {err_norm:.3g}, above its best {self.best_norm:.3g} "
+                    f"by more than {self.settings.divergence_margin:g} for {t - self.above_since:.2f} s"
+                )
         else:
             self.above_since = None
 
@@ -115,7 +121,11 @@ class SafetyMonitor:
         """Record whether the last command was clipped to the speed limit; log each change. Returns it."""
         if clipped != self.clipping:
             self.clipping = clipped
-            self.log.log(tl, "WARNING" if clipped else "INFO",
-                         "cable velocity command clipped to the speed limit" if clipped
-                         else "cable velocities within limits again")
+            self.log.log(
+                tl,
+                "WARNING" if clipped else "INFO",
+                "cable velocity command clipped to the speed limit"
+                if clipped
+                else "cable velocities within limits again",
+            )
         return clipped

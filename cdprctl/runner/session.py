@@ -54,8 +54,9 @@ def parse_pose(text: str, cfg: RunConfig, option: str = "--pose") -> tuple[str, 
     except ValueError:
         values = []
     if len(values) != 6 or not all(np.isfinite(values)):
-        raise InputError(f"'{text}' is not a pose: give X,Y,Z,RX,RY,RZ (m, deg) or one of "
-                         f"{', '.join(NAMED_POSES)}", field=option)
+        raise InputError(
+            f"'{text}' is not a pose: give X,Y,Z,RX,RY,RZ (m, deg) or one of {', '.join(NAMED_POSES)}", field=option
+        )
     return "pose " + ",".join(f"{v:g}" for v in values), se3.pose_to_matrix(values)
 
 
@@ -73,8 +74,11 @@ def drive_offsets(cfg: RunConfig) -> np.ndarray:
     section = cfg.adapter_config()
     drives = getattr(section, "drives", None)
     if not isinstance(drives, list):
-        raise InputError(f"adapter '{cfg.adapter}' (kind {getattr(section, 'kind', '?')}) has no drives whose "
-                         "lengths could be set: use a CAN backend (canopen or hil)", field="--adapter")
+        raise InputError(
+            f"adapter '{cfg.adapter}' (kind {getattr(section, 'kind', '?')}) has no drives whose "
+            "lengths could be set: use a CAN backend (canopen or hil)",
+            field="--adapter",
+        )
     return np.array([d.length_offset_m for d in drives])
 
 
@@ -111,8 +115,10 @@ def set_lengths(cfg: RunConfig, pose_text: str, write: Path, force: bool) -> Set
         read = backend.winches.read().lengths.copy()
         seen = camera_pose(backend, bTo, pTc)
     new = cable_lengths.length_offsets(old, read, pose_l)
-    header = (f"Robot profile '{cfg.robot.name}' with the cable length offsets of adapters.{cfg.adapter} set by\n"
-              f"'cdprctl hw set-lengths' at {label}: {moves.pose_text(bTp)}.")
+    header = (
+        f"Robot profile '{cfg.robot.name}' with the cable length offsets of adapters.{cfg.adapter} set by\n"
+        f"'cdprctl hw set-lengths' at {label}: {moves.pose_text(bTp)}."
+    )
     cable_lengths.write_profile_with_offsets(write, cfg.robot, cfg.adapter, new, header)
     cam_err = moves.pose_error(seen, bTp) if seen is not None else None
     return SetLengths(label, read, pose_l, old, new, write, cam_err)
@@ -142,9 +148,12 @@ def _start_pose(cfg: RunConfig, backend: adapter.Backend) -> tuple[np.ndarray, f
     guess = seen if seen is not None else se3.pose_to_matrix(cfg.task.initial_platform_pose)
     fit = cable_lengths.forward_kinematics(cable_geometry(cfg), read, guess)
     if not fit.residual_m <= MAX_FIT_RESIDUAL_M:
-        raise InputError(f"the cable lengths the drives read fit no pose of the robot (largest residual "
-                         f"{fit.residual_m * 1000:.3g} mm > {MAX_FIT_RESIDUAL_M * 1000:g} mm): set them first with "
-                         "'cdprctl hw set-lengths'", field="--robot")
+        raise InputError(
+            f"the cable lengths the drives read fit no pose of the robot (largest residual "
+            f"{fit.residual_m * 1000:.3g} mm > {MAX_FIT_RESIDUAL_M * 1000:g} mm): set them first with "
+            "'cdprctl hw set-lengths'",
+            field="--robot",
+        )
     return fit.bTp, fit.residual_m, read, seen
 
 
@@ -169,8 +178,9 @@ def prepare_goto(cfg: RunConfig, target_text: str) -> Prepared:
     return Prepared(cfg, plan, start, residual, seen, read, label)
 
 
-def prepare_jog(cfg: RunConfig, *, cable: int | None, axis: str | None, velocity: float, frame: str,
-                duration: float) -> Prepared:
+def prepare_jog(
+    cfg: RunConfig, *, cable: int | None, axis: str | None, velocity: float, frame: str, duration: float
+) -> Prepared:
     """Check and plan a jog of one cable or along one axis."""
     limits = cfg.robot.motion
     m = len(cfg.robot.geometry.exit_points_m)
@@ -183,13 +193,16 @@ def prepare_jog(cfg: RunConfig, *, cable: int | None, axis: str | None, velocity
     if frame not in ("camera", "base"):
         raise InputError(f"unknown frame '{frame}' (camera or base)", field="--frame")
     if not (0.0 < duration <= limits.jog_max_duration_s):
-        raise InputError(f"{duration:g} s is not in (0, {limits.jog_max_duration_s:g}] s (motion.jog_max_duration_s)",
-                         field="--duration")
+        raise InputError(
+            f"{duration:g} s is not in (0, {limits.jog_max_duration_s:g}] s (motion.jog_max_duration_s)",
+            field="--duration",
+        )
     if not np.isfinite(velocity) or velocity == 0.0:
         raise InputError("must be a non-zero number", field="--velocity")
     if cable is not None and abs(velocity) > limits.jog_speed_m_s:
-        raise InputError(f"{abs(velocity):g} m/s is above motion.jog_speed_m_s {limits.jog_speed_m_s:g} m/s",
-                         field="--velocity")
+        raise InputError(
+            f"{abs(velocity):g} m/s is above motion.jog_speed_m_s {limits.jog_speed_m_s:g} m/s", field="--velocity"
+        )
     start, residual, read, seen = _read_start(cfg)
     dt = cfg.task.dt_s
     if cable is not None:
@@ -202,8 +215,13 @@ def prepare_jog(cfg: RunConfig, *, cable: int | None, axis: str | None, velocity
     return Prepared(cfg, plan, start, residual, seen, read, plan.kind)
 
 
-def run_move(prepared: Prepared, *, out: Path | None = None, stop: StopRequest | None = None,
-             on_step: Callable[[Progress], None] | None = None) -> MoveResult:
+def run_move(
+    prepared: Prepared,
+    *,
+    out: Path | None = None,
+    stop: StopRequest | None = None,
+    on_step: Callable[[Progress], None] | None = None,
+) -> MoveResult:
     """Connect, check that the cables are where they were planned from, execute; with ``out``, log the move.
 
     ``out`` gets ``log.mcap``, ``config.yaml`` and ``move.json``. Lengths that
@@ -213,15 +231,22 @@ def run_move(prepared: Prepared, *, out: Path | None = None, stop: StopRequest |
     with adapter.create(prepared.cfg) as backend:
         change = float(np.abs(backend.winches.read().lengths - prepared.read_lengths).max())
         if not change <= MAX_START_CHANGE_M:
-            raise AdapterError(f"the cable lengths changed by {change * 1000:.3g} mm since the move was planned "
-                               f"(limit {MAX_START_CHANGE_M * 1000:g} mm): nothing moved, plan it again")
+            raise AdapterError(
+                f"the cable lengths changed by {change * 1000:.3g} mm since the move was planned "
+                f"(limit {MAX_START_CHANGE_M * 1000:g} mm): nothing moved, plan it again"
+            )
         result = _execute(prepared, backend, out, stop, on_step)
     result.epoch_ns = backend.clock.epoch_ns
     return result
 
 
-def _execute(prepared: Prepared, backend: adapter.Backend, out: Path | None, stop: StopRequest | None,
-             on_step: Callable[[Progress], None] | None) -> MoveResult:
+def _execute(
+    prepared: Prepared,
+    backend: adapter.Backend,
+    out: Path | None,
+    stop: StopRequest | None,
+    on_step: Callable[[Progress], None] | None,
+) -> MoveResult:
     cfg, plan = prepared.cfg, prepared.plan
     bTo, pTc = _frames(cfg)
     if out is None:
@@ -233,9 +258,14 @@ def _execute(prepared: Prepared, backend: adapter.Backend, out: Path | None, sto
     clock = backend.clock
     config_yaml = cfg.model_copy(update={"start_time_unix_ns": clock.epoch_ns or None}).to_yaml()
     atomic_write(out / "config.yaml", config_yaml)
-    with RunLog(out / "log.mcap", config_yaml=config_yaml, epoch_ns=clock.epoch_ns,
-                flush_interval_s=0.5 if clock.paced else None, durable=log_is_durable(cfg),
-                metadata={"command": plan.kind, "adapter": cfg.adapter, **start_time_fields(clock.epoch_ns)}) as log:
+    with RunLog(
+        out / "log.mcap",
+        config_yaml=config_yaml,
+        epoch_ns=clock.epoch_ns,
+        flush_interval_s=0.5 if clock.paced else None,
+        durable=log_is_durable(cfg),
+        metadata={"command": plan.kind, "adapter": cfg.adapter, **start_time_fields(clock.epoch_ns)},
+    ) as log:
         backend.attach_log(log)
         result = execute_move(backend, plan, cfg.robot.motion, log=log, stop=stop, on_step=on_step, bTo=bTo, pTc=pTc)
     atomic_write(out / "move.json", json.dumps(move_summary(prepared, result, clock.epoch_ns), indent=2) + "\n")
@@ -252,12 +282,20 @@ def move_summary(prepared: Prepared, result: MoveResult, epoch_ns: int = 0) -> d
     """The move's plan and outcome as a JSON document (move.json, ``--json``)."""
     plan = prepared.plan
     doc: dict[str, Any] = {
-        "command": plan.kind, "target": prepared.label, "status": result.status, "stop_reason": result.stop_reason,
+        "command": plan.kind,
+        "target": prepared.label,
+        "status": result.status,
+        "stop_reason": result.stop_reason,
         "start_pose_from_lengths": se3.matrix_to_pose(prepared.start).tolist(),
-        "planned_duration_s": plan.duration_s, "duration_s": result.duration_s, "iterations": result.iterations,
-        "planned_peak_speed_m_s": plan.peak_speed_m_s, "speed_limit_m_s": plan.limit_speed_m_s,
-        "max_command_m_s": result.max_command_m_s, "max_tracking_error_m": result.max_tracking_error_m,
-        "final_tracking_error_m": result.final_tracking_error_m, "clipped_commands": result.clipped_commands,
+        "planned_duration_s": plan.duration_s,
+        "duration_s": result.duration_s,
+        "iterations": result.iterations,
+        "planned_peak_speed_m_s": plan.peak_speed_m_s,
+        "speed_limit_m_s": plan.limit_speed_m_s,
+        "max_command_m_s": result.max_command_m_s,
+        "max_tracking_error_m": result.max_tracking_error_m,
+        "final_tracking_error_m": result.final_tracking_error_m,
+        "clipped_commands": result.clipped_commands,
         "min_sfw_slack_n": float(plan.sfw_slack_n.min()) if plan.sfw_slack_n.size else None,
         **start_time_json(epoch_ns),
     }

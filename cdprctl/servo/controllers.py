@@ -90,8 +90,13 @@ class VisualServo:
     section: ClassVar[str] = ""
     description: ClassVar[str] = ""
 
-    def __init__(self, s_fin: np.ndarray, gain: AdaptiveGain | ConstantGain,
-                 t_full: float | None = None, average_velocity: np.ndarray | None = None):
+    def __init__(
+        self,
+        s_fin: np.ndarray,
+        gain: AdaptiveGain | ConstantGain,
+        t_full: float | None = None,
+        average_velocity: np.ndarray | None = None,
+    ):
         self.s_fin = np.asarray(s_fin, dtype=float)
         self.gain = gain
         self._t_full = t_full
@@ -238,8 +243,9 @@ class Tracking(VisualServo):
     section = "tracking"
     description = "2.5D VS with trajectory tracking (Algorithm 1)"
 
-    def __init__(self, s_fin: np.ndarray, gain: float, t_full: float | None = None,
-                 average_velocity: np.ndarray | None = None):
+    def __init__(
+        self, s_fin: np.ndarray, gain: float, t_full: float | None = None, average_velocity: np.ndarray | None = None
+    ):
         if t_full is None and average_velocity is None:
             raise ValueError(f"{self.name} needs t_full or average_velocity")
         super().__init__(s_fin, ConstantGain(gain), t_full=t_full, average_velocity=average_velocity)
@@ -277,10 +283,19 @@ class Smooth(Tracking):
     section = "smooth"
     description = "2.5D VS tracking a shaped plan (default: depth-aware)"
 
-    def __init__(self, s_fin: np.ndarray, gain: float, shape: str = "depth", t_full: float | None = None,
-                 average_velocity: np.ndarray | None = None, accel_fraction: float = 0.25,
-                 depth_k: float | None = None, tag_in_goal: np.ndarray | None = None,
-                 integral_gain: float = 0.0, integral_limit: float = 0.05):
+    def __init__(
+        self,
+        s_fin: np.ndarray,
+        gain: float,
+        shape: str = "depth",
+        t_full: float | None = None,
+        average_velocity: np.ndarray | None = None,
+        accel_fraction: float = 0.25,
+        depth_k: float | None = None,
+        tag_in_goal: np.ndarray | None = None,
+        integral_gain: float = 0.0,
+        integral_limit: float = 0.05,
+    ):
         super().__init__(s_fin, gain, t_full=t_full, average_velocity=average_velocity)
         if shape not in plans.SHAPES:
             raise ValueError(f"unknown plan shape '{shape}' (one of {', '.join(plans.SHAPES)})")
@@ -300,10 +315,18 @@ class Smooth(Tracking):
     @classmethod
     def from_task(cls, settings: Any, task: TaskProfile, s_fin: np.ndarray) -> Smooth:
         """From the task's ``smooth:`` section; the depth shape's goal distance is ``desired_tag_pose_camera``'s."""
-        return cls(s_fin, settings.gain, shape=settings.shape, t_full=settings.t_full_s,
-                   average_velocity=_feature_speeds(settings), accel_fraction=settings.accel_fraction,
-                   depth_k=settings.depth_k, tag_in_goal=np.array(task.desired_tag_pose_camera[:3], dtype=float),
-                   integral_gain=settings.integral_gain, integral_limit=settings.integral_limit)
+        return cls(
+            s_fin,
+            settings.gain,
+            shape=settings.shape,
+            t_full=settings.t_full_s,
+            average_velocity=_feature_speeds(settings),
+            accel_fraction=settings.accel_fraction,
+            depth_k=settings.depth_k,
+            tag_in_goal=np.array(task.desired_tag_pose_camera[:3], dtype=float),
+            integral_gain=settings.integral_gain,
+            integral_limit=settings.integral_limit,
+        )
 
     def make_shape(self, s_init: np.ndarray) -> plans.Shape:
         """The plan shape for a start at ``s_init``."""
@@ -314,8 +337,9 @@ class Smooth(Tracking):
             if self.depth_k is not None:
                 return plans.DepthAware(self.depth_k)
             assert self.tag_in_goal is not None
-            return plans.DepthAware.for_depths(tag_distance(s_init, self.tag_in_goal),
-                                               float(np.linalg.norm(self.tag_in_goal)))
+            return plans.DepthAware.for_depths(
+                tag_distance(s_init, self.tag_in_goal), float(np.linalg.norm(self.tag_in_goal))
+            )
         return shape()
 
     def start(self, s_init: np.ndarray) -> None:
@@ -347,8 +371,9 @@ def classic(s_fin: np.ndarray, gain: AdaptiveGain) -> Classic:
     return Classic(s_fin, gain)
 
 
-def tracking(s_fin: np.ndarray, gain: float, t_full: float | None = None,
-             average_velocity: np.ndarray | None = None) -> Tracking:
+def tracking(
+    s_fin: np.ndarray, gain: float, t_full: float | None = None, average_velocity: np.ndarray | None = None
+) -> Tracking:
     """The trajectory-tracking controller (eq. 20, Algorithm 1).
 
     Give ``t_full`` (s) or ``average_velocity`` (eq. 22, one value per feature).

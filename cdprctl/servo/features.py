@@ -23,7 +23,9 @@ def _relative(cTo: np.ndarray, cdTo: np.ndarray) -> tuple[list[list[float]], tup
     return rows, se3.theta_u_of(c00, c01, c02, c10, c11, c12, c20, c21, c22), tz
 
 
-def compute_features(cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def compute_features(
+    cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return ``(s, c*Rc, θu)`` from the measured tag pose and centre.
 
     ``cdTo`` is the desired tag pose in the desired camera frame ``c*To``;
@@ -47,7 +49,7 @@ def servo_features(cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray) -> 
     return s, _interaction(c00, c01, c02, c10, c11, c12, c20, c21, c22, tu, x, y, Z)
 
 
-def final_features(desired_center_xy: np.ndarray) -> np.ndarray:
+def final_features(desired_center_xy: np.ndarray | tuple[float, float]) -> np.ndarray:
     """``s*_fin = [0, 0, 0, x_o*, y_o*, 0]``."""
     return np.array([0.0, 0.0, 0.0, float(desired_center_xy[0]), float(desired_center_xy[1]), 0.0])
 
@@ -85,18 +87,62 @@ def interaction_matrix(cdRc: np.ndarray, tu: np.ndarray, x: float, y: float, Z: 
     return _interaction(r00, r01, r02, r10, r11, r12, r20, r21, r22, tu, x, y, Z)
 
 
-def _interaction(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float,
-                 r20: float, r21: float, r22: float, tu: np.ndarray | tuple[float, float, float], x: float, y: float,
-                 Z: float) -> np.ndarray:
+def _interaction(
+    r00: float,
+    r01: float,
+    r02: float,
+    r10: float,
+    r11: float,
+    r12: float,
+    r20: float,
+    r21: float,
+    r22: float,
+    tu: np.ndarray | tuple[float, float, float],
+    x: float,
+    y: float,
+    Z: float,
+) -> np.ndarray:
     """:func:`interaction_matrix` from the entries of ``c*Rc`` (row by row)."""
     iz = 1.0 / Z
     # third row of L_ω: e_z + θ/2 (−u_y, u_x, 0) + c (u_z u_x, u_z u_y, u_z² − 1), as [u]×² = uuᵀ − I
     ux, uy, uz, h, c = _l_omega_terms(tu)
-    return np.array([
-        r00, r01, r02, 0.0, 0.0, 0.0,
-        r10, r11, r12, 0.0, 0.0, 0.0,
-        r20, r21, r22, 0.0, 0.0, 0.0,
-        -iz, 0.0, x * iz, x * y, -(1.0 + x * x), y,
-        0.0, -iz, y * iz, 1.0 + y * y, -x * y, -x,
-        0.0, 0.0, 0.0, -h * uy + c * uz * ux, h * ux + c * uz * uy, 1.0 + c * (uz * uz - 1.0),
-    ]).reshape(6, 6)
+    return np.array(
+        [
+            r00,
+            r01,
+            r02,
+            0.0,
+            0.0,
+            0.0,
+            r10,
+            r11,
+            r12,
+            0.0,
+            0.0,
+            0.0,
+            r20,
+            r21,
+            r22,
+            0.0,
+            0.0,
+            0.0,
+            -iz,
+            0.0,
+            x * iz,
+            x * y,
+            -(1.0 + x * x),
+            y,
+            0.0,
+            -iz,
+            y * iz,
+            1.0 + y * y,
+            -x * y,
+            -x,
+            0.0,
+            0.0,
+            0.0,
+            -h * uy + c * uz * ux,
+            h * ux + c * uz * uy,
+            1.0 + c * (uz * uz - 1.0),
+        ]
+    ).reshape(6, 6)

@@ -36,7 +36,9 @@ def _unit(v: list[float]) -> np.ndarray:
 def offset_pose(T: np.ndarray, offset: PoseOffset) -> np.ndarray:
     """Apply a pose offset in the frame T is expressed in: ``R̂ = R(u, θ)·R``, ``t̂ = t + δ·u``."""
     out = T.copy()
-    out[:3, :3] = se3.rotation_from_axis_angle(_unit(offset.rotation_axis), math.radians(offset.rotation_deg)) @ T[:3, :3]
+    out[:3, :3] = (
+        se3.rotation_from_axis_angle(_unit(offset.rotation_axis), math.radians(offset.rotation_deg)) @ T[:3, :3]
+    )
     out[:3, 3] = T[:3, 3] + offset.translation_m * _unit(offset.translation_axis)
     return out
 
@@ -47,7 +49,9 @@ def random_offsets(rng: np.random.Generator, n: int, distance: float) -> np.ndar
     return distance * d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def controller_model(robot: RobotProfile, task: TaskProfile, perturbation: PerturbationProfile, seed: int) -> ControllerModel:
+def controller_model(
+    robot: RobotProfile, task: TaskProfile, perturbation: PerturbationProfile, seed: int
+) -> ControllerModel:
     """The estimates a controller starts from; geometry directions are drawn from ``seed``."""
     rng = seeds.generator(seed, seeds.RunStream.MODEL_ERRORS)
     a = np.array(robot.geometry.exit_points_m, dtype=float)

@@ -179,12 +179,12 @@ class ShapedFeatureTrajectory:
         if t >= self.t_full:
             return self.s_fin, self._zero
         tau = t / self.t_full
-        return (self.s_init + self.shape.sigma(tau) * self.delta,
-                (self.shape.rate(tau) / self.t_full) * self.delta)
+        return (self.s_init + self.shape.sigma(tau) * self.delta, (self.shape.rate(tau) / self.t_full) * self.delta)
 
 
-def trajectory(s_init: np.ndarray, s_fin: np.ndarray, t_full: float,
-               shape: Shape | None = None) -> LinearFeatureTrajectory | ShapedFeatureTrajectory:
+def trajectory(
+    s_init: np.ndarray, s_fin: np.ndarray, t_full: float, shape: Shape | None = None
+) -> LinearFeatureTrajectory | ShapedFeatureTrajectory:
     """The reference for a shape; ``None`` or :class:`Linear` give the paper's own arithmetic, bit for bit."""
     if shape is None or isinstance(shape, Linear):
         return LinearFeatureTrajectory(s_init, s_fin, t_full)

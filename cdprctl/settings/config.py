@@ -43,9 +43,12 @@ class RunConfig(OmitAtDefault, StrictModel):
     task: TaskProfile
     perturbation: PerturbationProfile
     start_time_unix_ns: int | None = Field(
-        default=None, ge=0, description="when the run's log time 0 was, Unix epoch ns: runs whose log has the wall "
-                                        "clock (hardware, hil --wall-clock, realtime simulation); absent when the "
-                                        "log's times start at 0. Set by the run, not by its input")
+        default=None,
+        ge=0,
+        description="when the run's log time 0 was, Unix epoch ns: runs whose log has the wall "
+        "clock (hardware, hil --wall-clock, realtime simulation); absent when the "
+        "log's times start at 0. Set by the run, not by its input",
+    )
 
     @field_validator("controller")
     @classmethod
@@ -73,12 +76,21 @@ class RunConfig(OmitAtDefault, StrictModel):
         return yaml.dump(self.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
 
 
-def build(*, robot: str | Path = "acrobot", task: str | Path = "paper", perturbation: str | Path = "none",
-          controller: str = "tracking", seed: int = 0, adapter: str = "sim", realtime: bool = False) -> RunConfig:
+def build(
+    *,
+    robot: str | Path = "acrobot",
+    task: str | Path = "paper",
+    perturbation: str | Path = "none",
+    controller: str = "tracking",
+    seed: int = 0,
+    adapter: str = "sim",
+    realtime: bool = False,
+) -> RunConfig:
     """Resolve profile names or paths into a run config; errors are ProfileErrors."""
     if controller not in controllers.names():
-        raise ProfileError(f"unknown controller '{controller}' (one of {', '.join(controllers.names())})",
-                           field="--controller")
+        raise ProfileError(
+            f"unknown controller '{controller}' (one of {', '.join(controllers.names())})", field="--controller"
+        )
     if seed < 0:
         raise ProfileError("seed must be a non-negative integer", field="--seed")
     r = load_option(load_robot, robot, "--robot")
@@ -87,8 +99,9 @@ def build(*, robot: str | Path = "acrobot", task: str | Path = "paper", perturba
     # fail before any run starts when the backend is unknown; the config records its settings in full
     if adapter not in r.adapters:
         r = r.model_copy(update={"adapters": {**r.adapters, adapter: resolve_config(r.adapters, adapter)}})
-    return RunConfig(controller=controller, seed=seed, adapter=adapter, realtime=realtime, robot=r, task=t,
-                     perturbation=p)
+    return RunConfig(
+        controller=controller, seed=seed, adapter=adapter, realtime=realtime, robot=r, task=t, perturbation=p
+    )
 
 
 def load_option(loader: Any, value: str | Path, option: str) -> Any:

@@ -39,7 +39,9 @@ COINCIDENT_M = 1e-9  # exit points closer than this are one point
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
 Vec2 = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
 Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
-Pose6 = Annotated[list[FiniteFloat], Field(min_length=6, max_length=6, description="[x, y, z] m, [rx, ry, rz] deg, R = Rx·Ry·Rz")]
+Pose6 = Annotated[
+    list[FiniteFloat], Field(min_length=6, max_length=6, description="[x, y, z] m, [rx, ry, rz] deg, R = Rx·Ry·Rz")
+]
 Positive = Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, le=1e6, allow_inf_nan=False)]
 
@@ -74,8 +76,10 @@ class OmitAtDefault(BaseModel):
 
 def _located(loc: tuple[str | int, ...], message: str, value: Any) -> ValidationError:
     """A validation error at ``loc`` below the field or model being validated (a list item, a section)."""
-    return ValidationError.from_exception_data("profile", [{
-        "type": PydanticCustomError("profile_check", "{message}", {"message": message}), "loc": loc, "input": value}])
+    return ValidationError.from_exception_data(
+        "profile",
+        [{"type": PydanticCustomError("profile_check", "{message}", {"message": message}), "loc": loc, "input": value}],
+    )
 
 
 def _nonzero(v: list[float]) -> list[float]:
@@ -99,8 +103,9 @@ class Geometry(StrictModel):
         if m != n:
             raise ValueError(f"{m} exit points for {n} anchor points: need one of each per cable")
         if m != N_CABLES:
-            raise ValueError(f"{m} cables: cdprctl runs {N_CABLES}-cable robots (its static-feasibility test "
-                             f"needs {N_CABLES})")
+            raise ValueError(
+                f"{m} cables: cdprctl runs {N_CABLES}-cable robots (its static-feasibility test needs {N_CABLES})"
+            )
         return self
 
     @field_validator("exit_points_m")
@@ -109,8 +114,12 @@ class Geometry(StrictModel):
         for i, p in enumerate(points):
             for j in range(i):
                 if math.dist(p, points[j]) < COINCIDENT_M:
-                    raise _located((i,), f"the same point as exit_points_m[{j}]: two cables cannot leave one "
-                                         "point (the cable Jacobian is singular)", p)
+                    raise _located(
+                        (i,),
+                        f"the same point as exit_points_m[{j}]: two cables cannot leave one "
+                        "point (the cable Jacobian is singular)",
+                        p,
+                    )
         return points
 
 
@@ -145,7 +154,9 @@ class Intrinsics(StrictModel):
     fy: Positive
     cx: FiniteFloat
     cy: FiniteFloat
-    distortion: list[FiniteFloat] = Field(default_factory=list, description="OpenCV order k1 k2 p1 p2 [k3 …]; empty = none")
+    distortion: list[FiniteFloat] = Field(
+        default_factory=list, description="OpenCV order k1 k2 p1 p2 [k3 …]; empty = none"
+    )
 
     @field_validator("distortion")
     @classmethod
@@ -192,24 +203,32 @@ class MotionLimits(StrictModel):
     may command.
     """
 
-    goto_speed_m_s: Positive = Field(default=0.02, description="goto: the fastest cable's speed on the plan's "
-                                                               "constant-speed part")
-    goto_accel_m_s2: Positive = Field(default=0.05, description="goto: the fastest cable's acceleration on the "
-                                                                "plan's ramps")
-    gain_per_s: Positive = Field(default=4.0, description="goto: cable length feedback gain (1/s) on top of the "
-                                                          "plan's velocity")
-    tolerance_m: Positive = Field(default=2e-5, description="goto ends once every cable is this close to its "
-                                                            "final length")
-    settle_timeout_s: Positive = Field(default=3.0, description="goto: longest wait for the tolerance after "
-                                                                "the plan's end (then it stops, status timeout)")
-    max_tracking_error_m: Positive = Field(default=0.01, description="goto and jog: safety stop when a cable "
-                                                                     "is this far from its planned length")
-    jog_speed_m_s: Positive = Field(default=0.02, description="jog: the fastest cable's speed may not exceed "
-                                                              "this")
+    goto_speed_m_s: Positive = Field(
+        default=0.02, description="goto: the fastest cable's speed on the plan's constant-speed part"
+    )
+    goto_accel_m_s2: Positive = Field(
+        default=0.05, description="goto: the fastest cable's acceleration on the plan's ramps"
+    )
+    gain_per_s: Positive = Field(
+        default=4.0, description="goto: cable length feedback gain (1/s) on top of the plan's velocity"
+    )
+    tolerance_m: Positive = Field(
+        default=2e-5, description="goto ends once every cable is this close to its final length"
+    )
+    settle_timeout_s: Positive = Field(
+        default=3.0,
+        description="goto: longest wait for the tolerance after the plan's end (then it stops, status timeout)",
+    )
+    max_tracking_error_m: Positive = Field(
+        default=0.01, description="goto and jog: safety stop when a cable is this far from its planned length"
+    )
+    jog_speed_m_s: Positive = Field(default=0.02, description="jog: the fastest cable's speed may not exceed this")
     jog_max_duration_s: Annotated[float, Field(gt=0, le=2.0, allow_inf_nan=False)] = Field(
-        default=2.0, description="jog: longest jog a command may ask for (at most 2 s)")
-    jog_accel_m_s2: Positive = Field(default=0.05, description="jog: the fastest cable's acceleration on its "
-                                                               "start and end ramps")
+        default=2.0, description="jog: longest jog a command may ask for (at most 2 s)"
+    )
+    jog_accel_m_s2: Positive = Field(
+        default=0.05, description="jog: the fastest cable's acceleration on its start and end ramps"
+    )
 
 
 class RobotProfile(OmitAtDefault, StrictModel):
@@ -234,11 +253,12 @@ class RobotProfile(OmitAtDefault, StrictModel):
     adapters: dict[str, AdapterConfig] = Field(
         default_factory=dict,
         description="backend name -> its configuration, the model of its 'kind' (default: the name); "
-                    "see cdprctl.settings.registry",
+        "see cdprctl.settings.registry",
     )
-    motion: MotionLimits = Field(default_factory=MotionLimits,
-                                 description="limits of the operator's moves (hw goto, hw jog), well below the "
-                                             "experiment's")
+    motion: MotionLimits = Field(
+        default_factory=MotionLimits,
+        description="limits of the operator's moves (hw goto, hw jog), well below the experiment's",
+    )
 
     _typed_adapters = field_validator("adapters", mode="before")(validate_sections)
 
@@ -312,11 +332,14 @@ class SmoothSettings(StrictModel):
         default=0.25, description="trapezoid: fraction of t_full spent accelerating (and as much decelerating)"
     )
     depth_k: FiniteFloat | None = Field(
-        default=None, description="depth: sigma = (1 - exp(-k q))/(1 - exp(-k)); default k = ln(Z_init/Z*) measured at the start"
+        default=None,
+        description="depth: sigma = (1 - exp(-k q))/(1 - exp(-k)); default k = ln(Z_init/Z*) measured at the start",
     )
     gain: Positive = 4.0
     integral_gain: NonNegative = Field(default=0.0, description="k_i of the integral of the tracking error (0: off)")
-    integral_limit: Positive = Field(default=0.05, description="anti-windup: each component of k_i * integral within +-this")
+    integral_limit: Positive = Field(
+        default=0.05, description="anti-windup: each component of k_i * integral within +-this"
+    )
     t_full_s: Positive | None = Field(default=7.0, description="duration of the planned feature trajectory")
     average_velocity: FeatureSpeeds | None = Field(
         default=None, description="eq. 22: t_full = max |e_n| / v_n, per feature (set t_full_s: null)"
@@ -332,10 +355,12 @@ class SafetySettings(StrictModel):
         default=0.5, description="hold still while the tag is not seen or rejected; abort after this long"
     )
     max_measurement_age_s: Positive = Field(
-        default=0.25, description="a measurement whose timestamp has not advanced for this long is stale (a frozen camera)"
+        default=0.25,
+        description="a measurement whose timestamp has not advanced for this long is stale (a frozen camera)",
     )
     max_feature_jump: Positive = Field(
-        default=0.05, description="reject a measurement whose features moved more than this (max-norm) since the last accepted one"
+        default=0.05,
+        description="reject a measurement whose features moved more than this (max-norm) since the last accepted one",
     )
     divergence_margin: Positive = Field(
         default=0.05, description="diverging: ||s - s*_fin|| above its running minimum by more than this ..."
@@ -358,14 +383,22 @@ class KinematicsEstimatorSettings(StrictModel):
     """The forward geometric model from the measured cable lengths (cdprctl.geometry.forward)."""
 
     max_iterations: Annotated[int, Field(ge=1, le=1000)] = Field(
-        default=20, description="Levenberg-Marquardt iterations per solve at most")
+        default=20, description="Levenberg-Marquardt iterations per solve at most"
+    )
     step_tolerance: Positive = Field(
-        default=1e-6, description="converged when a step is shorter (norm of the twist, m and rad)")
-    max_rms_residual_m: Positive = Field(default=0.01, description=(
-        "a solution whose RMS length residual is above this is rejected (a slack cable, an encoder fault); "
-        "on the acrobot V2's 5 mm geometry errors leave up to 4 mm, one cable off by 5 cm 7-10 mm"))
-    max_condition: Positive = Field(default=1e4, description=(
-        "a solution where cond(A) is above this is rejected (a pose the lengths do not pin down)"))
+        default=1e-6, description="converged when a step is shorter (norm of the twist, m and rad)"
+    )
+    max_rms_residual_m: Positive = Field(
+        default=0.01,
+        description=(
+            "a solution whose RMS length residual is above this is rejected (a slack cable, an encoder fault); "
+            "on the acrobot V2's 5 mm geometry errors leave up to 4 mm, one cable off by 5 cm 7-10 mm"
+        ),
+    )
+    max_condition: Positive = Field(
+        default=1e4,
+        description=("a solution where cond(A) is above this is rejected (a pose the lengths do not pin down)"),
+    )
 
 
 class FusedEstimatorSettings(StrictModel):
@@ -377,22 +410,34 @@ class FusedEstimatorSettings(StrictModel):
 
     initial_translation_sigma_m: Positive = Field(default=0.2, description="initial pose estimate, per axis")
     initial_rotation_sigma_deg: Positive = Field(default=10.0, description="initial pose estimate, per axis")
-    hand_eye_translation_sigma_m: NonNegative = Field(default=0.05, description=(
-        "hand-eye pTc, per axis: the filter estimates its error (0: taken as exact)"))
+    hand_eye_translation_sigma_m: NonNegative = Field(
+        default=0.05, description=("hand-eye pTc, per axis: the filter estimates its error (0: taken as exact)")
+    )
     hand_eye_rotation_sigma_deg: NonNegative = Field(default=15.0, description="hand-eye pTc, per axis")
-    cable_length_sigma_m: Positive = Field(default=0.002, description=(
-        "each cable length against the model's geometry: encoder noise and geometry errors"))
+    cable_length_sigma_m: Positive = Field(
+        default=0.002, description=("each cable length against the model's geometry: encoder noise and geometry errors")
+    )
     camera_translation_sigma_m: Positive = Field(
-        default=0.002, description="camera position from the tag, per axis (F_c)")
+        default=0.002, description="camera position from the tag, per axis (F_c)"
+    )
     camera_rotation_sigma_deg: Positive = Field(default=0.2, description="camera orientation from the tag, per axis")
-    process_translation_m_s: Positive = Field(default=0.02, description=(
-        "random walk of the pose about the integrated twist, per axis, m per square root of s"))
+    process_translation_m_s: Positive = Field(
+        default=0.02,
+        description=("random walk of the pose about the integrated twist, per axis, m per square root of s"),
+    )
     process_rotation_deg_s: Positive = Field(
-        default=2.0, description="the same for the orientation, deg per square root of s")
-    gate_chi2: Positive = Field(default=22.46, description=(
-        "a camera update whose normalized innovation squared exceeds this is rejected (6 dof, 0.999)"))
-    correct_hand_eye: bool = Field(default=True, description=(
-        "the controller maps camera twists to platform twists (A_d, eq. 15) with the filter's hand-eye estimate"))
+        default=2.0, description="the same for the orientation, deg per square root of s"
+    )
+    gate_chi2: Positive = Field(
+        default=22.46,
+        description=("a camera update whose normalized innovation squared exceeds this is rejected (6 dof, 0.999)"),
+    )
+    correct_hand_eye: bool = Field(
+        default=True,
+        description=(
+            "the controller maps camera twists to platform twists (A_d, eq. 15) with the filter's hand-eye estimate"
+        ),
+    )
 
 
 class EstimationSettings(StrictModel):
@@ -407,9 +452,13 @@ class TaskProfile(StrictModel):
 
     name: str
     description: str = ""
-    dt_s: Annotated[float, Field(ge=1e-4, le=1.0, allow_inf_nan=False)] = Field(description="control period (0.1 ms to 1 s)")
+    dt_s: Annotated[float, Field(ge=1e-4, le=1.0, allow_inf_nan=False)] = Field(
+        description="control period (0.1 ms to 1 s)"
+    )
     initial_platform_pose: Pose6 = Field(description="bTp at start (truth in simulation)")
-    goal_platform_pose: Pose6 = Field(description="bTp* for reference and workspace checks; not used by the control law")
+    goal_platform_pose: Pose6 = Field(
+        description="bTp* for reference and workspace checks; not used by the control law"
+    )
     tag_pose_base: Pose6 = Field(description="bTo: where the tag lies in the base frame")
     desired_tag_pose_camera: Pose6 = Field(description="c*To: the tag pose the camera must reach")
     desired_tag_center: Vec2 | None = Field(
@@ -420,9 +469,13 @@ class TaskProfile(StrictModel):
     smooth: SmoothSettings = Field(default_factory=SmoothSettings)
     stop: StopSettings
     safety: SafetySettings = Field(default_factory=SafetySettings)
-    estimator: EstimatorName = Field(default="integrate", description=(
-        "the platform pose estimate: integrate (eq. 33, the paper), kinematics (forward model from the cable "
-        "lengths) or fused (cable lengths and camera, Kalman filter)"))
+    estimator: EstimatorName = Field(
+        default="integrate",
+        description=(
+            "the platform pose estimate: integrate (eq. 33, the paper), kinematics (forward model from the cable "
+            "lengths) or fused (cable lengths and camera, Kalman filter)"
+        ),
+    )
     estimation: EstimationSettings = Field(default_factory=EstimationSettings)
 
     @model_serializer(mode="wrap")
@@ -438,8 +491,10 @@ class TaskProfile(StrictModel):
     @model_validator(mode="after")
     def _bounded_run(self) -> TaskProfile:
         if self.stop.timeout_s / self.dt_s > MAX_ITERATIONS:
-            raise ValueError(f"stop.timeout_s / dt_s = {self.stop.timeout_s / self.dt_s:.3g} iterations; "
-                             f"at most {MAX_ITERATIONS:g} per run")
+            raise ValueError(
+                f"stop.timeout_s / dt_s = {self.stop.timeout_s / self.dt_s:.3g} iterations; "
+                f"at most {MAX_ITERATIONS:g} per run"
+            )
         return self
 
     @model_validator(mode="after")
@@ -493,7 +548,9 @@ class PerturbationProfile(StrictModel):
     initial_pose: PoseOffset = Field(
         default_factory=PoseOffset, description="estimate of the initial bTp: translation in F_b, bR^p = R(u, θ)·bRp"
     )
-    hand_eye: PoseOffset = Field(default_factory=PoseOffset, description="estimate of pTc: pR^c = R(u, θ)·pRc, pt^c = ptc + δu (F_p)")
+    hand_eye: PoseOffset = Field(
+        default_factory=PoseOffset, description="estimate of pTc: pR^c = R(u, θ)·pRc, pt^c = ptc + δu (F_p)"
+    )
     geometry: GeometryOffset = Field(default_factory=GeometryOffset)
 
 
@@ -528,27 +585,39 @@ class BoundsProfile(StrictModel):
 
     name: str
     description: str = ""
-    pose_estimate: Magnitudes = Field(default_factory=Magnitudes,
-                                      description="error of the platform pose estimate bT^p (initial pose / dead reckoning)")
+    pose_estimate: Magnitudes = Field(
+        default_factory=Magnitudes,
+        description="error of the platform pose estimate bT^p (initial pose / dead reckoning)",
+    )
     hand_eye: Magnitudes = Field(default_factory=Magnitudes, description="error of the hand-eye estimate pT^c")
     geometry: GeometryBounds = Field(default_factory=GeometryBounds)
     orientations: OrientationSet = Field(default_factory=OrientationSet)
     samples: Annotated[int, Field(ge=1)] = Field(default=256, description="perturbation directions sampled (Halton)")
     seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of the geometry directions")
     criterion: Literal["pi", "camera"] = Field(
-        default="pi", description="pi: sym(Π) > 0 (eq. 27 literally); camera: sym(L_s⁻¹ Π L_s) > 0 (see cdprctl.workspace.stability)")
+        default="pi",
+        description="pi: sym(Π) > 0 (eq. 27 literally); camera: sym(L_s⁻¹ Π L_s) > 0 (see cdprctl.workspace.stability)",
+    )
     tension_min_n: NonNegative | None = Field(default=None, description="overrides the robot's cables.tension_min_n")
     tension_max_n: Positive | None = Field(default=None, description="overrides the robot's cables.tension_max_n")
 
     @model_validator(mode="after")
     def _ordered(self) -> BoundsProfile:
-        if self.tension_min_n is not None and self.tension_max_n is not None and self.tension_max_n <= self.tension_min_n:
+        if (
+            self.tension_min_n is not None
+            and self.tension_max_n is not None
+            and self.tension_max_n <= self.tension_min_n
+        ):
             raise ValueError("tension_max_n must be larger than tension_min_n")
         return self
 
 
-MODELS: dict[str, type[StrictModel]] = {"robot": RobotProfile, "task": TaskProfile, "perturbation": PerturbationProfile,
-                                        "bounds": BoundsProfile}  # bounds: the workspace maps' (not a run's)
+MODELS: dict[str, type[StrictModel]] = {
+    "robot": RobotProfile,
+    "task": TaskProfile,
+    "perturbation": PerturbationProfile,
+    "bounds": BoundsProfile,
+}  # bounds: the workspace maps' (not a run's)
 KINDS: tuple[str, ...] = tuple(MODELS)  #: every profile kind, in listing order
 
 

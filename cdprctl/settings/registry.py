@@ -15,12 +15,12 @@ imports nothing of cdprctl but :mod:`cdprctl.errors`.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Annotated, Any, Callable
+from typing import Annotated, Any
 
 from pydantic import BaseModel, SerializeAsAny, TypeAdapter, ValidationError, WithJsonSchema
 from pydantic_core import InitErrorDetails, PydanticCustomError
@@ -30,8 +30,11 @@ from ..errors import AdapterError, ProfileError, validation_error
 ENTRY_POINT_GROUP = "cdprctl.adapters"
 
 #: The type of one ``adapters:`` section: the config model of its kind (dumped as that model).
-AdapterConfig = Annotated[BaseModel, SerializeAsAny(),
-                          WithJsonSchema({"type": "object", "description": "a backend's configuration (by its kind)"})]
+AdapterConfig = Annotated[
+    BaseModel,
+    SerializeAsAny(),
+    WithJsonSchema({"type": "object", "description": "a backend's configuration (by its kind)"}),
+]
 
 
 @dataclass(frozen=True)
@@ -137,15 +140,18 @@ def config_model(kind: str) -> type[BaseModel]:
 # ---------------------------------------------------------------- sections
 
 
-@lru_cache(maxsize=None)
+@cache
 def _keyed(model: type[BaseModel]) -> TypeAdapter[dict[str, Any]]:
     # validating {name: entry} makes pydantic put the section's name into every error location
     return TypeAdapter(dict[str, model])  # type: ignore[valid-type]
 
 
 def _error(name: str, loc: tuple[Any, ...], message: str, value: Any) -> ValidationError:
-    detail: InitErrorDetails = {"type": PydanticCustomError("adapter_section", "{message}", {"message": message}),
-                                "loc": (name, *loc), "input": value}
+    detail: InitErrorDetails = {
+        "type": PydanticCustomError("adapter_section", "{message}", {"message": message}),
+        "loc": (name, *loc),
+        "input": value,
+    }
     return ValidationError.from_exception_data("adapters", [detail])
 
 
@@ -157,8 +163,12 @@ def validate_section(name: str, data: Any) -> BaseModel:
     """
     if isinstance(data, BaseModel) and isinstance(getattr(data, "kind", None), str):
         if type(data) is not config_model(data.kind):  # type: ignore[attr-defined]
-            raise _error(name, ("kind",), f"a {type(data).__name__} is not the config of kind '{data.kind}'",  # type: ignore[attr-defined]
-                         data)
+            raise _error(
+                name,
+                ("kind",),
+                f"a {type(data).__name__} is not the config of kind '{data.kind}'",  # type: ignore[attr-defined]
+                data,
+            )
         return data
     if not isinstance(data, dict):
         raise _error(name, (), "expected a mapping", data)
@@ -202,9 +212,15 @@ def resolve_config(sections: Mapping[str, BaseModel], name: str) -> BaseModel:
         except ValidationError as exc:  # the kind has settings without defaults: they must come from the profile
             missing = sorted({".".join(str(p) for p in e["loc"]) for e in exc.errors() if e["type"] == "missing"})
             of_kind = sorted(n for n, s in sections.items() if getattr(s, "kind", None) == name)
-            hint = (f"; use --adapter {' or '.join(of_kind)} (kind {name})" if of_kind
-                    else f"; add a section of kind {name} under 'adapters' in the robot profile")
-            raise ProfileError(f"backend kind '{name}' has no section in the robot profile and needs settings "
-                               f"({', '.join(missing) or 'see its schema'}){hint}", field="--adapter") from None
+            hint = (
+                f"; use --adapter {' or '.join(of_kind)} (kind {name})"
+                if of_kind
+                else f"; add a section of kind {name} under 'adapters' in the robot profile"
+            )
+            raise ProfileError(
+                f"backend kind '{name}' has no section in the robot profile and needs settings "
+                f"({', '.join(missing) or 'see its schema'}){hint}",
+                field="--adapter",
+            ) from None
     known = sorted(set(sections) | set(available()))
     raise ProfileError(f"unknown adapter '{name}' (known: {', '.join(known)})", field="--adapter")

@@ -57,8 +57,9 @@ class StrictLoader(_BaseLoader):  # type: ignore[misc]
                     continue
                 line = key_node.start_mark.line + 1
                 if seen:
-                    raise ConstructorError(None, None, f"duplicate key '{key}' (lines {first_line[key]} and {line})",
-                                           None)
+                    raise ConstructorError(
+                        None, None, f"duplicate key '{key}' (lines {first_line[key]} and {line})", None
+                    )
                 first_line[key] = line
         return super().construct_mapping(node, deep=deep)
 
@@ -104,8 +105,15 @@ def read_text(path: Path, max_bytes: int = MAX_FILE_BYTES) -> str:
         if stat.S_ISDIR(mode):
             raise ProfileError("is a directory, not a profile file", file=path)
         if not stat.S_ISREG(mode):
-            kind = "a FIFO" if stat.S_ISFIFO(mode) else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) \
-                else "a socket" if stat.S_ISSOCK(mode) else "a special file"
+            kind = (
+                "a FIFO"
+                if stat.S_ISFIFO(mode)
+                else "a device"
+                if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
+                else "a socket"
+                if stat.S_ISSOCK(mode)
+                else "a special file"
+            )
             raise ProfileError(f"is {kind}, not a regular file", file=path)
         os.set_blocking(fd, True)
         chunks: list[bytes] = []

@@ -86,8 +86,14 @@ class DaskExecutor(Executor):
     the cluster's threads).
     """
 
-    def __init__(self, client: Client, *, retries: int = DEFAULT_RETRIES, max_in_flight: int | None = None,
-                 jobs: int | None = None):
+    def __init__(
+        self,
+        client: Client,
+        *,
+        retries: int = DEFAULT_RETRIES,
+        max_in_flight: int | None = None,
+        jobs: int | None = None,
+    ):
         if retries < 0:
             raise InputError("must not be negative", field="retries")
         if max_in_flight is not None and max_in_flight < 1:
@@ -102,8 +108,7 @@ class DaskExecutor(Executor):
             jobs = max_in_flight or total_threads(client)
         self.jobs = jobs
 
-    def _run(self, todo: list[RunRecord], out_dir: Path, started: Started, finish: Finish,
-             stop: StopRequest) -> None:
+    def _run(self, todo: list[RunRecord], out_dir: Path, started: Started, finish: Finish, stop: StopRequest) -> None:
         distributed = import_distributed()
         from distributed.scheduler import KilledWorker
 
@@ -122,8 +127,14 @@ class DaskExecutor(Executor):
 
         def submit() -> None:
             rec = queue.pop()
-            fut = self.client.submit(run_remote, rec.run.config, rec.run.name, key=f"cdprctl-run-{rec.run.name}-{tag}",
-                                     retries=self.retries, pure=False)
+            fut = self.client.submit(
+                run_remote,
+                rec.run.config,
+                rec.run.name,
+                key=f"cdprctl-run-{rec.run.name}-{tag}",
+                retries=self.retries,
+                pure=False,
+            )
             futures[fut] = rec
             flow.add(fut)
 
@@ -165,4 +176,3 @@ class DaskExecutor(Executor):
                         pass
             if futures:
                 self.client.cancel(list(futures))
-

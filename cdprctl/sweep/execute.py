@@ -28,10 +28,11 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from .. import __version__
 from ..errors import InputError
@@ -174,8 +175,9 @@ class Executor(ABC):
     #: The parallelism the sweep reports ("on N jobs").
     jobs: int = 1
 
-    def run(self, todo: list[RunRecord], out_dir: Path, started: Started, finish: Finish,
-            stop: StopRequest | None = None) -> None:
+    def run(
+        self, todo: list[RunRecord], out_dir: Path, started: Started, finish: Finish, stop: StopRequest | None = None
+    ) -> None:
         """Execute ``todo`` into ``out_dir``: ``started()`` once the workers are up, ``finish`` per run.
 
         Raises KeyboardInterrupt when ``stop`` ended the work early.
@@ -189,8 +191,7 @@ class Executor(ABC):
             raise KeyboardInterrupt
 
     @abstractmethod
-    def _run(self, todo: list[RunRecord], out_dir: Path, started: Started, finish: Finish,
-             stop: StopRequest) -> None:
+    def _run(self, todo: list[RunRecord], out_dir: Path, started: Started, finish: Finish, stop: StopRequest) -> None:
         """Execute the runs; return early (runs left pending) once ``stop`` is set."""
 
 
@@ -289,8 +290,7 @@ class LocalExecutor(Executor):
         methods = multiprocessing.get_all_start_methods()
         self._ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
 
-    def _run(self, todo: list[RunRecord], out_dir: Path, started: Started, finish: Finish,
-             stop: StopRequest) -> None:
+    def _run(self, todo: list[RunRecord], out_dir: Path, started: Started, finish: Finish, stop: StopRequest) -> None:
         if self.jobs == 1 or len(todo) == 1:
             started()
             for rec in todo:
@@ -302,14 +302,14 @@ class LocalExecutor(Executor):
 
     def _spawn(self, stop_buf: Any) -> _Worker:
         parent, child = self._ctx.Pipe()
-        proc = self._ctx.Process(target=_worker_main, args=(child, stop_buf, os.getpid()), daemon=True,
-                                 name="cdprctl-sweep-worker")
+        proc = self._ctx.Process(
+            target=_worker_main, args=(child, stop_buf, os.getpid()), daemon=True, name="cdprctl-sweep-worker"
+        )
         proc.start()
         child.close()
         return _Worker(proc, parent)
 
-    def _pool(self, todo: list[RunRecord], out_dir: Path, started: Started, finish: Finish,
-              stop: StopRequest) -> None:
+    def _pool(self, todo: list[RunRecord], out_dir: Path, started: Started, finish: Finish, stop: StopRequest) -> None:
         stop_buf = self._ctx.Array("c", SharedStop.SIZE, lock=False)
         shared = SharedStop(stop_buf)
         queue = deque(enumerate(todo))
@@ -416,10 +416,16 @@ def default_jobs() -> int:
         return os.cpu_count() or 1
 
 
-def run_sweep(plan: SweepPlan, out_dir: Path, *, jobs: int | None = None,
-              on_start: Callable[[int, int], None] | None = None,
-              on_result: Callable[[RunRecord], None] | None = None,
-              executor: Executor | None = None, stop: StopRequest | None = None) -> SweepResult:
+def run_sweep(
+    plan: SweepPlan,
+    out_dir: Path,
+    *,
+    jobs: int | None = None,
+    on_start: Callable[[int, int], None] | None = None,
+    on_result: Callable[[RunRecord], None] | None = None,
+    executor: Executor | None = None,
+    stop: StopRequest | None = None,
+) -> SweepResult:
     """Execute ``plan`` into ``out_dir`` and write summary.csv and aggregate.csv.
 
     ``jobs`` local worker processes (default and at most: the cores; never

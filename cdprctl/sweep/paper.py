@@ -9,9 +9,12 @@ DEFAULT_REPEAT = 15
 
 #: The paper's Fig. 7 group letters by (controller, perturbation name).
 PAPER_GROUPS: dict[tuple[str, str], str] = {
-    ("classic", "none"): "A", ("tracking", "none"): "B",
-    ("classic", "V1"): "C", ("tracking", "V1"): "D",
-    ("classic", "V2"): "E", ("tracking", "V2"): "F",
+    ("classic", "none"): "A",
+    ("tracking", "none"): "B",
+    ("classic", "V1"): "C",
+    ("tracking", "V1"): "D",
+    ("classic", "V2"): "E",
+    ("tracking", "V2"): "F",
 }
 
 #: The controllers whose deviations the ratio table compares: (numerator, denominator).

@@ -11,20 +11,20 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+from collections.abc import Iterable, Sequence, Sized
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence, Sized
+from typing import Any
 
 import yaml
 from pydantic import BaseModel, ValidationError
 from pydantic_core import to_jsonable_python
 
 from .. import adapter
-from ..errors import InputError, ProfileError
+from ..errors import InputError, ProfileError, validation_error
 from ..runner.experiment import sanitize
 from ..servo import controllers as registered
 from ..settings.config import RunConfig, build
-from ..errors import validation_error
 from ..settings.profiles import RobotProfile, TaskProfile, validate
 from ..settings.registry import resolve_config
 from ..settings.yamlio import parse_yaml
@@ -140,8 +140,10 @@ def parse_axis(spec: str, base: RunConfig | TaskProfile) -> Axis:
     """
     where = f"--set {spec}"
     if "=" not in spec:
-        raise InputError("expected task.SETTING=VALUE[,VALUE...] or robot.SETTING=... "
-                         "(e.g. task.tracking.t_full_s=6,9,15)", field=where)
+        raise InputError(
+            "expected task.SETTING=VALUE[,VALUE...] or robot.SETTING=... (e.g. task.tracking.t_full_s=6,9,15)",
+            field=where,
+        )
     key, _, raw = spec.partition("=")
     key = key.strip()
     path = key if key.split(".", 1)[0] in SECTIONS and "." in key else f"task.{key}"
@@ -192,8 +194,9 @@ def with_settings(base: RunConfig, settings: Sequence[tuple[Axis, int]]) -> RunC
                 sections = {**robot.adapters, base.adapter: resolve_config(robot.adapters, base.adapter)}
                 robot = robot.model_copy(update={"adapters": sections})
         except ProfileError as exc:
-            raise InputError(f"robot.{exc.field}: {exc.detail}" if exc.field else f"robot: {exc.detail}",
-                             field=f"--set {given}") from None
+            raise InputError(
+                f"robot.{exc.field}: {exc.detail}" if exc.field else f"robot: {exc.detail}", field=f"--set {given}"
+            ) from None
         update["robot"] = robot
     return base.model_copy(update=update, deep=True)
 
@@ -214,8 +217,10 @@ def _check_distinct(axis: Axis, base: RunConfig) -> None:
         value = _setting(cfg, axis.path)
         key = yaml.safe_dump(value)
         if key in seen:
-            raise InputError(f"'{seen[key]}' and '{text}' are the same value ({value!r})",
-                             field=f"--set {axis.path}={','.join(axis.texts)}")
+            raise InputError(
+                f"'{seen[key]}' and '{text}' are the same value ({value!r})",
+                field=f"--set {axis.path}={','.join(axis.texts)}",
+            )
         seen[key] = text
 
 
@@ -226,8 +231,11 @@ def _check_simulated(cfg: RunConfig) -> None:
 
 def _size_error(n: int, limit: int, field: str) -> InputError:
     gb = n * RUN_FOLDER_BYTES / 1e9
-    return InputError(f"{n:,} runs planned (about {gb:,.1f} GB of run folders), more than the limit of "
-                      f"{limit:,}; raise it with --max-runs", field=field)
+    return InputError(
+        f"{n:,} runs planned (about {gb:,.1f} GB of run folders), more than the limit of "
+        f"{limit:,}; raise it with --max-runs",
+        field=field,
+    )
 
 
 def parse_seeds(text: str, limit: int = MAX_RUNS) -> list[int]:
@@ -259,10 +267,16 @@ def parse_seeds(text: str, limit: int = MAX_RUNS) -> list[int]:
     return seeds
 
 
-def plan_sweep(*, controllers: Sequence[str] = DEFAULT_CONTROLLERS,
-               perturbations: Sequence[str | Path] = DEFAULT_PERTURBATIONS,
-               seeds: Iterable[int] = range(DEFAULT_REPEAT), sets: Sequence[str] = (),
-               robot: str | Path = "acrobot", task: str | Path = "paper", max_runs: int = MAX_RUNS) -> SweepPlan:
+def plan_sweep(
+    *,
+    controllers: Sequence[str] = DEFAULT_CONTROLLERS,
+    perturbations: Sequence[str | Path] = DEFAULT_PERTURBATIONS,
+    seeds: Iterable[int] = range(DEFAULT_REPEAT),
+    sets: Sequence[str] = (),
+    robot: str | Path = "acrobot",
+    task: str | Path = "paper",
+    max_runs: int = MAX_RUNS,
+) -> SweepPlan:
     """Resolve and validate a whole matrix; raises InputError before anything runs.
 
     ``sets`` are ``task.PATH=V1,V2`` or ``robot.PATH=V1,V2`` strings: each is
@@ -270,15 +284,15 @@ def plan_sweep(*, controllers: Sequence[str] = DEFAULT_CONTROLLERS,
     axes and seeds. A matrix of more than ``max_runs`` runs is refused.
     """
     if isinstance(seeds, Sized) and len(seeds) * max(1, len(controllers)) * max(1, len(perturbations)) > max_runs:
-        raise _size_error(len(seeds) * max(1, len(controllers)) * max(1, len(perturbations)), max_runs,
-                          "--repeat/--seeds")
+        raise _size_error(
+            len(seeds) * max(1, len(controllers)) * max(1, len(perturbations)), max_runs, "--repeat/--seeds"
+        )
     seeds = list(seeds)
     if not controllers:
         raise InputError("no controller", field="--controller")
     for c in controllers:
         if c not in registered.names():
-            raise InputError(f"unknown controller '{c}' (one of {', '.join(registered.names())})",
-                             field="--controller")
+            raise InputError(f"unknown controller '{c}' (one of {', '.join(registered.names())})", field="--controller")
     if len(set(controllers)) != len(controllers):
         raise InputError("a controller is given twice", field="--controller")
     if not perturbations:
@@ -299,8 +313,9 @@ def plan_sweep(*, controllers: Sequence[str] = DEFAULT_CONTROLLERS,
             bases[(str(p), c)] = cfg
         name = bases[(str(p), controllers[0])].perturbation.name
         if name in names:
-            raise InputError(f"two perturbations are named '{name}': run folders and groups would clash",
-                             field="--perturbation")
+            raise InputError(
+                f"two perturbations are named '{name}': run folders and groups would clash", field="--perturbation"
+            )
         names.append(name)
 
     first = next(iter(bases.values()))
@@ -329,10 +344,17 @@ def plan_sweep(*, controllers: Sequence[str] = DEFAULT_CONTROLLERS,
                 settings = {a.path: a.texts[i] for a, i in zip(axes, combo)}
                 tag = "".join(f"-{a.leaf}{a.texts[i]}" for a, i in zip(axes, combo))
                 for seed in seeds:
-                    cfg = base.model_copy(update={"seed": seed, "task": variant.task.model_copy(deep=True),
-                                                  "robot": variant.robot.model_copy(deep=True)}, deep=True)
+                    cfg = base.model_copy(
+                        update={
+                            "seed": seed,
+                            "task": variant.task.model_copy(deep=True),
+                            "robot": variant.robot.model_copy(deep=True),
+                        },
+                        deep=True,
+                    )
                     runs.append(PlannedRun(sanitize(f"{c}-{pname}{tag}-s{seed}"), c, pname, seed, settings, cfg))
     if len({r.name for r in runs}) != len(runs):
-        raise InputError("two runs would share a folder name (axis values that differ only in punctuation?)",
-                         field="--set")
+        raise InputError(
+            "two runs would share a folder name (axis values that differ only in punctuation?)", field="--set"
+        )
     return SweepPlan(runs, axes, list(controllers), names, seeds)

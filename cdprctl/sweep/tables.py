@@ -9,8 +9,9 @@ from __future__ import annotations
 import csv
 import io
 import math
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Sequence
+from typing import TYPE_CHECKING, Any
 
 from ..errors import InputError
 from ..runner.experiment import atomic_write
@@ -22,7 +23,6 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 
 SUMMARY = "summary.csv"
 AGGREGATE = "aggregate.csv"
-
 
 
 def _fmt(v: Any) -> str:
@@ -37,8 +37,7 @@ def _fmt(v: Any) -> str:
 def summary_row(rec: RunRecord, setting_columns: Sequence[str]) -> dict[str, Any]:
     """One summary.csv row (typed values) for a run record."""
     r, m = rec.run, rec.metrics or {}
-    row: dict[str, Any] = {"run": r.name, "controller": r.controller, "perturbation": r.perturbation,
-                           "seed": r.seed}
+    row: dict[str, Any] = {"run": r.name, "controller": r.controller, "perturbation": r.perturbation, "seed": r.seed}
     row.update({c: r.settings.get(c, "") for c in setting_columns})
     row["status"] = rec.status
     for col, (key, stat) in METRICS.items():
@@ -53,8 +52,20 @@ def summary_row(rec: RunRecord, setting_columns: Sequence[str]) -> dict[str, Any
 
 def summary_columns(setting_columns: Sequence[str]) -> list[str]:
     """Column order of summary.csv (the columns the README lists first, then the settings, then the rest)."""
-    return ["run", "controller", "perturbation", "seed", *setting_columns, "status", *METRICS,
-            "iterations", "duration_s", "final_error_norm", "stop_reason", "error"]
+    return [
+        "run",
+        "controller",
+        "perturbation",
+        "seed",
+        *setting_columns,
+        "status",
+        *METRICS,
+        "iterations",
+        "duration_s",
+        "final_error_norm",
+        "stop_reason",
+        "error",
+    ]
 
 
 def _std(xs: list[float]) -> float:
@@ -79,13 +90,21 @@ def aggregate(rows: Sequence[dict[str, Any]], setting_columns: Sequence[str]) ->
     out = []
     for key, members in groups.items():
         ok = [m for m in members if m["status"] not in (FAILED, PENDING)]
-        agg: dict[str, Any] = {"group": PAPER_GROUPS.get((key[0], key[1]), ""), "controller": key[0],
-                               "perturbation": key[1]}
+        agg: dict[str, Any] = {
+            "group": PAPER_GROUPS.get((key[0], key[1]), ""),
+            "controller": key[0],
+            "perturbation": key[1],
+        }
         agg.update(dict(zip(setting_columns, key[2:])))
-        agg.update({"runs": len(members), "ok": len(ok),
-                    "converged": sum(m["status"] == "converged" for m in members),
-                    "failed": sum(m["status"] == FAILED for m in members),
-                    "pending": sum(m["status"] == PENDING for m in members)})
+        agg.update(
+            {
+                "runs": len(members),
+                "ok": len(ok),
+                "converged": sum(m["status"] == "converged" for m in members),
+                "failed": sum(m["status"] == FAILED for m in members),
+                "pending": sum(m["status"] == PENDING for m in members),
+            }
+        )
         for col in AGGREGATED:
             xs = [float(m[col]) for m in ok if m[col] is not None and not math.isnan(float(m[col]))]
             agg[f"{col}_mean"] = sum(xs) / len(xs) if xs else math.nan
@@ -98,8 +117,18 @@ def aggregate(rows: Sequence[dict[str, Any]], setting_columns: Sequence[str]) ->
 def aggregate_columns(setting_columns: Sequence[str]) -> list[str]:
     """Column order of aggregate.csv."""
     stats = [f"{c}_{s}" for c in AGGREGATED for s in ("mean", "std", "max")]
-    return ["group", "controller", "perturbation", *setting_columns, "runs", "ok", "converged", "failed",
-            "pending", *stats]
+    return [
+        "group",
+        "controller",
+        "perturbation",
+        *setting_columns,
+        "runs",
+        "ok",
+        "converged",
+        "failed",
+        "pending",
+        *stats,
+    ]
 
 
 def ratios(agg_rows: Sequence[dict[str, Any]], setting_columns: Sequence[str]) -> list[dict[str, Any]]:
@@ -164,4 +193,3 @@ def read_summary(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
             raise InputError(f"line {i}: {exc}", file=path) from None
         rows.append(row)
     return rows, settings
-

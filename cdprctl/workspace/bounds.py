@@ -26,7 +26,9 @@ def bounds_from_perturbation(perturbation: Any, criterion: str = "camera") -> Bo
     p = perturbation
     return BoundsProfile(
         name=f"from-{p.name}",
-        pose_estimate=Magnitudes(translation_m=p.initial_pose.translation_m, rotation_deg=abs(p.initial_pose.rotation_deg)),
+        pose_estimate=Magnitudes(
+            translation_m=p.initial_pose.translation_m, rotation_deg=abs(p.initial_pose.rotation_deg)
+        ),
         hand_eye=Magnitudes(translation_m=p.hand_eye.translation_m, rotation_deg=abs(p.hand_eye.rotation_deg)),
         geometry=GeometryBounds(exit_point_m=p.geometry.exit_point_m, anchor_point_m=p.geometry.anchor_point_m),
         criterion=criterion,
@@ -36,9 +38,17 @@ def bounds_from_perturbation(perturbation: Any, criterion: str = "camera") -> Bo
 def perturbation_bounds(bounds: BoundsProfile, m: int) -> stability.PerturbationBounds:
     """The perturbation bounds D of a bounds profile (magnitudes in m and rad)."""
     return stability.PerturbationBounds(
-        (bounds.pose_estimate.translation_m, math.radians(bounds.pose_estimate.rotation_deg),
-         bounds.hand_eye.translation_m, math.radians(bounds.hand_eye.rotation_deg)),
-        exit_point_m=bounds.geometry.exit_point_m, anchor_point_m=bounds.geometry.anchor_point_m, m=m, seed=bounds.seed)
+        (
+            bounds.pose_estimate.translation_m,
+            math.radians(bounds.pose_estimate.rotation_deg),
+            bounds.hand_eye.translation_m,
+            math.radians(bounds.hand_eye.rotation_deg),
+        ),
+        exit_point_m=bounds.geometry.exit_point_m,
+        anchor_point_m=bounds.geometry.anchor_point_m,
+        m=m,
+        seed=bounds.seed,
+    )
 
 
 def perturbations_for(bounds: BoundsProfile, m: int, samples: int | None = None) -> stability.Perturbations:

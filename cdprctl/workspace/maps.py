@@ -47,10 +47,16 @@ class RobotModel:
         if tmax <= tmin:
             raise InputError(f"tension bounds {tmin} N .. {tmax} N are empty (need min < max)", field="tension")
         cdTo = se3.pose_to_matrix(task.desired_tag_pose_camera)
-        return cls(np.array(robot.geometry.exit_points_m, dtype=float), np.array(robot.geometry.anchor_points_m, dtype=float),
-                   se3.pose_to_matrix(robot.camera.hand_eye), stability.goal_interaction_matrix(cdTo, task.desired_center),
-                   float(robot.platform.mass_kg), np.array(robot.platform.center_of_mass_m, dtype=float),
-                   float(tmin), float(tmax))
+        return cls(
+            np.array(robot.geometry.exit_points_m, dtype=float),
+            np.array(robot.geometry.anchor_points_m, dtype=float),
+            se3.pose_to_matrix(robot.camera.hand_eye),
+            stability.goal_interaction_matrix(cdTo, task.desired_center),
+            float(robot.platform.mass_kg),
+            np.array(robot.platform.center_of_mass_m, dtype=float),
+            float(tmin),
+            float(tmax),
+        )
 
 
 @dataclass
@@ -71,8 +77,16 @@ class PoseResults:
         return None if self.sfw is None or self.csw is None else self.sfw & self.csw
 
 
-def evaluate(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *, kinds: tuple[str, ...] = KINDS,
-             bounds: BoundsProfile | None = None, samples: int | None = None, refine: bool = True) -> PoseResults:
+def evaluate(
+    model: RobotModel,
+    positions: np.ndarray,
+    rotations: np.ndarray,
+    *,
+    kinds: tuple[str, ...] = KINDS,
+    bounds: BoundsProfile | None = None,
+    samples: int | None = None,
+    refine: bool = True,
+) -> PoseResults:
     """SFW and/or CSW at the given poses (positions P×3, rotations bRp P×3×3).
 
     CSW: the smallest margin over the sampled perturbations; with ``refine``
@@ -95,8 +109,9 @@ def evaluate(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *,
         out.csw_margin, out.worst = sm.worst(rotations, positions, d)
         if refine:  # a negative sampled margin is already out; refining it would not change the map
             inside = np.flatnonzero(out.csw_margin > 0.0)
-            out.csw_margin[inside] = sm.refine(rotations[inside], positions[inside], pb, d, out.worst[inside],
-                                               out.csw_margin[inside])[0]
+            out.csw_margin[inside] = sm.refine(
+                rotations[inside], positions[inside], pb, d, out.worst[inside], out.csw_margin[inside]
+            )[0]
         out.csw = out.csw_margin > 0.0
     return out
 
@@ -139,10 +154,16 @@ class WorkspaceMap:
         n_pos = len(self.results.positions) // self.n_orient
         cell = self.grid.cell_volume
         out: dict[str, Any] = {
-            "kind": self.kind, "bounds": self.bounds.name, "criterion": self.bounds.criterion,
+            "kind": self.kind,
+            "bounds": self.bounds.name,
+            "criterion": self.bounds.criterion,
             "grid": {"x": list(self.grid.axes[0]), "y": list(self.grid.axes[1]), "z": list(self.grid.axes[2])},
-            "positions": n_pos, "orientations": self.n_orient, "perturbation_samples": self.samples,
-            "refined": self.refined, "cell_volume_m3": cell, "workspaces": {},
+            "positions": n_pos,
+            "orientations": self.n_orient,
+            "perturbation_samples": self.samples,
+            "refined": self.refined,
+            "cell_volume_m3": cell,
+            "workspaces": {},
         }
         for name in ("sfw", "csw", "fc"):
             flags = self.per_position(name)
@@ -151,7 +172,8 @@ class WorkspaceMap:
             pose_flags = getattr(self.results, name)
             count = int(flags.sum())
             out["workspaces"][name] = {
-                "positions": count, "fraction": count / n_pos,
+                "positions": count,
+                "fraction": count / n_pos,
                 "volume_m3": None if cell is None else count * cell,
                 "pose_fraction": float(pose_flags.mean()),
             }
@@ -181,22 +203,47 @@ def progress_evaluator(report: Callable[[int, int], None], block_poses: int = 10
     ``report(done, total)`` after each: the same results as :func:`evaluate` at once, with progress."""
     blocks(1, block_poses)  # checks the size
 
-    def evaluator(model: RobotModel, positions: np.ndarray, rotations: np.ndarray, *, kinds: tuple[str, ...],
-                  bounds: BoundsProfile | None = None, samples: int | None = None, refine: bool = True) -> PoseResults:
+    def evaluator(
+        model: RobotModel,
+        positions: np.ndarray,
+        rotations: np.ndarray,
+        *,
+        kinds: tuple[str, ...],
+        bounds: BoundsProfile | None = None,
+        samples: int | None = None,
+        refine: bool = True,
+    ) -> PoseResults:
         """Evaluate ``positions`` × ``rotations`` block by block."""
         n = len(positions)
         parts = []
         for lo, hi in blocks(n, block_poses) or [(0, 0)]:
-            parts.append(evaluate(model, positions[lo:hi], rotations[lo:hi], kinds=kinds, bounds=bounds,
-                                  samples=samples, refine=refine))
+            parts.append(
+                evaluate(
+                    model,
+                    positions[lo:hi],
+                    rotations[lo:hi],
+                    kinds=kinds,
+                    bounds=bounds,
+                    samples=samples,
+                    refine=refine,
+                )
+            )
             report(hi, n)
         return concat_results(parts, positions, rotations)
 
     return evaluator
 
 
-def compute_map(model: RobotModel, grid: Grid, orientations: OrientationSet, bounds: BoundsProfile, kind: str,
-                samples: int | None = None, evaluator: Any = None, refine: bool = True) -> WorkspaceMap:
+def compute_map(
+    model: RobotModel,
+    grid: Grid,
+    orientations: OrientationSet,
+    bounds: BoundsProfile,
+    kind: str,
+    samples: int | None = None,
+    evaluator: Any = None,
+    refine: bool = True,
+) -> WorkspaceMap:
     """The map of ``kind`` (sfw, csw or fc — fc computes all three) over a grid × orientation set.
 
     ``evaluator`` (default :func:`evaluate`, same signature) computes the
@@ -213,11 +260,20 @@ def compute_map(model: RobotModel, grid: Grid, orientations: OrientationSet, bou
     res = (evaluator or evaluate)(model, P, R, kinds=kinds, bounds=bounds, samples=samples, refine=refine)
     n = perturbations_for(bounds, len(model.exit_points), samples).n if kind != "sfw" else 0
     # the map records the orientation set it was computed with (figures and summary read it from there)
-    return WorkspaceMap(grid, Rs, kind, bounds.model_copy(update={"orientations": orientations}), res, n,
-                        refined=refine and kind != "sfw")
+    return WorkspaceMap(
+        grid,
+        Rs,
+        kind,
+        bounds.model_copy(update={"orientations": orientations}),
+        res,
+        n,
+        refined=refine and kind != "sfw",
+    )
 
 
-def check_pose(model: RobotModel, pose: list[float], bounds: BoundsProfile, samples: int | None = None) -> dict[str, Any]:
+def check_pose(
+    model: RobotModel, pose: list[float], bounds: BoundsProfile, samples: int | None = None
+) -> dict[str, Any]:
     """SFW / CSW / FC at one pose ``[x, y, z, rx_deg, ry_deg, rz_deg]``, with margins and the refined worst perturbation."""
     T = se3.pose_to_matrix(pose)
     R, t = T[None, :3, :3], T[None, :3, 3]
@@ -226,14 +282,21 @@ def check_pose(model: RobotModel, pose: list[float], bounds: BoundsProfile, samp
         raise ValueError("evaluate left a workspace out")  # every kind was asked for
     pb = perturbation_bounds(bounds, len(model.exit_points))
     d = pb.sample(samples or bounds.samples)
-    sm = stability.StabilityModel(model.exit_points, model.anchor_points, model.pTc, model.L, criterion=bounds.criterion)
+    sm = stability.StabilityModel(
+        model.exit_points, model.anchor_points, model.pTc, model.L, criterion=bounds.criterion
+    )
     sampled = float(res.csw_margin[0])
     refined, worst = sm.refine(R, t, pb, d, res.worst, res.csw_margin)
     csw = bool(refined[0] > 0.0)
     return {
-        "pose": [float(v) for v in pose], "bounds": bounds.name, "criterion": bounds.criterion,
-        "sfw": bool(res.sfw[0]), "tension_slack_n": float(res.sfw_slack[0]),
-        "csw": csw, "stability_margin": float(refined[0]), "sampled_stability_margin": sampled,
+        "pose": [float(v) for v in pose],
+        "bounds": bounds.name,
+        "criterion": bounds.criterion,
+        "sfw": bool(res.sfw[0]),
+        "tension_slack_n": float(res.sfw_slack[0]),
+        "csw": csw,
+        "stability_margin": float(refined[0]),
+        "sampled_stability_margin": sampled,
         "fc": bool(res.sfw[0]) and csw,
         "perturbation_samples": d.n,
         "worst_perturbation": {
@@ -262,9 +325,13 @@ def check_run_poses(cfg: Any, samples: int = 256) -> list[str]:
         r = check_pose(model, pose, bounds, samples)
         where = f"{label} platform pose {list(pose)}"
         if not r["sfw"]:
-            warnings.append(f"{where} is outside the static feasible workspace "
-                            f"(tension slack {r['tension_slack_n']:.3g} N for {model.tension_min:g}-{model.tension_max:g} N)")
+            warnings.append(
+                f"{where} is outside the static feasible workspace "
+                f"(tension slack {r['tension_slack_n']:.3g} N for {model.tension_min:g}-{model.tension_max:g} N)"
+            )
         if not r["csw"]:
-            warnings.append(f"{where} is outside the control stability workspace for perturbation "
-                            f"'{cfg.perturbation.name}' (stability margin {r['stability_margin']:.3g} < 0)")
+            warnings.append(
+                f"{where} is outside the control stability workspace for perturbation "
+                f"'{cfg.perturbation.name}' (stability margin {r['stability_margin']:.3g} < 0)"
+            )
     return warnings

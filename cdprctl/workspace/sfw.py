@@ -43,9 +43,9 @@ def gravity_wrench(R: np.ndarray, mass: float, com: np.ndarray) -> np.ndarray:
 
 def tension_polygon(A: np.ndarray, wg: np.ndarray, tmin: float, tmax: float) -> tuple[np.ndarray, np.ndarray]:
     """``(G, h)`` with the balancing tensions ``{τ_p + Nλ}`` inside the bounds ⇔ ``G λ ≤ h`` (2m half-planes)."""
-    At = np.swapaxes(A, -1, -2)                                    # P×6×m
-    _, _, Vh = np.linalg.svd(At)                                   # rows 6… of Vh span null(Aᵀ)
-    N = np.swapaxes(Vh[..., 6:, :], -1, -2)                        # P×m×(m−6)
+    At = np.swapaxes(A, -1, -2)  # P×6×m
+    _, _, Vh = np.linalg.svd(At)  # rows 6… of Vh span null(Aᵀ)
+    N = np.swapaxes(Vh[..., 6:, :], -1, -2)  # P×m×(m−6)
     tp = np.einsum("pmi,pi->pm", A, np.linalg.solve(At @ A, wg[..., None])[..., 0])  # least-norm A(AᵀA)⁻¹ w_g
     G = np.concatenate([-N, N], axis=-2)
     h = np.concatenate([tp - tmin, tmax - tp], axis=-1)
@@ -67,15 +67,15 @@ def sfw_feasible(A: np.ndarray, wg: np.ndarray, tmin: float, tmax: float, chunk:
     out = np.empty(len(A), dtype=bool)
     tol = tolerance(tmax)
     for lo in range(0, len(A), chunk):
-        G, h = tension_polygon(A[lo:lo + chunk], wg[lo:lo + chunk], tmin, tmax)
-        g1, g2 = G[:, _PAIRS[:, 0]], G[:, _PAIRS[:, 1]]          # P×120×2
+        G, h = tension_polygon(A[lo : lo + chunk], wg[lo : lo + chunk], tmin, tmax)
+        g1, g2 = G[:, _PAIRS[:, 0]], G[:, _PAIRS[:, 1]]  # P×120×2
         h1, h2 = h[:, _PAIRS[:, 0]], h[:, _PAIRS[:, 1]]
         det = g1[..., 0] * g2[..., 1] - g1[..., 1] * g2[..., 0]
         ok = np.abs(det) > 1e-12
         det = np.where(ok, det, 1.0)
         lam = np.stack([(h1 * g2[..., 1] - h2 * g1[..., 1]) / det, (g1[..., 0] * h2 - g2[..., 0] * h1) / det], -1)
-        viol = lam @ np.swapaxes(G, -1, -2) - h[:, None, :]             # P×120×16
-        out[lo:lo + chunk] = np.any(ok & np.all(viol <= tol, axis=-1), axis=-1)
+        viol = lam @ np.swapaxes(G, -1, -2) - h[:, None, :]  # P×120×16
+        out[lo : lo + chunk] = np.any(ok & np.all(viol <= tol, axis=-1), axis=-1)
     return out
 
 
@@ -86,24 +86,25 @@ def sfw_slack(A: np.ndarray, wg: np.ndarray, tmin: float, tmax: float, chunk: in
     tol = tolerance(tmax)
     T = _TRIPLES
     for lo in range(0, len(A), chunk):
-        G, h = tension_polygon(A[lo:lo + chunk], wg[lo:lo + chunk], tmin, tmax)
-        Gs = np.concatenate([G, np.ones(G.shape[:-1] + (1,))], axis=-1)   # rows [g_j, 1]·(λ, s) ≤ h_j
-        M = Gs[:, T]                                                     # P×560×3×3
-        rhs = h[:, T]                                                    # P×560×3
+        G, h = tension_polygon(A[lo : lo + chunk], wg[lo : lo + chunk], tmin, tmax)
+        Gs = np.concatenate([G, np.ones(G.shape[:-1] + (1,))], axis=-1)  # rows [g_j, 1]·(λ, s) ≤ h_j
+        M = Gs[:, T]  # P×560×3×3
+        rhs = h[:, T]  # P×560×3
         det = np.linalg.det(M)
         ok = np.abs(det) > 1e-12
         M = np.where(ok[..., None, None], M, np.eye(3))
-        x = np.linalg.solve(M, rhs[..., None])[..., 0]                   # (λ1, λ2, s)
+        x = np.linalg.solve(M, rhs[..., None])[..., 0]  # (λ1, λ2, s)
         viol = x @ np.swapaxes(Gs, -1, -2) - h[:, None, :]
         valid = ok & np.all(viol <= tol, axis=-1)
-        out[lo:lo + chunk] = np.max(np.where(valid, x[..., 2], -np.inf), axis=-1)
+        out[lo : lo + chunk] = np.max(np.where(valid, x[..., 2], -np.inf), axis=-1)
     return out
 
 
 def _require_eight(A: np.ndarray) -> None:
     if A.shape[-2] != 8:
-        raise InputError(f"the fast static-feasibility test needs 8 cables, the robot has {A.shape[-2]}",
-                         field="geometry")
+        raise InputError(
+            f"the fast static-feasibility test needs 8 cables, the robot has {A.shape[-2]}", field="geometry"
+        )
 
 
 def sfw_lp(A: np.ndarray, wg: np.ndarray, tmin: float, tmax: float) -> bool:

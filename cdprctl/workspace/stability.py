@@ -130,11 +130,19 @@ class Perturbations:
 
     def take(self, idx: np.ndarray) -> Perturbations:
         """The samples ``idx`` (any integer array shape S) as a batch of shape S."""
+
         def pick(v: np.ndarray | None) -> np.ndarray | None:
             return None if v is None else v[idx]
 
-        return Perturbations(self.pose_R[idx], self.pose_t[idx], self.hand_eye_R[idx], self.hand_eye_t[idx],
-                             pick(self.exit_offsets), pick(self.anchor_offsets), pick(self.dirs))
+        return Perturbations(
+            self.pose_R[idx],
+            self.pose_t[idx],
+            self.hand_eye_R[idx],
+            self.hand_eye_t[idx],
+            pick(self.exit_offsets),
+            pick(self.anchor_offsets),
+            pick(self.dirs),
+        )
 
 
 #: Order of the four direction components of a perturbation (rows of ``PerturbationBounds.magnitudes``).
@@ -166,15 +174,17 @@ class PerturbationBounds:
         """True when exit or anchor points are perturbed."""
         return self.exit_point_m != 0.0 or self.anchor_point_m != 0.0
 
-    def build(self, dirs: np.ndarray, exit_offsets: np.ndarray | None = None,
-              anchor_offsets: np.ndarray | None = None) -> Perturbations:
+    def build(
+        self, dirs: np.ndarray, exit_offsets: np.ndarray | None = None, anchor_offsets: np.ndarray | None = None
+    ) -> Perturbations:
         """The perturbations of unit directions ``dirs`` (…×4×3, one per component) at the bound magnitudes."""
         tm, rm, he_tm, he_rm = self.magnitudes
         eye = np.broadcast_to(np.eye(3), dirs.shape[:-2] + (3, 3))
         pose_R = axis_angle_batch(dirs[..., 1, :], rm) if rm else eye.copy()
         he_R = axis_angle_batch(dirs[..., 3, :], he_rm) if he_rm else eye.copy()
-        return Perturbations(pose_R, tm * dirs[..., 0, :], he_R, he_tm * dirs[..., 2, :],
-                             exit_offsets, anchor_offsets, dirs)
+        return Perturbations(
+            pose_R, tm * dirs[..., 0, :], he_R, he_tm * dirs[..., 2, :], exit_offsets, anchor_offsets, dirs
+        )
 
     def sample(self, n: int) -> Perturbations:
         """``n`` perturbations, directions from the Halton design (module doc); 1 when nothing is perturbed."""
@@ -189,24 +199,40 @@ class PerturbationBounds:
         exit_off = anchor_off = None
         if self.geometric:
             # one stream per point set, sample-major: n samples are the first n of 2n (nested sets)
-            streams = [seeds.generator(self.seed, s) for s in (seeds.SampleStream.EXIT_POINTS, seeds.SampleStream.ANCHOR_POINTS)]
+            streams = [
+                seeds.generator(self.seed, s)
+                for s in (seeds.SampleStream.EXIT_POINTS, seeds.SampleStream.ANCHOR_POINTS)
+            ]
             g = np.stack([r.normal(size=(n, self.m, 3)) for r in streams])
             g /= np.linalg.norm(g, axis=-1, keepdims=True)
             exit_off, anchor_off = self.exit_point_m * g[0], self.anchor_point_m * g[1]
         return self.build(dirs, exit_off, anchor_off)
 
 
-def sample_perturbations(n: int, *, pose_translation_m: float = 0.0, pose_rotation_rad: float = 0.0,
-                         hand_eye_translation_m: float = 0.0, hand_eye_rotation_rad: float = 0.0,
-                         exit_point_m: float = 0.0, anchor_point_m: float = 0.0, m: int = 8,
-                         seed: int = 0) -> Perturbations:
+def sample_perturbations(
+    n: int,
+    *,
+    pose_translation_m: float = 0.0,
+    pose_rotation_rad: float = 0.0,
+    hand_eye_translation_m: float = 0.0,
+    hand_eye_rotation_rad: float = 0.0,
+    exit_point_m: float = 0.0,
+    anchor_point_m: float = 0.0,
+    m: int = 8,
+    seed: int = 0,
+) -> Perturbations:
     """``n`` perturbation vectors at the bound magnitudes, directions from a Halton design (module doc).
 
     Components with a zero bound are not sampled; with every bound zero the
     result is the single unperturbed sample.
     """
-    bounds = PerturbationBounds((pose_translation_m, pose_rotation_rad, hand_eye_translation_m, hand_eye_rotation_rad),
-                                exit_point_m, anchor_point_m, m, seed)
+    bounds = PerturbationBounds(
+        (pose_translation_m, pose_rotation_rad, hand_eye_translation_m, hand_eye_rotation_rad),
+        exit_point_m,
+        anchor_point_m,
+        m,
+        seed,
+    )
     return bounds.sample(n)
 
 
@@ -229,8 +255,15 @@ class StabilityModel:
     doc): ``"pi"`` Π itself, ``"camera"`` ``L_s⁻¹ Π L_s``.
     """
 
-    def __init__(self, exit_points: np.ndarray, anchor_points: np.ndarray, pTc: np.ndarray,
-                 L: np.ndarray, L_hat: np.ndarray | None = None, criterion: str = "pi"):
+    def __init__(
+        self,
+        exit_points: np.ndarray,
+        anchor_points: np.ndarray,
+        pTc: np.ndarray,
+        L: np.ndarray,
+        L_hat: np.ndarray | None = None,
+        criterion: str = "pi",
+    ):
         if criterion not in CRITERIA:
             raise ValueError(f"unknown stability criterion {criterion!r} (one of {', '.join(CRITERIA)})")
         self.criterion = criterion
@@ -242,7 +275,7 @@ class StabilityModel:
         Ad_inv = se3.twist_transform(se3.inverse(self.pTc))
         L_hat_inv = np.linalg.inv(self.L_hat)
         if criterion == "pi":
-            self._left, self._right = self.L @ Ad_inv, L_hat_inv      # L_s A_d⁻¹ … L̂_s⁻¹
+            self._left, self._right = self.L @ Ad_inv, L_hat_inv  # L_s A_d⁻¹ … L̂_s⁻¹
         else:  # L_s⁻¹ Π L_s: the leading L_s cancels
             self._left, self._right = Ad_inv, L_hat_inv @ self.L
 
@@ -253,27 +286,28 @@ class StabilityModel:
 
         Π itself for criterion ``"pi"``, ``L_s⁻¹ Π L_s`` for ``"camera"``.
         """
-        A = kinematics.jacobians(self.a, self.b, R, t)                           # P×m×6
-        left = self._left @ pseudo_inverses(A)                        # P×6×m: L_s A_d⁻¹ A⁺
-        if d.pose_R.ndim == 3:                                         # one sample set for every pose
-            R_hat = np.einsum("kij,pjl->pkil", d.pose_R, R)           # bR̂p = R(u, θ)·bRp
-        else:                                                          # a set per pose (P×K×3×3)
+        A = kinematics.jacobians(self.a, self.b, R, t)  # P×m×6
+        left = self._left @ pseudo_inverses(A)  # P×6×m: L_s A_d⁻¹ A⁺
+        if d.pose_R.ndim == 3:  # one sample set for every pose
+            R_hat = np.einsum("kij,pjl->pkil", d.pose_R, R)  # bR̂p = R(u, θ)·bRp
+        else:  # a set per pose (P×K×3×3)
             R_hat = np.einsum("pkij,pjl->pkil", d.pose_R, R)
-        t_hat = t[:, None, :] + d.pose_t                              # bt̂p = btp + δu
-        a_hat = self.a if d.exit_offsets is None else self.a + d.exit_offsets      # (K×)m×3
+        t_hat = t[:, None, :] + d.pose_t  # bt̂p = btp + δu
+        a_hat = self.a if d.exit_offsets is None else self.a + d.exit_offsets  # (K×)m×3
         b_hat = self.b if d.anchor_offsets is None else self.b + d.anchor_offsets
-        A_hat = kinematics.jacobians(a_hat, b_hat, R_hat, t_hat)                 # P×K×m×6
+        A_hat = kinematics.jacobians(a_hat, b_hat, R_hat, t_hat)  # P×K×m×6
         pR, pt = self.pTc[:3, :3], self.pTc[:3, 3]
         Ad_hat = se3.twist_transforms(d.hand_eye_R @ pR, pt + d.hand_eye_t)  # (P×)K×6×6
-        right = Ad_hat @ self._right                                  # Â_d L̂_s⁻¹
+        right = Ad_hat @ self._right  # Â_d L̂_s⁻¹
         return left[:, None] @ A_hat @ right
 
     def margins(self, R: np.ndarray, t: np.ndarray, d: Perturbations) -> np.ndarray:
         """Margin (smallest eigenvalue of sym Π) for every pose × perturbation (P×K)."""
         return margin(self.pi(R, t, d))
 
-    def worst(self, R: np.ndarray, t: np.ndarray, d: Perturbations, *, chunk: int = 40_000,
-              workers: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def worst(
+        self, R: np.ndarray, t: np.ndarray, d: Perturbations, *, chunk: int = 40_000, workers: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Per pose, the smallest margin over the perturbations and the index of the sample reaching it.
 
         Poses are processed in chunks of about ``chunk`` pose × perturbation
@@ -295,10 +329,21 @@ class StabilityModel:
         _run(job, bounds, workers)
         return out_m, out_i
 
-    def refine(self, R: np.ndarray, t: np.ndarray, bounds: PerturbationBounds, d: Perturbations, idx: np.ndarray,
-               start: np.ndarray, *, step: float = REFINE_STEP_RAD, tol: float = REFINE_TOL_RAD,
-               max_iter: int = REFINE_MAX_ITER, chunk: int = 40_000,
-               workers: int | None = None) -> tuple[np.ndarray, Perturbations]:
+    def refine(
+        self,
+        R: np.ndarray,
+        t: np.ndarray,
+        bounds: PerturbationBounds,
+        d: Perturbations,
+        idx: np.ndarray,
+        start: np.ndarray,
+        *,
+        step: float = REFINE_STEP_RAD,
+        tol: float = REFINE_TOL_RAD,
+        max_iter: int = REFINE_MAX_ITER,
+        chunk: int = 40_000,
+        workers: int | None = None,
+    ) -> tuple[np.ndarray, Perturbations]:
         """Per pose, a local minimum of the margin over the directions, from sample ``idx`` of ``d``.
 
         ``start`` (P,) is the margin of that sample. The active directions
@@ -324,24 +369,44 @@ class StabilityModel:
             lo, hi = lo_hi
             ex = None if best.exit_offsets is None else best.exit_offsets[lo:hi]
             an = None if best.anchor_offsets is None else best.anchor_offsets[lo:hi]
-            out_m[lo:hi], dirs[lo:hi] = self._refine_block(R[lo:hi], t[lo:hi], bounds, active, dirs[lo:hi], ex, an,
-                                                           out_m[lo:hi], step, tol, max_iter)
+            out_m[lo:hi], dirs[lo:hi] = self._refine_block(
+                R[lo:hi], t[lo:hi], bounds, active, dirs[lo:hi], ex, an, out_m[lo:hi], step, tol, max_iter
+            )
 
         _run(job, spans, workers)
         return out_m, bounds.build(dirs, best.exit_offsets, best.anchor_offsets)
 
-    def _paired(self, R: np.ndarray, t: np.ndarray, bounds: PerturbationBounds, dirs: np.ndarray,
-                ex: np.ndarray | None, an: np.ndarray | None) -> np.ndarray:
+    def _paired(
+        self,
+        R: np.ndarray,
+        t: np.ndarray,
+        bounds: PerturbationBounds,
+        dirs: np.ndarray,
+        ex: np.ndarray | None,
+        an: np.ndarray | None,
+    ) -> np.ndarray:
         """Margins of per-pose direction sets ``dirs`` (P×K×4×3) with per-pose geometry offsets (P×m×3)."""
         K = dirs.shape[1]
+
         def rep(v: np.ndarray | None) -> np.ndarray | None:
             return None if v is None else np.broadcast_to(v[:, None], (len(v), K) + v.shape[1:])
 
         return self.margins(R, t, bounds.build(dirs, rep(ex), rep(an)))
 
-    def _refine_block(self, R: np.ndarray, t: np.ndarray, bounds: PerturbationBounds, active: list[int],
-                      dirs: np.ndarray, ex: np.ndarray | None, an: np.ndarray | None, start: np.ndarray,
-                      step0: float, tol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray]:
+    def _refine_block(
+        self,
+        R: np.ndarray,
+        t: np.ndarray,
+        bounds: PerturbationBounds,
+        active: list[int],
+        dirs: np.ndarray,
+        ex: np.ndarray | None,
+        an: np.ndarray | None,
+        start: np.ndarray,
+        step0: float,
+        tol: float,
+        max_iter: int,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`refine` on one block of poses: ``dirs`` (P×4×3) and margins ``start`` (P,) → refined.
 
         BFGS in a chart of each pose's directions: ``ξ`` (2c coordinates) ↦
@@ -358,16 +423,17 @@ class StabilityModel:
         cur = dirs.copy()
         fracs = np.array([1.0, 0.25, 1.0 / 16, 1.0 / 64])
         for _stage in range(REFINE_STAGES):
-            u0 = cur[:, active]                                                # P×c×3
+            u0 = cur[:, active]  # P×c×3
             e1, e2 = tangent_basis(u0)
-            basis = np.stack([e1, e2], axis=2)                                 # P×c×2×3
+            basis = np.stack([e1, e2], axis=2)  # P×c×2×3
             x = np.zeros((P, n))
-            H = np.broadcast_to(np.eye(n) * step0 ** 2, (P, n, n)).copy()      # inverse Hessian, first step ≈ step0
+            H = np.broadcast_to(np.eye(n) * step0**2, (P, n, n)).copy()  # inverse Hessian, first step ≈ step0
 
+            # the closures below are called within this iteration only: binding late is what is meant
             def chart(live: np.ndarray, xs: np.ndarray) -> np.ndarray:
                 """Directions (L×K×4×3) at chart points ``xs`` (L×K×n) of poses ``live``."""
-                v = u0[live, None] + np.einsum("lkcj,lcjd->lkcd", xs.reshape(xs.shape[:2] + (c, 2)), basis[live])
-                out = np.repeat(cur[live, None], xs.shape[1], axis=1)
+                v = u0[live, None] + np.einsum("lkcj,lcjd->lkcd", xs.reshape(xs.shape[:2] + (c, 2)), basis[live])  # noqa: B023
+                out = np.repeat(cur[live, None], xs.shape[1], axis=1)  # noqa: B023
                 out[:, :, active] = v / np.linalg.norm(v, axis=-1, keepdims=True)
                 return out
 
@@ -378,7 +444,7 @@ class StabilityModel:
                 return self._paired(R[live], t[live], bounds, chart(live, xs), sub(ex), sub(an))
 
             def gradient(live: np.ndarray) -> np.ndarray:
-                return (at(live, x[live, None] + FD_STEP_RAD * np.eye(n)[None]) - f[live, None]) / FD_STEP_RAD
+                return (at(live, x[live, None] + FD_STEP_RAD * np.eye(n)[None]) - f[live, None]) / FD_STEP_RAD  # noqa: B023
 
             live = np.arange(P)
             g = np.zeros((P, n))
@@ -386,13 +452,13 @@ class StabilityModel:
             for _ in range(max_iter):
                 if len(live) == 0:
                     break
-                d = -np.einsum("lij,lj->li", H[live], g[live])                 # quasi-Newton direction
+                d = -np.einsum("lij,lj->li", H[live], g[live])  # quasi-Newton direction
                 norm = np.linalg.norm(d, axis=1, keepdims=True)
-                d *= np.minimum(1.0, step0 / np.where(norm > 0, norm, 1.0))       # no step longer than step0
+                d *= np.minimum(1.0, step0 / np.where(norm > 0, norm, 1.0))  # no step longer than step0
                 ft = at(live, x[live, None] + fracs[None, :, None] * d[:, None])  # L×4
                 slope = np.einsum("li,li->l", g[live], d)
                 armijo = (ft <= f[live, None] + 1e-4 * fracs[None] * slope[:, None]) & (ft < f[live, None])
-                k = np.argmax(armijo, axis=1)                                    # the longest step that decreases
+                k = np.argmax(armijo, axis=1)  # the longest step that decreases
                 moved = armijo[np.arange(len(live)), k]
                 s = fracs[k][:, None] * d
                 small = np.linalg.norm(d, axis=1) < tol

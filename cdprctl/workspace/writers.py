@@ -18,12 +18,23 @@ def points_table(wm: WorkspaceMap) -> tuple[list[str], np.ndarray]:
     eul = np.array([se3.matrix_to_pose(_T(R))[3:] for R in wm.orientations])
     eul = np.tile(eul, (len(r.positions) // wm.n_orient, 1))
     nan = np.full(len(r.positions), np.nan)
-    cols = [r.positions[:, 0], r.positions[:, 1], r.positions[:, 2], eul[:, 0], eul[:, 1], eul[:, 2],
-            nan if r.sfw is None else r.sfw.astype(float), nan if r.csw is None else r.csw.astype(float),
-            nan if r.fc is None else r.fc.astype(float),
-            nan if r.sfw_slack is None else r.sfw_slack, nan if r.csw_margin is None else r.csw_margin]
-    return (["x", "y", "z", "rx_deg", "ry_deg", "rz_deg", "sfw", "csw", "fc", "tension_slack_n", "stability_margin"],
-            np.stack(cols, axis=1))
+    cols = [
+        r.positions[:, 0],
+        r.positions[:, 1],
+        r.positions[:, 2],
+        eul[:, 0],
+        eul[:, 1],
+        eul[:, 2],
+        nan if r.sfw is None else r.sfw.astype(float),
+        nan if r.csw is None else r.csw.astype(float),
+        nan if r.fc is None else r.fc.astype(float),
+        nan if r.sfw_slack is None else r.sfw_slack,
+        nan if r.csw_margin is None else r.csw_margin,
+    ]
+    return (
+        ["x", "y", "z", "rx_deg", "ry_deg", "rz_deg", "sfw", "csw", "fc", "tension_slack_n", "stability_margin"],
+        np.stack(cols, axis=1),
+    )
 
 
 def _T(R: np.ndarray) -> np.ndarray:
@@ -60,7 +71,7 @@ def write_ply(wm: WorkspaceMap, path: Path) -> int:
     flags = wm.computed(name)
     margin_name = "sfw_slack" if name == "sfw" else "csw_margin"
     margins = wm.computed(margin_name)
-    pos = wm.results.positions[::wm.n_orient][flags]
+    pos = wm.results.positions[:: wm.n_orient][flags]
     mv = margins[flags]
     lo, hi = (float(mv.min()), float(mv.max())) if len(mv) else (0.0, 1.0)
     import matplotlib
@@ -70,8 +81,10 @@ def write_ply(wm: WorkspaceMap, path: Path) -> int:
     with writing(path), path.open("w", encoding="ascii") as f:
         f.write("ply\nformat ascii 1.0\n")
         f.write(f"comment cdprctl workspace {name} bounds {wm.bounds.name}; margin = {margin_name}\n")
-        f.write(f"element vertex {len(pos)}\nproperty float x\nproperty float y\nproperty float z\n"
-                "property float margin\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+        f.write(
+            f"element vertex {len(pos)}\nproperty float x\nproperty float y\nproperty float z\n"
+            "property float margin\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+        )
         for p, m_, c in zip(pos, mv, cols):
             f.write(f"{p[0]:.6g} {p[1]:.6g} {p[2]:.6g} {m_:.6g} {c[0]} {c[1]} {c[2]}\n")
     return len(pos)
@@ -86,7 +99,7 @@ def write_figures(wm: WorkspaceMap, out: Path) -> list[Path]:
 
     names = [n for n in ("sfw", "csw", "fc") if wm.per_position(n) is not None]
     titles = {"sfw": "SFW (static feasible)", "csw": "CSW (control stability)", "fc": "FC = SFW ∩ CSW"}
-    pos = wm.results.positions[::wm.n_orient]
+    pos = wm.results.positions[:: wm.n_orient]
     (x0, x1, _), (y0, y1, _), (z0, z1, _) = wm.grid.axes
     paths = []
     fig = plt.figure(figsize=(5.2 * len(names), 5.4))
@@ -98,7 +111,11 @@ def write_figures(wm: WorkspaceMap, out: Path) -> list[Path]:
         ax.set(xlim=(x0, x1), ylim=(y0, y1), zlim=(z0, z1), xlabel="x (m)", ylabel="y (m)", zlabel="z (m)")
         ax.set_title(f"{titles[name]}\n{int(f.sum())}/{len(f)} positions ({100 * f.mean():.1f} %)", fontsize=11)
         ax.view_init(elev=22, azim=-55)
-    orient = "constant orientation" if wm.n_orient == 1 else f"{wm.n_orient} orientations (up to {wm.bounds.orientations.max_rotation_deg:g}°)"
+    orient = (
+        "constant orientation"
+        if wm.n_orient == 1
+        else f"{wm.n_orient} orientations (up to {wm.bounds.orientations.max_rotation_deg:g}°)"
+    )
     fig.suptitle(f"ACROBOT workspaces — bounds '{wm.bounds.name}', {orient} (colour: height)", fontsize=12)
     fig.tight_layout(rect=(0, 0, 1, 0.93))
     p3 = out / "workspace_3d.png"
@@ -120,8 +137,16 @@ def write_figures(wm: WorkspaceMap, out: Path) -> list[Path]:
         fig, axes = plt.subplots(1, len(zs), figsize=(3.6 * len(zs) + 1.4, 3.9), squeeze=False, layout="constrained")
         zv = wm.grid.values()[2]
         for ax, k in zip(axes[0], zs):
-            im = ax.imshow(np.clip(vol[:, :, k].T, -lim, lim), origin="lower", extent=(x0, x1, y0, y1), cmap="RdYlGn",
-                           vmin=-lim, vmax=lim, aspect="equal", interpolation="nearest")
+            im = ax.imshow(
+                np.clip(vol[:, :, k].T, -lim, lim),
+                origin="lower",
+                extent=(x0, x1, y0, y1),
+                cmap="RdYlGn",
+                vmin=-lim,
+                vmax=lim,
+                aspect="equal",
+                interpolation="nearest",
+            )
             if nx > 1 and ny > 1 and np.nanmin(vol[:, :, k]) < 0 < np.nanmax(vol[:, :, k]):
                 xs, ys = wm.grid.values()[:2]
                 ax.contour(xs, ys, vol[:, :, k].T, levels=[0.0], colors="k", linewidths=1.5)
