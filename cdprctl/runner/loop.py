@@ -274,15 +274,9 @@ def run_loop(
             k += 1
             log.tick()
             clock.wait_until(t0 + k * dt)
-    except SafetyStop as exc:
-        status, reason = "aborted", f"safety stop: {exc.reason}"
-    except KeyboardInterrupt:
-        status, reason, interrupted = "aborted", "interrupted by the operator (SIGINT)", True
-    except Interrupted as exc:
-        status, reason, interrupted = "aborted", f"interrupted by {exc.signal_name}", True
-    except Exception as exc:  # noqa: BLE001 - a failure in the loop is a safe stop with its reason, not a crash
-        status, reason = "aborted", f"error: {type(exc).__name__}: {exc}"
-        failure = traceback.format_exc()
+    except (Exception, KeyboardInterrupt, Interrupted) as exc:  # noqa: BLE001 - a safe stop with its reason
+        status = "aborted"
+        reason, interrupted, failure = ended_by(exc)
     close_error = close_backend(backend, log, t0 + t)  # first: on hardware every millisecond counts
     if failure:
         log.log(t0 + t, "ERROR", reason + "\n" + failure)
@@ -335,6 +329,22 @@ def _log_truth(log: RunLog, tl: float, est_pose: dict[str, Any], truth: Any, tra
 def _goal_camera_position(bTc_hat: np.ndarray, cTo: np.ndarray, cdTo: np.ndarray) -> np.ndarray:
     """Without ground truth, the goal ``bTc* = bTo·(c*To)⁻¹`` from the first measurement and the estimate."""
     return (bTc_hat @ cTo @ se3.inverse(cdTo))[:3, 3]
+
+
+def ended_by(exc: BaseException) -> tuple[str, bool, str]:
+    """Why a loop ended early: ``(reason, interrupted by the operator, traceback)`` for the exception that ended it.
+
+    A safety stop and an interruption (Ctrl-C, a signal) are expected ends
+    with no traceback; any other exception is a failure whose traceback goes
+    to ``/log``.
+    """
+    if isinstance(exc, SafetyStop):
+        return f"safety stop: {exc.reason}", False, ""
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted by the operator (SIGINT)", True, ""
+    if isinstance(exc, Interrupted):
+        return f"interrupted by {exc.signal_name}", True, ""
+    return f"error: {type(exc).__name__}: {exc}", False, traceback.format_exc()
 
 
 def close_backend(backend: Backend, log: RunLog | None, t: float) -> str:

@@ -16,7 +16,6 @@ recorded; the backend is closed on every path.
 from __future__ import annotations
 
 import math
-import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -28,7 +27,7 @@ from ..errors import Interrupted, SafetyStop
 from ..geometry import se3
 from ..runlog import RunLog, pose
 from ..settings.profiles import MotionLimits
-from .loop import StopRequest, close_backend
+from .loop import StopRequest, close_backend, ended_by
 from .moves import MovePlan
 from .progress import Progress
 
@@ -192,15 +191,9 @@ def execute_move(
                 )
             k += 1
             clock.wait_until(t0 + k * dt)
-    except SafetyStop as exc:
-        status, reason = "aborted", f"safety stop: {exc.reason}"
-    except KeyboardInterrupt:
-        status, reason, interrupted = "aborted", "interrupted by the operator (SIGINT)", True
-    except Interrupted as exc:
-        status, reason, interrupted = "aborted", f"interrupted by {exc.signal_name}", True
-    except Exception as exc:  # noqa: BLE001 - a failure in the loop is a safe stop with its reason, not a crash
-        status, reason = "aborted", f"error: {type(exc).__name__}: {exc}"
-        failure = traceback.format_exc()
+    except (Exception, KeyboardInterrupt, Interrupted) as exc:  # noqa: BLE001 - a safe stop with its reason
+        status = "aborted"
+        reason, interrupted, failure = ended_by(exc)
     t_end = t0 + k * dt
     stop_error = _stop_winches(winches)  # first: on hardware every millisecond counts
     seen = truth_pose = None
