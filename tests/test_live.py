@@ -334,3 +334,41 @@ def test_the_shipped_foxglove_layout_is_current_and_uses_the_log_fields():
             assert topic == "/cdpr/control"
             fields.add(field.split("[")[0])
     assert fields == {"error", "cable_velocity_cmd"} and fields <= set(CONTROL_SCHEMA["properties"])
+
+
+def test_hw_goto_live_without_out_serves_the_move_and_its_stop_service_stops_it(tmp_path):
+    """``hw goto --live`` on the hil robot with no ``--out``: the move's log topics reach the viewer (through a
+    temporary log that is gone afterwards) and the stop service ends the move as Ctrl-C does (exit 130)."""
+    data = yaml.safe_load((shipped_dir("robot") / "acrobot.yaml").read_text())
+    data["adapters"]["hil"] = {"kind": "hil", "state_file": str(tmp_path / "state.json")}
+    data.setdefault("motion", {})["goto_speed_m_s"] = 0.004  # a move of several seconds
+    robot = tmp_path / "robot.yaml"
+    robot.write_text(yaml.safe_dump(data, sort_keys=False))
+    cmd = [sys.executable, "-m", "cdprctl", "hw", "goto", "--robot", str(robot), "-a", "hil", "--pose", "goal"]
+    proc = subprocess.Popen(
+        [*cmd, "--json", "--live", "127.0.0.1:0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    try:
+        line = ""
+        while "live view on ws://" not in line:
+            line = proc.stderr.readline()
+            assert line, proc.communicate()
+        client = FoxgloveClient(line.split(" on ", 1)[1].split()[0])
+        client.wait_for(lambda: "/cdpr/motion" in client.channels, 30, "the move's channel")
+        sub = client.subscribe("/cdpr/motion")
+        client.wait_for(lambda: len(client.messages[sub]) >= 5, 30, "5 /cdpr/motion messages")
+        assert client.call(STOP_SERVICE, {})["stopping"] is True
+        stdout, stderr = proc.communicate(timeout=60)
+        client.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, stderr
+    summary = json.loads(stdout)
+    assert summary["status"] == "aborted" and STOP_REASON in summary["stop_reason"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["robot.yaml", "state.json"]  # no log left behind

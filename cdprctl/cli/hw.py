@@ -17,7 +17,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .options import DEFAULTS, JsonOpt, RobotOpt, TaskOpt, YesOpt, typer_factory
+from .options import DEFAULTS, JsonOpt, LiveOpt, RobotOpt, TaskOpt, YesOpt, typer_factory
 
 hw_cli = typer_factory(
     help="The operator's session on the winches: check the drives, set the cable lengths, go to a pose, jog.",
@@ -178,6 +178,7 @@ def goto(
     wall_clock: WallClockOpt = False,
     yes: YesOpt = False,
     json_: Annotated[bool, typer.Option("--json", help="Print the move's summary (move.json) as JSON.")] = False,
+    live: LiveOpt = None,
 ) -> None:
     """Move the platform to --pose along a straight line (position linear, rotation geodesic).
 
@@ -194,9 +195,10 @@ def goto(
 
     cfg = _config(robot, task, adapter, wall_clock)
     _check_out(out)
+    check_live(live)
     prep = prepare_goto(cfg, pose)
     show_plan(cfg, prep, yes)
-    run_and_report(cfg, prep, out, json_)
+    run_and_report(cfg, prep, out, json_, live)
 
 
 @hw_cli.command("jog")
@@ -227,6 +229,7 @@ def jog(
     wall_clock: WallClockOpt = False,
     yes: YesOpt = False,
     json_: Annotated[bool, typer.Option("--json", help="Print the move's summary as JSON.")] = False,
+    live: LiveOpt = None,
 ) -> None:
     """Move one cable, or the platform along one axis, for a moment (at most 2 s), ramped up and down.
 
@@ -239,6 +242,7 @@ def jog(
 
     cfg = _config(robot, task, adapter, wall_clock)
     _check_out(out)
+    check_live(live)
     prep = prepare_jog(
         cfg,
         cable=cable,
@@ -248,7 +252,7 @@ def jog(
         duration=0.5 if duration is None else duration,
     )
     show_plan(cfg, prep, yes)
-    run_and_report(cfg, prep, out, json_)
+    run_and_report(cfg, prep, out, json_, live)
 
 
 # ------------------------------------------------------------------- helpers
@@ -264,6 +268,13 @@ def _config(robot: str | None, task: str | None, adapter: str | None, wall_clock
             raise InputError("only for a hil backend (the robot's log always has the wall clock)", field="--wall-clock")
         cfg = cfg.with_adapter_settings(cfg.adapter, {"wall_clock": True})
     return cfg
+
+
+def check_live(live: str | None) -> None:
+    """``--live`` checked before anything is planned or moved (the extra installed, the address valid)."""
+    from ..live import check_live as check
+
+    check(live)
 
 
 def _check_out(out: Path | None) -> None:
@@ -308,8 +319,10 @@ def show_plan(cfg: Any, prep: Any, yes: bool) -> None:
         raise typer.Exit(1)
 
 
-def run_and_report(cfg: Any, prep: Any, out: Path | None, json_: bool) -> None:
-    """Run a prepared move with the signals' stop request and a status line; print the outcome, exit 0/1/130."""
+def run_and_report(cfg: Any, prep: Any, out: Path | None, json_: bool, live: str | None = None) -> None:
+    """Run a prepared move with the signals' stop request, a status line and the live view (``--live``, whose
+    stop service ends it as Ctrl-C does); print the outcome, exit 0/1/130."""
+    from ..live import serve_live
     from ..runner.moves import pose_text
     from ..runner.session import move_summary, run_move
     from .signals import stop_request
@@ -317,8 +330,8 @@ def run_and_report(cfg: Any, prep: Any, out: Path | None, json_: bool) -> None:
 
     status = StatusLine.for_terminal()
     try:
-        with stop_request() as stop:
-            result = run_move(prep, out=out, stop=stop, on_step=status)
+        with stop_request() as stop, serve_live(live, stop) as view:
+            result = run_move(prep, out=out, stop=stop, on_step=status, log_sinks=[view.sink] if view else ())
     finally:
         if status is not None:
             status.clear()

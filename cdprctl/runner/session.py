@@ -15,10 +15,11 @@ nothing written).
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+import tempfile
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -32,6 +33,9 @@ from .experiment import start_time_fields, start_time_json
 from .loop import StopRequest
 from .motion import MoveResult, camera_pose, execute_move
 from .progress import Progress
+
+if TYPE_CHECKING:  # typing only
+    from ..runlog.topics import Sink
 
 #: The cable lengths must fit a pose this well (m, largest cable) before a move is planned from them.
 MAX_FIT_RESIDUAL_M = 0.002
@@ -221,10 +225,13 @@ def run_move(
     out: Path | None = None,
     stop: StopRequest | None = None,
     on_step: Callable[[Progress], None] | None = None,
+    log_sinks: Sequence[Sink] = (),
 ) -> MoveResult:
     """Connect, check that the cables are where they were planned from, execute; with ``out``, log the move.
 
-    ``out`` gets ``log.mcap``, ``config.yaml`` and ``move.json``. Lengths that
+    ``out`` gets ``log.mcap``, ``config.yaml`` and ``move.json``. ``log_sinks``
+    (a live view) receive every message of the move's log; without ``out``
+    that log goes to a temporary folder removed at the end. Lengths that
     changed by more than :data:`MAX_START_CHANGE_M` since the plan are an
     :class:`~cdprctl.errors.AdapterError` (exit 2, nothing moved).
     """
@@ -235,7 +242,11 @@ def run_move(
                 f"the cable lengths changed by {change * 1000:.3g} mm since the move was planned "
                 f"(limit {MAX_START_CHANGE_M * 1000:g} mm): nothing moved, plan it again"
             )
-        result = _execute(prepared, backend, out, stop, on_step)
+        if out is None and log_sinks:
+            with tempfile.TemporaryDirectory(prefix="cdprctl-move-") as tmp:
+                result = _execute(prepared, backend, Path(tmp), stop, on_step, log_sinks)
+        else:
+            result = _execute(prepared, backend, out, stop, on_step, log_sinks)
     result.epoch_ns = backend.clock.epoch_ns
     return result
 
@@ -246,6 +257,7 @@ def _execute(
     out: Path | None,
     stop: StopRequest | None,
     on_step: Callable[[Progress], None] | None,
+    log_sinks: Sequence[Sink] = (),
 ) -> MoveResult:
     cfg, plan = prepared.cfg, prepared.plan
     bTo, pTc = _frames(cfg)
@@ -266,6 +278,8 @@ def _execute(
         durable=log_is_durable(cfg),
         metadata={"command": plan.kind, "adapter": cfg.adapter, **start_time_fields(clock.epoch_ns)},
     ) as log:
+        for sink in log_sinks:
+            log.attach_sink(sink)
         backend.attach_log(log)
         result = execute_move(backend, plan, cfg.robot.motion, log=log, stop=stop, on_step=on_step, bTo=bTo, pTc=pTc)
     atomic_write(out / "move.json", json.dumps(move_summary(prepared, result, clock.epoch_ns), indent=2) + "\n")
