@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from ..adapter import Backend
+from ..adapter import Backend, WinchState
 from ..errors import Interrupted, SafetyStop
 from ..geometry import kinematics, se3
 from ..runlog import RunLog, pose
@@ -166,7 +166,8 @@ def run_loop(
                     center_xy=meas.center_xy,
                     center_px=meas.center_px,
                 )
-            bTp_hat = estimator.correct(tl, winches.read() if read_winches else None, meas)
+            reading = winches.read() if read_winches else None  # the estimator's, and then the log's
+            bTp_hat = estimator.correct(tl, reading, meas)
             if estimator.corrects_hand_eye and (hand_eye := estimator.hand_eye) is not None:
                 Ad_hat = se3.twist_transform(hand_eye)
             est_pose = pose(bTp_hat)
@@ -186,7 +187,7 @@ def run_loop(
                 monitor.hold(t, tl)
                 if t >= timeout:
                     status, reason = "timeout", f"no convergence within {timeout:g} s (tag not seen)"
-                    _log_winches(log, tl, winches)
+                    _log_winches(log, tl, winches, reading)
                     break
                 sent = winches.command(hold)
                 estimator.hold(dt)
@@ -221,11 +222,11 @@ def run_loop(
                 err_norm = math.dist(s_list, s_fin_list)
                 if ctrl.finished(t_plan, err_norm, threshold):
                     status, reason = "converged", f"||s - s*_fin|| = {err_norm:.3g} < {threshold:g}"
-                    _log_winches(log, tl, winches)
+                    _log_winches(log, tl, winches, reading)
                     break
                 if t >= timeout:
                     status, reason = "timeout", f"no convergence within {timeout:g} s (||s - s*_fin|| = {err_norm:.3g})"
-                    _log_winches(log, tl, winches)
+                    _log_winches(log, tl, winches, reading)
                     break
                 monitor.check_progress(t, err_norm)
 
@@ -253,8 +254,8 @@ def run_loop(
                 )
                 # eq. 33 with the twist actually sent: Â⁺ l̇ = Â_d v_c scaled as the command was
                 estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
-            # the winches' reading, after the command went out (the state the loop saw this period)
-            _log_winches(log, tl, winches)
+            # the winches' reading: after the command went out, unless the estimator read them this period
+            _log_winches(log, tl, winches, reading)
             # 5. wait
             if on_step is not None:
                 held = s is None
@@ -289,9 +290,9 @@ def run_loop(
     )
 
 
-def _log_winches(log: RunLog, tl: float, winches: Any) -> None:
-    """Log what the winches report now (``/cdpr/winches``)."""
-    reading = winches.read()
+def _log_winches(log: RunLog, tl: float, winches: Any, reading: WinchState | None) -> None:
+    """Log the period's winch reading (``/cdpr/winches``): the one the estimator took, else one taken now."""
+    reading = winches.read() if reading is None else reading
     log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities)
 
 
