@@ -21,11 +21,11 @@ import numpy as np
 import yaml
 
 from ..errors import InputError
-from ..geometry import kinematics, se3
+from ..geometry import forward, kinematics
 from ..settings.profiles import RobotProfile, shipped_dir
 from ..settings.yamlio import SafeDumper
 
-#: Gauss-Newton steps of :func:`forward_kinematics` at most.
+#: Solver iterations of :func:`forward_kinematics` at most.
 FK_ITERATIONS = 50
 
 
@@ -43,22 +43,14 @@ def forward_kinematics(
 ) -> FkResult:
     """The platform pose whose cable lengths are closest (least squares) to ``lengths``, from ``guess``.
 
-    Gauss-Newton on the pose: ``bTp ← bTp · exp(A⁺ (l − l(bTp)))``, the
-    platform-frame twist that moves the lengths toward the measured ones
-    (``l̇ = A · pv_p``, eq. 5). Stops when the step is below ``tol_m``.
+    :func:`cdprctl.geometry.forward.solve` (Levenberg–Marquardt on SE(3)), stopped when a step is below
+    ``tol_m``; the residual reported is the largest over the cables.
     """
-    bTp = np.array(guess, dtype=float)
     target = np.asarray(lengths, dtype=float)
-    iterations = 0
-    while iterations < FK_ITERATIONS:
-        iterations += 1
-        A, l_now = cables.jacobian_and_lengths(bTp)
-        step = np.linalg.lstsq(A, target - l_now, rcond=None)[0]
-        bTp = bTp @ se3.exp_map(step, 1.0)
-        if not np.isfinite(bTp).all() or float(np.abs(step).max()) < tol_m:
-            break
-    residual = float(np.abs(cables.lengths(bTp) - target).max()) if np.isfinite(bTp).all() else math.inf
-    return FkResult(bTp, residual, iterations)
+    sol = forward.solve(cables, target, guess, max_iterations=FK_ITERATIONS, step_tolerance=tol_m)
+    ok = bool(np.isfinite(sol.bTp).all())
+    residual = float(np.abs(cables.lengths(sol.bTp) - target).max()) if ok else math.inf
+    return FkResult(sol.bTp, residual, sol.iterations)
 
 
 def length_offsets(current_offsets: np.ndarray, read_lengths: np.ndarray, pose_lengths: np.ndarray) -> np.ndarray:
