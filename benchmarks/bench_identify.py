@@ -1,9 +1,10 @@
 """Speed of ``identify``: a two-minute excitation, and ten paper-task logs (README "Calibration").
 
-    python benchmarks/bench_identify.py [--out runs/bench-identify]
+    python benchmarks/bench_identify.py [--out runs/bench-identify] [--poses 38] [--excite-by goto|servo]
 
 Makes the logs first (simulation, a V2-like believed ACROBOT simulated as the
-shipped one), then times the calibration alone: loading the logs, the
+shipped one; the goto excitation with the encoder offsets set at the home,
+one log of about two minutes), then times the calibration alone: loading the logs, the
 solve and the analysis (wall and CPU time; the machine's other load shows in
 the wall time). Targets: under 10 s for two minutes of robot time, under a
 minute for ten logs.
@@ -16,8 +17,9 @@ import json
 import time
 from pathlib import Path
 
-from cdprctl.identify.believed import believed_robot
-from cdprctl.identify.excite import plan_excitation, run_excitation
+from cdprctl.geometry import se3
+from cdprctl.identify.believed import believed_robot, lengths_set_at
+from cdprctl.identify.excite import run_excitation
 from cdprctl.identify.logdata import load_log
 from cdprctl.identify.solve import identify
 from cdprctl.runner.experiment import run_experiment
@@ -45,12 +47,16 @@ def timed(folders, bel) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("runs/bench-identify"))
-    ap.add_argument("--poses", type=int, default=30, help="excitation moves (about 4 s of robot time each)")
+    ap.add_argument(
+        "--poses", type=int, default=38, help="excitation poses (goto: about 3 s of robot time each, servo: 4 s)"
+    )
+    ap.add_argument("--excite-by", choices=("goto", "servo"), default="goto")
     args = ap.parse_args()
     truth, task = load_robot("acrobot"), load_task("paper")
     bel = believed_robot(truth, "acrobot", load_perturbation("V2"), task, 0, sim_settings=GEOMETRIC)
-    plan = plan_excitation(bel, task, args.poses, seed=0)
-    folders = run_excitation(bel, task, plan, args.out / "excite", seed=0)
+    if args.excite_by == "goto":
+        bel = lengths_set_at(bel, truth, se3.pose_to_matrix(task.initial_platform_pose))
+    folders = run_excitation(bel, task, args.poses, args.out / "excite", by=args.excite_by, seed=0)
     robot_time = json.loads((args.out / "excite" / "excitation.json").read_text())["robot_time_s"]
     ten = []
     for seed in range(5):

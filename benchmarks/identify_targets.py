@@ -4,12 +4,15 @@ For each seed: a believed ACROBOT off like V2 (hand-eye 0.05 m and 12.5°,
 every exit and anchor point 5 mm in a random direction, drawn from the seed),
 simulated as the shipped ACROBOT (``adapters.sim.truth: acrobot``) with
 default noise and encoders that read the geometric lengths; one excitation
-(``--poses`` moves, at most two minutes of robot time); ``identify``; the
+(``--poses`` poses, at most two minutes of robot time; ``--excite-by goto``,
+the default: one goto move through them, with the encoder offsets set at the
+home as ``hw set-lengths --pose initial`` sets them on the robot; ``servo``:
+one tracking run per pose, the encoders without offsets); ``identify``; the
 errors against the truth; then classic and tracking runs of the paper task
 (perturbation none, the same seed) on the true robot with the believed and
 with the identified profile, against the runs with the true profile.
 
-    python benchmarks/identify_targets.py [--seeds 0-9] [--poses 24] [--out runs/identify-targets]
+    python benchmarks/identify_targets.py [--seeds 0-9] [--poses 24] [--excite-by goto|servo] [--out DIR]
 
 Writes ``targets.json`` and ``targets.md`` in ``--out`` and prints the tables.
 """
@@ -23,8 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cdprctl.identify.believed import believed_robot
-from cdprctl.identify.excite import plan_excitation, run_excitation
+from cdprctl.geometry import se3
+from cdprctl.identify.believed import believed_robot, lengths_set_at
+from cdprctl.identify.excite import run_excitation
 from cdprctl.identify.logdata import load_log
 from cdprctl.identify.output import identified_profile, truth_errors
 from cdprctl.identify.solve import identify
@@ -48,12 +52,13 @@ def deviations(robot, task, controller: str, seed: int, out: Path) -> dict:
     }
 
 
-def one_seed(seed: int, poses: int, out: Path) -> dict:
+def one_seed(seed: int, poses: int, out: Path, by: str = "goto") -> dict:
     truth, task = load_robot("acrobot"), load_task("paper")
     bel = believed_robot(truth, "acrobot", load_perturbation("V2"), task, seed, sim_settings=GEOMETRIC)
+    if by == "goto":  # an operator move needs lengths that fit the believed model: set at the home
+        bel = lengths_set_at(bel, truth, se3.pose_to_matrix(task.initial_platform_pose))
     d = out / f"s{seed}"
-    plan = plan_excitation(bel, task, poses, seed=seed)
-    folders = run_excitation(bel, task, plan, d / "excite", seed=seed)
+    folders = run_excitation(bel, task, poses, d / "excite", by=by, seed=seed)
     robot_time = json.loads((d / "excite" / "excitation.json").read_text())["robot_time_s"]
     t0, c0 = time.perf_counter(), time.process_time()
     res = identify([load_log(f, bel) for f in folders], bel)
@@ -149,12 +154,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0-9")
     ap.add_argument("--poses", type=int, default=24)
+    ap.add_argument("--excite-by", choices=("goto", "servo"), default="goto")
     ap.add_argument("--out", type=Path, default=Path("runs/identify-targets"))
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for seed in _seeds(args.seeds):
-        rows.append(one_seed(seed, args.poses, args.out))
+        rows.append(one_seed(seed, args.poses, args.out, args.excite_by))
         r = rows[-1]
         print(
             f"seed {seed}: exit {r['exit_rms_mm_after']:.3f} mm, anchor {r['anchor_rms_mm_after']:.3f} mm, hand-eye "

@@ -14,7 +14,7 @@ from cdprctl.cli.app import run_app
 from cdprctl.errors import InputError
 from cdprctl.geometry import se3
 from cdprctl.identify.believed import believed_robot
-from cdprctl.identify.excite import candidate_poses, plan_excitation, run_excitation
+from cdprctl.identify.excite import candidate_poses, run_excitation
 from cdprctl.identify.logdata import LogSamples, load_log
 from cdprctl.identify.output import truth_errors
 from cdprctl.identify.problem import Problem, Weights, exp_so3
@@ -160,8 +160,7 @@ def excitation(tmp_path_factory):
         sim_settings={"encoders": {"reads": "geometric", "offset_m": 0.003, "noise_m": 5e-5}},
     )
     out = tmp_path_factory.mktemp("excite")
-    plan = plan_excitation(bel, task, 12, seed=1)
-    folders = run_excitation(bel, task, plan, out, seed=1)
+    folders = run_excitation(bel, task, 12, out, by="servo", seed=1)
     return bel, truth, out, folders
 
 

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .options import AdapterOpt, RobotOpt, SeedOpt, TaskOpt
+from .options import AdapterOpt, RobotOpt, SeedOpt, TaskOpt, YesOpt
 
 LogsArg = Annotated[
     list[Path] | None,
@@ -38,11 +38,33 @@ def identify(
     force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite an existing output.")] = False,
     excite: Annotated[
         bool,
-        typer.Option(
-            "--excite", help="Run the excitation moves (one tracking run per pose) into --out instead of calibrating."
-        ),
+        typer.Option("--excite", help="Run the excitation (the poses visited) into --out instead of calibrating."),
     ] = False,
     poses: Annotated[int, typer.Option("--poses", min=2, max=200, help="--excite: number of poses to visit.")] = 24,
+    excite_by: Annotated[
+        str,
+        typer.Option(
+            "--excite-by",
+            metavar="goto|servo",
+            help="--excite: one operator move through the poses (goto moves with a dwell at each, from the "
+            "home) or one tracking run per pose (servo).",
+        ),
+    ] = "goto",
+    dwell: Annotated[
+        float,
+        typer.Option("--dwell", metavar="S", min=0.05, max=10.0, help="--excite-by goto: the hold at each pose (s)."),
+    ] = 1.0,
+    excite_speed: Annotated[
+        float,
+        typer.Option(
+            "--excite-speed",
+            metavar="M/S",
+            min=0.001,
+            help="--excite-by goto: the fastest cable's speed (its acceleration: twice this per second); "
+            "at most the profile's cables.max_speed_m_s.",
+        ),
+    ] = 0.1,
+    yes: YesOpt = False,
     task: TaskOpt = None,
     adapter: AdapterOpt = None,
     seed: SeedOpt = None,
@@ -106,6 +128,13 @@ def identify(
     if excite:
         if logs:
             raise InputError("no logs with --excite (it makes them)", field="LOG")
+        if excite_by not in ("goto", "servo"):
+            raise InputError(f"'{excite_by}' is not one of goto, servo", field="--excite-by")
+        if excite_speed > believed.cables.max_speed_m_s:
+            raise InputError(
+                f"{excite_speed:g} m/s is above the profile's cables.max_speed_m_s {believed.cables.max_speed_m_s:g}",
+                field="--excite-speed",
+            )
         _excite(
             believed,
             load_option(load_task, task or DEFAULTS["task"], "--task"),
@@ -115,6 +144,10 @@ def identify(
             seed if seed is not None else 0,
             force,
             robot or DEFAULTS["robot"],
+            excite_by,
+            dwell,
+            excite_speed,
+            yes,
         )
         return
     if not logs:
@@ -185,23 +218,74 @@ def identify(
 
 
 def _excite(
-    believed: Any, task: Any, out: Path, n_poses: int, adapter: str, seed: int, force: bool, robot_arg: str
+    believed: Any,
+    task: Any,
+    out: Path,
+    n_poses: int,
+    adapter: str,
+    seed: int,
+    force: bool,
+    robot_arg: str,
+    by: str,
+    dwell: float,
+    speed: float,
+    yes: bool,
 ) -> None:
     from ..errors import InputError
-    from ..identify.excite import plan_excitation, run_excitation
+    from ..identify.excite import run_excitation
 
     if out.exists() and any(out.iterdir()) and not force:
         raise InputError("folder is not empty; use --force to overwrite its excitation runs", file=out, field="--out")
+    if by == "goto" and (out / "excite").exists():
+        import shutil
+
+        shutil.rmtree(out / "excite")  # --force: the move's log never replaces anything, so the old one goes first
     if adapter not in believed.adapters:
         from ..settings.registry import resolve_config
 
         resolve_config(believed.adapters, adapter)  # an unknown backend: its error, before anything moves
-    plan = plan_excitation(believed, task, n_poses, seed=seed)
 
     def shown(k: int, outcome: Any) -> None:
         m = outcome.metrics
-        typer.echo(f"move {k + 1:2d}/{len(plan.poses)}  {m['status']:<9} {m['duration_s']:5.2f} s  {outcome.out_dir}")
+        typer.echo(f"move {k + 1:2d}/{n_poses}  {m['status']:<9} {m['duration_s']:5.2f} s  {outcome.out_dir}")
 
-    folders = run_excitation(believed, task, plan, out, adapter=adapter, seed=seed, on_move=shown)
-    typer.echo(f"excitation       {len(folders)} runs in {out} (excitation.json)")
-    typer.echo(f"next             cdprctl identify {out}/excite-* --robot {robot_arg} --out identified.yaml")
+    if by == "servo":
+        folders = run_excitation(believed, task, n_poses, out, by="servo", adapter=adapter, seed=seed, on_move=shown)
+        typer.echo(f"excitation       {len(folders)} runs in {out} (excitation.json)")
+        typer.echo(f"next             cdprctl identify {out}/excite-* --robot {robot_arg} --out identified.yaml")
+        return
+    import json
+
+    from .hw import show_plan
+    from .signals import stop_request
+    from .status import StatusLine
+
+    status = StatusLine.for_terminal()
+    try:
+        with stop_request() as stop:
+            folders = run_excitation(
+                believed,
+                task,
+                n_poses,
+                out,
+                by="goto",
+                adapter=adapter,
+                seed=seed,
+                on_step=status,
+                dwell_s=dwell,
+                speed_m_s=speed,
+                stop=stop,
+                before_move=lambda prepared: show_plan(prepared.cfg, prepared, yes),
+            )
+    finally:
+        if status is not None:
+            status.clear()
+    summary = json.loads((out / "excitation.json").read_text(encoding="utf-8"))
+    move = summary["runs"][0]
+    typer.echo(
+        f"excitation       {move['status']} ({move['stop_reason']}): {len(summary['poses'])} poses, "
+        f"{summary['robot_time_s']:.1f} s of robot time in {folders[0]} (excitation.json)"
+    )
+    if move["status"] != "done":
+        raise typer.Exit(1)
+    typer.echo(f"next             cdprctl identify {folders[0]} --robot {robot_arg} --out identified.yaml")

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from ..geometry import se3
 from ..servo.model import controller_model
 from ..settings.profiles import PerturbationProfile, RobotProfile, TaskProfile
 
-__all__ = ["believed_robot"]
+__all__ = ["believed_robot", "lengths_set_at"]
 
 
 def believed_robot(
@@ -39,4 +41,27 @@ def believed_robot(
     sim["truth"] = truth_name
     sim.update(sim_settings or {})
     data["adapters"]["sim"] = sim
+    return RobotProfile.model_validate(data)
+
+
+def lengths_set_at(believed: RobotProfile, truth: RobotProfile, bTp: np.ndarray) -> RobotProfile:
+    """``believed`` whose simulated encoders read, at pose ``bTp``, the believed model's cable lengths there.
+
+    What ``cdprctl hw set-lengths`` at a known pose does on the robot: the
+    per-cable ``adapters.sim.encoders.offset_m`` become the believed minus the
+    true length at ``bTp`` (on top of any offset already set), so that the
+    lengths the encoders read fit ``bTp`` exactly with the believed geometry
+    there — as an operator move (``hw goto``, the goto excitation) needs.
+    """
+    from ..runner.moves import cable_geometry
+
+    data = believed.model_dump(mode="json")
+    sim = data["adapters"]["sim"]
+    enc = dict(sim.get("encoders") or {})
+    m = len(believed.geometry.exit_points_m)
+    old = enc.get("offset_m", 0.0)
+    old = np.full(m, float(old)) if not isinstance(old, list) else np.array(old, dtype=float)
+    offsets = old + cable_geometry(believed).lengths(bTp) - cable_geometry(truth).lengths(bTp)
+    enc["offset_m"] = [float(v) for v in offsets]
+    sim["encoders"] = enc
     return RobotProfile.model_validate(data)

@@ -17,12 +17,24 @@ How the poses are chosen (docs/identify.md, "Excitation"):
    asked number of poses;
 4. the poses are visited in nearest-neighbour order from the start pose.
 
-Each move is one servo run of the tracking controller (there is no
-point-to-point move): the task's goal is the next pose, its desired tag
-pose the view of the tag from there through the believed hand-eye, its
-start the previous run's final pose estimate. The camera servoes to that
-view, so with a wrong hand-eye the robot ends near, not at, the pose: the
-calibration uses wherever it went.
+Two ways to visit them (:func:`run_excitation`, ``by``):
+
+- ``goto`` (default): one operator move (:mod:`cdprctl.runner.moves`,
+  executed by :func:`cdprctl.runner.motion.execute_move`) through every
+  pose — a dwell at the start, then per pose a straight-line goto in cable
+  lengths under :data:`EXCITE_SPEED_M_S` / :data:`EXCITE_ACCEL_M_S2` and a
+  dwell of :data:`DWELL_S` with the lengths held — planned with the
+  believed model from the pose the lengths fit, and checked against the
+  static feasible workspace and the workspace box at every waypoint before
+  anything moves, as ``hw goto`` is. One log, one connection to the robot.
+  The platform must start at the task's initial pose (the home), which the
+  move records as its known start (``move.json``): the calibration's start
+  prior.
+- ``servo``: one tracking run per pose: the task's goal is the next pose,
+  its desired tag pose the view of the tag from there through the believed
+  hand-eye, its start the previous run's final pose estimate. The camera
+  servoes to that view, so with a wrong hand-eye the robot ends near, not
+  at, the pose: the calibration uses wherever it went.
 """
 
 from __future__ import annotations
@@ -38,19 +50,29 @@ import numpy as np
 from scipy.stats import qmc
 
 from ..geometry import se3
+from ..runner.moves import MovePlan
 from ..settings.config import RunConfig
 from ..settings.profiles import PerturbationProfile, RobotProfile, TaskProfile
 from .problem import Problem
 
-__all__ = ["ExcitationPlan", "candidate_poses", "plan_excitation", "run_excitation"]
+__all__ = ["ExcitationPlan", "candidate_poses", "excitation_move", "plan_excitation", "run_excitation"]
 
 #: candidate box around the tag: lateral half-width, height range above it (m), tilt and yaw limits (deg)
 LATERAL_M, HEIGHT_M, TILT_DEG, YAW_DEG = 0.3, (0.15, 0.65), 20.0, 30.0
 IMAGE_MARGIN_PX = 40.0
 #: candidates this far inside the workspace box: a servo run with a wrong model overshoots its goal
 BOX_MARGIN_M = 0.06
-#: a move: its planned duration and how long after it the run may go on converging (s)
+#: a servo move: its planned duration and how long after it the run may go on converging (s)
 MOVE_S, SETTLE_S = 3.0, 1.5
+#: a goto move: the fastest cable's speed (m/s) and acceleration (m/s²), half the ACROBOT cables' 0.2 m/s
+EXCITE_SPEED_M_S, EXCITE_ACCEL_M_S2 = 0.1, 0.2
+#: the hold at each pose (s): about 0.5 s for the length feedback (4 /s) to take up the move's tracking error,
+#: then still samples, immune to a camera time-stamp error and to motion blur
+DWELL_S = 1.0
+#: the goto excitation starts at the task's initial pose: the lengths must fit a pose this close to it
+HOME_TOLERANCE_M, HOME_TOLERANCE_DEG = 0.02, 2.0
+#: how the poses are visited
+EXCITE_BY = ("goto", "servo")
 
 
 @dataclass
@@ -195,7 +217,192 @@ def move_task(task: TaskProfile, robot: RobotProfile, start: list[float], goal: 
     return TaskProfile.model_validate(data)
 
 
+def excitation_move(
+    robot: RobotProfile,
+    dt: float,
+    start: np.ndarray,
+    poses: list[list[float]],
+    *,
+    dwell_s: float = DWELL_S,
+    speed_m_s: float = EXCITE_SPEED_M_S,
+    accel_m_s2: float = EXCITE_ACCEL_M_S2,
+) -> MovePlan:
+    """One move through ``poses`` from ``start`` (4×4): a dwell, then a goto and a dwell per pose.
+
+    Each goto is :func:`~cdprctl.runner.moves.plan_goto` under ``speed_m_s``
+    and ``accel_m_s2`` (instead of the profile's cautious operator limits);
+    a dwell holds the lengths of the pose for ``dwell_s``. The move ends
+    after the last dwell (no settling: the dwell is it).
+    """
+    from ..runner import moves
+
+    fast = robot.model_copy(
+        update={"motion": robot.motion.model_copy(update={"goto_speed_m_s": speed_m_s, "goto_accel_m_s2": accel_m_s2})}
+    )
+    hold = max(1, round(dwell_s / dt))
+    cables = moves.cable_geometry(robot)
+    here = np.asarray(start, dtype=float)
+    lengths = [np.repeat(cables.lengths(here)[None], hold + 1, axis=0)]
+    path = [np.repeat(here[None], hold + 1, axis=0)]
+    for goal in poses:
+        target = se3.pose_to_matrix(goal)
+        seg = moves.plan_goto(fast, dt, here, target)
+        lengths += [seg.lengths[1:], np.repeat(seg.lengths[-1:], hold, axis=0)]
+        path += [seg.poses[1:], np.repeat(seg.poses[-1:], hold, axis=0)]
+        here = target
+    return MovePlan(
+        "excitation", dt, np.concatenate(lengths), np.concatenate(path), False, speed_m_s, accel_m_s2, target=None
+    )
+
+
 def run_excitation(
+    robot: RobotProfile,
+    task: TaskProfile,
+    n_poses: int,
+    out: Path,
+    *,
+    by: str = "goto",
+    adapter: str = "sim",
+    seed: int = 0,
+    robot_changes: Callable[[RunConfig], RunConfig] | None = None,
+    on_move: Callable[[int, Any], None] | None = None,
+    on_step: Callable[[Any], None] | None = None,
+    dwell_s: float = DWELL_S,
+    speed_m_s: float = EXCITE_SPEED_M_S,
+    stop: Any = None,
+    before_move: Callable[[Any], None] | None = None,
+) -> list[Path]:
+    """Choose ``n_poses`` poses (:func:`plan_excitation`) and visit them (module docstring); returns the log folders.
+
+    ``by="goto"``: one move into ``out/excite`` (``on_step`` gets its
+    periods' progress, ``stop`` may end it, ``before_move`` gets the
+    checked :class:`~cdprctl.runner.session.Prepared` move before it starts:
+    to show and confirm it), the poses chosen once the camera has seen the
+    tag from the home; ``by="servo"``: one tracking run
+    per pose into ``out/excite-NN`` (``on_move`` gets each outcome), the
+    poses chosen with the believed hand-eye. ``out/excitation.json``
+    records the plan, every log's status and the robot time.
+    """
+    if by == "goto":
+        return _run_goto(
+            robot,
+            task,
+            n_poses,
+            out,
+            adapter,
+            seed,
+            robot_changes,
+            on_step,
+            dwell_s,
+            speed_m_s,
+            2.0 * speed_m_s,
+            stop,
+            before_move,
+        )
+    if by != "servo":
+        raise ValueError(f"unknown way to visit the poses {by!r} (one of {', '.join(EXCITE_BY)})")
+    plan = plan_excitation(robot, task, n_poses, seed=seed)
+    return _run_servo(robot, task, plan, out, adapter=adapter, seed=seed, robot_changes=robot_changes, on_move=on_move)
+
+
+def _hand_eye_seen(robot: RobotProfile, home: np.ndarray, camera_start: np.ndarray | None) -> np.ndarray | None:
+    """The hand-eye the camera's view from the home implies: ``home⁻¹ · bTc`` (None when the tag is not seen)."""
+    if camera_start is None:
+        return None
+    return se3.inverse(home) @ camera_start @ se3.pose_to_matrix(robot.camera.hand_eye)
+
+
+def _run_goto(
+    robot: RobotProfile,
+    task: TaskProfile,
+    n_poses: int,
+    out: Path,
+    adapter: str,
+    seed: int,
+    robot_changes: Callable[[RunConfig], RunConfig] | None,
+    on_step: Callable[[Any], None] | None,
+    dwell_s: float,
+    speed_m_s: float,
+    accel_m_s2: float,
+    stop: Any,
+    before_move: Callable[[Any], None] | None,
+) -> list[Path]:
+    from ..errors import InputError
+    from ..runner import moves, session
+
+    cfg = RunConfig(
+        controller="tracking",
+        seed=seed,
+        adapter=adapter,
+        robot=robot,
+        task=task,
+        perturbation=PerturbationProfile(name="none"),
+    )
+    if robot_changes is not None:
+        cfg = robot_changes(cfg)
+    home = se3.pose_to_matrix(task.initial_platform_pose)
+    chosen: dict[str, Any] = {}
+
+    def planner(start: np.ndarray, camera_start: np.ndarray | None) -> MovePlan:
+        d, a = moves.pose_error(start, home)
+        if not (d <= HOME_TOLERANCE_M and a <= HOME_TOLERANCE_DEG):
+            raise InputError(
+                f"the cable lengths put the platform {d * 1000:.0f} mm and {a:.1f} deg from the task's initial "
+                f"pose (at most {HOME_TOLERANCE_M * 1000:g} mm, {HOME_TOLERANCE_DEG:g} deg): the excitation "
+                "starts at the home pose ('cdprctl hw goto --pose initial' first)",
+                field="--task",
+            )
+        # the poses must show the tag to the real camera: with the hand-eye its view from the home implies
+        # (a believed hand-eye 12.5 deg off would put many of them out of view)
+        pTc = _hand_eye_seen(cfg.robot, home, camera_start)
+        planning = cfg.robot
+        if pTc is not None:
+            camera = cfg.robot.camera.model_copy(update={"hand_eye": [float(v) for v in se3.matrix_to_pose(pTc)]})
+            planning = cfg.robot.model_copy(update={"camera": camera})
+        chosen["plan"] = plan_excitation(planning, task, n_poses, seed=seed)
+        chosen["hand_eye"] = "the camera's view from the home" if pTc is not None else "the believed profile's"
+        return excitation_move(
+            cfg.robot,
+            task.dt_s,
+            start,
+            chosen["plan"].poses,
+            dwell_s=dwell_s,
+            speed_m_s=speed_m_s,
+            accel_m_s2=accel_m_s2,
+        )
+
+    prepared = session.prepare_plan(cfg, planner, f"{n_poses} excitation poses", "--poses")
+    prepared.known_start = home
+    if before_move is not None:
+        before_move(prepared)
+    out.mkdir(parents=True, exist_ok=True)
+    folder = out / "excite"
+    result = session.run_move(prepared, out=folder, stop=stop, on_step=on_step)
+    summary = {
+        **chosen["plan"].to_json(),
+        "by": "goto",
+        "visibility_hand_eye": chosen["hand_eye"],
+        "dwell_s": dwell_s,
+        "speed_m_s": speed_m_s,
+        "accel_m_s2": accel_m_s2,
+        "runs": [
+            {
+                "folder": folder.name,
+                "status": result.status,
+                "stop_reason": result.stop_reason,
+                "duration_s": result.duration_s,
+                "planned_duration_s": prepared.plan.duration_s,
+            }
+        ],
+        "robot_time_s": result.duration_s,
+    }
+    (out / "excitation.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    if result.interrupted:
+        raise KeyboardInterrupt
+    return [folder]
+
+
+def _run_servo(
     robot: RobotProfile,
     task: TaskProfile,
     plan: ExcitationPlan,
@@ -249,6 +456,6 @@ def run_excitation(
             break
         est = read_messages(outcome.log_path)["/cdpr/estimate"]
         start = [float(v) for v in se3.matrix_to_pose(pose_matrix(est[-1]["platform_pose"]))]
-    summary = {**plan.to_json(), "runs": runs, "robot_time_s": float(sum(r["duration_s"] for r in runs))}
+    summary = {**plan.to_json(), "by": "servo", "runs": runs, "robot_time_s": float(sum(r["duration_s"] for r in runs))}
     (out / "excitation.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     return folders

@@ -1,4 +1,4 @@
-"""The samples a calibration uses, read from run logs: encoder lengths at the time of each tag measurement.
+"""The samples a calibration uses, read from the logs of runs and operator moves: encoder lengths at each tag measurement.
 
 A sample pairs one ``/camera/tag`` measurement with the ``/cdpr/winches``
 lengths interpolated to its exposure time (``stamp``), so a camera latency
@@ -105,8 +105,34 @@ def _run_config(text: str, path: Path) -> RunConfig:
         raise validation_error(exc, path, prefix=("config.yaml",)) from None
 
 
+def _known_start(log: Path) -> np.ndarray | None:
+    """The start pose an operator move's ``move.json`` (beside its log) states as known, if it does."""
+    summary = log.parent / "move.json"
+    if not summary.is_file():
+        return None
+    import json
+
+    try:
+        pose = json.loads(summary.read_text(encoding="utf-8")).get("known_start_pose")
+    except (OSError, ValueError) as exc:
+        raise InputError(f"unreadable move summary ({type(exc).__name__}: {exc})", file=summary) from None
+    if pose is None:
+        return None
+    if not (isinstance(pose, list) and len(pose) == 6 and all(isinstance(v, int | float) for v in pose)):
+        raise InputError("known_start_pose is not six numbers", file=summary, field="known_start_pose")
+    from ..geometry import se3
+
+    return se3.pose_to_matrix([float(v) for v in pose])
+
+
 def load_log(path: str | Path, robot: RobotProfile) -> LogSamples:
-    """Read one run log (a ``log.mcap`` or a run folder holding one) as samples for ``robot``."""
+    """Read one log (a ``log.mcap``, or a run's or operator move's folder holding one) as samples for ``robot``.
+
+    A run's start pose is its first pose estimate; an operator move's
+    (``hw goto --out``, the excitation) the ``known_start_pose`` of the
+    ``move.json`` beside its log when it states one, else the pose its
+    cable lengths fitted at the start.
+    """
     path = Path(path)
     if path.is_dir():
         path = path / "log.mcap"
@@ -144,7 +170,10 @@ def load_log(path: str | Path, robot: RobotProfile) -> LogSamples:
     cTo = np.array([pose_matrix(g["tag_pose_camera"]) for g in tags])
     estimates = messages.get("/cdpr/estimate") or []
     bTp_start = None
-    if estimates and abs(t[0] - wt[0]) < 1e-9:  # the tag seen at the start: its pose is the run's start estimate
+    known = _known_start(path)
+    if known is not None and abs(t[0] - wt[0]) <= config.task.dt_s + 1e-9:
+        bTp_start = known  # a move that states where it started, the tag seen in its first period
+    elif estimates and abs(t[0] - wt[0]) < 1e-9:  # the tag seen at the start: its pose is the run's start estimate
         bTp_start = pose_matrix(estimates[0]["platform_pose"])
     truth = None
     if messages.get("/sim/truth"):

@@ -1,9 +1,13 @@
 """Running a :class:`~cdprctl.runner.moves.MovePlan` on a backend: cable-length tracking with the run's safe stop.
 
-Each control period: read the cable lengths, stop if a cable is further
-than ``motion.max_tracking_error_m`` from its planned length, command the
-plan's velocity for the period plus ``gain_per_s`` times the length error
-(``l̇ = (l[k+1] − l[k]) / Δt + K (l[k] − l_read)``), log, wait. A goto then
+Each control period: with a log, take the camera's tag measurement (logged
+on ``/camera/tag`` when the tag is seen, every period, moving or still: the
+calibration pairs each with the encoder lengths at its exposure time), read
+the cable lengths (logged on ``/cdpr/winches``) and the simulator's truth;
+stop if a cable is further than ``motion.max_tracking_error_m`` from its
+planned length, command the plan's velocity for the period plus
+``gain_per_s`` times the length error (``l̇ = (l[k+1] − l[k]) / Δt +
+K (l[k] − l_read)``), log, wait. A goto then
 holds its last lengths until every cable is within ``tolerance_m`` (status
 ``done``) or ``settle_timeout_s`` passes (``timeout``). Exactly as the run
 loop (:func:`cdprctl.runner.loop.run_loop`): the winches' own checks (fault
@@ -93,7 +97,7 @@ def execute_move(
     With ``bTo`` and ``pTc`` the pose the camera sees after the stop is in
     the result (``camera_bTp``).
     """
-    winches, clock, dt = backend.winches, backend.clock, plan.dt
+    winches, camera, clock, dt = backend.winches, backend.camera, backend.clock, plan.dt
     targets = plan.lengths
     n = len(targets) - 1
     feedforward = plan.velocities.tolist()
@@ -119,7 +123,32 @@ def execute_move(
             if stop:
                 raise Interrupted(stop.reason or "a signal")
             i = min(k, n)
-            lengths = winches.read().lengths
+            tl = t0 + k * dt
+            if log is not None:  # the sensors first, as the run loop logs them: what a calibration reads
+                meas = camera.measure()
+                if meas is not None:
+                    log.tag(
+                        tl,
+                        stamp=meas.t,
+                        tag_id=meas.tag_id,
+                        cTo=meas.cTo,
+                        center_xy=meas.center_xy,
+                        center_px=meas.center_px,
+                    )
+                reading = winches.read()
+                log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities)
+                truth = backend.truth() if backend.truth is not None else None
+                if truth is not None:
+                    log.truth(
+                        tl,
+                        bTp=pose(truth.bTp),
+                        camera_position_base=truth.bTc[:3, 3].copy(),
+                        tag_center_px=truth.tag_center_px,
+                        cable_lengths=truth.cable_lengths,
+                    )
+            else:
+                reading = winches.read()
+            lengths = reading.lengths
             error = targets[i] - lengths
             err = float(np.abs(error).max())
             peak_err = max(peak_err, err)
@@ -135,7 +164,7 @@ def execute_move(
                         (
                             f"every cable within {tol * 1000:g} mm of its final length"
                             if plan.settle
-                            else "jog complete"
+                            else ("jog complete" if plan.kind.startswith("jog") else f"{plan.kind} complete")
                         ),
                     )
                     break
@@ -152,7 +181,6 @@ def execute_move(
             cmd = (np.asarray(feedforward[k]) if k < n else zero) + gain * error
             sent = winches.command(cmd)
             peak_cmd = max(peak_cmd, float(np.abs(sent).max()))
-            tl = t0 + k * dt
             if motion is not None and log is not None:
                 motion.publish(
                     tl,
@@ -166,15 +194,6 @@ def execute_move(
                     },
                 )
                 log.estimate(tl, bTp=pose(plan.poses[i]))
-                truth = backend.truth() if backend.truth is not None else None
-                if truth is not None:
-                    log.truth(
-                        tl,
-                        bTp=pose(truth.bTp),
-                        camera_position_base=truth.bTc[:3, 3].copy(),
-                        tag_center_px=truth.tag_center_px,
-                        cable_lengths=truth.cable_lengths,
-                    )
                 log.tick()
             if on_step is not None:
                 on_step(

@@ -142,6 +142,8 @@ class Prepared:
     camera_start: np.ndarray | None
     read_lengths: np.ndarray  #: the lengths the drives read when planning
     label: str = ""
+    #: the pose the platform is known to start at (a surveyed home), stated by the caller; in move.json
+    known_start: np.ndarray | None = None
 
 
 def _start_pose(cfg: RunConfig, backend: adapter.Backend) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None]:
@@ -176,9 +178,27 @@ def prepare_goto(cfg: RunConfig, target_text: str) -> Prepared:
     """Find the start pose from the cable lengths, plan the goto and check it (module doc)."""
     label, target = parse_pose(target_text, cfg)
     moves.check_waypoints(cfg.robot, target[None], "--pose")  # before connecting: a pose out of reach
+    return prepare_plan(
+        cfg, lambda start, _seen: moves.plan_goto(cfg.robot, cfg.task.dt_s, start, target), label, "--pose"
+    )
+
+
+def prepare_plan(
+    cfg: RunConfig,
+    planner: Callable[[np.ndarray, np.ndarray | None], moves.MovePlan],
+    label: str,
+    field_name: str,
+) -> Prepared:
+    """Find the start pose from the cable lengths, plan with ``planner(start, camera_start)`` and check the plan.
+
+    What :func:`prepare_goto` does, for any plan of goto segments (the
+    excitation's): ``camera_start`` is the platform pose the camera sees
+    through the profile's hand-eye, None when the tag is not seen. Refused
+    plans are InputErrors naming ``field_name``.
+    """
     start, residual, read, seen = _read_start(cfg)
-    plan = moves.plan_goto(cfg.robot, cfg.task.dt_s, start, target)
-    moves.check_plan(cfg.robot, plan, "--pose")
+    plan = planner(start, seen)
+    moves.check_plan(cfg.robot, plan, field_name)
     return Prepared(cfg, plan, start, residual, seen, read, label)
 
 
@@ -313,6 +333,8 @@ def move_summary(prepared: Prepared, result: MoveResult, epoch_ns: int = 0) -> d
         "min_sfw_slack_n": float(plan.sfw_slack_n.min()) if plan.sfw_slack_n.size else None,
         **start_time_json(epoch_ns),
     }
+    if prepared.known_start is not None:
+        doc["known_start_pose"] = se3.matrix_to_pose(prepared.known_start).tolist()
     goal = plan.target if plan.target is not None else plan.poses[-1]
     doc["goal_pose"] = se3.matrix_to_pose(goal).tolist()
     for name, T in (("camera", result.camera_bTp), ("truth", result.truth_bTp)):
