@@ -115,6 +115,28 @@ def test_with_inconsistent_lengths_the_forward_model_finds_scipys_least_squares_
         assert sol.rms_residual_m == pytest.approx(math.sqrt(2 * ref.cost / 8), rel=1e-6)
 
 
+def test_the_batched_forward_model_finds_the_true_poses_and_the_per_pose_solves_optimum():
+    rng = np.random.default_rng(5)
+    true = np.array([random_pose(rng) for _ in range(40)])
+    guess = np.array([T @ expm(hat(rng.normal(size=6) * [0.02, 0.02, 0.02, 0.03, 0.03, 0.03])) for T in true])
+    exact = np.array([kinematics.cable_lengths(T, A_PTS, B_PTS) for T in true])
+    poses, rms = forward.solve_batch(A_PTS, B_PTS, exact, guess)
+    for T, P in zip(true, poses):  # consistent lengths: the true pose
+        dp, dr = pose_error(P, T)
+        assert dp < 1e-9 and dr < 1e-7
+    assert np.all(rms < 1e-9)
+    np.testing.assert_allclose(poses[:, 3], np.tile([0.0, 0.0, 0.0, 1.0], (40, 1)), atol=0)
+    # inconsistent lengths: the least-squares optimum the per-pose solve finds, with its residual
+    noisy = exact + rng.normal(size=exact.shape) * 0.002
+    poses, rms = forward.solve_batch(A_PTS, B_PTS, noisy, guess)
+    for k in range(len(true)):
+        sol = forward.solve(CABLES, noisy[k], guess[k], step_tolerance=1e-12)
+        dp, dr = pose_error(poses[k], sol.bTp)
+        assert dp < 1e-9 and dr < 1e-7
+        assert rms[k] == pytest.approx(sol.rms_residual_m, rel=1e-9)
+        np.testing.assert_allclose(poses[k, :3, :3] @ poses[k, :3, :3].T, np.eye(3), atol=1e-12)
+
+
 def test_a_solve_that_runs_out_of_iterations_says_so():
     T = se3.pose_to_matrix([0.1, 0.0, 0.3, 5.0, -5.0, 0.0])
     far = se3.pose_to_matrix([-0.1, 0.2, 0.5, -15.0, 10.0, 20.0])

@@ -100,3 +100,53 @@ def solve(
     eig = np.linalg.eigvalsh(A.T.dot(A))  # the squared singular values of A, ascending
     condition = math.sqrt(eig[-1] / eig[0]) if eig[0] > 0.0 else math.inf
     return ForwardSolution(T, converged, it, math.sqrt(cost / len(r)), condition, A)
+
+
+def solve_batch(
+    exit_points: np.ndarray,
+    anchor_points: np.ndarray,
+    lengths: np.ndarray,
+    bTp_guess: np.ndarray,
+    *,
+    iterations: int = 12,
+    step_tolerance: float = 1e-12,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (N×4×4) whose cable lengths best match ``lengths`` (N×m), from ``bTp_guess`` (N×4×4), all at once.
+
+    The least squares of :func:`solve` for many length sets: Gauss–Newton
+    steps ``ξ = −(AᵀA)⁻¹ Aᵀ r`` with every pose's cable Jacobian ``A`` from
+    :func:`~.kinematics.jacobians` (body twists, ``l̇ = A·pv_p``), applied as
+    ``R ← R·Exp(ω)``, ``t ← t + R·v`` (the first-order retraction of
+    ``T·exp(ξ)``: the same fixed point), until the largest step component is
+    below ``step_tolerance`` or ``iterations`` ran out. No damping: from a
+    guess within centimetres of the pose (the camera's view, a previous
+    pose) Gauss–Newton converges in a few steps. Returns the poses and each
+    pose's RMS length residual (m).
+    """
+    from scipy.spatial.transform import Rotation
+
+    from .kinematics import jacobians
+
+    a = np.asarray(exit_points, dtype=float)
+    b = np.asarray(anchor_points, dtype=float)
+    lengths = np.asarray(lengths, dtype=float)
+    T0 = np.asarray(bTp_guess, dtype=float)
+    R, t = T0[:, :3, :3].copy(), T0[:, :3, 3].copy()
+
+    def residual() -> np.ndarray:
+        d = a[None] - t[:, None] - np.einsum("kij,mj->kmi", R, b)
+        return np.linalg.norm(d, axis=-1) - lengths
+
+    for _ in range(iterations):
+        A = jacobians(a, b, R, t)
+        At = np.transpose(A, (0, 2, 1))
+        H = At @ A + 1e-12 * np.eye(6)
+        step = -np.linalg.solve(H, (At @ residual()[..., None]))[..., 0]
+        t = t + np.einsum("kij,kj->ki", R, step[:, :3])
+        R = R @ Rotation.from_rotvec(step[:, 3:]).as_matrix()
+        if float(np.max(np.abs(step))) < step_tolerance:
+            break
+    rms = np.sqrt(np.mean(residual() ** 2, axis=1))
+    T = np.zeros((len(R), 4, 4))
+    T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, t, 1.0
+    return T, rms

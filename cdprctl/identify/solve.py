@@ -1,8 +1,8 @@
 """Solving the calibration: a starting point, scipy's ``least_squares``, and what the data can and cannot see.
 
 Start (docs/identify.md): the believed geometry; each sample's pose from its
-cable lengths (Gauss–Newton on the eight lengths, from the pose the camera
-gives through the believed hand-eye); the offsets from the start pose; the
+cable lengths (the batched forward model of :mod:`cdprctl.geometry.forward`,
+from the pose the camera gives through the believed hand-eye); the offsets from the start pose; the
 hand-eye as the mean of ``bTp_k⁻¹·bTo·cTo_k⁻¹`` over the samples. Then
 ``least_squares`` (trust region, sparse Jacobian, LSMR) over everything.
 
@@ -28,10 +28,10 @@ from scipy import sparse
 from scipy.optimize import least_squares
 
 from ..errors import InputError
-from ..geometry import se3
+from ..geometry import forward, se3
 from ..settings.profiles import RobotProfile
 from .logdata import MIN_LENGTH_SPAN_M, LogSamples
-from .problem import Layout, Problem, Weights, exp_so3, log_so3, right_jacobian
+from .problem import Layout, Problem, Weights, log_so3, right_jacobian
 
 __all__ = ["Identification", "forward_kinematics", "gauge_directions", "identify", "marginal_information"]
 
@@ -46,30 +46,15 @@ FOREIGN_MODEL_M = 0.05
 def forward_kinematics(
     lengths: np.ndarray, a: np.ndarray, b: np.ndarray, offsets: np.ndarray, T0: np.ndarray, iterations: int = 12
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Platform poses from cable lengths: Gauss–Newton on ``‖a_i − t − R b_i‖ = l_i − o_i`` for every sample.
+    """Platform poses from cable lengths: ``‖a_i − t − R b_i‖ = l_i − o_i`` solved for every sample at once.
 
-    Vectorised over samples (``lengths`` samples × cables, ``T0`` samples × 4 × 4 starting poses); returns
-    the poses and each sample's RMS length residual (m).
+    The batched forward model :func:`cdprctl.geometry.forward.solve_batch`
+    (Gauss–Newton with the cable Jacobians of
+    :func:`cdprctl.geometry.kinematics.jacobians`) on the lengths less the
+    offsets (``lengths`` samples × cables, ``T0`` samples × 4 × 4 starting
+    poses); returns the poses and each sample's RMS length residual (m).
     """
-    R, t = T0[:, :3, :3].copy(), T0[:, :3, 3].copy()
-    target = lengths - offsets[None]
-    for _ in range(iterations):
-        d = a[None] - t[:, None] - np.einsum("kij,mj->kmi", R, b)
-        L = np.linalg.norm(d, axis=-1)
-        u = d / L[..., None]
-        RTu = np.einsum("kji,kmj->kmi", R, u)
-        J = np.concatenate([-u, np.cross(RTu, b[None])], axis=-1)  # ∂L/∂(ρ, ω), samples × cables × 6
-        r = target - L
-        H = np.einsum("kmi,kmj->kij", J, J) + 1e-12 * np.eye(6)
-        g = np.einsum("kmi,km->ki", J, r)
-        step = np.linalg.solve(H, g[..., None])[..., 0]
-        t = t + step[:, :3]
-        R = R @ exp_so3(step[:, 3:])
-        if float(np.max(np.abs(step))) < 1e-12:
-            break
-    d = a[None] - t[:, None] - np.einsum("kij,mj->kmi", R, b)
-    rms = np.sqrt(np.mean((target - np.linalg.norm(d, axis=-1)) ** 2, axis=1))
-    return Problem.matrix(R, t), rms
+    return forward.solve_batch(a, b, lengths - offsets[None], T0, iterations=iterations)
 
 
 def _mean_pose(T: np.ndarray) -> np.ndarray:
