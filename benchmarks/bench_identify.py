@@ -1,6 +1,6 @@
 """Speed of ``identify``: a two-minute excitation, and ten paper-task logs (README "Calibration").
 
-    python benchmarks/bench_identify.py [--out runs/bench-identify] [--poses 38] [--excite-by goto|servo]
+    python benchmarks/bench_identify.py [--out runs/bench-identify] [--poses 28] [--excite-by goto|servo]
 
 Makes the logs first (simulation, a V2-like believed ACROBOT simulated as the
 shipped one; the goto excitation with the encoder offsets set at the home,
@@ -47,9 +47,7 @@ def timed(folders, bel) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("runs/bench-identify"))
-    ap.add_argument(
-        "--poses", type=int, default=38, help="excitation poses (goto: about 3 s of robot time each, servo: 4 s)"
-    )
+    ap.add_argument("--poses", type=int, default=28, help="excitation poses (about 4 s of robot time each)")
     ap.add_argument("--excite-by", choices=("goto", "servo"), default="goto")
     args = ap.parse_args()
     truth, task = load_robot("acrobot"), load_task("paper")

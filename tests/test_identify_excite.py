@@ -18,7 +18,7 @@ from cdprctl.cli.app import run_app
 from cdprctl.errors import InputError
 from cdprctl.geometry import se3
 from cdprctl.identify.believed import believed_robot, lengths_set_at
-from cdprctl.identify.excite import DWELL_S, excitation_move, run_excitation
+from cdprctl.identify.excite import excitation_move, run_excitation
 from cdprctl.identify.logdata import load_log
 from cdprctl.identify.output import truth_errors
 from cdprctl.identify.solve import identify
@@ -103,19 +103,20 @@ def test_the_excitation_move_is_goto_segments_with_dwells_under_its_limits():
 
 @pytest.fixture(scope="module")
 def goto_excitation(tmp_path_factory):
-    """Seed 1 of the targets: V2-believed ACROBOT, lengths set at the home, a 12-pose goto excitation."""
+    """Seed 1 of the targets (benchmarks/identify_targets.py): V2-believed ACROBOT, lengths set at the home,
+    the default goto excitation (24 poses, 2 s dwells)."""
     truth, task = load_robot("acrobot"), load_task("paper")
     bel = believed_robot(truth, "acrobot", load_perturbation("V2"), task, 1, sim_settings=GEOMETRIC)
     bel = lengths_set_at(bel, truth, se3.pose_to_matrix(task.initial_platform_pose))
     out = tmp_path_factory.mktemp("goto-excite")
-    folders = run_excitation(bel, task, 12, out, seed=1)
+    folders = run_excitation(bel, task, 24, out, seed=1)
     return bel, truth, task, out, folders
 
 
 def test_a_goto_excitation_identifies_a_v2_believed_robot_in_simulation(goto_excitation):
     bel, truth, task, out, folders = goto_excitation
     summary = json.loads((out / "excitation.json").read_text())
-    assert summary["by"] == "goto" and len(summary["poses"]) == 12 and summary["runs"][0]["status"] == "done"
+    assert summary["by"] == "goto" and len(summary["poses"]) == 24 and summary["runs"][0]["status"] == "done"
     assert summary["robot_time_s"] <= 120 and summary["visibility_hand_eye"] == "the camera's view from the home"
     assert folders == [out / "excite"]
     move = json.loads((out / "excite" / "move.json").read_text())
@@ -145,9 +146,10 @@ def test_a_move_logs_known_start_is_the_one_its_move_json_states(goto_excitation
 
 def test_the_goto_excitation_refuses_a_platform_away_from_its_home(tmp_path):
     truth, task = load_robot("acrobot"), load_task("paper")
-    # the simulated platform starts at its run's task's initial pose: 5 cm from the home the excitation expects
+    # the simulated platform starts at its run's task's initial pose: 5 mm from the home the excitation expects,
+    # more than the start prior's σ (1 mm) allows
     away = task.model_copy(
-        update={"initial_platform_pose": [task.initial_platform_pose[0] + 0.05, *task.initial_platform_pose[1:]]}
+        update={"initial_platform_pose": [task.initial_platform_pose[0] + 0.005, *task.initial_platform_pose[1:]]}
     )
     with pytest.raises(InputError, match="initial pose"):
         run_excitation(
@@ -174,8 +176,6 @@ def test_identify_excite_cli_goto_and_its_bad_options(tmp_path, capsys):
     assert run_app(["identify", "--excite", "--excite-speed", "0.5", "--out", str(tmp_path / "b")]) == 2
     assert "--excite-speed" in capsys.readouterr().err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
-    # the default dwell is the module's
-    assert DWELL_S == 1.0
 
 
 def test_identify_reads_a_goto_excitation_folder(goto_excitation, tmp_path, capsys):
@@ -190,3 +190,16 @@ def test_identify_reads_a_goto_excitation_folder(goto_excitation, tmp_path, caps
     )
     assert code == 0, capsys.readouterr().err
     assert Path(target).is_file() and (tmp_path / "identify.json").is_file()
+
+
+def test_identify_warns_that_the_hil_drives_count_paid_out_cable(tmp_path, capsys):
+    from cdprctl.runlog import RunLog
+
+    path = tmp_path / "hil.mcap"
+    with RunLog(path, config_yaml=config.build(adapter="hil").to_yaml()) as log:
+        for k in range(20):
+            log.winches(0.05 * k, stamp=0.05 * k, lengths=np.full(8, 1.0), velocities=np.zeros(8))
+            log.tag(0.05 * k, stamp=0.05 * k, tag_id=0, cTo=np.eye(4), center_xy=[0, 0], center_px=[319.5, 239.5])
+    assert run_app(["identify", str(path), "--out", str(tmp_path / "o.yaml")]) == 2  # one pose: refused
+    err = capsys.readouterr().err
+    assert "hil robot's emulated drives count the cable their drums paid out" in err and "one pose" in err

@@ -53,7 +53,7 @@ def identify(
     dwell: Annotated[
         float,
         typer.Option("--dwell", metavar="S", min=0.05, max=10.0, help="--excite-by goto: the hold at each pose (s)."),
-    ] = 1.0,
+    ] = 2.0,
     excite_speed: Annotated[
         float,
         typer.Option(
@@ -184,11 +184,20 @@ def identify(
             raise InputError("must be positive", field=f"--sigma-{name.replace('_', '-')}")
     samples = [load_log(p, believed).thinned(max_samples) for p in logs]
     for g in samples:
-        enc = getattr(g.config.adapter_config(), "encoders", None)
+        section = g.config.adapter_config()
+        enc = getattr(section, "encoders", None)
         if g.config.adapter == "sim" and enc is not None and enc.reads != "geometric":
             typer.echo(
                 f"cdprctl: warning: {g.path}: the simulated encoders read the paid-out cable, which drifts "
                 "from the geometric length (set adapters.sim.encoders.reads: geometric)",
+                err=True,
+            )
+            break
+        if getattr(section, "kind", None) == "hil":
+            typer.echo(
+                f"cdprctl: warning: {g.path}: the hil robot's emulated drives count the cable their drums paid "
+                "out, which drifts from the geometric length (the simulated encoders' paid_out): no rigid model "
+                "explains it",
                 err=True,
             )
             break

@@ -1,4 +1,4 @@
-"""The excitation: poses that make the calibration well conditioned, and the servo runs that visit them.
+"""The excitation: poses that make the calibration well conditioned, and the moves that visit them.
 
 How the poses are chosen (docs/identify.md, "Excitation"):
 
@@ -67,10 +67,12 @@ MOVE_S, SETTLE_S = 3.0, 1.5
 #: a goto move: the fastest cable's speed (m/s) and acceleration (m/s²), half the ACROBOT cables' 0.2 m/s
 EXCITE_SPEED_M_S, EXCITE_ACCEL_M_S2 = 0.1, 0.2
 #: the hold at each pose (s): about 0.5 s for the length feedback (4 /s) to take up the move's tracking error,
-#: then still samples, immune to a camera time-stamp error and to motion blur
-DWELL_S = 1.0
-#: the goto excitation starts at the task's initial pose: the lengths must fit a pose this close to it
-HOME_TOLERANCE_M, HOME_TOLERANCE_DEG = 0.02, 2.0
+#: then still samples, immune to a camera time-stamp error and to motion blur (docs/identify.md: 2 s against
+#: 1 s lowers the worst exit point RMS of seeds 0–9 from 0.94 to 0.78 mm, for 24 s more robot time)
+DWELL_S = 2.0
+#: the goto excitation starts at the task's initial pose, the calibration's known start (prior σ 1 mm, 0.1°):
+#: the lengths must fit a pose this close to it (after ``hw set-lengths`` or ``hw goto`` there they fit it exactly)
+HOME_TOLERANCE_M, HOME_TOLERANCE_DEG = 0.002, 0.2
 #: how the poses are visited
 EXCITE_BY = ("goto", "servo")
 
@@ -347,7 +349,7 @@ def _run_goto(
         d, a = moves.pose_error(start, home)
         if not (d <= HOME_TOLERANCE_M and a <= HOME_TOLERANCE_DEG):
             raise InputError(
-                f"the cable lengths put the platform {d * 1000:.0f} mm and {a:.1f} deg from the task's initial "
+                f"the cable lengths put the platform {d * 1000:.1f} mm and {a:.2f} deg from the task's initial "
                 f"pose (at most {HOME_TOLERANCE_M * 1000:g} mm, {HOME_TOLERANCE_DEG:g} deg): the excitation "
                 "starts at the home pose ('cdprctl hw goto --pose initial' first)",
                 field="--task",
