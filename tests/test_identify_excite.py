@@ -203,3 +203,18 @@ def test_identify_warns_that_the_hil_drives_count_paid_out_cable(tmp_path, capsy
     assert run_app(["identify", str(path), "--out", str(tmp_path / "o.yaml")]) == 2  # one pose: refused
     err = capsys.readouterr().err
     assert "hil robot's emulated drives count the cable their drums paid out" in err and "one pose" in err
+
+
+def test_a_goto_excitation_runs_on_the_hil_drives_and_its_log_reads_as_samples(tmp_path, capsys):
+    out = tmp_path / "hil"
+    code = run_app(["identify", "--excite", "--adapter", "hil", "--poses", "3", "--dwell", "0.2", "--out", str(out)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    move = json.loads((out / "excite" / "move.json").read_text())
+    assert move["status"] == "done" and move["clipped_commands"] == 0
+    msgs = read_messages(out / "excite" / "log.mcap")
+    assert len(msgs["/cdpr/winches"]) == move["iterations"] + 1 and msgs["/can/frames"]
+    assert len(msgs["/camera/tag"]) == len(msgs["/cdpr/winches"])  # the poses show the tag, and so does the way
+    task = load_task("paper")
+    samples = load_log(out / "excite", load_robot("acrobot"))
+    np.testing.assert_allclose(samples.bTp_start, se3.pose_to_matrix(task.initial_platform_pose), atol=1e-12)
