@@ -445,3 +445,24 @@ def test_a_fault_flagged_by_many_threads_at_once_is_recorded_once(master):
     lines = [text for _, _, text in w._notes if text.startswith("fault:")]
     assert lines == [f"fault: {w.fault}"]
     assert w.fault_t is not None and w.fault_t <= w._notes[0][0]
+
+
+def test_a_periods_frames_reach_the_log_at_its_tick_not_in_the_command(master, channel, tmp_path):
+    from cdprctl.runlog import RunLog, read_messages
+
+    peer = Peer(channel, lambda i, d: [])
+    path = tmp_path / "log.mcap"
+    try:
+        with RunLog(path, config_yaml="x: 1\n") as log:
+            w = winches_on(master)
+            w.attach_log(log)
+            frames = log.topic("/can/frames")
+            before = frames.sequence
+            w.command(np.array([0.1, 0.05]))
+            assert frames.sequence == before  # the command only sends: nothing serialised on its way out
+            log.tick()
+            assert frames.sequence == before + 3  # two RPDOs and the SYNC, written at the period's end
+    finally:
+        peer.close()
+    logged = [(f["id"], f["dir"]) for f in read_messages(path)["/can/frames"]]
+    assert logged[-3:] == [(0x201, "tx"), (0x202, "tx"), (0x080, "tx")]

@@ -539,3 +539,15 @@ def test_recover_keeps_the_sequence_numbers(tmp_path):
     with open(src, "rb") as f:
         want = [(ch.topic, m.sequence) for _s, ch, m in make_reader(f).iter_messages(log_time_order=False)]
     assert got == want and {s for _t, s in got} == {1, 2, 3}
+
+
+def test_every_tick_hooks_run_at_each_tick_before_the_flush(tmp_path):
+    path = tmp_path / "log.mcap"
+    calls: list[int] = []
+    with RunLog(path, config_yaml=CONFIG, flush_interval_s=None) as log:
+        log.every_tick(lambda: calls.append(1))
+        log.every_tick(lambda: log.log(0.1, "INFO", "written by the hook"))
+        log.tick()
+        log.tick()
+    assert calls == [1, 1]
+    assert [m["message"] for m in read_messages(path)["/log"]] == ["written by the hook"] * 2

@@ -179,9 +179,11 @@ class CanopenWinches(Winches):
             self._notes.append((t, level, text))
 
     def attach_log(self, log: Any) -> None:
-        """Register ``/can/frames``; frames and notes from before the run are written at once."""
+        """Register ``/can/frames``; frames and notes from before the run are written at once, later ones at
+        every period's end (the log's tick), and at every step of the stop."""
         self._log = log
         log.add_channel(CAN_FRAMES_TOPIC, "cdprctl.CanFrame", CAN_FRAME_SCHEMA)
+        log.every_tick(self.flush)
         self.flush()
 
     def flush(self) -> None:
@@ -423,14 +425,14 @@ class CanopenWinches(Winches):
             if phase is Phase.RUNNING:
                 self._send_rpdos(int(Command.ENABLE_OPERATION), cable_velocities)
                 self.monitor.commanded()
-            elif phase is Phase.STALLED:
+                return  # its frames are written at the period's end (attach_log)
+            if phase is Phase.STALLED:
                 raise SafetyStop(self.fault or "control loop stalled")
-            else:
-                # the stop's zero command: quick stop with target 0, which enables no drive, whatever its
-                # state (one a failed enable left in READY TO SWITCH ON or SWITCHED ON goes to SWITCH ON
-                # DISABLED; one in QUICK STOP ACTIVE stays there)
-                self._send_rpdos(int(Command.QUICK_STOP), np.zeros(self.n_cables))
-                self._quick_stop_sent = True
+            # the stop's zero command: quick stop with target 0, which enables no drive, whatever its
+            # state (one a failed enable left in READY TO SWITCH ON or SWITCHED ON goes to SWITCH ON
+            # DISABLED; one in QUICK STOP ACTIVE stays there)
+            self._send_rpdos(int(Command.QUICK_STOP), np.zeros(self.n_cables))
+            self._quick_stop_sent = True
         self.flush()
 
     def _send_rpdos(self, controlword: int, cable_velocities: np.ndarray) -> None:

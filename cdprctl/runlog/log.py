@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from typing import Any, TypeVar
 
 from .. import __version__
@@ -105,6 +106,7 @@ class RunLog:
         self.epoch_ns = int(epoch_ns)
         self.flush_interval_s = flush_interval_s
         self._last_flush = time.monotonic()
+        self._tick_hooks: list[Callable[[], None]] = []
         self._topics: dict[str, Topic] = {}
         self._sinks: list[Sink] = []
         self._file = OutputFile(self.path)  # any failure to write it is a StorageError naming it
@@ -211,12 +213,24 @@ class RunLog:
             self._writer.flush_chunk()
             self._last_flush = time.monotonic()
 
+    def every_tick(self, hook: Callable[[], None]) -> None:
+        """Call ``hook`` at the start of every :meth:`tick`.
+
+        A backend whose threads record messages (the CAN frames) writes them
+        there: at the end of the period, after the command went out, not in
+        the period's time-critical part.
+        """
+        self._tick_hooks.append(hook)
+
     def tick(self) -> None:
-        """Called once per control iteration: flushes when ``flush_interval_s`` of wall time has passed.
+        """Called once per control iteration, after the period's work: runs the :meth:`every_tick` hooks, then
+        flushes when ``flush_interval_s`` of wall time has passed.
 
         With ``flush_interval_s=None`` (unpaced simulation) chunks close on
         size only, so identical runs write identical files.
         """
+        for hook in self._tick_hooks:
+            hook()
         if self.flush_interval_s is not None and time.monotonic() - self._last_flush >= self.flush_interval_s:
             self.flush()
 

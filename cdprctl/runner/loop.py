@@ -252,13 +252,8 @@ def run_loop(
                     tag_center_px=meas.center_px,
                     clipped=clipping,
                 )
-                # eq. 33 with the twist actually sent: Â⁺ l̇ = Â_d v_c scaled as the command was
-                estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
-            # the winches' reading: after the command went out, unless the estimator read them this period
-            _log_winches(log, tl, winches, reading)
-            # 5. wait
+            held = s is None
             if on_step is not None:
-                held = s is None
                 on_step(
                     Progress(
                         k,
@@ -272,6 +267,13 @@ def run_loop(
                         fault=winches.fault,
                     )
                 )
+            # 5. what the next period needs and the log, off the time-critical part
+            if not held:
+                # eq. 33 with the twist actually sent: Â⁺ l̇ = Â_d v_c scaled as the command was
+                estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
+            # the winches' reading: after the command went out, unless the estimator read them this period
+            _log_winches(log, tl, winches, reading)
+            # 6. wait
             k += 1
             log.tick()
             clock.wait_until(t0 + k * dt)
