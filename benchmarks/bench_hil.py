@@ -10,7 +10,12 @@ eight emulated CiA 402 drives on a python-can virtual bus, the real winch
 backend, heartbeats, SYNC and PDOs. Measured at each control step, right
 after its command went out:
 
-- period jitter: |period − Δt| between consecutive steps (p50, p99, max);
+- period jitter: |period − Δt| between consecutive steps (p50, p99, max),
+  stamped when the loop reports the period (right after the command and its
+  log entry);
+- command jitter: the same for the instants the period's command took effect
+  on the bus (the SYNC the loop thread sent in csv; its last RPDO in pv),
+  what the drives see;
 - lateness: how far each step is behind its slot k·Δt; a step later than
   one Δt is a missed cycle;
 - CAN frames per cycle (from the run's ``/can/frames``) and the bus load
@@ -107,6 +112,7 @@ def compare_live(cycles: int, mode: str, rounds: int) -> dict:
             "period_jitter_ms_p50": med(v, "period_jitter_ms", "p50"),
             "period_jitter_ms_p99": med(v, "period_jitter_ms", "p99"),
             "period_jitter_ms_max": med(v, "period_jitter_ms", "max"),
+            "command_jitter_ms_p99": med(v, "command_jitter_ms", "p99"),
             "lateness_ms_max": med(v, "lateness_ms", "max"),
             "missed_cycles_total": int(sum(res["missed_cycles"] for res in measured[v])),
             "cycles_total": int(sum(res["cycles"] for res in runs[v])),
@@ -209,6 +215,7 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     cfg.task.stop.threshold = 1e-12  # never converges: the run lasts --cycles periods
     cfg.task.stop.timeout_s = (cycles - 0.5) * dt
     stamps: list[float] = []
+    commands = _CommandInstants(mode)
 
     def on_step(p: Progress) -> None:
         stamps.append(time.perf_counter())
@@ -239,6 +246,7 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
                 _progress(f"run ended early: {out.metrics['status']} ({out.metrics['stop_reason']}); reading the log")
             msgs = read_messages(out.log_path)
     finally:
+        commands.remove()
         live_stats = server.close() if server is not None else None
         if viewer is not None:
             viewer.terminate()
@@ -255,6 +263,10 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
             "stop_reason": out.metrics["stop_reason"],
         }
     jitter_ms = np.abs(np.diff(w) - dt) * 1e3
+    # each period's command: the last command frame the loop sent before it reported the period
+    cmd = np.array(commands.times)
+    cmd_w = cmd[np.searchsorted(cmd, w, side="right") - 1]
+    cmd_jitter_ms = np.abs(np.diff(cmd_w) - dt) * 1e3
     late_ms = ((w - w[0]) - np.arange(n) * dt) * 1e3
     missed = int(np.sum(late_ms > dt * 1e3))
     frames = [f for f in msgs["/can/frames"] if 0.0 < f["t"] <= (n - 1) * dt + 1e-9]
@@ -273,6 +285,11 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
             "p50": float(np.percentile(jitter_ms, 50)),
             "p99": float(np.percentile(jitter_ms, 99)),
             "max": float(jitter_ms.max()),
+        },
+        "command_jitter_ms": {
+            "p50": float(np.percentile(cmd_jitter_ms, 50)),
+            "p99": float(np.percentile(cmd_jitter_ms, 99)),
+            "max": float(cmd_jitter_ms.max()),
         },
         "lateness_ms": {
             "p50": float(np.percentile(late_ms, 50)),
@@ -294,6 +311,36 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
             "unsubscribed": live_stats.unsubscribed,
         }
     return result
+
+
+class _CommandInstants:
+    """Wall times (``perf_counter``) at which the loop thread sent a command frame: SYNC in csv, else an RPDO.
+
+    Wraps ``LoggedNetwork.send_message`` for the benchmark's run; the frames
+    the emulated drives send, and the stop's, are on other threads or after
+    the last period.
+    """
+
+    def __init__(self, mode: str) -> None:
+        import threading
+
+        from cdprctl_adapters.canopen.bus import LoggedNetwork
+
+        self.times: list[float] = []
+        self._cls, self._send = LoggedNetwork, LoggedNetwork.send_message
+        loop_thread, send, times = threading.get_ident(), self._send, self.times
+        is_command = (lambda i: i == 0x80) if mode == "csv" else (lambda i: 0x200 < i < 0x280)
+        clock, ident = time.perf_counter, threading.get_ident
+
+        def timed(net: LoggedNetwork, can_id: int, data: bytes, remote: bool = False) -> None:
+            send(net, can_id, data, remote)
+            if is_command(can_id) and ident() == loop_thread:
+                times.append(clock())
+
+        LoggedNetwork.send_message = timed  # type: ignore[method-assign]
+
+    def remove(self) -> None:
+        self._cls.send_message = self._send  # type: ignore[method-assign]
 
 
 def _viewer(url: str, how: str) -> int:
