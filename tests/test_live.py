@@ -372,3 +372,43 @@ def test_hw_goto_live_without_out_serves_the_move_and_its_stop_service_stops_it(
     summary = json.loads(stdout)
     assert summary["status"] == "aborted" and STOP_REASON in summary["stop_reason"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["robot.yaml", "state.json"]  # no log left behind
+
+
+def test_the_publisher_empties_the_queue_when_a_period_ends_not_only_on_its_interval():
+    rec = _Recorder()
+    sink = LiveSink(rec, interval_s=30.0, subscribed_only=False)  # the interval alone would wait 30 s
+    ch = sink.add_channel("/x", "x", b"{}")
+    time.sleep(0.05)  # the publisher is in its wait
+    sink.add_message(ch, 1, b"a", 1, 1)
+    time.sleep(0.05)
+    assert rec.got == []  # queued, waiting for the period's end
+    sink.period_end()
+    assert _wait(lambda: rec.got == [(ch, 1, b"a")], timeout=2.0)
+    sink.close()
+
+
+def test_a_run_log_tells_a_periodic_sink_of_every_tick(tmp_path):
+    from cdprctl.runlog import RunLog
+    from cdprctl.runlog.topics import PeriodicSink
+
+    class Counting:
+        def __init__(self) -> None:
+            self.ends = 0
+
+        def add_channel(self, topic, schema_name, schema):
+            return 0
+
+        def add_message(self, channel_id, log_time, data, publish_time, sequence):
+            pass
+
+        def period_end(self):
+            self.ends += 1
+
+    sink, live = Counting(), LiveSink(lambda *_: None)
+    assert isinstance(sink, PeriodicSink) and isinstance(live, PeriodicSink)
+    live.close()
+    with RunLog(tmp_path / "log.mcap", config_yaml="x: 1\n") as log:
+        log.attach_sink(sink)
+        for _ in range(3):
+            log.tick()
+    assert sink.ends == 3

@@ -8,8 +8,8 @@ messages of channels no viewer subscribes to, thins throttled channels
 (``/can/frames``) to a rate in log time (a token bucket that lets a
 period's burst through), and appends to a bounded queue that drops its
 oldest entry when full (counted in :attr:`LiveStats.dropped`). A publisher
-thread empties the queue every ``interval_s`` and hands each message to
-``publish``; a slow ``publish`` (a stalled viewer) only makes the queue drop,
+thread empties the queue at the end of each control period (and at least
+every ``interval_s``) and hands each message to ``publish``; a slow ``publish`` (a stalled viewer) only makes the queue drop,
 it never holds up the loop.
 
 Nothing here imports the Foxglove SDK: ``publish`` is any callable, which is
@@ -95,9 +95,13 @@ class LiveSink:
         the first message is handled (the server starts then, with every
         channel of the log registered).
     :param queue_size: messages held before the oldest is dropped.
-    :param interval_s: how often the publisher thread empties the queue; the
-        loop itself never signals it, so a message costs the control thread one
-        append under an uncontended lock.
+    :param interval_s: the longest the publisher thread waits between two
+        emptyings of the queue. It empties it at every :meth:`period_end`
+        (the run log calls it at the end of each control period, see
+        :meth:`~cdprctl.runlog.RunLog.attach_sink`), so that it publishes
+        while the loop waits for its next period instead of competing with
+        it; the interval covers what is logged outside the periods. A message
+        costs the control thread one append under an uncontended lock.
     :param throttle_hz: per-topic highest mean rate in messages per second of log time
         (bursts of up to ``THROTTLE_BURST_S`` of it pass at once).
     :param subscribed_only: queue only channels with a subscriber
@@ -111,7 +115,7 @@ class LiveSink:
         on_channel: Callable[[int, str, str, bytes], None] | None = None,
         on_first_message: Callable[[], None] | None = None,
         queue_size: int = DEFAULT_QUEUE_SIZE,
-        interval_s: float = 0.01,
+        interval_s: float = 0.05,
         throttle_hz: Mapping[str, float] = DEFAULT_THROTTLE_HZ,
         subscribed_only: bool = True,
     ) -> None:
@@ -129,6 +133,7 @@ class LiveSink:
         self._stats = LiveStats()
         self._last_ns = 0
         self._closing = threading.Event()
+        self._due = threading.Event()
         self._thread = threading.Thread(target=self._run, name="cdprctl-live-publisher", daemon=True)
         self._thread.start()
 
@@ -210,10 +215,16 @@ class LiveSink:
             self._queue.clear()
         return batch
 
+    def period_end(self) -> None:
+        """The control loop ended a period (its thread, once per period): the publisher empties the queue now."""
+        self._due.set()
+
     def _run(self) -> None:
         stats = self._stats
         while True:
-            closing = self._closing.wait(self._interval_s)
+            self._due.wait(self._interval_s)
+            self._due.clear()
+            closing = self._closing.is_set()
             for channel_index, log_time, data in self._take():
                 try:
                     self._publish(channel_index, log_time, data)
@@ -226,5 +237,6 @@ class LiveSink:
     def close(self, timeout_s: float = 1.0) -> LiveStats:
         """Publish what is queued (within ``timeout_s``), stop the thread and return the counters; idempotent."""
         self._closing.set()
+        self._due.set()
         self._thread.join(timeout_s)
         return self.stats()

@@ -22,6 +22,7 @@ from .topics import (
     ControlTopic,
     EstimateTopic,
     LogTopic,
+    PeriodicSink,
     Sink,
     TagTopic,
     Topic,
@@ -173,12 +174,17 @@ class RunLog:
         return self._add(Topic(topic, schema_name, json_schema, epoch_ns=self.epoch_ns))
 
     def attach_sink(self, sink: Sink) -> None:
-        """Deliver every topic (those registered so far and later ones) to ``sink`` as well as the file."""
+        """Deliver every topic (those registered so far and later ones) to ``sink`` as well as the file.
+
+        A :class:`~cdprctl.runlog.topics.PeriodicSink` is also told at every :meth:`tick`.
+        """
         if self._writer is None:
             raise ValueError("RunLog is closed")
         for topic in self._topics.values():
             topic.attach(sink)
         self._sinks.append(sink)
+        if isinstance(sink, PeriodicSink):
+            self.every_tick(sink.period_end)
 
     def topic(self, name: str) -> Topic:
         """The registered topic ``name``; ``KeyError`` naming it otherwise."""

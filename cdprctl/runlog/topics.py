@@ -15,7 +15,7 @@ serialised natively by orjson, others go through ``tolist()``).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import orjson
@@ -59,6 +59,15 @@ class Sink(Protocol):
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
         """Deliver one serialised message; times in nanoseconds."""
+        ...
+
+
+@runtime_checkable
+class PeriodicSink(Sink, Protocol):
+    """A sink that wants to know when a control period ends (a live view publishing in the loop's idle time)."""
+
+    def period_end(self) -> None:
+        """Called on the loop thread at the end of every period (:meth:`~cdprctl.runlog.RunLog.tick`)."""
         ...
 
 
