@@ -1,6 +1,6 @@
 """The hil loop in real time: period jitter, missed cycles, CAN frames per cycle, bus load at 1 Mbit/s.
 
-    python benchmarks/bench_hil.py [--cycles 1000] [--mode csv|pv] [--json FILE]
+    python benchmarks/bench_hil.py [--cycles 1000] [--mode csv|pv] [--json FILE] [--fifo PRIORITY]
     python benchmarks/bench_hil.py --live all [--cycles 600] [--rounds 2]
 
 Runs ``cdprctl run --adapter hil --realtime`` in-process at the task's
@@ -22,7 +22,10 @@ after its command went out:
   they would be at 1 Mbit/s (standard frames, worst-case bit stuffing).
 
 Other processes on the machine disturb the figures; the load average is
-printed with them.
+printed with them. ``--fifo PRIORITY`` runs the benchmark (all its threads
+and the viewer process) under the real-time scheduler, as a control PC
+would run the loop, so that other jobs on a shared machine stay out of the
+figures.
 
 With ``--live all`` the same measurement runs with the live view
 (``cdprctl run --live``, :mod:`cdprctl.live`) in three variants, side by
@@ -67,10 +70,19 @@ def main(argv: list[str] | None = None) -> int:
         help="measure with the live view: one variant, or all three side by side",
     )
     ap.add_argument("--rounds", type=int, default=2, help="with --live all: rounds of the three variants")
+    ap.add_argument(
+        "--fifo",
+        type=int,
+        default=None,
+        metavar="PRIORITY",
+        help="run under SCHED_FIFO at this priority (Linux, root or CAP_SYS_NICE): the figures of a shared machine",
+    )
     ap.add_argument("--viewer", nargs=2, metavar=("URL", "read|stall"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.viewer:
         return _viewer(*args.viewer)
+    if args.fifo is not None:  # before any thread starts: every thread of the run (and the viewer) inherits it
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo))
     if args.live != "all":
         result = measure(args.cycles, args.mode, args.live)
         result["target"] = "p99 jitter <= 2 ms, no missed cycle"
@@ -142,6 +154,7 @@ def compare_live(cycles: int, mode: str, rounds: int) -> dict:
     return {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}",
+        "scheduler": _scheduler(),
         "mode": mode,
         "cycles_per_run": cycles,
         "rounds": rounds,
@@ -276,6 +289,7 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}",
+        "scheduler": _scheduler(),
         "mode": mode,
         "live": live or "none",
         "cycles": n,
@@ -410,6 +424,13 @@ def _progress(text: str) -> None:
     """A progress line on standard error (the figures go to standard output)."""
     sys.stderr.write(f"bench_hil: {text}\n")
     sys.stderr.flush()
+
+
+def _scheduler() -> str:
+    """The scheduling policy the benchmark ran under (``--fifo``)."""
+    if os.sched_getscheduler(0) == os.SCHED_FIFO:
+        return f"SCHED_FIFO {os.sched_getparam(0).sched_priority}"
+    return "SCHED_OTHER"
 
 
 def _kind(can_id: int) -> str:
