@@ -1,6 +1,6 @@
 """The hil loop in real time: period jitter, missed cycles, CAN frames per cycle, bus load at 1 Mbit/s.
 
-    python benchmarks/bench_hil.py [--cycles 1000] [--mode csv|pv] [--json FILE]
+    python benchmarks/bench_hil.py [--cycles 1000] [--mode csv|pv] [--json FILE] [--fifo PRIORITY]
     python benchmarks/bench_hil.py --live all [--cycles 600] [--rounds 2]
 
 Runs ``cdprctl run --adapter hil --realtime`` in-process at the task's
@@ -10,14 +10,22 @@ eight emulated CiA 402 drives on a python-can virtual bus, the real winch
 backend, heartbeats, SYNC and PDOs. Measured at each control step, right
 after its command went out:
 
-- period jitter: |period − Δt| between consecutive steps (p50, p99, max);
+- period jitter: |period − Δt| between consecutive steps (p50, p99, max),
+  stamped when the loop reports the period (right after the command and its
+  log entry);
+- command jitter: the same for the instants the period's command took effect
+  on the bus (the SYNC the loop thread sent in csv; its last RPDO in pv),
+  what the drives see;
 - lateness: how far each step is behind its slot k·Δt; a step later than
   one Δt is a missed cycle;
 - CAN frames per cycle (from the run's ``/can/frames``) and the bus load
   they would be at 1 Mbit/s (standard frames, worst-case bit stuffing).
 
 Other processes on the machine disturb the figures; the load average is
-printed with them.
+printed with them. ``--fifo PRIORITY`` runs the benchmark (all its threads
+and the viewer process) under the real-time scheduler, as a control PC
+would run the loop, so that other jobs on a shared machine stay out of the
+figures.
 
 With ``--live all`` the same measurement runs with the live view
 (``cdprctl run --live``, :mod:`cdprctl.live`) in three variants, side by
@@ -62,10 +70,19 @@ def main(argv: list[str] | None = None) -> int:
         help="measure with the live view: one variant, or all three side by side",
     )
     ap.add_argument("--rounds", type=int, default=2, help="with --live all: rounds of the three variants")
+    ap.add_argument(
+        "--fifo",
+        type=int,
+        default=None,
+        metavar="PRIORITY",
+        help="run under SCHED_FIFO at this priority (Linux, root or CAP_SYS_NICE): the figures of a shared machine",
+    )
     ap.add_argument("--viewer", nargs=2, metavar=("URL", "read|stall"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.viewer:
         return _viewer(*args.viewer)
+    if args.fifo is not None:  # before any thread starts: every thread of the run (and the viewer) inherits it
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo))
     if args.live != "all":
         result = measure(args.cycles, args.mode, args.live)
         result["target"] = "p99 jitter <= 2 ms, no missed cycle"
@@ -107,6 +124,7 @@ def compare_live(cycles: int, mode: str, rounds: int) -> dict:
             "period_jitter_ms_p50": med(v, "period_jitter_ms", "p50"),
             "period_jitter_ms_p99": med(v, "period_jitter_ms", "p99"),
             "period_jitter_ms_max": med(v, "period_jitter_ms", "max"),
+            "command_jitter_ms_p99": med(v, "command_jitter_ms", "p99"),
             "lateness_ms_max": med(v, "lateness_ms", "max"),
             "missed_cycles_total": int(sum(res["missed_cycles"] for res in measured[v])),
             "cycles_total": int(sum(res["cycles"] for res in runs[v])),
@@ -136,6 +154,7 @@ def compare_live(cycles: int, mode: str, rounds: int) -> dict:
     return {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}",
+        "scheduler": _scheduler(),
         "mode": mode,
         "cycles_per_run": cycles,
         "rounds": rounds,
@@ -209,6 +228,7 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     cfg.task.stop.threshold = 1e-12  # never converges: the run lasts --cycles periods
     cfg.task.stop.timeout_s = (cycles - 0.5) * dt
     stamps: list[float] = []
+    commands = _CommandInstants(mode)
 
     def on_step(p: Progress) -> None:
         stamps.append(time.perf_counter())
@@ -239,6 +259,7 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
                 _progress(f"run ended early: {out.metrics['status']} ({out.metrics['stop_reason']}); reading the log")
             msgs = read_messages(out.log_path)
     finally:
+        commands.remove()
         live_stats = server.close() if server is not None else None
         if viewer is not None:
             viewer.terminate()
@@ -255,6 +276,10 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
             "stop_reason": out.metrics["stop_reason"],
         }
     jitter_ms = np.abs(np.diff(w) - dt) * 1e3
+    # each period's command: the last command frame the loop sent before it reported the period
+    cmd = np.array(commands.times)
+    cmd_w = cmd[np.searchsorted(cmd, w, side="right") - 1]
+    cmd_jitter_ms = np.abs(np.diff(cmd_w) - dt) * 1e3
     late_ms = ((w - w[0]) - np.arange(n) * dt) * 1e3
     missed = int(np.sum(late_ms > dt * 1e3))
     frames = [f for f in msgs["/can/frames"] if 0.0 < f["t"] <= (n - 1) * dt + 1e-9]
@@ -264,6 +289,7 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}",
+        "scheduler": _scheduler(),
         "mode": mode,
         "live": live or "none",
         "cycles": n,
@@ -273,6 +299,11 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
             "p50": float(np.percentile(jitter_ms, 50)),
             "p99": float(np.percentile(jitter_ms, 99)),
             "max": float(jitter_ms.max()),
+        },
+        "command_jitter_ms": {
+            "p50": float(np.percentile(cmd_jitter_ms, 50)),
+            "p99": float(np.percentile(cmd_jitter_ms, 99)),
+            "max": float(cmd_jitter_ms.max()),
         },
         "lateness_ms": {
             "p50": float(np.percentile(late_ms, 50)),
@@ -294,6 +325,36 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
             "unsubscribed": live_stats.unsubscribed,
         }
     return result
+
+
+class _CommandInstants:
+    """Wall times (``perf_counter``) at which the loop thread sent a command frame: SYNC in csv, else an RPDO.
+
+    Wraps ``LoggedNetwork.send_message`` for the benchmark's run; the frames
+    the emulated drives send, and the stop's, are on other threads or after
+    the last period.
+    """
+
+    def __init__(self, mode: str) -> None:
+        import threading
+
+        from cdprctl_adapters.canopen.bus import LoggedNetwork
+
+        self.times: list[float] = []
+        self._cls, self._send = LoggedNetwork, LoggedNetwork.send_message
+        loop_thread, send, times = threading.get_ident(), self._send, self.times
+        is_command = (lambda i: i == 0x80) if mode == "csv" else (lambda i: 0x200 < i < 0x280)
+        clock, ident = time.perf_counter, threading.get_ident
+
+        def timed(net: LoggedNetwork, can_id: int, data: bytes, remote: bool = False) -> None:
+            send(net, can_id, data, remote)
+            if is_command(can_id) and ident() == loop_thread:
+                times.append(clock())
+
+        LoggedNetwork.send_message = timed  # type: ignore[method-assign]
+
+    def remove(self) -> None:
+        self._cls.send_message = self._send  # type: ignore[method-assign]
 
 
 def _viewer(url: str, how: str) -> int:
@@ -363,6 +424,13 @@ def _progress(text: str) -> None:
     """A progress line on standard error (the figures go to standard output)."""
     sys.stderr.write(f"bench_hil: {text}\n")
     sys.stderr.flush()
+
+
+def _scheduler() -> str:
+    """The scheduling policy the benchmark ran under (``--fifo``)."""
+    if os.sched_getscheduler(0) == os.SCHED_FIFO:
+        return f"SCHED_FIFO {os.sched_getparam(0).sched_priority}"
+    return "SCHED_OTHER"
 
 
 def _kind(can_id: int) -> str:
