@@ -466,3 +466,31 @@ def test_a_periods_frames_reach_the_log_at_its_tick_not_in_the_command(master, c
         peer.close()
     logged = [(f["id"], f["dir"]) for f in read_messages(path)["/can/frames"]]
     assert logged[-3:] == [(0x201, "tx"), (0x202, "tx"), (0x080, "tx")]
+
+
+def test_a_reading_from_the_tpdos_is_stamped_when_they_arrived_not_when_it_is_read(master, channel):
+    """A TPDO answers a SYNC: the position it carries is of that instant, however late the loop reads it."""
+
+    def answer_sync(can_id, data):
+        if can_id == 0x80:
+            tpdo1 = [(0x181, struct.pack("<Hi", 0x0637, 1000)), (0x182, struct.pack("<Hi", 0x0637, -2000))]
+            return [*tpdo1, (0x281, struct.pack("<i", 0)), (0x282, struct.pack("<i", 0))]
+        return []
+
+    peer = Peer(channel, answer_sync)
+    try:
+        w = winches_on(master)
+        t_sync = w.clock.now()
+        w.command(np.zeros(2))
+        deadline = time.monotonic() + 1
+        while any(link.position_sample is None or link.velocity is None for link in w.links) and (
+            time.monotonic() < deadline
+        ):
+            time.sleep(0.001)
+        arrived = w.clock.now()
+        time.sleep(0.1)  # the loop reads a period later
+        reading = w.read()
+    finally:
+        peer.close()
+    assert t_sync <= reading.t <= arrived < reading.t + 0.05
+    np.testing.assert_allclose(reading.lengths, [w.links[0].length(1000), w.links[1].length(-2000)])

@@ -96,6 +96,9 @@ class DriveLink:
         self.max_rpm = _floor_within(cfg.motor_rpm(self.limit_m_s), 1.0)
         self.statusword: int | None = None
         self.position: int | None = None
+        #: (run-clock time the last TPDO1 arrived, its position): when the position was sampled (the SYNC, in
+        #: csv), one attribute so that another thread reads the pair whole
+        self.position_sample: tuple[float, int] | None = None
         self.velocity: int | None = None
         self.hb_time: float | None = None
         self.nmt_state: int | None = None

@@ -150,6 +150,7 @@ class DriveMonitor:
             self.flag(f"{link.name}: TPDO1 of {len(data)} bytes, expected {od.TPDO1_STRUCT.size}")
             return
         link.statusword, link.position = od.TPDO1_STRUCT.unpack_from(data)
+        link.position_sample = (self.life.clock.now(), link.position)
         link.tpdo_count += 1
         if self.running:
             try:

@@ -460,13 +460,27 @@ class CanopenWinches(Winches):
             raise SafetyStop(reason) from None
 
     def _read(self) -> WinchState:
+        """The latest TPDO values while running (else SDO reads), stamped with when they were sampled.
+
+        A TPDO answers the previous period's SYNC: its position is that
+        period's, not this one's, and the reading carries the time it arrived
+        (the oldest of the drives'), so that a calibration pairs it with the
+        camera frame of the same instant. An SDO read is stamped now.
+        """
         running = self.life.phase is Phase.RUNNING
+        now = self.clock.now()
+        stamp = now
         lengths, velocities = np.empty(self.n_cables), np.empty(self.n_cables)
         for i, link in enumerate(self.links):
-            pos = link.position if running and link.position is not None else link.read(od.POSITION_ACTUAL)
+            sample = link.position_sample
+            if running and sample is not None:
+                sampled_at, pos = sample
+                stamp = min(stamp, sampled_at)
+            else:
+                pos = link.read(od.POSITION_ACTUAL)
             vel = link.velocity if running and link.velocity is not None else link.read(od.VELOCITY_ACTUAL)
             lengths[i], velocities[i] = link.length(pos), link.speed(vel) + 0.0
-        return WinchState(self.clock.now(), lengths, velocities)
+        return WinchState(stamp, lengths, velocities)
 
     def check(self) -> list[DriveReport]:
         """Each drive's state, encoder length and errors, read by SDO; moves nothing."""
