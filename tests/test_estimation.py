@@ -316,6 +316,7 @@ def test_the_fused_filter_estimates_the_hand_eye_error(tmp_path):
     rng = np.random.default_rng(5)
 
     class Winch:
+        t = 0.0
         lengths = kinematics.cable_lengths(bTp, A_PTS, B_PTS)
 
     class Tag:
@@ -329,7 +330,8 @@ def test_the_fused_filter_estimates_the_hand_eye_error(tmp_path):
         est.update(tw, 0.05)
         bTp = bTp @ se3.exp_map(tw, 0.05)
         Winch.lengths = kinematics.cable_lengths(bTp, A_PTS, B_PTS)
-        Tag.t, Tag.cTo = 0.05 * (k + 1), se3.inverse(bTp @ true_pTc) @ bTo
+        Winch.t = Tag.t = 0.05 * (k + 1)
+        Tag.cTo = se3.inverse(bTp @ true_pTc) @ bTo
         est.correct(Tag.t, Winch, Tag)
     dp, dr = pose_error(est.hand_eye, true_pTc)
     assert dp < 1e-3 and dr < 0.1
@@ -362,3 +364,47 @@ def test_with_encoder_noise_the_filter_is_closer_to_the_truth_than_the_cable_pos
     assert pos[1] < 0.9 * pos[0]
     assert rot[1] < 0.3 * rot[0]
     assert math.degrees(rot[1]) < 0.5
+
+
+def test_sent_twists_compose_the_motion_over_any_interval_of_the_periods():
+    rng = np.random.default_rng(11)
+    sent = estimation.SentTwists()
+    sent.at(1.0)
+    twists = [rng.normal(size=6) * 0.2 for _ in range(4)]
+    for tw in twists:
+        sent.record(tw, 0.05)
+    assert sent.motion(1.2, 1.2) is None  # no time between them
+    whole = expm(hat(twists[1]) * 0.05) @ expm(hat(twists[2]) * 0.05)
+    np.testing.assert_allclose(sent.motion(1.05, 1.15), whole, atol=1e-12)
+    part = expm(hat(twists[0]) * 0.02) @ expm(hat(twists[1]) * 0.05) @ expm(hat(twists[2]) * 0.01)
+    np.testing.assert_allclose(sent.motion(1.03, 1.11), part, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["kinematics", "fused"])
+def test_lengths_stamped_a_period_early_give_the_pose_now(name):
+    """A CAN reading answers the previous SYNC: its pose is carried to now by the twist sent since."""
+    from cdprctl.adapter import WinchState
+
+    cfg = config.build(perturbation="none", seed=1)
+    model = controller_model(cfg.robot, cfg.task, cfg.perturbation, 1)
+    est = estimation.build(cfg.task.model_copy(update={"estimator": name}), model)
+    rng = np.random.default_rng(4)
+    bTp = se3.pose_to_matrix(cfg.task.initial_platform_pose)
+    est.bTp = bTp.copy()
+    if name == "fused":
+        est.cable_bTp = bTp.copy()
+    dt, errors = 0.05, []
+    sent: np.ndarray | None = None  # the twist sent in the previous period
+    for k in range(10):
+        t = k * dt
+        if sent is None:
+            reading = WinchState(t, kinematics.cable_lengths(bTp, A_PTS, B_PTS), np.zeros(8))
+        else:  # the drives sampled their lengths at the previous period's SYNC; the platform moved on since
+            sampled, bTp = bTp, bTp @ se3.exp_map(sent, dt)
+            reading = WinchState(t - dt, kinematics.cable_lengths(sampled, A_PTS, B_PTS), np.zeros(8))
+        errors.append(pose_error(est.correct(t, reading, None), bTp))
+        sent = rng.normal(size=6) * np.array([0.05, 0.05, 0.05, 0.3, 0.3, 0.3])
+        est.update(sent, dt)
+    worst = max(e[0] for e in errors)
+    # the platform moves about 4 mm per period: stamped as now, the pose would lag by that much
+    assert worst < 1e-4, errors

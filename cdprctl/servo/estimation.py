@@ -23,6 +23,7 @@ Estimators form a registry as the controllers do (:func:`register`,
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
@@ -148,6 +149,42 @@ class Integrate(PoseEstimator):
         """Nothing: the exponential of a zero twist is the identity."""
 
 
+class SentTwists:
+    """The twists sent over the last ``span_s`` seconds, with their times: what carries a pose measured earlier to now.
+
+    A CAN drive's reading answers the previous period's SYNC (its stamp is a
+    period before the run time that reads it); the pose its lengths give is
+    the platform's at that stamp, and the twists sent since move it on.
+    """
+
+    def __init__(self, span_s: float = 0.5) -> None:
+        self.span_s = span_s
+        self.t = 0.0  #: the run time the next sent twist starts at
+        self._sent: collections.deque[tuple[float, np.ndarray, float]] = collections.deque()
+
+    def at(self, t: float) -> None:
+        """The estimate is at run time ``t`` (a period's correction)."""
+        self.t = t
+
+    def record(self, platform_twist: np.ndarray, dt: float) -> None:
+        """A body twist held for ``dt`` from the current time."""
+        self._sent.append((self.t, np.array(platform_twist, dtype=float), dt))
+        self.t += dt
+        while self._sent and self._sent[0][0] + self._sent[0][2] < self.t - self.span_s:
+            self._sent.popleft()
+
+    def motion(self, stamp: float, t: float) -> np.ndarray | None:
+        """The platform's motion ``exp(v₁ h₁)·exp(v₂ h₂)…`` over ``[stamp, t]`` (None: no time between them)."""
+        if not stamp < t - 1e-9:
+            return None
+        D = np.eye(4)
+        for start, twist, dt in self._sent:
+            overlap = min(start + dt, t) - max(start, stamp)
+            if overlap > 0.0:
+                D = D.dot(se3.exp_map(twist, overlap))
+        return D
+
+
 class CablePose:
     """The forward-model pose from measured lengths, with the checks that accept or reject it."""
 
@@ -205,6 +242,7 @@ class Kinematics(PoseEstimator):
         super().__init__(bTp_initial, warn)
         self.cable_pose = CablePose(cables, settings)
         self.fallback = _Fallback(self, "cable-length pose")
+        self.sent = SentTwists()
 
     @classmethod
     def from_task(cls, task: TaskProfile, model: ControllerModel, warn: Warn | None = None) -> Kinematics:
@@ -213,13 +251,21 @@ class Kinematics(PoseEstimator):
             model.bTp_initial, CableGeometry(model.exit_points, model.anchor_points), task.estimation.kinematics, warn
         )
 
+    def _predict(self, platform_twist: np.ndarray, dt: float) -> None:
+        super()._predict(platform_twist, dt)
+        self.sent.record(platform_twist, dt)
+
     def _correct(self, t: float, winches: WinchState | None, tag: TagMeasurement | None) -> None:
+        self.sent.at(t)
         if winches is None:
             return
-        sol, why = self.cable_pose.solve(winches.lengths, self.bTp)
+        # lengths stamped before t: the pose at their stamp, carried to t by the twists sent since
+        D = self.sent.motion(winches.t, t)
+        guess = self.bTp if D is None else self.bTp.dot(se3.inverse(D))
+        sol, why = self.cable_pose.solve(winches.lengths, guess)
         self.fallback.note(t, why)
         if not why:
-            self.bTp = sol.bTp
+            self.bTp = sol.bTp if D is None else sol.bTp.dot(D)
 
 
 @register
@@ -274,6 +320,7 @@ class Fused(PoseEstimator):
         self.last_tag_t = -math.inf
         self.corrects_hand_eye = s.correct_hand_eye
         self.cable_fallback = _Fallback(self, "cable-length pose", "not used")
+        self.sent = SentTwists()
         self.camera_fallback = _Fallback(self, "camera pose", "not used")
 
     @classmethod
@@ -298,6 +345,7 @@ class Fused(PoseEstimator):
         D = se3.exp_map(platform_twist, dt)
         self.bTp = self.bTp.dot(D)
         self.cable_bTp = self.cable_bTp.dot(D)
+        self.sent.record(platform_twist, dt)
         F = se3.twist_transform(se3.inverse(D))  # ξ' = Ad(D⁻¹) ξ: the error carried into the new body frame
         P = self.P
         P[:6, :] = F @ P[:6, :]
@@ -321,16 +369,20 @@ class Fused(PoseEstimator):
         return d2
 
     def _correct(self, t: float, winches: WinchState | None, tag: TagMeasurement | None) -> None:
+        self.sent.at(t)
         if winches is not None:
-            sol, why = self.cable_pose.solve(winches.lengths, self.cable_bTp)
+            # lengths stamped before t: the pose at their stamp, carried to t by the twists sent since
+            D = self.sent.motion(winches.t, t)
+            guess = self.cable_bTp if D is None else self.cable_bTp.dot(se3.inverse(D))
+            sol, why = self.cable_pose.solve(winches.lengths, guess)
             self.cable_fallback.note(t, why)
             if why:
                 self.cable_bTp = self.bTp.copy()  # start the next solve afresh, from the filter's pose
             else:
-                self.cable_bTp = sol.bTp
+                self.cable_bTp = sol.bTp if D is None else sol.bTp.dot(D)
                 # the pose of the lengths, with covariance σ_l² (AᵀA)⁻¹ (the fit linearized at its optimum)
                 A = sol.jacobian
-                r = se3.log_map(se3.inverse(self.bTp) @ sol.bTp)
+                r = se3.log_map(se3.inverse(self.bTp) @ self.cable_bTp)
                 H = np.hstack([np.eye(6), np.zeros((6, 6))])
                 self._update(r, H, self.sigma_l2 * np.linalg.inv(A.T @ A), None)
         if tag is not None and tag.t > self.last_tag_t:
