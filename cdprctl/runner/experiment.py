@@ -24,6 +24,7 @@ from ..durable import atomic_output
 from ..errors import InputError
 from ..runlog import RunLog, Sink
 from ..settings.config import RunConfig
+from .heap import frozen_heap
 from .loop import LoopResult, StopRequest, run_loop
 from .metrics import run_metrics
 from .progress import Progress
@@ -237,7 +238,7 @@ def run_experiment(
     stop = stop if stop is not None else StopRequest()
     # the backend first: one that cannot be made leaves no folder behind; leaving the block closes it
     # (a no-op after the loop's own safe stop)
-    with adapter.create(cfg) as backend:
+    with frozen_heap(), adapter.create(cfg) as backend:  # connect and run without full collections
         epoch_ns = backend.clock.epoch_ns
         # a config read back from an earlier run (--config) holds that run's start: this one has its own
         cfg = cfg.model_copy(update={"start_time_unix_ns": epoch_ns or None})

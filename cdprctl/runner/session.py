@@ -30,6 +30,7 @@ from ..settings.config import RunConfig
 from . import lengths as cable_lengths
 from . import moves
 from .experiment import start_time_fields, start_time_json
+from .heap import frozen_heap
 from .loop import StopRequest
 from .motion import MoveResult, camera_pose, execute_move
 from .progress import Progress
@@ -115,7 +116,7 @@ def set_lengths(cfg: RunConfig, pose_text: str, write: Path, force: bool) -> Set
     moves.check_waypoints(cfg.robot, bTp[None], "--pose")
     pose_l = cable_geometry(cfg).lengths(bTp)
     bTo, pTc = _frames(cfg)
-    with adapter.create(cfg) as backend:
+    with frozen_heap(), adapter.create(cfg) as backend:  # connect and run without full collections
         read = backend.winches.read().lengths.copy()
         seen = camera_pose(backend, bTo, pTc)
     new = cable_lengths.length_offsets(old, read, pose_l)
@@ -170,7 +171,7 @@ def _read_start(cfg: RunConfig) -> tuple[np.ndarray, float, np.ndarray, np.ndarr
     numerical work would otherwise compete with the CAN threads that keep
     the heartbeats, and the operator may take any time over the plan.
     """
-    with adapter.create(cfg) as backend:
+    with frozen_heap(), adapter.create(cfg) as backend:  # connect and run without full collections
         return _start_pose(cfg, backend)
 
 
@@ -255,7 +256,7 @@ def run_move(
     changed by more than :data:`MAX_START_CHANGE_M` since the plan are an
     :class:`~cdprctl.errors.AdapterError` (exit 2, nothing moved).
     """
-    with adapter.create(prepared.cfg) as backend:
+    with frozen_heap(), adapter.create(prepared.cfg) as backend:  # connect and move without full collections
         change = float(np.abs(backend.winches.read().lengths - prepared.read_lengths).max())
         if not change <= MAX_START_CHANGE_M:
             raise AdapterError(
