@@ -10,8 +10,8 @@ when the loop starts into the collector's permanent generation
 (``gc.freeze``), so the collections during the loop only walk what the loop
 allocates; they are moved back when it ends (``gc.unfreeze``). The run and
 the operator's commands hold it from the backend's creation (its connection
-and configuration, with their SDO timeouts and heartbeat watch) to its close,
-and the loops themselves hold it too. Nothing is collected up front: garbage
+and configuration, with their SDO timeouts and heartbeat watch) to its
+close, the loop included. Nothing is collected up front: garbage
 that exists when the block starts waits until it ends.
 """
 

@@ -31,7 +31,6 @@ from ..servo import controllers, estimation, features
 from ..servo.model import ControllerModel, controller_model
 from ..servo.planclock import PlanClock
 from ..settings.config import RunConfig
-from .heap import frozen_heap
 from .progress import Progress
 from .safety import SafetyMonitor
 
@@ -104,17 +103,6 @@ def run_loop(
     ``backend.close()`` (zero velocity, drives disabled) with the reason
     recorded.
     """
-    with frozen_heap():  # no full collection of the heap during the loop (runner.heap)
-        return _run_loop(run, backend, log, on_step, stop)
-
-
-def _run_loop(
-    run: RunConfig,
-    backend: Backend,
-    log: RunLog,
-    on_step: Callable[[Progress], None] | None = None,
-    stop: StopRequest | None = None,
-) -> LoopResult:
     task = run.task
     dt = task.dt_s
     model: ControllerModel = controller_model(run.robot, task, run.perturbation, run.seed)

@@ -31,7 +31,6 @@ from ..errors import Interrupted, SafetyStop
 from ..geometry import se3
 from ..runlog import RunLog, pose
 from ..settings.profiles import MotionLimits
-from .heap import frozen_heap
 from .loop import StopRequest, close_backend, ended_by
 from .moves import MovePlan
 from .progress import Progress
@@ -98,21 +97,6 @@ def execute_move(
     With ``bTo`` and ``pTc`` the pose the camera sees after the stop is in
     the result (``camera_bTp``).
     """
-    with frozen_heap():  # no full collection of the heap during the loop (runner.heap)
-        return _execute_move(backend, plan, limits, log=log, stop=stop, on_step=on_step, bTo=bTo, pTc=pTc)
-
-
-def _execute_move(
-    backend: Backend,
-    plan: MovePlan,
-    limits: MotionLimits,
-    *,
-    log: RunLog | None = None,
-    stop: StopRequest | None = None,
-    on_step: Callable[[Progress], None] | None = None,
-    bTo: np.ndarray | None = None,
-    pTc: np.ndarray | None = None,
-) -> MoveResult:
     winches, camera, clock, dt = backend.winches, backend.camera, backend.clock, plan.dt
     targets = plan.lengths
     n = len(targets) - 1
