@@ -90,38 +90,26 @@ def gauge_directions(problem: Problem, x: np.ndarray) -> tuple[list[str], np.nda
     """
     L, p = problem.layout, problem.unpack(x)
     out, names = [], []
-    Jr_inv_o = np.linalg.inv(right_jacobian(p["phi_o"]))
-    Jr_inv_c = np.linalg.inv(right_jacobian(p["phi_c"]))
-    for j, axis in enumerate("xyz"):
-        e = np.eye(3)[j]
-        g = np.zeros(L.n_global)
-        g[L.exit] = np.tile(e, problem.m)
-        g[L.tag.start : L.tag.start + 3] = e
-        out.append(g)
-        names.append(f"base frame translation {axis}")
-    for j, axis in enumerate("xyz"):
-        e = np.eye(3)[j]
-        g = np.zeros(L.n_global)
-        g[L.exit] = np.cross(e, p["a"]).ravel()
-        g[L.tag.start : L.tag.start + 3] = np.cross(e, p["to"])
-        g[L.tag.start + 3 : L.tag.stop] = Jr_inv_o @ p["Ro"].T @ e
-        out.append(g)
-        names.append(f"base frame rotation {axis}")
-    for j, axis in enumerate("xyz"):
-        e = np.eye(3)[j]
-        g = np.zeros(L.n_global)
-        g[L.anchor] = np.tile(e, problem.m)
-        g[L.hand_eye.start : L.hand_eye.start + 3] = e
-        out.append(g)
-        names.append(f"platform frame translation {axis}")
-    for j, axis in enumerate("xyz"):
-        e = np.eye(3)[j]
-        g = np.zeros(L.n_global)
-        g[L.anchor] = np.cross(e, p["b"]).ravel()
-        g[L.hand_eye.start : L.hand_eye.start + 3] = np.cross(e, p["tc"])
-        g[L.hand_eye.start + 3 : L.hand_eye.stop] = Jr_inv_c @ p["Rc"].T @ e
-        out.append(g)
-        names.append(f"platform frame rotation {axis}")
+    # each frame moves its points and one pose (the tag with the base, the camera with the platform)
+    frames = (
+        ("base frame", L.exit, p["a"], L.tag, p["to"], p["Ro"], p["phi_o"]),
+        ("platform frame", L.anchor, p["b"], L.hand_eye, p["tc"], p["Rc"], p["phi_c"]),
+    )
+    for frame, points, pts, pose, t, R, phi in frames:
+        Jr_inv = np.linalg.inv(right_jacobian(phi))
+        for rotation in (False, True):
+            for j, axis in enumerate("xyz"):
+                e = np.eye(3)[j]
+                g = np.zeros(L.n_global)
+                if rotation:
+                    g[points] = np.cross(e, pts).ravel()
+                    g[pose.start : pose.start + 3] = np.cross(e, t)
+                    g[pose.start + 3 : pose.stop] = Jr_inv @ R.T @ e
+                else:
+                    g[points] = np.tile(e, problem.m)
+                    g[pose.start : pose.start + 3] = e
+                out.append(g)
+                names.append(f"{frame} {'rotation' if rotation else 'translation'} {axis}")
     return names, np.array(out)
 
 
