@@ -201,6 +201,25 @@ def plan_excitation(
     return ExcitationPlan([[float(v) for v in cands[k]] for k in order], drawn, feasible, log_det)
 
 
+def _config(
+    robot: RobotProfile,
+    task: TaskProfile,
+    adapter: str,
+    seed: int,
+    robot_changes: Callable[[RunConfig], RunConfig] | None,
+) -> RunConfig:
+    """The configuration of an excitation move: the tracking controller, no perturbation, the caller's changes."""
+    cfg = RunConfig(
+        controller="tracking",
+        seed=seed,
+        adapter=adapter,
+        robot=robot,
+        task=task,
+        perturbation=PerturbationProfile(name="none"),
+    )
+    return cfg if robot_changes is None else robot_changes(cfg)
+
+
 def move_task(task: TaskProfile, robot: RobotProfile, start: list[float], goal: list[float], k: int) -> TaskProfile:
     """The servo run from ``start`` (the believed pose) to the view of the tag from ``goal``."""
     pTc, bTo = se3.pose_to_matrix(robot.camera.hand_eye), se3.pose_to_matrix(task.tag_pose_base)
@@ -332,16 +351,7 @@ def _run_goto(
     from ..errors import InputError
     from ..runner import moves, session
 
-    cfg = RunConfig(
-        controller="tracking",
-        seed=seed,
-        adapter=adapter,
-        robot=robot,
-        task=task,
-        perturbation=PerturbationProfile(name="none"),
-    )
-    if robot_changes is not None:
-        cfg = robot_changes(cfg)
+    cfg = _config(robot, task, adapter, seed, robot_changes)
     home = se3.pose_to_matrix(task.initial_platform_pose)
     chosen: dict[str, Any] = {}
 
@@ -431,16 +441,7 @@ def _run_servo(
     folders, runs = [], []
     for k, goal in enumerate(plan.poses):
         t = move_task(task, robot, start, goal, k)
-        cfg = RunConfig(
-            controller="tracking",
-            seed=seed,
-            adapter=adapter,
-            robot=robot,
-            task=t,
-            perturbation=PerturbationProfile(name="none"),
-        )
-        if robot_changes is not None:
-            cfg = robot_changes(cfg)
+        cfg = _config(robot, t, adapter, seed, robot_changes)
         folder = out / f"excite-{k:02d}"
         outcome = run_experiment(cfg, folder, force=True)
         folders.append(folder)
