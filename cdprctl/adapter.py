@@ -61,11 +61,16 @@ __all__ = [
 
 @dataclass
 class WinchState:
-    """Cable lengths (m) and velocities (m/s) as the winches report them."""
+    """Cable lengths (m), velocities (m/s) and tensions (N) as the winches report them.
+
+    ``tensions`` is None where they are unknown: rigid simulated cables,
+    drives that report no torque.
+    """
 
     t: float
     lengths: np.ndarray
     velocities: np.ndarray
+    tensions: np.ndarray | None = None
 
 
 class Winches(ABC):
@@ -275,6 +280,9 @@ class Truth:
     bTo: np.ndarray
     tag_center_px: np.ndarray
     cable_lengths: np.ndarray
+    #: elastic cables only (else None): their tensions (N) and free, paid-out lengths (m)
+    tensions: np.ndarray | None = None
+    free_lengths: np.ndarray | None = None
 
 
 # ------------------------------------------------------------------ backend
@@ -295,6 +303,9 @@ class Backend:
     camera: Camera
     clock: Clock
     truth: Callable[[], Truth] | None = None
+    #: whether the winches report tensions (and the truth its tensions and free lengths): the log's
+    #: /cdpr/winches and /sim/truth then carry them
+    tensions: bool = False
     close_hooks: list[Callable[[], None]] = field(default_factory=list)
     parts: list[Backend] = field(default_factory=list)
     closed: bool = False

@@ -18,7 +18,7 @@ from pydantic import (
     model_validator,
 )
 
-from cdprctl_adapters.sim.config import NoiseConfig
+from cdprctl_adapters.sim.config import NoiseConfig, PlantKind
 
 NodeId = Annotated[int, Field(ge=1, le=127, description="CANopen node id, 1-127")]
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -191,7 +191,16 @@ ABORT_CONNECTION_CODES = {"fault": 1, "disable_voltage": 2, "quick_stop": 3}
 #: Faults of the bus, not of one drive.
 BUS_FAULTS = ("bus_error", "rx_error")
 #: Faults that fire at ``at_s`` (the others are the drive's from power-on).
-TIMED_FAULTS = ("emcy", "heartbeat_stop", "bus_error", "rx_error", "self_quick_stop", "nmt_drop", "silent_tpdo")
+TIMED_FAULTS = (
+    "emcy",
+    "heartbeat_stop",
+    "bus_error",
+    "rx_error",
+    "self_quick_stop",
+    "nmt_drop",
+    "silent_tpdo",
+    "winch_stuck",
+)
 
 
 class FaultSpec(BaseModel):
@@ -215,6 +224,7 @@ class FaultSpec(BaseModel):
         "strict_cob_id",
         "fixed_mapping",
         "velocity_unit",
+        "winch_stuck",
     ]
     node_id: NodeId | None = Field(default=None, description="the drive (bus_error, rx_error: none)")
     at_s: float = Field(
@@ -224,8 +234,10 @@ class FaultSpec(BaseModel):
         "later send fails: bus-off), rx_error (one receive "
         "fails: a transient error), self_quick_stop (the drive's "
         "own stop input), nmt_drop (the drive goes to "
-        "PRE-OPERATIONAL) and silent_tpdo (its TPDOs stop and it "
-        "faults without an EMCY)",
+        "PRE-OPERATIONAL), silent_tpdo (its TPDOs stop and it "
+        "faults without an EMCY) and winch_stuck (its drum stands "
+        "still from then on: no cable paid in or out, the encoder "
+        "stands still, the drive answers as before)",
     )
     code: int = Field(default=0x2310, ge=0x1000, le=0xFFFF, description="error code (emcy, silent_tpdo)")
     delay_s: float = Field(
@@ -267,7 +279,12 @@ def _acrobot_drives() -> list[DriveConfig]:
 
 
 #: HilConfig fields left out of a dump while they hold this default value.
-HIL_OMITTED_AT_DEFAULT: dict[str, object] = {"state_file": None, "homed": True, "wall_clock": False}
+HIL_OMITTED_AT_DEFAULT: dict[str, object] = {
+    "state_file": None,
+    "homed": True,
+    "wall_clock": False,
+    "plant": "elastic",
+}
 
 
 class HilConfig(BusSettings):
@@ -283,6 +300,13 @@ class HilConfig(BusSettings):
     )
     channel: str | None = Field(default=None, description="virtual bus channel (default: a fresh one per run)")
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
+    plant: PlantKind = Field(
+        default="elastic",
+        description=(
+            "how the platform moves (as adapters.sim.plant): elastic by default, because the drives count the "
+            "cable they pay out and only an elastic plant says what that does to the platform and the tensions"
+        ),
+    )
     lag: bool = Field(default=True, description="the drives' velocity loop has the robot's first-order lag")
     substeps: Annotated[int, Field(ge=1, le=100)] = Field(default=1, description="plant steps per control period")
     faults: list[FaultSpec] = Field(default_factory=list, description="faults to inject")
@@ -309,6 +333,14 @@ class HilConfig(BusSettings):
         default=False,
         description="stamp the log's times with the wall clock (Unix epoch), as on the real robot (default: from 0)",
     )
+
+    @model_validator(mode="after")
+    def _faults_name_drives(self) -> HilConfig:
+        nodes = {d.node_id for d in self.drives}
+        for j, f in enumerate(self.faults):
+            if f.node_id is not None and f.node_id not in nodes:
+                raise ValueError(f"faults[{j}].node_id: node id {f.node_id} is none of the drives' ({min(nodes)}..)")
+        return self
 
     @model_serializer(mode="wrap")
     def _omit_defaults(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:

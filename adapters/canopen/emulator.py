@@ -110,6 +110,7 @@ class EmulatedDrive(canopen.LocalNode):
         self.strict_cob_id = False
         self.fixed_mapping = False
         self.tpdo_silent = False
+        self.jammed = False  # the drum is stuck: no motion whatever the drive wants (winch_stuck)
         #: (transition number, |velocity| counts/s) at every entry into a state without torque
         self.torque_off: list[tuple[int, float]] = []
         self.heartbeat_stopped = False
@@ -485,6 +486,8 @@ class EmulatedDrive(canopen.LocalNode):
                 v_mean = goal + (v0 - goal) * mean_factor
             else:
                 v_end = v_mean = goal
+            if self.jammed:  # the drum stands still whatever the drive wants (winch_stuck)
+                v_end = v_mean = 0.0
             self.position += v_mean * h
             self.velocity = v_end
             if self.state is State.QUICK_STOP_ACTIVE and abs(v_end) < 1.0:

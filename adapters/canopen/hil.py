@@ -65,7 +65,7 @@ class HilPlant(SimPlant):
 
     def __init__(self, run: Any, cfg: HilConfig):
         # the drives' lag, not the plant's: lag off here
-        super().__init__(run, SimConfig(lag=False, substeps=cfg.substeps))
+        super().__init__(run, SimConfig(lag=False, substeps=cfg.substeps, plant=cfg.plant), section=run.adapter)
         self.drives: list[tuple[EmulatedDrive | None, DriveConfig]] = []
         self.scheduled: list[FaultSpec] = []
         self.on_fault: Any = None
@@ -145,6 +145,8 @@ def _inject(fault: FaultSpec, drives: dict[int, EmulatedDrive], master_bus: can.
         drives[fault.node_id].self_quick_stop()
     elif fault.kind == "nmt_drop":
         drives[fault.node_id].drop_to_preoperational()
+    elif fault.kind == "winch_stuck":
+        drives[fault.node_id].jammed = True
     elif fault.kind == "silent_tpdo":
         drives[fault.node_id].go_silent(fault.code)
     elif fault.kind == "bus_error":
@@ -209,9 +211,8 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     plant = HilPlant(run, cfg)
     state_file = Path(cfg.state_file) if cfg.state_file is not None else None
     state = load_state(state_file, plant.m) if state_file is not None else None
-    if state is not None:  # the robot where the last command left it
-        plant.bTp = state[0]
-        plant.lengths = plant.cables.lengths(plant.bTp)
+    if state is not None:  # the robot where the last command left it (at rest: the cables as they hold it there)
+        plant.place(state[0])
     channel = cfg.channel or f"cdprctl-hil-{uuid.uuid4().hex[:12]}"
     tau = run.robot.cables.winch_lag_s if cfg.lag else 0.0
     faults = {(f.kind, f.node_id): f for f in cfg.faults}
@@ -272,4 +273,6 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     hooks = [drive_bus.close]
     if state_file is not None:  # after the winches' stop, before the drives go away
         hooks.insert(0, lambda: save_state(state_file, plant))
-    return Backend(name="hil", winches=winches, camera=camera, clock=clock, truth=plant.truth, close_hooks=hooks)
+    return Backend(
+        name="hil", winches=winches, camera=camera, clock=clock, truth=plant.truth, tensions=False, close_hooks=hooks
+    )

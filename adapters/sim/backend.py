@@ -26,7 +26,8 @@ __all__ = ["SimCamera", "SimClock", "SimPlant", "SimWinches", "create", "lag_fac
 
 class SimWinches(Winches):
     """Winches of the simulated plant; :meth:`read` gives the encoders' lengths (the paid-out cable, exactly,
-    without ``encoders``; the geometric lengths at the true pose with ``reads: geometric``)."""
+    without ``encoders``; the geometric lengths at the true pose with ``reads: geometric``) and, on the
+    elastic plant, the cables' tensions."""
 
     def __init__(self, plant: SimPlant, max_speed_m_s: float, encoders: Encoders | None = None):
         super().__init__(max_speed_m_s, plant.m)
@@ -42,10 +43,12 @@ class SimWinches(Winches):
     def _read(self) -> WinchState:
         p = self.plant
         enc = self.encoders
+        taus = p.platform.tensions
+        tensions = None if taus is None else taus.copy()
         if enc is None:
-            return WinchState(p.t, p.lengths.copy(), p.velocities.copy())
+            return WinchState(p.t, p.lengths.copy(), p.velocities.copy(), tensions)
         lengths = enc.read(p.kinematics()[1] if enc.geometric else p.lengths)
-        return WinchState(p.t, lengths, p.velocities.copy())
+        return WinchState(p.t, lengths, p.velocities.copy(), tensions)
 
     def _disable(self) -> None:
         self.plant.cmd = np.zeros(self.plant.m)
@@ -122,4 +125,5 @@ def create(run: RunConfig, cfg: SimConfig) -> Backend:
         camera=camera,
         clock=SimClock(plant, run.realtime),
         truth=plant.truth,
+        tensions=plant.elastic,
     )

@@ -55,7 +55,16 @@ class ReversedWinches(BaseModel):
     start_s: NonNegative
 
 
-Fault = Annotated[TagLoss | Outlier | FrozenCamera | ReversedWinches, Field(discriminator="kind")]
+class WinchStuck(BaseModel):
+    """From ``start_s`` on, the winch of cable ``cable`` (1-based) stands still: it pays cable neither in nor out."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    kind: Literal["winch_stuck"] = "winch_stuck"
+    cable: Annotated[int, Field(ge=1, description="the cable, 1..m in the robot's cable order")]
+    start_s: NonNegative
+
+
+Fault = Annotated[TagLoss | Outlier | FrozenCamera | ReversedWinches | WinchStuck, Field(discriminator="kind")]
 
 
 class RenderConfig(BaseModel):
@@ -81,7 +90,12 @@ OMITTED_WHEN_OFF: dict[str, object] = {
     "latency_s": 0.0,
     "encoders": {"reads": "paid_out", "offset_m": 0.0, "noise_m": 0.0},
     "truth": None,
+    "plant": "kinematic",
 }
+
+#: how the simulated platform moves (``plant`` of a sim or hil section): by the least-squares twist of the
+#: cable velocities (rigid cables), or to the static equilibrium of elastic cables on their paid-out lengths
+PlantKind = Literal["kinematic", "elastic"]
 
 
 class EncoderConfig(BaseModel):
@@ -112,6 +126,15 @@ class SimConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     kind: Literal["sim"] = "sim"
+    plant: PlantKind = Field(
+        default="kinematic",
+        description=(
+            "kinematic: the platform moves by the least-squares twist of the cable velocities, as if the cables "
+            "were rigid rods (the paper's reproduction); elastic: each cable is a one-sided spring of stiffness "
+            "cables.axial_stiffness_n / L on its paid-out length L, and the platform hangs at the static "
+            "equilibrium of gravity and the taut cables, solved at every plant step (cables go slack)"
+        ),
+    )
     truth: str | None = Field(
         default=None,
         description=(

@@ -3,8 +3,9 @@
 Camera faults act on the frames the camera delivers: one may replace a frame
 before the sensor is asked (:meth:`CameraFault.replacement`: a lost tag, a
 stalled driver repeating its last frame), or corrupt a fresh measurement
-(:meth:`CameraFault.corrupt`: an outlier). The winch fault acts on the
-command the plant's drives follow.
+(:meth:`CameraFault.corrupt`: an outlier). The winch faults act on the
+command the plant's drives follow (reversed winches) or on what a winch does
+(a stuck winch stands still).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 
 from cdprctl.adapter import TagMeasurement
 
-from .config import FrozenCamera, Outlier, ReversedWinches, TagLoss
+from .config import FrozenCamera, Outlier, ReversedWinches, TagLoss, WinchStuck
 
 EPS = 1e-9  # fault times are compared with plant times that are sums of steps
 
@@ -102,6 +103,11 @@ def reversal(specs: Iterable[object]) -> ReversedWinchesFault | None:
     return ReversedWinchesFault(min(starts)) if starts else None
 
 
+def stuck_cables(specs: Iterable[object]) -> list[tuple[int, float]]:
+    """``(cable index from 0, start_s)`` of every ``winch_stuck`` of a sim section's ``faults``."""
+    return [(s.cable - 1, s.start_s) for s in specs if isinstance(s, WinchStuck)]
+
+
 __all__ = [
     "CameraFault",
     "FrozenCameraFault",
@@ -111,4 +117,5 @@ __all__ = [
     "TagLossFault",
     "camera_faults",
     "reversal",
+    "stuck_cables",
 ]

@@ -19,8 +19,9 @@ from cdprctl.adapter import Truth
 from cdprctl.geometry import kinematics, se3
 from cdprctl.settings.config import RunConfig
 
+from . import platform_model
 from .config import SimConfig
-from .faults import ReversedWinchesFault, reversal
+from .faults import ReversedWinchesFault, reversal, stuck_cables
 from .pinhole import Pinhole
 
 #: two plant times closer than this are the same time (the plant lands exactly on asked times,
@@ -95,10 +96,13 @@ class SimPlant:
     """True state of the simulated CDPR and its time integration.
 
     Subclasses change where the cable velocities come from by overriding
-    :meth:`_cable_velocities` (the hil robot's emulated drives).
+    :meth:`_cable_velocities` (the hil robot's emulated drives). How the
+    platform moves under them is :attr:`platform`'s business
+    (:mod:`.platform_model`: rigid or elastic cables, ``plant`` of the
+    section named ``section``).
     """
 
-    def __init__(self, run: RunConfig, cfg: SimConfig):
+    def __init__(self, run: RunConfig, cfg: SimConfig, section: str = "sim"):
         robot, task = run.robot, run.task
         self.cables = kinematics.CableGeometry(robot.geometry.exit_points_m, robot.geometry.anchor_points_m)
         self.m = self.cables.m
@@ -114,11 +118,23 @@ class SimPlant:
         self._lag_h, self._lag = math.nan, (0.0, 0.0)  # step length and its (decay, mean factor)
         self.max_speed = robot.cables.max_speed_m_s
         self.reversal: ReversedWinchesFault | None = reversal(cfg.faults)
+        self.stuck = stuck_cables(cfg.faults)  # (cable index, from when) of the winches that stand still
         self.history: PoseHistory | None = None
         self.t = 0.0
         self.cmd = np.zeros(self.m)
         self.velocities = np.zeros(self.m)
         self.lengths = self.cables.lengths(self.bTp)
+        self.platform = platform_model.build(robot, cfg.plant, section)
+        self.platform.place(self, self.bTp)
+
+    @property
+    def elastic(self) -> bool:
+        """Whether the platform hangs on elastic cables (tensions and free lengths known)."""
+        return self.platform.tensions is not None
+
+    def place(self, bTp: np.ndarray) -> None:
+        """Put the platform at ``bTp`` at rest (the cable lengths as the platform model holds it there)."""
+        self.platform.place(self, bTp)
 
     def keep_history(self, span_s: float) -> PoseHistory:
         """From now on, record the trajectory so that the true pose up to ``span_s`` ago can be asked for."""
@@ -143,13 +159,19 @@ class SimPlant:
 
     def _step(self, h: float) -> None:
         v_mean, v_end = self._cable_velocities(h)
-        A = self.kinematics()[0]
-        twist = kinematics.platform_twist(A, v_mean)
-        if self.history is not None:
-            self.history.record(self.t, self.bTp, twist, h)
-        self.bTp = self.bTp.dot(se3.exp_map(twist, h))  # .dot: half the call cost of @ on 4×4
-        self.lengths = self.lengths + v_mean * h
+        if self.stuck:
+            v_mean, v_end = self._stop_stuck(v_mean, v_end)
+        self.platform.step(self, v_mean, h)
         self.velocities = v_end
+
+    def _stop_stuck(self, v_mean: np.ndarray, v_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The velocities with every winch stuck by now at zero (the fault ``winch_stuck``)."""
+        stuck = [i for i, start in self.stuck if self.t >= start - TIME_EPS]
+        if stuck:
+            v_mean, v_end = v_mean.copy(), v_end.copy()
+            v_mean[stuck] = 0.0
+            v_end[stuck] = 0.0
+        return v_mean, v_end
 
     def _cable_velocities(self, h: float) -> tuple[np.ndarray, np.ndarray]:
         """Mean and end cable velocities over the next ``h`` s: the command, the drives' limit, the winch lag."""
@@ -192,10 +214,13 @@ class SimPlant:
     def truth(self) -> Truth:
         """Ground truth now."""
         v = self.view()
+        taus = self.platform.tensions
         return Truth(
             bTp=self.bTp,  # replaced, never modified in place, by the plant
             bTc=v.bTc,
             bTo=self.bTo,
             tag_center_px=np.array(v.center),
             cable_lengths=self.kinematics()[1],
+            tensions=None if taus is None else taus.copy(),
+            free_lengths=None if taus is None else self.lengths.copy(),
         )

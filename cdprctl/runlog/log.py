@@ -16,7 +16,9 @@ from .schemas import (
     LOG_SCHEMA,
     TAG_SCHEMA,
     TRUTH_SCHEMA,
+    TRUTH_TENSIONS_SCHEMA,
     WINCHES_SCHEMA,
+    WINCHES_TENSIONS_SCHEMA,
 )
 from .topics import (
     ControlTopic,
@@ -73,6 +75,10 @@ class RunLog:
     :param durable: ``fsync`` the file at every flush and its folder once it
         is created, so a power cut loses at most the open chunk (hardware
         runs; a simulation does not need it).
+    :param tensions: the run knows cable tensions: ``/cdpr/winches`` and
+        ``/sim/truth`` get the schemas that list them (``tensions``, and the
+        truth's ``free_lengths``); without, the schemas of a run with rigid
+        cables, unchanged.
 
     Use as a context manager, or call :meth:`close`; after a crash inside a
     ``with`` block the file is still finished and readable.
@@ -96,6 +102,7 @@ class RunLog:
         epoch_ns: int = 0,
         flush_interval_s: float | None = 0.5,
         durable: bool = False,
+        tensions: bool = False,
     ) -> None:
         if not isinstance(config_yaml, str):
             raise TypeError(f"config_yaml must be str, got {type(config_yaml).__name__}")
@@ -135,12 +142,18 @@ class RunLog:
             self.control = self._add(
                 ControlTopic("/cdpr/control", "cdprctl.Control", CONTROL_SCHEMA, epoch_ns=self.epoch_ns)
             )
-            self.truth = self._add(TruthTopic("/sim/truth", "cdprctl.Truth", TRUTH_SCHEMA, epoch_ns=self.epoch_ns))
+            truth_schema = TRUTH_TENSIONS_SCHEMA if tensions else TRUTH_SCHEMA
+            self.truth = self._add(TruthTopic("/sim/truth", "cdprctl.Truth", truth_schema, epoch_ns=self.epoch_ns))
             self.estimate = self._add(
                 EstimateTopic("/cdpr/estimate", "cdprctl.Estimate", ESTIMATE_SCHEMA, epoch_ns=self.epoch_ns)
             )
             self.winches = self._add(
-                WinchesTopic("/cdpr/winches", "cdprctl.Winches", WINCHES_SCHEMA, epoch_ns=self.epoch_ns)
+                WinchesTopic(
+                    "/cdpr/winches",
+                    "cdprctl.Winches",
+                    WINCHES_TENSIONS_SCHEMA if tensions else WINCHES_SCHEMA,
+                    epoch_ns=self.epoch_ns,
+                )
             )
             self.tag = self._add(TagTopic("/camera/tag", "cdprctl.TagMeasurement", TAG_SCHEMA, epoch_ns=self.epoch_ns))
             self.transforms = self._add(

@@ -18,7 +18,9 @@ __all__ = [
     "LOG_SCHEMA",
     "TAG_SCHEMA",
     "TRUTH_SCHEMA",
+    "TRUTH_TENSIONS_SCHEMA",
     "WINCHES_SCHEMA",
+    "WINCHES_TENSIONS_SCHEMA",
 ]
 
 #: ``foxglove.LogLevel`` values by level name.
@@ -130,6 +132,17 @@ TRUTH_SCHEMA: dict[str, Any] = {
     "required": ["t", "platform_pose", "camera_position_base", "tag_center_px", "cable_lengths"],
 }
 
+#: ``/sim/truth`` of an elastic plant: the cables' tensions and free lengths as well.
+TRUTH_TENSIONS_SCHEMA: dict[str, Any] = {
+    **TRUTH_SCHEMA,
+    "properties": {
+        **TRUTH_SCHEMA["properties"],
+        "tensions": _numbers("Cable tensions, one per cable (N)"),
+        "free_lengths": _numbers("Free (paid-out, unstretched) cable lengths, one per cable (m)"),
+    },
+    "required": [*TRUTH_SCHEMA["required"], "tensions", "free_lengths"],
+}
+
 #: JSON Schema of ``/cdpr/estimate`` (``cdprctl.Estimate``).
 ESTIMATE_SCHEMA: dict[str, Any] = {
     "title": "cdprctl.Estimate",
@@ -151,6 +164,16 @@ WINCHES_SCHEMA: dict[str, Any] = {
         "velocities": _numbers("Cable velocities the drives report, one per cable (m/s)"),
     },
     "required": ["t", "stamp", "lengths", "velocities"],
+}
+
+#: ``/cdpr/winches`` of winches that report tensions.
+WINCHES_TENSIONS_SCHEMA: dict[str, Any] = {
+    **WINCHES_SCHEMA,
+    "properties": {
+        **WINCHES_SCHEMA["properties"],
+        "tensions": _numbers("Cable tensions the winches report, one per cable (N)"),
+    },
+    "required": [*WINCHES_SCHEMA["required"], "tensions"],
 }
 
 #: JSON Schema of ``/camera/tag`` (``cdprctl.TagMeasurement``).

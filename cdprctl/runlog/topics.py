@@ -191,24 +191,28 @@ class TruthTopic(Topic):
         camera_position_base: Any,
         tag_center_px: Any,
         cable_lengths: Any,
+        tensions: Any = None,
+        free_lengths: Any = None,
     ) -> None:
         """Log the ground truth at ``t``.
 
         ``bTp`` is the 4×4 platform pose in the base frame (or a :func:`pose`
         dict), logged as ``platform_pose`` (position + xyzw quaternion);
         ``camera_position_base`` has 3 entries (m), ``tag_center_px`` 2 (px),
-        ``cable_lengths`` one per cable (m).
+        ``cable_lengths`` one per cable (m); an elastic plant's ``tensions``
+        (N) and ``free_lengths`` (m), one per cable, only when given.
         """
-        self.publish(
-            t,
-            {
-                "t": t,
-                "platform_pose": pose(bTp),
-                "camera_position_base": camera_position_base,
-                "tag_center_px": tag_center_px,
-                "cable_lengths": cable_lengths,
-            },
-        )
+        msg = {
+            "t": t,
+            "platform_pose": pose(bTp),
+            "camera_position_base": camera_position_base,
+            "tag_center_px": tag_center_px,
+            "cable_lengths": cable_lengths,
+        }
+        if tensions is not None:
+            msg["tensions"] = tensions
+            msg["free_lengths"] = free_lengths
+        self.publish(t, msg)
 
 
 class EstimateTopic(Topic):
@@ -226,9 +230,13 @@ class WinchesTopic(Topic):
 
     __slots__ = ()
 
-    def __call__(self, t: float, *, stamp: float, lengths: Any, velocities: Any) -> None:
-        """Log one winch reading at ``t``: its own time ``stamp``, cable lengths (m) and velocities (m/s)."""
-        self.publish(t, {"t": t, "stamp": stamp, "lengths": lengths, "velocities": velocities})
+    def __call__(self, t: float, *, stamp: float, lengths: Any, velocities: Any, tensions: Any = None) -> None:
+        """Log one winch reading at ``t``: its own time ``stamp``, cable lengths (m), velocities (m/s) and,
+        when known, tensions (N)."""
+        if tensions is None:
+            self.publish(t, {"t": t, "stamp": stamp, "lengths": lengths, "velocities": velocities})
+        else:
+            self.publish(t, {"t": t, "stamp": stamp, "lengths": lengths, "velocities": velocities, "tensions": tensions})
 
 
 class TagTopic(Topic):

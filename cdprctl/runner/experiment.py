@@ -26,7 +26,7 @@ from ..runlog import RunLog, Sink
 from ..settings.config import RunConfig
 from .heap import frozen_heap
 from .loop import LoopResult, StopRequest, run_loop
-from .metrics import run_metrics
+from .metrics import run_metrics, tension_metrics
 from .progress import Progress
 
 DEFAULT_RUNS_DIR = Path("runs")
@@ -252,6 +252,7 @@ def run_experiment(
                 epoch_ns=epoch_ns,
                 flush_interval_s=0.5 if backend.clock.paced else None,
                 durable=log_is_durable(cfg),
+                tensions=backend.tensions,
                 metadata={
                     "controller": cfg.controller,
                     "perturbation": cfg.perturbation.name,
@@ -279,7 +280,11 @@ def run_experiment(
                 camera_position=result.trace.camera_position,
                 goal_camera_position=result.goal_camera_position,
                 metric_source=result.metric_source,
-                extra={"clipped_commands": result.clipped_commands, **start_time_json(epoch_ns)},
+                extra={
+                    "clipped_commands": result.clipped_commands,
+                    **start_time_json(epoch_ns),
+                    **tension_metrics(result.trace.tensions, result.trace.slack_m, cfg.robot.cables.tension_min_n),
+                },
             )
             metrics = _json_safe(metrics)
             atomic_write(out_dir / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")

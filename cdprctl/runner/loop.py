@@ -41,6 +41,9 @@ class Trace:
 
     tag_center_px: list[np.ndarray] = field(default_factory=list)
     camera_position: list[np.ndarray] = field(default_factory=list)
+    #: elastic cables only: the true tensions (N) and slack lengths ``max(0, L − l)`` (m) per iteration
+    tensions: list[np.ndarray] = field(default_factory=list)
+    slack_m: list[np.ndarray] = field(default_factory=list)
 
 
 #: How the loop ends a run (``LoopResult.status``, metrics.json ``status``).
@@ -118,7 +121,7 @@ def run_loop(
     desired_center_px = np.array([k_int.fx * s_fin[3] + k_int.cx, k_int.fy * s_fin[4] + k_int.cy])
     estimator = estimation.build(task, model, lambda t, msg: log.log(t, "WARNING", msg))
     read_winches = estimator.uses_winches
-    monitor = SafetyMonitor(task.safety, run.robot.workspace, run.robot.tag.id, log)
+    monitor = SafetyMonitor(task.safety, run.robot.workspace, run.robot.tag.id, log, run.robot.cables, cables_hat)
     plan = PlanClock()
     truth_fn = backend.truth
     winches, camera, clock = backend.winches, backend.camera, backend.clock
@@ -272,7 +275,7 @@ def run_loop(
                 # eq. 33 with the twist actually sent: Â⁺ l̇ = Â_d v_c scaled as the command was
                 estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
             # the winches' reading: after the command went out, unless the estimator read them this period
-            _log_winches(log, tl, winches, reading)
+            monitor.check_tensions(t, _log_winches(log, tl, winches, reading), bTp_hat)
             # 6. wait
             k += 1
             log.tick()
@@ -292,10 +295,13 @@ def run_loop(
     )
 
 
-def _log_winches(log: RunLog, tl: float, winches: Any, reading: WinchState | None) -> None:
+def _log_winches(log: RunLog, tl: float, winches: Any, reading: WinchState | None) -> WinchState:
     """Log the period's winch reading (``/cdpr/winches``): the one the estimator took, else one taken now."""
     reading = winches.read() if reading is None else reading
-    log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities)
+    log.winches(
+        tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities, tensions=reading.tensions
+    )
+    return reading
 
 
 def _log_static_frames(
@@ -321,7 +327,12 @@ def _log_truth(log: RunLog, tl: float, est_pose: dict[str, Any], truth: Any, tra
             camera_position_base=cam_pos,
             tag_center_px=truth.tag_center_px,
             cable_lengths=truth.cable_lengths,
+            tensions=truth.tensions,
+            free_lengths=truth.free_lengths,
         )
+        if truth.tensions is not None and truth.free_lengths is not None:
+            trace.tensions.append(truth.tensions)
+            trace.slack_m.append(np.maximum(truth.free_lengths - truth.cable_lengths, 0.0))
         log.transforms(tl, [("base", "platform", true_pose), ("base", "platform_estimate", est_pose)])
         trace.tag_center_px.append(truth.tag_center_px)
         trace.camera_position.append(cam_pos)

@@ -13,20 +13,33 @@ import math
 import operator
 from typing import Any
 
+import numpy as np
+
+from ..adapter import WinchState
 from ..errors import SafetyStop
+from ..geometry.kinematics import CableGeometry
 from ..runlog import RunLog
-from ..settings.profiles import SafetySettings, WorkspaceBox
+from ..settings.profiles import Cables, SafetySettings, WorkspaceBox
 
 
 class SafetyMonitor:
-    """Hold, stale, outlier, divergence, clipping and workspace checks of one run.
+    """Hold, stale, outlier, divergence, clipping, workspace and tension checks of one run.
 
     ``t`` is the loop's time since the first period (s), ``tl`` the log time
     of the same instant (the hardware clock's time base).
     """
 
-    def __init__(self, settings: SafetySettings, box: WorkspaceBox | None, tag_id: int, log: RunLog):
+    def __init__(
+        self,
+        settings: SafetySettings,
+        box: WorkspaceBox | None,
+        tag_id: int,
+        log: RunLog,
+        cables: Cables | None = None,
+        model: CableGeometry | None = None,
+    ):
         self.settings = settings
+        self.tension_guard = TensionGuard(settings, cables, model) if cables is not None and model is not None else None
         self.box = box
         self.tag_id = tag_id
         self.log = log
@@ -129,3 +142,91 @@ class SafetyMonitor:
                 else "cable velocities within limits again",
             )
         return clipped
+
+    def check_tensions(self, t: float, reading: WinchState, bTp_hat: np.ndarray) -> None:
+        """The :class:`TensionGuard` on the period's winch reading (nothing where tensions are unknown)."""
+        if reading.tensions is not None and self.tension_guard is not None:
+            self.tension_guard.check(t, reading, bTp_hat)
+
+
+class TensionGuard:
+    """Stops a run whose cables no longer hold the platform as they should, from the winches' tensions.
+
+    Three conditions, each a safety stop once it has held for
+    ``tension_periods`` control periods in a row: fewer than
+    ``min_taut_cables`` cables taut (tension ≥ ``cables.tension_min_n``: with
+    fewer than six the platform is not fully constrained and can swing), a
+    tension above ``cables.tension_max_n``, a cable slack by more than
+    ``max_slack_m``.
+
+    Slack length: tensions say that a cable is slack, not by how much, and
+    the geometric length is known only where the true pose is. The guard
+    takes the cable paid out since the cable went slack (the winch reading
+    then and now) less what the cable's length in the controller's model grew
+    meanwhile along the pose estimate. A cable that is barely slack when its
+    tension drops is so counted from about zero; the model's error enters
+    only through the change of a length over the slack spell. With encoders
+    that read geometric lengths (``adapters.sim.encoders.reads: geometric``)
+    the two changes cancel and the slack reads about zero.
+    """
+
+    def __init__(self, settings: SafetySettings, cables: Cables, model: CableGeometry):
+        self.min_taut = settings.min_taut_cables
+        self.max_slack = settings.max_slack_m
+        self.periods = settings.tension_periods
+        self.tension_min, self.tension_max = cables.tension_min_n, cables.tension_max_n
+        self.model = model
+        m = model.m
+        self.onset_paid = np.zeros(m)  # the reading's and the model's length when each cable went slack
+        self.onset_model = np.zeros(m)
+        self.was_slack = np.zeros(m, dtype=bool)
+        self.slack_m = np.zeros(m)  # each cable's slack length now (0 while taut)
+        self.count = {"taut": 0, "over": 0, "slack": 0}  # periods in a row each condition has held
+
+    def check(self, t: float, reading: WinchState, bTp_hat: np.ndarray) -> None:
+        """Update the conditions with the reading of the period at ``t``; raise SafetyStop once one persisted."""
+        taus = reading.tensions
+        assert taus is not None
+        slack = taus < self.tension_min
+        if slack.any():
+            model_lengths = self.model.lengths(bTp_hat)
+            new = slack & ~self.was_slack
+            self.onset_paid[new] = reading.lengths[new]
+            self.onset_model[new] = model_lengths[new]
+            grown = (reading.lengths - self.onset_paid) - (model_lengths - self.onset_model)
+            self.slack_m = np.where(slack, np.maximum(grown, 0.0), 0.0)
+        else:
+            self.slack_m[:] = 0.0
+        self.was_slack = slack
+        n_taut = int((~slack).sum())
+        self._persist(
+            "taut",
+            n_taut < self.min_taut,
+            lambda: f"{n_taut} cables taut (fewer than {self.min_taut}); slack: {_cables(np.flatnonzero(slack), taus)}",
+            t,
+        )
+        over = taus > self.tension_max
+        self._persist(
+            "over",
+            bool(over.any()),
+            lambda: f"tension above {self.tension_max:g} N: {_cables(np.flatnonzero(over), taus)}",
+            t,
+        )
+        long = self.slack_m > self.max_slack
+        self._persist(
+            "slack",
+            bool(long.any()),
+            lambda: f"slack by more than {self.max_slack * 1000:g} mm: "
+            + ", ".join(f"cable {i + 1} {self.slack_m[i] * 1000:.1f} mm ({taus[i]:.2f} N)" for i in np.flatnonzero(long)),
+            t,
+        )
+
+    def _persist(self, name: str, holds: bool, reason: Any, t: float) -> None:
+        self.count[name] = n = self.count[name] + 1 if holds else 0
+        if n >= self.periods:
+            raise SafetyStop(f"tension guard at t = {t:.3f} s: {reason()} for {n} periods")
+
+
+def _cables(indices: np.ndarray, taus: np.ndarray) -> str:
+    """``cable 2 (0.00 N), cable 5 (0.31 N)``: cables named 1-based with their tensions."""
+    return ", ".join(f"cable {i + 1} ({taus[i]:.2f} N)" for i in indices)

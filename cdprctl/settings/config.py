@@ -72,8 +72,24 @@ class RunConfig(OmitAtDefault, StrictModel):
         return self.model_copy(update={"robot": robot})
 
     def to_yaml(self) -> str:
-        """YAML text of the resolved config (floats written to round-trip exactly)."""
-        return yaml.dump(self.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
+        """YAML text of the resolved config (floats written to round-trip exactly).
+
+        The robot's fields that only the elastic plant uses (:data:`ELASTIC_ONLY`) are left out of a
+        run on any other plant, with their assumptions: they do not determine it, and the config of a
+        run on rigid cables (the paper's reproduction) stays what it was byte for byte.
+        """
+        data = self.model_dump(mode="json")
+        if getattr(self.adapter_config(), "plant", None) != "elastic":
+            robot = data["robot"]
+            for path in ELASTIC_ONLY:
+                section, name = path.split(".")
+                robot.get(section, {}).pop(name, None)
+                robot.get("assumptions", {}).pop(path, None)
+        return yaml.dump(data, Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
+
+
+#: robot profile fields (dotted) that only the elastic plant uses
+ELASTIC_ONLY: tuple[str, ...] = ("cables.axial_stiffness_n",)
 
 
 def build(

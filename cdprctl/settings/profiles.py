@@ -130,13 +130,20 @@ class Platform(StrictModel):
     center_of_mass_m: Vec3 = Field(default=[0.0, 0.0, 0.0], description="in F_p")
 
 
-class Cables(StrictModel):
-    """Cable and winch limits, and the low-level controller's response."""
+class Cables(OmitAtDefault, StrictModel):
+    """Cable and winch limits, the low-level controller's response and the cables' axial stiffness."""
+
+    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("axial_stiffness_n",)
 
     tension_min_n: NonNegative
     tension_max_n: Positive
     max_speed_m_s: Positive = Field(description="cable speed limit, every cable")
     winch_lag_s: NonNegative = Field(description="first-order time constant of the winch velocity loop")
+    axial_stiffness_n: Positive | None = Field(
+        default=None,
+        description="EA (N), every cable: a cable of free length L is a one-sided spring of stiffness EA / L "
+        "(the elastic plant, adapters.sim.plant / adapters.hil.plant; none: unknown, the elastic plant refuses)",
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> Cables:
@@ -263,6 +270,18 @@ class RobotProfile(OmitAtDefault, StrictModel):
     _typed_adapters = field_validator("adapters", mode="before")(validate_sections)
 
     @model_validator(mode="after")
+    def _faults_name_cables(self) -> RobotProfile:
+        m = len(self.geometry.exit_points_m)
+        for name, section in self.adapters.items():
+            for j, fault in enumerate(getattr(section, "faults", None) or ()):
+                cable = getattr(fault, "cable", None)  # a sim fault of one cable (winch_stuck)
+                if isinstance(cable, int) and not 1 <= cable <= m:
+                    raise _located(
+                        ("adapters", name, "faults", j, "cable"), f"cable {cable} does not exist (1..{m})", cable
+                    )
+        return self
+
+    @model_validator(mode="after")
     def _one_drive_per_cable(self) -> RobotProfile:
         m = len(self.geometry.exit_points_m)
         for name, section in self.adapters.items():
@@ -348,8 +367,10 @@ class SmoothSettings(StrictModel):
     _one_duration = model_validator(mode="after")(_one_plan_duration)
 
 
-class SafetySettings(StrictModel):
+class SafetySettings(OmitAtDefault, StrictModel):
     """What the run loop tolerates before it stops the robot (README: Safety and failure behaviour)."""
+
+    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("min_taut_cables", "max_slack_m", "tension_periods")
 
     tag_loss_timeout_s: NonNegative = Field(
         default=0.5, description="hold still while the tag is not seen or rejected; abort after this long"
@@ -366,6 +387,22 @@ class SafetySettings(StrictModel):
         default=0.05, description="diverging: ||s - s*_fin|| above its running minimum by more than this ..."
     )
     divergence_time_s: Positive = Field(default=2.0, description="... for longer than this: abort")
+    # the tension guard: only where the winches report tensions (the elastic plant; drives reading 0x6077)
+    min_taut_cables: Annotated[int, Field(ge=0, le=N_CABLES)] = Field(
+        default=6,
+        description="stop when fewer cables than this are taut (tension at least cables.tension_min_n): with "
+        "fewer than six the platform is no longer fully constrained and can swing",
+    )
+    max_slack_m: Positive = Field(
+        default=0.05,
+        description="stop when a cable is slack by more than this: the cable paid out since it went slack, "
+        "less what its model length grew meanwhile (cdprctl.runner.safety.TensionGuard)",
+    )
+    tension_periods: Annotated[int, Field(ge=1, le=1000)] = Field(
+        default=3,
+        description="a tension condition (too few taut cables, a tension above cables.tension_max_n, a slack "
+        "above max_slack_m) stops the run once it has held for this many control periods in a row",
+    )
 
 
 class StopSettings(StrictModel):

@@ -21,6 +21,11 @@ assumptions:
     small lower bound: with every exit point above the platform, 5 N already
     empties most of the static workspace.
   cables.max_speed_m_s: assumed winch speed limit.
+  cables.axial_stiffness_n: >-
+    assumed 1.5 mm braided Dyneema (UHMWPE) line, about 40 GPa on its
+    nominal 1.77 mm2 section (the fibre's 100 GPa less the braid's
+    construction stretch): EA = 7e4 N, 0.1 mm stretch per 5 N on a 1.2 m
+    cable. Only the elastic plant uses it.
   cables.winch_lag_s: assumed time constant of the drives' velocity loop.
   camera.intrinsics: assumed 640x480 camera, 600 px focal length, no distortion.
   camera.hand_eye: >-
@@ -78,6 +83,7 @@ cables:
   tension_max_n: 80.0
   max_speed_m_s: 0.2
   winch_lag_s: 0.05
+  axial_stiffness_n: 70000.0
 camera:
   intrinsics:
     width_px: 640

@@ -1,0 +1,166 @@
+"""How the simulated platform moves under the cable velocities: two models of the cables (``plant`` of a section).
+
+:class:`KinematicPlatform` (the default of ``sim``, the paper's reproduction):
+the cables are rigid rods, the platform moves by the least-squares twist
+``A⁺ l̇`` of the cable velocities at the true pose (eq. 16).
+
+:class:`ElasticPlatform`: each cable is a one-sided spring, tension
+``τᵢ = EA/Lᵢ · max(0, lᵢ − Lᵢ)`` on its free (paid-out) length ``Lᵢ``, the
+integral of its winch velocity; the platform hangs at the static equilibrium
+of gravity and the taut cables (:func:`cdprctl.geometry.statics.solve`),
+solved at every plant step from the pose of the step before. Cables paid out
+too long go slack, cables paid out too short stretch.
+
+At the start the elastic platform is in equilibrium at the task's initial pose:
+:func:`pretension` picks the least-norm tensions that hold it there with every
+cable at ``cables.tension_min_n`` or more, and the free lengths are the
+geometric lengths less each cable's stretch under that tension.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.optimize import minimize
+
+from cdprctl.errors import ProfileError, SafetyStop
+from cdprctl.geometry import kinematics, se3, statics
+
+if TYPE_CHECKING:
+    from cdprctl.settings.profiles import RobotProfile
+
+    from .plant import SimPlant
+
+#: standard gravity (m/s²), as the statics solver takes it
+GRAVITY = 9.81
+#: residual of the pretension's force and moment balance, relative to the weight, above which it failed
+PRETENSION_TOL = 1e-8
+
+
+class KinematicPlatform:
+    """Rigid cables: the platform moves by ``A⁺ l̇`` (eq. 16); tensions are unknown (None)."""
+
+    name = "kinematic"
+    tensions: np.ndarray | None = None
+
+    def place(self, plant: SimPlant, bTp: np.ndarray) -> None:
+        """Put the platform at ``bTp`` with every cable's length the geometric one there."""
+        plant.bTp = bTp
+        plant.lengths = plant.cables.lengths(bTp)
+
+    def step(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> None:
+        """Move the plant's platform and cable lengths over ``h`` s at mean cable velocities ``v_mean``."""
+        A = plant.kinematics()[0]
+        twist = kinematics.platform_twist(A, v_mean)
+        if plant.history is not None:
+            plant.history.record(plant.t, plant.bTp, twist, h)
+        plant.bTp = plant.bTp.dot(se3.exp_map(twist, h))  # .dot: half the call cost of @ on 4×4
+        plant.lengths = plant.lengths + v_mean * h
+
+
+class ElasticPlatform:
+    """Elastic cables on their paid-out lengths: the platform at the static equilibrium, step by step.
+
+    :attr:`tensions` are the cables' tensions (N) at the plant's current pose.
+    A step whose equilibrium cannot be found raises
+    :class:`~cdprctl.errors.SafetyStop` naming the plant and the time; the
+    platform then stays where it was (the run is stopping; a hil stop still
+    advances the plant while the drives brake) and no later step raises again.
+    """
+
+    name = "elastic"
+
+    def __init__(self, robot: RobotProfile, section: str):
+        ea = robot.cables.axial_stiffness_n
+        if ea is None:
+            raise ProfileError(
+                f"the elastic plant (adapters.{section}.plant) needs the cables' axial stiffness EA",
+                field="cables.axial_stiffness_n",
+            )
+        self.ea = float(ea)
+        self.mass = float(robot.platform.mass_kg)
+        self.com = np.array(robot.platform.center_of_mass_m, dtype=float)
+        self.tension_min = float(robot.cables.tension_min_n)
+        self.section = section
+        self.tensions: np.ndarray | None = None
+        self.failed: str | None = None
+
+    def place(self, plant: SimPlant, bTp: np.ndarray) -> None:
+        """Put the platform at ``bTp`` in equilibrium: free lengths from :func:`pretension`."""
+        taus = pretension(plant.cables, bTp, self.mass, self.com, self.tension_min)
+        if taus is None:
+            raise ProfileError(
+                f"elastic plant: the cables cannot hold the platform at the initial pose "
+                f"{np.round(se3.matrix_to_pose(bTp), 4).tolist()} with every tension at least "
+                f"cables.tension_min_n = {self.tension_min:g} N",
+                field=f"adapters.{self.section}.plant",
+            )
+        lengths = plant.cables.lengths(bTp)
+        # τ = EA/L·(l − L)  ⇔  L = l / (1 + τ/EA)
+        free = lengths / (1.0 + taus / self.ea)
+        try:
+            eq = statics.solve(plant.cables, free, self.ea, self.mass, self.com, bTp)
+        except statics.EquilibriumError as exc:
+            raise ProfileError(
+                f"elastic plant: no equilibrium at the initial pose: {exc}", field=f"adapters.{self.section}.plant"
+            ) from None
+        plant.bTp, plant.lengths, self.tensions = eq.bTp, free, eq.tensions
+
+    def step(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> None:
+        """Pay the cables out by ``v_mean·h`` and move the platform to the new equilibrium."""
+        lengths = plant.lengths + v_mean * h
+        bTp = plant.bTp
+        if self.failed is None:
+            try:
+                eq = statics.solve(plant.cables, lengths, self.ea, self.mass, self.com, bTp)
+            except statics.EquilibriumError as exc:
+                self.failed = f"elastic plant at t = {plant.t + h:.3f} s: {exc}"
+                raise SafetyStop(self.failed) from None
+            if plant.history is not None:  # the step as the screw motion between its two poses
+                twist = se3.log_map(se3.inverse(bTp).dot(eq.bTp)) / h
+                plant.history.record(plant.t, bTp, twist, h)
+            plant.bTp, self.tensions = eq.bTp, eq.tensions
+        elif plant.history is not None:
+            plant.history.record(plant.t, bTp, np.zeros(6), h)
+        plant.lengths = lengths
+
+
+def pretension(
+    cables: kinematics.CableGeometry, bTp: np.ndarray, mass: float, com_p: np.ndarray, tension_min: float
+) -> np.ndarray | None:
+    """Least-norm tensions (N) holding the platform still at ``bTp``, each at least ``tension_min``; None if none.
+
+    Equilibrium: ``Aᵀτ = −m g [Rᵀe_z; c × Rᵀe_z]`` (the wrench of the cable
+    tensions, ``W τ = −Aᵀτ``, balances the weight at the centre of mass ``c``,
+    in F_p). The quadratic program ``min ‖τ‖²`` under that equality and the
+    bounds is solved by SLSQP from the least-squares tensions clipped to the
+    bound, and its answer checked: the balance within :data:`PRETENSION_TOL` of
+    the weight and every bound held.
+    """
+    A = cables.jacobian(bTp)
+    gz = bTp[2, :3]  # e_z in F_p: Rᵀ e_z
+    w = mass * GRAVITY * np.concatenate([gz, np.cross(com_p, gz)])
+    At = A.T
+    tau0 = np.maximum(np.linalg.lstsq(At, -w, rcond=None)[0], tension_min)
+    scale = mass * GRAVITY
+    result = minimize(
+        lambda t: 0.5 * float(t @ t) / scale,
+        tau0,
+        jac=lambda t: t / scale,
+        method="SLSQP",
+        bounds=[(tension_min, None)] * len(tau0),
+        constraints=[{"type": "eq", "fun": lambda t: (At @ t + w) / scale, "jac": lambda t: At / scale}],
+        options={"ftol": 1e-14, "maxiter": 200},
+    )
+    taus = np.asarray(result.x, dtype=float)
+    if not (np.all(taus >= tension_min - 1e-9) and np.abs(At @ taus + w).max() <= PRETENSION_TOL * scale):
+        return None
+    return np.maximum(taus, tension_min)
+
+
+def build(robot: RobotProfile, plant: str, section: str) -> KinematicPlatform | ElasticPlatform:
+    """The platform model ``plant`` (``kinematic`` or ``elastic``) of the robot, for adapter section ``section``."""
+    if plant == "elastic":
+        return ElasticPlatform(robot, section)
+    return KinematicPlatform()
