@@ -151,6 +151,9 @@ def _row_from_run(run_dir: Path, name: str) -> tuple[dict[str, Any], str | None]
         )
         for col, (key, stat) in METRICS.items():
             row[col] = m[key][stat]
+        for key in TENSION_METRICS:  # elastic cables only
+            if key in m:
+                row[key] = m[key]
     return row, check.problem
 
 
@@ -620,6 +623,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
         lines += ["No figure: no run has readable metrics and log.", ""]
 
     lines += ["## Runs", ""]
+    tensions = any("tension_n" in r for r in rows)  # columns of the elastic plant's runs
     head = [
         "run",
         "controller",
@@ -630,6 +634,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
         *[_HEAD[c] for c in METRICS],
         "iterations",
         "time (s)",
+        *(["tension (N)", "slack fraction", "fewest taut", "most slack"] if tensions else []),
         "log",
     ]
     body = [
@@ -643,6 +648,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
             *[_n(r[c], DIGITS[c]) for c in METRICS],
             r["iterations"] if r["iterations"] is not None else "n/a",
             _n(r["duration_s"], 2),
+            *(_tension_cells(r) if tensions else []),
             "**problem**" if r["run"] in problems else "ok",
         ]
         for r in rows
@@ -654,6 +660,23 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
     report_path = out_dir / REPORT
     atomic_write(report_path, "\n".join(lines))
     return Report(report_path, figures, len(rows), problems)
+
+
+#: metrics.json entries of a run whose tensions are known (cdprctl.runner.metrics.tension_metrics)
+TENSION_METRICS = ("tension_n", "slack_fraction", "fewest_taut_cables", "most_slack_cable")
+
+
+def _tension_cells(r: dict[str, Any]) -> list[str]:
+    """The tension columns of a row: range (N), slack fraction, fewest taut cables, the most slack cable."""
+    if "tension_n" not in r:
+        return ["n/a"] * 4
+    worst = r["most_slack_cable"]
+    return [
+        f"{_n(r['tension_n']['min'], 2)}–{_n(r['tension_n']['max'], 2)}",
+        _n(r["slack_fraction"], 3),
+        str(r["fewest_taut_cables"]),
+        f"cable {worst['cable']}: {_n(worst['slack_m'] * 1000, 2)} mm",
+    ]
 
 
 def _seed_text(seeds: Sequence[int]) -> str:

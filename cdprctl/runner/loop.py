@@ -275,7 +275,7 @@ def run_loop(
                 # eq. 33 with the twist actually sent: Â⁺ l̇ = Â_d v_c scaled as the command was
                 estimator.update(twist_hat * winches.last_scale if clipping else twist_hat, dt)
             # the winches' reading: after the command went out, unless the estimator read them this period
-            monitor.check_tensions(t, _log_winches(log, tl, winches, reading), bTp_hat)
+            monitor.check_tensions(t, _log_winches(log, tl, winches, reading), truth, bTp_hat)
             # 6. wait
             k += 1
             log.tick()

@@ -86,20 +86,19 @@ def tension_metrics(tensions: list[np.ndarray], slack_m: list[np.ndarray], tensi
     """The tension entries of ``metrics.json`` from per-iteration cable tensions (N) and slack lengths (m).
 
     ``tension_n {min, max}`` over every cable and iteration; ``slack_fraction``: the share of iterations
-    with any cable below ``tension_min``; ``fewest_taut_cables``: the fewest cables at ``tension_min`` or
-    more at any iteration; ``most_slack_cable``: the cable (1-based) whose slack ``max(0, L − l)`` was the
+    with any cable below ``tension_min``; ``fewest_taut_cables``: the fewest cables under tension (above
+    0 N) at any iteration; ``most_slack_cable``: the cable (1-based) whose slack ``max(0, L − l)`` was the
     largest, with that slack (m). Nothing without samples.
     """
     if not tensions:
         return {}
     taus = np.asarray(tensions, dtype=float)
     slack = np.asarray(slack_m, dtype=float)
-    taut = (taus >= tension_min).sum(axis=1)
     worst = np.unravel_index(int(np.argmax(slack)), slack.shape)
     return {
         "tension_n": {"min": float(taus.min()), "max": float(taus.max())},
-        "slack_fraction": float((taut < taus.shape[1]).mean()),
-        "fewest_taut_cables": int(taut.min()),
+        "slack_fraction": float((taus < tension_min).any(axis=1).mean()),
+        "fewest_taut_cables": int((taus > 0.0).sum(axis=1).min()),
         "most_slack_cable": {"cable": int(worst[1]) + 1, "slack_m": float(slack[worst])},
     }
 

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import math
 import operator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from ..adapter import WinchState
+from ..adapter import Truth, WinchState
 from ..errors import SafetyStop
 from ..geometry.kinematics import CableGeometry
 from ..runlog import RunLog
@@ -143,10 +144,16 @@ class SafetyMonitor:
             )
         return clipped
 
-    def check_tensions(self, t: float, reading: WinchState, bTp_hat: np.ndarray) -> None:
-        """The :class:`TensionGuard` on the period's winch reading (nothing where tensions are unknown)."""
-        if reading.tensions is not None and self.tension_guard is not None:
-            self.tension_guard.check(t, reading, bTp_hat)
+    def check_tensions(self, t: float, reading: WinchState, truth: Truth | None, bTp_hat: np.ndarray) -> None:
+        """The :class:`TensionGuard` on the period's winch reading (nothing where tensions are unknown).
+
+        The cables' geometric lengths are the truth's where the backend has it, else the model's at the
+        pose estimate ``bTp_hat``.
+        """
+        guard = self.tension_guard
+        if reading.tensions is None or guard is None:
+            return
+        guard.check(t, reading, truth.cable_lengths if truth is not None else guard.model.lengths(bTp_hat))
 
 
 class TensionGuard:
@@ -154,50 +161,38 @@ class TensionGuard:
 
     Three conditions, each a safety stop once it has held for
     ``tension_periods`` control periods in a row: fewer than
-    ``min_taut_cables`` cables taut (tension ≥ ``cables.tension_min_n``: with
+    ``min_taut_cables`` cables taut (tension above ``taut_above_n``: with
     fewer than six the platform is not fully constrained and can swing), a
-    tension above ``cables.tension_max_n``, a cable slack by more than
+    tension above ``cables.tension_max_n``, a slack cable whose paid-out length
+    (the winch reading) exceeds its geometric length by more than
     ``max_slack_m``.
 
-    Slack length: tensions say that a cable is slack, not by how much, and
-    the geometric length is known only where the true pose is. The guard
-    takes the cable paid out since the cable went slack (the winch reading
-    then and now) less what the cable's length in the controller's model grew
-    meanwhile along the pose estimate. A cable that is barely slack when its
-    tension drops is so counted from about zero; the model's error enters
-    only through the change of a length over the slack spell. With encoders
-    that read geometric lengths (``adapters.sim.encoders.reads: geometric``)
-    the two changes cancel and the slack reads about zero.
+    Tensions say that a cable is slack, not by how much: the slack length
+    needs the geometric length, which a simulation knows (its truth) and
+    hardware does not. There the model's length at the pose estimate stands
+    in, so the slack test is only as good as model and estimate (a
+    perturbation of the model by centimetres moves it by as much); the
+    taut-cable and overload tests need the tensions only. Not the
+    controller's own prediction of the length (the integral of its commands),
+    which agrees with the reading by construction, whatever the slack.
     """
 
     def __init__(self, settings: SafetySettings, cables: Cables, model: CableGeometry):
         self.min_taut = settings.min_taut_cables
         self.max_slack = settings.max_slack_m
         self.periods = settings.tension_periods
-        self.tension_min, self.tension_max = cables.tension_min_n, cables.tension_max_n
+        self.taut_above, self.tension_max = settings.taut_above_n, cables.tension_max_n
         self.model = model
-        m = model.m
-        self.onset_paid = np.zeros(m)  # the reading's and the model's length when each cable went slack
-        self.onset_model = np.zeros(m)
-        self.was_slack = np.zeros(m, dtype=bool)
-        self.slack_m = np.zeros(m)  # each cable's slack length now (0 while taut)
+        self.slack_m = np.zeros(model.m)  # each slack cable's slack length at the last check (0 while taut)
         self.count = {"taut": 0, "over": 0, "slack": 0}  # periods in a row each condition has held
 
-    def check(self, t: float, reading: WinchState, bTp_hat: np.ndarray) -> None:
-        """Update the conditions with the reading of the period at ``t``; raise SafetyStop once one persisted."""
+    def check(self, t: float, reading: WinchState, geometric: np.ndarray) -> None:
+        """Update the conditions with the reading of the period at ``t`` and the cables' geometric lengths
+        then; raise SafetyStop once one has persisted."""
         taus = reading.tensions
         assert taus is not None
-        slack = taus < self.tension_min
-        if slack.any():
-            model_lengths = self.model.lengths(bTp_hat)
-            new = slack & ~self.was_slack
-            self.onset_paid[new] = reading.lengths[new]
-            self.onset_model[new] = model_lengths[new]
-            grown = (reading.lengths - self.onset_paid) - (model_lengths - self.onset_model)
-            self.slack_m = np.where(slack, np.maximum(grown, 0.0), 0.0)
-        else:
-            self.slack_m[:] = 0.0
-        self.was_slack = slack
+        slack = taus <= self.taut_above
+        self.slack_m = np.where(slack, np.maximum(reading.lengths - geometric, 0.0), 0.0)
         n_taut = int((~slack).sum())
         self._persist(
             "taut",
@@ -221,7 +216,7 @@ class TensionGuard:
             t,
         )
 
-    def _persist(self, name: str, holds: bool, reason: Any, t: float) -> None:
+    def _persist(self, name: str, holds: bool, reason: Callable[[], str], t: float) -> None:
         self.count[name] = n = self.count[name] + 1 if holds else 0
         if n >= self.periods:
             raise SafetyStop(f"tension guard at t = {t:.3f} s: {reason()} for {n} periods")

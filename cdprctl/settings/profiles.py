@@ -370,7 +370,7 @@ class SmoothSettings(StrictModel):
 class SafetySettings(OmitAtDefault, StrictModel):
     """What the run loop tolerates before it stops the robot (README: Safety and failure behaviour)."""
 
-    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("min_taut_cables", "max_slack_m", "tension_periods")
+    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("min_taut_cables", "taut_above_n", "max_slack_m", "tension_periods")
 
     tag_loss_timeout_s: NonNegative = Field(
         default=0.5, description="hold still while the tag is not seen or rejected; abort after this long"
@@ -390,13 +390,20 @@ class SafetySettings(OmitAtDefault, StrictModel):
     # the tension guard: only where the winches report tensions (the elastic plant; drives reading 0x6077)
     min_taut_cables: Annotated[int, Field(ge=0, le=N_CABLES)] = Field(
         default=6,
-        description="stop when fewer cables than this are taut (tension at least cables.tension_min_n): with "
-        "fewer than six the platform is no longer fully constrained and can swing",
+        description="stop when fewer cables than this are taut: with fewer than six the platform is no longer "
+        "fully constrained and can swing",
+    )
+    taut_above_n: NonNegative = Field(
+        default=0.0,
+        description="a cable is taut when its tension is above this (0: stretched at all; the paper's runs on the "
+        "elastic plant hold a sixth cable below cables.tension_min_n for seconds); raise it for tensions "
+        "measured with an offset",
     )
     max_slack_m: Positive = Field(
         default=0.05,
-        description="stop when a cable is slack by more than this: the cable paid out since it went slack, "
-        "less what its model length grew meanwhile (cdprctl.runner.safety.TensionGuard)",
+        description="stop when a slack cable's paid-out length exceeds its geometric length by more than this "
+        "(geometric: the truth's in simulation, the model's at the pose estimate on hardware; "
+        "cdprctl.runner.safety.TensionGuard)",
     )
     tension_periods: Annotated[int, Field(ge=1, le=1000)] = Field(
         default=3,
