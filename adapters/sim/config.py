@@ -95,7 +95,7 @@ OMITTED_WHEN_OFF: dict[str, object] = {
 
 #: how the simulated platform moves (``plant`` of a sim or hil section): by the least-squares twist of the
 #: cable velocities (rigid cables), or to the static equilibrium of elastic cables on their paid-out lengths
-PlantKind = Literal["kinematic", "elastic"]
+PlantKind = Literal["kinematic", "elastic", "dynamic"]
 
 
 class EncoderConfig(BaseModel):
@@ -132,7 +132,9 @@ class SimConfig(BaseModel):
             "kinematic: the platform moves by the least-squares twist of the cable velocities, as if the cables "
             "were rigid rods (the paper's reproduction); elastic: each cable is a one-sided spring of stiffness "
             "cables.axial_stiffness_n / L on its paid-out length L, and the platform hangs at the static "
-            "equilibrium of gravity and the taut cables, solved at every plant step (cables go slack)"
+            "equilibrium of gravity and the taut cables, solved at every plant step (cables go slack); dynamic: the "
+            "platform is a rigid body on those elastic cables, integrated by MuJoCo at 1 kHz (it swings; the extra "
+            "[mujoco])"
         ),
     )
     truth: str | None = Field(

@@ -30,6 +30,8 @@ from cdprctl.geometry import kinematics, se3, statics
 if TYPE_CHECKING:
     from cdprctl.settings.profiles import RobotProfile
 
+    from .dynamic import DynamicPlatform
+
     from .plant import SimPlant
 
 #: standard gravity (m/s²), as the statics solver takes it
@@ -159,8 +161,12 @@ def pretension(
     return np.maximum(taus, tension_min)
 
 
-def build(robot: RobotProfile, plant: str, section: str) -> KinematicPlatform | ElasticPlatform:
-    """The platform model ``plant`` (``kinematic`` or ``elastic``) of the robot, for adapter section ``section``."""
+def build(robot: RobotProfile, plant: str, section: str) -> KinematicPlatform | ElasticPlatform | DynamicPlatform:
+    """The platform model ``plant`` (``kinematic``, ``elastic`` or ``dynamic``) of the robot, for section ``section``."""
     if plant == "elastic":
         return ElasticPlatform(robot, section)
+    if plant == "dynamic":
+        from .dynamic import DynamicPlatform  # imports MuJoCo, an optional extra
+
+        return DynamicPlatform(robot, section)
     return KinematicPlatform()

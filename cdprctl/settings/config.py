@@ -74,22 +74,27 @@ class RunConfig(OmitAtDefault, StrictModel):
     def to_yaml(self) -> str:
         """YAML text of the resolved config (floats written to round-trip exactly).
 
-        The robot's fields that only the elastic plant uses (:data:`ELASTIC_ONLY`) are left out of a
-        run on any other plant, with their assumptions: they do not determine it, and the config of a
-        run on rigid cables (the paper's reproduction) stays what it was byte for byte.
+        The robot's fields that only some plants use (:data:`PLANT_ONLY`) are left out of a run on
+        any other plant, with their assumptions: they do not determine it, and the config of a run on
+        rigid cables (the paper's reproduction) stays what it was byte for byte.
         """
         data = self.model_dump(mode="json")
-        if getattr(self.adapter_config(), "plant", None) != "elastic":
-            robot = data["robot"]
-            for path in ELASTIC_ONLY:
+        plant = getattr(self.adapter_config(), "plant", None)
+        robot = data["robot"]
+        for path, plants in PLANT_ONLY.items():
+            if plant not in plants:
                 section, name = path.split(".")
                 robot.get(section, {}).pop(name, None)
                 robot.get("assumptions", {}).pop(path, None)
         return yaml.dump(data, Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
 
 
-#: robot profile fields (dotted) that only the elastic plant uses
-ELASTIC_ONLY: tuple[str, ...] = ("cables.axial_stiffness_n",)
+#: robot profile fields (dotted) that only some plants use, and those plants
+PLANT_ONLY: dict[str, tuple[str, ...]] = {
+    "cables.axial_stiffness_n": ("elastic", "dynamic"),
+    "cables.axial_damping_n_s": ("dynamic",),
+    "platform.inertia_kg_m2": ("dynamic",),
+}
 
 
 def build(

@@ -43,6 +43,7 @@ Pose6 = Annotated[
     list[FiniteFloat], Field(min_length=6, max_length=6, description="[x, y, z] m, [rx, ry, rz] deg, R = Rx·Ry·Rz")
 ]
 Positive = Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)]
+PositiveVec3 = Annotated[list[Positive], Field(min_length=3, max_length=3)]
 NonNegative = Annotated[float, Field(ge=0, le=1e6, allow_inf_nan=False)]
 
 
@@ -123,17 +124,24 @@ class Geometry(StrictModel):
         return points
 
 
-class Platform(StrictModel):
+class Platform(OmitAtDefault, StrictModel):
     """The moving platform's inertial data."""
+
+    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("inertia_kg_m2",)
 
     mass_kg: Positive
     center_of_mass_m: Vec3 = Field(default=[0.0, 0.0, 0.0], description="in F_p")
+    inertia_kg_m2: PositiveVec3 | None = Field(
+        default=None,
+        description="principal moments of inertia about the centre of mass, along F_p's axes (the dynamic plant, "
+        "adapters.sim.plant: dynamic; none: unknown, the dynamic plant refuses)",
+    )
 
 
 class Cables(OmitAtDefault, StrictModel):
     """Cable and winch limits, the low-level controller's response and the cables' axial stiffness."""
 
-    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("axial_stiffness_n",)
+    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("axial_stiffness_n", "axial_damping_n_s")
 
     tension_min_n: NonNegative
     tension_max_n: Positive
@@ -143,6 +151,11 @@ class Cables(OmitAtDefault, StrictModel):
         default=None,
         description="EA (N), every cable: a cable of free length L is a one-sided spring of stiffness EA / L "
         "(the elastic plant, adapters.sim.plant / adapters.hil.plant; none: unknown, the elastic plant refuses)",
+    )
+    axial_damping_n_s: NonNegative | None = Field(
+        default=None,
+        description="axial damping (N·s), every cable: a taut cable of free length L adds c·dl/dt with c = this / L "
+        "(the dynamic plant; none: undamped cables)",
     )
 
     @model_validator(mode="after")

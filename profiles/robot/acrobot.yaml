@@ -25,7 +25,15 @@ assumptions:
     assumed 1.5 mm braided Dyneema (UHMWPE) line, about 40 GPa on its
     nominal 1.77 mm2 section (the fibre's 100 GPa less the braid's
     construction stretch): EA = 7e4 N, 0.1 mm stretch per 5 N on a 1.2 m
-    cable. Only the elastic plant uses it.
+    cable. Only the elastic and dynamic plants use it.
+  cables.axial_damping_n_s: >-
+    assumed line damping c = 5 N·s / L: a few per cent of critical damping
+    for the platform's stiff cable modes (60-140 Hz here). Only the dynamic
+    plant uses it.
+  platform.inertia_kg_m2: >-
+    assumed a uniform 0.10 x 0.10 x 0.07 m box of the platform's 1.5 kg,
+    about its centre: (b^2 + c^2) m / 12 per axis. Only the dynamic plant
+    uses it.
   cables.winch_lag_s: assumed time constant of the drives' velocity loop.
   camera.intrinsics: assumed 640x480 camera, 600 px focal length, no distortion.
   camera.hand_eye: >-
@@ -78,12 +86,14 @@ geometry:
 platform:
   mass_kg: 1.5
   center_of_mass_m: [0.0, 0.0, 0.0]
+  inertia_kg_m2: [0.0018625, 0.0018625, 0.0025]
 cables:
   tension_min_n: 0.5
   tension_max_n: 80.0
   max_speed_m_s: 0.2
   winch_lag_s: 0.05
   axial_stiffness_n: 70000.0
+  axial_damping_n_s: 5.0
 camera:
   intrinsics:
     width_px: 640
