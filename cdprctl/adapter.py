@@ -283,6 +283,8 @@ class Truth:
     #: elastic cables only (else None): their tensions (N) and free, paid-out lengths (m)
     tensions: np.ndarray | None = None
     free_lengths: np.ndarray | None = None
+    #: the dynamic plant only (else None): the platform's body twist (v, ω), both in F_p
+    twist: np.ndarray | None = None
 
 
 # ------------------------------------------------------------------ backend

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer, model_validator
 
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
@@ -64,7 +64,21 @@ class WinchStuck(BaseModel):
     start_s: NonNegative
 
 
-Fault = Annotated[TagLoss | Outlier | FrozenCamera | ReversedWinches | WinchStuck, Field(discriminator="kind")]
+class Push(BaseModel):
+    """At ``at_s`` the platform is struck: its momentum jumps by ``impulse_n_s`` (N·s, base frame, through the
+    centre of mass) and its angular momentum by ``angular_impulse_n_m_s`` (N·m·s, base frame). Only the dynamic
+    plant has momentum to change."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    kind: Literal["push"] = "push"
+    at_s: NonNegative
+    impulse_n_s: Annotated[list[Annotated[float, Field(ge=-100, le=100)]], Field(min_length=3, max_length=3)]
+    angular_impulse_n_m_s: Annotated[
+        list[Annotated[float, Field(ge=-10, le=10)]], Field(min_length=3, max_length=3)
+    ] = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+Fault = Annotated[TagLoss | Outlier | FrozenCamera | ReversedWinches | WinchStuck | Push, Field(discriminator="kind")]
 
 
 class RenderConfig(BaseModel):
@@ -159,6 +173,13 @@ class SimConfig(BaseModel):
     encoders: EncoderConfig = Field(default_factory=EncoderConfig, description="the winches' length readings")
     render: RenderConfig = Field(default_factory=RenderConfig, description="rendered-image simulation (off by default)")
     faults: list[Fault] = Field(default_factory=list, description="faults to inject, for testing the safety logic")
+
+    @model_validator(mode="after")
+    def _push_needs_momentum(self) -> SimConfig:
+        for j, fault in enumerate(self.faults):
+            if isinstance(fault, Push) and self.plant != "dynamic":
+                raise ValueError(f"faults[{j}] (push) needs plant: dynamic; the {self.plant} plant has no momentum")
+        return self
 
     @model_serializer(mode="wrap")
     def _omit_off(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:

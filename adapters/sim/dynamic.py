@@ -31,6 +31,9 @@ import numpy as np
 from cdprctl.errors import ProfileError, SafetyStop
 from cdprctl.geometry import kinematics, se3, statics
 
+from .config import Push
+from .faults import pushes
+
 if TYPE_CHECKING:
     from cdprctl.settings.profiles import RobotProfile
 
@@ -289,6 +292,7 @@ class DynamicPlatform:
         _mujoco(section)  # the extra first: its absence is the first thing to say
         self.body = BodyModel(robot, section)
         self.elastic = ElasticPlatform(robot, section)  # the start: its equilibrium
+        self.pushes = pushes(getattr(robot.adapters.get(section), "faults", None) or ())
         self.section = section
         self.rate_hz = rate_hz
         self.sim: MujocoPlatform | None = None
@@ -304,6 +308,21 @@ class DynamicPlatform:
         self.sim.mean_tensions = self.tensions.copy()
         self.twist = np.zeros(6)
 
+    def _advance(self, sim: MujocoPlatform, t0: float, start: np.ndarray, rate: np.ndarray, h: float) -> None:
+        """Advance ``h`` s from plant time ``t0``, striking the platform at each push that falls inside."""
+        t, done = t0, 0.0
+        while self.pushes and self.pushes[0].at_s < t0 + h - 1e-9:
+            push = self.pushes.pop(0)
+            before = max(0.0, push.at_s - t)
+            if before > 1e-9:
+                sim.advance(start + rate * done, rate, before)
+                t, done = t + before, done + before
+            _struck(sim, push)
+        if h - done > 1e-9:
+            sim.advance(start + rate * done, rate, h - done)
+        else:
+            sim.set_free_lengths(start + rate * h)
+
     def step(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> None:
         """Pay the cables out at ``v_mean`` for ``h`` s while MuJoCo moves the platform."""
         sim = self.sim
@@ -312,7 +331,7 @@ class DynamicPlatform:
         bTp = plant.bTp
         if self.failed is None:
             try:
-                sim.advance(start, v_mean, h)
+                self._advance(sim, plant.t, start, v_mean, h)
             except SafetyStop as exc:
                 self.failed = f"{exc} (t = {plant.t + h:.3f} s)"
                 raise SafetyStop(self.failed) from None
@@ -325,6 +344,19 @@ class DynamicPlatform:
         elif plant.history is not None:
             plant.history.record(plant.t, bTp, np.zeros(6), h)
         plant.lengths = start + v_mean * h
+
+
+def _struck(sim: MujocoPlatform, push: Push) -> None:
+    """Apply a push's impulses to the platform now (linear through the centre of mass, angular about it)."""
+    body, d = sim.body, sim.data
+    R = d.xmat[1].reshape(3, 3)
+    I_c = np.diag(body.inertia)
+    # the free joint's linear velocity is the platform origin's (world frame), its angular one body-frame
+    omega_b = np.linalg.solve(I_c, R.T.dot(np.asarray(push.angular_impulse_n_m_s)))
+    dv_com = np.asarray(push.impulse_n_s) / body.mass
+    d.qvel[:3] += dv_com - R.dot(np.cross(omega_b, body.com))
+    d.qvel[3:6] += omega_b
+    sim.mujoco.mj_forward(sim.model, d)
 
 
 def mass_matrix(mass: float, com_p: np.ndarray, inertia_com: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from cdprctl.adapter import TagMeasurement
 
-from .config import FrozenCamera, Outlier, ReversedWinches, TagLoss, WinchStuck
+from .config import FrozenCamera, Outlier, Push, ReversedWinches, TagLoss, WinchStuck
 
 EPS = 1e-9  # fault times are compared with plant times that are sums of steps
 
@@ -101,6 +101,11 @@ def reversal(specs: Iterable[object]) -> ReversedWinchesFault | None:
     """The winch reversal of a sim section's ``faults`` (from the earliest ``reversed_winches``), or None."""
     starts = [s.start_s for s in specs if isinstance(s, ReversedWinches)]
     return ReversedWinchesFault(min(starts)) if starts else None
+
+
+def pushes(specs: Iterable[object]) -> list[Push]:
+    """Every ``push`` of a section's ``faults``, earliest first."""
+    return sorted((s for s in specs if isinstance(s, Push)), key=lambda p: p.at_s)
 
 
 def stuck_cables(specs: Iterable[object]) -> list[tuple[int, float]]:

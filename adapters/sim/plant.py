@@ -223,4 +223,5 @@ class SimPlant:
             cable_lengths=self.kinematics()[1],
             tensions=None if taus is None else taus.copy(),
             free_lengths=None if taus is None else self.lengths.copy(),
+            twist=getattr(self.platform, "twist", None),
         )

@@ -31,7 +31,6 @@ if TYPE_CHECKING:
     from cdprctl.settings.profiles import RobotProfile
 
     from .dynamic import DynamicPlatform
-
     from .plant import SimPlant
 
 #: standard gravity (m/s²), as the statics solver takes it

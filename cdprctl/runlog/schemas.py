@@ -139,6 +139,7 @@ TRUTH_TENSIONS_SCHEMA: dict[str, Any] = {
         **TRUTH_SCHEMA["properties"],
         "tensions": _numbers("Cable tensions, one per cable (N)"),
         "free_lengths": _numbers("Free (paid-out, unstretched) cable lengths, one per cable (m)"),
+        "twist": _numbers("The dynamic plant: the platform's body twist (v m/s, ω rad/s), both in F_p"),
     },
     "required": [*TRUTH_SCHEMA["required"], "tensions", "free_lengths"],
 }

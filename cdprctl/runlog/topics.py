@@ -193,6 +193,7 @@ class TruthTopic(Topic):
         cable_lengths: Any,
         tensions: Any = None,
         free_lengths: Any = None,
+        twist: Any = None,
     ) -> None:
         """Log the ground truth at ``t``.
 
@@ -200,7 +201,8 @@ class TruthTopic(Topic):
         dict), logged as ``platform_pose`` (position + xyzw quaternion);
         ``camera_position_base`` has 3 entries (m), ``tag_center_px`` 2 (px),
         ``cable_lengths`` one per cable (m); an elastic plant's ``tensions``
-        (N) and ``free_lengths`` (m), one per cable, only when given.
+        (N) and ``free_lengths`` (m), one per cable, only when given; the dynamic
+        plant's ``twist`` (v, ω in F_p) only when given.
         """
         msg = {
             "t": t,
@@ -212,6 +214,8 @@ class TruthTopic(Topic):
         if tensions is not None:
             msg["tensions"] = tensions
             msg["free_lengths"] = free_lengths
+        if twist is not None:
+            msg["twist"] = twist
         self.publish(t, msg)
 
 
@@ -236,7 +240,9 @@ class WinchesTopic(Topic):
         if tensions is None:
             self.publish(t, {"t": t, "stamp": stamp, "lengths": lengths, "velocities": velocities})
         else:
-            self.publish(t, {"t": t, "stamp": stamp, "lengths": lengths, "velocities": velocities, "tensions": tensions})
+            self.publish(
+                t, {"t": t, "stamp": stamp, "lengths": lengths, "velocities": velocities, "tensions": tensions}
+            )
 
 
 class TagTopic(Topic):

@@ -298,9 +298,7 @@ def run_loop(
 def _log_winches(log: RunLog, tl: float, winches: Any, reading: WinchState | None) -> WinchState:
     """Log the period's winch reading (``/cdpr/winches``): the one the estimator took, else one taken now."""
     reading = winches.read() if reading is None else reading
-    log.winches(
-        tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities, tensions=reading.tensions
-    )
+    log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities, tensions=reading.tensions)
     return reading
 
 
@@ -329,6 +327,7 @@ def _log_truth(log: RunLog, tl: float, est_pose: dict[str, Any], truth: Any, tra
             cable_lengths=truth.cable_lengths,
             tensions=truth.tensions,
             free_lengths=truth.free_lengths,
+            twist=truth.twist,
         )
         if truth.tensions is not None and truth.free_lengths is not None:
             trace.tensions.append(truth.tensions)
