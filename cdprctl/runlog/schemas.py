@@ -16,6 +16,7 @@ __all__ = [
     "IMAGE_ANNOTATIONS_SCHEMA",
     "LOG_LEVELS",
     "LOG_SCHEMA",
+    "SCENE_UPDATE_SCHEMA",
     "TAG_SCHEMA",
     "TRUTH_SCHEMA",
     "TRUTH_TENSIONS_SCHEMA",
@@ -318,6 +319,70 @@ IMAGE_ANNOTATIONS_SCHEMA: dict[str, Any] = {
                     "font_size": {"type": "number"},
                     "text_color": _COLOR,
                     "background_color": _COLOR,
+                },
+            },
+        },
+    },
+}
+
+
+_RGBA: dict[str, Any] = {
+    "title": "foxglove.Color",
+    "type": "object",
+    "properties": {c: {"type": "number", "minimum": 0, "maximum": 1} for c in "rgba"},
+    "required": ["r", "g", "b", "a"],
+}
+
+#: JSON Schema of ``/scene`` (``foxglove.SceneUpdate``, the fields cdprctl writes: boxes and lines).
+SCENE_UPDATE_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.SceneUpdate",
+    "description": "An update to the entities displayed in a 3D scene",
+    "type": "object",
+    "properties": {
+        "deletions": {"type": "array", "items": {"type": "object"}},
+        "entities": {
+            "type": "array",
+            "items": {
+                "title": "foxglove.SceneEntity",
+                "type": "object",
+                "properties": {
+                    "timestamp": _TIME,
+                    "frame_id": {"type": "string"},
+                    "id": {"type": "string"},
+                    "lifetime": _TIME,
+                    "frame_locked": {"type": "boolean"},
+                    "metadata": {"type": "array", "items": {"type": "object"}},
+                    "arrows": {"type": "array", "items": {"type": "object"}},
+                    "cubes": {
+                        "type": "array",
+                        "items": {
+                            "title": "foxglove.CubePrimitive",
+                            "type": "object",
+                            "properties": {"pose": _POSE, "size": _VECTOR3, "color": _RGBA},
+                        },
+                    },
+                    "spheres": {"type": "array", "items": {"type": "object"}},
+                    "cylinders": {"type": "array", "items": {"type": "object"}},
+                    "lines": {
+                        "type": "array",
+                        "items": {
+                            "title": "foxglove.LinePrimitive",
+                            "type": "object",
+                            "properties": {
+                                "type": {"type": "integer", "description": "0 line strip, 1 line loop, 2 line list"},
+                                "pose": _POSE,
+                                "thickness": {"type": "number"},
+                                "scale_invariant": {"type": "boolean"},
+                                "points": {"type": "array", "items": _VECTOR3},
+                                "color": _RGBA,
+                                "colors": {"type": "array", "items": _RGBA},
+                                "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+                            },
+                        },
+                    },
+                    "triangles": {"type": "array", "items": {"type": "object"}},
+                    "texts": {"type": "array", "items": {"type": "object"}},
+                    "models": {"type": "array", "items": {"type": "object"}},
                 },
             },
         },
