@@ -67,8 +67,9 @@ def run(
     not reach the initial pose ends the command (exit 1) before the run; the
     move is not logged.
     """
-    from ..errors import InputError
+    from ..errors import InputError, ProfileError
     from ..live import check_live, serve_live
+    from ..settings.profiles import resolve_path
     from ..runner.experiment import prepare_out_dir, run_experiment
     from ..settings.config import build, load_run_config
 
@@ -107,6 +108,13 @@ def run(
             outcome = run_experiment(
                 cfg, out_dir, force=force, on_step=status, stop=stop, log_sinks=[view.sink] if view is not None else ()
             )
+    except ProfileError as exc:
+        if exc.file is not None or exc.field is None:
+            raise
+        # a backend found its robot's section wrong (the elastic plant cannot hold the platform): name the file
+        raise ProfileError(
+            exc.detail, file=config or resolve_path("robot", given["robot"] or DEFAULTS["robot"]), field=exc.field
+        ) from None
     except KeyboardInterrupt:
         if status is not None:
             status.clear()

@@ -1,0 +1,272 @@
+"""The elastic simulated plant: equilibrium at every step, tensions in the log, the tension guard, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import orjson
+import pytest
+import yaml
+from mcap.reader import make_reader
+from scipy.optimize import minimize
+
+from cdprctl.geometry import se3
+from cdprctl.runner.experiment import run_experiment
+from cdprctl.settings import config
+from cdprctl.settings.profiles import shipped_dir
+from cdprctl_adapters.sim.config import SimConfig
+from cdprctl_adapters.sim.plant import SimPlant
+from cdprctl_adapters.sim.platform_model import GRAVITY, pretension
+
+ACROBOT = yaml.safe_load((shipped_dir("robot") / "acrobot.yaml").read_text())
+
+
+def elastic_run(controller: str = "tracking", perturbation: str = "none", **sim: object) -> config.RunConfig:
+    """A paper run on the elastic plant (and ``sim`` settings)."""
+    cfg = config.build(controller=controller, perturbation=perturbation)
+    return cfg.with_adapter_settings("sim", {"plant": "elastic", **sim})
+
+
+def net_wrench(plant: SimPlant, tensions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Force and moment (about the centre of mass) on the platform, in F_b, written out cable by cable."""
+    R, t = plant.bTp[:3, :3], plant.bTp[:3, 3]
+    robot = plant.platform
+    com = R @ robot.com + t
+    force = np.array([0.0, 0.0, -robot.mass * GRAVITY])
+    moment = np.zeros(3)
+    for a, b, tau in zip(plant.cables.a, plant.cables.b, tensions, strict=True):
+        anchor = R @ b + t
+        f = tau * (a - anchor) / np.linalg.norm(a - anchor)  # a cable pulls its anchor towards its exit
+        force += f
+        moment += np.cross(anchor - com, f)
+    return force, moment
+
+
+def one_sided_tensions(plant: SimPlant) -> np.ndarray:
+    """τᵢ = EA/Lᵢ·max(0, lᵢ − Lᵢ) from the true pose and the free lengths, independently of the plant."""
+    l = np.linalg.norm(plant.cables.a - (plant.bTp[:3, :3] @ plant.cables.b.T).T - plant.bTp[:3, 3], axis=1)
+    return plant.platform.ea / plant.lengths * np.maximum(0.0, l - plant.lengths)
+
+
+@pytest.mark.filterwarnings("ignore:delta_grad == 0.0")
+def test_pretension_is_the_least_norm_feasible_distribution():
+    cfg = elastic_run()
+    plant = SimPlant(cfg, SimConfig(plant="elastic"))
+    taus = plant.platform.tensions
+    assert taus is not None and taus.min() >= cfg.robot.cables.tension_min_n - 1e-9
+    force, moment = net_wrench(plant, one_sided_tensions(plant))
+    assert np.abs(force).max() < 1e-8 * 14.7 and np.abs(moment).max() < 1e-8
+    # the same quadratic program by another method (trust-constr from the upper bound)
+    A = plant.cables.jacobian(plant.bTp)
+    gz = plant.bTp[2, :3]
+    w = plant.platform.mass * GRAVITY * np.concatenate([gz, np.cross(plant.platform.com, gz)])
+    ref = minimize(
+        lambda x: 0.5 * x @ x,
+        np.full(8, 10.0),
+        jac=lambda x: x,
+        hess=lambda x: np.eye(8),
+        method="trust-constr",
+        bounds=[(cfg.robot.cables.tension_min_n, None)] * 8,
+        constraints=[{"type": "eq", "fun": lambda x: A.T @ x + w, "jac": lambda x: A.T}],
+        options={"gtol": 1e-12, "xtol": 1e-12, "maxiter": 5000},
+    )
+    assert np.allclose(pretension(plant.cables, plant.bTp, 1.5, np.zeros(3), 0.5), ref.x, atol=1e-4)
+
+
+def test_equilibrium_is_tracked_at_every_step():
+    plant = SimPlant(elastic_run(), SimConfig(plant="elastic", lag=False))
+    rng = np.random.default_rng(3)
+    for k in range(1, 21):
+        plant.cmd = rng.normal(0.0, 0.01, 8)  # whatever the cables do: slack ones, stretched ones
+        plant.advance_to(0.05 * k)
+        taus = one_sided_tensions(plant)
+        assert np.allclose(plant.platform.tensions, taus, rtol=1e-9, atol=1e-9)
+        force, moment = net_wrench(plant, taus)
+        assert np.abs(force).max() < 1e-7 * 14.7 and np.abs(moment).max() < 1e-7
+        assert (taus > 0).sum() >= 6
+
+
+def test_stiff_cables_follow_the_kinematic_plant():
+    """Free lengths consistent with a rigid motion: as EA grows the elastic platform tends to the kinematic one."""
+
+    def plant(kind: str, ea: float) -> SimPlant:
+        cfg = elastic_run()
+        cables = cfg.robot.cables.model_copy(update={"axial_stiffness_n": ea})
+        run = cfg.model_copy(update={"robot": cfg.robot.model_copy(update={"cables": cables})})
+        return SimPlant(run, SimConfig(plant=kind, lag=False))
+
+    h = 0.002
+    twist = np.array([0.05, -0.03, 0.02, 0.1, -0.05, 0.08])  # body twist of the reference motion
+    gaps = []
+    for ea in (1e4, 1e5, 1e6):
+        kin, ela = plant("kinematic", ea), plant("elastic", ea)
+        ref = kin.bTp
+        gap = 0.0
+        for k in range(1, 151):  # 0.3 s
+            nxt = ref @ se3.exp_map(twist, h)
+            v = (kin.cables.lengths(nxt) - kin.cables.lengths(ref)) / h  # the exact length change of the step
+            kin.cmd = ela.cmd = v
+            kin.advance_to(k * h)
+            ela.advance_to(k * h)
+            ref = nxt
+            assert (ela.platform.tensions > 0).all()  # every cable taut all along
+            gap = max(gap, float(np.linalg.norm(ela.bTp[:3, 3] - kin.bTp[:3, 3])))
+        gaps.append(gap)
+    assert gaps[0] > gaps[1] > gaps[2]
+    assert gaps[2] < 2e-5 and gaps[0] > 5 * gaps[2]
+
+
+def _mcap_messages(path: Path, topic: str) -> tuple[list[dict], dict]:
+    """Messages of ``topic`` and its JSON schema, read with the mcap library's own reader."""
+    with open(path, "rb") as f:
+        out, schema = [], {}
+        for sch, _, message in make_reader(f).iter_messages(topics=[topic]):
+            schema = json.loads(sch.data)
+            out.append(orjson.loads(message.data))
+    return out, schema
+
+
+@pytest.mark.slow
+def test_tensions_are_logged_and_read_back(tmp_path):
+    outcome = run_experiment(elastic_run(), tmp_path / "run")
+    truths, truth_schema = _mcap_messages(outcome.log_path, "/sim/truth")
+    winches, winch_schema = _mcap_messages(outcome.log_path, "/cdpr/winches")
+    assert "tensions" in truth_schema["required"] and "tensions" in winch_schema["required"]
+    ea = 7e4
+    for m in truths:
+        free, geo, taus = (np.array(m[k]) for k in ("free_lengths", "cable_lengths", "tensions"))
+        assert np.allclose(taus, ea / free * np.maximum(0.0, geo - free), rtol=1e-9, atol=1e-9)
+    by_t = {m["t"]: m["tensions"] for m in truths}
+    assert all(np.allclose(m["tensions"], by_t[m["t"]]) for m in winches if m["t"] in by_t)
+    metrics = outcome.metrics
+    everything = np.array([m["tensions"] for m in truths])
+    assert metrics["tension_n"] == {"min": everything.min(), "max": everything.max()}
+    assert metrics["fewest_taut_cables"] == int((everything > 0).sum(axis=1).min()) == 6
+    assert metrics["slack_fraction"] == pytest.approx(float((everything < 0.5).any(axis=1).mean()))
+    slack = np.array([np.maximum(np.array(m["free_lengths"]) - m["cable_lengths"], 0.0) for m in truths])
+    assert metrics["most_slack_cable"]["slack_m"] == pytest.approx(slack.max())
+    assert metrics["most_slack_cable"]["cable"] == int(np.argmax(slack.max(axis=0))) + 1
+    assert outcome.metrics["status"] == "converged"
+
+
+def test_a_kinematic_run_logs_no_tensions(tmp_path):
+    cfg = config.build(controller="tracking")
+    stop = cfg.task.stop.model_copy(update={"timeout_s": 0.3})
+    cfg = cfg.model_copy(update={"task": cfg.task.model_copy(update={"stop": stop})})
+    outcome = run_experiment(cfg, tmp_path / "run")
+    truths, schema = _mcap_messages(outcome.log_path, "/sim/truth")
+    assert "tensions" not in schema["properties"] and "tensions" not in truths[0]
+    assert "tension_n" not in outcome.metrics
+    assert "axial_stiffness_n" not in (tmp_path / "run" / "config.yaml").read_text()
+
+
+def _stopped_within(outcome, periods: int) -> float:
+    """The time the true platform first lost its full constraint (fewer than six taut cables), checking that
+    the run stopped within ``periods`` control periods of it."""
+    truths, _ = _mcap_messages(outcome.log_path, "/sim/truth")
+    lost = next(m["t"] for m in truths if sum(t > 0 for t in m["tensions"]) < 6)
+    assert outcome.result.duration_s <= lost + periods * 0.05 + 1e-9
+    return lost
+
+
+@pytest.mark.slow
+def test_a_stuck_winch_ends_in_the_tension_stop(tmp_path):
+    cfg = elastic_run(faults=[{"kind": "winch_stuck", "cable": 3, "start_s": 1.0}])
+    outcome = run_experiment(cfg, tmp_path / "run")
+    reason = outcome.metrics["stop_reason"]
+    assert outcome.metrics["status"] == "aborted"
+    assert reason.startswith("safety stop: tension guard") and "5 cables taut" in reason, reason
+    assert "cable 1 (0.00 N)" in reason  # the slack cables named with their tensions
+    lost = _stopped_within(outcome, cfg.task.safety.tension_periods)
+    assert lost > 1.0
+
+
+@pytest.mark.slow
+def test_a_stuck_winch_that_keeps_six_cables_taut_stops_on_slack(tmp_path):
+    cfg = elastic_run(faults=[{"kind": "winch_stuck", "cable": 2, "start_s": 1.0}])
+    outcome = run_experiment(cfg, tmp_path / "run")
+    reason = outcome.metrics["stop_reason"]
+    assert "tension guard" in reason and "slack by more than 50 mm: cable 4" in reason, reason
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("perturbation", ["none", "V1", "V2"])
+@pytest.mark.parametrize("controller", ["classic", "tracking", "smooth"])
+def test_paper_runs_pass_the_tension_guard(tmp_path, controller, perturbation):
+    outcome = run_experiment(elastic_run(controller, perturbation), tmp_path / "run")
+    assert outcome.metrics["status"] == "converged", outcome.metrics["stop_reason"]
+    assert outcome.metrics["fewest_taut_cables"] == 6
+
+
+def test_a_failed_equilibrium_is_a_safety_stop_naming_plant_and_time(monkeypatch):
+    from cdprctl.errors import SafetyStop
+    from cdprctl.geometry import statics
+
+    plant = SimPlant(elastic_run(), SimConfig(plant="elastic"))
+
+    def fail(*args, **kwargs):
+        raise statics.EquilibriumError("the cables cannot hold the platform")
+
+    monkeypatch.setattr(statics, "solve", fail)
+    before = plant.bTp
+    with pytest.raises(SafetyStop, match=r"elastic plant at t = 0\.050 s: the cables cannot hold"):
+        plant.advance_to(0.05)
+    assert plant.bTp is before  # no jump
+    plant.advance_to(0.1)  # the stop goes on without raising again
+
+
+# ------------------------------------------------------------------ bad input
+
+
+def _robot(tmp_path: Path, change) -> Path:
+    data = yaml.safe_load((shipped_dir("robot") / "acrobot.yaml").read_text())
+    change(data)
+    path = tmp_path / "robot.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _exits_below(data: dict) -> None:
+    data["adapters"]["sim"]["plant"] = "elastic"
+    for p in data["geometry"]["exit_points_m"]:
+        p[2] = 0.0
+
+
+def _no_stiffness(data: dict) -> None:
+    data["adapters"]["sim"]["plant"] = "elastic"
+    del data["cables"]["axial_stiffness_n"]
+    del data["assumptions"]["cables.axial_stiffness_n"]
+
+
+@pytest.mark.parametrize(
+    "change, field, needle",
+    [
+        (lambda d: d["cables"].update(axial_stiffness_n=0), "cables.axial_stiffness_n", "greater than 0"),
+        (lambda d: d["cables"].update(axial_stiffness_n=-7e4), "cables.axial_stiffness_n", "greater than 0"),
+        (
+            lambda d: d["adapters"]["sim"].update(faults=[{"kind": "winch_stuck", "cable": 9, "start_s": 1}]),
+            "adapters.sim.faults[0].cable",
+            "cable 9 does not exist",
+        ),
+        (
+            lambda d: d["adapters"]["hil"].update(faults=[{"kind": "winch_stuck", "node_id": 12, "at_s": 1}]),
+            "adapters.hil",
+            "node id 12",
+        ),
+        (_no_stiffness, "cables.axial_stiffness_n", "needs the cables' axial stiffness"),
+        (_exits_below, "adapters.sim.plant", "cannot hold the platform at the initial pose"),
+    ],
+    ids=["zero_stiffness", "negative_stiffness", "stuck_cable_9", "hil_stuck_node_12", "no_stiffness", "exits_below"],
+)
+def test_bad_elastic_input_exits_2_with_one_line(cli, tmp_path, change, field, needle):
+    robot = _robot(tmp_path, change)
+    out = tmp_path / "out"
+    code, stdout, err = cli("run", "--robot", robot, "--out", out)
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    # the workspace check may warn first (a pose the cables cannot hold is outside the feasible workspace)
+    assert all(" warning: " in line for line in lines[:-1]), err
+    assert str(robot) in lines[-1] and field in lines[-1] and needle in lines[-1], lines[-1]
+    assert "Traceback" not in err and not out.exists() and stdout == ""
