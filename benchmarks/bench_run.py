@@ -13,7 +13,12 @@ Measures, on this machine, in one process:
 - side by side, as ratios: the same without per-step logging, and the MCAP
   message path with cdprctl's writer against ``mcap.writer.Writer``;
 - one default run (``cdprctl run``'s defaults: tracking, no perturbation),
-  wall time end to end.
+  wall time end to end;
+- the elastic plant beside the kinematic one (``adapters.sim.plant``): one
+  plant step alone (the platform model: ``A⁺ l̇`` against the equilibrium
+  solve, the same cable velocities), and the simulated step of the run loop
+  as above on each plant; the ratios are elastic over kinematic (the target:
+  at most 2).
 
 Every figure is the best of ``--repeat`` repetitions; the short and long
 runs of a step figure are interleaved, so a slow spell of the machine hits
@@ -89,10 +94,37 @@ def _run(cfg, out: Path) -> tuple[int, float]:
     return o.metrics["iterations"], time.perf_counter() - t0
 
 
-def sim_step_us(repeat: int, tmp: Path, logging: bool = True) -> float:
+def plant_step_us(repeat: int, plant: str) -> float:
+    """µs per plant step of the simulated robot on ``plant``, under a run's slowly varying cable velocities.
+
+    The velocities are those of a smooth motion (two cables slacken, others stretch as they go), the same
+    for both plants; each repetition starts from a fresh plant at the task's initial pose.
+    """
+    from cdprctl.settings import config
+    from cdprctl_adapters.sim.config import SimConfig
+    from cdprctl_adapters.sim.plant import SimPlant
+
+    cfg = config.build()
+    n = 400
+    dt = cfg.task.dt_s
+    rng = np.random.default_rng(0)
+    direction = rng.normal(0.0, 1.0, (2, 8))
+    commands = [0.02 * (np.cos(0.01 * k) * direction[0] + np.sin(0.01 * k) * direction[1]) for k in range(n)]
+    best = np.inf
+    for _ in range(repeat):
+        sim = SimPlant(cfg, SimConfig(plant=plant))
+        t0 = time.perf_counter()
+        for k, cmd in enumerate(commands):
+            sim.cmd = cmd
+            sim.advance_to((k + 1) * dt)
+        best = min(best, time.perf_counter() - t0)
+    return best / n * 1e6
+
+
+def sim_step_us(repeat: int, tmp: Path, logging: bool = True, plant: str = "kinematic") -> float:
     """µs per run-loop iteration on the simulated robot: a 10- against a 1000-step run.
 
-    ``logging=False`` stubs out the per-step log messages.
+    ``logging=False`` stubs out the per-step log messages; ``plant`` is the simulated robot's platform model.
     """
     from cdprctl.runlog import topics
     from cdprctl.settings import config
@@ -106,6 +138,8 @@ def sim_step_us(repeat: int, tmp: Path, logging: bool = True) -> float:
         cfgs = []
         for horizon in (0.5, 50.0):
             cfg = config.build(controller="tracking", perturbation="V2", seed=1)
+            if plant != "kinematic":
+                cfg = cfg.with_adapter_settings("sim", {"plant": plant})
             cfg.task.stop.timeout_s = horizon
             cfg.task.tracking.t_full_s = horizon
             cfgs.append(cfg)
@@ -185,6 +219,9 @@ def main() -> None:
         nolog = sim_step_us(args.repeat, tmp, logging=False)
         ours, lib = message_path_us(args.repeat)
         run_s, iters = default_run_s(args.repeat, tmp)
+        elastic = sim_step_us(args.repeat, tmp, plant="elastic")
+        plant_kin = plant_step_us(args.repeat, "kinematic")
+        plant_el = plant_step_us(args.repeat, "elastic")
     results = {
         "machine": machine(),
         "control_step_us": ctrl,
@@ -198,6 +235,11 @@ def main() -> None:
         "default_run_iterations": iters,
         "target_sim_step_us": 100.0,
         "sim_step_over_target": full / 100.0,
+        "plant_step_us_kinematic": plant_kin,
+        "plant_step_us_elastic": plant_el,
+        "plant_step_elastic_over_kinematic": plant_el / plant_kin,
+        "sim_step_us_elastic": elastic,
+        "sim_step_elastic_over_kinematic": elastic / full,
     }
     print(f"machine: {results['machine']}")
     rows = [
@@ -210,6 +252,9 @@ def main() -> None:
         ("MCAP message, cdprctl McapWriter", f"{ours:8.2f} µs"),
         ("MCAP message, mcap.writer.Writer", f"{lib:8.2f} µs   ({lib / ours:.1f} × cdprctl's)"),
         (f"default run, {iters} iterations, wall", f"{run_s * 1e3:8.1f} ms"),
+        ("plant step, kinematic (A+ l')", f"{plant_kin:8.1f} µs"),
+        ("plant step, elastic (equilibrium solve)", f"{plant_el:8.1f} µs   ({plant_el / plant_kin:.2f} × kinematic)"),
+        ("simulated step on the elastic plant", f"{elastic:8.1f} µs   ({elastic / full:.2f} × kinematic)"),
     ]
     for k, v in rows:
         print(f"  {k:44s} {v}")

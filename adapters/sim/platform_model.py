@@ -113,7 +113,7 @@ class ElasticPlatform:
         bTp = plant.bTp
         if self.failed is None:
             try:
-                eq = statics.solve(plant.cables, lengths, self.ea, self.mass, self.com, bTp)
+                eq = statics.solve(plant.cables, lengths, self.ea, self.mass, self.com, self._guess(plant, v_mean, h))
             except statics.EquilibriumError as exc:
                 self.failed = f"elastic plant at t = {plant.t + h:.3f} s: {exc}"
                 raise SafetyStop(self.failed) from None
@@ -124,6 +124,28 @@ class ElasticPlatform:
         elif plant.history is not None:
             plant.history.record(plant.t, bTp, np.zeros(6), h)
         plant.lengths = lengths
+
+
+    def _guess(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> np.ndarray:
+        """Where the solve starts: the last pose moved so that the taut cables keep their stretch.
+
+        That is the least-squares twist of the taut cables' velocities (``A_t⁺ l̇_t``, eq. 16 on the
+        taut rows): their tensions change only through the geometry, so Newton starts next to the
+        equilibrium instead of a stretch ``l̇·h`` (60 N for 1 mm on ACROBOT) away from it. With fewer
+        than six taut cables the twist is not determined: the last pose.
+        """
+        taus = self.tensions
+        if taus is None:
+            return plant.bTp
+        taut = taus > 0.0
+        if int(taut.sum()) < 6:
+            return plant.bTp
+        A = plant.kinematics()[0]
+        try:
+            twist = kinematics.platform_twist(A[taut], v_mean[taut])
+        except np.linalg.LinAlgError:
+            return plant.bTp
+        return plant.bTp.dot(se3.exp_map(twist, h))
 
 
 def pretension(
