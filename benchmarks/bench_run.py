@@ -95,21 +95,24 @@ def _run(cfg, out: Path) -> tuple[int, float]:
 
 
 def plant_step_us(repeat: int, plant: str) -> float:
-    """µs per plant step of the simulated robot on ``plant``, under a run's slowly varying cable velocities.
+    """µs per plant step of the simulated robot on ``plant`` (one step per control period).
 
-    The velocities are those of a smooth motion (two cables slacken, others stretch as they go), the same
-    for both plants; each repetition starts from a fresh plant at the task's initial pose.
+    The cable velocities are the length changes of a rigid motion of the true platform (a constant body
+    twist, 2 cm/s and 3°/s), the same for both plants; each repetition starts from a fresh plant at the
+    task's initial pose.
     """
+    from cdprctl.geometry import se3
     from cdprctl.settings import config
     from cdprctl_adapters.sim.config import SimConfig
     from cdprctl_adapters.sim.plant import SimPlant
 
     cfg = config.build()
-    n = 400
+    n = 100
     dt = cfg.task.dt_s
-    rng = np.random.default_rng(0)
-    direction = rng.normal(0.0, 1.0, (2, 8))
-    commands = [0.02 * (np.cos(0.01 * k) * direction[0] + np.sin(0.01 * k) * direction[1]) for k in range(n)]
+    twist = np.array([0.012, -0.012, -0.01, 0.03, -0.02, 0.03])
+    ref = SimPlant(cfg, SimConfig())
+    poses = [ref.bTp.dot(se3.exp_map(twist, k * dt)) for k in range(n + 1)]
+    commands = [(ref.cables.lengths(b) - ref.cables.lengths(a)) / dt for a, b in zip(poses, poses[1:])]
     best = np.inf
     for _ in range(repeat):
         sim = SimPlant(cfg, SimConfig(plant=plant))

@@ -46,8 +46,8 @@ def net_wrench(plant: SimPlant, tensions: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def one_sided_tensions(plant: SimPlant) -> np.ndarray:
     """τᵢ = EA/Lᵢ·max(0, lᵢ − Lᵢ) from the true pose and the free lengths, independently of the plant."""
-    l = np.linalg.norm(plant.cables.a - (plant.bTp[:3, :3] @ plant.cables.b.T).T - plant.bTp[:3, 3], axis=1)
-    return plant.platform.ea / plant.lengths * np.maximum(0.0, l - plant.lengths)
+    geometric = np.linalg.norm(plant.cables.a - (plant.bTp[:3, :3] @ plant.cables.b.T).T - plant.bTp[:3, 3], axis=1)
+    return plant.platform.ea / plant.lengths * np.maximum(0.0, geometric - plant.lengths)
 
 
 @pytest.mark.filterwarnings("ignore:delta_grad == 0.0")

@@ -125,7 +125,6 @@ class ElasticPlatform:
             plant.history.record(plant.t, bTp, np.zeros(6), h)
         plant.lengths = lengths
 
-
     def _guess(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> np.ndarray:
         """Where the solve starts: the last pose moved so that the taut cables keep their stretch.
 

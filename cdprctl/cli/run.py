@@ -69,9 +69,9 @@ def run(
     """
     from ..errors import InputError, ProfileError
     from ..live import check_live, serve_live
-    from ..settings.profiles import resolve_path
     from ..runner.experiment import prepare_out_dir, run_experiment
     from ..settings.config import build, load_run_config
+    from ..settings.profiles import resolve_path
 
     given: dict[str, Any] = {
         "robot": robot,

@@ -236,7 +236,9 @@ class WinchesTopic(Topic):
         if tensions is None:
             self.publish(t, {"t": t, "stamp": stamp, "lengths": lengths, "velocities": velocities})
         else:
-            self.publish(t, {"t": t, "stamp": stamp, "lengths": lengths, "velocities": velocities, "tensions": tensions})
+            self.publish(
+                t, {"t": t, "stamp": stamp, "lengths": lengths, "velocities": velocities, "tensions": tensions}
+            )
 
 
 class TagTopic(Topic):

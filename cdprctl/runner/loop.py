@@ -298,9 +298,7 @@ def run_loop(
 def _log_winches(log: RunLog, tl: float, winches: Any, reading: WinchState | None) -> WinchState:
     """Log the period's winch reading (``/cdpr/winches``): the one the estimator took, else one taken now."""
     reading = winches.read() if reading is None else reading
-    log.winches(
-        tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities, tensions=reading.tensions
-    )
+    log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities, tensions=reading.tensions)
     return reading
 
 

@@ -211,8 +211,12 @@ class TensionGuard:
         self._persist(
             "slack",
             bool(long.any()),
-            lambda: f"slack by more than {self.max_slack * 1000:g} mm: "
-            + ", ".join(f"cable {i + 1} {self.slack_m[i] * 1000:.1f} mm ({taus[i]:.2f} N)" for i in np.flatnonzero(long)),
+            lambda: (
+                f"slack by more than {self.max_slack * 1000:g} mm: "
+                + ", ".join(
+                    f"cable {i + 1} {self.slack_m[i] * 1000:.1f} mm ({taus[i]:.2f} N)" for i in np.flatnonzero(long)
+                )
+            ),
             t,
         )
 
