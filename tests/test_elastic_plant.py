@@ -133,7 +133,7 @@ def test_tensions_are_logged_and_read_back(tmp_path):
     outcome = run_experiment(elastic_run(), tmp_path / "run")
     truths, truth_schema = _mcap_messages(outcome.log_path, "/sim/truth")
     winches, winch_schema = _mcap_messages(outcome.log_path, "/cdpr/winches")
-    assert "tensions" in truth_schema["required"] and "tensions" in winch_schema["required"]
+    assert "tensions" in truth_schema["required"] and "tensions" in winch_schema["properties"]
     ea = 7e4
     for m in truths:
         free, geo, taus = (np.array(m[k]) for k in ("free_lengths", "cable_lengths", "tensions"))

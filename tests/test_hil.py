@@ -119,7 +119,9 @@ def assert_safe_stop_within_one_period(msgs, t_fault: float):
 @pytest.fixture(scope="module")
 def sim_and_hil(tmp_path_factory):
     root = tmp_path_factory.mktemp("hil")
-    sim = experiment.run_experiment(config.build(adapter="sim"), root / "sim")
+    # the simulated robot on hil's default plant, the elastic one: the same robot without the CAN path
+    sim_cfg = config.build(adapter="sim").with_adapter_settings("sim", {"plant": "elastic"})
+    sim = experiment.run_experiment(sim_cfg, root / "sim")
     hil = experiment.run_experiment(config.build(adapter="hil"), root / "hil")
     return sim, hil
 
@@ -623,7 +625,7 @@ def test_hw_check_reports_every_drive_and_moves_nothing(cli):
     from cdprctl_adapters.sim.backend import SimPlant
     from cdprctl_adapters.sim.config import SimConfig
 
-    lengths = SimPlant(cfg, SimConfig()).lengths
+    lengths = SimPlant(cfg, SimConfig(plant="elastic")).lengths  # hil's plant: the drives count paid-out cable
     np.testing.assert_allclose([r["length_m"] for r in reports], lengths, atol=1e-5)
 
 

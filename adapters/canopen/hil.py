@@ -274,5 +274,11 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     if state_file is not None:  # after the winches' stop, before the drives go away
         hooks.insert(0, lambda: save_state(state_file, plant))
     return Backend(
-        name="hil", winches=winches, camera=camera, clock=clock, truth=plant.truth, tensions=False, close_hooks=hooks
+        name="hil",
+        winches=winches,
+        camera=camera,
+        clock=clock,
+        truth=plant.truth,
+        tensions=plant.elastic,
+        close_hooks=hooks,
     )

@@ -166,14 +166,13 @@ WINCHES_SCHEMA: dict[str, Any] = {
     "required": ["t", "stamp", "lengths", "velocities"],
 }
 
-#: ``/cdpr/winches`` of winches that report tensions.
+#: ``/cdpr/winches`` of a run that knows tensions: the winches' own, in the readings where they report them.
 WINCHES_TENSIONS_SCHEMA: dict[str, Any] = {
     **WINCHES_SCHEMA,
     "properties": {
         **WINCHES_SCHEMA["properties"],
-        "tensions": _numbers("Cable tensions the winches report, one per cable (N)"),
+        "tensions": _numbers("Cable tensions the winches report, one per cable (N); absent: unknown"),
     },
-    "required": [*WINCHES_SCHEMA["required"], "tensions"],
 }
 
 #: JSON Schema of ``/camera/tag`` (``cdprctl.TagMeasurement``).
