@@ -270,3 +270,47 @@ def test_bad_elastic_input_exits_2_with_one_line(cli, tmp_path, change, field, n
     assert all(" warning: " in line for line in lines[:-1]), err
     assert str(robot) in lines[-1] and field in lines[-1] and needle in lines[-1], lines[-1]
     assert "Traceback" not in err and not out.exists() and stdout == ""
+
+
+# ------------------------------------------------------------ hil: tensions through the drives (0x6077)
+
+
+def _hil(**changes: object) -> config.RunConfig:
+    return config.build(adapter="hil").with_adapter_settings("hil", changes)
+
+
+@pytest.mark.slow
+def test_hil_tensions_from_torque_actual_value_match_the_plant(tmp_path):
+    outcome = run_experiment(_hil(), tmp_path / "run")
+    assert outcome.metrics["status"] == "converged"
+    truths, _ = _mcap_messages(outcome.log_path, "/sim/truth")
+    winches, _ = _mcap_messages(outcome.log_path, "/cdpr/winches")
+    truth_at = {round(m["t"], 6): np.array(m["tensions"]) for m in truths}
+    compared = 0
+    for m in winches:
+        true = truth_at[round(m["stamp"], 6)]  # the TPDO's sample: the plant's state at its SYNC
+        read = np.array(m["tensions"])
+        taut = true >= 1.0
+        assert np.all(np.abs(read[taut] - true[taut]) <= 0.01 * true[taut]), (m["t"], read, true)
+        assert np.all(np.abs(read[~taut] - true[~taut]) <= 0.01)  # 0.01 N: one per mille of the rated torque
+        compared += 1
+    assert compared == len(winches) > 150
+
+
+@pytest.mark.slow
+def test_hil_drives_without_torque_in_a_pdo_report_tensions_as_unknown(tmp_path):
+    fixed = [{"kind": "fixed_mapping", "node_id": 3}, {"kind": "no_torque", "node_id": 5}]
+    outcome = run_experiment(_hil(faults=fixed), tmp_path / "run")
+    assert outcome.metrics["status"] == "converged"
+    winches, _ = _mcap_messages(outcome.log_path, "/cdpr/winches")
+    assert not any("tensions" in m for m in winches)
+
+
+@pytest.mark.slow
+def test_hil_stuck_winch_ends_in_the_tension_stop(tmp_path):
+    cfg = _hil(faults=[{"kind": "winch_stuck", "node_id": 3, "at_s": 1.0}])
+    outcome = run_experiment(cfg, tmp_path / "run")
+    reason = outcome.metrics["stop_reason"]
+    assert outcome.metrics["status"] == "aborted" and "tension guard" in reason and "5 cables taut" in reason, reason
+    # the guard reads the drives' tensions: one period later than the plant (a TPDO answers the SYNC before)
+    _stopped_within(outcome, cfg.task.safety.tension_periods + 1)

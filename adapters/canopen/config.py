@@ -60,6 +60,19 @@ class DriveConfig(BaseModel):
         description="quick stop deceleration 0x6085 as cable m/s² (written in the drive's velocity "
         "unit per second, counts/s² by default)",
     )
+    rated_torque_nm: PositiveFloat | None = Field(
+        default=None,
+        description="the motor's rated torque (N·m), the unit of its torque actual value 0x6077 (per mille); "
+        "none: read from 0x6076 (mN·m). A drive with 0x6077 reports the cable's tension "
+        "(tension = torque · gear_ratio / drum_radius_m); without it the tension is unknown",
+    )
+
+    @model_serializer(mode="wrap")
+    def _omit_unset(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+        data = handler(self)
+        if data.get("rated_torque_nm", 0) is None:  # added later: a config that does not set it stays the same
+            del data["rated_torque_nm"]
+        return data
 
     @property
     def m_per_count(self) -> float:
@@ -67,6 +80,14 @@ class DriveConfig(BaseModel):
         import math
 
         return 2.0 * math.pi * self.drum_radius_m / (self.gear_ratio * self.counts_per_rev)
+
+    def tension_n(self, torque_nm: float) -> float:
+        """The cable tension (N) the motor holds with ``torque_nm`` (in the direction of positive counts).
+
+        The cable pulls its drum the way that pays it out, ``direction`` in counts; the motor holds it
+        with the opposite torque, ``−direction · τ · r / gear`` (friction and inertia left out).
+        """
+        return -self.direction * torque_nm * self.gear_ratio / self.drum_radius_m
 
     def motor_rpm(self, cable_speed_m_s: float) -> float:
         """Motor speed (rpm) at a cable speed: ``v / (2π r) · gear_ratio · 60``."""
@@ -225,6 +246,7 @@ class FaultSpec(BaseModel):
         "fixed_mapping",
         "velocity_unit",
         "winch_stuck",
+        "no_torque",
     ]
     node_id: NodeId | None = Field(default=None, description="the drive (bus_error, rx_error: none)")
     at_s: float = Field(

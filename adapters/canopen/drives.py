@@ -100,6 +100,12 @@ class DriveLink:
         #: csv), one attribute so that another thread reads the pair whole
         self.position_sample: tuple[float, int] | None = None
         self.velocity: int | None = None
+        #: cable tension (N) per unit of torque actual value 0x6077, None: the drive reports no torque
+        self.tension_per_unit: float | None = None
+        #: whether TPDO2 carries 0x6077 (else it is read by SDO, never in the loop's steady state)
+        self.torque_in_pdo = False
+        #: the last torque actual value 0x6077 from TPDO2 (per mille of the rated torque)
+        self.torque: int | None = None
         self.hb_time: float | None = None
         self.nmt_state: int | None = None
         self.emcy: list[EmcyError] = []

@@ -52,6 +52,7 @@ EMCY_HEARTBEAT = 0x8130  # CiA 301: life guard / heartbeat error
 EMCY_PROTOCOL = 0x8200
 _ABORT_VALUE_RANGE = 0x06090030
 _ABORT_PDO_LENGTH = 0x06040042
+_ABORT_NOT_MAPPABLE = 0x06040041  # CiA 301: object cannot be mapped to the PDO
 _ABORT_READ_ONLY = 0x06010002
 #: States in which the motor produces no torque.
 _NO_TORQUE = (
@@ -89,8 +90,12 @@ class EmulatedDrive(canopen.LocalNode):
         position_counts: float = 0.0,
         counts_per_rev: int = 4096,
         si_unit_velocity: int | None = None,
+        rated_torque_mnm: int | None = None,
     ):
-        super().__init__(node_id, od.drive_od(node_id, si_unit_velocity))
+        super().__init__(node_id, od.drive_od(node_id, si_unit_velocity, rated_torque_mnm))
+        self.rated_torque_mnm = rated_torque_mnm
+        #: the motor's torque (N·m, positive in the direction of positive counts), set by what it drives
+        self.torque_nm = 0.0
         self.counts_per_rev = counts_per_rev  # the drive knows its encoder: rpm <-> counts/s
         self.lock = threading.RLock()
         self.tau = tau_s
@@ -160,6 +165,8 @@ class EmulatedDrive(canopen.LocalNode):
                 return int(round(self.velocity / self.velocity_unit_counts()))
             if index == 0x603F:
                 return self.error_code
+            if index == 0x6077 and self.rated_torque_mnm:  # per mille of the rated torque, INTEGER16
+                return max(-32768, min(32767, int(round(1e6 * self.torque_nm / self.rated_torque_mnm))))
             if index == 0x1001:
                 return self.error_register
             if index in (0x1800, 0x1801) and subindex == 1:  # (``od`` is the entry here, not the module)
@@ -211,6 +218,13 @@ class EmulatedDrive(canopen.LocalNode):
             and not struct.unpack_from("<I", data)[0] & _COB_ID_NO_RTR
         ):
             raise SdoAbortedError(_ABORT_VALUE_RANGE)  # this drive allows no RTR: bit 30 must be written as 1
+        if index == pdo.mapping and subindex >= 1:
+            entry = struct.unpack_from("<I", data)[0]
+            if entry:
+                try:
+                    self._find_object(entry >> 16, (entry >> 8) & 0xFF)
+                except SdoAbortedError:
+                    raise SdoAbortedError(_ABORT_NOT_MAPPABLE) from None
         if index == pdo.mapping and subindex == 0:
             count = data[0]
             bits = sum(self._stored(pdo.mapping, i) & 0xFF for i in range(1, count + 1))

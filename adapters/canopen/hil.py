@@ -52,6 +52,9 @@ from .winches import CanopenWinches, check_cable_count, quiet_stop
 QUICK_STOP_TAU_S = 0.02
 #: Longest wait for the virtual bus to deliver every frame (s); beyond it the run stops.
 SETTLE_TIMEOUT_S = 1.0
+#: Rated torque 0x6076 of the emulated drives (mN·m): one per mille of it, 0x6077's unit, is 0.01 N of
+#: cable tension through ACROBOT's 20 mm drum and 10:1 gear (and 32767 ‰ is 327 N)
+EMULATED_RATED_TORQUE_MNM = 20
 
 
 class HilPlant(SimPlant):
@@ -75,6 +78,20 @@ class HilPlant(SimPlant):
         """Use these drives (cable order; None for an absent drive, which then stays still)."""
         self.drives = drives
         self._scale = np.array([d.direction * d.m_per_count for _, d in drives])
+        self._hold_tensions()
+
+    def _step(self, h: float) -> None:
+        """A plant step, then the drives' torques for the new tensions."""
+        super()._step(h)
+        self._hold_tensions()
+
+    def _hold_tensions(self) -> None:
+        """Each drive's motor torque: what holds its cable's tension (elastic plant; friction left out)."""
+        taus = self.platform.tensions
+        if taus is not None:
+            for (drive, d), tau in zip(self.drives, taus.tolist(), strict=True):
+                if drive is not None:
+                    drive.torque_nm = -d.direction * tau * d.drum_radius_m / d.gear_ratio
 
     def _cable_velocities(self, h: float) -> tuple[np.ndarray, np.ndarray]:
         """The drives' mean and end velocities over the next ``h`` s (m/s), after firing the faults now due."""
@@ -234,6 +251,7 @@ def create(run: Any, cfg: HilConfig) -> Backend:
             position_counts=counts,
             counts_per_rev=d.counts_per_rev,
             si_unit_velocity=None if unit is None else unit.si_unit,
+            rated_torque_mnm=None if ("no_torque", d.node_id) in faults else EMULATED_RATED_TORQUE_MNM,
         )
         drive.quick_stop_tau = QUICK_STOP_TAU_S
         drive.refuse_enable = ("refuse_enable", d.node_id) in faults

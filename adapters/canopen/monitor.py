@@ -167,7 +167,9 @@ class DriveMonitor:
                     self.faulted.append(link)  # the loop thread reads its error code 0x603F
 
     def _on_tpdo2(self, link: DriveLink, data: bytearray) -> None:
-        if len(data) >= od.TPDO2_STRUCT.size:
+        if link.torque_in_pdo and len(data) >= od.TPDO2_TORQUE_STRUCT.size:
+            link.velocity, link.torque = od.TPDO2_TORQUE_STRUCT.unpack_from(data)
+        elif len(data) >= od.TPDO2_STRUCT.size:
             (link.velocity,) = od.TPDO2_STRUCT.unpack_from(data)
 
     # ------------------------------------------------------- the loop's side

@@ -38,6 +38,8 @@ VELOCITY_ACTUAL = 0x606C
 MAX_MOTOR_SPEED = 0x6080
 QUICK_STOP_DECEL = 0x6085
 SI_UNIT_VELOCITY = 0x60A9
+RATED_TORQUE = 0x6076  # UNSIGNED32, mN·m (CiA 402)
+TORQUE_ACTUAL = 0x6077  # INTEGER16, per mille of the rated torque (CiA 402)
 INTERPOLATION_PERIOD = 0x60C2
 TARGET_VELOCITY = 0x60FF
 SUPPORTED_MODES = 0x6502
@@ -63,6 +65,8 @@ FORMATS: dict[tuple[int, int], str] = {
     (QUICK_STOP_OPTION, 0): "<h",
     (QUICK_STOP_DECEL, 0): "<I",
     (SI_UNIT_VELOCITY, 0): "<I",
+    (RATED_TORQUE, 0): "<I",
+    (TORQUE_ACTUAL, 0): "<h",
     (INTERPOLATION_PERIOD, 1): "<B",
     (INTERPOLATION_PERIOD, 2): "<b",
 }
@@ -73,6 +77,7 @@ MAP_TARGET_VELOCITY = TARGET_VELOCITY << 16 | 32
 MAP_STATUSWORD = STATUSWORD << 16 | 16
 MAP_POSITION = POSITION_ACTUAL << 16 | 32
 MAP_VELOCITY = VELOCITY_ACTUAL << 16 | 32
+MAP_TORQUE = TORQUE_ACTUAL << 16 | 16
 
 #: RPDO1: controlword + target velocity; TPDO1: statusword + position; TPDO2: velocity.
 RPDO1_ENTRIES = (MAP_CONTROLWORD, MAP_TARGET_VELOCITY)
@@ -81,6 +86,9 @@ TPDO2_ENTRIES = (MAP_VELOCITY,)
 RPDO1_STRUCT = struct.Struct("<Hi")
 TPDO1_STRUCT = struct.Struct("<Hi")
 TPDO2_STRUCT = struct.Struct("<i")
+#: TPDO2 of a drive that reports its torque: velocity actual + torque actual value.
+TPDO2_TORQUE_ENTRIES = (MAP_VELOCITY, MAP_TORQUE)
+TPDO2_TORQUE_STRUCT = struct.Struct("<ih")
 
 COB_ID_INVALID = 0x8000_0000
 #: COB-ID bit 30: 1 = no RTR allowed on this PDO. Many drives set it on their TPDOs whatever is written.
@@ -142,10 +150,14 @@ def _mapping(name: str, index: int, entries: tuple[int, ...]) -> ODRecord:
     return rec
 
 
-def drive_od(node_id: int, si_unit_velocity: int | None = None) -> ObjectDictionary:
+def drive_od(
+    node_id: int, si_unit_velocity: int | None = None, rated_torque_mnm: int | None = None
+) -> ObjectDictionary:
     """A fresh object dictionary of a CiA 402 velocity drive with node id ``node_id``.
 
     ``si_unit_velocity``: the drive has 0x60A9 with this value (by default it has no such object).
+    ``rated_torque_mnm``: the drive reports its torque, torque actual value 0x6077 in per mille of
+    rated torque 0x6076 (mN·m), which holds this value (by default it has neither).
     """
     od = ObjectDictionary()
     od.node_id = node_id
@@ -182,5 +194,8 @@ def drive_od(node_id: int, si_unit_velocity: int | None = None) -> ObjectDiction
     od.add_object(ip)
     if si_unit_velocity is not None:
         od.add_object(_var("SI unit velocity", SI_UNIT_VELOCITY, 0, dt.UNSIGNED32, "rw", si_unit_velocity))
+    if rated_torque_mnm is not None:
+        od.add_object(_var("Motor rated torque", RATED_TORQUE, 0, dt.UNSIGNED32, "ro", rated_torque_mnm))
+        od.add_object(_var("Torque actual value", TORQUE_ACTUAL, 0, dt.INTEGER16, "ro", 0))
     od.add_object(_var("Supported drive modes", SUPPORTED_MODES, 0, dt.UNSIGNED32, "ro", (1 << 2) | (1 << 8)))
     return od

@@ -266,17 +266,24 @@ class CanopenWinches(Winches):
         unit = link.read_optional(od.SI_UNIT_VELOCITY)
         if unit is not None:
             link.velocity_scale = velocity_scale(unit, link.cfg.counts_per_rev, link.name)
+        tpdo2 = self._torque_entries(link)
         sync_type = 1 if self.csv else 255
         event_ms = 0 if self.csv else max(1, round(self.dt * 1000))
         # TPDO COB-IDs with bit 30 set (no RTR): drives that allow no RTR refuse them without it
         pdos = (
             (od.RPDO1_COMM, od.RPDO1_MAP, od.rpdo1_cob(nid), od.RPDO1_ENTRIES, False, "RPDO1"),
             (od.TPDO1_COMM, od.TPDO1_MAP, od.COB_ID_NO_RTR | od.tpdo1_cob(nid), od.TPDO1_ENTRIES, True, "TPDO1"),
-            (od.TPDO2_COMM, od.TPDO2_MAP, od.COB_ID_NO_RTR | od.tpdo2_cob(nid), od.TPDO2_ENTRIES, True, "TPDO2"),
+            (od.TPDO2_COMM, od.TPDO2_MAP, od.COB_ID_NO_RTR | od.tpdo2_cob(nid), tpdo2, True, "TPDO2"),
         )
         for comm, mapping, cob, entries, is_tpdo, name in pdos:
             # bit 30 of an RPDO's COB-ID is the drive's to set: its read-back is ignored
             link.write_raw(comm, 1, od.COB_ID_INVALID | cob, 4, ignore=od.COB_ID_NO_RTR)  # disable (CiA 301)
+            if entries is od.TPDO2_TORQUE_ENTRIES:
+                try:
+                    self._map(link, mapping, entries, name)
+                    link.torque_in_pdo = True
+                except AdapterError:  # a fixed mapping, or 0x6077 not mappable: by SDO outside the loop
+                    entries = od.TPDO2_ENTRIES
             self._map(link, mapping, entries, name)
             link.write_raw(comm, 2, sync_type, 1)
             if is_tpdo:
@@ -303,6 +310,22 @@ class CanopenWinches(Winches):
             link.write(od.INTERPOLATION_PERIOD, 1, value)
             link.write(od.COMM_CYCLE_PERIOD, 0, round(self.dt * 1e6))
         link.write(od.TARGET_VELOCITY, 0, 0)
+
+    @staticmethod
+    def _torque_entries(link: DriveLink) -> tuple[int, ...]:
+        """TPDO2's entries for this drive: with torque actual value 0x6077 when the drive has it and its unit
+        is known (``rated_torque_nm``, else rated torque 0x6076), the tension it converts to set on ``link``."""
+        link.torque_in_pdo, link.tension_per_unit = False, None
+        if link.read_optional(od.TORQUE_ACTUAL) is None:
+            return od.TPDO2_ENTRIES
+        rated = link.cfg.rated_torque_nm
+        if rated is None:
+            mnm = link.read_optional(od.RATED_TORQUE)
+            if not mnm:
+                return od.TPDO2_ENTRIES
+            rated = mnm / 1000.0
+        link.tension_per_unit = link.cfg.tension_n(rated / 1000.0)  # one per mille of the rated torque
+        return od.TPDO2_TORQUE_ENTRIES
 
     @staticmethod
     def _map(link: DriveLink, mapping: int, entries: tuple[int, ...], name: str) -> None:
@@ -471,6 +494,7 @@ class CanopenWinches(Winches):
         now = self.clock.now()
         stamp = now
         lengths, velocities = np.empty(self.n_cables), np.empty(self.n_cables)
+        tensions: np.ndarray | None = np.empty(self.n_cables)
         for i, link in enumerate(self.links):
             sample = link.position_sample
             if running and sample is not None:
@@ -480,7 +504,23 @@ class CanopenWinches(Winches):
                 pos = link.read(od.POSITION_ACTUAL)
             vel = link.velocity if running and link.velocity is not None else link.read(od.VELOCITY_ACTUAL)
             lengths[i], velocities[i] = link.length(pos), link.speed(vel) + 0.0
-        return WinchState(stamp, lengths, velocities)
+            if tensions is not None:
+                torque = self._torque(link, running)
+                if torque is None or link.tension_per_unit is None:
+                    tensions = None  # unknown for one cable: unknown
+                else:
+                    tensions[i] = torque * link.tension_per_unit + 0.0
+        return WinchState(stamp, lengths, velocities, tensions)
+
+    @staticmethod
+    def _torque(link: DriveLink, running: bool) -> int | None:
+        """The drive's torque actual value 0x6077: from TPDO2 while running, by SDO otherwise; None: unknown
+        (no 0x6077, or not in a TPDO while running: no SDO in the loop's steady state)."""
+        if link.tension_per_unit is None:
+            return None
+        if running:
+            return link.torque if link.torque_in_pdo else None
+        return link.read(od.TORQUE_ACTUAL)
 
     def check(self) -> list[DriveReport]:
         """Each drive's state, encoder length and errors, read by SDO; moves nothing."""
