@@ -149,6 +149,14 @@ def test_tensions_are_logged_and_read_back(tmp_path):
     assert metrics["most_slack_cable"]["slack_m"] == pytest.approx(slack.max())
     assert metrics["most_slack_cable"]["cable"] == int(np.argmax(slack.max(axis=0))) + 1
     assert outcome.metrics["status"] == "converged"
+    # and the report shows them
+    from cdprctl.report import write_report
+
+    text = write_report(outcome.out_dir).report_path.read_text()
+    worst = metrics["most_slack_cable"]
+    assert "| tension (N) | slack fraction | fewest taut | most slack |" in text
+    assert f"| {everything.min():.2f}–{everything.max():.2f} | {metrics['slack_fraction']:.3f} | 6 |" in text
+    assert f"cable {worst['cable']}: {worst['slack_m'] * 1000:.2f} mm" in text
 
 
 def test_a_kinematic_run_logs_no_tensions(tmp_path):
