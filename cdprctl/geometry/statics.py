@@ -125,12 +125,21 @@ def solve(
 ) -> Equilibrium:
     """The static equilibrium nearest ``bTp0`` (a warm start), by a damped Newton method on SE(3).
 
-    Each iteration re-evaluates which cables are taut, steps by ``ξ = −H⁻¹∇U`` (body exp
-    coordinates; ``H`` regularised Levenberg–Marquardt style where it is not positive definite, as
-    with fewer than six taut cables away from the hanging pose), limited to 0.1 m / 0.5 rad, and
-    backtracks until ``U`` decreases. With no cable taut the platform drops straight down to where the
-    first cable takes its weight. Converged when the relative wrench residual (module docstring) is
-    at most ``tol``.
+    Each iteration re-evaluates which cables are taut and steps by ``ξ = −H⁻¹∇U`` (body exp
+    coordinates) on the local model in which every cable is a one-sided spring along its linearised
+    length, its taut set iterated to consistency (so a step that slackens or tightens cables lands
+    near the true minimum). Where ``H`` is not positive definite (fewer than six taut cables away
+    from the hanging pose) the step is saddle-free Newton (``|H|``: eigenvalues by their absolute
+    values), continued while the energy falls. Steps are limited to 0.1 m / 0.5 rad and backtracked
+    until ``U`` decreases. With no cable taut the platform drops straight down to where the first
+    cable takes its weight.
+
+    Converged when the relative wrench residual (module docstring) is at most ``tol``, or, for cables
+    so stiff that ``tol`` is below the rounding of the tensions, at most ``ε·Σ k_i l_i / (m g)`` (the
+    residual that one ulp of every length gives; 1e-11 for ACROBOT at EA = 1e5 N).
+
+    From the last equilibrium ``T_k`` of a smooth motion, the start ``T_k·(T_{k−1}⁻¹·T_k)`` (the last
+    step repeated) typically needs 1–2 iterations where ``T_k`` itself needs 3–4.
 
     Raises :class:`EquilibriumError` (one-line reason) when not converged in ``max_iter`` steps or
     when the pose moves more than ``max_travel`` m from ``bTp0`` (the cables cannot hold it there).
@@ -142,68 +151,128 @@ def solve(
 class _State:
     """Everything at one pose: lengths, Jacobian, tensions, energy, gradient."""
 
-    __slots__ = ("model", "bTp", "A", "lengths", "stretch", "taut", "tensions", "energy", "gradient", "up")
+    __slots__ = ("model", "bTp", "A", "lengths", "excess", "stretch", "tensions", "energy", "gradient", "up")
 
     def __init__(self, model: _Model, bTp: np.ndarray):
         self.model = model
         self.bTp = bTp
         A, lengths = model.cables.jacobian_and_lengths(bTp)
         self.A, self.lengths = A, lengths
-        stretch = lengths - model.L
-        taut = stretch > 0.0
-        stretch[~taut] = 0.0
-        self.stretch, self.taut = stretch, taut
-        t = model.k * stretch
-        self.tensions = t
-        up = bTp[2, :3]  # pRb e_z: the base's z axis in the platform frame
-        self.up = up
-        c = model.com
-        self.energy = 0.5 * float(t.dot(stretch)) + model.weight * (float(up.dot(c)) + float(bTp[2, 3]))
-        g = A.T.dot(t)
-        g[:3] += model.weight * up
-        g[3:] += model.weight * np.cross(c, up)
-        self.gradient = g
+        self.excess = excess = lengths - model.L  # < 0: slack by that much
+        self.stretch = stretch = np.maximum(excess, 0.0)
+        self.tensions = t = model.k * stretch
+        self.up = up = bTp[2, :3]  # pRb e_z: the base's z axis in the platform frame (third row of bTp)
+        self.energy = 0.5 * float(t.dot(stretch)) + float(model.gravity_energy.dot(bTp[2]))
+        self.gradient = A.T.dot(t) + model.gravity_gradient.dot(up)
+
+    @property
+    def taut(self) -> np.ndarray:
+        """Which cables carry tension."""
+        return self.stretch > 0.0
 
     def residual(self) -> float:
         """The relative net wrench (module docstring)."""
         g = self.gradient
-        f = float(g[:3].dot(g[:3]))
-        n = float(g[3:].dot(g[3:])) / self.model.scale**2
-        return math.sqrt(f + n) / self.model.weight
+        return math.sqrt(float(g.dot(g * self.model.residual_metric))) / self.model.weight
 
-    def _parts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(H₀, g_f, M)``: the Hessian without its force/moment coupling blocks, the force part of the
-        gradient and ``M = Σ τ_i u_i b_iᵀ + m g e cᵀ`` (their sources)."""
+    def _second_order(self, C: np.ndarray, axial: np.ndarray | None = None) -> np.ndarray:
+        """``Σ (axial_i − s_i) A_iᵀA_i`` plus the terms linear in ``s_i``, ``τ_i u_i`` and ``e`` (constants ``C``).
+
+        ``axial``: the cables' axial stiffness in the model, by default ``k_i`` for the taut ones.
+        """
         model = self.model
         t = self.tensions
         s = t / self.lengths  # tension per length: the geometric stiffness of a taut cable
-        w = np.where(self.taut, model.k, 0.0) - s
+        if axial is None:
+            axial = model.k * (self.stretch > 0.0)
         A = self.A
-        # Σ (k_i − s_i) A_iᵀA_i + Σ s_i J_iᵀJ_i, J_i = [I, −[b_i]×] (δ = J_i ξ to first order)
-        H = (A.T * w).dot(A) + s.dot(model.jtj).reshape(6, 6)
         tu = A[:, :3] * t[:, None]
-        M = tu.T.dot(model.cables.b) + model.weight * np.outer(self.up, model.com)
-        return H, self.gradient[:3], M
+        coef = np.concatenate((s, tu.ravel(), self.up))
+        return (A.T * (axial - s)).dot(A) + coef.dot(C).reshape(6, 6)
 
-    def hessian(self) -> np.ndarray:
-        """Symmetric Hessian of ``ξ ↦ U(bTp·exp(ξ))`` at 0."""
-        H, gf, M = self._parts()
-        X = _skew(0.5 * gf)
-        H[:3, 3:] += X
-        H[3:, :3] -= X
-        H[3:, 3:] += 0.5 * (M + M.T) - np.trace(M) * np.eye(3)
-        return H
+    def hessian(self, axial: np.ndarray | None = None) -> np.ndarray:
+        """Symmetric Hessian of ``ξ ↦ U(bTp·exp(ξ))`` at 0 (``axial``: see :meth:`_second_order`)."""
+        return self._second_order(self.model.hessian_terms, axial)
 
     def wrench_derivative(self) -> np.ndarray:
         """``d gradient(bTp·exp(ξ)) / dξ`` at 0: the Hessian plus the frame-rotation term of the gradient."""
-        H, gf, M = self._parts()
-        H[:3, 3:] += _skew(gf)
-        H[3:, 3:] += M - np.trace(M) * np.eye(3)
-        return H
+        return self._second_order(self.model.derivative_terms)
+
+
+def _coupling(x: np.ndarray, b: np.ndarray, symmetric: bool) -> np.ndarray:
+    """Second-order terms of a force ``x`` applied at platform point ``b`` (6×6), in exp coordinates.
+
+    Symmetric (Hessian): ``[[0, ½[x]×], [−½[x]×, ½(x bᵀ + b xᵀ) − (x·b) I]]``, from ``½ x·(ω × δ₁)``.
+    Otherwise (derivative of the gradient in the moving frame): ``[[0, [x]×], [0, x bᵀ − (x·b) I]]``.
+    """
+    out = np.zeros((6, 6))
+    X = _skew(x)
+    if symmetric:
+        out[:3, 3:] = 0.5 * X
+        out[3:, :3] = -0.5 * X
+        out[3:, 3:] = 0.5 * (np.outer(x, b) + np.outer(b, x)) - float(x @ b) * np.eye(3)
+    else:
+        out[:3, 3:] = X
+        out[3:, 3:] = np.outer(x, b) - float(x @ b) * np.eye(3)
+    return out
+
+
+class _Constants:
+    """What depends only on the geometry, the mass and the centre of mass: built once, reused by every call."""
+
+    def __init__(self, cables: CableGeometry, mass: float, com_p: np.ndarray):
+        self.cables, self.b, self.mass = cables, cables.b, mass
+        self.com = com = np.array(com_p, dtype=float)
+        self.weight = weight = mass * GRAVITY
+        if not weight > 0.0:
+            raise ValueError(f"platform mass must be positive, got {mass}")
+        b = cables.b
+        radius = max(float(np.sqrt((b * b).sum(axis=1)).max(initial=0.0)), float(np.linalg.norm(com)))
+        self.scale = scale = radius if radius > 0.0 else 1.0
+        self.residual_metric = np.array([1.0, 1.0, 1.0, scale**-2, scale**-2, scale**-2])
+        # metric of the saddle-free step (its square root): rotations weighted by the platform's size
+        self.damping_sqrt = np.array([1.0, 1.0, 1.0, scale, scale, scale])
+        # U_gravity = m g (e·c + z) = gravity_energy · (third row of bTp)
+        self.gravity_energy = weight * np.append(com, 1.0)
+        # its gradient m g [e, c × e] = gravity_gradient · e
+        self.gravity_gradient = weight * np.vstack([np.eye(3), _skew(com)])
+        eye = np.eye(3)
+        terms = {}
+        for symmetric in (True, False):
+            rows = []
+            for bi in b:  # J_iᵀJ_i, J_i = [I, −[b_i]×]: δ₁ = J_i ξ
+                J = np.hstack([eye, -_skew(bi)])
+                rows.append((J.T @ J).ravel())
+            for bi in b:
+                rows.extend(_coupling(eye[k], bi, symmetric).ravel() for k in range(3))
+            rows.extend(weight * _coupling(eye[k], com, symmetric).ravel() for k in range(3))
+            terms[symmetric] = np.array(rows)
+        self.hessian_terms, self.derivative_terms = terms[True], terms[False]
+
+    def matches(self, cables: CableGeometry, mass: float, com_p: np.ndarray) -> bool:
+        """Whether these constants are those of ``(cables, mass, com_p)``."""
+        return (
+            cables is self.cables
+            and cables.b is self.b
+            and mass == self.mass
+            and np.array_equal(np.asarray(com_p, dtype=float), self.com)
+        )
+
+
+_last_constants: list[_Constants] = []  # the plant calls with one geometry: a one-entry cache
+
+
+def _constants(cables: CableGeometry, mass: float, com_p: np.ndarray) -> _Constants:
+    """The :class:`_Constants` of ``(cables, mass, com_p)``, from the one-entry cache when they match."""
+    if _last_constants and _last_constants[0].matches(cables, mass, com_p):
+        return _last_constants[0]
+    c = _Constants(cables, float(mass), com_p)
+    _last_constants[:] = [c]
+    return c
 
 
 class _Model:
-    """The fixed data of one equilibrium problem, with the constants of the per-pose evaluations."""
+    """One equilibrium problem: the constants plus the free lengths and stiffnesses."""
 
     def __init__(
         self,
@@ -213,27 +282,19 @@ class _Model:
         mass: float,
         com_p: np.ndarray,
     ):
+        const = _constants(cables, mass, com_p)
         self.cables = cables
         self.L = L = np.asarray(free_lengths, dtype=float)
-        self.k = np.broadcast_to(np.asarray(ea, dtype=float) / L, L.shape)
-        self.weight = float(mass) * GRAVITY
-        self.com = np.asarray(com_p, dtype=float)
-        if not self.weight > 0.0:
-            raise ValueError(f"platform mass must be positive, got {mass}")
-        b = cables.b
-        radius = max(float(np.sqrt((b * b).sum(axis=1)).max(initial=0.0)), float(np.linalg.norm(self.com)))
-        self.scale = radius if radius > 0.0 else 1.0
-        # J_iᵀJ_i = [[I, −[b]×], [[b]×, |b|²I − bbᵀ]] per cable, flattened (m×36)
-        jtj = np.zeros((len(b), 6, 6))
-        for i, bi in enumerate(b):
-            Bx = _skew(bi)
-            jtj[i, :3, :3] = np.eye(3)
-            jtj[i, :3, 3:] = -Bx
-            jtj[i, 3:, :3] = Bx
-            jtj[i, 3:, 3:] = -Bx @ Bx
-        self.jtj = jtj.reshape(len(b), 36)
-        # damping metric of the regularised step: rotations weighted by the platform's size
-        self.metric = np.array([1.0, 1.0, 1.0, self.scale**2, self.scale**2, self.scale**2])
+        k = np.asarray(ea, dtype=float) / L
+        self.k = k if k.shape == L.shape else np.broadcast_to(k, L.shape)
+        self.weight = const.weight
+        self.scale = const.scale
+        self.residual_metric = const.residual_metric
+        self.damping_sqrt = const.damping_sqrt
+        self.gravity_energy = const.gravity_energy
+        self.gravity_gradient = const.gravity_gradient
+        self.hessian_terms = const.hessian_terms
+        self.derivative_terms = const.derivative_terms
 
     def evaluate(self, bTp: np.ndarray) -> _State:
         """The state at pose ``bTp``."""
@@ -246,7 +307,9 @@ class _Model:
     def solve(self, bTp0: np.ndarray, tol: float, max_iter: int, max_travel: float) -> Equilibrium:
         """:func:`solve` on this model."""
         state = self.evaluate(bTp0)
-        t0 = bTp0[:3, 3]
+        x0, y0, z0 = bTp0[:3, 3].tolist()
+        floor = _EPS * float(self.k.dot(state.lengths)) / self.weight
+        tol = max(tol, floor)
         for it in range(max_iter + 1):
             residual = state.residual()
             if residual <= tol:
@@ -254,7 +317,8 @@ class _Model:
             if it == max_iter:
                 break
             state = self._step(state)
-            travel = float(np.linalg.norm(state.bTp[:3, 3] - t0))
+            x, y, z = state.bTp[:3, 3].tolist()
+            travel = math.sqrt((x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2)
             if travel > max_travel:
                 raise EquilibriumError(
                     f"the cables cannot hold the platform: it ran {travel:.3f} m from the start pose "
@@ -267,32 +331,70 @@ class _Model:
 
     def _step(self, state: _State) -> _State:
         """One damped Newton step from ``state``, or the drop to the first taut cable when none is."""
-        if not state.taut.any():
+        if not state.stretch.any():
             return self.evaluate(state.bTp.dot(se3.exp_map(self._drop(state), 1.0)))
-        g = state.gradient
-        H = state.hessian()
-        xi = _solve_spd(H, g)
-        lam = 0.0
-        base = 1e-9 * float(np.trace(H[:3, :3])) + 1e-12 * self.weight
-        while xi is None:  # not positive definite: Levenberg–Marquardt damping
-            lam = base if lam == 0.0 else lam * 100.0
-            xi = _solve_spd(H + np.diag(lam * self.metric), g)
-            if lam > 1e30:
-                raise EquilibriumError("static equilibrium: no descent step (non-finite stiffness)")
-        xi = -xi
+        xi, curved = self._model_step(state)
+        if float(state.gradient.dot(xi)) >= 0.0:  # the active-set model's step is not downhill: today's taut set
+            xi, curved = self._newton(state.hessian(), state.gradient)
+        vx, vy, vz, wx, wy, wz = xi.tolist()
         # trust region: 0.1 m, 0.5 rad per step
-        v, w = float(np.linalg.norm(xi[:3])), float(np.linalg.norm(xi[3:]))
-        shrink = min(1.0, 0.1 / v if v > 0 else 1.0, 0.5 / w if w > 0 else 1.0)
-        xi *= shrink
-        slope = float(g.dot(xi))  # < 0: a descent direction (H + λD positive definite)
+        v2, w2 = vx * vx + vy * vy + vz * vz, wx * wx + wy * wy + wz * wz
+        reach = min(0.1 / math.sqrt(v2) if v2 > 0.0 else math.inf, 0.5 / math.sqrt(w2) if w2 > 0.0 else math.inf)
+        scale = min(1.0, reach)
+        slope = float(state.gradient.dot(xi))
         noise = self.energy_noise(state)
-        alpha = 1.0
         for _ in range(40):
-            trial = self.evaluate(state.bTp.dot(se3.exp_map(xi, alpha)))
-            if trial.energy - state.energy <= 1e-4 * alpha * slope + noise:
-                return trial
-            alpha *= 0.5
-        raise EquilibriumError("static equilibrium: the line search found no decrease of the potential energy")
+            trial = self.evaluate(state.bTp.dot(se3.exp_map(xi, scale)))
+            if trial.energy - state.energy <= 1e-4 * scale * slope + noise:
+                break
+            scale *= 0.5
+        else:
+            raise EquilibriumError("static equilibrium: the line search found no decrease of the potential energy")
+        if curved and scale == 1.0:
+            # negative curvature: the model has no minimum that way, so go on while the energy falls
+            while 2.0 * scale <= reach:
+                further = self.evaluate(state.bTp.dot(se3.exp_map(xi, 2.0 * scale)))
+                if further.energy >= trial.energy:
+                    break
+                trial, scale = further, 2.0 * scale
+        return trial
+
+    def _model_step(self, state: _State) -> tuple[np.ndarray, bool]:
+        """Minimiser of the local piecewise-quadratic model: cables ``½k_i(e_i + A_iξ)₊²`` plus the rest.
+
+        The taut set of the model is found by iterating it on the predicted stretches ``e_i + A_iξ``
+        (an active-set Newton method): a step that slackens or tightens cables then lands near the true
+        minimum instead of on the far side of a kink. Also says whether the model had negative curvature.
+        """
+        k, A, e = self.k, state.A, state.excess
+        active = e > 0.0
+        g0 = state.gradient - A.T.dot(state.tensions)  # gravity's part
+        xi, curved = self._newton(state.hessian(), state.gradient)
+        for _ in range(8):
+            predicted = (e + A.dot(xi)) > 0.0
+            if (predicted == active).all() or not predicted.any():
+                break
+            active = predicted
+            axial = k * active
+            xi, curved = self._newton(state.hessian(axial), g0 + A.T.dot(axial * e))
+        return xi, curved
+
+    def _newton(self, H: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, bool]:
+        """``(−H⁻¹g, False)`` by Cholesky; where ``H`` is not positive definite, ``(−|H|⁻¹g, True)``.
+
+        ``|H|``: ``H`` with its eigenvalues replaced by their absolute values (floored at 1e-9 of the
+        largest), in the metric that weights rotations by the platform's size — a saddle-free Newton
+        step, downhill along directions of negative curvature.
+        """
+        xi = _solve_spd(H, g)
+        if xi is not None:
+            return -xi, False
+        d = self.damping_sqrt
+        lam, Q = np.linalg.eigh(H / np.outer(d, d))
+        if not np.isfinite(lam).all():
+            raise EquilibriumError("static equilibrium: non-finite stiffness")
+        mag = np.maximum(np.abs(lam), 1e-9 * float(np.abs(lam).max()) + 1e-300)
+        return -(Q.dot(Q.T.dot(g / d) / mag)) / d, True
 
     def _drop(self, state: _State) -> np.ndarray:
         """Body twist that translates the platform straight down (base −z) until one cable carries its weight."""
@@ -310,7 +412,7 @@ class _Model:
 
 def _solve_spd(H: np.ndarray, g: np.ndarray) -> np.ndarray | None:
     """``H⁻¹g`` by Cholesky, or None when ``H`` is not (numerically) positive definite."""
-    # H is symmetric: its transpose is the Fortran-ordered array LAPACK takes (copied: H is reused)
+    # H is symmetric: its transpose is the Fortran-ordered array LAPACK takes (copied: a damped retry reuses H)
     _, x, info = lapack.dposv(H.T, g)
     if info != 0 or not np.isfinite(x).all():
         return None
