@@ -14,7 +14,7 @@ from scipy.optimize import linprog, minimize
 from scipy.spatial.transform import Rotation
 from truth import hat
 
-from cdprctl.geometry import statics
+from cdprctl.geometry import se3, statics
 from cdprctl.geometry.kinematics import CableGeometry
 from cdprctl.settings.profiles import load_robot
 
@@ -29,8 +29,12 @@ def cables() -> CableGeometry:
 
 
 def _pose(t: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+    """4×4 pose from a translation and a rotation vector (Rodrigues, written out here)."""
+    theta = float(np.sqrt(rotvec @ rotvec))
+    K = np.array([[0.0, -rotvec[2], rotvec[1]], [rotvec[2], 0.0, -rotvec[0]], [-rotvec[1], rotvec[0], 0.0]])
+    a, b = (np.sin(theta) / theta, (1.0 - np.cos(theta)) / theta**2) if theta > 1e-8 else (1.0, 0.5)
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, :3] += a * K + b * (K @ K)
     T[:3, 3] = t
     return T
 
@@ -274,7 +278,7 @@ def test_warm_start_converges_in_few_steps(cables):
         for _ in range(10):
             T = T @ expm(hat(twist * 0.05))
             L = _free_lengths_for(cables, T, tau, ea) + rng.uniform(-noise, noise, 8)
-            start = eq.bTp @ np.linalg.inv(previous) @ eq.bTp  # constant twist since the last step
+            start = eq.bTp @ se3.exp_map(se3.log_map(se3.inverse(previous) @ eq.bTp), 1.0)  # the last step again
             previous = eq.bTp
             eq = statics.solve(cables, L, ea, MASS, com, start)
             assert _relative_residual(cables, eq, com) <= 1e-9
@@ -300,3 +304,8 @@ def test_no_convergence_in_max_iter_raises(cables):
     L = _lengths(cables, T) - 0.01
     with pytest.raises(statics.EquilibriumError, match="did not converge in 1 Newton steps"):
         statics.solve(cables, L, 1e5, MASS, np.zeros(3), T, max_iter=1)
+
+
+def test_pose_helper_is_scipy_rotation():
+    rv = np.array([0.3, -0.2, 0.5])
+    np.testing.assert_allclose(_pose(np.zeros(3), rv)[:3, :3], Rotation.from_rotvec(rv).as_matrix(), atol=1e-15)

@@ -138,8 +138,10 @@ def solve(
     so stiff that ``tol`` is below the rounding of the tensions, at most ``ε·Σ k_i l_i / (m g)`` (the
     residual that one ulp of every length gives; 1e-11 for ACROBOT at EA = 1e5 N).
 
-    From the last equilibrium ``T_k`` of a smooth motion, the start ``T_k·(T_{k−1}⁻¹·T_k)`` (the last
-    step repeated) typically needs 1–2 iterations where ``T_k`` itself needs 3–4.
+    ``bTp0`` must be a rigid transform. From the last equilibrium ``T_k`` of a smooth motion, the start
+    ``T_k·exp(log(T_{k−1}⁻¹·T_k))`` (the last step repeated; through log/exp, as the product
+    ``T_k·T_{k−1}⁻¹·T_k`` repeated from step to step loses the rotation's orthonormality geometrically)
+    typically needs 1–2 iterations where ``T_k`` itself needs 3–4.
 
     Raises :class:`EquilibriumError` (one-line reason) when not converged in ``max_iter`` steps or
     when the pose moves more than ``max_travel`` m from ``bTp0`` (the cables cannot hold it there).
@@ -223,6 +225,7 @@ class _Constants:
     def __init__(self, cables: CableGeometry, mass: float, com_p: np.ndarray):
         self.cables, self.b, self.mass = cables, cables.b, mass
         self.com = com = np.array(com_p, dtype=float)
+        self.com_list = com.tolist()
         self.weight = weight = mass * GRAVITY
         if not weight > 0.0:
             raise ValueError(f"platform mass must be positive, got {mass}")
@@ -255,7 +258,7 @@ class _Constants:
             cables is self.cables
             and cables.b is self.b
             and mass == self.mass
-            and np.array_equal(np.asarray(com_p, dtype=float), self.com)
+            and np.asarray(com_p, dtype=float).tolist() == self.com_list
         )
 
 
@@ -339,6 +342,8 @@ class _Model:
         vx, vy, vz, wx, wy, wz = xi.tolist()
         # trust region: 0.1 m, 0.5 rad per step
         v2, w2 = vx * vx + vy * vy + vz * vz, wx * wx + wy * wy + wz * wz
+        if not math.isfinite(v2 + w2):
+            raise EquilibriumError("static equilibrium: non-finite Newton step (singular stiffness)")
         reach = min(0.1 / math.sqrt(v2) if v2 > 0.0 else math.inf, 0.5 / math.sqrt(w2) if w2 > 0.0 else math.inf)
         scale = min(1.0, reach)
         slope = float(state.gradient.dot(xi))
@@ -366,16 +371,17 @@ class _Model:
         (an active-set Newton method): a step that slackens or tightens cables then lands near the true
         minimum instead of on the far side of a kink. Also says whether the model had negative curvature.
         """
-        k, A, e = self.k, state.A, state.excess
-        active = e > 0.0
-        g0 = state.gradient - A.T.dot(state.tensions)  # gravity's part
+        A, e = state.A, state.excess
+        active = (e > 0.0).tolist()
         xi, curved = self._newton(state.hessian(), state.gradient)
         for _ in range(8):
-            predicted = (e + A.dot(xi)) > 0.0
-            if (predicted == active).all() or not predicted.any():
+            predicted = e + A.dot(xi) > 0.0
+            as_list = predicted.tolist()
+            if as_list == active or not any(as_list):
                 break
-            active = predicted
-            axial = k * active
+            active = as_list
+            axial = self.k * predicted
+            g0 = state.gradient - A.T.dot(state.tensions)  # gravity's part
             xi, curved = self._newton(state.hessian(axial), g0 + A.T.dot(axial * e))
         return xi, curved
 
@@ -411,12 +417,11 @@ class _Model:
 
 
 def _solve_spd(H: np.ndarray, g: np.ndarray) -> np.ndarray | None:
-    """``H⁻¹g`` by Cholesky, or None when ``H`` is not (numerically) positive definite."""
+    """``H⁻¹g`` by Cholesky, or None when ``H`` is not (numerically) positive definite (a non-finite result
+    is the caller's to catch)."""
     # H is symmetric: its transpose is the Fortran-ordered array LAPACK takes (copied: a damped retry reuses H)
     _, x, info = lapack.dposv(H.T, g)
-    if info != 0 or not np.isfinite(x).all():
-        return None
-    return x
+    return None if info != 0 else x
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
