@@ -94,12 +94,12 @@ def _run(cfg, out: Path) -> tuple[int, float]:
     return o.metrics["iterations"], time.perf_counter() - t0
 
 
-def plant_step_us(repeat: int, plant: str) -> float:
-    """µs per plant step of the simulated robot on ``plant`` (one step per control period).
+def plant_step_us(repeat: int) -> dict[str, float]:
+    """µs per plant step of the simulated robot on each plant (one step per control period), best of ``repeat``.
 
     The cable velocities are the length changes of a rigid motion of the true platform (a constant body
-    twist, 2 cm/s and 3°/s), the same for both plants; each repetition starts from a fresh plant at the
-    task's initial pose.
+    twist, 2 cm/s and 3°/s), the same for both plants; each repetition starts fresh plants at the task's
+    initial pose and times the two in turn, so a slow spell of the machine hits both.
     """
     from cdprctl.geometry import se3
     from cdprctl.settings import config
@@ -113,15 +113,16 @@ def plant_step_us(repeat: int, plant: str) -> float:
     ref = SimPlant(cfg, SimConfig())
     poses = [ref.bTp.dot(se3.exp_map(twist, k * dt)) for k in range(n + 1)]
     commands = [(ref.cables.lengths(b) - ref.cables.lengths(a)) / dt for a, b in zip(poses, poses[1:])]
-    best = np.inf
+    best = {"kinematic": np.inf, "elastic": np.inf}
     for _ in range(repeat):
-        sim = SimPlant(cfg, SimConfig(plant=plant))
-        t0 = time.perf_counter()
-        for k, cmd in enumerate(commands):
-            sim.cmd = cmd
-            sim.advance_to((k + 1) * dt)
-        best = min(best, time.perf_counter() - t0)
-    return best / n * 1e6
+        for plant in best:
+            sim = SimPlant(cfg, SimConfig(plant=plant))
+            t0 = time.perf_counter()
+            for k, cmd in enumerate(commands):
+                sim.cmd = cmd
+                sim.advance_to((k + 1) * dt)
+            best[plant] = min(best[plant], time.perf_counter() - t0)
+    return {plant: t / n * 1e6 for plant, t in best.items()}
 
 
 def sim_step_us(repeat: int, tmp: Path, logging: bool = True, plant: str = "kinematic") -> float:
@@ -223,8 +224,8 @@ def main() -> None:
         ours, lib = message_path_us(args.repeat)
         run_s, iters = default_run_s(args.repeat, tmp)
         elastic = sim_step_us(args.repeat, tmp, plant="elastic")
-        plant_kin = plant_step_us(args.repeat, "kinematic")
-        plant_el = plant_step_us(args.repeat, "elastic")
+        plant_steps = plant_step_us(10 * args.repeat)
+        plant_kin, plant_el = plant_steps["kinematic"], plant_steps["elastic"]
     results = {
         "machine": machine(),
         "control_step_us": ctrl,

@@ -22,7 +22,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.optimize import minimize
 
 from cdprctl.errors import ProfileError, SafetyStop
 from cdprctl.geometry import kinematics, se3, statics
@@ -159,6 +158,8 @@ def pretension(
     bound, and its answer checked: the balance within :data:`PRETENSION_TOL` of
     the weight and every bound held.
     """
+    from scipy.optimize import minimize  # here: a run on the kinematic plant never loads it
+
     A = cables.jacobian(bTp)
     gz = bTp[2, :3]  # e_z in F_p: Rᵀ e_z
     w = mass * GRAVITY * np.concatenate([gz, np.cross(com_p, gz)])
