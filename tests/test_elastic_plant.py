@@ -322,3 +322,42 @@ def test_hil_stuck_winch_ends_in_the_tension_stop(tmp_path):
     assert outcome.metrics["status"] == "aborted" and "tension guard" in reason and "5 cables taut" in reason, reason
     # the guard reads the drives' tensions: one period later than the plant (a TPDO answers the SYNC before)
     _stopped_within(outcome, cfg.task.safety.tension_periods + 1)
+
+
+def test_the_pose_history_follows_the_elastic_steps():
+    """Delayed frames see the elastic platform: each recorded step ends at the next step's pose."""
+    plant = SimPlant(elastic_run(), SimConfig(plant="elastic", lag=False))
+    history = plant.keep_history(1.0)
+    poses = {0.0: plant.bTp}
+    rng = np.random.default_rng(5)
+    for k in range(1, 9):
+        plant.cmd = rng.normal(0.0, 0.01, 8)
+        plant.advance_to(0.05 * k)
+        poses[round(0.05 * k, 6)] = plant.bTp
+    for t, bTp in poses.items():
+        assert np.allclose(history.pose_at(t), bTp, atol=1e-12)
+    # between two steps: on the screw motion joining them, half-way in rotation and translation here
+    mid = history.pose_at(0.125)
+    a, b = poses[0.1], poses[0.15]
+    half = se3.log_map(se3.inverse(a) @ b) / 2
+    assert np.allclose(mid, a @ se3.exp_map(half, 1.0), atol=1e-12)
+
+
+@pytest.mark.slow
+def test_hil_keeps_the_free_lengths_between_commands(tmp_path):
+    from cdprctl import adapter
+    from cdprctl_adapters.canopen.hil import load_state
+
+    state = tmp_path / "state.json"
+    cfg = _hil(state_file=str(state))
+    stop = cfg.task.stop.model_copy(update={"timeout_s": 1.0})
+    cfg = cfg.model_copy(update={"task": cfg.task.model_copy(update={"stop": stop})})
+    run_experiment(cfg, tmp_path / "run")
+    pose, _, free = load_state(state, 8)
+    assert free is not None
+    with adapter.create(cfg) as backend:  # the next command finds the cables as the last one left them
+        truth = backend.truth()
+        assert np.allclose(truth.free_lengths, free, atol=1e-12)
+        assert np.allclose(truth.bTp, pose, atol=1e-9)  # already their equilibrium
+        reading = backend.winches.read()
+        assert np.allclose(reading.tensions, truth.tensions, atol=0.01)

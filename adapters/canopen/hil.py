@@ -189,8 +189,9 @@ def _inject(fault: FaultSpec, drives: dict[int, EmulatedDrive], master_bus: can.
 STATE_VERSION = 1
 
 
-def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float]] | None:
-    """The true platform pose (4×4) and drive positions (counts) kept in ``path``, or None when it does not exist."""
+def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float], np.ndarray | None] | None:
+    """The true platform pose (4×4), drive positions (counts) and, from an elastic plant, the cables' free
+    lengths (m; else None) kept in ``path``, or None when it does not exist."""
     if not path.exists():
         return None
     field = "adapters.hil.state_file"
@@ -200,6 +201,8 @@ def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float]] | No
             raise ValueError(f"version {data.get('version')!r}, expected {STATE_VERSION}")
         bTp = np.array(data["platform_pose"], dtype=float)
         counts = [float(c) for c in data["position_counts"]]
+        free = data.get("free_lengths")
+        free_lengths = None if free is None else np.array(free, dtype=float)
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ProfileError(f"not a hil state file: {exc}", file=path, field=field) from None
     if (
@@ -207,17 +210,20 @@ def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float]] | No
         or not np.isfinite(bTp).all()
         or len(counts) != n_cables
         or not all(map(math.isfinite, counts))
+        or (free_lengths is not None and (free_lengths.shape != (n_cables,) or not (free_lengths > 0).all()))
     ):
         raise ProfileError(
             f"not a hil state file: needs a 4x4 platform_pose and {n_cables} position_counts", file=path, field=field
         )
-    return bTp, counts
+    return bTp, counts, free_lengths
 
 
 def save_state(path: Path, plant: HilPlant) -> None:
     """Write the plant's true pose and its drives' positions to ``path`` (atomically)."""
     counts = [float(dr.position) if dr is not None else 0.0 for dr, _ in plant.drives]
-    doc = {"version": STATE_VERSION, "platform_pose": plant.bTp.tolist(), "position_counts": counts}
+    doc: dict[str, Any] = {"version": STATE_VERSION, "platform_pose": plant.bTp.tolist(), "position_counts": counts}
+    if plant.elastic:  # the cable each drum has paid out: slack and stretch survive to the next command
+        doc["free_lengths"] = plant.lengths.tolist()
     with atomic_output(path) as f:
         f.write((json.dumps(doc, indent=1) + "\n").encode("utf-8"))
 
@@ -229,7 +235,7 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     state_file = Path(cfg.state_file) if cfg.state_file is not None else None
     state = load_state(state_file, plant.m) if state_file is not None else None
     if state is not None:  # the robot where the last command left it (at rest: the cables as they hold it there)
-        plant.place(state[0])
+        plant.place(state[0], state[2])
     channel = cfg.channel or f"cdprctl-hil-{uuid.uuid4().hex[:12]}"
     tau = run.robot.cables.winch_lag_s if cfg.lag else 0.0
     faults = {(f.kind, f.node_id): f for f in cfg.faults}

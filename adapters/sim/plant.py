@@ -132,9 +132,13 @@ class SimPlant:
         """Whether the platform hangs on elastic cables (tensions and free lengths known)."""
         return self.platform.tensions is not None
 
-    def place(self, bTp: np.ndarray) -> None:
-        """Put the platform at ``bTp`` at rest (the cable lengths as the platform model holds it there)."""
-        self.platform.place(self, bTp)
+    def place(self, bTp: np.ndarray, free_lengths: np.ndarray | None = None) -> None:
+        """Put the platform at ``bTp`` at rest (the cable lengths as the platform model holds it there), or,
+        on elastic cables of known ``free_lengths``, where they hold it starting from ``bTp``."""
+        if free_lengths is not None and isinstance(self.platform, platform_model.ElasticPlatform):
+            self.platform.hang(self, bTp, free_lengths)
+        else:
+            self.platform.place(self, bTp)
 
     def keep_history(self, span_s: float) -> PoseHistory:
         """From now on, record the trajectory so that the true pose up to ``span_s`` ago can be asked for."""

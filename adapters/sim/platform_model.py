@@ -106,6 +106,18 @@ class ElasticPlatform:
             ) from None
         plant.bTp, plant.lengths, self.tensions = eq.bTp, free, eq.tensions
 
+    def hang(self, plant: SimPlant, bTp: np.ndarray, free_lengths: np.ndarray) -> None:
+        """Cables of ``free_lengths``: the platform at their equilibrium nearest ``bTp`` (a robot kept between
+        commands)."""
+        try:
+            eq = statics.solve(plant.cables, free_lengths, self.ea, self.mass, self.com, bTp)
+        except statics.EquilibriumError as exc:
+            raise ProfileError(
+                f"elastic plant: no equilibrium for the kept free lengths: {exc}",
+                field=f"adapters.{self.section}.state_file",
+            ) from None
+        plant.bTp, plant.lengths, self.tensions = eq.bTp, np.array(free_lengths, dtype=float), eq.tensions
+
     def step(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> None:
         """Pay the cables out by ``v_mean·h`` and move the platform to the new equilibrium."""
         lengths = plant.lengths + v_mean * h
