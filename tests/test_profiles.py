@@ -240,8 +240,19 @@ def test_run_config_round_trip(tmp_path, controller, perturbation):
     path = tmp_path / "config.yaml"
     path.write_text(cfg.to_yaml(), encoding="utf-8")
     again = load_run_config(path)
-    assert again == cfg
+    assert again == cfg.as_recorded()  # the cables' stiffness only where the plant is elastic
     assert again.to_yaml() == cfg.to_yaml()
+
+
+def test_run_config_keeps_the_cable_stiffness_only_for_the_elastic_plant(tmp_path):
+    cfg = build()
+    assert cfg.robot.cables.axial_stiffness_n == 7e4
+    assert "axial_stiffness_n" not in cfg.to_yaml() and cfg.as_recorded().robot.cables.axial_stiffness_n is None
+    elastic = cfg.with_adapter_settings("sim", {"plant": "elastic"})
+    assert elastic.as_recorded() is elastic
+    path = tmp_path / "config.yaml"
+    path.write_text(elastic.to_yaml(), encoding="utf-8")
+    assert load_run_config(path) == elastic
 
 
 def test_run_config_round_trip_keeps_awkward_floats(tmp_path):
@@ -252,7 +263,7 @@ def test_run_config_round_trip_keeps_awkward_floats(tmp_path):
     cfg = build(task=task)
     path = tmp_path / "config.yaml"
     path.write_text(cfg.to_yaml(), encoding="utf-8")
-    assert load_run_config(path) == cfg
+    assert load_run_config(path) == cfg.as_recorded()
 
 
 def test_build_fills_in_the_adapter_config():

@@ -71,20 +71,25 @@ class RunConfig(OmitAtDefault, StrictModel):
         robot = self.robot.model_copy(update={"adapters": {**self.robot.adapters, name: section}})
         return self.model_copy(update={"robot": robot})
 
-    def to_yaml(self) -> str:
-        """YAML text of the resolved config (floats written to round-trip exactly).
+    def as_recorded(self) -> RunConfig:
+        """This config as a run records it: without the robot's fields that only the elastic plant uses
+        (:data:`ELASTIC_ONLY`, and their assumptions) unless the run's plant is elastic.
 
-        The robot's fields that only the elastic plant uses (:data:`ELASTIC_ONLY`) are left out of a
-        run on any other plant, with their assumptions: they do not determine it, and the config of a
-        run on rigid cables (the paper's reproduction) stays what it was byte for byte.
+        They do not determine a run on any other plant, and its ``config.yaml`` (the paper's reproduction on
+        rigid cables) stays what it was byte for byte; reading the file back gives this copy.
         """
-        data = self.model_dump(mode="json")
-        if getattr(self.adapter_config(), "plant", None) != "elastic":
-            robot = data["robot"]
-            for path in ELASTIC_ONLY:
-                section, name = path.split(".")
-                robot.get(section, {}).pop(name, None)
-                robot.get("assumptions", {}).pop(path, None)
+        if getattr(self.adapter_config(), "plant", None) == "elastic":
+            return self
+        robot = self.robot
+        cables = robot.cables.model_copy(update={"axial_stiffness_n": None})
+        assumptions = {k: v for k, v in robot.assumptions.items() if k not in ELASTIC_ONLY}
+        return self.model_copy(
+            update={"robot": robot.model_copy(update={"cables": cables, "assumptions": assumptions})}
+        )
+
+    def to_yaml(self) -> str:
+        """YAML text of the config as recorded (:meth:`as_recorded`; floats written to round-trip exactly)."""
+        data = self.as_recorded().model_dump(mode="json")
         return yaml.dump(data, Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
 
 
