@@ -14,7 +14,7 @@ from scipy.optimize import linprog, minimize
 from scipy.spatial.transform import Rotation
 from truth import hat
 
-from cdprctl.geometry import se3, statics
+from cdprctl.geometry import pulleys, se3, statics
 from cdprctl.geometry.kinematics import CableGeometry
 from cdprctl.settings.profiles import load_robot
 
@@ -309,3 +309,87 @@ def test_no_convergence_in_max_iter_raises(cables):
 def test_pose_helper_is_scipy_rotation():
     rv = np.array([0.3, -0.2, 0.5])
     np.testing.assert_allclose(_pose(np.zeros(3), rv)[:3, :3], Rotation.from_rotvec(rv).as_matrix(), atol=1e-15)
+
+
+# -- over swivelling pulleys (cdprctl.geometry.pulleys, tested against a brute-force wrap in test_pulleys.py)
+
+PULLEY = 0.03
+
+
+def _pulley_lengths(cables, T):
+    return pulleys.pulley_lengths(cables.a, PULLEY, cables.b @ T[:3, :3].T + T[:3, 3])[0]
+
+
+def _pulley_potential(cables, T, L, ea, com) -> float:
+    stretch = np.maximum(_pulley_lengths(cables, T) - L, 0.0)
+    return float(np.sum(0.5 * (ea / L) * stretch**2) + MASS * G * (T[:3, :3] @ com + T[:3, 3])[2])
+
+
+def _pulley_residual(cables, eq, com) -> float:
+    """Net wrench cable by cable, each pulling its anchor toward its tangent point on the pulley."""
+    T = eq.bTp
+    p = cables.b @ T[:3, :3].T + T[:3, 3]
+    _, tangent, _ = pulleys.pulley_lengths(cables.a, PULLEY, p)
+    f = eq.tensions[:, None] * (tangent - p) / np.linalg.norm(tangent - p, axis=1)[:, None]
+    weight = np.array([0.0, 0.0, -MASS * G])
+    force = f.sum(axis=0) + weight
+    moment = np.cross(p - T[:3, 3], f).sum(axis=0) + np.cross(T[:3, :3] @ com, weight)
+    scale = max(np.linalg.norm(cables.b, axis=1).max(), np.linalg.norm(com))
+    return float(np.hypot(np.linalg.norm(force), np.linalg.norm(moment) / scale) / (MASS * G))
+
+
+def test_pulleys_wrench_and_stiffness_by_finite_differences(cables):
+    rng = np.random.default_rng(13)
+    com = np.array([0.01, -0.01, -0.02])
+    opts = {"pulley_radius": PULLEY}
+    for _ in range(2):
+        T = _random_pose(rng)
+        L = _pulley_lengths(cables, T) * (1.0 - rng.uniform(-0.002, 0.003, 8))
+        ea = 3e4
+        w = statics.wrench(cables, T, L, ea, MASS, com, **opts)
+        K = statics.stiffness(cables, T, L, ea, MASS, com, **opts)
+        grad, fd = np.empty(6), np.empty((6, 6))
+        for j in range(6):
+            e = np.zeros(6)
+            e[j] = 1e-6
+            up, down = T @ expm(hat(e)), T @ expm(hat(-e))
+            grad[j] = (_pulley_potential(cables, up, L, ea, com) - _pulley_potential(cables, down, L, ea, com)) / 2e-6
+            fd[:, j] = (
+                statics.wrench(cables, up, L, ea, MASS, com, **opts)
+                - statics.wrench(cables, down, L, ea, MASS, com, **opts)
+            ) / 2e-6
+        np.testing.assert_allclose(w, -grad, atol=1e-6 * np.abs(grad).max())
+        np.testing.assert_allclose(K, fd, atol=1e-6 * np.abs(fd).max())
+        assert statics.potential(cables, T, L, ea, MASS, com, **opts) == pytest.approx(
+            _pulley_potential(cables, T, L, ea, com)
+        )
+        np.testing.assert_allclose(
+            statics.tensions(cables, T, L, ea, **opts), (ea / L) * np.maximum(_pulley_lengths(cables, T) - L, 0.0)
+        )
+
+
+def test_pulleys_same_minimum_as_scipy(cables):
+    rng = np.random.default_rng(17)
+    com = np.zeros(3)
+    ea = 2000.0
+    taut = []
+    for n_long in (0, 2, 4):
+        T0 = _random_pose(rng)
+        L = _pulley_lengths(cables, T0) * (1.0 - rng.uniform(0.0, 0.004, 8))
+        L[rng.choice(8, size=n_long, replace=False)] += 0.03
+        eq = statics.solve(cables, L, ea, MASS, com, T0, pulley_radius=PULLEY)
+        assert _pulley_residual(cables, eq, com) <= 1e-9
+        t0, r0 = eq.bTp[:3, 3], Rotation.from_matrix(eq.bTp[:3, :3]).as_rotvec()
+
+        def energy(x, t0=t0, r0=r0, L=L):
+            return _pulley_potential(cables, _pose(t0 + x[:3], r0 + 0.1 * x[3:]), L, ea, com)
+
+        x0 = np.r_[0.002, -0.002, 0.001, 0.1, 0.0, -0.1]
+        res = minimize(energy, x0, method="BFGS", jac="3-point", options={"gtol": 1e-12, "maxiter": 2000})
+        dt, dr = _pose_error(eq.bTp, _pose(t0 + res.x[:3], r0 + 0.1 * res.x[3:]))
+        assert dt < 1e-6 and dr < 1e-6, (n_long, dt, dr)
+        taut.append(int(eq.taut.sum()))
+    assert taut[0] == 8 and min(taut) < 8, taut
+    # the pulleys move the equilibrium: the same free lengths without them give another pose
+    plain = statics.solve(cables, L, ea, MASS, com, T0)
+    assert sum(_pose_error(plain.bTp, eq.bTp)) > 1e-3

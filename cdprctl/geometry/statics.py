@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import lapack
 
-from . import se3
+from . import pulleys, se3
 from .kinematics import CableGeometry
 
 #: standard gravity (m/s²), along −z of the base frame
@@ -55,10 +55,30 @@ class EquilibriumError(ValueError):
     """No static equilibrium: the solve did not converge, or the cables cannot hold the platform."""
 
 
-def tensions(cables: CableGeometry, bTp: np.ndarray, free_lengths: np.ndarray, ea: float | np.ndarray) -> np.ndarray:
+def cable_lengths(
+    cables: CableGeometry, bTp: np.ndarray, *, pulley_radius: float | np.ndarray = 0.0, pulley_entry: str = "above"
+) -> np.ndarray:
+    """Geometric cable lengths (m) at ``bTp``: exit→anchor distances, or over the pulleys when
+    ``pulley_radius`` > 0 (:mod:`.pulleys`, measured from the nominal exit points)."""
+    if not np.any(np.asarray(pulley_radius) > 0.0):
+        return cables.lengths(bTp)
+    anchors = cables.b @ bTp[:3, :3].T + bTp[:3, 3]
+    return pulleys.pulley_paths(cables.a, pulley_radius, anchors, entry=pulley_entry).lengths
+
+
+def tensions(
+    cables: CableGeometry,
+    bTp: np.ndarray,
+    free_lengths: np.ndarray,
+    ea: float | np.ndarray,
+    *,
+    pulley_radius: float | np.ndarray = 0.0,
+    pulley_entry: str = "above",
+) -> np.ndarray:
     """Cable tensions (N) at pose ``bTp``: ``k_i·max(0, l_i − L_i)``, ``k_i = EA_i / L_i``."""
     L = np.asarray(free_lengths, dtype=float)
-    return (np.asarray(ea, dtype=float) / L) * np.maximum(cables.lengths(bTp) - L, 0.0)
+    lengths = cable_lengths(cables, bTp, pulley_radius=pulley_radius, pulley_entry=pulley_entry)
+    return (np.asarray(ea, dtype=float) / L) * np.maximum(lengths - L, 0.0)
 
 
 def potential(
@@ -68,10 +88,14 @@ def potential(
     ea: float | np.ndarray,
     mass: float,
     com_p: np.ndarray,
+    *,
+    pulley_radius: float | np.ndarray = 0.0,
+    pulley_entry: str = "above",
 ) -> float:
     """Potential energy (J) at ``bTp``: the cables' elastic energy plus ``m g z_G`` (z_G in the base frame)."""
     L = np.asarray(free_lengths, dtype=float)
-    stretch = np.maximum(cables.lengths(bTp) - L, 0.0)
+    lengths = cable_lengths(cables, bTp, pulley_radius=pulley_radius, pulley_entry=pulley_entry)
+    stretch = np.maximum(lengths - L, 0.0)
     k = np.asarray(ea, dtype=float) / L
     z_g = float(bTp[2, :3] @ np.asarray(com_p, dtype=float)) + float(bTp[2, 3])
     return 0.5 * float(np.sum(k * stretch * stretch)) + mass * GRAVITY * z_g
@@ -84,13 +108,17 @@ def wrench(
     ea: float | np.ndarray,
     mass: float,
     com_p: np.ndarray,
+    *,
+    pulley_radius: float | np.ndarray = 0.0,
+    pulley_entry: str = "above",
 ) -> np.ndarray:
     """Net wrench (6,) on the platform at ``bTp``, cables plus gravity, in the platform frame.
 
     ``(force (N), moment about the platform origin (N·m))``, both expressed in the platform frame; it is
     ``−∇U`` with respect to a body twist displacement ``bTp·exp(ξ)``.
     """
-    return -_Model(cables, free_lengths, ea, mass, com_p).evaluate(bTp).gradient
+    model = _Model(cables, free_lengths, ea, mass, com_p, pulley_radius, pulley_entry)
+    return -model.evaluate(bTp).gradient
 
 
 def stiffness(
@@ -100,6 +128,9 @@ def stiffness(
     ea: float | np.ndarray,
     mass: float,
     com_p: np.ndarray,
+    *,
+    pulley_radius: float | np.ndarray = 0.0,
+    pulley_entry: str = "above",
 ) -> np.ndarray:
     """Stiffness (6×6): ``d wrench(bTp·exp(ξ)) / dξ`` at ξ = 0, ξ a body twist displacement.
 
@@ -107,8 +138,8 @@ def stiffness(
     minus the (symmetric) Hessian of ``ξ ↦ U(bTp·exp(ξ))``; away from one it differs from it by the
     term that the frame's own rotation gives the (non-zero) wrench, so it is not symmetric there.
     """
-    state = _Model(cables, free_lengths, ea, mass, com_p).evaluate(bTp)
-    return -state.wrench_derivative()
+    model = _Model(cables, free_lengths, ea, mass, com_p, pulley_radius, pulley_entry)
+    return -model.evaluate(bTp).wrench_derivative()
 
 
 def solve(
@@ -122,6 +153,8 @@ def solve(
     tol: float = 1e-10,
     max_iter: int = 50,
     max_travel: float = 0.25,
+    pulley_radius: float | np.ndarray = 0.0,
+    pulley_entry: str = "above",
 ) -> Equilibrium:
     """The static equilibrium nearest ``bTp0`` (a warm start), by a damped Newton method on SE(3).
 
@@ -143,22 +176,44 @@ def solve(
     ``T_k·T_{k−1}⁻¹·T_k`` repeated from step to step loses the rotation's orthonormality geometrically)
     typically needs 1–2 iterations where ``T_k`` itself needs 3–4.
 
+    ``pulley_radius`` > 0 (m, one or per cable) puts the exits on swivelling pulleys (:mod:`.pulleys`,
+    the cable entering along the swivel axis from ``pulley_entry``); free lengths then count from the
+    nominal exit points ``A_i``.
+
     Raises :class:`EquilibriumError` (one-line reason) when not converged in ``max_iter`` steps or
     when the pose moves more than ``max_travel`` m from ``bTp0`` (the cables cannot hold it there).
     """
-    model = _Model(cables, free_lengths, ea, mass, com_p)
+    model = _Model(cables, free_lengths, ea, mass, com_p, pulley_radius, pulley_entry)
     return model.solve(np.asarray(bTp0, dtype=float), tol, max_iter, max_travel)
 
 
 class _State:
     """Everything at one pose: lengths, Jacobian, tensions, energy, gradient."""
 
-    __slots__ = ("model", "bTp", "A", "lengths", "excess", "stretch", "tensions", "energy", "gradient", "up")
+    __slots__ = (
+        "model",
+        "bTp",
+        "A",
+        "lengths",
+        "free",
+        "swivel",
+        "excess",
+        "stretch",
+        "tensions",
+        "energy",
+        "gradient",
+        "up",
+    )
 
     def __init__(self, model: _Model, bTp: np.ndarray):
         self.model = model
         self.bTp = bTp
-        A, lengths = model.cables.jacobian_and_lengths(bTp)
+        self.swivel: tuple[np.ndarray, np.ndarray] | None = None
+        if model.pulley_radius is None:
+            A, lengths = model.cables.jacobian_and_lengths(bTp)
+            self.free = lengths  # the straight part: all of it
+        else:
+            A, lengths = self._over_pulleys(model, model.pulley_radius, bTp)
         self.A, self.lengths = A, lengths
         self.excess = excess = lengths - model.L  # < 0: slack by that much
         self.stretch = stretch = np.maximum(excess, 0.0)
@@ -166,6 +221,17 @@ class _State:
         self.up = up = bTp[2, :3]  # pRb e_z: the base's z axis in the platform frame (third row of bTp)
         self.energy = 0.5 * float(t.dot(stretch)) + float(model.gravity_energy.dot(bTp[2]))
         self.gradient = A.T.dot(t) + model.gravity_gradient.dot(up)
+
+    def _over_pulleys(self, model: _Model, radius: np.ndarray, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, lengths)`` over the pulleys; sets the straight parts and the swivel term of the Hessian."""
+        b, R = model.cables.b, bTp[:3, :3]
+        paths = pulleys.pulley_paths(model.cables.a, radius, b @ R.T + bTp[:3, 3], entry=model.entry)
+        u = paths.units @ R  # rows Rᵀ u_i: platform frame
+        n = paths.normals @ R
+        self.free = paths.straight
+        # the swivel's part of the length's Hessian, −(ρ_T/ρ_B) n nᵀ / f, as rows [n, b × n] and factors
+        self.swivel = (np.hstack([n, np.cross(b, n)]), paths.swivel_ratio / paths.straight)
+        return np.hstack([u, np.cross(b, u)]), paths.lengths
 
     @property
     def taut(self) -> np.ndarray:
@@ -184,13 +250,17 @@ class _State:
         """
         model = self.model
         t = self.tensions
-        s = t / self.lengths  # tension per length: the geometric stiffness of a taut cable
+        s = t / self.free  # tension per (straight) length: the geometric stiffness of a taut cable
         if axial is None:
             axial = model.k * (self.stretch > 0.0)
         A = self.A
         tu = A[:, :3] * t[:, None]
         coef = np.concatenate((s, tu.ravel(), self.up))
-        return (A.T * (axial - s)).dot(A) + coef.dot(C).reshape(6, 6)
+        H = (A.T * (axial - s)).dot(A) + coef.dot(C).reshape(6, 6)
+        if self.swivel is not None:
+            rows, factor = self.swivel
+            H -= (rows.T * (t * factor)).dot(rows)
+        return H
 
     def hessian(self, axial: np.ndarray | None = None) -> np.ndarray:
         """Symmetric Hessian of ``ξ ↦ U(bTp·exp(ξ))`` at 0 (``axial``: see :meth:`_second_order`)."""
@@ -284,11 +354,20 @@ class _Model:
         ea: float | np.ndarray,
         mass: float,
         com_p: np.ndarray,
+        pulley_radius: float | np.ndarray = 0.0,
+        pulley_entry: str = "above",
     ):
         const = _constants(cables, mass, com_p)
+        radius = np.asarray(pulley_radius, dtype=float)
+        if np.any(radius < 0.0):
+            raise ValueError(f"pulley radius must not be negative, got {pulley_radius}")
+        self.pulley_radius = radius if np.any(radius > 0.0) else None
+        self.entry = pulley_entry
         self.cables = cables
         self.L = L = np.asarray(free_lengths, dtype=float)
         k = np.asarray(ea, dtype=float) / L
+        if not float(k.min()) > 0.0:
+            raise ValueError("free lengths and axial stiffnesses must be positive")
         self.k = k if k.shape == L.shape else np.broadcast_to(k, L.shape)
         self.weight = const.weight
         self.scale = const.scale
@@ -407,8 +486,11 @@ class _Model:
         bTp = state.bTp
         d = (self.cables.b @ bTp[:3, :3].T) + bTp[:3, 3] - self.cables.a  # exit→anchor, base frame
         dz = d[:, 2]
+        d2 = (d * d).sum(axis=1)
+        # over pulleys, the point-exit drop with the free lengths less the pulleys' extra length here
+        L = self.L if self.pulley_radius is None else self.L - (state.lengths - np.sqrt(d2))
         # |d − s e_z| = L_i: the positive root (|d_i| < L_i for a slack cable)
-        s = dz + np.sqrt(dz * dz + self.L * self.L - (d * d).sum(axis=1))
+        s = dz + np.sqrt(np.maximum(dz * dz + L * L - d2, 0.0))
         i = int(np.argmin(s))
         drop = float(s[i]) + self.weight / float(self.k[i])
         out = np.zeros(6)
