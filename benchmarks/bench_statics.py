@@ -5,7 +5,7 @@
 The platform follows the paper's initial-to-goal straight line in ``--steps`` periods; the free lengths
 are those that give, at each pose of the line, the tensions an LP finds at the initial pose (so they
 nearly but not exactly balance along the way, and cables may slacken). Each solve is warm-started from
-the previous equilibrium, either as it is or extrapolated by the last step (``T_k·exp(log(T_{k−1}⁻¹·T_k))``).
+the previous equilibrium, either as it is or extrapolated by the last step (``statics.extrapolated_start``).
 Printed beside it, measured the same way on the same poses: one ``CableGeometry.jacobian_and_lengths``
 plus one ``se3.exp_map`` (the geometry a kinematic plant step evaluates), and the core of a kinematic
 plant step (that, ``platform_twist`` and the pose update), with the ratios. Each figure sums, over
@@ -75,10 +75,9 @@ def main() -> None:
         eq = statics.solve(cables, free[0], args.ea, mass, com, T0)
         previous, out = eq.bTp, []
         for L in free[1:]:
-            # the last step repeated, through log/exp so the rotation stays orthonormal
-            start = eq.bTp.dot(se3.exp_map(se3.log_map(se3.inverse(previous).dot(eq.bTp)), 1.0))
+            start = statics.extrapolated_start(previous, eq.bTp) if extrapolate else eq.bTp
             previous = eq.bTp
-            out.append((L, start if extrapolate else eq.bTp))
+            out.append((L, start))
             eq = statics.solve(cables, L, args.ea, mass, com, out[-1][1])
         return out
 

@@ -14,7 +14,7 @@ from scipy.optimize import linprog, minimize
 from scipy.spatial.transform import Rotation
 from truth import hat
 
-from cdprctl.geometry import pulleys, se3, statics
+from cdprctl.geometry import pulleys, statics
 from cdprctl.geometry.kinematics import CableGeometry
 from cdprctl.settings.profiles import load_robot
 
@@ -278,7 +278,7 @@ def test_warm_start_converges_in_few_steps(cables):
         for _ in range(10):
             T = T @ expm(hat(twist * 0.05))
             L = _free_lengths_for(cables, T, tau, ea) + rng.uniform(-noise, noise, 8)
-            start = eq.bTp @ se3.exp_map(se3.log_map(se3.inverse(previous) @ eq.bTp), 1.0)  # the last step again
+            start = statics.extrapolated_start(previous, eq.bTp)
             previous = eq.bTp
             eq = statics.solve(cables, L, ea, MASS, com, start)
             assert _relative_residual(cables, eq, com) <= 1e-9
@@ -393,3 +393,14 @@ def test_pulleys_same_minimum_as_scipy(cables):
     # the pulleys move the equilibrium: the same free lengths without them give another pose
     plain = statics.solve(cables, L, ea, MASS, com, T0)
     assert sum(_pose_error(plain.bTp, eq.bTp)) > 1e-3
+
+
+def test_extrapolated_start_repeats_the_last_step_and_stays_rigid():
+    D = expm(hat(np.r_[0.004, -0.002, 0.001, 0.01, 0.02, -0.015]))
+    previous = _pose(np.array([0.1, 0.0, 0.4]), np.array([0.2, -0.1, 0.05]))
+    current = previous @ D
+    np.testing.assert_allclose(statics.extrapolated_start(previous, current), current @ D, atol=1e-14)
+    for _ in range(300):  # the plant's use, step after step
+        previous, current = current, statics.extrapolated_start(previous, current)
+    R = current[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-13)

@@ -171,10 +171,9 @@ def solve(
     so stiff that ``tol`` is below the rounding of the tensions, at most ``ε·Σ k_i l_i / (m g)`` (the
     residual that one ulp of every length gives; 1e-11 for ACROBOT at EA = 1e5 N).
 
-    ``bTp0`` must be a rigid transform. From the last equilibrium ``T_k`` of a smooth motion, the start
-    ``T_k·exp(log(T_{k−1}⁻¹·T_k))`` (the last step repeated; through log/exp, as the product
-    ``T_k·T_{k−1}⁻¹·T_k`` repeated from step to step loses the rotation's orthonormality geometrically)
-    typically needs 1–2 iterations where ``T_k`` itself needs 3–4.
+    ``bTp0`` must be a rigid transform. From the last two equilibria of a smooth motion, the start
+    :func:`extrapolated_start` typically needs 1–2 iterations where the last equilibrium itself needs
+    3–4 (with free lengths paid out the platform starts with every cable slack there and drops first).
 
     ``pulley_radius`` > 0 (m, one or per cable) puts the exits on swivelling pulleys (:mod:`.pulleys`,
     the cable entering along the swivel axis from ``pulley_entry``); free lengths then count from the
@@ -185,6 +184,15 @@ def solve(
     """
     model = _Model(cables, free_lengths, ea, mass, com_p, pulley_radius, pulley_entry)
     return model.solve(np.asarray(bTp0, dtype=float), tol, max_iter, max_travel)
+
+
+def extrapolated_start(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """Warm start for the next :func:`solve` of a smooth motion: ``current`` moved again by the last step.
+
+    ``current·exp(log(previous⁻¹·current))``: through log/exp, so the rotation stays orthonormal (the
+    plain product ``current·previous⁻¹·current``, repeated step after step, loses that geometrically).
+    """
+    return current.dot(se3.exp_map(se3.log_map(se3.inverse(previous).dot(current)), 1.0))
 
 
 class _State:
@@ -358,15 +366,23 @@ class _Model:
         pulley_entry: str = "above",
     ):
         const = _constants(cables, mass, com_p)
-        radius = np.asarray(pulley_radius, dtype=float)
-        if np.any(radius < 0.0):
-            raise ValueError(f"pulley radius must not be negative, got {pulley_radius}")
-        self.pulley_radius = radius if np.any(radius > 0.0) else None
+        self.pulley_radius: np.ndarray | None = None
+        if isinstance(pulley_radius, float | int):
+            if pulley_radius < 0.0:
+                raise ValueError(f"pulley radius must not be negative, got {pulley_radius}")
+            if pulley_radius > 0.0:
+                self.pulley_radius = np.asarray(float(pulley_radius))
+        else:
+            radius = np.asarray(pulley_radius, dtype=float)
+            if (radius < 0.0).any():
+                raise ValueError(f"pulley radius must not be negative, got {pulley_radius}")
+            if (radius > 0.0).any():
+                self.pulley_radius = radius
         self.entry = pulley_entry
         self.cables = cables
         self.L = L = np.asarray(free_lengths, dtype=float)
         k = np.asarray(ea, dtype=float) / L
-        if not float(k.min()) > 0.0:
+        if not k.min() > 0.0:
             raise ValueError("free lengths and axial stiffnesses must be positive")
         self.k = k if k.shape == L.shape else np.broadcast_to(k, L.shape)
         self.weight = const.weight
