@@ -125,10 +125,11 @@ def plant_step_us(repeat: int) -> dict[str, float]:
     return {plant: t / n * 1e6 for plant, t in best.items()}
 
 
-def sim_step_us(repeat: int, tmp: Path, logging: bool = True, plant: str = "kinematic") -> float:
-    """µs per run-loop iteration on the simulated robot: a 10- against a 1000-step run.
+def sim_step_us(repeat: int, tmp: Path, logging: bool = True, plants: tuple[str, ...] = ("kinematic",)) -> list[float]:
+    """µs per run-loop iteration on the simulated robot, one figure per plant: a 10- against a 1000-step run.
 
-    ``logging=False`` stubs out the per-step log messages; ``plant`` is the simulated robot's platform model.
+    ``logging=False`` stubs out the per-step log messages; ``plants`` are the simulated robot's platform
+    models, whose runs are interleaved (every run of a repetition, in turn) so a slow spell hits each.
     """
     from cdprctl.runlog import topics
     from cdprctl.settings import config
@@ -140,19 +141,20 @@ def sim_step_us(repeat: int, tmp: Path, logging: bool = True, plant: str = "kine
             cls.__call__ = lambda self, *a, **k: None  # type: ignore[method-assign]
     try:
         cfgs = []
-        for horizon in (0.5, 50.0):
-            cfg = config.build(controller="tracking", perturbation="V2", seed=1)
-            if plant != "kinematic":
-                cfg = cfg.with_adapter_settings("sim", {"plant": plant})
-            cfg.task.stop.timeout_s = horizon
-            cfg.task.tracking.t_full_s = horizon
-            cfgs.append(cfg)
-        runs: list[list[tuple[int, float]]] = [[], []]
+        for plant in plants:
+            for horizon in (0.5, 50.0):
+                cfg = config.build(controller="tracking", perturbation="V2", seed=1)
+                if plant != "kinematic":
+                    cfg = cfg.with_adapter_settings("sim", {"plant": plant})
+                cfg.task.stop.timeout_s = horizon
+                cfg.task.tracking.t_full_s = horizon
+                cfgs.append(cfg)
+        runs: list[list[tuple[int, float]]] = [[] for _ in cfgs]
         for _ in range(repeat):
             for i, cfg in enumerate(cfgs):
                 runs[i].append(_run(cfg, tmp / "step"))
-        (n1, t1), (n2, t2) = [(r[0][0], min(x[1] for x in r)) for r in runs]
-        return (t2 - t1) / (n2 - n1) * 1e6
+        best = [(r[0][0], min(x[1] for x in r)) for r in runs]
+        return [(t2 - t1) / (n2 - n1) * 1e6 for (n1, t1), (n2, t2) in zip(best[::2], best[1::2])]
     finally:
         for cls, fn in saved.items():
             cls.__call__ = fn
@@ -219,11 +221,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         ctrl = control_step_us(args.repeat)
-        full = sim_step_us(args.repeat, tmp)
-        nolog = sim_step_us(args.repeat, tmp, logging=False)
+        full, elastic = sim_step_us(args.repeat, tmp, plants=("kinematic", "elastic"))
+        (nolog,) = sim_step_us(args.repeat, tmp, logging=False)
         ours, lib = message_path_us(args.repeat)
         run_s, iters = default_run_s(args.repeat, tmp)
-        elastic = sim_step_us(args.repeat, tmp, plant="elastic")
         plant_steps = plant_step_us(10 * args.repeat)
         plant_kin, plant_el = plant_steps["kinematic"], plant_steps["elastic"]
     results = {
