@@ -361,3 +361,67 @@ def test_hil_keeps_the_free_lengths_between_commands(tmp_path):
         assert np.allclose(truth.bTp, pose, atol=1e-9)  # already their equilibrium
         reading = backend.winches.read()
         assert np.allclose(reading.tensions, truth.tensions, atol=0.01)
+
+
+# ------------------------------------------------------------------ the guard on its own
+
+
+def _guard(**settings: object):
+    from cdprctl.geometry.kinematics import CableGeometry
+    from cdprctl.runner.safety import TensionGuard
+
+    cfg = config.build()
+    geo = CableGeometry(cfg.robot.geometry.exit_points_m, cfg.robot.geometry.anchor_points_m)
+    return TensionGuard(cfg.task.safety.model_copy(update=settings), cfg.robot.cables, geo)
+
+
+def _reading(tensions, lengths=None):
+    from cdprctl.adapter import WinchState
+
+    return WinchState(
+        0.0, np.full(8, 1.0) if lengths is None else np.asarray(lengths), np.zeros(8), np.asarray(tensions)
+    )
+
+
+@pytest.mark.parametrize(
+    "tensions, lengths, needle",
+    [
+        (
+            [0, 0, 0, 2, 2, 2, 2, 2],
+            None,
+            "5 cables taut (fewer than 6); slack: cable 1 (0.00 N), cable 2 (0.00 N), cable 3",
+        ),
+        ([2, 2, 2, 2, 2, 2, 2, 90.5], None, "tension above 80 N: cable 8 (90.50 N)"),
+        (
+            [2, 2, 0, 2, 2, 2, 2, 0],
+            [1, 1, 1.06, 1, 1, 1, 1, 1.01],
+            "slack by more than 50 mm: cable 3 60.0 mm (0.00 N)",
+        ),
+    ],
+    ids=["too_few_taut", "overload", "slack_length"],
+)
+def test_each_guard_condition_stops_once_it_persisted(tensions, lengths, needle):
+    from cdprctl.errors import SafetyStop
+
+    guard = _guard()
+    geometric = np.ones(8)
+    ok = _reading([2.0] * 8)
+    for _ in range(3):  # two periods of the condition, then fine again: no stop, the count starts over
+        guard.check(0.0, _reading(tensions, lengths), geometric)
+        guard.check(0.05, _reading(tensions, lengths), geometric)
+        guard.check(0.1, ok, geometric)
+    guard.check(0.15, _reading(tensions, lengths), geometric)
+    guard.check(0.2, _reading(tensions, lengths), geometric)
+    with pytest.raises(SafetyStop) as info:
+        guard.check(0.25, _reading(tensions, lengths), geometric)
+    assert info.value.reason.startswith(f"tension guard at t = 0.250 s: {needle}"), info.value.reason
+    assert info.value.reason.endswith(" for 3 periods")
+
+
+def test_a_taut_threshold_counts_barely_stretched_cables_as_slack():
+    from cdprctl.errors import SafetyStop
+
+    guard = _guard(taut_above_n=0.5, tension_periods=1)
+    guard.check(0.0, _reading([0.6, 0.6, 0.6, 0.6, 0.6, 0.6, 0.0, 0.0]), np.ones(8))  # six above 0.5 N: fine
+    with pytest.raises(SafetyStop, match="5 cables taut"):
+        guard.check(0.05, _reading([0.6, 0.6, 0.6, 0.6, 0.6, 0.4, 0.0, 0.0]), np.ones(8))
