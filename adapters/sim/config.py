@@ -121,7 +121,7 @@ class EncoderConfig(BaseModel):
 
 
 class SimConfig(BaseModel):
-    """The simulated robot: a kinematic plant that holds the truth (README, "The simulated robot")."""
+    """The simulated robot: a plant (kinematic or elastic) that holds the truth (README, "The simulated robot")."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 

@@ -1,10 +1,11 @@
-"""The simulated CDPR's true state: winches with lag and limits, the platform's kinematics, the ground truth.
+"""The simulated CDPR's true state: winches with lag and limits, the platform's motion, the ground truth.
 
-The plant is independent of the controller's estimates: the true platform
-twist is ``A⁺ l̇`` at the true pose with the true geometry (eq. 16), the true
-pose integrates by the exponential map, and the tag is seen through the true
-hand-eye. What the camera makes of that view is the sensor's business
-(:mod:`.sensor`).
+The plant is independent of the controller's estimates: the platform moves
+under the winches' cable velocities as its model says (:mod:`.platform_model`:
+the twist ``A⁺ l̇`` at the true pose with the true geometry, eq. 16,
+integrated by the exponential map, or the equilibrium on elastic cables), and
+the tag is seen through the true hand-eye. What the camera makes of that view
+is the sensor's business (:mod:`.sensor`).
 """
 
 from __future__ import annotations
