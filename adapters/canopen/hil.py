@@ -52,6 +52,9 @@ from .winches import CanopenWinches, check_cable_count, quiet_stop
 QUICK_STOP_TAU_S = 0.02
 #: Longest wait for the virtual bus to deliver every frame (s); beyond it the run stops.
 SETTLE_TIMEOUT_S = 1.0
+#: Rated torque 0x6076 of the emulated drives (mN·m): one per mille of it, 0x6077's unit, is 0.01 N of
+#: cable tension through ACROBOT's 20 mm drum and 10:1 gear (and 32767 ‰ is 327 N)
+EMULATED_RATED_TORQUE_MNM = 20
 
 
 class HilPlant(SimPlant):
@@ -65,7 +68,7 @@ class HilPlant(SimPlant):
 
     def __init__(self, run: Any, cfg: HilConfig):
         # the drives' lag, not the plant's: lag off here
-        super().__init__(run, SimConfig(lag=False, substeps=cfg.substeps))
+        super().__init__(run, SimConfig(lag=False, substeps=cfg.substeps, plant=cfg.plant), section=run.adapter)
         self.drives: list[tuple[EmulatedDrive | None, DriveConfig]] = []
         self.scheduled: list[FaultSpec] = []
         self.on_fault: Any = None
@@ -75,6 +78,20 @@ class HilPlant(SimPlant):
         """Use these drives (cable order; None for an absent drive, which then stays still)."""
         self.drives = drives
         self._scale = np.array([d.direction * d.m_per_count for _, d in drives])
+        self._hold_tensions()
+
+    def _step(self, h: float) -> None:
+        """A plant step, then the drives' torques for the new tensions."""
+        super()._step(h)
+        self._hold_tensions()
+
+    def _hold_tensions(self) -> None:
+        """Each drive's motor torque: what holds its cable's tension (elastic plant; friction left out)."""
+        taus = self.platform.tensions
+        if taus is not None:
+            for (drive, d), tau in zip(self.drives, taus.tolist(), strict=True):
+                if drive is not None:
+                    drive.torque_nm = -d.direction * tau * d.drum_radius_m / d.gear_ratio
 
     def _cable_velocities(self, h: float) -> tuple[np.ndarray, np.ndarray]:
         """The drives' mean and end velocities over the next ``h`` s (m/s), after firing the faults now due."""
@@ -145,6 +162,8 @@ def _inject(fault: FaultSpec, drives: dict[int, EmulatedDrive], master_bus: can.
         drives[fault.node_id].self_quick_stop()
     elif fault.kind == "nmt_drop":
         drives[fault.node_id].drop_to_preoperational()
+    elif fault.kind == "winch_stuck":
+        drives[fault.node_id].jammed = True
     elif fault.kind == "silent_tpdo":
         drives[fault.node_id].go_silent(fault.code)
     elif fault.kind == "bus_error":
@@ -170,8 +189,9 @@ def _inject(fault: FaultSpec, drives: dict[int, EmulatedDrive], master_bus: can.
 STATE_VERSION = 1
 
 
-def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float]] | None:
-    """The true platform pose (4×4) and drive positions (counts) kept in ``path``, or None when it does not exist."""
+def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float], np.ndarray | None] | None:
+    """The true platform pose (4×4), drive positions (counts) and, from an elastic plant, the cables' free
+    lengths (m; else None) kept in ``path``, or None when it does not exist."""
     if not path.exists():
         return None
     field = "adapters.hil.state_file"
@@ -181,6 +201,8 @@ def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float]] | No
             raise ValueError(f"version {data.get('version')!r}, expected {STATE_VERSION}")
         bTp = np.array(data["platform_pose"], dtype=float)
         counts = [float(c) for c in data["position_counts"]]
+        free = data.get("free_lengths")
+        free_lengths = None if free is None else np.array(free, dtype=float)
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ProfileError(f"not a hil state file: {exc}", file=path, field=field) from None
     if (
@@ -188,17 +210,20 @@ def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float]] | No
         or not np.isfinite(bTp).all()
         or len(counts) != n_cables
         or not all(map(math.isfinite, counts))
+        or (free_lengths is not None and (free_lengths.shape != (n_cables,) or not (free_lengths > 0).all()))
     ):
         raise ProfileError(
             f"not a hil state file: needs a 4x4 platform_pose and {n_cables} position_counts", file=path, field=field
         )
-    return bTp, counts
+    return bTp, counts, free_lengths
 
 
 def save_state(path: Path, plant: HilPlant) -> None:
     """Write the plant's true pose and its drives' positions to ``path`` (atomically)."""
     counts = [float(dr.position) if dr is not None else 0.0 for dr, _ in plant.drives]
-    doc = {"version": STATE_VERSION, "platform_pose": plant.bTp.tolist(), "position_counts": counts}
+    doc: dict[str, Any] = {"version": STATE_VERSION, "platform_pose": plant.bTp.tolist(), "position_counts": counts}
+    if plant.elastic:  # the cable each drum has paid out: slack and stretch survive to the next command
+        doc["free_lengths"] = plant.lengths.tolist()
     with atomic_output(path) as f:
         f.write((json.dumps(doc, indent=1) + "\n").encode("utf-8"))
 
@@ -209,9 +234,8 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     plant = HilPlant(run, cfg)
     state_file = Path(cfg.state_file) if cfg.state_file is not None else None
     state = load_state(state_file, plant.m) if state_file is not None else None
-    if state is not None:  # the robot where the last command left it
-        plant.bTp = state[0]
-        plant.lengths = plant.cables.lengths(plant.bTp)
+    if state is not None:  # the robot where the last command left it (at rest: the cables as they hold it there)
+        plant.place(state[0], state[2])
     channel = cfg.channel or f"cdprctl-hil-{uuid.uuid4().hex[:12]}"
     tau = run.robot.cables.winch_lag_s if cfg.lag else 0.0
     faults = {(f.kind, f.node_id): f for f in cfg.faults}
@@ -233,6 +257,7 @@ def create(run: Any, cfg: HilConfig) -> Backend:
             position_counts=counts,
             counts_per_rev=d.counts_per_rev,
             si_unit_velocity=None if unit is None else unit.si_unit,
+            rated_torque_mnm=None if ("no_torque", d.node_id) in faults else EMULATED_RATED_TORQUE_MNM,
         )
         drive.quick_stop_tau = QUICK_STOP_TAU_S
         drive.refuse_enable = ("refuse_enable", d.node_id) in faults
@@ -272,4 +297,12 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     hooks = [drive_bus.close]
     if state_file is not None:  # after the winches' stop, before the drives go away
         hooks.insert(0, lambda: save_state(state_file, plant))
-    return Backend(name="hil", winches=winches, camera=camera, clock=clock, truth=plant.truth, close_hooks=hooks)
+    return Backend(
+        name="hil",
+        winches=winches,
+        camera=camera,
+        clock=clock,
+        truth=plant.truth,
+        tensions=plant.elastic,
+        close_hooks=hooks,
+    )

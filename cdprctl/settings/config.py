@@ -71,9 +71,30 @@ class RunConfig(OmitAtDefault, StrictModel):
         robot = self.robot.model_copy(update={"adapters": {**self.robot.adapters, name: section}})
         return self.model_copy(update={"robot": robot})
 
+    def as_recorded(self) -> RunConfig:
+        """This config as a run records it: without the robot's fields that only the elastic plant uses
+        (:data:`ELASTIC_ONLY`, and their assumptions) unless the run's plant is elastic.
+
+        They do not determine a run on any other plant, and its ``config.yaml`` (the paper's reproduction on
+        rigid cables) stays what it was byte for byte; reading the file back gives this copy.
+        """
+        if getattr(self.adapter_config(), "plant", None) == "elastic":
+            return self
+        robot = self.robot
+        cables = robot.cables.model_copy(update={"axial_stiffness_n": None})
+        assumptions = {k: v for k, v in robot.assumptions.items() if k not in ELASTIC_ONLY}
+        return self.model_copy(
+            update={"robot": robot.model_copy(update={"cables": cables, "assumptions": assumptions})}
+        )
+
     def to_yaml(self) -> str:
-        """YAML text of the resolved config (floats written to round-trip exactly)."""
-        return yaml.dump(self.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
+        """YAML text of the config as recorded (:meth:`as_recorded`; floats written to round-trip exactly)."""
+        data = self.as_recorded().model_dump(mode="json")
+        return yaml.dump(data, Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
+
+
+#: robot profile fields (dotted) that only the elastic plant uses
+ELASTIC_ONLY: tuple[str, ...] = ("cables.axial_stiffness_n",)
 
 
 def build(
