@@ -13,7 +13,12 @@ Measures, on this machine, in one process:
 - side by side, as ratios: the same without per-step logging, and the MCAP
   message path with cdprctl's writer against ``mcap.writer.Writer``;
 - one default run (``cdprctl run``'s defaults: tracking, no perturbation),
-  wall time end to end.
+  wall time end to end;
+- the elastic plant beside the kinematic one (``adapters.sim.plant``): one
+  plant step alone (the platform model: ``A⁺ l̇`` against the equilibrium
+  solve, the same cable velocities), and the simulated step of the run loop
+  as above on each plant; the ratios are elastic over kinematic (the target:
+  at most 2).
 
 Every figure is the best of ``--repeat`` repetitions; the short and long
 runs of a step figure are interleaved, so a slow spell of the machine hits
@@ -89,10 +94,42 @@ def _run(cfg, out: Path) -> tuple[int, float]:
     return o.metrics["iterations"], time.perf_counter() - t0
 
 
-def sim_step_us(repeat: int, tmp: Path, logging: bool = True) -> float:
-    """µs per run-loop iteration on the simulated robot: a 10- against a 1000-step run.
+def plant_step_us(repeat: int) -> dict[str, float]:
+    """µs per plant step of the simulated robot on each plant (one step per control period), best of ``repeat``.
 
-    ``logging=False`` stubs out the per-step log messages.
+    The cable velocities are the length changes of a rigid motion of the true platform (a constant body
+    twist, 2 cm/s and 3°/s), the same for both plants; each repetition starts fresh plants at the task's
+    initial pose and times the two in turn, so a slow spell of the machine hits both.
+    """
+    from cdprctl.geometry import se3
+    from cdprctl.settings import config
+    from cdprctl_adapters.sim.config import SimConfig
+    from cdprctl_adapters.sim.plant import SimPlant
+
+    cfg = config.build()
+    n = 100
+    dt = cfg.task.dt_s
+    twist = np.array([0.012, -0.012, -0.01, 0.03, -0.02, 0.03])
+    ref = SimPlant(cfg, SimConfig())
+    poses = [ref.bTp.dot(se3.exp_map(twist, k * dt)) for k in range(n + 1)]
+    commands = [(ref.cables.lengths(b) - ref.cables.lengths(a)) / dt for a, b in zip(poses, poses[1:])]
+    best = {"kinematic": np.inf, "elastic": np.inf}
+    for _ in range(repeat):
+        for plant in best:
+            sim = SimPlant(cfg, SimConfig(plant=plant))
+            t0 = time.perf_counter()
+            for k, cmd in enumerate(commands):
+                sim.cmd = cmd
+                sim.advance_to((k + 1) * dt)
+            best[plant] = min(best[plant], time.perf_counter() - t0)
+    return {plant: t / n * 1e6 for plant, t in best.items()}
+
+
+def sim_step_us(repeat: int, tmp: Path, logging: bool = True, plants: tuple[str, ...] = ("kinematic",)) -> list[float]:
+    """µs per run-loop iteration on the simulated robot, one figure per plant: a 10- against a 1000-step run.
+
+    ``logging=False`` stubs out the per-step log messages; ``plants`` are the simulated robot's platform
+    models, whose runs are interleaved (every run of a repetition, in turn) so a slow spell hits each.
     """
     from cdprctl.runlog import topics
     from cdprctl.settings import config
@@ -104,17 +141,20 @@ def sim_step_us(repeat: int, tmp: Path, logging: bool = True) -> float:
             cls.__call__ = lambda self, *a, **k: None  # type: ignore[method-assign]
     try:
         cfgs = []
-        for horizon in (0.5, 50.0):
-            cfg = config.build(controller="tracking", perturbation="V2", seed=1)
-            cfg.task.stop.timeout_s = horizon
-            cfg.task.tracking.t_full_s = horizon
-            cfgs.append(cfg)
-        runs: list[list[tuple[int, float]]] = [[], []]
+        for plant in plants:
+            for horizon in (0.5, 50.0):
+                cfg = config.build(controller="tracking", perturbation="V2", seed=1)
+                if plant != "kinematic":
+                    cfg = cfg.with_adapter_settings("sim", {"plant": plant})
+                cfg.task.stop.timeout_s = horizon
+                cfg.task.tracking.t_full_s = horizon
+                cfgs.append(cfg)
+        runs: list[list[tuple[int, float]]] = [[] for _ in cfgs]
         for _ in range(repeat):
             for i, cfg in enumerate(cfgs):
                 runs[i].append(_run(cfg, tmp / "step"))
-        (n1, t1), (n2, t2) = [(r[0][0], min(x[1] for x in r)) for r in runs]
-        return (t2 - t1) / (n2 - n1) * 1e6
+        best = [(r[0][0], min(x[1] for x in r)) for r in runs]
+        return [(t2 - t1) / (n2 - n1) * 1e6 for (n1, t1), (n2, t2) in zip(best[::2], best[1::2])]
     finally:
         for cls, fn in saved.items():
             cls.__call__ = fn
@@ -181,10 +221,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         ctrl = control_step_us(args.repeat)
-        full = sim_step_us(args.repeat, tmp)
-        nolog = sim_step_us(args.repeat, tmp, logging=False)
+        full, elastic = sim_step_us(args.repeat, tmp, plants=("kinematic", "elastic"))
+        (nolog,) = sim_step_us(args.repeat, tmp, logging=False)
         ours, lib = message_path_us(args.repeat)
         run_s, iters = default_run_s(args.repeat, tmp)
+        plant_steps = plant_step_us(10 * args.repeat)
+        plant_kin, plant_el = plant_steps["kinematic"], plant_steps["elastic"]
     results = {
         "machine": machine(),
         "control_step_us": ctrl,
@@ -198,6 +240,11 @@ def main() -> None:
         "default_run_iterations": iters,
         "target_sim_step_us": 100.0,
         "sim_step_over_target": full / 100.0,
+        "plant_step_us_kinematic": plant_kin,
+        "plant_step_us_elastic": plant_el,
+        "plant_step_elastic_over_kinematic": plant_el / plant_kin,
+        "sim_step_us_elastic": elastic,
+        "sim_step_elastic_over_kinematic": elastic / full,
     }
     print(f"machine: {results['machine']}")
     rows = [
@@ -210,6 +257,9 @@ def main() -> None:
         ("MCAP message, cdprctl McapWriter", f"{ours:8.2f} µs"),
         ("MCAP message, mcap.writer.Writer", f"{lib:8.2f} µs   ({lib / ours:.1f} × cdprctl's)"),
         (f"default run, {iters} iterations, wall", f"{run_s * 1e3:8.1f} ms"),
+        ("plant step, kinematic (A+ l')", f"{plant_kin:8.1f} µs"),
+        ("plant step, elastic (equilibrium solve)", f"{plant_el:8.1f} µs   ({plant_el / plant_kin:.2f} × kinematic)"),
+        ("simulated step on the elastic plant", f"{elastic:8.1f} µs   ({elastic / full:.2f} × kinematic)"),
     ]
     for k, v in rows:
         print(f"  {k:44s} {v}")

@@ -303,6 +303,15 @@ class DynamicPlatform:
     def place(self, plant: SimPlant, bTp: np.ndarray) -> None:
         """Put the platform at rest at the elastic equilibrium of its pretensioned cables near ``bTp``."""
         self.elastic.place(plant, bTp)  # plant.bTp, plant.lengths (the free lengths) at the equilibrium
+        self._start(plant)
+
+    def hang(self, plant: SimPlant, bTp: np.ndarray, free_lengths: np.ndarray) -> None:
+        """Cables of ``free_lengths``: the platform at rest at their equilibrium nearest ``bTp`` (a robot kept
+        between commands)."""
+        self.elastic.hang(plant, bTp, free_lengths)
+        self._start(plant)
+
+    def _start(self, plant: SimPlant) -> None:
         self.sim = MujocoPlatform(self.body, plant.lengths, plant.bTp, rate_hz=self.rate_hz, section=self.section)
         self.tensions = self.sim.tensions()
         self.sim.mean_tensions = self.tensions.copy()

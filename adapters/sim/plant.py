@@ -1,10 +1,11 @@
-"""The simulated CDPR's true state: winches with lag and limits, the platform's kinematics, the ground truth.
+"""The simulated CDPR's true state: winches with lag and limits, the platform's motion, the ground truth.
 
-The plant is independent of the controller's estimates: the true platform
-twist is ``A⁺ l̇`` at the true pose with the true geometry (eq. 16), the true
-pose integrates by the exponential map, and the tag is seen through the true
-hand-eye. What the camera makes of that view is the sensor's business
-(:mod:`.sensor`).
+The plant is independent of the controller's estimates: the platform moves
+under the winches' cable velocities as its model says (:mod:`.platform_model`:
+the twist ``A⁺ l̇`` at the true pose with the true geometry, eq. 16,
+integrated by the exponential map, or the equilibrium on elastic cables), and
+the tag is seen through the true hand-eye. What the camera makes of that view
+is the sensor's business (:mod:`.sensor`).
 """
 
 from __future__ import annotations
@@ -132,9 +133,13 @@ class SimPlant:
         """Whether the platform hangs on elastic cables (tensions and free lengths known)."""
         return self.platform.tensions is not None
 
-    def place(self, bTp: np.ndarray) -> None:
-        """Put the platform at ``bTp`` at rest (the cable lengths as the platform model holds it there)."""
-        self.platform.place(self, bTp)
+    def place(self, bTp: np.ndarray, free_lengths: np.ndarray | None = None) -> None:
+        """Put the platform at ``bTp`` at rest (the cable lengths as the platform model holds it there), or,
+        on elastic cables of known ``free_lengths``, where they hold it starting from ``bTp``."""
+        if free_lengths is not None and isinstance(self.platform, platform_model.ElasticPlatform):
+            self.platform.hang(self, bTp, free_lengths)
+        else:
+            self.platform.place(self, bTp)
 
     def keep_history(self, span_s: float) -> PoseHistory:
         """From now on, record the trajectory so that the true pose up to ``span_s`` ago can be asked for."""

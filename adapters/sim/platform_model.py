@@ -22,7 +22,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.optimize import minimize
 
 from cdprctl.errors import ProfileError, SafetyStop
 from cdprctl.geometry import kinematics, se3, statics
@@ -108,13 +107,25 @@ class ElasticPlatform:
             ) from None
         plant.bTp, plant.lengths, self.tensions = eq.bTp, free, eq.tensions
 
+    def hang(self, plant: SimPlant, bTp: np.ndarray, free_lengths: np.ndarray) -> None:
+        """Cables of ``free_lengths``: the platform at their equilibrium nearest ``bTp`` (a robot kept between
+        commands)."""
+        try:
+            eq = statics.solve(plant.cables, free_lengths, self.ea, self.mass, self.com, bTp)
+        except statics.EquilibriumError as exc:
+            raise ProfileError(
+                f"elastic plant: no equilibrium for the kept free lengths: {exc}",
+                field=f"adapters.{self.section}.state_file",
+            ) from None
+        plant.bTp, plant.lengths, self.tensions = eq.bTp, np.array(free_lengths, dtype=float), eq.tensions
+
     def step(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> None:
         """Pay the cables out by ``v_mean·h`` and move the platform to the new equilibrium."""
         lengths = plant.lengths + v_mean * h
         bTp = plant.bTp
         if self.failed is None:
             try:
-                eq = statics.solve(plant.cables, lengths, self.ea, self.mass, self.com, bTp)
+                eq = statics.solve(plant.cables, lengths, self.ea, self.mass, self.com, self._guess(plant, v_mean, h))
             except statics.EquilibriumError as exc:
                 self.failed = f"elastic plant at t = {plant.t + h:.3f} s: {exc}"
                 raise SafetyStop(self.failed) from None
@@ -125,6 +136,27 @@ class ElasticPlatform:
         elif plant.history is not None:
             plant.history.record(plant.t, bTp, np.zeros(6), h)
         plant.lengths = lengths
+
+    def _guess(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> np.ndarray:
+        """Where the solve starts: the last pose moved so that the taut cables keep their stretch.
+
+        That is the least-squares twist of the taut cables' velocities (``A_t⁺ l̇_t``, eq. 16 on the
+        taut rows): their tensions change only through the geometry, so Newton starts next to the
+        equilibrium instead of a stretch ``l̇·h`` (60 N for 1 mm on ACROBOT) away from it. With fewer
+        than six taut cables the twist is not determined: the last pose.
+        """
+        taus = self.tensions
+        if taus is None:
+            return plant.bTp
+        taut = taus > 0.0
+        if int(taut.sum()) < 6:
+            return plant.bTp
+        A = plant.kinematics()[0]
+        try:
+            twist = kinematics.platform_twist(A[taut], v_mean[taut])
+        except np.linalg.LinAlgError:
+            return plant.bTp
+        return plant.bTp.dot(se3.exp_map(twist, h))
 
 
 def pretension(
@@ -139,6 +171,8 @@ def pretension(
     bound, and its answer checked: the balance within :data:`PRETENSION_TOL` of
     the weight and every bound held.
     """
+    from scipy.optimize import minimize  # here: a run on the kinematic plant never loads it
+
     A = cables.jacobian(bTp)
     gz = bTp[2, :3]  # e_z in F_p: Rᵀ e_z
     w = mass * GRAVITY * np.concatenate([gz, np.cross(com_p, gz)])
