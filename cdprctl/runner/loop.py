@@ -327,6 +327,7 @@ def _log_truth(log: RunLog, tl: float, est_pose: dict[str, Any], truth: Any, tra
             cable_lengths=truth.cable_lengths,
             tensions=truth.tensions,
             free_lengths=truth.free_lengths,
+            twist=truth.twist,
         )
         if truth.tensions is not None and truth.free_lengths is not None:
             trace.tensions.append(truth.tensions)

@@ -72,20 +72,26 @@ class RunConfig(OmitAtDefault, StrictModel):
         return self.model_copy(update={"robot": robot})
 
     def as_recorded(self) -> RunConfig:
-        """This config as a run records it: without the robot's fields that only the elastic plant uses
-        (:data:`ELASTIC_ONLY`, and their assumptions) unless the run's plant is elastic.
+        """This config as a run records it: without the robot's fields that only some plants use
+        (:data:`PLANT_ONLY`, and their assumptions) unless the run's plant is one of them.
 
         They do not determine a run on any other plant, and its ``config.yaml`` (the paper's reproduction on
         rigid cables) stays what it was byte for byte; reading the file back gives this copy.
         """
-        if getattr(self.adapter_config(), "plant", None) == "elastic":
+        plant = getattr(self.adapter_config(), "plant", None)
+        unused = [path for path, plants in PLANT_ONLY.items() if plant not in plants]
+        if not unused:
             return self
         robot = self.robot
-        cables = robot.cables.model_copy(update={"axial_stiffness_n": None})
-        assumptions = {k: v for k, v in robot.assumptions.items() if k not in ELASTIC_ONLY}
-        return self.model_copy(
-            update={"robot": robot.model_copy(update={"cables": cables, "assumptions": assumptions})}
-        )
+        sections: dict[str, dict[str, None]] = {}
+        for path in unused:
+            section, name = path.split(".")
+            sections.setdefault(section, {})[name] = None
+        update: dict[str, Any] = {
+            section: getattr(robot, section).model_copy(update=fields) for section, fields in sections.items()
+        }
+        update["assumptions"] = {k: v for k, v in robot.assumptions.items() if k not in unused}
+        return self.model_copy(update={"robot": robot.model_copy(update=update)})
 
     def to_yaml(self) -> str:
         """YAML text of the config as recorded (:meth:`as_recorded`; floats written to round-trip exactly)."""
@@ -93,8 +99,12 @@ class RunConfig(OmitAtDefault, StrictModel):
         return yaml.dump(data, Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
 
 
-#: robot profile fields (dotted) that only the elastic plant uses
-ELASTIC_ONLY: tuple[str, ...] = ("cables.axial_stiffness_n",)
+#: robot profile fields (dotted) that only some plants use, and those plants
+PLANT_ONLY: dict[str, tuple[str, ...]] = {
+    "cables.axial_stiffness_n": ("elastic", "dynamic"),
+    "cables.axial_damping_n_s": ("dynamic",),
+    "platform.inertia_kg_m2": ("dynamic",),
+}
 
 
 def build(
