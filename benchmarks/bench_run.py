@@ -14,7 +14,9 @@ Measures, on this machine, in one process:
   message path with cdprctl's writer against ``mcap.writer.Writer``;
 - one default run (``cdprctl run``'s defaults: tracking, no perturbation),
   wall time end to end;
-- the elastic plant beside the kinematic one (``adapters.sim.plant``): one
+- the elastic (and, with the extra [mujoco], the dynamic) plant beside the
+  kinematic one (``adapters.sim.plant``), and the default run's wall time on
+  each plant; for the elastic plant: one
   plant step alone (the platform model: ``A⁺ l̇`` against the equilibrium
   solve, the same cable velocities), and the simulated step of the run loop
   as above on each plant; the ratios are elastic over kinematic (the target:
@@ -113,7 +115,7 @@ def plant_step_us(repeat: int) -> dict[str, float]:
     ref = SimPlant(cfg, SimConfig())
     poses = [ref.bTp.dot(se3.exp_map(twist, k * dt)) for k in range(n + 1)]
     commands = [(ref.cables.lengths(b) - ref.cables.lengths(a)) / dt for a, b in zip(poses, poses[1:])]
-    best = {"kinematic": np.inf, "elastic": np.inf}
+    best = {plant: np.inf for plant in PLANTS}
     for _ in range(repeat):
         for plant in best:
             sim = SimPlant(cfg, SimConfig(plant=plant))
@@ -123,6 +125,32 @@ def plant_step_us(repeat: int) -> dict[str, float]:
                 sim.advance_to((k + 1) * dt)
             best[plant] = min(best[plant], time.perf_counter() - t0)
     return {plant: t / n * 1e6 for plant, t in best.items()}
+
+
+def _plants() -> tuple[str, ...]:
+    """The platform models this machine can run: the dynamic one needs the extra [mujoco]."""
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        return ("kinematic", "elastic")
+    return ("kinematic", "elastic", "dynamic")
+
+
+PLANTS = _plants()
+
+
+def plant_run_s(repeat: int, tmp: Path) -> dict[str, float]:
+    """Wall time (s) of the default run (tracking, no perturbation) on each plant, interleaved."""
+    from cdprctl.settings import config
+
+    best = {plant: np.inf for plant in PLANTS}
+    for _ in range(repeat):
+        for plant in PLANTS:
+            cfg = config.build()
+            if plant != "kinematic":
+                cfg = cfg.with_adapter_settings("sim", {"plant": plant})
+            best[plant] = min(best[plant], _run(cfg, tmp / f"run-{plant}")[1])
+    return best
 
 
 def sim_step_us(repeat: int, tmp: Path, logging: bool = True, plants: tuple[str, ...] = ("kinematic",)) -> list[float]:
@@ -221,7 +249,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         ctrl = control_step_us(args.repeat)
-        full, elastic = sim_step_us(args.repeat, tmp, plants=("kinematic", "elastic"))
+        full, elastic, *dynamic = sim_step_us(args.repeat, tmp, plants=PLANTS)
+        runs = plant_run_s(args.repeat, tmp)
         (nolog,) = sim_step_us(args.repeat, tmp, logging=False)
         ours, lib = message_path_us(args.repeat)
         run_s, iters = default_run_s(args.repeat, tmp)
@@ -245,7 +274,16 @@ def main() -> None:
         "plant_step_elastic_over_kinematic": plant_el / plant_kin,
         "sim_step_us_elastic": elastic,
         "sim_step_elastic_over_kinematic": elastic / full,
+        "run_s_by_plant": runs,
     }
+    if dynamic:
+        results |= {
+            "plant_step_us_dynamic": plant_steps["dynamic"],
+            "plant_step_dynamic_over_kinematic": plant_steps["dynamic"] / plant_kin,
+            "sim_step_us_dynamic": dynamic[0],
+            "sim_step_dynamic_over_kinematic": dynamic[0] / full,
+            "run_dynamic_over_kinematic": runs["dynamic"] / runs["kinematic"],
+        }
     print(f"machine: {results['machine']}")
     rows = [
         ("control step (controller only)", f"{ctrl:8.1f} µs"),
@@ -260,6 +298,17 @@ def main() -> None:
         ("plant step, kinematic (A+ l')", f"{plant_kin:8.1f} µs"),
         ("plant step, elastic (equilibrium solve)", f"{plant_el:8.1f} µs   ({plant_el / plant_kin:.2f} × kinematic)"),
         ("simulated step on the elastic plant", f"{elastic:8.1f} µs   ({elastic / full:.2f} × kinematic)"),
+    ]
+    if dynamic:
+        pd = plant_steps["dynamic"]
+        rows += [
+            ("plant step, dynamic (MuJoCo at 1 kHz)", f"{pd:8.1f} µs   ({pd / plant_kin:.2f} × kinematic)"),
+            ("simulated step on the dynamic plant", f"{dynamic[0]:8.1f} µs   ({dynamic[0] / full:.2f} × kinematic)"),
+        ]
+    k = runs["kinematic"]
+    rows += [
+        (f"default run on the {p} plant, wall", f"{s * 1e3:8.1f} ms   ({s / k:.2f} × kinematic)")
+        for p, s in runs.items()
     ]
     for k, v in rows:
         print(f"  {k:44s} {v}")
