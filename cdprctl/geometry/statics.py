@@ -408,13 +408,14 @@ class _Model:
         x0, y0, z0 = bTp0[:3, 3].tolist()
         floor = _EPS * float(self.k.dot(state.lengths)) / self.weight
         tol = max(tol, floor)
+        guess: list[bool] | None = None  # the taut set of the last step's model
         for it in range(max_iter + 1):
             residual = state.residual()
             if residual <= tol:
                 return Equilibrium(state.bTp, state.tensions, state.lengths, state.taut, it, residual)
             if it == max_iter:
                 break
-            state = self._step(state)
+            state, guess = self._step(state, guess)
             x, y, z = state.bTp[:3, 3].tolist()
             travel = math.sqrt((x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2)
             if travel > max_travel:
@@ -427,13 +428,15 @@ class _Model:
             f"(relative wrench residual {residual:.1e} > {tol:.0e}, {int(state.taut.sum())} cables taut)"
         )
 
-    def _step(self, state: _State) -> _State:
-        """One damped Newton step from ``state``, or the drop to the first taut cable when none is."""
+    def _step(self, state: _State, guess: list[bool] | None) -> tuple[_State, list[bool] | None]:
+        """One damped Newton step from ``state``, or the drop to the first taut cable when none is; with the
+        taut set of the step's model (``guess``: the last one's)."""
         if not state.stretch.any():
-            return self.evaluate(state.bTp.dot(se3.exp_map(self._drop(state), 1.0)))
-        xi, curved = self._model_step(state)
+            return self.evaluate(state.bTp.dot(se3.exp_map(self._drop(state), 1.0))), None
+        xi, curved, guess = self._model_step(state, guess)
         if float(state.gradient.dot(xi)) >= 0.0:  # the active-set model's step is not downhill: today's taut set
             xi, curved = self._newton(state.hessian(), state.gradient)
+            guess = None
         vx, vy, vz, wx, wy, wz = xi.tolist()
         # trust region: 0.1 m, 0.5 rad per step
         v2, w2 = vx * vx + vy * vy + vz * vz, wx * wx + wy * wy + wz * wz
@@ -457,28 +460,40 @@ class _Model:
                 if further.energy >= trial.energy:
                     break
                 trial, scale = further, 2.0 * scale
-        return trial
+        return trial, guess
 
-    def _model_step(self, state: _State) -> tuple[np.ndarray, bool]:
+    def _model_step(self, state: _State, guess: list[bool] | None) -> tuple[np.ndarray, bool, list[bool]]:
         """Minimiser of the local piecewise-quadratic model: cables ``½k_i(e_i + A_iξ)₊²`` plus the rest.
 
         The taut set of the model is found by iterating it on the predicted stretches ``e_i + A_iξ``
         (an active-set Newton method): a step that slackens or tightens cables then lands near the true
-        minimum instead of on the far side of a kink. Also says whether the model had negative curvature.
+        minimum instead of on the far side of a kink. It starts from ``guess`` (the last step's set) where
+        given. Returns the step, whether the model had negative curvature, and the model's taut set.
         """
         A, e = state.A, state.excess
         active = (e > 0.0).tolist()
-        xi, curved = self._newton(state.hessian(), state.gradient)
+        if guess is None or guess == active:
+            xi, curved = self._newton(state.hessian(), state.gradient)
+        else:
+            # the last step's model set, where it differs from today's taut set: a cable on the verge of
+            # going taut again then stays in the model rather than flip in and out from step to step
+            active = guess
+            xi, curved = self._model_newton(state, np.array(guess))
         for _ in range(8):
             predicted = e + A.dot(xi) > 0.0
             as_list = predicted.tolist()
             if as_list == active or not any(as_list):
                 break
             active = as_list
-            axial = self.k * predicted
-            g0 = state.gradient - A.T.dot(state.tensions)  # gravity's part
-            xi, curved = self._newton(state.hessian(axial), g0 + A.T.dot(axial * e))
-        return xi, curved
+            xi, curved = self._model_newton(state, predicted)
+        return xi, curved, active
+
+    def _model_newton(self, state: _State, active: np.ndarray) -> tuple[np.ndarray, bool]:
+        """:meth:`_newton` on the model whose taut cables are ``active``."""
+        A = state.A
+        axial = self.k * active
+        g0 = state.gradient - A.T.dot(state.tensions)  # gravity's part
+        return self._newton(state.hessian(axial), g0 + A.T.dot(axial * state.excess))
 
     def _newton(self, H: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, bool]:
         """``(−H⁻¹g, False)`` by Cholesky; where ``H`` is not positive definite, ``(−|H|⁻¹g, True)``.
