@@ -211,12 +211,14 @@ class _State:
         "energy",
         "gradient",
         "up",
+        "geometric",
     )
 
     def __init__(self, model: _Model, bTp: np.ndarray):
         self.model = model
         self.bTp = bTp
         self.swivel: tuple[np.ndarray, np.ndarray] | None = None
+        self.geometric: np.ndarray | None = None  # see hessian()
         if model.pulley_radius is None:
             A, lengths = model.cables.jacobian_and_lengths(bTp)
             self.free = lengths  # the straight part: all of it
@@ -251,32 +253,37 @@ class _State:
         g = self.gradient
         return math.sqrt(float(g.dot(g * self.model.residual_metric))) / self.model.weight
 
-    def _second_order(self, C: np.ndarray, axial: np.ndarray | None = None) -> np.ndarray:
-        """``Σ (axial_i − s_i) A_iᵀA_i`` plus the terms linear in ``s_i``, ``τ_i u_i`` and ``e`` (constants ``C``).
-
-        ``axial``: the cables' axial stiffness in the model, by default ``k_i`` for the taut ones.
-        """
-        model = self.model
+    def _geometric(self, C: np.ndarray) -> np.ndarray:
+        """The Hessian's terms other than ``Σ axial_i A_iᵀA_i``: ``−Σ s_i A_iᵀA_i`` plus the terms linear in
+        ``s_i``, ``τ_i u_i`` and ``e`` (constants ``C``), and the pulleys' swivel term."""
         t = self.tensions
         s = t / self.free  # tension per (straight) length: the geometric stiffness of a taut cable
-        if axial is None:
-            axial = model.k * (self.stretch > 0.0)
         A = self.A
         tu = A[:, :3] * t[:, None]
         coef = np.concatenate((s, tu.ravel(), self.up))
-        H = (A.T * (axial - s)).dot(A) + coef.dot(C).reshape(6, 6)
+        H = coef.dot(C).reshape(6, 6) - (A.T * s).dot(A)
         if self.swivel is not None:
             rows, factor = self.swivel
             H -= (rows.T * (t * factor)).dot(rows)
         return H
 
     def hessian(self, axial: np.ndarray | None = None) -> np.ndarray:
-        """Symmetric Hessian of ``ξ ↦ U(bTp·exp(ξ))`` at 0 (``axial``: see :meth:`_second_order`)."""
-        return self._second_order(self.model.hessian_terms, axial)
+        """Symmetric Hessian of ``ξ ↦ U(bTp·exp(ξ))`` at 0.
+
+        ``axial``: the cables' axial stiffness in a model of which cables are taut (by default ``k_i``
+        for the taut ones: the true Hessian). The rest is computed once per state.
+        """
+        if self.geometric is None:
+            self.geometric = self._geometric(self.model.hessian_terms)
+        if axial is None:
+            axial = self.model.k * (self.stretch > 0.0)
+        A = self.A
+        return (A.T * axial).dot(A) + self.geometric
 
     def wrench_derivative(self) -> np.ndarray:
         """``d gradient(bTp·exp(ξ)) / dξ`` at 0: the Hessian plus the frame-rotation term of the gradient."""
-        return self._second_order(self.model.derivative_terms)
+        A = self.A
+        return (A.T * (self.model.k * (self.stretch > 0.0))).dot(A) + self._geometric(self.model.derivative_terms)
 
 
 def _coupling(x: np.ndarray, b: np.ndarray, symmetric: bool) -> np.ndarray:
@@ -432,7 +439,10 @@ class _Model:
         """One damped Newton step from ``state``, or the drop to the first taut cable when none is; with the
         taut set of the step's model (``guess``: the last one's)."""
         if not state.stretch.any():
-            return self.evaluate(state.bTp.dot(se3.exp_map(self._drop(state), 1.0))), None
+            if guess is not None:  # still none taut after the model's step: drop to where one is
+                return self.evaluate(state.bTp.dot(se3.exp_map(self._drop(state), 1.0))), None
+            # first try the model with every cable in it: free lengths paid out since the last pose
+            guess = [True] * len(self.L)
         xi, curved, guess = self._model_step(state, guess)
         if float(state.gradient.dot(xi)) >= 0.0:  # the active-set model's step is not downhill: today's taut set
             xi, curved = self._newton(state.hessian(), state.gradient)
