@@ -404,3 +404,29 @@ def test_extrapolated_start_repeats_the_last_step_and_stays_rigid():
         previous, current = current, statics.extrapolated_start(previous, current)
     R = current[:3, :3]
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-13)
+
+
+def test_pulleys_drop_onto_slack_cables_and_refuse_what_they_cannot_hold(cables):
+    T = _pose(np.array([0.05, -0.05, 0.45]), np.array([0.05, 0.0, -0.05]))
+    com = np.zeros(3)
+    L = _pulley_lengths(cables, T) + 0.002  # every cable slack at the start
+    eq = statics.solve(cables, L, 1e5, MASS, com, T, pulley_radius=PULLEY)
+    assert _pulley_residual(cables, eq, com) <= 1e-9
+    assert eq.bTp[2, 3] < T[2, 3] - 0.001 and eq.taut.sum() >= 1
+    with pytest.raises(statics.EquilibriumError, match="cannot hold the platform"):
+        statics.solve(cables, L + 0.5, 1e5, MASS, com, T, pulley_radius=PULLEY)
+
+
+def test_bad_parameters_are_refused(cables):
+    T = _pose(np.array([0.0, 0.0, 0.5]), np.zeros(3))
+    L = _lengths(cables, T)
+    with pytest.raises(ValueError, match="must be positive"):
+        statics.solve(cables, L, -1.0, MASS, np.zeros(3), T)
+    bad = L.copy()
+    bad[3] = 0.0
+    with pytest.raises(ValueError, match="must be positive"):
+        statics.solve(cables, bad, 1e5, MASS, np.zeros(3), T)
+    with pytest.raises(ValueError, match="mass must be positive"):
+        statics.solve(cables, L, 1e5, 0.0, np.zeros(3), T)
+    with pytest.raises(ValueError, match="pulley radius"):
+        statics.solve(cables, L, 1e5, MASS, np.zeros(3), T, pulley_radius=-0.01)

@@ -388,9 +388,11 @@ class _Model:
         self.entry = pulley_entry
         self.cables = cables
         self.L = L = np.asarray(free_lengths, dtype=float)
+        if not L.min() > 0.0:
+            raise ValueError(f"free lengths must be positive, got {L.min()} m")
         k = np.asarray(ea, dtype=float) / L
         if not k.min() > 0.0:
-            raise ValueError("free lengths and axial stiffnesses must be positive")
+            raise ValueError("axial stiffnesses EA must be positive")
         self.k = k if k.shape == L.shape else np.broadcast_to(k, L.shape)
         self.weight = const.weight
         self.scale = const.scale
