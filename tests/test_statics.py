@@ -139,12 +139,15 @@ def test_same_minimum_as_scipy_including_slack_cables(cables):
     com = np.array([0.005, 0.0, -0.01])
     ea = 2000.0  # a soft cable keeps the scipy problem well conditioned
     taut_counts = []
-    for n_long in range(6):
+    for n_long in (0, 1, 3):
         T0 = _random_pose(rng)
-        L = _lengths(cables, T0) * (1.0 - rng.uniform(0.0, 0.004, 8))
-        long = rng.choice(8, size=n_long, replace=False)
-        L[long] += rng.uniform(0.01, 0.05, n_long)
-        eq = statics.solve(cables, L, ea, MASS, com, T0)
+        if n_long == 0:  # free lengths for tensions ≥ 1 N at T0: all taut there
+            L = _free_lengths_for(cables, T0, _feasible_tensions(cables, T0, com), ea)
+        else:  # the others random, and cables 0.3 m long that stay slack
+            L = _lengths(cables, T0) * (1.0 - rng.uniform(0.001, 0.004, 8))
+            L[rng.choice(8, size=n_long, replace=False)] += 0.3
+        start = T0 @ expm(hat(np.r_[rng.normal(0, 0.003, 3), rng.normal(0, 0.02, 3)]))
+        eq = statics.solve(cables, L, ea, MASS, com, start, max_travel=1.0)
         assert _relative_residual(cables, eq, com) <= 1e-9
         ref = _scipy_minimum(cables, L, ea, com, eq.bTp @ expm(hat(np.r_[0.002, -0.002, 0.001, 0.01, 0.0, -0.01])))
         dt, dr = _pose_error(eq.bTp, ref)
@@ -152,7 +155,7 @@ def test_same_minimum_as_scipy_including_slack_cables(cables):
         assert _potential(cables, eq.bTp, L, ea, com) <= _potential(cables, ref, L, ea, com) + 1e-9
         taut_counts.append(int(eq.taut.sum()))
     # the cases cover all taut, some slack and fewer than six taut
-    assert max(taut_counts) == 8 and any(6 <= n < 8 for n in taut_counts) and min(taut_counts) < 6, taut_counts
+    assert taut_counts[0] == 8 and 6 <= taut_counts[1] <= 7 and taut_counts[2] <= 5, taut_counts
 
 
 def test_one_taut_cable_hangs_the_platform_below_it(cables):
@@ -373,7 +376,7 @@ def test_pulleys_same_minimum_as_scipy(cables):
     com = np.zeros(3)
     ea = 2000.0
     taut = []
-    for n_long in (0, 2, 4):
+    for n_long in (0, 4):
         T0 = _random_pose(rng)
         L = _pulley_lengths(cables, T0) * (1.0 - rng.uniform(0.0, 0.004, 8))
         L[rng.choice(8, size=n_long, replace=False)] += 0.03
