@@ -218,7 +218,7 @@ class _State:
         self.model = model
         self.bTp = bTp
         self.swivel: tuple[np.ndarray, np.ndarray] | None = None
-        self.geometric: np.ndarray | None = None  # see hessian()
+        self.geometric: tuple[np.ndarray, np.ndarray] | None = None  # see hessian()
         if model.pulley_radius is None:
             A, lengths = model.cables.jacobian_and_lengths(bTp)
             self.free = lengths  # the straight part: all of it
@@ -253,19 +253,19 @@ class _State:
         g = self.gradient
         return math.sqrt(float(g.dot(g * self.model.residual_metric))) / self.model.weight
 
-    def _geometric(self, C: np.ndarray) -> np.ndarray:
-        """The Hessian's terms other than ``Σ axial_i A_iᵀA_i``: ``−Σ s_i A_iᵀA_i`` plus the terms linear in
-        ``s_i``, ``τ_i u_i`` and ``e`` (constants ``C``), and the pulleys' swivel term."""
+    def _geometric(self, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(s, G)``: the tensions per (straight) length ``s_i`` and the Hessian's terms linear in ``s_i``,
+        ``τ_i u_i`` and ``e`` (constants ``C``) plus the pulleys' swivel term; the Hessian is then
+        ``Σ (axial_i − s_i) A_iᵀA_i + G``."""
         t = self.tensions
-        s = t / self.free  # tension per (straight) length: the geometric stiffness of a taut cable
+        s = t / self.free  # the geometric stiffness of a taut cable
         A = self.A
         tu = A[:, :3] * t[:, None]
-        coef = np.concatenate((s, tu.ravel(), self.up))
-        H = coef.dot(C).reshape(6, 6) - (A.T * s).dot(A)
+        G = np.concatenate((s, tu.ravel(), self.up)).dot(C).reshape(6, 6)
         if self.swivel is not None:
             rows, factor = self.swivel
-            H -= (rows.T * (t * factor)).dot(rows)
-        return H
+            G -= (rows.T * (t * factor)).dot(rows)
+        return s, G
 
     def hessian(self, axial: np.ndarray | None = None) -> np.ndarray:
         """Symmetric Hessian of ``ξ ↦ U(bTp·exp(ξ))`` at 0.
@@ -275,15 +275,17 @@ class _State:
         """
         if self.geometric is None:
             self.geometric = self._geometric(self.model.hessian_terms)
+        s, G = self.geometric
         if axial is None:
             axial = self.model.k * (self.stretch > 0.0)
         A = self.A
-        return (A.T * axial).dot(A) + self.geometric
+        return (A.T * (axial - s)).dot(A) + G
 
     def wrench_derivative(self) -> np.ndarray:
         """``d gradient(bTp·exp(ξ)) / dξ`` at 0: the Hessian plus the frame-rotation term of the gradient."""
+        s, G = self._geometric(self.model.derivative_terms)
         A = self.A
-        return (A.T * (self.model.k * (self.stretch > 0.0))).dot(A) + self._geometric(self.model.derivative_terms)
+        return (A.T * (self.model.k * (self.stretch > 0.0) - s)).dot(A) + G
 
 
 def _coupling(x: np.ndarray, b: np.ndarray, symmetric: bool) -> np.ndarray:
@@ -388,10 +390,10 @@ class _Model:
         self.entry = pulley_entry
         self.cables = cables
         self.L = L = np.asarray(free_lengths, dtype=float)
-        if not L.min() > 0.0:
+        if not min(L.tolist()) > 0.0:  # (a list's min: a third of an array reduction's cost at this size)
             raise ValueError(f"free lengths must be positive, got {L.min()} m")
         k = np.asarray(ea, dtype=float) / L
-        if not k.min() > 0.0:
+        if not min(k.tolist()) > 0.0:
             raise ValueError("axial stiffnesses EA must be positive")
         self.k = k if k.shape == L.shape else np.broadcast_to(k, L.shape)
         self.weight = const.weight
@@ -440,15 +442,17 @@ class _Model:
     def _step(self, state: _State, guess: list[bool] | None) -> tuple[_State, list[bool] | None]:
         """One damped Newton step from ``state``, or the drop to the first taut cable when none is; with the
         taut set of the step's model (``guess``: the last one's)."""
-        if not state.stretch.any():
+        taut = (state.excess > 0.0).tolist()
+        if not any(taut):
             if guess is not None:  # still none taut after the model's step: drop to where one is
                 return self.evaluate(state.bTp.dot(se3.exp_map(self._drop(state), 1.0))), None
             # first try the model with every cable in it: free lengths paid out since the last pose
             guess = [True] * len(self.L)
-        xi, curved, guess = self._model_step(state, guess)
-        if float(state.gradient.dot(xi)) >= 0.0:  # the active-set model's step is not downhill: today's taut set
+        xi, curved, guess = self._model_step(state, taut, guess)
+        slope = float(state.gradient.dot(xi))
+        if slope >= 0.0:  # the active-set model's step is not downhill: today's taut set
             xi, curved = self._newton(state.hessian(), state.gradient)
-            guess = None
+            slope, guess = float(state.gradient.dot(xi)), None
         vx, vy, vz, wx, wy, wz = xi.tolist()
         # trust region: 0.1 m, 0.5 rad per step
         v2, w2 = vx * vx + vy * vy + vz * vz, wx * wx + wy * wy + wz * wz
@@ -456,7 +460,6 @@ class _Model:
             raise EquilibriumError("static equilibrium: non-finite Newton step (singular stiffness)")
         reach = min(0.1 / math.sqrt(v2) if v2 > 0.0 else math.inf, 0.5 / math.sqrt(w2) if w2 > 0.0 else math.inf)
         scale = min(1.0, reach)
-        slope = float(state.gradient.dot(xi))
         noise = self.energy_noise(state)
         for _ in range(40):
             trial = self.evaluate(state.bTp.dot(se3.exp_map(xi, scale)))
@@ -474,16 +477,19 @@ class _Model:
                 trial, scale = further, 2.0 * scale
         return trial, guess
 
-    def _model_step(self, state: _State, guess: list[bool] | None) -> tuple[np.ndarray, bool, list[bool]]:
+    def _model_step(
+        self, state: _State, taut: list[bool], guess: list[bool] | None
+    ) -> tuple[np.ndarray, bool, list[bool]]:
         """Minimiser of the local piecewise-quadratic model: cables ``½k_i(e_i + A_iξ)₊²`` plus the rest.
 
         The taut set of the model is found by iterating it on the predicted stretches ``e_i + A_iξ``
         (an active-set Newton method): a step that slackens or tightens cables then lands near the true
         minimum instead of on the far side of a kink. It starts from ``guess`` (the last step's set) where
-        given. Returns the step, whether the model had negative curvature, and the model's taut set.
+        given (``taut``: today's). Returns the step, whether the model had negative curvature, and the
+        model's taut set.
         """
         A, e = state.A, state.excess
-        active = (e > 0.0).tolist()
+        active = taut
         if guess is None or guess == active:
             xi, curved = self._newton(state.hessian(), state.gradient)
         else:
