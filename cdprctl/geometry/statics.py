@@ -183,7 +183,7 @@ def solve(
     when the pose moves more than ``max_travel`` m from ``bTp0`` (the cables cannot hold it there).
     """
     model = _Model(cables, free_lengths, ea, mass, com_p, pulley_radius, pulley_entry)
-    return model.solve(np.asarray(bTp0, dtype=float), tol, max_iter, max_travel)
+    return model.solve(np.array(bTp0, dtype=float), tol, max_iter, max_travel)  # a copy: the result owns it
 
 
 def extrapolated_start(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
