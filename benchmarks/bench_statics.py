@@ -7,8 +7,8 @@ are those that give, at each pose of the line, the tensions an LP finds at the i
 nearly but not exactly balance along the way, and cables may slacken). Each solve is warm-started from
 the previous equilibrium, either as it is or extrapolated by the last step (``statics.extrapolated_start``).
 Printed beside it, measured the same way on the same poses: one ``CableGeometry.jacobian_and_lengths``
-plus one ``se3.exp_map`` (the geometry a kinematic plant step evaluates), and the core of a kinematic
-plant step (that, ``platform_twist`` and the pose update), with the ratios. Each figure sums, over
+plus one ``se3.exp_map`` (the geometry a kinematic plant step evaluates), and one step of the simulated
+robot's kinematic plant (``SimPlant._step``: winch lag, ``A⁺ l̇``, the pose update), with the ratios. Each figure sums, over
 batches of 10 calls, the best of ``--repeat`` repetitions of the batch.
 """
 
@@ -23,7 +23,9 @@ import numpy as np
 from scipy.optimize import linprog
 
 from cdprctl.geometry import kinematics, se3, statics
-from cdprctl.settings import profiles
+from cdprctl.settings import config, profiles
+from cdprctl_adapters.sim.config import SimConfig
+from cdprctl_adapters.sim.plant import SimPlant
 
 
 def machine() -> str:
@@ -88,9 +90,12 @@ def main() -> None:
         cables.jacobian_and_lengths(T)
         se3.exp_map(xi, 0.05)
 
+    plant = SimPlant(config.build(), SimConfig())
+    plant.cmd = v
+
     def kinematic_step(L: np.ndarray, T: np.ndarray) -> None:
-        A = cables.jacobian_and_lengths(T)[0]
-        T.dot(se3.exp_map(kinematics.platform_twist(A, v), 0.05))
+        plant.bTp = T  # at the same poses as the solves
+        plant._step(0.05)
 
     def solve(L: np.ndarray, T: np.ndarray) -> None:
         statics.solve(cables, L, args.ea, mass, com, T)
@@ -124,10 +129,10 @@ def main() -> None:
             f"fewest taut {min(int(r.taut.sum()) for r in results)}"
         )
         print(f"    jacobian_and_lengths + exp_map {geometry_us:7.1f} µs")
-        print(f"    kinematic plant step core      {kinematic_us:7.1f} µs")
+        print(f"    kinematic plant step           {kinematic_us:7.1f} µs")
         print(
             f"    solve                          {solve_us:7.1f} µs = {solve_us / geometry_us:4.1f}× geometry, "
-            f"{solve_us / kinematic_us:4.1f}× kinematic step core"
+            f"{solve_us / kinematic_us:4.1f}× kinematic plant step"
         )
 
 
