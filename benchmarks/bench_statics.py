@@ -1,6 +1,6 @@
 """Speed of the elastic static equilibrium (cdprctl.geometry.statics.solve) on ACROBOT.
 
-    python benchmarks/bench_statics.py [--steps 400] [--repeat 5] [--ea 1e5]
+    python benchmarks/bench_statics.py [--steps 400] [--repeat 5] [--ea 1e5] [--pulley-radius 0]
 
 The platform follows the paper's initial-to-goal straight line in ``--steps`` periods; the free lengths
 are those that give, at each pose of the line, the tensions an LP finds at the initial pose (so they
@@ -59,6 +59,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--ea", type=float, default=1e5, help="cable axial stiffness EA (N)")
+    ap.add_argument("--pulley-radius", type=float, default=0.0, help="exit pulleys' radius (m), 0: point exits")
     args = ap.parse_args()
 
     robot = profiles.load_robot("acrobot")
@@ -70,17 +71,18 @@ def main() -> None:
     twist = se3.log_map(se3.inverse(T0) @ T1)
     path = [T0 @ se3.exp_map(twist, k / args.steps) for k in range(args.steps + 1)]
     tau = lp_tensions(cables, T0, mass * statics.GRAVITY)
-    free = [cables.lengths(T) / (1.0 + tau / args.ea) for T in path]
+    pulley = {"pulley_radius": args.pulley_radius}
+    free = [statics.cable_lengths(cables, T, **pulley) / (1.0 + tau / args.ea) for T in path]
 
     def calls(extrapolate: bool) -> list[tuple[np.ndarray, np.ndarray]]:
         """The (free lengths, warm start) of each solve along the line."""
-        eq = statics.solve(cables, free[0], args.ea, mass, com, T0)
+        eq = statics.solve(cables, free[0], args.ea, mass, com, T0, **pulley)
         previous, out = eq.bTp, []
         for L in free[1:]:
             start = statics.extrapolated_start(previous, eq.bTp) if extrapolate else eq.bTp
             previous = eq.bTp
             out.append((L, start))
-            eq = statics.solve(cables, L, args.ea, mass, com, out[-1][1])
+            eq = statics.solve(cables, L, args.ea, mass, com, out[-1][1], **pulley)
         return out
 
     v = np.full(cables.m, 0.01)
@@ -98,7 +100,7 @@ def main() -> None:
         plant._step(0.05)
 
     def solve(L: np.ndarray, T: np.ndarray) -> None:
-        statics.solve(cables, L, args.ea, mass, com, T)
+        statics.solve(cables, L, args.ea, mass, com, T, **pulley)
 
     def per_call_us(fn: object, items: list[tuple[np.ndarray, np.ndarray]]) -> float:
         """µs per call: the best of ``--repeat`` for each batch of 10 calls, summed (a shared machine's
@@ -116,10 +118,11 @@ def main() -> None:
         return total / len(items) * 1e6
 
     print(f"machine: {machine()}")
-    print(f"ACROBOT, EA = {args.ea:g} N, {args.steps} periods along the paper's initial-to-goal line")
+    exits = f"pulleys of {args.pulley_radius:g} m" if args.pulley_radius > 0 else "point exits"
+    print(f"ACROBOT, EA = {args.ea:g} N, {exits}, {args.steps} periods along the paper's initial-to-goal line")
     for extrapolate in (False, True):
         items = calls(extrapolate)
-        results = [statics.solve(cables, L, args.ea, mass, com, T) for L, T in items]
+        results = [statics.solve(cables, L, args.ea, mass, com, T, **pulley) for L, T in items]
         geometry_us = per_call_us(geometry, items)
         kinematic_us = per_call_us(kinematic_step, items)
         solve_us = per_call_us(solve, items)

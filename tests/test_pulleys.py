@@ -139,3 +139,14 @@ def test_bad_geometry_is_refused(robot):
         pulleys.pulley_paths(a, 0.02, a + [0.02, 0.0, -0.005])
     with pytest.raises(ValueError, match="entry"):
         pulleys.pulley_paths(a, 0.02, a + [0.2, 0.0, -0.5], entry="sideways")
+
+
+def test_anchor_on_the_axis_of_a_point_exit(robot):
+    """Radius 0 needs no pulley plane: an anchor right below its exit point is a plain straight cable."""
+    a = robot[0][:2]
+    B = a - [[0.0, 0.0, 0.5], [-0.2, 0.1, 0.6]]
+    lengths, T, u = pulleys.pulley_lengths(a, np.array([0.0, 0.02]), B)
+    assert lengths[0] == pytest.approx(0.5, abs=1e-15)
+    np.testing.assert_array_equal(T[0], a[0])
+    np.testing.assert_allclose(u[0], [0.0, 0.0, -1.0], atol=1e-15)
+    assert lengths[1] > np.linalg.norm(B[1] - a[1])  # the wrap makes the pulley's path the longer

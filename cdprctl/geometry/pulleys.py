@@ -52,30 +52,39 @@ def pulley_paths(
         raise ValueError(f'pulley entry must be "above" or "below", got {entry!r}')
     a = np.asarray(exit_points, dtype=float)
     B = np.asarray(anchors_base, dtype=float)
-    r = np.broadcast_to(np.asarray(radius, dtype=float), (len(a),))
+    r = np.asarray(radius, dtype=float)  # one radius or one per cable: broadcast below
+    m = len(a)
     sign = 1.0 if entry == "above" else -1.0
     D = B - a
     rho_b = np.hypot(D[:, 0], D[:, 1])
-    if np.any((rho_b == 0.0) & (r > 0.0)):
-        raise ValueError("an anchor is on its pulley's swivel axis: the pulley's plane is undefined")
-    safe = np.where(rho_b > 0.0, rho_b, 1.0)
-    h = np.zeros_like(D)
-    h[:, 0] = np.where(rho_b > 0.0, D[:, 0] / safe, 1.0)
-    h[:, 1] = np.where(rho_b > 0.0, D[:, 1] / safe, 0.0)
+    # (list minima: a third of an array reduction's cost for a handful of cables)
+    if min(rho_b.tolist()) > 0.0:
+        safe = rho_b
+        hx, hy = D[:, 0] / rho_b, D[:, 1] / rho_b
+    else:
+        if np.any((rho_b == 0.0) & (r > 0.0)):
+            raise ValueError("an anchor is on its pulley's swivel axis: the pulley's plane is undefined")
+        safe = np.where(rho_b > 0.0, rho_b, 1.0)
+        hx = np.where(rho_b > 0.0, D[:, 0] / safe, 1.0)
+        hy = np.where(rho_b > 0.0, D[:, 1] / safe, 0.0)
     p, q = rho_b - r, sign * D[:, 2]  # anchor relative to the pulley's centre, in the plane
     d2 = p * p + q * q
-    if np.any(d2 <= r * r):
+    f2 = d2 - r * r
+    if not min(f2.tolist()) > 0.0:
         raise ValueError("an anchor is inside its pulley's circle")
-    d = np.sqrt(d2)
-    straight = np.sqrt(d2 - r * r)
+    straight = np.sqrt(f2)
     # the straight part leaves at φ = ψ − α: ψ the anchor's angle about the centre, cos α = r / d
-    phi = np.arctan2(q, p) - np.arccos(r / d)
+    phi = np.arctan2(q, p) - np.arccos(r / np.sqrt(d2))
     wrap = np.mod(phi - np.pi, _TWO_PI)
     rho_t = r * (1.0 + np.cos(phi))
-    T = a + h * rho_t[:, None]
-    T[:, 2] += sign * r * np.sin(phi)
+    T = np.empty((m, 3))
+    T[:, 0] = a[:, 0] + hx * rho_t
+    T[:, 1] = a[:, 1] + hy * rho_t
+    T[:, 2] = a[:, 2] + (sign * r) * np.sin(phi)
     units = (B - T) / straight[:, None]
-    normals = np.stack([-h[:, 1], h[:, 0], np.zeros(len(a))], axis=1)
+    normals = np.zeros((m, 3))
+    normals[:, 0] = -hy
+    normals[:, 1] = hx
     return PulleyPaths(r * wrap + straight, T, units, straight, wrap, normals, rho_t / safe)
 
 

@@ -235,13 +235,14 @@ class _State:
     def _over_pulleys(self, model: _Model, radius: np.ndarray, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(A, lengths)`` over the pulleys; sets the straight parts and the swivel term of the Hessian."""
         b, R = model.cables.b, bTp[:3, :3]
-        paths = pulleys.pulley_paths(model.cables.a, radius, b @ R.T + bTp[:3, 3], entry=model.entry)
-        u = paths.units @ R  # rows Rᵀ u_i: platform frame
-        n = paths.normals @ R
+        paths = pulleys.pulley_paths(model.cables.a, radius, b.dot(R.T) + bTp[:3, 3], entry=model.entry)
+        # rows [u_i, b_i × u_i] and [n_i, b_i × n_i] (u, n in the platform frame) from one batched product
+        un = np.stack((paths.units.dot(R), paths.normals.dot(R)), axis=2)  # m×3×2: Rᵀu_i, Rᵀn_i
+        rows = np.matmul(model.point_rows, un)  # m×6×2
         self.free = paths.straight
         # the swivel's part of the length's Hessian, −(ρ_T/ρ_B) n nᵀ / f, as rows [n, b × n] and factors
-        self.swivel = (np.hstack([n, np.cross(b, n)]), paths.swivel_ratio / paths.straight)
-        return np.hstack([u, np.cross(b, u)]), paths.lengths
+        self.swivel = (rows[:, :, 1], paths.swivel_ratio / paths.straight)
+        return rows[:, :, 0], paths.lengths
 
     @property
     def taut(self) -> np.ndarray:
@@ -327,6 +328,8 @@ class _Constants:
         # its gradient m g [e, c × e] = gravity_gradient · e
         self.gravity_gradient = weight * np.vstack([np.eye(3), _skew(com)])
         eye = np.eye(3)
+        # [I; [b_i]×] per cable (m×6×3): a unit vector x at anchor b_i → the row [x, b_i × x]
+        self.point_rows = np.array([np.vstack([eye, _skew(bi)]) for bi in b]).reshape(len(b), 6, 3)
         terms = {}
         for symmetric in (True, False):
             rows = []
@@ -402,6 +405,7 @@ class _Model:
         self.damping_sqrt = const.damping_sqrt
         self.gravity_energy = const.gravity_energy
         self.gravity_gradient = const.gravity_gradient
+        self.point_rows = const.point_rows
         self.hessian_terms = const.hessian_terms
         self.derivative_terms = const.derivative_terms
 
