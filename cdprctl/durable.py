@@ -120,7 +120,7 @@ def atomic_output(
     rename is a :class:`~cdprctl.errors.StorageError` naming ``path``.
     """
     # a folder that does not exist or cannot be written to is the caller's to name (an OSError, unchanged)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=prefix or f".{path.name}.", suffix=".tmp")
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=prefix or f".{path.name[:100]}.", suffix=".tmp")
     tmp = Path(name)
     try:
         try:

@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from .durable import writing
 from .errors import InputError
-from .runner.experiment import atomic_write, sanitize
+from .outputs import check_file_target, replacing, write_file
+from .runner.experiment import sanitize
 from .runner.metrics import distance_to_segment
 from .runner.runcheck import check_log, check_run, is_run_folder
 from .sweep.paper import METRICS, PAPER_GROUPS
@@ -348,7 +348,7 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
     )
     fig.suptitle(title, fontsize=13)
     fig.tight_layout(rect=(0, 0.07, 1, 0.97))
-    with writing(path):
+    with replacing(path, force=True):  # an earlier report's figure, never a file of the user's
         fig.savefig(path)
     plt.close(fig)
 
@@ -441,7 +441,7 @@ def plot_deviations(agg: Sequence[dict[str, Any]], settings: Sequence[str], path
         ax.legend(title="controller", fontsize=8, title_fontsize=8, loc="upper left")
     fig.suptitle(title, fontsize=13)
     fig.tight_layout()
-    with writing(path):
+    with replacing(path, force=True):  # an earlier report's figure, never a file of the user's
         fig.savefig(path)
     plt.close(fig)
 
@@ -516,6 +516,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
     out_dir = Path(out) if out is not None else path
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError("exists and is not a folder", file=out_dir, field="--out")
+    check_file_target(out_dir / REPORT, force=True)  # an earlier report of cdprctl's is replaced, nothing else
     out_dir.mkdir(parents=True, exist_ok=True)
     figures: list[Path] = []
     ok_rows = [r for r in rows if r["status"] not in (FAILED, PENDING)]
@@ -652,7 +653,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
         lines += ["## Problems", ""]
         lines += [f"- `{name}`: {what}" for name, what in problems.items()] + [""]
     report_path = out_dir / REPORT
-    atomic_write(report_path, "\n".join(lines))
+    write_file(report_path, "\n".join(lines), force=True)
     return Report(report_path, figures, len(rows), problems)
 
 

@@ -46,7 +46,7 @@ def test_recovers_into_a_new_file(_recover, cut_log, tmp_path):
     assert code == 0, out
     assert len(read_messages(tmp_path / "r.mcap")["/log"]) == 5
     assert oct(os.stat(tmp_path / "r.mcap").st_mode & 0o777) == oct(0o666 & ~_umask())
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["killed.mcap", "log.mcap", "r.mcap"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".cdprctl-written", "killed.mcap", "log.mcap", "r.mcap"]  # and the manifest of what cdprctl wrote
 
 
 def _umask():
@@ -55,14 +55,24 @@ def _umask():
     return m
 
 
-def test_an_existing_log_is_refused_without_force_and_replaced_with_it(_recover, cut_log, tmp_path):
-    other = tmp_path / "log.mcap"  # another run's finished log
+def test_an_existing_log_is_refused_without_force_and_replaced_with_it_only_when_cdprctl_wrote_it(
+    _recover, cut_log, tmp_path
+):
+    other = tmp_path / "log.mcap"  # a log no cdprctl command recorded writing there
     before = other.read_bytes()
     _one_line_exit_2(*_recover(cut_log, "--out", other), str(other), "--out", "--force")
+    _one_line_exit_2(*_recover(cut_log, "--out", other, "--force"), str(other), "not written by cdprctl")
     assert other.read_bytes() == before
-    code, out = _recover(cut_log, "--out", other, "--force")
+    mine = tmp_path / "mine.mcap"
+    assert _recover(cut_log, "--out", mine)[0] == 0
+    mine.write_bytes(mine.read_bytes()[:-1])  # edited since: no longer what cdprctl wrote
+    _one_line_exit_2(*_recover(cut_log, "--out", mine, "--force"), str(mine), "not written by cdprctl")
+    mine.unlink()
+    assert _recover(cut_log, "--out", mine)[0] == 0
+    first = mine.read_bytes()
+    code, out = _recover(cut_log, "--out", mine, "--force")
     assert code == 0, out
-    assert other.read_bytes() != before and len(read_messages(other)["/log"]) == 5
+    assert mine.read_bytes() == first and len(read_messages(mine)["/log"]) == 5
 
 
 def test_the_default_output_is_refused_too_when_it_exists(_recover, cut_log, tmp_path):
@@ -90,7 +100,7 @@ def test_a_fifo_and_a_folder_are_never_replaced(_recover, cut_log, tmp_path, for
     folder.mkdir()
     (folder / "keep").write_text("x")
     extra = ["--force"] if force else []
-    _one_line_exit_2(*_recover(cut_log, "--out", fifo, *extra), str(fifo), "special file")
+    _one_line_exit_2(*_recover(cut_log, "--out", fifo, *extra), str(fifo), "a FIFO, not a regular file")
     _one_line_exit_2(*_recover(cut_log, "--out", folder, *extra), str(folder), "folder")
     assert stat.S_ISFIFO(os.lstat(fifo).st_mode)
     assert (folder / "keep").read_text() == "x"

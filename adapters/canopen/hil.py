@@ -36,6 +36,7 @@ import numpy as np
 from cdprctl.adapter import Backend, Clock
 from cdprctl.durable import atomic_output
 from cdprctl.errors import ProfileError, SafetyStop
+from cdprctl.files import NotRegular, read_regular_text
 from cdprctl.seeds import RunStream, generator
 from cdprctl_adapters.sim.camera import SimCamera
 from cdprctl_adapters.sim.config import SimConfig
@@ -176,11 +177,13 @@ def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float]] | No
         return None
     field = "adapters.hil.state_file"
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(read_regular_text(path, field=field))
         if data.get("version") != STATE_VERSION:
             raise ValueError(f"version {data.get('version')!r}, expected {STATE_VERSION}")
         bTp = np.array(data["platform_pose"], dtype=float)
         counts = [float(c) for c in data["position_counts"]]
+    except NotRegular as exc:
+        raise ProfileError(exc.detail, file=path, field=field) from None
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ProfileError(f"not a hil state file: {exc}", file=path, field=field) from None
     if (

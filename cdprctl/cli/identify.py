@@ -152,12 +152,13 @@ def identify(
         return
     if not logs:
         raise InputError("give at least one log (or --excite)", field="LOG")
-    if out.exists() and not force:
-        raise InputError("exists; use --force to overwrite", file=out, field="--out")
     if out.suffix not in (".yaml", ".yml"):
         raise InputError("the identified profile is a .yaml file", file=out, field="--out")
-    if not out.parent.is_dir():
-        raise InputError("folder does not exist", file=out.parent, field="--out")
+    from ..identify.output import output_paths
+    from ..outputs import check_file_target
+
+    for target in output_paths(out):  # before the calibration: a path refused after it would waste it
+        check_file_target(target, force=force)
     true_robot = load_option(load_robot, truth, "--truth") if truth else None
 
     from ..identify.logdata import load_log
@@ -206,7 +207,7 @@ def identify(
     date = today()
     profile = identified_profile(believed, res, names, date)
     data = report_data(res, believed, names, date, true_robot)
-    written = write_outputs(out, profile, data)
+    written = write_outputs(out, profile, data, force)
     r0, r1 = data["residuals"]["before"], data["residuals"]["after"]
     typer.echo(f"samples          {res.problem.N} from {len(logs)} log(s)")
     typer.echo(f"cable residual   {r0['cable_rms_mm']:.3g} mm -> {r1['cable_rms_mm']:.3g} mm RMS")
@@ -240,15 +241,11 @@ def _excite(
     speed: float,
     yes: bool,
 ) -> None:
-    from ..errors import InputError
     from ..identify.excite import run_excitation
+    from ..outputs import check_folder_target
 
-    if out.exists() and any(out.iterdir()) and not force:
-        raise InputError("folder is not empty; use --force to overwrite its excitation runs", file=out, field="--out")
-    if by == "goto" and (out / "excite").exists():
-        import shutil
-
-        shutil.rmtree(out / "excite")  # --force: the move's log never replaces anything, so the old one goes first
+    # the runs' own folders are checked as each is claimed; here the folder and its excitation.json
+    check_folder_target(out, force=force, what="excitation folder", names=("excitation.json",), subfolders=True)
     if adapter not in believed.adapters:
         from ..settings.registry import resolve_config
 
@@ -289,7 +286,9 @@ def _excite(
     finally:
         if status is not None:
             status.clear()
-    summary = json.loads((out / "excitation.json").read_text(encoding="utf-8"))
+    from ..files import read_regular_text
+
+    summary = json.loads(read_regular_text(out / "excitation.json"))
     move = summary["runs"][0]
     typer.echo(
         f"excitation       {move['status']} ({move['stop_reason']}): {len(summary['poses'])} poses, "

@@ -162,6 +162,14 @@ ForceOpt = Annotated[
     bool,
     typer.Option("--force", "-f", help="Overwrite a run folder that is not empty."),
 ]
+ReplaceOpt = Annotated[
+    bool,
+    typer.Option(
+        "--force",
+        "-f",
+        help="Replace an output file cdprctl wrote earlier (never a file of yours, never a shipped profile).",
+    ),
+]
 RealtimeOpt = Annotated[
     bool,
     typer.Option("--realtime", help="Pace a simulation at wall-clock time (results are the same)."),

@@ -9,7 +9,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .options import FileKind, FileKindOpt, ProfileKindOpt, SchemaOutOpt, typer_factory
+from .options import FileKind, FileKindOpt, ProfileKindOpt, ReplaceOpt, SchemaOutOpt, typer_factory
 
 profiles_cli = typer_factory(
     help="List, show and validate robot, task, perturbation and bounds profiles; print their JSON Schema.",
@@ -110,24 +110,22 @@ def schema(
         FileKind, typer.Argument(metavar="KIND", case_sensitive=False, help="robot, task, perturbation, bounds or run.")
     ],
     out: SchemaOutOpt = None,
+    force: ReplaceOpt = False,
 ) -> None:
     """Print the JSON Schema of a profile kind or of a run config.
 
     The robot schema includes the configuration schema of every installed
     backend as the schema of 'adapters' entries.
     """
-    from ..errors import InputError
+    from ..outputs import check_file_target, write_file
 
+    if out is not None:
+        check_file_target(out, force=force)
     text = json.dumps(json_schema(kind.value), indent=2, ensure_ascii=False) + "\n"
     if out is None:
         typer.echo(text, nl=False)
         return
-    if out.is_dir():
-        raise InputError("is a folder; give a file name", file=out, field="--out")
-    try:
-        out.write_text(text, encoding="utf-8")
-    except OSError as exc:
-        raise InputError(f"cannot write: {exc.strerror or exc}", file=out, field="--out") from None
+    write_file(out, text, force=force)
     typer.echo(f"wrote {out}")
 
 

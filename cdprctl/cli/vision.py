@@ -13,7 +13,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .options import RobotOpt
+from .options import ReplaceOpt, RobotOpt
 
 DETECTOR_NAMES = "aruco-none|aruco-subpix|aruco-contour|aruco-apriltag|pupil"
 
@@ -179,6 +179,7 @@ def detect(
         ),
     ] = None,
     robot: RobotOpt = None,
+    force: ReplaceOpt = False,
 ) -> None:
     """Detect AprilTags (36h11) and their poses, one CSV row per tag and frame.
 
@@ -190,10 +191,13 @@ def detect(
 
     from ..errors import InputError
     from ..geometry.se3 import quaternion_xyzw
+    from ..outputs import check_file_target, record
     from ..perception import vision
     from ..settings.config import load_option
     from ..settings.profiles import load_robot
 
+    if out is not None:
+        check_file_target(out, force=force)
     if detector not in vision.DETECTORS:
         raise InputError(f"unknown detector '{detector}' (one of {', '.join(vision.DETECTORS)})", field="--detector")
     prof = load_option(load_robot, robot or "acrobot", "--robot")
@@ -228,7 +232,8 @@ def detect(
         first = next(frames_it)  # opens the source: its errors come before any output
     except StopIteration:
         first = None
-    fh = open(out, "w", newline="", encoding="utf-8") if out is not None else sys.stdout
+    # "x": a file that appeared since the check is not replaced; with --force the check found it cdprctl's
+    fh = open(out, "w" if force else "x", newline="", encoding="utf-8") if out is not None else sys.stdout
     try:
         writer = csv.writer(fh)
         writer.writerow(CSV_COLUMNS)
@@ -261,6 +266,7 @@ def detect(
     finally:
         if out is not None:
             fh.close()
+            record([out])
     sys.stderr.write(f"cdprctl: {n_frames} frames, {n_rows} tag detections" + (f" -> {out}" if out else "") + "\n")
 
 
@@ -281,6 +287,7 @@ def calibrate(
             "--out", "-o", metavar="FILE.yaml", help="Write the camera profile section (camera.intrinsics) here."
         ),
     ] = None,
+    force: ReplaceOpt = False,
 ) -> None:
     """Calibrate a camera: intrinsics and distortion from board images, RMS reprojection error reported.
 
@@ -290,9 +297,12 @@ def calibrate(
     import yaml
 
     from ..errors import InputError
+    from ..outputs import check_file_target, write_file
     from ..perception.calibration import calibrate as run_calibration
     from ..perception.calibration import expand_images, parse_board
 
+    if out is not None:
+        check_file_target(out, force=force)
     try:
         b = parse_board(board)
     except ValueError as exc:
@@ -309,7 +319,7 @@ def calibrate(
         f"RMS reprojection error {cal.rms_px:.4f} px\n" + yaml.safe_dump(cal.profile_section(), sort_keys=False)
     )
     if out is not None:
-        out.write_text(text, encoding="utf-8")
+        write_file(out, text, force=force)
     else:
         typer.echo(text, nl=False)
     i = cal.profile_section()["camera"]["intrinsics"]

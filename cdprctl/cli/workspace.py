@@ -288,7 +288,7 @@ def _check_size(checks: int, limit: int, what: str) -> None:
 
 def _map_folder(out: Path | None, kind: str, bounds: str, force: bool) -> Path:
     """The folder a map goes to (default under runs/), checked before anything is computed."""
-    from ..errors import InputError
+    from ..outputs import check_folder_target
     from ..runner.experiment import DEFAULT_RUNS_DIR
 
     if out is None:
@@ -297,15 +297,8 @@ def _map_folder(out: Path | None, kind: str, bounds: str, force: bool) -> Path:
         while out.exists():
             n += 1
             out = base.with_name(f"{base.name}-{n}")
-    if out.exists() and not out.is_dir():
-        raise InputError("exists and is not a folder", file=out, field="--out")
-    if out.is_dir() and any(out.iterdir()):
-        if not force:
-            raise InputError(
-                "folder is not empty (holds an earlier map?); use --force to replace it", file=out, field="--out"
-            )
-        if not (out / "summary.json").is_file() or any(p.is_dir() for p in out.iterdir()):
-            raise InputError("not a workspace map folder; --force replaces only a map", file=out, field="--out")
+    # a map folder is replaced whole: only when every file in it is one cdprctl wrote (cdprctl.outputs)
+    check_folder_target(out, force=force, what="workspace map folder")
     return out
 
 
@@ -339,9 +332,13 @@ class _staging:
         from ..errors import InputError
 
         if exc_type is None:
+            from ..outputs import check_folder_target, record
+
             try:
+                record(p for p in self.tmp.iterdir())  # type: ignore[union-attr]
                 if self.out.is_dir():
-                    shutil.rmtree(self.out)  # a map, checked by _map_folder
+                    check_folder_target(self.out, force=True)  # again: nothing but cdprctl's files goes
+                    shutil.rmtree(self.out)
                 os.replace(self.tmp, self.out)  # type: ignore[arg-type]
                 return
             except OSError as err:

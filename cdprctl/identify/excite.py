@@ -50,6 +50,7 @@ import numpy as np
 from scipy.stats import qmc
 
 from ..geometry import se3
+from ..outputs import write_file
 from ..runner.moves import MovePlan
 from ..settings.config import RunConfig
 from ..settings.profiles import PerturbationProfile, RobotProfile, TaskProfile
@@ -389,7 +390,8 @@ def _run_goto(
         before_move(prepared)
     out.mkdir(parents=True, exist_ok=True)
     folder = out / "excite"
-    result = session.run_move(prepared, out=folder, stop=stop, on_step=on_step)
+    # force: only cdprctl's own files of an earlier excitation are replaced (cdprctl.outputs)
+    result = session.run_move(prepared, out=folder, stop=stop, on_step=on_step, force=True)
     summary = {
         **chosen["plan"].to_json(),
         "by": "goto",
@@ -408,7 +410,7 @@ def _run_goto(
         ],
         "robot_time_s": result.duration_s,
     }
-    (out / "excitation.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    write_file(out / "excitation.json", json.dumps(summary, indent=2) + "\n", force=True)
     if result.interrupted:
         raise KeyboardInterrupt
     return [folder]
@@ -460,5 +462,5 @@ def _run_servo(
         est = read_messages(outcome.log_path)["/cdpr/estimate"]
         start = [float(v) for v in se3.matrix_to_pose(pose_matrix(est[-1]["platform_pose"]))]
     summary = {**plan.to_json(), "by": "servo", "runs": runs, "robot_time_s": float(sum(r["duration_s"] for r in runs))}
-    (out / "excitation.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    write_file(out / "excitation.json", json.dumps(summary, indent=2) + "\n", force=True)
     return folders

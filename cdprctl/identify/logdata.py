@@ -18,6 +18,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..errors import InputError, validation_error
+from ..files import open_regular, read_regular_text
 from ..runlog import read_config
 from ..settings.config import RunConfig
 from ..settings.profiles import RobotProfile
@@ -75,7 +76,7 @@ def _read_topics(path: Path, topics: tuple[str, ...]) -> dict[str, list[Any]]:
     from mcap.reader import make_reader
 
     out: dict[str, list[Any]] = {}
-    with open(path, "rb") as f:
+    with open_regular(path) as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         if summary is not None:
@@ -113,7 +114,7 @@ def _known_start(log: Path) -> np.ndarray | None:
     import json
 
     try:
-        pose = json.loads(summary.read_text(encoding="utf-8")).get("known_start_pose")
+        pose = json.loads(read_regular_text(summary)).get("known_start_pose")
     except (OSError, ValueError) as exc:
         raise InputError(f"unreadable move summary ({type(exc).__name__}: {exc})", file=summary) from None
     if pose is None:

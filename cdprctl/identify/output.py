@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ..durable import atomic_output
 from ..geometry import se3
+from ..outputs import write_file
 from ..settings.profiles import RobotProfile
 from ..settings.yamlio import SafeDumper
 from .solve import Identification
@@ -246,8 +246,18 @@ def _finite(value: Any) -> Any:
     return value
 
 
-def write_outputs(out: Path, profile: RobotProfile, data: dict[str, Any]) -> tuple[Path, Path, Path]:
-    """Write the profile at ``out`` and ``identify.md`` / ``identify.json`` beside it, each atomically."""
+def output_paths(out: Path) -> tuple[Path, Path, Path]:
+    """The identified profile ``out`` and the report files beside it: (out, identify.md, identify.json)."""
+    return out, out.parent / "identify.md", out.parent / "identify.json"
+
+
+def write_outputs(
+    out: Path, profile: RobotProfile, data: dict[str, Any], force: bool = False
+) -> tuple[Path, Path, Path]:
+    """Write the profile at ``out`` and ``identify.md`` / ``identify.json`` beside it, each atomically.
+
+    Existing files are replaced only with ``force`` and only when cdprctl wrote them (:mod:`cdprctl.outputs`).
+    """
     md, js = out.parent / "identify.md", out.parent / "identify.json"
     text = yaml.dump(profile.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
     payloads = [
@@ -256,8 +266,7 @@ def write_outputs(out: Path, profile: RobotProfile, data: dict[str, Any]) -> tup
         (out, ("# written by cdprctl identify (see identify.md beside it)\n" + text).encode()),
     ]
     for path, payload in payloads:
-        with atomic_output(path) as f:
-            f.write(payload)
+        write_file(path, payload, force=force)
     return out, md, js
 
 

@@ -6,6 +6,8 @@ import os
 from typing import Any
 
 import orjson
+
+from ..files import open_regular
 from mcap.reader import make_reader
 
 from .log import CONFIG_ATTACHMENT
@@ -19,7 +21,7 @@ def read_messages(path: str | os.PathLike[str]) -> dict[str, list[Any]]:
     Every channel in the file's summary has an entry, possibly empty.
     """
     out: dict[str, list[Any]] = {}
-    with open(path, "rb") as f:
+    with open_regular(path) as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         if summary is not None:
@@ -33,7 +35,7 @@ def read_messages(path: str | os.PathLike[str]) -> dict[str, list[Any]]:
 
 def read_config(path: str | os.PathLike[str]) -> str:
     """The config.yaml stored in the log (attachment)."""
-    with open(path, "rb") as f:
+    with open_regular(path) as f:
         for attachment in make_reader(f).iter_attachments():
             if attachment.name == CONFIG_ATTACHMENT:
                 return bytes(attachment.data).decode("utf-8")

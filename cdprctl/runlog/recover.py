@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import errno
 import os
-import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +21,8 @@ from mcap.stream_reader import StreamReader
 from .. import __version__
 from ..durable import atomic_output
 from ..errors import InputError
+from ..files import open_regular
+from ..outputs import check_file_target, place_file
 from .writer import MAGIC, McapWriter
 
 
@@ -39,44 +40,6 @@ class RecoveryReport:
     stopped_at: str
     first_time_ns: int
     last_time_ns: int
-
-
-def _check_output(out: Path, force: bool) -> None:
-    """Refuse an existing ``out`` unless ``force``, and anything there that is not a regular file (a symlink neither)."""
-    try:
-        st = os.lstat(out)
-    except FileNotFoundError:
-        return
-    except OSError as e:
-        raise _write_error(e, out) from None
-    if not stat.S_ISREG(st.st_mode):
-        kind = (
-            "a symbolic link"
-            if stat.S_ISLNK(st.st_mode)
-            else "a folder"
-            if stat.S_ISDIR(st.st_mode)
-            else "a special file"
-        )
-        raise InputError(f"exists and is {kind}, not a regular file; refusing to replace it", file=out, field="--out")
-    if not force:
-        raise InputError("exists; use --force to replace it", file=out, field="--out")
-
-
-def _place(tmp: Path, out: Path, force: bool) -> None:
-    """Move the finished ``tmp`` to ``out``: without ``force`` by a hard link, which never replaces anything."""
-    if force:
-        _check_output(out, force)  # still a regular file (or gone) right before the rename
-        os.replace(tmp, out)
-        return
-    try:
-        os.link(tmp, out)  # FileExistsError if something appeared at out meanwhile
-    except OSError as e:
-        if e.errno not in (errno.EPERM, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EXDEV):
-            raise
-        _check_output(out, force)  # a file system without hard links: check, then rename
-        os.replace(tmp, out)
-    else:
-        tmp.unlink()
 
 
 def _write_error(e: OSError, out: Path) -> InputError:
@@ -105,8 +68,8 @@ def recover(
     out = Path(output) if output is not None else src.with_name(src.stem + ".recovered.mcap")
     if out.resolve() == src.resolve():
         raise InputError("the output must differ from the damaged log", file=out, field="--out")
-    _check_output(out, force)
-    with open(src, "rb") as f:
+    check_file_target(out, force=force)  # a file cdprctl wrote, with --force; never a link, a FIFO, a folder
+    with open_regular(src) as f:
         head = f.read(8)
     if head != MAGIC:
         raise InputError("not an MCAP file (no MCAP magic)", file=src)
@@ -115,7 +78,7 @@ def recover(
     channels: dict[int, Channel] = {}
     records: list[Message | Attachment | Metadata] = []
     complete, stopped_at = False, "end of file"
-    with open(src, "rb") as f:
+    with open_regular(src) as f:
         reader = StreamReader(f, validate_crcs=True)
         try:
             for rec in reader.records:
@@ -134,7 +97,7 @@ def recover(
     n_msg = n_att = n_meta = 0
     first, last = 0, 0
     try:
-        with atomic_output(out, place=lambda tmp, dst: _place(tmp, dst, force), prefix=".recover-") as f:
+        with atomic_output(out, place=lambda tmp, dst: place_file(tmp, dst, force, "--out"), prefix=".recover-") as f:
             w = McapWriter(f, durable=True)
             w.start(profile="", library=f"cdprctl {__version__} (recovered)")
             schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in sorted(schemas.items())}

@@ -8,10 +8,8 @@ bad input leaves nothing behind.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import math
-import os
 import re
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -21,7 +19,7 @@ from typing import Any
 
 from .. import adapter
 from ..durable import atomic_output
-from ..errors import InputError
+from ..outputs import check_folder_target, claim_folder
 from ..runlog import RunLog, Sink
 from ..settings.config import RunConfig
 from .heap import frozen_heap
@@ -116,80 +114,22 @@ def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False) -> Pa
 
 
 def check_out_dir(out: Path, force: bool) -> None:
-    """Refuse a run folder that cannot be used: not a folder, or not empty without ``force``, or not a run's."""
-    if out.exists() and not out.is_dir():
-        raise InputError("exists and is not a folder", file=out, field="--out")
-    if out.is_dir() and any(out.iterdir()):
-        if not force:
-            raise InputError(
-                "folder is not empty (holds an earlier run?); use --force to overwrite", file=out, field="--out"
-            )
-        if not is_replaceable_run_folder(out):
-            raise InputError(
-                "is not a run folder (it holds other files than a run's); --force replaces only a run folder",
-                file=out,
-                field="--out",
-            )
+    """Refuse a run folder that cannot be used: not a folder, not empty without ``force``, holding files
+    cdprctl did not write, or one that cannot be made (:func:`cdprctl.outputs.check_folder_target`)."""
+    check_folder_target(out, force=force, what="run folder", names=STALE_FILES)
 
 
 @contextlib.contextmanager
 def open_run_folder(out_dir: Path, force: bool) -> Iterator[None]:
-    """Create ``out_dir``, lock it, check it again under the lock and clear an earlier run's files, for the block.
+    """Create and lock ``out_dir``, check it again under the lock and clear cdprctl's earlier files, for the block.
 
     The check is repeated under the lock because another writer may have
-    been first since the caller chose the folder.
+    been first since the caller chose the folder; the files written during
+    the block are entered in the folder's manifest, and a folder the block
+    created and left empty (a full disk) is removed (:func:`cdprctl.outputs.claim_folder`).
     """
-    out_dir.mkdir(parents=True, exist_ok=True)
-    with folder_lock(out_dir):
-        check_out_dir(out_dir, force)
-        clear_run_folder(out_dir)
+    with claim_folder(out_dir, force=force, what="run folder", names=STALE_FILES):
         yield
-
-
-def _run_folder_entry(path: Path) -> bool:
-    """Whether ``path`` is something a run, its report or its recovery writes in a run folder."""
-    name = path.name
-    return (
-        path.is_file()
-        and not path.is_symlink()
-        and (
-            name in STALE_FILES
-            or (name.startswith("fig") and name.endswith(".png"))
-            or (name.startswith(".") and name.endswith(".tmp"))
-        )
-    )  # an atomic write cut short
-
-
-def is_replaceable_run_folder(path: Path) -> bool:
-    """Whether ``--force`` may replace the folder: it holds a run's files and nothing else."""
-    entries = list(path.iterdir())
-    return any(p.name in RUN_FILES for p in entries) and all(_run_folder_entry(p) for p in entries)
-
-
-@contextlib.contextmanager
-def folder_lock(path: Path, what: str = "run folder") -> Iterator[None]:
-    """Hold an exclusive lock on the folder ``path`` (flock on the folder itself) for the block.
-
-    A second cdprctl process writing into the same folder is refused with an
-    InputError (exit 2) instead of mixing its files with this one's. The lock
-    goes with the process: a killed writer leaves nothing to clean up.
-    """
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    except OSError as exc:
-        raise InputError(f"cannot open the {what}: {exc.strerror}", file=path, field="--out") from None
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise InputError(
-                f"the {what} is in use by another cdprctl process (locked); wait for it to end or choose another --out",
-                file=path,
-                field="--out",
-            ) from None
-        yield
-    finally:
-        os.close(fd)  # releases the lock
 
 
 def _json_safe(value: Any) -> Any:
@@ -207,13 +147,6 @@ def _json_safe(value: Any) -> Any:
 RUN_FILES: tuple[str, ...] = ("config.yaml", "log.mcap", "metrics.json")
 #: A run's files and what its report and its recovery add beside them (figures ``fig*.png`` too).
 STALE_FILES = (*RUN_FILES, "report.md", "log.recovered.mcap")
-
-
-def clear_run_folder(out_dir: Path) -> None:
-    """Remove from ``out_dir`` what an earlier run, its report, its recovery or a cut-short atomic write left."""
-    for entry in out_dir.iterdir():
-        if _run_folder_entry(entry):
-            entry.unlink()
 
 
 def run_experiment(
@@ -236,53 +169,53 @@ def run_experiment(
     """
     out_dir = prepare_out_dir(cfg, out, force)
     stop = stop if stop is not None else StopRequest()
-    # the backend first: one that cannot be made leaves no folder behind; leaving the block closes it
-    # (a no-op after the loop's own safe stop)
-    with frozen_heap(), adapter.create(cfg) as backend:  # connect and run without full collections
+    # the folder is claimed first (a second run into it is refused before connecting; a folder the run
+    # leaves empty is removed again), then the backend; leaving the block closes it (a no-op after the
+    # loop's own safe stop)
+    with open_run_folder(out_dir, force), frozen_heap(), adapter.create(cfg) as backend:
         epoch_ns = backend.clock.epoch_ns
         # a config read back from an earlier run (--config) holds that run's start: this one has its own
         cfg = cfg.model_copy(update={"start_time_unix_ns": epoch_ns or None})
         started = start_time_fields(epoch_ns)
-        with open_run_folder(out_dir, force):
-            config_yaml = cfg.to_yaml()
-            atomic_write(out_dir / "config.yaml", config_yaml)
-            with RunLog(
-                out_dir / "log.mcap",
-                config_yaml=config_yaml,
-                epoch_ns=epoch_ns,
-                flush_interval_s=0.5 if backend.clock.paced else None,
-                durable=log_is_durable(cfg),
-                metadata={
-                    "controller": cfg.controller,
-                    "perturbation": cfg.perturbation.name,
-                    "seed": str(cfg.seed),
-                    "adapter": cfg.adapter,
-                    **started,
-                },
-            ) as log:
-                for sink in log_sinks:
-                    log.attach_sink(sink)
-                backend.attach_log(log)
-                result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
-            metrics = run_metrics(
-                status=result.status,
-                stop_reason=result.stop_reason,
-                controller=cfg.controller,
-                perturbation=cfg.perturbation.name,
-                seed=cfg.seed,
-                adapter=cfg.adapter,
-                iterations=result.iterations,
-                duration_s=result.duration_s,
-                final_error_norm=result.final_error_norm,
-                tag_center_px=result.trace.tag_center_px,
-                desired_center_px=result.desired_center_px,
-                camera_position=result.trace.camera_position,
-                goal_camera_position=result.goal_camera_position,
-                metric_source=result.metric_source,
-                extra={"clipped_commands": result.clipped_commands, **start_time_json(epoch_ns)},
-            )
-            metrics = _json_safe(metrics)
-            atomic_write(out_dir / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+        config_yaml = cfg.to_yaml()
+        atomic_write(out_dir / "config.yaml", config_yaml)
+        with RunLog(
+            out_dir / "log.mcap",
+            config_yaml=config_yaml,
+            epoch_ns=epoch_ns,
+            flush_interval_s=0.5 if backend.clock.paced else None,
+            durable=log_is_durable(cfg),
+            metadata={
+                "controller": cfg.controller,
+                "perturbation": cfg.perturbation.name,
+                "seed": str(cfg.seed),
+                "adapter": cfg.adapter,
+                **started,
+            },
+        ) as log:
+            for sink in log_sinks:
+                log.attach_sink(sink)
+            backend.attach_log(log)
+            result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
+        metrics = run_metrics(
+            status=result.status,
+            stop_reason=result.stop_reason,
+            controller=cfg.controller,
+            perturbation=cfg.perturbation.name,
+            seed=cfg.seed,
+            adapter=cfg.adapter,
+            iterations=result.iterations,
+            duration_s=result.duration_s,
+            final_error_norm=result.final_error_norm,
+            tag_center_px=result.trace.tag_center_px,
+            desired_center_px=result.desired_center_px,
+            camera_position=result.trace.camera_position,
+            goal_camera_position=result.goal_camera_position,
+            metric_source=result.metric_source,
+            extra={"clipped_commands": result.clipped_commands, **start_time_json(epoch_ns)},
+        )
+        metrics = _json_safe(metrics)
+        atomic_write(out_dir / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     outcome = RunOutcome(out_dir, metrics, result)
     if result.interrupted or stop:
         raise KeyboardInterrupt

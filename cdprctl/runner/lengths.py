@@ -22,7 +22,7 @@ import yaml
 
 from ..errors import InputError
 from ..geometry import forward, kinematics
-from ..settings.profiles import RobotProfile, shipped_dir
+from ..settings.profiles import RobotProfile
 from ..settings.yamlio import SafeDumper
 
 #: Solver iterations of :func:`forward_kinematics` at most.
@@ -63,19 +63,11 @@ def length_offsets(current_offsets: np.ndarray, read_lengths: np.ndarray, pose_l
 
 
 def check_profile_target(path: Path, force: bool) -> None:
-    """Refuse to write a robot profile over a shipped one, or over an existing file without ``force``."""
-    shipped = shipped_dir("robot").resolve()
-    target = path.resolve()
-    if target.parent == shipped or shipped in target.parents:
-        raise InputError(
-            "is a shipped profile: write the new lengths to a file of your own", file=path, field="--write"
-        )
-    if target.exists() and not force:
-        raise InputError("exists; use --force to overwrite it", file=path, field="--write")
-    if target.exists() and not target.is_file():
-        raise InputError("exists and is not a file", file=path, field="--write")
-    if not target.parent.is_dir():
-        raise InputError("its folder does not exist", file=path, field="--write")
+    """Refuse to write a robot profile over a shipped one, over a file cdprctl did not write, over an existing
+    file without ``force``, or where it cannot be made (:func:`cdprctl.outputs.check_file_target`)."""
+    from ..outputs import check_file_target
+
+    check_file_target(path, force=force, field="--write")
 
 
 def profile_with_offsets(robot: RobotProfile, adapter: str, offsets: np.ndarray) -> RobotProfile:
@@ -90,13 +82,17 @@ def profile_with_offsets(robot: RobotProfile, adapter: str, offsets: np.ndarray)
 
 
 def write_profile_with_offsets(
-    path: Path, robot: RobotProfile, adapter: str, offsets: np.ndarray, header: str
+    path: Path, robot: RobotProfile, adapter: str, offsets: np.ndarray, header: str, force: bool = False
 ) -> RobotProfile:
-    """Write ``robot`` with the new offsets to ``path`` (atomically) as a full robot profile; returns it."""
-    from .experiment import atomic_write
+    """Write ``robot`` with the new offsets to ``path`` (atomically) as a full robot profile; returns it.
+
+    Without ``force`` nothing is replaced, not even a file another process
+    wrote meanwhile (:func:`cdprctl.outputs.write_file`).
+    """
+    from ..outputs import write_file
 
     new = profile_with_offsets(robot, adapter, offsets)
     text = yaml.dump(new.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
     comment = "".join(f"# {line}\n" for line in header.splitlines())
-    atomic_write(path, comment + text)
+    write_file(path, comment + text, force=force, field="--write")
     return new

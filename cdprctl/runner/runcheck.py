@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from ..files import NotRegular, open_regular, read_regular_text
 from ..runlog.writer import MAGIC as MCAP_MAGIC
 from .experiment import RUN_FILES
 from .loop import STATUSES as LOOP_STATUSES
@@ -60,7 +61,7 @@ def check_log(path: Path, iterations: int | None = None, aborted: bool = False) 
     if not path.is_file():
         return "log.mcap is missing"
     try:
-        with open(path, "rb") as f:
+        with open_regular(path) as f:
             f.seek(0, 2)
             size = f.tell()
             if size < 2 * len(MCAP_MAGIC):
@@ -114,11 +115,13 @@ def metrics_problem(m: Any) -> str | None:
 def read_metrics(path: Path) -> dict[str, Any]:
     """A run's metrics.json, checked by :func:`metrics_problem`; ValueError says what is wrong."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_regular_text(path)
     except FileNotFoundError:
         raise ValueError("metrics.json is missing (the run did not finish)") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ValueError(f"metrics.json cannot be read ({exc})") from None
+    except NotRegular as exc:
+        raise ValueError(f"metrics.json cannot be read ({exc.detail})") from None
     try:
         m = json.loads(text)
     except ValueError as exc:
@@ -153,8 +156,8 @@ def check_run(run_dir: Path, planned: Any | None = None) -> RunCheck:
     problem: str | None = None
     if planned is not None:
         try:
-            text = (run_dir / "config.yaml").read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError):
+            text = read_regular_text(run_dir / "config.yaml")
+        except (OSError, UnicodeDecodeError, NotRegular):
             return RunCheck(None, None, "config.yaml is missing or unreadable")
         if text != planned.to_yaml():
             return RunCheck(None, None, "config.yaml is not the planned run's")

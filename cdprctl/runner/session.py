@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import tempfile
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -26,6 +27,7 @@ import numpy as np
 from .. import adapter
 from ..errors import AdapterError, InputError
 from ..geometry import kinematics, se3
+from ..outputs import check_folder_target, claim_folder
 from ..settings.config import RunConfig
 from . import lengths as cable_lengths
 from . import moves
@@ -124,7 +126,7 @@ def set_lengths(cfg: RunConfig, pose_text: str, write: Path, force: bool) -> Set
         f"Robot profile '{cfg.robot.name}' with the cable length offsets of adapters.{cfg.adapter} set by\n"
         f"'cdprctl hw set-lengths' at {label}: {moves.pose_text(bTp)}."
     )
-    cable_lengths.write_profile_with_offsets(write, cfg.robot, cfg.adapter, new, header)
+    cable_lengths.write_profile_with_offsets(write, cfg.robot, cfg.adapter, new, header, force)
     cam_err = moves.pose_error(seen, bTp) if seen is not None else None
     return SetLengths(label, read, pose_l, old, new, write, cam_err)
 
@@ -247,6 +249,7 @@ def run_move(
     stop: StopRequest | None = None,
     on_step: Callable[[Progress], None] | None = None,
     log_sinks: Sequence[Sink] = (),
+    force: bool = False,
 ) -> MoveResult:
     """Connect, check that the cables are where they were planned from, execute; with ``out``, log the move.
 
@@ -256,7 +259,11 @@ def run_move(
     changed by more than :data:`MAX_START_CHANGE_M` since the plan are an
     :class:`~cdprctl.errors.AdapterError` (exit 2, nothing moved).
     """
-    with frozen_heap(), adapter.create(prepared.cfg) as backend:  # connect and move without full collections
+    # the folder is claimed before connecting: a second move into it is refused with nothing moved
+    claim: AbstractContextManager[object] = (
+        claim_folder(out, force=force, what="move folder", names=MOVE_FILES) if out is not None else nullcontext()
+    )
+    with claim, frozen_heap(), adapter.create(prepared.cfg) as backend:  # connect and move without full collections
         change = float(np.abs(backend.winches.read().lengths - prepared.read_lengths).max())
         if not change <= MAX_START_CHANGE_M:
             raise AdapterError(
@@ -287,7 +294,6 @@ def _execute(
     from ..runlog import RunLog
     from .experiment import atomic_write, log_is_durable
 
-    out.mkdir(parents=True, exist_ok=True)
     clock = backend.clock
     config_yaml = cfg.model_copy(update={"start_time_unix_ns": clock.epoch_ns or None}).to_yaml()
     atomic_write(out / "config.yaml", config_yaml)
@@ -307,10 +313,14 @@ def _execute(
     return result
 
 
-def check_move_folder(out: Path) -> None:
-    """Refuse a ``--out`` folder that exists and is not empty (a move's log never replaces anything)."""
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError("exists and is not an empty folder", file=out, field="--out")
+#: What a move writes in its ``--out`` folder.
+MOVE_FILES = ("config.yaml", "log.mcap", "move.json")
+
+
+def check_move_folder(out: Path, force: bool = False) -> None:
+    """Refuse a ``--out`` folder that cannot be made or is not empty (without ``force``, a move's log never
+    replaces anything; with it, only cdprctl's own files are replaced: :func:`cdprctl.outputs.check_folder_target`)."""
+    check_folder_target(out, force=force, what="move folder", names=MOVE_FILES)
 
 
 def move_summary(prepared: Prepared, result: MoveResult, epoch_ns: int = 0) -> dict[str, Any]:

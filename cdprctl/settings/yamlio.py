@@ -10,8 +10,6 @@ line, like any other malformed YAML.
 
 from __future__ import annotations
 
-import os
-import stat
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +17,7 @@ import yaml
 from yaml.constructor import ConstructorError
 
 from ..errors import ProfileError
+from ..files import NotRegular, open_regular
 
 #: Largest YAML file read (bytes). The shipped robot profile is about 6 kB, a run's config.yaml about 10 kB.
 MAX_FILE_BYTES = 1 << 20
@@ -93,43 +92,30 @@ def read_text(path: Path, max_bytes: int = MAX_FILE_BYTES) -> str:
     device (``/dev/zero``, ``/dev/urandom``) or a socket is refused at once.
     """
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        f = open_regular(path)
     except FileNotFoundError:
         raise ProfileError("no such file", file=path) from None
     except IsADirectoryError:
         raise ProfileError("is a directory, not a profile file", file=path) from None
+    except NotRegular as exc:
+        detail = "is a directory, not a profile file" if exc.detail.startswith("is a folder") else exc.detail
+        raise ProfileError(detail, file=path) from None
     except OSError as exc:
         raise ProfileError(f"cannot read: {exc.strerror or exc}", file=path) from None
     try:
-        mode = os.fstat(fd).st_mode
-        if stat.S_ISDIR(mode):
-            raise ProfileError("is a directory, not a profile file", file=path)
-        if not stat.S_ISREG(mode):
-            kind = (
-                "a FIFO"
-                if stat.S_ISFIFO(mode)
-                else "a device"
-                if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
-                else "a socket"
-                if stat.S_ISSOCK(mode)
-                else "a special file"
-            )
-            raise ProfileError(f"is {kind}, not a regular file", file=path)
-        os.set_blocking(fd, True)
-        chunks: list[bytes] = []
-        size = 0
-        while size <= max_bytes:
-            chunk = os.read(fd, max_bytes + 1 - size)
-            if not chunk:
-                break
-            chunks.append(chunk)
-            size += len(chunk)
+        with f:
+            chunks: list[bytes] = []
+            size = 0
+            while size <= max_bytes:
+                chunk = f.read(max_bytes + 1 - size)
+                if not chunk:
+                    break
+                chunks.append(chunk)
+                size += len(chunk)
         if size > max_bytes:
             raise ProfileError(f"larger than {max_bytes // 1024} KiB: not a profile", file=path)
     except OSError as exc:
         raise ProfileError(f"cannot read: {exc.strerror or exc}", file=path) from None
-    finally:
-        os.close(fd)
     try:
         return b"".join(chunks).decode("utf-8")
     except UnicodeDecodeError as exc:

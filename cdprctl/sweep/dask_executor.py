@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 from ..distributed import DEFAULT_RETRIES, import_distributed
 from ..errors import InputError
+from ..files import read_regular_bytes
 from ..runner.experiment import RUN_FILES, atomic_write, open_run_folder, prepare_out_dir
 from ..runner.loop import StopRequest
 from .execute import POLL_S, Executor, Finish, RunRecord, RunResult, Started, error_text, execute_run
@@ -58,7 +59,7 @@ def run_remote(cfg: RunConfig, name: str) -> tuple[RunResult, dict[str, bytes], 
     with tempfile.TemporaryDirectory(prefix="cdprctl-run-", dir=_scratch_root()) as tmp:
         run_dir = Path(tmp) / name
         result = execute_run(cfg, run_dir)
-        files = {f: (run_dir / f).read_bytes() for f in RUN_FILES if (run_dir / f).is_file()}
+        files = {f: read_regular_bytes(run_dir / f) for f in RUN_FILES if (run_dir / f).is_file()}
     return result, files, f"{socket.gethostname()}:{os.getpid()}"
 
 

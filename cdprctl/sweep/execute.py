@@ -36,7 +36,8 @@ from typing import Any
 
 from .. import __version__
 from ..errors import InputError
-from ..runner.experiment import atomic_write, folder_lock, run_experiment
+from ..outputs import folder_lock
+from ..runner.experiment import atomic_write, run_experiment
 from ..runner.loop import StopRequest
 from ..runner.runcheck import check_run, was_interrupted
 from ..settings.config import RunConfig

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..errors import InputError
+from ..files import open_regular
 from ..runner.experiment import atomic_write
 from .paper import AGGREGATED, METRICS, PAPER_GROUPS, RATIO_PAIR
 from .status import FAILED, PENDING
@@ -170,7 +171,7 @@ def write_tables(result: SweepResult) -> None:
 def read_summary(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
     """Read a summary.csv back: typed rows and the swept-setting columns."""
     try:
-        with open(path, newline="", encoding="utf-8") as f:
+        with io.TextIOWrapper(open_regular(path), encoding="utf-8", newline="") as f:
             reader = csv.DictReader(f)
             raw = list(reader)
             header = list(reader.fieldnames or [])
