@@ -21,6 +21,7 @@ import yaml
 from conftest import interrupt_run
 
 from cdprctl import __version__
+from cdprctl.outputs import MANIFEST
 from cdprctl.settings.profiles import KINDS, shipped_dir, shipped_names
 
 RUN_FILES = {"log.mcap", "metrics.json", "config.yaml"}
@@ -76,7 +77,7 @@ def test_default_run_converges_and_writes_the_run_folder(baseline):
     proc, out = baseline
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == ""
-    assert {p.name for p in out.iterdir()} == RUN_FILES
+    assert {p.name for p in out.iterdir()} == RUN_FILES | {MANIFEST}
     m = metrics(out)
     assert (m["status"], m["controller"], m["perturbation"], m["seed"], m["adapter"]) == (
         "converged",
@@ -153,7 +154,7 @@ def test_timeout_exits_1_and_still_writes_the_folder(tmp_path, cli):
     assert code == 1, err
     assert metrics(tmp_path / "r")["status"] == "timeout"
     assert "timeout" in out
-    assert {p.name for p in (tmp_path / "r").iterdir()} == RUN_FILES
+    assert {p.name for p in (tmp_path / "r").iterdir()} == RUN_FILES | {MANIFEST}
 
 
 def test_profile_options_clash_with_config(baseline, tmp_path, cli):
@@ -168,11 +169,19 @@ def test_profile_options_clash_with_config(baseline, tmp_path, cli):
 
 def test_force_overwrites_an_earlier_run(baseline, tmp_path, cli):
     target = tmp_path / "r"
-    shutil.copytree(baseline[1], target)
-    (target / "metrics.json").write_text("{}", encoding="utf-8")
+    shutil.copytree(baseline[1], target)  # copy2: sizes and times kept, the manifest with them
     code, _, err = cli("run", "--out", target, "--force")
     assert code == 0, err
     assert metrics(target) == metrics(baseline[1])
+
+
+def test_force_does_not_replace_a_run_file_edited_since(baseline, tmp_path, cli):
+    target = tmp_path / "r"
+    shutil.copytree(baseline[1], target)
+    (target / "metrics.json").write_text("{}", encoding="utf-8")
+    code, _, err = cli("run", "--out", target, "--force")
+    assert code == 2 and "metrics.json" in err and "not write" in err, err
+    assert (target / "metrics.json").read_text(encoding="utf-8") == "{}"
 
 
 def test_yes_is_accepted_and_changes_nothing(baseline, tmp_path, cli):
@@ -373,7 +382,7 @@ def test_sigint_during_a_run_exits_130_and_keeps_the_folder(tmp_path):
     assert "Traceback" not in err
     m = metrics(out_dir)
     assert m["status"] == "aborted" and "interrupted" in m["stop_reason"]
-    assert {p.name for p in out_dir.iterdir()} == RUN_FILES
+    assert {p.name for p in out_dir.iterdir()} == RUN_FILES | {MANIFEST}
 
 
 # ----------------------------------------------------------------- profiles

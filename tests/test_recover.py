@@ -46,7 +46,12 @@ def test_recovers_into_a_new_file(_recover, cut_log, tmp_path):
     assert code == 0, out
     assert len(read_messages(tmp_path / "r.mcap")["/log"]) == 5
     assert oct(os.stat(tmp_path / "r.mcap").st_mode & 0o777) == oct(0o666 & ~_umask())
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".cdprctl-written", "killed.mcap", "log.mcap", "r.mcap"]  # and the manifest of what cdprctl wrote
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        ".cdprctl-written",
+        "killed.mcap",
+        "log.mcap",
+        "r.mcap",
+    ]  # and the manifest of what cdprctl wrote
 
 
 def _umask():

@@ -49,8 +49,6 @@ MaxChecksOpt = Annotated[
 ]
 #: Default of --max-checks: about an hour of checks on 2 cores, a few GB at most.
 MAX_CHECKS = 10**9
-#: Largest coordinate (m) and angle (deg) accepted on the command line.
-MAX_ANGLE_DEG = 1e4
 TensionOpt = Annotated[
     str | None,
     typer.Option(
@@ -237,20 +235,9 @@ def check(
 ) -> None:
     """Check one platform pose: in SFW, CSW and FC? With the tension slack, the stability margin and the worst perturbation."""
     from .. import workspace
-    from ..errors import InputError
+    from ..geometry.posetext import parse_pose_values
 
-    try:
-        values = [float(v) for v in pose.split(",")]
-    except ValueError:
-        raise InputError(f"expected six numbers x,y,z,rx,ry,rz, got {pose!r}", field="--pose") from None
-    if len(values) != 6 or not all(math.isfinite(v) for v in values):
-        raise InputError(f"expected six finite numbers x,y,z,rx,ry,rz, got {pose!r}", field="--pose")
-    if max(map(abs, values[:3])) > workspace.MAX_COORD_M or max(map(abs, values[3:])) > MAX_ANGLE_DEG:
-        raise InputError(
-            f"out of range: positions within ±{workspace.MAX_COORD_M:g} m, angles within ±{MAX_ANGLE_DEG:g} deg, "
-            f"got {pose!r}",
-            field="--pose",
-        )
+    values = parse_pose_values(pose)  # the one pose reader: hw goto and set-lengths refuse what it refuses
     b, model = _setup(robot, task, bounds, tension)
     _check_samples(samples or b.samples, max_checks)
     r = workspace.check_pose(model, values, b, samples)
@@ -329,7 +316,8 @@ class _staging:
         return self.tmp
 
     def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
-        from ..errors import InputError
+
+        from ..durable import write_error
 
         if exc_type is None:
             from ..outputs import check_folder_target, record
@@ -343,12 +331,13 @@ class _staging:
                 return
             except OSError as err:
                 self._clean()
-                raise InputError(
-                    f"cannot write the map ({err.strerror or err})", file=self.out, field="--out"
-                ) from None
+                raise write_error(self.out, err) from None
+            except BaseException:
+                self._clean()
+                raise
         self._clean()
-        if isinstance(exc, OSError):
-            raise InputError(f"cannot write the map ({exc.strerror or exc})", file=self.out, field="--out") from None
+        if isinstance(exc, OSError):  # the path was checked before the work: a failure now is the storage's (exit 1)
+            raise write_error(self.out, exc) from None
 
     def _clean(self) -> None:
         if self.tmp is not None:

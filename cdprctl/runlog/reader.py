@@ -6,10 +6,9 @@ import os
 from typing import Any
 
 import orjson
-
-from ..files import open_regular
 from mcap.reader import make_reader
 
+from ..files import open_regular
 from .log import CONFIG_ATTACHMENT
 
 __all__ = ["read_config", "read_messages"]

@@ -50,9 +50,23 @@ def default_run_name(cfg: RunConfig) -> str:
     return sanitize(f"{stamp}-{cfg.controller}-{cfg.perturbation.name}-s{cfg.seed}")
 
 
+#: Longest folder name :func:`sanitize` makes (bytes; file systems allow 255).
+MAX_NAME = 120
+
+
 def sanitize(name: str) -> str:
-    """A folder name with only letters, digits, ``.``, ``_`` and ``-``."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "run"
+    """A folder name with only letters, digits, ``.``, ``_`` and ``-``, at most :data:`MAX_NAME` long.
+
+    A longer name (a swept value of 300 digits) keeps its start and ends in
+    a hash of the whole, so distinct names stay distinct and the same name
+    is made again on a resume.
+    """
+    import hashlib
+
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "run"
+    if len(safe) <= MAX_NAME:
+        return safe
+    return f"{safe[: MAX_NAME - 17]}-{hashlib.sha256(name.encode()).hexdigest()[:16]}"
 
 
 def atomic_write(path: Path, data: str | bytes) -> None:

@@ -27,6 +27,7 @@ import numpy as np
 from .. import adapter
 from ..errors import AdapterError, InputError
 from ..geometry import kinematics, se3
+from ..geometry.posetext import parse_pose_values
 from ..outputs import check_folder_target, claim_folder
 from ..settings.config import RunConfig
 from . import lengths as cable_lengths
@@ -55,15 +56,10 @@ def parse_pose(text: str, cfg: RunConfig, option: str = "--pose") -> tuple[str, 
         return f"the task's initial pose ({cfg.task.name})", se3.pose_to_matrix(cfg.task.initial_platform_pose)
     if name == "goal":
         return f"the task's goal pose ({cfg.task.name})", se3.pose_to_matrix(cfg.task.goal_platform_pose)
-    parts = [p.strip() for p in text.replace(" ", ",").split(",") if p.strip()]
     try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        values = []
-    if len(values) != 6 or not all(np.isfinite(values)):
-        raise InputError(
-            f"'{text}' is not a pose: give X,Y,Z,RX,RY,RZ (m, deg) or one of {', '.join(NAMED_POSES)}", field=option
-        )
+        values = parse_pose_values(text, option)
+    except InputError as exc:
+        raise InputError(f"{exc.detail}, or one of {', '.join(NAMED_POSES)}", field=option) from None
     return "pose " + ",".join(f"{v:g}" for v in values), se3.pose_to_matrix(values)
 
 

@@ -24,6 +24,7 @@ from .profiles import (
     load_perturbation,
     load_robot,
     load_task,
+    refuse_boolean_numbers,
 )
 from .registry import resolve_config, validate_section
 from .yamlio import SafeDumper, read_yaml
@@ -121,6 +122,8 @@ def load_run_config(path: str | Path) -> RunConfig:
     if not isinstance(data, dict):
         raise ProfileError("expected a run config mapping", file=path)
     try:
-        return RunConfig.model_validate(data)
+        cfg = RunConfig.model_validate(data)
     except ValidationError as exc:
         raise validation_error(exc, path) from None
+    refuse_boolean_numbers(data, cfg, path)
+    return cfg

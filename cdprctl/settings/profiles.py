@@ -26,7 +26,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from ..errors import ProfileError, validation_error
+from ..errors import ProfileError, format_loc, validation_error
 from .registry import AdapterConfig, validate_sections
 from .yamlio import read_yaml
 
@@ -661,7 +661,17 @@ def validate(kind: str, data: Any, file: str | Path | None = None) -> StrictMode
         profile = model.model_validate(data)
     except ValidationError as exc:
         raise validation_error(exc, file) from None
+    refuse_boolean_numbers(data, profile, file)
     return profile
+
+
+def refuse_boolean_numbers(data: Any, model: BaseModel, file: str | Path | None = None) -> None:
+    """Refuse a ``true``/``yes`` that validation read as a number (:mod:`cdprctl.settings.strict`)."""
+    from .strict import boolean_as_number
+
+    loc = boolean_as_number(data, model)
+    if loc is not None:
+        raise ProfileError("must be a number, not a boolean (true/false, yes/no)", file=file, field=format_loc(loc))
 
 
 def load(kind: str, name_or_path: str | Path) -> StrictModel:

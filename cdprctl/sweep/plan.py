@@ -25,7 +25,7 @@ from ..errors import InputError, ProfileError, validation_error
 from ..runner.experiment import sanitize
 from ..servo import controllers as registered
 from ..settings.config import RunConfig, build
-from ..settings.profiles import RobotProfile, TaskProfile, validate
+from ..settings.profiles import RobotProfile, TaskProfile, refuse_boolean_numbers, validate
 from ..settings.registry import resolve_config
 from ..settings.yamlio import parse_yaml
 from .paper import DEFAULT_CONTROLLERS, DEFAULT_PERTURBATIONS, DEFAULT_REPEAT
@@ -184,9 +184,12 @@ def with_settings(base: RunConfig, settings: Sequence[tuple[Axis, int]]) -> RunC
     update: dict[str, Any] = {}
     try:
         update["task"] = TaskProfile.model_validate(data["task"])
+        refuse_boolean_numbers(data["task"], update["task"])
     except ValidationError as exc:
         err = validation_error(exc, None)
         raise InputError(f"task.{err.field}: {err.detail}", field=f"--set {given}") from None
+    except ProfileError as exc:
+        raise InputError(f"task.{exc.field}: {exc.detail}", field=f"--set {given}") from None
     if any(a.section == "robot" for a, _ in settings):
         try:
             robot: RobotProfile = validate("robot", data["robot"])  # type: ignore[assignment]
