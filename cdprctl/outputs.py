@@ -219,18 +219,24 @@ def check_creatable(path: str | os.PathLike[str], *, field: str | None = "--out"
     os.unlink(probe)
 
 
-def check_file_target(path: str | os.PathLike[str], *, force: bool, field: str | None = "--out") -> None:
+def check_file_target(
+    path: str | os.PathLike[str], *, force: bool, field: str | None = "--out", make_folder: bool = False
+) -> None:
     """Refuse an output file that cannot be written, or that exists and may not be replaced.
 
     An existing file is replaced only with ``force``, only when it is a
     regular file cdprctl wrote (:func:`written_by_cdprctl`), and never
-    under the shipped profiles.
+    under the shipped profiles. Its folder must exist, unless
+    ``make_folder`` (the caller creates it: a report's ``--out``).
     """
     p = Path(path)
     _refuse_shipped(p, field)
     try:
         st = os.lstat(p)
     except FileNotFoundError:
+        if not make_folder and not os.path.isdir(p.parent):
+            check_creatable(p, field=field)  # a parent that is a file or cannot be made, named as such
+            raise InputError("cannot be written (its folder does not exist)", file=p, field=field) from None
         check_creatable(p, field=field)
         return
     except OSError as exc:

@@ -516,7 +516,9 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
     out_dir = Path(out) if out is not None else path
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError("exists and is not a folder", file=out_dir, field="--out")
-    check_file_target(out_dir / REPORT, force=True)  # an earlier report of cdprctl's is replaced, nothing else
+    check_file_target(
+        out_dir / REPORT, force=True, make_folder=True
+    )  # an earlier report of cdprctl's is replaced, nothing else
     out_dir.mkdir(parents=True, exist_ok=True)
     figures: list[Path] = []
     ok_rows = [r for r in rows if r["status"] not in (FAILED, PENDING)]

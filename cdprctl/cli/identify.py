@@ -9,6 +9,9 @@ import typer
 
 from .options import AdapterOpt, RobotOpt, SeedOpt, TaskOpt, YesOpt
 
+#: Accepted range of every --sigma-* (in its unit: m, deg or relative).
+SIGMA_RANGE = (1e-9, 1e9)
+
 LogsArg = Annotated[
     list[Path] | None,
     typer.Argument(metavar="LOG...", show_default=False, help="Run logs (log.mcap or run folders) to calibrate from."),
@@ -181,8 +184,12 @@ def identify(
         start_deg=sigma_start_deg,
     )
     for name, value in weights.__dict__.items():
-        if value <= 0.0:
-            raise InputError("must be positive", field=f"--sigma-{name.replace('_', '-')}")
+        # each weight is 1/sigma^2: beyond these the normal equations overflow or lose every other measurement
+        if not SIGMA_RANGE[0] <= value <= SIGMA_RANGE[1]:
+            raise InputError(
+                f"must be a finite number in [{SIGMA_RANGE[0]:g}, {SIGMA_RANGE[1]:g}], got {value:g}",
+                field=f"--sigma-{name.replace('_', '-')}",
+            )
     samples = [load_log(p, believed).thinned(max_samples) for p in logs]
     for g in samples:
         section = g.config.adapter_config()

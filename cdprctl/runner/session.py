@@ -59,7 +59,7 @@ def parse_pose(text: str, cfg: RunConfig, option: str = "--pose") -> tuple[str, 
     try:
         values = parse_pose_values(text, option)
     except InputError as exc:
-        raise InputError(f"{exc.detail}, or one of {', '.join(NAMED_POSES)}", field=option) from None
+        raise InputError(f"not a pose: {exc.detail}; or one of {', '.join(NAMED_POSES)}", field=option) from None
     return "pose " + ",".join(f"{v:g}" for v in values), se3.pose_to_matrix(values)
 
 

@@ -122,6 +122,31 @@ class Geometry(StrictModel):
                     )
         return points
 
+    @field_validator("anchor_points_m")
+    @classmethod
+    def _anchors_not_on_a_line(cls, points: list[list[float]]) -> list[list[float]]:
+        """Anchor points all in one point or on one line leave a rotation of the platform free of every cable."""
+        if not points:
+            return points
+        p0 = points[0]
+        far = max(points, key=lambda p: math.dist(p, p0))
+        length = math.dist(far, p0)
+        if length >= COINCIDENT_M:
+            d = [(a - b) / length for a, b in zip(far, p0)]
+
+            def off_line(p: list[float]) -> float:
+                v = [a - b for a, b in zip(p, p0)]
+                t = sum(x * y for x, y in zip(v, d))
+                return math.dist(v, [t * x for x in d])
+
+            if max(map(off_line, points)) >= COINCIDENT_M:
+                return points
+        where = "in one point" if length < COINCIDENT_M else "on one line"
+        raise ValueError(
+            f"the anchor points all lie {where}: the platform's rotation about it is held by no cable "
+            "(the cable Jacobian is singular)"
+        )
+
 
 class Platform(StrictModel):
     """The moving platform's inertial data."""
@@ -177,7 +202,7 @@ class TagProfile(StrictModel):
     """The AprilTag the camera servoes on."""
 
     family: Literal["tag36h11"] = "tag36h11"
-    id: Annotated[int, Field(ge=0)]
+    id: Annotated[int, Field(ge=0, le=586, description="the tag36h11 family has 587 tags: 0..586")]
     size_m: Positive = Field(description="side of the black square")
 
 
