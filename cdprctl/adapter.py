@@ -305,7 +305,10 @@ class Backend:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        self.close()
+        from .shield import shielded
+
+        with shielded():  # a stop under way completes whatever the next two signals (cdprctl.shield)
+            self.close()
 
     def attach_log(self, log: Any) -> None:
         """Hand the run's log to the winches and the camera."""

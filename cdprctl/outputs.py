@@ -147,6 +147,17 @@ def record(paths: Iterable[str | os.PathLike[str]]) -> None:
                     entries[p.name] = ident
 
 
+def _ours(entry: Path, listed: dict[str, list[int]], names: Iterable[str], vouched: Iterable[str] = ()) -> bool:
+    """Whether the folder entry ``entry`` is a file cdprctl wrote: listed in the manifest as it is now, listed
+    as being written (``[]``: a write cut short by a crash), a temporary file of a cut-short atomic write, or
+    one of ``vouched`` (names the folder's owner, a sweep resuming its own run folder, answers for)."""
+    ident = _identity(entry)
+    if ident is None:
+        return False
+    mark = listed.get(entry.name)
+    return mark == ident or mark == [] or entry.name in vouched or _own_leftover(entry.name, [*listed, *names])
+
+
 def _own_leftover(name: str, names: Iterable[str]) -> bool:
     """Whether ``name`` is a temporary file of an atomic write of one of ``names`` that was cut short."""
     return name.endswith(".tmp") and any(name.startswith(f".{n[:100]}.") for n in names)
@@ -345,6 +356,7 @@ def check_folder_target(
     what: str = "folder",
     names: Iterable[str] = (),
     subfolders: bool = False,
+    vouched: Iterable[str] = (),
 ) -> None:
     """Refuse an output folder that cannot be written, or that holds anything ``--force`` may not replace.
 
@@ -373,12 +385,11 @@ def check_folder_target(
             f"{what} is not empty; use --force to replace the files cdprctl wrote in it", file=p, field=field
         )
     listed = _read_manifest(p)
-    known = [*listed, *names]
     for e in sorted(entries):
         if subfolders and not e.is_symlink() and e.is_dir():
             check_folder_target(e, force=True, field=field, what=what, names=names)
             continue
-        if listed.get(e.name) != _identity(e) and not (_own_leftover(e.name, known) and _identity(e)):
+        if not _ours(e, listed, names, vouched):
             raise InputError(
                 f"holds {e.name}, which cdprctl did not write (not in {MANIFEST} as it is now): --force replaces "
                 "only cdprctl's own files",
@@ -442,23 +453,27 @@ def _remove_empty(created: list[Path]) -> None:
             q.rmdir()
 
 
-def _clear(path: Path, names: Iterable[str]) -> None:
-    """Remove cdprctl's files from ``path`` (checked by :func:`check_folder_target`) and their manifest entries."""
+def _clear(path: Path, names: tuple[str, ...], vouched: Iterable[str]) -> None:
+    """Remove cdprctl's files from ``path`` (checked by :func:`check_folder_target`), then list ``names`` as
+    being written: a crash before the block's end leaves files the next ``--force`` knows as cdprctl's."""
     with _manifest(path) as entries:
-        known = [*entries, *names]
+        listed = dict(entries)
         for e in list(path.iterdir()):
-            if e.name == MANIFEST:
-                continue
-            if entries.get(e.name) == _identity(e) or (_own_leftover(e.name, known) and _identity(e)):
+            if e.name != MANIFEST and _ours(e, listed, names, vouched):
                 e.unlink()
-                entries.pop(e.name, None)
-        for name in [n for n in entries if not os.path.lexists(path / n)]:
-            del entries[name]
+        entries.clear()
+        entries.update({n: [] for n in names})
 
 
 def _record_new(path: Path) -> None:
     """Enter every regular file in ``path`` in its manifest (the block of :func:`claim_folder` wrote them)."""
-    record(e for e in path.iterdir() if e.name != MANIFEST and not e.name.endswith(".tmp") and _identity(e))
+    with _manifest(path) as entries:
+        for name in [n for n, mark in entries.items() if mark == []]:
+            del entries[name]
+        for e in path.iterdir():
+            ident = _identity(e)
+            if e.name != MANIFEST and not e.name.endswith(".tmp") and ident is not None:
+                entries[e.name] = ident
 
 
 @contextlib.contextmanager
@@ -469,6 +484,7 @@ def claim_folder(
     field: str | None = "--out",
     what: str = "folder",
     names: Iterable[str] = (),
+    vouched: Iterable[str] = (),
 ) -> Iterator[Path]:
     """Create and lock the output folder ``path`` for the block, check it again under the lock, clear cdprctl's
     earlier files from it; the files written in it during the block are entered in its manifest at the end.
@@ -482,8 +498,8 @@ def claim_folder(
     try:
         with folder_lock(p, what, field):
             try:
-                check_folder_target(p, force=force, field=field, what=what, names=names)
-                _clear(p, names)
+                check_folder_target(p, force=force, field=field, what=what, names=names, vouched=vouched)
+                _clear(p, names, vouched)
                 yield p
             except BaseException:
                 if _holds_files(p):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from cdprctl import sweep
+from cdprctl import outputs, sweep
 from cdprctl.errors import InputError
 from cdprctl.runner import experiment
 from cdprctl.settings import config
@@ -253,7 +253,7 @@ def test_a_second_writer_of_a_locked_folder_is_refused(cli, tmp_path, what):
         args = ["sweep", "-q", "--out", out, "--controller", "classic", "-p", "none", "--seeds", "0"]
     else:
         args = ["run", "--out", out]
-    with experiment.folder_lock(out, f"{what} folder"):
+    with outputs.folder_lock(out, f"{what} folder"):
         code, _, err = cli(*args)
     assert code == 2, err
     assert len(err.strip().splitlines()) == 1 and "in use by another cdprctl process" in err and str(out) in err
@@ -267,7 +267,7 @@ def test_a_sweeps_run_folder_locked_by_another_writer_fails_that_run(tmp_path):
     out = tmp_path / "s"
     (out / "classic-none-s1").mkdir(parents=True)
     (out / "sweep.json").write_text("{}")
-    with experiment.folder_lock(out / "classic-none-s1"):
+    with outputs.folder_lock(out / "classic-none-s1"):
         result = sweep.run_sweep(plan, out, jobs=1)
     assert [r.status for r in result.records] == ["converged", "failed"]
     assert "in use by another cdprctl process" in result.records[1].error
@@ -420,7 +420,7 @@ def test_force_replaces_only_a_run_folder(cli, tmp_path):
     assert code == 0 and (run_dir / "report.md").exists() and list(run_dir.glob("fig*.png")), err
     code, _, err = cli("run", "--controller", "classic", "--out", run_dir, "--force")  # a run folder, reported
     assert code == 0, err
-    assert sorted(p.name for p in run_dir.iterdir()) == ["config.yaml", "log.mcap", "metrics.json"]
+    assert sorted(p.name for p in run_dir.iterdir()) == [outputs.MANIFEST, "config.yaml", "log.mcap", "metrics.json"]
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "config.yaml").write_text("my notes\n")
@@ -432,5 +432,5 @@ def test_force_replaces_only_a_run_folder(cli, tmp_path):
         files = {p: p.read_bytes() for p in target.rglob("*") if p.is_file()}
         code, _, err = cli("run", "--out", target, "--force")
         assert code == 2 and len(err.strip().splitlines()) == 1, err
-        assert "is not a run folder" in err and str(target) in err
+        assert "cdprctl did not write" in err and str(target) in err
         assert {p: p.read_bytes() for p in target.rglob("*") if p.is_file()} == files

@@ -148,7 +148,11 @@ def run_app(argv: Sequence[str] | None = None) -> int:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Console entry point: run the CLI and exit with its code."""
-    sys.exit(run_app(argv))
+    try:
+        code = run_app(argv)
+    except KeyboardInterrupt:  # a signal after the handlers were put back, before the exit
+        code = _fail("interrupted", 130)
+    sys.exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover

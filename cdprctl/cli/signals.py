@@ -8,7 +8,10 @@ stopped); a second SIGINT raises KeyboardInterrupt at once, for a hung
 backend. Outside such a block each of the three signals raises
 KeyboardInterrupt, so every command ends through its ``finally`` blocks with
 exit code 130 (SIGTERM and SIGHUP included, which by default would kill the
-process without cleanup). Nothing below the CLI installs a handler.
+process without cleanup). A safe stop under way (:mod:`cdprctl.shield`: a
+backend's close, the end of a run's log and metrics.json) is never cut
+short by the first two signals; the third signal of a command abandons it,
+and the stop reason says so. Nothing below the CLI installs a handler.
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ import signal
 import threading
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
+
+from .. import shield
 
 if TYPE_CHECKING:  # pragma: no cover - typing only; the loop (numpy) is imported when a command needs it
     from ..runner.loop import StopRequest
@@ -31,12 +36,17 @@ class _State:
 
 
 def _handler(signum: int, _frame: Any) -> None:
+    name = signal.Signals(signum).name
     req = _State.request
+    if shield.note_signal(name, carried=req is not None):  # a safe stop under way: it completes first
+        if req is not None:
+            req.reason = req.reason or name
+        return
     if req is None:
         raise KeyboardInterrupt
     if req.reason is not None and signum == signal.SIGINT:
         raise KeyboardInterrupt
-    req.reason = req.reason or signal.Signals(signum).name
+    req.reason = req.reason or name
 
 
 @contextlib.contextmanager
@@ -50,6 +60,7 @@ def handle_signals() -> Iterator[None]:
         yield
         return
     sigs = [s for s in SIGNALS if s != signal.SIGINT or signal.getsignal(s) is signal.default_int_handler]
+    shield.reset()
     previous = {s: signal.signal(s, _handler) for s in sigs}
     _State.installed = True
     try:

@@ -22,6 +22,7 @@ from ..durable import atomic_output
 from ..outputs import check_folder_target, claim_folder
 from ..runlog import RunLog, Sink
 from ..settings.config import RunConfig
+from ..shield import shielded
 from .heap import frozen_heap
 from .loop import LoopResult, StopRequest, run_loop
 from .metrics import run_metrics
@@ -114,8 +115,8 @@ def start_time_json(epoch_ns: int) -> dict[str, Any]:
     return fields
 
 
-def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False) -> Path:
-    """Choose the run folder and check it can be used, without creating it."""
+def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False, vouched: Sequence[str] = ()) -> Path:
+    """Choose the run folder and check it can be used, without creating it (``vouched``: :func:`check_out_dir`)."""
     if out is None:
         base = DEFAULT_RUNS_DIR / default_run_name(cfg)
         out, n = base, 1
@@ -123,18 +124,22 @@ def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False) -> Pa
             n += 1
             out = base.with_name(f"{base.name}-{n}")
     out = Path(out)
-    check_out_dir(out, force)
+    check_out_dir(out, force, vouched)
     return out
 
 
-def check_out_dir(out: Path, force: bool) -> None:
+def check_out_dir(out: Path, force: bool, vouched: Sequence[str] = ()) -> None:
     """Refuse a run folder that cannot be used: not a folder, not empty without ``force``, holding files
-    cdprctl did not write, or one that cannot be made (:func:`cdprctl.outputs.check_folder_target`)."""
-    check_folder_target(out, force=force, what="run folder", names=STALE_FILES)
+    cdprctl did not write, or one that cannot be made (:func:`cdprctl.outputs.check_folder_target`).
+
+    ``vouched``: file names that count as cdprctl's even when its manifest does not list them as they are
+    (a sweep resuming its own run folders, whose damaged files it replaces).
+    """
+    check_folder_target(out, force=force, what="run folder", names=RUN_FILES, vouched=vouched)
 
 
 @contextlib.contextmanager
-def open_run_folder(out_dir: Path, force: bool) -> Iterator[None]:
+def open_run_folder(out_dir: Path, force: bool, vouched: Sequence[str] = ()) -> Iterator[None]:
     """Create and lock ``out_dir``, check it again under the lock and clear cdprctl's earlier files, for the block.
 
     The check is repeated under the lock because another writer may have
@@ -142,7 +147,7 @@ def open_run_folder(out_dir: Path, force: bool) -> Iterator[None]:
     the block are entered in the folder's manifest, and a folder the block
     created and left empty (a full disk) is removed (:func:`cdprctl.outputs.claim_folder`).
     """
-    with claim_folder(out_dir, force=force, what="run folder", names=STALE_FILES):
+    with claim_folder(out_dir, force=force, what="run folder", names=RUN_FILES, vouched=vouched):
         yield
 
 
@@ -171,6 +176,7 @@ def run_experiment(
     on_step: Callable[[Progress], None] | None = None,
     stop: StopRequest | None = None,
     log_sinks: Sequence[Sink] = (),
+    vouched: Sequence[str] = (),
 ) -> RunOutcome:
     """Run ``cfg`` and write its run folder; returns the outcome (raises KeyboardInterrupt after writing it).
 
@@ -179,57 +185,60 @@ def run_experiment(
     ends the run with a safe stop: the folder is still written in full, then
     KeyboardInterrupt is raised. The run folder is locked while the run
     writes it. ``log_sinks`` receive every message of the run log as well as
-    the file (a live view, :mod:`cdprctl.live`).
+    the file (a live view, :mod:`cdprctl.live`); ``vouched``: :func:`check_out_dir`.
     """
-    out_dir = prepare_out_dir(cfg, out, force)
+    out_dir = prepare_out_dir(cfg, out, force, vouched)
     stop = stop if stop is not None else StopRequest()
     # the folder is claimed first (a second run into it is refused before connecting; a folder the run
     # leaves empty is removed again), then the backend; leaving the block closes it (a no-op after the
     # loop's own safe stop)
-    with open_run_folder(out_dir, force), frozen_heap(), adapter.create(cfg) as backend:
+    with open_run_folder(out_dir, force, vouched), frozen_heap(), adapter.create(cfg) as backend:
         epoch_ns = backend.clock.epoch_ns
         # a config read back from an earlier run (--config) holds that run's start: this one has its own
         cfg = cfg.model_copy(update={"start_time_unix_ns": epoch_ns or None})
         started = start_time_fields(epoch_ns)
         config_yaml = cfg.to_yaml()
         atomic_write(out_dir / "config.yaml", config_yaml)
-        with RunLog(
-            out_dir / "log.mcap",
-            config_yaml=config_yaml,
-            epoch_ns=epoch_ns,
-            flush_interval_s=0.5 if backend.clock.paced else None,
-            durable=log_is_durable(cfg),
-            metadata={
-                "controller": cfg.controller,
-                "perturbation": cfg.perturbation.name,
-                "seed": str(cfg.seed),
-                "adapter": cfg.adapter,
-                **started,
-            },
-        ) as log:
-            for sink in log_sinks:
-                log.attach_sink(sink)
-            backend.attach_log(log)
-            result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
-        metrics = run_metrics(
-            status=result.status,
-            stop_reason=result.stop_reason,
-            controller=cfg.controller,
-            perturbation=cfg.perturbation.name,
-            seed=cfg.seed,
-            adapter=cfg.adapter,
-            iterations=result.iterations,
-            duration_s=result.duration_s,
-            final_error_norm=result.final_error_norm,
-            tag_center_px=result.trace.tag_center_px,
-            desired_center_px=result.desired_center_px,
-            camera_position=result.trace.camera_position,
-            goal_camera_position=result.goal_camera_position,
-            metric_source=result.metric_source,
-            extra={"clipped_commands": result.clipped_commands, **start_time_json(epoch_ns)},
-        )
-        metrics = _json_safe(metrics)
-        atomic_write(out_dir / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+        with contextlib.ExitStack() as finishing:
+            with RunLog(
+                out_dir / "log.mcap",
+                config_yaml=config_yaml,
+                epoch_ns=epoch_ns,
+                flush_interval_s=0.5 if backend.clock.paced else None,
+                durable=log_is_durable(cfg),
+                metadata={
+                    "controller": cfg.controller,
+                    "perturbation": cfg.perturbation.name,
+                    "seed": str(cfg.seed),
+                    "adapter": cfg.adapter,
+                    **started,
+                },
+            ) as log:
+                for sink in log_sinks:
+                    log.attach_sink(sink)
+                backend.attach_log(log)
+                result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
+                # the log's end and metrics.json complete whatever the next two signals (cdprctl.shield)
+                finishing.enter_context(shielded())
+            metrics = run_metrics(
+                status=result.status,
+                stop_reason=result.stop_reason,
+                controller=cfg.controller,
+                perturbation=cfg.perturbation.name,
+                seed=cfg.seed,
+                adapter=cfg.adapter,
+                iterations=result.iterations,
+                duration_s=result.duration_s,
+                final_error_norm=result.final_error_norm,
+                tag_center_px=result.trace.tag_center_px,
+                desired_center_px=result.desired_center_px,
+                camera_position=result.trace.camera_position,
+                goal_camera_position=result.goal_camera_position,
+                metric_source=result.metric_source,
+                extra={"clipped_commands": result.clipped_commands, **start_time_json(epoch_ns)},
+            )
+            metrics = _json_safe(metrics)
+            atomic_write(out_dir / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     outcome = RunOutcome(out_dir, metrics, result)
     if result.interrupted or stop:
         raise KeyboardInterrupt

@@ -31,6 +31,7 @@ from ..servo import controllers, estimation, features
 from ..servo.model import ControllerModel, controller_model
 from ..servo.planclock import PlanClock
 from ..settings.config import RunConfig
+from ..shield import ABANDONED, shielded
 from .progress import Progress
 from .safety import SafetyMonitor
 
@@ -280,12 +281,13 @@ def run_loop(
     except (Exception, KeyboardInterrupt, Interrupted) as exc:  # noqa: BLE001 - a safe stop with its reason
         status = "aborted"
         reason, interrupted, failure = ended_by(exc)
-    close_error = close_backend(backend, log, t0 + t)  # first: on hardware every millisecond counts
-    if failure:
-        log.log(t0 + t, "ERROR", reason + "\n" + failure)
-    if close_error:
-        reason += f"; {close_error}"
-    log.log(t0 + t, "INFO" if status == "converged" else "WARNING", f"stop: {status}: {reason}")
+    with shielded():  # the stop sequence and its record complete whatever the next two signals
+        close_error = close_backend(backend, log, t0 + t)  # first: on hardware every millisecond counts
+        if failure:
+            log.log(t0 + t, "ERROR", reason + "\n" + failure)
+        if close_error:
+            reason += f"; {close_error}"
+        log.log(t0 + t, "INFO" if status == "converged" else "WARNING", f"stop: {status}: {reason}")
     source = "truth" if truth_fn is not None else "measured"
     return LoopResult(
         status, reason, k, t, err_norm, trace, source, goal_cam, desired_center_px, interrupted, winches.clipped_count
@@ -351,11 +353,17 @@ def ended_by(exc: BaseException) -> tuple[str, bool, str]:
 
 
 def close_backend(backend: Backend, log: RunLog | None, t: float) -> str:
-    """Stop and release the backend; returns what went wrong doing so ('' if nothing)."""
+    """Stop and release the backend; returns what went wrong doing so ('' if nothing).
+
+    The close is shielded (:mod:`cdprctl.shield`): only a third signal cuts
+    it short, and the message returned then says the stop was abandoned.
+    """
     try:
-        backend.close()
+        with shielded():
+            backend.close()
     except BaseException as exc:  # noqa: BLE001 - recorded, and the log still gets finished
-        msg = f"backend close failed: {type(exc).__name__}: {exc}"
+        abandoned = isinstance(exc, KeyboardInterrupt) and str(exc).startswith(ABANDONED)
+        msg = str(exc) if abandoned else f"backend close failed: {type(exc).__name__}: {exc}"
         if log is not None:
             log.log(t, "ERROR", msg)
         return msg

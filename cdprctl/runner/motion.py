@@ -31,6 +31,7 @@ from ..errors import Interrupted, SafetyStop
 from ..geometry import se3
 from ..runlog import RunLog, pose
 from ..settings.profiles import MotionLimits
+from ..shield import ABANDONED, shielded
 from .loop import StopRequest, close_backend, ended_by
 from .moves import MovePlan
 from .progress import Progress
@@ -214,22 +215,23 @@ def execute_move(
         status = "aborted"
         reason, interrupted, failure = ended_by(exc)
     t_end = t0 + k * dt
-    stop_error = _stop_winches(winches)  # first: on hardware every millisecond counts
-    seen = truth_pose = None
-    try:
-        if bTo is not None and pTc is not None and not stop_error:
-            seen = camera_pose(backend, bTo, pTc)
-        if backend.truth is not None:
-            truth_pose = backend.truth().bTp.copy()
-    except Exception as exc:  # noqa: BLE001 - the pose after the stop is information, not part of the stop
-        note("WARNING", f"no pose after the stop: {type(exc).__name__}: {exc}")
-    close_error = close_backend(backend, log, t_end)
-    if failure:
-        note("ERROR", reason + "\n" + failure)
-    for extra in (stop_error, close_error):
-        if extra:
-            reason += f"; {extra}"
-    note("INFO" if status == "done" else "WARNING", f"stop: {status}: {reason}")
+    with shielded():  # the stop sequence and its record complete whatever the next two signals
+        stop_error = _stop_winches(winches)  # first: on hardware every millisecond counts
+        seen = truth_pose = None
+        try:
+            if bTo is not None and pTc is not None and not stop_error:
+                seen = camera_pose(backend, bTo, pTc)
+            if backend.truth is not None:
+                truth_pose = backend.truth().bTp.copy()
+        except Exception as exc:  # noqa: BLE001 - the pose after the stop is information, not part of the stop
+            note("WARNING", f"no pose after the stop: {type(exc).__name__}: {exc}")
+        close_error = close_backend(backend, log, t_end)
+        if failure:
+            note("ERROR", reason + "\n" + failure)
+        for extra in (stop_error, close_error):
+            if extra:
+                reason += f"; {extra}"
+        note("INFO" if status == "done" else "WARNING", f"stop: {status}: {reason}")
     return MoveResult(
         status, reason, k, k * dt, peak_cmd, peak_err, err, winches.clipped_count, interrupted, seen, truth_pose
     )
@@ -237,7 +239,10 @@ def execute_move(
 
 def _stop_winches(winches: Any) -> str:
     try:
-        winches.stop()
+        with shielded():
+            winches.stop()
     except BaseException as exc:  # noqa: BLE001 - the backend's close still runs and reports
+        if isinstance(exc, KeyboardInterrupt) and str(exc).startswith(ABANDONED):
+            return str(exc)
         return f"winch stop failed: {type(exc).__name__}: {exc}"
     return ""

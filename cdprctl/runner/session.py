@@ -14,6 +14,7 @@ nothing written).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import tempfile
 from collections.abc import Callable, Sequence
@@ -30,6 +31,7 @@ from ..geometry import kinematics, se3
 from ..geometry.posetext import parse_pose_values
 from ..outputs import check_folder_target, claim_folder
 from ..settings.config import RunConfig
+from ..shield import shielded
 from . import lengths as cable_lengths
 from . import moves
 from .experiment import start_time_fields, start_time_json
@@ -293,19 +295,25 @@ def _execute(
     clock = backend.clock
     config_yaml = cfg.model_copy(update={"start_time_unix_ns": clock.epoch_ns or None}).to_yaml()
     atomic_write(out / "config.yaml", config_yaml)
-    with RunLog(
-        out / "log.mcap",
-        config_yaml=config_yaml,
-        epoch_ns=clock.epoch_ns,
-        flush_interval_s=0.5 if clock.paced else None,
-        durable=log_is_durable(cfg),
-        metadata={"command": plan.kind, "adapter": cfg.adapter, **start_time_fields(clock.epoch_ns)},
-    ) as log:
+    with (
+        contextlib.ExitStack() as finishing,
+        RunLog(
+            out / "log.mcap",
+            config_yaml=config_yaml,
+            epoch_ns=clock.epoch_ns,
+            flush_interval_s=0.5 if clock.paced else None,
+            durable=log_is_durable(cfg),
+            metadata={"command": plan.kind, "adapter": cfg.adapter, **start_time_fields(clock.epoch_ns)},
+        ) as log,
+    ):
         for sink in log_sinks:
             log.attach_sink(sink)
         backend.attach_log(log)
         result = execute_move(backend, plan, cfg.robot.motion, log=log, stop=stop, on_step=on_step, bTo=bTo, pTc=pTc)
-    atomic_write(out / "move.json", json.dumps(move_summary(prepared, result, clock.epoch_ns), indent=2) + "\n")
+        # the log's end and move.json complete whatever the next two signals (cdprctl.shield)
+        finishing.enter_context(shielded())
+        log.close()
+        atomic_write(out / "move.json", json.dumps(move_summary(prepared, result, clock.epoch_ns), indent=2) + "\n")
     return result
 
 

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 from ..distributed import DEFAULT_RETRIES, import_distributed
 from ..errors import InputError
 from ..files import read_regular_bytes
-from ..runner.experiment import RUN_FILES, atomic_write, open_run_folder, prepare_out_dir
+from ..runner.experiment import RUN_FILES, STALE_FILES, atomic_write, open_run_folder, prepare_out_dir
 from ..runner.loop import StopRequest
 from .execute import POLL_S, Executor, Finish, RunRecord, RunResult, Started, error_text, execute_run
 
@@ -70,7 +70,7 @@ def write_run_files(run_dir: Path, files: dict[str, bytes]) -> None:
     removed first; ``metrics.json`` is written last, so a folder interrupted
     here is not taken as finished.
     """
-    with open_run_folder(run_dir, force=True):
+    with open_run_folder(run_dir, force=True, vouched=STALE_FILES):
         for name in RUN_FILES:
             if name in files:
                 atomic_write(run_dir / name, files[name])
@@ -117,7 +117,7 @@ class DaskExecutor(Executor):
         ready, refused = [], []
         for rec in todo:
             try:
-                prepare_out_dir(rec.run.config, out_dir / rec.run.name, force=True)
+                prepare_out_dir(rec.run.config, out_dir / rec.run.name, force=True, vouched=STALE_FILES)
                 ready.append(rec)
             except InputError as exc:
                 refused.append((rec, RunResult.failed(error_text(exc))))

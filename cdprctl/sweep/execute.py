@@ -37,7 +37,7 @@ from typing import Any
 from .. import __version__
 from ..errors import InputError
 from ..outputs import folder_lock
-from ..runner.experiment import atomic_write, run_experiment
+from ..runner.experiment import STALE_FILES, atomic_write, run_experiment
 from ..runner.loop import StopRequest
 from ..runner.runcheck import check_run, was_interrupted
 from ..settings.config import RunConfig
@@ -151,7 +151,8 @@ def execute_run(cfg: RunConfig, out_dir: Path, stop: StopRequest | None = None) 
     """
     c0, w0 = time.process_time(), time.perf_counter()
     try:
-        outcome = run_experiment(cfg, Path(out_dir), force=True, stop=stop)
+        # the sweep answers for the run files of its own run folders (a damaged one is run again)
+        outcome = run_experiment(cfg, Path(out_dir), force=True, stop=stop, vouched=STALE_FILES)
         res = RunResult(str(outcome.metrics["status"]), outcome.metrics)
     except KeyboardInterrupt:
         if not stop:
