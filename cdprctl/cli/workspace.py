@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -135,16 +134,15 @@ def map_(
     o = b.orientations if orientations is None else workspace.parse_orientations(orientations, b.orientations.base_deg)
     b = b.model_copy(update={"orientations": o})
     n_samples = samples or b.samples
-    n_poses = math.prod(g.shape) * len(workspace.orientation_set(o))
     if kind != "sfw":
         _check_samples(n_samples, max_checks)
-    _check_size(
-        n_poses * (1 if kind == "sfw" else n_samples),
-        max_checks,
-        f"{math.prod(g.shape)} positions x {len(workspace.orientation_set(o))} orientations"
-        + ("" if kind == "sfw" else f" x {n_samples} perturbation samples"),
-    )
+    # counted from the parameters, refused before anything is allocated (memory and checks)
+    budget = workspace.map_budget(g, o, 0 if kind == "sfw" else n_samples)
+    workspace.check_budget(budget, max_checks)
+    n_poses = budget.poses
     out = _map_folder(out, kind, b.name, force)
+    if scheduler is None and n_poses > workspace.BLOCK_POSES:
+        _say_estimate(model, g, o, b, kind, n_samples, refine, budget)
     client = evaluator = None
     bar: contextlib.AbstractContextManager[object] = contextlib.nullcontext()
     if scheduler is not None:  # blocks of poses, one Dask task each
@@ -255,6 +253,28 @@ def check(
         f"{r['sampled_stability_margin']:.4g} over {r['perturbation_samples']} perturbation samples)"
     )
     typer.echo(f"  FC  {yes[r['fc']]}")
+
+
+def _say_estimate(model: Any, g: Any, o: Any, b: Any, kind: str, samples: int, refine: bool, budget: Any) -> None:
+    """Print the map's estimated time on stderr, from a probe of its first poses on this machine."""
+    import numpy as np
+
+    from .. import workspace
+
+    Rs = workspace.orientation_set(o)
+    kinds = workspace.KINDS if kind == "fc" else (kind,)
+
+    def probe(n: int) -> None:
+        pos = g.positions()[: -(-n // len(Rs))]
+        P, R = np.repeat(pos, len(Rs), axis=0)[:n], np.tile(Rs, (len(pos), 1, 1))[:n]
+        workspace.evaluate(model, P, R, kinds=kinds, bounds=b, samples=samples, refine=refine)
+
+    seconds = workspace.estimate_seconds(probe, budget)
+    typer.echo(
+        f"cdprctl: {budget.describe()}: the checks should take about {seconds:.3g} s on this machine "
+        f"(about {budget.memory_bytes / (1 << 20):.0f} MiB)",
+        err=True,
+    )
 
 
 def _check_samples(samples: int, limit: int) -> None:

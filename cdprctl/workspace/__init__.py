@@ -12,6 +12,7 @@ evaluator use.
 
 from ..settings.profiles import BoundsProfile, OrientationSet
 from .bounds import bounds_from_perturbation, load_bounds, perturbation_bounds, perturbations_for, shipped_bounds
+from .budget import BLOCK_POSES, MapBudget, check_budget, estimate_seconds, map_budget, orientation_count
 from .grid import DEFAULT_GRID, MAX_COORD_M, Grid, orientation_set, parse_grid, parse_orientations
 from .maps import (
     KINDS,
@@ -30,6 +31,12 @@ from .sfw import GRAVITY, gravity_wrench, sfw_feasible, sfw_lp, sfw_slack, sfw_s
 from .writers import points_table, write_csv, write_figures, write_ply
 
 __all__ = [
+    "BLOCK_POSES",
+    "MapBudget",
+    "check_budget",
+    "estimate_seconds",
+    "map_budget",
+    "orientation_count",
     "BoundsProfile",
     "OrientationSet",
     "blocks",

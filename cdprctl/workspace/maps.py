@@ -19,6 +19,7 @@ from ..geometry import kinematics, se3
 from ..settings.profiles import BoundsProfile, OrientationSet
 from . import sfw, stability
 from .bounds import bounds_from_perturbation, perturbation_bounds, perturbations_for
+from .budget import BLOCK_POSES
 from .grid import Grid, orientation_set
 
 KINDS = ("sfw", "csw", "fc")
@@ -246,7 +247,7 @@ def compute_map(
 ) -> WorkspaceMap:
     """The map of ``kind`` (sfw, csw or fc — fc computes all three) over a grid × orientation set.
 
-    ``evaluator`` (default :func:`evaluate`, same signature) computes the
+    ``evaluator`` (default :func:`evaluate` block by block, same signature) computes the
     poses, e.g. in blocks on a Dask cluster (:func:`cdprctl.distributed.block_evaluator`);
     ``refine`` as in :func:`evaluate`.
     """
@@ -257,7 +258,9 @@ def compute_map(
     P = np.repeat(pos, len(Rs), axis=0)
     R = np.tile(Rs, (len(pos), 1, 1))
     kinds = KINDS if kind == "fc" else (kind,)
-    res = (evaluator or evaluate)(model, P, R, kinds=kinds, bounds=bounds, samples=samples, refine=refine)
+    # block by block by default: the working memory is one block's, whatever the map's size (budget.py)
+    evaluator = evaluator or progress_evaluator(lambda done, total: None, BLOCK_POSES)
+    res = evaluator(model, P, R, kinds=kinds, bounds=bounds, samples=samples, refine=refine)
     n = perturbations_for(bounds, len(model.exit_points), samples).n if kind != "sfw" else 0
     # the map records the orientation set it was computed with (figures and summary read it from there)
     return WorkspaceMap(
