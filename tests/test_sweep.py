@@ -395,7 +395,13 @@ def test_resume_reruns_runs_whose_files_are_not_whole(tmp_path):
     plan = sweep.plan_sweep(controllers=["classic"], perturbations=["none"], seeds=[0, 1, 2, 3])
     out = tmp_path / "s"
     sweep.run_sweep(plan, out, jobs=1)
-    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+    def files():  # the manifests record when the files were written: not part of the runs' bytes
+        return {
+            p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file() and p.name != outputs.MANIFEST
+        }
+
+    before = files()
     log = out / "classic-none-s0" / "log.mcap"
     log.write_bytes(log.read_bytes()[:-100])
     m = out / "classic-none-s1" / "metrics.json"
@@ -408,8 +414,7 @@ def test_resume_reruns_runs_whose_files_are_not_whole(tmp_path):
         "classic-none-s1",
         "classic-none-s2",
     ]
-    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    assert after == before  # run again, byte-identical
+    assert files() == before  # run again, byte-identical
 
 
 def test_force_replaces_only_a_run_folder(cli, tmp_path):

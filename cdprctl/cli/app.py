@@ -12,10 +12,12 @@ stays fast and never loads OpenCV or canopen.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import sys
 import traceback
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Annotated
 
 import typer
@@ -106,6 +108,31 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
+@contextlib.contextmanager
+def library_logs_quiet() -> Iterator[None]:
+    """Keep the libraries' own log records (canopen's ``Transfer aborted by client…``) off stderr for the block.
+
+    With no handler configured, Python prints every warning a library logs
+    on stderr, before and apart from cdprctl's one-line error, which already
+    says what failed. ``CDPRCTL_DEBUG=1`` shows them (with their logger's name).
+    """
+    root = logging.getLogger()
+    if root.handlers:  # an application (a test harness) configured logging: its choice
+        yield
+        return
+    handler: logging.Handler
+    if _debug():
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("cdprctl: debug: %(name)s: %(message)s"))
+    else:
+        handler = logging.NullHandler()
+    root.addHandler(handler)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+
+
 def _fail(message: str, code: int, exc: BaseException | None = None) -> int:
     if exc is not None and _debug():
         traceback.print_exception(exc, file=sys.stderr)
@@ -118,7 +145,7 @@ def run_app(argv: Sequence[str] | None = None) -> int:
     """Run the CLI on ``argv`` (default ``sys.argv[1:]``) and return the exit code; never raises."""
     args = fill_optional_values(list(sys.argv[1:] if argv is None else argv))
     try:
-        with handle_signals():  # the one place that handles SIGINT, SIGTERM and SIGHUP
+        with handle_signals(), library_logs_quiet():  # the one place that handles SIGINT, SIGTERM and SIGHUP
             rv = app(args=args, prog_name=PROG, standalone_mode=False)
     except CdprctlError as exc:
         return _fail(f"error: {_one_line(str(exc))}", exc.exit_code, exc)

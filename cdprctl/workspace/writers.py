@@ -90,6 +90,15 @@ def write_ply(wm: WorkspaceMap, path: Path) -> int:
     return len(pos)
 
 
+#: Half the span (m) a figure gives an axis along which the grid has one value.
+ONE_VALUE_HALF_SPAN_M = 0.05
+
+
+def _span(a: float, b: float) -> tuple[float, float]:
+    """Plot limits for a grid axis from ``a`` to ``b``: the axis itself, or ±:data:`ONE_VALUE_HALF_SPAN_M` around one value."""
+    return (a, b) if b > a else (a - ONE_VALUE_HALF_SPAN_M, a + ONE_VALUE_HALF_SPAN_M)
+
+
 def write_figures(wm: WorkspaceMap, out: Path) -> list[Path]:
     """workspace_3d.png (point clouds, as Fig. 5) and slices_<margin>.png (z slices coloured by margin)."""
     import matplotlib
@@ -100,7 +109,8 @@ def write_figures(wm: WorkspaceMap, out: Path) -> list[Path]:
     names = [n for n in ("sfw", "csw", "fc") if wm.per_position(n) is not None]
     titles = {"sfw": "SFW (static feasible)", "csw": "CSW (control stability)", "fc": "FC = SFW ∩ CSW"}
     pos = wm.results.positions[:: wm.n_orient]
-    (x0, x1, _), (y0, y1, _), (z0, z1, _) = wm.grid.axes
+    # an axis of one value gets a span around it: a figure's limits must differ (matplotlib warns otherwise)
+    (x0, x1), (y0, y1), (z0, z1) = (_span(a, b) for a, b, _ in wm.grid.axes)
     paths = []
     fig = plt.figure(figsize=(5.2 * len(names), 5.4))
     for i, name in enumerate(names):
