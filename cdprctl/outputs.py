@@ -379,6 +379,12 @@ def check_folder_target(
         raise InputError(f"cannot be written ({_reason(exc)})", file=p, field=field) from None
     if special_kind(st.st_mode) != "a folder":
         raise InputError("exists and is not a folder", file=p, field=field)
+    if _locked_elsewhere(p):
+        raise InputError(
+            f"the {what} is in use by another cdprctl process (locked); wait for it to end or choose another --out",
+            file=p,
+            field=field,
+        )
     entries = [e for e in p.iterdir() if e.name != MANIFEST]
     if entries and not force:
         raise InputError(

@@ -24,7 +24,7 @@ from ..runlog import RunLog, Sink
 from ..settings.config import RunConfig
 from ..shield import shielded
 from .heap import frozen_heap
-from .loop import LoopResult, StopRequest, run_loop
+from .loop import LoopResult, StopRequest, close_backend, run_loop
 from .metrics import run_metrics
 from .progress import Progress
 
@@ -217,7 +217,11 @@ def run_experiment(
                 for sink in log_sinks:
                     log.attach_sink(sink)
                 backend.attach_log(log)
-                result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
+                try:
+                    result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
+                except BaseException:  # a signal before the loop's own stop began: the stop first, the log open
+                    close_backend(backend, log, 0.0)
+                    raise
                 # the log's end and metrics.json complete whatever the next two signals (cdprctl.shield)
                 finishing.enter_context(shielded())
             metrics = run_metrics(

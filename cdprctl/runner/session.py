@@ -36,7 +36,7 @@ from . import lengths as cable_lengths
 from . import moves
 from .experiment import start_time_fields, start_time_json
 from .heap import frozen_heap
-from .loop import StopRequest
+from .loop import StopRequest, close_backend
 from .motion import MoveResult, camera_pose, execute_move
 from .progress import Progress
 
@@ -309,7 +309,13 @@ def _execute(
         for sink in log_sinks:
             log.attach_sink(sink)
         backend.attach_log(log)
-        result = execute_move(backend, plan, cfg.robot.motion, log=log, stop=stop, on_step=on_step, bTo=bTo, pTc=pTc)
+        try:
+            result = execute_move(
+                backend, plan, cfg.robot.motion, log=log, stop=stop, on_step=on_step, bTo=bTo, pTc=pTc
+            )
+        except BaseException:  # a signal before the move's own stop began: the stop first, while the log is open
+            close_backend(backend, log, 0.0)
+            raise
         # the log's end and move.json complete whatever the next two signals (cdprctl.shield)
         finishing.enter_context(shielded())
         log.close()
