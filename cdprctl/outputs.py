@@ -224,7 +224,7 @@ def check_creatable(path: str | os.PathLike[str], *, field: str | None = "--out"
         fd, probe = tempfile.mkstemp(dir=base, prefix=".cdprctl-probe-")
     except OSError as exc:
         raise InputError(
-            f"cannot be written (cannot write in {base}: {_reason(exc)})", file=path, field=field
+            f"cannot be written (cannot write in {base}: {exc.strerror or exc})", file=path, field=field
         ) from None
     os.close(fd)
     os.unlink(probe)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import filecmp
+import json
 import os
 import sys
 from pathlib import Path
@@ -15,6 +16,7 @@ import cloudpickle  # noqa: E402 - a dependency of distributed
 
 from cdprctl import distributed as cd  # noqa: E402
 from cdprctl import sweep, workspace  # noqa: E402
+from cdprctl.outputs import MANIFEST  # noqa: E402
 from cdprctl.sweep.dask_executor import DaskExecutor  # noqa: E402
 
 # the worker-killing helper below is sent to the workers by value: they cannot import this test module
@@ -50,9 +52,14 @@ def local_sweep(tmp_path_factory) -> Path:
 
 
 def same_tree(a: Path, b: Path) -> list[str]:
-    """Relative paths of files that differ or exist on one side only (byte comparison)."""
-    files_a = {p.relative_to(a) for p in a.rglob("*") if p.is_file()}
-    files_b = {p.relative_to(b) for p in b.rglob("*") if p.is_file()}
+    """Relative paths of files that differ or exist on one side only (byte comparison; the manifests, which
+    record when each file was written, are compared by the names they list)."""
+    files_a = {p.relative_to(a) for p in a.rglob("*") if p.is_file() and p.name != MANIFEST}
+    files_b = {p.relative_to(b) for p in b.rglob("*") if p.is_file() and p.name != MANIFEST}
+    for m in sorted(p.relative_to(a) for p in a.rglob(MANIFEST)):
+        names = [sorted(json.loads((r / m).read_text())["files"]) if (r / m).is_file() else None for r in (a, b)]
+        if names[0] != names[1]:
+            files_a.add(m)  # reported as differing
     bad = sorted(str(p) for p in files_a ^ files_b)
     bad += [str(p) for p in sorted(files_a & files_b) if not filecmp.cmp(a / p, b / p, shallow=False)]
     return bad

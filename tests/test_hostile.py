@@ -329,6 +329,24 @@ def test_goto_with_two_sigints_1_ms_apart_completes_its_stop(tmp_path):
     assert summary["status"] == "aborted" and "KeyboardInterrupt" not in summary["stop_reason"], summary
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("after_s", [0.02, 0.05, 0.1, 0.2])
+def test_a_sigint_right_after_start_is_no_traceback(tmp_path, after_s):
+    proc = subprocess.Popen(
+        [*CLI, "run", "--out", str(tmp_path / "r")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    time.sleep(after_s)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    # 130 once Python runs (-2: the signal came before the interpreter installed its handler)
+    assert proc.returncode in (130, -signal.SIGINT) and "Traceback" not in err, err
+
+
 # ------------------------------------------------------------------ 6. bad input accepted
 
 

@@ -233,7 +233,12 @@ def detect(
     except StopIteration:
         first = None
     # "x": a file that appeared since the check is not replaced; with --force the check found it cdprctl's
-    fh = open(out, "w" if force else "x", newline="", encoding="utf-8") if out is not None else sys.stdout
+    try:
+        fh = open(out, "w" if force else "x", newline="", encoding="utf-8") if out is not None else sys.stdout
+    except FileExistsError:
+        raise InputError(
+            "was created meanwhile by another process: nothing replaced", file=out, field="--out"
+        ) from None
     try:
         writer = csv.writer(fh)
         writer.writerow(CSV_COLUMNS)

@@ -36,7 +36,7 @@ from typing import Any
 
 from .. import __version__
 from ..errors import InputError
-from ..outputs import folder_lock
+from ..outputs import check_creatable, folder_lock
 from ..runner.experiment import STALE_FILES, atomic_write, run_experiment
 from ..runner.loop import StopRequest
 from ..runner.runcheck import check_run, was_interrupted
@@ -408,6 +408,7 @@ def prepare_sweep_dir(out_dir: Path) -> None:
         raise InputError("exists and is not a folder", file=out_dir, field="--out")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MANIFEST).is_file():
         raise InputError(f"folder is not empty and holds no sweep (no {MANIFEST})", file=out_dir, field="--out")
+    check_creatable(out_dir / MANIFEST)  # a path that cannot be made: before any run
 
 
 def default_jobs() -> int:
