@@ -330,21 +330,54 @@ def test_goto_with_two_sigints_1_ms_apart_completes_its_stop(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("after_s", [0.02, 0.05, 0.1, 0.2])
-def test_a_sigint_right_after_start_is_no_traceback(tmp_path, after_s):
+@pytest.mark.parametrize("gap_s", [0.0, 0.01])
+def test_sigterm_then_sigint_on_a_realtime_run_still_writes_metrics(tmp_path, gap_s):
+    data = yaml.safe_load((shipped_dir("task") / "paper.yaml").read_text())
+    data["stop"]["timeout_s"], data["tracking"]["t_full_s"] = 120.0, 100.0
+    task = tmp_path / "slow.yaml"
+    task.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
     proc = subprocess.Popen(
-        [*CLI, "run", "--out", str(tmp_path / "r")],
+        [*CLI, "run", "--realtime", "--task", str(task), "--out", str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         env=ENV,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
-    time.sleep(after_s)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    # 130 once Python runs (-2: the signal came before the interpreter installed its handler)
-    assert proc.returncode in (130, -signal.SIGINT) and "Traceback" not in err, err
+    try:
+        deadline = time.monotonic() + 60
+        while not ((out / "log.mcap").exists() and (out / "log.mcap").stat().st_size > 2000):
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.05)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(gap_s)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "aborted" and m["stop_reason"].startswith("interrupted"), m
+    assert "failed" not in m["stop_reason"] and "abandoned" not in m["stop_reason"], m  # the stop completed
+
+
+def test_a_sigint_while_the_cli_is_imported_is_exit_130_without_traceback(monkeypatch, capsys):
+    """The first tenth of a second of a command imports typer and pydantic, before the handlers exist."""
+    import types
+
+    from cdprctl import __main__ as entry
+
+    class Importing(types.ModuleType):
+        def __getattr__(self, name: str):
+            raise KeyboardInterrupt  # Ctrl-C arriving while the CLI module is being imported
+
+    monkeypatch.setitem(sys.modules, "cdprctl.cli.app", Importing("cdprctl.cli.app"))
+    with pytest.raises(SystemExit) as info:
+        entry.main()
+    assert info.value.code == 130 and capsys.readouterr().err == "cdprctl: interrupted\n"
 
 
 # ------------------------------------------------------------------ 6. bad input accepted
