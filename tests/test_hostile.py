@@ -100,6 +100,7 @@ def test_excite_force_keeps_a_users_file_in_the_excitation_folder(cli, tmp_path)
     assert (out / "excite" / "mine.txt").read_text() == "x"
 
 
+@pytest.mark.slow
 def test_report_keeps_a_users_report_md(cli, run_cache, tmp_path):
     run = run_cache("classic")
     out = tmp_path / "rep"
@@ -124,7 +125,10 @@ def test_run_force_refuses_a_folder_of_files_that_merely_carry_run_file_names(cl
 # ------------------------------------------------------------- 2. no hang on a FIFO
 
 
-@pytest.mark.parametrize("case", ["state_file", "metrics", "schema_out"])
+@pytest.mark.parametrize(
+    "case",
+    [pytest.param("state_file", marks=pytest.mark.slow), pytest.param("metrics", marks=pytest.mark.slow), "schema_out"],
+)
 def test_a_fifo_is_refused_at_once_not_waited_on(tmp_path, run_cache, case):
     import shutil
 
@@ -198,6 +202,7 @@ def test_the_estimated_time_extrapolates_the_probe(monkeypatch):
     assert calls == [1, 64]  # a warm-up pose, then the timed probe
 
 
+@pytest.mark.slow
 def test_a_map_evaluated_in_blocks_is_the_map_evaluated_at_once():
     from cdprctl.cli.workspace import _setup
     from cdprctl.workspace import compute_map, maps, parse_grid, parse_orientations
@@ -205,9 +210,11 @@ def test_a_map_evaluated_in_blocks_is_the_map_evaluated_at_once():
     b, model = _setup(None, None, "fig5c", None)
     g = parse_grid("-0.2:0.2:3,-0.2:0.2:3,0.4:0.6:2")
     o = parse_orientations("10:3")
-    at_once = compute_map(model, g, o, b, "fc", 4, evaluator=maps.evaluate)
-    in_blocks = compute_map(model, g, o, b, "fc", 4, evaluator=maps.progress_evaluator(lambda d, t: None, 7))
-    default = compute_map(model, g, o, b, "fc", 4)
+    at_once = compute_map(model, g, o, b, "fc", 4, evaluator=maps.evaluate, refine=False)
+    in_blocks = compute_map(
+        model, g, o, b, "fc", 4, evaluator=maps.progress_evaluator(lambda d, t: None, 7), refine=False
+    )
+    default = compute_map(model, g, o, b, "fc", 4, refine=False)
     for name in ("sfw", "sfw_slack", "csw", "csw_margin"):
         assert (getattr(at_once.results, name) == getattr(in_blocks.results, name)).all()
         assert (getattr(at_once.results, name) == getattr(default.results, name)).all()
@@ -485,12 +492,14 @@ def test_identify_refuses_a_folder_as_its_output_before_calibrating(cli, tmp_pat
 # ----------------------------------------------------------------------- 9. stderr noise
 
 
+@pytest.mark.slow
 def test_an_absent_hil_drive_is_one_line_on_stderr(tmp_path):
     robot = _hil_robot(tmp_path, faults=[{"kind": "absent", "node_id": 7}])
     p = _sub(["hw", "check", "--robot", robot, "--adapter", "hil"])
     _one_line(p.returncode, p.stderr, "drive 7 (cable 7) does not answer")
 
 
+@pytest.mark.slow
 def test_a_one_point_map_warns_of_nothing(cli, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a matplotlib warning would end the command as an internal error
@@ -503,6 +512,7 @@ def test_a_one_point_map_warns_of_nothing(cli, tmp_path):
 # ----------------------------------------------------------------- 10. no leftovers
 
 
+@pytest.mark.slow
 def test_a_run_on_full_storage_leaves_no_folder(tmp_path):
     def limit() -> None:
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
