@@ -118,7 +118,9 @@ def set_lengths(
     adapter: HwAdapterOpt = None,
     robot: RobotOpt = None,
     task: TaskOpt = None,
-    force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite FILE if it exists.")] = False,
+    force: Annotated[
+        bool, typer.Option("--force", "-f", help="Replace FILE if cdprctl wrote it (never a file of yours).")
+    ] = False,
     json_: JsonOpt = False,
 ) -> None:
     """Set the cable length offsets with the platform at a known pose; moves nothing.

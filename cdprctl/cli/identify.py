@@ -38,7 +38,9 @@ def identify(
     logs: LogsArg = None,
     robot: RobotOpt = None,
     out: IdentifyOutOpt = None,
-    force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite an existing output.")] = False,
+    force: Annotated[
+        bool, typer.Option("--force", "-f", help="Replace outputs cdprctl wrote earlier (never a file of yours).")
+    ] = False,
     excite: Annotated[
         bool,
         typer.Option("--excite", help="Run the excitation (the poses visited) into --out instead of calibrating."),

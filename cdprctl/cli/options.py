@@ -160,7 +160,7 @@ OutOpt = Annotated[
 ]
 ForceOpt = Annotated[
     bool,
-    typer.Option("--force", "-f", help="Overwrite a run folder that is not empty."),
+    typer.Option("--force", "-f", help="Replace the files an earlier run wrote in the folder (never a file of yours)."),
 ]
 ReplaceOpt = Annotated[
     bool,

@@ -15,7 +15,7 @@ def recover(
         typer.Option("--out", "-o", metavar="FILE", help="Where to write (default: LOG's stem + .recovered.mcap)."),
     ] = None,
     force: Annotated[
-        bool, typer.Option("--force", help="Replace an existing regular file at the output path.")
+        bool, typer.Option("--force", help="Replace an output cdprctl wrote earlier (never a file of yours).")
     ] = False,
 ) -> None:
     """Copy every complete chunk of LOG into a readable, indexed MCAP file.

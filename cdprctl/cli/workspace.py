@@ -116,7 +116,9 @@ def map_(
         Path | None,
         typer.Option("--out", "-o", metavar="DIR", help="Folder to write (default: runs/workspace-KIND-BOUNDS)."),
     ] = None,
-    force: Annotated[bool, typer.Option("--force", "-f", help="Replace an earlier map in DIR.")] = False,
+    force: Annotated[
+        bool, typer.Option("--force", "-f", help="Replace an earlier map in DIR (only the files cdprctl wrote there).")
+    ] = False,
     max_checks: MaxChecksOpt = MAX_CHECKS,
     scheduler: SchedulerOpt = None,
     refine: Annotated[
