@@ -41,6 +41,7 @@ from ..runner.experiment import STALE_FILES, atomic_write, run_experiment
 from ..runner.loop import StopRequest
 from ..runner.runcheck import check_run, was_interrupted
 from ..settings.config import RunConfig
+from ..shield import shielded
 from .plan import PlannedRun, SweepPlan
 from .status import FAILED, PENDING
 from .tables import AGGREGATE, SUMMARY, write_tables
@@ -478,7 +479,8 @@ def run_sweep(
         except KeyboardInterrupt:
             interrupted = True
         result = SweepResult(out_dir, plan, records, time.perf_counter() - t0, executor.jobs)
-        write_tables(result)
+        with shielded():  # the summary of what ran is written whatever the next two signals (cdprctl.shield)
+            write_tables(result)
     if interrupted:
         raise KeyboardInterrupt
     return result
