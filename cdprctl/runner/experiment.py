@@ -8,10 +8,8 @@ bad input leaves nothing behind.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import math
-import os
 import re
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -21,11 +19,12 @@ from typing import Any
 
 from .. import adapter
 from ..durable import atomic_output
-from ..errors import InputError
+from ..outputs import check_folder_target, claim_folder
 from ..runlog import RunLog, Sink
 from ..settings.config import RunConfig
+from ..shield import shielded
 from .heap import frozen_heap
-from .loop import LoopResult, StopRequest, run_loop
+from .loop import LoopResult, StopRequest, close_backend, run_loop
 from .metrics import run_metrics, tension_metrics
 from .progress import Progress
 
@@ -52,9 +51,23 @@ def default_run_name(cfg: RunConfig) -> str:
     return sanitize(f"{stamp}-{cfg.controller}-{cfg.perturbation.name}-s{cfg.seed}")
 
 
+#: Longest folder name :func:`sanitize` makes (bytes; file systems allow 255).
+MAX_NAME = 120
+
+
 def sanitize(name: str) -> str:
-    """A folder name with only letters, digits, ``.``, ``_`` and ``-``."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "run"
+    """A folder name with only letters, digits, ``.``, ``_`` and ``-``, at most :data:`MAX_NAME` long.
+
+    A longer name (a swept value of 300 digits) keeps its start and ends in
+    a hash of the whole, so distinct names stay distinct and the same name
+    is made again on a resume.
+    """
+    import hashlib
+
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "run"
+    if len(safe) <= MAX_NAME:
+        return safe
+    return f"{safe[: MAX_NAME - 17]}-{hashlib.sha256(name.encode()).hexdigest()[:16]}"
 
 
 def atomic_write(path: Path, data: str | bytes) -> None:
@@ -102,8 +115,8 @@ def start_time_json(epoch_ns: int) -> dict[str, Any]:
     return fields
 
 
-def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False) -> Path:
-    """Choose the run folder and check it can be used, without creating it."""
+def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False, vouched: Sequence[str] = ()) -> Path:
+    """Choose the run folder and check it can be used, without creating it (``vouched``: :func:`check_out_dir`)."""
     if out is None:
         base = DEFAULT_RUNS_DIR / default_run_name(cfg)
         out, n = base, 1
@@ -111,85 +124,31 @@ def prepare_out_dir(cfg: RunConfig, out: Path | None, force: bool = False) -> Pa
             n += 1
             out = base.with_name(f"{base.name}-{n}")
     out = Path(out)
-    check_out_dir(out, force)
+    check_out_dir(out, force, vouched)
     return out
 
 
-def check_out_dir(out: Path, force: bool) -> None:
-    """Refuse a run folder that cannot be used: not a folder, or not empty without ``force``, or not a run's."""
-    if out.exists() and not out.is_dir():
-        raise InputError("exists and is not a folder", file=out, field="--out")
-    if out.is_dir() and any(out.iterdir()):
-        if not force:
-            raise InputError(
-                "folder is not empty (holds an earlier run?); use --force to overwrite", file=out, field="--out"
-            )
-        if not is_replaceable_run_folder(out):
-            raise InputError(
-                "is not a run folder (it holds other files than a run's); --force replaces only a run folder",
-                file=out,
-                field="--out",
-            )
+def check_out_dir(out: Path, force: bool, vouched: Sequence[str] = ()) -> None:
+    """Refuse a run folder that cannot be used: not a folder, not empty without ``force``, holding files
+    cdprctl did not write, or one that cannot be made (:func:`cdprctl.outputs.check_folder_target`).
+
+    ``vouched``: file names that count as cdprctl's even when its manifest does not list them as they are
+    (a sweep resuming its own run folders, whose damaged files it replaces).
+    """
+    check_folder_target(out, force=force, what="run folder", names=RUN_FILES, vouched=vouched)
 
 
 @contextlib.contextmanager
-def open_run_folder(out_dir: Path, force: bool) -> Iterator[None]:
-    """Create ``out_dir``, lock it, check it again under the lock and clear an earlier run's files, for the block.
+def open_run_folder(out_dir: Path, force: bool, vouched: Sequence[str] = ()) -> Iterator[None]:
+    """Create and lock ``out_dir``, check it again under the lock and clear cdprctl's earlier files, for the block.
 
     The check is repeated under the lock because another writer may have
-    been first since the caller chose the folder.
+    been first since the caller chose the folder; the files written during
+    the block are entered in the folder's manifest, and a folder the block
+    created and left empty (a full disk) is removed (:func:`cdprctl.outputs.claim_folder`).
     """
-    out_dir.mkdir(parents=True, exist_ok=True)
-    with folder_lock(out_dir):
-        check_out_dir(out_dir, force)
-        clear_run_folder(out_dir)
+    with claim_folder(out_dir, force=force, what="run folder", names=RUN_FILES, vouched=vouched):
         yield
-
-
-def _run_folder_entry(path: Path) -> bool:
-    """Whether ``path`` is something a run, its report or its recovery writes in a run folder."""
-    name = path.name
-    return (
-        path.is_file()
-        and not path.is_symlink()
-        and (
-            name in STALE_FILES
-            or (name.startswith("fig") and name.endswith(".png"))
-            or (name.startswith(".") and name.endswith(".tmp"))
-        )
-    )  # an atomic write cut short
-
-
-def is_replaceable_run_folder(path: Path) -> bool:
-    """Whether ``--force`` may replace the folder: it holds a run's files and nothing else."""
-    entries = list(path.iterdir())
-    return any(p.name in RUN_FILES for p in entries) and all(_run_folder_entry(p) for p in entries)
-
-
-@contextlib.contextmanager
-def folder_lock(path: Path, what: str = "run folder") -> Iterator[None]:
-    """Hold an exclusive lock on the folder ``path`` (flock on the folder itself) for the block.
-
-    A second cdprctl process writing into the same folder is refused with an
-    InputError (exit 2) instead of mixing its files with this one's. The lock
-    goes with the process: a killed writer leaves nothing to clean up.
-    """
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    except OSError as exc:
-        raise InputError(f"cannot open the {what}: {exc.strerror}", file=path, field="--out") from None
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise InputError(
-                f"the {what} is in use by another cdprctl process (locked); wait for it to end or choose another --out",
-                file=path,
-                field="--out",
-            ) from None
-        yield
-    finally:
-        os.close(fd)  # releases the lock
 
 
 def _json_safe(value: Any) -> Any:
@@ -209,13 +168,6 @@ RUN_FILES: tuple[str, ...] = ("config.yaml", "log.mcap", "metrics.json")
 STALE_FILES = (*RUN_FILES, "report.md", "log.recovered.mcap")
 
 
-def clear_run_folder(out_dir: Path) -> None:
-    """Remove from ``out_dir`` what an earlier run, its report, its recovery or a cut-short atomic write left."""
-    for entry in out_dir.iterdir():
-        if _run_folder_entry(entry):
-            entry.unlink()
-
-
 def run_experiment(
     cfg: RunConfig,
     out: Path | None = None,
@@ -224,6 +176,7 @@ def run_experiment(
     on_step: Callable[[Progress], None] | None = None,
     stop: StopRequest | None = None,
     log_sinks: Sequence[Sink] = (),
+    vouched: Sequence[str] = (),
 ) -> RunOutcome:
     """Run ``cfg`` and write its run folder; returns the outcome (raises KeyboardInterrupt after writing it).
 
@@ -232,20 +185,21 @@ def run_experiment(
     ends the run with a safe stop: the folder is still written in full, then
     KeyboardInterrupt is raised. The run folder is locked while the run
     writes it. ``log_sinks`` receive every message of the run log as well as
-    the file (a live view, :mod:`cdprctl.live`).
+    the file (a live view, :mod:`cdprctl.live`); ``vouched``: :func:`check_out_dir`.
     """
-    out_dir = prepare_out_dir(cfg, out, force)
+    out_dir = prepare_out_dir(cfg, out, force, vouched)
     stop = stop if stop is not None else StopRequest()
-    # the backend first: one that cannot be made leaves no folder behind; leaving the block closes it
-    # (a no-op after the loop's own safe stop)
-    with frozen_heap(), adapter.create(cfg) as backend:  # connect and run without full collections
+    # the folder is claimed first (a second run into it is refused before connecting; a folder the run
+    # leaves empty is removed again), then the backend; leaving the block closes it (a no-op after the
+    # loop's own safe stop)
+    with open_run_folder(out_dir, force, vouched), frozen_heap(), adapter.create(cfg) as backend:
         epoch_ns = backend.clock.epoch_ns
         # a config read back from an earlier run (--config) holds that run's start: this one has its own
         cfg = cfg.model_copy(update={"start_time_unix_ns": epoch_ns or None})
         started = start_time_fields(epoch_ns)
-        with open_run_folder(out_dir, force):
-            config_yaml = cfg.to_yaml()
-            atomic_write(out_dir / "config.yaml", config_yaml)
+        config_yaml = cfg.to_yaml()
+        atomic_write(out_dir / "config.yaml", config_yaml)
+        with contextlib.ExitStack() as finishing:
             with RunLog(
                 out_dir / "log.mcap",
                 config_yaml=config_yaml,
@@ -264,7 +218,13 @@ def run_experiment(
                 for sink in log_sinks:
                     log.attach_sink(sink)
                 backend.attach_log(log)
-                result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
+                try:
+                    result = run_loop(cfg, backend, log, on_step=on_step, stop=stop)
+                except BaseException:  # a signal before the loop's own stop began: the stop first, the log open
+                    close_backend(backend, log, 0.0)
+                    raise
+                # the log's end and metrics.json complete whatever the next two signals (cdprctl.shield)
+                finishing.enter_context(shielded())
             metrics = run_metrics(
                 status=result.status,
                 stop_reason=result.stop_reason,
