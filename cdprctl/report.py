@@ -17,6 +17,7 @@ from the logs. A damaged or missing log or metrics file is listed under
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -25,17 +26,22 @@ from typing import Any
 
 import numpy as np
 
-from .durable import writing
 from .errors import InputError
-from .runner.experiment import atomic_write, sanitize
+from .plots.figures import Drawn, plot_run
+from .plots.output import save_figure, write_text
+from .plots.series import load_series
+from .plots.units import fmt_mm, fmt_px, fmt_ratio
+from .runner.experiment import sanitize
 from .runner.metrics import distance_to_segment
 from .runner.runcheck import check_log, check_run, is_run_folder
+from .settings.dotted import MISSING, differing, read_flat
 from .sweep.paper import METRICS, PAPER_GROUPS
 from .sweep.status import FAILED, PENDING
-from .sweep.tables import SUMMARY, aggregate, ratios, read_summary
+from .sweep.tables import NOT_AVERAGED, SUMMARY, aggregate, ratios, read_summary
 
 REPORT = "report.md"
 FIG7 = "fig7_deviations.png"
+MOVE_JSON = "move.json"
 
 
 @dataclass
@@ -154,12 +160,83 @@ def _row_from_run(run_dir: Path, name: str) -> tuple[dict[str, Any], str | None]
     return row, check.problem
 
 
+def is_move_folder(path: Path) -> bool:
+    """Whether ``path`` holds an operator move (``hw goto --out``, ``identify --excite``): a ``move.json``."""
+    return (path / MOVE_JSON).is_file()
+
+
+def _move_row(move_dir: Path, name: str) -> tuple[dict[str, Any], str | None]:
+    """A row of the Moves table from a move folder's move.json (and what is wrong, if anything)."""
+    row: dict[str, Any] = {"run": name}
+    try:
+        doc = json.loads((move_dir / MOVE_JSON).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        return row, f"{MOVE_JSON} is damaged ({' '.join(str(exc).split())})"
+    if not isinstance(doc, dict):
+        return row, f"{MOVE_JSON} is damaged (not a JSON object)"
+    row.update(doc)
+    problem = check_log(move_dir / "log.mcap")
+    return row, problem
+
+
+#: Resolved-config keys that never make groups: the seed (averaged over) and when a run started.
+_NOT_GROUPING = ("seed", "start_time_unix_ns")
+
+
+def plant_of(flat: dict[str, Any]) -> str:
+    """What moved the platform in a run, from its flattened config: the backend's plant, or its kind.
+
+    ``adapters.NAME.plant`` (or ``.plant.kind``) when the backend names one;
+    else ``kinematic`` for the simulated robot, ``emulated drives`` for hil,
+    ``robot`` for real hardware.
+    """
+    adapter = flat.get("adapter", "?")
+    section = f"robot.adapters.{adapter}"
+    for key in (f"{section}.plant.kind", f"{section}.plant"):
+        v = flat.get(key)
+        if isinstance(v, str):
+            return v
+    kind = flat.get(f"{section}.kind", "?")
+    return {"sim": "kinematic", "hil": "emulated drives", "canopen": "robot"}.get(str(kind), str(kind))
+
+
+def _group_settings(rows: list[dict[str, Any]], flats: dict[str, dict[str, Any]]) -> list[str]:
+    """Columns that make groups in a folder of runs: adapter, plant and every other differing config key.
+
+    A differing key whose value is already fixed by controller × perturbation
+    × adapter × plant splits no group and is left out of the table.
+    """
+    present = [flats[r["run"]] for r in rows if flats.get(r["run"])]
+    useful = []
+    for k in differing(present, ignore=_NOT_GROUPING):
+        by_main: dict[tuple[str, ...], set[str]] = {}
+        for r in rows:
+            f = flats.get(r["run"]) or {}
+            main = (str(r["controller"]), str(r["perturbation"]), str(r["adapter"]), str(r["plant"]))
+            by_main.setdefault(main, set()).add(repr(f.get(k, MISSING)))
+        if any(len(v) > 1 for v in by_main.values()):
+            useful.append(k)
+    return ["adapter", "plant", *useful]
+
+
+def _setting_text(v: Any) -> str:
+    if v is MISSING or v == MISSING:
+        return MISSING
+    text = v if isinstance(v, str) else json.dumps(v)
+    return text if len(text) <= 40 else text[:37] + "…"
+
+
 def collect(path: Path) -> tuple[str, list[dict[str, Any]], list[str], dict[str, str]]:
     """Find the runs under ``path``: (kind, rows, setting columns, problems by run name).
 
-    ``kind`` is ``run`` for a run folder, ``sweep`` for a folder with a
-    summary.csv, ``runs`` for a folder of run folders. Every run folder gets
-    the same check (:func:`cdprctl.runner.runcheck.check_run`), whatever the kind.
+    ``kind`` is ``run`` for a run folder, ``move`` for a move folder
+    (move.json), ``sweep`` for a folder with a summary.csv, ``runs`` for a
+    folder of run folders. Every run folder gets the same check
+    (:func:`cdprctl.runner.runcheck.check_run`), whatever the kind. In a
+    folder of runs the setting columns are ``adapter``, ``plant`` and every
+    config.yaml key (dotted) that differs between the runs and splits a
+    controller × perturbation × adapter × plant group; move folders there are
+    returned as rows with ``kind: move``.
     """
     path = Path(path)
     if not path.exists():
@@ -167,6 +244,11 @@ def collect(path: Path) -> tuple[str, list[dict[str, Any]], list[str], dict[str,
     if not path.is_dir():
         raise InputError("is not a folder (give a run folder or a sweep folder)", file=path)
     problems: dict[str, str] = {}
+    if is_move_folder(path):
+        row, problem = _move_row(path, path.name)
+        if problem:
+            problems[path.name] = problem
+        return "move", [row], [], problems
     if is_run_folder(path):
         row, problem = _row_from_run(path, path.name)
         if problem:
@@ -186,11 +268,29 @@ def collect(path: Path) -> tuple[str, list[dict[str, Any]], list[str], dict[str,
                     problems[row["run"]] = problem
     else:
         rows, settings, kind = [], [], "runs"
+        flats: dict[str, dict[str, Any]] = {}
         for sub in sorted(p for p in path.iterdir() if is_run_folder(p)):
-            row, problem = _row_from_run(sub, sub.name)
+            if is_move_folder(sub):
+                row, problem = _move_row(sub, sub.name)
+                row["kind"] = "move"
+            else:
+                row, problem = _row_from_run(sub, sub.name)
             rows.append(row)
             if problem:
                 problems[sub.name] = problem
+            try:
+                flats[sub.name] = read_flat(sub / "config.yaml")
+            except InputError:
+                flats[sub.name] = {}
+        runs = [r for r in rows if r.get("kind") != "move"]
+        for r in runs:
+            f = flats[r["run"]]
+            r["adapter"] = str(f.get("adapter", "?"))
+            r["plant"] = plant_of(f) if f else "?"
+        settings = _group_settings(runs, flats) if runs else []
+        for r in runs:
+            for k in settings[2:]:
+                r[k] = _setting_text((flats[r["run"]] or {}).get(k, MISSING))
     if not rows:
         raise InputError(
             "no runs here (neither a run folder, nor a sweep folder with summary.csv, nor a folder of run folders)",
@@ -348,9 +448,7 @@ def plot_trajectories(runs: Sequence[tuple[dict[str, Any], Trajectory]], path: P
     )
     fig.suptitle(title, fontsize=13)
     fig.tight_layout(rect=(0, 0.07, 1, 0.97))
-    with writing(path):
-        fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _zoom_inset(ax: Any, runs: Sequence[tuple[dict[str, Any], Trajectory]], w: int, h: int) -> None:
@@ -441,9 +539,7 @@ def plot_deviations(agg: Sequence[dict[str, Any]], settings: Sequence[str], path
         ax.legend(title="controller", fontsize=8, title_fontsize=8, loc="upper left")
     fig.suptitle(title, fontsize=13)
     fig.tight_layout()
-    with writing(path):
-        fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _cat_label(cat: tuple[str, ...], settings: Sequence[str]) -> str:
@@ -460,25 +556,39 @@ def _n(v: Any, digits: int) -> str:
     return f"{v:.{digits}f}"
 
 
-def _pm(a: dict[str, Any], col: str, digits: int) -> str:
-    mean, std = a[f"{col}_mean"], a[f"{col}_std"]
-    if std is None or math.isnan(std):
-        return _n(mean, digits)
-    return f"{_n(mean, digits)} ± {_n(std, digits)}"
-
-
-#: Decimals in report.md: px to the thousandth, m to the hundredth of a millimetre.
-DIGITS = {"image_dev_max_px": 3, "image_dev_mean_px": 3, "camera_dev_max_m": 5, "camera_dev_mean_m": 5, "duration_s": 2}
+#: How report.md writes each figure: image deviations in px, 3D deviations (m in summary.csv) in mm.
+_FORMAT = {
+    "image_dev_max_px": fmt_px,
+    "image_dev_mean_px": fmt_px,
+    "camera_dev_max_m": fmt_mm,
+    "camera_dev_mean_m": fmt_mm,
+    "duration_s": lambda v: _n(v, 2),
+}
 _HEAD = {
     "image_dev_max_px": "image max (px)",
     "image_dev_mean_px": "image mean (px)",
-    "camera_dev_max_m": "3D max (m)",
-    "camera_dev_mean_m": "3D mean (m)",
+    "camera_dev_max_m": "3D max (mm)",
+    "camera_dev_mean_m": "3D mean (mm)",
     "duration_s": "time (s)",
+}
+#: The ratio table's headers: the same figures, with no unit.
+_RATIO_HEAD = {
+    "image_dev_max_px": "image max ratio",
+    "image_dev_mean_px": "image mean ratio",
+    "camera_dev_max_m": "3D max ratio",
+    "camera_dev_mean_m": "3D mean ratio",
 }
 
 
-def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+def _pm(a: dict[str, Any], col: str) -> str:
+    mean, std = a[f"{col}_mean"], a[f"{col}_std"]
+    f = _FORMAT[col]
+    if std is None or math.isnan(std):
+        return f(mean)
+    return f"{f(mean)} ± {f(std)}"
+
+
+def _table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
     out = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return out
@@ -509,30 +619,95 @@ def _representatives(
     return out
 
 
-def write_report(path: str | Path, out: str | Path | None = None) -> Report:
-    """Write ``report.md`` and its PNG figures for a run folder or a sweep folder (into ``out``, default ``path``)."""
+def _run_figures(run_dir: Path, out_dir: Path, problems: dict[str, str], name: str) -> list[Drawn]:
+    """The per-run figures of one run or move (:mod:`cdprctl.plots.figures`), or none when its log does not read."""
+    try:
+        series = load_series(run_dir)
+    except InputError as exc:
+        problems.setdefault(name, str(exc))
+        return []
+    return plot_run(series, out_dir)
+
+
+def _figure_lines(drawn: Sequence[Drawn], base: Path) -> list[str]:
+    out = []
+    for d in drawn:
+        out += [f"![{d.title}]({d.path.relative_to(base).as_posix()})", ""]
+    return out
+
+
+def _move_report(path: Path, row: dict[str, Any], problems: dict[str, str], out_dir: Path) -> Report:
+    """report.md of a move folder: its move.json as a table, and the figures its log holds."""
+    lines = [f"# cdprctl report: {path.name}", "", f"move folder `{path}` (`{MOVE_JSON}`, an operator move).", ""]
+    if problems:
+        lines += [f"**Problem:** {problems[path.name]}", ""]
+    body = []
+    for key, value in row.items():
+        if key == "run":
+            continue
+        if isinstance(value, float) and key.endswith("_m"):
+            text = f"{fmt_mm(value)} mm"
+            key = key[: -len("_m")] + " (mm)"
+        elif isinstance(value, dict):
+            text = ", ".join(
+                f"{k}: {fmt_mm(v) + ' mm' if k.endswith('_m') and isinstance(v, float) else v}"
+                for k, v in value.items()
+            )
+        else:
+            text = json.dumps(value) if isinstance(value, list) else str(value)
+        body.append([key, text])
+    lines += ["## Move", ""] + _table(["field", "value"], body) + [""]
+    drawn = _run_figures(path, out_dir, problems, path.name)
+    lines += ["## Figures", ""] + (_figure_lines(drawn, out_dir) or ["No figure: the log does not read.", ""])
+    report_path = write_text(out_dir / REPORT, "\n".join(lines))
+    return Report(report_path, [d.path for d in drawn], 1, problems)
+
+
+def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bool = False) -> Report:
+    """Write ``report.md`` and its PNG figures for a run, move, sweep or runs folder (into ``out``, default ``path``).
+
+    A run folder (or a move folder) gets its per-run figures drawn from its
+    log (:func:`cdprctl.plots.figures.plot_run`); with ``per_run`` every run
+    of a sweep or of a folder of runs gets them too, and its own report.md,
+    in ``out/RUN/``.
+    """
     path = Path(path)
     kind, rows, settings, problems = collect(path)
     out_dir = Path(out) if out is not None else path
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError("exists and is not a folder", file=out_dir, field="--out")
     out_dir.mkdir(parents=True, exist_ok=True)
+    if kind == "move":
+        return _move_report(path, rows[0], problems, out_dir)
+    moves = [r for r in rows if r.get("kind") == "move"]
+    rows = [r for r in rows if r.get("kind") != "move"]
     figures: list[Path] = []
-    ok_rows = [r for r in rows if r["status"] not in (FAILED, PENDING)]
+    ok_rows = [r for r in rows if r["status"] not in NOT_AVERAGED]
+    apart = [r for r in rows if r["status"] in NOT_AVERAGED]
     # a run whose controller or perturbation is unknown (no readable metrics or config) joins no group
     agg = aggregate([r for r in rows if "?" not in (r["controller"], r["perturbation"])], settings)
     seeds = sorted({r["seed"] for r in ok_rows})
+    col = (lambda s: s) if kind == "runs" else (lambda s: s.split(".")[-1])
 
     lines = [f"# cdprctl report: {path.name or path}", ""]
     statuses = {s: sum(r["status"] == s for r in rows) for s in dict.fromkeys(r["status"] for r in rows)}
-    what = "run folder" if kind == "run" else ("sweep" if kind == "sweep" else "folder of runs")
+    what = {"run": "run folder", "sweep": "sweep"}.get(kind, "folder of runs")
+    counted = f"{len(rows)} run{'s' if len(rows) != 1 else ''} ({', '.join(f'{n} {s}' for s, n in statuses.items())})"
     lines += [
-        f"{what} `{path}`: {len(rows)} run{'s' if len(rows) != 1 else ''} "
-        f"({', '.join(f'{n} {s}' for s, n in statuses.items())})"
-        + (f"; swept settings: {', '.join(settings)}" if settings else "")
+        f"{what} `{path}`: {counted if rows else 'no runs'}"
+        + (f", {len(moves)} move{'s' if len(moves) != 1 else ''}" if moves else "")
+        + (f"; swept settings: {', '.join(settings)}" if settings and kind == "sweep" else "")
         + ".",
         "",
     ]
+    if kind == "runs" and rows:
+        lines += [
+            "Groups: controller × perturbation × "
+            + " × ".join(settings)
+            + " (the adapter, the plant that moved the platform, and every config.yaml key that differs "
+            "between the runs within those); seeds are averaged over.",
+            "",
+        ]
     if problems:
         lines += [
             f"**{len(problems)} run{'s' if len(problems) != 1 else ''} with problems** "
@@ -544,17 +719,21 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
         lines += [
             "## Deviations by group",
             "",
-            f"Mean ± sample standard deviation (n − 1) over seeds (n = runs with metrics), and the maximum over seeds. "
-            f"Seeds: {_seed_text(seeds)}. Groups A–F as in the paper's Fig. 7.",
+            "Mean ± sample standard deviation (n − 1) over seeds (n = runs that converged or timed out; aborted "
+            f"and failed runs are counted apart and never averaged in), and the maximum over seeds. "
+            f"Image deviations in px, 3D deviations in mm. Seeds: {_seed_text(seeds)}. Groups A–F as in the "
+            "paper's Fig. 7.",
             "",
         ]
         head = [
             "group",
             "controller",
             "perturbation",
-            *[s.split(".")[-1] for s in settings],
+            *[col(s) for s in settings],
             "n",
             "converged",
+            "aborted",
+            "failed",
             *[_HEAD[c] for c in METRICS],
             *[f"max {_HEAD[c]}" for c in METRICS],
             "time (s)",
@@ -567,9 +746,11 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
                 *[a[s] for s in settings],
                 a["ok"],
                 a["converged"],
-                *[_pm(a, c, DIGITS[c]) for c in METRICS],
-                *[_n(a[f"{c}_max"], DIGITS[c]) for c in METRICS],
-                _pm(a, "duration_s", 2),
+                a["aborted"],
+                a["failed"] + a["pending"],
+                *[_pm(a, c) for c in METRICS],
+                *[_FORMAT[c](a[f"{c}_max"]) for c in METRICS],
+                _pm(a, "duration_s"),
             ]
             for a in agg
         ]
@@ -579,13 +760,28 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
             lines += [
                 "## Classic / tracking",
                 "",
-                "Ratio of the classic controller's mean deviation (over seeds) to the tracking "
+                "Ratio (no unit) of the classic controller's mean deviation (over seeds) to the tracking "
                 "controller's, per perturbation: above 1, tracking strays less.",
                 "",
             ]
-            head = ["perturbation", *[s.split(".")[-1] for s in settings], *[_HEAD[c] for c in METRICS]]
-            body = [[r["perturbation"], *[r[s] for s in settings], *[_n(r[c], 2) for c in METRICS]] for r in rat]
+            head = ["perturbation", *[col(s) for s in settings], *[_RATIO_HEAD[c] for c in METRICS]]
+            body = [[r["perturbation"], *[r[s] for s in settings], *[fmt_ratio(r[c]) for c in METRICS]] for r in rat]
             lines += _table(head, body) + [""]
+    if apart and kind != "run":
+        lines += [
+            "## Not averaged",
+            "",
+            "Runs that were aborted (a safety stop, an interruption, a fault) or failed: shown here, in no "
+            "group's statistics.",
+            "",
+        ]
+        lines += _table(
+            ["run", "controller", "perturbation", "seed", "status", "stop reason or error"],
+            [
+                [r["run"], r["controller"], r["perturbation"], r["seed"], r["status"], r["stop_reason"] or r["error"]]
+                for r in apart
+            ],
+        ) + [""]
 
     lines += ["## Figures", ""]
     if kind != "run" and ok_rows:
@@ -600,12 +796,12 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
         )
         figures.append(fig7)
         lines += [f"![Fig. 7-like: deviations per group]({fig7.name})", ""]
-    reps = _representatives(ok_rows, settings, problems, path, kind)
+    reps = _representatives(ok_rows if kind != "run" else rows, settings, problems, path, kind)
     for combo, runs in reps.items():
         suffix = "".join(f"-{s.split('.')[-1]}{v}" for s, v in zip(settings, combo))
         fig6 = out_dir / f"fig6_trajectories{sanitize(suffix) if suffix else ''}.png"
         seed_note = ", ".join(f"{_label(r)} seed {r['seed']}" for r, _ in runs) if kind != "run" else ""
-        where = ", ".join(f"{s.split('.')[-1]} = {v}" for s, v in zip(settings, combo))
+        where = ", ".join(f"{col(s)} = {v}" for s, v in zip(settings, combo))
         title = (
             f"Trajectories ({runs[0][0]['run']})"
             if kind == "run"
@@ -616,44 +812,79 @@ def write_report(path: str | Path, out: str | Path | None = None) -> Report:
         lines += [f"![Fig. 6-like: trajectories{' ' + where if where else ''}]({fig6.name})", ""]
         if seed_note:
             lines += [f"Runs shown: {seed_note}.", ""]
+    if kind == "run":
+        drawn = _run_figures(path, out_dir, problems, path.name)
+        figures += [d.path for d in drawn]
+        lines += _figure_lines(drawn, out_dir)
+    elif per_run:
+        for r in rows:
+            if r["status"] in (FAILED, PENDING):
+                continue
+            sub = write_report(path / r["run"], out_dir / r["run"])
+            figures += sub.figures
+            r["page"] = f"[page]({r['run']}/{REPORT})"
+        for m in moves:
+            sub = write_report(path / m["run"], out_dir / m["run"])
+            figures += sub.figures
     if not figures:
         lines += ["No figure: no run has readable metrics and log.", ""]
 
     lines += ["## Runs", ""]
-    head = [
-        "run",
-        "controller",
-        "perturbation",
-        "seed",
-        *[s.split(".")[-1] for s in settings],
-        "status",
-        *[_HEAD[c] for c in METRICS],
-        "iterations",
-        "time (s)",
-        "log",
-    ]
-    body = [
-        [
-            r["run"],
-            r["controller"],
-            r["perturbation"],
-            r["seed"],
-            *[r[s] for s in settings],
-            r["status"],
-            *[_n(r[c], DIGITS[c]) for c in METRICS],
-            r["iterations"] if r["iterations"] is not None else "n/a",
-            _n(r["duration_s"], 2),
-            "**problem**" if r["run"] in problems else "ok",
+    if rows:
+        head = [
+            "run",
+            "controller",
+            "perturbation",
+            "seed",
+            *[col(s) for s in settings],
+            "status",
+            *[_HEAD[c] for c in METRICS],
+            "iterations",
+            "time (s)",
+            "log",
+            *(["figures"] if per_run and kind != "run" else []),
         ]
-        for r in rows
-    ]
-    lines += _table(head, body) + [""]
+        body = [
+            [
+                r["run"],
+                r["controller"],
+                r["perturbation"],
+                r["seed"],
+                *[r[s] for s in settings],
+                r["status"],
+                *[_FORMAT[c](r[c]) for c in METRICS],
+                r["iterations"] if r["iterations"] is not None else "n/a",
+                _n(r["duration_s"], 2),
+                "**problem**" if r["run"] in problems else "ok",
+                *([r.get("page", "–")] if per_run and kind != "run" else []),
+            ]
+            for r in rows
+        ]
+        lines += _table(head, body) + [""]
+    else:
+        lines += ["No runs (only moves).", ""]
+    if moves:
+        lines += ["## Moves", "", "Operator moves (`move.json`: `hw goto --out`, `identify --excite`), not runs.", ""]
+        lines += _table(
+            ["move", "command", "target", "status", "time (s)", "max tracking error (mm)", "log"],
+            [
+                [
+                    m["run"],
+                    m.get("command", "?"),
+                    m.get("target", "?"),
+                    m.get("status", "?"),
+                    _n(m.get("duration_s"), 2),
+                    fmt_mm(m.get("max_tracking_error_m")),
+                    "**problem**" if m["run"] in problems else "ok",
+                ]
+                for m in moves
+            ],
+        ) + [""]
     if problems:
         lines += ["## Problems", ""]
         lines += [f"- `{name}`: {what}" for name, what in problems.items()] + [""]
-    report_path = out_dir / REPORT
-    atomic_write(report_path, "\n".join(lines))
-    return Report(report_path, figures, len(rows), problems)
+    report_path = write_text(out_dir / REPORT, "\n".join(lines))
+    return Report(report_path, figures, len(rows) + len(moves), problems)
 
 
 def _seed_text(seeds: Sequence[int]) -> str:
@@ -667,7 +898,9 @@ __all__ = [
     "Trajectory",
     "check_log",
     "collect",
+    "is_move_folder",
     "is_run_folder",
+    "plant_of",
     "load_trajectory",
     "plot_deviations",
     "plot_trajectories",

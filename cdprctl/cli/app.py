@@ -91,7 +91,9 @@ app.command(name="calibrate", short_help="Camera intrinsics and distortion from 
 app.add_typer(workspace_cli.workspace_cli, name="workspace")
 app.command(name="recover", short_help="Rebuild a readable MCAP from a killed run's log.")(recover_cli.recover)
 app.command(name="sweep", short_help="Run a matrix of simulated experiments into a sweep folder.")(sweep_cli.sweep)
-app.command(name="report", short_help="Write report.md and figures for a run or a sweep folder.")(report_cli.report)
+app.command(name="report", short_help="Write report.md and figures for runs, sweeps, moves; --compare runs.")(
+    report_cli.report
+)
 app.command(name="identify", short_help="Calibrate the geometry and hand-eye from run logs.")(identify_cli.identify)
 
 

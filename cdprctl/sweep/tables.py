@@ -22,6 +22,10 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
     from .execute import RunRecord, SweepResult
 
 SUMMARY = "summary.csv"
+#: A run stopped before it could converge or time out (safety stop, interruption, fault).
+ABORTED = "aborted"
+#: Statuses whose runs are shown apart and never averaged into a group's statistics.
+NOT_AVERAGED = (ABORTED, FAILED, PENDING)
 AGGREGATE = "aggregate.csv"
 
 
@@ -79,8 +83,10 @@ def _std(xs: list[float]) -> float:
 def aggregate(rows: Sequence[dict[str, Any]], setting_columns: Sequence[str]) -> list[dict[str, Any]]:
     """Aggregate summary rows by group (controller, perturbation, settings): mean, std, max over seeds.
 
-    Only runs with metrics count in the statistics (``ok``); ``failed`` and
-    ``pending`` runs are counted apart. Groups keep the order of first
+    Only runs that ended as a run ends (``converged`` or ``timeout``) count in
+    the statistics (``ok``); ``aborted`` (a safety stop, an interruption, a
+    fault), ``failed`` and ``pending`` runs are counted apart and never
+    averaged in. Groups keep the order of first
     appearance. ``group`` is the paper's Fig. 7 letter where one applies.
     """
     groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}
@@ -89,7 +95,7 @@ def aggregate(rows: Sequence[dict[str, Any]], setting_columns: Sequence[str]) ->
         groups.setdefault(key, []).append(row)
     out = []
     for key, members in groups.items():
-        ok = [m for m in members if m["status"] not in (FAILED, PENDING)]
+        ok = [m for m in members if m["status"] not in NOT_AVERAGED]
         agg: dict[str, Any] = {
             "group": PAPER_GROUPS.get((key[0], key[1]), ""),
             "controller": key[0],
@@ -101,6 +107,7 @@ def aggregate(rows: Sequence[dict[str, Any]], setting_columns: Sequence[str]) ->
                 "runs": len(members),
                 "ok": len(ok),
                 "converged": sum(m["status"] == "converged" for m in members),
+                "aborted": sum(m["status"] == ABORTED for m in members),
                 "failed": sum(m["status"] == FAILED for m in members),
                 "pending": sum(m["status"] == PENDING for m in members),
             }
@@ -125,6 +132,7 @@ def aggregate_columns(setting_columns: Sequence[str]) -> list[str]:
         "runs",
         "ok",
         "converged",
+        "aborted",
         "failed",
         "pending",
         *stats,
