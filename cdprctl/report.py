@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -557,7 +557,7 @@ def _n(v: Any, digits: int) -> str:
 
 
 #: How report.md writes each figure: image deviations in px, 3D deviations (m in summary.csv) in mm.
-_FORMAT = {
+_FORMAT: dict[str, Callable[[Any], str]] = {
     "image_dev_max_px": fmt_px,
     "image_dev_mean_px": fmt_px,
     "camera_dev_max_m": fmt_mm,
@@ -687,7 +687,10 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
     # a run whose controller or perturbation is unknown (no readable metrics or config) joins no group
     agg = aggregate([r for r in rows if "?" not in (r["controller"], r["perturbation"])], settings)
     seeds = sorted({r["seed"] for r in ok_rows})
-    col = (lambda s: s) if kind == "runs" else (lambda s: s.split(".")[-1])
+
+    def col(setting: str) -> str:
+        """A setting's column head: the whole dotted key in a folder of runs, its last part in a sweep."""
+        return setting if kind == "runs" else setting.split(".")[-1]
 
     lines = [f"# cdprctl report: {path.name or path}", ""]
     statuses = {s: sum(r["status"] == s for r in rows) for s in dict.fromkeys(r["status"] for r in rows)}

@@ -59,21 +59,22 @@ def test_sweep_report_tables_equal_summary(sweep_dir, tmp_path):
         summary = {r["run"]: r for r in csv.DictReader(f)}
     table = md_table(text, "Runs")
     assert sorted(r["run"] for r in table) == sorted(summary)
-    cols = {
-        "image max (px)": ("image_dev_max_px", 3),
-        "image mean (px)": ("image_dev_mean_px", 3),
-        "3D max (m)": ("camera_dev_max_m", 5),
-        "3D mean (m)": ("camera_dev_mean_m", 5),
+    cols = {  # px as in summary.csv, 3D deviations in mm (summary.csv keeps m)
+        "image max (px)": ("image_dev_max_px", 1.0),
+        "image mean (px)": ("image_dev_mean_px", 1.0),
+        "3D max (mm)": ("camera_dev_max_m", 1000.0),
+        "3D mean (mm)": ("camera_dev_mean_m", 1000.0),
     }
     for row in table:
-        for head, (col, digits) in cols.items():
-            assert float(row[head]) == pytest.approx(float(summary[row["run"]][col]), abs=0.51 * 10**-digits)
+        for head, (col, scale) in cols.items():
+            assert float(row[head]) == pytest.approx(float(summary[row["run"]][col]) * scale, abs=0.51e-3)
     groups = md_table(text, "Deviations by group")
     assert [g["group"] for g in groups] == ["A", "B", "C", "D"]
     ratios = {r["perturbation"]: r for r in md_table(text, "Classic / tracking")}
     c = [float(summary[f"classic-V1-s{s}"]["image_dev_mean_px"]) for s in (0, 1)]
     t = [float(summary[f"tracking-V1-s{s}"]["image_dev_mean_px"]) for s in (0, 1)]
-    assert float(ratios["V1"]["image mean (px)"]) == pytest.approx(sum(c) / sum(t), abs=0.006)
+    assert ratios["V1"]["image mean ratio"].endswith("×")
+    assert float(ratios["V1"]["image mean ratio"].rstrip("×")) == pytest.approx(sum(c) / sum(t), abs=0.006)
     names = sorted(p.name for p in rep.figures)
     assert names == ["fig6_trajectories.png", "fig7_deviations.png"]
     for fig in rep.figures:
@@ -90,7 +91,8 @@ def test_run_folder_report_and_trajectory_matches_metrics(tmp_path):
     assert np.all(tr.tag_px[:, 1] >= 0)
     rep = write_report(out.out_dir)
     assert rep.report_path == out.out_dir / "report.md"
-    assert [p.name for p in rep.figures] == ["fig6_trajectories.png"]
+    assert [p.name for p in rep.figures][0] == "fig6_trajectories.png"
+    assert "gain.png" in [p.name for p in rep.figures]  # and the per-run figures (tests/test_plots.py)
     assert_figure(rep.figures[0])
     row = md_table(rep.report_path.read_text(), "Runs")[0]
     assert row["status"] == "converged" and row["log"] == "ok"
@@ -231,5 +233,64 @@ def test_a_run_aborted_at_its_first_iteration_has_no_deviations(tmp_path):
     assert collect(tmp_path / "a")[3] == {}  # whole: an aborted run with one sample
     rows = [collect(tmp_path / d)[1][0] for d in ("a", "b")]
     (agg,) = sweep.aggregate(rows, [])
-    assert agg["ok"] == 2
+    assert (agg["runs"], agg["ok"], agg["aborted"]) == (2, 1, 1)  # shown apart, never averaged in
     assert agg["image_dev_max_px_mean"] == good.metrics["image_deviation_px"]["max"]
+
+
+def test_a_folder_of_runs_groups_by_adapter_plant_and_what_differs_and_keeps_aborted_runs_apart(tmp_path):
+    """sim runs with different noise, and an aborted run, are not averaged into one group."""
+    runs = tmp_path / "runs"
+    for seed in (0, 1):
+        experiment.run_experiment(config.build(controller="tracking", seed=seed), runs / f"quiet-s{seed}")
+        cfg = config.build(controller="tracking", seed=seed)
+        cfg.robot.adapters["sim"].noise.center_px = 1.0
+        experiment.run_experiment(cfg, runs / f"noisy-s{seed}")
+    # an aborted run of the quiet group (a copy whose metrics say a safety stop, with huge deviations)
+    shutil.copytree(runs / "quiet-s1", runs / "aborted")
+    m = json.loads((runs / "aborted" / "metrics.json").read_text())
+    m.update(status="aborted", stop_reason="safety stop: test", camera_deviation_m={"max": 1.0, "mean": 1.0})
+    (runs / "aborted" / "metrics.json").write_text(json.dumps(m))
+    kind, rows, settings, problems = collect(runs)
+    assert kind == "runs" and problems == {}
+    assert settings == ["adapter", "plant", "robot.adapters.sim.noise.center_px"]
+    text = write_report(runs, tmp_path / "rep").report_path.read_text()
+    groups = md_table(text, "Deviations by group")
+    assert len(groups) == 2
+    by_noise = {g["robot.adapters.sim.noise.center_px"]: g for g in groups}
+    assert all(g["plant"] == "kinematic" and g["adapter"] == "sim" for g in groups)
+    for name, value in (("noisy", "1.0"), ("quiet", "0.1")):
+        ms = [json.loads((runs / f"{name}-s{s}" / "metrics.json").read_text()) for s in (0, 1)]
+        mean = sum(m["camera_deviation_m"]["mean"] for m in ms) / 2 * 1000
+        assert by_noise[value]["n"] == "2"
+        assert float(by_noise[value]["3D mean (mm)"].split(" ± ")[0]) == pytest.approx(mean, abs=6e-4)
+    assert by_noise["0.1"]["aborted"] == "1" and by_noise["1.0"]["aborted"] == "0"
+    apart = md_table(text, "Not averaged")
+    assert [r["run"] for r in apart] == ["aborted"] and apart[0]["stop reason or error"] == "safety stop: test"
+
+
+def test_a_move_folder_is_reported_as_a_move(tmp_path):
+    from cdprctl.runner.session import prepare_goto, run_move
+
+    cfg = config.build(controller="classic", seed=0)
+    prep = prepare_goto(cfg, "goal")
+    out = tmp_path / "runs" / "move"
+    result = run_move(prep, out=out)
+    assert result.status == "done" and (out / "move.json").is_file()
+    rep = write_report(out, tmp_path / "rep")
+    assert rep.problems == {}
+    text = rep.report_path.read_text()
+    assert "metrics.json is missing" not in text and "## Move" in text
+    fields = {r["field"]: r["value"] for r in md_table(text, "Move")}
+    doc = json.loads((out / "move.json").read_text())
+    assert fields["status"] == "done"
+    assert float(fields["max_tracking_error (mm)"].split()[0]) == pytest.approx(
+        doc["max_tracking_error_m"] * 1000, abs=6e-4
+    )
+    assert "tracking_error.png" in [p.name for p in rep.figures]
+    # in a folder of runs: listed under Moves, not as a failed run
+    experiment.run_experiment(cfg, tmp_path / "runs" / "run")
+    rep = write_report(tmp_path / "runs", tmp_path / "rep2")
+    text = rep.report_path.read_text()
+    assert rep.problems == {}
+    assert [r["move"] for r in md_table(text, "Moves")] == ["move"]
+    assert [r["run"] for r in md_table(text, "Runs")] == ["run"]

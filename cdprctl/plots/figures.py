@@ -71,7 +71,8 @@ def _finish(fig: Any, path: Path, title: str) -> Drawn:
     return drawn
 
 
-def _cables(ax: Any, t: np.ndarray, values: np.ndarray, style: str = "-", suffix: str = "") -> None:
+def _cables(ax: Any, t: np.ndarray | None, values: np.ndarray | None, style: str = "-", suffix: str = "") -> None:
+    assert t is not None and values is not None  # the callers draw only the series the log holds
     for i in range(values.shape[1]):
         ax.plot(t, values[:, i], style, color=f"C{i % 10}", linewidth=1.2, label=f"cable {i + 1}{suffix}")
 
