@@ -48,12 +48,12 @@ def test_every_figure_is_drawn_from_the_log(run, tmp_path):
     ctl, truth, win = msgs["/cdpr/control"], msgs["/sim/truth"], msgs["/cdpr/winches"]
     drawn = {d.path.name: d for d in plot_run(load_series(run.out_dir), tmp_path)}
     # no tensions in a kinematic run's log, no move: those two are not drawn
-    assert sorted(drawn) == sorted(set(FIGURES) - {"tensions.png", "tracking_error.png"})
+    assert sorted(drawn) == sorted(set(FIGURES) - {"fig_tensions.png", "fig_tracking_error.png"})
     for d in drawn.values():
         assert d.path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and d.path.stat().st_size > 20_000
 
     t = col(ctl, "t")
-    lines = drawn["error.png"].lines
+    lines = drawn["fig_error.png"].lines
     for i, name in enumerate(("t_x (m)", "t_y (m)", "t_z (m)", "x_o", "y_o", "θu_z (rad)")):
         x, y = lines[f"feature error components s − s*/{name}"]
         np.testing.assert_array_equal(x, t)
@@ -64,20 +64,20 @@ def test_every_figure_is_drawn_from_the_log(run, tmp_path):
     to_goal = np.linalg.norm(s - [0, 0, 0, xd, yd, 0], axis=1)
     np.testing.assert_allclose(lines["feature error norm/‖s − s*_fin‖ (to the goal)"][1], to_goal, rtol=1e-12)
 
-    np.testing.assert_array_equal(drawn["gain.png"].lines["gain λ/λ"][1], col(ctl, "gain"))
-    lines = drawn["twist.png"].lines
+    np.testing.assert_array_equal(drawn["fig_gain.png"].lines["gain λ/λ"][1], col(ctl, "gain"))
+    lines = drawn["fig_twist.png"].lines
     np.testing.assert_array_equal(
         lines["camera twist: translation velocity v/v_z"][1], col(ctl, "camera_velocity_cmd", 2)
     )
     np.testing.assert_array_equal(lines["camera twist: rotation velocity ω/ω_x"][1], col(ctl, "camera_velocity_cmd", 3))
-    lines = drawn["cable_velocities.png"].lines
+    lines = drawn["fig_cable_velocities.png"].lines
     for i in range(8):
         np.testing.assert_array_equal(
             lines[f"cable velocities, commanded/cable {i + 1}"][1], col(ctl, "cable_velocity_cmd", i)
         )
         np.testing.assert_array_equal(lines[f"cable velocities, reported/cable {i + 1}"][1], col(win, "velocities", i))
 
-    lines = drawn["image_trajectory.png"].lines
+    lines = drawn["fig_image_trajectory.png"].lines
     px = np.array([m["tag_center_px"] for m in truth])
     u, v = lines["tag centre in the 640×480 px image/tag centre (truth)"]
     np.testing.assert_array_equal(np.c_[u, v], px)
@@ -88,7 +88,7 @@ def test_every_figure_is_drawn_from_the_log(run, tmp_path):
     dev = lines["image deviation from the straight segment/distance to the segment"][1]
     assert dev.max() == pytest.approx(run.metrics["image_deviation_px"]["max"], rel=1e-9)
 
-    lines = drawn["camera_path.png"].lines
+    lines = drawn["fig_camera_path.png"].lines
     cam = np.array([m["camera_position_base"] for m in truth])
     np.testing.assert_array_equal(np.column_stack(lines["camera path in the base frame F_b/camera (truth)"]), cam)
     goal = (
@@ -133,7 +133,7 @@ def test_tensions_are_drawn_when_the_winches_report_them(run, tmp_path):
     (d / "config.yaml").write_bytes((run.out_dir / "config.yaml").read_bytes())
     tensions = _with_tensions(run.log_path, d / "log.mcap")
     drawn = {x.path.name: x for x in plot_run(load_series(d), tmp_path / "out")}
-    lines = drawn["tensions.png"].lines
+    lines = drawn["fig_tensions.png"].lines
     for i in range(8):
         np.testing.assert_array_equal(
             lines[f"cable tensions, reported (/cdpr/winches)/cable {i + 1}"][1], tensions[:, i]
@@ -149,12 +149,12 @@ def test_report_on_a_run_writes_the_figures_beside_it_and_links_them(run, tmp_pa
     printed = capsys.readouterr().out
     text = (out / "report.md").read_text()
     for name in (
-        "error.png",
-        "gain.png",
-        "twist.png",
-        "cable_velocities.png",
-        "image_trajectory.png",
-        "camera_path.png",
+        "fig_error.png",
+        "fig_gain.png",
+        "fig_twist.png",
+        "fig_cable_velocities.png",
+        "fig_image_trajectory.png",
+        "fig_camera_path.png",
     ):
         assert (out / name).is_file() and f"]({name})" in text and str(out / name) in printed
 
@@ -167,5 +167,5 @@ def test_per_run_figures_of_a_folder_of_runs(run, tmp_path):
     rep = write_report(runs, tmp_path / "rep", per_run=True)
     for c in ("classic", "tracking"):
         assert (tmp_path / "rep" / c / "report.md").is_file()
-        assert (tmp_path / "rep" / c / "gain.png") in rep.figures
+        assert (tmp_path / "rep" / c / "fig_gain.png") in rep.figures
     assert "[page](classic/report.md)" in rep.report_path.read_text()

@@ -92,7 +92,8 @@ def test_run_folder_report_and_trajectory_matches_metrics(tmp_path):
     rep = write_report(out.out_dir)
     assert rep.report_path == out.out_dir / "report.md"
     assert [p.name for p in rep.figures][0] == "fig6_trajectories.png"
-    assert "gain.png" in [p.name for p in rep.figures]  # and the per-run figures (tests/test_plots.py)
+    assert "fig_gain.png" in [p.name for p in rep.figures]  # and the per-run figures (tests/test_plots.py)
+    experiment.check_out_dir(out.out_dir, force=True)  # its report's files do not stop --force replacing it
     assert_figure(rep.figures[0])
     row = md_table(rep.report_path.read_text(), "Runs")[0]
     assert row["status"] == "converged" and row["log"] == "ok"
@@ -286,7 +287,7 @@ def test_a_move_folder_is_reported_as_a_move(tmp_path):
     assert float(fields["max_tracking_error (mm)"].split()[0]) == pytest.approx(
         doc["max_tracking_error_m"] * 1000, abs=6e-4
     )
-    assert "tracking_error.png" in [p.name for p in rep.figures]
+    assert "fig_tracking_error.png" in [p.name for p in rep.figures]
     # in a folder of runs: listed under Moves, not as a failed run
     experiment.run_experiment(cfg, tmp_path / "runs" / "run")
     rep = write_report(tmp_path / "runs", tmp_path / "rep2")

@@ -221,13 +221,17 @@ def _summary(m: dict[str, Any], out_dir: Path, log_path: Path) -> None:
         f"seed {m.get('seed')}, adapter {m.get('adapter')}"
     )
     typer.echo("status           " + typer.style(status, fg=color, bold=True) + f" ({m.get('stop_reason')})")
-    typer.echo(f"iterations       {m.get('iterations')} in {fmt_number(m.get('duration_s'), '.2f')} s")
+    clock = "simulated time" if m.get("adapter") == "sim" and not m.get("start_time_unix_ns") else "run time"
+    typer.echo(f"iterations       {m.get('iterations')} in {fmt_number(m.get('duration_s'), '.2f')} s of {clock}")
     typer.echo(
         f"image deviation  max {fmt_number(img.get('max'), '.3g')} px   mean {fmt_number(img.get('mean'), '.3g')} px"
         f"   ({m.get('metric_source')})"
     )
-    typer.echo(
-        f"camera deviation max {fmt_number(cam.get('max'), '.3g')} m   mean {fmt_number(cam.get('mean'), '.3g')} m"
-    )
+    typer.echo(f"camera deviation max {_mm(cam.get('max'))} mm   mean {_mm(cam.get('mean'))} mm")
     typer.echo(f"log              {log_path}")
     typer.echo(f"metrics          {out_dir / 'metrics.json'}")
+
+
+def _mm(v_m: Any) -> str:
+    """A 3D deviation (m in metrics.json) in mm, three significant digits."""
+    return fmt_number(None if v_m is None else float(v_m) * 1000.0, ".3g")

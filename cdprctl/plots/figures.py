@@ -301,14 +301,14 @@ def plot_tracking(s: RunSeries, path: Path) -> Drawn | None:
 
 #: The per-run figures: file name -> what draws it (those whose data the log lacks are skipped).
 FIGURES: dict[str, Callable[[RunSeries, Path], Drawn | None]] = {
-    "error.png": plot_error,
-    "gain.png": plot_gain,
-    "twist.png": plot_twist,
-    "cable_velocities.png": plot_cable_velocities,
-    "tensions.png": plot_tensions,
-    "image_trajectory.png": plot_image_trajectory,
-    "camera_path.png": plot_camera_path,
-    "tracking_error.png": plot_tracking,
+    "fig_error.png": plot_error,
+    "fig_gain.png": plot_gain,
+    "fig_twist.png": plot_twist,
+    "fig_cable_velocities.png": plot_cable_velocities,
+    "fig_tensions.png": plot_tensions,
+    "fig_image_trajectory.png": plot_image_trajectory,
+    "fig_camera_path.png": plot_camera_path,
+    "fig_tracking_error.png": plot_tracking,
 }
 
 
