@@ -170,3 +170,22 @@ def test_profiles_schema_help_lists_every_kind(cli):
     flat = " ".join(out.split())
     for kind in ("robot", "task", "perturbation", "bounds", "run"):
         assert kind in flat.split("Arguments:")[1].split("Options:")[0]
+
+
+def test_help_says_what_happens(cli):
+    """Help texts name what the commands do: the shipped perturbations, the hw default, set-lengths' JSON."""
+    from cdprctl.settings.profiles import shipped_names
+
+    flat = lambda *path: " ".join(cli(*path, "--help")[1].split())  # noqa: E731
+    run_help = flat("run")
+    for name in shipped_names("perturbation"):
+        assert f"|{name}|" in run_help or f"{name}|" in run_help, name
+    set_lengths = flat("hw", "set-lengths")
+    assert "metrics.json" not in set_lengths and "new_offsets_m" in set_lengths
+    assert "REAL robot" in set_lengths and "REAL robot" in flat("hw", "goto")
+    assert "real robot" in flat("hw") and "defaults to sim" in flat("hw")
+    assert "RANGE" not in flat("identify") and "--poses 2..200" in flat("identify")
+    assert "worst perturbation" in flat("workspace", "check")
+    code, out, err = cli("workspace", "check", "--pose", "0.107,-0.026,0.35,20,-20,0", "--bounds", "fig5b")
+    assert code in (0, 1), err
+    assert "worst perturbation" in out and "hand-eye" in out  # printed, not only in --json

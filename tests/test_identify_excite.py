@@ -218,3 +218,42 @@ def test_a_goto_excitation_runs_on_the_hil_drives_and_its_log_reads_as_samples(t
     task = load_task("paper")
     samples = load_log(out / "excite", load_robot("acrobot"))
     np.testing.assert_allclose(samples.bTp_start, se3.pose_to_matrix(task.initial_platform_pose), atol=1e-12)
+
+
+def test_the_calibration_page_runs_in_simulation_a_believed_profile_and_lengths_set_at_the_home(tmp_path, cli):
+    """docs/identify.md's first two commands: ``profiles believed`` (V2-like model errors, seeded) and
+    ``hw set-lengths --adapter sim``, whose encoder offsets are those homing at the initial pose gives."""
+    believed, lab = tmp_path / "BELIEVED.yaml", tmp_path / "lab.yaml"
+    code, out, err = cli(
+        "profiles", "believed", "--from", "acrobot", "--perturbation", "V2", "--seed", "3", "-w", believed
+    )
+    assert code == 0, err
+    truth, task = load_robot("acrobot"), load_task("paper")
+    bel = load_robot(believed)
+    want = believed_robot(truth, "acrobot", load_perturbation("V2"), task, 3)
+    np.testing.assert_array_equal(bel.geometry.exit_points_m, want.geometry.exit_points_m)
+    np.testing.assert_array_equal(bel.camera.hand_eye, want.camera.hand_eye)
+    # the model errors are V2's size: every point 5 mm off the truth, the hand-eye 0.05 m off
+    moved = np.linalg.norm(np.array(bel.geometry.anchor_points_m) - truth.geometry.anchor_points_m, axis=1)
+    np.testing.assert_allclose(moved, 0.005, rtol=1e-9)
+    assert bel.adapters["sim"].truth == "acrobot" and bel.adapters["sim"].encoders.reads == "geometric"
+    assert cli("profiles", "believed", "-w", believed)[0] == 2  # exists: --force to replace it
+
+    code, out, err = cli(
+        "hw", "set-lengths", "--pose", "initial", "--robot", believed, "--adapter", "sim", "--write", lab
+    )
+    assert code == 0, err
+    offsets = np.array(load_robot(lab).adapters["sim"].encoders.offset_m)
+    # what homing at the initial pose gives: the believed model's lengths there minus the true ones
+    bTp = se3.pose_to_matrix(task.initial_platform_pose)
+    a_t, b_t = np.array(truth.geometry.exit_points_m), np.array(truth.geometry.anchor_points_m)
+    a_b, b_b = np.array(bel.geometry.exit_points_m), np.array(bel.geometry.anchor_points_m)
+
+    def lengths(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(a - (bTp[:3, :3] @ b.T).T - bTp[:3, 3], axis=1)
+
+    np.testing.assert_allclose(offsets, lengths(a_b, b_b) - lengths(a_t, b_t), atol=1e-12)
+    np.testing.assert_allclose(offsets, lengths_set_at(bel, truth, bTp).adapters["sim"].encoders.offset_m, atol=1e-12)
+    # the lengths the simulated encoders now read fit the believed model at the home: an operator move may start
+    prep = session.prepare_goto(config.build(robot=str(lab), adapter="sim"), "goal")
+    assert np.abs(se3.matrix_to_pose(prep.start)[:3] - task.initial_platform_pose[:3]).max() < 1e-6

@@ -17,10 +17,12 @@ from typing import Annotated, Any
 
 import typer
 
-from .options import DEFAULTS, JsonOpt, LiveOpt, RobotOpt, TaskOpt, YesOpt, typer_factory
+from .options import DEFAULTS, LiveOpt, RobotOpt, TaskOpt, YesOpt, typer_factory
 
 hw_cli = typer_factory(
-    help="The operator's session on the winches: check the drives, set the cable lengths, go to a pose, jog.",
+    help="The operator's session on the winches: check the drives, set the cable lengths, go to a pose, jog. "
+    "These commands default to --adapter acrobot, the real robot (cdprctl run defaults to sim); every motion "
+    "on real hardware is shown and confirmed first.",
     short_help="Check drives, set cable lengths, go to a pose, jog.",
 )
 
@@ -29,8 +31,10 @@ HwAdapterOpt = Annotated[
     typer.Option(
         "--adapter",
         "-a",
-        metavar="acrobot|hil|NAME",
-        help="Backend of the robot profile (kind canopen or hil for the CAN winches). Default: acrobot.",
+        metavar="acrobot|hil|sim|NAME",
+        help="Backend of the robot profile. Default: acrobot, the REAL robot's CAN winches ('cdprctl run' uses "
+        "sim unless told); hil: emulated drives on a virtual CAN bus; sim (set-lengths only): the simulated "
+        "robot's encoders. Motion on real hardware is shown and asks for confirmation first (--yes skips).",
     ),
 ]
 PoseOpt = Annotated[
@@ -119,13 +123,22 @@ def set_lengths(
     robot: RobotOpt = None,
     task: TaskOpt = None,
     force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite FILE if it exists.")] = False,
-    json_: JsonOpt = False,
+    json_: Annotated[
+        bool,
+        typer.Option(
+            "--json",
+            help="Print what was read and written as JSON (pose, written, read_lengths_m, pose_lengths_m, "
+            "old_offsets_m, new_offsets_m) instead of the table.",
+        ),
+    ] = False,
 ) -> None:
     """Set the cable length offsets with the platform at a known pose; moves nothing.
 
     Reads every drive's position, computes each cable's length at --pose from
     the robot profile's geometry, and writes the robot profile with the new
-    length_offset_m of adapters.ADAPTER.drives to FILE. Use FILE as --robot
+    length_offset_m of adapters.ADAPTER.drives to FILE. With --adapter sim the
+    simulated robot's encoders are read and their adapters.sim.encoders.offset_m
+    set, as homing sets the drives' offsets on the robot. Use FILE as --robot
     from then on. A pose outside the static feasible workspace is refused
     (exit 2).
     """

@@ -40,7 +40,9 @@ def identify(
         bool,
         typer.Option("--excite", help="Run the excitation (the poses visited) into --out instead of calibrating."),
     ] = False,
-    poses: Annotated[int, typer.Option("--poses", min=2, max=200, help="--excite: number of poses to visit.")] = 24,
+    poses: Annotated[
+        int, typer.Option("--poses", metavar="2..200", min=2, max=200, help="--excite: number of poses to visit.")
+    ] = 24,
     excite_by: Annotated[
         str,
         typer.Option(

@@ -120,7 +120,7 @@ PerturbationOpt = Annotated[
     typer.Option(
         "--perturbation",
         "-p",
-        metavar="none|V1|V2|FILE",
+        metavar="none|V1|V2|V2x2|FILE",
         help="Perturbation set: how the controller's model differs from the truth. "
         f"Default: {DEFAULTS['perturbation']}.",
     ),
@@ -187,7 +187,7 @@ YesOpt = Annotated[
 ]
 JsonOpt = Annotated[
     bool,
-    typer.Option("--json", help="Print the metrics.json document instead of the summary."),
+    typer.Option("--json", help="Print the run's metrics.json document instead of the summary."),
 ]
 
 #: Where ``--live`` given without a value listens (kept equal to cdprctl.live.DEFAULT_ADDRESS, which a test checks).

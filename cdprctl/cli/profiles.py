@@ -104,6 +104,73 @@ def validate_files(
         typer.echo(f"{path}: ok ({what})")
 
 
+@profiles_cli.command("believed")
+def believed(
+    write: Annotated[
+        Path,
+        typer.Option("--write", "-w", metavar="FILE", help="Robot profile file to write; never a shipped profile."),
+    ],
+    source: Annotated[
+        str,
+        typer.Option("--from", metavar="NAME|FILE", help="The robot profile that is the truth (the simulated robot)."),
+    ] = "acrobot",
+    perturbation: Annotated[
+        str,
+        typer.Option(
+            "--perturbation",
+            "-p",
+            metavar="NAME|FILE",
+            help="The model errors: its hand-eye and geometry sections (V2: hand-eye 0.05 m and 12.5 deg, "
+            "every exit and anchor point 5 mm in a random direction).",
+        ),
+    ] = "V2",
+    seed: Annotated[
+        int, typer.Option("--seed", "-s", metavar="INT", help="Seed of the random directions (as a run draws them).")
+    ] = 0,
+    task: Annotated[
+        str, typer.Option("--task", "-t", metavar="NAME|FILE", help="Task profile (its tag pose).")
+    ] = "paper",
+    encoders: Annotated[
+        str,
+        typer.Option(
+            "--encoders",
+            metavar="geometric|paid_out",
+            help="What its simulated encoders read (adapters.sim.encoders.reads); identification needs geometric.",
+        ),
+    ] = "geometric",
+    force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite FILE if it exists.")] = False,
+) -> None:
+    """Write a believed robot profile: the --from profile with model errors, simulated as the --from robot.
+
+    The exit points, anchor points and hand-eye are moved as a run's
+    controller model moves them under --perturbation with --seed (the same
+    draws), and adapters.sim.truth names --from, so a run or a calibration
+    with --robot FILE --adapter sim sees the true robot through a wrong model:
+    what a lab believes before 'cdprctl identify'. Nothing else changes.
+    """
+    from ..errors import InputError
+    from ..identify.believed import believed_robot
+    from ..runner.experiment import atomic_write
+    from ..runner.lengths import check_profile_target
+    from ..settings.profiles import load_perturbation, load_robot, load_task, shipped_names
+
+    if encoders not in ("geometric", "paid_out"):
+        raise InputError(f"'{encoders}' is not geometric or paid_out", field="--encoders")
+    check_profile_target(write, force)
+    truth = load_robot(source)
+    # a shipped name stays a name (found wherever the profile is used); a file becomes an absolute path
+    truth_ref = source if source in shipped_names("robot") else str(Path(source).resolve())
+    profile = believed_robot(
+        truth, truth_ref, load_perturbation(perturbation), load_task(task), seed, {"encoders": {"reads": encoders}}
+    )
+    header = (
+        f"# Believed robot profile written by 'cdprctl profiles believed --from {source} --perturbation "
+        f"{perturbation} --seed {seed}':\n# the geometry and hand-eye are off; adapters.sim.truth is the real robot.\n"
+    )
+    atomic_write(write, header + _yaml(profile.model_dump(mode="json")))
+    typer.echo(f"wrote {write}: '{profile.name}', simulated as {truth_ref}; use --robot {write} --adapter sim")
+
+
 @profiles_cli.command("schema")
 def schema(
     kind: Annotated[

@@ -235,7 +235,12 @@ def check(
     json_: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     max_checks: MaxChecksOpt = MAX_CHECKS,
 ) -> None:
-    """Check one platform pose: in SFW, CSW and FC? With the tension slack, the stability margin and the worst perturbation."""
+    """Check one platform pose: in SFW, CSW and FC? With the tension slack, the stability margin and the worst perturbation.
+
+    The worst perturbation is the one within --bounds that gives the smallest
+    stability margin (refined from the worst sample): the platform pose
+    estimate's and the hand-eye's translation (mm) and rotation (θu, deg).
+    """
     from .. import workspace
     from ..errors import InputError
 
@@ -268,6 +273,20 @@ def check(
         f"{r['sampled_stability_margin']:.4g} over {r['perturbation_samples']} perturbation samples)"
     )
     typer.echo(f"  FC  {yes[r['fc']]}")
+    w = r["worst_perturbation"]
+
+    def vec(v: list[float], scale: float, digits: int) -> str:
+        return "[" + ", ".join(f"{x * scale:.{digits}f}" for x in v) + "]"
+
+    typer.echo("  worst perturbation (the refined worst case of the stability margin):")
+    typer.echo(
+        f"    platform pose estimate  {vec(w['pose_translation_m'], 1000, 1)} mm, "
+        f"θu {vec(w['pose_rotation_theta_u_deg'], 1, 2)} deg"
+    )
+    typer.echo(
+        f"    hand-eye                {vec(w['hand_eye_translation_m'], 1000, 1)} mm, "
+        f"θu {vec(w['hand_eye_rotation_theta_u_deg'], 1, 2)} deg"
+    )
 
 
 def _check_samples(samples: int, limit: int) -> None:

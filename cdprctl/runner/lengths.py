@@ -79,9 +79,16 @@ def check_profile_target(path: Path, force: bool) -> None:
 
 
 def profile_with_offsets(robot: RobotProfile, adapter: str, offsets: np.ndarray) -> RobotProfile:
-    """``robot`` with the drives of ``adapters.<adapter>`` given these length offsets (validated again)."""
+    """``robot`` with the drives of ``adapters.<adapter>`` given these length offsets (validated again).
+
+    For the simulated robot (kind ``sim``) the offsets are its encoders' ``encoders.offset_m``, one per cable.
+    """
     data: dict[str, Any] = robot.model_dump(mode="json")
     section = data["adapters"].get(adapter)
+    if section is not None and section.get("kind") == "sim":
+        # the simulated encoders read l + offset_m: the offset homing sets on the robot's drives
+        section["encoders"] = {**(section.get("encoders") or {}), "offset_m": [float(v) for v in offsets]}
+        return RobotProfile.model_validate(data)
     if section is None or "drives" not in section:
         raise InputError(f"adapter '{adapter}' has no drives in the robot profile", field="--adapter")
     for drive, offset in zip(section["drives"], offsets.tolist()):

@@ -75,16 +75,26 @@ def _frames(cfg: RunConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def drive_offsets(cfg: RunConfig) -> np.ndarray:
-    """The ``length_offset_m`` of every drive of the run's adapter; InputError when it has no drives."""
+    """The length offsets of the run's adapter: every drive's ``length_offset_m`` (CAN winches), or the
+    simulated encoders' ``encoders.offset_m`` per cable (``sim``); InputError when it has neither."""
     section = cfg.adapter_config()
     drives = getattr(section, "drives", None)
-    if not isinstance(drives, list):
-        raise InputError(
-            f"adapter '{cfg.adapter}' (kind {getattr(section, 'kind', '?')}) has no drives whose "
-            "lengths could be set: use a CAN backend (canopen or hil)",
-            field="--adapter",
-        )
-    return np.array([d.length_offset_m for d in drives])
+    if isinstance(drives, list):
+        return np.array([d.length_offset_m for d in drives])
+    encoders = getattr(section, "encoders", None)
+    if encoders is not None and hasattr(encoders, "offset_m"):
+        m = len(cfg.robot.geometry.exit_points_m)
+        offset = np.asarray(encoders.offset_m, dtype=float)
+        if offset.ndim == 1 and offset.shape != (m,):
+            raise InputError(
+                f"{offset.size} offsets for {m} cables", field=f"robot.adapters.{cfg.adapter}.encoders.offset_m"
+            )
+        return np.broadcast_to(offset, (m,)).copy()
+    raise InputError(
+        f"adapter '{cfg.adapter}' (kind {getattr(section, 'kind', '?')}) has no drives or encoders whose "
+        "lengths could be set: use a CAN backend (canopen or hil) or the simulated robot (sim)",
+        field="--adapter",
+    )
 
 
 # ------------------------------------------------------------------ set-lengths
