@@ -187,6 +187,10 @@ def test_map_writes_everything(cli, tmp_path):
         tmp_path,
     )
     assert code == 0, err
+    # not on a terminal: a line per tenth of the poses on stderr, the last at 100 %
+    steps = [ln for ln in err.splitlines() if ln.startswith("workspace map:")]
+    assert steps and steps[-1].startswith("workspace map: 100 %") and len(steps) <= 10
+    assert [int(ln.split()[2]) for ln in steps] == sorted({int(ln.split()[2]) for ln in steps})
     for f in (
         "points.csv",
         "summary.json",

@@ -157,6 +157,8 @@ def map_(
     elif sys.stderr.isatty():  # blocks of poses in turn, with a progress bar (the same map)
         progress = _PoseProgress(n_poses)
         bar, evaluator = progress, workspace.progress_evaluator(progress.update)
+    else:  # not a terminal (piped, logged): a line on stderr per tenth of the poses, the same blocks
+        evaluator = workspace.progress_evaluator(TenthsProgress().update)
     with _staging(out) as tmp:
         try:
             with bar:
@@ -181,6 +183,26 @@ def map_(
         f"wrote {out / 'points.csv'}, {out / 'summary.json'}, {out / 'workspace.ply'} ({n_ply} points), "
         + ", ".join(str(p) for p in figs)
     )
+
+
+class TenthsProgress:
+    """Progress for a log or a pipe: one line on stderr each time another tenth of the poses is done."""
+
+    def __init__(self) -> None:
+        import time
+
+        self._clock = time.monotonic
+        self._start = self._clock()
+        self._shown = 0
+
+    def update(self, done: int, total: int) -> None:
+        """``done`` of ``total`` poses evaluated: print each 10 % step reached since the last call."""
+        tenths = 10 * done // total if total else 10
+        if tenths > self._shown:
+            self._shown = tenths
+            elapsed = self._clock() - self._start
+            sys.stderr.write(f"workspace map: {10 * tenths:3d} % ({done} of {total} poses, {elapsed:.0f} s)\n")
+            sys.stderr.flush()
 
 
 class _PoseProgress:
