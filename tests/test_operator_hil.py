@@ -127,8 +127,35 @@ def test_set_lengths_refusals(tmp_path, cli):
         assert code == 2 and field in err and text in err, err
         assert len(err.strip().splitlines()) == 1 and out == ""
     assert not (tmp_path / "a.yaml").exists() and not (tmp_path / "state.json").exists()
-    code, _, err = cli("hw", "set-lengths", "-a", "sim", "--pose", "initial", "--write", tmp_path / "a.yaml")
-    assert code == 2 and "--adapter" in err
+    # a camera backend has no lengths to set (sim has: its encoders, tests/test_identify_excite.py)
+    code, _, err = cli("hw", "set-lengths", "-a", "v4l", "--pose", "initial", "--write", tmp_path / "b" / "a.yaml")
+    assert code == 2 and "--adapter" in err and not (tmp_path / "b").exists()
+
+
+def test_a_rehearsal_profile_keeps_its_state_beside_it_whatever_the_current_folder(tmp_path, cli, monkeypatch):
+    """``profiles new --adapter hil``: state_file and homed set, the state file in the profile's folder
+    (created), read from there when the commands run elsewhere."""
+    profile = tmp_path / "lab" / "rehearsal.yaml"
+    code, out, err = cli("profiles", "new", "--from", "acrobot", "--adapter", "hil", "--write", profile)
+    assert code == 0, err
+    hil = load_robot(profile).adapters["hil"]
+    assert hil.state_file == str(tmp_path / "lab" / "rehearsal-hil-state.json") and hil.homed is False
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    code, out, err = cli("hw", "check", "-a", "hil", "-r", profile)
+    assert code == 0, err
+    code, out, err = cli(
+        "hw", "set-lengths", "-a", "hil", "-r", profile, "--pose", "initial", "--write", "lab2/today.yaml"
+    )
+    assert code == 0, err
+    assert (tmp_path / "lab" / "rehearsal-hil-state.json").is_file() and list(elsewhere.iterdir()) == [
+        elsewhere / "lab2"
+    ]
+    # unhomed drives read 0 m: set-lengths moved every offset by the whole cable length
+    assert "wrote lab2/today.yaml" in out
+    today = load_robot(elsewhere / "lab2" / "today.yaml").adapters["hil"]
+    assert today.state_file == hil.state_file and min(d.length_offset_m for d in today.drives) > 0.9
 
 
 def _homed_cfg(tmp_path: Path, **hil) -> config.RunConfig:

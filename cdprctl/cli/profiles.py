@@ -150,8 +150,7 @@ def believed(
     """
     from ..errors import InputError
     from ..identify.believed import believed_robot
-    from ..runner.experiment import atomic_write
-    from ..runner.lengths import check_profile_target
+    from ..runner.lengths import check_profile_target, write_profile
     from ..settings.profiles import load_perturbation, load_robot, load_task, shipped_names
 
     if encoders not in ("geometric", "paid_out"):
@@ -164,11 +163,71 @@ def believed(
         truth, truth_ref, load_perturbation(perturbation), load_task(task), seed, {"encoders": {"reads": encoders}}
     )
     header = (
-        f"# Believed robot profile written by 'cdprctl profiles believed --from {source} --perturbation "
-        f"{perturbation} --seed {seed}':\n# the geometry and hand-eye are off; adapters.sim.truth is the real robot.\n"
+        f"Believed robot profile written by 'cdprctl profiles believed --from {source} --perturbation "
+        f"{perturbation} --seed {seed}':\nthe geometry and hand-eye are off; adapters.sim.truth is the real robot."
     )
-    atomic_write(write, header + _yaml(profile.model_dump(mode="json")))
+    write_profile(write, profile.model_dump(mode="json"), header)
     typer.echo(f"wrote {write}: '{profile.name}', simulated as {truth_ref}; use --robot {write} --adapter sim")
+
+
+@profiles_cli.command("new")
+def new(
+    write: Annotated[
+        Path,
+        typer.Option(
+            "--write", "-w", metavar="FILE", help="Robot profile file to write (its folder is created if needed)."
+        ),
+    ],
+    source: Annotated[str, typer.Option("--from", metavar="NAME|FILE", help="The robot profile to start from.")] = (
+        "acrobot"
+    ),
+    adapter: Annotated[
+        str | None,
+        typer.Option(
+            "--adapter",
+            "-a",
+            metavar="hil",
+            help="hil: set the profile up to rehearse a hardware session on emulated drives (adapters.hil: "
+            "state_file beside FILE, homed false, wall_clock true).",
+        ),
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite FILE if it exists.")] = False,
+) -> None:
+    """Write a robot profile of your own: the --from profile, every field written out, to edit or to use.
+
+    With --adapter hil the profile's hil section keeps its simulated robot
+    between commands in a state file beside FILE (FILE's name with
+    -hil-state.json; a relative state_file is read against the profile's
+    folder), its drives start unhomed (homed: false: lengths are wrong until
+    'cdprctl hw set-lengths', as at the robot's first power-on) and its logs
+    are stamped with the wall clock: the session of docs/hardware.md runs on
+    it with --adapter hil and no hand-editing.
+    """
+    from ..errors import InputError
+    from ..runner.lengths import check_profile_target, write_profile
+    from ..settings.profiles import RobotProfile, load_robot
+
+    if adapter not in (None, "hil"):
+        raise InputError(f"'{adapter}' is not a backend 'profiles new' sets up (hil)", field="--adapter")
+    check_profile_target(write, force)
+    data = load_robot(source).model_dump(mode="json")
+    header = f"Robot profile written by 'cdprctl profiles new --from {source}"
+    if adapter == "hil":
+        state = f"{write.stem}-hil-state.json"
+        hil = dict(data["adapters"].get("hil") or {"kind": "hil"})
+        hil.update(state_file=state, homed=False, wall_clock=True)
+        data["adapters"]["hil"] = hil
+        header += (
+            " --adapter hil': a rehearsal on emulated drives. The simulated robot is kept in\n"
+            f"{state} (beside this file) between commands; delete it to power the robot off."
+        )
+    else:
+        header += "'."
+    data = RobotProfile.model_validate(data).model_dump(mode="json")
+    if adapter == "hil":  # keep the state file relative: it goes with the profile's folder
+        data["adapters"]["hil"]["state_file"] = f"{write.stem}-hil-state.json"
+    write_profile(write, data, header)
+    typer.echo(f"wrote {write}" + (f": use --robot {write} --adapter hil" if adapter == "hil" else ""))
 
 
 @profiles_cli.command("schema")

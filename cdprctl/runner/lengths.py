@@ -63,7 +63,10 @@ def length_offsets(current_offsets: np.ndarray, read_lengths: np.ndarray, pose_l
 
 
 def check_profile_target(path: Path, force: bool) -> None:
-    """Refuse to write a robot profile over a shipped one, or over an existing file without ``force``."""
+    """Refuse to write a robot profile over a shipped one, or over an existing file without ``force``.
+
+    A missing folder is fine: the writers create it (:func:`write_profile`).
+    """
     shipped = shipped_dir("robot").resolve()
     target = path.resolve()
     if target.parent == shipped or shipped in target.parents:
@@ -74,8 +77,9 @@ def check_profile_target(path: Path, force: bool) -> None:
         raise InputError("exists; use --force to overwrite it", file=path, field="--write")
     if target.exists() and not target.is_file():
         raise InputError("exists and is not a file", file=path, field="--write")
-    if not target.parent.is_dir():
-        raise InputError("its folder does not exist", file=path, field="--write")
+    parent = next((p for p in target.parents if p.exists()), None)
+    if parent is None or not parent.is_dir():
+        raise InputError("its folder cannot be created (a file is in the way)", file=path, field="--write")
 
 
 def profile_with_offsets(robot: RobotProfile, adapter: str, offsets: np.ndarray) -> RobotProfile:
@@ -100,10 +104,16 @@ def write_profile_with_offsets(
     path: Path, robot: RobotProfile, adapter: str, offsets: np.ndarray, header: str
 ) -> RobotProfile:
     """Write ``robot`` with the new offsets to ``path`` (atomically) as a full robot profile; returns it."""
+    new = profile_with_offsets(robot, adapter, offsets)
+    write_profile(path, new.model_dump(mode="json"), header)
+    return new
+
+
+def write_profile(path: Path, data: dict[str, Any], header: str) -> None:
+    """Write profile ``data`` as YAML to ``path`` (atomically, its folder created), ``header`` as comments."""
     from .experiment import atomic_write
 
-    new = profile_with_offsets(robot, adapter, offsets)
-    text = yaml.dump(new.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
+    text = yaml.dump(data, Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
     comment = "".join(f"# {line}\n" for line in header.splitlines())
+    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, comment + text)
-    return new

@@ -664,10 +664,36 @@ def validate(kind: str, data: Any, file: str | Path | None = None) -> StrictMode
     return profile
 
 
+#: Fields of a robot profile's adapter sections that name a file: a relative path is the profile's folder's.
+FILE_FIELDS: tuple[str, ...] = ("state_file",)
+
+
+def resolve_relative_files(data: Any, folder: Path) -> Any:
+    """A robot profile's data with every relative :data:`FILE_FIELDS` path of its adapter sections made
+    absolute against ``folder`` (the profile file's), so that it does not depend on the current folder."""
+    adapters = data.get("adapters") if isinstance(data, dict) else None
+    if not isinstance(adapters, dict):
+        return data
+    for section in adapters.values():
+        if not isinstance(section, dict):
+            continue
+        for name in FILE_FIELDS:
+            value = section.get(name)
+            if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
+                section[name] = str((folder / value).resolve())
+    return data
+
+
 def load(kind: str, name_or_path: str | Path) -> StrictModel:
-    """Load a profile of ``kind`` (one of :data:`KINDS`) by shipped name or path."""
+    """Load a profile of ``kind`` (one of :data:`KINDS`) by shipped name or path.
+
+    In a robot profile, a relative ``state_file`` is taken relative to the profile's folder.
+    """
     path = resolve_path(kind, name_or_path)
-    return validate(kind, read_yaml(path), file=path)
+    data = read_yaml(path)
+    if kind == "robot":
+        data = resolve_relative_files(data, path.parent)
+    return validate(kind, data, file=path)
 
 
 def load_robot(name_or_path: str | Path) -> RobotProfile:
