@@ -433,3 +433,19 @@ def test_workspace_map_shows_progress_on_a_terminal_only(tmp_path):
     piped = subprocess.run([*args, "--out", str(tmp_path / "pipe")], capture_output=True, text=True, timeout=120)
     assert piped.returncode == 0 and piped.stderr == ""
     assert (tmp_path / "tty" / "points.csv").read_bytes() == (tmp_path / "pipe" / "points.csv").read_bytes()
+
+
+def test_the_margin_colour_scale_shows_a_small_stable_region_next_to_large_negative_margins():
+    """Each side of 0 gets its own range: margins of 0.01-0.02 map well into the green half, not near 0."""
+    from cdprctl.workspace.writers import margin_norm
+
+    rng = np.random.default_rng(1)
+    vol = np.concatenate([rng.uniform(0.01, 0.02, 20), rng.uniform(-5.0, -1.0, 200), [np.nan]])
+    norm, lo, hi = margin_norm(vol)
+    assert norm(0.0) == pytest.approx(0.5)
+    assert hi == pytest.approx(np.percentile(vol[vol > 0], 95)) and lo == pytest.approx(
+        -np.percentile(-vol[vol < 0], 95)
+    )
+    assert norm(0.015) > 0.7 and norm(-3.0) < 0.3  # a symmetric ±5 scale would put 0.015 at 0.5015
+    norm, lo, hi = margin_norm(np.array([-2.0, -1.0]))  # no stable cell: 0 stays the centre
+    assert norm(0.0) == pytest.approx(0.5) and hi > 0

@@ -88,6 +88,9 @@ app.command(name="detect", short_help="Detect AprilTags and their poses in a cam
     vision_cli.detect
 )
 app.command(name="calibrate", short_help="Camera intrinsics and distortion from board images.")(vision_cli.calibrate)
+app.command(name="examples", short_help="Write an example video, frames and board images to try detect, calibrate.")(
+    vision_cli.examples
+)
 app.add_typer(workspace_cli.workspace_cli, name="workspace")
 app.command(name="recover", short_help="Rebuild a readable MCAP from a killed run's log.")(recover_cli.recover)
 app.command(name="sweep", short_help="Run a matrix of simulated experiments into a sweep folder.")(sweep_cli.sweep)

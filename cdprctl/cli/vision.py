@@ -318,3 +318,35 @@ def calibrate(
         f"RMS reprojection error {cal.rms_px:.4f} px (worst view {max(cal.per_view_px):.4f} px); "
         f"fx {i['fx']:.2f} fy {i['fy']:.2f} cx {i['cx']:.2f} cy {i['cy']:.2f}" + (f" -> {out}" if out else "") + "\n"
     )
+
+
+def examples(
+    out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="Folder to write (created).")] = Path(
+        "examples"
+    ),
+    robot: RobotOpt = None,
+    force: Annotated[bool, typer.Option("--force", "-f", help="Write into DIR even if it is not empty.")] = False,
+) -> None:
+    """Write example inputs for 'cdprctl detect' and 'cdprctl calibrate', rendered with their ground truth.
+
+    DIR gets tag.avi (the robot profile's tag along a 2 s approach, its camera's
+    intrinsics), frames/*.png (five of those frames), tag_truth.csv (the true
+    tag pose of every frame), board/*.png (twelve chessboard views, 9x6 inner
+    corners, 25 mm, through a distorting lens) and board_truth.yaml (that
+    camera). The commands to try them are printed.
+    """
+    from ..errors import InputError
+    from ..perception.examples import write_examples
+    from ..settings.config import load_option
+    from ..settings.profiles import load_robot
+
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not force)):
+        raise InputError("exists and is not an empty folder; use --force to write into it", file=out, field="--out")
+    prof = load_option(load_robot, robot or "acrobot", "--robot")
+    ex = write_examples(out, prof)
+    typer.echo(f"wrote {ex.video}, {len(ex.frames)} frames in {out / 'frames'}, {ex.tag_truth}")
+    typer.echo(f"wrote {len(ex.boards)} board images in {out / 'board'}, {ex.board_truth}")
+    typer.echo("try:")
+    typer.echo(f"  cdprctl detect {ex.video} --out tags.csv          # compare with {ex.tag_truth}")
+    typer.echo(f"  cdprctl detect {out / 'frames'}")
+    typer.echo(f"  cdprctl calibrate {out / 'board'} --board {ex.board_option} --out camera.yaml")

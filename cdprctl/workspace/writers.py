@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -90,6 +91,26 @@ def write_ply(wm: WorkspaceMap, path: Path) -> int:
     return len(pos)
 
 
+def margin_norm(vol: np.ndarray) -> tuple[Any, float, float]:
+    """A colour scale centred on 0 with its own range on each side: (norm, low, high).
+
+    Each side ends at the 95th percentile of that side's magnitudes (a few
+    extreme cells must not wash out the rest), so a region of small positive
+    margins next to large negative ones still shows green across its range
+    instead of a pale band around its contour.
+    """
+    from matplotlib.colors import TwoSlopeNorm
+
+    finite = vol[np.isfinite(vol)]
+    neg, pos = -finite[finite < 0], finite[finite > 0]
+    hi = float(np.percentile(pos, 95)) if pos.size else 0.0
+    lo = -float(np.percentile(neg, 95)) if neg.size else 0.0
+    scale = max(hi, -lo, 1e-12)
+    hi = hi if hi > 0 else 1e-3 * scale  # a side with no value keeps a sliver, so that 0 stays the centre
+    lo = lo if lo < 0 else -1e-3 * scale
+    return TwoSlopeNorm(vcenter=0.0, vmin=lo, vmax=hi), lo, hi
+
+
 def write_figures(wm: WorkspaceMap, out: Path) -> list[Path]:
     """workspace_3d.png (point clouds, as Fig. 5) and slices_<margin>.png (z slices coloured by margin)."""
     import matplotlib
@@ -131,19 +152,16 @@ def write_figures(wm: WorkspaceMap, out: Path) -> list[Path]:
         if mv is None:
             continue
         vol = mv.reshape(nx, ny, nz)
-        # colour limits at the 95th percentile of |margin|: a few extreme cells must not wash out the rest
-        lim = float(np.percentile(np.abs(vol[np.isfinite(vol)]), 95)) if np.isfinite(vol).any() else 1.0
-        lim = lim if lim > 0 else 1.0
+        norm, lo, hi = margin_norm(vol)
         fig, axes = plt.subplots(1, len(zs), figsize=(3.6 * len(zs) + 1.4, 3.9), squeeze=False, layout="constrained")
         zv = wm.grid.values()[2]
         for ax, k in zip(axes[0], zs):
             im = ax.imshow(
-                np.clip(vol[:, :, k].T, -lim, lim),
+                np.clip(vol[:, :, k].T, lo, hi),
                 origin="lower",
                 extent=(x0, x1, y0, y1),
                 cmap="RdYlGn",
-                vmin=-lim,
-                vmax=lim,
+                norm=norm,
                 aspect="equal",
                 interpolation="nearest",
             )
@@ -153,7 +171,7 @@ def write_figures(wm: WorkspaceMap, out: Path) -> list[Path]:
             ax.set_title(f"z = {zv[k]:.2f} m", fontsize=11)
             ax.set_xlabel("x (m)")
             ax.set_ylabel("y (m)")
-        fig.colorbar(im, ax=axes[0].tolist(), label=f"{label}\nblack line: 0", shrink=0.9)
+        fig.colorbar(im, ax=axes[0].tolist(), label=f"{label}\ngreen > 0 (inside), red < 0; black line: 0", shrink=0.9)
         fig.suptitle(f"{label} — bounds '{wm.bounds.name}' (min over orientations; > 0 inside)", fontsize=12)
         path = out / f"slices_{mname}.png"
         with writing(path):
