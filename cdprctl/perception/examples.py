@@ -110,7 +110,7 @@ def write_examples(out: Path, robot: RobotProfile, frames: int = 40, images: int
     (out / "board").mkdir(exist_ok=True)
     rng = np.random.default_rng(0)
     video = out / "tag.avi"
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (k.width_px, k.height_px))
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter.fourcc(*"MJPG"), FPS, (k.width_px, k.height_px))
     if not writer.isOpened():
         raise OSError(f"{video}: OpenCV cannot write MJPG video here")
     poses = tag_poses(frames)
