@@ -74,8 +74,9 @@ class Report:
 
     report_path: Path
     figures: list[Path]
-    runs: int
+    runs: int  #: run and move folders reported
     problems: dict[str, str] = field(default_factory=dict)  # run name -> what is wrong
+    moves: int = 0  #: of which operator moves (move folders)
 
 
 # ------------------------------------------------------------------- reading
@@ -636,31 +637,32 @@ def _figure_lines(drawn: Sequence[Drawn], base: Path) -> list[str]:
     return out
 
 
+def _move_field(key: str, value: Any) -> tuple[str, str]:
+    """A move.json field as a person reads it: lengths (``*_m``) in mm, numbers to four digits."""
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return key, str(value)
+    if isinstance(value, (int, float)):
+        if key.endswith("_m"):
+            return key[: -len("_m")] + " (mm)", fmt_mm(value)
+        return key, f"{value:.4g}" if isinstance(value, float) else str(value)
+    if isinstance(value, list):
+        return key, "[" + ", ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return key, ", ".join(": ".join(_move_field(k, v)) for k, v in value.items())
+    return key, json.dumps(value)
+
+
 def _move_report(path: Path, row: dict[str, Any], problems: dict[str, str], out_dir: Path) -> Report:
     """report.md of a move folder: its move.json as a table, and the figures its log holds."""
     lines = [f"# cdprctl report: {path.name}", "", f"move folder `{path}` (`{MOVE_JSON}`, an operator move).", ""]
     if problems:
         lines += [f"**Problem:** {problems[path.name]}", ""]
-    body = []
-    for key, value in row.items():
-        if key == "run":
-            continue
-        if isinstance(value, float) and key.endswith("_m"):
-            text = f"{fmt_mm(value)} mm"
-            key = key[: -len("_m")] + " (mm)"
-        elif isinstance(value, dict):
-            text = ", ".join(
-                f"{k}: {fmt_mm(v) + ' mm' if k.endswith('_m') and isinstance(v, float) else v}"
-                for k, v in value.items()
-            )
-        else:
-            text = json.dumps(value) if isinstance(value, list) else str(value)
-        body.append([key, text])
+    body = [list(_move_field(key, value)) for key, value in row.items() if key != "run"]
     lines += ["## Move", ""] + _table(["field", "value"], body) + [""]
     drawn = _run_figures(path, out_dir, problems, path.name)
     lines += ["## Figures", ""] + (_figure_lines(drawn, out_dir) or ["No figure: the log does not read.", ""])
     report_path = write_text(out_dir / REPORT, "\n".join(lines))
-    return Report(report_path, [d.path for d in drawn], 1, problems)
+    return Report(report_path, [d.path for d in drawn], 1, problems, moves=1)
 
 
 def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bool = False) -> Report:
@@ -887,7 +889,7 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
         lines += ["## Problems", ""]
         lines += [f"- `{name}`: {what}" for name, what in problems.items()] + [""]
     report_path = write_text(out_dir / REPORT, "\n".join(lines))
-    return Report(report_path, figures, len(rows) + len(moves), problems)
+    return Report(report_path, figures, len(rows) + len(moves), problems, moves=len(moves))
 
 
 def _seed_text(seeds: Sequence[int]) -> str:

@@ -87,13 +87,11 @@ def test_default_run_converges_and_writes_the_run_folder(baseline):
     )
     text = proc.stdout
     assert "converged" in text
-    for figure in (
-        m["image_deviation_px"]["max"],
-        m["image_deviation_px"]["mean"],
-        m["camera_deviation_m"]["max"],
-        m["camera_deviation_m"]["mean"],
-    ):
-        assert f"{figure:.3g}" in text
+    for figure in (m["image_deviation_px"]["max"], m["image_deviation_px"]["mean"]):
+        assert f"{figure:.3g} px" in text
+    for figure in (m["camera_deviation_m"]["max"], m["camera_deviation_m"]["mean"]):
+        assert f"{figure * 1000:.3g} mm" in text  # metrics.json keeps m; a person reads mm
+    assert "s of simulated time" in text
     assert str(out / "log.mcap") in text
     assert str(out / "metrics.json") in text
     assert len(text.splitlines()) <= 10  # short

@@ -81,8 +81,10 @@ def report(path: PathArg, out: ReportOutOpt = None, compare: CompareOpt = False,
     rep = write_report(path[0], out, per_run=per_run)
     for name, problem in rep.problems.items():
         typer.echo(f"cdprctl: warning: {name}: {problem}", err=True)
+    runs = rep.runs - rep.moves
+    moves = f"{rep.moves} move{'s' if rep.moves != 1 else ''}, " if rep.moves else ""
     typer.echo(
-        f"report           {rep.report_path}  ({rep.runs} run{'s' if rep.runs != 1 else ''}, "
+        f"report           {rep.report_path}  ({runs} run{'s' if runs != 1 else ''}, {moves}"
         f"{len(rep.problems)} with problems)"
     )
     for fig in rep.figures:
