@@ -205,7 +205,9 @@ def plot_image_trajectory(s: RunSeries, path: Path) -> Drawn | None:
         return None
     t, px, source = tag
     plt = pyplot()
-    fig, (ax, ax_d) = plt.subplots(1, 2, figsize=(13, 5), dpi=100)
+    two = s.desired_px is not None  # a move has no desired tag centre: no deviation panel
+    fig, axes = plt.subplots(1, 2 if two else 1, figsize=(13 if two else 7, 5), dpi=100, squeeze=False)
+    ax, ax_d = axes[0][0], axes[0][-1]
     w, h = s.image_size
     ax.add_patch(plt.Rectangle((0, 0), w, h, fill=False, edgecolor="0.3", linewidth=1.2))
     if s.desired_px is not None:
@@ -239,12 +241,10 @@ def plot_image_trajectory(s: RunSeries, path: Path) -> Drawn | None:
     if s.desired_px is not None:
         ax_d.plot(t, distance_to_segment(px, px[0], s.desired_px), color="C0", label="distance to the segment")
         ax_d.set_ylim(bottom=0)
-    else:
-        ax_d.text(0.5, 0.5, "no desired tag centre (a move)", transform=ax_d.transAxes, ha="center")
-    ax_d.set_title("image deviation from the straight segment")
-    ax_d.set_xlabel("time (s)")
-    ax_d.set_ylabel("deviation (px)")
-    ax_d.grid(alpha=0.3)
+        ax_d.set_title("image deviation from the straight segment")
+        ax_d.set_xlabel("time (s)")
+        ax_d.set_ylabel("deviation (px)")
+        ax_d.grid(alpha=0.3)
     return _finish(fig, path, f"{s.name}: image trajectory")
 
 
@@ -254,9 +254,9 @@ def plot_camera_path(s: RunSeries, path: Path) -> Drawn | None:
         return None
     plt = pyplot()
     cam = s.camera_position
-    fig = plt.figure(figsize=(13, 5.5), dpi=100)
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
-    ax_d = fig.add_subplot(1, 2, 2)
+    two = s.goal is not None  # a move's goal is a platform pose: no camera segment, no deviation panel
+    fig = plt.figure(figsize=(13 if two else 7, 5.5), dpi=100)
+    ax = fig.add_subplot(1, 2 if two else 1, 1, projection="3d")
     if s.goal is not None:
         seg = np.vstack([cam[0], s.goal])
         ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], ":", color="black", linewidth=1.8, label="straight segment")
@@ -271,16 +271,15 @@ def plot_camera_path(s: RunSeries, path: Path) -> Drawn | None:
     few_ticks(ax)
     ax.legend(fontsize=8, loc="upper left")
     if s.goal is not None:
+        ax_d = fig.add_subplot(1, 2, 2)
         ax_d.plot(
             s.t_truth, distance_to_segment(cam, cam[0], s.goal) * 1e3, color="C0", label="distance to the segment"
         )
         ax_d.set_ylim(bottom=0)
-    else:
-        ax_d.text(0.5, 0.5, "no camera goal (a move)", transform=ax_d.transAxes, ha="center")
-    ax_d.set_title("3D deviation from the straight segment")
-    ax_d.set_xlabel("time (s)")
-    ax_d.set_ylabel("deviation (mm)")
-    ax_d.grid(alpha=0.3)
+        ax_d.set_title("3D deviation from the straight segment")
+        ax_d.set_xlabel("time (s)")
+        ax_d.set_ylabel("deviation (mm)")
+        ax_d.grid(alpha=0.3)
     return _finish(fig, path, f"{s.name}: camera path (ground truth)")
 
 
