@@ -221,10 +221,16 @@ def _group_settings(rows: list[dict[str, Any]], flats: dict[str, dict[str, Any]]
 
 
 def _setting_text(v: Any) -> str:
+    """A config value as the text groups are told apart by (whole: two values never share a text)."""
     if v is MISSING or v == MISSING:
         return MISSING
-    text = v if isinstance(v, str) else json.dumps(v)
-    return text if len(text) <= 40 else text[:37] + "…"
+    return v if isinstance(v, str) else json.dumps(v)
+
+
+def _cell(v: Any, width: int = 40) -> str:
+    """A setting's value in a table cell (or a tick label): at most ``width`` characters."""
+    text = str(v)
+    return text if len(text) <= width else text[: width - 1] + "…"
 
 
 def collect(path: Path) -> tuple[str, list[dict[str, Any]], list[str], dict[str, str]]:
@@ -544,7 +550,7 @@ def plot_deviations(agg: Sequence[dict[str, Any]], settings: Sequence[str], path
 
 
 def _cat_label(cat: tuple[str, ...], settings: Sequence[str]) -> str:
-    parts = [cat[0]] + [f"{s.split('.')[-1]}={v}" for s, v in zip(settings, cat[1:])]
+    parts = [cat[0]] + [f"{s.split('.')[-1]}={_cell(v, 16)}" for s, v in zip(settings, cat[1:])]
     return "\n".join(parts)
 
 
@@ -748,7 +754,7 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
                 a["group"] or "–",
                 a["controller"],
                 a["perturbation"],
-                *[a[s] for s in settings],
+                *[_cell(a[s]) for s in settings],
                 a["ok"],
                 a["converged"],
                 a["aborted"],
@@ -770,7 +776,9 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
                 "",
             ]
             head = ["perturbation", *[col(s) for s in settings], *[_RATIO_HEAD[c] for c in METRICS]]
-            body = [[r["perturbation"], *[r[s] for s in settings], *[fmt_ratio(r[c]) for c in METRICS]] for r in rat]
+            body = [
+                [r["perturbation"], *[_cell(r[s]) for s in settings], *[fmt_ratio(r[c]) for c in METRICS]] for r in rat
+            ]
             lines += _table(head, body) + [""]
     if apart and kind != "run":
         lines += [
@@ -802,11 +810,12 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
         figures.append(fig7)
         lines += [f"![Fig. 7-like: deviations per group]({fig7.name})", ""]
     reps = _representatives(ok_rows if kind != "run" else rows, settings, problems, path, kind)
-    for combo, runs in reps.items():
-        suffix = "".join(f"-{s.split('.')[-1]}{v}" for s, v in zip(settings, combo))
+    for i, (combo, runs) in enumerate(reps.items()):
+        # a folder of runs numbers its figures (its settings are config keys of any length)
+        suffix = f"-{i + 1}" if kind == "runs" else "".join(f"-{s.split('.')[-1]}{v}" for s, v in zip(settings, combo))
         fig6 = out_dir / f"fig6_trajectories{sanitize(suffix) if suffix else ''}.png"
         seed_note = ", ".join(f"{_label(r)} seed {r['seed']}" for r, _ in runs) if kind != "run" else ""
-        where = ", ".join(f"{col(s)} = {v}" for s, v in zip(settings, combo))
+        where = ", ".join(f"{col(s)} = {_cell(v)}" for s, v in zip(settings, combo))
         title = (
             f"Trajectories ({runs[0][0]['run']})"
             if kind == "run"
@@ -855,7 +864,7 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
                 r["controller"],
                 r["perturbation"],
                 r["seed"],
-                *[r[s] for s in settings],
+                *[_cell(r[s]) for s in settings],
                 r["status"],
                 *[_FORMAT[c](r[c]) for c in METRICS],
                 r["iterations"] if r["iterations"] is not None else "n/a",

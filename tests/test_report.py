@@ -295,3 +295,18 @@ def test_a_move_folder_is_reported_as_a_move(tmp_path):
     assert rep.problems == {}
     assert [r["move"] for r in md_table(text, "Moves")] == ["move"]
     assert [r["run"] for r in md_table(text, "Runs")] == ["run"]
+
+
+def test_groups_differing_only_past_what_a_cell_shows_stay_apart(tmp_path):
+    """Two geometries whose lists differ in the last exit point: two groups, though their cells read alike."""
+    runs = tmp_path / "runs"
+    experiment.run_experiment(config.build(controller="classic", seed=0), runs / "a")
+    cfg = config.build(controller="classic", seed=0)
+    cfg.robot.geometry.exit_points_m[7][2] += 1e-4
+    experiment.run_experiment(cfg, runs / "b")
+    kind, rows, settings, _ = collect(runs)
+    assert settings == ["adapter", "plant", "robot.geometry.exit_points_m"]
+    groups = md_table(write_report(runs, tmp_path / "rep").report_path.read_text(), "Deviations by group")
+    assert len(groups) == 2 and [g["n"] for g in groups] == ["1", "1"]
+    cells = [g["robot.geometry.exit_points_m"] for g in groups]
+    assert cells[0] == cells[1] and cells[0].endswith("…")  # the cell is cut; the groups are not merged
