@@ -77,6 +77,7 @@ class Report:
     runs: int  #: run and move folders reported
     problems: dict[str, str] = field(default_factory=dict)  # run name -> what is wrong
     moves: int = 0  #: of which operator moves (move folders)
+    pages: list[Path] = field(default_factory=list)  #: with ``per_run``: each run's own report.md
 
 
 # ------------------------------------------------------------------- reading
@@ -690,6 +691,7 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
     moves = [r for r in rows if r.get("kind") == "move"]
     rows = [r for r in rows if r.get("kind") != "move"]
     figures: list[Path] = []
+    pages: list[Path] = []
     ok_rows = [r for r in rows if r["status"] not in NOT_AVERAGED]
     apart = [r for r in rows if r["status"] in NOT_AVERAGED]
     # a run whose controller or perturbation is unknown (no readable metrics or config) joins no group
@@ -831,16 +833,12 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
         figures += [d.path for d in drawn]
         lines += _figure_lines(drawn, out_dir)
     elif per_run:
-        for r in rows:
-            if r["status"] in (FAILED, PENDING):
+        for r in [*rows, *moves]:
+            if r.get("status") in (FAILED, PENDING):
                 continue
-            sub = write_report(path / r["run"], out_dir / r["run"])
-            figures += sub.figures
+            pages.append(write_report(path / r["run"], out_dir / r["run"]).report_path)
             r["page"] = f"[page]({r['run']}/{REPORT})"
-        for m in moves:
-            sub = write_report(path / m["run"], out_dir / m["run"])
-            figures += sub.figures
-    if not figures:
+    if not figures and not pages:
         lines += ["No figure: no run has readable metrics and log.", ""]
 
     lines += ["## Runs", ""]
@@ -898,7 +896,7 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
         lines += ["## Problems", ""]
         lines += [f"- `{name}`: {what}" for name, what in problems.items()] + [""]
     report_path = write_text(out_dir / REPORT, "\n".join(lines))
-    return Report(report_path, figures, len(rows) + len(moves), problems, moves=len(moves))
+    return Report(report_path, figures, len(rows) + len(moves), problems, moves=len(moves), pages=pages)
 
 
 def _seed_text(seeds: Sequence[int]) -> str:

@@ -165,7 +165,8 @@ def test_per_run_figures_of_a_folder_of_runs(run, tmp_path):
     for c in ("classic", "tracking"):
         experiment.run_experiment(config.build(controller=c, seed=1), runs / c)
     rep = write_report(runs, tmp_path / "rep", per_run=True)
+    assert sorted(rep.pages) == [tmp_path / "rep" / c / "report.md" for c in ("classic", "tracking")]
     for c in ("classic", "tracking"):
-        assert (tmp_path / "rep" / c / "report.md").is_file()
-        assert (tmp_path / "rep" / c / "fig_gain.png") in rep.figures
+        assert (tmp_path / "rep" / c / "fig_gain.png").is_file()
+        assert "](fig_gain.png)" in (tmp_path / "rep" / c / "report.md").read_text()
     assert "[page](classic/report.md)" in rep.report_path.read_text()

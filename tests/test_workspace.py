@@ -388,7 +388,8 @@ def test_the_progress_evaluator_gives_the_map_evaluate_gives_at_once():
 
 
 def test_workspace_map_shows_progress_on_a_terminal_only(tmp_path):
-    """stderr on a pseudo-terminal: a progress bar of the poses; on a pipe: nothing. The same points.csv."""
+    """stderr on a pseudo-terminal: a progress bar of the poses; on a pipe: plain lines per 10 % (no bar, no
+    escape codes). The same points.csv."""
     import os
     import pty
     import subprocess
@@ -431,7 +432,9 @@ def test_workspace_map_shows_progress_on_a_terminal_only(tmp_path):
     assert p.returncode == 0
     assert b"workspace map" in seen and b"poses" in seen
     piped = subprocess.run([*args, "--out", str(tmp_path / "pipe")], capture_output=True, text=True, timeout=120)
-    assert piped.returncode == 0 and piped.stderr == ""
+    lines = piped.stderr.splitlines()
+    assert piped.returncode == 0 and lines and all(ln.startswith("workspace map: ") for ln in lines)
+    assert lines[-1].startswith("workspace map: 100 % (738 of 738 poses") and "\x1b" not in piped.stderr
     assert (tmp_path / "tty" / "points.csv").read_bytes() == (tmp_path / "pipe" / "points.csv").read_bytes()
 
 

@@ -89,3 +89,6 @@ def report(path: PathArg, out: ReportOutOpt = None, compare: CompareOpt = False,
     )
     for fig in rep.figures:
         typer.echo(f"figure           {fig}")
+    if rep.pages:
+        where = rep.report_path.parent
+        typer.echo(f"run pages        {len(rep.pages)} (report.md and figures of each run in {where}/RUN/)")
