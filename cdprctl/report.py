@@ -713,6 +713,9 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
         + ".",
         "",
     ]
+    if kind == "run":
+        r0 = rows[0]
+        lines += [f"Status **{r0['status']}**" + (f" ({r0['stop_reason']})" if r0["stop_reason"] else "") + ".", ""]
     if kind == "runs" and rows:
         lines += [
             "Groups: controller × perturbation × "
