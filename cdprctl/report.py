@@ -738,7 +738,7 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
             "Mean ± sample standard deviation (n − 1) over seeds (n = runs that converged or timed out; aborted "
             f"and failed runs are counted apart and never averaged in), and the maximum over seeds. "
             f"Image deviations in px, 3D deviations in mm. Seeds: {_seed_text(seeds)}. Groups A–F as in the "
-            "paper's Fig. 7.",
+            "paper's Fig. 7 (by controller and perturbation: rows that differ in other settings share a letter).",
             "",
         ]
         head = [
@@ -771,7 +771,8 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
             for a in agg
         ]
         lines += _table(head, body) + [""]
-        rat = ratios(agg, settings)
+        # a pair where one side has no averaged run gives no ratio: no row of n/a
+        rat = [r for r in ratios(agg, settings) if any(not math.isnan(r[c]) for c in METRICS)]
         if rat:
             lines += [
                 "## Classic / tracking",
