@@ -134,6 +134,13 @@ def compare_runs(paths: list[Path], out: Path | None = None) -> Comparison:
         values = [_value(m, key) for m in metrics]
         body.append([label, *[f(v) for v in values], *[fmt_ratio(ratio(v, values[0])) for v in values[1:]]])
     lines += _table(head, body) + [""]
+    sources = {(m or {}).get("metric_source") for m in metrics} - {None}
+    if len(sources) > 1:
+        lines += [
+            "**Note:** the deviations come from different sources (ground truth and measurements): "
+            "their ratios compare a simulation's truth with what a camera measured.",
+            "",
+        ]
     lines += ["## Configuration", ""]
     if changed:
         lines += ["What differs between the runs' config.yaml (dotted keys):", ""]
