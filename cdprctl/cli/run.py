@@ -221,7 +221,8 @@ def _summary(m: dict[str, Any], out_dir: Path, log_path: Path) -> None:
         f"seed {m.get('seed')}, adapter {m.get('adapter')}"
     )
     typer.echo("status           " + typer.style(status, fg=color, bold=True) + f" ({m.get('stop_reason')})")
-    clock = "simulated time" if m.get("adapter") == "sim" and not m.get("start_time_unix_ns") else "run time"
+    # a log without a start time counts from 0 on a simulated (lock-stepped) clock; else the wall clock's
+    clock = "run time" if m.get("start_time_unix_ns") else "simulated time"
     typer.echo(f"iterations       {m.get('iterations')} in {fmt_number(m.get('duration_s'), '.2f')} s of {clock}")
     typer.echo(
         f"image deviation  max {fmt_number(img.get('max'), '.3g')} px   mean {fmt_number(img.get('mean'), '.3g')} px"
