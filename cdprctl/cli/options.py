@@ -52,7 +52,7 @@ if not getattr(typer.core.TyperArgument.display_type, "_cdprctl", False):
     typer.core.TyperArgument.display_type = (  # type: ignore[method-assign]
         _argument_type_unless_named(typer.core.TyperArgument.display_type)
     )
-    typer.core.TyperArgument.display_type._cdprctl = True  # type: ignore[attr-defined]
+    typer.core.TyperArgument.display_type._cdprctl = True
 
 
 def typer_factory(help: str, **kwargs: Any) -> typer.Typer:
