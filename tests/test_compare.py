@@ -15,9 +15,6 @@ from cdprctl.runner import experiment
 from cdprctl.settings import config
 from cdprctl.settings.dotted import differing, flatten
 
-pytestmark = pytest.mark.slow
-
-
 def md_rows(text: str, heading: str) -> list[dict[str, str]]:
     section = text.split(f"## {heading}\n", 1)[1].split("\n## ", 1)[0]
     lines = [ln for ln in section.splitlines() if ln.startswith("|")]
@@ -42,6 +39,7 @@ def test_flatten_and_differing():
     assert differing(cfgs, ignore=["t"]) == ["x", "y"]
 
 
+@pytest.mark.slow
 def test_compare_metrics_ratios_config_and_lines(runs, tmp_path):
     a, b, c = runs
     cmp = compare_runs([a.out_dir, b.out_dir, c.out_dir], tmp_path / "cmp")
@@ -74,6 +72,7 @@ def test_compare_metrics_ratios_config_and_lines(runs, tmp_path):
         np.testing.assert_array_equal(np.column_stack(xyz), [m["camera_position_base"] for m in truth])
 
 
+@pytest.mark.slow
 def test_compare_cli(runs, tmp_path, monkeypatch, capsys):
     a, b, _ = runs
     monkeypatch.delenv("CDPRCTL_DEBUG", raising=False)
