@@ -15,6 +15,7 @@ from cdprctl.runner import experiment
 from cdprctl.settings import config
 from cdprctl.settings.dotted import differing, flatten
 
+
 def md_rows(text: str, heading: str) -> list[dict[str, str]]:
     section = text.split(f"## {heading}\n", 1)[1].split("\n## ", 1)[0]
     lines = [ln for ln in section.splitlines() if ln.startswith("|")]
