@@ -155,6 +155,8 @@ def map_(
     elif sys.stderr.isatty():  # blocks of poses in turn, with a progress bar (the same map)
         progress = _PoseProgress(n_poses)
         bar, evaluator = progress, workspace.progress_evaluator(progress.update)
+    else:  # not a terminal (piped, logged): a line on stderr per tenth of the poses, the same blocks
+        evaluator = workspace.progress_evaluator(TenthsProgress().update)
     with _staging(out) as tmp:
         try:
             with bar:
@@ -179,6 +181,26 @@ def map_(
         f"wrote {out / 'points.csv'}, {out / 'summary.json'}, {out / 'workspace.ply'} ({n_ply} points), "
         + ", ".join(str(p) for p in figs)
     )
+
+
+class TenthsProgress:
+    """Progress for a log or a pipe: one line on stderr each time another tenth of the poses is done."""
+
+    def __init__(self) -> None:
+        import time
+
+        self._clock = time.monotonic
+        self._start = self._clock()
+        self._shown = 0
+
+    def update(self, done: int, total: int) -> None:
+        """``done`` of ``total`` poses evaluated: print each 10 % step reached since the last call."""
+        tenths = 10 * done // total if total else 10
+        if tenths > self._shown:
+            self._shown = tenths
+            elapsed = self._clock() - self._start
+            sys.stderr.write(f"workspace map: {10 * tenths:3d} % ({done} of {total} poses, {elapsed:.0f} s)\n")
+            sys.stderr.flush()
 
 
 class _PoseProgress:
@@ -233,7 +255,12 @@ def check(
     json_: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     max_checks: MaxChecksOpt = MAX_CHECKS,
 ) -> None:
-    """Check one platform pose: in SFW, CSW and FC? With the tension slack, the stability margin and the worst perturbation."""
+    """Check one platform pose: in SFW, CSW and FC? With the tension slack, the stability margin and the worst perturbation.
+
+    The worst perturbation is the one within --bounds that gives the smallest
+    stability margin (refined from the worst sample): the platform pose
+    estimate's and the hand-eye's translation (mm) and rotation (θu, deg).
+    """
     from .. import workspace
     from ..geometry.posetext import parse_pose_values
 
@@ -255,6 +282,20 @@ def check(
         f"{r['sampled_stability_margin']:.4g} over {r['perturbation_samples']} perturbation samples)"
     )
     typer.echo(f"  FC  {yes[r['fc']]}")
+    w = r["worst_perturbation"]
+
+    def vec(v: list[float], scale: float, digits: int) -> str:
+        return "[" + ", ".join(f"{x * scale:.{digits}f}" for x in v) + "]"
+
+    typer.echo("  worst perturbation (the refined worst case of the stability margin):")
+    typer.echo(
+        f"    platform pose estimate  {vec(w['pose_translation_m'], 1000, 1)} mm, "
+        f"θu {vec(w['pose_rotation_theta_u_deg'], 1, 2)} deg"
+    )
+    typer.echo(
+        f"    hand-eye                {vec(w['hand_eye_translation_m'], 1000, 1)} mm, "
+        f"θu {vec(w['hand_eye_rotation_theta_u_deg'], 1, 2)} deg"
+    )
 
 
 def _say_estimate(model: Any, g: Any, o: Any, b: Any, kind: str, samples: int, refine: bool, budget: Any) -> None:

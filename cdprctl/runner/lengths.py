@@ -64,16 +64,26 @@ def length_offsets(current_offsets: np.ndarray, read_lengths: np.ndarray, pose_l
 
 def check_profile_target(path: Path, force: bool) -> None:
     """Refuse to write a robot profile over a shipped one, over a file cdprctl did not write, over an existing
-    file without ``force``, or where it cannot be made (:func:`cdprctl.outputs.check_file_target`)."""
+    file without ``force``, or where it cannot be made (:func:`cdprctl.outputs.check_file_target`).
+
+    A missing folder is fine: the writers create it (:func:`write_profile`).
+    """
     from ..outputs import check_file_target
 
-    check_file_target(path, force=force, field="--write")
+    check_file_target(path, force=force, field="--write", make_folder=True)
 
 
 def profile_with_offsets(robot: RobotProfile, adapter: str, offsets: np.ndarray) -> RobotProfile:
-    """``robot`` with the drives of ``adapters.<adapter>`` given these length offsets (validated again)."""
+    """``robot`` with the drives of ``adapters.<adapter>`` given these length offsets (validated again).
+
+    For the simulated robot (kind ``sim``) the offsets are its encoders' ``encoders.offset_m``, one per cable.
+    """
     data: dict[str, Any] = robot.model_dump(mode="json")
     section = data["adapters"].get(adapter)
+    if section is not None and section.get("kind") == "sim":
+        # the simulated encoders read l + offset_m: the offset homing sets on the robot's drives
+        section["encoders"] = {**(section.get("encoders") or {}), "offset_m": [float(v) for v in offsets]}
+        return RobotProfile.model_validate(data)
     if section is None or "drives" not in section:
         raise InputError(f"adapter '{adapter}' has no drives in the robot profile", field="--adapter")
     for drive, offset in zip(section["drives"], offsets.tolist()):
@@ -84,15 +94,21 @@ def profile_with_offsets(robot: RobotProfile, adapter: str, offsets: np.ndarray)
 def write_profile_with_offsets(
     path: Path, robot: RobotProfile, adapter: str, offsets: np.ndarray, header: str, force: bool = False
 ) -> RobotProfile:
-    """Write ``robot`` with the new offsets to ``path`` (atomically) as a full robot profile; returns it.
+    """Write ``robot`` with the new offsets to ``path`` (atomically) as a full robot profile; returns it."""
+    new = profile_with_offsets(robot, adapter, offsets)
+    write_profile(path, new.model_dump(mode="json"), header, force=force)
+    return new
+
+
+def write_profile(path: Path, data: dict[str, Any], header: str, force: bool = False) -> None:
+    """Write profile ``data`` as YAML to ``path`` (atomically, its folder created), ``header`` as comments.
 
     Without ``force`` nothing is replaced, not even a file another process
     wrote meanwhile (:func:`cdprctl.outputs.write_file`).
     """
     from ..outputs import write_file
 
-    new = profile_with_offsets(robot, adapter, offsets)
-    text = yaml.dump(new.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
+    text = yaml.dump(data, Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
     comment = "".join(f"# {line}\n" for line in header.splitlines())
+    path.parent.mkdir(parents=True, exist_ok=True)
     write_file(path, comment + text, force=force, field="--write")
-    return new
