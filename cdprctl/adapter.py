@@ -132,6 +132,18 @@ class Winches(ABC):
         self._send(v)
         return v
 
+    #: Periods between a command and the period it is sent in: 0 when :meth:`command` applies it at once
+    #: (the simulation), 1 when the backend latches it and :meth:`start_period` sends it at the next
+    #: period's start (the CAN backends).
+    latency_periods: int = 0
+
+    def start_period(self) -> None:
+        """The control period's start: a backend that latches commands sends the last one now (the send phase).
+
+        Called by the period driver first thing in every period, before any
+        sensing; the default (commands applied at once) does nothing.
+        """
+
     def read(self) -> WinchState:
         """Current cable lengths and velocities."""
         return self._read()
@@ -239,6 +251,14 @@ class Clock(ABC):
     @abstractmethod
     def wait_until(self, t: float) -> None: ...
 
+    def lag(self, t: float) -> float:
+        """How far (s) the clock is past run time ``t`` now: > 0 when a period due at ``t`` is late.
+
+        Simulated time never runs ahead of the loop (it advances only when
+        waited for): negative there. Clocks paced by wall time measure it.
+        """
+        return self.now() - t
+
 
 class WallClock(Clock):
     """Run time on the wall clock, for hardware: :meth:`wait_until` sleeps.
@@ -257,7 +277,7 @@ class WallClock(Clock):
         return time.monotonic() - self.origin
 
     def wait_until(self, t: float) -> None:
-        """Sleep until run time ``t``."""
+        """Sleep until run time ``t`` (returns at once when ``t`` has passed: see :meth:`Clock.lag`)."""
         delay = self.origin + t - time.monotonic()
         if delay > 0:
             time.sleep(delay)

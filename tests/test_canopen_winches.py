@@ -211,6 +211,8 @@ def test_command_sends_one_rpdo_per_drive_then_sync_in_drive_units(master, chann
     try:
         w = winches_on(master)
         sent = w.command(np.array([0.1, 0.05]))
+        assert peer.received == []  # latched: nothing goes out before the next period's start
+        w.start_period()
         time.sleep(0.05)
     finally:
         peer.close()
@@ -225,6 +227,7 @@ def test_a_command_above_the_limit_is_scaled_and_the_frames_carry_the_scaled_val
     try:
         w = winches_on(master, mode="pv")
         sent = w.command(np.array([0.4, -0.1]))
+        w.start_period()
         time.sleep(0.05)
     finally:
         peer.close()
@@ -240,6 +243,7 @@ def test_emcy_mid_run_makes_the_next_command_a_safety_stop(master, channel):
     try:
         w = winches_on(master)
         w.command(np.zeros(2))
+        w.start_period()
         peer.send(0x082, struct.pack("<HB5s", 0x2310, 0x03, b""))  # drive 2: over-current
         deadline = time.monotonic() + 1
         while w.fault is None and time.monotonic() < deadline:
@@ -247,6 +251,8 @@ def test_emcy_mid_run_makes_the_next_command_a_safety_stop(master, channel):
         n = len(peer.received)
         with pytest.raises(SafetyStop, match=r"drive 2 \(cable 2\): EMCY 0x2310 \(Current\)"):
             w.command(np.full(2, 0.01))
+        with pytest.raises(SafetyStop, match=r"EMCY 0x2310"):  # nor does the period's start send anything
+            w.start_period()
         time.sleep(0.02)
     finally:
         peer.close()
@@ -328,6 +334,7 @@ def test_rpdo_targets_are_clipped_to_the_lower_of_drive_and_robot_limit(master, 
     try:
         w = winches_on(master, mode="pv", robot_max_speed=0.1)  # drives allow 0.2 m/s, the robot 0.1
         w.command(np.array([0.4, -0.1]))
+        w.start_period()
         w._send_rpdos(0x0F, np.array([0.3, 0.1000001]))  # past the base class's clipping: the counts still clip
         time.sleep(0.05)
     finally:
@@ -447,7 +454,7 @@ def test_a_fault_flagged_by_many_threads_at_once_is_recorded_once(master):
     assert w.fault_t is not None and w.fault_t <= w._notes[0][0]
 
 
-def test_a_periods_frames_reach_the_log_at_its_tick_not_in_the_command(master, channel, tmp_path):
+def test_a_periods_frames_reach_the_log_at_its_tick_not_when_sent(master, channel, tmp_path):
     from cdprctl.runlog import RunLog, read_messages
 
     peer = Peer(channel, lambda i, d: [])
@@ -459,7 +466,8 @@ def test_a_periods_frames_reach_the_log_at_its_tick_not_in_the_command(master, c
             frames = log.topic("/can/frames")
             before = frames.sequence
             w.command(np.array([0.1, 0.05]))
-            assert frames.sequence == before  # the command only sends: nothing serialised on its way out
+            w.start_period()
+            assert frames.sequence == before  # the period's start only sends: nothing serialised on its way out
             log.tick()
             assert frames.sequence == before + 3  # two RPDOs and the SYNC, written at the period's end
     finally:
@@ -482,6 +490,7 @@ def test_a_reading_from_the_tpdos_is_stamped_when_they_arrived_not_when_it_is_re
         w = winches_on(master)
         t_sync = w.clock.now()
         w.command(np.zeros(2))
+        w.start_period()
         deadline = time.monotonic() + 1
         while any(link.position_sample is None or link.velocity is None for link in w.links) and (
             time.monotonic() < deadline

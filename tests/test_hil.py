@@ -119,7 +119,9 @@ def assert_safe_stop_within_one_period(msgs, t_fault: float):
 @pytest.fixture(scope="module")
 def sim_and_hil(tmp_path_factory):
     root = tmp_path_factory.mktemp("hil")
-    sim = experiment.run_experiment(config.build(adapter="sim"), root / "sim")
+    # the CAN backend sends a period's command at the next period's start: the sim run with the same latency
+    sim_cfg = config.build(adapter="sim").with_adapter_settings("sim", {"command_latency_periods": 1})
+    sim = experiment.run_experiment(sim_cfg, root / "sim")
     hil = experiment.run_experiment(config.build(adapter="hil"), root / "hil")
     return sim, hil
 
@@ -139,14 +141,14 @@ def test_hil_log_has_every_frame_and_the_sent_targets_are_the_commands(sim_and_h
     frames = msgs["/can/frames"]
     ids = {f["id"] & 0x780 for f in frames}
     assert {0x000, 0x080, 0x180, 0x200, 0x280, 0x580, 0x600, 0x700} <= ids  # NMT SYNC TPDO RPDO SDO heartbeat
-    # every control step's command is on the wire: 8 RPDOs with the same t, in drive units
+    # every control step's command is on the wire at the next period's start: 8 RPDOs, in drive units
     sign = np.array([1 if i % 2 else -1 for i in range(1, 9)])
     by_t: dict[float, list] = {}
     for f in rpdos(frames):
         if f["cw"] == 0x000F:
             by_t.setdefault(round(f["t"], 6), []).append(f["target"])
     for c in msgs["/cdpr/control"][:50]:
-        targets = np.array(by_t[round(c["t"], 6)])
+        targets = np.array(by_t[round(c["t"] + DT, 6)])
         np.testing.assert_allclose(targets / COUNTS_PER_M * sign, c["cable_velocity_cmd"], atol=1 / COUNTS_PER_M)
     stops = [m["message"] for m in msgs["/log"] if "safe stop" in m["message"]]
     assert stops == ["safe stop (end of run): target velocity 0, quick stop, voltage disabled"]
@@ -272,11 +274,13 @@ def test_drives_stop_themselves_when_the_master_heartbeat_ends(reaction, code, s
         w.enable()
         for _ in range(4):
             w.command(np.full(8, 0.05))
+            w.start_period()  # the latched command goes out at the period's start
             be.clock.wait_until(be.clock.now() + DT)
         assert all(abs(d.velocity) > 100 for d in drives)
         w.network.bus.send = broken_send
+        w.command(np.full(8, 0.05))  # latched: sent at the next period's start
         with pytest.raises(SafetyStop, match="bus-off"):
-            w.command(np.full(8, 0.05))
+            w.start_period()
         with pytest.raises(SafetyStop, match="bus-off"):  # the stop's first error: its quick stop was not sent
             w.stop()
         deadline = time.monotonic() + 2
@@ -380,6 +384,7 @@ def test_a_second_ctrl_c_during_the_stop_does_not_cut_it_short():
     w.enable()
     for _ in range(3):
         w.command(np.full(8, 0.05))
+        w.start_period()  # the latched command goes out at the period's start
         be.clock.wait_until(be.clock.now() + DT)
 
     def second_ctrl_c():
@@ -402,6 +407,7 @@ def test_a_drive_that_cannot_be_read_during_the_stop_does_not_end_the_wait_for_t
     w.enable()
     for _ in range(3):
         w.command(np.full(8, 0.1))
+        w.start_period()  # the latched command goes out at the period's start
         be.clock.wait_until(be.clock.now() + DT)
     link3 = w.links[2]
     read = link3.read
@@ -438,6 +444,7 @@ def test_a_stalled_loop_is_stopped_by_the_loop_watchdog():
     w.enable()
     for _ in range(5):
         w.command(np.full(8, 0.05))
+        w.start_period()  # the latched command goes out at the period's start
         be.clock.wait_until(be.clock.now() + DT)
     assert w.fault is None
     t_last = time.monotonic()

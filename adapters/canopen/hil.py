@@ -116,6 +116,12 @@ class HilClock(Clock):
             if m.tx_count == m_tx and d.tx_count == d_tx:
                 return
 
+    def lag(self, t: float) -> float:
+        """Paced: how far the wall clock is past ``t`` (from the first period); else negative (lock-step)."""
+        if self.realtime and self._wall0 is not None:
+            return time.perf_counter() - self._wall0 - t
+        return self.plant.t - t
+
     def wait_until(self, t: float) -> None:
         """Settle the bus, advance plant and drives to ``t``, settle again; sleep to ``t`` if paced."""
         if self._wall0 is None:  # the first period: the plant is still at its start time
@@ -261,6 +267,8 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     plant.scheduled = [f for f in cfg.faults if f.kind in TIMED_FAULTS]
     plant.on_fault = lambda f: _inject(f, drive_bus.drives, master.bus)
     winches = CanopenWinches(cfg, master, clock, run.task.dt_s, run.robot.cables.max_speed_m_s, settle=clock.advance)
+    if not run.realtime:  # lock-step: the period senses the drives' replies to its own SYNC
+        winches.after_send = clock.settle
     drive_bus.boot()
     try:
         winches.connect()

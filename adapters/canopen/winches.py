@@ -109,8 +109,11 @@ class CanopenWinches(Winches):
     """ACROBOT's winches as CiA 402 drives on a canopen network (real bus or the hil virtual bus).
 
     ``settle(dt)`` lets time pass while the stop waits for the drives (sleep
-    on hardware; the hil robot advances its simulated plant).
+    on hardware; the hil robot advances its simulated plant). A command is
+    latched and sent at the next period's start (:meth:`start_period`).
     """
+
+    latency_periods = 1
 
     def __init__(
         self,
@@ -139,6 +142,10 @@ class CanopenWinches(Winches):
         self._moving: list[DriveLink] = []  # drives the stop found still moving at its end
         self._unreadable: set[int] = set()  # cables whose drive the stop could not read
         self.stop_reason: str | None = None
+        self._latched: np.ndarray | None = None  # the command start_period sends, cable velocities (m/s)
+        self._zeros = np.zeros(self.n_cables)
+        #: called after start_period's frames went out (the hil robot's lock-step settles the bus)
+        self.after_send: Callable[[], None] | None = None
         network.on_error = lambda text: self.flag_fault(f"CAN bus error: {text}")
 
     # ------------------------------------------------------------ faults and log
@@ -383,14 +390,43 @@ class CanopenWinches(Winches):
             raise SafetyStop(f"enable failed: {exc}") from None
         except AdapterError as exc:
             raise SafetyStop(f"enable failed: {exc}") from None
+        self._prime_readings()
         with self.life.lock:
             self._check_fault()
-            self.monitor.arm()  # the loop watchdog is armed from here
+            self.monitor.arm()  # the loop watchdog is armed from here: no SDO from the loop after this
             self.life.move(Phase.RUNNING, frm=(Phase.STARTING,))
         self.flush()
 
+    def start_period(self) -> None:
+        """Send the command latched in the previous period (zero in the first): RPDOs, then SYNC in csv.
+
+        The period's first act, so the drives get their SYNC every Δt
+        whatever the period's sensing costs; the command computed in a
+        period acts from the next one (``latency_periods`` = 1). With a fault
+        flagged nothing goes out: a safety stop naming it. ``after_send``
+        (the hil robot's lock-step: wait for the bus to deliver the drives'
+        replies) runs after the frames went out.
+        """
+        with self.life.lock:
+            phase = self.life.phase
+            if phase is Phase.STALLED:
+                raise SafetyStop(self.fault or "control loop stalled")
+            if phase is not Phase.RUNNING:
+                return
+            if self.fault is not None:
+                self._name_error_codes()
+                raise SafetyStop(self.fault)
+            latched = self._latched
+            self._send_rpdos(int(Command.ENABLE_OPERATION), self._zeros if latched is None else latched)
+            self.monitor.commanded()
+        if self.after_send is not None:
+            self.after_send()
+
     def command(self, cable_velocities: np.ndarray) -> np.ndarray:
-        """Check the TPDOs and name a FAULT's error code (loop thread), then command as every winch does."""
+        """Check the TPDOs and name a FAULT's error code (loop thread), then latch the command as every winch checks it.
+
+        While running, the command goes out at the next :meth:`start_period`.
+        """
         if self.life.phase is Phase.RUNNING:
             self.monitor.check_tpdos()
         self._name_error_codes()
@@ -423,9 +459,8 @@ class CanopenWinches(Winches):
         with self.life.lock:
             phase = self.life.phase
             if phase is Phase.RUNNING:
-                self._send_rpdos(int(Command.ENABLE_OPERATION), cable_velocities)
-                self.monitor.commanded()
-                return  # its frames are written at the period's end (attach_log)
+                self._latched = cable_velocities.copy()  # sent at the next period's start (start_period)
+                return
             if phase is Phase.STALLED:
                 raise SafetyStop(self.fault or "control loop stalled")
             # the stop's zero command: quick stop with target 0, which enables no drive, whatever its
@@ -459,26 +494,42 @@ class CanopenWinches(Winches):
             self.flag_fault(reason)
             raise SafetyStop(reason) from None
 
-    def _read(self) -> WinchState:
-        """The latest TPDO values while running (else SDO reads), stamped with when they were sampled.
+    def _prime_readings(self) -> None:
+        """Position and velocity of every drive not yet heard from by TPDO, by SDO: before the watchdog is armed.
 
-        A TPDO answers the previous period's SYNC: its position is that
-        period's, not this one's, and the reading carries the time it arrived
-        (the oldest of the drives'), so that a calibration pairs it with the
-        camera frame of the same instant. An SDO read is stamped now.
+        From then on :meth:`_read` takes PDO values only; a drive whose
+        TPDOs stop is the monitor's to flag (``tpdo_timeout_periods``).
         """
-        running = self.life.phase is Phase.RUNNING
+        now = self.clock.now()
+        for link in self.links:
+            if link.position_sample is None:
+                link.position_sample = (now, link.read(od.POSITION_ACTUAL))
+            if link.velocity is None:
+                link.velocity = link.read(od.VELOCITY_ACTUAL)
+
+    def _read(self) -> WinchState:
+        """The latest TPDO values while running (never an SDO read then), else SDO reads; stamped when sampled.
+
+        The reading carries the time its oldest position arrived, so that a
+        calibration pairs it with the camera frame of the same instant (a
+        position primed by SDO before the run: the time it was read). An SDO
+        read is stamped now.
+        """
         now = self.clock.now()
         stamp = now
         lengths, velocities = np.empty(self.n_cables), np.empty(self.n_cables)
-        for i, link in enumerate(self.links):
-            sample = link.position_sample
-            if running and sample is not None:
+        if self.life.phase is Phase.RUNNING:
+            for i, link in enumerate(self.links):
+                sample, vel = link.position_sample, link.velocity
+                if sample is None or vel is None:  # primed before RUNNING: cannot happen
+                    raise SafetyStop(f"{link.name}: no position or velocity received")
                 sampled_at, pos = sample
                 stamp = min(stamp, sampled_at)
-            else:
-                pos = link.read(od.POSITION_ACTUAL)
-            vel = link.velocity if running and link.velocity is not None else link.read(od.VELOCITY_ACTUAL)
+                lengths[i], velocities[i] = link.length(pos), link.speed(vel) + 0.0
+            return WinchState(stamp, lengths, velocities)
+        for i, link in enumerate(self.links):
+            pos = link.read(od.POSITION_ACTUAL)
+            vel = link.read(od.VELOCITY_ACTUAL)
             lengths[i], velocities[i] = link.length(pos), link.speed(vel) + 0.0
         return WinchState(stamp, lengths, velocities)
 

@@ -28,16 +28,28 @@ class SimWinches(Winches):
     """Winches of the simulated plant; :meth:`read` gives the encoders' lengths (the paid-out cable, exactly,
     without ``encoders``; the geometric lengths at the true pose with ``reads: geometric``)."""
 
-    def __init__(self, plant: SimPlant, max_speed_m_s: float, encoders: Encoders | None = None):
+    def __init__(
+        self, plant: SimPlant, max_speed_m_s: float, encoders: Encoders | None = None, latency_periods: int = 0
+    ):
         super().__init__(max_speed_m_s, plant.m)
         self.plant = plant
         self.encoders = encoders
+        self.latency_periods = latency_periods
+        self._latched: np.ndarray | None = None  # with a latency: the command start_period applies
 
     def _enable(self) -> None:
         pass
 
     def _send(self, cable_velocities: np.ndarray) -> None:
+        if self.latency_periods and self.enabled:
+            self._latched = cable_velocities.copy()
+            return
         self.plant.cmd = cable_velocities.copy()
+
+    def start_period(self) -> None:
+        """With ``command_latency_periods: 1``, the previous period's command acts from now (as on the CAN robot)."""
+        if self._latched is not None:
+            self.plant.cmd, self._latched = self._latched, None
 
     def _read(self) -> WinchState:
         p = self.plant
@@ -48,6 +60,7 @@ class SimWinches(Winches):
         return WinchState(p.t, lengths, p.velocities.copy())
 
     def _disable(self) -> None:
+        self._latched = None
         self.plant.cmd = np.zeros(self.plant.m)
 
 
@@ -64,6 +77,12 @@ class SimClock(Clock):
 
     def now(self) -> float:
         return self.plant.t
+
+    def lag(self, t: float) -> float:
+        """Paced: how far the wall clock is past ``t``; else negative (simulated time waits for the loop)."""
+        if self.realtime:
+            return time.perf_counter() - self._wall0 - t
+        return self.plant.t - t
 
     def wait_until(self, t: float) -> None:
         self.plant.advance_to(t)
@@ -118,7 +137,7 @@ def create(run: RunConfig, cfg: SimConfig) -> Backend:
         )
     return Backend(
         name="sim",
-        winches=SimWinches(plant, run.robot.cables.max_speed_m_s, encoders),
+        winches=SimWinches(plant, run.robot.cables.max_speed_m_s, encoders, cfg.command_latency_periods),
         camera=camera,
         clock=SimClock(plant, run.realtime),
         truth=plant.truth,

@@ -81,6 +81,7 @@ OMITTED_WHEN_OFF: dict[str, object] = {
     "latency_s": 0.0,
     "encoders": {"reads": "paid_out", "offset_m": 0.0, "noise_m": 0.0},
     "truth": None,
+    "command_latency_periods": 0,
 }
 
 
@@ -129,6 +130,13 @@ class SimConfig(BaseModel):
         default=0.0,
         description=(
             "camera latency: the frame delivered at t is the one exposed at t - latency_s, with that time stamp"
+        ),
+    )
+    command_latency_periods: Annotated[int, Field(ge=0, le=1)] = Field(
+        default=0,
+        description=(
+            "0: a command acts at once; 1: it acts from the next period's start, as on the CAN robot "
+            "(latched and sent with the period's SYNC)"
         ),
     )
     encoders: EncoderConfig = Field(default_factory=EncoderConfig, description="the winches' length readings")

@@ -279,7 +279,7 @@ def run_experiment(
                 camera_position=result.trace.camera_position,
                 goal_camera_position=result.goal_camera_position,
                 metric_source=result.metric_source,
-                extra={"clipped_commands": result.clipped_commands, **start_time_json(epoch_ns)},
+                extra={"clipped_commands": result.clipped_commands, **result.overruns, **start_time_json(epoch_ns)},
             )
             metrics = _json_safe(metrics)
             atomic_write(out_dir / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -33,6 +33,7 @@ from ..runlog import RunLog, pose
 from ..settings.profiles import MotionLimits
 from .loop import StopRequest, close_backend, ended_by
 from .moves import MovePlan
+from .period import Period, PeriodDriver
 from .progress import Progress
 
 #: How a move ends (``MoveResult.status``).
@@ -71,6 +72,8 @@ class MoveResult:
     camera_bTp: np.ndarray | None = None  #: the platform pose from the last tag measurement, if the tag was seen
     truth_bTp: np.ndarray | None = None  #: the true pose (simulated backends)
     epoch_ns: int = 0  #: the log's time 0 as Unix ns, when the backend's clock is the wall clock
+    #: the driver's overrun figures: ``late_periods``, ``skipped_periods``, ``max_lateness_ms``
+    overruns: dict[str, Any] = field(default_factory=dict)
 
 
 def camera_pose(backend: Backend, bTo: np.ndarray, pTc: np.ndarray) -> np.ndarray | None:
@@ -79,6 +82,144 @@ def camera_pose(backend: Backend, bTo: np.ndarray, pTc: np.ndarray) -> np.ndarra
     if meas is None:
         return None
     return bTo @ se3.inverse(meas.cTo) @ se3.inverse(pTc)
+
+
+class MovePeriod:
+    """What one period of a move does, phase by phase (module doc); ``status`` and ``reason`` say how it ended.
+
+    sense: the tag (logged when seen), the winches and the truth (logged
+    with a log); estimate: the tracking error against the plan, a safety
+    stop beyond ``max_tracking_error_m``; control: the end tests (plan done,
+    settled, settle timeout), else the command; log: ``/cdpr/motion`` and
+    the plan's pose on ``/cdpr/estimate``. With a backend that sends a
+    command one period later (``latency_periods``), the feedforward is the
+    plan's velocity of the period the command will be sent in.
+    """
+
+    def __init__(self, backend: Backend, plan: MovePlan, limits: MotionLimits, log: RunLog | None):
+        self.backend, self.plan, self.rlog = backend, plan, log
+        self.winches, self.camera = backend.winches, backend.camera
+        self.dt = plan.dt
+        self.targets = plan.lengths
+        self.n = len(self.targets) - 1
+        self.feedforward = plan.velocities.tolist()
+        self.latency = self.winches.latency_periods
+        self.limits = limits
+        self.gain, self.tol = limits.gain_per_s, limits.tolerance_m
+        self.settle_periods = math.ceil(limits.settle_timeout_s / self.dt) if plan.settle else 0
+        self.max_err = limits.max_tracking_error_m
+        self.zero = np.zeros(self.winches.n_cables)
+        self.status, self.reason = "aborted", "not started"
+        self.err, self.peak_cmd, self.peak_err = math.nan, 0.0, 0.0
+        self.motion = log.add_channel(MOTION_TOPIC, "cdprctl.Motion", MOTION_SCHEMA) if log is not None else None
+        self.i = 0
+        self.lengths = self.zero
+        self.error = self.zero
+        self.sent = self.zero
+
+    def sense(self, p: Period) -> None:
+        """With a log, the sensors as the run loop logs them (what a calibration reads); the cable lengths."""
+        log, tl = self.rlog, p.tl
+        if log is not None:
+            meas = self.camera.measure()
+            if meas is not None:
+                log.tag(
+                    tl,
+                    stamp=meas.t,
+                    tag_id=meas.tag_id,
+                    cTo=meas.cTo,
+                    center_xy=meas.center_xy,
+                    center_px=meas.center_px,
+                )
+            reading = self.winches.read()
+            log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities)
+            truth_fn = self.backend.truth
+            truth = truth_fn() if truth_fn is not None else None
+            if truth is not None:
+                log.truth(
+                    tl,
+                    bTp=pose(truth.bTp),
+                    camera_position_base=truth.bTc[:3, 3].copy(),
+                    tag_center_px=truth.tag_center_px,
+                    cable_lengths=truth.cable_lengths,
+                )
+        else:
+            reading = self.winches.read()
+        self.lengths = reading.lengths
+
+    def estimate(self, p: Period) -> None:
+        """The tracking error against the plan; a safety stop when a cable is too far from it."""
+        self.i = min(p.k, self.n)
+        error = self.error = self.targets[self.i] - self.lengths
+        err = self.err = float(np.abs(error).max())
+        self.peak_err = max(self.peak_err, err)
+        if err > self.max_err:
+            raise SafetyStop(
+                f"cable {int(np.argmax(np.abs(error))) + 1} is {err * 1000:.1f} mm from its planned "
+                f"length (limit {self.max_err * 1000:g} mm, motion.max_tracking_error_m)"
+            )
+
+    def control(self, p: Period) -> bool:
+        """Done (plan over, settled), timed out, or ``l̇ = feedforward + K (l_planned − l_read)`` commanded."""
+        k, n, plan, tol, err = p.k, self.n, self.plan, self.tol, self.err
+        if k >= n:
+            if not plan.settle or err <= tol:
+                self.status = "done"
+                if plan.settle:
+                    self.reason = f"every cable within {tol * 1000:g} mm of its final length"
+                else:
+                    self.reason = "jog complete" if plan.kind.startswith("jog") else f"{plan.kind} complete"
+                return True
+            if k >= n + self.settle_periods:
+                self.status, self.reason = (
+                    "timeout",
+                    (
+                        f"cables not within {tol * 1000:g} mm of their final lengths "
+                        f"{self.limits.settle_timeout_s:g} s after the plan (largest error "
+                        f"{err * 1000:.3f} mm)"
+                    ),
+                )
+                return True
+        j = k + self.latency  # the period the command is sent in
+        ff = np.asarray(self.feedforward[j]) if j < n else self.zero
+        self.sent = self.winches.command(ff + self.gain * self.error)
+        self.peak_cmd = max(self.peak_cmd, float(np.abs(self.sent).max()))
+        return False
+
+    def log(self, p: Period, done: bool) -> None:
+        """``/cdpr/motion`` and the plan's pose (``/cdpr/estimate``) of a commanded period."""
+        log, motion, tl = self.rlog, self.motion, p.tl
+        if done or motion is None or log is None:
+            return
+        motion.publish(
+            tl,
+            {
+                "t": tl,
+                "planned_lengths": self.targets[self.i],
+                "lengths": self.lengths,
+                "cable_velocity_cmd": self.sent,
+                "tracking_error_m": self.err,
+                "clipped": bool(self.winches.last_clipped),
+            },
+        )
+        log.estimate(tl, bTp=pose(self.plan.poses[self.i]))
+
+    def progress(self, p: Period) -> Progress:
+        """The period for a status display (the error in m)."""
+        winches = self.winches
+        return Progress(
+            p.k,
+            p.t,
+            self.err,
+            self.sent,
+            winches.max_speed,
+            clipped=bool(winches.last_clipped),
+            fault=winches.fault,
+            error_unit="m",
+        )
+
+    def skipped(self, n: int, dt: float) -> None:
+        """Nothing to catch up: the plan's index follows the period grid and the feedback the lengths."""
 
 
 def execute_move(
@@ -94,126 +235,30 @@ def execute_move(
 ) -> MoveResult:
     """Run ``plan`` on ``backend`` (module doc); always leaves the winches stopped and the backend closed.
 
-    With ``bTo`` and ``pTc`` the pose the camera sees after the stop is in
-    the result (``camera_bTp``).
+    The periods are :class:`MovePeriod`'s, driven by a
+    :class:`~cdprctl.runner.period.PeriodDriver`. With ``bTo`` and ``pTc``
+    the pose the camera sees after the stop is in the result
+    (``camera_bTp``).
     """
-    winches, camera, clock, dt = backend.winches, backend.camera, backend.clock, plan.dt
-    targets = plan.lengths
-    n = len(targets) - 1
-    feedforward = plan.velocities.tolist()
-    gain, tol = limits.gain_per_s, limits.tolerance_m
-    settle_periods = math.ceil(limits.settle_timeout_s / dt) if plan.settle else 0
-    max_err = limits.max_tracking_error_m
-    zero = np.zeros(winches.n_cables)
+    winches, dt = backend.winches, plan.dt
+    body = MovePeriod(backend, plan, limits, log)
+    driver = PeriodDriver(backend, dt, body, log=log, stop=stop, on_step=on_step)
     status, reason, interrupted, failure = "aborted", "not started", False, ""
-    k, t0, err, peak_cmd, peak_err = 0, 0.0, math.nan, 0.0, 0.0
-    motion = log.add_channel(MOTION_TOPIC, "cdprctl.Motion", MOTION_SCHEMA) if log is not None else None
+    n = body.n
 
     def note(level: str, text: str) -> None:
         if log is not None:
-            log.log(t0 + k * dt, level, text)
+            log.log(driver.t0 + driver.k * dt, level, text)
 
     note("INFO", f"start: {plan.kind}, {n} periods of {dt:g} s, peak cable speed {plan.peak_speed_m_s:.4g} m/s")
     try:
-        if stop:
-            raise Interrupted(stop.reason or "a signal")
-        winches.enable()
-        t0 = clock.now()
-        while True:
-            if stop:
-                raise Interrupted(stop.reason or "a signal")
-            i = min(k, n)
-            tl = t0 + k * dt
-            if log is not None:  # the sensors first, as the run loop logs them: what a calibration reads
-                meas = camera.measure()
-                if meas is not None:
-                    log.tag(
-                        tl,
-                        stamp=meas.t,
-                        tag_id=meas.tag_id,
-                        cTo=meas.cTo,
-                        center_xy=meas.center_xy,
-                        center_px=meas.center_px,
-                    )
-                reading = winches.read()
-                log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities)
-                truth = backend.truth() if backend.truth is not None else None
-                if truth is not None:
-                    log.truth(
-                        tl,
-                        bTp=pose(truth.bTp),
-                        camera_position_base=truth.bTc[:3, 3].copy(),
-                        tag_center_px=truth.tag_center_px,
-                        cable_lengths=truth.cable_lengths,
-                    )
-            else:
-                reading = winches.read()
-            lengths = reading.lengths
-            error = targets[i] - lengths
-            err = float(np.abs(error).max())
-            peak_err = max(peak_err, err)
-            if err > max_err:
-                raise SafetyStop(
-                    f"cable {int(np.argmax(np.abs(error))) + 1} is {err * 1000:.1f} mm from its planned "
-                    f"length (limit {max_err * 1000:g} mm, motion.max_tracking_error_m)"
-                )
-            if k >= n:
-                if not plan.settle or err <= tol:
-                    status, reason = (
-                        "done",
-                        (
-                            f"every cable within {tol * 1000:g} mm of its final length"
-                            if plan.settle
-                            else ("jog complete" if plan.kind.startswith("jog") else f"{plan.kind} complete")
-                        ),
-                    )
-                    break
-                if k >= n + settle_periods:
-                    status, reason = (
-                        "timeout",
-                        (
-                            f"cables not within {tol * 1000:g} mm of their final lengths "
-                            f"{limits.settle_timeout_s:g} s after the plan (largest error "
-                            f"{err * 1000:.3f} mm)"
-                        ),
-                    )
-                    break
-            cmd = (np.asarray(feedforward[k]) if k < n else zero) + gain * error
-            sent = winches.command(cmd)
-            peak_cmd = max(peak_cmd, float(np.abs(sent).max()))
-            if motion is not None and log is not None:
-                motion.publish(
-                    tl,
-                    {
-                        "t": tl,
-                        "planned_lengths": targets[i],
-                        "lengths": lengths,
-                        "cable_velocity_cmd": sent,
-                        "tracking_error_m": err,
-                        "clipped": bool(winches.last_clipped),
-                    },
-                )
-                log.estimate(tl, bTp=pose(plan.poses[i]))
-                log.tick()
-            if on_step is not None:
-                on_step(
-                    Progress(
-                        k,
-                        k * dt,
-                        err,
-                        sent,
-                        winches.max_speed,
-                        clipped=bool(winches.last_clipped),
-                        fault=winches.fault,
-                        error_unit="m",
-                    )
-                )
-            k += 1
-            clock.wait_until(t0 + k * dt)
+        driver.run()
+        status, reason = body.status, body.reason
     except (Exception, KeyboardInterrupt, Interrupted) as exc:  # noqa: BLE001 - a safe stop with its reason
         status = "aborted"
         reason, interrupted, failure = ended_by(exc)
-    t_end = t0 + k * dt
+    k = driver.k
+    t_end = driver.t0 + k * dt
     stop_error = _stop_winches(winches)  # first: on hardware every millisecond counts
     seen = truth_pose = None
     try:
@@ -231,7 +276,18 @@ def execute_move(
             reason += f"; {extra}"
     note("INFO" if status == "done" else "WARNING", f"stop: {status}: {reason}")
     return MoveResult(
-        status, reason, k, k * dt, peak_cmd, peak_err, err, winches.clipped_count, interrupted, seen, truth_pose
+        status,
+        reason,
+        driver.iterations,
+        k * dt,
+        body.peak_cmd,
+        body.peak_err,
+        body.err,
+        winches.clipped_count,
+        interrupted,
+        seen,
+        truth_pose,
+        overruns=driver.overruns.figures(),
     )
 
 

@@ -331,6 +331,7 @@ def move_summary(prepared: Prepared, result: MoveResult, epoch_ns: int = 0) -> d
         "max_tracking_error_m": result.max_tracking_error_m,
         "final_tracking_error_m": result.final_tracking_error_m,
         "clipped_commands": result.clipped_commands,
+        **result.overruns,
         "min_sfw_slack_n": float(plan.sfw_slack_n.min()) if plan.sfw_slack_n.size else None,
         **start_time_json(epoch_ns),
     }
