@@ -10,14 +10,18 @@ eight emulated CiA 402 drives on a python-can virtual bus, the real winch
 backend, heartbeats, SYNC and PDOs. Measured at each control step, right
 after its command went out:
 
-- period jitter: |period − Δt| between consecutive steps (p50, p99, max),
-  stamped when the loop reports the period (right after the command and its
-  log entry);
-- command jitter: the same for the instants the period's command took effect
-  on the bus (the SYNC the loop thread sent in csv; its last RPDO in pv),
-  what the drives see;
+- period jitter: |period − n·Δt| between consecutive steps (p50, p99, max;
+  n = 1, more after a late period whose next boundaries the period driver
+  skipped), stamped when the loop reports the period (after its log
+  entries and the log's tick);
+- command jitter: the same for the instants the period's command went out
+  on the bus (the SYNC the loop thread sent in csv, at the period's start;
+  its last RPDO in pv), what the drives see;
 - lateness: how far each step is behind its slot k·Δt; a step later than
-  one Δt is a missed cycle;
+  one Δt, and each boundary skipped, is a missed cycle (``late_periods``:
+  the run's own count, metrics.json);
+- the loop thread's CPU time per period (``time.thread_time`` between the
+  first and the last step, over the periods between);
 - CAN frames per cycle (from the run's ``/can/frames``) and the bus load
   they would be at 1 Mbit/s (standard frames, worst-case bit stuffing).
 
@@ -228,10 +232,14 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     cfg.task.stop.threshold = 1e-12  # never converges: the run lasts --cycles periods
     cfg.task.stop.timeout_s = (cycles - 0.5) * dt
     stamps: list[float] = []
+    cpu: list[float] = []
+    ks: list[int] = []  # the period index of each stamp: a late period makes the driver skip boundaries
     commands = _CommandInstants(mode)
 
     def on_step(p: Progress) -> None:
         stamps.append(time.perf_counter())
+        ks.append(p.k)
+        cpu.append(time.thread_time())  # the loop thread's CPU time
         if (p.k + 1) % PROGRESS_EVERY == 0:  # one short line per 5 s of run: negligible next to a 50 ms period
             _progress(f"cycle {p.k + 1}/{cycles}")
 
@@ -275,13 +283,15 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
             "status": out.metrics["status"],
             "stop_reason": out.metrics["stop_reason"],
         }
-    jitter_ms = np.abs(np.diff(w) - dt) * 1e3
+    k = np.array(ks)
+    steps = np.diff(k)  # 1, or more after a late period (the boundaries skipped)
+    jitter_ms = np.abs(np.diff(w) - steps * dt) * 1e3
     # each period's command: the last command frame the loop sent before it reported the period
     cmd = np.array(commands.times)
     cmd_w = cmd[np.searchsorted(cmd, w, side="right") - 1]
-    cmd_jitter_ms = np.abs(np.diff(cmd_w) - dt) * 1e3
-    late_ms = ((w - w[0]) - np.arange(n) * dt) * 1e3
-    missed = int(np.sum(late_ms > dt * 1e3))
+    cmd_jitter_ms = np.abs(np.diff(cmd_w) - steps * dt) * 1e3
+    late_ms = ((w - w[0]) - (k - k[0]) * dt) * 1e3
+    missed = int(np.sum(late_ms > dt * 1e3) + np.sum(steps - 1))
     frames = [f for f in msgs["/can/frames"] if 0.0 < f["t"] <= (n - 1) * dt + 1e-9]
     kinds = collections.Counter(_kind(f["id"]) for f in frames)
     span = (n - 1) * dt
@@ -311,6 +321,8 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
             "max": float(late_ms.max()),
         },
         "missed_cycles": missed,
+        "loop_thread_cpu_ms_per_period": round((cpu[-1] - cpu[0]) / (n - 1) * 1e3, 3),
+        "late_periods": out.metrics.get("late_periods"),
         "frames_per_cycle": round(len(frames) / (n - 1), 2),
         "frames_per_cycle_by_kind": {k: round(v / (n - 1), 2) for k, v in sorted(kinds.items())},
         "bus_load_at_1Mbit_percent": round(100 * bits / span / 1e6, 2),

@@ -570,6 +570,27 @@ def test_bad_hardware_sections_exit_2_and_write_nothing(tmp_path, cli, adapter, 
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("adapter", ["hil", "acrobot"])
+def test_a_period_the_bus_cannot_hold_is_refused_before_connecting(tmp_path, cli, adapter, monkeypatch):
+    """Δt = 1 ms: 8 drives' RPDOs, TPDOs and SYNC take 2.65 ms at 1 Mbit/s; exit 2, nothing opened or written."""
+    from cdprctl_adapters.canopen import backend as can_backend
+
+    opened = []
+    monkeypatch.setattr(can_backend, "open_network", lambda *a: opened.append(a))
+    task = yaml.safe_load((shipped_dir("task") / "paper.yaml").read_text())
+    task["dt_s"] = 0.001
+    (tmp_path / "task.yaml").write_text(yaml.safe_dump(task))
+    robot = robot_file(tmp_path, _set(["acrobot", "camera"], "sim"))
+    code, _, err = cli(
+        "run", "--robot", robot, "--task", tmp_path / "task.yaml", "--adapter", adapter, "--yes", "--out", tmp_path / "o"
+    )
+    assert code == 2, err
+    assert len(err.strip().splitlines()) == 1
+    assert "task.dt_s: 1 ms is too short for 8 drives on the CAN bus" in err and "2655 bits" in err
+    assert "at least 5.31 ms" in err
+    assert not (tmp_path / "o").exists() and not opened
+
+
 def test_a_drive_that_does_not_answer_exits_2_before_anything_moves(tmp_path, cli):
     robot = robot_file(tmp_path, _set(["hil", "faults"], [{"kind": "absent", "node_id": 7}]))
     code, _, err = cli("run", "--robot", robot, "--adapter", "hil", "--out", tmp_path / "out")
@@ -661,3 +682,73 @@ def test_confirmation_prompt_shows_the_plan_and_a_no_moves_nothing(tmp_path, cli
     assert code == 0, err
     code, _, _ = cli("run", "--robot", robot, "--adapter", "hil", "--yes", "--out", tmp_path / "y2")
     assert code == 0 and not answers
+
+
+# ------------------------------------------------------------ no SDO once running
+
+
+class SdoCounter:
+    """Counts the SDO requests (COB-ID 0x600 + node) the master sends between the loop watchdog's arming and the stop."""
+
+    def __init__(self, backend, monkeypatch):
+        w = backend.winches
+        self.armed = False
+        self.during: list[int] = []
+        self.before = 0
+        send, arm, stop = w.network.send_message, w.monitor.arm, w.stop
+
+        def counting_send(can_id, data, remote=False):
+            if 0x601 <= can_id <= 0x67F:
+                if self.armed:
+                    self.during.append(can_id)
+                else:
+                    self.before += 1
+            send(can_id, data, remote)
+
+        def arming():
+            arm()
+            self.armed = True
+
+        def stopping():
+            self.armed = False
+            stop()
+
+        monkeypatch.setattr(w.network, "send_message", counting_send)
+        monkeypatch.setattr(w.monitor, "arm", arming)
+        monkeypatch.setattr(w, "stop", stopping)
+
+
+@pytest.mark.parametrize("mode", ["csv", "pv"])
+def test_a_run_sends_no_sdo_between_arming_the_watchdog_and_the_stop(tmp_path, monkeypatch, mode):
+    cfg = hil_cfg(mode=mode)
+    cfg.task.stop.timeout_s = 1.0
+    counters = []
+    create = adapter.create
+
+    def counted(run, name=None):
+        be = create(run, name)
+        counters.append(SdoCounter(be, monkeypatch))
+        return be
+
+    monkeypatch.setattr(adapter, "create", counted)
+    out = run(cfg, tmp_path)
+    assert out.metrics["status"] == "timeout" and out.metrics["iterations"] == 20
+    (c,) = counters
+    assert c.before > 0  # configured and primed by SDO (the counter sees SDO) ...
+    assert c.during == []  # ... and not one SDO request once the loop ran
+
+
+def test_a_move_sends_no_sdo_once_running_even_in_its_first_period(monkeypatch):
+    """The move's first period reads the lengths: primed before the watchdog, they come from PDOs, not 16 SDOs."""
+    from cdprctl.runner import moves
+    from cdprctl.runner.motion import execute_move
+
+    cfg = hil_cfg()
+    be = adapter.create(cfg)
+    c = SdoCounter(be, monkeypatch)
+    l0 = be.winches.read().lengths  # before enabling: by SDO, as the operator's commands read them
+    plan = moves.plan_jog_cable(cfg.robot, DT, np.eye(4), l0, 3, 0.005, 0.5)
+    result = execute_move(be, plan, cfg.robot.motion)
+    assert result.status == "done", result.stop_reason
+    assert c.during == []
+    assert result.overruns["late_periods"] == 0

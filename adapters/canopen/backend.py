@@ -17,7 +17,7 @@ from . import hil
 from .bus import LoggedNetwork
 from .config import CanopenConfig
 from .drives import DriveReport
-from .winches import CanopenWinches, check_cable_count, quiet_stop
+from .winches import CanopenWinches, check_cable_count, check_period, quiet_stop
 
 
 def open_network(cfg: CanopenConfig, clock: Clock) -> LoggedNetwork:
@@ -36,6 +36,7 @@ def open_network(cfg: CanopenConfig, clock: Clock) -> LoggedNetwork:
 def connect_winches(run: Any, cfg: CanopenConfig) -> CanopenWinches:
     """Open the bus and connect the winches (no camera): what ``hw check`` and :func:`create` use."""
     check_cable_count(run, cfg)
+    check_period(run, cfg)
     clock = WallClock()
     net = open_network(cfg, clock)
     winches = CanopenWinches(cfg, net, clock, run.task.dt_s, run.robot.cables.max_speed_m_s)
@@ -51,6 +52,7 @@ def create(run: Any, cfg: CanopenConfig) -> Backend:
     """The ``canopen`` backend: these winches plus the camera of the adapter ``cfg.camera``."""
     from cdprctl import adapter
 
+    check_period(run, cfg)  # before the camera is opened too
     if cfg.camera is None:
         raise ProfileError(
             "the canopen winches have no camera: name the camera adapter here", field=f"adapters.{run.adapter}.camera"

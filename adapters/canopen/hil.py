@@ -46,7 +46,7 @@ from . import od
 from .bus import LoggedNetwork
 from .config import TIMED_FAULTS, DriveConfig, FaultSpec, HilConfig
 from .emulator import DriveBus, EmulatedDrive
-from .winches import CanopenWinches, check_cable_count, quiet_stop
+from .winches import CanopenWinches, check_cable_count, check_period, quiet_stop
 
 #: Quick stop of an emulated drive: velocity decays with this time constant (s).
 QUICK_STOP_TAU_S = 0.02
@@ -212,6 +212,7 @@ def save_state(path: Path, plant: HilPlant) -> None:
 def create(run: Any, cfg: HilConfig) -> Backend:
     """Build the hil robot for a run: plant, eight emulated drives on a fresh virtual bus, the real winch backend."""
     check_cable_count(run, cfg)
+    check_period(run, cfg)
     plant = HilPlant(run, cfg)
     state_file = Path(cfg.state_file) if cfg.state_file is not None else None
     state = load_state(state_file, plant.m) if state_file is not None else None

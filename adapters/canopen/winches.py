@@ -45,7 +45,7 @@ from cdprctl.adapter import Clock, Winches, WinchState
 from cdprctl.errors import AdapterError, ProfileError, SafetyStop
 
 from . import cia402, od
-from .bus import LoggedNetwork
+from .bus import LoggedNetwork, frame_bits
 from .cia402 import Cia402Error, Command, State
 from .config import ABORT_CONNECTION_CODES, BusSettings
 from .drives import (
@@ -67,6 +67,7 @@ __all__ = [
     "DriveLink",
     "DriveReport",
     "check_cable_count",
+    "check_period",
     "quiet_stop",
 ]
 
@@ -90,6 +91,41 @@ def check_cable_count(run: Any, cfg: BusSettings) -> None:
     m = len(run.robot.geometry.exit_points_m)
     if len(cfg.drives) != m:
         raise ProfileError(f"{len(cfg.drives)} drives for {m} cables", field=f"adapters.{run.adapter}.drives")
+
+
+#: The largest share of a control period the period's own frames may take on the bus.
+MAX_PERIOD_BUS_LOAD = 0.5
+#: The bit rate a bus without one in its settings (the hil robot's virtual bus) is taken to run at (bit/s).
+NOMINAL_BITRATE = 1_000_000
+
+
+def period_bits(cfg: BusSettings) -> int:
+    """Bits on the bus per control period: each drive's RPDO1 and TPDO1/TPDO2, SYNC in csv (worst-case stuffing)."""
+    n = len(cfg.drives)
+    pdos = n * (
+        frame_bits(od.RPDO1_STRUCT.size) + frame_bits(od.TPDO1_STRUCT.size) + frame_bits(od.TPDO2_STRUCT.size)
+    )
+    return pdos + (frame_bits(0) if cfg.mode == "csv" else 0)
+
+
+def check_period(run: Any, cfg: BusSettings) -> None:
+    """Refuse, before connecting, a control period whose frames would take more than half of it on the bus.
+
+    A shorter period could not be held: each period sends every drive an
+    RPDO (and SYNC) and gets two TPDOs back. The loop's own overruns are
+    counted and stopped on while running (:mod:`cdprctl.runner.period`).
+    """
+    dt = run.task.dt_s
+    bitrate = getattr(cfg, "bitrate", NOMINAL_BITRATE)
+    bits = period_bits(cfg)
+    busy = bits / bitrate
+    if busy > MAX_PERIOD_BUS_LOAD * dt:
+        raise ProfileError(
+            f"{dt * 1000:g} ms is too short for {len(cfg.drives)} drives on the CAN bus: a period's frames "
+            f"({bits} bits) take {busy * 1000:.2f} ms at {bitrate} bit/s, more than {MAX_PERIOD_BUS_LOAD:.0%} "
+            f"of it (at least {busy / MAX_PERIOD_BUS_LOAD * 1000:.2f} ms)",
+            field="task.dt_s",
+        )
 
 
 def error_code_text(link: DriveLink) -> str:
