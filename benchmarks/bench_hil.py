@@ -81,10 +81,19 @@ def main(argv: list[str] | None = None) -> int:
         metavar="PRIORITY",
         help="run under SCHED_FIFO at this priority (Linux, root or CAP_SYS_NICE): the figures of a shared machine",
     )
+    ap.add_argument(
+        "--switch-interval",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the interpreter's thread switch interval (sys.setswitchinterval; Python's default 0.005 s)",
+    )
     ap.add_argument("--viewer", nargs=2, metavar=("URL", "read|stall"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.viewer:
         return _viewer(*args.viewer)
+    if args.switch_interval is not None:
+        sys.setswitchinterval(args.switch_interval)
     if args.fifo is not None:  # before any thread starts: every thread of the run (and the viewer) inherits it
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo))
     if args.live != "all":
@@ -178,9 +187,10 @@ def live_cost_us(n: int = 20000, repeat: int = 7) -> dict:
     ``add_message`` with a control-step payload (the bytes of one
     ``/cdpr/control`` message), on a channel with a subscriber (queued) and
     without (skipped); the publisher thread runs meanwhile and publishes into
-    nothing, as with a server and no SDK cost. A step logs 5 messages
-    (``/cdpr/estimate``, ``/sim/truth``, ``/tf``, ``/cdpr/control`` and about
-    34 ``/can/frames`` on hil, thinned before the queue).
+    nothing, as with a server and no SDK cost. A step logs about 6 messages
+    (``/cdpr/estimate``, ``/sim/truth``, ``/tf``, ``/cdpr/control``,
+    ``/cdpr/winches`` and, on hil, one ``/can/frames`` holding the period's
+    34 or so frames).
     """
     import timeit
 
@@ -292,7 +302,7 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     cmd_jitter_ms = np.abs(np.diff(cmd_w) - steps * dt) * 1e3
     late_ms = ((w - w[0]) - (k - k[0]) * dt) * 1e3
     missed = int(np.sum(late_ms > dt * 1e3) + np.sum(steps - 1))
-    frames = [f for f in msgs["/can/frames"] if 0.0 < f["t"] <= (n - 1) * dt + 1e-9]
+    frames = [f for f in _frames(msgs) if 0.0 < f["t"] <= (n - 1) * dt + 1e-9]
     kinds = collections.Counter(_kind(f["id"]) for f in frames)
     span = (n - 1) * dt
     bits = sum(frame_bits(len(f["data"]) // 2) for f in frames)
@@ -307,11 +317,15 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
         "stop_reason": out.metrics["stop_reason"],
         "period_jitter_ms": {
             "p50": float(np.percentile(jitter_ms, 50)),
+            "p90": float(np.percentile(jitter_ms, 90)),
+            "p95": float(np.percentile(jitter_ms, 95)),
             "p99": float(np.percentile(jitter_ms, 99)),
             "max": float(jitter_ms.max()),
         },
         "command_jitter_ms": {
             "p50": float(np.percentile(cmd_jitter_ms, 50)),
+            "p90": float(np.percentile(cmd_jitter_ms, 90)),
+            "p95": float(np.percentile(cmd_jitter_ms, 95)),
             "p99": float(np.percentile(cmd_jitter_ms, 99)),
             "max": float(cmd_jitter_ms.max()),
         },
@@ -367,6 +381,11 @@ class _CommandInstants:
 
     def remove(self) -> None:
         self._cls.send_message = self._send  # type: ignore[method-assign]
+
+
+def _frames(msgs: dict) -> list[dict]:
+    """The frames of a log's ``/can/frames``: one message per period holding them, or (older logs) one per frame."""
+    return [f for m in msgs["/can/frames"] for f in (m["frames"] if "frames" in m else [m])]
 
 
 def _viewer(url: str, how: str) -> int:

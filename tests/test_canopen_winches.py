@@ -469,11 +469,14 @@ def test_a_periods_frames_reach_the_log_at_its_tick_not_when_sent(master, channe
             w.start_period()
             assert frames.sequence == before  # the period's start only sends: nothing serialised on its way out
             log.tick()
-            assert frames.sequence == before + 3  # two RPDOs and the SYNC, written at the period's end
+            assert frames.sequence == before + 1  # one message: two RPDOs and the SYNC, at the period's end
+            log.tick()
+            assert frames.sequence == before + 1  # a period without frames writes no message
     finally:
         peer.close()
-    logged = [(f["id"], f["dir"]) for f in read_messages(path)["/can/frames"]]
-    assert logged[-3:] == [(0x201, "tx"), (0x202, "tx"), (0x080, "tx")]
+    (*_, last) = read_messages(path)["/can/frames"]
+    assert [(f["id"], f["dir"]) for f in last["frames"]] == [(0x201, "tx"), (0x202, "tx"), (0x080, "tx")]
+    assert last["t"] == last["frames"][0]["t"]
 
 
 def test_a_reading_from_the_tpdos_is_stamped_when_they_arrived_not_when_it_is_read(master, channel):

@@ -27,6 +27,7 @@ from cdprctl.runner import experiment
 from cdprctl.settings import config
 from cdprctl.settings.profiles import shipped_dir
 from cdprctl_adapters.canopen.cia402 import State
+from cdprctl_adapters.canopen.winches import can_frames
 
 DT = 0.05
 LIMIT = 0.2
@@ -44,7 +45,7 @@ def run(cfg, tmp_path, name="r", **kw) -> experiment.RunOutcome:
 def checked_log(out: experiment.RunOutcome) -> dict[str, list[dict]]:
     """The run's log, after checking limits and that CAN frames went both ways."""
     msgs = read_messages(out.log_path)
-    frames = msgs["/can/frames"]
+    frames = can_frames(msgs)
     assert {"tx", "rx"} <= {f["dir"] for f in frames}
     for c in msgs["/cdpr/control"]:
         assert max(abs(v) for v in c["cable_velocity_cmd"]) <= LIMIT + 1e-12
@@ -103,7 +104,7 @@ def assert_safe_stop_within_one_period(msgs, t_fault: float):
     """No control step after the fault's period; quick stop then disable voltage to every drive within it."""
     controls = [c["t"] for c in msgs["/cdpr/control"]]
     assert not controls or controls[-1] < t_fault + DT - 1e-9
-    frames = rpdos(msgs["/can/frames"])
+    frames = rpdos(can_frames(msgs))
     quick = [f for f in frames if f["cw"] == 0x0002]
     assert {f["node"] for f in quick} == set(range(1, 9))
     assert all(f["target"] == 0 for f in quick)
@@ -138,7 +139,7 @@ def test_hil_converges_and_matches_the_sim_run(sim_and_hil):
 def test_hil_log_has_every_frame_and_the_sent_targets_are_the_commands(sim_and_hil):
     _, hil = sim_and_hil
     msgs = checked_log(hil)
-    frames = msgs["/can/frames"]
+    frames = can_frames(msgs)
     ids = {f["id"] & 0x780 for f in frames}
     assert {0x000, 0x080, 0x180, 0x200, 0x280, 0x580, 0x600, 0x700} <= ids  # NMT SYNC TPDO RPDO SDO heartbeat
     # every control step's command is on the wire at the next period's start: 8 RPDOs, in drive units
@@ -158,7 +159,7 @@ def test_profile_velocity_mode_converges_too(tmp_path):
     out = run(hil_cfg(mode="pv"), tmp_path)
     assert out.metrics["status"] == "converged"
     msgs = checked_log(out)
-    assert not [f for f in msgs["/can/frames"] if f["id"] == 0x080]  # no SYNC in profile velocity
+    assert not [f for f in can_frames(msgs) if f["id"] == 0x080]  # no SYNC in profile velocity
 
 
 def test_slow_but_timely_transitions_still_enable(tmp_path):
@@ -181,7 +182,7 @@ def test_emcy_mid_run_is_a_safe_stop_within_one_period(tmp_path):
     t_fault = fault_time(msgs)
     assert 1.95 <= t_fault <= 2.05
     assert_safe_stop_within_one_period(msgs, t_fault)
-    assert any(f["id"] == 0x083 and f["dir"] == "rx" for f in msgs["/can/frames"])  # the EMCY frame itself
+    assert any(f["id"] == 0x083 and f["dir"] == "rx" for f in can_frames(msgs))  # the EMCY frame itself
     on_disk = json.loads((out.out_dir / "metrics.json").read_text())
     assert on_disk["stop_reason"] == m["stop_reason"]
 
@@ -205,9 +206,9 @@ def test_a_drive_that_will_not_enable_never_moves_anything(tmp_path):
     assert "drive 5 (cable 5): did not reach OPERATION ENABLED within 0.1 s; it is in SWITCHED ON" in m["stop_reason"]
     msgs = checked_log(out)
     assert not msgs["/cdpr/control"]
-    assert all(f["target"] == 0 for f in rpdos(msgs["/can/frames"]))
+    assert all(f["target"] == 0 for f in rpdos(can_frames(msgs)))
     # the others were enabled (in parallel): they get the quick stop and the disable too
-    assert {f["node"] for f in rpdos(msgs["/can/frames"]) if f["cw"] == 0} == set(range(1, 9))
+    assert {f["node"] for f in rpdos(can_frames(msgs)) if f["cw"] == 0} == set(range(1, 9))
 
 
 def test_too_slow_transitions_are_a_checked_timeout(tmp_path):
@@ -490,7 +491,7 @@ def test_ctrl_c_is_a_safe_stop(tmp_path):
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert m["status"] == "aborted" and m["stop_reason"].startswith("interrupted by the operator")
     msgs = read_messages(tmp_path / "r" / "log.mcap")
-    frames = rpdos(msgs["/can/frames"])
+    frames = rpdos(can_frames(msgs))
     t_stop = msgs["/cdpr/control"][-1]["t"]
     assert t_stop == pytest.approx(30 * DT)
     assert {f["node"] for f in frames if f["cw"] == 0x0002 and f["t"] <= t_stop + DT} == set(range(1, 9))
@@ -504,7 +505,7 @@ def test_sigint_during_a_realtime_hil_run_exits_130_after_a_safe_stop(tmp_path):
     assert m["status"] == "aborted" and "interrupted" in m["stop_reason"]
     msgs = read_messages(out_dir / "log.mcap")
     assert any("safe stop (end of run)" in x["message"] for x in msgs["/log"])
-    assert {f["node"] for f in rpdos(msgs["/can/frames"]) if f["cw"] == 0x0002} == set(range(1, 9))
+    assert {f["node"] for f in rpdos(can_frames(msgs)) if f["cw"] == 0x0002} == set(range(1, 9))
 
 
 # ------------------------------------------------------------------- bad input
@@ -582,7 +583,16 @@ def test_a_period_the_bus_cannot_hold_is_refused_before_connecting(tmp_path, cli
     (tmp_path / "task.yaml").write_text(yaml.safe_dump(task))
     robot = robot_file(tmp_path, _set(["acrobot", "camera"], "sim"))
     code, _, err = cli(
-        "run", "--robot", robot, "--task", tmp_path / "task.yaml", "--adapter", adapter, "--yes", "--out", tmp_path / "o"
+        "run",
+        "--robot",
+        robot,
+        "--task",
+        tmp_path / "task.yaml",
+        "--adapter",
+        adapter,
+        "--yes",
+        "--out",
+        tmp_path / "o",
     )
     assert code == 2, err
     assert len(err.strip().splitlines()) == 1

@@ -20,6 +20,7 @@ from cdprctl.runlog import read_messages
 from cdprctl_adapters.canopen.cia402 import State
 from cdprctl_adapters.canopen.config import HilConfig
 from cdprctl_adapters.canopen.drives import interpolation_period, velocity_scale
+from cdprctl_adapters.canopen.winches import can_frames
 
 STANDSTILL_COUNTS = HilConfig.model_fields["standstill_m_s"].default * COUNTS_PER_M  # in counts/s
 #: transitions by which a drive loses torque on the master's command or at the end of its own quick stop
@@ -53,8 +54,8 @@ def run_hil(tmp_path, cli, monkeypatch, **section):
 
 def first_stop_frame(msgs, after: float) -> float:
     """Time of the first quick stop sent after ``after``: an RPDO with controlword 0x0002 or an SDO write of it."""
-    times = [f["t"] for f in rpdos(msgs["/can/frames"]) if f["cw"] == 0x0002 and f["t"] >= after - 1e-9]
-    for f in msgs["/can/frames"]:
+    times = [f["t"] for f in rpdos(can_frames(msgs)) if f["cw"] == 0x0002 and f["t"] >= after - 1e-9]
+    for f in can_frames(msgs):
         data = bytes.fromhex(f["data"])
         if (
             f["dir"] == "tx"
@@ -307,7 +308,7 @@ def test_can_frames_share_the_control_messages_clock(tmp_path, cli, monkeypatch)
     """Each period's RPDOs, SYNC and the drives' TPDO replies carry the control message's own time stamp."""
     code, m, msgs, _, err = run_hil(tmp_path, cli, monkeypatch)
     assert code == 0, err
-    frames = msgs["/can/frames"]
+    frames = can_frames(msgs)
     for c in msgs["/cdpr/control"][:40]:
         at = [f for f in frames if abs(f["t"] - c["t"]) < 1e-9]
         tx_rpdo = {f["id"] for f in at if f["dir"] == "tx" and 0x201 <= f["id"] <= 0x208}

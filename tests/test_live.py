@@ -87,7 +87,7 @@ def test_run_live_serves_the_log_topics_and_the_stop_service_ends_it_as_ctrl_c(t
             "/sim/truth": "cdprctl.Truth",
         }
         if adapter == "hil":
-            topics["/can/frames"] = "cdprctl.CanFrame"
+            topics["/can/frames"] = "cdprctl.CanFrames"
         client.wait_for(lambda: set(topics) <= set(client.channels), 30, "the log's channels")
         for topic, schema in topics.items():
             ch = client.channels[topic]
@@ -271,8 +271,10 @@ def test_a_viewer_that_never_returns_does_not_slow_the_run_loop(tmp_path):
     assert out.metrics["status"] == "timeout"
     # a loop held by the publisher would stop for good; a loaded machine only shifts periods by a few tens of ms
     # (benchmarks/bench_live.py measures the jitter itself)
+    # (a late period makes the loop skip to the next period boundary: those are counted, not run)
     gaps = np.diff(stamps)
-    assert len(stamps) == 40 and gaps.max() < 0.5 and stamps[-1] - stamps[0] < 39 * dt + 0.5, gaps.max()
+    assert len(stamps) + out.metrics["skipped_periods"] == 40
+    assert gaps.max() < 0.5 and stamps[-1] - stamps[0] < 39 * dt + 0.5, gaps.max()
     assert stats.dropped > 100  # the run logged several hundred messages into a queue of 16
 
 

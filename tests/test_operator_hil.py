@@ -28,6 +28,7 @@ from cdprctl.runner.loop import StopRequest
 from cdprctl.settings import config
 from cdprctl.settings.profiles import load_robot, shipped_dir
 from cdprctl_adapters.canopen.cia402 import State
+from cdprctl_adapters.canopen.winches import can_frames
 
 TASK = config.build().task
 T_INIT = se3.pose_to_matrix(TASK.initial_platform_pose)
@@ -56,7 +57,7 @@ def motion_log(out: Path) -> dict:
         assert max(abs(v) for v in c["cable_velocity_cmd"]) <= LIMIT + 1e-12
     targets = [
         struct.unpack("<Hi", bytes.fromhex(f["data"]))[1]
-        for f in msgs["/can/frames"]
+        for f in can_frames(msgs)
         if f["dir"] == "tx" and 0x201 <= f["id"] <= 0x27F
     ]
     assert targets and max(map(abs, targets)) <= int(LIMIT * COUNTS_PER_M)

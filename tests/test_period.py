@@ -143,7 +143,11 @@ def test_a_late_period_skips_to_the_next_boundary_and_is_counted():
     driver.run()
     assert body.seen == [0, 1, 2, 4, 5, 6, 7]
     assert body.skips == [(1, DT)]
-    assert driver.overruns.figures() == {"late_periods": 1, "skipped_periods": 1, "max_lateness_ms": pytest.approx(15.0)}
+    assert driver.overruns.figures() == {
+        "late_periods": 1,
+        "skipped_periods": 1,
+        "max_lateness_ms": pytest.approx(15.0),
+    }
     assert driver.iterations == driver.k - 1
     # never bunched: every send on the grid, at least one period apart
     grid = (np.array(winches.sends) - driver.t0) / DT
@@ -182,7 +186,9 @@ def test_late_warnings_are_rate_limited_and_count_the_ones_left_out():
 def test_too_many_late_periods_in_a_row_are_a_safety_stop_with_the_figures():
     cost = {k: 1.2 * DT for k in range(0, 100)}
     driver, *_ = driven(periods=200, cost=cost)
-    with pytest.raises(SafetyStop, match=rf"cannot hold its period of 50 ms: {MAX_LATE_IN_A_ROW} late periods in a row"):
+    with pytest.raises(
+        SafetyStop, match=rf"cannot hold its period of 50 ms: {MAX_LATE_IN_A_ROW} late periods in a row"
+    ):
         driver.run()
     assert driver.overruns.late_periods == MAX_LATE_IN_A_ROW
     assert driver.overruns.max_lateness_s == pytest.approx(0.2 * DT)

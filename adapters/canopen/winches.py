@@ -27,8 +27,10 @@ behind one lock), :class:`~.monitor.DriveMonitor` (callbacks and watchdogs);
 this class is the :class:`~cdprctl.adapter.Winches` on top. The factories and
 ``hw check`` are in :mod:`.backend`.
 
-Every frame sent and received goes to ``/can/frames`` (written from the
-control-loop thread; frames wait in :class:`~.bus.LoggedNetwork`'s deque).
+Every frame sent and received goes to ``/can/frames``, one message per
+control period holding that period's frames (written from the control-loop
+thread at the period's end; frames wait in :class:`~.bus.LoggedNetwork`'s
+deque; :func:`can_frames` lists them back).
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ from .monitor import STARTED, DriveMonitor, Lifecycle, Phase, emcy_text
 __all__ = [
     "CAN_FRAMES_TOPIC",
     "CAN_FRAME_SCHEMA",
+    "CAN_FRAMES_SCHEMA",
+    "can_frames",
     "CanopenWinches",
     "DriveLink",
     "DriveReport",
@@ -72,6 +76,7 @@ __all__ = [
 ]
 
 CAN_FRAMES_TOPIC = "/can/frames"
+#: One frame of a ``/can/frames`` message.
 CAN_FRAME_SCHEMA: dict[str, Any] = {
     "title": "cdprctl.CanFrame",
     "description": "One CAN frame sent or received by the winch backend",
@@ -84,6 +89,22 @@ CAN_FRAME_SCHEMA: dict[str, Any] = {
     },
     "required": ["t", "id", "data", "dir"],
 }
+#: A ``/can/frames`` message: the frames sent and received since the last one (a control period's, while running).
+CAN_FRAMES_SCHEMA: dict[str, Any] = {
+    "title": "cdprctl.CanFrames",
+    "description": "The CAN frames the winch backend sent and received since the last message, oldest first",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "Seconds since the run start of the first frame"},
+        "frames": {"type": "array", "items": CAN_FRAME_SCHEMA},
+    },
+    "required": ["t", "frames"],
+}
+
+
+def can_frames(messages: dict[str, list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Every frame of a log's ``/can/frames`` messages (read by :func:`cdprctl.runlog.read_messages`), in order."""
+    return [frame for msg in messages.get(CAN_FRAMES_TOPIC, []) for frame in msg["frames"]]
 
 
 def check_cable_count(run: Any, cfg: BusSettings) -> None:
@@ -102,9 +123,7 @@ NOMINAL_BITRATE = 1_000_000
 def period_bits(cfg: BusSettings) -> int:
     """Bits on the bus per control period: each drive's RPDO1 and TPDO1/TPDO2, SYNC in csv (worst-case stuffing)."""
     n = len(cfg.drives)
-    pdos = n * (
-        frame_bits(od.RPDO1_STRUCT.size) + frame_bits(od.TPDO1_STRUCT.size) + frame_bits(od.TPDO2_STRUCT.size)
-    )
+    pdos = n * (frame_bits(od.RPDO1_STRUCT.size) + frame_bits(od.TPDO1_STRUCT.size) + frame_bits(od.TPDO2_STRUCT.size))
     return pdos + (frame_bits(0) if cfg.mode == "csv" else 0)
 
 
@@ -170,6 +189,7 @@ class CanopenWinches(Winches):
         self.drives = DriveSet([])
         self.monitor = DriveMonitor(self.drives, cfg, dt, self.life, self.flag_fault, self._loop_stall)
         self._log: Any = None
+        self._frames_topic: Any = None  # /can/frames, kept from attach_log
         self._notes: list[tuple[float, str, str]] = []  # (t, level, text) for /log, written by the loop thread
         self._notes_lock = threading.Lock()
         self._hb_task: Any = None
@@ -225,22 +245,25 @@ class CanopenWinches(Winches):
         """Register ``/can/frames``; frames and notes from before the run are written at once, later ones at
         every period's end (the log's tick), and at every step of the stop."""
         self._log = log
-        log.add_channel(CAN_FRAMES_TOPIC, "cdprctl.CanFrame", CAN_FRAME_SCHEMA)
+        self._frames_topic = log.add_channel(CAN_FRAMES_TOPIC, "cdprctl.CanFrames", CAN_FRAMES_SCHEMA)
         log.every_tick(self.flush)
         self.flush()
 
     def flush(self) -> None:
-        """Write the frames and notes recorded since the last flush (control-loop thread only)."""
+        """Write the frames (one ``/can/frames`` message) and notes recorded since the last flush (loop thread only)."""
         log = self._log
         if log is None:
             return  # kept until a log is attached (frames are bounded by the network's deque)
         frames = self.network.drain()
         with self._notes_lock:
             notes, self._notes = self._notes, []
-        write = log.write
-        for t, can_id, data, direction in frames:
-            t = max(t, 0.0)
-            write(CAN_FRAMES_TOPIC, t, {"t": t, "id": can_id, "data": data.hex(), "dir": direction})
+        if frames:
+            batch = [
+                {"t": t if t > 0.0 else 0.0, "id": can_id, "data": data.hex(), "dir": direction}
+                for t, can_id, data, direction in frames
+            ]
+            t0 = batch[0]["t"]
+            self._frames_topic.publish(t0, {"t": t0, "frames": batch})
         for t, level, text in notes:
             log.log(t, level, text, name="canopen")
 
