@@ -13,7 +13,7 @@ after its command went out:
 - period jitter: |period − n·Δt| between consecutive steps (p50, p99, max;
   n = 1, more after a late period whose next boundaries the period driver
   skipped), stamped when the loop reports the period (after its log
-  entries and the log's tick);
+  entries, before the log's tick);
 - command jitter: the same for the instants the period's command went out
   on the bus (the SYNC the loop thread sent in csv, at the period's start;
   its last RPDO in pv), what the drives see;

@@ -120,7 +120,12 @@ def driven(periods: int, cost: dict[int, float] | None = None, stop=None):
     body = Body(clock, winches, events, periods, cost or {})
     log = Log(events)
     reports: list[Progress] = []
-    driver = PeriodDriver(backend, DT, body, log=log, stop=stop, on_step=reports.append)
+
+    def report(p: Progress) -> None:
+        reports.append(p)
+        events.append(("report", p.t))
+
+    driver = PeriodDriver(backend, DT, body, log=log, stop=stop, on_step=report)
     return driver, body, winches, log, events, reports
 
 
@@ -128,7 +133,7 @@ def test_the_phases_run_in_order_send_first():
     driver, body, winches, log, events, reports = driven(periods=3)
     driver.run()
     kinds = [e for e, _ in events]
-    period = ["send", "sense", "estimate", "control", "log", "tick", "wait"]
+    period = ["send", "sense", "estimate", "control", "log", "report", "tick", "wait"]
     assert kinds == period * 3 + ["send", "sense", "estimate", "control", "log"]  # the last: done, no tick
     assert [r.k for r in reports] == [0, 1, 2]
     assert driver.iterations == 3 and driver.t == pytest.approx(3 * DT)

@@ -12,8 +12,9 @@ goes through the same phases, in this order:
 3. **estimate** — the body's estimate of where the robot is;
 4. **control** — the body's command (:meth:`~cdprctl.adapter.Winches.command`),
    or the end of the run;
-5. **log** — the body's records of the period, then the log's tick;
-6. **report** — ``on_step`` with the body's :class:`~.progress.Progress`;
+5. **log** — the body's records of the period;
+6. **report** — ``on_step`` with the body's :class:`~.progress.Progress`,
+   then the log's tick (its hooks: the CAN frames; a flush on wall time);
 7. **wait** — until the next period's start.
 
 What a period does is its body's (:class:`PeriodBody`): the servo run's
@@ -185,10 +186,10 @@ class PeriodDriver:
             body.log(p, done)  # 5.
             if done:
                 return
+            if on_step is not None:  # 6. before the log's tick, which may write to disk
+                on_step(body.progress(p))
             if tick is not None:
                 tick()
-            if on_step is not None:  # 6.
-                on_step(body.progress(p))
             # 7. wait for the next period's start; a late period skips to the next boundary ahead
             self.k += 1
             lateness = clock.lag(t0 + self.k * dt)
