@@ -263,3 +263,76 @@ def test_sim_with_a_one_period_command_latency_applies_a_command_at_the_next_per
         w.start_period()
         np.testing.assert_array_equal(be.truth.__self__.cmd, v)
     assert "command_latency_periods" not in config.build(adapter="sim").to_yaml()  # omitted while off
+
+
+# ------------------------------------------------------------- the two bodies
+
+
+class Recorder:
+    """Records what a body commands and asks of the winches, the latency the backend declares."""
+
+    def __init__(self, latency: int, lengths: np.ndarray):
+        self.latency_periods = latency
+        self.n_cables = len(lengths)
+        self.max_speed = np.ones(self.n_cables)
+        self.lengths = lengths
+        self.commands: list[np.ndarray] = []
+        self.last_clipped, self.fault, self.last_scale = False, None, 1.0
+
+    def command(self, v):
+        self.commands.append(np.asarray(v, dtype=float).copy())
+        return self.commands[-1]
+
+    def read(self):
+        return WinchState(0.0, self.lengths.copy(), np.zeros(self.n_cables))
+
+
+@pytest.mark.parametrize("latency", [0, 1])
+def test_a_moves_feedforward_is_the_plan_velocity_of_the_period_it_is_sent_in(latency):
+    from cdprctl.runner.motion import MovePeriod
+    from cdprctl.runner.moves import MovePlan
+    from cdprctl.settings.profiles import MotionLimits
+
+    lengths = np.array([[1.0, 2.0], [1.001, 2.0], [1.003, 1.999], [1.006, 1.997]])  # 3 periods of 50 ms
+    plan = MovePlan("goto", DT, lengths, np.repeat(np.eye(4)[None], 4, axis=0), False, 0.1, 0.1)
+    winches = Recorder(latency, lengths[0])
+    backend = Backend(name="fake", winches=winches, camera=NoCamera(), clock=FakeClock([]))  # type: ignore[arg-type]
+    body = MovePeriod(backend, plan, MotionLimits(), None)
+    for k in range(3):
+        p = Period(k, k * DT, k * DT)
+        body.sense(p)
+        body.estimate(p)
+        assert body.control(p) is False
+        winches.lengths = lengths[k + 1]  # follows the plan exactly: the feedback term stays 0
+    v = np.diff(lengths, axis=0) / DT
+    expected = [v[k + latency] if k + latency < 3 else np.zeros(2) for k in range(3)]
+    np.testing.assert_allclose(winches.commands, expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("latency", [0, 1])
+def test_the_servo_estimate_integrates_the_twist_in_effect_in_each_period(tmp_path, latency):
+    from cdprctl import adapter
+    from cdprctl.runlog import RunLog
+    from cdprctl.runner.servo_period import ServoPeriod
+
+    cfg = config.build(adapter="sim").with_adapter_settings("sim", {"command_latency_periods": latency})
+    calls: list[tuple[str, object]] = []
+
+    class Estimator:
+        def update(self, twist, dt):
+            calls.append(("update", twist[0]))
+
+        def hold(self, dt):
+            calls.append(("hold", dt))
+
+    with adapter.create(cfg) as be, RunLog(tmp_path / "log.mcap", config_yaml="x: 1\n") as log:
+        body = ServoPeriod(cfg, be, log)
+        body.estimator = Estimator()  # type: ignore[assignment]
+        for twist in [1.0, 2.0, None, 3.0]:  # None: a hold (no valid measurement)
+            body.s = None if twist is None else np.zeros(6)
+            body.twist_hat = np.full(6, twist if twist is not None else np.nan)
+            body._advance(DT)
+    if latency == 0:
+        assert calls == [("update", 1.0), ("update", 2.0), ("hold", DT), ("update", 3.0)]
+    else:  # each twist a period later; the first period still (zero sent)
+        assert calls == [("hold", DT), ("update", 1.0), ("update", 2.0), ("hold", DT)]
