@@ -244,6 +244,9 @@ def test_emcy_mid_run_makes_the_next_command_a_safety_stop(master, channel):
         w = winches_on(master)
         w.command(np.zeros(2))
         w.start_period()
+        deadline = time.monotonic() + 1
+        while len(peer.received) < 3 and time.monotonic() < deadline:  # the period's RPDOs and SYNC arrived
+            time.sleep(0.001)
         peer.send(0x082, struct.pack("<HB5s", 0x2310, 0x03, b""))  # drive 2: over-current
         deadline = time.monotonic() + 1
         while w.fault is None and time.monotonic() < deadline:
