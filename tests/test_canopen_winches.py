@@ -509,3 +509,39 @@ def test_a_reading_from_the_tpdos_is_stamped_when_they_arrived_not_when_it_is_re
         peer.close()
     assert t_sync <= reading.t <= arrived < reading.t + 0.05
     np.testing.assert_allclose(reading.lengths, [w.links[0].length(1000), w.links[1].length(-2000)])
+
+
+def test_a_periods_start_waits_for_the_answers_to_its_sync_and_no_longer_than_its_bound(master, channel):
+    """csv: the period senses the positions of its own SYNC; a drive that does not answer costs at most the bound."""
+    sent = []
+
+    def answer_sync(can_id, data):
+        if can_id == 0x80:
+            sent.append(1)
+            time.sleep(0.001)  # the drives' reaction time
+            n = 1000 * len(sent)
+            return [
+                (0x181, struct.pack("<Hi", 0x0637, n)),
+                (0x182, struct.pack("<Hi", 0x0637, -n)),
+                (0x281, struct.pack("<i", 7)),
+                (0x282, struct.pack("<i", 7)),
+            ]
+        return []
+
+    peer = Peer(channel, answer_sync)
+    try:
+        w = winches_on(master)
+        for k in (1, 2, 3):
+            w.start_period()
+            reading = w.read()  # at once: the answers to this period's SYNC are in
+            np.testing.assert_allclose(reading.lengths, [w.links[0].length(1000 * k), w.links[1].length(-1000 * k)])
+    finally:
+        peer.close()
+    silent = Peer(channel, lambda i, d: [])
+    try:
+        t0 = time.perf_counter()
+        w.start_period()
+        waited = time.perf_counter() - t0
+    finally:
+        silent.close()
+    assert 0.005 - 1e-3 <= waited < 0.5  # the bound (a tenth of Δt = 50 ms, at most 5 ms), not more

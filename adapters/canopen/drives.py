@@ -105,6 +105,7 @@ class DriveLink:
         self.emcy: list[EmcyError] = []
         #: TPDO1 frames received (the loop's TPDO watchdog compares it period to period)
         self.tpdo_count = 0
+        self.tpdo2_count = 0  #: TPDO2 frames received
 
     # SDO access; an SDO failure is an AdapterError naming the drive and the object
     def _upload(self, index: int, subindex: int, *, missing_ok: bool = False) -> bytes | None:

@@ -115,6 +115,8 @@ class DriveMonitor:
         self.faulted: list[DriveLink] = []
         #: drives whose TPDOs stopped (the stop also reaches them by SDO)
         self.silent: set[int] = set()
+        #: notified at every TPDO: the period's start waits on it for the answers to its SYNC
+        self.tpdo_arrived = threading.Condition()
 
     # ------------------------------------------------------------ callbacks
 
@@ -152,6 +154,8 @@ class DriveMonitor:
         link.statusword, link.position = od.TPDO1_STRUCT.unpack_from(data)
         link.position_sample = (self.life.clock.now(), link.position)
         link.tpdo_count += 1
+        with self.tpdo_arrived:
+            self.tpdo_arrived.notify_all()
         if self.running:
             try:
                 state = cia402.decode(link.statusword)
@@ -169,6 +173,9 @@ class DriveMonitor:
     def _on_tpdo2(self, link: DriveLink, data: bytearray) -> None:
         if len(data) >= od.TPDO2_STRUCT.size:
             (link.velocity,) = od.TPDO2_STRUCT.unpack_from(data)
+            link.tpdo2_count += 1
+            with self.tpdo_arrived:
+                self.tpdo_arrived.notify_all()
 
     # ------------------------------------------------------- the loop's side
 
@@ -180,6 +187,19 @@ class DriveMonitor:
     def commanded(self) -> None:
         """The loop sent a command now."""
         self._last_command = time.monotonic()
+
+    def tpdo_counts(self) -> list[tuple[int, int]]:
+        """Each drive's TPDO1 and TPDO2 counts now (before a SYNC, for :meth:`await_tpdos`)."""
+        return [(link.tpdo_count, link.tpdo2_count) for link in self.drives]
+
+    def await_tpdos(self, before: list[tuple[int, int]], timeout: float) -> bool:
+        """Wait until every drive sent a TPDO1 and a TPDO2 since ``before``, at most ``timeout`` s; True if all did."""
+
+        def answered() -> bool:
+            return all(link.tpdo_count > n1 and link.tpdo2_count > n2 for link, (n1, n2) in zip(self.drives, before))
+
+        with self.tpdo_arrived:
+            return self.tpdo_arrived.wait_for(answered, timeout)
 
     def check_tpdos(self) -> None:
         """Once per control period, before the command: flag a drive whose TPDO1 stayed away too long.

@@ -114,6 +114,8 @@ def check_cable_count(run: Any, cfg: BusSettings) -> None:
         raise ProfileError(f"{len(cfg.drives)} drives for {m} cables", field=f"adapters.{run.adapter}.drives")
 
 
+#: Longest wait (s) of a period's start for the drives' answers to its SYNC (csv), at most a tenth of Δt.
+TPDO_WAIT_S = 0.005
 #: The largest share of a control period the period's own frames may take on the bus.
 MAX_PERIOD_BUS_LOAD = 0.5
 #: The bit rate a bus without one in its settings (the hil robot's virtual bus) is taken to run at (bit/s).
@@ -462,10 +464,15 @@ class CanopenWinches(Winches):
         The period's first act, so the drives get their SYNC every Δt
         whatever the period's sensing costs; the command computed in a
         period acts from the next one (``latency_periods`` = 1). With a fault
-        flagged nothing goes out: a safety stop naming it. ``after_send``
-        (the hil robot's lock-step: wait for the bus to deliver the drives'
-        replies) runs after the frames went out.
+        flagged nothing goes out: a safety stop naming it. Then, in csv, the
+        period waits up to :data:`TPDO_WAIT_S` (at most a tenth of Δt) for
+        every drive's answers to its SYNC, so that it senses the positions
+        of its own start; a drive that answers later is read from its last
+        TPDO (the reading's stamp says when). ``after_send`` (the hil robot's
+        lock-step: wait until the bus delivered everything) replaces that
+        wait.
         """
+        monitor = self.monitor
         with self.life.lock:
             phase = self.life.phase
             if phase is Phase.STALLED:
@@ -476,10 +483,13 @@ class CanopenWinches(Winches):
                 self._name_error_codes()
                 raise SafetyStop(self.fault)
             latched = self._latched
+            before = monitor.tpdo_counts() if self.csv else None
             self._send_rpdos(int(Command.ENABLE_OPERATION), self._zeros if latched is None else latched)
-            self.monitor.commanded()
+            monitor.commanded()
         if self.after_send is not None:
             self.after_send()
+        elif before is not None:
+            monitor.await_tpdos(before, min(TPDO_WAIT_S, 0.1 * self.dt))
 
     def command(self, cable_velocities: np.ndarray) -> np.ndarray:
         """Check the TPDOs and name a FAULT's error code (loop thread), then latch the command as every winch checks it.
