@@ -18,7 +18,7 @@ goes through the same phases, in this order:
 7. **wait** — until the next period's start.
 
 What a period does is its body's (:class:`PeriodBody`): the servo run's
-(:mod:`.servo_period`) and the move's (:mod:`.move_period`). The driver owns
+(:mod:`.servo_period`) and the move's (:class:`.motion.MovePeriod`). The driver owns
 the time grid and the overrun policy (:class:`Overruns`): a period whose
 work ends after the next period's start is *late*; the driver then skips to
 the next period boundary still ahead — a whole number of periods is
