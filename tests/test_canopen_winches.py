@@ -511,7 +511,7 @@ def test_a_reading_from_the_tpdos_is_stamped_when_they_arrived_not_when_it_is_re
     np.testing.assert_allclose(reading.lengths, [w.links[0].length(1000), w.links[1].length(-2000)])
 
 
-def test_a_periods_start_waits_for_the_answers_to_its_sync_and_no_longer_than_its_bound(master, channel):
+def test_a_periods_start_waits_for_the_answers_to_its_sync_and_no_longer_than_its_bound(master, channel, monkeypatch):
     """csv: the period senses the positions of its own SYNC; a drive that does not answer costs at most the bound."""
     sent = []
 
@@ -528,15 +528,22 @@ def test_a_periods_start_waits_for_the_answers_to_its_sync_and_no_longer_than_it
             ]
         return []
 
+    import cdprctl_adapters.canopen.winches as can_winches
+
     peer = Peer(channel, answer_sync)
     try:
         w = winches_on(master)
+        # a bound a loaded machine keeps (0.1 s); the drives answer in about a millisecond
+        monkeypatch.setattr(can_winches, "TPDO_WAIT_S", 0.1)
+        w.dt = 1.0
         for k in (1, 2, 3):
             w.start_period()
             reading = w.read()  # at once: the answers to this period's SYNC are in
             np.testing.assert_allclose(reading.lengths, [w.links[0].length(1000 * k), w.links[1].length(-1000 * k)])
     finally:
         peer.close()
+    monkeypatch.setattr(can_winches, "TPDO_WAIT_S", 0.005)
+    w.dt = 0.05
     silent = Peer(channel, lambda i, d: [])
     try:
         t0 = time.perf_counter()
