@@ -762,3 +762,34 @@ def test_a_move_sends_no_sdo_once_running_even_in_its_first_period(monkeypatch):
     assert result.status == "done", result.stop_reason
     assert c.during == []
     assert result.overruns["late_periods"] == 0
+
+
+@pytest.mark.slow
+def test_a_period_the_computer_cannot_hold_stops_safely_with_the_overrun_figures(tmp_path, monkeypatch):
+    """Each period's sensing takes 60 ms of a 50 ms period: late every period, each skipping one; ten in a row stop."""
+    from cdprctl_adapters.sim.camera import SimCamera
+
+    measure = SimCamera._measure
+
+    def slow(self):
+        time.sleep(0.06)
+        return measure(self)
+
+    monkeypatch.setattr(SimCamera, "_measure", slow)
+    cfg = hil_cfg(loop_timeout_periods=8)  # the loop watchdog (3 periods by default) is the other guard: not here
+    cfg.realtime = True
+    out = run(cfg, tmp_path)
+    m = out.metrics
+    assert m["status"] == "aborted"
+    assert m["stop_reason"].startswith(
+        "safety stop: the control loop cannot hold its period of 50 ms: 10 late periods in a row"
+    )
+    assert m["late_periods"] == 10 and m["skipped_periods"] >= 10 and m["max_lateness_ms"] >= 10.0
+    msgs = checked_log(out)
+    assert_safe_stop_within_one_period(msgs, msgs["/cdpr/control"][-1]["t"])
+    sends = sorted({round(f["t"], 4) for f in rpdos(can_frames(msgs)) if f["cw"] == 0x000F})
+    # a late period is a SYNC missing, never two bunched (the first period is not timed: the realtime hil
+    # clock's pacing starts at its first wait)
+    assert min(np.diff(sends[1:])) > 1.5 * DT
+    warnings = [x["message"] for x in msgs["/log"] if x["message"].startswith("period ")]
+    assert 1 <= len(warnings) <= 2 and "late: ended" in warnings[0]  # at most one a second
