@@ -20,6 +20,8 @@ after its command went out:
 - lateness: how far each step is behind its slot k·Δt; a step later than
   one Δt, and each boundary skipped, is a missed cycle (``late_periods``:
   the run's own count, metrics.json);
+- bunched commands: command instants (SYNCs in csv) less than half a
+  period apart, a late period's sent together with the next one's;
 - the loop thread's CPU time per period (``time.thread_time`` between the
   first and the last step, over the periods between);
 - CAN frames per cycle (from the run's ``/can/frames``) and the bus load
@@ -335,6 +337,8 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
             "max": float(late_ms.max()),
         },
         "missed_cycles": missed,
+        # two command instants closer than half a period: a late period's SYNC sent with the next one's
+        "bunched_commands": int(np.sum(np.diff(cmd[cmd <= w[-1]]) < 0.5 * dt)),
         "loop_thread_cpu_ms_per_period": round((cpu[-1] - cpu[0]) / (n - 1) * 1e3, 3),
         "late_periods": out.metrics.get("late_periods"),
         "frames_per_cycle": round(len(frames) / (n - 1), 2),
