@@ -25,6 +25,8 @@ class FakeClock(Clock):
     def __init__(self, events: list[tuple[str, float]], start: float = 1.0):
         self.t = start
         self.events = events
+        self.oversleep: dict[int, float] = {}  #: by period index: how late the wait for its start returns
+        self.t0: float | None = None
 
     def now(self) -> float:
         return self.t
@@ -34,7 +36,8 @@ class FakeClock(Clock):
 
     def wait_until(self, t: float) -> None:
         self.events.append(("wait", t))
-        self.t = max(self.t, t)
+        k = round((t - (self.t0 or 0.0)) / DT)
+        self.t = max(self.t, t) + self.oversleep.get(k, 0.0)
 
 
 class FakeWinches(Winches):
@@ -336,3 +339,24 @@ def test_the_servo_estimate_integrates_the_twist_in_effect_in_each_period(tmp_pa
         assert calls == [("update", 1.0), ("update", 2.0), ("hold", DT), ("update", 3.0)]
     else:  # each twist a period later; the first period still (zero sent)
         assert calls == [("hold", DT), ("update", 1.0), ("update", 2.0), ("hold", DT)]
+
+
+def test_a_start_more_than_half_a_period_late_is_skipped_one_less_late_is_kept():
+    """The wait oversleeps: by 0.3 Δt before period 3 (kept), by 0.7 Δt before period 5 (skipped, as 6 is next)."""
+    driver, body, winches, log, events, _ = driven(periods=6)
+    clock = driver.backend.clock
+    clock.t0 = clock.t  # the driver's t0: the clock's time at enable
+    clock.oversleep = {3: 0.3 * DT, 5: 0.7 * DT}
+    driver.run()
+    assert body.seen == [0, 1, 2, 3, 4, 6, 7]
+    assert body.skips == [(1, DT)]
+    grid = (np.array(winches.sends) - driver.t0) / DT
+    np.testing.assert_allclose(grid, [0, 1, 2, 3.3, 4, 6, 7], atol=1e-9)
+    assert np.diff(grid).min() >= 0.5
+    assert driver.overruns.figures() == {
+        "late_periods": 1,
+        "skipped_periods": 1,
+        "max_lateness_ms": pytest.approx(35.0),
+    }
+    (_, level, text), *_ = log.lines
+    assert text.startswith("period 5 late: started 35.0 ms late, more than 0.5 of a period; skipped 1 period")

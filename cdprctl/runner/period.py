@@ -22,7 +22,10 @@ What a period does is its body's (:class:`PeriodBody`): the servo run's
 the time grid and the overrun policy (:class:`Overruns`): a period whose
 work ends after the next period's start is *late*; the driver then skips to
 the next period boundary still ahead — a whole number of periods is
-skipped, never two sends back to back — counts it (``late_periods``,
+skipped, never two sends back to back; a period that begins more than
+:data:`LATE_START_FRACTION` of a period after its boundary (the wait
+overslept) is skipped the same way, so two sends are never closer than half
+a period — counts it (``late_periods``,
 ``skipped_periods``, ``max_lateness_ms``), and writes a ``/log`` WARNING,
 at most one a second of run time (with the number of late periods not
 reported since). :data:`MAX_LATE_IN_A_ROW` late periods in a row mean the
@@ -42,6 +45,9 @@ from .progress import Progress
 
 #: Late periods in a row after which the run stops: the machine does not hold the period.
 MAX_LATE_IN_A_ROW = 10
+#: A period that begins later than this fraction of a period after its boundary (a machine that stalled
+#: during the wait) is skipped too: two sends are never closer than half a period.
+LATE_START_FRACTION = 0.5
 #: Shortest run time between two overrun WARNINGs in ``/log`` (s); the ones between are counted.
 LATE_NOTE_INTERVAL_S = 1.0
 
@@ -94,8 +100,9 @@ class Overruns:
         """The period ended before the next one's start."""
         self.in_a_row = 0
 
-    def late(self, p: Period, lateness_s: float) -> int:
-        """Period ``p`` ended ``lateness_s`` after the next period's start; returns how many periods to skip."""
+    def late(self, p: Period, lateness_s: float, *, start: bool = False) -> int:
+        """Period ``p`` ended ``lateness_s`` after the next period's start (``start``: began that late);
+        returns how many periods to skip to reach the next boundary ahead."""
         skip = int(lateness_s // self.dt) + 1
         self.late_periods += 1
         self.skipped_periods += skip
@@ -103,11 +110,16 @@ class Overruns:
         self.in_a_row += 1
         if self.note is not None and p.t - self._noted_at >= LATE_NOTE_INTERVAL_S:
             since = f"; {self._unnoted} more late since the last note" if self._unnoted else ""
+            what = (
+                f"started {lateness_s * 1000:.1f} ms late, more than {LATE_START_FRACTION:g} of a period"
+                if start
+                else f"ended {lateness_s * 1000:.1f} ms after the next period's start"
+            )
             self.note(
                 p.tl,
                 "WARNING",
-                f"period {p.k} late: ended {lateness_s * 1000:.1f} ms after the next period's start; "
-                f"skipped {skip} period{'s' if skip > 1 else ''} to the next boundary{since}",
+                f"period {p.k} late: {what}; skipped {skip} period{'s' if skip > 1 else ''} to the next "
+                f"boundary{since}",
             )
             self._noted_at, self._unnoted = p.t, 0
         else:
@@ -194,9 +206,17 @@ class PeriodDriver:
             self.k += 1
             lateness = clock.lag(t0 + self.k * dt)
             if lateness > 0.0:
-                skip = self.overruns.late(p, lateness)
-                self.k += skip
-                body.skipped(skip, dt)
+                self._skip(self.overruns.late(p, lateness))
             else:
                 self.overruns.on_time()
-            clock.wait_until(t0 + self.k * dt)
+            while True:
+                clock.wait_until(t0 + self.k * dt)
+                started = clock.lag(t0 + self.k * dt)  # how late the wait returned
+                if started <= LATE_START_FRACTION * dt:
+                    break
+                k = self.k
+                self._skip(self.overruns.late(Period(k, k * dt, t0 + k * dt), started, start=True))
+
+    def _skip(self, n: int) -> None:
+        self.k += n
+        self.body.skipped(n, self.dt)
