@@ -27,6 +27,7 @@ from cdprctl.runner import experiment
 from cdprctl.settings import config
 from cdprctl.settings.profiles import shipped_dir
 from cdprctl_adapters.canopen.cia402 import State
+from cdprctl_adapters.canopen.winches import can_frames
 
 DT = 0.05
 LIMIT = 0.2
@@ -44,7 +45,7 @@ def run(cfg, tmp_path, name="r", **kw) -> experiment.RunOutcome:
 def checked_log(out: experiment.RunOutcome) -> dict[str, list[dict]]:
     """The run's log, after checking limits and that CAN frames went both ways."""
     msgs = read_messages(out.log_path)
-    frames = msgs["/can/frames"]
+    frames = can_frames(msgs)
     assert {"tx", "rx"} <= {f["dir"] for f in frames}
     for c in msgs["/cdpr/control"]:
         assert max(abs(v) for v in c["cable_velocity_cmd"]) <= LIMIT + 1e-12
@@ -103,7 +104,7 @@ def assert_safe_stop_within_one_period(msgs, t_fault: float):
     """No control step after the fault's period; quick stop then disable voltage to every drive within it."""
     controls = [c["t"] for c in msgs["/cdpr/control"]]
     assert not controls or controls[-1] < t_fault + DT - 1e-9
-    frames = rpdos(msgs["/can/frames"])
+    frames = rpdos(can_frames(msgs))
     quick = [f for f in frames if f["cw"] == 0x0002]
     assert {f["node"] for f in quick} == set(range(1, 9))
     assert all(f["target"] == 0 for f in quick)
@@ -119,8 +120,11 @@ def assert_safe_stop_within_one_period(msgs, t_fault: float):
 @pytest.fixture(scope="module")
 def sim_and_hil(tmp_path_factory):
     root = tmp_path_factory.mktemp("hil")
-    # the simulated robot on hil's default plant, the elastic one: the same robot without the CAN path
-    sim_cfg = config.build(adapter="sim").with_adapter_settings("sim", {"plant": "elastic"})
+    # the simulated robot on hil's default plant, the elastic one, with the CAN backend's one-period latency
+    # (a period's command goes out at the next period's start): the same robot without the CAN path
+    sim_cfg = config.build(adapter="sim").with_adapter_settings(
+        "sim", {"plant": "elastic", "command_latency_periods": 1}
+    )
     sim = experiment.run_experiment(sim_cfg, root / "sim")
     hil = experiment.run_experiment(config.build(adapter="hil"), root / "hil")
     return sim, hil
@@ -138,17 +142,17 @@ def test_hil_converges_and_matches_the_sim_run(sim_and_hil):
 def test_hil_log_has_every_frame_and_the_sent_targets_are_the_commands(sim_and_hil):
     _, hil = sim_and_hil
     msgs = checked_log(hil)
-    frames = msgs["/can/frames"]
+    frames = can_frames(msgs)
     ids = {f["id"] & 0x780 for f in frames}
     assert {0x000, 0x080, 0x180, 0x200, 0x280, 0x580, 0x600, 0x700} <= ids  # NMT SYNC TPDO RPDO SDO heartbeat
-    # every control step's command is on the wire: 8 RPDOs with the same t, in drive units
+    # every control step's command is on the wire at the next period's start: 8 RPDOs, in drive units
     sign = np.array([1 if i % 2 else -1 for i in range(1, 9)])
     by_t: dict[float, list] = {}
     for f in rpdos(frames):
         if f["cw"] == 0x000F:
             by_t.setdefault(round(f["t"], 6), []).append(f["target"])
     for c in msgs["/cdpr/control"][:50]:
-        targets = np.array(by_t[round(c["t"], 6)])
+        targets = np.array(by_t[round(c["t"] + DT, 6)])
         np.testing.assert_allclose(targets / COUNTS_PER_M * sign, c["cable_velocity_cmd"], atol=1 / COUNTS_PER_M)
     stops = [m["message"] for m in msgs["/log"] if "safe stop" in m["message"]]
     assert stops == ["safe stop (end of run): target velocity 0, quick stop, voltage disabled"]
@@ -158,7 +162,7 @@ def test_profile_velocity_mode_converges_too(tmp_path):
     out = run(hil_cfg(mode="pv"), tmp_path)
     assert out.metrics["status"] == "converged"
     msgs = checked_log(out)
-    assert not [f for f in msgs["/can/frames"] if f["id"] == 0x080]  # no SYNC in profile velocity
+    assert not [f for f in can_frames(msgs) if f["id"] == 0x080]  # no SYNC in profile velocity
 
 
 def test_slow_but_timely_transitions_still_enable(tmp_path):
@@ -181,7 +185,7 @@ def test_emcy_mid_run_is_a_safe_stop_within_one_period(tmp_path):
     t_fault = fault_time(msgs)
     assert 1.95 <= t_fault <= 2.05
     assert_safe_stop_within_one_period(msgs, t_fault)
-    assert any(f["id"] == 0x083 and f["dir"] == "rx" for f in msgs["/can/frames"])  # the EMCY frame itself
+    assert any(f["id"] == 0x083 and f["dir"] == "rx" for f in can_frames(msgs))  # the EMCY frame itself
     on_disk = json.loads((out.out_dir / "metrics.json").read_text())
     assert on_disk["stop_reason"] == m["stop_reason"]
 
@@ -205,9 +209,9 @@ def test_a_drive_that_will_not_enable_never_moves_anything(tmp_path):
     assert "drive 5 (cable 5): did not reach OPERATION ENABLED within 0.1 s; it is in SWITCHED ON" in m["stop_reason"]
     msgs = checked_log(out)
     assert not msgs["/cdpr/control"]
-    assert all(f["target"] == 0 for f in rpdos(msgs["/can/frames"]))
+    assert all(f["target"] == 0 for f in rpdos(can_frames(msgs)))
     # the others were enabled (in parallel): they get the quick stop and the disable too
-    assert {f["node"] for f in rpdos(msgs["/can/frames"]) if f["cw"] == 0} == set(range(1, 9))
+    assert {f["node"] for f in rpdos(can_frames(msgs)) if f["cw"] == 0} == set(range(1, 9))
 
 
 def test_too_slow_transitions_are_a_checked_timeout(tmp_path):
@@ -274,11 +278,13 @@ def test_drives_stop_themselves_when_the_master_heartbeat_ends(reaction, code, s
         w.enable()
         for _ in range(4):
             w.command(np.full(8, 0.05))
+            w.start_period()  # the latched command goes out at the period's start
             be.clock.wait_until(be.clock.now() + DT)
         assert all(abs(d.velocity) > 100 for d in drives)
         w.network.bus.send = broken_send
+        w.command(np.full(8, 0.05))  # latched: sent at the next period's start
         with pytest.raises(SafetyStop, match="bus-off"):
-            w.command(np.full(8, 0.05))
+            w.start_period()
         with pytest.raises(SafetyStop, match="bus-off"):  # the stop's first error: its quick stop was not sent
             w.stop()
         deadline = time.monotonic() + 2
@@ -382,6 +388,7 @@ def test_a_second_ctrl_c_during_the_stop_does_not_cut_it_short():
     w.enable()
     for _ in range(3):
         w.command(np.full(8, 0.05))
+        w.start_period()  # the latched command goes out at the period's start
         be.clock.wait_until(be.clock.now() + DT)
 
     def second_ctrl_c():
@@ -404,6 +411,7 @@ def test_a_drive_that_cannot_be_read_during_the_stop_does_not_end_the_wait_for_t
     w.enable()
     for _ in range(3):
         w.command(np.full(8, 0.1))
+        w.start_period()  # the latched command goes out at the period's start
         be.clock.wait_until(be.clock.now() + DT)
     link3 = w.links[2]
     read = link3.read
@@ -440,6 +448,7 @@ def test_a_stalled_loop_is_stopped_by_the_loop_watchdog():
     w.enable()
     for _ in range(5):
         w.command(np.full(8, 0.05))
+        w.start_period()  # the latched command goes out at the period's start
         be.clock.wait_until(be.clock.now() + DT)
     assert w.fault is None
     t_last = time.monotonic()
@@ -485,7 +494,7 @@ def test_ctrl_c_is_a_safe_stop(tmp_path):
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert m["status"] == "aborted" and m["stop_reason"].startswith("interrupted by the operator")
     msgs = read_messages(tmp_path / "r" / "log.mcap")
-    frames = rpdos(msgs["/can/frames"])
+    frames = rpdos(can_frames(msgs))
     t_stop = msgs["/cdpr/control"][-1]["t"]
     assert t_stop == pytest.approx(30 * DT)
     assert {f["node"] for f in frames if f["cw"] == 0x0002 and f["t"] <= t_stop + DT} == set(range(1, 9))
@@ -499,7 +508,7 @@ def test_sigint_during_a_realtime_hil_run_exits_130_after_a_safe_stop(tmp_path):
     assert m["status"] == "aborted" and "interrupted" in m["stop_reason"]
     msgs = read_messages(out_dir / "log.mcap")
     assert any("safe stop (end of run)" in x["message"] for x in msgs["/log"])
-    assert {f["node"] for f in rpdos(msgs["/can/frames"]) if f["cw"] == 0x0002} == set(range(1, 9))
+    assert {f["node"] for f in rpdos(can_frames(msgs)) if f["cw"] == 0x0002} == set(range(1, 9))
 
 
 # ------------------------------------------------------------------- bad input
@@ -563,6 +572,36 @@ def test_bad_hardware_sections_exit_2_and_write_nothing(tmp_path, cli, adapter, 
     assert code == 2, err
     assert message in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("adapter", ["hil", "acrobot"])
+def test_a_period_the_bus_cannot_hold_is_refused_before_connecting(tmp_path, cli, adapter, monkeypatch):
+    """Δt = 1 ms: 8 drives' RPDOs, TPDOs and SYNC take 2.65 ms at 1 Mbit/s; exit 2, nothing opened or written."""
+    from cdprctl_adapters.canopen import backend as can_backend
+
+    opened = []
+    monkeypatch.setattr(can_backend, "open_network", lambda *a: opened.append(a))
+    task = yaml.safe_load((shipped_dir("task") / "paper.yaml").read_text())
+    task["dt_s"] = 0.001
+    (tmp_path / "task.yaml").write_text(yaml.safe_dump(task))
+    robot = robot_file(tmp_path, _set(["acrobot", "camera"], "sim"))
+    code, _, err = cli(
+        "run",
+        "--robot",
+        robot,
+        "--task",
+        tmp_path / "task.yaml",
+        "--adapter",
+        adapter,
+        "--yes",
+        "--out",
+        tmp_path / "o",
+    )
+    assert code == 2, err
+    assert len(err.strip().splitlines()) == 1
+    assert "task.dt_s: 1 ms is too short for 8 drives on the CAN bus" in err and "2655 bits" in err
+    assert "at least 5.31 ms" in err
+    assert not (tmp_path / "o").exists() and not opened
 
 
 def test_a_drive_that_does_not_answer_exits_2_before_anything_moves(tmp_path, cli):
@@ -656,3 +695,104 @@ def test_confirmation_prompt_shows_the_plan_and_a_no_moves_nothing(tmp_path, cli
     assert code == 0, err
     code, _, _ = cli("run", "--robot", robot, "--adapter", "hil", "--yes", "--out", tmp_path / "y2")
     assert code == 0 and not answers
+
+
+# ------------------------------------------------------------ no SDO once running
+
+
+class SdoCounter:
+    """Counts the SDO requests (COB-ID 0x600 + node) the master sends between the loop watchdog's arming and the stop."""
+
+    def __init__(self, backend, monkeypatch):
+        w = backend.winches
+        self.armed = False
+        self.during: list[int] = []
+        self.before = 0
+        send, arm, stop = w.network.send_message, w.monitor.arm, w.stop
+
+        def counting_send(can_id, data, remote=False):
+            if 0x601 <= can_id <= 0x67F:
+                if self.armed:
+                    self.during.append(can_id)
+                else:
+                    self.before += 1
+            send(can_id, data, remote)
+
+        def arming():
+            arm()
+            self.armed = True
+
+        def stopping():
+            self.armed = False
+            stop()
+
+        monkeypatch.setattr(w.network, "send_message", counting_send)
+        monkeypatch.setattr(w.monitor, "arm", arming)
+        monkeypatch.setattr(w, "stop", stopping)
+
+
+@pytest.mark.parametrize("mode", ["csv", "pv"])
+def test_a_run_sends_no_sdo_between_arming_the_watchdog_and_the_stop(tmp_path, monkeypatch, mode):
+    cfg = hil_cfg(mode=mode)
+    cfg.task.stop.timeout_s = 1.0
+    counters = []
+    create = adapter.create
+
+    def counted(run, name=None):
+        be = create(run, name)
+        counters.append(SdoCounter(be, monkeypatch))
+        return be
+
+    monkeypatch.setattr(adapter, "create", counted)
+    out = run(cfg, tmp_path)
+    assert out.metrics["status"] == "timeout" and out.metrics["iterations"] == 20
+    (c,) = counters
+    assert c.before > 0  # configured and primed by SDO (the counter sees SDO) ...
+    assert c.during == []  # ... and not one SDO request once the loop ran
+
+
+def test_a_move_sends_no_sdo_once_running_even_in_its_first_period(monkeypatch):
+    """The move's first period reads the lengths: primed before the watchdog, they come from PDOs, not 16 SDOs."""
+    from cdprctl.runner import moves
+    from cdprctl.runner.motion import execute_move
+
+    cfg = hil_cfg()
+    be = adapter.create(cfg)
+    c = SdoCounter(be, monkeypatch)
+    l0 = be.winches.read().lengths  # before enabling: by SDO, as the operator's commands read them
+    plan = moves.plan_jog_cable(cfg.robot, DT, np.eye(4), l0, 3, 0.005, 0.5)
+    result = execute_move(be, plan, cfg.robot.motion)
+    assert result.status == "done", result.stop_reason
+    assert c.during == []
+    assert result.overruns["late_periods"] == 0
+
+
+@pytest.mark.slow
+def test_a_period_the_computer_cannot_hold_stops_safely_with_the_overrun_figures(tmp_path, monkeypatch):
+    """Each period's sensing takes 60 ms of a 50 ms period: late every period, each skipping one; ten in a row stop."""
+    from cdprctl_adapters.sim.camera import SimCamera
+
+    measure = SimCamera._measure
+
+    def slow(self):
+        time.sleep(0.06)
+        return measure(self)
+
+    monkeypatch.setattr(SimCamera, "_measure", slow)
+    cfg = hil_cfg(loop_timeout_periods=8)  # the loop watchdog (3 periods by default) is the other guard: not here
+    cfg.realtime = True
+    out = run(cfg, tmp_path)
+    m = out.metrics
+    assert m["status"] == "aborted"
+    assert m["stop_reason"].startswith(
+        "safety stop: the control loop cannot hold its period of 50 ms: 10 late periods in a row"
+    )
+    assert m["late_periods"] == 10 and m["skipped_periods"] >= 10 and m["max_lateness_ms"] >= 10.0
+    msgs = checked_log(out)
+    assert_safe_stop_within_one_period(msgs, msgs["/cdpr/control"][-1]["t"])
+    sends = sorted({round(f["t"], 4) for f in rpdos(can_frames(msgs)) if f["cw"] == 0x000F})
+    # a late period is a SYNC missing, never two bunched (the first period is not timed: the realtime hil
+    # clock's pacing starts at its first wait)
+    assert min(np.diff(sends[1:])) > 1.5 * DT
+    warnings = [x["message"] for x in msgs["/log"] if x["message"].startswith("period ")]
+    assert 1 <= len(warnings) <= 2 and "late: ended" in warnings[0]  # at most one a second

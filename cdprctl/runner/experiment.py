@@ -242,6 +242,7 @@ def run_experiment(
                 metric_source=result.metric_source,
                 extra={
                     "clipped_commands": result.clipped_commands,
+                    **result.overruns,
                     **start_time_json(epoch_ns),
                     **tension_metrics(result.trace.tensions, result.trace.slack_m, cfg.robot.cables.tension_min_n),
                 },
