@@ -5,7 +5,10 @@ plant: undisturbed, and with the platform struck at ``--at`` s by a horizontal
 impulse (``faults: push``). The swing the camera sees is the distance (px)
 between the true tag centres of the two runs at the same instant; the table
 gives its peak and the time after the push when it last exceeded 1 px
-(``settle``). The free swing — the same push with the winches holding still —
+(``settle``), and what oscillation is left a second after the push: the
+largest distance of that difference from its own 0.5 s moving average, so
+that a lasting change of the trajectory (the controller's correction) is not
+counted as a swing. The free swing — the same push with the winches holding still —
 from the undisturbed run's pose at the push time is the reference: a controller
 that settles faster damps the swing, one that settles slower (or ends farther)
 excites it.
@@ -52,14 +55,28 @@ def _centres(outcome: experiment.RunOutcome) -> np.ndarray:
     return np.array(outcome.result.trace.tag_center_px)
 
 
-def _swing(base: np.ndarray, pushed: np.ndarray, k0: int, dt: float) -> tuple[float, float]:
-    """Peak distance (px) between the two runs' tag centres from period ``k0`` on, and when it last passed 1 px."""
+def _oscillation(diff: np.ndarray, dt: float, after_s: float = 1.0) -> float:
+    """What is left of a swing ``after_s`` after the push (px): the largest distance of the difference path
+    from its own 0.5 s moving average (a drift of the trajectory is not a swing; an oscillation is)."""
+    k = max(1, int(round(0.5 / dt)))
+    if len(diff) <= int(round(after_s / dt)) + k:
+        return math.nan
+    kernel = np.ones(k) / k
+    smooth = np.column_stack([np.convolve(diff[:, j], kernel, mode="same") for j in range(diff.shape[1])])
+    resid = np.linalg.norm(diff - smooth, axis=1)
+    return float(resid[int(round(after_s / dt)) : len(diff) - k // 2].max())
+
+
+def _swing(base: np.ndarray, pushed: np.ndarray, k0: int, dt: float) -> tuple[float, float, float]:
+    """From period ``k0`` on: the peak distance (px) between the two runs' tag centres, when it last passed
+    1 px, and the oscillation left a second after the push (:func:`_oscillation`)."""
     n = min(len(base), len(pushed))
-    d = np.linalg.norm(pushed[k0:n] - base[k0:n], axis=1)
+    diff = pushed[k0:n] - base[k0:n]
+    d = np.linalg.norm(diff, axis=1)
     if d.size == 0:
-        return math.nan, math.nan
+        return math.nan, math.nan, math.nan
     above = np.nonzero(d > 1.0)[0]
-    return float(d.max()), (float(above[-1] + 1) * dt if above.size else 0.0)
+    return float(d.max()), (float(above[-1] + 1) * dt if above.size else 0.0), _oscillation(diff, dt)
 
 
 def _true_pose_at(log: Path, t: float) -> np.ndarray:
@@ -72,7 +89,7 @@ def _true_pose_at(log: Path, t: float) -> np.ndarray:
     return T
 
 
-def free_swing(impulse: float, bTp: np.ndarray, seconds: float = 6.0) -> tuple[float, float]:
+def free_swing(impulse: float, bTp: np.ndarray, seconds: float = 6.0) -> tuple[float, float, float]:
     """The swing with the winches holding still from rest at ``bTp``: peak (px) and settle time (s) of the
     camera-seen tag centre."""
     cfg = _cfg("tracking", "none", 0, {"kind": "push", "at_s": 0.0, "impulse_n_s": [impulse, 0.0, 0.0]})
@@ -83,10 +100,11 @@ def free_swing(impulse: float, bTp: np.ndarray, seconds: float = 6.0) -> tuple[f
     d = []
     for k in range(1, int(round(seconds / dt)) + 1):
         plant.advance_to(k * dt)
-        d.append(float(np.linalg.norm(np.array(plant.view().center) - rest)))
-    arr = np.array(d)
+        d.append(np.array(plant.view().center) - rest)
+    diff = np.array(d)
+    arr = np.linalg.norm(diff, axis=1)
     above = np.nonzero(arr > 1.0)[0]
-    return float(arr.max()), (float(above[-1] + 1) * dt if above.size else 0.0)
+    return float(arr.max()), (float(above[-1] + 1) * dt if above.size else 0.0), _oscillation(diff, dt)
 
 
 def main() -> None:
@@ -101,16 +119,17 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         for controller in CONTROLLERS:
-            peaks, settles, statuses, free = [], [], [], []
+            peaks, settles, swings, statuses, free = [], [], [], [], []
             for seed in _seeds(args.seeds):
                 out = Path(tmp) / f"{controller}-{seed}"
                 base = experiment.run_experiment(_cfg(controller, args.perturbation, seed, None), out / "base")
                 pushed = experiment.run_experiment(_cfg(controller, args.perturbation, seed, push), out / "push")
                 dt = base.metrics["duration_s"] / max(1, base.metrics["iterations"])
                 k0 = int(round(args.at / dt))
-                peak, settle = _swing(_centres(base), _centres(pushed), k0, dt)
+                peak, settle, swing = _swing(_centres(base), _centres(pushed), k0, dt)
                 peaks.append(peak)
                 settles.append(settle)
+                swings.append(swing)
                 statuses.append(pushed.metrics["status"])
                 free.append(free_swing(args.impulse, _true_pose_at(base.log_path, args.at)))
             rows.append(
@@ -118,6 +137,7 @@ def main() -> None:
                     "controller": f"{controller}, winches held after the push",
                     "peak_px": float(np.mean([f[0] for f in free])),
                     "settle_s": float(np.mean([f[1] for f in free])),
+                    "swing_1s_px": float(np.mean([f[2] for f in free])),
                     "status": "-",
                 }
             )
@@ -126,14 +146,17 @@ def main() -> None:
                     "controller": controller,
                     "peak_px": float(np.mean(peaks)),
                     "settle_s": float(np.mean(settles)),
+                    "swing_1s_px": float(np.nanmean(swings)),
                     "status": ", ".join(f"{s} {statuses.count(s)}" for s in sorted(set(statuses))),
                 }
             )
     print(f"push {args.impulse:g} N·s along x at {args.at:g} s, perturbation {args.perturbation}, seeds {args.seeds}\n")
-    print("| controller | swing peak (px) | settles below 1 px after (s) | pushed runs |")
-    print("|---|---|---|---|")
+    print("| controller | peak (px) | within 1 px after (s) | oscillation left 1 s after (px) | pushed runs |")
+    print("|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['controller']} | {r['peak_px']:.1f} | {r['settle_s']:.2f} | {r['status']} |")
+        print(
+            f"| {r['controller']} | {r['peak_px']:.1f} | {r['settle_s']:.2f} | {r['swing_1s_px']:.2f} | {r['status']} |"
+        )
     if args.json is not None:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")
 

@@ -222,17 +222,35 @@ class MujocoPlatform:
         model, data, mj_step = self.model, self.data, self.mujoco.mj_step
         saved = model.opt.timestep
         model.opt.timestep = step
+        # the loop below is set_free_lengths, mj_step, the checks and the tensions' sum, in place: at 1 kHz
+        # numpy's per-call cost, not MuJoCo, is what a period pays
+        ea, c = self.body.ea, self.body.axial_damping
+        springs, stiffness, damping = model.tendon_lengthspring, model.tendon_stiffness, model.tendon_damping
+        ten_length, qvel = data.ten_length, data.qvel
+        L, taut, stretch = np.empty(len(start)), np.empty(len(start), dtype=bool), np.empty(len(start))
         total = np.zeros(len(start))
+        limit = MAX_SPEED_M_S**2  # |q̇|² under it: both speeds within bounds; over it (or NaN): the full check
         try:
             for j in range(n):
-                self.set_free_lengths(start + rate * ((j + 0.5) * step))
+                np.multiply(rate, (j + 0.5) * step, out=L)
+                L += start
+                springs[:, 1] = L
+                np.divide(ea, L, out=stiffness)
+                np.greater(ten_length, L, out=taut)
+                np.divide(c, L, out=damping)
+                damping *= taut
                 mj_step(model, data)
                 self.steps += 1
-                self._check()
-                total += self.tensions()
+                if not float(np.dot(qvel, qvel)) < limit:  # False for NaN too
+                    self._check()
+                np.subtract(ten_length, L, out=stretch)
+                np.maximum(stretch, 0.0, out=stretch)
+                stretch *= stiffness
+                total += stretch
         finally:
             model.opt.timestep = saved
         self.set_free_lengths(start + rate * duration)
+        self._check()
         self.mean_tensions = total / n
         return n
 
@@ -241,7 +259,7 @@ class MujocoPlatform:
         v = d.qvel
         if not (np.isfinite(d.qpos).all() and np.isfinite(v).all()):
             raise SafetyStop(f"dynamic plant: the MuJoCo state is not finite at step {self.steps}")
-        if abs(v[0]) + abs(v[1]) + abs(v[2]) > MAX_SPEED_M_S or abs(v[3]) + abs(v[4]) + abs(v[5]) > MAX_RATE_RAD_S:
+        if np.linalg.norm(v[:3]) > MAX_SPEED_M_S or np.linalg.norm(v[3:]) > MAX_RATE_RAD_S:
             raise SafetyStop(
                 f"dynamic plant: the platform runs away at MuJoCo step {self.steps} "
                 f"(|v| {np.linalg.norm(v[:3]):.3g} m/s, |ω| {np.linalg.norm(v[3:]):.3g} rad/s): the model is unstable"
