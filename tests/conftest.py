@@ -1,4 +1,5 @@
-"""Shared fixtures: run configs built from the shipped profiles, and a cache of finished runs."""
+"""Shared fixtures: run configs built from the shipped profiles, a cache of finished runs, and a guard
+that fails a test leaving threads, python-can virtual channels or child processes behind."""
 
 from __future__ import annotations
 
@@ -6,10 +7,12 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
+from can.interfaces import virtual
 from hypothesis import settings
 
 from cdprctl.cli.app import main
@@ -28,6 +31,73 @@ def ideal(cfg: config.RunConfig) -> config.RunConfig:
     return cfg.with_adapter_settings(
         "sim", {"noise": {"center_px": 0.0, "translation_rel": 0.0, "rotation_deg": 0.0}, "lag": False}
     )
+
+
+#: How long a test's threads and child processes may take to end after it returns (s).
+LEAK_GRACE_S = 2.0
+#: Threads a library starts on first use and keeps for the life of the process, by name prefix:
+#: distributed's offload pool (one per process, never shut down).
+LIBRARY_THREADS = ("Dask-Offload",)
+
+
+def _child_processes() -> dict[int, str]:
+    """Live processes below this one: pid → command line (zombies, already ended, are not counted)."""
+    try:
+        import psutil
+    except ImportError:  # direct children only, from /proc
+        out = {}
+        for entry in Path("/proc").iterdir():
+            try:
+                stat = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+                if entry.name.isdigit() and int(stat[1]) == os.getpid() and stat[0] != "Z":
+                    out[int(entry.name)] = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except (OSError, IndexError):
+                continue
+        return out
+    out = {}
+    for p in psutil.Process().children(recursive=True):
+        try:
+            if p.status() != psutil.STATUS_ZOMBIE:
+                out[p.pid] = " ".join(p.cmdline())
+        except psutil.Error:
+            continue
+    return out
+
+
+@pytest.fixture(autouse=True)
+def no_leaks(request):
+    """Fail the test (at teardown) if it leaves a thread, a virtual CAN channel or a child process behind.
+
+    Module- and session-scoped fixtures are set up before and torn down after this, so what they hold
+    for several tests is not counted; ``@pytest.mark.leak_exempt(reason)`` skips the check for a test whose
+    leftovers belong to such a fixture. Leftover processes are killed, so the next test starts clean.
+    """
+    if request.node.get_closest_marker("leak_exempt") is not None:
+        yield
+        return
+    threads, channels, children = set(threading.enumerate()), set(virtual.channels), set(_child_processes())
+    yield
+    deadline = time.monotonic() + LEAK_GRACE_S
+    for t in set(threading.enumerate()) - threads:
+        t.join(max(0.0, deadline - time.monotonic()))
+    procs = {pid: cmd for pid, cmd in _child_processes().items() if pid not in children}
+    while procs and time.monotonic() < deadline:
+        time.sleep(0.02)
+        procs = {pid: cmd for pid, cmd in _child_processes().items() if pid in procs}
+    leaks = [
+        f"thread {t.name!r}"
+        for t in set(threading.enumerate()) - threads
+        if t.is_alive() and not t.name.startswith(LIBRARY_THREADS)
+    ]
+    leaks += [f"virtual CAN channel {c!r}" for c in set(virtual.channels) - channels]
+    leaks += [f"process {pid} ({cmd[:120]})" for pid, cmd in procs.items()]
+    for pid in procs:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+    if leaks:
+        pytest.fail("left behind: " + "; ".join(sorted(leaks)), pytrace=False)
 
 
 @pytest.fixture(scope="session")

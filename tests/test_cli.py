@@ -412,7 +412,12 @@ def test_profiles_show_resolves_adapter_defaults(cli, tmp_path):
     data["adapters"]["sim"] = {"kind": "sim"}
     code, out, _ = cli("profiles", "show", dump(tmp_path / "r.yaml", data))
     assert code == 0
-    assert yaml.safe_load(out)["adapters"]["sim"]["noise"]["center_px"] >= 0
+    # the sim adapter's defaults (the values acrobot.yaml spells out)
+    assert yaml.safe_load(out)["adapters"]["sim"]["noise"] == {
+        "center_px": 0.1,
+        "translation_rel": 0.001,
+        "rotation_deg": 0.03,
+    }
 
 
 def test_profiles_show_with_kind_and_unknown(cli):

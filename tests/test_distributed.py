@@ -117,6 +117,8 @@ def _arm_one_worker(client, marker: Path) -> str:
     return addr
 
 
+@pytest.mark.slow
+@pytest.mark.leak_exempt("the module's cluster: its nanny restarts the killed worker, a process with its threads")
 def test_a_worker_lost_mid_sweep_is_retried(cluster, local_sweep, tmp_path):
     c, client = cluster
     marker = tmp_path / "died"
@@ -130,6 +132,7 @@ def test_a_worker_lost_mid_sweep_is_retried(cluster, local_sweep, tmp_path):
     client.wait_for_workers(2, timeout=30)  # the nanny restarts the dead worker for the tests after
 
 
+@pytest.mark.slow
 def test_a_worker_lost_without_allowed_failures_is_recorded_failed_and_resumed(local_sweep, tmp_path):
     marker = tmp_path / "died"
     out = tmp_path / "s"
@@ -152,6 +155,7 @@ def test_a_worker_lost_without_allowed_failures_is_recorded_failed_and_resumed(l
     assert same_tree(local_sweep, out) == []
 
 
+@pytest.mark.slow
 def test_workspace_map_in_blocks_is_identical_to_local(cluster, tmp_path):
     _, client = cluster
     b = workspace.load_bounds("fig5c")
@@ -171,6 +175,7 @@ def test_workspace_map_in_blocks_is_identical_to_local(cluster, tmp_path):
     assert (tmp_path / "local.csv").read_bytes() == (tmp_path / "remote.csv").read_bytes()
 
 
+@pytest.mark.slow
 def test_cli_sweep_and_workspace_with_scheduler(cluster, monkeypatch, cli, tmp_path):
     c, _ = cluster
     args = ["--controller", "tracking", "-p", "V2", "--seeds", "3-4"]
@@ -194,7 +199,12 @@ def test_cli_sweep_and_workspace_with_scheduler(cluster, monkeypatch, cli, tmp_p
     [
         ("127.0.0.1:8786", "expected tcp://HOST:PORT"),
         ("tcp://127.0.0.1", "expected tcp://HOST:PORT"),
-        ("tcp://127.0.0.1:1", "cannot reach the Dask scheduler at tcp://127.0.0.1:1"),
+        pytest.param(
+            "tcp://127.0.0.1:1",
+            "cannot reach the Dask scheduler at tcp://127.0.0.1:1",
+            # distributed's Client leaves its event-loop thread ('IO loop') running when it cannot connect
+            marks=pytest.mark.leak_exempt("distributed: a Client that failed to connect keeps its IO loop thread"),
+        ),
     ],
 )
 def test_bad_scheduler_exits_2_before_any_run(monkeypatch, cli, tmp_path, address, message):

@@ -48,7 +48,7 @@ def _log_messages(path: Path, topic: str) -> dict[int, bytes]:
 # ---------------------------------------------------------------- the command, end to end
 
 
-@pytest.mark.parametrize("adapter", ["sim", "hil"])
+@pytest.mark.parametrize("adapter", ["sim", pytest.param("hil", marks=pytest.mark.slow)])
 def test_run_live_serves_the_log_topics_and_the_stop_service_ends_it_as_ctrl_c(tmp_path, adapter):
     out = tmp_path / "run"
     proc = subprocess.Popen(
@@ -338,6 +338,7 @@ def test_the_shipped_foxglove_layout_is_current_and_uses_the_log_fields():
     assert fields == {"error", "cable_velocity_cmd"} and fields <= set(CONTROL_SCHEMA["properties"])
 
 
+@pytest.mark.slow
 def test_hw_goto_live_without_out_serves_the_move_and_its_stop_service_stops_it(tmp_path):
     """``hw goto --live`` on the hil robot with no ``--out``: the move's log topics reach the viewer (through a
     temporary log that is gone afterwards) and the stop service ends the move as Ctrl-C does (exit 130)."""

@@ -140,7 +140,8 @@ def test_cable_jog_changes_one_cable_only():
     assert plan.peak_speed_m_s == pytest.approx(0.005, rel=1e-9)
 
 
-def test_status_line_only_on_a_terminal():
+def test_status_line_only_on_a_terminal(monkeypatch):
+    monkeypatch.setenv("COLUMNS", "120")  # the line is cut to the terminal's width (80 under pytest-xdist)
     assert StatusLine.for_terminal(io.StringIO()) is None
 
     class Tty(io.StringIO):

@@ -64,6 +64,7 @@ def motion_log(out: Path) -> dict:
     return msgs
 
 
+@pytest.mark.slow
 def test_set_lengths_then_goto_goal_and_back_returns_to_the_start(tmp_path, cli, capsys):
     robot = hil_profile(tmp_path)
     # unhomed: the lengths read fit no pose, so a move is refused until they are set
@@ -212,6 +213,7 @@ def test_a_drive_fault_ends_a_goto_with_a_safe_stop(tmp_path, monkeypatch, cli):
     assert summary["status"] == "aborted" and summary["duration_s"] <= 1.2
 
 
+@pytest.mark.slow
 def test_sigint_stops_a_goto_process(tmp_path):
     robot = hil_profile(tmp_path, homed=True)
     out = tmp_path / "g"
@@ -346,6 +348,7 @@ def test_run_records_its_start_time_only_on_a_wall_clock(tmp_path):
     assert "start_time" not in (tmp_path / "s" / "config.yaml").read_text()
 
 
+@pytest.mark.slow
 def test_run_goto_start_brings_the_platform_to_the_initial_pose_first(tmp_path, cli):
     robot = hil_profile(tmp_path, homed=True)
     code, _, err = cli("hw", "goto", "--robot", robot, "-a", "hil", "--pose", "goal")

@@ -147,6 +147,7 @@ def test_no_runs_exits_2(tmp_path, monkeypatch, capsys, make):
     assert not (target / "report.md").exists()
 
 
+@pytest.mark.slow
 def test_a_signal_interrupted_run_is_whole_in_every_report(tmp_path):
     """An interrupted loop writes one truth sample per iteration (not one more): not damaged, for RUN and FOLDER."""
     from conftest import interrupt_run

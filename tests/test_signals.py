@@ -16,6 +16,8 @@ from mcap.reader import make_reader
 from cdprctl.runlog import read_messages
 from cdprctl.settings.profiles import shipped_dir
 
+pytestmark = pytest.mark.slow  # real processes paced on the wall clock
+
 
 def _summary_or_none(path: Path):
     try:
@@ -41,6 +43,8 @@ def _start(tmp_path: Path) -> tuple[subprocess.Popen, Path]:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # pytest started in the background (nohup, `&`) ignores SIGINT, and the child would inherit that
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     log = out / "log.mcap"
     deadline = time.monotonic() + 30

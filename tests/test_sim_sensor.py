@@ -67,12 +67,13 @@ def test_pose_history_gives_step_starts_exactly_and_moves_along_a_step_by_its_tw
 
 
 def test_pose_history_forgets_what_can_no_longer_be_asked_for():
-    T, h, span = np.eye(4), 0.01, 0.1
-    hist = PoseHistory(T, span)
+    h, span = 0.01, 0.1
+    poses = [pose_T([0.001 * k, 0, 0.3, 0, 0, 0]) for k in range(1000)]  # a different pose per step
+    hist = PoseHistory(poses[0], span)
     for k in range(1000):
-        hist.record(k * h, T, np.zeros(6), h)
+        hist.record(k * h, poses[k], np.zeros(6), h)
     assert len(hist.steps) <= span / h + 2
-    assert hist.pose_at(1000 * h - span) is not None
+    assert hist.pose_at(1000 * h - span) is poses[990]  # the oldest time still asked for: step 990's start
     with pytest.raises(ValueError, match="no longer holds"):
         hist.pose_at(1000 * h - span - 2 * h)
 

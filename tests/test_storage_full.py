@@ -16,6 +16,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 CLI = [sys.executable, "-m", "cdprctl"]
 
 
@@ -49,6 +51,7 @@ def test_a_run_whose_log_cannot_be_written_names_the_log_and_is_not_done(tmp_pat
     assert json.loads(again.stdout)["status"] == "converged"
 
 
+@pytest.mark.slow
 def test_a_sweep_on_full_storage_records_each_failed_run_and_resumes_cleanly(tmp_path):
     out = tmp_path / "sweep"
     args = ["sweep", "--controller", "classic", "--perturbation", "none", "--seeds", "0-1", "--out", str(out)]

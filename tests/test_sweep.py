@@ -192,6 +192,7 @@ def test_cli_sweep_and_not_a_sweep_folder(monkeypatch, cli, tmp_path):
     assert code == 2 and "holds no sweep" in err
 
 
+@pytest.mark.slow
 def test_the_full_default_matrix(monkeypatch, cli, tmp_path):
     """The paper's 90 runs with the defaults: all converge, and tracking deviates less on average under V1/V2."""
     out = tmp_path / "paper"
@@ -321,6 +322,7 @@ def test_jobs_are_capped_at_the_cores_and_the_runs(tmp_path):
     assert result.count("converged") == 2
 
 
+@pytest.mark.slow
 def test_robot_settings_are_sweep_axes(cli, tmp_path):
     out = tmp_path / "s"
     code, stdout, err = cli(

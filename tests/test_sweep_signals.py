@@ -13,7 +13,10 @@ from pathlib import Path
 import pytest
 from test_signals import _long_task as _slow_task  # the paper's task with a 100 s plan
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the worker processes")
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the worker processes"),
+]
 
 
 def _children(pid: int) -> list[int]:
@@ -37,8 +40,34 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+def _in_a_run(pid: int, out: Path) -> bool:
+    """The process has a run's log.mcap under ``out`` open."""
+    try:
+        fds = list((Path("/proc") / str(pid) / "fd").iterdir())
+    except OSError:
+        return False
+    for fd in fds:
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith(str(out)) and target.endswith("/log.mcap"):
+            return True
+    return False
+
+
+def _resume(pids: list[int]) -> None:
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+
+
 def _start(tmp_path: Path, seeds: str = "0-1") -> tuple[subprocess.Popen, Path, list[int]]:
-    """A two-worker sweep of slow tracking runs, once both workers are in a run."""
+    """A two-worker sweep of slow tracking runs, its workers each stopped (SIGSTOP) as soon as it has a
+    run's log open: whatever the machine's speed, both runs are early in their 2000 periods when the test
+    acts (then ``_resume``), not a sleep's guess away from their end."""
     out = tmp_path / "s"
     env = {k: v for k, v in os.environ.items() if k != "CDPRCTL_DEBUG"}
     proc = subprocess.Popen(
@@ -68,17 +97,18 @@ def _start(tmp_path: Path, seeds: str = "0-1") -> tuple[subprocess.Popen, Path, 
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.monotonic() + 60
-    while True:
-        logs = [p for p in out.glob("*/log.mcap") if p.stat().st_size > 0] if out.is_dir() else []
-        workers = _children(proc.pid)
-        if len(logs) >= 2 and len(workers) == 2:
-            break
+    stopped: list[int] = []
+    while len(stopped) < 2:
+        for pid in _children(proc.pid):
+            if pid not in stopped and _in_a_run(pid, out):
+                os.kill(pid, signal.SIGSTOP)
+                stopped.append(pid)
         if proc.poll() is not None or time.monotonic() > deadline:
+            _resume(stopped)
             proc.kill()
             pytest.fail(f"sweep did not start: {proc.communicate()}")
-        time.sleep(0.05)
-    time.sleep(0.5)
-    return proc, out, workers
+        time.sleep(0.005)
+    return proc, out, stopped
 
 
 def _rows(path: Path) -> dict[str, dict[str, str]]:
@@ -97,6 +127,7 @@ def test_sigterm_to_one_worker_fails_that_run_only(tmp_path):
     proc, out, workers = _start(tmp_path, seeds="0-2")
     try:
         os.kill(workers[0], signal.SIGTERM)
+        _resume(workers)
         stdout, stderr = proc.communicate(timeout=180)
     finally:
         if proc.poll() is None:
@@ -115,6 +146,7 @@ def test_sigterm_or_sighup_to_the_sweep_is_ctrl_c(tmp_path, sig):
     proc, out, workers = _start(tmp_path)
     try:
         proc.send_signal(sig)
+        _resume(workers)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -157,4 +189,5 @@ def test_workers_die_with_a_killed_sweep(tmp_path):
     proc, out, workers = _start(tmp_path)
     proc.kill()
     proc.communicate(timeout=30)
+    _resume(workers)
     assert _wait_gone(workers) == []

@@ -251,6 +251,7 @@ def test_calibrate_bad_input_exits_2(tmp_path, capsys):
 # --------------------------------------------------------------- closed loop
 
 
+@pytest.mark.slow
 def test_closed_loop_with_rendered_images_converges_close_to_ideal(tmp_path):
     from cdprctl.runner import experiment
     from cdprctl.settings import config

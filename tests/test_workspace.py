@@ -98,6 +98,7 @@ def test_none_bounds_give_the_whole_grid_as_csw(robot_model):
     assert s["fc"]["positions"] == s["sfw"]["positions"]
 
 
+@pytest.mark.slow
 def test_fig5c_csw_is_smaller_than_fig5b(robot_model):
     g = ws.parse_grid(SMALL)
     out = {}
@@ -389,6 +390,7 @@ def test_the_progress_evaluator_gives_the_map_evaluate_gives_at_once():
         np.testing.assert_array_equal(getattr(blocked.results, name), getattr(whole.results, name))
 
 
+@pytest.mark.slow
 def test_workspace_map_shows_progress_on_a_terminal_only(tmp_path):
     """stderr on a pseudo-terminal: a progress bar of the poses; on a pipe: plain lines per 10 % (no bar, no
     escape codes). The same points.csv."""
