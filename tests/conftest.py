@@ -26,6 +26,13 @@ if os.environ.get("CI"):
     settings.load_profile("ci")
 
 
+def pytest_collection_modifyitems(items):
+    """Give the slow tests their longer time limit."""
+    for item in items:
+        if item.get_closest_marker("slow") is not None and item.get_closest_marker("timeout") is None:
+            item.add_marker(pytest.mark.timeout(SLOW_TIMEOUT_S))
+
+
 def ideal(cfg: config.RunConfig) -> config.RunConfig:
     """A copy of the run config with measurement noise and winch lag switched off."""
     return cfg.with_adapter_settings(
@@ -33,6 +40,9 @@ def ideal(cfg: config.RunConfig) -> config.RunConfig:
     )
 
 
+#: Time limit of a test marked slow (s): 2-13 s each on the idle 2-core machine, up to 80 s when it is
+#: loaded; the others keep pyproject's 60 s. An explicit @pytest.mark.timeout wins.
+SLOW_TIMEOUT_S = 240.0
 #: How long a test's threads and child processes may take to end after it returns (s).
 LEAK_GRACE_S = 2.0
 #: Threads a library starts on first use and keeps for the life of the process, by name prefix:

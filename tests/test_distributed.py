@@ -133,7 +133,6 @@ def test_a_worker_lost_mid_sweep_is_retried(cluster, local_sweep, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(240)  # a cluster of its own and two sweeps
 def test_a_worker_lost_without_allowed_failures_is_recorded_failed_and_resumed(local_sweep, tmp_path):
     marker = tmp_path / "died"
     out = tmp_path / "s"
@@ -157,7 +156,6 @@ def test_a_worker_lost_without_allowed_failures_is_recorded_failed_and_resumed(l
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(240)  # 4 s idle, 36 s on the loaded machine
 def test_workspace_map_in_blocks_is_identical_to_local(cluster, tmp_path):
     _, client = cluster
     b = workspace.load_bounds("fig5c")

@@ -15,7 +15,6 @@ from test_signals import _long_task as _slow_task  # the paper's task with a 100
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.timeout(240),  # a sweep, a signal and a resumed sweep: 20 s when the machine is loaded
     pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the worker processes"),
 ]
 

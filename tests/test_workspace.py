@@ -99,7 +99,6 @@ def test_none_bounds_give_the_whole_grid_as_csw(robot_model):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(240)  # 13 s on the idle 2-core machine, near 60 s when it is loaded
 def test_fig5c_csw_is_smaller_than_fig5b(robot_model):
     g = ws.parse_grid(SMALL)
     out = {}
@@ -392,7 +391,6 @@ def test_the_progress_evaluator_gives_the_map_evaluate_gives_at_once():
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(240)  # two processes of 4 s each on the idle machine, 50 s loaded
 def test_workspace_map_shows_progress_on_a_terminal_only(tmp_path):
     """stderr on a pseudo-terminal: a progress bar of the poses; on a pipe: plain lines per 10 % (no bar, no
     escape codes). The same points.csv."""
