@@ -189,7 +189,7 @@ def test_the_default_estimator_leaves_the_run_config_as_it_was_and_another_is_re
     data = yaml.safe_load(fused.to_yaml())
     assert data["task"]["estimator"] == "fused"
     assert data["task"]["estimation"] == EstimationSettings().model_dump(mode="json")
-    assert config.RunConfig.model_validate(data) == fused
+    assert config.RunConfig.model_validate(data) == fused.as_recorded()  # the plants' own fields only where used
 
 
 # ----------------------------------------------------------------- estimators against the truth

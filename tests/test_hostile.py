@@ -506,7 +506,9 @@ def test_a_one_point_map_warns_of_nothing(cli, tmp_path):
         code, _, err = cli(
             "workspace", "map", "--kind", "sfw", "--grid", "0:0:1,0:0:1,0.3:0.3:1", "--out", tmp_path / "m"
         )
-    assert code == 0 and err == "", err
+    # stderr not being a terminal, the map says its progress there (a line per 10 %); nothing else
+    noise = [line for line in err.splitlines() if not line.startswith("workspace map: ")]
+    assert code == 0 and noise == [], err
 
 
 # ----------------------------------------------------------------- 10. no leftovers
