@@ -306,6 +306,7 @@ HIL_OMITTED_AT_DEFAULT: dict[str, object] = {
     "homed": True,
     "wall_clock": False,
     "plant": "elastic",
+    "durable_log": False,
 }
 
 
@@ -354,6 +355,11 @@ class HilConfig(BusSettings):
     wall_clock: bool = Field(
         default=False,
         description="stamp the log's times with the wall clock (Unix epoch), as on the real robot (default: from 0)",
+    )
+    durable_log: bool = Field(
+        default=False,
+        description="fsync the run log chunk by chunk, as on the real robot (default: not synced, as the "
+        "emulated drives move nothing that a power cut could leave unrecorded)",
     )
 
     @model_validator(mode="after")

@@ -33,6 +33,7 @@ from .topics import (
     WinchesTopic,
 )
 from .writer import McapWriter
+from .writer_thread import QueueStats, WriterThread
 
 __all__ = ["CONFIG_ATTACHMENT", "CONFIG_METADATA", "RUN_METADATA", "RunLog"]
 
@@ -79,6 +80,13 @@ class RunLog:
         ``/sim/truth`` get the schemas that list them (``tensions``, and the
         truth's ``free_lengths``); without, the schemas of a run with rigid
         cables, unchanged.
+    :param writer_thread: chunk close, compression, write and ``fsync`` on a
+        thread of its own behind a bounded lossless queue
+        (:class:`~cdprctl.runlog.writer_thread.WriterThread`): the caller's
+        thread only serialises and enqueues (paced runs: the control loop
+        must not wait for the disk). False: everything on the caller's
+        thread (an unpaced simulation, whose speed is the queue's overhead).
+        The file's bytes are the same either way.
 
     Use as a context manager, or call :meth:`close`; after a crash inside a
     ``with`` block the file is still finished and readable.
@@ -103,6 +111,7 @@ class RunLog:
         flush_interval_s: float | None = 0.5,
         durable: bool = False,
         tensions: bool = False,
+        writer_thread: bool = False,
     ) -> None:
         if not isinstance(config_yaml, str):
             raise TypeError(f"config_yaml must be str, got {type(config_yaml).__name__}")
@@ -117,6 +126,7 @@ class RunLog:
         self._tick_hooks: list[Callable[[], None]] = []
         self._topics: dict[str, Topic] = {}
         self._sinks: list[Sink] = []
+        self._thread: WriterThread | None = None
         self._file = OutputFile(self.path)  # any failure to write it is a StorageError naming it
         try:
             w = McapWriter(self._file, chunk_size=chunk_size, durable=durable)
@@ -138,7 +148,11 @@ class RunLog:
                     fsync_dir(os.path.dirname(os.path.abspath(self.path)))
                 except OSError as exc:
                     raise write_error(self.path, exc) from None
-            self._sinks.append(w)
+            if writer_thread:
+                self._thread = WriterThread(w)
+                self._sinks.append(self._thread)
+            else:
+                self._sinks.append(w)
             self.control = self._add(
                 ControlTopic("/cdpr/control", "cdprctl.Control", CONTROL_SCHEMA, epoch_ns=self.epoch_ns)
             )
@@ -162,7 +176,11 @@ class RunLog:
             self.log = self._add(LogTopic("/log", "foxglove.Log", LOG_SCHEMA, epoch_ns=self.epoch_ns))
         except BaseException:
             self._writer = None
-            self._file.close()
+            try:
+                if self._thread is not None:
+                    self._thread.close(finish=False)
+            finally:
+                self._file.close()
             raise
 
     # ------------------------------------------------------------ topics and sinks
@@ -227,10 +245,24 @@ class RunLog:
     # ------------------------------------------------------------ lifetime
 
     def flush(self) -> None:
-        """Close the open chunk and flush the file: what was logged survives a crash."""
+        """Close the open chunk and flush the file: what was logged survives a crash.
+
+        With the writer thread the flush is queued behind what was logged
+        before it; :meth:`drain` waits for it.
+        """
         if self._writer is not None:
-            self._writer.flush_chunk()
+            (self._thread or self._writer).flush_chunk()
             self._last_flush = time.monotonic()
+
+    def drain(self) -> None:
+        """Wait until everything logged so far has been handed to the file (no-op without the writer thread)."""
+        if self._thread is not None and self._writer is not None:
+            self._thread.drain()
+
+    @property
+    def queue_stats(self) -> QueueStats | None:
+        """The writer thread's back-pressure figures (None without the writer thread)."""
+        return self._thread.stats if self._thread is not None else None
 
     def every_tick(self, hook: Callable[[], None]) -> None:
         """Call ``hook`` at the start of every :meth:`tick`.
@@ -252,6 +284,8 @@ class RunLog:
             hook()
         if self.flush_interval_s is not None and time.monotonic() - self._last_flush >= self.flush_interval_s:
             self.flush()
+        elif self._thread is not None:
+            self._thread.submit()  # the period's messages to the writer
 
     def close(self) -> None:
         """Finish the MCAP file (summary, indexes, footer) and close it; idempotent."""
@@ -262,7 +296,10 @@ class RunLog:
         for topic in self._topics.values():
             topic.close()
         try:
-            w.finish()
+            if self._thread is not None:
+                self._thread.close()
+            else:
+                w.finish()
         finally:
             self._file.close()
 

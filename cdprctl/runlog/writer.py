@@ -96,6 +96,11 @@ class McapWriter:
         self._counts: dict[int, int] = {}
         self._reset_chunk()
 
+    @property
+    def channel_count(self) -> int:
+        """Channels registered so far (the next one gets this plus 1 as its id)."""
+        return len(self._channels)
+
     def _reset_chunk(self) -> None:
         self._buf = bytearray()
         self._index: dict[int, array[int]] = {}  # per channel: log time, offset, log time, offset…

@@ -81,12 +81,15 @@ EMULATED_ADAPTERS = frozenset({"sim", "hil"})
 
 
 def log_is_durable(cfg: RunConfig) -> bool:
-    """Whether the run's log is synced chunk by chunk: on real hardware (any adapter but ``sim`` and ``hil``).
+    """Whether the run's log is synced chunk by chunk: on real hardware (any adapter but ``sim`` and ``hil``),
+    and on ``hil`` when its ``durable_log`` setting asks for it (to rehearse the hardware's disk path).
 
-    ``fsync`` runs in the control loop's thread (median 9.6 ms, worst 131 ms
-    per flush on a loaded disk, ``benchmarks/bench_log_sync.py``), which is
-    why emulated runs, whose timing the tests check, do without it.
+    ``fsync`` runs on the log's writer thread in a paced run (median 9.6 ms,
+    worst 131 ms per flush on a loaded disk, ``benchmarks/bench_log_sync.py``);
+    emulated runs do without it unless asked.
     """
+    if cfg.adapter == "hil":
+        return bool(getattr(cfg.adapter_config(), "durable_log", False))
     return cfg.adapter not in EMULATED_ADAPTERS
 
 
@@ -207,6 +210,7 @@ def run_experiment(
                 flush_interval_s=0.5 if backend.clock.paced else None,
                 durable=log_is_durable(cfg),
                 tensions=backend.tensions,
+                writer_thread=backend.clock.paced,
                 metadata={
                     "controller": cfg.controller,
                     "perturbation": cfg.perturbation.name,
@@ -225,6 +229,7 @@ def run_experiment(
                     raise
                 # the log's end and metrics.json complete whatever the next two signals (cdprctl.shield)
                 finishing.enter_context(shielded())
+            queue = log.queue_stats  # final once the log is closed
             metrics = run_metrics(
                 status=result.status,
                 stop_reason=result.stop_reason,
@@ -245,6 +250,7 @@ def run_experiment(
                     **result.overruns,
                     **start_time_json(epoch_ns),
                     **tension_metrics(result.trace.tensions, result.trace.slack_m, cfg.robot.cables.tension_min_n),
+                    **({"log_queue": queue.as_dict()} if queue is not None else {}),
                 },
             )
             metrics = _json_safe(metrics)

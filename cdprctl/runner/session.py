@@ -313,6 +313,7 @@ def _execute(
             epoch_ns=clock.epoch_ns,
             flush_interval_s=0.5 if clock.paced else None,
             durable=log_is_durable(cfg),
+            writer_thread=clock.paced,
             metadata={"command": plan.kind, "adapter": cfg.adapter, **start_time_fields(clock.epoch_ns)},
         ) as log,
     ):
