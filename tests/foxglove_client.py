@@ -43,9 +43,18 @@ class FoxgloveClient:
     :param timeout: how long to keep trying to connect, and the socket timeout.
     :param recv_buffer: if given, the socket's SO_RCVBUF (a viewer that
         stops reading fills a small buffer at once).
+    :param subprotocols: what the handshake offers (older Foxglove apps and
+        Lichtblick offer only ``foxglove.websocket.v1``).
     """
 
-    def __init__(self, url: str, *, timeout: float = 10.0, recv_buffer: int | None = None) -> None:
+    def __init__(
+        self,
+        url: str,
+        *,
+        timeout: float = 10.0,
+        recv_buffer: int | None = None,
+        subprotocols: list[str] = SUBPROTOCOLS,
+    ) -> None:
         u = urlparse(url)
         deadline = time.monotonic() + timeout
         while True:  # the server may not be up yet (a run starts serving with its first message)
@@ -63,7 +72,7 @@ class FoxgloveClient:
                 time.sleep(0.05)
         self._stack = contextlib.ExitStack()
         self.ws: ClientConnection = self._stack.enter_context(
-            connect(url, sock=sock, subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=timeout, ping_interval=None)
+            connect(url, sock=sock, subprotocols=subprotocols, max_size=None, open_timeout=timeout, ping_interval=None)
         )
         self.server_info: dict[str, Any] | None = None
         self.channels: dict[str, dict[str, Any]] = {}  # topic -> advertised channel

@@ -414,3 +414,112 @@ def test_a_run_log_tells_a_periodic_sink_of_every_tick(tmp_path):
         for _ in range(3):
             log.tick()
     assert sink.ends == 3
+
+
+# ---------------------------------------------------------------- the relay: both protocol names, a bounded end
+
+
+def _stalled_viewer(server: LiveServer, ch: int, n: int = 400) -> FoxgloveClient:
+    """A real client with a 4 KiB receive buffer, subscribed, that never reads while ``n`` large messages go out."""
+    client = FoxgloveClient(server.url, recv_buffer=4096)
+    client.subscribe("/camera/image")
+    assert _wait(lambda: server.sink.subscribers(ch) == 1)
+    data = b'{"data": "' + b"x" * 20_000 + b'"}'
+    for i in range(n):
+        server.sink.add_message(ch, i, data, i, i + 1)
+        if i % 20 == 0:
+            time.sleep(0.02)  # the publisher hands them to the SDK, which fills the viewer's buffers
+    assert _wait(lambda: server.sink.queued == 0)
+    time.sleep(0.5)
+    return client
+
+
+def test_close_ends_within_two_seconds_with_a_viewer_that_stopped_reading():
+    server = LiveServer("127.0.0.1:0", None, backlog=256)
+    ch = server.sink.add_channel("/camera/image", "foxglove.CompressedImage", b'{"type": "object"}')
+    server.start()
+    client = _stalled_viewer(server, ch)
+    try:
+        t0 = time.monotonic()
+        server.close()
+        took = time.monotonic() - t0
+    finally:
+        client.close()
+    assert took <= 2.0, took
+    assert not server.serving
+
+
+@pytest.mark.slow
+def test_a_run_with_a_stalled_viewer_ends_and_its_process_exits(tmp_path):
+    """`cdprctl run --live` in real time with a viewer that never reads: the run ends, the process exits."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "cdprctl", "run", "--realtime", "--live", f"127.0.0.1:{port}", "--out", str(out)]
+    task = _long_task(tmp_path)
+    data = yaml.safe_load(task.read_text())
+    data["stop"]["timeout_s"] = 3.0
+    task.write_text(yaml.safe_dump(data))
+    proc = subprocess.Popen([*args, "--task", str(task)], stderr=subprocess.PIPE, text=True)
+    try:
+        client = FoxgloveClient(f"ws://127.0.0.1:{port}", recv_buffer=4096, timeout=30)
+        for topic in ("/cdpr/control", "/sim/truth", "/tf", "/cdpr/estimate"):
+            client.subscribe(topic)  # and never read again
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - t0
+        client.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, err  # a timeout's exit code: the run ended as runs do
+    assert took < 3.0 + 10.0, took  # the 3 s run and its end, not a wait for the viewer
+    assert json.loads((out / "metrics.json").read_text())["status"] == "timeout"
+    assert "Traceback" not in err and "Error" not in err
+
+
+def test_a_viewer_offering_only_the_protocols_first_name_is_served():
+    server = LiveServer("127.0.0.1:0", None)
+    try:
+        ch = server.sink.add_channel("/cdpr/control", "cdprctl.Control", b'{"type": "object"}')
+        server.start()
+        client = FoxgloveClient(server.url, subprotocols=["foxglove.websocket.v1"])
+        assert client.ws.subprotocol == "foxglove.websocket.v1"
+        sub = client.subscribe("/cdpr/control")
+        assert _wait(lambda: server.sink.subscribers(ch) == 1)
+        server.sink.add_message(ch, 5, b'{"t": 1.5}', 5, 1)
+        server.sink.period_end()
+        client.wait_for(lambda: client.messages.get(sub), 10.0, "a message")
+        assert client.messages[sub] == [(5, b'{"t": 1.5}')]
+        client.close()
+    finally:
+        server.close()
+
+
+def test_a_viewer_offering_neither_name_is_refused_and_reported_once(capsys):
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    server = LiveServer("127.0.0.1:0", None)
+    try:
+        server.sink.add_channel("/cdpr/control", "cdprctl.Control", b'{"type": "object"}')
+        server.start()
+        for _ in range(10):  # a client retrying, as the Foxglove app does
+            with pytest.raises(InvalidStatus) as exc:
+                connect(server.url, subprotocols=["foxglove.other.v2"], open_timeout=5)
+            assert exc.value.response.status_code == 400
+            assert b"foxglove.sdk.v1 or foxglove.websocket.v1" in exc.value.response.body
+        good = FoxgloveClient(server.url)  # the others are still served
+        assert good.ws.subprotocol == "foxglove.sdk.v1"
+        good.close()
+    finally:
+        server.close()
+    err = capsys.readouterr().err.splitlines()
+    refused = [line for line in err if "refused a viewer" in line]
+    assert refused == [
+        "cdprctl: live view: refused a viewer at 127.0.0.1: it offers the WebSocket subprotocols "
+        "foxglove.other.v2, not foxglove.sdk.v1 or foxglove.websocket.v1 (reported once)"
+    ]

@@ -3,8 +3,21 @@
 The winch backend writes the recorded frames to ``/can/frames`` from the
 control-loop thread (the MCAP log is not thread-safe; frames arrive on
 python-can's notifier thread and wait here in a thread-safe deque).
-Periodic frames (heartbeats) go through one scheduler thread per network
-and through :meth:`LoggedNetwork.send_message`, so they are recorded too.
+
+Periodic frames (the master heartbeat) are the bus's: python-can's
+``BusABC.send_periodic``, which on SocketCAN is the kernel's broadcast
+manager (BCM: the frames go out on time whatever this process does, a
+garbage collection or a stalled interpreter included) and on interfaces
+without a scheduler of their own (the virtual bus of ``hil``) python-can's
+threaded fallback. They are recorded from the bus's own echo (the network
+is opened with ``receive_own_messages``): what ``/can/frames`` shows is
+what the bus sent, not what a timer meant to send.
+
+The SYNC stays with the control loop on every interface: its phase is tied
+to the period's RPDOs (the drives apply the targets received before it), so
+a scheduler sending it on its own would need the loop to lock onto the
+scheduler's grid instead of its clock; :func:`has_kernel_scheduler` tells
+which buses could do it.
 """
 
 from __future__ import annotations
@@ -13,9 +26,11 @@ import collections
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import can
 import canopen
+from can.broadcastmanager import ThreadBasedCyclicSendTask
 
 #: One recorded frame: (run time s, CAN id, data, "tx" | "rx").
 Frame = tuple[float, int, bytes, str]
@@ -32,6 +47,20 @@ def frame_bits(dlc: int, extended: bool = False) -> int:
     return base + 8 * dlc + (n - 1) // 4 + 3
 
 
+class _ReceivedOnly(can.Listener):
+    """Hands a listener (canopen's) the frames received from the bus, not the echo of this network's own."""
+
+    def __init__(self, listener: can.Listener):
+        self.listener = listener
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_rx:
+            self.listener.on_message_received(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self.listener.on_error(exc)
+
+
 class _RxListener(can.Listener):
     """Records received frames and reports bus errors."""
 
@@ -40,6 +69,10 @@ class _RxListener(can.Listener):
 
     def on_message_received(self, msg: can.Message) -> None:
         net = self.net
+        if not msg.is_rx:  # the echo of a frame this network sent: recorded here only when the bus sent it
+            if net.record and msg.arbitration_id in net._periodic_ids and not msg.is_error_frame:
+                net.frames.append((net.time_fn(), msg.arbitration_id, bytes(msg.data), "tx"))
+            return
         if msg.is_error_frame:
             net._report_error(f"error frame received (id 0x{msg.arbitration_id:X}, data {bytes(msg.data).hex()})")
             return
@@ -63,22 +96,54 @@ class _RxListener(can.Listener):
             notifier.exception = None
 
 
-class _Task:
-    """A periodic frame of :class:`LoggedNetwork`'s scheduler (canopen's ``PeriodicMessageTask`` interface)."""
+def has_kernel_scheduler(bus: can.BusABC) -> bool:
+    """Whether ``bus`` sends periodic frames with a scheduler of its own (SocketCAN's BCM, an adapter's
+    firmware) rather than python-can's threaded fallback."""
+    return type(bus)._send_periodic_internal is not can.BusABC._send_periodic_internal
 
-    def __init__(self, net: LoggedNetwork, can_id: int, data: bytes, period: float):
-        self.net, self.can_id, self.data, self.period = net, can_id, bytes(data or b""), period
-        self.due = time.monotonic()
+
+class PeriodicFrame:
+    """A frame the bus sends every ``period`` s (python-can's cyclic task; canopen's ``PeriodicMessageTask``
+    interface: ``stop``, ``update``)."""
+
+    def __init__(self, net: LoggedNetwork, can_id: int, data: bytes, period: float, remote: bool = False):
+        self.net, self.can_id, self.period = net, can_id, period
+        bus = net.bus
+        if bus is None:
+            raise RuntimeError("not connected to a CAN bus")
+        self._msg = can.Message(
+            arbitration_id=can_id, data=bytes(data or b""), is_extended_id=can_id > 0x7FF, is_remote_frame=remote
+        )
         self.stopped = False
+        self.kernel = has_kernel_scheduler(bus)
+        # python-can's threaded fallback is made stopped, to share canopen's send lock and report its errors
+        task = bus.send_periodic(
+            self._msg, period, autostart=self.kernel, modifier_callback=None if self.kernel else self._count
+        )
+        self._task = task
+        if isinstance(task, ThreadBasedCyclicSendTask):
+            task.send_lock = net.send_lock  # one lock for every bus.send of this network
+            task.on_error = self._on_error
+            task.start()
+
+    def _count(self, msg: can.Message) -> None:
+        self.net.tx_count += 1  # before the send: a peer waiting for it waits until it arrives
+
+    def _on_error(self, exc: Exception) -> bool:
+        self.stopped = True
+        self.net._report_error(f"periodic frame 0x{self.can_id:X} not sent: {type(exc).__name__}: {exc}")
+        return False  # the task ends
 
     def stop(self) -> None:
         """Stop sending."""
         self.stopped = True
-        self.net._wake.set()
+        self._task.stop()
 
     def update(self, data: bytes) -> None:
         """Send ``data`` from now on."""
-        self.data = bytes(data)
+        self._msg = can.Message(arbitration_id=self.can_id, data=bytes(data), is_extended_id=self._msg.is_extended_id)
+        if isinstance(self._task, can.ModifiableCyclicTaskABC):
+            self._task.modify_data(self._msg)
 
 
 class LoggedNetwork(canopen.Network):
@@ -101,12 +166,11 @@ class LoggedNetwork(canopen.Network):
         self.tx_count = 0
         self.rx_count = 0
         self._rx_cond = threading.Condition()
+        self.listeners[:] = [_ReceivedOnly(listener) for listener in self.listeners]
         self.listeners.append(_RxListener(self))
-        self._tasks: list[_Task] = []
+        self._tasks: list[PeriodicFrame] = []
         self._tasks_lock = threading.Lock()
-        self._wake = threading.Event()
-        self._scheduler: threading.Thread | None = None
-        self._closing = False
+        self._periodic_ids: set[int] = set()
 
     # ------------------------------------------------------------ sending
 
@@ -130,37 +194,26 @@ class LoggedNetwork(canopen.Network):
             self.frames.append((self.time_fn(), can_id, bytes(data), "tx"))
         self.tx_count += 1
 
-    def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> _Task:
-        """Send a frame every ``period`` s from the scheduler thread; returns a task with ``stop``/``update``."""
-        task = _Task(self, can_id, data, period)
-        with self._tasks_lock:
-            self._tasks.append(task)
-        if self._scheduler is None:
-            self._scheduler = threading.Thread(target=self._run_scheduler, name="can-periodic", daemon=True)
-            self._scheduler.start()
-        self._wake.set()
-        return task
+    def connect(self, *args: Any, **kwargs: Any) -> LoggedNetwork:
+        """Open the python-can bus as canopen does; a recording network has its own frames echoed back (the
+        module's text)."""
+        if self.record:
+            kwargs.setdefault("receive_own_messages", True)
+        super().connect(*args, **kwargs)
+        return self
 
-    def _run_scheduler(self) -> None:
-        while not self._closing:
-            now = time.monotonic()
-            with self._tasks_lock:
-                self._tasks = [t for t in self._tasks if not t.stopped]
-                tasks = list(self._tasks)
-            next_due = now + 1.0
-            for task in tasks:
-                if task.due <= now:
-                    try:
-                        self.send_message(task.can_id, task.data)
-                    except Exception as exc:  # noqa: BLE001 - reported, the task ends
-                        task.stopped = True
-                        self._report_error(f"periodic frame 0x{task.can_id:X} not sent: {type(exc).__name__}: {exc}")
-                        continue
-                    # keep the grid; skip ahead if the thread was late by more than a period
-                    task.due = max(task.due + task.period, now)
-                next_due = min(next_due, task.due)
-            self._wake.wait(max(0.0, next_due - time.monotonic()))
-            self._wake.clear()
+    def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> PeriodicFrame:
+        """Have the bus send a frame every ``period`` s; returns a task with ``stop``/``update``.
+
+        Its frames are recorded from the bus's echo. Those of python-can's threaded fallback are counted in
+        ``tx_count`` as they go out (the peers' ``rx_count`` counts them: a lock-stepped clock compares the
+        two); a kernel scheduler's are not (no lock-step runs on a real bus).
+        """
+        with self._tasks_lock:
+            self._periodic_ids.add(can_id)
+            task = PeriodicFrame(self, can_id, data, period, remote)
+            self._tasks.append(task)
+        return task
 
     # ----------------------------------------------------------- receiving
 
@@ -187,9 +240,9 @@ class LoggedNetwork(canopen.Network):
 
     def disconnect(self) -> None:
         """Stop the periodic frames, then disconnect as canopen does."""
-        self._closing = True
-        self._wake.set()
-        if self._scheduler is not None:
-            self._scheduler.join(timeout=2.0)
+        with self._tasks_lock:
+            tasks, self._tasks = self._tasks, []
+        for task in tasks:
+            task.stop()
         if self.bus is not None:
             super().disconnect()

@@ -17,13 +17,17 @@ the CLI exits with 130.
 from __future__ import annotations
 
 import ipaddress
+import logging
 import socket
 import sys
+import threading
+import time
 from typing import TYPE_CHECKING, Any
 
 import orjson
 
 from ..errors import InputError
+from .proxy import SubprotocolRelay
 from .sink import DEFAULT_QUEUE_SIZE, LiveSink, LiveStats
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -37,6 +41,8 @@ DEFAULT_ADDRESS = "127.0.0.1:8765"
 STOP_SERVICE = "/cdprctl/stop"
 #: How the optional dependency is installed.
 LIVE_EXTRA = 'pip install -e ".[live]" (foxglove-sdk)'
+#: The longest :meth:`LiveServer.close` takes (s).
+CLOSE_TIMEOUT_S = 2.0
 #: The stop reason a run records when the stop service ended it ("interrupted by …").
 STOP_REASON = f"the live view's stop service {STOP_SERVICE}"
 
@@ -55,6 +61,11 @@ _STOP_RESPONSE_SCHEMA = {
     },
     "required": ["stopping", "reason"],
 }
+
+
+def _warn(text: str) -> None:
+    sys.stderr.write(f"cdprctl: live view: {text}\n")
+    sys.stderr.flush()
 
 
 def require_sdk() -> Any:
@@ -91,16 +102,18 @@ def parse_address(text: str) -> tuple[str, int]:
     return host, port
 
 
-def _free_port(host: str, port: int) -> int:
-    """``port``, checked free on ``host`` by binding it; for 0, a port the system chooses. InputError otherwise."""
+def _bound_socket(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to ``port`` on ``host`` (for 0, a port the system chooses), not yet listening: the port is
+    the run's from now on, and a viewer trying it before the server starts is refused. InputError otherwise."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM) as sock:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server does: TIME_WAIT is no conflict
-        try:
-            sock.bind((host, port))
-        except OSError as exc:
-            raise InputError(f"cannot serve the live view on {host}:{port}: {exc.strerror}", field="--live") from None
-        return int(sock.getsockname()[1])
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT is no conflict
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise InputError(f"cannot serve the live view on {host}:{port}: {exc.strerror}", field="--live") from None
+    return sock
 
 
 class LiveServer:
@@ -113,10 +126,15 @@ class LiveServer:
     :param queue_size: the :class:`~cdprctl.live.sink.LiveSink` queue length.
     :param backlog: messages the SDK buffers per viewer before it drops the oldest.
 
-    The address is checked (and a free port chosen for port 0) at once; the
+    The address is bound (a free port chosen for port 0) at once; the
     server starts with the first message the sink receives (:meth:`start`).
     Attach :attr:`sink` to a :class:`~cdprctl.runlog.RunLog`
     (:meth:`~cdprctl.runlog.RunLog.attach_sink`); call :meth:`close` at the end.
+
+    Viewers connect to a :class:`~cdprctl.live.proxy.SubprotocolRelay` at the
+    address, which accepts both names of the protocol and relays to the SDK's
+    server on a loopback port of its own; :meth:`close` aborts the viewers'
+    connections, so it ends within :data:`CLOSE_TIMEOUT_S` whatever they do.
     """
 
     def __init__(
@@ -129,9 +147,14 @@ class LiveServer:
         backlog: int = 256,
     ) -> None:
         self._fg = require_sdk()
+        # the SDK logs an error for each viewer whose connection ends without a closing handshake (every one
+        # at close(), which aborts them); a viewer going away is no error of the run
+        logging.getLogger("foxglove.websocket.connected_client").setLevel(logging.CRITICAL)
         self.host, port = parse_address(address)
+        self._sock = _bound_socket(self.host, port)
         #: The port it listens on (a free one chosen now when the address gave 0).
-        self.port: int = _free_port(self.host, port)
+        self.port: int = int(self._sock.getsockname()[1])
+        self._relay: SubprotocolRelay | None = None
         self._name, self._backlog = name, backlog
         self._stop = stop
         self._context = self._fg.Context()
@@ -161,8 +184,8 @@ class LiveServer:
         try:
             self._server = self._fg.start_server(
                 name=self._name,
-                host=self.host,
-                port=self.port,
+                host="127.0.0.1",  # the relay's side only; viewers connect to the relay
+                port=0,
                 context=self._context,
                 capabilities=[Capability.Services] if services else [],
                 supported_encodings=["json"],
@@ -170,13 +193,17 @@ class LiveServer:
                 server_listener=self._listener(),
                 message_backlog_size=self._backlog,
             )
-        except Exception as exc:  # noqa: BLE001 - RuntimeError: the address was taken since it was checked
+            self._relay = SubprotocolRelay(self._sock, ("127.0.0.1", int(self._server.port)), _warn)
+            self._relay.start()
+        except Exception as exc:  # noqa: BLE001 - the SDK's RuntimeError, or an OSError listening
             # the run is under way (this is its first message): it goes on, with Ctrl-C as its stop
             sys.stderr.write(
                 f"cdprctl: warning: the live view could not start on {self.host}:{self.port} ({exc}); "
                 "the run goes on without it\n"
             )
             sys.stderr.flush()
+            if self._server:
+                threading.Thread(target=self._server.stop, daemon=True).start()
             self._server = False
 
     @property
@@ -258,9 +285,23 @@ class LiveServer:
     # ------------------------------------------------------------ lifetime
 
     def close(self) -> LiveStats:
-        """Publish what is queued, stop the server and return the sink's counters; idempotent."""
-        stats = self.sink.close()
-        if self._server:
-            self._server.stop()
-        self._server = False
+        """Publish what is queued, stop the server and return the sink's counters; idempotent.
+
+        Bounded by :data:`CLOSE_TIMEOUT_S` whatever the viewers do (one that
+        stopped reading included): the relay aborts their connections, and
+        the SDK's stop is waited for only until then (its thread is left to
+        end by itself; it holds nothing of the run).
+        """
+        deadline = time.monotonic() + CLOSE_TIMEOUT_S
+        stats = self.sink.close(timeout_s=0.5)
+        relay, server = self._relay, self._server
+        self._relay, self._server = None, False
+        if relay is not None:
+            relay.close(timeout_s=0.5)
+        else:
+            self._sock.close()
+        if server:
+            stopping = threading.Thread(target=server.stop, name="cdprctl-live-stop", daemon=True)
+            stopping.start()
+            stopping.join(max(0.0, deadline - time.monotonic()))
         return stats
