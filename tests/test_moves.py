@@ -161,6 +161,7 @@ def test_status_line_only_on_a_terminal():
         fault="drive 2: EMCY 0x2310",
     )
     line(p)
+    assert line.wait_written()
     text = tty.getvalue()
     assert text.startswith("\r") and "\n" not in text
     for part in ("0.50 s", "error 0.0123", "gain 0.4", "cable 2 0.150/0.200 m/s", "CLIPPED", "FAULT: drive 2"):
@@ -168,3 +169,38 @@ def test_status_line_only_on_a_terminal():
     assert "HOLDING" not in format_status(p)
     line.clear()
     assert tty.getvalue().endswith("\r") and line.shown == 0
+
+
+def test_a_stalled_terminal_never_holds_up_the_loop():
+    """The stream's write blocks (a stalled SSH session): every call of the loop returns, the line waits alone."""
+    import threading
+
+    release, entered = threading.Event(), threading.Event()
+
+    class Stalled(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+        def write(self, text: str) -> int:
+            entered.set()
+            release.wait(10)
+            return super().write(text)
+
+    tty = Stalled()
+    line = StatusLine.for_terminal(tty)
+    assert line is not None
+    try:
+        for k in range(200):
+            line(Progress(k, 0.05 * k, 0.01, np.zeros(3), np.full(3, 0.2), fault="drive 1: EMCY" if k == 3 else None))
+        assert entered.wait(5)  # the line's thread is inside the blocked write…
+        line(Progress(200, 10.0, 0.01, np.zeros(3), np.full(3, 0.2)))  # …and the loop's call still returns
+        assert not line.wait_written(0.2)
+        line.clear(timeout=0.2)  # bounded too
+    finally:
+        release.set()
+    import time
+
+    deadline = time.monotonic() + 5
+    while not tty.getvalue().endswith("\r") and time.monotonic() < deadline:  # released: it writes, wipes, ends
+        time.sleep(0.01)
+    assert tty.getvalue().startswith("\r") and tty.getvalue().endswith("\r")

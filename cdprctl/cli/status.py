@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import shutil
 import sys
-import time
+import threading
 from typing import TYPE_CHECKING, TextIO
 
 if TYPE_CHECKING:  # pragma: no cover - the loop's types load numpy; this module must not
@@ -37,12 +37,23 @@ def format_status(p: Progress) -> str:
 
 
 class StatusLine:
-    """Writes :func:`format_status` over itself on ``stream`` at most every :data:`REFRESH_S`; :meth:`clear` wipes it."""
+    """Writes :func:`format_status` over itself on ``stream`` at most every :data:`REFRESH_S`; :meth:`clear` wipes it.
+
+    The loop's call only keeps the latest :class:`Progress`; a thread of the
+    line's own formats and writes it, so a terminal that does not take its
+    output (a stalled SSH session, a paused ``less``) holds up that thread,
+    never the loop. A fault is shown at once.
+    """
 
     def __init__(self, stream: TextIO) -> None:
         self.stream = stream
         self.shown = 0  # length of the text on screen
-        self._next = 0.0
+        self._latest: Progress | None = None
+        self._written: Progress | None = None
+        self._wake = threading.Event()
+        self._done = threading.Condition()
+        self._stopping = False
+        self._thread: threading.Thread | None = None
 
     @classmethod
     def for_terminal(cls, stream: TextIO | None = None) -> StatusLine | None:
@@ -52,20 +63,56 @@ class StatusLine:
         return cls(stream) if isatty is not None and isatty() else None
 
     def __call__(self, p: Progress) -> None:
-        now = time.monotonic()
-        if now < self._next and not p.fault:
+        """Show ``p`` (the loop's thread, once per period: it is only kept for the line's thread)."""
+        self._latest = p
+        if self._thread is None:
+            self._stopping = False
+            self._thread = threading.Thread(target=self._run, name="cdprctl-status-line", daemon=True)
+            self._thread.start()
+        if p.fault:
+            self._wake.set()
+
+    def wait_written(self, timeout: float = 1.0) -> bool:
+        """Wait until the latest progress is on the stream; False on timeout (a stalled terminal)."""
+        with self._done:
+            return self._done.wait_for(lambda: self._written is self._latest, timeout)
+
+    def clear(self, timeout: float = 1.0) -> None:
+        """Remove the line (call before printing anything else) and end its thread; waits at most ``timeout``.
+
+        A later call shows the line again.
+        """
+        thread = self._thread
+        if thread is None:
             return
-        self._next = now + REFRESH_S
+        self._thread = None
+        self._stopping = True
+        self._wake.set()
+        thread.join(timeout)  # the thread wipes the line as it ends
+
+    # ------------------------------------------------------------ the line's thread
+
+    def _run(self) -> None:
+        while True:
+            self._wake.wait(REFRESH_S)
+            self._wake.clear()
+            p = self._latest
+            if p is not None and p is not self._written:
+                self._write(p)
+            if self._stopping:
+                if self.shown:
+                    self.stream.write("\r" + " " * self.shown + "\r")
+                    self.stream.flush()
+                    self.shown = 0
+                return
+
+    def _write(self, p: Progress) -> None:
         width = max(20, shutil.get_terminal_size((100, 24)).columns - 1)
         text = format_status(p)[:width]
         pad = max(0, self.shown - len(text))
         self.stream.write("\r" + text + " " * pad)
         self.stream.flush()
         self.shown = len(text)
-
-    def clear(self) -> None:
-        """Remove the line (call before printing anything else)."""
-        if self.shown:
-            self.stream.write("\r" + " " * self.shown + "\r")
-            self.stream.flush()
-            self.shown = 0
+        with self._done:
+            self._written = p
+            self._done.notify_all()
