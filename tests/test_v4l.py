@@ -272,3 +272,52 @@ def test_run_render_flag_needs_a_sim_backend_and_sets_render(tmp_path, capsys):
 
     cfg = apply_render(config.build(), True)
     assert cfg.robot.adapters["sim"].render.enabled is True
+
+
+def test_detection_and_jpeg_encoding_run_off_the_loop_thread(video, robot, monkeypatch):
+    """measure() only takes the detector thread's latest result: a detector that hangs never holds it up."""
+    import threading
+
+    from cdprctl.runlog import imagelog
+
+    caller = threading.get_ident()
+    detected_on, encoded_on = set(), set()
+    real_encode = imagelog.encode_jpeg
+
+    def encode(image, quality=80):
+        encoded_on.add(threading.get_ident())
+        return real_encode(image, quality)
+
+    monkeypatch.setattr(imagelog, "encode_jpeg", encode)
+    cfg = V4LConfig(device=str(video), fps=20.0, detector="aruco-subpix", image_log_rate_hz=1000.0)
+    cam = v4l.V4LCamera(cfg, robot.camera.intrinsics, robot.tag)
+    real_observe = cam.measurer._observe
+    hang = threading.Event()
+
+    def observe(image, t):
+        detected_on.add(threading.get_ident())
+        if hang.is_set():
+            threading.Event().wait(2.0)  # a detector stuck on a frame
+        return real_observe(image, t)
+
+    cam.measurer._observe = observe
+    log = FakeLog()
+    cam.attach_log(log)
+    try:
+        m = None
+        deadline = time.monotonic() + 5
+        while m is None and time.monotonic() < deadline:
+            m = cam.measure()
+            time.sleep(0.01)
+        assert m is not None
+        hang.set()
+        time.sleep(0.2)  # the detector is now inside a 2 s detection
+        t0 = time.perf_counter()
+        for _ in range(20):
+            cam.measure()
+        assert time.perf_counter() - t0 < 1.0  # twenty calls while the detector is stuck: none waited for it
+    finally:
+        cam.close()
+    assert detected_on and caller not in detected_on
+    assert encoded_on and caller not in encoded_on
+    assert any(topic == "/camera/image" for topic, _, _ in log.messages)  # written by the caller, as encoded

@@ -1,18 +1,23 @@
-"""The V4L camera: capture with a newest-frame reader thread, tag detection and pose in the loop thread.
+"""The V4L camera: capture with a newest-frame reader thread, tag detection and pose on a thread of their own.
 
 ``cv2.VideoCapture`` with ``CAP_V4L2`` opens ``/dev/videoN`` and
 ``/dev/v4l/by-id/…``; any other path goes to OpenCV's default backends
 (video files, ``img_%04d.png`` sequences), for offline runs and tests.
 
 A background thread reads frames as they come and keeps only the newest,
-with its arrival time (``time.monotonic``) and a sequence number.
-:meth:`V4LCamera._measure` (the control-loop thread) takes that frame,
-refuses it when older than ``stale_after_s``, runs the detector, and logs
-the image and its annotations at the configured rate.
+with its arrival time (``time.monotonic``) and a sequence number. A second
+one (:class:`Measurer`) runs the detector on the newest frame whenever it is
+free, encodes the logged images (JPEG, at the configured rate), and keeps
+the latest measurement. :meth:`V4LCamera._measure` (the control-loop thread)
+only takes that measurement, refuses it when its frame is older than
+``stale_after_s``, and writes the image messages built since its last call:
+the detection (up to about 11 ms) and the encoding (up to 5 ms) no longer
+take the loop's period.
 """
 
 from __future__ import annotations
 
+import collections
 import os
 import sys
 import threading
@@ -174,6 +179,13 @@ class FrameReader:
         with self._lock:
             return self._frame
 
+    def wait_newer(self, seq: int, timeout: float) -> Frame | None:
+        """The newest frame if newer than ``seq``, waiting up to ``timeout`` s for one; else None."""
+        with self._cond:
+            self._cond.wait_for(lambda: (self._frame is not None and self._frame.seq > seq) or self.error, timeout)
+            frame = self._frame
+        return frame if frame is not None and frame.seq > seq else None
+
     def wait_first(self, timeout: float) -> Frame | None:
         """Wait up to ``timeout`` s for the first frame."""
         with self._cond:
@@ -182,6 +194,89 @@ class FrameReader:
 
     def close(self) -> None:
         """Stop the thread (the capture is released by its owner)."""
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+
+@dataclass
+class Measured:
+    """The measurement of one frame: its sequence number and arrival time, and the tag (None: not seen)."""
+
+    seq: int
+    t: float
+    measurement: TagMeasurement | None
+
+
+class Measurer:
+    """Background thread that detects the tag in the reader's newest frame and keeps the latest result.
+
+    :param observe: ``observe(image, t)`` → an observation with ``.measurement`` or None (the detector).
+    :param t0: the ``time.monotonic`` value of run time 0.
+
+    :meth:`log_images` starts preparing the logged images; results from before it are dropped (the newest
+    frame is measured again), so that every result returned afterwards has its image.
+
+    A failure of the detector ends the thread; :meth:`latest` raises it on the caller's thread.
+    """
+
+    def __init__(self, reader: FrameReader, observe: Callable[[np.ndarray, float], Any], t0: float) -> None:
+        self.reader = reader
+        self._observe = observe
+        self.t0 = t0
+        self.images: CameraImageLog | None = None
+        self._generation = 0  # bumped by log_images: a result of an older one is dropped
+        self._latest: Measured | None = None
+        self._log: collections.deque[tuple[str, float, dict[str, Any]]] = collections.deque()
+        self._error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="cdprctl-camera-detector", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        reader, last, generation = self.reader, 0, 0
+        try:
+            while not self._stop.is_set():
+                if generation != self._generation:
+                    generation, last = self._generation, 0
+                frame = reader.wait_newer(last, 0.1)
+                if frame is None:
+                    if reader.error is not None:
+                        return  # no frame will come: the latest result ages into staleness
+                    continue
+                last = frame.seq
+                t = frame.t - self.t0
+                obs = self._observe(frame.image, t)
+                images = self.images
+                if images is not None:  # before the result: the loop writes an image no later than its measurement
+                    self._log.extend(images.prepare(max(0.0, t), frame.image, [obs] if obs is not None else []))
+                if generation == self._generation:
+                    self._latest = Measured(frame.seq, frame.t, None if obs is None else obs.measurement)
+        except BaseException as exc:  # handed to the loop by latest()
+            self._error = exc
+
+    def log_images(self, images: CameraImageLog) -> None:
+        """Prepare the logged images in ``images`` from now on (the results so far are dropped)."""
+        self.images = images
+        self._generation += 1
+        self._latest = None
+
+    def latest(self) -> Measured | None:
+        """The latest result (None before the first); raises the detector's failure if it had one."""
+        if self._error is not None:
+            raise self._error
+        return self._latest
+
+    def take_log(self) -> list[tuple[str, float, dict[str, Any]]]:
+        """The image messages prepared since the last call, oldest first (for the log's thread to write)."""
+        out, pop = [], self._log.popleft
+        try:
+            while True:
+                out.append(pop())
+        except IndexError:
+            return out
+
+    def close(self) -> None:
+        """Stop the thread."""
         self._stop.set()
         self._thread.join(timeout=2.0)
 
@@ -225,40 +320,42 @@ class V4LCamera(Camera):
         except ImportError as exc:
             self.close()
             raise AdapterError(f"adapters.v4l.detector: {exc} (or choose aruco-subpix)") from None
-        self._t0 = time.monotonic()
         self._last_seq = 0
         self._last: TagMeasurement | None = None
         self.stale = 0
         self.repeated = 0
         self.images: CameraImageLog | None = None
+        self.measurer = Measurer(self.reader, self.estimator.observe, time.monotonic())
 
     def use_time_origin(self, origin: float) -> None:
         """Count measurement and image times from ``origin`` (a ``time.monotonic()`` value): the run clock's t = 0."""
-        self._t0 = origin
+        self.measurer.t0 = origin
 
     def attach_log(self, log: Any) -> None:
-        """Log images and annotations at ``image_log_rate_hz`` (written from :meth:`_measure`)."""
+        """Log images and annotations at ``image_log_rate_hz`` (encoded by the detector's thread, written from
+        :meth:`_measure`)."""
         self.images = CameraImageLog(log, self.cfg.image_log_rate_hz, self.cfg.jpeg_quality)
+        self.measurer.log_images(self.images)
 
     def _measure(self) -> TagMeasurement | None:
-        frame = self.reader.newest()
-        now = time.monotonic()
-        if frame is None or now - frame.t > self.cfg.stale_after_s:
+        images, result = self.images, self.measurer.latest()
+        if images is not None:
+            images.write_prepared(self.measurer.take_log())
+        if result is None or time.monotonic() - result.t > self.cfg.stale_after_s:
             self.stale += 1
             return None
-        if frame.seq == self._last_seq:
+        if result.seq == self._last_seq:
             self.repeated += 1
             return self._last
-        self._last_seq = frame.seq
-        t = frame.t - self._t0
-        obs = self.estimator.observe(frame.image, t)
-        self._last = None if obs is None else obs.measurement
-        if self.images is not None:
-            self.images.write(max(0.0, t), frame.image, [obs] if obs is not None else [])
+        self._last_seq = result.seq
+        self._last = result.measurement
         return self._last
 
     def close(self) -> None:
-        """Stop the reader and release the device."""
+        """Stop the detector and the reader and release the device."""
+        measurer = getattr(self, "measurer", None)
+        if measurer is not None:
+            measurer.close()
         self.reader.close()
         self.capture.release()
 
@@ -294,4 +391,14 @@ def create(run: Any, cfg: V4LConfig) -> Any:
     )
 
 
-__all__ = ["V4LCamera", "FrameReader", "Frame", "open_capture", "create", "is_device", "fourcc_str"]
+__all__ = [
+    "V4LCamera",
+    "FrameReader",
+    "Frame",
+    "Measured",
+    "Measurer",
+    "open_capture",
+    "create",
+    "is_device",
+    "fourcc_str",
+]

@@ -4,6 +4,9 @@
 :class:`CameraImageLog` is written from a camera's ``_measure()``, i.e. from the
 control-loop thread (:class:`~cdprctl.runlog.RunLog` is not thread-safe).
 Images are throttled to ``rate_hz``; annotations go with every logged image.
+A camera that detects on a thread of its own builds the messages there
+(:meth:`CameraImageLog.prepare`: the JPEG encoding) and the loop only writes
+them (:meth:`CameraImageLog.write_prepared`).
 """
 
 from __future__ import annotations
@@ -69,20 +72,37 @@ class CameraImageLog:
 
     def write(self, t: float, image: np.ndarray, observations: Sequence[Any]) -> None:
         """Log ``image`` and the outlines/centres of ``observations`` (:class:`~cdprctl.perception.vision.Observation`) if due."""
+        self.write_prepared(self.prepare(t, image, observations))
+
+    def write_prepared(self, messages: Sequence[tuple[str, float, dict[str, Any]]]) -> None:
+        """Write what :meth:`prepare` built (the log's thread)."""
+        for topic, t, msg in messages:
+            self.log.write(topic, t, msg)
+
+    def prepare(
+        self, t: float, image: np.ndarray, observations: Sequence[Any]
+    ) -> list[tuple[str, float, dict[str, Any]]]:
+        """The image and annotation messages ``(topic, t, message)`` at ``t`` if an image is due, else none.
+
+        Encodes the JPEG; touches no log (any thread, one at a time).
+        """
         if not self.due(t):
-            return
+            return []
         self._next_t = t + 1.0 / self.rate_hz
         ns = self._epoch_ns + round(t * 1e9)
         stamp = {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-        self.log.write(
-            IMAGE_TOPIC,
-            t,
-            {
-                "timestamp": stamp,
-                "frame_id": FRAME_ID,
-                "format": "jpeg",
-                "data": base64.b64encode(encode_jpeg(image, self.quality)).decode("ascii"),
-            },
+        out: list[tuple[str, float, dict[str, Any]]] = []
+        out.append(
+            (
+                IMAGE_TOPIC,
+                t,
+                {
+                    "timestamp": stamp,
+                    "frame_id": FRAME_ID,
+                    "format": "jpeg",
+                    "data": base64.b64encode(encode_jpeg(image, self.quality)).decode("ascii"),
+                },
+            )
         )
         points, texts = [], []
         for o in observations:
@@ -120,4 +140,5 @@ class CameraImageLog:
                     "background_color": _CLEAR,
                 }
             )
-        self.log.write(ANNOTATIONS_TOPIC, t, {"circles": [], "points": points, "texts": texts})
+        out.append((ANNOTATIONS_TOPIC, t, {"circles": [], "points": points, "texts": texts}))
+        return out
