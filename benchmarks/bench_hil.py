@@ -1,6 +1,7 @@
 """The hil loop in real time: period jitter, missed cycles, CAN frames per cycle, bus load at 1 Mbit/s.
 
     python benchmarks/bench_hil.py [--cycles 1000] [--mode csv|pv] [--json FILE] [--fifo PRIORITY]
+                                   [--durable] [--slow-fsync-ms MS]
     python benchmarks/bench_hil.py --live all [--cycles 600] [--rounds 2]
 
 Runs ``cdprctl run --adapter hil --realtime`` in-process at the task's
@@ -26,6 +27,14 @@ after its command went out:
   first and the last step, over the periods between);
 - CAN frames per cycle (from the run's ``/can/frames``) and the bus load
   they would be at 1 Mbit/s (standard frames, worst-case bit stuffing).
+
+``--durable`` turns the hil run's durable log on (``adapters.hil.durable_log``:
+every flushed chunk ``fsync``-ed, as on the robot; the log's writer thread
+does it), and ``--slow-fsync-ms MS`` makes every ``os.fsync`` of the
+benchmark's process take MS ms longer (a sleep before the real one, which
+like it lets the other threads run): a disk that syncs slowly. The run's
+``log_queue`` figures (the writer queue's high-water mark and how long the
+loop waited for room in it) are printed with the timing.
 
 Other processes on the machine disturb the figures; the load average is
 printed with them. ``--fifo PRIORITY`` runs the benchmark (all its threads
@@ -90,8 +99,18 @@ def main(argv: list[str] | None = None) -> int:
         metavar="S",
         help="the interpreter's thread switch interval (sys.setswitchinterval; Python's default 0.005 s)",
     )
+    ap.add_argument("--durable", action="store_true", help="fsync the run log chunk by chunk, as on the robot")
+    ap.add_argument(
+        "--slow-fsync-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="make every os.fsync of this process take MS ms longer (a slow disk)",
+    )
     ap.add_argument("--viewer", nargs=2, metavar=("URL", "read|stall"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.slow_fsync_ms > 0:
+        slow_fsync(args.slow_fsync_ms / 1000.0)
     if args.viewer:
         return _viewer(*args.viewer)
     if args.switch_interval is not None:
@@ -99,11 +118,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.fifo is not None:  # before any thread starts: every thread of the run (and the viewer) inherits it
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo))
     if args.live != "all":
-        result = measure(args.cycles, args.mode, args.live)
+        result = measure(args.cycles, args.mode, args.live, durable=args.durable)
+        result["durable_log"] = args.durable
+        result["slow_fsync_ms"] = args.slow_fsync_ms
         result["target"] = "p99 jitter <= 2 ms, no missed cycle"
-        result["target_met"] = result["period_jitter_ms"]["p99"] <= 2.0 and result["missed_cycles"] == 0
+        result["target_met"] = (
+            "period_jitter_ms" in result and result["period_jitter_ms"]["p99"] <= 2.0 and result["missed_cycles"] == 0
+        )
     else:
-        result = compare_live(args.cycles, args.mode, args.rounds)
+        result = compare_live(args.cycles, args.mode, args.rounds, durable=args.durable)
     text = json.dumps(result, indent=2)
     print(text)
     if args.json is not None:
@@ -111,7 +134,19 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def compare_live(cycles: int, mode: str, rounds: int) -> dict:
+def slow_fsync(delay_s: float) -> None:
+    """Make every ``os.fsync`` of this process wait ``delay_s`` first (a slow disk; the sleep releases the GIL
+    as a real fsync does)."""
+    real = os.fsync
+
+    def fsync(fd: int) -> None:
+        time.sleep(delay_s)
+        real(fd)
+
+    os.fsync = fsync
+
+
+def compare_live(cycles: int, mode: str, rounds: int, durable: bool = False) -> dict:
     """The three live variants, ``rounds`` times each in rotating order; medians and p99-jitter ratios."""
     runs: dict[str, list[dict]] = {v: [] for v in LIVE_VARIANTS}
     load0 = os.getloadavg()
@@ -119,7 +154,7 @@ def compare_live(cycles: int, mode: str, rounds: int) -> dict:
         order = LIVE_VARIANTS[r % 3 :] + LIVE_VARIANTS[: r % 3]
         for variant in order:
             _progress(f"round {r + 1}/{rounds}: live {variant}")
-            runs[variant].append(measure(cycles, mode, variant))
+            runs[variant].append(measure(cycles, mode, variant, durable=durable))
     load1 = os.getloadavg()
 
     measured = {v: [res for res in runs[v] if "period_jitter_ms" in res] for v in LIVE_VARIANTS}
@@ -230,7 +265,7 @@ def live_cost_us(n: int = 20000, repeat: int = 7) -> dict:
     return out
 
 
-def measure(cycles: int, mode: str, live: str | None = None) -> dict:
+def measure(cycles: int, mode: str, live: str | None = None, durable: bool = False) -> dict:
     """One hil run of ``cycles`` periods in real time; ``live``: None/"none", "client" or "stalled"."""
     from cdprctl.runlog import read_messages
     from cdprctl.runner import experiment
@@ -239,7 +274,10 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     from cdprctl.settings import config
     from cdprctl_adapters.canopen.bus import frame_bits
 
-    cfg = config.build(adapter="hil", realtime=True).with_adapter_settings("hil", {"mode": mode})
+    settings: dict[str, object] = {"mode": mode}
+    if durable:
+        settings["durable_log"] = True
+    cfg = config.build(adapter="hil", realtime=True).with_adapter_settings("hil", settings)
     dt = cfg.task.dt_s
     cfg.task.stop.threshold = 1e-12  # never converges: the run lasts --cycles periods
     cfg.task.stop.timeout_s = (cycles - 0.5) * dt
@@ -345,6 +383,7 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
         "frames_per_cycle_by_kind": {k: round(v / (n - 1), 2) for k, v in sorted(kinds.items())},
         "bus_load_at_1Mbit_percent": round(100 * bits / span / 1e6, 2),
         "load_average_before_after": [round(load0[0], 2), round(load1[0], 2)],
+        "log_queue": out.metrics.get("log_queue"),
     }
     if live_stats is not None:
         result["live"] = {
