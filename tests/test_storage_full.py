@@ -16,6 +16,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 CLI = [sys.executable, "-m", "cdprctl"]
 
 
@@ -86,3 +88,13 @@ def test_an_atomic_write_that_cannot_finish_names_the_file_and_keeps_the_old_con
     assert p.stdout.strip() == f"{target}: cannot write: File too large"
     assert target.read_text() == "old"
     assert sorted(Path(tmp_path).iterdir()) == [target]  # no temporary file left behind
+
+
+@pytest.mark.slow
+def test_a_hil_run_whose_log_writer_thread_fails_stops_safely_and_names_the_log(tmp_path):
+    """A paced run writes its log on the writer thread: its failure ends the run as the loop's own would."""
+    out = tmp_path / "run"
+    p = _cli(["run", "--adapter", "hil", "--out", str(out)], max_bytes=30_000)
+    assert p.returncode == 1
+    assert p.stderr.strip().splitlines() == [f"cdprctl: error: {out / 'log.mcap'}: cannot write: File too large"]
+    assert not (out / "metrics.json").exists()

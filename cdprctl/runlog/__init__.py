@@ -27,6 +27,10 @@ Modules:
   hand to every :class:`~cdprctl.runlog.topics.Sink`).
 - :mod:`~cdprctl.runlog.writer`: :class:`McapWriter`, the chunked, indexed
   MCAP file sink.
+- :mod:`~cdprctl.runlog.writer_thread`: the writer thread of a paced run's
+  log (``RunLog(writer_thread=True)``): chunk close, compression, write and
+  ``fsync`` off the control loop, behind a bounded lossless queue whose
+  back-pressure is recorded (``log_queue`` in metrics.json).
 - :mod:`~cdprctl.runlog.log`: :class:`RunLog`, the topics of a run over a
   file (and any further sink, :meth:`RunLog.attach_sink`).
 - :mod:`~cdprctl.runlog.reader`: :func:`read_messages`, :func:`read_config`.
@@ -41,7 +45,7 @@ channel numbers its messages 1, 2, 3… in the MCAP ``sequence`` field.
 Durability: :meth:`RunLog.flush` closes the open chunk and flushes the file
 (every 0.5 s of wall time in a paced run), so a killed process loses at most
 that much and ``cdprctl recover`` rebuilds the rest. A hardware run
-(``durable=True``) also ``fsync``-s every flushed chunk and, once, the
+(``durable=True``; ``hil`` with ``durable_log: true``) also ``fsync``-s every flushed chunk and, once, the
 folder holding the new file, so the same holds after a power cut; the cost
 is measured by ``benchmarks/bench_log_sync.py``.
 
