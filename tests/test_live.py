@@ -523,3 +523,24 @@ def test_a_viewer_offering_neither_name_is_refused_and_reported_once(capsys):
         "cdprctl: live view: refused a viewer at 127.0.0.1: it offers the WebSocket subprotocols "
         "foxglove.other.v2, not foxglove.sdk.v1 or foxglove.websocket.v1 (reported once)"
     ]
+
+
+def test_close_is_bounded_even_when_the_sdks_stop_never_returns():
+    server = LiveServer("127.0.0.1:0", None)
+    server.sink.add_channel("/cdpr/control", "cdprctl.Control", b'{"type": "object"}')
+    server.start()
+    real, release = server._server, threading.Event()
+
+    class Stuck:
+        def stop(self) -> None:
+            release.wait(30)  # the SDK waiting for a viewer that never answers
+
+    server._server = Stuck()
+    try:
+        t0 = time.monotonic()
+        server.close()
+        took = time.monotonic() - t0
+    finally:
+        release.set()
+        real.stop()
+    assert 1.0 < took <= 2.2, took  # it waited for the stop, up to its bound, and no longer

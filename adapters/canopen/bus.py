@@ -139,6 +139,12 @@ class PeriodicFrame:
         self.stopped = True
         self._task.stop()
 
+    def join(self, timeout: float) -> None:
+        """Wait for python-can's sending thread to end after :meth:`stop` (a kernel scheduler has none)."""
+        thread = getattr(self._task, "thread", None)
+        if isinstance(thread, threading.Thread) and thread is not threading.current_thread():
+            thread.join(timeout)
+
     def update(self, data: bytes) -> None:
         """Send ``data`` from now on."""
         self._msg = can.Message(arbitration_id=self.can_id, data=bytes(data), is_extended_id=self._msg.is_extended_id)
@@ -244,5 +250,7 @@ class LoggedNetwork(canopen.Network):
             tasks, self._tasks = self._tasks, []
         for task in tasks:
             task.stop()
+        for task in tasks:  # none is inside a send when the bus shuts down
+            task.join(task.period + 0.5)
         if self.bus is not None:
             super().disconnect()
