@@ -119,3 +119,29 @@ def test_the_experiment_syncs_hardware_logs_only(tmp_path, events, monkeypatch):
     assert not [e for e in events if e[1] == log]  # a simulated log: no fsync
     renamed = {Path(e[2]).name for e in events if e[0] == "replace"}
     assert renamed == {"config.yaml", "metrics.json"}
+
+
+def test_a_hil_run_with_its_durable_log_syncs_it_on_the_writer_thread(tmp_path, monkeypatch):
+    import threading
+
+    cfg = config.build(adapter="hil")
+    assert "durable_log" not in cfg.to_yaml()  # omitted at its default: config.yaml as before
+    cfg = cfg.with_adapter_settings("hil", {"durable_log": True})
+    assert experiment.log_is_durable(cfg) is True
+    assert "durable_log: true" in cfg.to_yaml()
+    cfg.task.stop.timeout_s = 1.0
+    synced: list[tuple[str, str]] = []
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        synced.append((os.readlink(f"/proc/self/fd/{fd}"), threading.current_thread().name))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    out = experiment.run_experiment(cfg, tmp_path / "run")
+    log = str(tmp_path / "run" / "log.mcap")
+    threads = [name for path, name in synced if path == log]
+    assert threads[0] == threading.current_thread().name  # the header, synced before the loop starts
+    assert len(threads) >= 3 and set(threads[1:]) == {"cdprctl-log-writer"}  # every chunk: the writer's
+    queue = out.metrics["log_queue"]
+    assert queue["high_water"] >= 1 and queue["capacity_bytes"] == 16 << 20
