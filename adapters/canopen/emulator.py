@@ -47,6 +47,7 @@ from cdprctl_adapters.sim.backend import lag_factors
 from . import cia402, od
 from .bus import LoggedNetwork
 from .cia402 import State
+from .scheduler import FrameScheduler, ScheduledFrame
 
 EMCY_HEARTBEAT = 0x8130  # CiA 301: life guard / heartbeat error
 EMCY_PROTOCOL = 0x8200
@@ -518,6 +519,24 @@ class EmulatedDrive(canopen.LocalNode):
         return v_mean, v_end
 
 
+class DrivesNetwork(LoggedNetwork):
+    """The emulated drives' side of the bus: their heartbeats from one shared thread (:mod:`.scheduler`),
+    sent and counted through :meth:`send_message` as any other frame of theirs."""
+
+    def __init__(self) -> None:
+        super().__init__(record=False)
+        self._scheduler = FrameScheduler(self.send_message, self._report_error)
+
+    def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> ScheduledFrame:  # type: ignore[override]
+        """Send a frame every ``period`` s from the shared thread."""
+        return self._scheduler.add(can_id, data, period)
+
+    def disconnect(self) -> None:
+        """Stop the heartbeats, then disconnect."""
+        self._scheduler.close()
+        super().disconnect()
+
+
 class DriveBus:
     """Emulated drives on one python-can bus (``virtual`` by default), with a wall-time monitor thread.
 
@@ -527,7 +546,7 @@ class DriveBus:
     def __init__(
         self, channel: str, drives: list[EmulatedDrive], interface: str = "virtual", monitor_period_s: float = 0.005
     ):
-        self.network = LoggedNetwork(record=False)
+        self.network = DrivesNetwork()
         self.network.connect(interface=interface, channel=channel)
         self.drives = {d.id: d for d in drives}
         for d in drives:
