@@ -9,6 +9,7 @@ simulated robot uses as the truth.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +54,13 @@ def controller_model(
     robot: RobotProfile, task: TaskProfile, perturbation: PerturbationProfile, seed: int
 ) -> ControllerModel:
     """The estimates a controller starts from; geometry directions are drawn from ``seed``."""
+    return controller_model_at(robot, task.initial_platform_pose, perturbation, seed)
+
+
+def controller_model_at(
+    robot: RobotProfile, initial_pose: Sequence[float], perturbation: PerturbationProfile, seed: int
+) -> ControllerModel:
+    """:func:`controller_model` of a task that starts at ``initial_pose`` ``[x, y, z, rx, ry, rz]`` (m, deg)."""
     rng = seeds.generator(seed, seeds.RunStream.MODEL_ERRORS)
     a = np.array(robot.geometry.exit_points_m, dtype=float)
     b = np.array(robot.geometry.anchor_points_m, dtype=float)
@@ -60,5 +68,5 @@ def controller_model(
     a_hat = a + random_offsets(rng, len(a), g.exit_point_m)
     b_hat = b + random_offsets(rng, len(b), g.anchor_point_m)
     pTc_hat = offset_pose(se3.pose_to_matrix(robot.camera.hand_eye), perturbation.hand_eye)
-    bTp0_hat = offset_pose(se3.pose_to_matrix(task.initial_platform_pose), perturbation.initial_pose)
+    bTp0_hat = offset_pose(se3.pose_to_matrix(list(initial_pose)), perturbation.initial_pose)
     return ControllerModel(a_hat, b_hat, pTc_hat, bTp0_hat)

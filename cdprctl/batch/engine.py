@@ -1,0 +1,373 @@
+"""N closed-loop runs of the simulated robot advanced together: the run loop of :mod:`cdprctl.runner.loop`, batched.
+
+Every period does for all runs still going, as arrays: the true view and
+the tag measurement (:mod:`.sensor`), the workspace, hold, outlier and
+divergence checks of :class:`~cdprctl.runner.safety.SafetyMonitor`, the
+features and ``L_s`` (:mod:`.kernels`), the control law (:mod:`.control`),
+``l̇ = Â Â_d v_c`` with the winches' uniform scaling to the speed limit, the
+pose estimate of eq. 33 (the ``integrate`` estimator) and the plant
+(:mod:`.plant`). A run ends as the per-run loop ends it — converged, timeout
+or aborted (a safety stop or a numerical failure) — at the same iteration.
+
+A run is a :class:`RunSpec` (initial pose, perturbation, seed) on a base
+:class:`~cdprctl.settings.config.RunConfig`; :func:`run_config` is the config
+``cdprctl run --config`` replays it with. What the batch supports is what a
+default simulated run uses: the kinematic plant with its lag, substeps and
+noise, latency 0, no faults, no rendering, no separate true robot, the
+``integrate`` estimator; :func:`check_supported` says why anything else is
+refused. Without latency or faults every frame's time stamp is the plant
+time, so the stale-measurement check never fires and is not evaluated.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from cdprctl_adapters.sim.config import SimConfig
+
+from ..geometry import kinematics, se3
+from ..servo import controllers, features
+from ..servo.model import controller_model_at
+from ..settings.config import RunConfig
+from ..settings.profiles import PerturbationProfile
+from . import kernels
+from .control import BatchController
+from .plant import BatchPlant, KinematicPlant
+from .sensor import TagSensor
+
+#: How a run ended, by code (``BatchResults.status``): the per-run loop's statuses.
+STATUSES: tuple[str, ...] = ("converged", "timeout", "aborted")
+CONVERGED, TIMEOUT, ABORTED = 0, 1, 2
+#: Why an aborted run stopped, by code (``BatchResults.abort``; 0 for runs that were not aborted).
+ABORTS: tuple[str, ...] = ("", "tag lost", "diverging", "left the workspace", "non-finite command", "singular")
+TAG_LOST, DIVERGING, WORKSPACE, NON_FINITE, SINGULAR = 1, 2, 3, 4, 5
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a batch: the platform's initial pose ``[x, y, z, rx, ry, rz]`` (m, deg), the perturbation, the seed."""
+
+    initial_pose: tuple[float, float, float, float, float, float]
+    perturbation: PerturbationProfile
+    seed: int
+
+
+@dataclass
+class BatchResults:
+    """Per-run outcomes (arrays of length N, in the order of the specs)."""
+
+    status: np.ndarray  #: index into STATUSES
+    abort: np.ndarray  #: index into ABORTS
+    iterations: np.ndarray  #: the loop's iteration count (metrics.json ``iterations``)
+    final_error_norm: np.ndarray  #: the last ‖s − s*_fin‖ (NaN if the tag was never used)
+    image_deviation_px: np.ndarray  #: max distance of the true tag centre to its straight line (metrics.json)
+    camera_deviation_m: np.ndarray  #: max distance of the true camera position to its straight line
+
+
+def run_config(base: RunConfig, spec: RunSpec) -> RunConfig:
+    """The run config of ``spec`` on ``base``: what ``cdprctl run --config`` replays."""
+    task = base.task.model_copy(update={"initial_platform_pose": [float(v) for v in spec.initial_pose]})
+    return base.model_copy(update={"task": task, "perturbation": spec.perturbation, "seed": int(spec.seed)})
+
+
+def check_supported(base: RunConfig) -> None:
+    """Raise ValueError naming the setting when ``base`` uses something the batched engine does not simulate."""
+    if base.adapter != "sim":
+        raise ValueError(f"the batched engine simulates the 'sim' adapter, not '{base.adapter}'")
+    cfg = _sim_config(base)
+    checks = [
+        (cfg.truth is not None, "adapters.sim.truth (a separate true robot)"),
+        (cfg.latency_s != 0.0, "adapters.sim.latency_s"),
+        (bool(cfg.faults), "adapters.sim.faults"),
+        (cfg.render.enabled, "adapters.sim.render"),
+        (base.task.estimator != "integrate", f"task estimator '{base.task.estimator}'"),
+        (base.realtime, "realtime"),
+    ]
+    for bad, what in checks:
+        if bad:
+            raise ValueError(f"the batched engine does not simulate {what}")
+
+
+def _sim_config(base: RunConfig) -> SimConfig:
+    """The run's ``adapters.sim`` settings."""
+    cfg = base.adapter_config("sim")
+    assert isinstance(cfg, SimConfig)
+    return cfg
+
+
+PlantFactory = Callable[[RunConfig, np.ndarray], BatchPlant]
+
+
+def kinematic_plant(base: RunConfig, bTp: np.ndarray) -> BatchPlant:
+    """The kinematic plant of the base config's robot (lag on or off as its sim section says) at poses ``bTp``."""
+    robot = base.robot
+    lag = _sim_config(base).lag
+    return KinematicPlant(
+        np.array(robot.geometry.exit_points_m),
+        np.array(robot.geometry.anchor_points_m),
+        bTp,
+        robot.cables.winch_lag_s if lag else 0.0,
+        robot.cables.max_speed_m_s,
+    )
+
+
+def simulate(base: RunConfig, specs: Sequence[RunSpec], plant_factory: PlantFactory = kinematic_plant) -> BatchResults:
+    """Run every spec on ``base`` to its end, all together; the results in the order of ``specs``."""
+    check_supported(base)
+    return _Batch(base, specs, plant_factory).run()
+
+
+class _Batch:
+    """The state of the runs of one :func:`simulate` call; rows are the runs still going."""
+
+    def __init__(self, base: RunConfig, specs: Sequence[RunSpec], plant_factory: PlantFactory):
+        robot, task = base.robot, base.task
+        n = self.n = len(specs)
+        sim = _sim_config(base)
+        self.dt = task.dt_s
+        self.substep = task.dt_s / sim.substeps
+        self.threshold, self.timeout = task.stop.threshold, task.stop.timeout_s
+        self.safety = task.safety
+        self.box = robot.workspace
+        self.max_speed = robot.cables.max_speed_m_s
+        self.cdTo = se3.pose_to_matrix(task.desired_tag_pose_camera)
+        self.s_fin = features.final_features(task.desired_center)
+        k_int = robot.camera.intrinsics
+        self.desired_px = np.array([k_int.fx * self.s_fin[3] + k_int.cx, k_int.fy * self.s_fin[4] + k_int.cy])
+        bTo = se3.pose_to_matrix(task.tag_pose_base)
+        self.goal_cam = (bTo @ se3.inverse(self.cdTo))[:3, 3]
+        noise = sim.noise
+        sigmas = np.array([noise.translation_rel] * 3 + [math.radians(noise.rotation_deg)] * 3 + [noise.center_px] * 2)
+        self.sensor = TagSensor(
+            se3.pose_to_matrix(robot.camera.hand_eye),
+            bTo,
+            (k_int.fx, k_int.fy, k_int.cx, k_int.cy, k_int.width_px, k_int.height_px),
+            0.5 * robot.tag.size_m,
+            sigmas,
+            [s.seed for s in specs],
+        )
+        # the controller's model of each run (its estimates), as the run loop builds it
+        m = len(robot.geometry.exit_points_m)
+        self.a_hat, self.b_hat = np.empty((n, m, 3)), np.empty((n, m, 3))
+        self.Ad_hat, self.bTp_hat = np.empty((n, 6, 6)), np.empty((n, 4, 4))
+        bTp = np.empty((n, 4, 4))
+        for i, spec in enumerate(specs):  # setup, once per run
+            model = controller_model_at(robot, spec.initial_pose, spec.perturbation, spec.seed)
+            self.a_hat[i], self.b_hat[i] = model.exit_points, model.anchor_points
+            self.Ad_hat[i], self.bTp_hat[i] = se3.twist_transform(model.pTc), model.bTp_initial
+            bTp[i] = se3.pose_to_matrix(list(spec.initial_pose))
+        self.plant = plant_factory(base, bTp)
+        self.ctrl = BatchController(controllers.build(base.controller, task, self.s_fin), n)
+        # per-run loop state: SafetyMonitor, PlanClock, the metrics' running maxima
+        self.rows = np.arange(n)  # the spec index of each run still going
+        self.lost_since = np.full(n, math.nan)
+        self.last_s = np.full((n, 6), math.nan)
+        self.best = np.full(n, math.inf)
+        self.above_since = np.full(n, math.nan)
+        self.t_start = np.full(n, math.nan)
+        self.held = np.zeros(n)
+        self.err = np.full(n, math.nan)
+        self.p0_img, self.p0_cam = np.zeros((n, 2)), np.zeros((n, 3))
+        self.dev_img, self.dev_cam = np.zeros(n), np.zeros(n)
+        self.out = BatchResults(
+            np.full(n, -1),
+            np.zeros(n, dtype=int),
+            np.zeros(n, dtype=int),
+            np.full(n, math.nan),
+            np.zeros(n),
+            np.zeros(n),
+        )
+
+    # ------------------------------------------------------------ the loop
+    def run(self) -> BatchResults:
+        """Advance every run to its end."""
+        k = 0
+        while len(self.rows):
+            self._period(k)
+            k += 1
+        return self.out
+
+    def _period(self, k: int) -> None:
+        t = k * self.dt
+        n = len(self.rows)
+        ends = np.full(n, -1)  # the status each run ends with this period (-1: goes on)
+        aborts = np.zeros(n, dtype=int)
+        # 1. the true view (the truth the metrics use) and the measurement
+        cTo, center, cam = self.sensor.views(self.plant.bTp)
+        if k == 0:
+            self.p0_img, self.p0_cam = center.copy(), cam.copy()
+        else:
+            self.dev_img = np.maximum(self.dev_img, _segment_distances(center, self.p0_img, self.desired_px))
+            self.dev_cam = np.maximum(self.dev_cam, _segment_distances(cam, self.p0_cam, self.goal_cam))
+        seen = self.sensor.sees(cTo)
+        meas_cTo, xy = self.sensor.measure(cTo, center, seen)
+        # 2. the estimate in the workspace box (SafetyMonitor.check_workspace)
+        if self.box is not None:
+            p = self.bTp_hat[:, :3, 3]
+            inside = np.all((np.asarray(self.box.min_m) <= p) & (p <= np.asarray(self.box.max_m)), axis=1)
+            _end(ends, aborts, ~inside, ABORTED, WORKSPACE)
+        # 3. the features of the measured runs, the outlier test
+        valid = seen & (ends < 0)
+        vi = np.flatnonzero(seen)
+        s_all = np.full((n, 6), math.nan)
+        L_all = np.zeros((n, 6, 6))
+        if len(vi):
+            s_all[vi], L_all[vi] = kernels.servo_features(meas_cTo, self.cdTo, xy)
+        jump = np.max(np.abs(s_all - self.last_s), axis=1)  # NaN where no accepted features yet: not a jump
+        valid &= ~(jump > self.safety.max_feature_jump)
+        going = ends < 0
+        # 4. hold: no valid measurement (SafetyMonitor.hold, then the timeout)
+        hold = going & ~valid
+        self.lost_since = np.where(hold & np.isnan(self.lost_since), t, self.lost_since)
+        _end(ends, aborts, hold & (t - self.lost_since >= self.safety.tag_loss_timeout_s), ABORTED, TAG_LOST)
+        if t >= self.timeout:
+            _end(ends, aborts, hold & (ends < 0), TIMEOUT, 0)
+        self.held = np.where(hold & (ends < 0) & ~np.isnan(self.t_start), self.held + self.dt, self.held)
+        cmd = np.zeros((n, self.plant_cables))
+        # 5. control the runs with valid features
+        vi = np.flatnonzero(valid)
+        if len(vi):
+            self._control(t, vi, s_all[vi], L_all[vi], ends, aborts, cmd)
+        # 6. what ended, the command of the others and the plant's period
+        done = ends >= 0
+        if done.any():
+            idx = self.rows[done]
+            self.out.status[idx], self.out.abort[idx] = ends[done], aborts[done]
+            self.out.iterations[idx] = k
+            self._finish(done)
+        keep = np.flatnonzero(~done)
+        if len(keep) < n:
+            self._keep(keep)
+            cmd = cmd[keep]
+        if not len(self.rows):
+            return
+        self.plant.command(cmd)
+        span = (k + 1) * self.dt - t  # SimPlant.advance_to: equal steps of at most dt / substeps
+        steps = max(1, math.ceil(span / self.substep - 1e-9))
+        self.plant.advance(span / steps, steps)
+        if self.plant.failed.any():
+            self._plant_failure(k)
+
+    @property
+    def plant_cables(self) -> int:
+        """Cables of the robot."""
+        return self.a_hat.shape[1]
+
+    def _control(
+        self,
+        t: float,
+        vi: np.ndarray,
+        s: np.ndarray,
+        L: np.ndarray,
+        ends: np.ndarray,
+        aborts: np.ndarray,
+        cmd: np.ndarray,
+    ) -> None:
+        """Steps 2–4 of the loop for the runs ``vi`` with valid features ``s``, ``L``: stop tests, law, command."""
+        self.lost_since[vi] = math.nan
+        self.last_s[vi] = s
+        new = vi[np.isnan(self.t_start[vi])]
+        if len(new):
+            self.ctrl.start(new, s[np.isnan(self.t_start[vi])])
+            self.t_start[new] = t
+        t_plan = t - self.t_start[vi] - self.held[vi]
+        d = s - self.s_fin
+        err = np.sqrt(np.einsum("ni,ni->n", d, d))
+        self.err[vi] = err
+        conv = self.ctrl.finished(vi, t_plan, err, self.threshold)
+        _end(ends, aborts, _mask(len(ends), vi[conv]), CONVERGED, 0)
+        if t >= self.timeout:
+            _end(ends, aborts, _mask(len(ends), vi[~conv]), TIMEOUT, 0)
+        go = ends[vi] < 0
+        # SafetyMonitor.check_progress
+        better = err < self.best[vi]
+        above = ~better & (err > self.best[vi] + self.safety.divergence_margin)
+        since = np.where(above & np.isnan(self.above_since[vi]), t, self.above_since[vi])
+        since = np.where(better | ~above, math.nan, since)
+        diverged = go & above & (t - since >= self.safety.divergence_time_s)
+        self.best[vi] = np.where(go & better, err, self.best[vi])
+        self.above_since[vi] = np.where(go, since, self.above_since[vi])
+        _end(ends, aborts, _mask(len(ends), vi[diverged]), ABORTED, DIVERGING)
+        go &= ~diverged
+        ci, sc, Lc, tc = vi[go], s[go], L[go], t_plan[go]
+        if not len(ci):
+            return
+        bad = kernels.singular(Lc)
+        if bad.any():
+            _end(ends, aborts, _mask(len(ends), ci[bad]), ABORTED, SINGULAR)
+            ci, sc, Lc, tc = ci[~bad], sc[~bad], Lc[~bad], tc[~bad]
+            if not len(ci):
+                return
+        v_c, _ = self.ctrl.step(ci, tc, sc, Lc)
+        bTp_hat = self.bTp_hat[ci]
+        A_hat = kinematics.jacobians(self.a_hat[ci], self.b_hat[ci], bTp_hat[:, :3, :3], bTp_hat[:, :3, 3])
+        twist = np.einsum("nij,nj->ni", self.Ad_hat[ci], v_c)
+        v = np.einsum("nij,nj->ni", A_hat, twist)
+        # Winches.command: non-finite refused, a too fast command scaled down uniformly
+        ratio = np.max(np.abs(v * (1.0 / self.max_speed)), axis=1)
+        finite = np.isfinite(ratio + v.sum(axis=1))
+        _end(ends, aborts, _mask(len(ends), ci[~finite]), ABORTED, NON_FINITE)
+        clipped = finite & (ratio > 1.0)
+        scale = np.where(clipped, 1.0 / np.where(clipped, ratio, 1.0), 1.0)
+        v = np.where(clipped[:, None], v * scale[:, None], v)
+        cmd[ci[finite]] = v[finite]
+        # eq. 33 with the twist actually sent
+        sent = np.where(clipped[:, None], twist * scale[:, None], twist)
+        ok = ci[finite]
+        self.bTp_hat[ok] = self.bTp_hat[ok] @ kernels.exp_maps(sent[finite], self.dt)
+
+    def _finish(self, done: np.ndarray) -> None:
+        """Record the metrics of the runs ending now."""
+        idx = self.rows[done]
+        self.out.final_error_norm[idx] = self.err[done]
+        samples_ok = self.out.iterations[idx] >= 1  # one sample deviates from nothing
+        self.out.image_deviation_px[idx] = np.where(samples_ok, self.dev_img[done], math.nan)
+        self.out.camera_deviation_m[idx] = np.where(samples_ok, self.dev_cam[done], math.nan)
+
+    def _plant_failure(self, k: int) -> None:
+        """Runs whose true cable Jacobian became singular abort; the loop had counted the period already."""
+        bad = self.plant.failed
+        idx = self.rows[bad]
+        self.out.status[idx], self.out.abort[idx], self.out.iterations[idx] = ABORTED, SINGULAR, k + 1
+        self._finish(bad)
+        self._keep(np.flatnonzero(~bad))
+
+    def _keep(self, keep: np.ndarray) -> None:
+        """Drop the runs not in ``keep`` from every array."""
+        self.rows = self.rows[keep]
+        for name in (
+            "a_hat", "b_hat", "Ad_hat", "bTp_hat", "lost_since", "last_s", "best", "above_since", "t_start",
+            "held", "err", "p0_img", "p0_cam", "dev_img", "dev_cam",
+        ):  # fmt: skip
+            setattr(self, name, getattr(self, name)[keep])
+        self.plant.keep(keep)
+        self.sensor.keep(keep)
+        self.ctrl.keep(keep)
+
+
+def _end(ends: np.ndarray, aborts: np.ndarray, mask: np.ndarray, status: int, abort: int) -> None:
+    """Runs in ``mask`` still going end now with ``status`` (and ``abort``)."""
+    m = mask & (ends < 0)
+    ends[m] = status
+    aborts[m] = abort
+
+
+def _mask(n: int, rows: np.ndarray) -> np.ndarray:
+    out = np.zeros(n, dtype=bool)
+    out[rows] = True
+    return out
+
+
+def _segment_distances(points: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """:func:`cdprctl.runner.metrics.distance_to_segment` of one point per run to its own segment ``[p0_i, p1]``."""
+    d = p1 - p0
+    dd = np.einsum("ni,ni->n", d, d)
+    zero = dd == 0.0
+    s = np.clip(np.einsum("ni,ni->n", points - p0, d) / np.where(zero, 1.0, dd), 0.0, 1.0)
+    s = np.where(zero, 0.0, s)
+    r = points - (p0 + s[:, None] * d)
+    return np.sqrt(np.einsum("ni,ni->n", r, r))
