@@ -150,3 +150,29 @@ def block_evaluator(
         return concat_results(parts, positions, rotations)
 
     return evaluator
+
+
+def convergence_runner(client: Client, retries: int = DEFAULT_RETRIES) -> Callable[..., Any]:
+    """A block runner for :func:`cdprctl.workspace.convergence.compute` that runs each block as one Dask task.
+
+    The blocks are the ones the local runners compute (fixed by the map, not
+    by the cluster), their results gathered in order: the map is the same
+    byte for byte. The run config, robot model and bounds go to the workers
+    once (scattered); a block that still fails after ``retries`` raises.
+    """
+
+    def run(fn: Callable[..., Any], args: list[tuple[Any, ...]]) -> list[Any]:
+        if not args:
+            return []
+        shared = client.scatter(list(args[0][:3]), broadcast=True, hash=False)
+        tag = uuid.uuid4().hex[:8]
+        futures = [
+            client.submit(fn, *shared, *a[3:], key=f"cdprctl-convergence-{a[5]}-{tag}", retries=retries, pure=False)
+            for a in args
+        ]
+        try:
+            return list(client.gather(futures))
+        finally:
+            client.cancel([*futures, *shared])
+
+    return run

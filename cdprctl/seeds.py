@@ -23,6 +23,7 @@ class RunStream(IntEnum):
     MEASUREMENT_NOISE = 1  #: the simulated tag detector's noise
     IMAGE_NOISE = 2  #: the rendered images' pixel noise
     ENCODER_NOISE = 3  #: the simulated winches' length readings
+    PERTURBATION_DRAW = 4  #: a convergence map's perturbation of the run, drawn from the bounds' box
 
 
 class SampleStream(IntEnum):

@@ -34,5 +34,6 @@ def test_the_spawn_indices_are_fixed():
         ("MEASUREMENT_NOISE", 1),
         ("IMAGE_NOISE", 2),
         ("ENCODER_NOISE", 3),
+        ("PERTURBATION_DRAW", 4),
     ]
     assert [(s.name, int(s)) for s in seeds.SampleStream] == [("EXIT_POINTS", 0), ("ANCHOR_POINTS", 1)]

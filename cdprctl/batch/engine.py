@@ -66,6 +66,7 @@ class BatchResults:
     final_error_norm: np.ndarray  #: the last ‖s − s*_fin‖ (NaN if the tag was never used)
     image_deviation_px: np.ndarray  #: max distance of the true tag centre to its straight line (metrics.json)
     camera_deviation_m: np.ndarray  #: max distance of the true camera position to its straight line
+    seen_at_start: np.ndarray  #: whether the camera saw the whole tag at the first iteration
 
 
 def run_config(base: RunConfig, spec: RunSpec) -> RunConfig:
@@ -180,6 +181,7 @@ class _Batch:
             np.full(n, math.nan),
             np.zeros(n),
             np.zeros(n),
+            np.zeros(n, dtype=bool),
         )
 
     # ------------------------------------------------------------ the loop
@@ -204,6 +206,8 @@ class _Batch:
             self.dev_img = np.maximum(self.dev_img, _segment_distances(center, self.p0_img, self.desired_px))
             self.dev_cam = np.maximum(self.dev_cam, _segment_distances(cam, self.p0_cam, self.goal_cam))
         seen = self.sensor.sees(cTo)
+        if k == 0:
+            self.out.seen_at_start[self.rows] = seen
         meas_cTo, xy = self.sensor.measure(cTo, center, seen)
         # 2. the estimate in the workspace box (SafetyMonitor.check_workspace)
         if self.box is not None:

@@ -47,6 +47,40 @@ MaxChecksOpt = Annotated[
         help="Refuse more pose x perturbation checks than this (memory and time grow with it).",
     ),
 ]
+ConvergenceControllerOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--controller",
+        metavar="classic|tracking|smooth",
+        help="Convergence map: the control law run. Default: classic.",
+    ),
+]
+RunsPerPoseOpt = Annotated[
+    int | None,
+    typer.Option("--runs-per-pose", metavar="R", help="Convergence map: closed-loop runs per pose. Default: 32."),
+]
+ScaleOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--scale",
+        metavar="F[,F...]",
+        help="Convergence map: factor on the bounds' D box (default 1); several factors give the converged "
+        "fraction against the factor at the task's initial pose instead of a map.",
+    ),
+]
+MapSeedOpt = Annotated[
+    int | None,
+    typer.Option("--seed", metavar="S", help="Convergence map: run j of pose i has seed S + i*R + j. Default: 0."),
+]
+MapJobsOpt = Annotated[
+    int | None, typer.Option("--jobs", "-j", metavar="N", help="Convergence map: worker processes. Default: 1.")
+]
+MaxRunsOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--max-runs", metavar="N", help="Convergence map: refuse more closed-loop runs than this. Default: 10^7."
+    ),
+]
 #: Default of --max-checks: about an hour of checks on 2 cores, a few GB at most.
 MAX_CHECKS = 10**9
 #: Largest coordinate (m) and angle (deg) accepted on the command line.
@@ -90,7 +124,13 @@ def _setup(
 @workspace_cli.command("map")
 def map_(
     kind: Annotated[
-        str, typer.Option("--kind", "-k", metavar="sfw|csw|fc", help="Which map; fc computes all three.")
+        str,
+        typer.Option(
+            "--kind",
+            "-k",
+            metavar="sfw|csw|fc|convergence",
+            help="Which map; fc computes all three; convergence runs the closed loop from every pose (docs/convergence.md).",
+        ),
     ] = "fc",
     bounds: BoundsOpt = None,
     grid: Annotated[
@@ -125,10 +165,37 @@ def map_(
     refine: Annotated[
         bool, typer.Option("--refine/--no-refine", help="Refine each pose's worst sample to a local worst case.")
     ] = True,
+    controller: ConvergenceControllerOpt = None,
+    runs_per_pose: RunsPerPoseOpt = None,
+    scale: ScaleOpt = None,
+    seed: MapSeedOpt = None,
+    jobs: MapJobsOpt = None,
+    max_runs: MaxRunsOpt = None,
 ) -> None:
     """Map a workspace over a grid; write points.csv, summary.json, workspace.ply and figures to DIR."""
     from .. import workspace
     from ..errors import InputError
+
+    convergence_only = {
+        "--controller": controller,
+        "--runs-per-pose": runs_per_pose,
+        "--scale": scale,
+        "--seed": seed,
+        "--jobs": jobs,
+        "--max-runs": max_runs,
+    }
+    if kind == "convergence":
+        from .convergence import convergence_map
+
+        convergence_map(
+            bounds_name=bounds, grid_text=grid, orientations=orientations, samples=samples, tension=tension,
+            robot=robot, task=task, out=out, force=force, scheduler=scheduler, controller=controller,
+            runs_per_pose=runs_per_pose, scale=scale, seed=seed, jobs=jobs, max_runs=max_runs,
+        )  # fmt: skip
+        return
+    given = [name for name, value in convergence_only.items() if value is not None]
+    if given:
+        raise InputError("only with --kind convergence", field=", ".join(given))
 
     if kind not in workspace.KINDS:
         raise InputError(f"unknown workspace kind '{kind}' (one of {', '.join(workspace.KINDS)})", field="--kind")
