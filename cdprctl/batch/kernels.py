@@ -71,7 +71,7 @@ def theta_us(R: np.ndarray) -> np.ndarray:
     theta = np.arccos(cos_t)
     w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
     regular = np.pi - theta > 1e-4
-    k = np.where(theta < 1e-6, 0.5, theta / (2.0 * np.sin(np.where(regular, theta, 1.0))))
+    k = np.where(theta < 1e-6, 0.5, theta / (2.0 * np.sin(np.where(regular & (theta >= 1e-6), theta, 1.0))))
     out = w * k[:, None]
     near_pi = np.flatnonzero(~regular)
     if len(near_pi):  # the axis from R + I = 2 u uᵀ (up to 1 − cos θ), its sign from the antisymmetric part
