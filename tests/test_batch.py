@@ -90,6 +90,9 @@ def test_platform_twists_and_solve6_match():
         assert np.allclose(tw[i], kinematics.platform_twist(A[i], v[i]), rtol=0, atol=1e-10)
         assert np.allclose(x[i], controllers.solve6(L[i], r[i]), rtol=0, atol=TOL)
     assert kernels.singular(np.stack([L[0], np.zeros((6, 6)), np.full((6, 6), np.nan)])).tolist() == [False, True, True]
+    x2, bad = kernels.solve6_checked(np.stack([L[0], np.zeros((6, 6))]), r[:2])
+    assert bad.tolist() == [False, True] and np.isnan(x2[1]).all()
+    assert np.allclose(x2[0], controllers.solve6(L[0], r[0]), rtol=0, atol=TOL)
 
 
 @pytest.mark.parametrize("shape", ["quintic", "trapezoid", "depth"])
@@ -119,7 +122,8 @@ def test_control_law_matches_visual_servo_step(name):
         c.start(s)
     for t in (0.0, 1.3, 4.0, 12.0):
         s = s0 + rng.normal(size=(n, 6)) * 0.01
-        v, lam = batch.step(rows, np.full(n, t), s, L)
+        v, lam, bad = batch.step(rows, np.full(n, t), s, L)
+        assert not bad.any()
         for i, c in enumerate(per_run):
             out = c.step(t, s[i], L[i])
             assert np.allclose(v[i], out.camera_velocity, rtol=0, atol=TOL)

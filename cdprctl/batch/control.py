@@ -89,15 +89,22 @@ class BatchController:
         s_star = np.where(planned[:, None], s_star, self.s_fin)
         return s_star, np.where(planned[:, None], s_dot, 0.0), planned
 
-    def step(self, rows: np.ndarray, t: np.ndarray, s: np.ndarray, L_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Camera twists ``v_c`` (n×6) of the runs ``rows`` at plan times ``t``, and the error norms' gains."""
+    def step(
+        self, rows: np.ndarray, t: np.ndarray, s: np.ndarray, L_hat: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Camera twists ``v_c`` (n×6) of the runs ``rows`` at plan times ``t``, the gains, and which runs'
+        ``L̂_s`` is singular (their twist NaN: the per-run law raises there)."""
         s_star, s_dot, _ = self._reference(rows, t)
         e = s - s_star
         gain = self.ctrl.gain
         if isinstance(gain, controllers.ConstantGain):
             lam = np.full(len(rows), gain.value)
         else:
-            x = np.max(np.abs(kernels.solve6(L_hat, e)), axis=1) if gain.norm == "velocity_inf" else _norms(e)
+            x = (
+                np.max(np.abs(kernels.solve6_checked(L_hat, e)[0]), axis=1)
+                if gain.norm == "velocity_inf"
+                else _norms(e)
+            )
             a = gain.lambda_0 - gain.lambda_inf
             lam = (
                 np.full(len(rows), gain.lambda_0) if a == 0.0 else a * np.exp(-(gain.slope_0 / a) * x) + gain.lambda_inf
@@ -110,7 +117,8 @@ class BatchController:
             self.integral[rows] = integral
             rhs = rhs - self.integral_gain * integral
         self.t_last[rows] = t
-        return kernels.solve6(L_hat, rhs), lam
+        v, bad = kernels.solve6_checked(L_hat, rhs)
+        return v, lam, bad
 
     def keep(self, rows: np.ndarray) -> None:
         """Keep only the runs ``rows``."""

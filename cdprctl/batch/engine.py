@@ -300,13 +300,12 @@ class _Batch:
         ci, sc, Lc, tc = vi[go], s[go], L[go], t_plan[go]
         if not len(ci):
             return
-        bad = kernels.singular(Lc)
+        v_c, _, bad = self.ctrl.step(ci, tc, sc, Lc)
         if bad.any():
             _end(ends, aborts, _mask(len(ends), ci[bad]), ABORTED, SINGULAR)
-            ci, sc, Lc, tc = ci[~bad], sc[~bad], Lc[~bad], tc[~bad]
+            ci, v_c = ci[~bad], v_c[~bad]
             if not len(ci):
                 return
-        v_c, _ = self.ctrl.step(ci, tc, sc, Lc)
         bTp_hat = self.bTp_hat[ci]
         A_hat = kinematics.jacobians(self.a_hat[ci], self.b_hat[ci], bTp_hat[:, :3, :3], bTp_hat[:, :3, 3])
         twist = np.einsum("nij,nj->ni", self.Ad_hat[ci], v_c)

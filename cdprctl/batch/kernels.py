@@ -142,6 +142,21 @@ def solve6(L: np.ndarray, r: np.ndarray) -> np.ndarray:
     return np.linalg.solve(L, r[..., None])[..., 0]
 
 
+def solve6_checked(L: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`solve6` that does not raise: ``(x, singular)``, NaN rows where LU finds ``L`` singular.
+
+    The check (:func:`singular`) runs only when LAPACK reported a singular matrix among them.
+    """
+    try:
+        return solve6(L, r), np.zeros(len(L), dtype=bool)
+    except np.linalg.LinAlgError:
+        bad = singular(L)
+        x = np.full(r.shape, np.nan)
+        ok = np.flatnonzero(~bad)
+        x[ok] = solve6(L[ok], r[ok])
+        return x, bad
+
+
 def singular(M: np.ndarray) -> np.ndarray:
     """Which of N square matrices LU cannot solve with (a zero pivot or non-finite entries): a bool mask."""
     bad = ~np.isfinite(M).all(axis=(1, 2))

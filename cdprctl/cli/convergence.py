@@ -270,6 +270,8 @@ def _write_curve(maps: list[ConvergenceMap], tmp: Path) -> dict[str, Any]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from ..batch import engine
+
     rows = []
     for cm in maps:
         t = cm.pose_table()
@@ -282,6 +284,11 @@ def _write_curve(maps: list[ConvergenceMap], tmp: Path) -> dict[str, Any]:
                 "worst_camera_deviation_m": float(t["worst_camera_deviation_m"][0]),
                 "timeout": int(t["timeout"][0]),
                 "aborted": int(t["aborted"][0]),
+                **{
+                    f"aborted_{reason.replace(' ', '_')}": int((cm.results.abort == code).sum())
+                    for code, reason in enumerate(engine.ABORTS)
+                    if code
+                },
                 "csw": int(t["csw"][0]),
                 "stability_margin": float(t["stability_margin"][0]),
             }
@@ -299,7 +306,10 @@ def _write_curve(maps: list[ConvergenceMap], tmp: Path) -> dict[str, Any]:
     fig.savefig(tmp / "scale_curve.png", dpi=90)
     plt.close(fig)
     s = maps[0].summary()
-    for key in ("scale", "confusion", "poses_in_view", "poses_in_box", "poses_compared", "poses_all_converged"):
+    for key in (
+        "scale", "confusion", "poses_in_view", "poses_in_box", "poses_compared", "poses_all_converged",
+        "runs", "runs_by_status", "aborted_by_reason",
+    ):  # fmt: skip
         s.pop(key, None)
     s["curve"] = rows
     s["figures"] = ["scale_curve.png"]

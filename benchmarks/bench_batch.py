@@ -1,0 +1,106 @@
+"""Closed-loop runs per second per core: the batched engine (cdprctl.batch) against the per-run run loop.
+
+    python benchmarks/bench_batch.py [--controller classic] [--per-run 24] [--batch 2048] [--repeat 3]
+
+Both engines run the same kind of runs — from poses near the paper task's
+initial pose, perturbations drawn from fig5b's D box, the default simulated
+robot (lag, noise) — in this process on one core (BLAS threads pinned to 1
+before numpy loads):
+
+- per-run: :func:`cdprctl.runner.loop.run_loop` on the simulated backend with a
+  log that drops every message (no MCAP, no serialisation): the controller,
+  safety monitor, estimator and plant of ``cdprctl run``, one run after the other;
+- batched: :func:`cdprctl.batch.simulate` on ``--batch`` runs at once.
+
+Runs/s = runs / wall time (best of ``--repeat``); the ratio is printed side
+by side, with the target (≥ 50×), and the mean iterations per run of each set
+so that the two workloads can be compared.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from cdprctl import adapter, workspace  # noqa: E402
+from cdprctl.batch import RunSpec, run_config, simulate  # noqa: E402
+from cdprctl.runner.loop import run_loop  # noqa: E402
+from cdprctl.settings.config import build  # noqa: E402
+from cdprctl.workspace import convergence  # noqa: E402
+
+TARGET = 50.0
+
+
+class NoLog:
+    """A run log that drops everything: the per-run engine without logging."""
+
+    def __getattr__(self, name: str) -> Any:
+        return lambda *a, **k: None
+
+
+def specs(base: Any, n: int, seed0: int) -> list[RunSpec]:
+    """``n`` runs from poses within 4 cm and 4° of the task's start, fig5b draws, seeds ``seed0…``."""
+    rng = np.random.default_rng(seed0)
+    b = workspace.load_bounds("fig5b")
+    p0 = np.array(base.task.initial_platform_pose)
+    return [
+        convergence.run_spec(b, p0 + np.r_[rng.uniform(-0.04, 0.04, 3), rng.uniform(-4, 4, 3)], seed0 + j)
+        for j in range(n)
+    ]
+
+
+def per_run(base: Any, runs: list[RunSpec]) -> tuple[float, float]:
+    """Wall time and mean iterations of the runs one after the other through the run loop."""
+    t0 = time.perf_counter()
+    iters = 0
+    for spec in runs:
+        cfg = run_config(base, spec)
+        with adapter.create(cfg) as backend:
+            iters += run_loop(cfg, backend, NoLog()).iterations  # type: ignore[arg-type]
+    return time.perf_counter() - t0, iters / len(runs)
+
+
+def batched(base: Any, runs: list[RunSpec]) -> tuple[float, float]:
+    """Wall time and mean iterations of the runs as one batch."""
+    t0 = time.perf_counter()
+    r = simulate(base, runs)
+    return time.perf_counter() - t0, float(r.iterations.mean())
+
+
+def main() -> None:
+    """Measure both engines and print runs/s and their ratio."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--controller", default="classic")
+    ap.add_argument("--per-run", type=int, default=24, help="runs through the per-run loop")
+    ap.add_argument("--batch", type=int, default=2048, help="runs in the batch")
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    base = build(controller=args.controller)
+    small, large = specs(base, args.per_run, 0), specs(base, args.batch, 0)
+    a = min((per_run(base, small) for _ in range(args.repeat)), key=lambda r: r[0])
+    b = min((batched(base, large) for _ in range(args.repeat)), key=lambda r: r[0])
+    c = min((batched(base, small) for _ in range(args.repeat)), key=lambda r: r[0])
+    rate_a, rate_b, rate_c = args.per_run / a[0], args.batch / b[0], args.per_run / c[0]
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; one core")
+    print(f"controller {args.controller}, fig5b draws near the paper's start, default sim (lag, noise)")
+    print(f"  per-run loop, no logging   {args.per_run:6d} runs  {rate_a:9.1f} runs/s  ({a[1]:.0f} iterations/run)")
+    print(f"  batched, same runs         {args.per_run:6d} runs  {rate_c:9.1f} runs/s  ({c[1]:.0f} iterations/run)")
+    print(f"  batched                    {args.batch:6d} runs  {rate_b:9.1f} runs/s  ({b[1]:.0f} iterations/run)")
+    ratio = rate_b / rate_a
+    print(
+        f"  ratio batched / per-run    {ratio:9.1f} x   (target >= {TARGET:g} x: {'met' if ratio >= TARGET else 'NOT met'})"
+    )
+
+
+if __name__ == "__main__":
+    main()
