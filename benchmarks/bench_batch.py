@@ -1,6 +1,8 @@
 """Closed-loop runs per second per core: the batched engine (cdprctl.batch) against the per-run run loop.
 
     python benchmarks/bench_batch.py [--controller classic] [--per-run 24] [--batch 2048] [--repeat 3]
+    python benchmarks/bench_batch.py --replay 100
+
 
 Both engines run the same kind of runs — from poses near the paper task's
 initial pose, perturbations drawn from fig5b's D box, the default simulated
@@ -11,6 +13,14 @@ before numpy loads):
   log that drops every message (no MCAP, no serialisation): the controller,
   safety monitor, estimator and plant of ``cdprctl run``, one run after the other;
 - batched: :func:`cdprctl.batch.simulate` on ``--batch`` runs at once.
+
+With ``--replay N`` it checks agreement instead of speed: N random cells —
+a pose within 5 cm and 30° of the task's start, a perturbation drawn from
+fig5c's D box, the default noise, the controllers in turn — simulated as one
+batch and each replayed alone by :func:`cdprctl.runner.experiment.run_experiment`
+(what ``cdprctl run --config`` runs); it prints how many statuses and
+iteration counts are identical and the largest relative difference of the
+deviation metrics.
 
 Runs/s = runs / wall time (best of ``--repeat``); the ratio is printed side
 by side, with the target (≥ 50×), and the mean iterations per run of each set
@@ -77,6 +87,52 @@ def batched(base: Any, runs: list[RunSpec]) -> tuple[float, float]:
     return time.perf_counter() - t0, float(r.iterations.mean())
 
 
+def replay(n: int) -> None:
+    """Batch N random cells, replay each through the run loop, print the agreement."""
+    import tempfile
+    from pathlib import Path
+
+    from cdprctl.batch import STATUSES
+    from cdprctl.runner.experiment import run_experiment
+
+    rng = np.random.default_rng(2026)
+    b = workspace.load_bounds("fig5c")
+    names = ("classic", "tracking", "smooth")
+    same_status = same_iter = 0
+    worst = 0.0
+    for name in names:
+        base = build(controller=name)
+        p0 = np.array(base.task.initial_platform_pose)
+        k = len(range(names.index(name), n, len(names)))
+        cells = [
+            convergence.run_spec(b, p0 + np.r_[rng.uniform(-0.05, 0.05, 3), rng.uniform(-30, 30, 3)], 5000 + j)
+            for j in range(k)
+        ]
+        res = simulate(base, cells)
+        with tempfile.TemporaryDirectory() as d:
+            for i, spec in enumerate(cells):
+                m = run_experiment(run_config(base, spec), Path(d) / f"r{i}").metrics
+                same_status += m["status"] == STATUSES[res.status[i]]
+                same_iter += m["iterations"] == res.iterations[i]
+                for key, got in (
+                    ("image_deviation_px", res.image_deviation_px),
+                    ("camera_deviation_m", res.camera_deviation_m),
+                ):
+                    ref = m[key]["max"]
+                    if ref is not None and np.isfinite(ref) and ref > 0:
+                        worst = max(worst, abs(got[i] - ref) / ref)
+                if m["status"] != STATUSES[res.status[i]] or m["iterations"] != res.iterations[i]:
+                    print(
+                        f"  differs: {name} seed {spec.seed}: run {m['status']} {m['iterations']}, "
+                        f"batch {STATUSES[res.status[i]]} {res.iterations[i]}"
+                    )
+        print(f"  {name}: {k} cells, statuses so far {same_status}, iterations so far {same_iter}")
+    print(
+        f"replay of {n} random cells (fig5c draws, default noise): statuses identical {same_status}/{n}, "
+        f"iterations identical {same_iter}/{n}, largest relative deviation difference {worst:.2g}"
+    )
+
+
 def main() -> None:
     """Measure both engines and print runs/s and their ratio."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -84,7 +140,11 @@ def main() -> None:
     ap.add_argument("--per-run", type=int, default=24, help="runs through the per-run loop")
     ap.add_argument("--batch", type=int, default=2048, help="runs in the batch")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--replay", type=int, default=0, help="check N random cells against the run loop instead")
     args = ap.parse_args()
+    if args.replay:
+        replay(args.replay)
+        return
     base = build(controller=args.controller)
     small, large = specs(base, args.per_run, 0), specs(base, args.batch, 0)
     a = min((per_run(base, small) for _ in range(args.repeat)), key=lambda r: r[0])

@@ -179,6 +179,7 @@ def _write_map(cm: ConvergenceMap, base: Any, bounds: BoundsProfile, tmp: Path, 
             "initial_pose": [float(v) for v in cm.poses[i]],
             "status": engine.STATUSES[int(cm.results.status[i, j])],
             "reason": engine.ABORTS[int(cm.results.abort[i, j])],
+            "diverged": bool(cm.diverged[i, j]),
             "iterations": int(cm.results.iterations[i, j]),
         }
         if n < MAX_REPLAYS:
@@ -196,7 +197,7 @@ def _write_map(cm: ConvergenceMap, base: Any, bounds: BoundsProfile, tmp: Path, 
 def _write_points(cm: ConvergenceMap, table: dict[str, Any], path: Path) -> None:
     """points.csv: the pose (m, deg), then the per-pose columns (counts as integers, the rest 6 digits)."""
     header = ["x", "y", "z", "rx_deg", "ry_deg", "rz_deg", *table]
-    ints = {"timeout", "aborted", "in_view", "in_box", "csw"}
+    ints = {"timeout", "aborted", "diverged", "in_view", "in_box", "csw"}
     with path.open("w", encoding="utf-8") as f:
         f.write(",".join(header) + "\n")
         for i, pose in enumerate(cm.poses):
@@ -284,6 +285,7 @@ def _write_curve(maps: list[ConvergenceMap], tmp: Path) -> dict[str, Any]:
                 "worst_camera_deviation_m": float(t["worst_camera_deviation_m"][0]),
                 "timeout": int(t["timeout"][0]),
                 "aborted": int(t["aborted"][0]),
+                "diverged": int(t["diverged"][0]),
                 **{
                     f"aborted_{reason.replace(' ', '_')}": int((cm.results.abort == code).sum())
                     for code, reason in enumerate(engine.ABORTS)
@@ -342,8 +344,9 @@ def _echo(s: dict[str, Any], out: Path, curve: bool) -> None:
         f"  poses: {s['poses_in_view']} of {s['poses']} see the tag at the start, {s['poses_in_box']} inside the "
         f"workspace box; {s['poses_compared']} both, compared with the CSW:"
     )
-    typer.echo(
-        f"  CSW stable: {c['csw_stable_all_converged']} all converged, {c['csw_stable_some_failed']} some failed; "
-        f"CSW unstable: {c['csw_unstable_all_converged']} all converged, {c['csw_unstable_some_failed']} some failed"
-    )
+    for side in ("stable", "unstable"):
+        typer.echo(
+            f"    CSW {side:8s}: {c[f'csw_{side}_all_converged']:5d} all converged, {c[f'csw_{side}_some_diverged']:5d} "
+            f"some diverged, {c[f'csw_{side}_some_stopped']:5d} only safety stops (tag lost / workspace box)"
+        )
     typer.echo(f"wrote {out / 'points.csv'}, {out / 'summary.json'}, " + ", ".join(str(out / f) for f in s["figures"]))

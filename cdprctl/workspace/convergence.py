@@ -34,7 +34,7 @@ from .grid import Grid, orientation_set
 from .maps import RobotModel, evaluate
 
 #: Runs simulated together in one block (poses per block = this // runs per pose, at least 1).
-BLOCK_RUNS = 4096
+BLOCK_RUNS = 1024
 
 
 def d_box(bounds: BoundsProfile) -> tuple[float, float, float, float, float, float]:
@@ -270,6 +270,7 @@ class ConvergenceMap:
             "worst_camera_deviation_m": np.where(np.isinf(cam), math.nan, cam),
             "timeout": (r.status == engine.TIMEOUT).sum(axis=1),
             "aborted": (r.status == engine.ABORTED).sum(axis=1),
+            "diverged": self.diverged.sum(axis=1),
             "in_view": self.in_view.astype(int),
             "in_box": self.in_box.astype(int),
             "csw": self.csw.astype(int),
@@ -282,16 +283,27 @@ class ConvergenceMap:
         criterion knows neither the camera's field of view nor the safety box)."""
         return self.in_view & self.in_box
 
+    @property
+    def diverged(self) -> np.ndarray:
+        """Per run: a failure of the control law itself — no convergence within the timeout, the loop's
+        divergence stop, a singular ``L̂_s`` or a non-finite command (not a tag loss or the workspace box)."""
+        r = self.results
+        law = np.isin(r.abort, (engine.DIVERGING, engine.NON_FINITE, engine.SINGULAR))
+        return np.asarray((r.status == engine.TIMEOUT) | ((r.status == engine.ABORTED) & law))
+
     def failures(self) -> list[tuple[int, int, int]]:
-        """``(pose, run, seed)`` of every run that did not converge at an eligible pose in the CSW."""
+        """``(pose, run, seed)`` of every run that did not converge at a compared pose in the CSW, the
+        diverged ones (:attr:`diverged`) first."""
         bad = (self.results.status != engine.CONVERGED) & (self.csw & self.eligible)[:, None]
-        return [(int(i), int(j), self.seed + int(i) * self.runs + int(j)) for i, j in zip(*np.nonzero(bad))]
+        cells = sorted(zip(*np.nonzero(bad)), key=lambda c: (not self.diverged[c], int(c[0]), int(c[1])))
+        return [(int(i), int(j), self.seed + int(i) * self.runs + int(j)) for i, j in cells]
 
     def summary(self) -> dict[str, Any]:
         """Counts: runs by status and abort reason, poses by CSW verdict × all converged (the confusion counts)."""
         r = self.results
         view, csw = self.eligible, self.csw
         all_conv = self.converged == self.runs
+        some_div = self.diverged.any(axis=1)
         aborts = {
             engine.ABORTS[c]: int((r.abort == c).sum()) for c in range(1, len(engine.ABORTS)) if (r.abort == c).any()
         }
@@ -319,11 +331,15 @@ class ConvergenceMap:
             "poses_compared": count(view),
             "poses_all_converged": count(all_conv),
             # over the poses compared: in view at the start and inside the workspace box
+            # some diverged: a failure of the law (:attr:`diverged`) — at a CSW-stable pose, a violation of the
+            # criterion's claim; some stopped: only safety stops (tag lost, workspace box), no divergence
             "confusion": {
                 "csw_stable_all_converged": count(view & csw & all_conv),
-                "csw_stable_some_failed": count(view & csw & ~all_conv),
+                "csw_stable_some_diverged": count(view & csw & some_div),
+                "csw_stable_some_stopped": count(view & csw & ~all_conv & ~some_div),
                 "csw_unstable_all_converged": count(view & ~csw & all_conv),
-                "csw_unstable_some_failed": count(view & ~csw & ~all_conv),
+                "csw_unstable_some_diverged": count(view & ~csw & some_div),
+                "csw_unstable_some_stopped": count(view & ~csw & ~all_conv & ~some_div),
             },
             **self.extra,
         }
