@@ -95,6 +95,18 @@ def test_platform_twists_and_solve6_match():
     assert np.allclose(x2[0], controllers.solve6(L[0], r[0]), rtol=0, atol=TOL)
 
 
+def test_cable_geometry_at_many_poses_matches_one_pose_and_jacobians():
+    robot = profiles.load_robot("acrobot")
+    cg = kinematics.CableGeometry(robot.geometry.exit_points_m, robot.geometry.anchor_points_m)
+    T = _poses(12, 0.4)
+    T[:, 2, 3] += 0.5
+    A, lengths = cg.jacobians_and_lengths(T)
+    assert np.allclose(A, kinematics.jacobians(cg.a, cg.b, T[:, :3, :3], T[:, :3, 3]), rtol=0, atol=TOL)
+    for i in range(12):
+        A1, l1 = cg.jacobian_and_lengths(T[i])
+        assert np.allclose(A[i], A1, rtol=0, atol=TOL) and np.allclose(lengths[i], l1, rtol=0, atol=TOL)
+
+
 @pytest.mark.parametrize("shape", ["quintic", "trapezoid", "depth"])
 def test_shape_progress_matches_the_plans(shape):
     tau = np.concatenate([[-0.1, 0.0, 1.0, 1.2], rng.uniform(0, 1, 30)])
@@ -254,18 +266,21 @@ GRID = "0.2:0.35:2,0.15:0.3:2,0.3:0.5:2"
 
 
 @pytest.mark.slow
-def test_convergence_map_is_the_same_in_blocks_and_processes(monkeypatch):
+def test_convergence_map_is_the_same_in_processes_and_close_in_other_blocks(monkeypatch):
     b = workspace.load_bounds("fig5b")
     model = workspace.RobotModel.from_profiles(profiles.load_robot("acrobot"), profiles.load_task("paper"), b)
     base = build(controller="classic")
     g = workspace.parse_grid(GRID)
-    one = convergence.compute(base, model, g, b.orientations, b, 3, samples=16)
+    one = convergence.compute(base, model, g, b.orientations, b, 3, samples=16)  # one block
     monkeypatch.setattr(convergence, "BLOCK_RUNS", 6)  # two poses a block: four blocks
+    serial = convergence.compute(base, model, g, b.orientations, b, 3, samples=16)
     two = convergence.compute(base, model, g, b.orientations, b, 3, samples=16, runner=convergence.process_runner(2))
     for name in convergence.ConvergenceResults.__dataclass_fields__:
-        a, c = getattr(one.results, name), getattr(two.results, name)
-        assert np.array_equal(a, c, equal_nan=True), name
-    assert one.summary()["runs"] == 24
+        a, c, d = getattr(serial.results, name), getattr(two.results, name), getattr(one.results, name)
+        assert np.array_equal(a, c, equal_nan=True), name  # the same blocks: the same bits, however run
+        # other blocks: the plant's matrix product may round a run differently in another batch
+        assert np.allclose(a, d, rtol=1e-9, atol=1e-12, equal_nan=True), name
+    assert one.summary()["runs"] == 24 and one.summary()["runs_by_status"] == serial.summary()["runs_by_status"]
 
 
 @pytest.mark.slow

@@ -56,6 +56,7 @@ class KinematicPlant(BatchPlant):
     ):
         self.a = np.asarray(exit_points, dtype=float)
         self.b = np.asarray(anchor_points, dtype=float)
+        self.cables = kinematics.CableGeometry(self.a, self.b)
         self.bTp = np.array(bTp, dtype=float)
         self.tau = float(tau)
         self.max_speed = float(max_speed)
@@ -73,7 +74,7 @@ class KinematicPlant(BatchPlant):
         """``steps`` plant steps of ``h`` s (``SimPlant._step``)."""
         for _ in range(steps):
             v_mean, v_end = self._cable_velocities(h)
-            A = kinematics.jacobians(self.a, self.b, self.bTp[:, :3, :3], self.bTp[:, :3, 3])
+            A = self.cables.jacobians_and_lengths(self.bTp)[0]
             try:
                 twist = kernels.platform_twists(A, v_mean)
             except np.linalg.LinAlgError:  # those runs stop here (platform_twist raises for them alone)

@@ -83,6 +83,26 @@ class CableGeometry:
         rows /= lengths[:, None]
         return rows, lengths
 
+    def jacobians_and_lengths(self, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, l)`` at N poses (N×4×4): N×m×6 and N×m, from one product ``F @ K`` (N×17 by 17×7m).
+
+        :meth:`jacobian_and_lengths` for many poses (the batched simulation's plant), equal to it to rounding.
+        """
+        R, t = bTp[:, :3, :3], bTp[:, :3, 3]
+        n, m6 = len(bTp), 6 * self.m
+        F = np.empty((n, 17))
+        for i in range(3):  # row i of pTb[:3] = [Rᵀ | −Rᵀ t]
+            F[:, 4 * i : 4 * i + 3] = R[:, :, i]
+            F[:, 4 * i + 3] = -(R[:, 0, i] * t[:, 0] + R[:, 1, i] * t[:, 1] + R[:, 2, i] * t[:, 2])
+        F[:, 12] = 1.0
+        F[:, 13:16] = t
+        F[:, 16] = t[:, 0] * t[:, 0] + t[:, 1] * t[:, 1] + t[:, 2] * t[:, 2]
+        out = F @ self._K
+        lengths = np.sqrt(out[:, m6:])
+        rows = out[:, :m6].reshape(n, self.m, 6)
+        rows /= lengths[:, :, None]
+        return rows, lengths
+
 
 def cable_vectors(bTp: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Vectors ``A_i B_i`` expressed in the platform frame (m×3), eq. 2."""
