@@ -25,6 +25,8 @@ MAX_RUNS = 10**7
 RUNS_PER_POSE = 32
 #: Replay configs written for the runs that failed at a pose the CSW calls stable (all are counted).
 MAX_REPLAYS = 100
+#: Of those runs, how many summary.json lists (diverged ones first); the count is of all.
+MAX_LISTED = 1000
 
 
 def parse_scales(text: str | None) -> list[float]:
@@ -171,7 +173,7 @@ def _write_map(cm: ConvergenceMap, base: Any, bounds: BoundsProfile, tmp: Path, 
     fails = cm.failures()
     if fails:
         (tmp / "replay").mkdir()
-    for n, (i, j, run_seed) in enumerate(fails):
+    for n, (i, j, run_seed) in enumerate(fails[:MAX_LISTED]):
         entry: dict[str, Any] = {
             "pose": i,
             "run": j,
@@ -189,6 +191,7 @@ def _write_map(cm: ConvergenceMap, base: Any, bounds: BoundsProfile, tmp: Path, 
             entry["replay"] = f"cdprctl run --config {out / 'replay' / name}"
         failures.append(entry)
     s = cm.summary()
+    s["csw_stable_failed_runs"] = len(fails)
     s["csw_stable_failures"] = failures
     s["figures"] = [p.name for p in _figures(cm, table, tmp)]
     return s

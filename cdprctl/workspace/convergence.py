@@ -341,8 +341,18 @@ class ConvergenceMap:
                 "csw_unstable_some_diverged": count(view & ~csw & some_div),
                 "csw_unstable_some_stopped": count(view & ~csw & ~all_conv & ~some_div),
             },
+            "csw_stable_failed_by_reason": self._failed_by_reason(view & csw),
             **self.extra,
         }
+
+    def _failed_by_reason(self, poses: np.ndarray) -> dict[str, int]:
+        """Runs that did not converge at ``poses``, by why: timeout, or the abort's reason."""
+        r = self.results
+        failed = (r.status != engine.CONVERGED) & poses[:, None]
+        out = {"timeout": int((failed & (r.status == engine.TIMEOUT)).sum())}
+        for code in range(1, len(engine.ABORTS)):
+            out[engine.ABORTS[code]] = int((failed & (r.abort == code)).sum())
+        return {k: v for k, v in out.items() if v}
 
 
 def compute(
