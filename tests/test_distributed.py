@@ -209,3 +209,22 @@ def test_without_the_extra_scheduler_exits_2_naming_it(monkeypatch, cli, tmp_pat
         assert 'Dask is not installed; install the optional extra: pip install "cdprctl[dask]"' in err
         assert "Traceback" not in err
     assert not (tmp_path / "s").exists() and not (tmp_path / "w").exists()
+
+
+@pytest.mark.slow
+def test_convergence_map_in_blocks_is_identical_to_local(cluster, monkeypatch):
+    from cdprctl.settings import profiles
+    from cdprctl.settings.config import build
+    from cdprctl.workspace import convergence
+
+    _, client = cluster
+    b = workspace.load_bounds("fig5b")
+    model = workspace.RobotModel.from_profiles(profiles.load_robot("acrobot"), profiles.load_task("paper"), b)
+    base = build(controller="classic")
+    g = workspace.parse_grid("0.2:0.35:2,0.15:0.3:2,0.3:0.5:2")
+    monkeypatch.setattr(convergence, "BLOCK_RUNS", 6)  # 2 poses of 3 runs a block: 4 tasks
+    local = convergence.compute(base, model, g, b.orientations, b, 3, samples=16)
+    remote = convergence.compute(base, model, g, b.orientations, b, 3, samples=16, runner=cd.convergence_runner(client))
+    for name in convergence.ConvergenceResults.__dataclass_fields__:
+        assert getattr(remote.results, name).tobytes() == getattr(local.results, name).tobytes(), name
+    assert remote.summary() == local.summary()
