@@ -342,3 +342,14 @@ def test_perturbation_draw_is_inside_the_box_and_seeded():
     assert p == convergence.draw_perturbation(b, 5) != convergence.draw_perturbation(b, 6)
     assert 0 <= p.initial_pose.translation_m <= 0.19 and 0 <= p.initial_pose.rotation_deg <= 8.5
     assert 0 <= p.hand_eye.rotation_deg <= 30.0 and p.hand_eye.translation_m == 0.0
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{"plant": "elastic"}, {"latency_s": 0.05}, {"faults": [{"kind": "tag_loss", "start_s": 1, "duration_s": 1}]}],
+)
+def test_what_the_engine_does_not_simulate_is_refused(changes):
+    from cdprctl.batch import check_supported
+
+    with pytest.raises(ValueError, match="does not simulate"):
+        check_supported(build(controller="classic").with_adapter_settings("sim", changes))

@@ -5,11 +5,13 @@
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
 from cdprctl.adapter import Backend, Camera, Clock, Winches, WinchState
 from cdprctl.errors import ProfileError
+from cdprctl.runlog.schemas import SCENE_UPDATE_SCHEMA
 from cdprctl.seeds import RunStream, generator
 from cdprctl.settings.config import RunConfig
 from cdprctl.settings.profiles import load_robot
@@ -19,19 +21,40 @@ from .config import SimConfig
 from .encoders import Encoders
 from .faults import camera_faults
 from .plant import SimPlant, lag_factors
+from .scene import scene_update
 from .sensor import TagSensor
+
+#: the robot drawn for Foxglove's 3D panel (foxglove.SceneUpdate), plants with tensions only
+SCENE_TOPIC = "/scene"
 
 __all__ = ["SimCamera", "SimClock", "SimPlant", "SimWinches", "create", "lag_factors", "true_run"]
 
 
 class SimWinches(Winches):
     """Winches of the simulated plant; :meth:`read` gives the encoders' lengths (the paid-out cable, exactly,
-    without ``encoders``; the geometric lengths at the true pose with ``reads: geometric``)."""
+    without ``encoders``; the geometric lengths at the true pose with ``reads: geometric``) and, on the
+    elastic plant, the cables' tensions."""
 
-    def __init__(self, plant: SimPlant, max_speed_m_s: float, encoders: Encoders | None = None):
+    def __init__(
+        self, plant: SimPlant, max_speed_m_s: float, encoders: Encoders | None = None, tension_max_n: float = 80.0
+    ):
         super().__init__(max_speed_m_s, plant.m)
         self.plant = plant
         self.encoders = encoders
+        self.tension_max = tension_max_n
+
+    def attach_log(self, log: Any) -> None:
+        """On plants that know the tensions, draw the robot on ``/scene`` at the end of every period."""
+        super().attach_log(log)
+        if self.plant.elastic:
+            self._scene = log.add_channel(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA)
+            log.every_tick(self._draw)
+
+    def _draw(self) -> None:
+        p = self.plant
+        taus = p.platform.tensions
+        if taus is not None:
+            self._scene.publish(p.t, scene_update(p.t, p.bTp, p.cables.a, p.cables.b, taus, self.tension_max))
 
     def _enable(self) -> None:
         pass
@@ -42,10 +65,12 @@ class SimWinches(Winches):
     def _read(self) -> WinchState:
         p = self.plant
         enc = self.encoders
+        taus = p.platform.tensions
+        tensions = None if taus is None else taus.copy()
         if enc is None:
-            return WinchState(p.t, p.lengths.copy(), p.velocities.copy())
+            return WinchState(p.t, p.lengths.copy(), p.velocities.copy(), tensions)
         lengths = enc.read(p.kinematics()[1] if enc.geometric else p.lengths)
-        return WinchState(p.t, lengths, p.velocities.copy())
+        return WinchState(p.t, lengths, p.velocities.copy(), tensions)
 
     def _disable(self) -> None:
         self.plant.cmd = np.zeros(self.plant.m)
@@ -118,8 +143,9 @@ def create(run: RunConfig, cfg: SimConfig) -> Backend:
         )
     return Backend(
         name="sim",
-        winches=SimWinches(plant, run.robot.cables.max_speed_m_s, encoders),
+        winches=SimWinches(plant, run.robot.cables.max_speed_m_s, encoders, run.robot.cables.tension_max_n),
         camera=camera,
         clock=SimClock(plant, run.realtime),
         truth=plant.truth,
+        tensions=plant.elastic,
     )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer, model_validator
 
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
@@ -55,7 +55,30 @@ class ReversedWinches(BaseModel):
     start_s: NonNegative
 
 
-Fault = Annotated[TagLoss | Outlier | FrozenCamera | ReversedWinches, Field(discriminator="kind")]
+class WinchStuck(BaseModel):
+    """From ``start_s`` on, the winch of cable ``cable`` (1-based) stands still: it pays cable neither in nor out."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    kind: Literal["winch_stuck"] = "winch_stuck"
+    cable: Annotated[int, Field(ge=1, description="the cable, 1..m in the robot's cable order")]
+    start_s: NonNegative
+
+
+class Push(BaseModel):
+    """At ``at_s`` the platform is struck: its momentum jumps by ``impulse_n_s`` (N·s, base frame, through the
+    centre of mass) and its angular momentum by ``angular_impulse_n_m_s`` (N·m·s, base frame). Only the dynamic
+    plant has momentum to change."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    kind: Literal["push"] = "push"
+    at_s: NonNegative
+    impulse_n_s: Annotated[list[Annotated[float, Field(ge=-100, le=100)]], Field(min_length=3, max_length=3)]
+    angular_impulse_n_m_s: Annotated[
+        list[Annotated[float, Field(ge=-10, le=10)]], Field(min_length=3, max_length=3)
+    ] = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+Fault = Annotated[TagLoss | Outlier | FrozenCamera | ReversedWinches | WinchStuck | Push, Field(discriminator="kind")]
 
 
 class RenderConfig(BaseModel):
@@ -81,7 +104,12 @@ OMITTED_WHEN_OFF: dict[str, object] = {
     "latency_s": 0.0,
     "encoders": {"reads": "paid_out", "offset_m": 0.0, "noise_m": 0.0},
     "truth": None,
+    "plant": "kinematic",
 }
+
+#: how the simulated platform moves (``plant`` of a sim or hil section): by the least-squares twist of the
+#: cable velocities (rigid cables), or to the static equilibrium of elastic cables on their paid-out lengths
+PlantKind = Literal["kinematic", "elastic", "dynamic"]
 
 
 class EncoderConfig(BaseModel):
@@ -107,11 +135,22 @@ class EncoderConfig(BaseModel):
 
 
 class SimConfig(BaseModel):
-    """The simulated robot: a kinematic plant that holds the truth (README, "The simulated robot")."""
+    """The simulated robot: a plant (kinematic or elastic) that holds the truth (README, "The simulated robot")."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     kind: Literal["sim"] = "sim"
+    plant: PlantKind = Field(
+        default="kinematic",
+        description=(
+            "kinematic: the platform moves by the least-squares twist of the cable velocities, as if the cables "
+            "were rigid rods (the paper's reproduction); elastic: each cable is a one-sided spring of stiffness "
+            "cables.axial_stiffness_n / L on its paid-out length L, and the platform hangs at the static "
+            "equilibrium of gravity and the taut cables, solved at every plant step (cables go slack); dynamic: the "
+            "platform is a rigid body on those elastic cables, integrated by MuJoCo at 1 kHz (it swings; the extra "
+            "[mujoco])"
+        ),
+    )
     truth: str | None = Field(
         default=None,
         description=(
@@ -134,6 +173,13 @@ class SimConfig(BaseModel):
     encoders: EncoderConfig = Field(default_factory=EncoderConfig, description="the winches' length readings")
     render: RenderConfig = Field(default_factory=RenderConfig, description="rendered-image simulation (off by default)")
     faults: list[Fault] = Field(default_factory=list, description="faults to inject, for testing the safety logic")
+
+    @model_validator(mode="after")
+    def _push_needs_momentum(self) -> SimConfig:
+        for j, fault in enumerate(self.faults):
+            if isinstance(fault, Push) and self.plant != "dynamic":
+                raise ValueError(f"faults[{j}] (push) needs plant: dynamic; the {self.plant} plant has no momentum")
+        return self
 
     @model_serializer(mode="wrap")
     def _omit_off(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:

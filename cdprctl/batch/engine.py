@@ -81,6 +81,7 @@ def check_supported(base: RunConfig) -> None:
         raise ValueError(f"the batched engine simulates the 'sim' adapter, not '{base.adapter}'")
     cfg = _sim_config(base)
     checks = [
+        (cfg.plant != "kinematic", f"adapters.sim.plant '{cfg.plant}' (a BatchPlant of its own is needed)"),
         (cfg.truth is not None, "adapters.sim.truth (a separate true robot)"),
         (cfg.latency_s != 0.0, "adapters.sim.latency_s"),
         (bool(cfg.faults), "adapters.sim.faults"),

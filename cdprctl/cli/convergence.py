@@ -63,6 +63,7 @@ def convergence_map(
     seed: int | None,
     jobs: int | None,
     max_runs: int | None,
+    max_checks: int,
 ) -> None:
     """The convergence map (see ``cdprctl workspace map --help``)."""
     from .. import workspace
@@ -119,6 +120,8 @@ def convergence_map(
             + f" = {total:.3g} runs, more than the limit {limit:.3g}; raise it with --max-runs N",
             field="--max-runs",
         )
+    # the CSW verdict beside the runs: the same size rules as a CSW map
+    workspace.check_budget(workspace.map_budget(g, o, samples or b.samples), max_checks)
     out = _map_folder(out, "convergence", b.name, force)
     client = None
     bar: contextlib.AbstractContextManager[object] = contextlib.nullcontext()

@@ -9,7 +9,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .options import FileKind, FileKindOpt, ProfileKindOpt, SchemaOutOpt, typer_factory
+from .options import FileKind, FileKindOpt, ProfileKindOpt, ReplaceOpt, SchemaOutOpt, typer_factory
 
 profiles_cli = typer_factory(
     help="List, show and validate robot, task, perturbation and bounds profiles; print their JSON Schema.",
@@ -104,30 +104,154 @@ def validate_files(
         typer.echo(f"{path}: ok ({what})")
 
 
+@profiles_cli.command("believed")
+def believed(
+    write: Annotated[
+        Path,
+        typer.Option("--write", "-w", metavar="FILE", help="Robot profile file to write; never a shipped profile."),
+    ],
+    source: Annotated[
+        str,
+        typer.Option("--from", metavar="NAME|FILE", help="The robot profile that is the truth (the simulated robot)."),
+    ] = "acrobot",
+    perturbation: Annotated[
+        str,
+        typer.Option(
+            "--perturbation",
+            "-p",
+            metavar="NAME|FILE",
+            help="The model errors: its hand-eye and geometry sections (V2: hand-eye 0.05 m and 12.5 deg, "
+            "every exit and anchor point 5 mm in a random direction).",
+        ),
+    ] = "V2",
+    seed: Annotated[
+        int, typer.Option("--seed", "-s", metavar="INT", help="Seed of the random directions (as a run draws them).")
+    ] = 0,
+    task: Annotated[
+        str, typer.Option("--task", "-t", metavar="NAME|FILE", help="Task profile (its tag pose).")
+    ] = "paper",
+    encoders: Annotated[
+        str,
+        typer.Option(
+            "--encoders",
+            metavar="geometric|paid_out",
+            help="What its simulated encoders read (adapters.sim.encoders.reads); identification needs geometric.",
+        ),
+    ] = "geometric",
+    force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite FILE if it exists.")] = False,
+) -> None:
+    """Write a believed robot profile: the --from profile with model errors, simulated as the --from robot.
+
+    The exit points, anchor points and hand-eye are moved as a run's
+    controller model moves them under --perturbation with --seed (the same
+    draws), and adapters.sim.truth names --from, so a run or a calibration
+    with --robot FILE --adapter sim sees the true robot through a wrong model:
+    what a lab believes before 'cdprctl identify'. Nothing else changes.
+    """
+    from ..errors import InputError
+    from ..identify.believed import believed_robot
+    from ..runner.lengths import check_profile_target, write_profile
+    from ..settings.profiles import load_perturbation, load_robot, load_task, shipped_names
+
+    if encoders not in ("geometric", "paid_out"):
+        raise InputError(f"'{encoders}' is not geometric or paid_out", field="--encoders")
+    check_profile_target(write, force)
+    truth = load_robot(source)
+    # a shipped name stays a name (found wherever the profile is used); a file becomes an absolute path
+    truth_ref = source if source in shipped_names("robot") else str(Path(source).resolve())
+    profile = believed_robot(
+        truth, truth_ref, load_perturbation(perturbation), load_task(task), seed, {"encoders": {"reads": encoders}}
+    )
+    header = (
+        f"Believed robot profile written by 'cdprctl profiles believed --from {source} --perturbation "
+        f"{perturbation} --seed {seed}':\nthe geometry and hand-eye are off; adapters.sim.truth is the real robot."
+    )
+    write_profile(write, profile.model_dump(mode="json"), header, force=force)
+    typer.echo(f"wrote {write}: '{profile.name}', simulated as {truth_ref}; use --robot {write} --adapter sim")
+
+
+@profiles_cli.command("new")
+def new(
+    write: Annotated[
+        Path,
+        typer.Option(
+            "--write", "-w", metavar="FILE", help="Robot profile file to write (its folder is created if needed)."
+        ),
+    ],
+    source: Annotated[str, typer.Option("--from", metavar="NAME|FILE", help="The robot profile to start from.")] = (
+        "acrobot"
+    ),
+    adapter: Annotated[
+        str | None,
+        typer.Option(
+            "--adapter",
+            "-a",
+            metavar="hil",
+            help="hil: set the profile up to rehearse a hardware session on emulated drives (adapters.hil: "
+            "state_file beside FILE, homed false, wall_clock true).",
+        ),
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite FILE if it exists.")] = False,
+) -> None:
+    """Write a robot profile of your own: the --from profile, every field written out, to edit or to use.
+
+    With --adapter hil the profile's hil section keeps its simulated robot
+    between commands in a state file beside FILE (FILE's name with
+    -hil-state.json; a relative state_file is read against the profile's
+    folder), its drives start unhomed (homed: false: lengths are wrong until
+    'cdprctl hw set-lengths', as at the robot's first power-on) and its logs
+    are stamped with the wall clock: the session of docs/hardware.md runs on
+    it with --adapter hil and no hand-editing.
+    """
+    from ..errors import InputError
+    from ..runner.lengths import check_profile_target, write_profile
+    from ..settings.profiles import RobotProfile, load_robot
+
+    if adapter not in (None, "hil"):
+        raise InputError(f"'{adapter}' is not a backend 'profiles new' sets up (hil)", field="--adapter")
+    check_profile_target(write, force)
+    data = load_robot(source).model_dump(mode="json")
+    header = f"Robot profile written by 'cdprctl profiles new --from {source}"
+    if adapter == "hil":
+        state = f"{write.stem}-hil-state.json"
+        hil = dict(data["adapters"].get("hil") or {"kind": "hil"})
+        hil.update(state_file=state, homed=False, wall_clock=True)
+        data["adapters"]["hil"] = hil
+        header += (
+            " --adapter hil': a rehearsal on emulated drives. The simulated robot is kept in\n"
+            f"{state} (beside this file) between commands; delete it to power the robot off."
+        )
+    else:
+        header += "'."
+    data = RobotProfile.model_validate(data).model_dump(mode="json")
+    if adapter == "hil":  # keep the state file relative: it goes with the profile's folder
+        data["adapters"]["hil"]["state_file"] = f"{write.stem}-hil-state.json"
+    write_profile(write, data, header, force=force)
+    typer.echo(f"wrote {write}" + (f": use --robot {write} --adapter hil" if adapter == "hil" else ""))
+
+
 @profiles_cli.command("schema")
 def schema(
     kind: Annotated[
         FileKind, typer.Argument(metavar="KIND", case_sensitive=False, help="robot, task, perturbation, bounds or run.")
     ],
     out: SchemaOutOpt = None,
+    force: ReplaceOpt = False,
 ) -> None:
     """Print the JSON Schema of a profile kind or of a run config.
 
     The robot schema includes the configuration schema of every installed
     backend as the schema of 'adapters' entries.
     """
-    from ..errors import InputError
+    from ..outputs import check_file_target, write_file
 
+    if out is not None:
+        check_file_target(out, force=force)
     text = json.dumps(json_schema(kind.value), indent=2, ensure_ascii=False) + "\n"
     if out is None:
         typer.echo(text, nl=False)
         return
-    if out.is_dir():
-        raise InputError("is a folder; give a file name", file=out, field="--out")
-    try:
-        out.write_text(text, encoding="utf-8")
-    except OSError as exc:
-        raise InputError(f"cannot write: {exc.strerror or exc}", file=out, field="--out") from None
+    write_file(out, text, force=force)
     typer.echo(f"wrote {out}")
 
 

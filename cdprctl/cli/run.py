@@ -67,10 +67,11 @@ def run(
     not reach the initial pose ends the command (exit 1) before the run; the
     move is not logged.
     """
-    from ..errors import InputError
+    from ..errors import InputError, ProfileError
     from ..live import check_live, serve_live
     from ..runner.experiment import prepare_out_dir, run_experiment
     from ..settings.config import build, load_run_config
+    from ..settings.profiles import resolve_path
 
     given: dict[str, Any] = {
         "robot": robot,
@@ -107,6 +108,13 @@ def run(
             outcome = run_experiment(
                 cfg, out_dir, force=force, on_step=status, stop=stop, log_sinks=[view.sink] if view is not None else ()
             )
+    except ProfileError as exc:
+        if exc.file is not None or exc.field is None:
+            raise
+        # a backend found its robot's section wrong (the elastic plant cannot hold the platform): name the file
+        raise ProfileError(
+            exc.detail, file=config or resolve_path("robot", given["robot"] or DEFAULTS["robot"]), field=exc.field
+        ) from None
     except KeyboardInterrupt:
         if status is not None:
             status.clear()
@@ -221,13 +229,18 @@ def _summary(m: dict[str, Any], out_dir: Path, log_path: Path) -> None:
         f"seed {m.get('seed')}, adapter {m.get('adapter')}"
     )
     typer.echo("status           " + typer.style(status, fg=color, bold=True) + f" ({m.get('stop_reason')})")
-    typer.echo(f"iterations       {m.get('iterations')} in {fmt_number(m.get('duration_s'), '.2f')} s")
+    # a log without a start time counts from 0 on a simulated (lock-stepped) clock; else the wall clock's
+    clock = "run time" if m.get("start_time_unix_ns") else "simulated time"
+    typer.echo(f"iterations       {m.get('iterations')} in {fmt_number(m.get('duration_s'), '.2f')} s of {clock}")
     typer.echo(
         f"image deviation  max {fmt_number(img.get('max'), '.3g')} px   mean {fmt_number(img.get('mean'), '.3g')} px"
         f"   ({m.get('metric_source')})"
     )
-    typer.echo(
-        f"camera deviation max {fmt_number(cam.get('max'), '.3g')} m   mean {fmt_number(cam.get('mean'), '.3g')} m"
-    )
+    typer.echo(f"camera deviation max {_mm(cam.get('max'))} mm   mean {_mm(cam.get('mean'))} mm")
     typer.echo(f"log              {log_path}")
     typer.echo(f"metrics          {out_dir / 'metrics.json'}")
+
+
+def _mm(v_m: Any) -> str:
+    """A 3D deviation (m in metrics.json) in mm, three significant digits."""
+    return fmt_number(None if v_m is None else float(v_m) * 1000.0, ".3g")

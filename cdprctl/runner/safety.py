@@ -11,22 +11,36 @@ from __future__ import annotations
 
 import math
 import operator
+from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
+from ..adapter import Truth, WinchState
 from ..errors import SafetyStop
+from ..geometry.kinematics import CableGeometry
 from ..runlog import RunLog
-from ..settings.profiles import SafetySettings, WorkspaceBox
+from ..settings.profiles import Cables, SafetySettings, WorkspaceBox
 
 
 class SafetyMonitor:
-    """Hold, stale, outlier, divergence, clipping and workspace checks of one run.
+    """Hold, stale, outlier, divergence, clipping, workspace and tension checks of one run.
 
     ``t`` is the loop's time since the first period (s), ``tl`` the log time
     of the same instant (the hardware clock's time base).
     """
 
-    def __init__(self, settings: SafetySettings, box: WorkspaceBox | None, tag_id: int, log: RunLog):
+    def __init__(
+        self,
+        settings: SafetySettings,
+        box: WorkspaceBox | None,
+        tag_id: int,
+        log: RunLog,
+        cables: Cables | None = None,
+        model: CableGeometry | None = None,
+    ):
         self.settings = settings
+        self.tension_guard = TensionGuard(settings, cables, model) if cables is not None and model is not None else None
         self.box = box
         self.tag_id = tag_id
         self.log = log
@@ -129,3 +143,89 @@ class SafetyMonitor:
                 else "cable velocities within limits again",
             )
         return clipped
+
+    def check_tensions(self, t: float, reading: WinchState, truth: Truth | None, bTp_hat: np.ndarray) -> None:
+        """The :class:`TensionGuard` on the period's winch reading (nothing where tensions are unknown).
+
+        The cables' geometric lengths are the truth's where the backend has it, else the model's at the
+        pose estimate ``bTp_hat``.
+        """
+        guard = self.tension_guard
+        if reading.tensions is None or guard is None:
+            return
+        guard.check(t, reading, truth.cable_lengths if truth is not None else guard.model.lengths(bTp_hat))
+
+
+class TensionGuard:
+    """Stops a run whose cables no longer hold the platform as they should, from the winches' tensions.
+
+    Three conditions, each a safety stop once it has held for
+    ``tension_periods`` control periods in a row: fewer than
+    ``min_taut_cables`` cables taut (tension above ``taut_above_n``: with
+    fewer than six the platform is not fully constrained and can swing), a
+    tension above ``cables.tension_max_n``, a slack cable whose paid-out length
+    (the winch reading) exceeds its geometric length by more than
+    ``max_slack_m``.
+
+    Tensions say that a cable is slack, not by how much: the slack length
+    needs the geometric length, which a simulation knows (its truth) and
+    hardware does not. There the model's length at the pose estimate stands
+    in, so the slack test is only as good as model and estimate (a
+    perturbation of the model by centimetres moves it by as much); the
+    taut-cable and overload tests need the tensions only. Not the
+    controller's own prediction of the length (the integral of its commands),
+    which agrees with the reading by construction, whatever the slack.
+    """
+
+    def __init__(self, settings: SafetySettings, cables: Cables, model: CableGeometry):
+        self.min_taut = settings.min_taut_cables
+        self.max_slack = settings.max_slack_m
+        self.periods = settings.tension_periods
+        self.taut_above, self.tension_max = settings.taut_above_n, cables.tension_max_n
+        self.model = model
+        self.slack_m = np.zeros(model.m)  # each slack cable's slack length at the last check (0 while taut)
+        self.count = {"taut": 0, "over": 0, "slack": 0}  # periods in a row each condition has held
+
+    def check(self, t: float, reading: WinchState, geometric: np.ndarray) -> None:
+        """Update the conditions with the reading of the period at ``t`` and the cables' geometric lengths
+        then; raise SafetyStop once one has persisted."""
+        taus = reading.tensions
+        assert taus is not None
+        slack = taus <= self.taut_above
+        self.slack_m = np.where(slack, np.maximum(reading.lengths - geometric, 0.0), 0.0)
+        n_taut = int((~slack).sum())
+        self._persist(
+            "taut",
+            n_taut < self.min_taut,
+            lambda: f"{n_taut} cables taut (fewer than {self.min_taut}); slack: {_cables(np.flatnonzero(slack), taus)}",
+            t,
+        )
+        over = taus > self.tension_max
+        self._persist(
+            "over",
+            bool(over.any()),
+            lambda: f"tension above {self.tension_max:g} N: {_cables(np.flatnonzero(over), taus)}",
+            t,
+        )
+        long = self.slack_m > self.max_slack
+        self._persist(
+            "slack",
+            bool(long.any()),
+            lambda: (
+                f"slack by more than {self.max_slack * 1000:g} mm: "
+                + ", ".join(
+                    f"cable {i + 1} {self.slack_m[i] * 1000:.1f} mm ({taus[i]:.2f} N)" for i in np.flatnonzero(long)
+                )
+            ),
+            t,
+        )
+
+    def _persist(self, name: str, holds: bool, reason: Callable[[], str], t: float) -> None:
+        self.count[name] = n = self.count[name] + 1 if holds else 0
+        if n >= self.periods:
+            raise SafetyStop(f"tension guard at t = {t:.3f} s: {reason()} for {n} periods")
+
+
+def _cables(indices: np.ndarray, taus: np.ndarray) -> str:
+    """``cable 2 (0.00 N), cable 5 (0.31 N)``: cables named 1-based with their tensions."""
+    return ", ".join(f"cable {i + 1} ({taus[i]:.2f} N)" for i in indices)

@@ -24,6 +24,7 @@ from .profiles import (
     load_perturbation,
     load_robot,
     load_task,
+    refuse_boolean_numbers,
 )
 from .registry import resolve_config, validate_section
 from .yamlio import SafeDumper, read_yaml
@@ -71,9 +72,40 @@ class RunConfig(OmitAtDefault, StrictModel):
         robot = self.robot.model_copy(update={"adapters": {**self.robot.adapters, name: section}})
         return self.model_copy(update={"robot": robot})
 
+    def as_recorded(self) -> RunConfig:
+        """This config as a run records it: without the robot's fields that only some plants use
+        (:data:`PLANT_ONLY`, and their assumptions) unless the run's plant is one of them.
+
+        They do not determine a run on any other plant, and its ``config.yaml`` (the paper's reproduction on
+        rigid cables) stays what it was byte for byte; reading the file back gives this copy.
+        """
+        plant = getattr(self.adapter_config(), "plant", None)
+        unused = [path for path, plants in PLANT_ONLY.items() if plant not in plants]
+        if not unused:
+            return self
+        robot = self.robot
+        sections: dict[str, dict[str, None]] = {}
+        for path in unused:
+            section, name = path.split(".")
+            sections.setdefault(section, {})[name] = None
+        update: dict[str, Any] = {
+            section: getattr(robot, section).model_copy(update=fields) for section, fields in sections.items()
+        }
+        update["assumptions"] = {k: v for k, v in robot.assumptions.items() if k not in unused}
+        return self.model_copy(update={"robot": robot.model_copy(update=update)})
+
     def to_yaml(self) -> str:
-        """YAML text of the resolved config (floats written to round-trip exactly)."""
-        return yaml.dump(self.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
+        """YAML text of the config as recorded (:meth:`as_recorded`; floats written to round-trip exactly)."""
+        data = self.as_recorded().model_dump(mode="json")
+        return yaml.dump(data, Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
+
+
+#: robot profile fields (dotted) that only some plants use, and those plants
+PLANT_ONLY: dict[str, tuple[str, ...]] = {
+    "cables.axial_stiffness_n": ("elastic", "dynamic"),
+    "cables.axial_damping_n_s": ("dynamic",),
+    "platform.inertia_kg_m2": ("dynamic",),
+}
 
 
 def build(
@@ -121,6 +153,8 @@ def load_run_config(path: str | Path) -> RunConfig:
     if not isinstance(data, dict):
         raise ProfileError("expected a run config mapping", file=path)
     try:
-        return RunConfig.model_validate(data)
+        cfg = RunConfig.model_validate(data)
     except ValidationError as exc:
         raise validation_error(exc, path) from None
+    refuse_boolean_numbers(data, cfg, path)
+    return cfg
