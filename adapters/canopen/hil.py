@@ -47,7 +47,7 @@ from . import od
 from .bus import LoggedNetwork
 from .config import TIMED_FAULTS, DriveConfig, FaultSpec, HilConfig
 from .emulator import DriveBus, EmulatedDrive
-from .winches import CanopenWinches, check_cable_count, quiet_stop
+from .winches import CanopenWinches, check_cable_count, check_period, quiet_stop
 
 #: Quick stop of an emulated drive: velocity decays with this time constant (s).
 QUICK_STOP_TAU_S = 0.02
@@ -133,6 +133,12 @@ class HilClock(Clock):
                 )
             if m.tx_count == m_tx and d.tx_count == d_tx:
                 return
+
+    def lag(self, t: float) -> float:
+        """Paced: how far the wall clock is past ``t`` (from the first period); else negative (lock-step)."""
+        if self.realtime and self._wall0 is not None:
+            return time.perf_counter() - self._wall0 - t
+        return self.plant.t - t
 
     def wait_until(self, t: float) -> None:
         """Settle the bus, advance plant and drives to ``t``, settle again; sleep to ``t`` if paced."""
@@ -234,6 +240,7 @@ def save_state(path: Path, plant: HilPlant) -> None:
 def create(run: Any, cfg: HilConfig) -> Backend:
     """Build the hil robot for a run: plant, eight emulated drives on a fresh virtual bus, the real winch backend."""
     check_cable_count(run, cfg)
+    check_period(run, cfg)
     plant = HilPlant(run, cfg)
     state_file = Path(cfg.state_file) if cfg.state_file is not None else None
     state = load_state(state_file, plant.m) if state_file is not None else None
@@ -289,6 +296,8 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     plant.scheduled = [f for f in cfg.faults if f.kind in TIMED_FAULTS]
     plant.on_fault = lambda f: _inject(f, drive_bus.drives, master.bus)
     winches = CanopenWinches(cfg, master, clock, run.task.dt_s, run.robot.cables.max_speed_m_s, settle=clock.advance)
+    if not run.realtime:  # lock-step: the period senses the drives' replies to its own SYNC
+        winches.after_send = clock.settle
     drive_bus.boot()
     try:
         winches.connect()

@@ -27,8 +27,10 @@ behind one lock), :class:`~.monitor.DriveMonitor` (callbacks and watchdogs);
 this class is the :class:`~cdprctl.adapter.Winches` on top. The factories and
 ``hw check`` are in :mod:`.backend`.
 
-Every frame sent and received goes to ``/can/frames`` (written from the
-control-loop thread; frames wait in :class:`~.bus.LoggedNetwork`'s deque).
+Every frame sent and received goes to ``/can/frames``, one message per
+control period holding that period's frames (written from the control-loop
+thread at the period's end; frames wait in :class:`~.bus.LoggedNetwork`'s
+deque; :func:`can_frames` lists them back).
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from cdprctl.adapter import Clock, Winches, WinchState
 from cdprctl.errors import AdapterError, ProfileError, SafetyStop
 
 from . import cia402, od
-from .bus import LoggedNetwork
+from .bus import LoggedNetwork, frame_bits
 from .cia402 import Cia402Error, Command, State
 from .config import ABORT_CONNECTION_CODES, BusSettings
 from .drives import (
@@ -63,14 +65,18 @@ from .monitor import STARTED, DriveMonitor, Lifecycle, Phase, emcy_text
 __all__ = [
     "CAN_FRAMES_TOPIC",
     "CAN_FRAME_SCHEMA",
+    "CAN_FRAMES_SCHEMA",
+    "can_frames",
     "CanopenWinches",
     "DriveLink",
     "DriveReport",
     "check_cable_count",
+    "check_period",
     "quiet_stop",
 ]
 
 CAN_FRAMES_TOPIC = "/can/frames"
+#: One frame of a ``/can/frames`` message.
 CAN_FRAME_SCHEMA: dict[str, Any] = {
     "title": "cdprctl.CanFrame",
     "description": "One CAN frame sent or received by the winch backend",
@@ -83,6 +89,22 @@ CAN_FRAME_SCHEMA: dict[str, Any] = {
     },
     "required": ["t", "id", "data", "dir"],
 }
+#: A ``/can/frames`` message: the frames sent and received since the last one (a control period's, while running).
+CAN_FRAMES_SCHEMA: dict[str, Any] = {
+    "title": "cdprctl.CanFrames",
+    "description": "The CAN frames the winch backend sent and received since the last message, oldest first",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "Seconds since the run start of the first frame"},
+        "frames": {"type": "array", "items": CAN_FRAME_SCHEMA},
+    },
+    "required": ["t", "frames"],
+}
+
+
+def can_frames(messages: dict[str, list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Every frame of a log's ``/can/frames`` messages (read by :func:`cdprctl.runlog.read_messages`), in order."""
+    return [frame for msg in messages.get(CAN_FRAMES_TOPIC, []) for frame in msg["frames"]]
 
 
 def check_cable_count(run: Any, cfg: BusSettings) -> None:
@@ -90,6 +112,41 @@ def check_cable_count(run: Any, cfg: BusSettings) -> None:
     m = len(run.robot.geometry.exit_points_m)
     if len(cfg.drives) != m:
         raise ProfileError(f"{len(cfg.drives)} drives for {m} cables", field=f"adapters.{run.adapter}.drives")
+
+
+#: Longest wait (s) of a period's start for the drives' answers to its SYNC (csv), at most a tenth of Δt.
+TPDO_WAIT_S = 0.005
+#: The largest share of a control period the period's own frames may take on the bus.
+MAX_PERIOD_BUS_LOAD = 0.5
+#: The bit rate a bus without one in its settings (the hil robot's virtual bus) is taken to run at (bit/s).
+NOMINAL_BITRATE = 1_000_000
+
+
+def period_bits(cfg: BusSettings) -> int:
+    """Bits on the bus per control period: each drive's RPDO1 and TPDO1/TPDO2, SYNC in csv (worst-case stuffing)."""
+    n = len(cfg.drives)
+    pdos = n * (frame_bits(od.RPDO1_STRUCT.size) + frame_bits(od.TPDO1_STRUCT.size) + frame_bits(od.TPDO2_STRUCT.size))
+    return pdos + (frame_bits(0) if cfg.mode == "csv" else 0)
+
+
+def check_period(run: Any, cfg: BusSettings) -> None:
+    """Refuse, before connecting, a control period whose frames would take more than half of it on the bus.
+
+    A shorter period could not be held: each period sends every drive an
+    RPDO (and SYNC) and gets two TPDOs back. The loop's own overruns are
+    counted and stopped on while running (:mod:`cdprctl.runner.period`).
+    """
+    dt = run.task.dt_s
+    bitrate = getattr(cfg, "bitrate", NOMINAL_BITRATE)
+    bits = period_bits(cfg)
+    busy = bits / bitrate
+    if busy > MAX_PERIOD_BUS_LOAD * dt:
+        raise ProfileError(
+            f"{dt * 1000:g} ms is too short for {len(cfg.drives)} drives on the CAN bus: a period's frames "
+            f"({bits} bits) take {busy * 1000:.2f} ms at {bitrate} bit/s, more than {MAX_PERIOD_BUS_LOAD:.0%} "
+            f"of it (at least {busy / MAX_PERIOD_BUS_LOAD * 1000:.2f} ms)",
+            field="task.dt_s",
+        )
 
 
 def error_code_text(link: DriveLink) -> str:
@@ -109,8 +166,11 @@ class CanopenWinches(Winches):
     """ACROBOT's winches as CiA 402 drives on a canopen network (real bus or the hil virtual bus).
 
     ``settle(dt)`` lets time pass while the stop waits for the drives (sleep
-    on hardware; the hil robot advances its simulated plant).
+    on hardware; the hil robot advances its simulated plant). A command is
+    latched and sent at the next period's start (:meth:`start_period`).
     """
+
+    latency_periods = 1
 
     def __init__(
         self,
@@ -131,6 +191,7 @@ class CanopenWinches(Winches):
         self.drives = DriveSet([])
         self.monitor = DriveMonitor(self.drives, cfg, dt, self.life, self.flag_fault, self._loop_stall)
         self._log: Any = None
+        self._frames_topic: Any = None  # /can/frames, kept from attach_log
         self._notes: list[tuple[float, str, str]] = []  # (t, level, text) for /log, written by the loop thread
         self._notes_lock = threading.Lock()
         self._hb_task: Any = None
@@ -139,6 +200,10 @@ class CanopenWinches(Winches):
         self._moving: list[DriveLink] = []  # drives the stop found still moving at its end
         self._unreadable: set[int] = set()  # cables whose drive the stop could not read
         self.stop_reason: str | None = None
+        self._latched: np.ndarray | None = None  # the command start_period sends, cable velocities (m/s)
+        self._zeros = np.zeros(self.n_cables)
+        #: called after start_period's frames went out (the hil robot's lock-step settles the bus)
+        self.after_send: Callable[[], None] | None = None
         network.on_error = lambda text: self.flag_fault(f"CAN bus error: {text}")
 
     # ------------------------------------------------------------ faults and log
@@ -182,22 +247,25 @@ class CanopenWinches(Winches):
         """Register ``/can/frames``; frames and notes from before the run are written at once, later ones at
         every period's end (the log's tick), and at every step of the stop."""
         self._log = log
-        log.add_channel(CAN_FRAMES_TOPIC, "cdprctl.CanFrame", CAN_FRAME_SCHEMA)
+        self._frames_topic = log.add_channel(CAN_FRAMES_TOPIC, "cdprctl.CanFrames", CAN_FRAMES_SCHEMA)
         log.every_tick(self.flush)
         self.flush()
 
     def flush(self) -> None:
-        """Write the frames and notes recorded since the last flush (control-loop thread only)."""
+        """Write the frames (one ``/can/frames`` message) and notes recorded since the last flush (loop thread only)."""
         log = self._log
         if log is None:
             return  # kept until a log is attached (frames are bounded by the network's deque)
         frames = self.network.drain()
         with self._notes_lock:
             notes, self._notes = self._notes, []
-        write = log.write
-        for t, can_id, data, direction in frames:
-            t = max(t, 0.0)
-            write(CAN_FRAMES_TOPIC, t, {"t": t, "id": can_id, "data": data.hex(), "dir": direction})
+        if frames:
+            batch = [
+                {"t": t if t > 0.0 else 0.0, "id": can_id, "data": data.hex(), "dir": direction}
+                for t, can_id, data, direction in frames
+            ]
+            t0 = batch[0]["t"]
+            self._frames_topic.publish(t0, {"t": t0, "frames": batch})
         for t, level, text in notes:
             log.log(t, level, text, name="canopen")
 
@@ -406,14 +474,51 @@ class CanopenWinches(Winches):
             raise SafetyStop(f"enable failed: {exc}") from None
         except AdapterError as exc:
             raise SafetyStop(f"enable failed: {exc}") from None
+        self._prime_readings()
         with self.life.lock:
             self._check_fault()
-            self.monitor.arm()  # the loop watchdog is armed from here
+            self.monitor.arm()  # the loop watchdog is armed from here: no SDO from the loop after this
             self.life.move(Phase.RUNNING, frm=(Phase.STARTING,))
         self.flush()
 
+    def start_period(self) -> None:
+        """Send the command latched in the previous period (zero in the first): RPDOs, then SYNC in csv.
+
+        The period's first act, so the drives get their SYNC every Δt
+        whatever the period's sensing costs; the command computed in a
+        period acts from the next one (``latency_periods`` = 1). With a fault
+        flagged nothing goes out: a safety stop naming it. Then, in csv, the
+        period waits up to :data:`TPDO_WAIT_S` (at most a tenth of Δt) for
+        every drive's answers to its SYNC, so that it senses the positions
+        of its own start; a drive that answers later is read from its last
+        TPDO (the reading's stamp says when). ``after_send`` (the hil robot's
+        lock-step: wait until the bus delivered everything) replaces that
+        wait.
+        """
+        monitor = self.monitor
+        with self.life.lock:
+            phase = self.life.phase
+            if phase is Phase.STALLED:
+                raise SafetyStop(self.fault or "control loop stalled")
+            if phase is not Phase.RUNNING:
+                return
+            if self.fault is not None:
+                self._name_error_codes()
+                raise SafetyStop(self.fault)
+            latched = self._latched
+            before = monitor.tpdo_counts() if self.csv else None
+            self._send_rpdos(int(Command.ENABLE_OPERATION), self._zeros if latched is None else latched)
+            monitor.commanded()
+        if self.after_send is not None:
+            self.after_send()
+        elif before is not None:
+            monitor.await_tpdos(before, min(TPDO_WAIT_S, 0.1 * self.dt))
+
     def command(self, cable_velocities: np.ndarray) -> np.ndarray:
-        """Check the TPDOs and name a FAULT's error code (loop thread), then command as every winch does."""
+        """Check the TPDOs and name a FAULT's error code (loop thread), then latch the command as every winch checks it.
+
+        While running, the command goes out at the next :meth:`start_period`.
+        """
         if self.life.phase is Phase.RUNNING:
             self.monitor.check_tpdos()
         self._name_error_codes()
@@ -446,9 +551,8 @@ class CanopenWinches(Winches):
         with self.life.lock:
             phase = self.life.phase
             if phase is Phase.RUNNING:
-                self._send_rpdos(int(Command.ENABLE_OPERATION), cable_velocities)
-                self.monitor.commanded()
-                return  # its frames are written at the period's end (attach_log)
+                self._latched = cable_velocities.copy()  # sent at the next period's start (start_period)
+                return
             if phase is Phase.STALLED:
                 raise SafetyStop(self.fault or "control loop stalled")
             # the stop's zero command: quick stop with target 0, which enables no drive, whatever its
@@ -482,13 +586,26 @@ class CanopenWinches(Winches):
             self.flag_fault(reason)
             raise SafetyStop(reason) from None
 
-    def _read(self) -> WinchState:
-        """The latest TPDO values while running (else SDO reads), stamped with when they were sampled.
+    def _prime_readings(self) -> None:
+        """Position and velocity of every drive not yet heard from by TPDO, by SDO: before the watchdog is armed.
 
-        A TPDO answers the previous period's SYNC: its position is that
-        period's, not this one's, and the reading carries the time it arrived
-        (the oldest of the drives'), so that a calibration pairs it with the
-        camera frame of the same instant. An SDO read is stamped now.
+        From then on :meth:`_read` takes PDO values only; a drive whose
+        TPDOs stop is the monitor's to flag (``tpdo_timeout_periods``).
+        """
+        now = self.clock.now()
+        for link in self.links:
+            if link.position_sample is None:
+                link.position_sample = (now, link.read(od.POSITION_ACTUAL))
+            if link.velocity is None:
+                link.velocity = link.read(od.VELOCITY_ACTUAL)
+
+    def _read(self) -> WinchState:
+        """The latest TPDO values while running (never an SDO read then), else SDO reads; stamped when sampled.
+
+        The reading carries the time its oldest position arrived, so that a
+        calibration pairs it with the camera frame of the same instant (a
+        position primed by SDO before the run: the time it was read). An SDO
+        read is stamped now.
         """
         running = self.life.phase is Phase.RUNNING
         now = self.clock.now()
@@ -496,13 +613,15 @@ class CanopenWinches(Winches):
         lengths, velocities = np.empty(self.n_cables), np.empty(self.n_cables)
         tensions: np.ndarray | None = np.empty(self.n_cables)
         for i, link in enumerate(self.links):
-            sample = link.position_sample
-            if running and sample is not None:
+            if running:
+                sample, vel = link.position_sample, link.velocity
+                if sample is None or vel is None:  # primed before RUNNING: cannot happen
+                    raise SafetyStop(f"{link.name}: no position or velocity received")
                 sampled_at, pos = sample
                 stamp = min(stamp, sampled_at)
             else:
                 pos = link.read(od.POSITION_ACTUAL)
-            vel = link.velocity if running and link.velocity is not None else link.read(od.VELOCITY_ACTUAL)
+                vel = link.read(od.VELOCITY_ACTUAL)
             lengths[i], velocities[i] = link.length(pos), link.speed(vel) + 0.0
             if tensions is not None:
                 torque = self._torque(link, running)
