@@ -72,7 +72,7 @@ def convergence_map(
     from ..servo import controllers
     from ..settings.config import build
     from ..workspace import convergence
-    from .workspace import _map_folder, _PoseProgress, _setup, _staging
+    from .workspace import TenthsProgress, _map_folder, _PoseProgress, _setup, _staging
 
     runs = RUNS_PER_POSE if runs_per_pose is None else runs_per_pose
     if runs < 1:
@@ -129,6 +129,8 @@ def convergence_map(
     if scheduler is None and not curve and _tty():
         progress = _PoseProgress(n_poses)
         bar, report = progress, progress.update
+    elif scheduler is None and not curve:  # not a terminal: a line on stderr per tenth of the poses
+        report = TenthsProgress().update
     runner: BlockRunner
     if scheduler is not None:
         from .. import distributed
