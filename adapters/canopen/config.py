@@ -306,6 +306,7 @@ HIL_OMITTED_AT_DEFAULT: dict[str, object] = {
     "homed": True,
     "wall_clock": False,
     "plant": "elastic",
+    "truth": None,
 }
 
 
@@ -327,6 +328,14 @@ class HilConfig(BusSettings):
         description=(
             "how the platform moves (as adapters.sim.plant): elastic by default, because the drives count the "
             "cable they pay out and only an elastic plant says what that does to the platform and the tensions"
+        ),
+    )
+    truth: str | None = Field(
+        default=None,
+        description=(
+            "the robot profile (shipped name or path) the simulated robot is built from, as adapters.sim.truth: "
+            "its geometry, cables, camera and tag are the truth, the controller's model the profile holding this "
+            "section; none: the same profile is both"
         ),
     )
     lag: bool = Field(default=True, description="the drives' velocity loop has the robot's first-order lag")

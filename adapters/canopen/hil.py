@@ -37,6 +37,7 @@ from cdprctl.adapter import Backend, Clock
 from cdprctl.durable import atomic_output
 from cdprctl.errors import ProfileError, SafetyStop
 from cdprctl.seeds import RunStream, generator
+from cdprctl_adapters.sim.backend import true_run
 from cdprctl_adapters.sim.camera import SimCamera
 from cdprctl_adapters.sim.config import SimConfig
 from cdprctl_adapters.sim.plant import SimPlant
@@ -231,6 +232,7 @@ def save_state(path: Path, plant: HilPlant) -> None:
 def create(run: Any, cfg: HilConfig) -> Backend:
     """Build the hil robot for a run: plant, eight emulated drives on a fresh virtual bus, the real winch backend."""
     check_cable_count(run, cfg)
+    run = true_run(run, None, truth_name=cfg.truth, section=run.adapter)
     plant = HilPlant(run, cfg)
     state_file = Path(cfg.state_file) if cfg.state_file is not None else None
     state = load_state(state_file, plant.m) if state_file is not None else None

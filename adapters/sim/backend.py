@@ -76,26 +76,32 @@ class SimClock(Clock):
                 time.sleep(delay)
 
 
-def true_run(run: RunConfig, cfg: SimConfig) -> RunConfig:
+def true_run(
+    run: RunConfig, cfg: SimConfig | None, *, truth_name: str | None = None, section: str = "sim"
+) -> RunConfig:
     """The run as the simulated robot sees it: with ``cfg.truth`` set, its robot is that profile.
 
     The true robot's geometry, cables, camera and tag then differ from the
     model the controller is given (``run.robot``); the task, the noise and
     everything else of ``cfg`` stay the run's. Without ``truth`` it is ``run``.
+    ``truth_name`` and ``section`` instead of ``cfg``: another simulated robot's
+    ``adapters.<section>.truth`` (the hil robot's).
     """
-    if cfg.truth is None:
+    name = cfg.truth if cfg is not None else truth_name
+    if name is None:
         return run
+    field = f"adapters.{section}.truth"
     try:
-        truth = load_robot(cfg.truth)
+        truth = load_robot(name)
     except ProfileError as exc:
         if exc.file is None and exc.field is None:  # an unknown name: say which field gave it
-            raise ProfileError(exc.detail, field="adapters.sim.truth") from None
+            raise ProfileError(exc.detail, field=field) from None
         raise
     if len(truth.geometry.exit_points_m) != len(run.robot.geometry.exit_points_m):
         raise ProfileError(
-            f"the true robot '{cfg.truth}' has {len(truth.geometry.exit_points_m)} cables, the "
+            f"the true robot '{name}' has {len(truth.geometry.exit_points_m)} cables, the "
             f"model {len(run.robot.geometry.exit_points_m)}",
-            field="adapters.sim.truth",
+            field=field,
         )
     return run.model_copy(update={"robot": truth})
 

@@ -96,6 +96,17 @@ def identify(
     sigma_offset: Annotated[float, _sigma("offset-m", 0.05, "Prior: encoder offsets around 0 (m).")] = 0.05,
     sigma_start_m: Annotated[float, _sigma("start-m", 1e-3, "Prior: a known start pose, position (m).")] = 1e-3,
     sigma_start_deg: Annotated[float, _sigma("start-deg", 0.1, "Prior: a known start pose (deg).")] = 0.1,
+    taut_above: Annotated[
+        float | None,
+        typer.Option(
+            "--taut-above",
+            metavar="N",
+            min=0.0,
+            help="Where the logs report tensions: drop the cable readings at or below this tension (N), slack "
+            "cables. Default: the profile's cables.tension_min_n.",
+            show_default=False,
+        ),
+    ] = None,
     truth: Annotated[
         str | None,
         typer.Option(
@@ -186,22 +197,22 @@ def identify(
     for g in samples:
         section = g.config.adapter_config()
         enc = getattr(section, "encoders", None)
-        if g.config.adapter == "sim" and enc is not None and enc.reads != "geometric":
+        if g.config.adapter == "sim" and enc is not None and enc.reads != "geometric" and g.tensions is None:
             typer.echo(
                 f"cdprctl: warning: {g.path}: the simulated encoders read the paid-out cable, which drifts "
                 "from the geometric length (set adapters.sim.encoders.reads: geometric)",
                 err=True,
             )
             break
-        if getattr(section, "kind", None) == "hil":
+        if getattr(section, "kind", None) == "hil" and g.tensions is None:
             typer.echo(
                 f"cdprctl: warning: {g.path}: the hil robot's emulated drives count the cable their drums paid "
-                "out, which drifts from the geometric length (the simulated encoders' paid_out): no rigid model "
-                "explains it",
+                "out, and the log has no tensions to tell the slack cables, whose paid-out length is longer than "
+                "the geometric one",
                 err=True,
             )
             break
-    res = run_identify(samples, believed, weights, offsets=offsets, start_prior=start_prior)
+    res = run_identify(samples, believed, weights, offsets=offsets, start_prior=start_prior, taut_above_n=taut_above)
     names = [str(p) for p in logs]
     date = today()
     profile = identified_profile(believed, res, names, date)
@@ -215,6 +226,19 @@ def identify(
         f"{r1['camera_translation_rms_mm']:.3g} mm, {r1['camera_rotation_rms_deg']:.3g} deg RMS"
     )
     typer.echo(f"weak directions  {len(data['weak_directions'])} (of which the 12 of the gauge; identify.md)")
+    cables = data["cables"]
+    if cables["tensions_known"]:
+        lost = ", ".join(f"{i + 1}: {k}" for i, k in enumerate(cables["slack_samples"]))
+        typer.echo(f"slack dropped    readings per cable (tension <= {cables['taut_above_n']:g} N) {lost}")
+    if res.held:
+        worst = max(res.held, key=lambda h: abs(h["largest_free_change"]["value"]))["largest_free_change"]
+        typer.echo(
+            f"cdprctl: warning: the data does not determine {len(res.held)} direction(s) of the parameters: held "
+            f"at the believed values (the free fit would have changed {worst['parameter']} by "
+            f"{worst['value'] * 1e3:+.1f} mm and moved a point {data['largest_point_move_free_mm']:.1f} mm, now "
+            f"{data['largest_point_move_mm']:.1f} mm; identify.md, 'Held at the believed values')",
+            err=True,
+        )
     if "truth" in data:
         t = data["truth"]
         typer.echo(

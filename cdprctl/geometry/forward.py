@@ -110,6 +110,7 @@ def solve_batch(
     *,
     iterations: int = 12,
     step_tolerance: float = 1e-12,
+    weights: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Poses (N×4×4) whose cable lengths best match ``lengths`` (N×m), from ``bTp_guess`` (N×4×4), all at once.
 
@@ -121,7 +122,9 @@ def solve_batch(
     below ``step_tolerance`` or ``iterations`` ran out. No damping: from a
     guess within centimetres of the pose (the camera's view, a previous
     pose) Gauss–Newton converges in a few steps. Returns the poses and each
-    pose's RMS length residual (m).
+    pose's RMS length residual (m). ``weights`` (N×m, 0 or 1): which lengths
+    count (0: a slack cable's reading); a pose with fewer than six counted
+    lengths keeps its guess, and the RMS is over the counted ones (0 with none).
     """
     from scipy.spatial.transform import Rotation
 
@@ -137,16 +140,18 @@ def solve_batch(
         d = a[None] - t[:, None] - np.einsum("kij,mj->kmi", R, b)
         return np.linalg.norm(d, axis=-1) - lengths
 
+    w = np.ones(lengths.shape) if weights is None else np.asarray(weights, dtype=float)
+    free = w.sum(axis=1) >= 6  # poses the counted lengths determine
     for _ in range(iterations):
-        A = jacobians(a, b, R, t)
+        A = jacobians(a, b, R, t) * w[..., None]
         At = np.transpose(A, (0, 2, 1))
         H = At @ A + 1e-12 * np.eye(6)
-        step = -np.linalg.solve(H, (At @ residual()[..., None]))[..., 0]
+        step = -np.linalg.solve(H, (At @ (w * residual())[..., None]))[..., 0] * free[:, None]
         t = t + np.einsum("kij,kj->ki", R, step[:, :3])
         R = R @ Rotation.from_rotvec(step[:, 3:]).as_matrix()
         if float(np.max(np.abs(step))) < step_tolerance:
             break
-    rms = np.sqrt(np.mean(residual() ** 2, axis=1))
+    rms = np.sqrt(np.sum(w * residual() ** 2, axis=1) / np.maximum(w.sum(axis=1), 1.0))
     T = np.zeros((len(R), 4, 4))
     T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, t, 1.0
     return T, rms

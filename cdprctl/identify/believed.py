@@ -26,8 +26,9 @@ def believed_robot(
     sim_settings: dict[str, Any] | None = None,
 ) -> RobotProfile:
     """``truth`` with its exit and anchor points and hand-eye off as ``perturbation`` says (directions from
-    ``seed``, as a run's controller model draws them), simulated as ``truth_name``; ``sim_settings`` are
-    merged into its ``adapters.sim`` section (e.g. ``{"encoders": {"reads": "geometric"}}``)."""
+    ``seed``, as a run's controller model draws them), simulated as ``truth_name`` (``adapters.sim.truth`` and,
+    where the profile has one, ``adapters.hil.truth``); ``sim_settings`` are merged into its ``adapters.sim``
+    section (e.g. ``{"encoders": {"reads": "geometric"}}``)."""
     model = controller_model(truth, task, perturbation, seed)
     data = truth.model_dump(mode="json")
     data["name"] = f"{truth.name}-believed-{perturbation.name}-s{seed}"
@@ -41,6 +42,9 @@ def believed_robot(
     sim["truth"] = truth_name
     sim.update(sim_settings or {})
     data["adapters"]["sim"] = sim
+    for section in data["adapters"].values():
+        if section.get("kind") == "hil":
+            section["truth"] = truth_name
     return RobotProfile.model_validate(data)
 
 

@@ -2,7 +2,10 @@
 
 A sample pairs one ``/camera/tag`` measurement with the ``/cdpr/winches``
 lengths interpolated to its exposure time (``stamp``), so a camera latency
-does not pair a frame with the lengths of a later pose. A log that cannot
+does not pair a frame with the lengths of a later pose. Where the winches
+report tensions (an elastic plant, drives reading torque 0x6077), each
+sample also gets each cable's tension at that time and the smallest tension
+of the two readings around it, which says whether the cable was taut. A log that cannot
 calibrate anything is refused with one line naming it (:class:`InputError`,
 exit 2): no such topics, no tag seen, one pose only, another robot's log.
 """
@@ -48,6 +51,10 @@ class LogSamples:
     cTo: np.ndarray  #: measured tag poses, samples × 4 × 4
     bTp_start: np.ndarray | None  #: the pose the run believed it started from, if the tag was seen at the start
     truth: np.ndarray | None = None  #: true platform poses at the samples (simulation only), samples × 4 × 4
+    #: tensions at the samples (N), samples × cables, NaN where unknown; None: the winches report none
+    tensions: np.ndarray | None = None
+    #: the smaller tension of the two winch readings around each sample (N), as ``tensions``
+    tensions_low: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -66,6 +73,8 @@ class LogSamples:
             self.cTo[idx],
             self.bTp_start,
             None if self.truth is None else self.truth[idx],
+            None if self.tensions is None else self.tensions[idx],
+            None if self.tensions_low is None else self.tensions_low[idx],
         )
 
 
@@ -167,6 +176,7 @@ def load_log(path: str | Path, robot: RobotProfile) -> LogSamples:
         raise InputError(f"the tag (id {robot.tag.id}) is never seen in the log", file=path)
     t = np.array([g["stamp"] for g in tags])
     lengths = np.stack([np.interp(t, wt, wl[:, i]) for i in range(m)], axis=1)
+    tensions, tensions_low = _tensions_at(t, wt, winches, m)
     cTo = np.array([pose_matrix(g["tag_pose_camera"]) for g in tags])
     estimates = messages.get("/cdpr/estimate") or []
     bTp_start = None
@@ -181,4 +191,30 @@ def load_log(path: str | Path, robot: RobotProfile) -> LogSamples:
         poses = {round(float(s["t"]), 9): s["platform_pose"] for s in messages["/sim/truth"]}
         if np.allclose(t, np.interp(t, tt, tt)) and all(round(float(x), 9) in poses for x in t):
             truth = np.array([pose_matrix(poses[round(float(x), 9)]) for x in t])
-    return LogSamples(path, config, t, lengths, cTo, bTp_start, truth)
+    return LogSamples(path, config, t, lengths, cTo, bTp_start, truth, tensions, tensions_low)
+
+
+def _tensions_at(
+    t: np.ndarray, wt: np.ndarray, winches: list[Any], m: int
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Each cable's tension interpolated to the times ``t``, and the smaller of the two readings around each
+    (N, NaN where a reading does not know it); (None, None) when no reading reports tensions."""
+    if not any("tensions" in w for w in winches):
+        return None, None
+    raw = np.full((len(winches), m), np.nan)
+    for k, w in enumerate(winches):
+        values = w.get("tensions")
+        if isinstance(values, list) and len(values) == m:
+            raw[k] = [math.nan if v is None else float(v) for v in values]
+    after = np.clip(np.searchsorted(wt, t), 0, len(wt) - 1)
+    before = np.clip(after - 1, 0, len(wt) - 1)
+    before = np.where(np.abs(wt[after] - t) <= 1e-12, after, before)  # a reading exactly at t: that one alone
+    low = np.fmin(raw[before], raw[after])
+    low[np.isnan(raw[before]) | np.isnan(raw[after])] = np.nan
+    known = ~np.isnan(raw)
+    interp = np.full((len(t), m), np.nan)
+    for i in range(m):
+        if known[:, i].any():
+            interp[:, i] = np.interp(t, wt[known[:, i]], raw[known[:, i], i])
+    interp[np.isnan(low)] = np.nan
+    return interp, low

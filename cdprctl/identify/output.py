@@ -128,6 +128,16 @@ def report_data(
         },
         "gauge": res.gauge_names,
         "weak_directions": _directions(res),
+        "cables": {
+            "tensions_known": res.solver.get("tensions_known", False),
+            "taut_above_n": res.solver.get("taut_above_n"),
+            "axial_stiffness_n": res.solver.get("axial_stiffness_n"),
+            "slack_samples": res.solver.get("slack_samples", [0] * res.problem.m),
+            "largest_stretch_mm": res.solver.get("largest_stretch_mm", 0.0),
+        },
+        "held_directions": res.held,
+        "largest_point_move_mm": res.solver.get("largest_point_move_mm"),
+        "largest_point_move_free_mm": res.solver.get("largest_point_move_free_mm"),
     }
     if truth is not None:
         out["truth"] = truth_errors(res, believed, truth)
@@ -232,7 +242,74 @@ def report_markdown(data: dict[str, Any]) -> str:
         comps = ", ".join(f"{e['parameter']} {e['weight']:+.2f}" for e in d["components"])
         lines.append(f"| {d['singular_value']:.3g} | {d['seen']} | {d['gauge_fraction']:.3f} | {comps} |")
     lines += ["", "Gauge directions: " + "; ".join(data["gauge"]) + ".", ""]
+    lines += _held_markdown(data)
+    lines += _cables_markdown(data)
     return "\n".join(lines)
+
+
+def _held_markdown(data: dict[str, Any]) -> list[str]:
+    """The section on the directions kept at the believed values."""
+    held = data.get("held_directions") or []
+    lines = ["## Held at the believed values", ""]
+    if not held:
+        return lines + [
+            "None: the data determines every direction outside the gauge (singular value 1 or more). "
+            f"Largest move of an exit or anchor point: {data['largest_point_move_mm']:.2f} mm.",
+            "",
+        ]
+    lines += [
+        f"The data does not determine {len(held)} direction(s) outside the gauge (singular value below 1): "
+        "the identified profile keeps the believed values along them and changes only the determined "
+        f"directions. Largest move of an exit or anchor point: {data['largest_point_move_mm']:.2f} mm "
+        f"(the free fit: {data['largest_point_move_free_mm']:.2f} mm). Excite the robot through more poses "
+        "(`cdprctl identify --excite`) to determine them.",
+        "",
+        "| singular value | the free fit's change (prior σ) | its largest change | largest components |",
+        "|---|---|---|---|",
+    ]
+    for h in held:
+        big = h["largest_free_change"]
+        unit = "°" if big["parameter"].split(".")[-1] in ("rx", "ry", "rz") else " mm"
+        value = math.degrees(big["value"]) if unit == "°" else big["value"] * 1e3
+        comps = ", ".join(f"{e['parameter']} {e['weight']:+.2f}" for e in h["components"])
+        lines.append(
+            f"| {h['singular_value']:.3g} | {h['free_change_prior_sigma']:+.3g} | {big['parameter']} "
+            f"{value:+.2f}{unit} | {comps} |"
+        )
+    return lines + [""]
+
+
+def _cables_markdown(data: dict[str, Any]) -> list[str]:
+    """The section on slack cables and stretch."""
+    c = data["cables"]
+    if not c["tensions_known"]:
+        return [
+            "## Slack cables",
+            "",
+            "The logs report no tensions: every cable reading counts, as the length of a rigid cable.",
+            "",
+        ]
+    n = data["samples"]
+    ea = c["axial_stiffness_n"]
+    lines = [
+        "## Slack cables",
+        "",
+        f"The logs report the cables' tensions: a reading whose tension is at or below {c['taut_above_n']:g} N "
+        "in either winch reading around its sample is dropped (a slack cable's paid-out length says nothing "
+        "about the geometry); "
+        + (
+            f"a taut cable's paid-out length L is taken as the geometric length L·(1 + τ/EA) with EA = {ea:g} N "
+            f"(largest stretch {c['largest_stretch_mm']:.3f} mm)."
+            if ea is not None
+            else "cables.axial_stiffness_n is not given: the paid-out length is taken as the geometric one."
+        ),
+        "",
+        "| cable | readings dropped (slack) | of |",
+        "|---|---|---|",
+    ]
+    for i, k in enumerate(c["slack_samples"]):
+        lines.append(f"| {i + 1} | {k} ({100.0 * k / max(n, 1):.1f} %) | {n} |")
+    return lines + [""]
 
 
 def _finite(value: Any) -> Any:

@@ -9,8 +9,11 @@ parameter is 0 at its reference.
 
 Residuals, each divided by its standard deviation:
 
-- cable ``k, i``: ``l_ki − o_i − ‖a_i − t_k − R_k b_i‖`` (the encoder reads the
-  geometric length plus the cable's offset);
+- cable ``k, i``: ``(l_ki − o_i)·s_ki − ‖a_i − t_k − R_k b_i‖`` (the encoder
+  reads the paid-out length plus the cable's offset; a taut cable under
+  tension ``τ`` is longer than it by ``s = 1 + τ/EA``, 1 where the tension is
+  not known), times the row's weight ``w_ki`` (0: a slack cable, whose reading
+  says nothing about the geometry);
 - camera ``k``: the measured tag pose ``cTo_k`` against the predicted
   ``(bTp_k·pTc)⁻¹·bTo``: translation difference in the camera frame, and
   ``½ vee(M − Mᵀ)`` of ``M = R_measᵀ R_pred`` (sin θ·u of the rotation error);
@@ -152,6 +155,10 @@ class Problem:
     :param pTc_ref, bTo_ref: reference (and prior) hand-eye and tag pose.
     :param bTp_ref: per-sample reference poses, samples × 4 × 4.
     :param start: samples whose pose has a prior at its reference (the start of a log).
+    :param stretch: per sample and cable, the geometric over the paid-out length of the taut cable,
+        ``1 + τ/EA`` (samples × cables; None: 1, rigid cables).
+    :param cable_weight: per sample and cable, 1 for a reading that counts, 0 for one that does not
+        (a slack cable; samples × cables; None: all count).
     """
 
     lengths: np.ndarray
@@ -164,9 +171,13 @@ class Problem:
     weights: Weights = field(default_factory=Weights)
     start: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     offsets: bool = True
+    stretch: np.ndarray | None = None
+    cable_weight: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.N, self.m = self.lengths.shape
+        self._s = np.ones((self.N, self.m)) if self.stretch is None else np.asarray(self.stretch, dtype=float)
+        self._w = np.ones((self.N, self.m)) if self.cable_weight is None else np.asarray(self.cable_weight, float)
         self.layout = Layout(self.m, self.N, self.offsets)
         w = self.weights
         self.start = np.asarray(self.start, dtype=int)
@@ -280,7 +291,8 @@ class Problem:
         Rb = np.einsum("kij,mj->kmi", Rp, b)
         d = a[None] - tp[:, None] - Rb
         length = np.linalg.norm(d, axis=-1)
-        r_cable = (self.lengths - p["offsets"][None] - length) / w.length_m
+        cw = self._w
+        r_cable = cw * ((self.lengths - p["offsets"][None]) * self._s - length) / w.length_m
         # camera: t_pred = Rcᵀ (Rpᵀ (to − tp) − tc), R_pred = Rcᵀ Rpᵀ Ro
         RpT = np.transpose(Rp, (0, 2, 1))
         q = np.einsum("kij,kj->ki", RpT, to[None] - tp)
@@ -295,9 +307,9 @@ class Problem:
             return out
         R = m + 6
         Jp = np.zeros((N, R, 6))
-        # -- cable rows: r = (l − o − L)/σ, so dr = −dL/σ
+        # -- cable rows: r = w((l − o)s − L)/σ, so dr = −w dL/σ (and −w s do/σ)
         u = d / length[..., None]
-        s = -1.0 / w.length_m
+        s = -cw[..., None] / w.length_m  # N × m × 1
         RTu = np.einsum("kji,kmj->kmi", Rp, u)  # Rpᵀ u
         Jr_p = right_jacobian(p["phi_p"])  # N × 3 × 3
         Jp[:, :m, :3] = -s * u
@@ -324,7 +336,7 @@ class Problem:
         Jg[:, i[:, None], ex] = s * u
         Jg[:, i[:, None], an] = -s * RTu
         if self.offsets:
-            Jg[:, i, L.offset.start + i] = s
+            Jg[:, i, L.offset.start + i] = s[..., 0] * self._s
         he, tg = L.hand_eye.start, L.tag.start
         Jr_c, Jr_o = right_jacobian(p["phi_c"]), right_jacobian(p["phi_o"])
         Jg[:, m : m + 3, tg : tg + 3] = inv_t * RcT_RpT

@@ -39,12 +39,22 @@ __all__ = ["Identification", "forward_kinematics", "gauge_directions", "identify
 FOREIGN_LOG_RMS_M = 0.02
 #: ... or the hand-eye each sample implies (its pose from the cables, its view of the tag) scatters by more than this
 FOREIGN_HAND_EYE_SPREAD_M = 0.03
+#: a direction of the global parameters (prior-scaled) whose data singular value is below this is not determined
+#: by the data (it pins it less than the prior does): ``identify`` keeps the believed values along it
+DETERMINED_SINGULAR_VALUE = 1.0
 #: a log recorded with a model whose exit points are this far from the believed ones is another robot's
 FOREIGN_MODEL_M = 0.05
 
 
 def forward_kinematics(
-    lengths: np.ndarray, a: np.ndarray, b: np.ndarray, offsets: np.ndarray, T0: np.ndarray, iterations: int = 12
+    lengths: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    offsets: np.ndarray,
+    T0: np.ndarray,
+    iterations: int = 12,
+    stretch: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Platform poses from cable lengths: ``‖a_i − t − R b_i‖ = l_i − o_i`` solved for every sample at once.
 
@@ -52,9 +62,14 @@ def forward_kinematics(
     (Gauss–Newton with the cable Jacobians of
     :func:`cdprctl.geometry.kinematics.jacobians`) on the lengths less the
     offsets (``lengths`` samples × cables, ``T0`` samples × 4 × 4 starting
-    poses); returns the poses and each sample's RMS length residual (m).
+    poses), times the cables' ``stretch`` (``1 + τ/EA``, samples × cables)
+    where given, counting the readings ``weights`` says (0: slack); returns
+    the poses and each sample's RMS length residual (m).
     """
-    return forward.solve_batch(a, b, lengths - offsets[None], T0, iterations=iterations)
+    geometric = lengths - offsets[None]
+    if stretch is not None:
+        geometric = geometric * stretch
+    return forward.solve_batch(a, b, geometric, T0, iterations=iterations, weights=weights)
 
 
 def _mean_pose(T: np.ndarray) -> np.ndarray:
@@ -204,6 +219,8 @@ class Identification:
     gauge_names: list[str]
     gauge_in_weak: np.ndarray  #: per data direction, the part of it (0..1) in the gauge span
     solver: dict[str, Any] = field(default_factory=dict)
+    #: the directions held at the believed values (not determined by the data), each with what the free fit did
+    held: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def layout(self) -> Layout:
@@ -229,7 +246,7 @@ class Identification:
         """RMS of the cable (mm), camera translation (mm) and rotation (deg) residuals at ``x``, unweighted."""
         P, w = self.problem, self.problem.weights
         r, kinds = P.residuals(x), P.row_kinds()
-        cable = r[kinds == 0] * w.length_m
+        cable = (r[kinds == 0] * w.length_m)[P._w.ravel() > 0]  # the readings that count (not slack)
         cam_t = (r[kinds == 1].reshape(-1, 3) * P._t_sigma[:, None]).ravel()
         cam_r = r[kinds == 2] * P._r_sigma
         return {
@@ -249,6 +266,8 @@ def identify(
     start_prior: str = "first",
     solver: str = "projected",
     max_nfev: int = 100,
+    taut_above_n: float | None = None,
+    hold_undetermined: bool = True,
 ) -> Identification:
     """Calibrate ``robot`` (the believed profile) from ``logs``; see the module docstring and docs/identify.md.
 
@@ -257,6 +276,20 @@ def identify(
     solved inside every evaluation, :class:`Projected`) or ``joint``
     (``least_squares`` over every unknown with the sparse Jacobian); both
     minimise the same cost.
+
+    Where the logs report tensions, a cable reading whose tension is at or
+    below ``taut_above_n`` (default: the robot's ``cables.tension_min_n``) in
+    either winch reading around the sample is dropped (a slack cable's length
+    says nothing about the geometry), and a taut cable's paid-out length is
+    stretched by ``1 + τ/EA`` (``cables.axial_stiffness_n``) into the
+    geometric one.
+
+    ``hold_undetermined`` (projected solver): the directions of the global
+    parameters that the data does not determine (prior-scaled singular value
+    below :data:`DETERMINED_SINGULAR_VALUE`, the gauge aside) keep their
+    believed values: the solve is repeated over the determined directions
+    only, and :attr:`Identification.held` says what the free fit had changed
+    along each of them.
     """
     weights = weights or Weights()
     believed_exits = np.array(robot.geometry.exit_points_m, dtype=float)
@@ -282,6 +315,8 @@ def identify(
             field=None if len(logs) == 1 else "LOG",
         )
     cTo = np.concatenate([g.cTo for g in logs])
+    threshold = float(robot.cables.tension_min_n if taut_above_n is None else taut_above_n)
+    stretch, taut = cable_states(logs, robot, threshold)
     first = np.cumsum([0] + [g.n for g in logs[:-1]])
     known = [
         i
@@ -293,9 +328,10 @@ def identify(
     home = logs[known[0]].bTp_start if known else None
     if offsets and home is not None:
         d = a - home[:3, 3] - b @ home[:3, :3].T
-        o = logs[known[0]].lengths[0] - np.linalg.norm(d, axis=1)
+        k0 = int(first[known[0]])
+        o = logs[known[0]].lengths[0] - np.linalg.norm(d, axis=1) / stretch[k0]
     cam_pose = np.einsum("ij,kjl->kil", bTo, np.linalg.inv(cTo)) @ se3.inverse(pTc)
-    poses, rms = forward_kinematics(lengths, a, b, o, cam_pose)
+    poses, rms = forward_kinematics(lengths, a, b, o, cam_pose, stretch=stretch, weights=taut)
     for g, k0 in zip(logs, first):
         fit = float(np.sqrt(np.mean(rms[k0 : k0 + g.n] ** 2)))
         if not math.isfinite(fit) or fit > FOREIGN_LOG_RMS_M:
@@ -329,6 +365,8 @@ def identify(
         weights=weights,
         start=start,
         offsets=offsets,
+        stretch=stretch,
+        cable_weight=taut,
     )
     L = P.layout
     x0 = np.zeros(L.n)
@@ -374,19 +412,15 @@ def identify(
     else:
         raise ValueError(f"unknown solver {solver!r}")
     D = P.prior_sigmas
+    held: list[dict[str, Any]] = []
+    free_move_mm = _point_moves(P, x, x_before)
+    if solver == "projected" and hold_undetermined:
+        x, held = _hold_undetermined(P, x, x_before, max_nfev)
     g = x[: L.n_global]
     S_all = Projected(P, x[L.n_global :].reshape(-1, 6)).information(g) * np.outer(D, D)
-    S_data = Projected(P, x[L.n_global :].reshape(-1, 6), start_prior=False).information(g, priors=False)
-    S_data = S_data * np.outer(D, D)
     cov = np.linalg.inv(S_all) * np.outer(D, D)
-    lam, V = np.linalg.eigh(0.5 * (S_data + S_data.T))
-    order = np.argsort(lam)[::-1]
-    sv, V = np.sqrt(np.clip(lam[order], 0.0, None)), V[:, order]
+    sv, V, names, in_gauge = _data_directions(P, x)
     ev_all = np.linalg.eigvalsh(0.5 * (S_all + S_all.T))
-    names, G = gauge_directions(P, x)
-    Gs = G / D[None]  # prior-scaled
-    Q, _ = np.linalg.qr(Gs.T)
-    in_gauge = np.linalg.norm(Q.T @ V, axis=0)
     report: dict[str, Any] = {
         "nfev": int(sol.nfev),
         "njev": int(sol.njev or 0),
@@ -397,10 +431,105 @@ def identify(
         "residuals": int(P.n_rows),
         "setup_s": t_setup,
         "solve_s": time.perf_counter() - t_start - t_setup,
+        "taut_above_n": threshold,
+        "axial_stiffness_n": robot.cables.axial_stiffness_n,
+        "tensions_known": bool(any(g.tensions is not None for g in logs)),
+        "slack_samples": [int(v) for v in (taut == 0).sum(axis=0)],
+        "largest_point_move_mm": _point_moves(P, x, x_before),
+        "largest_point_move_free_mm": free_move_mm,
+        "largest_stretch_mm": float(np.max((stretch - 1.0) * lengths * (taut > 0)) * 1e3),
     }
     return Identification(
-        P, logs, x_before, x, cov, sv, V, float(math.sqrt(ev_all.max() / ev_all.min())), names, in_gauge, report
+        P, logs, x_before, x, cov, sv, V, float(math.sqrt(ev_all.max() / ev_all.min())), names, in_gauge, report, held
     )
+
+
+def _data_directions(P: Problem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
+    """At ``x``: the singular values (descending) and directions of the data's information on the globals in
+    prior-scaled coordinates, the gauge's names, and each direction's part in the gauge span."""
+    L, D = P.layout, P.prior_sigmas
+    g = x[: L.n_global]
+    S_data = Projected(P, x[L.n_global :].reshape(-1, 6), start_prior=False).information(g, priors=False)
+    S_data = S_data * np.outer(D, D)
+    lam, V = np.linalg.eigh(0.5 * (S_data + S_data.T))
+    order = np.argsort(lam)[::-1]
+    sv, V = np.sqrt(np.clip(lam[order], 0.0, None)), V[:, order]
+    names, G = gauge_directions(P, x)
+    Q, _ = np.linalg.qr((G / D[None]).T)  # the gauge span, prior-scaled
+    return sv, V, names, np.linalg.norm(Q.T @ V, axis=0)
+
+
+def _hold_undetermined(
+    P: Problem, x: np.ndarray, x_before: np.ndarray, max_nfev: int
+) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    """The solution with the globals kept at their believed values along every direction the data does not
+    determine (prior-scaled singular value below :data:`DETERMINED_SINGULAR_VALUE`, outside the gauge), and what
+    the free solution ``x`` had changed along each of them; ``x`` itself when there is none."""
+    L, D = P.layout, P.prior_sigmas
+    sv, V, _, in_gauge = _data_directions(P, x)
+    hold = (sv < DETERMINED_SINGULAR_VALUE) & (in_gauge < 0.5)
+    if not hold.any():
+        return x, []
+    gb = x_before[: L.n_global]
+    change = (x[: L.n_global] - gb) / D  # prior-scaled
+    names = L.global_names()
+    metres = np.array([not n.endswith((".rx", ".ry", ".rz")) for n in names])
+    held = []
+    for j in np.flatnonzero(hold):
+        v = V[:, j]
+        moved = D * v * float(v @ change)  # the free fit's change along this direction, per parameter
+        order = np.argsort(-np.abs(v))[:4]
+        top = int(np.argmax(np.abs(moved) * metres))  # the largest change in metres
+        held.append(
+            {
+                "singular_value": float(sv[j]),
+                "free_change_prior_sigma": float(v @ change),
+                "largest_free_change": {"parameter": names[top], "value": float(moved[top])},
+                "components": [{"parameter": names[i], "weight": float(v[i])} for i in order],
+            }
+        )
+    Q = V[:, ~hold]  # the determined directions: the only ones the held solution changes
+    red = Projected(P, x[L.n_global :].reshape(-1, 6))
+
+    def globals_of(z: np.ndarray) -> np.ndarray:
+        return gb + D * (Q @ z)
+
+    sol = least_squares(
+        lambda z: red.residuals(globals_of(z)),
+        Q.T @ change,
+        jac=lambda z: red.jacobian(globals_of(z)) @ (D[:, None] * Q),
+        method="lm",
+        x_scale="jac",
+        ftol=1e-12,
+        xtol=1e-12,
+        gtol=1e-10,
+        max_nfev=max_nfev,
+    )
+    return red.full(globals_of(sol.x)), held
+
+
+def _point_moves(P: Problem, x: np.ndarray, x_before: np.ndarray) -> float:
+    """The largest move (mm) of an exit or anchor point from ``x_before`` to ``x``."""
+    L, m = P.layout, P.m
+    d = (x - x_before)[: L.anchor.stop].reshape(2 * m, 3)
+    return float(np.linalg.norm(d, axis=1).max() * 1e3)
+
+
+def cable_states(logs: list[LogSamples], robot: RobotProfile, taut_above_n: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample and cable of ``logs`` (concatenated): the stretch ``1 + τ/EA`` of its reading (1 where the tension
+    or the stiffness is unknown) and 1 where the reading counts, 0 where its cable was slack (its tension at or
+    below ``taut_above_n`` in either winch reading around the sample)."""
+    ea = robot.cables.axial_stiffness_n
+    stretch, taut = [], []
+    for g in logs:
+        if g.tensions is None or g.tensions_low is None:
+            stretch.append(np.ones(g.lengths.shape))
+            taut.append(np.ones(g.lengths.shape))
+            continue
+        tau = np.where(np.isnan(g.tensions), 0.0, np.maximum(g.tensions, 0.0))
+        stretch.append(1.0 + tau / ea if ea is not None else np.ones(g.lengths.shape))
+        taut.append(np.where(g.tensions_low <= taut_above_n, 0.0, 1.0))  # NaN (unknown): counts
+    return np.concatenate(stretch), np.concatenate(taut)
 
 
 def _common_tag_pose(logs: list[LogSamples]) -> np.ndarray:

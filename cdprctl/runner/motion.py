@@ -136,7 +136,13 @@ def execute_move(
                         center_px=meas.center_px,
                     )
                 reading = winches.read()
-                log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities)
+                log.winches(
+                    tl,
+                    stamp=reading.t,
+                    lengths=reading.lengths,
+                    velocities=reading.velocities,
+                    tensions=reading.tensions,
+                )
                 truth = backend.truth() if backend.truth is not None else None
                 if truth is not None:
                     log.truth(
@@ -145,6 +151,8 @@ def execute_move(
                         camera_position_base=truth.bTc[:3, 3].copy(),
                         tag_center_px=truth.tag_center_px,
                         cable_lengths=truth.cable_lengths,
+                        tensions=truth.tensions,
+                        free_lengths=truth.free_lengths,
                     )
             else:
                 reading = winches.read()

@@ -297,6 +297,7 @@ def _execute(
         epoch_ns=clock.epoch_ns,
         flush_interval_s=0.5 if clock.paced else None,
         durable=log_is_durable(cfg),
+        tensions=backend.tensions,
         metadata={"command": plan.kind, "adapter": cfg.adapter, **start_time_fields(clock.epoch_ns)},
     ) as log:
         for sink in log_sinks:
