@@ -110,7 +110,7 @@ def test_the_projected_and_the_joint_solver_reach_the_same_minimum():
     logs = _synthetic_logs(bel, truth, n_poses=12)
     rng = np.random.default_rng(0)
     logs[0].cTo[:, :3, 3] += rng.normal(size=(12, 3)) * 3e-4  # noise: a minimum with a non-zero residual
-    a = identify(logs, bel, solver="projected")
+    a = identify(logs, bel, solver="projected", hold_undetermined=False)  # the joint solver holds nothing
     b = identify(logs, bel, solver="joint", max_nfev=300)
     # the joint solver's LSMR steps creep towards the minimum the projected one lands on
     cost_a, cost_b = a.residual_stats(a.x)["weighted_cost"], b.residual_stats(b.x)["weighted_cost"]

@@ -215,7 +215,10 @@ def identify(
     res = run_identify(samples, believed, weights, offsets=offsets, start_prior=start_prior, taut_above_n=taut_above)
     names = [str(p) for p in logs]
     date = today()
-    profile = identified_profile(believed, res, names, date)
+    source = robot or DEFAULTS["robot"]
+    if Path(source).suffix in (".yaml", ".yml") and Path(source).is_file():
+        source = str(Path(source).resolve())  # the identified profile may be used from another folder
+    profile = identified_profile(believed, res, names, date, source)
     data = report_data(res, believed, names, date, true_robot)
     written = write_outputs(out, profile, data)
     r0, r1 = data["residuals"]["before"], data["residuals"]["after"]

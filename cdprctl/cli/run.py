@@ -127,7 +127,7 @@ def run(
     if json_:
         typer.echo((outcome.out_dir / "metrics.json").read_text(encoding="utf-8"), nl=False)
     else:
-        _summary(outcome.metrics, outcome.out_dir, outcome.log_path)
+        _summary(outcome.metrics, outcome.out_dir, outcome.log_path, simulated_truth(cfg))
     code = EXIT_CODES.get(str(outcome.metrics.get("status")), 1)
     if code:
         raise typer.Exit(code)
@@ -219,7 +219,19 @@ def _check_workspace(cfg: Any, yes: bool) -> None:
         )
 
 
-def _summary(m: dict[str, Any], out_dir: Path, log_path: Path) -> None:
+def simulated_truth(cfg: Any) -> str | None:
+    """What a simulated robot is built from (None on hardware): the profile ``adapters.<adapter>.truth`` names, or,
+    when that is unset, the run's own robot profile: its model is then its own truth."""
+    section = cfg.adapter_config()
+    if getattr(section, "kind", None) not in ("sim", "hil"):
+        return None
+    truth = getattr(section, "truth", None)
+    if truth is None:
+        return f"its own model '{cfg.robot.name}' (adapters.{cfg.adapter}.truth unset)"
+    return f"'{truth}'"
+
+
+def _summary(m: dict[str, Any], out_dir: Path, log_path: Path, truth: str | None = None) -> None:
     status = str(m.get("status"))
     color = typer.colors.GREEN if status == "converged" else typer.colors.RED
     img, cam = m.get("image_deviation_px", {}), m.get("camera_deviation_m", {})
@@ -228,6 +240,8 @@ def _summary(m: dict[str, Any], out_dir: Path, log_path: Path) -> None:
         f"                 {m.get('controller')} controller, perturbation {m.get('perturbation')}, "
         f"seed {m.get('seed')}, adapter {m.get('adapter')}"
     )
+    if truth is not None:
+        typer.echo(f"truth            the simulated robot is {truth}")
     typer.echo("status           " + typer.style(status, fg=color, bold=True) + f" ({m.get('stop_reason')})")
     typer.echo(f"iterations       {m.get('iterations')} in {fmt_number(m.get('duration_s'), '.2f')} s")
     typer.echo(

@@ -29,11 +29,23 @@ def _pose(T: np.ndarray) -> list[float]:
     return [float(v) for v in se3.matrix_to_pose(T)]
 
 
-def identified_profile(believed: RobotProfile, res: Identification, logs: list[str], date: str) -> RobotProfile:
-    """The believed profile with the identified exit and anchor points and hand-eye, ``assumptions`` saying so."""
+def identified_profile(
+    believed: RobotProfile, res: Identification, logs: list[str], date: str, believed_source: str | None = None
+) -> RobotProfile:
+    """The believed profile with the identified exit and anchor points and hand-eye, ``assumptions`` saying so.
+
+    Its simulated robots keep the truth they were identified against: a ``sim`` or ``hil`` section whose
+    ``truth`` is unset simulated the believed profile itself, so it gets ``truth: believed_source`` (the
+    believed profile's shipped name or file) when that is given — a run of the identified profile in
+    simulation is then the identified model on that robot, not on itself.
+    """
     p, sig = res.params(), res.sigma()
     L = res.layout
     data = believed.model_dump(mode="json")
+    if believed_source is not None:
+        for section in data.get("adapters", {}).values():
+            if section.get("kind") in ("sim", "hil") and section.get("truth") is None:
+                section["truth"] = believed_source
     data["name"] = believed.name if believed.name.endswith("-identified") else f"{believed.name}-identified"
     data["geometry"] = {"exit_points_m": p["a"].tolist(), "anchor_points_m": p["b"].tolist()}
     data["camera"]["hand_eye"] = _pose(res.pTc())
