@@ -10,21 +10,19 @@ for the Jacobian.
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 from scipy.optimize._numdiff import approx_derivative
+from test_identify import _believed, _random_problem, _synthetic_logs
 
 from cdprctl.cli.app import run_app
 from cdprctl.identify.logdata import _tensions_at
 from cdprctl.identify.output import identified_profile, report_data, report_markdown, truth_errors
-from cdprctl.identify.problem import Problem, Weights
+from cdprctl.identify.problem import Weights
 from cdprctl.identify.solve import DETERMINED_SINGULAR_VALUE, cable_states, identify
 from cdprctl.settings.profiles import load_robot
-
-from test_identify import _believed, _random_problem, _synthetic_logs
 
 EA = 7e4
 
