@@ -45,7 +45,9 @@ def main() -> None:
     gk, ge = groups(kin), groups(ela)
     controllers = ("classic", "tracking", "smooth")
     perts = ("none", "V1", "V2")
-    print("| controller | perturbation | kinematic: image max / mean (px), 3D max / mean (mm) | elastic: same | runs converged (kin / ela) |")
+    print(
+        "| controller | perturbation | kinematic: image max / mean (px), 3D max / mean (mm) | elastic: same | runs converged (kin / ela) |"
+    )
     print("|---|---|---|---|---|")
     for p in perts:
         for c in controllers:
@@ -67,7 +69,9 @@ def main() -> None:
                 f"| {p} | classic / {c} | {', '.join(f'{v:.2f}' for v in rk)} | {', '.join(f'{v:.2f}' for v in re)} |"
             )
     print()
-    print("| controller | perturbation | tension min–max (N) | slack fraction (mean, max) | fewest taut cables | largest slack (mm), cable |")
+    print(
+        "| controller | perturbation | tension min–max (N) | slack fraction (mean, max) | fewest taut cables | largest slack (mm), cable |"
+    )
     print("|---|---|---|---|---|---|")
     for p in perts:
         for c in controllers:

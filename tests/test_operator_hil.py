@@ -325,3 +325,40 @@ def test_run_goto_start_brings_the_platform_to_the_initial_pose_first(tmp_path, 
     code, out, err = cli("run", "--robot", robot, "-a", "hil", "--goto-start", "--out", tmp_path / "r")
     assert "at the initial pose" in err
     assert code == 0 and "converged" in out, out + err
+
+
+@pytest.mark.slow
+def test_a_session_survives_a_run_that_left_cables_slack(tmp_path, capsys):
+    """run (classic, V1: two cables slack by centimetres) → hw check → hw goto --pose initial → run --goto-start."""
+    from cdprctl.cli.app import run_app
+
+    data = yaml.safe_load((shipped_dir("robot") / "acrobot.yaml").read_text())
+    data["adapters"]["hil"]["state_file"] = str(tmp_path / "state.json")  # homed, elastic: the defaults
+    robot = tmp_path / "robot.yaml"
+    robot.write_text(yaml.safe_dump(data, sort_keys=False))
+    common = ["--robot", str(robot), "--adapter", "hil"]
+    assert run_app(["run", *common, "--controller", "classic", "-p", "V1", "--yes", "--out", str(tmp_path / "r1")]) == 0
+    free = np.array(json.loads((tmp_path / "state.json").read_text())["free_lengths"])
+    cables = moves.cable_geometry(load_robot(str(robot)))
+    slack = free - cables.lengths(state_pose(tmp_path))  # the truth: paid out beyond the geometric length
+    slack_cables = [int(i) + 1 for i in np.flatnonzero(slack > 1e-3)]
+    assert slack_cables  # the run did leave cables slack
+    capsys.readouterr()
+    assert run_app(["hw", "check", *common]) == 0
+    out = capsys.readouterr().out
+    assert "the lengths fit no rigid pose" in out and "hw goto --pose initial" in out
+    import re
+
+    named = {int(c): float(mm) for c, mm in re.findall(r" (\d) \(0\.00 N, ([\d.]+) mm slack\)", out)}
+    assert sorted(named) == slack_cables  # the slack cables, by the drives' tensions
+    for i in slack_cables:  # their slack as the truth has it (within the taut cables' stretch and the rounding)
+        assert named[i] == pytest.approx(slack[i - 1] * 1000, abs=0.3)
+    assert run_app(["hw", "goto", *common, "--pose", "initial", "--yes"]) == 0
+    assert "reeled in first" in capsys.readouterr().err
+    d, a = moves.pose_error(state_pose(tmp_path), T_INIT)
+    assert d < 1e-3 and a < 0.05
+    assert run_app(["hw", "check", *common]) == 0
+    assert "platform: the lengths fit [" in capsys.readouterr().out
+    # the same state again: a run straight after it starts with --goto-start
+    assert run_app(["run", *common, "-p", "V1", "--yes", "--out", str(tmp_path / "r2")]) == 0
+    assert run_app(["run", *common, "--goto-start", "--yes", "--out", str(tmp_path / "r3")]) == 0

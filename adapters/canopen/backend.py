@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from cdprctl.adapter import Backend, Clock, WallClock
+from cdprctl.adapter import Backend, Clock, WallClock, WinchState
 from cdprctl.errors import AdapterError, ProfileError
 
 from . import hil
@@ -76,6 +76,11 @@ def create(run: Any, cfg: CanopenConfig) -> Backend:
 
 def check(run: Any) -> list[DriveReport]:
     """``cdprctl hw check``: connect to the run's adapter (canopen or hil), report every drive, move nothing."""
+    return check_state(run)[0]
+
+
+def check_state(run: Any) -> tuple[list[DriveReport], WinchState]:
+    """:func:`check`'s reports and the winches' reading (lengths, tensions where the drives report them)."""
     from cdprctl import adapter
 
     cfg = adapter.resolve_config(run.robot.adapters, run.adapter)
@@ -93,6 +98,6 @@ def check(run: Any) -> list[DriveReport]:
         )
     try:
         assert isinstance(winches, CanopenWinches)
-        return winches.check()
+        return winches.check(), winches.read()
     finally:
         closer()

@@ -73,9 +73,10 @@ def check(
     from .options import DEFAULTS
 
     cfg = build(robot=robot or DEFAULTS["robot"], adapter=adapter or "acrobot")
-    from cdprctl_adapters.canopen.backend import check as check_drives
+    from cdprctl_adapters.canopen.backend import check_state
 
-    reports = check_drives(cfg)
+    reports, reading = check_state(cfg)
+    where = platform_text(cfg, reading)
     if json_:
         typer.echo(json.dumps([r.as_dict() for r in reports], indent=2))
     else:
@@ -96,8 +97,33 @@ def check(
             )
         bad = [r for r in reports if not r.ok]
         typer.echo(f"{len(reports)} drives answered; " + (f"{len(bad)} report a fault or error" if bad else "all ok"))
+        typer.echo(where)
     if any(not r.ok for r in reports):
         raise typer.Exit(1)
+
+
+def platform_text(cfg: Any, reading: Any) -> str:
+    """Where the drives' lengths put the platform (``hw check``): the pose they fit, or why they fit none
+    (slack cables named, with their tensions and slack) and the command that fixes it."""
+    from ..geometry import se3
+    from ..runner import lengths as cable_lengths
+    from ..runner.moves import pose_text
+    from ..runner.session import MAX_FIT_RESIDUAL_M, cable_geometry, not_located
+
+    guess = se3.pose_to_matrix(cfg.task.initial_platform_pose)
+    where = cable_lengths.locate(
+        cable_geometry(cfg), reading.lengths, reading.tensions, guess, cfg.task.safety.taut_above_n
+    )
+    if where.fits(MAX_FIT_RESIDUAL_M):
+        note = f"; {where.slack_text()} slack" if where.slack else ""
+        return f"platform: the lengths fit {pose_text(where.fit.bTp)} within {where.fit.residual_m * 1000:.3f} mm{note}"
+    if where.taut_fit is not None and where.taut_fits(MAX_FIT_RESIDUAL_M):
+        return (
+            f"platform: the lengths fit no rigid pose ({where.fit.residual_m * 1000:.3g} mm off): {where.slack_text()} "
+            f"slack; the taut cables put it at {pose_text(where.taut_fit.bTp)} (within "
+            f"{where.taut_fit.residual_m * 1000:.3f} mm). 'cdprctl hw goto --pose initial' reels the slack in on its way"
+        )
+    return "platform: " + not_located(where)
 
 
 # ------------------------------------------------------------------ set-lengths
@@ -295,7 +321,13 @@ def show_plan(cfg: Any, prep: Any, yes: bool) -> None:
         typer.echo(text, err=True)
 
     echo(f"{plan.kind}: {prep.label}" if plan.kind == "goto" else plan.kind)
-    echo(f"  start (cable lengths)  {pose_text(prep.start)}  (fit within {prep.fit_residual_m * 1000:.3f} mm)")
+    if getattr(prep, "take_up", ""):
+        echo(
+            f"  start (taut cables)    {pose_text(prep.start)}  (fit within {prep.fit_residual_m * 1000:.3f} mm); "
+            f"{prep.take_up} slack: reeled in first"
+        )
+    else:
+        echo(f"  start (cable lengths)  {pose_text(prep.start)}  (fit within {prep.fit_residual_m * 1000:.3f} mm)")
     if prep.camera_start is not None:
         d, a = pose_error(prep.camera_start, prep.start)
         echo(f"  start (camera)         {pose_text(prep.camera_start)}  ({d * 1000:.1f} mm, {a:.2f} deg off)")

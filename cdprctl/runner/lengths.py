@@ -53,6 +53,63 @@ def forward_kinematics(
     return FkResult(sol.bTp, residual, sol.iterations)
 
 
+@dataclass
+class Location:
+    """Where cable lengths put the platform: the fit of every cable and, when some are slack, of the taut ones.
+
+    A slack cable's paid-out length is longer than the geometric one: with
+    elastic cables the lengths then fit no rigid pose, while the taut cables
+    (six or more) still fit the pose the platform hangs at.
+    """
+
+    fit: FkResult  #: all cables
+    taut_fit: FkResult | None  #: the taut cables only (None: none slack, tensions unknown, or fewer than six taut)
+    slack: list[int]  #: 0-based indices of the slack cables (tensions known; empty otherwise)
+    slack_m: list[float]  #: how much longer each slack cable's length is than the geometric one at ``taut_fit``
+    tensions: np.ndarray | None
+
+    def fits(self, tol_m: float) -> bool:
+        """Whether all the lengths fit one pose within ``tol_m``."""
+        return self.fit.residual_m <= tol_m
+
+    def taut_fits(self, tol_m: float) -> bool:
+        """Whether some cables are slack and the taut ones fit one pose within ``tol_m``."""
+        return self.taut_fit is not None and self.taut_fit.residual_m <= tol_m
+
+    def slack_text(self) -> str:
+        """``cables 3 (0.00 N, 12.3 mm), 7 (…)``: the slack cables with their tensions and slack."""
+        if not self.slack:
+            return "no cable slack"
+        parts = []
+        for i, extra in zip(self.slack, self.slack_m or [math.nan] * len(self.slack)):
+            tau = f"{self.tensions[i]:.2f} N" if self.tensions is not None else "?"
+            parts.append(f"{i + 1} ({tau}" + (f", {extra * 1000:.1f} mm slack)" if math.isfinite(extra) else ")"))
+        return ("cable " if len(parts) == 1 else "cables ") + ", ".join(parts)
+
+
+def locate(
+    cables: kinematics.CableGeometry,
+    lengths: np.ndarray,
+    tensions: np.ndarray | None,
+    guess: np.ndarray,
+    taut_above_n: float = 0.0,
+) -> Location:
+    """The pose ``lengths`` fit (:func:`forward_kinematics`) and, where ``tensions`` say that some cables are slack
+    (at or below ``taut_above_n``), the pose the six or more taut ones fit, with each slack cable's slack there."""
+    lengths = np.asarray(lengths, dtype=float)
+    fit = forward_kinematics(cables, lengths, guess)
+    if tensions is None or not np.isfinite(tensions).all():
+        return Location(fit, None, [], [], None)
+    slack = [int(i) for i in np.flatnonzero(tensions <= taut_above_n)]
+    taut = np.setdiff1d(np.arange(cables.m), slack)
+    if not slack or len(taut) < 6:
+        return Location(fit, None, slack, [], tensions)
+    sub = kinematics.CableGeometry(cables.a[taut], cables.b[taut])
+    taut_fit = forward_kinematics(sub, lengths[taut], fit.bTp)
+    geometric = cables.lengths(taut_fit.bTp)
+    return Location(fit, taut_fit, slack, [float(lengths[i] - geometric[i]) for i in slack], tensions)
+
+
 def length_offsets(current_offsets: np.ndarray, read_lengths: np.ndarray, pose_lengths: np.ndarray) -> np.ndarray:
     """New ``length_offset_m`` per drive so that the drives read ``pose_lengths`` where they now read ``read_lengths``.
 

@@ -168,6 +168,32 @@ def plan_goto(robot: RobotProfile, dt: float, bTp0: np.ndarray, bTp1: np.ndarray
     )
 
 
+def with_take_up(plan: MovePlan, read: np.ndarray, robot: RobotProfile) -> MovePlan:
+    """``plan`` preceded by a take-up: every cable from the length it reads to the plan's first length, on one
+    trapezoid in time under the goto limits, the platform at the plan's first pose (the slack cables of an
+    elastic robot are reeled in until they are taut there; the taut ones already are)."""
+    limits: MotionLimits = robot.motion
+    d = plan.lengths[0] - np.asarray(read, dtype=float)
+    distance = float(np.abs(d).max())
+    if distance < 1e-9:
+        return plan
+    profile = Trapezoid(distance, limits.goto_speed_m_s, limits.goto_accel_m_s2)
+    n = max(1, math.ceil(profile.duration / plan.dt - 1e-9))
+    s = profile.position(np.arange(n + 1) * plan.dt * profile.duration / (n * plan.dt)) / distance
+    s[-1] = 1.0
+    ramp = np.asarray(read, dtype=float)[None] + s[:, None] * d[None]
+    return MovePlan(
+        plan.kind,
+        plan.dt,
+        np.vstack([ramp, plan.lengths[1:]]),
+        np.concatenate([np.repeat(plan.poses[:1], n, axis=0), plan.poses]),
+        plan.settle,
+        plan.limit_speed_m_s,
+        plan.limit_accel_m_s2,
+        target=plan.target,
+    )
+
+
 #: Axis names of ``hw jog --axis`` and the twist component each moves (v_x … ω_z).
 AXES: dict[str, int] = {"x": 0, "y": 1, "z": 2, "rx": 3, "ry": 4, "rz": 5}
 

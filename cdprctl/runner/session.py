@@ -145,26 +145,46 @@ class Prepared:
     label: str = ""
     #: the pose the platform is known to start at (a surveyed home), stated by the caller; in move.json
     known_start: np.ndarray | None = None
+    #: elastic cables: the slack cables the plan takes up first (empty: none), as the operator is told
+    take_up: str = ""
 
 
-def _start_pose(cfg: RunConfig, backend: adapter.Backend) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None]:
-    """(pose the lengths fit, residual, the lengths read, the camera's pose or None); InputError when they fit none."""
+def _start_pose(
+    cfg: RunConfig, backend: adapter.Backend
+) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None, cable_lengths.Location]:
+    """(pose the lengths fit, residual, the lengths read, the camera's pose or None, where the lengths put the
+    platform); InputError when they fit no pose.
+
+    With elastic cables whose tensions the drives report, lengths that fit no pose because some cables are slack
+    (:func:`~.lengths.locate`) start from the pose the taut ones fit: the plan then takes up the slack first.
+    """
     bTo, pTc = _frames(cfg)
-    read = backend.winches.read().lengths.copy()
+    reading = backend.winches.read()
+    read = reading.lengths.copy()
     seen = camera_pose(backend, bTo, pTc)
     guess = seen if seen is not None else se3.pose_to_matrix(cfg.task.initial_platform_pose)
-    fit = cable_lengths.forward_kinematics(cable_geometry(cfg), read, guess)
-    if not fit.residual_m <= MAX_FIT_RESIDUAL_M:
-        raise InputError(
-            f"the cable lengths the drives read fit no pose of the robot (largest residual "
-            f"{fit.residual_m * 1000:.3g} mm > {MAX_FIT_RESIDUAL_M * 1000:g} mm): set them first with "
-            "'cdprctl hw set-lengths'",
-            field="--robot",
-        )
-    return fit.bTp, fit.residual_m, read, seen
+    where = cable_lengths.locate(cable_geometry(cfg), read, reading.tensions, guess, cfg.task.safety.taut_above_n)
+    if where.fits(MAX_FIT_RESIDUAL_M):
+        return where.fit.bTp, where.fit.residual_m, read, seen, where
+    if where.taut_fit is not None and where.taut_fits(MAX_FIT_RESIDUAL_M):
+        return where.taut_fit.bTp, where.taut_fit.residual_m, read, seen, where
+    raise InputError(not_located(where), field="--robot")
 
 
-def _read_start(cfg: RunConfig) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None]:
+def not_located(where: cable_lengths.Location) -> str:
+    """Why lengths fit no pose, with the one command that fixes it."""
+    text = (
+        f"the cable lengths the drives read fit no pose of the robot (largest residual "
+        f"{where.fit.residual_m * 1000:.3g} mm > {MAX_FIT_RESIDUAL_M * 1000:g} mm)"
+    )
+    if where.slack:
+        return text + f" and {where.slack_text()} are slack: set them with 'cdprctl hw set-lengths' at a known pose"
+    return text + ": set them first with 'cdprctl hw set-lengths'"
+
+
+def _read_start(
+    cfg: RunConfig,
+) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None, cable_lengths.Location]:
     """Connect, read the lengths and the camera, disconnect (nothing enabled): :func:`_start_pose`'s values.
 
     Planning and checking happen afterwards, with no drive connected: their
@@ -197,10 +217,14 @@ def prepare_plan(
     through the profile's hand-eye, None when the tag is not seen. Refused
     plans are InputErrors naming ``field_name``.
     """
-    start, residual, read, seen = _read_start(cfg)
+    start, residual, read, seen, where = _read_start(cfg)
     plan = planner(start, seen)
+    take_up = ""
+    if not where.fits(MAX_FIT_RESIDUAL_M):  # slack cables: reeled in to the plan's first lengths first
+        plan = moves.with_take_up(plan, read, cfg.robot)
+        take_up = where.slack_text()
     moves.check_plan(cfg.robot, plan, field_name)
-    return Prepared(cfg, plan, start, residual, seen, read, label)
+    return Prepared(cfg, plan, start, residual, seen, read, label, take_up=take_up)
 
 
 def prepare_jog(
@@ -228,7 +252,13 @@ def prepare_jog(
         raise InputError(
             f"{abs(velocity):g} m/s is above motion.jog_speed_m_s {limits.jog_speed_m_s:g} m/s", field="--velocity"
         )
-    start, residual, read, seen = _read_start(cfg)
+    start, residual, read, seen, where = _read_start(cfg)
+    if not where.fits(MAX_FIT_RESIDUAL_M):
+        raise InputError(
+            f"{where.slack_text()} slack (the lengths fit no pose, {where.fit.residual_m * 1000:.3g} mm off): "
+            "'cdprctl hw goto --pose initial' takes up the slack first",
+            field="--robot",
+        )
     dt = cfg.task.dt_s
     if cable is not None:
         plan = moves.plan_jog_cable(cfg.robot, dt, start, read, cable, velocity, duration)
