@@ -166,3 +166,22 @@ def test_a_sim_run_whose_truth_is_its_own_model_says_so(tmp_path, capsys):
     assert run_app(["run", "--robot", str(profile), "--out", str(tmp_path / "other")]) == 0
     out = capsys.readouterr().out
     assert "the simulated robot is 'acrobot'" in out and "its own model" not in out
+
+
+def test_the_identified_offsets_go_into_the_encoders_the_logs_read():
+    truth = load_robot("acrobot")
+    bel = _believed(truth)
+    offsets = np.linspace(-0.004, 0.006, 8)
+    log = _synthetic_logs(bel, truth, n_poses=60, offsets=offsets)[0]
+    res = identify([log], bel, Weights(exit_m=1.0, anchor_m=1.0, hand_eye_m=10.0, offset_m=1.0))
+    found = res.params()["offsets"]
+    assert found == pytest.approx(offsets, abs=1e-4)
+    hil = identified_profile(bel, res, ["x"], "today", encoders_of="hil")
+    old = np.array([d.length_offset_m for d in bel.adapters["hil"].drives])
+    new = np.array([d.length_offset_m for d in hil.adapters["hil"].drives])
+    assert new == pytest.approx(old - found, abs=1e-12)  # a reading l + o now gives l
+    assert "adapters.hil.drives" in hil.assumptions
+    sim = identified_profile(bel, res, ["x"], "today", encoders_of="sim")
+    assert np.array(sim.adapters["sim"].encoders.offset_m) == pytest.approx(-found, abs=1e-12)
+    untouched = identified_profile(bel, res, ["x"], "today")
+    assert untouched.adapters["hil"].drives == bel.adapters["hil"].drives

@@ -218,7 +218,9 @@ def identify(
     source = robot or DEFAULTS["robot"]
     if Path(source).suffix in (".yaml", ".yml") and Path(source).is_file():
         source = str(Path(source).resolve())  # the identified profile may be used from another folder
-    profile = identified_profile(believed, res, names, date, source)
+    adapters = {g.config.adapter for g in samples}
+    encoders = adapters.pop() if len(adapters) == 1 else None  # one robot's encoders: their offsets identified
+    profile = identified_profile(believed, res, names, date, source, encoders)
     data = report_data(res, believed, names, date, true_robot)
     written = write_outputs(out, profile, data)
     r0, r1 = data["residuals"]["before"], data["residuals"]["after"]

@@ -30,7 +30,12 @@ def _pose(T: np.ndarray) -> list[float]:
 
 
 def identified_profile(
-    believed: RobotProfile, res: Identification, logs: list[str], date: str, believed_source: str | None = None
+    believed: RobotProfile,
+    res: Identification,
+    logs: list[str],
+    date: str,
+    believed_source: str | None = None,
+    encoders_of: str | None = None,
 ) -> RobotProfile:
     """The believed profile with the identified exit and anchor points and hand-eye, ``assumptions`` saying so.
 
@@ -38,6 +43,11 @@ def identified_profile(
     ``truth`` is unset simulated the believed profile itself, so it gets ``truth: believed_source`` (the
     believed profile's shipped name or file) when that is given — a run of the identified profile in
     simulation is then the identified model on that robot, not on itself.
+
+    ``encoders_of``: the adapter whose encoders the logs read. The estimated offsets ``o`` (reading = length
+    + o) are taken out of its drives' ``length_offset_m`` (or, for ``sim``, its ``encoders.offset_m``), so
+    that the identified model's lengths are what its encoders read: an operator move (``hw goto``) with the
+    identified profile finds the pose its lengths fit.
     """
     p, sig = res.params(), res.sigma()
     L = res.layout
@@ -48,6 +58,17 @@ def identified_profile(
                 section["truth"] = believed_source
     data["name"] = believed.name if believed.name.endswith("-identified") else f"{believed.name}-identified"
     data["geometry"] = {"exit_points_m": p["a"].tolist(), "anchor_points_m": p["b"].tolist()}
+    offsets = [float(v) for v in p["offsets"]]
+    section = data.get("adapters", {}).get(encoders_of) if encoders_of is not None and L.offsets else None
+    if section is not None and isinstance(section.get("drives"), list) and len(section["drives"]) == len(offsets):
+        for drive, o in zip(section["drives"], offsets):
+            drive["length_offset_m"] = float(drive.get("length_offset_m", 0.0)) - o
+    elif section is not None and section.get("kind") == "sim":
+        enc = dict(section.get("encoders") or {})
+        old = enc.get("offset_m", 0.0)
+        old = old if isinstance(old, list) else [float(old)] * len(offsets)
+        enc["offset_m"] = [float(a) - o for a, o in zip(old, offsets)]
+        section["encoders"] = enc
     data["camera"]["hand_eye"] = _pose(res.pTc())
     src = ", ".join(logs) if len(logs) <= 3 else f"{logs[0]} … {logs[-1]}"
     sa = sig[L.exit].reshape(-1, 3).max() * 1e3
@@ -64,6 +85,11 @@ def identified_profile(
         f"{what}; standard deviation {sh[:3].max() * 1e3:.2g} mm, "
         f"{math.degrees(sh[3:].max()):.2g} deg per axis (identify.md)."
     )
+    if section is not None:
+        key = "drives" if isinstance(section.get("drives"), list) else "encoders"
+        assumptions[f"adapters.{encoders_of}.{key}"] = (
+            f"{what}: the estimated encoder offsets taken out (largest {max(map(abs, offsets)) * 1e3:.2f} mm)."
+        )
     data["assumptions"] = assumptions
     data["description"] = (data.get("description") or "").rstrip() + f" Calibrated by cdprctl identify on {date}."
     return RobotProfile.model_validate(data)
