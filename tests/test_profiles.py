@@ -244,15 +244,23 @@ def test_run_config_round_trip(tmp_path, controller, perturbation):
     assert again.to_yaml() == cfg.to_yaml()
 
 
-def test_run_config_keeps_the_cable_stiffness_only_for_the_elastic_plant(tmp_path):
+def test_run_config_keeps_each_plants_fields_only_for_that_plant(tmp_path):
     cfg = build()
     assert cfg.robot.cables.axial_stiffness_n == 7e4
     assert "axial_stiffness_n" not in cfg.to_yaml() and cfg.as_recorded().robot.cables.axial_stiffness_n is None
     elastic = cfg.with_adapter_settings("sim", {"plant": "elastic"})
-    assert elastic.as_recorded() is elastic
+    recorded = elastic.as_recorded()
+    assert recorded.robot.cables.axial_stiffness_n == 7e4
+    # the dynamic plant's own fields stay out of an elastic run's record
+    assert recorded.robot.platform.inertia_kg_m2 is None and recorded.robot.cables.axial_damping_n_s is None
+    assert "platform.inertia_kg_m2" not in recorded.robot.assumptions
     path = tmp_path / "config.yaml"
     path.write_text(elastic.to_yaml(), encoding="utf-8")
-    assert load_run_config(path) == elastic
+    assert load_run_config(path) == recorded
+    dynamic = cfg.with_adapter_settings("sim", {"plant": "dynamic"})
+    assert dynamic.as_recorded() is dynamic  # every field the dynamic plant uses
+    path.write_text(dynamic.to_yaml(), encoding="utf-8")
+    assert load_run_config(path) == dynamic
 
 
 def test_run_config_round_trip_keeps_awkward_floats(tmp_path):

@@ -187,6 +187,10 @@ def test_map_writes_everything(cli, tmp_path):
         tmp_path,
     )
     assert code == 0, err
+    # not on a terminal: a line per tenth of the poses on stderr, the last at 100 %
+    steps = [ln for ln in err.splitlines() if ln.startswith("workspace map:")]
+    assert steps and steps[-1].startswith("workspace map: 100 %") and len(steps) <= 10
+    assert [int(ln.split()[2]) for ln in steps] == sorted({int(ln.split()[2]) for ln in steps})
     for f in (
         "points.csv",
         "summary.json",
@@ -332,7 +336,7 @@ def test_an_existing_map_is_refused_without_force_and_replaced_with_it(cli, tmp_
     other.mkdir()
     (other / "mine.txt").write_text("x")
     code, _, err = cli(*SMALL_MAP, "--out", other, "--force")
-    assert code == 2 and "not a workspace map" in err and (other / "mine.txt").exists()
+    assert code == 2 and "mine.txt" in err and "cdprctl did not write" in err and (other / "mine.txt").exists()
 
 
 def test_an_unwritable_out_is_one_line_and_leaves_nothing(cli, tmp_path):
@@ -349,7 +353,9 @@ def test_a_failed_map_leaves_no_folder(cli, tmp_path, monkeypatch):
 
     monkeypatch.setattr(ws, "write_ply", boom)
     code, _, err = cli(*SMALL_MAP, "--out", tmp_path / "a" / "b" / "m")
-    assert code == 2 and "No space left" in err and str(tmp_path / "a" / "b" / "m") in err
+    assert (
+        code == 1 and "No space left" in err
+    )  # a write that fails once the work is done: 1, not bad input and str(tmp_path / "a" / "b" / "m") in err
     assert list(tmp_path.iterdir()) == []
 
 
@@ -384,7 +390,8 @@ def test_the_progress_evaluator_gives_the_map_evaluate_gives_at_once():
 
 
 def test_workspace_map_shows_progress_on_a_terminal_only(tmp_path):
-    """stderr on a pseudo-terminal: a progress bar of the poses; on a pipe: nothing. The same points.csv."""
+    """stderr on a pseudo-terminal: a progress bar of the poses; on a pipe: plain lines per 10 % (no bar, no
+    escape codes). The same points.csv."""
     import os
     import pty
     import subprocess
@@ -427,5 +434,23 @@ def test_workspace_map_shows_progress_on_a_terminal_only(tmp_path):
     assert p.returncode == 0
     assert b"workspace map" in seen and b"poses" in seen
     piped = subprocess.run([*args, "--out", str(tmp_path / "pipe")], capture_output=True, text=True, timeout=120)
-    assert piped.returncode == 0 and piped.stderr == ""
+    lines = piped.stderr.splitlines()
+    assert piped.returncode == 0 and lines and all(ln.startswith("workspace map: ") for ln in lines)
+    assert lines[-1].startswith("workspace map: 100 % (738 of 738 poses") and "\x1b" not in piped.stderr
     assert (tmp_path / "tty" / "points.csv").read_bytes() == (tmp_path / "pipe" / "points.csv").read_bytes()
+
+
+def test_the_margin_colour_scale_shows_a_small_stable_region_next_to_large_negative_margins():
+    """Each side of 0 gets its own range: margins of 0.01-0.02 map well into the green half, not near 0."""
+    from cdprctl.workspace.writers import margin_norm
+
+    rng = np.random.default_rng(1)
+    vol = np.concatenate([rng.uniform(0.01, 0.02, 20), rng.uniform(-5.0, -1.0, 200), [np.nan]])
+    norm, lo, hi = margin_norm(vol)
+    assert norm(0.0) == pytest.approx(0.5)
+    assert hi == pytest.approx(np.percentile(vol[vol > 0], 95)) and lo == pytest.approx(
+        -np.percentile(-vol[vol < 0], 95)
+    )
+    assert norm(0.015) > 0.7 and norm(-3.0) < 0.3  # a symmetric ±5 scale would put 0.015 at 0.5015
+    norm, lo, hi = margin_norm(np.array([-2.0, -1.0]))  # no stable cell: 0 stays the centre
+    assert norm(0.0) == pytest.approx(0.5) and hi > 0

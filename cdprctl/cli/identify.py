@@ -9,6 +9,9 @@ import typer
 
 from .options import AdapterOpt, RobotOpt, SeedOpt, TaskOpt, YesOpt
 
+#: Accepted range of every --sigma-* (in its unit: m, deg or relative).
+SIGMA_RANGE = (1e-9, 1e9)
+
 LogsArg = Annotated[
     list[Path] | None,
     typer.Argument(metavar="LOG...", show_default=False, help="Run logs (log.mcap or run folders) to calibrate from."),
@@ -35,12 +38,16 @@ def identify(
     logs: LogsArg = None,
     robot: RobotOpt = None,
     out: IdentifyOutOpt = None,
-    force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite an existing output.")] = False,
+    force: Annotated[
+        bool, typer.Option("--force", "-f", help="Replace outputs cdprctl wrote earlier (never a file of yours).")
+    ] = False,
     excite: Annotated[
         bool,
         typer.Option("--excite", help="Run the excitation (the poses visited) into --out instead of calibrating."),
     ] = False,
-    poses: Annotated[int, typer.Option("--poses", min=2, max=200, help="--excite: number of poses to visit.")] = 24,
+    poses: Annotated[
+        int, typer.Option("--poses", metavar="2..200", min=2, max=200, help="--excite: number of poses to visit.")
+    ] = 24,
     excite_by: Annotated[
         str,
         typer.Option(
@@ -163,12 +170,13 @@ def identify(
         return
     if not logs:
         raise InputError("give at least one log (or --excite)", field="LOG")
-    if out.exists() and not force:
-        raise InputError("exists; use --force to overwrite", file=out, field="--out")
     if out.suffix not in (".yaml", ".yml"):
         raise InputError("the identified profile is a .yaml file", file=out, field="--out")
-    if not out.parent.is_dir():
-        raise InputError("folder does not exist", file=out.parent, field="--out")
+    from ..identify.output import output_paths
+    from ..outputs import check_file_target
+
+    for target in output_paths(out):  # before the calibration: a path refused after it would waste it
+        check_file_target(target, force=force)
     true_robot = load_option(load_robot, truth, "--truth") if truth else None
 
     from ..identify.logdata import load_log
@@ -191,8 +199,12 @@ def identify(
         start_deg=sigma_start_deg,
     )
     for name, value in weights.__dict__.items():
-        if value <= 0.0:
-            raise InputError("must be positive", field=f"--sigma-{name.replace('_', '-')}")
+        # each weight is 1/sigma^2: beyond these the normal equations overflow or lose every other measurement
+        if not SIGMA_RANGE[0] <= value <= SIGMA_RANGE[1]:
+            raise InputError(
+                f"must be a finite number in [{SIGMA_RANGE[0]:g}, {SIGMA_RANGE[1]:g}], got {value:g}",
+                field=f"--sigma-{name.replace('_', '-')}",
+            )
     samples = [load_log(p, believed).thinned(max_samples) for p in logs]
     for g in samples:
         section = g.config.adapter_config()
@@ -222,7 +234,7 @@ def identify(
     encoders = adapters.pop() if len(adapters) == 1 else None  # one robot's encoders: their offsets identified
     profile = identified_profile(believed, res, names, date, source, encoders)
     data = report_data(res, believed, names, date, true_robot)
-    written = write_outputs(out, profile, data)
+    written = write_outputs(out, profile, data, force)
     r0, r1 = data["residuals"]["before"], data["residuals"]["after"]
     typer.echo(f"samples          {res.problem.N} from {len(logs)} log(s)")
     typer.echo(f"cable residual   {r0['cable_rms_mm']:.3g} mm -> {r1['cable_rms_mm']:.3g} mm RMS")
@@ -269,15 +281,11 @@ def _excite(
     speed: float,
     yes: bool,
 ) -> None:
-    from ..errors import InputError
     from ..identify.excite import run_excitation
+    from ..outputs import check_folder_target
 
-    if out.exists() and any(out.iterdir()) and not force:
-        raise InputError("folder is not empty; use --force to overwrite its excitation runs", file=out, field="--out")
-    if by == "goto" and (out / "excite").exists():
-        import shutil
-
-        shutil.rmtree(out / "excite")  # --force: the move's log never replaces anything, so the old one goes first
+    # the runs' own folders are checked as each is claimed; here the folder and its excitation.json
+    check_folder_target(out, force=force, what="excitation folder", names=("excitation.json",), subfolders=True)
     if adapter not in believed.adapters:
         from ..settings.registry import resolve_config
 
@@ -318,7 +326,9 @@ def _excite(
     finally:
         if status is not None:
             status.clear()
-    summary = json.loads((out / "excitation.json").read_text(encoding="utf-8"))
+    from ..files import read_regular_text
+
+    summary = json.loads(read_regular_text(out / "excitation.json"))
     move = summary["runs"][0]
     typer.echo(
         f"excitation       {move['status']} ({move['stop_reason']}): {len(summary['poses'])} poses, "

@@ -120,7 +120,7 @@ PerturbationOpt = Annotated[
     typer.Option(
         "--perturbation",
         "-p",
-        metavar="none|V1|V2|FILE",
+        metavar="none|V1|V2|V2x2|FILE",
         help="Perturbation set: how the controller's model differs from the truth. "
         f"Default: {DEFAULTS['perturbation']}.",
     ),
@@ -160,7 +160,15 @@ OutOpt = Annotated[
 ]
 ForceOpt = Annotated[
     bool,
-    typer.Option("--force", "-f", help="Overwrite a run folder that is not empty."),
+    typer.Option("--force", "-f", help="Replace the files an earlier run wrote in the folder (never a file of yours)."),
+]
+ReplaceOpt = Annotated[
+    bool,
+    typer.Option(
+        "--force",
+        "-f",
+        help="Replace an output file cdprctl wrote earlier (never a file of yours, never a shipped profile).",
+    ),
 ]
 RealtimeOpt = Annotated[
     bool,
@@ -187,7 +195,7 @@ YesOpt = Annotated[
 ]
 JsonOpt = Annotated[
     bool,
-    typer.Option("--json", help="Print the metrics.json document instead of the summary."),
+    typer.Option("--json", help="Print the run's metrics.json document instead of the summary."),
 ]
 
 #: Where ``--live`` given without a value listens (kept equal to cdprctl.live.DEFAULT_ADDRESS, which a test checks).

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -49,8 +48,6 @@ MaxChecksOpt = Annotated[
 ]
 #: Default of --max-checks: about an hour of checks on 2 cores, a few GB at most.
 MAX_CHECKS = 10**9
-#: Largest coordinate (m) and angle (deg) accepted on the command line.
-MAX_ANGLE_DEG = 1e4
 TensionOpt = Annotated[
     str | None,
     typer.Option(
@@ -119,7 +116,9 @@ def map_(
         Path | None,
         typer.Option("--out", "-o", metavar="DIR", help="Folder to write (default: runs/workspace-KIND-BOUNDS)."),
     ] = None,
-    force: Annotated[bool, typer.Option("--force", "-f", help="Replace an earlier map in DIR.")] = False,
+    force: Annotated[
+        bool, typer.Option("--force", "-f", help="Replace an earlier map in DIR (only the files cdprctl wrote there).")
+    ] = False,
     max_checks: MaxChecksOpt = MAX_CHECKS,
     scheduler: SchedulerOpt = None,
     refine: Annotated[
@@ -137,16 +136,15 @@ def map_(
     o = b.orientations if orientations is None else workspace.parse_orientations(orientations, b.orientations.base_deg)
     b = b.model_copy(update={"orientations": o})
     n_samples = samples or b.samples
-    n_poses = math.prod(g.shape) * len(workspace.orientation_set(o))
     if kind != "sfw":
         _check_samples(n_samples, max_checks)
-    _check_size(
-        n_poses * (1 if kind == "sfw" else n_samples),
-        max_checks,
-        f"{math.prod(g.shape)} positions x {len(workspace.orientation_set(o))} orientations"
-        + ("" if kind == "sfw" else f" x {n_samples} perturbation samples"),
-    )
+    # counted from the parameters, refused before anything is allocated (memory and checks)
+    budget = workspace.map_budget(g, o, 0 if kind == "sfw" else n_samples)
+    workspace.check_budget(budget, max_checks)
+    n_poses = budget.poses
     out = _map_folder(out, kind, b.name, force)
+    if scheduler is None and n_poses > workspace.BLOCK_POSES:
+        _say_estimate(model, g, o, b, kind, n_samples, refine, budget)
     client = evaluator = None
     bar: contextlib.AbstractContextManager[object] = contextlib.nullcontext()
     if scheduler is not None:  # blocks of poses, one Dask task each
@@ -157,6 +155,8 @@ def map_(
     elif sys.stderr.isatty():  # blocks of poses in turn, with a progress bar (the same map)
         progress = _PoseProgress(n_poses)
         bar, evaluator = progress, workspace.progress_evaluator(progress.update)
+    else:  # not a terminal (piped, logged): a line on stderr per tenth of the poses, the same blocks
+        evaluator = workspace.progress_evaluator(TenthsProgress().update)
     with _staging(out) as tmp:
         try:
             with bar:
@@ -181,6 +181,26 @@ def map_(
         f"wrote {out / 'points.csv'}, {out / 'summary.json'}, {out / 'workspace.ply'} ({n_ply} points), "
         + ", ".join(str(p) for p in figs)
     )
+
+
+class TenthsProgress:
+    """Progress for a log or a pipe: one line on stderr each time another tenth of the poses is done."""
+
+    def __init__(self) -> None:
+        import time
+
+        self._clock = time.monotonic
+        self._start = self._clock()
+        self._shown = 0
+
+    def update(self, done: int, total: int) -> None:
+        """``done`` of ``total`` poses evaluated: print each 10 % step reached since the last call."""
+        tenths = 10 * done // total if total else 10
+        if tenths > self._shown:
+            self._shown = tenths
+            elapsed = self._clock() - self._start
+            sys.stderr.write(f"workspace map: {10 * tenths:3d} % ({done} of {total} poses, {elapsed:.0f} s)\n")
+            sys.stderr.flush()
 
 
 class _PoseProgress:
@@ -235,22 +255,16 @@ def check(
     json_: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     max_checks: MaxChecksOpt = MAX_CHECKS,
 ) -> None:
-    """Check one platform pose: in SFW, CSW and FC? With the tension slack, the stability margin and the worst perturbation."""
-    from .. import workspace
-    from ..errors import InputError
+    """Check one platform pose: in SFW, CSW and FC? With the tension slack, the stability margin and the worst perturbation.
 
-    try:
-        values = [float(v) for v in pose.split(",")]
-    except ValueError:
-        raise InputError(f"expected six numbers x,y,z,rx,ry,rz, got {pose!r}", field="--pose") from None
-    if len(values) != 6 or not all(math.isfinite(v) for v in values):
-        raise InputError(f"expected six finite numbers x,y,z,rx,ry,rz, got {pose!r}", field="--pose")
-    if max(map(abs, values[:3])) > workspace.MAX_COORD_M or max(map(abs, values[3:])) > MAX_ANGLE_DEG:
-        raise InputError(
-            f"out of range: positions within ±{workspace.MAX_COORD_M:g} m, angles within ±{MAX_ANGLE_DEG:g} deg, "
-            f"got {pose!r}",
-            field="--pose",
-        )
+    The worst perturbation is the one within --bounds that gives the smallest
+    stability margin (refined from the worst sample): the platform pose
+    estimate's and the hand-eye's translation (mm) and rotation (θu, deg).
+    """
+    from .. import workspace
+    from ..geometry.posetext import parse_pose_values
+
+    values = parse_pose_values(pose)  # the one pose reader: hw goto and set-lengths refuse what it refuses
     b, model = _setup(robot, task, bounds, tension)
     _check_samples(samples or b.samples, max_checks)
     r = workspace.check_pose(model, values, b, samples)
@@ -268,6 +282,42 @@ def check(
         f"{r['sampled_stability_margin']:.4g} over {r['perturbation_samples']} perturbation samples)"
     )
     typer.echo(f"  FC  {yes[r['fc']]}")
+    w = r["worst_perturbation"]
+
+    def vec(v: list[float], scale: float, digits: int) -> str:
+        return "[" + ", ".join(f"{x * scale:.{digits}f}" for x in v) + "]"
+
+    typer.echo("  worst perturbation (the refined worst case of the stability margin):")
+    typer.echo(
+        f"    platform pose estimate  {vec(w['pose_translation_m'], 1000, 1)} mm, "
+        f"θu {vec(w['pose_rotation_theta_u_deg'], 1, 2)} deg"
+    )
+    typer.echo(
+        f"    hand-eye                {vec(w['hand_eye_translation_m'], 1000, 1)} mm, "
+        f"θu {vec(w['hand_eye_rotation_theta_u_deg'], 1, 2)} deg"
+    )
+
+
+def _say_estimate(model: Any, g: Any, o: Any, b: Any, kind: str, samples: int, refine: bool, budget: Any) -> None:
+    """Print the map's estimated time on stderr, from a probe of its first poses on this machine."""
+    import numpy as np
+
+    from .. import workspace
+
+    Rs = workspace.orientation_set(o)
+    kinds = workspace.KINDS if kind == "fc" else (kind,)
+
+    def probe(n: int) -> None:
+        pos = g.positions()[: -(-n // len(Rs))]
+        P, R = np.repeat(pos, len(Rs), axis=0)[:n], np.tile(Rs, (len(pos), 1, 1))[:n]
+        workspace.evaluate(model, P, R, kinds=kinds, bounds=b, samples=samples, refine=refine)
+
+    seconds = workspace.estimate_seconds(probe, budget)
+    typer.echo(
+        f"cdprctl: {budget.describe()}: the checks should take about {seconds:.3g} s on this machine "
+        f"(about {budget.memory_bytes / (1 << 20):.0f} MiB)",
+        err=True,
+    )
 
 
 def _check_samples(samples: int, limit: int) -> None:
@@ -288,7 +338,7 @@ def _check_size(checks: int, limit: int, what: str) -> None:
 
 def _map_folder(out: Path | None, kind: str, bounds: str, force: bool) -> Path:
     """The folder a map goes to (default under runs/), checked before anything is computed."""
-    from ..errors import InputError
+    from ..outputs import check_folder_target
     from ..runner.experiment import DEFAULT_RUNS_DIR
 
     if out is None:
@@ -297,15 +347,8 @@ def _map_folder(out: Path | None, kind: str, bounds: str, force: bool) -> Path:
         while out.exists():
             n += 1
             out = base.with_name(f"{base.name}-{n}")
-    if out.exists() and not out.is_dir():
-        raise InputError("exists and is not a folder", file=out, field="--out")
-    if out.is_dir() and any(out.iterdir()):
-        if not force:
-            raise InputError(
-                "folder is not empty (holds an earlier map?); use --force to replace it", file=out, field="--out"
-            )
-        if not (out / "summary.json").is_file() or any(p.is_dir() for p in out.iterdir()):
-            raise InputError("not a workspace map folder; --force replaces only a map", file=out, field="--out")
+    # a map folder is replaced whole: only when every file in it is one cdprctl wrote (cdprctl.outputs)
+    check_folder_target(out, force=force, what="workspace map folder")
     return out
 
 
@@ -336,22 +379,28 @@ class _staging:
         return self.tmp
 
     def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
-        from ..errors import InputError
+
+        from ..durable import write_error
 
         if exc_type is None:
+            from ..outputs import check_folder_target, record
+
             try:
+                record(p for p in self.tmp.iterdir())  # type: ignore[union-attr]
                 if self.out.is_dir():
-                    shutil.rmtree(self.out)  # a map, checked by _map_folder
+                    check_folder_target(self.out, force=True)  # again: nothing but cdprctl's files goes
+                    shutil.rmtree(self.out)
                 os.replace(self.tmp, self.out)  # type: ignore[arg-type]
                 return
             except OSError as err:
                 self._clean()
-                raise InputError(
-                    f"cannot write the map ({err.strerror or err})", file=self.out, field="--out"
-                ) from None
+                raise write_error(self.out, err) from None
+            except BaseException:
+                self._clean()
+                raise
         self._clean()
-        if isinstance(exc, OSError):
-            raise InputError(f"cannot write the map ({exc.strerror or exc})", file=self.out, field="--out") from None
+        if isinstance(exc, OSError):  # the path was checked before the work: a failure now is the storage's (exit 1)
+            raise write_error(self.out, exc) from None
 
     def _clean(self) -> None:
         if self.tmp is not None:

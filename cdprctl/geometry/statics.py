@@ -183,7 +183,7 @@ def solve(
     when the pose moves more than ``max_travel`` m from ``bTp0`` (the cables cannot hold it there).
     """
     model = _Model(cables, free_lengths, ea, mass, com_p, pulley_radius, pulley_entry)
-    return model.solve(np.asarray(bTp0, dtype=float), tol, max_iter, max_travel)
+    return model.solve(np.array(bTp0, dtype=float), tol, max_iter, max_travel)  # a copy: the result owns it
 
 
 def extrapolated_start(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
@@ -211,12 +211,14 @@ class _State:
         "energy",
         "gradient",
         "up",
+        "geometric",
     )
 
     def __init__(self, model: _Model, bTp: np.ndarray):
         self.model = model
         self.bTp = bTp
         self.swivel: tuple[np.ndarray, np.ndarray] | None = None
+        self.geometric: tuple[np.ndarray, np.ndarray] | None = None  # see hessian()
         if model.pulley_radius is None:
             A, lengths = model.cables.jacobian_and_lengths(bTp)
             self.free = lengths  # the straight part: all of it
@@ -233,13 +235,14 @@ class _State:
     def _over_pulleys(self, model: _Model, radius: np.ndarray, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(A, lengths)`` over the pulleys; sets the straight parts and the swivel term of the Hessian."""
         b, R = model.cables.b, bTp[:3, :3]
-        paths = pulleys.pulley_paths(model.cables.a, radius, b @ R.T + bTp[:3, 3], entry=model.entry)
-        u = paths.units @ R  # rows Rᵀ u_i: platform frame
-        n = paths.normals @ R
+        paths = pulleys.pulley_paths(model.cables.a, radius, b.dot(R.T) + bTp[:3, 3], entry=model.entry)
+        # rows [u_i, b_i × u_i] and [n_i, b_i × n_i] (u, n in the platform frame) from one batched product
+        un = np.stack((paths.units.dot(R), paths.normals.dot(R)), axis=2)  # m×3×2: Rᵀu_i, Rᵀn_i
+        rows = np.matmul(model.point_rows, un)  # m×6×2
         self.free = paths.straight
         # the swivel's part of the length's Hessian, −(ρ_T/ρ_B) n nᵀ / f, as rows [n, b × n] and factors
-        self.swivel = (np.hstack([n, np.cross(b, n)]), paths.swivel_ratio / paths.straight)
-        return np.hstack([u, np.cross(b, u)]), paths.lengths
+        self.swivel = (rows[:, :, 1], paths.swivel_ratio / paths.straight)
+        return rows[:, :, 0], paths.lengths
 
     @property
     def taut(self) -> np.ndarray:
@@ -251,32 +254,39 @@ class _State:
         g = self.gradient
         return math.sqrt(float(g.dot(g * self.model.residual_metric))) / self.model.weight
 
-    def _second_order(self, C: np.ndarray, axial: np.ndarray | None = None) -> np.ndarray:
-        """``Σ (axial_i − s_i) A_iᵀA_i`` plus the terms linear in ``s_i``, ``τ_i u_i`` and ``e`` (constants ``C``).
-
-        ``axial``: the cables' axial stiffness in the model, by default ``k_i`` for the taut ones.
-        """
-        model = self.model
+    def _geometric(self, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(s, G)``: the tensions per (straight) length ``s_i`` and the Hessian's terms linear in ``s_i``,
+        ``τ_i u_i`` and ``e`` (constants ``C``) plus the pulleys' swivel term; the Hessian is then
+        ``Σ (axial_i − s_i) A_iᵀA_i + G``."""
         t = self.tensions
-        s = t / self.free  # tension per (straight) length: the geometric stiffness of a taut cable
-        if axial is None:
-            axial = model.k * (self.stretch > 0.0)
+        s = t / self.free  # the geometric stiffness of a taut cable
         A = self.A
         tu = A[:, :3] * t[:, None]
-        coef = np.concatenate((s, tu.ravel(), self.up))
-        H = (A.T * (axial - s)).dot(A) + coef.dot(C).reshape(6, 6)
+        G = np.concatenate((s, tu.ravel(), self.up)).dot(C).reshape(6, 6)
         if self.swivel is not None:
             rows, factor = self.swivel
-            H -= (rows.T * (t * factor)).dot(rows)
-        return H
+            G -= (rows.T * (t * factor)).dot(rows)
+        return s, G
 
     def hessian(self, axial: np.ndarray | None = None) -> np.ndarray:
-        """Symmetric Hessian of ``ξ ↦ U(bTp·exp(ξ))`` at 0 (``axial``: see :meth:`_second_order`)."""
-        return self._second_order(self.model.hessian_terms, axial)
+        """Symmetric Hessian of ``ξ ↦ U(bTp·exp(ξ))`` at 0.
+
+        ``axial``: the cables' axial stiffness in a model of which cables are taut (by default ``k_i``
+        for the taut ones: the true Hessian). The rest is computed once per state.
+        """
+        if self.geometric is None:
+            self.geometric = self._geometric(self.model.hessian_terms)
+        s, G = self.geometric
+        if axial is None:
+            axial = self.model.k * (self.stretch > 0.0)
+        A = self.A
+        return (A.T * (axial - s)).dot(A) + G
 
     def wrench_derivative(self) -> np.ndarray:
         """``d gradient(bTp·exp(ξ)) / dξ`` at 0: the Hessian plus the frame-rotation term of the gradient."""
-        return self._second_order(self.model.derivative_terms)
+        s, G = self._geometric(self.model.derivative_terms)
+        A = self.A
+        return (A.T * (self.model.k * (self.stretch > 0.0) - s)).dot(A) + G
 
 
 def _coupling(x: np.ndarray, b: np.ndarray, symmetric: bool) -> np.ndarray:
@@ -318,6 +328,8 @@ class _Constants:
         # its gradient m g [e, c × e] = gravity_gradient · e
         self.gravity_gradient = weight * np.vstack([np.eye(3), _skew(com)])
         eye = np.eye(3)
+        # [I; [b_i]×] per cable (m×6×3): a unit vector x at anchor b_i → the row [x, b_i × x]
+        self.point_rows = np.array([np.vstack([eye, _skew(bi)]) for bi in b]).reshape(len(b), 6, 3)
         terms = {}
         for symmetric in (True, False):
             rows = []
@@ -381,9 +393,11 @@ class _Model:
         self.entry = pulley_entry
         self.cables = cables
         self.L = L = np.asarray(free_lengths, dtype=float)
+        if not min(L.tolist()) > 0.0:  # (a list's min: a third of an array reduction's cost at this size)
+            raise ValueError(f"free lengths must be positive, got {L.min()} m")
         k = np.asarray(ea, dtype=float) / L
-        if not k.min() > 0.0:
-            raise ValueError("free lengths and axial stiffnesses must be positive")
+        if not min(k.tolist()) > 0.0:
+            raise ValueError("axial stiffnesses EA must be positive")
         self.k = k if k.shape == L.shape else np.broadcast_to(k, L.shape)
         self.weight = const.weight
         self.scale = const.scale
@@ -391,6 +405,7 @@ class _Model:
         self.damping_sqrt = const.damping_sqrt
         self.gravity_energy = const.gravity_energy
         self.gravity_gradient = const.gravity_gradient
+        self.point_rows = const.point_rows
         self.hessian_terms = const.hessian_terms
         self.derivative_terms = const.derivative_terms
 
@@ -408,13 +423,14 @@ class _Model:
         x0, y0, z0 = bTp0[:3, 3].tolist()
         floor = _EPS * float(self.k.dot(state.lengths)) / self.weight
         tol = max(tol, floor)
+        guess: list[bool] | None = None  # the taut set of the last step's model
         for it in range(max_iter + 1):
             residual = state.residual()
             if residual <= tol:
                 return Equilibrium(state.bTp, state.tensions, state.lengths, state.taut, it, residual)
             if it == max_iter:
                 break
-            state = self._step(state)
+            state, guess = self._step(state, guess)
             x, y, z = state.bTp[:3, 3].tolist()
             travel = math.sqrt((x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2)
             if travel > max_travel:
@@ -427,13 +443,20 @@ class _Model:
             f"(relative wrench residual {residual:.1e} > {tol:.0e}, {int(state.taut.sum())} cables taut)"
         )
 
-    def _step(self, state: _State) -> _State:
-        """One damped Newton step from ``state``, or the drop to the first taut cable when none is."""
-        if not state.stretch.any():
-            return self.evaluate(state.bTp.dot(se3.exp_map(self._drop(state), 1.0)))
-        xi, curved = self._model_step(state)
-        if float(state.gradient.dot(xi)) >= 0.0:  # the active-set model's step is not downhill: today's taut set
+    def _step(self, state: _State, guess: list[bool] | None) -> tuple[_State, list[bool] | None]:
+        """One damped Newton step from ``state``, or the drop to the first taut cable when none is; with the
+        taut set of the step's model (``guess``: the last one's)."""
+        taut = (state.excess > 0.0).tolist()
+        if not any(taut):
+            if guess is not None:  # still none taut after the model's step: drop to where one is
+                return self.evaluate(state.bTp.dot(se3.exp_map(self._drop(state), 1.0))), None
+            # first try the model with every cable in it: free lengths paid out since the last pose
+            guess = [True] * len(self.L)
+        xi, curved, guess = self._model_step(state, taut, guess)
+        slope = float(state.gradient.dot(xi))
+        if slope >= 0.0:  # the active-set model's step is not downhill: today's taut set
             xi, curved = self._newton(state.hessian(), state.gradient)
+            slope, guess = float(state.gradient.dot(xi)), None
         vx, vy, vz, wx, wy, wz = xi.tolist()
         # trust region: 0.1 m, 0.5 rad per step
         v2, w2 = vx * vx + vy * vy + vz * vz, wx * wx + wy * wy + wz * wz
@@ -441,7 +464,6 @@ class _Model:
             raise EquilibriumError("static equilibrium: non-finite Newton step (singular stiffness)")
         reach = min(0.1 / math.sqrt(v2) if v2 > 0.0 else math.inf, 0.5 / math.sqrt(w2) if w2 > 0.0 else math.inf)
         scale = min(1.0, reach)
-        slope = float(state.gradient.dot(xi))
         noise = self.energy_noise(state)
         for _ in range(40):
             trial = self.evaluate(state.bTp.dot(se3.exp_map(xi, scale)))
@@ -457,28 +479,43 @@ class _Model:
                 if further.energy >= trial.energy:
                     break
                 trial, scale = further, 2.0 * scale
-        return trial
+        return trial, guess
 
-    def _model_step(self, state: _State) -> tuple[np.ndarray, bool]:
+    def _model_step(
+        self, state: _State, taut: list[bool], guess: list[bool] | None
+    ) -> tuple[np.ndarray, bool, list[bool]]:
         """Minimiser of the local piecewise-quadratic model: cables ``½k_i(e_i + A_iξ)₊²`` plus the rest.
 
         The taut set of the model is found by iterating it on the predicted stretches ``e_i + A_iξ``
         (an active-set Newton method): a step that slackens or tightens cables then lands near the true
-        minimum instead of on the far side of a kink. Also says whether the model had negative curvature.
+        minimum instead of on the far side of a kink. It starts from ``guess`` (the last step's set) where
+        given (``taut``: today's). Returns the step, whether the model had negative curvature, and the
+        model's taut set.
         """
         A, e = state.A, state.excess
-        active = (e > 0.0).tolist()
-        xi, curved = self._newton(state.hessian(), state.gradient)
+        active = taut
+        if guess is None or guess == active:
+            xi, curved = self._newton(state.hessian(), state.gradient)
+        else:
+            # the last step's model set, where it differs from today's taut set: a cable on the verge of
+            # going taut again then stays in the model rather than flip in and out from step to step
+            active = guess
+            xi, curved = self._model_newton(state, np.array(guess))
         for _ in range(8):
             predicted = e + A.dot(xi) > 0.0
             as_list = predicted.tolist()
             if as_list == active or not any(as_list):
                 break
             active = as_list
-            axial = self.k * predicted
-            g0 = state.gradient - A.T.dot(state.tensions)  # gravity's part
-            xi, curved = self._newton(state.hessian(axial), g0 + A.T.dot(axial * e))
-        return xi, curved
+            xi, curved = self._model_newton(state, predicted)
+        return xi, curved, active
+
+    def _model_newton(self, state: _State, active: np.ndarray) -> tuple[np.ndarray, bool]:
+        """:meth:`_newton` on the model whose taut cables are ``active``."""
+        A = state.A
+        axial = self.k * active
+        g0 = state.gradient - A.T.dot(state.tensions)  # gravity's part
+        return self._newton(state.hessian(axial), g0 + A.T.dot(axial * state.excess))
 
     def _newton(self, H: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, bool]:
         """``(−H⁻¹g, False)`` by Cholesky; where ``H`` is not positive definite, ``(−|H|⁻¹g, True)``.

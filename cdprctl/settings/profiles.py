@@ -26,7 +26,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from ..errors import ProfileError, validation_error
+from ..errors import ProfileError, format_loc, validation_error
 from .registry import AdapterConfig, validate_sections
 from .yamlio import read_yaml
 
@@ -43,6 +43,7 @@ Pose6 = Annotated[
     list[FiniteFloat], Field(min_length=6, max_length=6, description="[x, y, z] m, [rx, ry, rz] deg, R = Rx·Ry·Rz")
 ]
 Positive = Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)]
+PositiveVec3 = Annotated[list[Positive], Field(min_length=3, max_length=3)]
 NonNegative = Annotated[float, Field(ge=0, le=1e6, allow_inf_nan=False)]
 
 
@@ -122,18 +123,50 @@ class Geometry(StrictModel):
                     )
         return points
 
+    @field_validator("anchor_points_m")
+    @classmethod
+    def _anchors_not_on_a_line(cls, points: list[list[float]]) -> list[list[float]]:
+        """Anchor points all in one point or on one line leave a rotation of the platform free of every cable."""
+        if not points:
+            return points
+        p0 = points[0]
+        far = max(points, key=lambda p: math.dist(p, p0))
+        length = math.dist(far, p0)
+        if length >= COINCIDENT_M:
+            d = [(a - b) / length for a, b in zip(far, p0)]
 
-class Platform(StrictModel):
+            def off_line(p: list[float]) -> float:
+                v = [a - b for a, b in zip(p, p0)]
+                t = sum(x * y for x, y in zip(v, d))
+                return math.dist(v, [t * x for x in d])
+
+            if max(map(off_line, points)) >= COINCIDENT_M:
+                return points
+        where = "in one point" if length < COINCIDENT_M else "on one line"
+        raise ValueError(
+            f"the anchor points all lie {where}: the platform's rotation about it is held by no cable "
+            "(the cable Jacobian is singular)"
+        )
+
+
+class Platform(OmitAtDefault, StrictModel):
     """The moving platform's inertial data."""
+
+    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("inertia_kg_m2",)
 
     mass_kg: Positive
     center_of_mass_m: Vec3 = Field(default=[0.0, 0.0, 0.0], description="in F_p")
+    inertia_kg_m2: PositiveVec3 | None = Field(
+        default=None,
+        description="principal moments of inertia about the centre of mass, along F_p's axes (the dynamic plant, "
+        "adapters.sim.plant: dynamic; none: unknown, the dynamic plant refuses)",
+    )
 
 
 class Cables(OmitAtDefault, StrictModel):
     """Cable and winch limits, the low-level controller's response and the cables' axial stiffness."""
 
-    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("axial_stiffness_n",)
+    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("axial_stiffness_n", "axial_damping_n_s")
 
     tension_min_n: NonNegative
     tension_max_n: Positive
@@ -143,6 +176,11 @@ class Cables(OmitAtDefault, StrictModel):
         default=None,
         description="EA (N), every cable: a cable of free length L is a one-sided spring of stiffness EA / L "
         "(the elastic plant, adapters.sim.plant / adapters.hil.plant; none: unknown, the elastic plant refuses)",
+    )
+    axial_damping_n_s: NonNegative | None = Field(
+        default=None,
+        description="axial damping (N·s), every cable: a taut cable of free length L adds c·dl/dt with c = this / L "
+        "(the dynamic plant; none: undamped cables)",
     )
 
     @model_validator(mode="after")
@@ -184,7 +222,7 @@ class TagProfile(StrictModel):
     """The AprilTag the camera servoes on."""
 
     family: Literal["tag36h11"] = "tag36h11"
-    id: Annotated[int, Field(ge=0)]
+    id: Annotated[int, Field(ge=0, le=586, description="the tag36h11 family has 587 tags: 0..586")]
     size_m: Positive = Field(description="side of the black square")
 
 
@@ -705,13 +743,49 @@ def validate(kind: str, data: Any, file: str | Path | None = None) -> StrictMode
         profile = model.model_validate(data)
     except ValidationError as exc:
         raise validation_error(exc, file) from None
+    refuse_boolean_numbers(data, profile, file)
     return profile
 
 
+def refuse_boolean_numbers(data: Any, model: BaseModel, file: str | Path | None = None) -> None:
+    """Refuse a ``true``/``yes`` that validation read as a number (:mod:`cdprctl.settings.strict`)."""
+    from .strict import boolean_as_number
+
+    loc = boolean_as_number(data, model)
+    if loc is not None:
+        raise ProfileError("must be a number, not a boolean (true/false, yes/no)", file=file, field=format_loc(loc))
+
+
+#: Fields of a robot profile's adapter sections that name a file: a relative path is the profile's folder's.
+FILE_FIELDS: tuple[str, ...] = ("state_file",)
+
+
+def resolve_relative_files(data: Any, folder: Path) -> Any:
+    """A robot profile's data with every relative :data:`FILE_FIELDS` path of its adapter sections made
+    absolute against ``folder`` (the profile file's), so that it does not depend on the current folder."""
+    adapters = data.get("adapters") if isinstance(data, dict) else None
+    if not isinstance(adapters, dict):
+        return data
+    for section in adapters.values():
+        if not isinstance(section, dict):
+            continue
+        for name in FILE_FIELDS:
+            value = section.get(name)
+            if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
+                section[name] = str((folder / value).resolve())
+    return data
+
+
 def load(kind: str, name_or_path: str | Path) -> StrictModel:
-    """Load a profile of ``kind`` (one of :data:`KINDS`) by shipped name or path."""
+    """Load a profile of ``kind`` (one of :data:`KINDS`) by shipped name or path.
+
+    In a robot profile, a relative ``state_file`` is taken relative to the profile's folder.
+    """
     path = resolve_path(kind, name_or_path)
-    return validate(kind, read_yaml(path), file=path)
+    data = read_yaml(path)
+    if kind == "robot":
+        data = resolve_relative_files(data, path.parent)
+    return validate(kind, data, file=path)
 
 
 def load_robot(name_or_path: str | Path) -> RobotProfile:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..errors import InputError
+from ..files import open_regular
 from ..runner.experiment import atomic_write
 from .paper import AGGREGATED, METRICS, PAPER_GROUPS, RATIO_PAIR
 from .status import FAILED, PENDING
@@ -22,6 +23,10 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
     from .execute import RunRecord, SweepResult
 
 SUMMARY = "summary.csv"
+#: A run stopped before it could converge or time out (safety stop, interruption, fault).
+ABORTED = "aborted"
+#: Statuses whose runs are shown apart and never averaged into a group's statistics.
+NOT_AVERAGED = (ABORTED, FAILED, PENDING)
 AGGREGATE = "aggregate.csv"
 
 
@@ -79,8 +84,10 @@ def _std(xs: list[float]) -> float:
 def aggregate(rows: Sequence[dict[str, Any]], setting_columns: Sequence[str]) -> list[dict[str, Any]]:
     """Aggregate summary rows by group (controller, perturbation, settings): mean, std, max over seeds.
 
-    Only runs with metrics count in the statistics (``ok``); ``failed`` and
-    ``pending`` runs are counted apart. Groups keep the order of first
+    Only runs that ended as a run ends (``converged`` or ``timeout``) count in
+    the statistics (``ok``); ``aborted`` (a safety stop, an interruption, a
+    fault), ``failed`` and ``pending`` runs are counted apart and never
+    averaged in. Groups keep the order of first
     appearance. ``group`` is the paper's Fig. 7 letter where one applies.
     """
     groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}
@@ -89,7 +96,7 @@ def aggregate(rows: Sequence[dict[str, Any]], setting_columns: Sequence[str]) ->
         groups.setdefault(key, []).append(row)
     out = []
     for key, members in groups.items():
-        ok = [m for m in members if m["status"] not in (FAILED, PENDING)]
+        ok = [m for m in members if m["status"] not in NOT_AVERAGED]
         agg: dict[str, Any] = {
             "group": PAPER_GROUPS.get((key[0], key[1]), ""),
             "controller": key[0],
@@ -101,6 +108,7 @@ def aggregate(rows: Sequence[dict[str, Any]], setting_columns: Sequence[str]) ->
                 "runs": len(members),
                 "ok": len(ok),
                 "converged": sum(m["status"] == "converged" for m in members),
+                "aborted": sum(m["status"] == ABORTED for m in members),
                 "failed": sum(m["status"] == FAILED for m in members),
                 "pending": sum(m["status"] == PENDING for m in members),
             }
@@ -125,6 +133,7 @@ def aggregate_columns(setting_columns: Sequence[str]) -> list[str]:
         "runs",
         "ok",
         "converged",
+        "aborted",
         "failed",
         "pending",
         *stats,
@@ -170,7 +179,7 @@ def write_tables(result: SweepResult) -> None:
 def read_summary(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
     """Read a summary.csv back: typed rows and the swept-setting columns."""
     try:
-        with open(path, newline="", encoding="utf-8") as f:
+        with io.TextIOWrapper(open_regular(path), encoding="utf-8", newline="") as f:
             reader = csv.DictReader(f)
             raw = list(reader)
             header = list(reader.fieldnames or [])
