@@ -6,7 +6,9 @@ file; ``hw set-lengths --pose initial`` on it (the drives' offsets, written to
 ``lab.yaml``); one goto excitation on ``--adapter hil`` (24 poses, 2 s dwells);
 then ``identify`` three ways against the truth: every reading taken as a
 rigid cable's and nothing held (what identify did before tensions were used),
-the default, and ``--sigma-length-m 5e-5``.
+slack readings dropped and taut ones stretched but stated at the rigid
+readings' σ (``--sigma-taut-length-m 2e-4``), and the default (taut readings
+at 0.05 mm).
 
     python benchmarks/identify_hil.py [--seeds 0-2] [--out DIR]
 
@@ -53,8 +55,8 @@ def one_seed(seed: int, out: Path) -> list[str]:
             dataclasses.replace(g, tensions=None, tensions_low=None),
             {"hold_undetermined": False},
         ),
+        ("`--sigma-taut-length-m 2e-4`", g, {"weights": Weights(taut_length_m=2e-4)}),
         ("default", g, {}),
-        ("`--sigma-length-m 5e-5`", g, {"weights": Weights(length_m=5e-5)}),
     )
     for name, log, kw in ways:
         res = identify([log], lab, **kw)

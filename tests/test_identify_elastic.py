@@ -31,7 +31,8 @@ def test_the_jacobian_with_stretch_and_dropped_readings_matches_finite_differenc
     P0, rng = _random_problem(seed=4)
     stretch = 1.0 + rng.uniform(0.0, 6.0, P0.lengths.shape) / EA * 50  # exaggerated, so a wrong term shows
     weight = (rng.uniform(size=P0.lengths.shape) > 0.3).astype(float)
-    P = dataclasses.replace(P0, stretch=stretch, cable_weight=weight)
+    sigma = rng.uniform(2e-5, 3e-4, P0.lengths.shape)
+    P = dataclasses.replace(P0, stretch=stretch, cable_weight=weight, length_sigma=sigma)
     x = rng.normal(size=P.layout.n) * 0.2
     J = P.jacobian(x).toarray()
     J_fd = approx_derivative(P.residuals, x, method="3-point")

@@ -91,7 +91,17 @@ def identify(
         int | None,
         typer.Option("--max-samples", min=10, metavar="N", help="Use at most N samples per log (evenly spread)."),
     ] = None,
-    sigma_length: Annotated[float, _sigma("length-m", 2e-4, "Encoder reading noise (m).")] = 2e-4,
+    sigma_length: Annotated[
+        float, _sigma("length-m", 2e-4, "Encoder reading noise (m), a reading taken as a rigid cable's.")
+    ] = 2e-4,
+    sigma_taut: Annotated[
+        float,
+        _sigma(
+            "taut-length-m",
+            5e-5,
+            "Encoder reading noise (m) of a taut cable whose stretch its measured tension gives (logs with tensions).",
+        ),
+    ] = 5e-5,
     sigma_tag_rel: Annotated[float, _sigma("tag-rel", 1e-3, "Tag position noise, fraction of its depth.")] = 1e-3,
     sigma_tag_rot: Annotated[float, _sigma("tag-deg", 0.03, "Tag orientation noise (deg).")] = 0.03,
     sigma_exit: Annotated[float, _sigma("exit-m", 0.01, "Prior: believed exit points, per axis (m).")] = 0.01,
@@ -186,6 +196,7 @@ def identify(
 
     weights = Weights(
         length_m=sigma_length,
+        taut_length_m=sigma_taut,
         tag_rel=sigma_tag_rel,
         tag_deg=sigma_tag_rot,
         exit_m=sigma_exit,

@@ -71,7 +71,9 @@ def right_jacobian(phi: np.ndarray) -> np.ndarray:
 class Weights:
     """Standard deviations (1σ) of the measurements and of the priors.
 
-    Measurements: ``length_m`` per encoder reading; the tag position per axis
+    Measurements: ``length_m`` per encoder reading taken as a rigid cable's,
+    ``taut_length_m`` per reading of a taut cable whose stretch is known from
+    its measured tension (``1 + τ/EA``); the tag position per axis
     ``tag_rel`` times its depth, its orientation ``tag_deg`` per axis. Priors:
     how far the believed profile may be from the truth (exit and anchor
     points per axis, hand-eye and tag pose per axis), the encoder offsets and
@@ -79,6 +81,7 @@ class Weights:
     """
 
     length_m: float = 2e-4
+    taut_length_m: float = 5e-5
     tag_rel: float = 1e-3
     tag_deg: float = 0.03
     exit_m: float = 0.01
@@ -159,6 +162,8 @@ class Problem:
         ``1 + τ/EA`` (samples × cables; None: 1, rigid cables).
     :param cable_weight: per sample and cable, 1 for a reading that counts, 0 for one that does not
         (a slack cable; samples × cables; None: all count).
+    :param length_sigma: per sample and cable, the reading's standard deviation (m; None: ``weights.length_m``
+        for all).
     """
 
     lengths: np.ndarray
@@ -173,11 +178,17 @@ class Problem:
     offsets: bool = True
     stretch: np.ndarray | None = None
     cable_weight: np.ndarray | None = None
+    length_sigma: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.N, self.m = self.lengths.shape
         self._s = np.ones((self.N, self.m)) if self.stretch is None else np.asarray(self.stretch, dtype=float)
         self._w = np.ones((self.N, self.m)) if self.cable_weight is None else np.asarray(self.cable_weight, float)
+        self._l_sigma = (
+            np.full((self.N, self.m), self.weights.length_m)
+            if self.length_sigma is None
+            else np.asarray(self.length_sigma, dtype=float)
+        )
         self.layout = Layout(self.m, self.N, self.offsets)
         w = self.weights
         self.start = np.asarray(self.start, dtype=int)
@@ -284,7 +295,7 @@ class Problem:
     def blocks(self, x: np.ndarray, jacobian: bool = True, pose_only: bool = False) -> dict[str, np.ndarray]:
         """The data residuals and their Jacobian per sample: ``r`` (N × R), ``Jg`` (N × R × n_global) and
         ``Jp`` (N × R × 6) over the sample's R = m + 6 rows (its cables, then its camera)."""
-        L, N, m, w = self.layout, self.N, self.m, self.weights
+        L, N, m = self.layout, self.N, self.m
         p = self.unpack(x)
         a, b, Rp, tp, Rc, tc, Ro, to = p["a"], p["b"], p["Rp"], p["tp"], p["Rc"], p["tc"], p["Ro"], p["to"]
         # cables: d_ki = a_i − t_k − R_k b_i
@@ -292,7 +303,7 @@ class Problem:
         d = a[None] - tp[:, None] - Rb
         length = np.linalg.norm(d, axis=-1)
         cw = self._w
-        r_cable = cw * ((self.lengths - p["offsets"][None]) * self._s - length) / w.length_m
+        r_cable = cw * ((self.lengths - p["offsets"][None]) * self._s - length) / self._l_sigma
         # camera: t_pred = Rcᵀ (Rpᵀ (to − tp) − tc), R_pred = Rcᵀ Rpᵀ Ro
         RpT = np.transpose(Rp, (0, 2, 1))
         q = np.einsum("kij,kj->ki", RpT, to[None] - tp)
@@ -309,7 +320,7 @@ class Problem:
         Jp = np.zeros((N, R, 6))
         # -- cable rows: r = w((l − o)s − L)/σ, so dr = −w dL/σ (and −w s do/σ)
         u = d / length[..., None]
-        s = -cw[..., None] / w.length_m  # N × m × 1
+        s = -(cw / self._l_sigma)[..., None]  # N × m × 1
         RTu = np.einsum("kji,kmj->kmi", Rp, u)  # Rpᵀ u
         Jr_p = right_jacobian(p["phi_p"])  # N × 3 × 3
         Jp[:, :m, :3] = -s * u

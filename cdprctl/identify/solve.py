@@ -244,9 +244,9 @@ class Identification:
 
     def residual_stats(self, x: np.ndarray) -> dict[str, float]:
         """RMS of the cable (mm), camera translation (mm) and rotation (deg) residuals at ``x``, unweighted."""
-        P, w = self.problem, self.problem.weights
+        P = self.problem
         r, kinds = P.residuals(x), P.row_kinds()
-        cable = (r[kinds == 0] * w.length_m)[P._w.ravel() > 0]  # the readings that count (not slack)
+        cable = (r[kinds == 0] * P._l_sigma.ravel())[P._w.ravel() > 0]  # the readings that count (not slack)
         cam_t = (r[kinds == 1].reshape(-1, 3) * P._t_sigma[:, None]).ravel()
         cam_r = r[kinds == 2] * P._r_sigma
         return {
@@ -317,6 +317,12 @@ def identify(
     cTo = np.concatenate([g.cTo for g in logs])
     threshold = float(robot.cables.tension_min_n if taut_above_n is None else taut_above_n)
     stretch, taut = cable_states(logs, robot, threshold)
+    tension_known = np.concatenate(
+        [np.zeros(g.lengths.shape, bool) if g.tensions is None else ~np.isnan(g.tensions) for g in logs]
+    )
+    # a taut reading whose stretch its measured tension gives is the geometric length to tens of µm
+    stretched = tension_known & (robot.cables.axial_stiffness_n is not None)
+    length_sigma = np.where(stretched, weights.taut_length_m, weights.length_m)
     first = np.cumsum([0] + [g.n for g in logs[:-1]])
     known = [
         i
@@ -367,6 +373,7 @@ def identify(
         offsets=offsets,
         stretch=stretch,
         cable_weight=taut,
+        length_sigma=length_sigma,
     )
     L = P.layout
     x0 = np.zeros(L.n)
