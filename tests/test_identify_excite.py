@@ -218,6 +218,18 @@ def test_a_goto_excitation_runs_on_the_hil_drives_and_its_log_reads_as_samples(t
     task = load_task("paper")
     samples = load_log(out / "excite", load_robot("acrobot"))
     np.testing.assert_allclose(samples.bTp_start, se3.pose_to_matrix(task.initial_platform_pose), atol=1e-12)
+    # the drives' tensions (0x6077) are in the move's log, as the plant's are in its truth, within 0.01 N steps
+    assert samples.tensions is not None and np.isfinite(samples.tensions).all()
+    truth = msgs["/sim/truth"]
+    assert all("tensions" in m and "free_lengths" in m for m in truth)
+    by_t = {round(m["t"], 9): m["tensions"] for m in truth}
+    compared = 0
+    for w in msgs["/cdpr/winches"][1:]:  # a reading is of the previous period's SYNC: compare with that truth
+        before = by_t.get(round(w["stamp"], 9))
+        if before is not None:
+            np.testing.assert_allclose(w["tensions"], before, atol=0.0051)  # 0x6077's step: 0.01 N
+            compared += 1
+    assert compared > len(truth) // 2
 
 
 def test_the_calibration_page_runs_in_simulation_a_believed_profile_and_lengths_set_at_the_home(tmp_path, cli):
