@@ -133,7 +133,9 @@ class MovePeriod:
                     center_px=meas.center_px,
                 )
             reading = self.winches.read()
-            log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities)
+            log.winches(
+                tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities, tensions=reading.tensions
+            )
             truth_fn = self.backend.truth
             truth = truth_fn() if truth_fn is not None else None
             if truth is not None:
@@ -143,6 +145,8 @@ class MovePeriod:
                     camera_position_base=truth.bTc[:3, 3].copy(),
                     tag_center_px=truth.tag_center_px,
                     cable_lengths=truth.cable_lengths,
+                    tensions=truth.tensions,
+                    free_lengths=truth.free_lengths,
                 )
         else:
             reading = self.winches.read()
