@@ -1,7 +1,7 @@
 """Sweeps and workspace maps on a Dask cluster (``--scheduler tcp://HOST:PORT``).
 
-Dask (the ``distributed`` package) is an optional extra, ``pip install
-"cdprctl[dask]"``, imported only when a scheduler is asked for: nothing in
+Dask (the ``distributed`` package) is an optional extra (``[dask]``, on the
+client and on every worker: docs/distributed.md), imported only when a scheduler is asked for: nothing in
 this module imports it at import time.
 
 Sweeps — :class:`cdprctl.sweep.dask_executor.DaskExecutor` runs one task per
@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
     from .workspace import BoundsProfile, PoseResults, RobotModel
 
 #: The optional extra that brings Dask in.
-EXTRA = 'pip install "cdprctl[dask]"'
+EXTRA = 'pip install -e ".[dask]" in the checkout (workers: the wheel with [dask], docs/distributed.md)'
 #: Retries of a task that raises (Dask's ``retries=``) by default.
 DEFAULT_RETRIES = 2
 #: Poses per workspace-map task by default.

@@ -223,7 +223,7 @@ def test_without_the_extra_scheduler_exits_2_naming_it(monkeypatch, cli, tmp_pat
     ):
         code, _, err = cli(*cmd, "--scheduler", "tcp://127.0.0.1:8786")
         assert code == 2, err
-        assert 'Dask is not installed; install the optional extra: pip install "cdprctl[dask]"' in err
+        assert 'Dask is not installed; install the optional extra: pip install -e ".[dask]" in the checkout' in err
         assert "Traceback" not in err
     assert not (tmp_path / "s").exists() and not (tmp_path / "w").exists()
 

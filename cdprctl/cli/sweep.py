@@ -81,7 +81,7 @@ SchedulerOpt = Annotated[
     typer.Option(
         "--scheduler",
         metavar="tcp://HOST:PORT",
-        help='Send the work to this Dask scheduler (needs the extra: pip install "cdprctl[dask]"). '
+        help='Send the work to this Dask scheduler (needs the extra: pip install -e ".[dask]"; workers: docs/distributed.md). '
         "Default: local processes.",
     ),
 ]
