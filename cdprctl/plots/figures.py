@@ -77,6 +77,22 @@ def _cables(ax: Any, t: np.ndarray | None, values: np.ndarray | None, style: str
         ax.plot(t, values[:, i], style, color=f"C{i % 10}", linewidth=1.2, label=f"cable {i + 1}{suffix}")
 
 
+def _cable_panels(
+    panels: list[tuple[str, np.ndarray | None, np.ndarray | None]], quantity: str, ylabel: str, path: Path, run: str
+) -> Drawn:
+    """One panel per (what, time, per-cable values) series, side by side, titled "cable <quantity>, <what>"."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4.5), dpi=100, squeeze=False)
+    for ax, (what, t, v) in zip(axes[0], panels):
+        _cables(ax, t, v)
+        ax.set_title(f"cable {quantity}, {what}")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
+    return _finish(fig, path, f"{run}: cable {quantity}")
+
+
 def log_scale(ax: Any, values: list[np.ndarray]) -> None:
     """A log y axis from 10⁻⁵ of the largest value (an error that starts at 0 does not stretch it to 10⁻¹²)."""
     top = max((float(np.nanmax(v)) for v in values if len(v)), default=1.0)
@@ -157,21 +173,12 @@ def plot_cable_velocities(s: RunSeries, path: Path) -> Drawn | None:
     """Cable velocities: commanded (/cdpr/control or /cdpr/motion) and as the drives report them (/cdpr/winches)."""
     if s.cable_velocity_cmd is None and s.cable_velocity is None:
         return None
-    plt = pyplot()
     panels = [
         p
         for p in (("commanded", s.t_control, s.cable_velocity_cmd), ("reported", s.t_winches, s.cable_velocity))
         if p[2] is not None
     ]
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4.5), dpi=100, squeeze=False)
-    for ax, (what, t, v) in zip(axes[0], panels):
-        _cables(ax, t, v)
-        ax.set_title(f"cable velocities, {what}")
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("velocity (m/s)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, ncol=2)
-    return _finish(fig, path, f"{s.name}: cable velocities")
+    return _cable_panels(panels, "velocities", "velocity (m/s)", path, s.name)
 
 
 def plot_tensions(s: RunSeries, path: Path) -> Drawn | None:
@@ -186,16 +193,7 @@ def plot_tensions(s: RunSeries, path: Path) -> Drawn | None:
     ]
     if not panels:
         return None
-    plt = pyplot()
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4.5), dpi=100, squeeze=False)
-    for ax, (what, t, v) in zip(axes[0], panels):
-        _cables(ax, t, v)
-        ax.set_title(f"cable tensions, {what}")
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("tension (N)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, ncol=2)
-    return _finish(fig, path, f"{s.name}: cable tensions")
+    return _cable_panels(panels, "tensions", "tension (N)", path, s.name)
 
 
 def plot_image_trajectory(s: RunSeries, path: Path) -> Drawn | None:
