@@ -23,6 +23,11 @@ def _array(msgs: list[dict[str, Any]], key: str) -> np.ndarray:
     return np.array([m[key] for m in msgs], dtype=float)
 
 
+def _array_if_all(msgs: list[dict[str, Any]], key: str) -> np.ndarray | None:
+    """The field as an array when every message carries it (an optional field), else ``None``."""
+    return _array(msgs, key) if all(key in m for m in msgs) else None
+
+
 @dataclass
 class RunSeries:
     """One run's (or one move's) logged series; ``None`` where the log has no such topic or field."""
@@ -116,15 +121,13 @@ def load_series(run_dir: Path) -> RunSeries:
         s.t_winches = _array(win, "t")
         s.cable_velocity = _array(win, "velocities")
         s.cable_lengths = _array(win, "lengths")
-        if all("tensions" in m for m in win):
-            s.tensions = _array(win, "tensions")
+        s.tensions = _array_if_all(win, "tensions")
     truth = msgs.get("/sim/truth") or []
     if truth:
         s.t_truth = _array(truth, "t")
         s.tag_px_truth = _array(truth, "tag_center_px")
         s.camera_position = _array(truth, "camera_position_base")
-        if all("tensions" in m for m in truth):
-            s.truth_tensions = _array(truth, "tensions")
+        s.truth_tensions = _array_if_all(truth, "tensions")
     motion = msgs.get("/cdpr/motion") or []
     if motion:
         s.t_motion = _array(motion, "t")
