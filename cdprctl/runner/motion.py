@@ -36,6 +36,7 @@ from .loop import StopRequest, close_backend, ended_by
 from .moves import MovePlan
 from .period import Period, PeriodDriver
 from .progress import Progress
+from .sensor_log import log_tag, log_winches
 
 #: How a move ends (``MoveResult.status``).
 MOVE_STATUSES: tuple[str, ...] = ("done", "timeout", "aborted")
@@ -124,18 +125,8 @@ class MovePeriod:
         if log is not None:
             meas = self.camera.measure()
             if meas is not None:
-                log.tag(
-                    tl,
-                    stamp=meas.t,
-                    tag_id=meas.tag_id,
-                    cTo=meas.cTo,
-                    center_xy=meas.center_xy,
-                    center_px=meas.center_px,
-                )
-            reading = self.winches.read()
-            log.winches(
-                tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities, tensions=reading.tensions
-            )
+                log_tag(log, tl, meas)
+            reading = log_winches(log, tl, self.winches)
             truth_fn = self.backend.truth
             truth = truth_fn() if truth_fn is not None else None
             if truth is not None:

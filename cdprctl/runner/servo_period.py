@@ -38,6 +38,7 @@ from ..settings.config import RunConfig
 from .period import Period
 from .progress import Progress
 from .safety import SafetyMonitor
+from .sensor_log import log_tag, log_winches
 
 
 @dataclass
@@ -107,14 +108,7 @@ class ServoPeriod:
         meas = self.meas = self.camera.measure()
         self.truth = self.truth_fn() if self.truth_fn is not None else None
         if meas is not None:
-            self.rlog.tag(
-                p.tl,
-                stamp=meas.t,
-                tag_id=meas.tag_id,
-                cTo=meas.cTo,
-                center_xy=meas.center_xy,
-                center_px=meas.center_px,
-            )
+            log_tag(self.rlog, p.tl, meas)
         self.reading = self.winches.read() if self.read_winches else None  # the estimator's, and then the log's
 
     def estimate(self, p: Period) -> None:
@@ -219,7 +213,7 @@ class ServoPeriod:
                 )
             self._advance(self.dt)
         # the winches' reading: after the command went out, unless the estimator read them this period
-        reading = _log_winches(log, tl, self.winches, self.reading)
+        reading = log_winches(log, tl, self.winches, self.reading)
         if not done:  # the tension guard, on what the winches report
             self.monitor.check_tensions(p.t, reading, self.truth, self.bTp_hat)
 
@@ -267,13 +261,6 @@ class ServoPeriod:
             self.estimator.hold(dt)
         else:
             self.estimator.update(twist, dt)
-
-
-def _log_winches(log: RunLog, tl: float, winches: Any, reading: WinchState | None) -> WinchState:
-    """Log the period's winch reading (``/cdpr/winches``): the one the estimator took, else one taken now."""
-    reading = winches.read() if reading is None else reading
-    log.winches(tl, stamp=reading.t, lengths=reading.lengths, velocities=reading.velocities, tensions=reading.tensions)
-    return reading
 
 
 def _log_static_frames(
