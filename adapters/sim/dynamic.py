@@ -33,6 +33,7 @@ from cdprctl.geometry import kinematics, se3, statics
 
 from .config import Push
 from .faults import pushes
+from .platform_model import axial_stiffness
 
 if TYPE_CHECKING:
     from cdprctl.settings.profiles import RobotProfile
@@ -64,12 +65,7 @@ class BodyModel:
     """What the MuJoCo model is made of, read from a robot profile (SI units, platform frame)."""
 
     def __init__(self, robot: RobotProfile, section: str):
-        ea = robot.cables.axial_stiffness_n
-        if ea is None:
-            raise ProfileError(
-                f"the dynamic plant (adapters.{section}.plant) needs the cables' axial stiffness EA",
-                field="cables.axial_stiffness_n",
-            )
+        ea = axial_stiffness(robot, "dynamic", section)
         inertia = robot.platform.inertia_kg_m2
         if inertia is None:
             raise ProfileError(
@@ -78,7 +74,7 @@ class BodyModel:
             )
         self.exit_points = np.asarray(robot.geometry.exit_points_m, dtype=float)
         self.anchor_points = np.asarray(robot.geometry.anchor_points_m, dtype=float)
-        self.ea = float(ea)
+        self.ea = ea
         self.axial_damping = float(robot.cables.axial_damping_n_s or 0.0)
         self.mass = float(robot.platform.mass_kg)
         self.com = np.array(robot.platform.center_of_mass_m, dtype=float)

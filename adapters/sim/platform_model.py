@@ -59,6 +59,17 @@ class KinematicPlatform:
         plant.lengths = plant.lengths + v_mean * h
 
 
+def axial_stiffness(robot: RobotProfile, plant: str, section: str) -> float:
+    """The cables' axial stiffness EA (N) that the ``plant`` platform model needs, or a profile error."""
+    ea = robot.cables.axial_stiffness_n
+    if ea is None:
+        raise ProfileError(
+            f"the {plant} plant (adapters.{section}.plant) needs the cables' axial stiffness EA",
+            field="cables.axial_stiffness_n",
+        )
+    return float(ea)
+
+
 class ElasticPlatform:
     """Elastic cables on their paid-out lengths: the platform at the static equilibrium, step by step.
 
@@ -72,13 +83,7 @@ class ElasticPlatform:
     name = "elastic"
 
     def __init__(self, robot: RobotProfile, section: str):
-        ea = robot.cables.axial_stiffness_n
-        if ea is None:
-            raise ProfileError(
-                f"the elastic plant (adapters.{section}.plant) needs the cables' axial stiffness EA",
-                field="cables.axial_stiffness_n",
-            )
-        self.ea = float(ea)
+        self.ea = axial_stiffness(robot, "elastic", section)
         self.mass = float(robot.platform.mass_kg)
         self.com = np.array(robot.platform.center_of_mass_m, dtype=float)
         self.tension_min = float(robot.cables.tension_min_n)
