@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -388,33 +389,12 @@ def identify(
     x0[L.hand_eye.start + 3 : L.hand_eye.stop] = log_so3(pTc[:3, :3].T @ pTc_init[:3, :3])
     t_setup = time.perf_counter() - t_start
     if solver == "joint":  # every unknown at once: the sparse Jacobian, LSMR steps (slow on long logs)
-        sol = least_squares(
-            P.residuals,
-            x0,
-            jac=P.jacobian,
-            method="trf",
-            tr_solver="lsmr",
-            x_scale="jac",
-            ftol=1e-12,
-            xtol=1e-12,
-            gtol=1e-10,
-            max_nfev=max_nfev,
-        )
+        sol = _least_squares(P.residuals, x0, P.jacobian, "trf", max_nfev, tr_solver="lsmr")
         x = sol.x
     elif solver == "projected":
         red = Projected(P, x0[L.n_global :].reshape(-1, 6))
         # MINPACK's Levenberg–Marquardt (a QR of the dense projected Jacobian per iteration, single-threaded)
-        sol = least_squares(
-            red.residuals,
-            x0[: L.n_global],
-            jac=red.jacobian,
-            method="lm",
-            x_scale="jac",
-            ftol=1e-12,
-            xtol=1e-12,
-            gtol=1e-10,
-            max_nfev=max_nfev,
-        )
+        sol = _least_squares(red.residuals, x0[: L.n_global], red.jacobian, "lm", max_nfev)
         x = red.full(sol.x)
     else:
         raise ValueError(f"unknown solver {solver!r}")
@@ -448,6 +428,20 @@ def identify(
     }
     return Identification(
         P, logs, x_before, x, cov, sv, V, float(math.sqrt(ev_all.max() / ev_all.min())), names, in_gauge, report, held
+    )
+
+
+def _least_squares(
+    fun: Callable[[np.ndarray], np.ndarray],
+    x0: np.ndarray,
+    jac: Callable[[np.ndarray], Any],
+    method: str,
+    max_nfev: int,
+    **options: Any,
+) -> Any:
+    """scipy's ``least_squares`` with the scaling and tolerances every identification solve uses."""
+    return least_squares(
+        fun, x0, jac=jac, method=method, x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-10, max_nfev=max_nfev, **options
     )
 
 
@@ -501,16 +495,12 @@ def _hold_undetermined(
     def globals_of(z: np.ndarray) -> np.ndarray:
         return gb + D * (Q @ z)
 
-    sol = least_squares(
+    sol = _least_squares(
         lambda z: red.residuals(globals_of(z)),
         Q.T @ change,
-        jac=lambda z: red.jacobian(globals_of(z)) @ (D[:, None] * Q),
-        method="lm",
-        x_scale="jac",
-        ftol=1e-12,
-        xtol=1e-12,
-        gtol=1e-10,
-        max_nfev=max_nfev,
+        lambda z: red.jacobian(globals_of(z)) @ (D[:, None] * Q),
+        "lm",
+        max_nfev,
     )
     return red.full(globals_of(sol.x)), held
 
