@@ -66,6 +66,20 @@ def cable_lengths(
     return pulleys.pulley_paths(cables.a, pulley_radius, anchors, entry=pulley_entry).lengths
 
 
+def _springs(
+    cables: CableGeometry,
+    bTp: np.ndarray,
+    free_lengths: np.ndarray,
+    ea: float | np.ndarray,
+    pulley_radius: float | np.ndarray,
+    pulley_entry: str,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The cables as one-sided springs at ``bTp``: stiffnesses ``EA_i / L_i`` (N/m), stretches ``(l_i − L_i)₊`` (m)."""
+    L = np.asarray(free_lengths, dtype=float)
+    lengths = cable_lengths(cables, bTp, pulley_radius=pulley_radius, pulley_entry=pulley_entry)
+    return np.asarray(ea, dtype=float) / L, np.maximum(lengths - L, 0.0)
+
+
 def tensions(
     cables: CableGeometry,
     bTp: np.ndarray,
@@ -76,9 +90,8 @@ def tensions(
     pulley_entry: str = "above",
 ) -> np.ndarray:
     """Cable tensions (N) at pose ``bTp``: ``k_i·max(0, l_i − L_i)``, ``k_i = EA_i / L_i``."""
-    L = np.asarray(free_lengths, dtype=float)
-    lengths = cable_lengths(cables, bTp, pulley_radius=pulley_radius, pulley_entry=pulley_entry)
-    return (np.asarray(ea, dtype=float) / L) * np.maximum(lengths - L, 0.0)
+    k, stretch = _springs(cables, bTp, free_lengths, ea, pulley_radius, pulley_entry)
+    return k * stretch
 
 
 def potential(
@@ -93,10 +106,7 @@ def potential(
     pulley_entry: str = "above",
 ) -> float:
     """Potential energy (J) at ``bTp``: the cables' elastic energy plus ``m g z_G`` (z_G in the base frame)."""
-    L = np.asarray(free_lengths, dtype=float)
-    lengths = cable_lengths(cables, bTp, pulley_radius=pulley_radius, pulley_entry=pulley_entry)
-    stretch = np.maximum(lengths - L, 0.0)
-    k = np.asarray(ea, dtype=float) / L
+    k, stretch = _springs(cables, bTp, free_lengths, ea, pulley_radius, pulley_entry)
     z_g = float(bTp[2, :3] @ np.asarray(com_p, dtype=float)) + float(bTp[2, 3])
     return 0.5 * float(np.sum(k * stretch * stretch)) + mass * GRAVITY * z_g
 
