@@ -77,6 +77,16 @@ def _cables(ax: Any, t: np.ndarray | None, values: np.ndarray | None, style: str
         ax.plot(t, values[:, i], style, color=f"C{i % 10}", linewidth=1.2, label=f"cable {i + 1}{suffix}")
 
 
+def _time_axes(ax: Any, title: str, ylabel: str, *, from_zero: bool = False, grid: str = "major") -> None:
+    """Title, labels and grid of a panel against time (s); ``from_zero``: the y axis starts at 0."""
+    ax.set_title(title)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(ylabel)
+    if from_zero:
+        ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3, which=grid)
+
+
 def _cable_panels(
     panels: list[tuple[str, np.ndarray | None, np.ndarray | None]], quantity: str, ylabel: str, path: Path, run: str
 ) -> Drawn:
@@ -85,10 +95,7 @@ def _cable_panels(
     fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4.5), dpi=100, squeeze=False)
     for ax, (what, t, v) in zip(axes[0], panels):
         _cables(ax, t, v)
-        ax.set_title(f"cable {quantity}, {what}")
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
+        _time_axes(ax, f"cable {quantity}, {what}", ylabel)
         ax.legend(fontsize=7, ncol=2)
     return _finish(fig, path, f"{run}: cable {quantity}")
 
@@ -121,17 +128,11 @@ def plot_error(s: RunSeries, path: Path) -> Drawn | None:
         ax_n.plot(s.t_control, to_goal, color="black", label="‖s − s*_fin‖ (to the goal)")
     ax_n.plot(s.t_control, norm, color="C3", linestyle="--", label="‖s − s*‖ (the controller's error)")
     log_scale(ax_n, [v for v in (norm, to_goal) if v is not None])
-    ax_n.set_title("feature error norm")
-    ax_n.set_xlabel("time (s)")
-    ax_n.set_ylabel("norm (mixed units)")
-    ax_n.grid(alpha=0.3, which="both")
+    _time_axes(ax_n, "feature error norm", "norm (mixed units)", grid="both")
     ax_n.legend(fontsize=8)
     for i, name in enumerate(FEATURES):
         ax_c.plot(s.t_control, s.error[:, i], color=f"C{i}", label=name)
-    ax_c.set_title("feature error components s − s*")
-    ax_c.set_xlabel("time (s)")
-    ax_c.set_ylabel("error (m, normalized, rad)")
-    ax_c.grid(alpha=0.3)
+    _time_axes(ax_c, "feature error components s − s*", "error (m, normalized, rad)")
     ax_c.legend(fontsize=8, ncol=2)
     return _finish(fig, path, f"{s.name}: feature error")
 
@@ -143,11 +144,7 @@ def plot_gain(s: RunSeries, path: Path) -> Drawn | None:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
     ax.plot(s.t_control, s.gain, color="black", label="λ")
-    ax.set_title("gain λ")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("λ (1/s)")
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
+    _time_axes(ax, "gain λ", "λ (1/s)", from_zero=True)
     return _finish(fig, path, f"{s.name}: control gain")
 
 
@@ -161,10 +158,7 @@ def plot_twist(s: RunSeries, path: Path) -> Drawn | None:
         ax_v.plot(s.t_control, s.camera_twist[:, i], color=f"C{i}", label=TWIST[i])
         ax_w.plot(s.t_control, s.camera_twist[:, 3 + i], color=f"C{i}", label=TWIST[3 + i])
     for ax, what, unit in ((ax_v, "translation velocity v", "m/s"), (ax_w, "rotation velocity ω", "rad/s")):
-        ax.set_title(f"camera twist: {what}")
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel(f"{what.split()[-1]} ({unit})")
-        ax.grid(alpha=0.3)
+        _time_axes(ax, f"camera twist: {what}", f"{what.split()[-1]} ({unit})")
         ax.legend(fontsize=8)
     return _finish(fig, path, f"{s.name}: commanded camera twist (camera frame)")
 
@@ -238,11 +232,7 @@ def plot_image_trajectory(s: RunSeries, path: Path) -> Drawn | None:
     ax.legend(fontsize=8, loc="upper left")
     if s.desired_px is not None:
         ax_d.plot(t, distance_to_segment(px, px[0], s.desired_px), color="C0", label="distance to the segment")
-        ax_d.set_ylim(bottom=0)
-        ax_d.set_title("image deviation from the straight segment")
-        ax_d.set_xlabel("time (s)")
-        ax_d.set_ylabel("deviation (px)")
-        ax_d.grid(alpha=0.3)
+        _time_axes(ax_d, "image deviation from the straight segment", "deviation (px)", from_zero=True)
     return _finish(fig, path, f"{s.name}: image trajectory")
 
 
@@ -273,11 +263,7 @@ def plot_camera_path(s: RunSeries, path: Path) -> Drawn | None:
         ax_d.plot(
             s.t_truth, distance_to_segment(cam, cam[0], s.goal) * 1e3, color="C0", label="distance to the segment"
         )
-        ax_d.set_ylim(bottom=0)
-        ax_d.set_title("3D deviation from the straight segment")
-        ax_d.set_xlabel("time (s)")
-        ax_d.set_ylabel("deviation (mm)")
-        ax_d.grid(alpha=0.3)
+        _time_axes(ax_d, "3D deviation from the straight segment", "deviation (mm)", from_zero=True)
     return _finish(fig, path, f"{s.name}: camera path (ground truth)")
 
 
@@ -288,11 +274,7 @@ def plot_tracking(s: RunSeries, path: Path) -> Drawn | None:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
     ax.plot(s.t_motion, s.tracking_error * 1e3, color="black", label="largest over the cables")
-    ax.set_title("tracking error of the planned cable lengths")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("error (mm)")
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
+    _time_axes(ax, "tracking error of the planned cable lengths", "error (mm)", from_zero=True)
     return _finish(fig, path, f"{s.name}: move tracking error")
 
 
