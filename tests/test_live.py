@@ -435,6 +435,7 @@ def _stalled_viewer(server: LiveServer, ch: int, n: int = 400) -> FoxgloveClient
     return client
 
 
+@pytest.mark.slow
 def test_close_ends_within_two_seconds_with_a_viewer_that_stopped_reading():
     server = LiveServer("127.0.0.1:0", None, backlog=256)
     ch = server.sink.add_channel("/camera/image", "foxglove.CompressedImage", b'{"type": "object"}')

@@ -203,6 +203,7 @@ def test_wrong_typed_or_disagreeing_files_are_problems(tmp_path, damage, problem
         assert problem in rep.problems["run"], rep.problems
 
 
+@pytest.mark.slow
 def test_a_killed_run_keeps_its_group_from_config_yaml(tmp_path):
     """No metrics.json (killed): controller and seed come from config.yaml, and no '?' group row appears."""
     for c in ("classic", "tracking"):

@@ -39,6 +39,7 @@ def _cli(args: list[str], max_bytes: int | None = None) -> subprocess.CompletedP
     )
 
 
+@pytest.mark.slow
 def test_a_run_whose_log_cannot_be_written_names_the_log_and_is_not_done(tmp_path):
     out = tmp_path / "run"
     p = _cli(["run", "--out", str(out)], max_bytes=30_000)

@@ -419,6 +419,7 @@ def test_resume_reruns_runs_whose_files_are_not_whole(tmp_path):
     assert files() == before  # run again, byte-identical
 
 
+@pytest.mark.slow
 def test_force_replaces_only_a_run_folder(cli, tmp_path):
     run_dir = tmp_path / "r"
     code, _, err = cli("run", "--controller", "classic", "--out", run_dir)
