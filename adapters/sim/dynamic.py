@@ -290,6 +290,12 @@ class DynamicPlatform:
         from .platform_model import ElasticPlatform
 
         _mujoco(section)  # the extra first: its absence is the first thing to say
+        if robot.geometry.pulley_radius_m > 0.0:
+            raise ProfileError(
+                f"the dynamic plant (adapters.{section}.plant) has straight cables from point exits: MuJoCo's "
+                "tendons cannot wrap a swivelling pulley (use the elastic plant, or pulley radius 0)",
+                field="geometry.pulley_radius_m",
+            )
         self.body = BodyModel(robot, section)
         self.elastic = ElasticPlatform(robot, section)  # the start: its equilibrium
         self.pushes = pushes(getattr(robot.adapters.get(section), "faults", None) or ())
@@ -310,6 +316,10 @@ class DynamicPlatform:
         between commands)."""
         self.elastic.hang(plant, bTp, free_lengths)
         self._start(plant)
+
+    def kinematics(self, plant: SimPlant) -> tuple[np.ndarray, np.ndarray]:
+        """True ``(A, l)`` at the plant's pose (point exits: MuJoCo's tendons run straight from them)."""
+        return plant.cables.jacobian_and_lengths(plant.bTp)
 
     def _start(self, plant: SimPlant) -> None:
         self.sim = MujocoPlatform(self.body, plant.lengths, plant.bTp, rate_hz=self.rate_hz, section=self.section)

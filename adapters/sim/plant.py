@@ -112,7 +112,8 @@ class SimPlant:
         self.bTp = se3.pose_to_matrix(task.initial_platform_pose)
         self.pinhole = Pinhole.of(robot.camera.intrinsics)
         self._view: TrueView | None = None
-        self._kin, self._kin_t = (np.empty((0, 6)), np.empty(0)), math.nan
+        self._kin: tuple[np.ndarray, np.ndarray] = (np.empty((0, 6)), np.empty(0))
+        self._kin_pose: np.ndarray | None = None  # the pose _kin is of
         self.dt = task.dt_s / cfg.substeps
         self.control_dt = task.dt_s
         self.tau = robot.cables.winch_lag_s if cfg.lag else 0.0
@@ -210,10 +211,11 @@ class SimPlant:
         return v
 
     def kinematics(self) -> tuple[np.ndarray, np.ndarray]:
-        """True ``(A, l)`` at the current pose (computed once per plant time)."""
-        if self._kin_t != self.t:
-            self._kin = self.cables.jacobian_and_lengths(self.bTp)
-            self._kin_t = self.t
+        """True ``(A, l)`` at the current pose, as the platform model has the cables (over the pulleys where it
+        has them), computed once per pose (:attr:`bTp` is replaced, never modified in place)."""
+        if self._kin_pose is not self.bTp:
+            self._kin = self.platform.kinematics(self)
+            self._kin_pose = self.bTp
         return self._kin
 
     def truth(self) -> Truth:

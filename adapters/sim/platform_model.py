@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cdprctl.errors import ProfileError, SafetyStop
-from cdprctl.geometry import kinematics, se3, statics
+from cdprctl.geometry import kinematics, pulleys, se3, statics
 
 if TYPE_CHECKING:
     from cdprctl.settings.profiles import RobotProfile
@@ -48,6 +48,10 @@ class KinematicPlatform:
         """Put the platform at ``bTp`` with every cable's length the geometric one there."""
         plant.bTp = bTp
         plant.lengths = plant.cables.lengths(bTp)
+
+    def kinematics(self, plant: SimPlant) -> tuple[np.ndarray, np.ndarray]:
+        """True ``(A, l)`` at the plant's pose."""
+        return plant.cables.jacobian_and_lengths(plant.bTp)
 
     def step(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> None:
         """Move the plant's platform and cable lengths over ``h`` s at mean cable velocities ``v_mean``."""
@@ -82,13 +86,18 @@ class ElasticPlatform:
         self.mass = float(robot.platform.mass_kg)
         self.com = np.array(robot.platform.center_of_mass_m, dtype=float)
         self.tension_min = float(robot.cables.tension_min_n)
+        #: exit pulleys' radius (m), 0: point exits; the free lengths count from the nominal exit points
+        self.pulley_radius = float(robot.geometry.pulley_radius_m)
         self.section = section
         self.tensions: np.ndarray | None = None
         self.failed: str | None = None
+        self._equilibrium: statics.Equilibrium | None = None  # the last one: the plant's pose, A and lengths
+        self._miss: np.ndarray | None = None  # what the last step's prediction missed (see _guess)
 
     def place(self, plant: SimPlant, bTp: np.ndarray) -> None:
         """Put the platform at ``bTp`` in equilibrium: free lengths from :func:`pretension`."""
-        taus = pretension(plant.cables, bTp, self.mass, self.com, self.tension_min)
+        A, lengths = self.geometry(plant.cables, bTp)
+        taus = pretension(plant.cables, bTp, self.mass, self.com, self.tension_min, jacobian=A)
         if taus is None:
             raise ProfileError(
                 f"elastic plant: the cables cannot hold the platform at the initial pose "
@@ -96,36 +105,38 @@ class ElasticPlatform:
                 f"cables.tension_min_n = {self.tension_min:g} N",
                 field=f"adapters.{self.section}.plant",
             )
-        lengths = plant.cables.lengths(bTp)
         # τ = EA/L·(l − L)  ⇔  L = l / (1 + τ/EA)
         free = lengths / (1.0 + taus / self.ea)
         try:
-            eq = statics.solve(plant.cables, free, self.ea, self.mass, self.com, bTp)
+            eq = self._solve(plant, free, bTp)
         except statics.EquilibriumError as exc:
             raise ProfileError(
                 f"elastic plant: no equilibrium at the initial pose: {exc}", field=f"adapters.{self.section}.plant"
             ) from None
         plant.bTp, plant.lengths, self.tensions = eq.bTp, free, eq.tensions
+        self._equilibrium, self._miss = eq, None
 
     def hang(self, plant: SimPlant, bTp: np.ndarray, free_lengths: np.ndarray) -> None:
         """Cables of ``free_lengths``: the platform at their equilibrium nearest ``bTp`` (a robot kept between
         commands)."""
         try:
-            eq = statics.solve(plant.cables, free_lengths, self.ea, self.mass, self.com, bTp)
+            eq = self._solve(plant, np.asarray(free_lengths, dtype=float), bTp)
         except statics.EquilibriumError as exc:
             raise ProfileError(
                 f"elastic plant: no equilibrium for the kept free lengths: {exc}",
                 field=f"adapters.{self.section}.state_file",
             ) from None
         plant.bTp, plant.lengths, self.tensions = eq.bTp, np.array(free_lengths, dtype=float), eq.tensions
+        self._equilibrium, self._miss = eq, None
 
     def step(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> None:
         """Pay the cables out by ``v_mean·h`` and move the platform to the new equilibrium."""
         lengths = plant.lengths + v_mean * h
         bTp = plant.bTp
         if self.failed is None:
+            start, predicted = self._guess(plant, v_mean, h)
             try:
-                eq = statics.solve(plant.cables, lengths, self.ea, self.mass, self.com, self._guess(plant, v_mean, h))
+                eq = self._solve(plant, lengths, start)
             except statics.EquilibriumError as exc:
                 self.failed = f"elastic plant at t = {plant.t + h:.3f} s: {exc}"
                 raise SafetyStop(self.failed) from None
@@ -133,34 +144,72 @@ class ElasticPlatform:
                 twist = se3.log_map(se3.inverse(bTp).dot(eq.bTp)) / h
                 plant.history.record(plant.t, bTp, twist, h)
             plant.bTp, self.tensions = eq.bTp, eq.tensions
+            self._equilibrium = eq
+            # what the prediction missed, for the next one (None: there was none, nothing to learn from)
+            if not predicted:
+                self._miss = None
+            else:
+                self._miss = eq.displacement if self._miss is None else self._miss + eq.displacement
         elif plant.history is not None:
             plant.history.record(plant.t, bTp, np.zeros(6), h)
         plant.lengths = lengths
 
-    def _guess(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> np.ndarray:
-        """Where the solve starts: the last pose moved so that the taut cables keep their stretch.
+    def kinematics(self, plant: SimPlant) -> tuple[np.ndarray, np.ndarray]:
+        """True ``(A, l)`` at the plant's pose (over the pulleys): the last equilibrium's when the platform is
+        there."""
+        eq = self._equilibrium
+        if eq is not None and eq.bTp is plant.bTp:
+            return eq.jacobian, eq.lengths
+        return self.geometry(plant.cables, plant.bTp)
 
-        That is the least-squares twist of the taut cables' velocities (``A_t⁺ l̇_t``, eq. 16 on the
-        taut rows): their tensions change only through the geometry, so Newton starts next to the
-        equilibrium instead of a stretch ``l̇·h`` (60 N for 1 mm on ACROBOT) away from it. With fewer
-        than six taut cables the twist is not determined: the last pose.
+    def geometry(self, cables: kinematics.CableGeometry, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, l)`` at ``bTp``: point exits, or over the pulleys (:mod:`cdprctl.geometry.pulleys`)."""
+        if self.pulley_radius > 0.0:
+            return pulleys.pulley_jacobian(cables.a, self.pulley_radius, cables.b, bTp)
+        return cables.jacobian_and_lengths(bTp)
+
+    def _solve(self, plant: SimPlant, free_lengths: np.ndarray, start: np.ndarray) -> statics.Equilibrium:
+        if self.pulley_radius > 0.0:
+            return statics.solve(
+                plant.cables, free_lengths, self.ea, self.mass, self.com, start, pulley_radius=self.pulley_radius
+            )
+        return statics.solve(plant.cables, free_lengths, self.ea, self.mass, self.com, start)
+
+    def _guess(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> tuple[np.ndarray, bool]:
+        """Where the solve starts, and whether that is a prediction: the last pose moved so that the taut
+        cables keep their stretch, corrected by what that missed at the step before.
+
+        The least-squares twist of the taut cables' velocities (``A_t⁺ l̇_t``, eq. 16 on the taut rows)
+        leaves their tensions changing only through the geometry, so Newton starts next to the equilibrium
+        instead of a stretch ``l̇·h`` (60 N for 1 mm on ACROBOT) away from it. What it misses (gravity's
+        turn in the platform frame, the moment arms) changes little from one step to the next, so adding
+        the last step's miss (the solve's own displacement) usually leaves one Newton step to take instead
+        of two. With fewer than six taut cables the twist is not determined: the last pose.
         """
         taus = self.tensions
         if taus is None:
-            return plant.bTp
+            return plant.bTp, False
         taut = taus > 0.0
         if int(taut.sum()) < 6:
-            return plant.bTp
+            return plant.bTp, False
         A = plant.kinematics()[0]
         try:
-            twist = kinematics.platform_twist(A[taut], v_mean[taut])
+            twist = kinematics.platform_twist(A[taut], v_mean[taut]) * h
         except np.linalg.LinAlgError:
-            return plant.bTp
-        return plant.bTp.dot(se3.exp_map(twist, h))
+            return plant.bTp, False
+        if self._miss is not None:
+            twist = twist + self._miss
+        return plant.bTp.dot(se3.exp_map(twist, 1.0)), True
 
 
 def pretension(
-    cables: kinematics.CableGeometry, bTp: np.ndarray, mass: float, com_p: np.ndarray, tension_min: float
+    cables: kinematics.CableGeometry,
+    bTp: np.ndarray,
+    mass: float,
+    com_p: np.ndarray,
+    tension_min: float,
+    *,
+    jacobian: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """Least-norm tensions (N) holding the platform still at ``bTp``, each at least ``tension_min``; None if none.
 
@@ -169,11 +218,12 @@ def pretension(
     in F_p). The quadratic program ``min ‖τ‖²`` under that equality and the
     bounds is solved by SLSQP from the least-squares tensions clipped to the
     bound, and its answer checked: the balance within :data:`PRETENSION_TOL` of
-    the weight and every bound held.
+    the weight and every bound held. ``jacobian``: the cables' ``A`` at ``bTp``
+    where it is not the point exits' (pulleys).
     """
     from scipy.optimize import minimize  # here: a run on the kinematic plant never loads it
 
-    A = cables.jacobian(bTp)
+    A = cables.jacobian(bTp) if jacobian is None else jacobian
     gz = bTp[2, :3]  # e_z in F_p: Rᵀ e_z
     w = mass * GRAVITY * np.concatenate([gz, np.cross(com_p, gz)])
     At = A.T
@@ -202,4 +252,10 @@ def build(robot: RobotProfile, plant: str, section: str) -> KinematicPlatform | 
         from .dynamic import DynamicPlatform  # imports MuJoCo, an optional extra
 
         return DynamicPlatform(robot, section)
+    if robot.geometry.pulley_radius_m > 0.0:
+        raise ProfileError(
+            f"the kinematic plant's rigid cables leave point exits: exit pulleys need the elastic plant "
+            f"(adapters.{section}.plant: elastic)",
+            field="geometry.pulley_radius_m",
+        )
     return KinematicPlatform()

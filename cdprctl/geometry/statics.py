@@ -37,6 +37,8 @@ from .kinematics import CableGeometry
 GRAVITY = 9.81
 
 _EPS = float(np.finfo(float).eps)
+#: relative wrench below which a step is Newton's on the balance rather than on the energy (see _model_step)
+POLISH_RESIDUAL = 1e-2
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,8 @@ class Equilibrium:
     taut: np.ndarray  # (m,) bool, tension > 0
     iterations: int  # Newton steps taken (0: the start pose already balanced)
     residual: float  # relative net wrench at bTp (see the module docstring)
+    jacobian: np.ndarray  # (m, 6) forward Jacobian A at bTp (rows dl_i/dξ; over the pulleys where there are)
+    displacement: np.ndarray  # (6,) body twist from the start pose to bTp: the sum of the Newton steps
 
 
 class EquilibriumError(ValueError):
@@ -424,13 +428,15 @@ class _Model:
         floor = _EPS * float(self.k.dot(state.lengths)) / self.weight
         tol = max(tol, floor)
         guess: list[bool] | None = None  # the taut set of the last step's model
+        moved = np.zeros(6)
         for it in range(max_iter + 1):
             residual = state.residual()
             if residual <= tol:
-                return Equilibrium(state.bTp, state.tensions, state.lengths, state.taut, it, residual)
+                return Equilibrium(state.bTp, state.tensions, state.lengths, state.taut, it, residual, state.A, moved)
             if it == max_iter:
                 break
-            state, guess = self._step(state, guess)
+            state, guess, taken = self._step(state, guess, residual)
+            moved = moved + taken
             x, y, z = state.bTp[:3, 3].tolist()
             travel = math.sqrt((x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2)
             if travel > max_travel:
@@ -443,16 +449,20 @@ class _Model:
             f"(relative wrench residual {residual:.1e} > {tol:.0e}, {int(state.taut.sum())} cables taut)"
         )
 
-    def _step(self, state: _State, guess: list[bool] | None) -> tuple[_State, list[bool] | None]:
-        """One damped Newton step from ``state``, or the drop to the first taut cable when none is; with the
-        taut set of the step's model (``guess``: the last one's)."""
+    def _step(
+        self, state: _State, guess: list[bool] | None, residual: float
+    ) -> tuple[_State, list[bool] | None, np.ndarray]:
+        """One damped Newton step from ``state`` (of relative wrench ``residual``), or the drop to the first
+        taut cable when none is; with the taut set of the step's model (``guess``: the last one's) and the
+        body twist of the step."""
         taut = (state.excess > 0.0).tolist()
         if not any(taut):
             if guess is not None:  # still none taut after the model's step: drop to where one is
-                return self.evaluate(state.bTp.dot(se3.exp_map(self._drop(state), 1.0))), None
+                drop = self._drop(state)
+                return self.evaluate(state.bTp.dot(se3.exp_map(drop, 1.0))), None, drop
             # first try the model with every cable in it: free lengths paid out since the last pose
             guess = [True] * len(self.L)
-        xi, curved, guess = self._model_step(state, taut, guess)
+        xi, curved, guess = self._model_step(state, taut, guess, residual <= POLISH_RESIDUAL)
         slope = float(state.gradient.dot(xi))
         if slope >= 0.0:  # the active-set model's step is not downhill: today's taut set
             xi, curved = self._newton(state.hessian(), state.gradient)
@@ -479,10 +489,10 @@ class _Model:
                 if further.energy >= trial.energy:
                     break
                 trial, scale = further, 2.0 * scale
-        return trial, guess
+        return trial, guess, xi * scale
 
     def _model_step(
-        self, state: _State, taut: list[bool], guess: list[bool] | None
+        self, state: _State, taut: list[bool], guess: list[bool] | None, near: bool = False
     ) -> tuple[np.ndarray, bool, list[bool]]:
         """Minimiser of the local piecewise-quadratic model: cables ``½k_i(e_i + A_iξ)₊²`` plus the rest.
 
@@ -491,11 +501,22 @@ class _Model:
         minimum instead of on the far side of a kink. It starts from ``guess`` (the last step's set) where
         given (``taut``: today's). Returns the step, whether the model had negative curvature, and the
         model's taut set.
+
+        ``near`` (the wrench within :data:`POLISH_RESIDUAL` of balance): the first step is Newton's on the
+        balance itself, ``ξ = −D⁻¹∇U`` with ``D`` the derivative of the gradient in the moving frame
+        (:meth:`_State.wrench_derivative`), not on the quadratic model of ``U``: the model's symmetric
+        Hessian leaves out the turn of the frame under the residual wrench, so its step misses the
+        balance by a term of the residual squared that ``D``'s does not (a third to a fifth of it on
+        ACROBOT's warm-started steps, which then end in one step instead of two).
         """
         A, e = state.A, state.excess
         active = taut
         if guess is None or guess == active:
-            xi, curved = self._newton(state.hessian(), state.gradient)
+            xi_near = _solve_general(state.wrench_derivative(), state.gradient) if near else None
+            if xi_near is not None:
+                xi, curved = -xi_near, False
+            else:
+                xi, curved = self._newton(state.hessian(), state.gradient)
         else:
             # the last step's model set, where it differs from today's taut set: a cable on the verge of
             # going taut again then stays in the model rather than flip in and out from step to step
@@ -549,6 +570,12 @@ class _Model:
         out = np.zeros(6)
         out[:3] = -drop * bTp[2, :3]
         return out
+
+
+def _solve_general(D: np.ndarray, g: np.ndarray) -> np.ndarray | None:
+    """``D⁻¹g`` by LU, or None when ``D`` is singular."""
+    _, _, x, info = lapack.dgesv(D, g)
+    return None if info != 0 else x
 
 
 def _solve_spd(H: np.ndarray, g: np.ndarray) -> np.ndarray | None:

@@ -20,6 +20,7 @@ from pydantic import (
     Field,
     SerializerFunctionWrapHandler,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_serializer,
     model_validator,
@@ -92,11 +93,19 @@ def _nonzero(v: list[float]) -> list[float]:
 # --------------------------------------------------------------------- robot
 
 
-class Geometry(StrictModel):
+class Geometry(OmitAtDefault, StrictModel):
     """Cable exit points ``b a_i`` (base frame) and anchor points ``p b_i`` (platform frame), m."""
+
+    OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("pulley_radius_m",)
 
     exit_points_m: list[Vec3] = Field(description="exit points A_i in F_b, one per cable")
     anchor_points_m: list[Vec3] = Field(description="anchor points B_i in F_p, one per cable")
+    pulley_radius_m: NonNegative = Field(
+        default=0.0,
+        description="radius of the swivelling exit pulleys (m), every cable; 0: point exits. The elastic plant's "
+        "cables wrap them (adapters.sim.plant / adapters.hil.plant: elastic); the controller's model keeps point "
+        "exits",
+    )
 
     @model_validator(mode="after")
     def _same_count(self) -> Geometry:
@@ -122,6 +131,21 @@ class Geometry(StrictModel):
                         p,
                     )
         return points
+
+    @field_validator("pulley_radius_m")
+    @classmethod
+    def _pulleys_fit(cls, radius: float, info: ValidationInfo) -> float:
+        points = info.data.get("exit_points_m")
+        if radius > 0.0 and points and len(points) > 1:
+            # a pulley swivelling about its exit point sweeps a disc of radius 2r: past half the gap it sweeps
+            # over the neighbouring exit point
+            gap = min(math.dist(p, q) for i, p in enumerate(points) for q in points[:i])
+            if 2.0 * radius > gap:
+                raise ValueError(
+                    f"pulleys of radius {radius:g} m do not fit the frame: two exit points are {gap:g} m apart "
+                    "(the radius can be at most half that)"
+                )
+        return radius
 
 
 class Platform(OmitAtDefault, StrictModel):
