@@ -412,6 +412,8 @@ class _Model:
         self.point_rows = const.point_rows
         self.hessian_terms = const.hessian_terms
         self.derivative_terms = const.derivative_terms
+        # the LU factors of the last near-balance step's D and its taut set, while its full step held (_chord_step)
+        self._chord: tuple[np.ndarray, np.ndarray, list[bool]] | None = None
 
     def evaluate(self, bTp: np.ndarray) -> _State:
         """The state at pose ``bTp``."""
@@ -435,7 +437,11 @@ class _Model:
                 return Equilibrium(state.bTp, state.tensions, state.lengths, state.taut, it, residual, state.A, moved)
             if it == max_iter:
                 break
-            state, guess, taken = self._step(state, guess, residual)
+            chord = self._chord_step(state) if self._chord is not None and residual <= POLISH_RESIDUAL else None
+            if chord is None:
+                state, guess, taken = self._step(state, guess, residual)
+            else:
+                state, taken = chord
             moved = moved + taken
             x, y, z = state.bTp[:3, 3].tolist()
             travel = math.sqrt((x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2)
@@ -482,6 +488,8 @@ class _Model:
             scale *= 0.5
         else:
             raise EquilibriumError("static equilibrium: the line search found no decrease of the potential energy")
+        if scale != 1.0:
+            self._chord = None
         if curved and scale == 1.0:
             # negative curvature: the model has no minimum that way, so go on while the energy falls
             while 2.0 * scale <= reach:
@@ -511,10 +519,12 @@ class _Model:
         """
         A, e = state.A, state.excess
         active = taut
+        self._chord = None
         if guess is None or guess == active:
-            xi_near = _solve_general(state.wrench_derivative(), state.gradient) if near else None
-            if xi_near is not None:
-                xi, curved = -xi_near, False
+            lu, piv, xi, info = lapack.dgesv(state.wrench_derivative(), state.gradient) if near else (0, 0, 0, 1)
+            if info == 0:
+                xi, curved = -xi, False
+                self._chord = (lu, piv, active)
             else:
                 xi, curved = self._newton(state.hessian(), state.gradient)
         else:
@@ -529,7 +539,32 @@ class _Model:
                 break
             active = as_list
             xi, curved = self._model_newton(state, predicted)
+            self._chord = None
         return xi, curved, active
+
+    def _chord_step(self, state: _State) -> tuple[_State, np.ndarray] | None:
+        """The last near-balance step's ``D`` again, on today's gradient (a chord step); None where its taut set
+        no longer holds or the step does not lower the energy.
+
+        Next to the balance, ``D`` changes by about the step just taken (1e-7 of it on ACROBOT's warm-started
+        solves), so the chord step converges as Newton's would, without a new ``D``.
+        """
+        assert self._chord is not None
+        lu, piv, active = self._chord
+        if (state.excess > 0.0).tolist() != active:
+            self._chord = None
+            return None
+        x, info = lapack.dgetrs(lu, piv, state.gradient)
+        xi = -x
+        slope = float(state.gradient.dot(xi))
+        if info != 0 or not slope < 0.0:
+            self._chord = None
+            return None
+        trial = self.evaluate(state.bTp.dot(se3.exp_map(xi, 1.0)))
+        if trial.energy - state.energy > 1e-4 * slope + self.energy_noise(state):
+            self._chord = None
+            return None
+        return trial, xi
 
     def _model_newton(self, state: _State, active: np.ndarray) -> tuple[np.ndarray, bool]:
         """:meth:`_newton` on the model whose taut cables are ``active``."""
@@ -570,12 +605,6 @@ class _Model:
         out = np.zeros(6)
         out[:3] = -drop * bTp[2, :3]
         return out
-
-
-def _solve_general(D: np.ndarray, g: np.ndarray) -> np.ndarray | None:
-    """``D⁻¹g`` by LU, or None when ``D`` is singular."""
-    _, _, x, info = lapack.dgesv(D, g)
-    return None if info != 0 else x
 
 
 def _solve_spd(H: np.ndarray, g: np.ndarray) -> np.ndarray | None:
