@@ -19,6 +19,7 @@ geometric lengths less each cable's stretch under that tension.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -93,6 +94,7 @@ class ElasticPlatform:
         self.failed: str | None = None
         self._equilibrium: statics.Equilibrium | None = None  # the last one: the plant's pose, A and lengths
         self._miss: np.ndarray | None = None  # what the last step's prediction missed (see _guess)
+        self._size = 0.0  # the size of the last step's prediction (|twist|, rad and m)
 
     def place(self, plant: SimPlant, bTp: np.ndarray) -> None:
         """Put the platform at ``bTp`` in equilibrium: free lengths from :func:`pretension`."""
@@ -182,23 +184,33 @@ class ElasticPlatform:
         The least-squares twist of the taut cables' velocities (``A_t⁺ l̇_t``, eq. 16 on the taut rows)
         leaves their tensions changing only through the geometry, so Newton starts next to the equilibrium
         instead of a stretch ``l̇·h`` (60 N for 1 mm on ACROBOT) away from it. What it misses (gravity's
-        turn in the platform frame, the moment arms) changes little from one step to the next, so adding
-        the last step's miss (the solve's own displacement) usually leaves one Newton step to take instead
-        of two. With fewer than six taut cables the twist is not determined: the last pose.
+        turn in the platform frame, the moment arms: 1e-3 of the step on ACROBOT) grows with the step and
+        changes little from one step to the next, so the last step's miss (the solves' own displacements),
+        scaled by the ratio of the two predictions' sizes, is added: the solve then starts fifty times
+        closer to balance (relative wrench 8e-4 against 4e-2, medians over a tracking run) and ends in one
+        Newton step about half the time, two otherwise (without it: two). With fewer than six taut cables the twist is not determined: the last pose.
         """
         taus = self.tensions
         if taus is None:
             return plant.bTp, False
         taut = taus > 0.0
-        if int(taut.sum()) < 6:
+        count = taut.tolist().count(True)
+        if count < 6:
             return plant.bTp, False
         A = plant.kinematics()[0]
         try:
-            twist = kinematics.platform_twist(A[taut], v_mean[taut]) * h
+            if count < len(taus):
+                twist = kinematics.platform_twist(A[taut], v_mean[taut]) * h
+            else:
+                twist = kinematics.platform_twist(A, v_mean) * h
         except np.linalg.LinAlgError:
             return plant.bTp, False
+        size = math.sqrt(float(twist.dot(twist)))  # (m and rad mixed: only the ratio of two sizes is used)
         if self._miss is not None:
+            if self._size > 0.0:
+                self._miss = self._miss * (size / self._size)  # the miss as applied to this step
             twist = twist + self._miss
+        self._size = size
         return plant.bTp.dot(se3.exp_map(twist, 1.0)), True
 
 

@@ -169,7 +169,9 @@ def solve(
     from the hanging pose) the step is saddle-free Newton (``|H|``: eigenvalues by their absolute
     values), continued while the energy falls. Steps are limited to 0.1 m / 0.5 rad and backtracked
     until ``U`` decreases. With no cable taut the platform drops straight down to where the first
-    cable takes its weight.
+    cable takes its weight. Within 1 % of balance (:data:`POLISH_RESIDUAL`) with the taut set settled,
+    the step is Newton's on the wrench balance itself (its derivative ``D`` in the moving frame), and
+    the step after it reuses ``D``'s LU factors (a chord step) while the taut set holds.
 
     Converged when the relative wrench residual (module docstring) is at most ``tol``, or, for cables
     so stiff that ``tol`` is below the rounding of the tensions, at most ``ε·Σ k_i l_i / (m g)`` (the
@@ -514,16 +516,18 @@ class _Model:
         balance itself, ``ξ = −D⁻¹∇U`` with ``D`` the derivative of the gradient in the moving frame
         (:meth:`_State.wrench_derivative`), not on the quadratic model of ``U``: the model's symmetric
         Hessian leaves out the turn of the frame under the residual wrench, so its step misses the
-        balance by a term of the residual squared that ``D``'s does not (a third to a fifth of it on
-        ACROBOT's warm-started steps, which then end in one step instead of two).
+        balance by a term of the residual squared that ``D``'s does not (on ACROBOT's warm-started plant
+        steps ``H``'s step leaves 3–5 times the residual ``D``'s does).
         """
         A, e = state.A, state.excess
         active = taut
         self._chord = None
         if guess is None or guess == active:
-            lu, piv, xi, info = lapack.dgesv(state.wrench_derivative(), state.gradient) if near else (0, 0, 0, 1)
+            info = 1
+            if near:
+                lu, piv, x, info = lapack.dgesv(state.wrench_derivative(), state.gradient)
             if info == 0:
-                xi, curved = -xi, False
+                xi, curved = -x, False
                 self._chord = (lu, piv, active)
             else:
                 xi, curved = self._newton(state.hessian(), state.gradient)
