@@ -432,10 +432,12 @@ class _Model:
         floor = _EPS * float(self.k.dot(state.lengths)) / self.weight
         tol = max(tol, floor)
         guess: list[bool] | None = None  # the taut set of the last step's model
-        moved = np.zeros(6)
+        moved: np.ndarray | None = None  # the sum of the steps taken
         for it in range(max_iter + 1):
             residual = state.residual()
             if residual <= tol:
+                if moved is None:
+                    moved = np.zeros(6)
                 return Equilibrium(state.bTp, state.tensions, state.lengths, state.taut, it, residual, state.A, moved)
             if it == max_iter:
                 break
@@ -444,7 +446,7 @@ class _Model:
                 state, guess, taken = self._step(state, guess, residual)
             else:
                 state, taken = chord
-            moved = moved + taken
+            moved = taken if moved is None else moved + taken
             x, y, z = state.bTp[:3, 3].tolist()
             travel = math.sqrt((x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2)
             if travel > max_travel:
@@ -499,7 +501,7 @@ class _Model:
                 if further.energy >= trial.energy:
                     break
                 trial, scale = further, 2.0 * scale
-        return trial, guess, xi * scale
+        return trial, guess, xi if scale == 1.0 else xi * scale
 
     def _model_step(
         self, state: _State, taut: list[bool], guess: list[bool] | None, near: bool = False
