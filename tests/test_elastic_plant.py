@@ -12,7 +12,7 @@ import yaml
 from mcap.reader import make_reader
 from scipy.optimize import minimize
 
-from cdprctl.geometry import se3
+from cdprctl.geometry import se3, statics
 from cdprctl.runner.experiment import run_experiment
 from cdprctl.settings import config
 from cdprctl.settings.profiles import shipped_dir
@@ -425,3 +425,42 @@ def test_a_taut_threshold_counts_barely_stretched_cables_as_slack():
     guard.check(0.0, _reading([0.6, 0.6, 0.6, 0.6, 0.6, 0.6, 0.0, 0.0]), np.ones(8))  # six above 0.5 N: fine
     with pytest.raises(SafetyStop, match="5 cables taut"):
         guard.check(0.05, _reading([0.6, 0.6, 0.6, 0.6, 0.6, 0.4, 0.0, 0.0]), np.ones(8))
+
+
+@pytest.mark.parametrize("radius", [0.0, 0.03])
+def test_the_predicted_start_changes_the_path_not_the_equilibrium(radius):
+    """Each plant step's equilibrium, reached from the predicted start, is the one a solve from the last pose finds."""
+    cfg = elastic_run()
+    if radius:
+        geometry = cfg.robot.geometry.model_copy(update={"pulley_radius_m": radius})
+        cfg = cfg.model_copy(update={"robot": cfg.robot.model_copy(update={"geometry": geometry})})
+    plant = SimPlant(cfg, SimConfig(plant="elastic"))
+    platform = plant.platform
+    pulley = {"pulley_radius": radius} if radius else {}
+    rng = np.random.default_rng(3)
+    v = np.array([0.02, 0.02, 0.01, 0.01, -0.003, 0.0, 0.015, 0.015])
+    for k in range(1, 31):
+        before = plant.bTp
+        plant.cmd = v + rng.normal(0.0, 0.002, 8)  # a command that changes every period, as a controller's does
+        plant.advance_to(k * cfg.task.dt_s)
+        plain = statics.solve(plant.cables, plant.lengths, platform.ea, platform.mass, platform.com, before, **pulley)
+        np.testing.assert_allclose(plant.bTp, plain.bTp, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(plant.platform.tensions, plain.tensions, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(plant.kinematics()[1], plain.lengths, rtol=0, atol=1e-12)
+
+
+def test_the_plant_follows_its_equilibria_down_to_four_taut_cables():
+    """Cables paid out until only four hold the platform (soft directions): every step's solve still converges."""
+    cfg = elastic_run("tracking", "V2")
+    plant = SimPlant(cfg, SimConfig(plant="elastic"))
+    platform = plant.platform
+    plant.cmd = np.array([0.02, 0.02, 0.01, 0.01, -0.003, 0.0, 0.015, 0.015])
+    fewest = 8
+    for k in range(1, 400):
+        before = plant.bTp
+        plant.advance_to(k * cfg.task.dt_s)
+        assert platform.tensions is not None
+        fewest = min(fewest, int((platform.tensions > 0.0).sum()))
+    assert fewest == 4
+    plain = statics.solve(plant.cables, plant.lengths, platform.ea, platform.mass, platform.com, before)
+    np.testing.assert_allclose(plant.bTp, plain.bTp, rtol=0, atol=1e-9)

@@ -169,9 +169,10 @@ def solve(
     from the hanging pose) the step is saddle-free Newton (``|H|``: eigenvalues by their absolute
     values), continued while the energy falls. Steps are limited to 0.1 m / 0.5 rad and backtracked
     until ``U`` decreases. With no cable taut the platform drops straight down to where the first
-    cable takes its weight. Within 1 % of balance (:data:`POLISH_RESIDUAL`) with the taut set settled,
-    the step is Newton's on the wrench balance itself (its derivative ``D`` in the moving frame), and
-    the step after it reuses ``D``'s LU factors (a chord step) while the taut set holds.
+    cable takes its weight. Within 1 % of balance (:data:`POLISH_RESIDUAL`), six cables or more taut and
+    the taut set settled, the step is Newton's on the wrench balance itself (its derivative ``D`` in the
+    moving frame), and the steps after it reuse ``D``'s LU factors (chord steps) while the taut set holds
+    and each cuts the residual tenfold.
 
     Converged when the relative wrench residual (module docstring) is at most ``tol``, or, for cables
     so stiff that ``tol`` is below the rounding of the tensions, at most ``ε·Σ k_i l_i / (m g)`` (the
@@ -441,7 +442,7 @@ class _Model:
                 return Equilibrium(state.bTp, state.tensions, state.lengths, state.taut, it, residual, state.A, moved)
             if it == max_iter:
                 break
-            chord = self._chord_step(state) if self._chord is not None and residual <= POLISH_RESIDUAL else None
+            chord = self._chord_step(state, residual) if self._chord is not None else None
             if chord is None:
                 state, guess, taken = self._step(state, guess, residual)
             else:
@@ -472,7 +473,9 @@ class _Model:
                 return self.evaluate(state.bTp.dot(se3.exp_map(drop, 1.0))), None, drop
             # first try the model with every cable in it: free lengths paid out since the last pose
             guess = [True] * len(self.L)
-        xi, curved, guess = self._model_step(state, taut, guess, residual <= POLISH_RESIDUAL)
+        # next to balance with the platform held in every direction (six taut cables or more)
+        near = residual <= POLISH_RESIDUAL and taut.count(True) >= 6
+        xi, curved, guess = self._model_step(state, taut, guess, near)
         slope = float(state.gradient.dot(xi))
         if slope >= 0.0:  # the active-set model's step is not downhill: today's taut set
             xi, curved = self._newton(state.hessian(), state.gradient)
@@ -548,12 +551,13 @@ class _Model:
             self._chord = None
         return xi, curved, active
 
-    def _chord_step(self, state: _State) -> tuple[_State, np.ndarray] | None:
+    def _chord_step(self, state: _State, residual: float) -> tuple[_State, np.ndarray] | None:
         """The last near-balance step's ``D`` again, on today's gradient (a chord step); None where its taut set
         no longer holds or the step does not lower the energy.
 
         Next to the balance, ``D`` changes by about the step just taken (1e-7 of it on ACROBOT's warm-started
-        solves), so the chord step converges as Newton's would, without a new ``D``.
+        solves), so the chord step converges as Newton's would, without a new ``D``. A chord step that does
+        not cut the residual (``residual`` at ``state``) tenfold is the last: the next step is Newton's.
         """
         assert self._chord is not None
         lu, piv, active = self._chord
@@ -570,6 +574,8 @@ class _Model:
         if trial.energy - state.energy > 1e-4 * slope + self.energy_noise(state):
             self._chord = None
             return None
+        if trial.residual() > 0.1 * residual:
+            self._chord = None
         return trial, xi
 
     def _model_newton(self, state: _State, active: np.ndarray) -> tuple[np.ndarray, bool]:
