@@ -70,8 +70,9 @@ def scene_update(
     }
     anchors_b = anchor_points.dot(bTp[:3, :3].T) + bTp[:3, 3]
     points, colours = [], []
-    for a, b, tau in zip(exit_points, anchors_b, tensions.tolist()):
-        points += [_point(a), _point(b)]
+    # (lists of floats: one conversion per array instead of three float() per point)
+    for (ax, ay, az), (bx, by, bz), tau in zip(exit_points.tolist(), anchors_b.tolist(), tensions.tolist()):
+        points += [{"x": ax, "y": ay, "z": az}, {"x": bx, "y": by, "z": bz}]
         r, g, bl, al = tension_colour(tau, tension_max)
         colours += [{"r": r, "g": g, "b": bl, "a": al}] * 2
     line = {
