@@ -1,6 +1,7 @@
 """The hil loop in real time: period jitter, missed cycles, CAN frames per cycle, bus load at 1 Mbit/s.
 
     python benchmarks/bench_hil.py [--cycles 1000] [--mode csv|pv] [--json FILE] [--fifo PRIORITY]
+                                   [--durable] [--slow-fsync-ms MS]
     python benchmarks/bench_hil.py --live all [--cycles 600] [--rounds 2]
 
 Runs ``cdprctl run --adapter hil --realtime`` in-process at the task's
@@ -10,16 +11,30 @@ eight emulated CiA 402 drives on a python-can virtual bus, the real winch
 backend, heartbeats, SYNC and PDOs. Measured at each control step, right
 after its command went out:
 
-- period jitter: |period − Δt| between consecutive steps (p50, p99, max),
-  stamped when the loop reports the period (right after the command and its
-  log entry);
-- command jitter: the same for the instants the period's command took effect
-  on the bus (the SYNC the loop thread sent in csv; its last RPDO in pv),
-  what the drives see;
+- period jitter: |period − n·Δt| between consecutive steps (p50, p99, max;
+  n = 1, more after a late period whose next boundaries the period driver
+  skipped), stamped when the loop reports the period (after its log
+  entries, before the log's tick);
+- command jitter: the same for the instants the period's command went out
+  on the bus (the SYNC the loop thread sent in csv, at the period's start;
+  its last RPDO in pv), what the drives see;
 - lateness: how far each step is behind its slot k·Δt; a step later than
-  one Δt is a missed cycle;
+  one Δt, and each boundary skipped, is a missed cycle (``late_periods``:
+  the run's own count, metrics.json);
+- bunched commands: command instants (SYNCs in csv) less than half a
+  period apart, a late period's sent together with the next one's;
+- the loop thread's CPU time per period (``time.thread_time`` between the
+  first and the last step, over the periods between);
 - CAN frames per cycle (from the run's ``/can/frames``) and the bus load
   they would be at 1 Mbit/s (standard frames, worst-case bit stuffing).
+
+``--durable`` turns the hil run's durable log on (``adapters.hil.durable_log``:
+every flushed chunk ``fsync``-ed, as on the robot; the log's writer thread
+does it), and ``--slow-fsync-ms MS`` makes every ``os.fsync`` of the
+benchmark's process take MS ms longer (a sleep before the real one, which
+like it lets the other threads run): a disk that syncs slowly. The run's
+``log_queue`` figures (the writer queue's high-water mark and how long the
+loop waited for room in it) are printed with the timing.
 
 Other processes on the machine disturb the figures; the load average is
 printed with them. ``--fifo PRIORITY`` runs the benchmark (all its threads
@@ -77,18 +92,41 @@ def main(argv: list[str] | None = None) -> int:
         metavar="PRIORITY",
         help="run under SCHED_FIFO at this priority (Linux, root or CAP_SYS_NICE): the figures of a shared machine",
     )
+    ap.add_argument(
+        "--switch-interval",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the interpreter's thread switch interval (sys.setswitchinterval; Python's default 0.005 s)",
+    )
+    ap.add_argument("--durable", action="store_true", help="fsync the run log chunk by chunk, as on the robot")
+    ap.add_argument(
+        "--slow-fsync-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="make every os.fsync of this process take MS ms longer (a slow disk)",
+    )
     ap.add_argument("--viewer", nargs=2, metavar=("URL", "read|stall"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.slow_fsync_ms > 0:
+        slow_fsync(args.slow_fsync_ms / 1000.0)
     if args.viewer:
         return _viewer(*args.viewer)
+    if args.switch_interval is not None:
+        sys.setswitchinterval(args.switch_interval)
     if args.fifo is not None:  # before any thread starts: every thread of the run (and the viewer) inherits it
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo))
     if args.live != "all":
-        result = measure(args.cycles, args.mode, args.live)
+        result = measure(args.cycles, args.mode, args.live, durable=args.durable)
+        result["durable_log"] = args.durable
+        result["slow_fsync_ms"] = args.slow_fsync_ms
         result["target"] = "p99 jitter <= 2 ms, no missed cycle"
-        result["target_met"] = result["period_jitter_ms"]["p99"] <= 2.0 and result["missed_cycles"] == 0
+        result["target_met"] = (
+            "period_jitter_ms" in result and result["period_jitter_ms"]["p99"] <= 2.0 and result["missed_cycles"] == 0
+        )
     else:
-        result = compare_live(args.cycles, args.mode, args.rounds)
+        result = compare_live(args.cycles, args.mode, args.rounds, durable=args.durable)
     text = json.dumps(result, indent=2)
     print(text)
     if args.json is not None:
@@ -96,7 +134,19 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def compare_live(cycles: int, mode: str, rounds: int) -> dict:
+def slow_fsync(delay_s: float) -> None:
+    """Make every ``os.fsync`` of this process wait ``delay_s`` first (a slow disk; the sleep releases the GIL
+    as a real fsync does)."""
+    real = os.fsync
+
+    def fsync(fd: int) -> None:
+        time.sleep(delay_s)
+        real(fd)
+
+    os.fsync = fsync
+
+
+def compare_live(cycles: int, mode: str, rounds: int, durable: bool = False) -> dict:
     """The three live variants, ``rounds`` times each in rotating order; medians and p99-jitter ratios."""
     runs: dict[str, list[dict]] = {v: [] for v in LIVE_VARIANTS}
     load0 = os.getloadavg()
@@ -104,7 +154,7 @@ def compare_live(cycles: int, mode: str, rounds: int) -> dict:
         order = LIVE_VARIANTS[r % 3 :] + LIVE_VARIANTS[: r % 3]
         for variant in order:
             _progress(f"round {r + 1}/{rounds}: live {variant}")
-            runs[variant].append(measure(cycles, mode, variant))
+            runs[variant].append(measure(cycles, mode, variant, durable=durable))
     load1 = os.getloadavg()
 
     measured = {v: [res for res in runs[v] if "period_jitter_ms" in res] for v in LIVE_VARIANTS}
@@ -174,9 +224,10 @@ def live_cost_us(n: int = 20000, repeat: int = 7) -> dict:
     ``add_message`` with a control-step payload (the bytes of one
     ``/cdpr/control`` message), on a channel with a subscriber (queued) and
     without (skipped); the publisher thread runs meanwhile and publishes into
-    nothing, as with a server and no SDK cost. A step logs 5 messages
-    (``/cdpr/estimate``, ``/sim/truth``, ``/tf``, ``/cdpr/control`` and about
-    34 ``/can/frames`` on hil, thinned before the queue).
+    nothing, as with a server and no SDK cost. A step logs about 6 messages
+    (``/cdpr/estimate``, ``/sim/truth``, ``/tf``, ``/cdpr/control``,
+    ``/cdpr/winches`` and, on hil, one ``/can/frames`` holding the period's
+    34 or so frames).
     """
     import timeit
 
@@ -214,7 +265,7 @@ def live_cost_us(n: int = 20000, repeat: int = 7) -> dict:
     return out
 
 
-def measure(cycles: int, mode: str, live: str | None = None) -> dict:
+def measure(cycles: int, mode: str, live: str | None = None, durable: bool = False) -> dict:
     """One hil run of ``cycles`` periods in real time; ``live``: None/"none", "client" or "stalled"."""
     from cdprctl.runlog import read_messages
     from cdprctl.runner import experiment
@@ -223,15 +274,22 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
     from cdprctl.settings import config
     from cdprctl_adapters.canopen.bus import frame_bits
 
-    cfg = config.build(adapter="hil", realtime=True).with_adapter_settings("hil", {"mode": mode})
+    settings: dict[str, object] = {"mode": mode}
+    if durable:
+        settings["durable_log"] = True
+    cfg = config.build(adapter="hil", realtime=True).with_adapter_settings("hil", settings)
     dt = cfg.task.dt_s
     cfg.task.stop.threshold = 1e-12  # never converges: the run lasts --cycles periods
     cfg.task.stop.timeout_s = (cycles - 0.5) * dt
     stamps: list[float] = []
+    cpu: list[float] = []
+    ks: list[int] = []  # the period index of each stamp: a late period makes the driver skip boundaries
     commands = _CommandInstants(mode)
 
     def on_step(p: Progress) -> None:
         stamps.append(time.perf_counter())
+        ks.append(p.k)
+        cpu.append(time.thread_time())  # the loop thread's CPU time
         if (p.k + 1) % PROGRESS_EVERY == 0:  # one short line per 5 s of run: negligible next to a 50 ms period
             _progress(f"cycle {p.k + 1}/{cycles}")
 
@@ -275,14 +333,16 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
             "status": out.metrics["status"],
             "stop_reason": out.metrics["stop_reason"],
         }
-    jitter_ms = np.abs(np.diff(w) - dt) * 1e3
+    k = np.array(ks)
+    steps = np.diff(k)  # 1, or more after a late period (the boundaries skipped)
+    jitter_ms = np.abs(np.diff(w) - steps * dt) * 1e3
     # each period's command: the last command frame the loop sent before it reported the period
     cmd = np.array(commands.times)
     cmd_w = cmd[np.searchsorted(cmd, w, side="right") - 1]
-    cmd_jitter_ms = np.abs(np.diff(cmd_w) - dt) * 1e3
-    late_ms = ((w - w[0]) - np.arange(n) * dt) * 1e3
-    missed = int(np.sum(late_ms > dt * 1e3))
-    frames = [f for f in msgs["/can/frames"] if 0.0 < f["t"] <= (n - 1) * dt + 1e-9]
+    cmd_jitter_ms = np.abs(np.diff(cmd_w) - steps * dt) * 1e3
+    late_ms = ((w - w[0]) - (k - k[0]) * dt) * 1e3
+    missed = int(np.sum(late_ms > dt * 1e3) + np.sum(steps - 1))
+    frames = [f for f in _frames(msgs) if 0.0 < f["t"] <= (n - 1) * dt + 1e-9]
     kinds = collections.Counter(_kind(f["id"]) for f in frames)
     span = (n - 1) * dt
     bits = sum(frame_bits(len(f["data"]) // 2) for f in frames)
@@ -297,11 +357,15 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
         "stop_reason": out.metrics["stop_reason"],
         "period_jitter_ms": {
             "p50": float(np.percentile(jitter_ms, 50)),
+            "p90": float(np.percentile(jitter_ms, 90)),
+            "p95": float(np.percentile(jitter_ms, 95)),
             "p99": float(np.percentile(jitter_ms, 99)),
             "max": float(jitter_ms.max()),
         },
         "command_jitter_ms": {
             "p50": float(np.percentile(cmd_jitter_ms, 50)),
+            "p90": float(np.percentile(cmd_jitter_ms, 90)),
+            "p95": float(np.percentile(cmd_jitter_ms, 95)),
             "p99": float(np.percentile(cmd_jitter_ms, 99)),
             "max": float(cmd_jitter_ms.max()),
         },
@@ -311,10 +375,15 @@ def measure(cycles: int, mode: str, live: str | None = None) -> dict:
             "max": float(late_ms.max()),
         },
         "missed_cycles": missed,
+        # two command instants closer than half a period: a late period's SYNC sent with the next one's
+        "bunched_commands": int(np.sum(np.diff(cmd[cmd <= w[-1]]) < 0.5 * dt)),
+        "loop_thread_cpu_ms_per_period": round((cpu[-1] - cpu[0]) / (n - 1) * 1e3, 3),
+        "late_periods": out.metrics.get("late_periods"),
         "frames_per_cycle": round(len(frames) / (n - 1), 2),
         "frames_per_cycle_by_kind": {k: round(v / (n - 1), 2) for k, v in sorted(kinds.items())},
         "bus_load_at_1Mbit_percent": round(100 * bits / span / 1e6, 2),
         "load_average_before_after": [round(load0[0], 2), round(load1[0], 2)],
+        "log_queue": out.metrics.get("log_queue"),
     }
     if live_stats is not None:
         result["live"] = {
@@ -355,6 +424,11 @@ class _CommandInstants:
 
     def remove(self) -> None:
         self._cls.send_message = self._send  # type: ignore[method-assign]
+
+
+def _frames(msgs: dict) -> list[dict]:
+    """The frames of a log's ``/can/frames``: one message per period holding them, or (older logs) one per frame."""
+    return [f for m in msgs["/can/frames"] for f in (m["frames"] if "frames" in m else [m])]
 
 
 def _viewer(url: str, how: str) -> int:

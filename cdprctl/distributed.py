@@ -1,7 +1,7 @@
 """Sweeps and workspace maps on a Dask cluster (``--scheduler tcp://HOST:PORT``).
 
-Dask (the ``distributed`` package) is an optional extra, ``pip install
-"cdprctl[dask]"``, imported only when a scheduler is asked for: nothing in
+Dask (the ``distributed`` package) is an optional extra (``[dask]``, on the
+client and on every worker: docs/distributed.md), imported only when a scheduler is asked for: nothing in
 this module imports it at import time.
 
 Sweeps — :class:`cdprctl.sweep.dask_executor.DaskExecutor` runs one task per
@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
     from .workspace import BoundsProfile, PoseResults, RobotModel
 
 #: The optional extra that brings Dask in.
-EXTRA = 'pip install "cdprctl[dask]"'
+EXTRA = 'pip install -e ".[dask]" in the checkout (workers: the wheel with [dask], docs/distributed.md)'
 #: Retries of a task that raises (Dask's ``retries=``) by default.
 DEFAULT_RETRIES = 2
 #: Poses per workspace-map task by default.
@@ -150,3 +150,29 @@ def block_evaluator(
         return concat_results(parts, positions, rotations)
 
     return evaluator
+
+
+def convergence_runner(client: Client, retries: int = DEFAULT_RETRIES) -> Callable[..., Any]:
+    """A block runner for :func:`cdprctl.workspace.convergence.compute` that runs each block as one Dask task.
+
+    The blocks are the ones the local runners compute (fixed by the map, not
+    by the cluster), their results gathered in order: the map is the same
+    byte for byte. The run config, robot model and bounds go to the workers
+    once (scattered); a block that still fails after ``retries`` raises.
+    """
+
+    def run(fn: Callable[..., Any], args: list[tuple[Any, ...]]) -> list[Any]:
+        if not args:
+            return []
+        shared = client.scatter(list(args[0][:3]), broadcast=True, hash=False)
+        tag = uuid.uuid4().hex[:8]
+        futures = [
+            client.submit(fn, *shared, *a[3:], key=f"cdprctl-convergence-{a[5]}-{tag}", retries=retries, pure=False)
+            for a in args
+        ]
+        try:
+            return list(client.gather(futures))
+        finally:
+            client.cancel([*futures, *shared])
+
+    return run

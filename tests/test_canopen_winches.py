@@ -211,6 +211,8 @@ def test_command_sends_one_rpdo_per_drive_then_sync_in_drive_units(master, chann
     try:
         w = winches_on(master)
         sent = w.command(np.array([0.1, 0.05]))
+        assert peer.received == []  # latched: nothing goes out before the next period's start
+        w.start_period()
         time.sleep(0.05)
     finally:
         peer.close()
@@ -225,6 +227,7 @@ def test_a_command_above_the_limit_is_scaled_and_the_frames_carry_the_scaled_val
     try:
         w = winches_on(master, mode="pv")
         sent = w.command(np.array([0.4, -0.1]))
+        w.start_period()
         time.sleep(0.05)
     finally:
         peer.close()
@@ -240,6 +243,10 @@ def test_emcy_mid_run_makes_the_next_command_a_safety_stop(master, channel):
     try:
         w = winches_on(master)
         w.command(np.zeros(2))
+        w.start_period()
+        deadline = time.monotonic() + 1
+        while len(peer.received) < 3 and time.monotonic() < deadline:  # the period's RPDOs and SYNC arrived
+            time.sleep(0.001)
         peer.send(0x082, struct.pack("<HB5s", 0x2310, 0x03, b""))  # drive 2: over-current
         deadline = time.monotonic() + 1
         while w.fault is None and time.monotonic() < deadline:
@@ -247,6 +254,8 @@ def test_emcy_mid_run_makes_the_next_command_a_safety_stop(master, channel):
         n = len(peer.received)
         with pytest.raises(SafetyStop, match=r"drive 2 \(cable 2\): EMCY 0x2310 \(Current\)"):
             w.command(np.full(2, 0.01))
+        with pytest.raises(SafetyStop, match=r"EMCY 0x2310"):  # nor does the period's start send anything
+            w.start_period()
         time.sleep(0.02)
     finally:
         peer.close()
@@ -328,6 +337,7 @@ def test_rpdo_targets_are_clipped_to_the_lower_of_drive_and_robot_limit(master, 
     try:
         w = winches_on(master, mode="pv", robot_max_speed=0.1)  # drives allow 0.2 m/s, the robot 0.1
         w.command(np.array([0.4, -0.1]))
+        w.start_period()
         w._send_rpdos(0x0F, np.array([0.3, 0.1000001]))  # past the base class's clipping: the counts still clip
         time.sleep(0.05)
     finally:
@@ -447,7 +457,7 @@ def test_a_fault_flagged_by_many_threads_at_once_is_recorded_once(master):
     assert w.fault_t is not None and w.fault_t <= w._notes[0][0]
 
 
-def test_a_periods_frames_reach_the_log_at_its_tick_not_in_the_command(master, channel, tmp_path):
+def test_a_periods_frames_reach_the_log_at_its_tick_not_when_sent(master, channel, tmp_path):
     from cdprctl.runlog import RunLog, read_messages
 
     peer = Peer(channel, lambda i, d: [])
@@ -459,13 +469,17 @@ def test_a_periods_frames_reach_the_log_at_its_tick_not_in_the_command(master, c
             frames = log.topic("/can/frames")
             before = frames.sequence
             w.command(np.array([0.1, 0.05]))
-            assert frames.sequence == before  # the command only sends: nothing serialised on its way out
+            w.start_period()
+            assert frames.sequence == before  # the period's start only sends: nothing serialised on its way out
             log.tick()
-            assert frames.sequence == before + 3  # two RPDOs and the SYNC, written at the period's end
+            assert frames.sequence == before + 1  # one message: two RPDOs and the SYNC, at the period's end
+            log.tick()
+            assert frames.sequence == before + 1  # a period without frames writes no message
     finally:
         peer.close()
-    logged = [(f["id"], f["dir"]) for f in read_messages(path)["/can/frames"]]
-    assert logged[-3:] == [(0x201, "tx"), (0x202, "tx"), (0x080, "tx")]
+    (*_, last) = read_messages(path)["/can/frames"]
+    assert [(f["id"], f["dir"]) for f in last["frames"]] == [(0x201, "tx"), (0x202, "tx"), (0x080, "tx")]
+    assert last["t"] == last["frames"][0]["t"]
 
 
 def test_a_reading_from_the_tpdos_is_stamped_when_they_arrived_not_when_it_is_read(master, channel):
@@ -482,6 +496,7 @@ def test_a_reading_from_the_tpdos_is_stamped_when_they_arrived_not_when_it_is_re
         w = winches_on(master)
         t_sync = w.clock.now()
         w.command(np.zeros(2))
+        w.start_period()
         deadline = time.monotonic() + 1
         while any(link.position_sample is None or link.velocity is None for link in w.links) and (
             time.monotonic() < deadline
@@ -494,3 +509,46 @@ def test_a_reading_from_the_tpdos_is_stamped_when_they_arrived_not_when_it_is_re
         peer.close()
     assert t_sync <= reading.t <= arrived < reading.t + 0.05
     np.testing.assert_allclose(reading.lengths, [w.links[0].length(1000), w.links[1].length(-2000)])
+
+
+def test_a_periods_start_waits_for_the_answers_to_its_sync_and_no_longer_than_its_bound(master, channel, monkeypatch):
+    """csv: the period senses the positions of its own SYNC; a drive that does not answer costs at most the bound."""
+    sent = []
+
+    def answer_sync(can_id, data):
+        if can_id == 0x80:
+            sent.append(1)
+            time.sleep(0.001)  # the drives' reaction time
+            n = 1000 * len(sent)
+            return [
+                (0x181, struct.pack("<Hi", 0x0637, n)),
+                (0x182, struct.pack("<Hi", 0x0637, -n)),
+                (0x281, struct.pack("<i", 7)),
+                (0x282, struct.pack("<i", 7)),
+            ]
+        return []
+
+    import cdprctl_adapters.canopen.winches as can_winches
+
+    peer = Peer(channel, answer_sync)
+    try:
+        w = winches_on(master)
+        # a bound a loaded machine keeps (0.1 s); the drives answer in about a millisecond
+        monkeypatch.setattr(can_winches, "TPDO_WAIT_S", 0.1)
+        w.dt = 1.0
+        for k in (1, 2, 3):
+            w.start_period()
+            reading = w.read()  # at once: the answers to this period's SYNC are in
+            np.testing.assert_allclose(reading.lengths, [w.links[0].length(1000 * k), w.links[1].length(-1000 * k)])
+    finally:
+        peer.close()
+    monkeypatch.setattr(can_winches, "TPDO_WAIT_S", 0.005)
+    w.dt = 0.05
+    silent = Peer(channel, lambda i, d: [])
+    try:
+        t0 = time.perf_counter()
+        w.start_period()
+        waited = time.perf_counter() - t0
+    finally:
+        silent.close()
+    assert 0.005 - 1e-3 <= waited < 0.5  # the bound (a tenth of Δt = 50 ms, at most 5 ms), not more

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import filecmp
+import json
 import os
 import sys
 from pathlib import Path
@@ -15,6 +16,7 @@ import cloudpickle  # noqa: E402 - a dependency of distributed
 
 from cdprctl import distributed as cd  # noqa: E402
 from cdprctl import sweep, workspace  # noqa: E402
+from cdprctl.outputs import MANIFEST  # noqa: E402
 from cdprctl.sweep.dask_executor import DaskExecutor  # noqa: E402
 
 # the worker-killing helper below is sent to the workers by value: they cannot import this test module
@@ -50,9 +52,14 @@ def local_sweep(tmp_path_factory) -> Path:
 
 
 def same_tree(a: Path, b: Path) -> list[str]:
-    """Relative paths of files that differ or exist on one side only (byte comparison)."""
-    files_a = {p.relative_to(a) for p in a.rglob("*") if p.is_file()}
-    files_b = {p.relative_to(b) for p in b.rglob("*") if p.is_file()}
+    """Relative paths of files that differ or exist on one side only (byte comparison; the manifests, which
+    record when each file was written, are compared by the names they list)."""
+    files_a = {p.relative_to(a) for p in a.rglob("*") if p.is_file() and p.name != MANIFEST}
+    files_b = {p.relative_to(b) for p in b.rglob("*") if p.is_file() and p.name != MANIFEST}
+    for m in sorted(p.relative_to(a) for p in a.rglob(MANIFEST)):
+        names = [sorted(json.loads((r / m).read_text())["files"]) if (r / m).is_file() else None for r in (a, b)]
+        if names[0] != names[1]:
+            files_a.add(m)  # reported as differing
     bad = sorted(str(p) for p in files_a ^ files_b)
     bad += [str(p) for p in sorted(files_a & files_b) if not filecmp.cmp(a / p, b / p, shallow=False)]
     return bad
@@ -110,6 +117,8 @@ def _arm_one_worker(client, marker: Path) -> str:
     return addr
 
 
+@pytest.mark.slow
+@pytest.mark.leak_exempt("the module's cluster: its nanny restarts the killed worker, a process with its threads")
 def test_a_worker_lost_mid_sweep_is_retried(cluster, local_sweep, tmp_path):
     c, client = cluster
     marker = tmp_path / "died"
@@ -123,6 +132,7 @@ def test_a_worker_lost_mid_sweep_is_retried(cluster, local_sweep, tmp_path):
     client.wait_for_workers(2, timeout=30)  # the nanny restarts the dead worker for the tests after
 
 
+@pytest.mark.slow
 def test_a_worker_lost_without_allowed_failures_is_recorded_failed_and_resumed(local_sweep, tmp_path):
     marker = tmp_path / "died"
     out = tmp_path / "s"
@@ -145,6 +155,7 @@ def test_a_worker_lost_without_allowed_failures_is_recorded_failed_and_resumed(l
     assert same_tree(local_sweep, out) == []
 
 
+@pytest.mark.slow
 def test_workspace_map_in_blocks_is_identical_to_local(cluster, tmp_path):
     _, client = cluster
     b = workspace.load_bounds("fig5c")
@@ -164,6 +175,7 @@ def test_workspace_map_in_blocks_is_identical_to_local(cluster, tmp_path):
     assert (tmp_path / "local.csv").read_bytes() == (tmp_path / "remote.csv").read_bytes()
 
 
+@pytest.mark.slow
 def test_cli_sweep_and_workspace_with_scheduler(cluster, monkeypatch, cli, tmp_path):
     c, _ = cluster
     args = ["--controller", "tracking", "-p", "V2", "--seeds", "3-4"]
@@ -187,7 +199,12 @@ def test_cli_sweep_and_workspace_with_scheduler(cluster, monkeypatch, cli, tmp_p
     [
         ("127.0.0.1:8786", "expected tcp://HOST:PORT"),
         ("tcp://127.0.0.1", "expected tcp://HOST:PORT"),
-        ("tcp://127.0.0.1:1", "cannot reach the Dask scheduler at tcp://127.0.0.1:1"),
+        pytest.param(
+            "tcp://127.0.0.1:1",
+            "cannot reach the Dask scheduler at tcp://127.0.0.1:1",
+            # distributed's Client leaves its event-loop thread ('IO loop') running when it cannot connect
+            marks=pytest.mark.leak_exempt("distributed: a Client that failed to connect keeps its IO loop thread"),
+        ),
     ],
 )
 def test_bad_scheduler_exits_2_before_any_run(monkeypatch, cli, tmp_path, address, message):
@@ -206,6 +223,25 @@ def test_without_the_extra_scheduler_exits_2_naming_it(monkeypatch, cli, tmp_pat
     ):
         code, _, err = cli(*cmd, "--scheduler", "tcp://127.0.0.1:8786")
         assert code == 2, err
-        assert 'Dask is not installed; install the optional extra: pip install "cdprctl[dask]"' in err
+        assert 'Dask is not installed; install the optional extra: pip install -e ".[dask]" in the checkout' in err
         assert "Traceback" not in err
     assert not (tmp_path / "s").exists() and not (tmp_path / "w").exists()
+
+
+@pytest.mark.slow
+def test_convergence_map_in_blocks_is_identical_to_local(cluster, monkeypatch):
+    from cdprctl.settings import profiles
+    from cdprctl.settings.config import build
+    from cdprctl.workspace import convergence
+
+    _, client = cluster
+    b = workspace.load_bounds("fig5b")
+    model = workspace.RobotModel.from_profiles(profiles.load_robot("acrobot"), profiles.load_task("paper"), b)
+    base = build(controller="classic")
+    g = workspace.parse_grid("0.2:0.35:2,0.15:0.3:2,0.3:0.5:2")
+    monkeypatch.setattr(convergence, "BLOCK_RUNS", 6)  # 2 poses of 3 runs a block: 4 tasks
+    local = convergence.compute(base, model, g, b.orientations, b, 3, samples=16)
+    remote = convergence.compute(base, model, g, b.orientations, b, 3, samples=16, runner=cd.convergence_runner(client))
+    for name in convergence.ConvergenceResults.__dataclass_fields__:
+        assert getattr(remote.results, name).tobytes() == getattr(local.results, name).tobytes(), name
+    assert remote.summary() == local.summary()

@@ -48,7 +48,7 @@ def _log_messages(path: Path, topic: str) -> dict[int, bytes]:
 # ---------------------------------------------------------------- the command, end to end
 
 
-@pytest.mark.parametrize("adapter", ["sim", "hil"])
+@pytest.mark.parametrize("adapter", ["sim", pytest.param("hil", marks=pytest.mark.slow)])
 def test_run_live_serves_the_log_topics_and_the_stop_service_ends_it_as_ctrl_c(tmp_path, adapter):
     out = tmp_path / "run"
     proc = subprocess.Popen(
@@ -87,7 +87,7 @@ def test_run_live_serves_the_log_topics_and_the_stop_service_ends_it_as_ctrl_c(t
             "/sim/truth": "cdprctl.Truth",
         }
         if adapter == "hil":
-            topics["/can/frames"] = "cdprctl.CanFrame"
+            topics["/can/frames"] = "cdprctl.CanFrames"
         client.wait_for(lambda: set(topics) <= set(client.channels), 30, "the log's channels")
         for topic, schema in topics.items():
             ch = client.channels[topic]
@@ -271,8 +271,10 @@ def test_a_viewer_that_never_returns_does_not_slow_the_run_loop(tmp_path):
     assert out.metrics["status"] == "timeout"
     # a loop held by the publisher would stop for good; a loaded machine only shifts periods by a few tens of ms
     # (benchmarks/bench_live.py measures the jitter itself)
+    # (a late period makes the loop skip to the next period boundary: those are counted, not run)
     gaps = np.diff(stamps)
-    assert len(stamps) == 40 and gaps.max() < 0.5 and stamps[-1] - stamps[0] < 39 * dt + 0.5, gaps.max()
+    assert len(stamps) + out.metrics["skipped_periods"] == 40
+    assert gaps.max() < 0.5 and stamps[-1] - stamps[0] < 39 * dt + 0.5, gaps.max()
     assert stats.dropped > 100  # the run logged several hundred messages into a queue of 16
 
 
@@ -336,6 +338,7 @@ def test_the_shipped_foxglove_layout_is_current_and_uses_the_log_fields():
     assert fields == {"error", "cable_velocity_cmd"} and fields <= set(CONTROL_SCHEMA["properties"])
 
 
+@pytest.mark.slow
 def test_hw_goto_live_without_out_serves_the_move_and_its_stop_service_stops_it(tmp_path):
     """``hw goto --live`` on the hil robot with no ``--out``: the move's log topics reach the viewer (through a
     temporary log that is gone afterwards) and the stop service ends the move as Ctrl-C does (exit 130)."""
@@ -412,3 +415,133 @@ def test_a_run_log_tells_a_periodic_sink_of_every_tick(tmp_path):
         for _ in range(3):
             log.tick()
     assert sink.ends == 3
+
+
+# ---------------------------------------------------------------- the relay: both protocol names, a bounded end
+
+
+def _stalled_viewer(server: LiveServer, ch: int, n: int = 400) -> FoxgloveClient:
+    """A real client with a 4 KiB receive buffer, subscribed, that never reads while ``n`` large messages go out."""
+    client = FoxgloveClient(server.url, recv_buffer=4096)
+    client.subscribe("/camera/image")
+    assert _wait(lambda: server.sink.subscribers(ch) == 1)
+    data = b'{"data": "' + b"x" * 20_000 + b'"}'
+    for i in range(n):
+        server.sink.add_message(ch, i, data, i, i + 1)
+        if i % 20 == 0:
+            time.sleep(0.02)  # the publisher hands them to the SDK, which fills the viewer's buffers
+    assert _wait(lambda: server.sink.queued == 0)
+    time.sleep(0.5)
+    return client
+
+
+def test_close_ends_within_two_seconds_with_a_viewer_that_stopped_reading():
+    server = LiveServer("127.0.0.1:0", None, backlog=256)
+    ch = server.sink.add_channel("/camera/image", "foxglove.CompressedImage", b'{"type": "object"}')
+    server.start()
+    client = _stalled_viewer(server, ch)
+    try:
+        t0 = time.monotonic()
+        server.close()
+        took = time.monotonic() - t0
+    finally:
+        client.close()
+    assert took <= 2.0, took
+    assert not server.serving
+
+
+@pytest.mark.slow
+def test_a_run_with_a_stalled_viewer_ends_and_its_process_exits(tmp_path):
+    """`cdprctl run --live` in real time with a viewer that never reads: the run ends, the process exits."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "cdprctl", "run", "--realtime", "--live", f"127.0.0.1:{port}", "--out", str(out)]
+    task = _long_task(tmp_path)
+    data = yaml.safe_load(task.read_text())
+    data["stop"]["timeout_s"] = 3.0
+    task.write_text(yaml.safe_dump(data))
+    proc = subprocess.Popen([*args, "--task", str(task)], stderr=subprocess.PIPE, text=True)
+    try:
+        client = FoxgloveClient(f"ws://127.0.0.1:{port}", recv_buffer=4096, timeout=30)
+        for topic in ("/cdpr/control", "/sim/truth", "/tf", "/cdpr/estimate"):
+            client.subscribe(topic)  # and never read again
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - t0
+        client.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, err  # a timeout's exit code: the run ended as runs do
+    assert took < 3.0 + 10.0, took  # the 3 s run and its end, not a wait for the viewer
+    assert json.loads((out / "metrics.json").read_text())["status"] == "timeout"
+    assert "Traceback" not in err and "Error" not in err
+
+
+def test_a_viewer_offering_only_the_protocols_first_name_is_served():
+    server = LiveServer("127.0.0.1:0", None)
+    try:
+        ch = server.sink.add_channel("/cdpr/control", "cdprctl.Control", b'{"type": "object"}')
+        server.start()
+        client = FoxgloveClient(server.url, subprotocols=["foxglove.websocket.v1"])
+        assert client.ws.subprotocol == "foxglove.websocket.v1"
+        sub = client.subscribe("/cdpr/control")
+        assert _wait(lambda: server.sink.subscribers(ch) == 1)
+        server.sink.add_message(ch, 5, b'{"t": 1.5}', 5, 1)
+        server.sink.period_end()
+        client.wait_for(lambda: client.messages.get(sub), 10.0, "a message")
+        assert client.messages[sub] == [(5, b'{"t": 1.5}')]
+        client.close()
+    finally:
+        server.close()
+
+
+def test_a_viewer_offering_neither_name_is_refused_and_reported_once(capsys):
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    server = LiveServer("127.0.0.1:0", None)
+    try:
+        server.sink.add_channel("/cdpr/control", "cdprctl.Control", b'{"type": "object"}')
+        server.start()
+        for _ in range(10):  # a client retrying, as the Foxglove app does
+            with pytest.raises(InvalidStatus) as exc:
+                connect(server.url, subprotocols=["foxglove.other.v2"], open_timeout=5)
+            assert exc.value.response.status_code == 400
+            assert b"foxglove.sdk.v1 or foxglove.websocket.v1" in exc.value.response.body
+        good = FoxgloveClient(server.url)  # the others are still served
+        assert good.ws.subprotocol == "foxglove.sdk.v1"
+        good.close()
+    finally:
+        server.close()
+    err = capsys.readouterr().err.splitlines()
+    refused = [line for line in err if "refused a viewer" in line]
+    assert refused == [
+        "cdprctl: live view: refused a viewer at 127.0.0.1: it offers the WebSocket subprotocols "
+        "foxglove.other.v2, not foxglove.sdk.v1 or foxglove.websocket.v1 (reported once)"
+    ]
+
+
+def test_close_is_bounded_even_when_the_sdks_stop_never_returns():
+    server = LiveServer("127.0.0.1:0", None)
+    server.sink.add_channel("/cdpr/control", "cdprctl.Control", b'{"type": "object"}')
+    server.start()
+    real, release = server._server, threading.Event()
+
+    class Stuck:
+        def stop(self) -> None:
+            release.wait(30)  # the SDK waiting for a viewer that never answers
+
+    server._server = Stuck()
+    try:
+        t0 = time.monotonic()
+        server.close()
+        took = time.monotonic() - t0
+    finally:
+        release.set()
+        real.stop()
+    assert 1.0 < took <= 2.2, took  # it waited for the stop, up to its bound, and no longer

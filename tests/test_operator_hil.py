@@ -28,6 +28,7 @@ from cdprctl.runner.loop import StopRequest
 from cdprctl.settings import config
 from cdprctl.settings.profiles import load_robot, shipped_dir
 from cdprctl_adapters.canopen.cia402 import State
+from cdprctl_adapters.canopen.winches import can_frames
 
 TASK = config.build().task
 T_INIT = se3.pose_to_matrix(TASK.initial_platform_pose)
@@ -56,13 +57,14 @@ def motion_log(out: Path) -> dict:
         assert max(abs(v) for v in c["cable_velocity_cmd"]) <= LIMIT + 1e-12
     targets = [
         struct.unpack("<Hi", bytes.fromhex(f["data"]))[1]
-        for f in msgs["/can/frames"]
+        for f in can_frames(msgs)
         if f["dir"] == "tx" and 0x201 <= f["id"] <= 0x27F
     ]
     assert targets and max(map(abs, targets)) <= int(LIMIT * COUNTS_PER_M)
     return msgs
 
 
+@pytest.mark.slow
 def test_set_lengths_then_goto_goal_and_back_returns_to_the_start(tmp_path, cli, capsys):
     robot = hil_profile(tmp_path)
     # unhomed: the lengths read fit no pose, so a move is refused until they are set
@@ -127,8 +129,35 @@ def test_set_lengths_refusals(tmp_path, cli):
         assert code == 2 and field in err and text in err, err
         assert len(err.strip().splitlines()) == 1 and out == ""
     assert not (tmp_path / "a.yaml").exists() and not (tmp_path / "state.json").exists()
-    code, _, err = cli("hw", "set-lengths", "-a", "sim", "--pose", "initial", "--write", tmp_path / "a.yaml")
-    assert code == 2 and "--adapter" in err
+    # a camera backend has no lengths to set (sim has: its encoders, tests/test_identify_excite.py)
+    code, _, err = cli("hw", "set-lengths", "-a", "v4l", "--pose", "initial", "--write", tmp_path / "b" / "a.yaml")
+    assert code == 2 and "--adapter" in err and not (tmp_path / "b").exists()
+
+
+def test_a_rehearsal_profile_keeps_its_state_beside_it_whatever_the_current_folder(tmp_path, cli, monkeypatch):
+    """``profiles new --adapter hil``: state_file and homed set, the state file in the profile's folder
+    (created), read from there when the commands run elsewhere."""
+    profile = tmp_path / "lab" / "rehearsal.yaml"
+    code, out, err = cli("profiles", "new", "--from", "acrobot", "--adapter", "hil", "--write", profile)
+    assert code == 0, err
+    hil = load_robot(profile).adapters["hil"]
+    assert hil.state_file == str(tmp_path / "lab" / "rehearsal-hil-state.json") and hil.homed is False
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    code, out, err = cli("hw", "check", "-a", "hil", "-r", profile)
+    assert code == 0, err
+    code, out, err = cli(
+        "hw", "set-lengths", "-a", "hil", "-r", profile, "--pose", "initial", "--write", "lab2/today.yaml"
+    )
+    assert code == 0, err
+    assert (tmp_path / "lab" / "rehearsal-hil-state.json").is_file() and list(elsewhere.iterdir()) == [
+        elsewhere / "lab2"
+    ]
+    # unhomed drives read 0 m: set-lengths moved every offset by the whole cable length
+    assert "wrote lab2/today.yaml" in out
+    today = load_robot(elsewhere / "lab2" / "today.yaml").adapters["hil"]
+    assert today.state_file == hil.state_file and min(d.length_offset_m for d in today.drives) > 0.9
 
 
 def _homed_cfg(tmp_path: Path, **hil) -> config.RunConfig:
@@ -184,6 +213,7 @@ def test_a_drive_fault_ends_a_goto_with_a_safe_stop(tmp_path, monkeypatch, cli):
     assert summary["status"] == "aborted" and summary["duration_s"] <= 1.2
 
 
+@pytest.mark.slow
 def test_sigint_stops_a_goto_process(tmp_path):
     robot = hil_profile(tmp_path, homed=True)
     out = tmp_path / "g"
@@ -318,6 +348,7 @@ def test_run_records_its_start_time_only_on_a_wall_clock(tmp_path):
     assert "start_time" not in (tmp_path / "s" / "config.yaml").read_text()
 
 
+@pytest.mark.slow
 def test_run_goto_start_brings_the_platform_to_the_initial_pose_first(tmp_path, cli):
     robot = hil_profile(tmp_path, homed=True)
     code, _, err = cli("hw", "goto", "--robot", robot, "-a", "hil", "--pose", "goal")
@@ -325,3 +356,40 @@ def test_run_goto_start_brings_the_platform_to_the_initial_pose_first(tmp_path, 
     code, out, err = cli("run", "--robot", robot, "-a", "hil", "--goto-start", "--out", tmp_path / "r")
     assert "at the initial pose" in err
     assert code == 0 and "converged" in out, out + err
+
+
+@pytest.mark.slow
+def test_a_session_survives_a_run_that_left_cables_slack(tmp_path, capsys):
+    """run (classic, V1: two cables slack by centimetres) → hw check → hw goto --pose initial → run --goto-start."""
+    from cdprctl.cli.app import run_app
+
+    data = yaml.safe_load((shipped_dir("robot") / "acrobot.yaml").read_text())
+    data["adapters"]["hil"]["state_file"] = str(tmp_path / "state.json")  # homed, elastic: the defaults
+    robot = tmp_path / "robot.yaml"
+    robot.write_text(yaml.safe_dump(data, sort_keys=False))
+    common = ["--robot", str(robot), "--adapter", "hil"]
+    assert run_app(["run", *common, "--controller", "classic", "-p", "V1", "--yes", "--out", str(tmp_path / "r1")]) == 0
+    free = np.array(json.loads((tmp_path / "state.json").read_text())["free_lengths"])
+    cables = moves.cable_geometry(load_robot(str(robot)))
+    slack = free - cables.lengths(state_pose(tmp_path))  # the truth: paid out beyond the geometric length
+    slack_cables = [int(i) + 1 for i in np.flatnonzero(slack > 1e-3)]
+    assert slack_cables  # the run did leave cables slack
+    capsys.readouterr()
+    assert run_app(["hw", "check", *common]) == 0
+    out = capsys.readouterr().out
+    assert "the lengths fit no rigid pose" in out and "hw goto --pose initial" in out
+    import re
+
+    named = {int(c): float(mm) for c, mm in re.findall(r" (\d) \(0\.00 N, ([\d.]+) mm slack\)", out)}
+    assert sorted(named) == slack_cables  # the slack cables, by the drives' tensions
+    for i in slack_cables:  # their slack as the truth has it (within the taut cables' stretch and the rounding)
+        assert named[i] == pytest.approx(slack[i - 1] * 1000, abs=0.3)
+    assert run_app(["hw", "goto", *common, "--pose", "initial", "--yes"]) == 0
+    assert "reeled in first" in capsys.readouterr().err
+    d, a = moves.pose_error(state_pose(tmp_path), T_INIT)
+    assert d < 1e-3 and a < 0.05
+    assert run_app(["hw", "check", *common]) == 0
+    assert "platform: the lengths fit [" in capsys.readouterr().out
+    # the same state again: a run straight after it starts with --goto-start
+    assert run_app(["run", *common, "-p", "V1", "--yes", "--out", str(tmp_path / "r2")]) == 0
+    assert run_app(["run", *common, "--goto-start", "--yes", "--out", str(tmp_path / "r3")]) == 0

@@ -10,14 +10,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from cdprctl.adapter import Backend, Clock, WallClock
+from cdprctl.adapter import Backend, Clock, WallClock, WinchState
 from cdprctl.errors import AdapterError, ProfileError
 
 from . import hil
 from .bus import LoggedNetwork
 from .config import CanopenConfig
 from .drives import DriveReport
-from .winches import CanopenWinches, check_cable_count, quiet_stop
+from .winches import CanopenWinches, check_cable_count, check_period, quiet_stop
 
 
 def open_network(cfg: CanopenConfig, clock: Clock) -> LoggedNetwork:
@@ -36,6 +36,7 @@ def open_network(cfg: CanopenConfig, clock: Clock) -> LoggedNetwork:
 def connect_winches(run: Any, cfg: CanopenConfig) -> CanopenWinches:
     """Open the bus and connect the winches (no camera): what ``hw check`` and :func:`create` use."""
     check_cable_count(run, cfg)
+    check_period(run, cfg)
     clock = WallClock()
     net = open_network(cfg, clock)
     winches = CanopenWinches(cfg, net, clock, run.task.dt_s, run.robot.cables.max_speed_m_s)
@@ -51,6 +52,7 @@ def create(run: Any, cfg: CanopenConfig) -> Backend:
     """The ``canopen`` backend: these winches plus the camera of the adapter ``cfg.camera``."""
     from cdprctl import adapter
 
+    check_period(run, cfg)  # before the camera is opened too
     if cfg.camera is None:
         raise ProfileError(
             "the canopen winches have no camera: name the camera adapter here", field=f"adapters.{run.adapter}.camera"
@@ -76,6 +78,11 @@ def create(run: Any, cfg: CanopenConfig) -> Backend:
 
 def check(run: Any) -> list[DriveReport]:
     """``cdprctl hw check``: connect to the run's adapter (canopen or hil), report every drive, move nothing."""
+    return check_state(run)[0]
+
+
+def check_state(run: Any) -> tuple[list[DriveReport], WinchState]:
+    """:func:`check`'s reports and the winches' reading (lengths, tensions where the drives report them)."""
     from cdprctl import adapter
 
     cfg = adapter.resolve_config(run.robot.adapters, run.adapter)
@@ -93,6 +100,6 @@ def check(run: Any) -> list[DriveReport]:
         )
     try:
         assert isinstance(winches, CanopenWinches)
-        return winches.check()
+        return winches.check(), winches.read()
     finally:
         closer()

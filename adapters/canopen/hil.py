@@ -36,7 +36,9 @@ import numpy as np
 from cdprctl.adapter import Backend, Clock
 from cdprctl.durable import atomic_output
 from cdprctl.errors import ProfileError, SafetyStop
+from cdprctl.files import NotRegular, read_regular_text
 from cdprctl.seeds import RunStream, generator
+from cdprctl_adapters.sim.backend import true_run
 from cdprctl_adapters.sim.camera import SimCamera
 from cdprctl_adapters.sim.config import SimConfig
 from cdprctl_adapters.sim.plant import SimPlant
@@ -46,7 +48,7 @@ from . import od
 from .bus import LoggedNetwork
 from .config import TIMED_FAULTS, DriveConfig, FaultSpec, HilConfig
 from .emulator import DriveBus, EmulatedDrive
-from .winches import CanopenWinches, check_cable_count, quiet_stop
+from .winches import CanopenWinches, check_cable_count, check_period, quiet_stop
 
 #: Quick stop of an emulated drive: velocity decays with this time constant (s).
 QUICK_STOP_TAU_S = 0.02
@@ -133,6 +135,12 @@ class HilClock(Clock):
             if m.tx_count == m_tx and d.tx_count == d_tx:
                 return
 
+    def lag(self, t: float) -> float:
+        """Paced: how far the wall clock is past ``t`` (from the first period); else negative (lock-step)."""
+        if self.realtime and self._wall0 is not None:
+            return time.perf_counter() - self._wall0 - t
+        return self.plant.t - t
+
     def wait_until(self, t: float) -> None:
         """Settle the bus, advance plant and drives to ``t``, settle again; sleep to ``t`` if paced."""
         if self._wall0 is None:  # the first period: the plant is still at its start time
@@ -196,13 +204,15 @@ def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float], np.n
         return None
     field = "adapters.hil.state_file"
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(read_regular_text(path, field=field))
         if data.get("version") != STATE_VERSION:
             raise ValueError(f"version {data.get('version')!r}, expected {STATE_VERSION}")
         bTp = np.array(data["platform_pose"], dtype=float)
         counts = [float(c) for c in data["position_counts"]]
         free = data.get("free_lengths")
         free_lengths = None if free is None else np.array(free, dtype=float)
+    except NotRegular as exc:
+        raise ProfileError(exc.detail, file=path, field=field) from None
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ProfileError(f"not a hil state file: {exc}", file=path, field=field) from None
     if (
@@ -231,6 +241,8 @@ def save_state(path: Path, plant: HilPlant) -> None:
 def create(run: Any, cfg: HilConfig) -> Backend:
     """Build the hil robot for a run: plant, eight emulated drives on a fresh virtual bus, the real winch backend."""
     check_cable_count(run, cfg)
+    check_period(run, cfg)
+    run = true_run(run, None, truth_name=cfg.truth, section=run.adapter)
     plant = HilPlant(run, cfg)
     state_file = Path(cfg.state_file) if cfg.state_file is not None else None
     state = load_state(state_file, plant.m) if state_file is not None else None
@@ -286,6 +298,8 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     plant.scheduled = [f for f in cfg.faults if f.kind in TIMED_FAULTS]
     plant.on_fault = lambda f: _inject(f, drive_bus.drives, master.bus)
     winches = CanopenWinches(cfg, master, clock, run.task.dt_s, run.robot.cables.max_speed_m_s, settle=clock.advance)
+    if not run.realtime:  # lock-step: the period senses the drives' replies to its own SYNC
+        winches.after_send = clock.settle
     drive_bus.boot()
     try:
         winches.connect()

@@ -12,10 +12,12 @@ stays fast and never loads OpenCV or canopen.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import sys
 import traceback
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Annotated
 
 import typer
@@ -88,10 +90,15 @@ app.command(name="detect", short_help="Detect AprilTags and their poses in a cam
     vision_cli.detect
 )
 app.command(name="calibrate", short_help="Camera intrinsics and distortion from board images.")(vision_cli.calibrate)
+app.command(name="examples", short_help="Write an example video, frames and board images to try detect, calibrate.")(
+    vision_cli.examples
+)
 app.add_typer(workspace_cli.workspace_cli, name="workspace")
 app.command(name="recover", short_help="Rebuild a readable MCAP from a killed run's log.")(recover_cli.recover)
 app.command(name="sweep", short_help="Run a matrix of simulated experiments into a sweep folder.")(sweep_cli.sweep)
-app.command(name="report", short_help="Write report.md and figures for a run or a sweep folder.")(report_cli.report)
+app.command(name="report", short_help="Write report.md and figures for runs, sweeps, moves; --compare runs.")(
+    report_cli.report
+)
 app.command(name="identify", short_help="Calibrate the geometry and hand-eye from run logs.")(identify_cli.identify)
 
 
@@ -106,6 +113,31 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
+@contextlib.contextmanager
+def library_logs_quiet() -> Iterator[None]:
+    """Keep the libraries' own log records (canopen's ``Transfer aborted by client…``) off stderr for the block.
+
+    With no handler configured, Python prints every warning a library logs
+    on stderr, before and apart from cdprctl's one-line error, which already
+    says what failed. ``CDPRCTL_DEBUG=1`` shows them (with their logger's name).
+    """
+    root = logging.getLogger()
+    if root.handlers:  # an application (a test harness) configured logging: its choice
+        yield
+        return
+    handler: logging.Handler
+    if _debug():
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("cdprctl: debug: %(name)s: %(message)s"))
+    else:
+        handler = logging.NullHandler()
+    root.addHandler(handler)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+
+
 def _fail(message: str, code: int, exc: BaseException | None = None) -> int:
     if exc is not None and _debug():
         traceback.print_exception(exc, file=sys.stderr)
@@ -118,7 +150,7 @@ def run_app(argv: Sequence[str] | None = None) -> int:
     """Run the CLI on ``argv`` (default ``sys.argv[1:]``) and return the exit code; never raises."""
     args = fill_optional_values(list(sys.argv[1:] if argv is None else argv))
     try:
-        with handle_signals():  # the one place that handles SIGINT, SIGTERM and SIGHUP
+        with handle_signals(), library_logs_quiet():  # the one place that handles SIGINT, SIGTERM and SIGHUP
             rv = app(args=args, prog_name=PROG, standalone_mode=False)
     except CdprctlError as exc:
         return _fail(f"error: {_one_line(str(exc))}", exc.exit_code, exc)
@@ -148,7 +180,11 @@ def run_app(argv: Sequence[str] | None = None) -> int:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Console entry point: run the CLI and exit with its code."""
-    sys.exit(run_app(argv))
+    try:
+        code = run_app(argv)
+    except KeyboardInterrupt:  # a signal after the handlers were put back, before the exit
+        code = _fail("interrupted", 130)
+    sys.exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -17,10 +17,12 @@ from typing import Annotated, Any
 
 import typer
 
-from .options import DEFAULTS, JsonOpt, LiveOpt, RobotOpt, TaskOpt, YesOpt, typer_factory
+from .options import DEFAULTS, LiveOpt, RobotOpt, TaskOpt, YesOpt, typer_factory
 
 hw_cli = typer_factory(
-    help="The operator's session on the winches: check the drives, set the cable lengths, go to a pose, jog.",
+    help="The operator's session on the winches: check the drives, set the cable lengths, go to a pose, jog. "
+    "These commands default to --adapter acrobot, the real robot (cdprctl run defaults to sim); every motion "
+    "on real hardware is shown and confirmed first.",
     short_help="Check drives, set cable lengths, go to a pose, jog.",
 )
 
@@ -29,8 +31,10 @@ HwAdapterOpt = Annotated[
     typer.Option(
         "--adapter",
         "-a",
-        metavar="acrobot|hil|NAME",
-        help="Backend of the robot profile (kind canopen or hil for the CAN winches). Default: acrobot.",
+        metavar="acrobot|hil|sim|NAME",
+        help="Backend of the robot profile. Default: acrobot, the REAL robot's CAN winches ('cdprctl run' uses "
+        "sim unless told); hil: emulated drives on a virtual CAN bus; sim (set-lengths only): the simulated "
+        "robot's encoders. Motion on real hardware is shown and asks for confirmation first (--yes skips).",
     ),
 ]
 PoseOpt = Annotated[
@@ -73,9 +77,10 @@ def check(
     from .options import DEFAULTS
 
     cfg = build(robot=robot or DEFAULTS["robot"], adapter=adapter or "acrobot")
-    from cdprctl_adapters.canopen.backend import check as check_drives
+    from cdprctl_adapters.canopen.backend import check_state
 
-    reports = check_drives(cfg)
+    reports, reading = check_state(cfg)
+    where = platform_text(cfg, reading)
     if json_:
         typer.echo(json.dumps([r.as_dict() for r in reports], indent=2))
     else:
@@ -96,8 +101,33 @@ def check(
             )
         bad = [r for r in reports if not r.ok]
         typer.echo(f"{len(reports)} drives answered; " + (f"{len(bad)} report a fault or error" if bad else "all ok"))
+        typer.echo(where)
     if any(not r.ok for r in reports):
         raise typer.Exit(1)
+
+
+def platform_text(cfg: Any, reading: Any) -> str:
+    """Where the drives' lengths put the platform (``hw check``): the pose they fit, or why they fit none
+    (slack cables named, with their tensions and slack) and the command that fixes it."""
+    from ..geometry import se3
+    from ..runner import lengths as cable_lengths
+    from ..runner.moves import pose_text
+    from ..runner.session import MAX_FIT_RESIDUAL_M, cable_geometry, not_located
+
+    guess = se3.pose_to_matrix(cfg.task.initial_platform_pose)
+    where = cable_lengths.locate(
+        cable_geometry(cfg), reading.lengths, reading.tensions, guess, cfg.task.safety.taut_above_n
+    )
+    if where.fits(MAX_FIT_RESIDUAL_M):
+        note = f"; {where.slack_text()} slack" if where.slack else ""
+        return f"platform: the lengths fit {pose_text(where.fit.bTp)} within {where.fit.residual_m * 1000:.3f} mm{note}"
+    if where.taut_fit is not None and where.taut_fits(MAX_FIT_RESIDUAL_M):
+        return (
+            f"platform: the lengths fit no rigid pose ({where.fit.residual_m * 1000:.3g} mm off): {where.slack_text()} "
+            f"slack; the taut cables put it at {pose_text(where.taut_fit.bTp)} (within "
+            f"{where.taut_fit.residual_m * 1000:.3f} mm). 'cdprctl hw goto --pose initial' reels the slack in on its way"
+        )
+    return "platform: " + not_located(where)
 
 
 # ------------------------------------------------------------------ set-lengths
@@ -118,14 +148,25 @@ def set_lengths(
     adapter: HwAdapterOpt = None,
     robot: RobotOpt = None,
     task: TaskOpt = None,
-    force: Annotated[bool, typer.Option("--force", "-f", help="Overwrite FILE if it exists.")] = False,
-    json_: JsonOpt = False,
+    force: Annotated[
+        bool, typer.Option("--force", "-f", help="Replace FILE if cdprctl wrote it (never a file of yours).")
+    ] = False,
+    json_: Annotated[
+        bool,
+        typer.Option(
+            "--json",
+            help="Print what was read and written as JSON (pose, written, read_lengths_m, pose_lengths_m, "
+            "old_offsets_m, new_offsets_m) instead of the table.",
+        ),
+    ] = False,
 ) -> None:
     """Set the cable length offsets with the platform at a known pose; moves nothing.
 
     Reads every drive's position, computes each cable's length at --pose from
     the robot profile's geometry, and writes the robot profile with the new
-    length_offset_m of adapters.ADAPTER.drives to FILE. Use FILE as --robot
+    length_offset_m of adapters.ADAPTER.drives to FILE. With --adapter sim the
+    simulated robot's encoders are read and their adapters.sim.encoders.offset_m
+    set, as homing sets the drives' offsets on the robot. Use FILE as --robot
     from then on. A pose outside the static feasible workspace is refused
     (exit 2).
     """
@@ -295,7 +336,13 @@ def show_plan(cfg: Any, prep: Any, yes: bool) -> None:
         typer.echo(text, err=True)
 
     echo(f"{plan.kind}: {prep.label}" if plan.kind == "goto" else plan.kind)
-    echo(f"  start (cable lengths)  {pose_text(prep.start)}  (fit within {prep.fit_residual_m * 1000:.3f} mm)")
+    if getattr(prep, "take_up", ""):
+        echo(
+            f"  start (taut cables)    {pose_text(prep.start)}  (fit within {prep.fit_residual_m * 1000:.3f} mm); "
+            f"{prep.take_up} slack: reeled in first"
+        )
+    else:
+        echo(f"  start (cable lengths)  {pose_text(prep.start)}  (fit within {prep.fit_residual_m * 1000:.3f} mm)")
     if prep.camera_start is not None:
         d, a = pose_error(prep.camera_start, prep.start)
         echo(f"  start (camera)         {pose_text(prep.camera_start)}  ({d * 1000:.1f} mm, {a:.2f} deg off)")

@@ -13,7 +13,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .options import RobotOpt
+from .options import ReplaceOpt, RobotOpt
 
 DETECTOR_NAMES = "aruco-none|aruco-subpix|aruco-contour|aruco-apriltag|pupil"
 
@@ -179,6 +179,7 @@ def detect(
         ),
     ] = None,
     robot: RobotOpt = None,
+    force: ReplaceOpt = False,
 ) -> None:
     """Detect AprilTags (36h11) and their poses, one CSV row per tag and frame.
 
@@ -190,10 +191,13 @@ def detect(
 
     from ..errors import InputError
     from ..geometry.se3 import quaternion_xyzw
+    from ..outputs import check_file_target, record
     from ..perception import vision
     from ..settings.config import load_option
     from ..settings.profiles import load_robot
 
+    if out is not None:
+        check_file_target(out, force=force)
     if detector not in vision.DETECTORS:
         raise InputError(f"unknown detector '{detector}' (one of {', '.join(vision.DETECTORS)})", field="--detector")
     prof = load_option(load_robot, robot or "acrobot", "--robot")
@@ -228,7 +232,13 @@ def detect(
         first = next(frames_it)  # opens the source: its errors come before any output
     except StopIteration:
         first = None
-    fh = open(out, "w", newline="", encoding="utf-8") if out is not None else sys.stdout
+    # "x": a file that appeared since the check is not replaced; with --force the check found it cdprctl's
+    try:
+        fh = open(out, "w" if force else "x", newline="", encoding="utf-8") if out is not None else sys.stdout
+    except FileExistsError:
+        raise InputError(
+            "was created meanwhile by another process: nothing replaced", file=out, field="--out"
+        ) from None
     try:
         writer = csv.writer(fh)
         writer.writerow(CSV_COLUMNS)
@@ -261,6 +271,7 @@ def detect(
     finally:
         if out is not None:
             fh.close()
+            record([out])
     sys.stderr.write(f"cdprctl: {n_frames} frames, {n_rows} tag detections" + (f" -> {out}" if out else "") + "\n")
 
 
@@ -281,6 +292,7 @@ def calibrate(
             "--out", "-o", metavar="FILE.yaml", help="Write the camera profile section (camera.intrinsics) here."
         ),
     ] = None,
+    force: ReplaceOpt = False,
 ) -> None:
     """Calibrate a camera: intrinsics and distortion from board images, RMS reprojection error reported.
 
@@ -290,9 +302,12 @@ def calibrate(
     import yaml
 
     from ..errors import InputError
+    from ..outputs import check_file_target, write_file
     from ..perception.calibration import calibrate as run_calibration
     from ..perception.calibration import expand_images, parse_board
 
+    if out is not None:
+        check_file_target(out, force=force)
     try:
         b = parse_board(board)
     except ValueError as exc:
@@ -309,7 +324,7 @@ def calibrate(
         f"RMS reprojection error {cal.rms_px:.4f} px\n" + yaml.safe_dump(cal.profile_section(), sort_keys=False)
     )
     if out is not None:
-        out.write_text(text, encoding="utf-8")
+        write_file(out, text, force=force)
     else:
         typer.echo(text, nl=False)
     i = cal.profile_section()["camera"]["intrinsics"]
@@ -318,3 +333,35 @@ def calibrate(
         f"RMS reprojection error {cal.rms_px:.4f} px (worst view {max(cal.per_view_px):.4f} px); "
         f"fx {i['fx']:.2f} fy {i['fy']:.2f} cx {i['cx']:.2f} cy {i['cy']:.2f}" + (f" -> {out}" if out else "") + "\n"
     )
+
+
+def examples(
+    out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="Folder to write (created).")] = Path(
+        "examples"
+    ),
+    robot: RobotOpt = None,
+    force: Annotated[bool, typer.Option("--force", "-f", help="Write into DIR even if it is not empty.")] = False,
+) -> None:
+    """Write example inputs for 'cdprctl detect' and 'cdprctl calibrate', rendered with their ground truth.
+
+    DIR gets tag.avi (the robot profile's tag along a 2 s approach, its camera's
+    intrinsics), frames/*.png (five of those frames), tag_truth.csv (the true
+    tag pose of every frame), board/*.png (twelve chessboard views, 9x6 inner
+    corners, 25 mm, through a distorting lens) and board_truth.yaml (that
+    camera). The commands to try them are printed.
+    """
+    from ..errors import InputError
+    from ..perception.examples import write_examples
+    from ..settings.config import load_option
+    from ..settings.profiles import load_robot
+
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not force)):
+        raise InputError("exists and is not an empty folder; use --force to write into it", file=out, field="--out")
+    prof = load_option(load_robot, robot or "acrobot", "--robot")
+    ex = write_examples(out, prof)
+    typer.echo(f"wrote {ex.video}, {len(ex.frames)} frames in {out / 'frames'}, {ex.tag_truth}")
+    typer.echo(f"wrote {len(ex.boards)} board images in {out / 'board'}, {ex.board_truth}")
+    typer.echo("try:")
+    typer.echo(f"  cdprctl detect {ex.video} --out tags.csv          # compare with {ex.tag_truth}")
+    typer.echo(f"  cdprctl detect {out / 'frames'}")
+    typer.echo(f"  cdprctl calibrate {out / 'board'} --board {ex.board_option} --out camera.yaml")

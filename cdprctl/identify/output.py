@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ..durable import atomic_output
 from ..geometry import se3
+from ..outputs import write_file
 from ..settings.profiles import RobotProfile
 from ..settings.yamlio import SafeDumper
 from .solve import Identification
@@ -29,13 +29,46 @@ def _pose(T: np.ndarray) -> list[float]:
     return [float(v) for v in se3.matrix_to_pose(T)]
 
 
-def identified_profile(believed: RobotProfile, res: Identification, logs: list[str], date: str) -> RobotProfile:
-    """The believed profile with the identified exit and anchor points and hand-eye, ``assumptions`` saying so."""
+def identified_profile(
+    believed: RobotProfile,
+    res: Identification,
+    logs: list[str],
+    date: str,
+    believed_source: str | None = None,
+    encoders_of: str | None = None,
+) -> RobotProfile:
+    """The believed profile with the identified exit and anchor points and hand-eye, ``assumptions`` saying so.
+
+    Its simulated robots keep the truth they were identified against: a ``sim`` or ``hil`` section whose
+    ``truth`` is unset simulated the believed profile itself, so it gets ``truth: believed_source`` (the
+    believed profile's shipped name or file) when that is given — a run of the identified profile in
+    simulation is then the identified model on that robot, not on itself.
+
+    ``encoders_of``: the adapter whose encoders the logs read. The estimated offsets ``o`` (reading = length
+    + o) are taken out of its drives' ``length_offset_m`` (or, for ``sim``, its ``encoders.offset_m``), so
+    that the identified model's lengths are what its encoders read: an operator move (``hw goto``) with the
+    identified profile finds the pose its lengths fit.
+    """
     p, sig = res.params(), res.sigma()
     L = res.layout
     data = believed.model_dump(mode="json")
+    if believed_source is not None:
+        for section in data.get("adapters", {}).values():
+            if section.get("kind") in ("sim", "hil") and section.get("truth") is None:
+                section["truth"] = believed_source
     data["name"] = believed.name if believed.name.endswith("-identified") else f"{believed.name}-identified"
     data["geometry"] = {"exit_points_m": p["a"].tolist(), "anchor_points_m": p["b"].tolist()}
+    offsets = [float(v) for v in p["offsets"]]
+    section = data.get("adapters", {}).get(encoders_of) if encoders_of is not None and L.offsets else None
+    if section is not None and isinstance(section.get("drives"), list) and len(section["drives"]) == len(offsets):
+        for drive, o in zip(section["drives"], offsets):
+            drive["length_offset_m"] = float(drive.get("length_offset_m", 0.0)) - o
+    elif section is not None and section.get("kind") == "sim":
+        enc = dict(section.get("encoders") or {})
+        old = enc.get("offset_m", 0.0)
+        old = old if isinstance(old, list) else [float(old)] * len(offsets)
+        enc["offset_m"] = [float(a) - o for a, o in zip(old, offsets)]
+        section["encoders"] = enc
     data["camera"]["hand_eye"] = _pose(res.pTc())
     src = ", ".join(logs) if len(logs) <= 3 else f"{logs[0]} … {logs[-1]}"
     sa = sig[L.exit].reshape(-1, 3).max() * 1e3
@@ -52,6 +85,11 @@ def identified_profile(believed: RobotProfile, res: Identification, logs: list[s
         f"{what}; standard deviation {sh[:3].max() * 1e3:.2g} mm, "
         f"{math.degrees(sh[3:].max()):.2g} deg per axis (identify.md)."
     )
+    if section is not None:
+        key = "drives" if isinstance(section.get("drives"), list) else "encoders"
+        assumptions[f"adapters.{encoders_of}.{key}"] = (
+            f"{what}: the estimated encoder offsets taken out (largest {max(map(abs, offsets)) * 1e3:.2f} mm)."
+        )
     data["assumptions"] = assumptions
     data["description"] = (data.get("description") or "").rstrip() + f" Calibrated by cdprctl identify on {date}."
     return RobotProfile.model_validate(data)
@@ -128,6 +166,16 @@ def report_data(
         },
         "gauge": res.gauge_names,
         "weak_directions": _directions(res),
+        "cables": {
+            "tensions_known": res.solver.get("tensions_known", False),
+            "taut_above_n": res.solver.get("taut_above_n"),
+            "axial_stiffness_n": res.solver.get("axial_stiffness_n"),
+            "slack_samples": res.solver.get("slack_samples", [0] * res.problem.m),
+            "largest_stretch_mm": res.solver.get("largest_stretch_mm", 0.0),
+        },
+        "held_directions": res.held,
+        "largest_point_move_mm": res.solver.get("largest_point_move_mm"),
+        "largest_point_move_free_mm": res.solver.get("largest_point_move_free_mm"),
     }
     if truth is not None:
         out["truth"] = truth_errors(res, believed, truth)
@@ -232,7 +280,74 @@ def report_markdown(data: dict[str, Any]) -> str:
         comps = ", ".join(f"{e['parameter']} {e['weight']:+.2f}" for e in d["components"])
         lines.append(f"| {d['singular_value']:.3g} | {d['seen']} | {d['gauge_fraction']:.3f} | {comps} |")
     lines += ["", "Gauge directions: " + "; ".join(data["gauge"]) + ".", ""]
+    lines += _held_markdown(data)
+    lines += _cables_markdown(data)
     return "\n".join(lines)
+
+
+def _held_markdown(data: dict[str, Any]) -> list[str]:
+    """The section on the directions kept at the believed values."""
+    held = data.get("held_directions") or []
+    lines = ["## Held at the believed values", ""]
+    if not held:
+        return lines + [
+            "None: the data determines every direction outside the gauge (singular value 1 or more). "
+            f"Largest move of an exit or anchor point: {data['largest_point_move_mm']:.2f} mm.",
+            "",
+        ]
+    lines += [
+        f"The data does not determine {len(held)} direction(s) outside the gauge (singular value below 1): "
+        "the identified profile keeps the believed values along them and changes only the determined "
+        f"directions. Largest move of an exit or anchor point: {data['largest_point_move_mm']:.2f} mm "
+        f"(the free fit: {data['largest_point_move_free_mm']:.2f} mm). Excite the robot through more poses "
+        "(`cdprctl identify --excite`) to determine them.",
+        "",
+        "| singular value | the free fit's change (prior σ) | its largest change | largest components |",
+        "|---|---|---|---|",
+    ]
+    for h in held:
+        big = h["largest_free_change"]
+        unit = "°" if big["parameter"].split(".")[-1] in ("rx", "ry", "rz") else " mm"
+        value = math.degrees(big["value"]) if unit == "°" else big["value"] * 1e3
+        comps = ", ".join(f"{e['parameter']} {e['weight']:+.2f}" for e in h["components"])
+        lines.append(
+            f"| {h['singular_value']:.3g} | {h['free_change_prior_sigma']:+.3g} | {big['parameter']} "
+            f"{value:+.2f}{unit} | {comps} |"
+        )
+    return lines + [""]
+
+
+def _cables_markdown(data: dict[str, Any]) -> list[str]:
+    """The section on slack cables and stretch."""
+    c = data["cables"]
+    if not c["tensions_known"]:
+        return [
+            "## Slack cables",
+            "",
+            "The logs report no tensions: every cable reading counts, as the length of a rigid cable.",
+            "",
+        ]
+    n = data["samples"]
+    ea = c["axial_stiffness_n"]
+    lines = [
+        "## Slack cables",
+        "",
+        f"The logs report the cables' tensions: a reading whose tension is at or below {c['taut_above_n']:g} N "
+        "in either winch reading around its sample is dropped (a slack cable's paid-out length says nothing "
+        "about the geometry); "
+        + (
+            f"a taut cable's paid-out length L is taken as the geometric length L·(1 + τ/EA) with EA = {ea:g} N "
+            f"(largest stretch {c['largest_stretch_mm']:.3f} mm)."
+            if ea is not None
+            else "cables.axial_stiffness_n is not given: the paid-out length is taken as the geometric one."
+        ),
+        "",
+        "| cable | readings dropped (slack) | of |",
+        "|---|---|---|",
+    ]
+    for i, k in enumerate(c["slack_samples"]):
+        lines.append(f"| {i + 1} | {k} ({100.0 * k / max(n, 1):.1f} %) | {n} |")
+    return lines + [""]
 
 
 def _finite(value: Any) -> Any:
@@ -246,8 +361,18 @@ def _finite(value: Any) -> Any:
     return value
 
 
-def write_outputs(out: Path, profile: RobotProfile, data: dict[str, Any]) -> tuple[Path, Path, Path]:
-    """Write the profile at ``out`` and ``identify.md`` / ``identify.json`` beside it, each atomically."""
+def output_paths(out: Path) -> tuple[Path, Path, Path]:
+    """The identified profile ``out`` and the report files beside it: (out, identify.md, identify.json)."""
+    return out, out.parent / "identify.md", out.parent / "identify.json"
+
+
+def write_outputs(
+    out: Path, profile: RobotProfile, data: dict[str, Any], force: bool = False
+) -> tuple[Path, Path, Path]:
+    """Write the profile at ``out`` and ``identify.md`` / ``identify.json`` beside it, each atomically.
+
+    Existing files are replaced only with ``force`` and only when cdprctl wrote them (:mod:`cdprctl.outputs`).
+    """
     md, js = out.parent / "identify.md", out.parent / "identify.json"
     text = yaml.dump(profile.model_dump(mode="json"), Dumper=SafeDumper, sort_keys=False, allow_unicode=True)
     payloads = [
@@ -256,8 +381,7 @@ def write_outputs(out: Path, profile: RobotProfile, data: dict[str, Any]) -> tup
         (out, ("# written by cdprctl identify (see identify.md beside it)\n" + text).encode()),
     ]
     for path, payload in payloads:
-        with atomic_output(path) as f:
-            f.write(payload)
+        write_file(path, payload, force=force)
     return out, md, js
 
 

@@ -14,9 +14,11 @@ nothing written).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import tempfile
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -26,12 +28,15 @@ import numpy as np
 from .. import adapter
 from ..errors import AdapterError, InputError
 from ..geometry import kinematics, se3
+from ..geometry.posetext import parse_pose_values
+from ..outputs import check_folder_target, claim_folder
 from ..settings.config import RunConfig
+from ..shield import shielded
 from . import lengths as cable_lengths
 from . import moves
 from .experiment import start_time_fields, start_time_json
 from .heap import frozen_heap
-from .loop import StopRequest
+from .loop import StopRequest, close_backend
 from .motion import MoveResult, camera_pose, execute_move
 from .progress import Progress
 
@@ -53,15 +58,10 @@ def parse_pose(text: str, cfg: RunConfig, option: str = "--pose") -> tuple[str, 
         return f"the task's initial pose ({cfg.task.name})", se3.pose_to_matrix(cfg.task.initial_platform_pose)
     if name == "goal":
         return f"the task's goal pose ({cfg.task.name})", se3.pose_to_matrix(cfg.task.goal_platform_pose)
-    parts = [p.strip() for p in text.replace(" ", ",").split(",") if p.strip()]
     try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        values = []
-    if len(values) != 6 or not all(np.isfinite(values)):
-        raise InputError(
-            f"'{text}' is not a pose: give X,Y,Z,RX,RY,RZ (m, deg) or one of {', '.join(NAMED_POSES)}", field=option
-        )
+        values = parse_pose_values(text, option)
+    except InputError as exc:
+        raise InputError(f"not a pose: {exc.detail}; or one of {', '.join(NAMED_POSES)}", field=option) from None
     return "pose " + ",".join(f"{v:g}" for v in values), se3.pose_to_matrix(values)
 
 
@@ -75,16 +75,26 @@ def _frames(cfg: RunConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def drive_offsets(cfg: RunConfig) -> np.ndarray:
-    """The ``length_offset_m`` of every drive of the run's adapter; InputError when it has no drives."""
+    """The length offsets of the run's adapter: every drive's ``length_offset_m`` (CAN winches), or the
+    simulated encoders' ``encoders.offset_m`` per cable (``sim``); InputError when it has neither."""
     section = cfg.adapter_config()
     drives = getattr(section, "drives", None)
-    if not isinstance(drives, list):
-        raise InputError(
-            f"adapter '{cfg.adapter}' (kind {getattr(section, 'kind', '?')}) has no drives whose "
-            "lengths could be set: use a CAN backend (canopen or hil)",
-            field="--adapter",
-        )
-    return np.array([d.length_offset_m for d in drives])
+    if isinstance(drives, list):
+        return np.array([d.length_offset_m for d in drives])
+    encoders = getattr(section, "encoders", None)
+    if encoders is not None and hasattr(encoders, "offset_m"):
+        m = len(cfg.robot.geometry.exit_points_m)
+        offset = np.asarray(encoders.offset_m, dtype=float)
+        if offset.ndim == 1 and offset.shape != (m,):
+            raise InputError(
+                f"{offset.size} offsets for {m} cables", field=f"robot.adapters.{cfg.adapter}.encoders.offset_m"
+            )
+        return np.broadcast_to(offset, (m,)).copy()
+    raise InputError(
+        f"adapter '{cfg.adapter}' (kind {getattr(section, 'kind', '?')}) has no drives or encoders whose "
+        "lengths could be set: use a CAN backend (canopen or hil) or the simulated robot (sim)",
+        field="--adapter",
+    )
 
 
 # ------------------------------------------------------------------ set-lengths
@@ -124,7 +134,7 @@ def set_lengths(cfg: RunConfig, pose_text: str, write: Path, force: bool) -> Set
         f"Robot profile '{cfg.robot.name}' with the cable length offsets of adapters.{cfg.adapter} set by\n"
         f"'cdprctl hw set-lengths' at {label}: {moves.pose_text(bTp)}."
     )
-    cable_lengths.write_profile_with_offsets(write, cfg.robot, cfg.adapter, new, header)
+    cable_lengths.write_profile_with_offsets(write, cfg.robot, cfg.adapter, new, header, force)
     cam_err = moves.pose_error(seen, bTp) if seen is not None else None
     return SetLengths(label, read, pose_l, old, new, write, cam_err)
 
@@ -145,26 +155,46 @@ class Prepared:
     label: str = ""
     #: the pose the platform is known to start at (a surveyed home), stated by the caller; in move.json
     known_start: np.ndarray | None = None
+    #: elastic cables: the slack cables the plan takes up first (empty: none), as the operator is told
+    take_up: str = ""
 
 
-def _start_pose(cfg: RunConfig, backend: adapter.Backend) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None]:
-    """(pose the lengths fit, residual, the lengths read, the camera's pose or None); InputError when they fit none."""
+def _start_pose(
+    cfg: RunConfig, backend: adapter.Backend
+) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None, cable_lengths.Location]:
+    """(pose the lengths fit, residual, the lengths read, the camera's pose or None, where the lengths put the
+    platform); InputError when they fit no pose.
+
+    With elastic cables whose tensions the drives report, lengths that fit no pose because some cables are slack
+    (:func:`~.lengths.locate`) start from the pose the taut ones fit: the plan then takes up the slack first.
+    """
     bTo, pTc = _frames(cfg)
-    read = backend.winches.read().lengths.copy()
+    reading = backend.winches.read()
+    read = reading.lengths.copy()
     seen = camera_pose(backend, bTo, pTc)
     guess = seen if seen is not None else se3.pose_to_matrix(cfg.task.initial_platform_pose)
-    fit = cable_lengths.forward_kinematics(cable_geometry(cfg), read, guess)
-    if not fit.residual_m <= MAX_FIT_RESIDUAL_M:
-        raise InputError(
-            f"the cable lengths the drives read fit no pose of the robot (largest residual "
-            f"{fit.residual_m * 1000:.3g} mm > {MAX_FIT_RESIDUAL_M * 1000:g} mm): set them first with "
-            "'cdprctl hw set-lengths'",
-            field="--robot",
-        )
-    return fit.bTp, fit.residual_m, read, seen
+    where = cable_lengths.locate(cable_geometry(cfg), read, reading.tensions, guess, cfg.task.safety.taut_above_n)
+    if where.fits(MAX_FIT_RESIDUAL_M):
+        return where.fit.bTp, where.fit.residual_m, read, seen, where
+    if where.taut_fit is not None and where.taut_fits(MAX_FIT_RESIDUAL_M):
+        return where.taut_fit.bTp, where.taut_fit.residual_m, read, seen, where
+    raise InputError(not_located(where), field="--robot")
 
 
-def _read_start(cfg: RunConfig) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None]:
+def not_located(where: cable_lengths.Location) -> str:
+    """Why lengths fit no pose, with the one command that fixes it."""
+    text = (
+        f"the cable lengths the drives read fit no pose of the robot (largest residual "
+        f"{where.fit.residual_m * 1000:.3g} mm > {MAX_FIT_RESIDUAL_M * 1000:g} mm)"
+    )
+    if where.slack:
+        return text + f" and {where.slack_text()} are slack: set them with 'cdprctl hw set-lengths' at a known pose"
+    return text + ": set them first with 'cdprctl hw set-lengths'"
+
+
+def _read_start(
+    cfg: RunConfig,
+) -> tuple[np.ndarray, float, np.ndarray, np.ndarray | None, cable_lengths.Location]:
     """Connect, read the lengths and the camera, disconnect (nothing enabled): :func:`_start_pose`'s values.
 
     Planning and checking happen afterwards, with no drive connected: their
@@ -197,10 +227,14 @@ def prepare_plan(
     through the profile's hand-eye, None when the tag is not seen. Refused
     plans are InputErrors naming ``field_name``.
     """
-    start, residual, read, seen = _read_start(cfg)
+    start, residual, read, seen, where = _read_start(cfg)
     plan = planner(start, seen)
+    take_up = ""
+    if not where.fits(MAX_FIT_RESIDUAL_M):  # slack cables: reeled in to the plan's first lengths first
+        plan = moves.with_take_up(plan, read, cfg.robot)
+        take_up = where.slack_text()
     moves.check_plan(cfg.robot, plan, field_name)
-    return Prepared(cfg, plan, start, residual, seen, read, label)
+    return Prepared(cfg, plan, start, residual, seen, read, label, take_up=take_up)
 
 
 def prepare_jog(
@@ -228,7 +262,13 @@ def prepare_jog(
         raise InputError(
             f"{abs(velocity):g} m/s is above motion.jog_speed_m_s {limits.jog_speed_m_s:g} m/s", field="--velocity"
         )
-    start, residual, read, seen = _read_start(cfg)
+    start, residual, read, seen, where = _read_start(cfg)
+    if not where.fits(MAX_FIT_RESIDUAL_M):
+        raise InputError(
+            f"{where.slack_text()} slack (the lengths fit no pose, {where.fit.residual_m * 1000:.3g} mm off): "
+            "'cdprctl hw goto --pose initial' takes up the slack first",
+            field="--robot",
+        )
     dt = cfg.task.dt_s
     if cable is not None:
         plan = moves.plan_jog_cable(cfg.robot, dt, start, read, cable, velocity, duration)
@@ -247,6 +287,7 @@ def run_move(
     stop: StopRequest | None = None,
     on_step: Callable[[Progress], None] | None = None,
     log_sinks: Sequence[Sink] = (),
+    force: bool = False,
 ) -> MoveResult:
     """Connect, check that the cables are where they were planned from, execute; with ``out``, log the move.
 
@@ -256,7 +297,11 @@ def run_move(
     changed by more than :data:`MAX_START_CHANGE_M` since the plan are an
     :class:`~cdprctl.errors.AdapterError` (exit 2, nothing moved).
     """
-    with frozen_heap(), adapter.create(prepared.cfg) as backend:  # connect and move without full collections
+    # the folder is claimed before connecting: a second move into it is refused with nothing moved
+    claim: AbstractContextManager[object] = (
+        claim_folder(out, force=force, what="move folder", names=MOVE_FILES) if out is not None else nullcontext()
+    )
+    with claim, frozen_heap(), adapter.create(prepared.cfg) as backend:  # connect and move without full collections
         change = float(np.abs(backend.winches.read().lengths - prepared.read_lengths).max())
         if not change <= MAX_START_CHANGE_M:
             raise AdapterError(
@@ -287,30 +332,47 @@ def _execute(
     from ..runlog import RunLog
     from .experiment import atomic_write, log_is_durable
 
-    out.mkdir(parents=True, exist_ok=True)
     clock = backend.clock
     config_yaml = cfg.model_copy(update={"start_time_unix_ns": clock.epoch_ns or None}).to_yaml()
     atomic_write(out / "config.yaml", config_yaml)
-    with RunLog(
-        out / "log.mcap",
-        config_yaml=config_yaml,
-        epoch_ns=clock.epoch_ns,
-        flush_interval_s=0.5 if clock.paced else None,
-        durable=log_is_durable(cfg),
-        metadata={"command": plan.kind, "adapter": cfg.adapter, **start_time_fields(clock.epoch_ns)},
-    ) as log:
+    with (
+        contextlib.ExitStack() as finishing,
+        RunLog(
+            out / "log.mcap",
+            config_yaml=config_yaml,
+            epoch_ns=clock.epoch_ns,
+            flush_interval_s=0.5 if clock.paced else None,
+            durable=log_is_durable(cfg),
+            writer_thread=clock.paced,
+            tensions=backend.tensions,
+            metadata={"command": plan.kind, "adapter": cfg.adapter, **start_time_fields(clock.epoch_ns)},
+        ) as log,
+    ):
         for sink in log_sinks:
             log.attach_sink(sink)
         backend.attach_log(log)
-        result = execute_move(backend, plan, cfg.robot.motion, log=log, stop=stop, on_step=on_step, bTo=bTo, pTc=pTc)
-    atomic_write(out / "move.json", json.dumps(move_summary(prepared, result, clock.epoch_ns), indent=2) + "\n")
+        try:
+            result = execute_move(
+                backend, plan, cfg.robot.motion, log=log, stop=stop, on_step=on_step, bTo=bTo, pTc=pTc
+            )
+        except BaseException:  # a signal before the move's own stop began: the stop first, while the log is open
+            close_backend(backend, log, 0.0)
+            raise
+        # the log's end and move.json complete whatever the next two signals (cdprctl.shield)
+        finishing.enter_context(shielded())
+        log.close()
+        atomic_write(out / "move.json", json.dumps(move_summary(prepared, result, clock.epoch_ns), indent=2) + "\n")
     return result
 
 
-def check_move_folder(out: Path) -> None:
-    """Refuse a ``--out`` folder that exists and is not empty (a move's log never replaces anything)."""
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError("exists and is not an empty folder", file=out, field="--out")
+#: What a move writes in its ``--out`` folder.
+MOVE_FILES = ("config.yaml", "log.mcap", "move.json")
+
+
+def check_move_folder(out: Path, force: bool = False) -> None:
+    """Refuse a ``--out`` folder that cannot be made or is not empty (without ``force``, a move's log never
+    replaces anything; with it, only cdprctl's own files are replaced: :func:`cdprctl.outputs.check_folder_target`)."""
+    check_folder_target(out, force=force, what="move folder", names=MOVE_FILES)
 
 
 def move_summary(prepared: Prepared, result: MoveResult, epoch_ns: int = 0) -> dict[str, Any]:
@@ -331,6 +393,7 @@ def move_summary(prepared: Prepared, result: MoveResult, epoch_ns: int = 0) -> d
         "max_tracking_error_m": result.max_tracking_error_m,
         "final_tracking_error_m": result.final_tracking_error_m,
         "clipped_commands": result.clipped_commands,
+        **result.overruns,
         "min_sfw_slack_n": float(plan.sfw_slack_n.min()) if plan.sfw_slack_n.size else None,
         **start_time_json(epoch_ns),
     }

@@ -36,10 +36,12 @@ from typing import Any
 
 from .. import __version__
 from ..errors import InputError
-from ..runner.experiment import atomic_write, folder_lock, run_experiment
+from ..outputs import check_creatable, folder_lock
+from ..runner.experiment import STALE_FILES, atomic_write, run_experiment
 from ..runner.loop import StopRequest
 from ..runner.runcheck import check_run, was_interrupted
 from ..settings.config import RunConfig
+from ..shield import shielded
 from .plan import PlannedRun, SweepPlan
 from .status import FAILED, PENDING
 from .tables import AGGREGATE, SUMMARY, write_tables
@@ -150,7 +152,8 @@ def execute_run(cfg: RunConfig, out_dir: Path, stop: StopRequest | None = None) 
     """
     c0, w0 = time.process_time(), time.perf_counter()
     try:
-        outcome = run_experiment(cfg, Path(out_dir), force=True, stop=stop)
+        # the sweep answers for the run files of its own run folders (a damaged one is run again)
+        outcome = run_experiment(cfg, Path(out_dir), force=True, stop=stop, vouched=STALE_FILES)
         res = RunResult(str(outcome.metrics["status"]), outcome.metrics)
     except KeyboardInterrupt:
         if not stop:
@@ -406,6 +409,7 @@ def prepare_sweep_dir(out_dir: Path) -> None:
         raise InputError("exists and is not a folder", file=out_dir, field="--out")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MANIFEST).is_file():
         raise InputError(f"folder is not empty and holds no sweep (no {MANIFEST})", file=out_dir, field="--out")
+    check_creatable(out_dir / MANIFEST)  # a path that cannot be made: before any run
 
 
 def default_jobs() -> int:
@@ -475,7 +479,8 @@ def run_sweep(
         except KeyboardInterrupt:
             interrupted = True
         result = SweepResult(out_dir, plan, records, time.perf_counter() - t0, executor.jobs)
-        write_tables(result)
+        with shielded():  # the summary of what ran is written whatever the next two signals (cdprctl.shield)
+            write_tables(result)
     if interrupted:
         raise KeyboardInterrupt
     return result
