@@ -37,6 +37,8 @@ from .kinematics import CableGeometry
 GRAVITY = 9.81
 
 _EPS = float(np.finfo(float).eps)
+#: relative wrench below which a step is Newton's on the balance rather than on the energy (see _model_step)
+POLISH_RESIDUAL = 1e-2
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,8 @@ class Equilibrium:
     taut: np.ndarray  # (m,) bool, tension > 0
     iterations: int  # Newton steps taken (0: the start pose already balanced)
     residual: float  # relative net wrench at bTp (see the module docstring)
+    jacobian: np.ndarray  # (m, 6) forward Jacobian A at bTp (rows dl_i/dξ; over the pulleys where there are)
+    displacement: np.ndarray  # (6,) body twist from the start pose to bTp: the sum of the Newton steps
 
 
 class EquilibriumError(ValueError):
@@ -175,7 +179,10 @@ def solve(
     from the hanging pose) the step is saddle-free Newton (``|H|``: eigenvalues by their absolute
     values), continued while the energy falls. Steps are limited to 0.1 m / 0.5 rad and backtracked
     until ``U`` decreases. With no cable taut the platform drops straight down to where the first
-    cable takes its weight.
+    cable takes its weight. Within 1 % of balance (:data:`POLISH_RESIDUAL`), six cables or more taut and
+    the taut set settled, the step is Newton's on the wrench balance itself (its derivative ``D`` in the
+    moving frame), and the steps after it reuse ``D``'s LU factors (chord steps) while the taut set holds
+    and each cuts the residual tenfold.
 
     Converged when the relative wrench residual (module docstring) is at most ``tol``, or, for cables
     so stiff that ``tol`` is below the rounding of the tensions, at most ``ε·Σ k_i l_i / (m g)`` (the
@@ -418,6 +425,8 @@ class _Model:
         self.point_rows = const.point_rows
         self.hessian_terms = const.hessian_terms
         self.derivative_terms = const.derivative_terms
+        # the LU factors of the last near-balance step's D and its taut set, while its full step held (_chord_step)
+        self._chord: tuple[np.ndarray, np.ndarray, list[bool]] | None = None
 
     def evaluate(self, bTp: np.ndarray) -> _State:
         """The state at pose ``bTp``."""
@@ -434,13 +443,21 @@ class _Model:
         floor = _EPS * float(self.k.dot(state.lengths)) / self.weight
         tol = max(tol, floor)
         guess: list[bool] | None = None  # the taut set of the last step's model
+        moved: np.ndarray | None = None  # the sum of the steps taken
         for it in range(max_iter + 1):
             residual = state.residual()
             if residual <= tol:
-                return Equilibrium(state.bTp, state.tensions, state.lengths, state.taut, it, residual)
+                if moved is None:
+                    moved = np.zeros(6)
+                return Equilibrium(state.bTp, state.tensions, state.lengths, state.taut, it, residual, state.A, moved)
             if it == max_iter:
                 break
-            state, guess = self._step(state, guess)
+            chord = self._chord_step(state, residual) if self._chord is not None else None
+            if chord is None:
+                state, guess, taken = self._step(state, guess, residual)
+            else:
+                state, taken = chord
+            moved = taken if moved is None else moved + taken
             x, y, z = state.bTp[:3, 3].tolist()
             travel = math.sqrt((x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2)
             if travel > max_travel:
@@ -453,16 +470,22 @@ class _Model:
             f"(relative wrench residual {residual:.1e} > {tol:.0e}, {int(state.taut.sum())} cables taut)"
         )
 
-    def _step(self, state: _State, guess: list[bool] | None) -> tuple[_State, list[bool] | None]:
-        """One damped Newton step from ``state``, or the drop to the first taut cable when none is; with the
-        taut set of the step's model (``guess``: the last one's)."""
+    def _step(
+        self, state: _State, guess: list[bool] | None, residual: float
+    ) -> tuple[_State, list[bool] | None, np.ndarray]:
+        """One damped Newton step from ``state`` (of relative wrench ``residual``), or the drop to the first
+        taut cable when none is; with the taut set of the step's model (``guess``: the last one's) and the
+        body twist of the step."""
         taut = (state.excess > 0.0).tolist()
         if not any(taut):
             if guess is not None:  # still none taut after the model's step: drop to where one is
-                return self.evaluate(state.bTp.dot(se3.exp_map(self._drop(state), 1.0))), None
+                drop = self._drop(state)
+                return self.evaluate(state.bTp.dot(se3.exp_map(drop, 1.0))), None, drop
             # first try the model with every cable in it: free lengths paid out since the last pose
             guess = [True] * len(self.L)
-        xi, curved, guess = self._model_step(state, taut, guess)
+        # next to balance with the platform held in every direction (six taut cables or more)
+        near = residual <= POLISH_RESIDUAL and taut.count(True) >= 6
+        xi, curved, guess = self._model_step(state, taut, guess, near)
         slope = float(state.gradient.dot(xi))
         if slope >= 0.0:  # the active-set model's step is not downhill: today's taut set
             xi, curved = self._newton(state.hessian(), state.gradient)
@@ -482,6 +505,8 @@ class _Model:
             scale *= 0.5
         else:
             raise EquilibriumError("static equilibrium: the line search found no decrease of the potential energy")
+        if scale != 1.0:
+            self._chord = None
         if curved and scale == 1.0:
             # negative curvature: the model has no minimum that way, so go on while the energy falls
             while 2.0 * scale <= reach:
@@ -489,10 +514,10 @@ class _Model:
                 if further.energy >= trial.energy:
                     break
                 trial, scale = further, 2.0 * scale
-        return trial, guess
+        return trial, guess, xi if scale == 1.0 else xi * scale
 
     def _model_step(
-        self, state: _State, taut: list[bool], guess: list[bool] | None
+        self, state: _State, taut: list[bool], guess: list[bool] | None, near: bool = False
     ) -> tuple[np.ndarray, bool, list[bool]]:
         """Minimiser of the local piecewise-quadratic model: cables ``½k_i(e_i + A_iξ)₊²`` plus the rest.
 
@@ -501,11 +526,26 @@ class _Model:
         minimum instead of on the far side of a kink. It starts from ``guess`` (the last step's set) where
         given (``taut``: today's). Returns the step, whether the model had negative curvature, and the
         model's taut set.
+
+        ``near`` (the wrench within :data:`POLISH_RESIDUAL` of balance): the first step is Newton's on the
+        balance itself, ``ξ = −D⁻¹∇U`` with ``D`` the derivative of the gradient in the moving frame
+        (:meth:`_State.wrench_derivative`), not on the quadratic model of ``U``: the model's symmetric
+        Hessian leaves out the turn of the frame under the residual wrench, so its step misses the
+        balance by a term of the residual squared that ``D``'s does not (on ACROBOT's warm-started plant
+        steps ``H``'s step leaves 3–5 times the residual ``D``'s does).
         """
         A, e = state.A, state.excess
         active = taut
+        self._chord = None
         if guess is None or guess == active:
-            xi, curved = self._newton(state.hessian(), state.gradient)
+            info = 1
+            if near:
+                lu, piv, x, info = lapack.dgesv(state.wrench_derivative(), state.gradient)
+            if info == 0:
+                xi, curved = -x, False
+                self._chord = (lu, piv, active)
+            else:
+                xi, curved = self._newton(state.hessian(), state.gradient)
         else:
             # the last step's model set, where it differs from today's taut set: a cable on the verge of
             # going taut again then stays in the model rather than flip in and out from step to step
@@ -518,7 +558,35 @@ class _Model:
                 break
             active = as_list
             xi, curved = self._model_newton(state, predicted)
+            self._chord = None
         return xi, curved, active
+
+    def _chord_step(self, state: _State, residual: float) -> tuple[_State, np.ndarray] | None:
+        """The last near-balance step's ``D`` again, on today's gradient (a chord step); None where its taut set
+        no longer holds or the step does not lower the energy.
+
+        Next to the balance, ``D`` changes by about the step just taken (1e-7 of it on ACROBOT's warm-started
+        solves), so the chord step converges as Newton's would, without a new ``D``. A chord step that does
+        not cut the residual (``residual`` at ``state``) tenfold is the last: the next step is Newton's.
+        """
+        assert self._chord is not None
+        lu, piv, active = self._chord
+        if (state.excess > 0.0).tolist() != active:
+            self._chord = None
+            return None
+        x, info = lapack.dgetrs(lu, piv, state.gradient)
+        xi = -x
+        slope = float(state.gradient.dot(xi))
+        if info != 0 or not slope < 0.0:
+            self._chord = None
+            return None
+        trial = self.evaluate(state.bTp.dot(se3.exp_map(xi, 1.0)))
+        if trial.energy - state.energy > 1e-4 * slope + self.energy_noise(state):
+            self._chord = None
+            return None
+        if trial.residual() > 0.1 * residual:
+            self._chord = None
+        return trial, xi
 
     def _model_newton(self, state: _State, active: np.ndarray) -> tuple[np.ndarray, bool]:
         """:meth:`_newton` on the model whose taut cables are ``active``."""
