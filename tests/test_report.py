@@ -299,6 +299,7 @@ def test_a_move_folder_is_reported_as_a_move(tmp_path):
     assert [r["run"] for r in md_table(text, "Runs")] == ["run"]
 
 
+@pytest.mark.slow
 def test_groups_differing_only_past_what_a_cell_shows_stay_apart(tmp_path):
     """Two geometries whose lists differ in the last exit point: two groups, though their cells read alike."""
     runs = tmp_path / "runs"

@@ -109,6 +109,7 @@ def test_fig5c_csw_is_smaller_than_fig5b(robot_model):
     assert out["fig5b"]["fraction"] > 0.5 and out["fig5c"]["fraction"] > 0.0
 
 
+@pytest.mark.slow
 def test_csw_converges_as_sampling_gets_denser(robot_model):
     """Nested Halton samples: the CSW can only shrink with more samples, and it settles."""
     g = ws.parse_grid("-0.45:0.45:7,-0.45:0.45:7,0.05:1.05:7")
@@ -367,6 +368,7 @@ def test_map_without_out_writes_under_runs(cli, tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"]
 
 
+@pytest.mark.slow
 def test_the_progress_evaluator_gives_the_map_evaluate_gives_at_once():
     m = ws.RobotModel.from_profiles(profiles.load_robot("acrobot"), profiles.load_task("paper"))
     grid = ws.parse_grid("-0.3:0.3:3,-0.3:0.3:3,0.4:0.8:3")
