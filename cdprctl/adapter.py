@@ -329,6 +329,9 @@ class Backend:
     #: /cdpr/winches and /sim/truth then carry them
     tensions: bool = False
     close_hooks: list[Callable[[], None]] = field(default_factory=list)
+    #: what else logs a run's topics of its own: objects with ``attach_log(log)`` (the simulated robot's
+    #: ``/scene`` drawing), handed the log with the winches and the camera
+    log_extras: list[Any] = field(default_factory=list)
     parts: list[Backend] = field(default_factory=list)
     closed: bool = False
 
@@ -344,9 +347,11 @@ class Backend:
             self.close()
 
     def attach_log(self, log: Any) -> None:
-        """Hand the run's log to the winches and the camera."""
+        """Hand the run's log to the winches, the camera and the :attr:`log_extras`."""
         self.winches.attach_log(log)
         self.camera.attach_log(log)
+        for extra in self.log_extras:
+            extra.attach_log(log)
 
     def close(self) -> None:
         """Stop the winches and release every device, once; errors do not stop the rest, the first is raised.

@@ -70,3 +70,26 @@ def test_a_kinematic_run_has_no_scene(tmp_path):
 )
 def test_tension_colours(tension, rgba):
     assert tension_colour(tension, 80.0) == pytest.approx(rgba)
+
+
+def test_the_hil_robot_is_drawn_too(tmp_path):
+    """hil's elastic plant (its default) draws /scene as sim's does, from its own truth."""
+    cfg = config.build(adapter="hil")
+    cfg = cfg.model_copy(
+        update={"task": cfg.task.model_copy(update={"stop": cfg.task.stop.model_copy(update={"timeout_s": 0.3})})}
+    )
+    out = experiment.run_experiment(cfg, tmp_path / "run")
+    msgs = read_messages(out.log_path)
+    truths = {round(m["t"], 6): m for m in msgs["/sim/truth"]}
+    drawn = 0
+    for scene in msgs["/scene"]:
+        platform = scene["entities"][0]
+        ts = platform["timestamp"]
+        truth = truths.get(round(ts["sec"] + ts["nsec"] * 1e-9, 6))
+        if truth is None:
+            continue
+        box = platform["cubes"][0]["pose"]["position"]
+        p = truth["platform_pose"]["position"]
+        assert (box["x"], box["y"], box["z"]) == pytest.approx((p["x"], p["y"], p["z"]), abs=1e-9)
+        drawn += 1
+    assert drawn >= 3

@@ -42,6 +42,7 @@ from cdprctl_adapters.sim.backend import true_run
 from cdprctl_adapters.sim.camera import SimCamera
 from cdprctl_adapters.sim.config import SimConfig
 from cdprctl_adapters.sim.plant import SimPlant
+from cdprctl_adapters.sim.scene import ScenePublisher
 from cdprctl_adapters.sim.sensor import TagSensor
 
 from . import od
@@ -319,4 +320,5 @@ def create(run: Any, cfg: HilConfig) -> Backend:
         truth=plant.truth,
         tensions=plant.elastic,
         close_hooks=hooks,
+        log_extras=[ScenePublisher(plant, run.robot.cables.tension_max_n)],
     )

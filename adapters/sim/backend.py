@@ -5,13 +5,11 @@
 from __future__ import annotations
 
 import time
-from typing import Any
 
 import numpy as np
 
 from cdprctl.adapter import Backend, Camera, Clock, Winches, WinchState
 from cdprctl.errors import ProfileError
-from cdprctl.runlog.schemas import SCENE_UPDATE_SCHEMA
 from cdprctl.seeds import RunStream, generator
 from cdprctl.settings.config import RunConfig
 from cdprctl.settings.profiles import load_robot
@@ -21,11 +19,8 @@ from .config import SimConfig
 from .encoders import Encoders
 from .faults import camera_faults
 from .plant import SimPlant, lag_factors
-from .scene import scene_update
+from .scene import ScenePublisher
 from .sensor import TagSensor
-
-#: the robot drawn for Foxglove's 3D panel (foxglove.SceneUpdate), plants with tensions only
-SCENE_TOPIC = "/scene"
 
 __all__ = ["SimCamera", "SimClock", "SimPlant", "SimWinches", "create", "lag_factors", "true_run"]
 
@@ -40,28 +35,13 @@ class SimWinches(Winches):
         plant: SimPlant,
         max_speed_m_s: float,
         encoders: Encoders | None = None,
-        tension_max_n: float = 80.0,
         latency_periods: int = 0,
     ):
         super().__init__(max_speed_m_s, plant.m)
         self.plant = plant
         self.encoders = encoders
-        self.tension_max = tension_max_n
         self.latency_periods = latency_periods
         self._latched: np.ndarray | None = None  # with a latency: the command start_period applies
-
-    def attach_log(self, log: Any) -> None:
-        """On plants that know the tensions, draw the robot on ``/scene`` at the end of every period."""
-        super().attach_log(log)
-        if self.plant.elastic:
-            self._scene = log.add_channel(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA)
-            log.every_tick(self._draw)
-
-    def _draw(self) -> None:
-        p = self.plant
-        taus = p.platform.tensions
-        if taus is not None:
-            self._scene.publish(p.t, scene_update(p.t, p.bTp, p.cables.a, p.cables.b, taus, self.tension_max))
 
     def _enable(self) -> None:
         pass
@@ -171,11 +151,10 @@ def create(run: RunConfig, cfg: SimConfig) -> Backend:
         )
     return Backend(
         name="sim",
-        winches=SimWinches(
-            plant, run.robot.cables.max_speed_m_s, encoders, run.robot.cables.tension_max_n, cfg.command_latency_periods
-        ),
+        winches=SimWinches(plant, run.robot.cables.max_speed_m_s, encoders, cfg.command_latency_periods),
         camera=camera,
         clock=SimClock(plant, run.realtime),
         truth=plant.truth,
         tensions=plant.elastic,
+        log_extras=[ScenePublisher(plant, run.robot.cables.tension_max_n)],
     )

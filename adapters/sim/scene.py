@@ -4,17 +4,25 @@ One ``foxglove.SceneUpdate`` per control period, in the base frame: entity
 ``platform`` (a box the platform's size at the true pose) and entity
 ``cables`` (one line per cable from its exit point to its anchor point, each
 coloured from green, slack or no tension, through yellow to red at
-``cables.tension_max_n``). The simulated winches publish it at the end of
-each period on plants that know the tensions (elastic, dynamic).
+``cables.tension_max_n``). :class:`ScenePublisher` publishes it at the end of
+each period on plants that know the tensions (elastic, dynamic), in ``sim``
+and ``hil`` alike.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from cdprctl.geometry import se3
+from cdprctl.runlog.schemas import SCENE_UPDATE_SCHEMA
+
+if TYPE_CHECKING:
+    from .plant import SimPlant
+
+#: the robot drawn for Foxglove's 3D panel (foxglove.SceneUpdate), plants with tensions only
+SCENE_TOPIC = "/scene"
 
 #: the platform's drawn box (m): ACROBOT's 0.10 × 0.10 × 0.07 m
 PLATFORM_SIZE_M = (0.10, 0.10, 0.07)
@@ -89,3 +97,24 @@ def scene_update(
         "deletions": [],
         "entities": [_entity(t, "platform", cubes=[box]), _entity(t, "cables", lines=[line])],
     }
+
+
+class ScenePublisher:
+    """Draws the plant on ``/scene`` at the end of every control period (the log's tick), where it knows the
+    tensions; on rigid cables it adds nothing to the log."""
+
+    def __init__(self, plant: SimPlant, tension_max_n: float):
+        self.plant, self.tension_max = plant, tension_max_n
+        self._topic: Any = None
+
+    def attach_log(self, log: Any) -> None:
+        """Register ``/scene`` and the per-period drawing, on plants that know the tensions."""
+        if self.plant.elastic:
+            self._topic = log.add_channel(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA)
+            log.every_tick(self._draw)
+
+    def _draw(self) -> None:
+        p = self.plant
+        taus = p.platform.tensions
+        if taus is not None:
+            self._topic.publish(p.t, scene_update(p.t, p.bTp, p.cables.a, p.cables.b, taus, self.tension_max))
