@@ -30,6 +30,14 @@ from .pinhole import Pinhole
 TIME_EPS = 1e-9
 
 
+def lag_response(cmd: np.ndarray, v0: np.ndarray, factors: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and end velocities over a step of a first-order lag from ``v0`` toward ``cmd`` (any shape),
+    ``factors`` from :func:`lag_factors`."""
+    decay, mean_factor = factors
+    lag = v0 - cmd
+    return cmd + lag * mean_factor, cmd + lag * decay
+
+
 def lag_factors(h: float, tau: float) -> tuple[float, float]:
     """``(e^(−h/τ), τ/h·(1 − e^(−h/τ)))``: a first-order lag followed exactly over ``h`` from ``v0`` to a goal.
 
@@ -190,9 +198,7 @@ class SimPlant:
             # exact first-order response over h: end velocity and mean velocity
             if h != self._lag_h:
                 self._lag_h, self._lag = h, lag_factors(h, self.tau)
-            decay, mean_factor = self._lag
-            lag = self.velocities - cmd
-            return cmd + lag * mean_factor, cmd + lag * decay
+            return lag_response(cmd, self.velocities, self._lag)
         return cmd, cmd
 
     # -- the true view

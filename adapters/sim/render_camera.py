@@ -36,18 +36,8 @@ class RenderedSensor:
         self.exposure = Exposure(plant, latency_s)
         self.cfg = cfg
         self.rng = rng
-        k, tag = robot.camera.intrinsics, robot.tag
-        self.renderer = render.TagRenderer(
-            fx=k.fx,
-            fy=k.fy,
-            cx=k.cx,
-            cy=k.cy,
-            width=k.width_px,
-            height=k.height_px,
-            tag_id=tag.id,
-            size_m=tag.size_m,
-            supersample=cfg.supersample,
-        )
+        tag = robot.tag
+        self.renderer = render.TagRenderer.for_robot(robot, supersample=cfg.supersample)
         # the rendered camera is an ideal pinhole: the estimator must not undistort
         self.estimator = vision.TagPoseEstimator(
             self.renderer.K, np.zeros(0), tag.size_m, tag.id, vision.TagDetector(cfg.detector)

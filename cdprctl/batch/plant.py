@@ -16,7 +16,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from cdprctl_adapters.sim.plant import lag_factors
+from cdprctl_adapters.sim.plant import lag_factors, lag_response
 
 from ..geometry import kinematics
 from . import kernels
@@ -92,9 +92,7 @@ class KinematicPlant(BatchPlant):
         if self.tau > 0.0:
             if h != self._lag_h:
                 self._lag_h, self._lag = h, lag_factors(h, self.tau)
-            decay, mean_factor = self._lag
-            lag = self.velocities - cmd
-            return cmd + lag * mean_factor, cmd + lag * decay
+            return lag_response(cmd, self.velocities, self._lag)
         return cmd, cmd
 
     def keep(self, rows: np.ndarray) -> None:

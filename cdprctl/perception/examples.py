@@ -95,16 +95,7 @@ def write_examples(out: Path, robot: RobotProfile, frames: int = 40, images: int
     import cv2
 
     k = robot.camera.intrinsics
-    r = render.TagRenderer(
-        fx=k.fx,
-        fy=k.fy,
-        cx=k.cx,
-        cy=k.cy,
-        width=k.width_px,
-        height=k.height_px,
-        tag_id=robot.tag.id,
-        size_m=robot.tag.size_m,
-    )
+    r = render.TagRenderer.for_robot(robot)
     out.mkdir(parents=True, exist_ok=True)
     (out / "frames").mkdir(exist_ok=True)
     (out / "board").mkdir(exist_ok=True)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -106,6 +107,22 @@ class TagRenderer:
             ]
         )
         self._canvas_size = self.canvas.shape[1]
+
+    @classmethod
+    def for_robot(cls, robot: Any, supersample: int = 4) -> TagRenderer:
+        """The renderer of a robot profile's camera (its intrinsics, ideal pinhole) looking at its tag."""
+        k, tag = robot.camera.intrinsics, robot.tag
+        return cls(
+            fx=k.fx,
+            fy=k.fy,
+            cx=k.cx,
+            cy=k.cy,
+            width=k.width_px,
+            height=k.height_px,
+            tag_id=tag.id,
+            size_m=tag.size_m,
+            supersample=supersample,
+        )
 
     def homography(self, cTo: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
         """Homography from canvas pixels to image pixels for the pose ``cTo``."""
