@@ -190,7 +190,6 @@ def test_emcy_mid_run_is_a_safe_stop_within_one_period(tmp_path):
     assert on_disk["stop_reason"] == m["stop_reason"]
 
 
-@pytest.mark.slow  # paced on the wall clock: run alone, not beside another xdist worker
 def test_heartbeat_loss_is_a_safe_stop_within_one_period(tmp_path):
     cfg = hil_cfg(faults=[{"kind": "heartbeat_stop", "node_id": 6, "at_s": 1.0}])
     cfg.realtime = True  # heartbeats are timed on the wall clock: pace the run so 1 s is 1 s
@@ -501,7 +500,6 @@ def test_ctrl_c_is_a_safe_stop(tmp_path):
     assert {f["node"] for f in frames if f["cw"] == 0x0002 and f["t"] <= t_stop + DT} == set(range(1, 9))
 
 
-@pytest.mark.slow  # paced on the wall clock: run alone, not beside another xdist worker
 def test_sigint_during_a_realtime_hil_run_exits_130_after_a_safe_stop(tmp_path):
     out_dir = tmp_path / "r"
     code, err = interrupt_run(["--adapter", "hil", "--realtime"], out_dir, 0.5)
@@ -770,7 +768,6 @@ def test_a_move_sends_no_sdo_once_running_even_in_its_first_period(monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.slow  # paced on the wall clock: run alone, not beside another xdist worker
 def test_a_period_the_computer_cannot_hold_stops_safely_with_the_overrun_figures(tmp_path, monkeypatch):
     """Each period's sensing takes 60 ms of a 50 ms period: late every period, each skipping one; ten in a row stop."""
     from cdprctl_adapters.sim.camera import SimCamera
