@@ -6,7 +6,15 @@ handlers are installed) ends as every interruption does, with one line and
 exit code 130, not a traceback.
 """
 
+import signal
 import sys
+
+
+def _ignore_late_signals() -> None:
+    """The command has ended (its stop, its files and its line are done): a signal now, while the
+    interpreter shuts down, must not replace its exit code with a death by that signal."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def main() -> None:
@@ -16,7 +24,11 @@ def main() -> None:
     except KeyboardInterrupt:
         sys.stderr.write("cdprctl: interrupted\n")
         sys.exit(130)
-    run()
+    try:
+        run()
+    except SystemExit:
+        _ignore_late_signals()
+        raise
 
 
 if __name__ == "__main__":
