@@ -170,3 +170,21 @@ def interrupt_run(args: list[str], out_dir: Path, after_s: float, sig: int = sig
         if proc.poll() is None:
             proc.kill()
     return proc.returncode, err
+
+
+_EXIT_STATUS: list[int] = []
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT_STATUS.append(int(exitstatus))
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """With CDPRCTL_TEST_EXIT_AFTER_REPORT=1 (.ci/run's slow stage) leave without the interpreter's finalization,
+    once every result is reported: in that stage's one process a native thread of a library the tests started
+    has crashed the finalization (a segmentation fault after the last test passed; cause not found yet)."""
+    if os.environ.get("CDPRCTL_TEST_EXIT_AFTER_REPORT") == "1" and _EXIT_STATUS:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT_STATUS[-1])
