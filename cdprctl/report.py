@@ -663,27 +663,39 @@ def _move_field(key: str, value: Any) -> tuple[str, str]:
     return key, json.dumps(value)
 
 
-def _move_report(path: Path, row: dict[str, Any], problems: dict[str, str], out_dir: Path) -> Report:
-    """report.md of a move folder: its move.json as a table, and the figures its log holds."""
+def _move_report(path: Path, row: dict[str, Any], problems: dict[str, str], out_dir: Path, figures: bool) -> Report:
+    """report.md of a move folder: its move.json as a table, and (``figures``) the figures its log holds."""
     lines = [f"# cdprctl report: {path.name}", "", f"move folder `{path}` (`{MOVE_JSON}`, an operator move).", ""]
     if problems:
         lines += [f"**Problem:** {problems[path.name]}", ""]
     body = [list(_move_field(key, value)) for key, value in row.items() if key != "run"]
     lines += ["## Move", ""] + _table(["field", "value"], body) + [""]
-    drawn = _run_figures(path, out_dir, problems, path.name)
-    lines += ["## Figures", ""] + (_figure_lines(drawn, out_dir) or ["No figure: the log does not read.", ""])
+    if figures:
+        drawn = _run_figures(path, out_dir, problems, path.name)
+        lines += ["## Figures", ""] + (_figure_lines(drawn, out_dir) or ["No figure: the log does not read.", ""])
+    else:
+        drawn = []
+        lines += ["## Figures", "", NO_FIGURES, ""]
     report_path = write_text(out_dir / REPORT, "\n".join(lines))
     return Report(report_path, [d.path for d in drawn], 1, problems, moves=1)
 
 
-def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bool = False) -> Report:
+#: What report.md says in place of its figures when they are not drawn.
+NO_FIGURES = "Figures not drawn (`--no-figures`)."
+
+
+def write_report(
+    path: str | Path, out: str | Path | None = None, *, per_run: bool = False, figures: bool = True
+) -> Report:
     """Write ``report.md`` and its PNG figures for a run, move, sweep or runs folder (into ``out``, default ``path``).
 
     A run folder (or a move folder) gets its per-run figures drawn from its
     log (:func:`cdprctl.plots.figures.plot_run`); with ``per_run`` every run
     of a sweep or of a folder of runs gets them too, and its own report.md,
-    in ``out/RUN/``.
+    in ``out/RUN/``. Without ``figures`` only the tables are written (no
+    PNG is drawn: a large sweep's report in seconds); the tables are the same.
     """
+    draw = figures
     path = Path(path)
     kind, rows, settings, problems = collect(path)
     out_dir = Path(out) if out is not None else path
@@ -694,7 +706,7 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
     )  # an earlier report of cdprctl's is replaced, nothing else
     out_dir.mkdir(parents=True, exist_ok=True)
     if kind == "move":
-        return _move_report(path, rows[0], problems, out_dir)
+        return _move_report(path, rows[0], problems, out_dir, draw)
     moves = [r for r in rows if r.get("kind") == "move"]
     rows = [r for r in rows if r.get("kind") != "move"]
     figures: list[Path] = []
@@ -810,7 +822,9 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
         ) + [""]
 
     lines += ["## Figures", ""]
-    if kind != "run" and ok_rows:
+    if not draw:
+        lines += [NO_FIGURES, ""]
+    if draw and kind != "run" and ok_rows:
         fig7 = out_dir / FIG7
         n = len(seeds)
         plot_deviations(
@@ -822,8 +836,9 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
         )
         figures.append(fig7)
         lines += [f"![Fig. 7-like: deviations per group]({fig7.name})", ""]
+    # read even without figures: a trajectory that does not load is a problem the tables show
     reps = _representatives(ok_rows if kind != "run" else rows, settings, problems, path, kind)
-    for i, (combo, runs) in enumerate(reps.items()):
+    for i, (combo, runs) in enumerate(reps.items() if draw else ()):
         # a folder of runs numbers its figures (its settings are config keys of any length)
         suffix = f"-{i + 1}" if kind == "runs" else "".join(f"-{s.split('.')[-1]}{v}" for s, v in zip(settings, combo))
         fig6 = out_dir / f"fig6_trajectories{sanitize(suffix) if suffix else ''}.png"
@@ -839,7 +854,7 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
         lines += [f"![Fig. 6-like: trajectories{' ' + where if where else ''}]({fig6.name})", ""]
         if seed_note:
             lines += [f"Runs shown: {seed_note}.", ""]
-    if kind == "run":
+    if kind == "run" and draw:
         drawn = _run_figures(path, out_dir, problems, path.name)
         figures += [d.path for d in drawn]
         lines += _figure_lines(drawn, out_dir)
@@ -847,9 +862,9 @@ def write_report(path: str | Path, out: str | Path | None = None, *, per_run: bo
         for r in [*rows, *moves]:
             if r.get("status") in (FAILED, PENDING):
                 continue
-            pages.append(write_report(path / r["run"], out_dir / r["run"]).report_path)
+            pages.append(write_report(path / r["run"], out_dir / r["run"], figures=draw).report_path)
             r["page"] = f"[page]({r['run']}/{REPORT})"
-    if not figures and not pages:
+    if draw and not figures and not pages:
         lines += ["No figure: no run has readable metrics and log.", ""]
 
     lines += ["## Runs", ""]

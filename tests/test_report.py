@@ -75,6 +75,10 @@ def test_sweep_report_tables_equal_summary(sweep_dir, tmp_path):
     t = [float(summary[f"tracking-V1-s{s}"]["image_dev_mean_px"]) for s in (0, 1)]
     assert ratios["V1"]["image mean ratio"].endswith("×")
     assert float(ratios["V1"]["image mean ratio"].rstrip("×")) == pytest.approx(sum(c) / sum(t), abs=0.006)
+    bare = write_report(sweep_dir, tmp_path / "bare", figures=False)  # --no-figures: the same tables
+    assert not bare.figures and not list((tmp_path / "bare").glob("*.png"))
+    for heading in ("Runs", "Deviations by group", "Classic / tracking"):
+        assert md_table(bare.report_path.read_text(), heading) == md_table(text, heading)
     names = sorted(p.name for p in rep.figures)
     assert names == ["fig6_trajectories.png", "fig7_deviations.png"]
     for fig in rep.figures:
@@ -97,7 +101,28 @@ def test_run_folder_report_and_trajectory_matches_metrics(tmp_path):
     assert_figure(rep.figures[0])
     row = md_table(rep.report_path.read_text(), "Runs")[0]
     assert row["status"] == "converged" and row["log"] == "ok"
+    bare = write_report(out.out_dir, tmp_path / "bare", figures=False)
+    assert not bare.figures and md_table(bare.report_path.read_text(), "Runs") == [row]
     assert float(row["image max (px)"]) == pytest.approx(out.metrics["image_deviation_px"]["max"], abs=6e-4)
+
+
+def test_no_figures_writes_tables_and_no_png(sweep_dir, tmp_path, monkeypatch, capsys):
+    """report --no-figures: no PNG written, report.md says so (its tables equal the drawn ones: the tests above)."""
+    monkeypatch.setattr(
+        sys, "argv", ["cdprctl", "report", str(sweep_dir), "--out", str(tmp_path / "bare"), "--no-figures"]
+    )
+    with pytest.raises(SystemExit) as info:
+        main()
+    out, _ = capsys.readouterr()
+    assert info.value.code in (0, None) and "figure " not in out and "report " in out
+    bare = (tmp_path / "bare" / "report.md").read_text()
+    assert not list((tmp_path / "bare").glob("*.png"))
+    assert "Figures not drawn (`--no-figures`)." in bare and "![" not in bare
+    run = sweep_dir / "classic-none-s0"
+    monkeypatch.setattr(sys, "argv", ["cdprctl", "report", str(run), str(run), "--compare", "--no-figures"])
+    with pytest.raises(SystemExit) as info:
+        main()
+    assert info.value.code == 2 and "--no-figures" in capsys.readouterr().err
 
 
 def test_damaged_log_is_flagged_and_the_others_reported(sweep_dir, tmp_path, monkeypatch, capsys):
@@ -170,7 +195,7 @@ def test_report_on_one_run_folder_checks_its_log(tmp_path):
     out = experiment.run_experiment(config.build(controller="classic", seed=0), tmp_path / "run")
     data = out.log_path.read_bytes()
     out.log_path.write_bytes(data[: len(data) // 2])
-    rep = write_report(out.out_dir, tmp_path / "rep")
+    rep = write_report(out.out_dir, tmp_path / "rep", figures=False)
     assert "log.mcap is damaged" in rep.problems["run"]
     assert md_table(rep.report_path.read_text(), "Runs")[0]["log"] == "**problem**"
 
@@ -199,7 +224,7 @@ def test_wrong_typed_or_disagreeing_files_are_problems(tmp_path, damage, problem
     out = experiment.run_experiment(config.build(controller="classic", seed=0), tmp_path / "run")
     damage(out.out_dir)
     for target in (out.out_dir, tmp_path):
-        rep = write_report(target, tmp_path / "rep")
+        rep = write_report(target, tmp_path / "rep", figures=False)  # problems are found without drawing
         assert problem in rep.problems["run"], rep.problems
 
 
@@ -256,7 +281,7 @@ def test_a_folder_of_runs_groups_by_adapter_plant_and_what_differs_and_keeps_abo
     kind, rows, settings, problems = collect(runs)
     assert kind == "runs" and problems == {}
     assert settings == ["adapter", "plant", "robot.adapters.sim.noise.center_px"]
-    text = write_report(runs, tmp_path / "rep").report_path.read_text()
+    text = write_report(runs, tmp_path / "rep", figures=False).report_path.read_text()
     groups = md_table(text, "Deviations by group")
     assert len(groups) == 2
     by_noise = {g["robot.adapters.sim.noise.center_px"]: g for g in groups}
@@ -292,7 +317,7 @@ def test_a_move_folder_is_reported_as_a_move(tmp_path):
     assert "fig_tracking_error.png" in [p.name for p in rep.figures]
     # in a folder of runs: listed under Moves, not as a failed run
     experiment.run_experiment(cfg, tmp_path / "runs" / "run")
-    rep = write_report(tmp_path / "runs", tmp_path / "rep2")
+    rep = write_report(tmp_path / "runs", tmp_path / "rep2", figures=False)
     text = rep.report_path.read_text()
     assert rep.problems == {}
     assert [r["move"] for r in md_table(text, "Moves")] == ["move"]

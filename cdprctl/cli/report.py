@@ -41,8 +41,22 @@ PerRunOpt = Annotated[
     ),
 ]
 
+NoFiguresOpt = Annotated[
+    bool,
+    typer.Option(
+        "--no-figures",
+        help="Tables only: report.md without drawing a PNG (seconds for a large sweep); the tables are the same.",
+    ),
+]
 
-def report(path: PathArg, out: ReportOutOpt = None, compare: CompareOpt = False, per_run: PerRunOpt = False) -> None:
+
+def report(
+    path: PathArg,
+    out: ReportOutOpt = None,
+    compare: CompareOpt = False,
+    per_run: PerRunOpt = False,
+    no_figures: NoFiguresOpt = False,
+) -> None:
     """Write report.md and PNG figures drawn from the runs' logs and metrics.
 
     A run folder gets its own figures from log.mcap (feature error, gain,
@@ -63,8 +77,8 @@ def report(path: PathArg, out: ReportOutOpt = None, compare: CompareOpt = False,
     if compare:
         from ..plots.compare import compare_runs
 
-        if per_run:
-            raise InputError("cannot be given with --compare", field="--per-run")
+        if per_run or no_figures:
+            raise InputError("cannot be given with --compare", field="--per-run" if per_run else "--no-figures")
         cmp = compare_runs(path, out)
         for name, problem in cmp.problems.items():
             typer.echo(f"cdprctl: warning: {name}: {problem}", err=True)
@@ -78,7 +92,7 @@ def report(path: PathArg, out: ReportOutOpt = None, compare: CompareOpt = False,
         raise InputError("give one PATH, or several run folders with --compare", field="PATH")
     from ..report import write_report
 
-    rep = write_report(path[0], out, per_run=per_run)
+    rep = write_report(path[0], out, per_run=per_run, figures=not no_figures)
     for name, problem in rep.problems.items():
         typer.echo(f"cdprctl: warning: {name}: {problem}", err=True)
     runs = rep.runs - rep.moves
