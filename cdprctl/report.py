@@ -709,7 +709,7 @@ def write_report(
         return _move_report(path, rows[0], problems, out_dir, draw)
     moves = [r for r in rows if r.get("kind") == "move"]
     rows = [r for r in rows if r.get("kind") != "move"]
-    figures: list[Path] = []
+    pngs: list[Path] = []
     pages: list[Path] = []
     ok_rows = [r for r in rows if r["status"] not in NOT_AVERAGED]
     apart = [r for r in rows if r["status"] in NOT_AVERAGED]
@@ -834,7 +834,7 @@ def write_report(
             f"Deviation from the ideal straight lines, per group (bars: mean over {n} seed"
             f"{'s' if n != 1 else ''}; error bars: ± 1 sample std)",
         )
-        figures.append(fig7)
+        pngs.append(fig7)
         lines += [f"![Fig. 7-like: deviations per group]({fig7.name})", ""]
     # read even without figures: a trajectory that does not load is a problem the tables show
     reps = _representatives(ok_rows if kind != "run" else rows, settings, problems, path, kind)
@@ -850,13 +850,13 @@ def write_report(
             else "Trajectories, one run per group" + (f" ({where})" if where else "")
         )
         plot_trajectories(runs, fig6, title)
-        figures.append(fig6)
+        pngs.append(fig6)
         lines += [f"![Fig. 6-like: trajectories{' ' + where if where else ''}]({fig6.name})", ""]
         if seed_note:
             lines += [f"Runs shown: {seed_note}.", ""]
     if kind == "run" and draw:
         drawn = _run_figures(path, out_dir, problems, path.name)
-        figures += [d.path for d in drawn]
+        pngs += [d.path for d in drawn]
         lines += _figure_lines(drawn, out_dir)
     elif per_run:
         for r in [*rows, *moves]:
@@ -864,7 +864,7 @@ def write_report(
                 continue
             pages.append(write_report(path / r["run"], out_dir / r["run"], figures=draw).report_path)
             r["page"] = f"[page]({r['run']}/{REPORT})"
-    if draw and not figures and not pages:
+    if draw and not pngs and not pages:
         lines += ["No figure: no run has readable metrics and log.", ""]
 
     lines += ["## Runs", ""]
@@ -925,7 +925,7 @@ def write_report(
         lines += ["## Problems", ""]
         lines += [f"- `{name}`: {what}" for name, what in problems.items()] + [""]
     report_path = write_text(out_dir / REPORT, "\n".join(lines))
-    return Report(report_path, figures, len(rows) + len(moves), problems, moves=len(moves), pages=pages)
+    return Report(report_path, pngs, len(rows) + len(moves), problems, moves=len(moves), pages=pages)
 
 
 #: metrics.json entries of a run whose tensions are known (cdprctl.runner.metrics.tension_metrics)
