@@ -129,7 +129,7 @@ def mutated(draw, kind: str) -> Any:
 def _check(kind: str, data: Any, tmp_path: Path) -> None:
     path = tmp_path / f"fuzz-{kind}.yaml"
     try:
-        path.write_text(yaml.safe_dump(data, allow_unicode=True))
+        path.write_text(yaml.dump(data, Dumper=DUMPER, allow_unicode=True))
     except (yaml.YAMLError, ValueError):
         return
     try:
@@ -139,6 +139,9 @@ def _check(kind: str, data: Any, tmp_path: Path) -> None:
         assert "\n" not in msg.strip()
         assert msg.startswith(str(path))
 
+
+#: libyaml's safe dumper where PyYAML has it (5× faster than the Python one: 450 examples are dumped)
+DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
