@@ -178,3 +178,36 @@ def test_a_blow_up_is_a_safety_stop_naming_the_plant_and_the_step(body):
     sim = dynamic.MujocoPlatform(stiff, free, bTp)
     with pytest.raises(SafetyStop, match=r"dynamic plant: .* step \d+"):
         sim.advance(free, np.zeros(8), 1.0)
+
+
+def test_a_push_changes_the_momenta_by_its_impulses_as_mujoco_reckons_them(body):
+    """The push's velocity jump, checked on MuJoCo's own subtree momenta (linear, and angular about the centre of
+    mass, both in the base frame) of a tilted, moving platform whose centre of mass is off its origin."""
+    import mujoco
+
+    from cdprctl_adapters.sim.config import Push
+
+    off = dynamic.BodyModel.__new__(dynamic.BodyModel)
+    off.__dict__.update(body.__dict__)  # a centre of mass off the origin (the lever arm) and unequal inertias
+    off.com = np.array([0.01, -0.02, 0.03])
+    off.inertia = np.array([0.004, 0.006, 0.009])
+    body = off
+    cables = kinematics.CableGeometry(body.exit_points, body.anchor_points)
+    bTp = se3.pose_to_matrix([0.05, -0.03, 0.4, 12.0, -8.0, 20.0])
+    free = cables.lengths(bTp) * 0.999
+    sim = dynamic.MujocoPlatform(body, free, bTp)
+    sim.advance(free, np.zeros(8), 0.03)  # it moves: momenta before the push are not zero
+
+    def momenta() -> tuple[np.ndarray, np.ndarray]:
+        mujoco.mj_forward(sim.model, sim.data)
+        mujoco.mj_subtreeVel(sim.model, sim.data)
+        return sim.data.subtree_linvel[1] * sim.model.body_subtreemass[1], sim.data.subtree_angmom[1].copy()
+
+    p0, h0 = momenta()
+    assert np.linalg.norm(p0) > 1e-4 and np.linalg.norm(h0) > 1e-7
+    assert sim.model.body_subtreemass[1] == pytest.approx(body.mass, rel=1e-12)
+    push = Push(at_s=0.0, impulse_n_s=[0.3, -0.2, 0.1], angular_impulse_n_m_s=[0.01, -0.02, 0.015])
+    dynamic._struck(sim, push)
+    p1, h1 = momenta()
+    np.testing.assert_allclose(p1 - p0, push.impulse_n_s, atol=1e-10)
+    np.testing.assert_allclose(h1 - h0, push.angular_impulse_n_m_s, atol=1e-10)
