@@ -13,7 +13,7 @@ A run is a :class:`RunSpec` (initial pose, perturbation, seed) on a base
 :class:`~cdprctl.settings.config.RunConfig`; :func:`run_config` is the config
 ``cdprctl run --config`` replays it with. What the batch supports is what a
 default simulated run uses: the kinematic plant with its lag, substeps and
-noise, latency 0, no faults, no rendering, no separate true robot, the
+noise, or the elastic one (:mod:`.elastic`: point exits, the tension guard), latency 0, no faults, no rendering, no separate true robot, the
 ``integrate`` estimator; :func:`check_supported` says why anything else is
 refused. Without latency or faults every frame's time stamp is the plant
 time, so the stale-measurement check never fires and is not evaluated.
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdprctl_adapters.sim.config import SimConfig
+from cdprctl_adapters.sim.config import EncoderConfig, SimConfig
 
 from ..geometry import kinematics, se3
 from ..servo import controllers, features
@@ -43,8 +43,11 @@ from .sensor import TagSensor
 STATUSES: tuple[str, ...] = ("converged", "timeout", "aborted")
 CONVERGED, TIMEOUT, ABORTED = 0, 1, 2
 #: Why an aborted run stopped, by code (``BatchResults.abort``; 0 for runs that were not aborted).
-ABORTS: tuple[str, ...] = ("", "tag lost", "diverging", "left the workspace", "non-finite command", "singular")
-TAG_LOST, DIVERGING, WORKSPACE, NON_FINITE, SINGULAR = 1, 2, 3, 4, 5
+ABORTS: tuple[str, ...] = (
+    "", "tag lost", "diverging", "left the workspace", "non-finite command", "singular", "no equilibrium",
+    "tension guard",
+)  # fmt: skip
+TAG_LOST, DIVERGING, WORKSPACE, NON_FINITE, SINGULAR, NO_EQUILIBRIUM, TENSIONS = 1, 2, 3, 4, 5, 6, 7
 
 
 @dataclass(frozen=True)
@@ -81,7 +84,23 @@ def check_supported(base: RunConfig) -> None:
         raise ValueError(f"the batched engine simulates the 'sim' adapter, not '{base.adapter}'")
     cfg = _sim_config(base)
     checks = [
-        (cfg.plant != "kinematic", f"adapters.sim.plant '{cfg.plant}' (a BatchPlant of its own is needed)"),
+        (
+            cfg.plant not in ("kinematic", "elastic"),
+            f"adapters.sim.plant '{cfg.plant}' (a BatchPlant of its own is needed)",
+        ),
+        (
+            cfg.plant == "elastic" and base.robot.geometry.pulley_radius_m > 0.0,
+            "exit pulleys (geometry.pulley_radius_m)",
+        ),
+        (
+            cfg.plant == "elastic" and base.robot.cables.axial_stiffness_n is None,
+            "the elastic plant without cables.axial_stiffness_n",
+        ),
+        (
+            cfg.plant == "elastic" and cfg.encoders != EncoderConfig(),
+            "adapters.sim.encoders (the tension guard reads them)",
+        ),
+        (cfg.command_latency_periods != 0, "adapters.sim.command_latency_periods"),
         (cfg.truth is not None, "adapters.sim.truth (a separate true robot)"),
         (cfg.latency_s != 0.0, "adapters.sim.latency_s"),
         (bool(cfg.faults), "adapters.sim.faults"),
@@ -117,7 +136,16 @@ def kinematic_plant(base: RunConfig, bTp: np.ndarray) -> BatchPlant:
     )
 
 
-def simulate(base: RunConfig, specs: Sequence[RunSpec], plant_factory: PlantFactory = kinematic_plant) -> BatchResults:
+def sim_plant(base: RunConfig, bTp: np.ndarray) -> BatchPlant:
+    """The plant the base config's ``adapters.sim.plant`` names: :func:`kinematic_plant` or the elastic one."""
+    if _sim_config(base).plant == "elastic":
+        from .elastic import elastic_plant
+
+        return elastic_plant(base, bTp, _sim_config(base).lag)
+    return kinematic_plant(base, bTp)
+
+
+def simulate(base: RunConfig, specs: Sequence[RunSpec], plant_factory: PlantFactory = sim_plant) -> BatchResults:
     """Run every spec on ``base`` to its end, all together; the results in the order of ``specs``."""
     check_supported(base)
     return _Batch(base, specs, plant_factory).run()
@@ -189,6 +217,8 @@ class _Batch:
     def run(self) -> BatchResults:
         """Advance every run to its end."""
         k = 0
+        if self.plant.failed.any():  # initial poses the plant cannot start from: no iteration
+            self._plant_failure(-1)
         while len(self.rows):
             self._period(k)
             k += 1
@@ -237,6 +267,7 @@ class _Batch:
         vi = np.flatnonzero(valid)
         if len(vi):
             self._control(t, vi, s_all[vi], L_all[vi], ends, aborts, cmd)
+        _end(ends, aborts, self.plant.stops(ends < 0), ABORTED, TENSIONS)  # the run loop's log phase
         # 6. what ended, the command of the others and the plant's period
         done = ends >= 0
         if done.any():
@@ -333,10 +364,12 @@ class _Batch:
         self.out.camera_deviation_m[idx] = np.where(samples_ok, self.dev_cam[done], math.nan)
 
     def _plant_failure(self, k: int) -> None:
-        """Runs whose true cable Jacobian became singular abort; the loop had counted the period already."""
+        """Runs the plant could not advance (a singular true cable Jacobian, no equilibrium) abort; the loop had
+        counted the period already (``k = −1``: runs the plant could not start)."""
         bad = self.plant.failed
         idx = self.rows[bad]
-        self.out.status[idx], self.out.abort[idx], self.out.iterations[idx] = ABORTED, SINGULAR, k + 1
+        self.out.status[idx], self.out.abort[idx] = ABORTED, ABORTS.index(self.plant.failure)
+        self.out.iterations[idx] = k + 1
         self._finish(bad)
         self._keep(np.flatnonzero(~bad))
 

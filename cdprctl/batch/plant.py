@@ -29,6 +29,8 @@ class BatchPlant(ABC):
     bTp: np.ndarray
     #: runs whose last :meth:`advance` could not be taken (N bools; a rank-deficient true cable Jacobian)
     failed: np.ndarray
+    #: why a failed run stops (an entry of the engine's ``ABORTS``)
+    failure = "singular"
 
     @abstractmethod
     def command(self, cable_velocities: np.ndarray) -> None:
@@ -41,6 +43,11 @@ class BatchPlant(ABC):
     @abstractmethod
     def keep(self, rows: np.ndarray) -> None:
         """Keep only the runs ``rows`` (indices into the current N), in that order."""
+
+    def stops(self, going: np.ndarray) -> np.ndarray:
+        """Which of the runs ``going`` (a mask) the plant's state stops in this period (the elastic plant's
+        tension guard); none here."""
+        return np.zeros(len(going), dtype=bool)
 
 
 class KinematicPlant(BatchPlant):

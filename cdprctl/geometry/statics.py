@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from scipy.linalg import lapack
@@ -37,8 +38,15 @@ from .kinematics import CableGeometry
 GRAVITY = 9.81
 
 _EPS = float(np.finfo(float).eps)
+_F = TypeVar("_F", float, np.ndarray)  # one value, or one per run
 #: relative wrench below which a step is Newton's on the balance rather than on the energy (see _model_step)
 POLISH_RESIDUAL = 1e-2
+#: :func:`solve`'s defaults: relative wrench residual, Newton steps, travel from the start (m)
+TOL, MAX_ITER, MAX_TRAVEL = 1e-10, 50, 0.25
+#: trust region of a Newton step: at most this far (m) and this much rotation (rad)
+STEP_MAX_M, STEP_MAX_RAD = 0.1, 0.5
+#: the line search: sufficient decrease (Armijo) factor and at most this many halvings
+ARMIJO, HALVINGS = 1e-4, 40
 
 
 @dataclass(frozen=True)
@@ -164,9 +172,9 @@ def solve(
     com_p: np.ndarray,
     bTp0: np.ndarray,
     *,
-    tol: float = 1e-10,
-    max_iter: int = 50,
-    max_travel: float = 0.25,
+    tol: float = TOL,
+    max_iter: int = MAX_ITER,
+    max_travel: float = MAX_TRAVEL,
     pulley_radius: float | np.ndarray = 0.0,
     pulley_entry: str = "above",
 ) -> Equilibrium:
@@ -201,6 +209,17 @@ def solve(
     """
     model = _Model(cables, free_lengths, ea, mass, com_p, pulley_radius, pulley_entry)
     return model.solve(np.array(bTp0, dtype=float), tol, max_iter, max_travel)  # a copy: the result owns it
+
+
+def energy_noise(tension_length: _F, weight: float, z: _F) -> _F:
+    """Rounding level of ``U`` (J) where ``Σ τ_i l_i = tension_length`` and the platform is at height ``z``:
+    energy changes below it are not resolvable (one value or one per run)."""
+    return 64.0 * _EPS * (tension_length + weight * (abs(z) + 1.0))
+
+
+def tolerance_floor(stiffness_length: _F, weight: float) -> _F:
+    """The relative residual that one ulp of every length gives, ``ε·Σ k_i l_i / (m g)`` (see :func:`solve`)."""
+    return _EPS * stiffness_length / weight
 
 
 def extrapolated_start(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
@@ -434,14 +453,13 @@ class _Model:
 
     def energy_noise(self, state: _State) -> float:
         """Rounding level of ``U`` at ``state``: energy changes below it are not resolvable."""
-        return 64.0 * _EPS * (float(state.tensions.dot(state.lengths)) + self.weight * (abs(state.bTp[2, 3]) + 1.0))
+        return energy_noise(float(state.tensions.dot(state.lengths)), self.weight, float(state.bTp[2, 3]))
 
     def solve(self, bTp0: np.ndarray, tol: float, max_iter: int, max_travel: float) -> Equilibrium:
         """:func:`solve` on this model."""
         state = self.evaluate(bTp0)
         x0, y0, z0 = bTp0[:3, 3].tolist()
-        floor = _EPS * float(self.k.dot(state.lengths)) / self.weight
-        tol = max(tol, floor)
+        tol = max(tol, tolerance_floor(float(self.k.dot(state.lengths)), self.weight))
         guess: list[bool] | None = None  # the taut set of the last step's model
         moved: np.ndarray | None = None  # the sum of the steps taken
         for it in range(max_iter + 1):
@@ -495,12 +513,14 @@ class _Model:
         v2, w2 = vx * vx + vy * vy + vz * vz, wx * wx + wy * wy + wz * wz
         if not math.isfinite(v2 + w2):
             raise EquilibriumError("static equilibrium: non-finite Newton step (singular stiffness)")
-        reach = min(0.1 / math.sqrt(v2) if v2 > 0.0 else math.inf, 0.5 / math.sqrt(w2) if w2 > 0.0 else math.inf)
+        reach = min(
+            STEP_MAX_M / math.sqrt(v2) if v2 > 0.0 else math.inf, STEP_MAX_RAD / math.sqrt(w2) if w2 > 0.0 else math.inf
+        )
         scale = min(1.0, reach)
         noise = self.energy_noise(state)
-        for _ in range(40):
+        for _ in range(HALVINGS):
             trial = self.evaluate(state.bTp.dot(se3.exp_map(xi, scale)))
-            if trial.energy - state.energy <= 1e-4 * scale * slope + noise:
+            if trial.energy - state.energy <= ARMIJO * scale * slope + noise:
                 break
             scale *= 0.5
         else:
@@ -581,7 +601,7 @@ class _Model:
             self._chord = None
             return None
         trial = self.evaluate(state.bTp.dot(se3.exp_map(xi, 1.0)))
-        if trial.energy - state.energy > 1e-4 * slope + self.energy_noise(state):
+        if trial.energy - state.energy > ARMIJO * slope + self.energy_noise(state):
             self._chord = None
             return None
         if trial.residual() > 0.1 * residual:
