@@ -346,7 +346,7 @@ def test_perturbation_draw_is_inside_the_box_and_seeded():
 
 @pytest.mark.parametrize(
     "changes",
-    [{"plant": "elastic"}, {"latency_s": 0.05}, {"faults": [{"kind": "tag_loss", "start_s": 1, "duration_s": 1}]}],
+    [{"plant": "dynamic"}, {"latency_s": 0.05}, {"faults": [{"kind": "tag_loss", "start_s": 1, "duration_s": 1}]}],
 )
 def test_what_the_engine_does_not_simulate_is_refused(changes):
     from cdprctl.batch import check_supported
