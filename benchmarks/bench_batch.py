@@ -2,6 +2,8 @@
 
     python benchmarks/bench_batch.py [--controller classic] [--per-run 24] [--batch 2048] [--repeat 3]
     python benchmarks/bench_batch.py --replay 100
+    python benchmarks/bench_batch.py --plant elastic [--per-run 24] [--batch 512]
+    python benchmarks/bench_batch.py --plant elastic --replay 30
 
 
 Both engines run the same kind of runs — from poses near the paper task's
@@ -21,6 +23,10 @@ batch and each replayed alone by :func:`cdprctl.runner.experiment.run_experiment
 (what ``cdprctl run --config`` runs); it prints how many statuses and
 iteration counts are identical and the largest relative difference of the
 deviation metrics.
+
+``--plant elastic`` runs both engines on the elastic plant (``adapters.sim.plant:
+elastic``: the equilibrium on elastic cables at every step, the tension guard)
+instead of the default kinematic one, for speed or for ``--replay``.
 
 Runs/s = runs / wall time (best of ``--repeat``); the ratio is printed side
 by side, with the target (≥ 50×), and the mean iterations per run of each set
@@ -87,7 +93,13 @@ def batched(base: Any, runs: list[RunSpec]) -> tuple[float, float]:
     return time.perf_counter() - t0, float(r.iterations.mean())
 
 
-def replay(n: int) -> None:
+def sim_base(controller: str, plant: str) -> Any:
+    """The paper task's run config of ``controller`` on the ``plant`` simulated plant."""
+    base = build(controller=controller)
+    return base if plant == "kinematic" else base.with_adapter_settings("sim", {"plant": plant})
+
+
+def replay(n: int, plant: str = "kinematic") -> None:
     """Batch N random cells, replay each through the run loop, print the agreement."""
     import tempfile
     from pathlib import Path
@@ -101,7 +113,7 @@ def replay(n: int) -> None:
     same_status = same_iter = 0
     worst = 0.0
     for name in names:
-        base = build(controller=name)
+        base = sim_base(name, plant)
         p0 = np.array(base.task.initial_platform_pose)
         k = len(range(names.index(name), n, len(names)))
         cells = [
@@ -128,7 +140,7 @@ def replay(n: int) -> None:
                     )
         print(f"  {name}: {k} cells, statuses so far {same_status}, iterations so far {same_iter}")
     print(
-        f"replay of {n} random cells (fig5c draws, default noise): statuses identical {same_status}/{n}, "
+        f"replay of {n} random cells ({plant} plant, fig5c draws, default noise): statuses identical {same_status}/{n}, "
         f"iterations identical {same_iter}/{n}, largest relative deviation difference {worst:.2g}"
     )
 
@@ -141,25 +153,30 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=2048, help="runs in the batch")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--replay", type=int, default=0, help="check N random cells against the run loop instead")
+    ap.add_argument("--plant", choices=("kinematic", "elastic"), default="kinematic", help="the simulated plant")
     args = ap.parse_args()
     if args.replay:
-        replay(args.replay)
+        replay(args.replay, args.plant)
         return
-    base = build(controller=args.controller)
+    base = sim_base(args.controller, args.plant)
     small, large = specs(base, args.per_run, 0), specs(base, args.batch, 0)
     a = min((per_run(base, small) for _ in range(args.repeat)), key=lambda r: r[0])
     b = min((batched(base, large) for _ in range(args.repeat)), key=lambda r: r[0])
     c = min((batched(base, small) for _ in range(args.repeat)), key=lambda r: r[0])
     rate_a, rate_b, rate_c = args.per_run / a[0], args.batch / b[0], args.per_run / c[0]
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; one core")
-    print(f"controller {args.controller}, fig5b draws near the paper's start, default sim (lag, noise)")
+    print(
+        f"controller {args.controller}, fig5b draws near the paper's start, default sim (lag, noise), "
+        f"{args.plant} plant; load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}"
+    )
     print(f"  per-run loop, no logging   {args.per_run:6d} runs  {rate_a:9.1f} runs/s  ({a[1]:.0f} iterations/run)")
     print(f"  batched, same runs         {args.per_run:6d} runs  {rate_c:9.1f} runs/s  ({c[1]:.0f} iterations/run)")
     print(f"  batched                    {args.batch:6d} runs  {rate_b:9.1f} runs/s  ({b[1]:.0f} iterations/run)")
     ratio = rate_b / rate_a
-    print(
-        f"  ratio batched / per-run    {ratio:9.1f} x   (target >= {TARGET:g} x: {'met' if ratio >= TARGET else 'NOT met'})"
+    target = (
+        f"   (target >= {TARGET:g} x: {'met' if ratio >= TARGET else 'NOT met'})" if args.plant == "kinematic" else ""
     )
+    print(f"  ratio batched / per-run    {ratio:9.1f} x{target}")
 
 
 if __name__ == "__main__":

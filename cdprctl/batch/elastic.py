@@ -61,7 +61,13 @@ class _States:
         self.gradient = np.einsum("nmi,nm->ni", self.A, self.tensions) + self.up @ c.gravity_gradient.T
 
     def take(self, sel: np.ndarray) -> _States:
-        """The states of the rows ``sel`` (indices into these)."""
+        """The states of the rows ``sel`` (increasing indices into these; all of them: these, not a copy)."""
+        if len(sel) == len(self.rows):
+            return self
+        return self.copy(sel)
+
+    def copy(self, sel: np.ndarray | slice = slice(None)) -> _States:
+        """A copy of the states of the rows ``sel``."""
         out = object.__new__(_States)
         for name in ("rows", "bTp", "A", "lengths", "excess", "stretch", "tensions", "up", "energy", "gradient"):
             setattr(out, name, getattr(self, name)[sel])
@@ -156,7 +162,7 @@ def solve(
             hand.append(st.rows[go])
             break
         st = st.take(go)
-        ok, moved = _step(p, st, res[go], it == 0)
+        ok, moved, st = _step(p, st, res[go], it == 0)
         bad = ~ok
         travel = np.linalg.norm(st.bTp[:, :3, 3] - bTp0[st.rows, :3, 3], axis=1)
         bad |= ~(travel <= max_travel)
@@ -192,9 +198,9 @@ def _per_run(p: _Problem, out: Equilibria, i: int, start: np.ndarray, tol: float
     out.displacement[i], out.iterations[i] = eq.displacement, eq.iterations
 
 
-def _step(p: _Problem, st: _States, residual: np.ndarray, first: bool) -> tuple[np.ndarray, np.ndarray]:
-    """One damped Newton step of every run of ``st`` (replaced in place by the states after it; ``first``: the
-    solve's first): which runs took one (the others are the per-run solver's) and the body twist each took."""
+def _step(p: _Problem, st: _States, residual: np.ndarray, first: bool) -> tuple[np.ndarray, np.ndarray, _States]:
+    """One damped Newton step of every run of ``st`` (``first``: the solve's first): which runs took one (the
+    others are the per-run solver's), the body twist each took and the states after it."""
     c = p.const
     n = len(st.rows)
     k, e, A = p.k[st.rows], st.excess, st.A
@@ -248,7 +254,7 @@ def _step(p: _Problem, st: _States, residual: np.ndarray, first: bool) -> tuple[
     scale = np.minimum(1.0, reach)
     noise = statics.energy_noise(np.einsum("nm,nm->n", st.tensions, st.lengths), c.weight, st.bTp[:, 2, 3])
     # backtracking line search on U, each run its own scale
-    trial = st.take(np.arange(n))
+    trial: _States | None = None
     searching = np.flatnonzero(ok)
     for _ in range(statics.HALVINGS):
         if not len(searching):
@@ -257,10 +263,17 @@ def _step(p: _Problem, st: _States, residual: np.ndarray, first: bool) -> tuple[
         fine = (
             t.energy - st.energy[searching] <= statics.ARMIJO * scale[searching] * slope[searching] + noise[searching]
         )
+        if trial is None and len(searching) == n and fine.all():  # every run's full step: no copies
+            trial, searching = t, searching[:0]
+            break
+        if trial is None:
+            trial = st.copy()
         trial.put(searching[fine], t.take(np.flatnonzero(fine)))
         searching = searching[~fine]
         scale[searching] *= 0.5
     ok[searching] = False
+    if trial is None:  # no run stepped
+        return ok, np.zeros((n, 6)), st
     # negative curvature: the model has no minimum that way, so go on while the energy falls
     further = np.flatnonzero(ok & curved & (scale == 1.0) & (2.0 * scale <= reach))
     while len(further):
@@ -270,8 +283,7 @@ def _step(p: _Problem, st: _States, residual: np.ndarray, first: bool) -> tuple[
         scale[further[lower]] *= 2.0
         further = further[lower]
         further = further[2.0 * scale[further] <= reach[further]]
-    st.put(np.arange(n), trial)
-    return ok, xi * scale[:, None]
+    return ok, xi * scale[:, None], trial
 
 
 def _newton(
@@ -287,6 +299,11 @@ def _newton(
     g = st.gradient
     if excess is not None:  # statics._Model._model_newton: gravity's part plus the model's springs
         g = g + np.einsum("nmi,nm->ni", st.A, axial * excess - st.tensions)
+    try:  # every model positive definite (Cholesky, as the per-run step tests it): Newton's step
+        np.linalg.cholesky(H)
+        return -np.linalg.solve(H, g[:, :, None])[:, :, 0], np.zeros(len(H), dtype=bool)
+    except np.linalg.LinAlgError:
+        pass
     lam, Q = np.linalg.eigh(H / np.outer(d, d))
     bad = ~np.isfinite(lam).all(axis=1)
     curved = ~(lam[:, 0] > 0.0)
