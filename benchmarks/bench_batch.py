@@ -104,13 +104,14 @@ def replay(n: int, plant: str = "kinematic") -> None:
     import tempfile
     from pathlib import Path
 
-    from cdprctl.batch import STATUSES
+    from cdprctl.batch import ABORTS, STATUSES
     from cdprctl.runner.experiment import run_experiment
 
     rng = np.random.default_rng(2026)
     b = workspace.load_bounds("fig5c")
     names = ("classic", "tracking", "smooth")
     same_status = same_iter = 0
+    outcomes: dict[str, int] = {}
     worst = 0.0
     for name in names:
         base = sim_base(name, plant)
@@ -121,6 +122,9 @@ def replay(n: int, plant: str = "kinematic") -> None:
             for j in range(k)
         ]
         res = simulate(base, cells)
+        for st, ab in zip(res.status.tolist(), res.abort.tolist()):
+            key = STATUSES[st] + (f" ({ABORTS[ab]})" if ab else "")
+            outcomes[key] = outcomes.get(key, 0) + 1
         with tempfile.TemporaryDirectory() as d:
             for i, spec in enumerate(cells):
                 m = run_experiment(run_config(base, spec), Path(d) / f"r{i}").metrics
@@ -143,6 +147,7 @@ def replay(n: int, plant: str = "kinematic") -> None:
         f"replay of {n} random cells ({plant} plant, fig5c draws, default noise): statuses identical {same_status}/{n}, "
         f"iterations identical {same_iter}/{n}, largest relative deviation difference {worst:.2g}"
     )
+    print("  outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())))
 
 
 def main() -> None:
