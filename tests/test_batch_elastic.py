@@ -128,6 +128,21 @@ def _elastic(controller: str = "classic", **sim: object):
     return build(controller=controller).with_adapter_settings("sim", {"plant": "elastic", **sim})
 
 
+@pytest.mark.filterwarnings("ignore:delta_grad == 0.0")
+def test_least_norm_tensions_are_the_pretension_where_they_hold_the_bounds():
+    cables, ea, mass, com, L, start = _problems(40, 7)
+    start[:, :3, 3] += np.random.default_rng(7).uniform(-0.25, 0.25, (40, 3))  # some near the frame: bounds active
+    A = cables.jacobians_and_lengths(start)[0]
+    taus, holds = elastic.least_norm_tensions(A, start, mass, com, 0.5)
+    assert 0 < holds.sum() < len(L)
+    for i in range(len(L)):
+        ref = pretension(cables, start[i], mass, com, 0.5)
+        if holds[i]:
+            assert ref is not None and np.allclose(taus[i], ref, rtol=0, atol=1e-12)
+        else:  # a bound is active, or none hold it: not the least-norm tensions
+            assert ref is None or not np.allclose(taus[i], ref, rtol=0, atol=1e-6)
+
+
 def test_plant_steps_match_the_per_run_elastic_plant():
     cfg = _elastic(lag=True)
     run = SimPlant(cfg, SimConfig(plant="elastic"))

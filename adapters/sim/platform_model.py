@@ -241,8 +241,7 @@ def pretension(
     from scipy.optimize import minimize  # here: a run on the kinematic plant never loads it
 
     A = cables.jacobian(bTp) if jacobian is None else jacobian
-    gz = bTp[2, :3]  # e_z in F_p: Rᵀ e_z
-    w = mass * GRAVITY * np.concatenate([gz, np.cross(com_p, gz)])
+    w = gravity_wrench(bTp, mass, com_p)
     At = A.T
     tau0 = np.maximum(np.linalg.lstsq(At, -w, rcond=None)[0], tension_min)
     scale = mass * GRAVITY
@@ -259,6 +258,13 @@ def pretension(
     if not (np.all(taus >= tension_min - 1e-9) and np.abs(At @ taus + w).max() <= PRETENSION_TOL * scale):
         return None
     return np.maximum(taus, tension_min)
+
+
+def gravity_wrench(bTp: np.ndarray, mass: float, com_p: np.ndarray) -> np.ndarray:
+    """``m g [Rᵀe_z; c × Rᵀe_z]`` at ``bTp`` (4×4, or N×4×4 for N poses): what the cables' ``Aᵀτ`` balances
+    (:func:`pretension`), in F_p."""
+    gz = bTp[..., 2, :3]  # e_z in F_p: Rᵀ e_z
+    return mass * GRAVITY * np.concatenate([gz, np.cross(com_p, gz)], axis=-1)
 
 
 def build(robot: RobotProfile, plant: str, section: str) -> KinematicPlatform | ElasticPlatform | DynamicPlatform:

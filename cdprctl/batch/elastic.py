@@ -26,8 +26,9 @@ solve converges to is the per-run solver's to its tolerance (relative wrench
 (speed limit, lag), the free lengths integrated from their mean velocities,
 the per-run plant's warm start (:meth:`ElasticPlatform._guess`: the taut
 cables' least-squares twist plus what that missed at the step before), the
-pretension at the initial pose (:func:`~cdprctl_adapters.sim.platform_model.pretension`,
-per run) and the run loop's tension guard
+pretension at the initial pose (:func:`~cdprctl_adapters.sim.platform_model.pretension`:
+the least-norm tensions of N runs where they hold every bound, the per-run QP
+elsewhere) and the run loop's tension guard
 (:class:`~cdprctl.runner.safety.TensionGuard`). Exit pulleys are not batched.
 """
 
@@ -37,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdprctl_adapters.sim.platform_model import pretension
+from cdprctl_adapters.sim.platform_model import gravity_wrench, pretension
 
 from ..geometry import kinematics, statics
 from ..settings.config import RunConfig
@@ -346,6 +347,24 @@ class TensionGuard:
         self.count = self.count[rows]
 
 
+def least_norm_tensions(
+    A: np.ndarray, bTp: np.ndarray, mass: float, com: np.ndarray, tension_min: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The least-norm tensions balancing the weight at N poses, ``τ = A (AᵀA)⁻¹ (−w)`` (N×m), and which of them
+    hold every tension at ``tension_min`` or more (N bools).
+
+    :func:`~cdprctl_adapters.sim.platform_model.pretension`'s QP without its bounds: where these hold them, they
+    are its answer (its SLSQP starts there and stays); elsewhere the QP decides.
+    """
+    w = gravity_wrench(bTp, mass, com)
+    At = np.swapaxes(A, 1, 2)
+    lam, singular = kernels.solve6_checked(At @ A, -w)
+    taus = np.einsum("nmi,ni->nm", A, lam)
+    with np.errstate(invalid="ignore"):
+        holds = ~singular & (taus >= tension_min).all(axis=1)
+    return taus, holds
+
+
 class ElasticPlant(KinematicPlant):
     """N elastic plants of one robot (``SimPlant`` with ``plant: elastic``, point exits, no faults).
 
@@ -377,8 +396,14 @@ class ElasticPlant(KinematicPlant):
         self.reasons: dict[int, str] = {}
         A, lengths = self.cables.jacobians_and_lengths(self.bTp)
         free = lengths.copy()
-        for i in range(n):  # the per-run pretension (a small QP), once per run
-            taus = pretension(self.cables, self.bTp[i], self.mass, self.com, tension_min, jacobian=A[i])
+        least, holds = least_norm_tensions(A, self.bTp, self.mass, self.com, tension_min)
+        for i in range(n):
+            # the pretension QP's answer: its start where that holds every bound, else the per-run QP itself
+            taus = (
+                least[i]
+                if holds[i]
+                else pretension(self.cables, self.bTp[i], self.mass, self.com, tension_min, jacobian=A[i])
+            )
             if taus is None:
                 self.failed[i] = True
                 self.reasons[i] = (
