@@ -407,7 +407,8 @@ class ElasticPlant(KinematicPlant):
             if taus is None:
                 self.failed[i] = True
                 self.reasons[i] = (
-                    f"the cables cannot hold the platform at the initial pose with every tension at least {tension_min:g} N"
+                    "the cables cannot hold the platform at the initial pose with every tension at least "
+                    f"{tension_min:g} N"
                 )
             else:
                 free[i] = lengths[i] / (1.0 + taus / self.ea)  # τ = EA/L·(l − L)  ⇔  L = l / (1 + τ/EA)

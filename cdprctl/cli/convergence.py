@@ -355,6 +355,6 @@ def _echo(s: dict[str, Any], out: Path, curve: bool) -> None:
     for side in ("stable", "unstable"):
         typer.echo(
             f"    CSW {side:8s}: {c[f'csw_{side}_all_converged']:5d} all converged, {c[f'csw_{side}_some_diverged']:5d} "
-            f"some diverged, {c[f'csw_{side}_some_stopped']:5d} only safety stops (tag lost / workspace box)"
+            f"some diverged, {c[f'csw_{side}_some_stopped']:5d} only safety stops (tag lost, workspace box, tensions)"
         )
     typer.echo(f"wrote {out / 'points.csv'}, {out / 'summary.json'}, " + ", ".join(str(out / f) for f in s["figures"]))

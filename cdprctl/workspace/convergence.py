@@ -332,7 +332,7 @@ class ConvergenceMap:
             "poses_all_converged": count(all_conv),
             # over the poses compared: in view at the start and inside the workspace box
             # some diverged: a failure of the law (:attr:`diverged`) — at a CSW-stable pose, a violation of the
-            # criterion's claim; some stopped: only safety stops (tag lost, workspace box), no divergence
+            # criterion's claim; some stopped: only safety stops (tag lost, workspace box, tensions), no divergence
             "confusion": {
                 "csw_stable_all_converged": count(view & csw & all_conv),
                 "csw_stable_some_diverged": count(view & csw & some_div),
