@@ -67,11 +67,12 @@ class _States:
             return self
         return self.copy(sel)
 
-    def copy(self, sel: np.ndarray | slice = slice(None)) -> _States:
-        """A copy of the states of the rows ``sel``."""
+    def copy(self, sel: np.ndarray | None = None) -> _States:
+        """A copy of the states of the rows ``sel`` (indices into these; None: all)."""
         out = object.__new__(_States)
         for name in ("rows", "bTp", "A", "lengths", "excess", "stretch", "tensions", "up", "energy", "gradient"):
-            setattr(out, name, getattr(self, name)[sel])
+            value = getattr(self, name)
+            setattr(out, name, value.copy() if sel is None else value[sel])  # (an index array copies)
         return out
 
     def put(self, sel: np.ndarray, other: _States) -> None:
