@@ -5,8 +5,8 @@ runs: the drives' speed limit, the winches' first-order lag followed
 exactly over a step (:func:`~cdprctl_adapters.sim.plant.lag_factors`), the
 true platform twist ``A⁺ l̇`` at the true pose with the true geometry
 (eq. 16) and the pose integrated by the exponential map. The engine only
-uses :class:`BatchPlant`'s members, so another plant (an elastic one) is a
-second implementation of that interface.
+uses :class:`BatchPlant`'s members; the elastic plant
+(:class:`~.elastic.ElasticPlant`) is a second implementation of that interface.
 """
 
 from __future__ import annotations
