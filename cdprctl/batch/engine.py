@@ -13,7 +13,8 @@ A run is a :class:`RunSpec` (initial pose, perturbation, seed) on a base
 :class:`~cdprctl.settings.config.RunConfig`; :func:`run_config` is the config
 ``cdprctl run --config`` replays it with. What the batch supports is what a
 default simulated run uses: the kinematic plant with its lag, substeps and
-noise, or the elastic one (:mod:`.elastic`: point exits, the tension guard), latency 0, no faults, no rendering, no separate true robot, the
+noise, or the elastic one (:mod:`.elastic`: point exits, the tension guard),
+latency 0, no faults, no rendering, no separate true robot, the
 ``integrate`` estimator; :func:`check_supported` says why anything else is
 refused. Without latency or faults every frame's time stamp is the plant
 time, so the stale-measurement check never fires and is not evaluated.
