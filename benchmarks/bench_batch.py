@@ -144,7 +144,8 @@ def replay(n: int, plant: str = "kinematic") -> None:
                     )
         print(f"  {name}: {k} cells, statuses so far {same_status}, iterations so far {same_iter}")
     print(
-        f"replay of {n} random cells ({plant} plant, fig5c draws, default noise): statuses identical {same_status}/{n}, "
+        f"replay of {n} random cells ({plant} plant, fig5c draws, default noise): "
+        f"statuses identical {same_status}/{n}, "
         f"iterations identical {same_iter}/{n}, largest relative deviation difference {worst:.2g}"
     )
     print("  outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())))
