@@ -179,6 +179,38 @@ def test_a_plant_step_without_equilibrium_fails_that_run_alone():
     assert run.platform.failed is not None and batch.reasons[1] in run.platform.failed
 
 
+def test_a_failed_solve_ends_the_run_at_the_run_loops_iteration(monkeypatch, tmp_path):
+    # the solve after period K − 1 fails (injected: the first solve places the platform), in both engines
+    base = _elastic("tracking", **NO_NOISE)
+    spec = _specs(base, 1, 75)[0]
+    K, calls = 40, [0]
+    per_run, batched = statics.solve, elastic.solve
+
+    def failing(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] == K + 1:
+            raise statics.EquilibriumError("injected")
+        return per_run(*args, **kwargs)
+
+    def failing_batch(*args, **kwargs):
+        calls[0] += 1
+        eq = batched(*args, **kwargs)
+        if calls[0] == K + 1:
+            eq.failed[:] = True
+            eq.reasons[0] = "injected"
+        return eq
+
+    monkeypatch.setattr(statics, "solve", failing)
+    m = run_experiment(run_config(base, spec), tmp_path / "r").metrics
+    monkeypatch.setattr(statics, "solve", per_run)
+    calls[0] = 0
+    monkeypatch.setattr(elastic, "solve", failing_batch)
+    res = simulate(base, [spec])
+    assert (m["status"], m["iterations"]) == ("aborted", K)
+    assert (STATUSES[res.status[0]], ABORTS[res.abort[0]], res.iterations[0]) == ("aborted", "no equilibrium", K)
+    assert res.image_deviation_px[0] == pytest.approx(m["image_deviation_px"]["max"], rel=1e-9)
+
+
 def test_tension_guard_matches_the_run_loops():
     cfg = _elastic()
     safety, cab = cfg.task.safety, cfg.robot.cables
