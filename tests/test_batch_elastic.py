@@ -32,6 +32,7 @@ from cdprctl_adapters.sim.plant import SimPlant
 from cdprctl_adapters.sim.platform_model import pretension
 
 NO_NOISE = {"noise": {"center_px": 0.0, "translation_rel": 0.0, "rotation_deg": 0.0}}
+PULLEY = 0.03  # m, exit pulleys' radius (ACROBOT's closest exit points are 0.074 m apart)
 
 
 def _robot():
@@ -60,9 +61,10 @@ def _problems(n: int, seed: int, spread: float = 3e-3):
     return cables, ea, mass, com, L, start
 
 
-def test_states_match_the_per_run_energy_wrench_and_stiffness():
+@pytest.mark.parametrize("radius", [0.0, PULLEY])
+def test_states_match_the_per_run_energy_wrench_and_stiffness(radius):
     cables, ea, mass, com, L, start = _problems(20, 1)
-    p = elastic._Problem(cables, L, ea, mass, com)
+    p = elastic._Problem(cables, L, ea, mass, com, radius)
     st = elastic._States(p, np.arange(len(L)), start)
     c = p.const
     H = st.second_order(c.hessian_terms, p.k * (st.stretch > 0.0))
@@ -70,29 +72,32 @@ def test_states_match_the_per_run_energy_wrench_and_stiffness():
     assert ((st.stretch > 0.0).sum(axis=1) < 8).any()  # slack cables among them
     for i in range(len(L)):
         args = (cables, start[i], L[i], ea, mass, com)
-        ref = statics._Model(cables, L[i], ea, mass, com).evaluate(start[i])
-        assert st.energy[i] == pytest.approx(statics.potential(*args), rel=1e-12)
-        assert np.allclose(-st.gradient[i], statics.wrench(*args), rtol=0, atol=1e-12 * np.abs(st.gradient[i]).max())
-        assert np.allclose(-D[i], statics.stiffness(*args), rtol=0, atol=1e-12 * np.abs(D[i]).max())
+        ref = statics._Model(cables, L[i], ea, mass, com, radius).evaluate(start[i])
+        assert st.energy[i] == pytest.approx(statics.potential(*args, pulley_radius=radius), rel=1e-12)
+        wrench = statics.wrench(*args, pulley_radius=radius)
+        assert np.allclose(-st.gradient[i], wrench, rtol=0, atol=1e-12 * np.abs(st.gradient[i]).max())
+        stiffness = statics.stiffness(*args, pulley_radius=radius)
+        assert np.allclose(-D[i], stiffness, rtol=0, atol=1e-12 * np.abs(D[i]).max())
         assert np.allclose(H[i], ref.hessian(), rtol=0, atol=1e-12 * np.abs(H[i]).max())
         assert st.residual(c)[i] == pytest.approx(ref.residual(), rel=1e-12)
 
 
-def test_batched_equilibria_match_the_per_run_solver_including_slack_sets():
+@pytest.mark.parametrize("radius", [0.0, PULLEY])
+def test_batched_equilibria_match_the_per_run_solver_including_slack_sets(radius):
     cables, ea, mass, com, L, start = _problems(60, 2)
-    eq = elastic.solve(cables, L, ea, mass, com, start)
+    eq = elastic.solve(cables, L, ea, mass, com, start, pulley_radius=radius)
     assert not eq.failed.any()
     assert eq.handed.sum() < len(L) // 4  # the batched Newton solves most; the rest are the per-run solver's
     taut = (eq.tensions > 0.0).sum(axis=1)
     assert (taut < 8).sum() > len(L) // 2 and (taut == 8).any()  # slack sets of several sizes
     for i in range(len(L)):
-        ref = statics.solve(cables, L[i], ea, mass, com, start[i])
+        ref = statics.solve(cables, L[i], ea, mass, com, start[i], pulley_radius=radius)
         assert np.allclose(eq.bTp[i], ref.bTp, rtol=0, atol=1e-9)
         assert np.allclose(eq.tensions[i], ref.tensions, rtol=0, atol=1e-9 * mass * statics.GRAVITY)
         assert np.array_equal(eq.tensions[i] > 0.0, ref.taut)
         assert np.allclose(eq.jacobian[i], ref.jacobian, rtol=0, atol=1e-9)
         # balanced: the per-run residual at the batched pose
-        model = statics._Model(cables, L[i], ea, mass, com)
+        model = statics._Model(cables, L[i], ea, mass, com, radius)
         assert model.evaluate(eq.bTp[i]).residual() <= 1e-9
 
 
@@ -124,8 +129,12 @@ def test_a_run_the_solver_cannot_hold_fails_as_the_per_run_solver_does():
     assert eq.failed.tolist() == [False, True, False] and eq.reasons == {1: str(exc.value)}
 
 
-def _elastic(controller: str = "classic", **sim: object):
-    return build(controller=controller).with_adapter_settings("sim", {"plant": "elastic", **sim})
+def _elastic(controller: str = "classic", radius: float = 0.0, **sim: object):
+    cfg = build(controller=controller)
+    if radius > 0.0:
+        geometry = cfg.robot.geometry.model_copy(update={"pulley_radius_m": radius})
+        cfg = cfg.model_copy(update={"robot": cfg.robot.model_copy(update={"geometry": geometry})})
+    return cfg.with_adapter_settings("sim", {"plant": "elastic", **sim})
 
 
 @pytest.mark.filterwarnings("ignore:delta_grad == 0.0")
@@ -143,8 +152,9 @@ def test_least_norm_tensions_are_the_pretension_where_they_hold_the_bounds():
             assert ref is None or not np.allclose(taus[i], ref, rtol=0, atol=1e-6)
 
 
-def test_plant_steps_match_the_per_run_elastic_plant():
-    cfg = _elastic(lag=True)
+@pytest.mark.parametrize("radius", [0.0, PULLEY])
+def test_plant_steps_match_the_per_run_elastic_plant(radius):
+    cfg = _elastic(radius=radius, lag=True)
     run = SimPlant(cfg, SimConfig(plant="elastic"))
     bTp0 = se3.pose_to_matrix(cfg.task.initial_platform_pose)
     batch = elastic.elastic_plant(cfg, bTp0[None], lag=True)
@@ -236,13 +246,12 @@ def test_tension_guard_matches_the_run_loops():
     assert (stopped >= 0).sum() >= 2
 
 
-def test_the_engine_takes_the_elastic_plant_and_refuses_pulleys():
-    cfg = _elastic()
+def test_the_engine_takes_the_elastic_plant_with_pulleys_not_the_kinematic():
+    check_supported(_elastic())
+    cfg = _elastic(radius=PULLEY)
     check_supported(cfg)
-    robot = cfg.robot
-    pulleys = robot.model_copy(update={"geometry": robot.geometry.model_copy(update={"pulley_radius_m": 0.02})})
     with pytest.raises(ValueError, match="pulleys"):
-        check_supported(cfg.model_copy(update={"robot": pulleys}))
+        check_supported(cfg.with_adapter_settings("sim", {"plant": "kinematic"}))
     with pytest.raises(ValueError, match="encoders"):
         check_supported(_elastic(encoders={"noise_m": 1e-4}))
 
@@ -270,9 +279,11 @@ def _specs(base, n: int, seed0: int) -> list:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["classic", "tracking", "smooth"])
-def test_noise_free_elastic_runs_replay_with_the_run_loop(name, tmp_path):
-    base = _elastic(name, **NO_NOISE)
+@pytest.mark.parametrize(
+    ("name", "radius"), [("classic", 0.0), ("tracking", 0.0), ("smooth", 0.0), ("tracking", PULLEY)]
+)
+def test_noise_free_elastic_runs_replay_with_the_run_loop(name, radius, tmp_path):
+    base = _elastic(name, radius, **NO_NOISE)
     specs = _specs(base, 4, 74)
     res = simulate(base, specs)
     for i, spec in enumerate(specs):

@@ -29,7 +29,10 @@ cables' least-squares twist plus what that missed at the step before), the
 pretension at the initial pose (:func:`~cdprctl_adapters.sim.platform_model.pretension`:
 the least-norm tensions of N runs where they hold every bound, the per-run QP
 elsewhere) and the run loop's tension guard
-(:class:`~cdprctl.runner.safety.TensionGuard`). Exit pulleys are not batched.
+(:class:`~cdprctl.runner.safety.TensionGuard`). With exit pulleys
+(``geometry.pulley_radius_m``) the lengths, Jacobians and the Hessian's
+swivel term are the per-run solver's over the pulleys
+(:func:`cdprctl.geometry.pulleys.pulley_paths` of every cable of every run at once).
 """
 
 from __future__ import annotations
@@ -40,11 +43,14 @@ import numpy as np
 
 from cdprctl_adapters.sim.platform_model import gravity_wrench, pretension
 
-from ..geometry import kinematics, statics
+from ..geometry import kinematics, pulleys, statics
 from ..settings.config import RunConfig
 from ..settings.profiles import SafetySettings
 from . import kernels
 from .plant import KinematicPlant
+
+#: the arrays of :class:`_States`, one row per run (``swivel``: pulleys only)
+_FIELDS = ("bTp", "A", "lengths", "free", "excess", "stretch", "tensions", "up", "energy", "gradient")
 
 
 class _States:
@@ -53,7 +59,12 @@ class _States:
     def __init__(self, problem: _Problem, rows: np.ndarray, bTp: np.ndarray):
         c = problem.const
         self.rows, self.bTp = rows, bTp
-        self.A, self.lengths = problem.cables.jacobians_and_lengths(bTp)
+        self.swivel: tuple[np.ndarray, np.ndarray] | None = None
+        if problem.radius > 0.0:
+            self.A, self.lengths, self.free, self.swivel = over_pulleys(problem, bTp)
+        else:
+            self.A, self.lengths = problem.cables.jacobians_and_lengths(bTp)
+            self.free = self.lengths  # the straight part: all of it
         self.excess = self.lengths - problem.L[rows]  # < 0: slack by that much
         self.stretch = np.maximum(self.excess, 0.0)
         self.tensions = problem.k[rows] * self.stretch
@@ -70,15 +81,22 @@ class _States:
     def copy(self, sel: np.ndarray | None = None) -> _States:
         """A copy of the states of the rows ``sel`` (indices into these; None: all)."""
         out = object.__new__(_States)
-        for name in ("rows", "bTp", "A", "lengths", "excess", "stretch", "tensions", "up", "energy", "gradient"):
+        for name in ("rows", *_FIELDS):
             value = getattr(self, name)
             setattr(out, name, value.copy() if sel is None else value[sel])  # (an index array copies)
+        if self.free is self.lengths:  # point exits: one array
+            out.free = out.lengths
+        sw = self.swivel
+        out.swivel = None if sw is None else (sw[0].copy(), sw[1].copy()) if sel is None else (sw[0][sel], sw[1][sel])
         return out
 
     def put(self, sel: np.ndarray, other: _States) -> None:
         """Replace the rows ``sel`` (indices into these) by ``other``'s."""
-        for name in ("bTp", "A", "lengths", "excess", "stretch", "tensions", "up", "energy", "gradient"):
-            getattr(self, name)[sel] = getattr(other, name)
+        for name in _FIELDS:
+            if name != "free" or self.free is not self.lengths:
+                getattr(self, name)[sel] = getattr(other, name)
+        if self.swivel is not None and other.swivel is not None:
+            self.swivel[0][sel], self.swivel[1][sel] = other.swivel
 
     def residual(self, const: statics._Constants) -> np.ndarray:
         """The relative net wrench of each run (``statics`` module docstring)."""
@@ -90,19 +108,51 @@ class _States:
         derivative's, ``statics._Constants``), ``s_i = τ_i / l_i`` and ``G`` their terms in ``s``, ``τ u`` and ``e``
         (``statics._State._geometric``)."""
         n = len(self.rows)
-        s = self.tensions / self.lengths
+        s = self.tensions / self.free
         tu = (self.A[:, :, :3] * self.tensions[:, :, None]).reshape(n, -1)
         G = (np.concatenate((s, tu, self.up), axis=1) @ terms).reshape(n, 6, 6)
+        if self.swivel is not None:  # the pulleys' swivel term, −Σ τ_i (ρ_T/ρ_B)_i / f_i · n_iᵀn_i
+            rows, factor = self.swivel
+            G = G - np.swapaxes(rows * (self.tensions * factor)[:, :, None], 1, 2) @ rows
         return np.swapaxes(self.A * (axial - s)[:, :, None], 1, 2) @ self.A + G
 
 
+def over_pulleys(
+    p: _Problem, bTp: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """``(A, lengths, straight parts, swivel)`` of N poses over the pulleys (``statics._State._over_pulleys``):
+    the rows ``[u_i, b_i × u_i]``, the swivel term's rows ``[n_i, b_i × n_i]`` and factors ``(ρ_T/ρ_B)_i / f_i``."""
+    n, m = len(bTp), p.cables.m
+    R = bTp[:, :3, :3]
+    anchors = np.einsum("nij,mj->nmi", R, p.cables.b) + bTp[:, None, :3, 3]
+    paths = pulleys.pulley_paths(np.tile(p.cables.a, (n, 1)), p.radius, anchors.reshape(-1, 3))
+    # Rᵀu_i and Rᵀn_i (m×3 each per run), then through [I; [b_i]×]
+    un = np.stack((paths.units.reshape(n, m, 3), paths.normals.reshape(n, m, 3)), axis=3)  # n×m×3×2
+    rows = np.einsum("mkj,nmjl->nmkl", p.const.point_rows, np.einsum("nmil,nij->nmjl", un, R))  # n×m×6×2
+    straight = paths.straight.reshape(n, m)
+    return (
+        rows[..., 0],
+        paths.lengths.reshape(n, m),
+        straight,
+        (rows[..., 1], paths.swivel_ratio.reshape(n, m) / straight),
+    )
+
+
 class _Problem:
-    """N equilibrium problems of one robot: its constants, the free lengths and stiffnesses of each run."""
+    """N equilibrium problems of one robot: its constants, the free lengths and stiffnesses of each run, the exit
+    pulleys' radius (m; 0: point exits)."""
 
     def __init__(
-        self, cables: kinematics.CableGeometry, free_lengths: np.ndarray, ea: float, mass: float, com: np.ndarray
+        self,
+        cables: kinematics.CableGeometry,
+        free_lengths: np.ndarray,
+        ea: float,
+        mass: float,
+        com: np.ndarray,
+        radius: float = 0.0,
     ):
         self.cables = cables
+        self.radius = float(radius)
         self.const = statics._constants(cables, mass, com)
         self.L = np.asarray(free_lengths, dtype=float)
         if not (self.L > 0.0).all():
@@ -137,13 +187,15 @@ def solve(
     tol: float = statics.TOL,
     max_iter: int = statics.MAX_ITER,
     max_travel: float = statics.MAX_TRAVEL,
+    pulley_radius: float = 0.0,
 ) -> Equilibria:
     """:func:`cdprctl.geometry.statics.solve` of N runs (free lengths N×m, warm starts ``bTp0`` N×4×4), together.
 
-    Point exits only. A run is converged when its relative wrench residual is at most ``tol`` (or its
+    ``pulley_radius`` > 0: exits on swivelling pulleys of that radius (every cable; free lengths from the nominal
+    exit points, the cable entering from above), as there. A run is converged when its relative wrench residual is at most ``tol`` (or its
     rounding floor, as there); see the module docstring for the runs handed to the per-run solver.
     """
-    p = _Problem(cables, free_lengths, float(ea), float(mass), np.asarray(com_p, dtype=float))
+    p = _Problem(cables, free_lengths, float(ea), float(mass), np.asarray(com_p, dtype=float), pulley_radius)
     c = p.const
     n, m = p.L.shape
     bTp0 = np.array(bTp0, dtype=float)
@@ -190,7 +242,10 @@ def _per_run(p: _Problem, out: Equilibria, i: int, start: np.ndarray, tol: float
     """Run ``i`` solved by the per-run solver from its start: its equilibrium or its error is the run's."""
     out.handed[i] = True
     try:
-        eq = statics.solve(p.cables, p.L[i], p.ea, p.mass, p.com, start, tol=tol, max_iter=max_iter, max_travel=travel)
+        eq = statics.solve(
+            p.cables, p.L[i], p.ea, p.mass, p.com, start, tol=tol, max_iter=max_iter, max_travel=travel,
+            pulley_radius=p.radius,
+        )  # fmt: skip
     except statics.EquilibriumError as exc:
         out.failed[i], out.reasons[i] = True, str(exc)
         out.bTp[i] = start
@@ -367,10 +422,10 @@ def least_norm_tensions(
 
 
 class ElasticPlant(KinematicPlant):
-    """N elastic plants of one robot (``SimPlant`` with ``plant: elastic``, point exits, no faults).
+    """N elastic plants of one robot (``SimPlant`` with ``plant: elastic``, no faults).
 
-    ``ea`` the cables' EA (N), ``mass`` and ``com`` the platform's, ``tension_min`` the pretension's bound (N);
-    the rest as :class:`~.plant.KinematicPlant`. Each run starts in equilibrium at its pose ``bTp`` on the
+    ``ea`` the cables' EA (N), ``mass`` and ``com`` the platform's, ``tension_min`` the pretension's bound (N),
+    ``pulley_radius`` the exit pulleys' (m; 0: point exits); the rest as :class:`~.plant.KinematicPlant`. Each run starts in equilibrium at its pose ``bTp`` on the
     pretension's free lengths; a run whose initial pose the cables cannot hold is :attr:`failed` from the start.
     """
 
@@ -389,13 +444,19 @@ class ElasticPlant(KinematicPlant):
         com: np.ndarray,
         tension_min: float,
         guard: TensionGuard | None = None,
+        pulley_radius: float = 0.0,
     ):
         super().__init__(exit_points, anchor_points, bTp, tau, max_speed)
         self.ea, self.mass, self.com = float(ea), float(mass), np.asarray(com, dtype=float)
         self.guard = guard
+        self.pulley_radius = float(pulley_radius)
         n, m = len(self.bTp), len(self.a)
         self.reasons: dict[int, str] = {}
-        A, lengths = self.cables.jacobians_and_lengths(self.bTp)
+        if self.pulley_radius > 0.0:  # (A, l) over the pulleys (ElasticPlatform.geometry)
+            p = _Problem(self.cables, np.ones((n, m)), self.ea, self.mass, self.com, self.pulley_radius)
+            A, lengths = over_pulleys(p, self.bTp)[:2]
+        else:
+            A, lengths = self.cables.jacobians_and_lengths(self.bTp)
         free = lengths.copy()
         least, holds = least_norm_tensions(A, self.bTp, self.mass, self.com, tension_min)
         for i in range(n):
@@ -426,7 +487,9 @@ class ElasticPlant(KinematicPlant):
 
     def _solve(self, rows: np.ndarray, start: np.ndarray, predicted: np.ndarray, *, initial: bool = False) -> None:
         """The equilibria of the runs ``rows`` on their free lengths from ``start``; the runs without one fail."""
-        eq = solve(self.cables, self.lengths[rows], self.ea, self.mass, self.com, start)
+        eq = solve(
+            self.cables, self.lengths[rows], self.ea, self.mass, self.com, start, pulley_radius=self.pulley_radius
+        )
         good = ~eq.failed
         r = rows[good]
         self.bTp[r], self.tensions[r], self.A[r], self.geometric[r] = (
@@ -507,7 +570,7 @@ class ElasticPlant(KinematicPlant):
 
 def elastic_plant(base: RunConfig, bTp: np.ndarray, lag: bool) -> ElasticPlant:
     """The elastic plant of the base config's robot at poses ``bTp``, the winch lag on or off, with the task's
-    tension guard (``adapters.sim.plant: elastic``; point exits: the engine refuses pulleys)."""
+    tension guard and the robot's exit pulleys (``adapters.sim.plant: elastic``)."""
     robot = base.robot
     ea = robot.cables.axial_stiffness_n
     if ea is None:
@@ -523,4 +586,5 @@ def elastic_plant(base: RunConfig, bTp: np.ndarray, lag: bool) -> ElasticPlant:
         com=np.array(robot.platform.center_of_mass_m, dtype=float),
         tension_min=robot.cables.tension_min_n,
         guard=TensionGuard(base.task.safety, robot.cables.tension_max_n, len(bTp)),
+        pulley_radius=robot.geometry.pulley_radius_m,
     )

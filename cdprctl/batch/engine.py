@@ -13,7 +13,7 @@ A run is a :class:`RunSpec` (initial pose, perturbation, seed) on a base
 :class:`~cdprctl.settings.config.RunConfig`; :func:`run_config` is the config
 ``cdprctl run --config`` replays it with. What the batch supports is what a
 default simulated run uses: the kinematic plant with its lag, substeps and
-noise, or the elastic one (:mod:`.elastic`: point exits, the tension guard),
+noise, or the elastic one (:mod:`.elastic`: its pulleys, the tension guard),
 latency 0, no faults, no rendering, no separate true robot, the
 ``integrate`` estimator; :func:`check_supported` says why anything else is
 refused. Without latency or faults every frame's time stamp is the plant
@@ -90,8 +90,8 @@ def check_supported(base: RunConfig) -> None:
             f"adapters.sim.plant '{cfg.plant}' (a BatchPlant of its own is needed)",
         ),
         (
-            cfg.plant == "elastic" and base.robot.geometry.pulley_radius_m > 0.0,
-            "exit pulleys (geometry.pulley_radius_m)",
+            cfg.plant == "kinematic" and base.robot.geometry.pulley_radius_m > 0.0,
+            "exit pulleys (geometry.pulley_radius_m) on the kinematic plant (they need the elastic one)",
         ),
         (
             cfg.plant == "elastic" and base.robot.cables.axial_stiffness_n is None,
