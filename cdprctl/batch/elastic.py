@@ -425,8 +425,9 @@ class ElasticPlant(KinematicPlant):
     """N elastic plants of one robot (``SimPlant`` with ``plant: elastic``, no faults).
 
     ``ea`` the cables' EA (N), ``mass`` and ``com`` the platform's, ``tension_min`` the pretension's bound (N),
-    ``pulley_radius`` the exit pulleys' (m; 0: point exits); the rest as :class:`~.plant.KinematicPlant`. Each run starts in equilibrium at its pose ``bTp`` on the
-    pretension's free lengths; a run whose initial pose the cables cannot hold is :attr:`failed` from the start.
+    ``pulley_radius`` the exit pulleys' (m; 0: point exits); the rest as :class:`~.plant.KinematicPlant`. Each
+    run starts in equilibrium at its pose ``bTp`` on the pretension's free lengths; a run whose initial pose the
+    cables cannot hold is :attr:`failed` from the start.
     """
 
     failure = "no equilibrium"
