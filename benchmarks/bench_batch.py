@@ -3,7 +3,7 @@
     python benchmarks/bench_batch.py [--controller classic] [--per-run 24] [--batch 2048] [--repeat 3]
     python benchmarks/bench_batch.py --replay 100
     python benchmarks/bench_batch.py --plant elastic [--per-run 24] [--batch 512]
-    python benchmarks/bench_batch.py --plant elastic --replay 30
+    python benchmarks/bench_batch.py --plant elastic --replay 30 [--pulley 0.03]
 
 
 Both engines run the same kind of runs — from poses near the paper task's
@@ -93,13 +93,17 @@ def batched(base: Any, runs: list[RunSpec]) -> tuple[float, float]:
     return time.perf_counter() - t0, float(r.iterations.mean())
 
 
-def sim_base(controller: str, plant: str) -> Any:
-    """The paper task's run config of ``controller`` on the ``plant`` simulated plant."""
+def sim_base(controller: str, plant: str, pulley: float = 0.0) -> Any:
+    """The paper task's run config of ``controller`` on the ``plant`` simulated plant (exit pulleys of radius
+    ``pulley`` m: the elastic plant only)."""
     base = build(controller=controller)
+    if pulley > 0.0:
+        geometry = base.robot.geometry.model_copy(update={"pulley_radius_m": pulley})
+        base = base.model_copy(update={"robot": base.robot.model_copy(update={"geometry": geometry})})
     return base if plant == "kinematic" else base.with_adapter_settings("sim", {"plant": plant})
 
 
-def replay(n: int, plant: str = "kinematic") -> None:
+def replay(n: int, plant: str = "kinematic", pulley: float = 0.0) -> None:
     """Batch N random cells, replay each through the run loop, print the agreement."""
     import tempfile
     from pathlib import Path
@@ -114,7 +118,7 @@ def replay(n: int, plant: str = "kinematic") -> None:
     outcomes: dict[str, int] = {}
     worst = 0.0
     for name in names:
-        base = sim_base(name, plant)
+        base = sim_base(name, plant, pulley)
         p0 = np.array(base.task.initial_platform_pose)
         k = len(range(names.index(name), n, len(names)))
         cells = [
@@ -144,7 +148,8 @@ def replay(n: int, plant: str = "kinematic") -> None:
                     )
         print(f"  {name}: {k} cells, statuses so far {same_status}, iterations so far {same_iter}")
     print(
-        f"replay of {n} random cells ({plant} plant, fig5c draws, default noise): "
+        f"replay of {n} random cells ({plant} plant{f', {pulley:g} m pulleys' if pulley else ''}, fig5c draws, "
+        "default noise): "
         f"statuses identical {same_status}/{n}, "
         f"iterations identical {same_iter}/{n}, largest relative deviation difference {worst:.2g}"
     )
@@ -160,11 +165,12 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--replay", type=int, default=0, help="check N random cells against the run loop instead")
     ap.add_argument("--plant", choices=("kinematic", "elastic"), default="kinematic", help="the simulated plant")
+    ap.add_argument("--pulley", type=float, default=0.0, help="exit pulleys' radius (m), elastic plant only")
     args = ap.parse_args()
     if args.replay:
-        replay(args.replay, args.plant)
+        replay(args.replay, args.plant, args.pulley)
         return
-    base = sim_base(args.controller, args.plant)
+    base = sim_base(args.controller, args.plant, args.pulley)
     small, large = specs(base, args.per_run, 0), specs(base, args.batch, 0)
     a = min((per_run(base, small) for _ in range(args.repeat)), key=lambda r: r[0])
     b = min((batched(base, large) for _ in range(args.repeat)), key=lambda r: r[0])

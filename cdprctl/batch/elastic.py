@@ -192,8 +192,9 @@ def solve(
     """:func:`cdprctl.geometry.statics.solve` of N runs (free lengths N×m, warm starts ``bTp0`` N×4×4), together.
 
     ``pulley_radius`` > 0: exits on swivelling pulleys of that radius (every cable; free lengths from the nominal
-    exit points, the cable entering from above), as there. A run is converged when its relative wrench residual is at most ``tol`` (or its
-    rounding floor, as there); see the module docstring for the runs handed to the per-run solver.
+    exit points, the cable entering from above), as there. A run is converged when its relative wrench residual
+    is at most ``tol`` (or its rounding floor, as there); see the module docstring for the runs handed to the
+    per-run solver.
     """
     p = _Problem(cables, free_lengths, float(ea), float(mass), np.asarray(com_p, dtype=float), pulley_radius)
     c = p.const
