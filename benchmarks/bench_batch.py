@@ -179,7 +179,8 @@ def main() -> None:
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; one core")
     print(
         f"controller {args.controller}, fig5b draws near the paper's start, default sim (lag, noise), "
-        f"{args.plant} plant; load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}"
+        f"{args.plant} plant{f' ({args.pulley:g} m pulleys)' if args.pulley else ''}; "
+        f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}"
     )
     print(f"  per-run loop, no logging   {args.per_run:6d} runs  {rate_a:9.1f} runs/s  ({a[1]:.0f} iterations/run)")
     print(f"  batched, same runs         {args.per_run:6d} runs  {rate_c:9.1f} runs/s  ({c[1]:.0f} iterations/run)")
