@@ -124,18 +124,23 @@ def over_pulleys(
     the rows ``[u_i, b_i × u_i]``, the swivel term's rows ``[n_i, b_i × n_i]`` and factors ``(ρ_T/ρ_B)_i / f_i``."""
     n, m = len(bTp), p.cables.m
     R = bTp[:, :3, :3]
-    anchors = np.einsum("nij,mj->nmi", R, p.cables.b) + bTp[:, None, :3, 3]
+    anchors = p.cables.b @ np.swapaxes(R, 1, 2) + bTp[:, None, :3, 3]  # R b_i + t
     paths = pulleys.pulley_paths(np.tile(p.cables.a, (n, 1)), p.radius, anchors.reshape(-1, 3))
-    # Rᵀu_i and Rᵀn_i (m×3 each per run), then through [I; [b_i]×]
-    un = np.stack((paths.units.reshape(n, m, 3), paths.normals.reshape(n, m, 3)), axis=3)  # n×m×3×2
-    rows = np.einsum("mkj,nmjl->nmkl", p.const.point_rows, np.einsum("nmil,nij->nmjl", un, R))  # n×m×6×2
     straight = paths.straight.reshape(n, m)
-    return (
-        rows[..., 0],
-        paths.lengths.reshape(n, m),
-        straight,
-        (rows[..., 1], paths.swivel_ratio.reshape(n, m) / straight),
-    )
+    # u_iᵀR, n_iᵀR = (Rᵀu_i)ᵀ, (Rᵀn_i)ᵀ, then the rows [x, b_i × x] (kinematics.jacobians' rows)
+    A = _point_rows(p.cables.b, paths.units.reshape(n, m, 3) @ R)
+    swivel = _point_rows(p.cables.b, paths.normals.reshape(n, m, 3) @ R)
+    return A, paths.lengths.reshape(n, m), straight, (swivel, paths.swivel_ratio.reshape(n, m) / straight)
+
+
+def _point_rows(b: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``[x_i, b_i × x_i]`` (N×m×6) of unit vectors ``x`` (N×m×3, platform frame) at the anchors ``b`` (m×3)."""
+    out = np.empty(x.shape[:-1] + (6,))
+    out[..., :3] = x
+    out[..., 3] = b[:, 1] * x[..., 2] - b[:, 2] * x[..., 1]
+    out[..., 4] = b[:, 2] * x[..., 0] - b[:, 0] * x[..., 2]
+    out[..., 5] = b[:, 0] * x[..., 1] - b[:, 1] * x[..., 0]
+    return out
 
 
 class _Problem:
