@@ -3,7 +3,8 @@
 The truths: the per-run equilibrium solver (cdprctl.geometry.statics) and its energy, wrench and
 stiffness on the same poses and free lengths; ``scipy.optimize.minimize`` of the potential energy; the
 per-run tension guard on the same readings; the per-run plant stepped with the same commands; and
-runs of the batched engine replayed one by one with the run loop (``cdprctl run``).
+runs of the batched engine replayed one by one with the run loop (``cdprctl run``); with and without
+exit pulleys where they apply.
 """
 
 from __future__ import annotations
@@ -328,10 +329,11 @@ def test_cli_convergence_map_of_an_elastic_robot(tmp_path, capsys):
     path.write_text(yaml.safe_dump(robot))
     out = tmp_path / "m"
     code = run_app(
-        ["workspace", "map", "--kind", "convergence", "--robot", str(path), "--bounds", "fig5b", "--grid",
-         "0.2:0.35:2,0.15:0.3:1,0.3:0.5:1", "--runs-per-pose", "2", "--samples", "16", "--out", str(out)],
+        ["workspace", "map", "--kind", "convergence", "--robot", str(path), "--bounds", "fig5b",
+         "--grid=-0.14:0.14:2,0:0:1,0.77:0.9:2", "--runs-per-pose", "4", "--samples", "16", "--out", str(out)],
     )  # fmt: skip
     assert code == 0, capsys.readouterr()
     s = json.loads(Path(out / "summary.json").read_text())
-    assert s["runs"] == 2 * 2 * len(workspace.orientation_set(workspace.load_bounds("fig5b").orientations))
-    assert sum(s["runs_by_status"].values()) == s["runs"]
+    assert s["runs"] == 16 and sum(s["runs_by_status"].values()) == 16
+    # the elastic plant's: runs that converge and runs its tension guard stops (none on the kinematic plant)
+    assert s["runs_by_status"]["converged"] > 0 and s["aborted_by_reason"].get("tension guard", 0) > 0
