@@ -330,7 +330,7 @@ def test_cli_convergence_map_of_an_elastic_robot(tmp_path, capsys):
     out = tmp_path / "m"
     code = run_app(
         ["workspace", "map", "--kind", "convergence", "--robot", str(path), "--bounds", "fig5b",
-         "--grid=-0.14:0.14:2,0:0:1,0.77:0.9:2", "--runs-per-pose", "4", "--samples", "16", "--out", str(out)],
+         "--grid=-0.14:0.14:2,-0.02:0.02:2,0.77:0.9:2", "--runs-per-pose", "2", "--samples", "16", "--out", str(out)],
     )  # fmt: skip
     assert code == 0, capsys.readouterr()
     s = json.loads(Path(out / "summary.json").read_text())
