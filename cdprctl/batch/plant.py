@@ -5,8 +5,8 @@ runs: the drives' speed limit, the winches' first-order lag followed
 exactly over a step (:func:`~cdprctl_adapters.sim.plant.lag_factors`), the
 true platform twist ``A⁺ l̇`` at the true pose with the true geometry
 (eq. 16) and the pose integrated by the exponential map. The engine only
-uses :class:`BatchPlant`'s members, so another plant (an elastic one) is a
-second implementation of that interface.
+uses :class:`BatchPlant`'s members; the elastic plant
+(:class:`~.elastic.ElasticPlant`) is a second implementation of that interface.
 """
 
 from __future__ import annotations
@@ -29,6 +29,8 @@ class BatchPlant(ABC):
     bTp: np.ndarray
     #: runs whose last :meth:`advance` could not be taken (N bools; a rank-deficient true cable Jacobian)
     failed: np.ndarray
+    #: why a failed run stops (an entry of the engine's ``ABORTS``)
+    failure = "singular"
 
     @abstractmethod
     def command(self, cable_velocities: np.ndarray) -> None:
@@ -41,6 +43,11 @@ class BatchPlant(ABC):
     @abstractmethod
     def keep(self, rows: np.ndarray) -> None:
         """Keep only the runs ``rows`` (indices into the current N), in that order."""
+
+    def stops(self, going: np.ndarray) -> np.ndarray:
+        """Which of the runs ``going`` (a mask) the plant's state stops in this period (the elastic plant's
+        tension guard); none here."""
+        return np.zeros(len(going), dtype=bool)
 
 
 class KinematicPlant(BatchPlant):
