@@ -427,6 +427,103 @@ def test_a_taut_threshold_counts_barely_stretched_cables_as_slack():
         guard.check(0.05, _reading([0.6, 0.6, 0.6, 0.6, 0.6, 0.4, 0.0, 0.0]), np.ones(8))
 
 
+def _numpy_guard_reference(reading, geometric, taut_above):
+    """The guard's slack lengths and taut count written with numpy, as the guard had them before."""
+    slack = reading.tensions <= taut_above
+    return np.where(slack, np.maximum(reading.lengths - geometric, 0.0), 0.0), int((~slack).sum())
+
+
+def test_the_guard_decides_as_its_numpy_formulas_do():
+    """Random readings (slack cables, overloads, unknown NaN tensions and lengths, ties at the thresholds):
+    the guard's slack lengths and taut count are the numpy formulas', and it stops exactly when they say."""
+    from cdprctl.errors import SafetyStop
+
+    rng = np.random.default_rng(11)
+    for _ in range(400):
+        taus = np.where(rng.random(8) < 0.3, 0.0, rng.uniform(0.0, 100.0, 8))
+        taus[rng.random(8) < 0.05] = np.nan
+        taus[rng.random(8) < 0.05] = 80.0  # at the maximum: not above it
+        geometric = rng.uniform(0.8, 1.6, 8)
+        lengths = geometric + rng.uniform(-0.02, 0.07, 8)
+        lengths[rng.random(8) < 0.05] = np.nan
+        reading = _reading(taus, lengths)
+        guard = _guard(tension_periods=1, taut_above_n=float(rng.choice([0.0, 0.5])))
+        slack_ref, n_taut = _numpy_guard_reference(reading, geometric, guard.taut_above)
+        expect = (
+            n_taut < 6 or bool((taus > 80.0).any()) or bool((np.nan_to_num(slack_ref, nan=0.0) > guard.max_slack).any())
+        )
+        try:
+            guard.check(0.0, reading, geometric)
+            stopped = False
+        except SafetyStop:
+            stopped = True
+        np.testing.assert_allclose(guard.slack_m, np.nan_to_num(slack_ref, nan=0.0), rtol=0, atol=0)
+        assert stopped == expect, (taus, lengths, geometric)
+
+
+def test_the_guard_on_hardware_reuses_the_control_steps_lengths_with_the_same_verdict():
+    """Without a truth (hardware) the slack test takes the model's lengths at the pose estimate: the control
+    step's jacobian_and_lengths there gives the slack lengths and the stops that a recomputation gives."""
+    from cdprctl.errors import SafetyStop
+    from cdprctl.geometry.kinematics import CableGeometry
+    from cdprctl.runner.safety import SafetyMonitor
+
+    cfg = config.build()
+    model = CableGeometry(cfg.robot.geometry.exit_points_m, cfg.robot.geometry.anchor_points_m)
+
+    class Log:
+        def log(self, *args):
+            pass
+
+    def monitor():
+        return SafetyMonitor(cfg.task.safety, None, 0, Log(), cfg.robot.cables, model)
+
+    reused, recomputed = monitor(), monitor()
+    rng = np.random.default_rng(5)
+    bTp0 = se3.pose_to_matrix(cfg.task.initial_platform_pose)
+    stops = 0
+    for k in range(300):
+        bTp = bTp0.dot(se3.exp_map(rng.normal(0.0, 0.05, 6), 1.0))
+        A, lengths_hat = model.jacobian_and_lengths(bTp)  # as ServoPeriod.control has them
+        taus = np.where(rng.random(8) < 0.25, 0.0, rng.uniform(0.5, 6.0, 8))
+        paid = model.lengths(bTp) + rng.uniform(-1e-3, 0.08, 8)
+        reading = _reading(taus, paid)
+        verdicts = []
+        for mon, hat in ((reused, lengths_hat), (recomputed, None)):
+            try:
+                mon.check_tensions(0.05 * k, reading, None, bTp, hat)
+                verdicts.append(None)
+            except SafetyStop as stop:
+                verdicts.append(stop.reason)
+        assert verdicts[0] == verdicts[1], verdicts
+        np.testing.assert_allclose(reused.tension_guard.slack_m, recomputed.tension_guard.slack_m, atol=1e-12)
+        stops += verdicts[0] is not None
+    assert 10 < stops < 290  # both ways of deciding were exercised
+
+
+def test_in_simulation_the_guard_measures_slack_against_the_truth():
+    """With a truth (sim, hil) its geometric lengths are the slack test's, not the model's at the estimate."""
+    from types import SimpleNamespace
+
+    from cdprctl.errors import SafetyStop
+    from cdprctl.geometry.kinematics import CableGeometry
+    from cdprctl.runner.safety import SafetyMonitor
+
+    cfg = config.build()
+    model = CableGeometry(cfg.robot.geometry.exit_points_m, cfg.robot.geometry.anchor_points_m)
+    settings = cfg.task.safety.model_copy(update={"tension_periods": 1})
+    log = SimpleNamespace(log=lambda *a: None)
+    mon = SafetyMonitor(settings, None, 0, log, cfg.robot.cables, model)
+    bTp = se3.pose_to_matrix(cfg.task.initial_platform_pose)
+    taus = np.array([0.0, 2, 2, 2, 2, 2, 2, 2])
+    paid = model.lengths(bTp) + np.array([0.06, 0, 0, 0, 0, 0, 0, 0])  # 60 mm beyond the model's length
+    truth = SimpleNamespace(cable_lengths=paid - np.array([0.01, 0, 0, 0, 0, 0, 0, 0]))  # 10 mm beyond the truth's
+    mon.check_tensions(0.0, _reading(taus, paid), truth, bTp, model.lengths(bTp))
+    assert mon.tension_guard.slack_m[0] == pytest.approx(0.01)
+    with pytest.raises(SafetyStop, match="cable 1 60.0 mm"):
+        mon.check_tensions(0.05, _reading(taus, paid), None, bTp, model.lengths(bTp))
+
+
 @pytest.mark.parametrize("radius", [0.0, 0.03])
 def test_the_predicted_start_changes_the_path_not_the_equilibrium(radius):
     """Each plant step's equilibrium, reached from the predicted start, is the one a solve from the last pose finds."""

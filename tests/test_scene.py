@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
+import orjson
 import pytest
+from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
+from cdprctl.geometry import se3
 from cdprctl.runlog.reader import read_messages
 from cdprctl.runner import experiment
 from cdprctl.settings import config
-from cdprctl_adapters.sim.scene import tension_colour
+from cdprctl_adapters.sim.scene import SceneMessage, ScenePublisher, scene_update, tension_colour
 
 
 def test_scene_draws_the_cables_of_the_logged_truth_coloured_by_their_tensions(tmp_path):
@@ -23,6 +28,11 @@ def test_scene_draws_the_cables_of_the_logged_truth_coloured_by_their_tensions(t
     msgs = read_messages(out.log_path)
     scenes, truths = msgs["/scene"], {round(m["t"], 6): m for m in msgs["/sim/truth"]}
     assert len(scenes) >= 5
+    # 10 Hz: every second period of the paper's 50 ms, the first one included
+    stamps = [
+        round(m["entities"][0]["timestamp"]["sec"] + m["entities"][0]["timestamp"]["nsec"] * 1e-9, 6) for m in scenes
+    ]
+    assert stamps == sorted(truths)[::2][: len(stamps)] and len(stamps) >= len(truths) // 2
     robot = cfg.robot
     exits = np.array(robot.geometry.exit_points_m)
     anchors = np.array(robot.geometry.anchor_points_m)
@@ -93,3 +103,60 @@ def test_the_hil_robot_is_drawn_too(tmp_path):
         assert (box["x"], box["y"], box["z"]) == pytest.approx((p["x"], p["y"], p["z"]), abs=1e-9)
         drawn += 1
     assert drawn >= 3
+
+
+def test_the_scene_message_is_scene_update_byte_for_byte():
+    """SceneMessage's text (slots in a template per colour pattern) is orjson's of scene_update's dicts, over
+    random poses and tensions: slack, graded, at and above the maximum, NaN, tiny and large times."""
+    cfg = config.build()
+    robot = cfg.robot
+    exits, anchors = np.array(robot.geometry.exit_points_m), np.array(robot.geometry.anchor_points_m)
+    tension_max = robot.cables.tension_max_n
+    message = SceneMessage(exits, anchors, tension_max)
+    rng = np.random.default_rng(7)
+    bTp0 = se3.pose_to_matrix(cfg.task.initial_platform_pose)
+    times = [0.0, 1e-10, 2.5, 1e-5, 0.05 * 3, 123456.789, -1.0]
+    for k in range(600):
+        bTp = bTp0.dot(se3.exp_map(rng.normal(0.0, 0.4, 6), 1.0))
+        taus = np.where(rng.random(8) < 0.3, 0.0, rng.uniform(0.0, 1.3 * tension_max, 8))
+        taus[rng.integers(8)] = rng.choice([tension_max, 0.5 * tension_max, 1e-300, np.nan, -1.0])
+        t = times[k] if k < len(times) else float(rng.uniform(0.0, 100.0))
+        expected = orjson.dumps(scene_update(t, bTp, exits, anchors, taus, tension_max))
+        assert message.build(t, bTp, taus) == expected, (t, taus)
+
+
+def test_the_logged_scene_is_the_plants_drawn_at_ten_hertz(tmp_path, monkeypatch):
+    """/scene read back from the MCAP with the mcap reader: each message is scene_update of the plant's pose and
+    tensions when it was drawn, at every second period."""
+    drawn = []
+    build = SceneMessage.build
+
+    def recording(self, t, bTp, tensions):
+        drawn.append((t, bTp.copy(), tensions.copy()))
+        return build(self, t, bTp, tensions)
+
+    monkeypatch.setattr(SceneMessage, "build", recording)
+    cfg = config.build(controller="tracking", perturbation="V1").with_adapter_settings("sim", {"plant": "elastic"})
+    stop = cfg.task.stop.model_copy(update={"timeout_s": 1.0})
+    cfg = cfg.model_copy(update={"task": cfg.task.model_copy(update={"stop": stop})})
+    out = experiment.run_experiment(cfg, tmp_path / "run")
+    logged = []
+    with open(out.log_path, "rb") as f:
+        for _, _channel, msg in make_reader(f).iter_messages(topics=["/scene"]):
+            logged.append((msg.log_time, json.loads(msg.data)))
+    robot = cfg.robot
+    exits, anchors = np.array(robot.geometry.exit_points_m), np.array(robot.geometry.anchor_points_m)
+    assert len(logged) == len(drawn) >= out.metrics["iterations"] // 2 > 5
+    assert [round(t, 9) for t, *_ in drawn] == [round(0.1 * k, 9) for k in range(len(drawn))]
+    for (log_time, message), (t, bTp, taus) in zip(logged, drawn, strict=True):
+        expected = json.loads(orjson.dumps(scene_update(t, bTp, exits, anchors, taus, robot.cables.tension_max_n)))
+        assert log_time == round(t * 1e9) and message == expected
+
+
+def test_the_drawing_period_is_ten_hertz_or_every_period():
+    """Every round(0.1 s / Δt)-th period, at least every one."""
+    from types import SimpleNamespace
+
+    for dt, every in ((0.05, 2), (0.02, 5), (0.03, 3), (0.1, 1), (0.2, 1)):
+        plant = SimpleNamespace(control_dt=dt, cables=SimpleNamespace(a=np.zeros((8, 3)), b=np.zeros((8, 3))))
+        assert ScenePublisher(plant, 80.0).every == every  # type: ignore[arg-type]

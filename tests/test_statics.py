@@ -294,6 +294,29 @@ def test_warm_start_converges_in_few_steps(cables):
         assert eq.iterations <= 10
 
 
+@pytest.mark.parametrize("radius", [0.0, 0.03])
+def test_a_kept_solver_solves_as_solve_does_to_the_bit(cables, radius):
+    """statics.Solver (the plant's: one problem object kept from step to step) against a fresh solve() per
+    call, along a motion whose free lengths slacken and retighten cables (chord steps, taut-set changes)."""
+    rng = np.random.default_rng(4)
+    T = _random_pose(rng)
+    com = np.array([0.01, -0.005, -0.02])
+    ea = 7e4
+    L = _free_lengths_for(cables, T, _feasible_tensions(cables, T, com), ea)
+    solver = statics.Solver(cables, ea, MASS, com, pulley_radius=radius)
+    start = T
+    for k in range(30):
+        L = L + rng.uniform(-2e-3 if k % 7 == 3 else -2e-4, 2e-4, 8)
+        kept = solver.solve(L, start)
+        fresh = statics.solve(cables, L, ea, MASS, com, start, pulley_radius=radius)
+        for field in ("bTp", "tensions", "lengths", "taut", "jacobian", "displacement"):
+            np.testing.assert_array_equal(getattr(kept, field), getattr(fresh, field), err_msg=field)
+        assert (kept.iterations, kept.residual) == (fresh.iterations, fresh.residual)
+        start = kept.bTp
+    with pytest.raises(ValueError, match="free lengths must be positive"):
+        solver.solve(-L, start)
+
+
 def test_cables_that_cannot_hold_the_platform_raise(cables):
     T = _pose(np.array([0.0, 0.0, 0.5]), np.zeros(3))
     L = _lengths(cables, T) + 0.5  # every cable half a metre too long: it would fall far out of reach

@@ -100,6 +100,7 @@ class ElasticPlatform:
         self._equilibrium: statics.Equilibrium | None = None  # the last one: the plant's pose, A and lengths
         self._miss: np.ndarray | None = None  # what the last step's prediction missed (see _guess)
         self._size = 0.0  # the size of the last step's prediction (|twist|, rad and m)
+        self._solver: statics.Solver | None = None  # the plant's equilibrium problem, kept from step to step
 
     def place(self, plant: SimPlant, bTp: np.ndarray) -> None:
         """Put the platform at ``bTp`` in equilibrium: free lengths from :func:`pretension`."""
@@ -176,11 +177,12 @@ class ElasticPlatform:
         return cables.jacobian_and_lengths(bTp)
 
     def _solve(self, plant: SimPlant, free_lengths: np.ndarray, start: np.ndarray) -> statics.Equilibrium:
-        if self.pulley_radius > 0.0:
-            return statics.solve(
-                plant.cables, free_lengths, self.ea, self.mass, self.com, start, pulley_radius=self.pulley_radius
+        solver = self._solver
+        if solver is None or solver.cables is not plant.cables:
+            solver = self._solver = statics.Solver(
+                plant.cables, self.ea, self.mass, self.com, pulley_radius=self.pulley_radius
             )
-        return statics.solve(plant.cables, free_lengths, self.ea, self.mass, self.com, start)
+        return solver.solve(free_lengths, start)
 
     def _guess(self, plant: SimPlant, v_mean: np.ndarray, h: float) -> tuple[np.ndarray, bool]:
         """Where the solve starts, and whether that is a prediction: the last pose moved so that the taut

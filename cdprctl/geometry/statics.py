@@ -203,6 +203,45 @@ def solve(
     return model.solve(np.array(bTp0, dtype=float), tol, max_iter, max_travel)  # a copy: the result owns it
 
 
+class Solver:
+    """:func:`solve` for one robot, again and again (a plant's every step): the constants, the checks of
+    stiffness and pulleys and the problem's object are made at the first call and kept; each call is
+    :func:`solve` with the same arguments, to the bit."""
+
+    def __init__(
+        self,
+        cables: CableGeometry,
+        ea: float | np.ndarray,
+        mass: float,
+        com_p: np.ndarray,
+        *,
+        pulley_radius: float | np.ndarray = 0.0,
+        pulley_entry: str = "above",
+    ):
+        self.cables, self.ea, self.mass, self.com = cables, ea, mass, np.array(com_p, dtype=float)
+        self.pulley_radius, self.pulley_entry = pulley_radius, pulley_entry
+        self._model: _Model | None = None
+
+    def solve(
+        self,
+        free_lengths: np.ndarray,
+        bTp0: np.ndarray,
+        *,
+        tol: float = 1e-10,
+        max_iter: int = 50,
+        max_travel: float = 0.25,
+    ) -> Equilibrium:
+        """:func:`solve` of these cables on ``free_lengths`` from ``bTp0``."""
+        model = self._model
+        if model is None:
+            model = self._model = _Model(
+                self.cables, free_lengths, self.ea, self.mass, self.com, self.pulley_radius, self.pulley_entry
+            )
+        else:
+            model.reset(free_lengths)
+        return model.solve(np.array(bTp0, dtype=float), tol, max_iter, max_travel)  # a copy: the result owns it
+
+
 def extrapolated_start(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
     """Warm start for the next :func:`solve` of a smooth motion: ``current`` moved again by the last step.
 
@@ -409,13 +448,8 @@ class _Model:
                 self.pulley_radius = radius
         self.entry = pulley_entry
         self.cables = cables
-        self.L = L = np.asarray(free_lengths, dtype=float)
-        if not min(L.tolist()) > 0.0:  # (a list's min: a third of an array reduction's cost at this size)
-            raise ValueError(f"free lengths must be positive, got {L.min()} m")
-        k = np.asarray(ea, dtype=float) / L
-        if not min(k.tolist()) > 0.0:
-            raise ValueError("axial stiffnesses EA must be positive")
-        self.k = k if k.shape == L.shape else np.broadcast_to(k, L.shape)
+        self.ea = ea
+        self.reset(free_lengths)
         self.weight = const.weight
         self.scale = const.scale
         self.residual_metric = const.residual_metric
@@ -425,6 +459,16 @@ class _Model:
         self.point_rows = const.point_rows
         self.hessian_terms = const.hessian_terms
         self.derivative_terms = const.derivative_terms
+
+    def reset(self, free_lengths: np.ndarray) -> None:
+        """The problem of other free lengths (the rest of the model as it is), nothing kept of the last solve."""
+        self.L = L = np.asarray(free_lengths, dtype=float)
+        if not min(L.tolist()) > 0.0:  # (a list's min: a third of an array reduction's cost at this size)
+            raise ValueError(f"free lengths must be positive, got {L.min()} m")
+        k = np.asarray(self.ea, dtype=float) / L
+        if not min(k.tolist()) > 0.0:
+            raise ValueError("axial stiffnesses EA must be positive")
+        self.k = k if k.shape == L.shape else np.broadcast_to(k, L.shape)
         # the LU factors of the last near-balance step's D and its taut set, while its full step held (_chord_step)
         self._chord: tuple[np.ndarray, np.ndarray, list[bool]] | None = None
 

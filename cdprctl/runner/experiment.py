@@ -249,7 +249,7 @@ def run_experiment(
                     "clipped_commands": result.clipped_commands,
                     **result.overruns,
                     **start_time_json(epoch_ns),
-                    **tension_metrics(result.trace.tensions, result.trace.slack_m, cfg.robot.cables.tension_min_n),
+                    **tension_metrics(result.trace.tensions, result.trace.slack_m(), cfg.robot.cables.tension_min_n),
                     **({"log_queue": queue.as_dict()} if queue is not None else {}),
                 },
             )

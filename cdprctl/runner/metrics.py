@@ -82,13 +82,15 @@ def run_metrics(
     return doc
 
 
-def tension_metrics(tensions: list[np.ndarray], slack_m: list[np.ndarray], tension_min: float) -> dict[str, Any]:
+def tension_metrics(
+    tensions: list[np.ndarray], slack_m: list[np.ndarray] | np.ndarray, tension_min: float
+) -> dict[str, Any]:
     """The tension entries of ``metrics.json`` from per-iteration cable tensions (N) and slack lengths (m).
 
     ``tension_n {min, max}`` over every cable and iteration; ``slack_fraction``: the share of iterations
     with any cable below ``tension_min``; ``fewest_taut_cables``: the fewest cables under tension (above
     0 N) at any iteration; ``most_slack_cable``: the cable (1-based) whose slack ``max(0, L − l)`` was the
-    largest, with that slack (m). Nothing without samples.
+    largest, with that slack (m); ``slack_m`` one row per iteration. Nothing without samples.
     """
     if not tensions:
         return {}

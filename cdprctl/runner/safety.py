@@ -144,16 +144,28 @@ class SafetyMonitor:
             )
         return clipped
 
-    def check_tensions(self, t: float, reading: WinchState, truth: Truth | None, bTp_hat: np.ndarray) -> None:
+    def check_tensions(
+        self,
+        t: float,
+        reading: WinchState,
+        truth: Truth | None,
+        bTp_hat: np.ndarray,
+        lengths_hat: np.ndarray | None = None,
+    ) -> None:
         """The :class:`TensionGuard` on the period's winch reading (nothing where tensions are unknown).
 
-        The cables' geometric lengths are the truth's where the backend has it, else the model's at the
-        pose estimate ``bTp_hat``.
+        The cables' geometric lengths are the truth's where the backend has it (``sim``, ``hil``), else the
+        model's at the pose estimate ``bTp_hat``: ``lengths_hat`` where the caller already has them at that
+        pose (the control step's ``jacobian_and_lengths``), computed here otherwise (a hold).
         """
         guard = self.tension_guard
         if reading.tensions is None or guard is None:
             return
-        guard.check(t, reading, truth.cable_lengths if truth is not None else guard.model.lengths(bTp_hat))
+        if truth is not None:
+            geometric = truth.cable_lengths
+        else:
+            geometric = guard.model.lengths(bTp_hat) if lengths_hat is None else lengths_hat
+        guard.check(t, reading, geometric)
 
 
 class TensionGuard:
@@ -175,6 +187,16 @@ class TensionGuard:
     taut-cable and overload tests need the tensions only. Not the
     controller's own prediction of the length (the integral of its commands),
     which agrees with the reading by construction, whatever the slack.
+
+    The simulations keep the truth's lengths on purpose. With the model's at
+    the pose estimate instead, on the elastic plant (EA = 7e4 N) the paper's
+    six perturbed runs (classic, tracking, smooth × V1, V2) stop within
+    their first 0.4 s on 62–130 mm of apparent slack, which is the
+    perturbation's length error, not slack; measured from each cable's
+    offset at its first taut reading instead, the test sees no slack where
+    the truth has 37 mm (V1), because the paper's ``integrate`` estimate
+    moves the model's lengths by the very commands the winches integrate, and
+    a stuck winch 2 ends on tag loss instead of on its 50 mm slack cable 4.
     """
 
     def __init__(self, settings: SafetySettings, cables: Cables, model: CableGeometry):
@@ -183,49 +205,75 @@ class TensionGuard:
         self.periods = settings.tension_periods
         self.taut_above, self.tension_max = settings.taut_above_n, cables.tension_max_n
         self.model = model
-        self.slack_m = np.zeros(model.m)  # each slack cable's slack length at the last check (0 while taut)
+        self.slack_m = [0.0] * model.m  # each slack cable's slack length (m) at the last check (0 while taut)
         self.count = {"taut": 0, "over": 0, "slack": 0}  # periods in a row each condition has held
 
     def check(self, t: float, reading: WinchState, geometric: np.ndarray) -> None:
         """Update the conditions with the reading of the period at ``t`` and the cables' geometric lengths
         then; raise SafetyStop once one has persisted."""
-        taus = reading.tensions
-        assert taus is not None
-        slack = taus <= self.taut_above
-        self.slack_m = np.where(slack, np.maximum(reading.lengths - geometric, 0.0), 0.0)
-        n_taut = int((~slack).sum())
-        self._persist(
-            "taut",
-            n_taut < self.min_taut,
-            lambda: f"{n_taut} cables taut (fewer than {self.min_taut}); slack: {_cables(np.flatnonzero(slack), taus)}",
-            t,
-        )
-        over = taus > self.tension_max
-        self._persist(
-            "over",
-            bool(over.any()),
-            lambda: f"tension above {self.tension_max:g} N: {_cables(np.flatnonzero(over), taus)}",
-            t,
-        )
-        long = self.slack_m > self.max_slack
-        self._persist(
-            "slack",
-            bool(long.any()),
-            lambda: (
-                f"slack by more than {self.max_slack * 1000:g} mm: "
-                + ", ".join(
-                    f"cable {i + 1} {self.slack_m[i] * 1000:.1f} mm ({taus[i]:.2f} N)" for i in np.flatnonzero(long)
-                )
-            ),
-            t,
-        )
+        taus_a = reading.tensions
+        assert taus_a is not None
+        # one pass on lists of floats: a quarter of the cost of numpy's calls on eight entries, every period
+        taus = taus_a.tolist()
+        above, tension_max, max_slack = self.taut_above, self.tension_max, self.max_slack
+        slack_m = []
+        n_slack, over, long = 0, False, False
+        for tau, paid, geo in zip(taus, reading.lengths.tolist(), geometric.tolist()):
+            if tau > tension_max:
+                over = True
+            if tau <= above:  # (an unknown, NaN, tension counts as taut, as it is not at or below)
+                n_slack += 1
+                if paid > geo:
+                    slack = paid - geo
+                    slack_m.append(slack)
+                    if slack > max_slack:
+                        long = True
+                    continue
+            slack_m.append(0.0)
+        self.slack_m = slack_m
+        n_taut = len(taus) - n_slack
+        count = self.count
+        if n_taut < self.min_taut:
+            self._persist("taut", t, self._too_few, n_taut, taus, slack_m)
+        elif count["taut"]:
+            count["taut"] = 0
+        if over:
+            self._persist("over", t, self._overload, n_taut, taus, slack_m)
+        elif count["over"]:
+            count["over"] = 0
+        if long:
+            self._persist("slack", t, self._too_slack, n_taut, taus, slack_m)
+        elif count["slack"]:
+            count["slack"] = 0
 
-    def _persist(self, name: str, holds: bool, reason: Callable[[], str], t: float) -> None:
-        self.count[name] = n = self.count[name] + 1 if holds else 0
+    def _persist(
+        self,
+        name: str,
+        t: float,
+        reason: Callable[[int, list[float], list[float]], str],
+        n_taut: int,
+        taus: list[float],
+        slack_m: list[float],
+    ) -> None:
+        """Condition ``name`` holds this period: count it, and stop once it has held ``tension_periods``."""
+        self.count[name] = n = self.count[name] + 1
         if n >= self.periods:
-            raise SafetyStop(f"tension guard at t = {t:.3f} s: {reason()} for {n} periods")
+            raise SafetyStop(f"tension guard at t = {t:.3f} s: {reason(n_taut, taus, slack_m)} for {n} periods")
+
+    def _too_few(self, n_taut: int, taus: list[float], slack_m: list[float]) -> str:
+        slack = [i for i, tau in enumerate(taus) if tau <= self.taut_above]
+        return f"{n_taut} cables taut (fewer than {self.min_taut}); slack: {_cables(slack, taus)}"
+
+    def _overload(self, n_taut: int, taus: list[float], slack_m: list[float]) -> str:
+        over = [i for i, tau in enumerate(taus) if tau > self.tension_max]
+        return f"tension above {self.tension_max:g} N: {_cables(over, taus)}"
+
+    def _too_slack(self, n_taut: int, taus: list[float], slack_m: list[float]) -> str:
+        return f"slack by more than {self.max_slack * 1000:g} mm: " + ", ".join(
+            f"cable {i + 1} {s * 1000:.1f} mm ({taus[i]:.2f} N)" for i, s in enumerate(slack_m) if s > self.max_slack
+        )
 
 
-def _cables(indices: np.ndarray, taus: np.ndarray) -> str:
+def _cables(indices: list[int], taus: list[float]) -> str:
     """``cable 2 (0.00 N), cable 5 (0.31 N)``: cables named 1-based with their tensions."""
     return ", ".join(f"cable {i + 1} ({taus[i]:.2f} N)" for i in indices)

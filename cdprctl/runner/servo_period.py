@@ -47,9 +47,16 @@ class Trace:
 
     tag_center_px: list[np.ndarray] = field(default_factory=list)
     camera_position: list[np.ndarray] = field(default_factory=list)
-    #: elastic cables only: the true tensions (N) and slack lengths ``max(0, L − l)`` (m) per iteration
+    #: elastic cables only: the true tensions (N), free lengths ``L`` and geometric lengths ``l`` (m) per iteration
     tensions: list[np.ndarray] = field(default_factory=list)
-    slack_m: list[np.ndarray] = field(default_factory=list)
+    free_lengths: list[np.ndarray] = field(default_factory=list)
+    cable_lengths: list[np.ndarray] = field(default_factory=list)
+
+    def slack_m(self) -> np.ndarray:
+        """The slack lengths ``max(0, L − l)`` (m), iterations × cables (computed once, at the end)."""
+        if not self.free_lengths:
+            return np.empty((0, 0))
+        return np.maximum(np.asarray(self.free_lengths) - np.asarray(self.cable_lengths), 0.0)
 
 
 class ServoPeriod:
@@ -95,6 +102,8 @@ class ServoPeriod:
         self.out: controllers.ControlOutput | None = None
         self.sent = self.hold_cmd
         self.twist_hat = self.no_twist
+        #: the model's cable lengths at :attr:`bTp_hat` from the period's control step (None: a hold computed none)
+        self.lengths_hat: np.ndarray | None = None
         self.clipping = False
         latency = self.winches.latency_periods
         #: the twists commanded but not yet in effect (None: a hold), with a backend that sends a period later
@@ -134,6 +143,7 @@ class ServoPeriod:
             if not monitor.plausible(tl, s_list):
                 s = None
         self.s = s
+        self.lengths_hat = None
         if s is None:  # hold still, pause the plan
             monitor.hold(t, tl)
             if t >= self.timeout:
@@ -168,7 +178,7 @@ class ServoPeriod:
             return True
         monitor.check_progress(t, err_norm)
         out = self.out = self.last_out = ctrl.step(t_plan, s, L_hat)
-        A_hat = self.cables_hat.jacobian(self.bTp_hat)
+        A_hat, self.lengths_hat = self.cables_hat.jacobian_and_lengths(self.bTp_hat)  # the lengths: the guard's
         # ndarray.dot, not @: half the call cost on arrays this small, and it releases the GIL around
         # BLAS, so a backend's CAN threads run during the step (hil: p99 period jitter 0.7–2.6 ms
         # over six runs, against 1.6–3.0 ms and three missed periods with np.matmul)
@@ -215,7 +225,7 @@ class ServoPeriod:
         # the winches' reading: after the command went out, unless the estimator read them this period
         reading = log_winches(log, tl, self.winches, self.reading)
         if not done:  # the tension guard, on what the winches report
-            self.monitor.check_tensions(p.t, reading, self.truth, self.bTp_hat)
+            self.monitor.check_tensions(p.t, reading, self.truth, self.bTp_hat, self.lengths_hat)
 
     def progress(self, p: Period) -> Progress:
         """The period for a status display."""
@@ -291,8 +301,9 @@ def _log_truth(log: RunLog, tl: float, est_pose: dict[str, Any], truth: Any, tra
             twist=truth.twist,
         )
         if truth.tensions is not None and truth.free_lengths is not None:
-            trace.tensions.append(truth.tensions)
-            trace.slack_m.append(np.maximum(truth.free_lengths - truth.cable_lengths, 0.0))
+            trace.tensions.append(truth.tensions)  # (the truth's arrays are its own: kept, not copied)
+            trace.free_lengths.append(truth.free_lengths)
+            trace.cable_lengths.append(truth.cable_lengths)
         log.transforms(tl, [("base", "platform", true_pose), ("base", "platform_estimate", est_pose)])
         trace.tag_center_px.append(truth.tag_center_px)
         trace.camera_position.append(cam_pos)
