@@ -217,7 +217,7 @@ def test_a_failed_equilibrium_is_a_safety_stop_naming_plant_and_time(monkeypatch
     def fail(*args, **kwargs):
         raise statics.EquilibriumError("the cables cannot hold the platform")
 
-    monkeypatch.setattr(statics, "solve", fail)
+    monkeypatch.setattr(statics.Solver, "solve", fail)  # the plant's solver, kept from step to step
     before = plant.bTp
     with pytest.raises(SafetyStop, match=r"elastic plant at t = 0\.050 s: the cables cannot hold"):
         plant.advance_to(0.05)
