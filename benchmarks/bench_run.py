@@ -1,6 +1,6 @@
 """Speed of the control step, the simulated step and a whole run.
 
-    python benchmarks/bench_run.py [--repeat 5] [--json FILE]
+    python benchmarks/bench_run.py [--repeat 5] [--clock wall|cpu] [--json FILE]
 
 Measures, on this machine, in one process:
 
@@ -20,11 +20,14 @@ Measures, on this machine, in one process:
   plant step alone (the platform model: ``A⁺ l̇`` against the equilibrium
   solve, the same cable velocities), and the simulated step of the run loop
   as above on each plant; the ratios are elastic over kinematic (the target:
-  at most 2).
+  at most 2); and the simulated step on both without ``/scene`` (which only
+  plants with tensions draw), so the drawing's cost per step is their difference.
 
 Every figure is the best of ``--repeat`` repetitions; the short and long
 runs of a step figure are interleaved, so a slow spell of the machine hits
-both.
+both. ``--clock cpu`` reads every figure on the process's CPU time instead of
+the wall clock: on a machine shared with other jobs the wall times of a run
+vary with the load, its CPU time much less.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 import platform
 import shutil
 import tempfile
@@ -40,6 +44,10 @@ import timeit
 from pathlib import Path
 
 import numpy as np
+
+#: the clock every figure is read on: wall time, or with ``--clock cpu`` this process's CPU time (the loop
+#: runs on one thread), which leaves out the time other jobs on a shared machine take the cores
+clock = time.perf_counter
 
 
 def machine() -> str:
@@ -52,8 +60,6 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    import os
-
     return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}"
 
 
@@ -83,7 +89,7 @@ def control_step_us(repeat: int) -> float:
         return cables.jacobian(bTp).dot(Ad.dot(out.camera_velocity))
 
     n = 20000
-    return min(timeit.repeat(step, number=n, repeat=repeat)) / n * 1e6
+    return min(timeit.repeat(step, number=n, repeat=repeat, timer=clock)) / n * 1e6
 
 
 def _run(cfg, out: Path) -> tuple[int, float]:
@@ -91,9 +97,9 @@ def _run(cfg, out: Path) -> tuple[int, float]:
     from cdprctl.runner import experiment
 
     shutil.rmtree(out, ignore_errors=True)
-    t0 = time.perf_counter()
+    t0 = clock()
     o = experiment.run_experiment(cfg, out)
-    return o.metrics["iterations"], time.perf_counter() - t0
+    return o.metrics["iterations"], clock() - t0
 
 
 def plant_step_us(repeat: int) -> dict[str, float]:
@@ -119,11 +125,11 @@ def plant_step_us(repeat: int) -> dict[str, float]:
     for _ in range(repeat):
         for plant in best:
             sim = SimPlant(cfg, SimConfig(plant=plant))
-            t0 = time.perf_counter()
+            t0 = clock()
             for k, cmd in enumerate(commands):
                 sim.cmd = cmd
                 sim.advance_to((k + 1) * dt)
-            best[plant] = min(best[plant], time.perf_counter() - t0)
+            best[plant] = min(best[plant], clock() - t0)
     return {plant: t / n * 1e6 for plant, t in best.items()}
 
 
@@ -153,20 +159,27 @@ def plant_run_s(repeat: int, tmp: Path) -> dict[str, float]:
     return best
 
 
-def sim_step_us(repeat: int, tmp: Path, logging: bool = True, plants: tuple[str, ...] = ("kinematic",)) -> list[float]:
+def sim_step_us(
+    repeat: int, tmp: Path, logging: bool = True, plants: tuple[str, ...] = ("kinematic",), scene: bool = True
+) -> list[float]:
     """µs per run-loop iteration on the simulated robot, one figure per plant: a 10- against a 1000-step run.
 
-    ``logging=False`` stubs out the per-step log messages; ``plants`` are the simulated robot's platform
-    models, whose runs are interleaved (every run of a repetition, in turn) so a slow spell hits each.
+    ``logging=False`` stubs out the per-step log messages; ``scene=False`` leaves ``/scene`` out of the log
+    (the drawing of the plants with tensions); ``plants`` are the simulated robot's platform models, whose
+    runs are interleaved (every run of a repetition, in turn) so a slow spell hits each.
     """
     from cdprctl.runlog import topics
     from cdprctl.settings import config
+    from cdprctl_adapters.sim.scene import ScenePublisher
 
     saved: dict = {}
     if not logging:
         for cls in (topics.ControlTopic, topics.TruthTopic, topics.EstimateTopic, topics.TransformsTopic):
             saved[cls] = cls.__call__
             cls.__call__ = lambda self, *a, **k: None  # type: ignore[method-assign]
+    attach = ScenePublisher.attach_log
+    if not scene:
+        ScenePublisher.attach_log = lambda self, log: None  # type: ignore[method-assign]
     try:
         cfgs = []
         for plant in plants:
@@ -186,6 +199,7 @@ def sim_step_us(repeat: int, tmp: Path, logging: bool = True, plants: tuple[str,
     finally:
         for cls, fn in saved.items():
             cls.__call__ = fn
+        ScenePublisher.attach_log = attach  # type: ignore[method-assign]
 
 
 def message_path_us(repeat: int) -> tuple[float, float]:
@@ -227,8 +241,8 @@ def message_path_us(repeat: int) -> tuple[float, float]:
             w.add_message(ch, i, payload, i)
         w.finish()
 
-    a = min(timeit.repeat(ours, number=1, repeat=repeat)) / n * 1e6
-    b = min(timeit.repeat(library, number=1, repeat=repeat)) / n * 1e6
+    a = min(timeit.repeat(ours, number=1, repeat=repeat, timer=clock)) / n * 1e6
+    b = min(timeit.repeat(library, number=1, repeat=repeat, timer=clock)) / n * 1e6
     return a, b
 
 
@@ -245,19 +259,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     args = ap.parse_args()
+    global clock
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         ctrl = control_step_us(args.repeat)
         full, elastic, *dynamic = sim_step_us(args.repeat, tmp, plants=PLANTS)
         runs = plant_run_s(args.repeat, tmp)
         (nolog,) = sim_step_us(args.repeat, tmp, logging=False)
+        kin_noscene, elastic_noscene = sim_step_us(args.repeat, tmp, plants=("kinematic", "elastic"), scene=False)
         ours, lib = message_path_us(args.repeat)
         run_s, iters = default_run_s(args.repeat, tmp)
         plant_steps = plant_step_us(10 * args.repeat)
         plant_kin, plant_el = plant_steps["kinematic"], plant_steps["elastic"]
     results = {
         "machine": machine(),
+        "clock": args.clock,
+        "load_average": os.getloadavg()[0],
         "control_step_us": ctrl,
         "sim_step_us": full,
         "sim_step_no_logging_us": nolog,
@@ -274,6 +294,9 @@ def main() -> None:
         "plant_step_elastic_over_kinematic": plant_el / plant_kin,
         "sim_step_us_elastic": elastic,
         "sim_step_elastic_over_kinematic": elastic / full,
+        "sim_step_us_kinematic_no_scene": kin_noscene,
+        "sim_step_us_elastic_no_scene": elastic_noscene,
+        "scene_us_per_step": elastic - elastic_noscene,
         "run_s_by_plant": runs,
     }
     if dynamic:
@@ -284,7 +307,7 @@ def main() -> None:
             "sim_step_dynamic_over_kinematic": dynamic[0] / full,
             "run_dynamic_over_kinematic": runs["dynamic"] / runs["kinematic"],
         }
-    print(f"machine: {results['machine']}")
+    print(f"machine: {results['machine']}; {args.clock} clock, load average {results['load_average']:.2f}")
     rows = [
         ("control step (controller only)", f"{ctrl:8.1f} µs"),
         ("simulated step (controller + plant + log)", f"{full:8.1f} µs   ({full / 100.0:.2f} × the 100 µs target)"),
@@ -298,6 +321,11 @@ def main() -> None:
         ("plant step, kinematic (A+ l')", f"{plant_kin:8.1f} µs"),
         ("plant step, elastic (equilibrium solve)", f"{plant_el:8.1f} µs   ({plant_el / plant_kin:.2f} × kinematic)"),
         ("simulated step on the elastic plant", f"{elastic:8.1f} µs   ({elastic / full:.2f} × kinematic)"),
+        (
+            "the same without /scene (and kinematic)",
+            f"{elastic_noscene:8.1f} µs   ({elastic_noscene / kin_noscene:.2f} × {kin_noscene:.1f} µs; "
+            f"/scene ≈ {elastic - elastic_noscene:.0f} µs per step)",
+        ),
     ]
     if dynamic:
         pd = plant_steps["dynamic"]

@@ -8,16 +8,19 @@ in the base frame: entity
 coloured from green, slack or no tension, through yellow to red at
 ``cables.tension_max_n``). :class:`ScenePublisher` publishes it at the end of
 those periods on plants that know the tensions (elastic, dynamic), in ``sim``
-and ``hil`` alike. 10 Hz is what a viewer needs: the platform of a paper run
-moves less than 2 mm in 0.1 s, and ``/tf`` (every period) moves its frames in
-between; drawing it every period made it the largest message of the log.
+and ``hil`` alike. 10 Hz is for a person watching Foxglove's 3D panel: the
+cables' colours change over seconds, the drawn box is at most one period
+behind the true pose (a paper run's platform moves at most 16 mm in 0.1 s,
+classic's start; tracking's 5 mm) and ``/tf`` moves the platform frame every
+period. Drawn every period it was the largest message of the log (2.6 kB,
+three times ``/sim/truth``) and a fifth of the elastic run-loop step.
 
 :func:`scene_update` writes the message out as plain JSON data. The publisher
 writes the same bytes (``orjson``'s of :func:`scene_update`) from a
 :class:`SceneMessage`: the message's text with every number that changes from
 one period to the next left as a slot, made once per pattern of slack, taut
 and overloaded cables, and filled with one ``orjson`` serialisation of those
-numbers (a fifth of the cost of building and serialising the dicts).
+numbers (about half the cost of building and serialising the dicts).
 """
 
 from __future__ import annotations
