@@ -13,13 +13,13 @@ cables' colours change over seconds, the drawn box is at most one period
 behind the true pose (a paper run's platform moves at most 16 mm in 0.1 s,
 classic's start; tracking's 5 mm) and ``/tf`` moves the platform frame every
 period. Drawn every period it was the largest message of the log (2.6 kB,
-three times ``/sim/truth``) and a fifth of the elastic run-loop step.
+three times ``/sim/truth``) and 60–70 µs of each elastic run-loop step.
 
 :func:`scene_update` writes the message out as plain JSON data. The publisher
 writes the same bytes (``orjson``'s of :func:`scene_update`) from a
 :class:`SceneMessage`: the message's text with every number that changes from
-one period to the next left as a slot, made once per pattern of slack, taut
-and overloaded cables, and filled with one ``orjson`` serialisation of those
+one period to the next left as a slot, made once per pattern of slack, graded
+and red (at or above the maximum) cables, and filled with one ``orjson`` serialisation of those
 numbers (about half the cost of building and serialising the dicts).
 """
 
