@@ -195,13 +195,13 @@ def test_a_failed_solve_ends_the_run_at_the_run_loops_iteration(monkeypatch, tmp
     base = _elastic("tracking", **NO_NOISE)
     spec = _specs(base, 1, 75)[0]
     K, calls = 40, [0]
-    per_run, batched = statics.solve, elastic.solve
+    per_run, batched = statics.Solver.solve, elastic.solve  # the per-run plant keeps a Solver
 
-    def failing(*args, **kwargs):
+    def failing(self, *args, **kwargs):
         calls[0] += 1
         if calls[0] == K + 1:
             raise statics.EquilibriumError("injected")
-        return per_run(*args, **kwargs)
+        return per_run(self, *args, **kwargs)
 
     def failing_batch(*args, **kwargs):
         calls[0] += 1
@@ -211,9 +211,9 @@ def test_a_failed_solve_ends_the_run_at_the_run_loops_iteration(monkeypatch, tmp
             eq.reasons[0] = "injected"
         return eq
 
-    monkeypatch.setattr(statics, "solve", failing)
+    monkeypatch.setattr(statics.Solver, "solve", failing)
     m = run_experiment(run_config(base, spec), tmp_path / "r").metrics
-    monkeypatch.setattr(statics, "solve", per_run)
+    monkeypatch.setattr(statics.Solver, "solve", per_run)
     calls[0] = 0
     monkeypatch.setattr(elastic, "solve", failing_batch)
     res = simulate(base, [spec])
