@@ -10,6 +10,7 @@ with the same references and gains as :meth:`VisualServo.step`.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -67,13 +68,15 @@ class BatchController:
             self.integral[rows] = 0.0
             self.t_last[rows] = math.nan
 
-    def finished(self, rows: np.ndarray, t_plan: np.ndarray, err_norm: np.ndarray, threshold: float) -> np.ndarray:
+    def finished(
+        self, rows: np.ndarray | slice, t_plan: np.ndarray, err_norm: np.ndarray, threshold: float
+    ) -> np.ndarray:
         """:meth:`VisualServo.finished`: below the threshold with the plan done."""
         return (err_norm < threshold) & (t_plan >= self.t_full[rows])
 
-    def _reference(self, rows: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _reference(self, rows: np.ndarray | slice, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(s*, ṡ*, planned)`` at plan times ``t``; ``planned`` marks the runs whose plan is not over."""
-        n = len(rows)
+        n = len(t)
         if not self.tracks:
             return np.broadcast_to(self.s_fin, (n, 6)), np.zeros((n, 6)), np.zeros(n, dtype=bool)
         t_full, s_init = self.t_full[rows], self.s_init[rows]
@@ -90,26 +93,23 @@ class BatchController:
         return s_star, np.where(planned[:, None], s_dot, 0.0), planned
 
     def step(
-        self, rows: np.ndarray, t: np.ndarray, s: np.ndarray, L_hat: np.ndarray
+        self, rows: np.ndarray | slice, t: np.ndarray, s: np.ndarray, L_hat: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Camera twists ``v_c`` (n×6) of the runs ``rows`` at plan times ``t``, the gains, and which runs'
         ``L̂_s`` is singular (their twist NaN: the per-run law raises there)."""
         s_star, s_dot, _ = self._reference(rows, t)
         e = s - s_star
+        solve = _solver(L_hat)
         gain = self.ctrl.gain
         if isinstance(gain, controllers.ConstantGain):
-            lam = np.full(len(rows), gain.value)
+            lam = np.full(len(t), gain.value)
         else:
-            x = (
-                np.max(np.abs(kernels.solve6_checked(L_hat, e)[0]), axis=1)
-                if gain.norm == "velocity_inf"
-                else _norms(e)
-            )
+            x = np.max(np.abs(solve(e)[0]), axis=1) if gain.norm == "velocity_inf" else _norms(e)
             a = gain.lambda_0 - gain.lambda_inf
-            lam = (
-                np.full(len(rows), gain.lambda_0) if a == 0.0 else a * np.exp(-(gain.slope_0 / a) * x) + gain.lambda_inf
-            )
-        rhs = -lam[:, None] * e + s_dot
+            lam = np.full(len(t), gain.lambda_0) if a == 0.0 else a * np.exp(-(gain.slope_0 / a) * x) + gain.lambda_inf
+        rhs = -lam[:, None] * e
+        if self.tracks:
+            rhs += s_dot
         if self.integral_gain > 0.0:
             last = self.t_last[rows]
             dt = np.where(np.isnan(last), 0.0, t - last)
@@ -117,7 +117,7 @@ class BatchController:
             self.integral[rows] = integral
             rhs = rhs - self.integral_gain * integral
         self.t_last[rows] = t
-        v, bad = kernels.solve6_checked(L_hat, rhs)
+        v, bad = solve(rhs)
         return v, lam, bad
 
     def keep(self, rows: np.ndarray) -> None:
@@ -128,7 +128,16 @@ class BatchController:
 
 def _norms(e: np.ndarray) -> np.ndarray:
     """‖e‖₂ of each row."""
-    return np.sqrt(np.einsum("ni,ni->n", e, e))
+    return np.sqrt((e * e).sum(axis=1))
+
+
+def _solver(L: np.ndarray) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """``r ↦ (L⁻¹ r, singular)`` for N matrices: by the closed-form inverse of the 2½D ``L_s``
+    (:func:`~.kernels.interaction_inverses`) when they all have its block structure, by LU otherwise."""
+    if not kernels.block_triangular(L):
+        return lambda r: kernels.solve6_checked(L, r)
+    Li, bad = kernels.interaction_inverses(L)
+    return lambda r: ((Li @ r[..., None])[..., 0], bad)
 
 
 def shape_progress(

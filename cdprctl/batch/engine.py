@@ -31,10 +31,9 @@ from cdprctl_adapters.sim.config import SimConfig
 
 from ..geometry import kinematics, se3
 from ..servo import controllers, features
-from ..servo.model import controller_model_at
 from ..settings.config import RunConfig
 from ..settings.profiles import PerturbationProfile
-from . import kernels
+from . import kernels, model
 from .control import BatchController
 from .plant import BatchPlant, KinematicPlant
 from .sensor import TagSensor
@@ -135,6 +134,11 @@ class _Batch:
         self.threshold, self.timeout = task.stop.threshold, task.stop.timeout_s
         self.safety = task.safety
         self.box = robot.workspace
+        if self.box is not None:
+            self.box_min, self.box_max = (
+                np.asarray(self.box.min_m, dtype=float),
+                np.asarray(self.box.max_m, dtype=float),
+            )
         self.max_speed = robot.cables.max_speed_m_s
         self.cdTo = se3.pose_to_matrix(task.desired_tag_pose_camera)
         self.s_fin = features.final_features(task.desired_center)
@@ -153,15 +157,12 @@ class _Batch:
             [s.seed for s in specs],
         )
         # the controller's model of each run (its estimates), as the run loop builds it
-        m = len(robot.geometry.exit_points_m)
-        self.a_hat, self.b_hat = np.empty((n, m, 3)), np.empty((n, m, 3))
-        self.Ad_hat, self.bTp_hat = np.empty((n, 6, 6)), np.empty((n, 4, 4))
-        bTp = np.empty((n, 4, 4))
-        for i, spec in enumerate(specs):  # setup, once per run
-            model = controller_model_at(robot, spec.initial_pose, spec.perturbation, spec.seed)
-            self.a_hat[i], self.b_hat[i] = model.exit_points, model.anchor_points
-            self.Ad_hat[i], self.bTp_hat[i] = se3.twist_transform(model.pTc), model.bTp_initial
-            bTp[i] = se3.pose_to_matrix(list(spec.initial_pose))
+        poses = np.array([s.initial_pose for s in specs], dtype=float).reshape(n, 6)
+        self.a_hat, self.b_hat, pTc_hat, self.bTp_hat = model.controller_models(
+            robot, poses, [s.perturbation for s in specs], [s.seed for s in specs]
+        )
+        self.Ad_hat = se3.twist_transforms(pTc_hat[:, :3, :3], pTc_hat[:, :3, 3])
+        bTp = model.poses_to_matrices(poses)
         self.plant = plant_factory(base, bTp)
         self.ctrl = BatchController(controllers.build(base.controller, task, self.s_fin), n)
         # per-run loop state: SafetyMonitor, PlanClock, the metrics' running maxima
@@ -173,7 +174,7 @@ class _Batch:
         self.t_start = np.full(n, math.nan)
         self.held = np.zeros(n)
         self.err = np.full(n, math.nan)
-        self.p0_img, self.p0_cam = np.zeros((n, 2)), np.zeros((n, 3))
+        self.seg_img = self.seg_cam = _Segments(np.zeros((n, 2)), np.zeros(2))  # set at the first period
         self.dev_img, self.dev_cam = np.zeros(n), np.zeros(n)
         self.out = BatchResults(
             np.full(n, -1),
@@ -202,10 +203,11 @@ class _Batch:
         # 1. the true view (the truth the metrics use) and the measurement
         cTo, center, cam = self.sensor.views(self.plant.bTp)
         if k == 0:
-            self.p0_img, self.p0_cam = center.copy(), cam.copy()
+            self.seg_img = _Segments(center, self.desired_px)
+            self.seg_cam = _Segments(cam, self.goal_cam)
         else:
-            self.dev_img = np.maximum(self.dev_img, _segment_distances(center, self.p0_img, self.desired_px))
-            self.dev_cam = np.maximum(self.dev_cam, _segment_distances(cam, self.p0_cam, self.goal_cam))
+            np.maximum(self.dev_img, self.seg_img.distances(center), out=self.dev_img)
+            np.maximum(self.dev_cam, self.seg_cam.distances(cam), out=self.dev_cam)
         seen = self.sensor.sees(cTo)
         if k == 0:
             self.out.seen_at_start[self.rows] = seen
@@ -213,30 +215,38 @@ class _Batch:
         # 2. the estimate in the workspace box (SafetyMonitor.check_workspace)
         if self.box is not None:
             p = self.bTp_hat[:, :3, 3]
-            inside = np.all((np.asarray(self.box.min_m) <= p) & (p <= np.asarray(self.box.max_m)), axis=1)
-            _end(ends, aborts, ~inside, ABORTED, WORKSPACE)
+            inside: np.ndarray = ((self.box_min <= p) & (p <= self.box_max)).all(axis=1)
+            if not inside.all():
+                _end(ends, aborts, ~inside, ABORTED, WORKSPACE)
         # 3. the features of the measured runs, the outlier test
-        valid = seen & (ends < 0)
-        vi = np.flatnonzero(seen)
-        s_all = np.full((n, 6), math.nan)
-        L_all = np.zeros((n, 6, 6))
-        if len(vi):
-            s_all[vi], L_all[vi] = kernels.servo_features(meas_cTo, self.cdTo, xy)
-        jump = np.max(np.abs(s_all - self.last_s), axis=1)  # NaN where no accepted features yet: not a jump
-        valid &= ~(jump > self.safety.max_feature_jump)
-        going = ends < 0
+        all_seen = bool(seen.all())
+        if all_seen:
+            s_all, L_all = kernels.servo_features(meas_cTo, self.cdTo, xy)
+        else:
+            vi = np.flatnonzero(seen)
+            s_all = np.full((n, 6), math.nan)
+            L_all = np.zeros((n, 6, 6))
+            if len(vi):
+                s_all[vi], L_all[vi] = kernels.servo_features(meas_cTo, self.cdTo, xy)
+        jump = np.abs(s_all - self.last_s).max(axis=1)  # NaN where no accepted features yet: not a jump
+        valid = seen & (ends < 0) & ~(jump > self.safety.max_feature_jump)
         # 4. hold: no valid measurement (SafetyMonitor.hold, then the timeout)
-        hold = going & ~valid
-        self.lost_since = np.where(hold & np.isnan(self.lost_since), t, self.lost_since)
-        _end(ends, aborts, hold & (t - self.lost_since >= self.safety.tag_loss_timeout_s), ABORTED, TAG_LOST)
-        if t >= self.timeout:
-            _end(ends, aborts, hold & (ends < 0), TIMEOUT, 0)
-        self.held = np.where(hold & (ends < 0) & ~np.isnan(self.t_start), self.held + self.dt, self.held)
+        if not valid.all():
+            going = ends < 0
+            hold = going & ~valid
+            self.lost_since = np.where(hold & np.isnan(self.lost_since), t, self.lost_since)
+            _end(ends, aborts, hold & (t - self.lost_since >= self.safety.tag_loss_timeout_s), ABORTED, TAG_LOST)
+            if t >= self.timeout:
+                _end(ends, aborts, hold & (ends < 0), TIMEOUT, 0)
+            self.held = np.where(hold & (ends < 0) & ~np.isnan(self.t_start), self.held + self.dt, self.held)
         cmd = np.zeros((n, self.plant_cables))
         # 5. control the runs with valid features
-        vi = np.flatnonzero(valid)
-        if len(vi):
-            self._control(t, vi, s_all[vi], L_all[vi], ends, aborts, cmd)
+        if valid.all():
+            self._control(t, slice(None), s_all, L_all, ends, aborts, cmd)
+        else:
+            vi = np.flatnonzero(valid)
+            if len(vi):
+                self._control(t, vi, s_all[vi], L_all[vi], ends, aborts, cmd)
         # 6. what ended, the command of the others and the plant's period
         done = ends >= 0
         if done.any():
@@ -244,8 +254,7 @@ class _Batch:
             self.out.status[idx], self.out.abort[idx] = ends[done], aborts[done]
             self.out.iterations[idx] = k
             self._finish(done)
-        keep = np.flatnonzero(~done)
-        if len(keep) < n:
+            keep = np.flatnonzero(~done)
             self._keep(keep)
             cmd = cmd[keep]
         if not len(self.rows):
@@ -265,64 +274,84 @@ class _Batch:
     def _control(
         self,
         t: float,
-        vi: np.ndarray,
+        vi: np.ndarray | slice,
         s: np.ndarray,
         L: np.ndarray,
         ends: np.ndarray,
         aborts: np.ndarray,
         cmd: np.ndarray,
     ) -> None:
-        """Steps 2–4 of the loop for the runs ``vi`` with valid features ``s``, ``L``: stop tests, law, command."""
+        """Steps 2–4 of the loop for the runs ``vi`` (indices, or every run as ``slice(None)``) with valid
+        features ``s``, ``L``: stop tests, law, command."""
+        n = len(ends)
+        idx = np.arange(n) if isinstance(vi, slice) else vi
         self.lost_since[vi] = math.nan
         self.last_s[vi] = s
-        new = vi[np.isnan(self.t_start[vi])]
-        if len(new):
-            self.ctrl.start(new, s[np.isnan(self.t_start[vi])])
+        t_start = self.t_start[vi]
+        fresh = np.isnan(t_start)
+        if fresh.any():
+            new = idx[fresh]
+            self.ctrl.start(new, s[fresh])
             self.t_start[new] = t
-        t_plan = t - self.t_start[vi] - self.held[vi]
+            t_start = self.t_start[vi]
+        t_plan = t - t_start - self.held[vi]
         d = s - self.s_fin
-        err = np.sqrt(np.einsum("ni,ni->n", d, d))
+        err = np.sqrt((d * d).sum(axis=1))
         self.err[vi] = err
         conv = self.ctrl.finished(vi, t_plan, err, self.threshold)
-        _end(ends, aborts, _mask(len(ends), vi[conv]), CONVERGED, 0)
+        if conv.any():
+            _end(ends, aborts, _mask(n, idx[conv]), CONVERGED, 0)
         if t >= self.timeout:
-            _end(ends, aborts, _mask(len(ends), vi[~conv]), TIMEOUT, 0)
+            _end(ends, aborts, _mask(n, idx[~conv]), TIMEOUT, 0)
         go = ends[vi] < 0
         # SafetyMonitor.check_progress
-        better = err < self.best[vi]
-        above = ~better & (err > self.best[vi] + self.safety.divergence_margin)
-        since = np.where(above & np.isnan(self.above_since[vi]), t, self.above_since[vi])
-        since = np.where(better | ~above, math.nan, since)
+        best, above_since = self.best[vi], self.above_since[vi]
+        better = err < best
+        above = ~better & (err > best + self.safety.divergence_margin)
+        since = np.where(above & np.isnan(above_since), t, above_since)
+        since[better | ~above] = math.nan
         diverged = go & above & (t - since >= self.safety.divergence_time_s)
-        self.best[vi] = np.where(go & better, err, self.best[vi])
-        self.above_since[vi] = np.where(go, since, self.above_since[vi])
-        _end(ends, aborts, _mask(len(ends), vi[diverged]), ABORTED, DIVERGING)
-        go &= ~diverged
-        ci, sc, Lc, tc = vi[go], s[go], L[go], t_plan[go]
-        if not len(ci):
-            return
+        self.best[vi] = np.where(go & better, err, best)
+        self.above_since[vi] = np.where(go, since, above_since)
+        if diverged.any():
+            _end(ends, aborts, _mask(n, idx[diverged]), ABORTED, DIVERGING)
+            go &= ~diverged
+        if go.all():
+            ci: np.ndarray | slice = vi
+            sc, Lc, tc = s, L, t_plan
+        else:
+            ci = idx[go]
+            if not len(ci):
+                return
+            sc, Lc, tc = s[go], L[go], t_plan[go]
         v_c, _, bad = self.ctrl.step(ci, tc, sc, Lc)
         if bad.any():
-            _end(ends, aborts, _mask(len(ends), ci[bad]), ABORTED, SINGULAR)
+            ci = idx[go] if isinstance(ci, slice) else ci
+            _end(ends, aborts, _mask(n, ci[bad]), ABORTED, SINGULAR)
             ci, v_c = ci[~bad], v_c[~bad]
             if not len(ci):
                 return
         bTp_hat = self.bTp_hat[ci]
         A_hat = kinematics.jacobians(self.a_hat[ci], self.b_hat[ci], bTp_hat[:, :3, :3], bTp_hat[:, :3, 3])
-        twist = np.einsum("nij,nj->ni", self.Ad_hat[ci], v_c)
-        v = np.einsum("nij,nj->ni", A_hat, twist)
+        twist = (self.Ad_hat[ci] @ v_c[:, :, None])[:, :, 0]
+        v = (A_hat @ twist[:, :, None])[:, :, 0]
         # Winches.command: non-finite refused, a too fast command scaled down uniformly
-        ratio = np.max(np.abs(v * (1.0 / self.max_speed)), axis=1)
+        ratio = np.abs(v).max(axis=1) * (1.0 / self.max_speed)
         finite = np.isfinite(ratio + v.sum(axis=1))
-        _end(ends, aborts, _mask(len(ends), ci[~finite]), ABORTED, NON_FINITE)
-        clipped = finite & (ratio > 1.0)
-        scale = np.where(clipped, 1.0 / np.where(clipped, ratio, 1.0), 1.0)
-        v = np.where(clipped[:, None], v * scale[:, None], v)
-        cmd[ci[finite]] = v[finite]
-        # eq. 33 with the twist actually sent
-        sent = np.where(clipped[:, None], twist * scale[:, None], twist)
+        clipped = ratio > 1.0
+        if clipped.any():
+            scale = np.where(clipped, 1.0 / np.where(clipped, ratio, 1.0), 1.0)
+            v = np.where(clipped[:, None], v * scale[:, None], v)
+            twist = np.where(clipped[:, None], twist * scale[:, None], twist)  # eq. 33 with the twist actually sent
+        if finite.all():
+            cmd[ci] = v
+            self.bTp_hat[ci] = bTp_hat @ kernels.exp_maps(twist, self.dt)
+            return
+        ci = np.arange(n)[ci] if isinstance(ci, slice) else ci
+        _end(ends, aborts, _mask(n, ci[~finite]), ABORTED, NON_FINITE)
         ok = ci[finite]
-        self.bTp_hat[ok] = self.bTp_hat[ok] @ kernels.exp_maps(sent[finite], self.dt)
+        cmd[ok] = v[finite]
+        self.bTp_hat[ok] = bTp_hat[finite] @ kernels.exp_maps(twist[finite], self.dt)
 
     def _finish(self, done: np.ndarray) -> None:
         """Record the metrics of the runs ending now."""
@@ -345,9 +374,11 @@ class _Batch:
         self.rows = self.rows[keep]
         for name in (
             "a_hat", "b_hat", "Ad_hat", "bTp_hat", "lost_since", "last_s", "best", "above_since", "t_start",
-            "held", "err", "p0_img", "p0_cam", "dev_img", "dev_cam",
+            "held", "err", "dev_img", "dev_cam",
         ):  # fmt: skip
             setattr(self, name, getattr(self, name)[keep])
+        self.seg_img.keep(keep)
+        self.seg_cam.keep(keep)
         self.plant.keep(keep)
         self.sensor.keep(keep)
         self.ctrl.keep(keep)
@@ -366,12 +397,25 @@ def _mask(n: int, rows: np.ndarray) -> np.ndarray:
     return out
 
 
-def _segment_distances(points: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
-    """:func:`cdprctl.runner.metrics.distance_to_segment` of one point per run to its own segment ``[p0_i, p1]``."""
-    d = p1 - p0
-    dd = np.einsum("ni,ni->n", d, d)
-    zero = dd == 0.0
-    s = np.clip(np.einsum("ni,ni->n", points - p0, d) / np.where(zero, 1.0, dd), 0.0, 1.0)
-    s = np.where(zero, 0.0, s)
-    r = points - (p0 + s[:, None] * d)
-    return np.sqrt(np.einsum("ni,ni->n", r, r))
+class _Segments:
+    """Each run's straight line ``[p0_i, p1]`` (N×k starts, one end): the distance of a point per run to its own
+    (:func:`cdprctl.runner.metrics.distance_to_segment`)."""
+
+    def __init__(self, p0: np.ndarray, p1: np.ndarray):
+        self.p0 = p0.copy()
+        self.d = p1 - p0
+        dd = (self.d * self.d).sum(axis=1)
+        self.zero = dd == 0.0
+        self.dd = np.where(self.zero, 1.0, dd)
+
+    def distances(self, points: np.ndarray) -> np.ndarray:
+        """Distance of ``points`` (N×k) to the segments."""
+        q = points - self.p0
+        s = np.clip((q * self.d).sum(axis=1) / self.dd, 0.0, 1.0)
+        s[self.zero] = 0.0
+        r = q - s[:, None] * self.d
+        return np.sqrt((r * r).sum(axis=1))
+
+    def keep(self, rows: np.ndarray) -> None:
+        """Keep only the runs ``rows``."""
+        self.p0, self.d, self.zero, self.dd = self.p0[rows], self.d[rows], self.zero[rows], self.dd[rows]

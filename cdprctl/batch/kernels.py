@@ -17,24 +17,43 @@ def exp_maps(twists: np.ndarray, dt: float | np.ndarray) -> np.ndarray:
     """:func:`cdprctl.geometry.se3.exp_map` of N body twists (N×6) held for ``dt``: N×4×4."""
     w = twists * (dt if np.ndim(dt) == 0 else np.asarray(dt)[:, None])
     vx, vy, vz, x, y, z = w.T
-    theta2 = x * x + y * y + z * z
+    xx, yy, zz = x * x, y * y, z * z
+    theta2 = xx + yy + zz
     small = theta2 < 1e-16
-    theta = np.sqrt(np.where(small, 1.0, theta2))
-    s, co = np.sin(theta), np.cos(theta)
-    a = np.where(small, 1.0, s / theta)
-    b = np.where(small, 0.5, (1.0 - co) / np.where(small, 1.0, theta2))
-    c = np.where(small, 1.0 / 6.0, (theta - s) / (np.where(small, 1.0, theta2) * theta))
-    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    if small.any():  # the series values where θ is too small for the closed forms
+        safe = np.where(small, 1.0, theta2)
+        theta = np.sqrt(safe)
+        s, co = np.sin(theta), np.cos(theta)
+        a = np.where(small, 1.0, s / theta)
+        b = np.where(small, 0.5, (1.0 - co) / safe)
+        c = np.where(small, 1.0 / 6.0, (theta - s) / (safe * theta))
+    else:
+        theta = np.sqrt(theta2)
+        s, co = np.sin(theta), np.cos(theta)
+        a, b, c = s / theta, (1.0 - co) / theta2, (theta - s) / (theta2 * theta)
+    xy, xz, yz = x * y, x * z, y * z
     px, py, pz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx
     qx, qy, qz = y * pz - z * py, z * px - x * pz, x * py - y * px
+    ax, ay, az = a * x, a * y, a * z
     T = np.empty((len(w), 4, 4))
-    T[:, 0, 0], T[:, 0, 1], T[:, 0, 2] = 1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y
-    T[:, 1, 0], T[:, 1, 1], T[:, 1, 2] = b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x
-    T[:, 2, 0], T[:, 2, 1], T[:, 2, 2] = b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)
+    T[:, 0, 0], T[:, 0, 1], T[:, 0, 2] = 1.0 - b * (yy + zz), b * xy - az, b * xz + ay
+    T[:, 1, 0], T[:, 1, 1], T[:, 1, 2] = b * xy + az, 1.0 - b * (xx + zz), b * yz - ax
+    T[:, 2, 0], T[:, 2, 1], T[:, 2, 2] = b * xz - ay, b * yz + ax, 1.0 - b * (xx + yy)
     T[:, 0, 3], T[:, 1, 3], T[:, 2, 3] = vx + b * px + c * qx, vy + b * py + c * qy, vz + b * pz + c * qz
-    T[:, 3, :3] = 0.0
-    T[:, 3, 3] = 1.0
+    T[:, 3] = _LAST_ROW
     return T
+
+
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def rigid_products(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A·B`` for N stacked matrices and one constant one: ``A`` N×k×4 and ``B`` 4×4, or ``A`` k×4 and ``B``
+    N×4×4 (N×k×4 either way); one matrix product over the whole stack instead of N small ones."""
+    if B.ndim == 2:
+        return (A.reshape(-1, 4) @ B).reshape(A.shape[:-1] + (4,))
+    n = len(B)
+    return np.swapaxes((np.swapaxes(B, 1, 2).reshape(-1, 4) @ A.T).reshape(n, 4, len(A)), 1, 2)
 
 
 def inverses(T: np.ndarray) -> np.ndarray:
@@ -42,25 +61,33 @@ def inverses(T: np.ndarray) -> np.ndarray:
     out = np.empty_like(T)
     Rt = np.swapaxes(T[:, :3, :3], 1, 2)
     out[:, :3, :3] = Rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
-    out[:, 3, :3] = 0.0
-    out[:, 3, 3] = 1.0
+    x, y, z = T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]
+    for i in range(3):  # −Rᵀt, summed in se3.inverse's order
+        out[:, i, 3] = -(T[:, 0, i] * x + T[:, 1, i] * y + T[:, 2, i] * z)
+    out[:, 3] = _LAST_ROW
     return out
 
 
 def rotations_from_theta_u(tu: np.ndarray) -> np.ndarray:
     """:func:`cdprctl.geometry.se3.rotation_rows_from_theta_u` of N θu vectors (N×3): N×3×3."""
-    x, y, z = tu.T
-    theta2 = x * x + y * y + z * z
+    x, y, z = tu[:, 0], tu[:, 1], tu[:, 2]
+    xx, yy, zz = x * x, y * y, z * z
+    theta2 = xx + yy + zz
     small = theta2 < 1e-16
-    theta = np.sqrt(np.where(small, 1.0, theta2))
-    a = np.where(small, 1.0, np.sin(theta) / theta)
-    b = np.where(small, 0.5, (1.0 - np.cos(theta)) / np.where(small, 1.0, theta2))
-    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    if small.any():
+        safe = np.where(small, 1.0, theta2)
+        theta = np.sqrt(safe)
+        a = np.where(small, 1.0, np.sin(theta) / theta)
+        b = np.where(small, 0.5, (1.0 - np.cos(theta)) / safe)
+    else:
+        theta = np.sqrt(theta2)
+        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / theta2
+    xy, xz, yz = x * y, x * z, y * z
+    ax, ay, az = a * x, a * y, a * z
     R = np.empty((len(tu), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = 1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y
-    R[:, 1, 0], R[:, 1, 1], R[:, 1, 2] = b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x
-    R[:, 2, 0], R[:, 2, 1], R[:, 2, 2] = b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)
+    R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = 1.0 - b * (yy + zz), b * xy - az, b * xz + ay
+    R[:, 1, 0], R[:, 1, 1], R[:, 1, 2] = b * xy + az, 1.0 - b * (xx + zz), b * yz - ax
+    R[:, 2, 0], R[:, 2, 1], R[:, 2, 2] = b * xz - ay, b * yz + ax, 1.0 - b * (xx + yy)
     return R
 
 
@@ -69,10 +96,16 @@ def theta_us(R: np.ndarray) -> np.ndarray:
     r00, r11, r22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
     cos_t = np.clip(0.5 * (r00 + r11 + r22 - 1.0), -1.0, 1.0)
     theta = np.arccos(cos_t)
-    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    out = np.empty((len(R), 3))
+    out[:, 0], out[:, 1], out[:, 2] = R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]
     regular = np.pi - theta > 1e-4
-    k = np.where(theta < 1e-6, 0.5, theta / (2.0 * np.sin(np.where(regular & (theta >= 1e-6), theta, 1.0))))
-    out = w * k[:, None]
+    tiny = theta < 1e-6
+    if tiny.any() or not regular.all():
+        k = np.where(tiny, 0.5, theta / (2.0 * np.sin(np.where(regular & ~tiny, theta, 1.0))))
+    else:
+        k = theta / (2.0 * np.sin(theta))
+    w = out.copy() if not regular.all() else out
+    out *= k[:, None]
     near_pi = np.flatnonzero(~regular)
     if len(near_pi):  # the axis from R + I = 2 u uᵀ (up to 1 − cos θ), its sign from the antisymmetric part
         Rn = R[near_pi, :3, :3]
@@ -89,7 +122,9 @@ def theta_us(R: np.ndarray) -> np.ndarray:
 def _sinc(x: np.ndarray) -> np.ndarray:
     """:func:`cdprctl.servo.features.sinc` elementwise."""
     tiny = np.abs(x) < 1e-6
-    return np.where(tiny, 1.0 - x * x / 6.0, np.sin(x) / np.where(tiny, 1.0, x))
+    if tiny.any():
+        return np.where(tiny, 1.0 - x * x / 6.0, np.sin(x) / np.where(tiny, 1.0, x))
+    return np.sin(x) / x
 
 
 def servo_features(cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -97,32 +132,43 @@ def servo_features(cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray) -> 
 
     ``cTo`` N×4×4 (measured), ``cdTo`` 4×4 (the goal), ``center_xy`` N×2 (normalized).
     """
-    rel = np.einsum("ij,njk->nik", cdTo[:3], inverses(cTo))  # first three rows of c*Tc = c*To·(cTo)⁻¹
+    n = len(cTo)
+    rel = rigid_products(cdTo[:3], inverses(cTo))  # first three rows of c*Tc = c*To·(cTo)⁻¹
     tu = theta_us(rel)
     x, y = center_xy[:, 0], center_xy[:, 1]
-    s = np.stack([rel[:, 0, 3], rel[:, 1, 3], rel[:, 2, 3], x, y, tu[:, 2]], axis=1)
+    s = np.empty((n, 6))
+    s[:, :3] = rel[:, :, 3]
+    s[:, 3:5] = center_xy
+    s[:, 5] = tu[:, 2]
     iz = 1.0 / cTo[:, 2, 3]
-    theta = np.sqrt((tu * tu).sum(axis=1))
+    tx, ty, tz = tu[:, 0], tu[:, 1], tu[:, 2]
+    theta = np.sqrt(tx * tx + ty * ty + tz * tz)
     zero = theta < 1e-12
-    safe = np.where(zero, 1.0, theta)
-    u = np.where(zero[:, None], 0.0, tu / safe[:, None])
-    h = np.where(zero, 0.0, 0.5 * theta)
-    c = np.where(zero, 0.0, 1.0 - _sinc(safe) / _sinc(0.5 * safe) ** 2)
-    ux, uy, uz = u.T
-    L = np.zeros((len(cTo), 6, 6))
+    if zero.any():  # θ = 0: u, θ/2 and the sinc term are all zero (features._l_omega_terms)
+        safe = np.where(zero, 1.0, theta)
+        h = np.where(zero, 0.0, 0.5 * theta)
+        c = np.where(zero, 0.0, 1.0 - _sinc(safe) / _sinc(0.5 * safe) ** 2)
+        ux, uy, uz = np.where(zero, 0.0, tx / safe), np.where(zero, 0.0, ty / safe), np.where(zero, 0.0, tz / safe)
+    else:
+        h = 0.5 * theta
+        c = 1.0 - _sinc(theta) / _sinc(h) ** 2
+        ux, uy, uz = tx / theta, ty / theta, tz / theta
+    L = np.zeros((n, 6, 6))
     L[:, :3, :3] = rel[:, :, :3]
-    L[:, 3, 0] = -iz
-    L[:, 3, 2] = x * iz
-    L[:, 3, 3] = x * y
+    xiz, yiz = x * iz, y * iz
+    L[:, 3, 0] = L[:, 4, 1] = -iz
+    L[:, 3, 2] = xiz
+    xy = x * y
+    L[:, 3, 3] = xy
     L[:, 3, 4] = -(1.0 + x * x)
     L[:, 3, 5] = y
-    L[:, 4, 1] = -iz
-    L[:, 4, 2] = y * iz
+    L[:, 4, 2] = yiz
     L[:, 4, 3] = 1.0 + y * y
-    L[:, 4, 4] = -x * y
+    L[:, 4, 4] = -xy
     L[:, 4, 5] = -x
-    L[:, 5, 3] = -h * uy + c * uz * ux
-    L[:, 5, 4] = h * ux + c * uz * uy
+    cuz = c * uz
+    L[:, 5, 3] = -h * uy + cuz * ux
+    L[:, 5, 4] = h * ux + cuz * uy
     L[:, 5, 5] = 1.0 + c * (uz * uz - 1.0)
     return s, L
 
@@ -130,11 +176,105 @@ def servo_features(cTo: np.ndarray, cdTo: np.ndarray, center_xy: np.ndarray) -> 
 def platform_twists(A: np.ndarray, cable_velocities: np.ndarray) -> np.ndarray:
     """:func:`cdprctl.geometry.kinematics.platform_twist` of N Jacobians (N×m×6) and velocities (N×m): N×6.
 
-    The normal equations ``AᵀA x = Aᵀ l̇``; a rank-deficient A raises :class:`numpy.linalg.LinAlgError`
-    (the caller finds which run it is with :func:`singular`).
+    A rank-deficient A raises :class:`numpy.linalg.LinAlgError` (:func:`platform_twists_checked` does not).
+    """
+    x, failed = platform_twists_checked(A, cable_velocities)
+    if failed.any():
+        raise np.linalg.LinAlgError("cable Jacobian A is rank deficient (singular pose)")
+    return x
+
+
+def platform_twists_checked(A: np.ndarray, cable_velocities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`platform_twists` that does not raise: ``(x, failed)``, the rows where Cholesky fails NaN.
+
+    The normal equations ``AᵀA x = Aᵀ l̇`` by Cholesky, as the per-run ``dposv``: a run fails where a pivot
+    is not positive (or not a number), which is where LAPACK reports ``info > 0``.
     """
     At = np.swapaxes(A, 1, 2)
-    return np.linalg.solve(At @ A, np.einsum("nij,nj->ni", At, cable_velocities)[..., None])[..., 0]
+    return cholesky_solve6(At @ A, (At @ cable_velocities[..., None])[..., 0])
+
+
+def cholesky_solve6(G: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``G⁻¹ r`` of N symmetric positive definite 6×6 systems (N×6×6, N×6) by Cholesky: ``(x, failed)``.
+
+    Vectorised over the N systems (each entry of the factor is one array of N), far faster than N
+    LAPACK calls on matrices this small; ``failed`` marks the systems with a pivot not > 0 (x NaN there).
+    """
+    g = np.ascontiguousarray(np.moveaxis(G, 0, -1))  # 6×6×N: entry (i, j) of every system, contiguous
+    L: list[list[np.ndarray]] = [[] for _ in range(6)]
+    inv = []
+    bad = np.zeros(len(G), dtype=bool)
+    for j in range(6):
+        d = g[j, j].copy()
+        for k in range(j):
+            d -= L[j][k] * L[j][k]
+        bad |= ~(d > 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inv.append(1.0 / np.sqrt(d))
+        for i in range(j + 1, 6):
+            e = g[i, j].copy()
+            for k in range(j):
+                e -= L[i][k] * L[j][k]
+            L[i].append(e * inv[j])
+    rt = np.ascontiguousarray(r.T)
+    y: list[np.ndarray] = []
+    for i in range(6):  # L y = r
+        e = rt[i].copy()
+        for k in range(i):
+            e -= L[i][k] * y[k]
+        y.append(e * inv[i])
+    x: list[np.ndarray] = [y[0]] * 6
+    for i in range(5, -1, -1):  # Lᵀ x = y
+        e = y[i]
+        for k in range(i + 1, 6):
+            e = e - L[k][i] * x[k]
+        x[i] = e * inv[i]
+    out = np.stack(x, axis=1)
+    if bad.any():
+        out[bad] = np.nan
+    return out, bad
+
+
+def interaction_inverses(L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``L⁻¹`` of N 2½D interaction matrices (N×6×6, upper right block zero): ``(L⁻¹, singular)``.
+
+    ``L = [[C, 0], [B, D]]`` (:func:`servo_features`: ``C = c*Rc``, ``B`` the centre's ``L_v``, ``D`` its
+    ``L_ω`` over ``L_θuz``) has ``L⁻¹ = [[C⁻¹, 0], [−D⁻¹ B C⁻¹, D⁻¹]]``, the 3×3 inverses by their
+    adjugates: what LU (:func:`solve6`) gives to rounding, in a fixed number of array operations.
+    ``singular`` marks the runs where a block's determinant is zero or not finite (their rows NaN).
+    """
+    Ci, bad_c = _inverses3(L[:, :3, :3])
+    Di, bad_d = _inverses3(L[:, 3:, 3:])
+    out = np.zeros_like(L)
+    out[:, :3, :3] = Ci
+    out[:, 3:, 3:] = Di
+    out[:, 3:, :3] = -(Di @ (L[:, 3:, :3] @ Ci))
+    bad = bad_c | bad_d
+    if bad.any():
+        out[bad] = np.nan
+    return out, bad
+
+
+def _inverses3(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverses of N 3×3 matrices by the adjugate over the determinant, and which are singular."""
+    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
+    d, e, f = M[:, 1, 0], M[:, 1, 1], M[:, 1, 2]
+    g, h, i = M[:, 2, 0], M[:, 2, 1], M[:, 2, 2]
+    out = np.empty((len(M), 3, 3))
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g  # cofactors of the first row
+    det = a * A + b * B + c * C
+    bad = ~(np.isfinite(det) & (det != 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = 1.0 / det
+    out[:, 0, 0], out[:, 1, 0], out[:, 2, 0] = A * r, B * r, C * r
+    out[:, 0, 1], out[:, 1, 1], out[:, 2, 1] = (c * h - b * i) * r, (a * i - c * g) * r, (b * g - a * h) * r
+    out[:, 0, 2], out[:, 1, 2], out[:, 2, 2] = (b * f - c * e) * r, (c * d - a * f) * r, (a * e - b * d) * r
+    return out, bad
+
+
+def block_triangular(L: np.ndarray) -> bool:
+    """Whether every one of the N 6×6 matrices has a zero upper right 3×3 block (:func:`interaction_inverses`)."""
+    return not L[:, :3, 3:].any()
 
 
 def solve6(L: np.ndarray, r: np.ndarray) -> np.ndarray:

@@ -75,14 +75,10 @@ class KinematicPlant(BatchPlant):
         for _ in range(steps):
             v_mean, v_end = self._cable_velocities(h)
             A = self.cables.jacobians_and_lengths(self.bTp)[0]
-            try:
-                twist = kernels.platform_twists(A, v_mean)
-            except np.linalg.LinAlgError:  # those runs stop here (platform_twist raises for them alone)
-                At = np.swapaxes(A, 1, 2)
-                self.failed |= kernels.singular(At @ A)
-                twist = np.zeros((len(A), 6))
-                ok = np.flatnonzero(~self.failed)
-                twist[ok] = kernels.platform_twists(A[ok], v_mean[ok])
+            twist, failed = kernels.platform_twists_checked(A, v_mean)
+            if failed.any():  # those runs stop here (platform_twist raises for them alone)
+                self.failed |= failed
+                twist[failed] = 0.0
             self.bTp = self.bTp @ kernels.exp_maps(twist, h)
             self.velocities = v_end
 

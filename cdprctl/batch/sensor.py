@@ -46,30 +46,34 @@ class TagSensor:
         self.noisy = bool(np.any(self.sigmas > 0.0))
         n = len(run_seeds)
         self._rngs = [seeds.generator(s, seeds.RunStream.MEASUREMENT_NOISE) for s in run_seeds] if self.noisy else []
-        self._block = np.zeros((n, _NOISE_BLOCK, 8))
+        self._block = np.zeros((n, _NOISE_BLOCK, 8)) if self.noisy else np.zeros((0, _NOISE_BLOCK, 8))
         self._next = np.full(n, _NOISE_BLOCK)  # the row each run draws next (a full block: refill first)
+        self._ids = np.arange(n)  # each current run's index among the ``run_seeds``
+        hs = half_size
+        self._corners = (np.array([-hs, hs, hs, -hs]), np.array([hs, hs, -hs, -hs]))
 
     def views(self, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """True ``(cTo, tag centre px, camera position in F_b)`` at poses ``bTp`` (``SimPlant.view_of``)."""
-        bTc = bTp @ self.pTc
-        cTo = kernels.inverses(bTc) @ self.bTo
+        bTc = kernels.rigid_products(bTp, self.pTc)
+        cTo = kernels.rigid_products(kernels.inverses(bTc), self.bTo)
         x, y, z = cTo[:, 0, 3], cTo[:, 1, 3], cTo[:, 2, 3]
+        center = np.empty((len(cTo), 2))
         with np.errstate(divide="ignore", invalid="ignore"):  # Pinhole.project: at infinity for z = 0
-            center = np.stack([self.fx * x / z + self.cx, self.fy * y / z + self.cy], axis=1)
+            center[:, 0] = self.fx * x / z + self.cx
+            center[:, 1] = self.fy * y / z + self.cy
         return cTo, center, bTc[:, :3, 3].copy()
 
     def sees(self, cTo: np.ndarray) -> np.ndarray:
         """``Pinhole.sees_square``: all four tag corners in front of the camera and inside the image (N bools)."""
-        h = self.half_size
-        ok = np.ones(len(cTo), dtype=bool)
-        for a, b in ((-h, h), (h, h), (h, -h), (-h, -h)):
-            z = cTo[:, 2, 0] * a + cTo[:, 2, 1] * b + cTo[:, 2, 3]
-            front = z > 1e-6
-            zs = np.where(front, z, 1.0)
-            u = self.fx * (cTo[:, 0, 0] * a + cTo[:, 0, 1] * b + cTo[:, 0, 3]) / zs + self.cx
-            v = self.fy * (cTo[:, 1, 0] * a + cTo[:, 1, 1] * b + cTo[:, 1, 3]) / zs + self.cy
-            ok &= front & (u >= 0.0) & (v >= 0.0) & (u <= self.umax) & (v <= self.vmax)
-        return ok
+        # the four corners (±h, ±h) at once: N×4 arrays
+        ca, cb = self._corners
+        z = cTo[:, 2, 0:1] * ca + cTo[:, 2, 1:2] * cb + cTo[:, 2, 3:4]
+        front = z > 1e-6
+        zs = np.where(front, z, 1.0)
+        u = self.fx * (cTo[:, 0, 0:1] * ca + cTo[:, 0, 1:2] * cb + cTo[:, 0, 3:4]) / zs + self.cx
+        v = self.fy * (cTo[:, 1, 0:1] * ca + cTo[:, 1, 1:2] * cb + cTo[:, 1, 3:4]) / zs + self.cy
+        ok = front & (u >= 0.0) & (v >= 0.0) & (u <= self.umax) & (v <= self.vmax)
+        return ok.all(axis=1)
 
     def measure(self, cTo: np.ndarray, center_px: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Measured ``(cTo, centre xy normalized)`` of the runs that see the tag (rows where ``seen``).
@@ -77,32 +81,38 @@ class TagSensor:
         A noisy sensor takes each seen run's next noise row: ``meas = N·cTo``
         with ``N = [Rn, t + n·z − Rn·t]``, the centre moved by the last two.
         """
-        rows = np.flatnonzero(seen)
-        cT, uv = cTo[rows], center_px[rows]
+        every = bool(seen.all())
+        rows = np.arange(len(seen)) if every else np.flatnonzero(seen)
+        cT, uv = (cTo, center_px) if every else (cTo[rows], center_px[rows])
         if self.noisy:
             n = self._draw(rows)
             t = cT[:, :3, 3]
             Rn = kernels.rotations_from_theta_u(n[:, 3:6])
-            M = np.zeros((len(rows), 4, 4))
+            M = np.empty((len(rows), 4, 4))
             M[:, :3, :3] = Rn
-            M[:, :3, 3] = t + n[:, :3] * t[:, 2:3] - np.einsum("nij,nj->ni", Rn, t)
-            M[:, 3, 3] = 1.0
+            x, y, z = t[:, 0], t[:, 1], t[:, 2]
+            for i in range(3):  # t + n·z − Rn·t, summed as the per-run sensor does
+                M[:, i, 3] = t[:, i] + n[:, i] * z - (Rn[:, i, 0] * x + Rn[:, i, 1] * y + Rn[:, i, 2] * z)
+            M[:, 3] = (0.0, 0.0, 0.0, 1.0)
             cT = M @ cT
             uv = uv + n[:, 6:8]
-        xy = np.stack([(uv[:, 0] - self.cx) / self.fx, (uv[:, 1] - self.cy) / self.fy], axis=1)
+        xy = np.empty((len(rows), 2))
+        xy[:, 0] = (uv[:, 0] - self.cx) / self.fx
+        xy[:, 1] = (uv[:, 1] - self.cy) / self.fy
         return cT, xy
 
     def _draw(self, rows: np.ndarray) -> np.ndarray:
         """The next noise row of each run in ``rows`` (refilling a run's block as its sensor does)."""
-        for i in rows[self._next[rows] >= _NOISE_BLOCK].tolist():  # once every 64 frames of a run
+        ids = self._ids[rows]
+        nxt = self._next[ids]
+        for i in ids[nxt >= _NOISE_BLOCK].tolist():  # once every 64 frames of a run
             self._block[i] = self._rngs[i].standard_normal((_NOISE_BLOCK, 8)) * self.sigmas
             self._next[i] = 0
-        out = self._block[rows, self._next[rows]]
-        self._next[rows] += 1
+        nxt = self._next[ids]
+        out = self._block[ids, nxt]
+        self._next[ids] = nxt + 1
         return out
 
     def keep(self, rows: np.ndarray) -> None:
         """Keep only the runs ``rows`` (indices into the current N), in that order."""
-        if self.noisy:
-            self._rngs = [self._rngs[i] for i in rows.tolist()]
-        self._block, self._next = self._block[rows], self._next[rows]
+        self._ids = self._ids[rows]  # the noise state stays where it is, by the run's first index

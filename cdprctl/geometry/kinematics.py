@@ -122,15 +122,24 @@ def jacobians(exit_points: np.ndarray, anchor_points: np.ndarray, R: np.ndarray,
     Rows ``[u_iᵀ, (b_i × u_i)ᵀ]`` with ``l̇ = A · pv_p``: the one definition of A. :func:`jacobian`
     evaluates it at one pose; :class:`CableGeometry` is the per-step path of the loop, equal to it.
     """
-    # rows of p b_i − pRb (b a_i − b t_p): (a − t) R row-wise gives Rᵀ (a − t)
-    d = anchor_points - np.einsum("...mi,...ij->...mj", exit_points - t[..., None, :], R)
-    u = d / np.sqrt(np.einsum("...i,...i->...", d, d))[..., None]
-    b = np.broadcast_to(anchor_points, u.shape)
-    J = np.empty(u.shape[:-1] + (6,))
-    J[..., :3] = u
-    J[..., 3] = b[..., 1] * u[..., 2] - b[..., 2] * u[..., 1]
-    J[..., 4] = b[..., 2] * u[..., 0] - b[..., 0] * u[..., 2]
-    J[..., 5] = b[..., 0] * u[..., 1] - b[..., 1] * u[..., 0]
+    # rows of p b_i − pRb (b a_i − b t_p): (a − t) R row-wise gives Rᵀ (a − t), written out per component
+    # (elementwise products over the stack are several times faster than einsum's loop on 3-vectors)
+    q = exit_points - t[..., None, :]
+    q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+    Re = R[..., None, :, :]  # one rotation per pose, against every cable
+    bx, by, bz = anchor_points[..., 0], anchor_points[..., 1], anchor_points[..., 2]
+    dx = bx - (q0 * Re[..., 0, 0] + q1 * Re[..., 1, 0] + q2 * Re[..., 2, 0])
+    dy = by - (q0 * Re[..., 0, 1] + q1 * Re[..., 1, 1] + q2 * Re[..., 2, 1])
+    dz = bz - (q0 * Re[..., 0, 2] + q1 * Re[..., 1, 2] + q2 * Re[..., 2, 2])
+    J = np.empty(q.shape[:-1] + (6,))
+    J[..., 0], J[..., 1], J[..., 2] = dx, dy, dz
+    d = J[..., :3]
+    length = np.sqrt(np.einsum("...i,...i->...", d, d))
+    ux, uy, uz = dx / length, dy / length, dz / length
+    J[..., 0], J[..., 1], J[..., 2] = ux, uy, uz
+    J[..., 3] = by * uz - bz * uy
+    J[..., 4] = bz * ux - bx * uz
+    J[..., 5] = bx * uy - by * ux
     return J
 
 
