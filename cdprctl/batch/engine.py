@@ -215,7 +215,7 @@ class _Batch:
         # 2. the estimate in the workspace box (SafetyMonitor.check_workspace)
         if self.box is not None:
             p = self.bTp_hat[:, :3, 3]
-            inside: np.ndarray = ((self.box_min <= p) & (p <= self.box_max)).all(axis=1)
+            inside = np.all((self.box_min <= p) & (p <= self.box_max), axis=1)
             if not inside.all():
                 _end(ends, aborts, ~inside, ABORTED, WORKSPACE)
         # 3. the features of the measured runs, the outlier test
