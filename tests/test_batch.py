@@ -190,7 +190,7 @@ def test_sensor_draws_the_per_run_noise_stream():
         run_seeds,
     )  # fmt: skip
     bTp = np.stack([p.bTp for p in plants])
-    for _ in range(70):  # past one block of 64 frames
+    for _ in range(140):  # past two blocks of 64 frames (one batched block of 128)
         cTo, center, _ = bs.views(bTp)
         seen = bs.sees(cTo)
         assert seen.all()
@@ -353,3 +353,26 @@ def test_what_the_engine_does_not_simulate_is_refused(changes):
 
     with pytest.raises(ValueError, match="does not simulate"):
         check_supported(build(controller="classic").with_adapter_settings("sim", changes))
+
+
+def test_the_engine_and_the_sim_adapter_share_the_core_definitions():
+    # the batched engine imports no adapter module: the lag, the noise σs and the settings it reads are the core's
+    import ast
+
+    import cdprctl_adapters.sim.plant as sim_plant
+    import cdprctl_adapters.sim.sensor as sim_sensor
+    from cdprctl import simulation
+    from cdprctl_adapters.sim.config import SimConfig
+
+    for path in Path(simulation.__file__).parent.joinpath("batch").glob("*.py"):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        imported = [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+        imported += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+        assert not [m for m in imported if m.startswith("cdprctl_adapters")], path
+    assert sim_plant.lag_factors is simulation.lag_factors and sim_plant.lag_response is simulation.lag_response
+    assert sim_sensor.noise_sigmas is simulation.noise_sigmas
+    cfg = SimConfig(noise={"center_px": 0.2, "translation_rel": 0.01, "rotation_deg": 0.5})
+    assert isinstance(cfg, simulation.SimSettings)
+    assert simulation.noise_sigmas(cfg.noise).tolist() == [0.01] * 3 + [math.radians(0.5)] * 3 + [0.2] * 2
+    decay, mean = simulation.lag_factors(0.05, 0.1)
+    assert decay == pytest.approx(math.exp(-0.5)) and mean == pytest.approx(2.0 * (1.0 - math.exp(-0.5)))

@@ -13,12 +13,13 @@ from cdprctl.errors import ProfileError
 from cdprctl.seeds import RunStream, generator
 from cdprctl.settings.config import RunConfig
 from cdprctl.settings.profiles import load_robot
+from cdprctl.simulation import lag_factors
 
 from .camera import SimCamera
 from .config import SimConfig
 from .encoders import Encoders
 from .faults import camera_faults
-from .plant import SimPlant, lag_factors
+from .plant import SimPlant
 from .scene import ScenePublisher
 from .sensor import TagSensor
 

@@ -19,6 +19,7 @@ import numpy as np
 from cdprctl.adapter import Truth
 from cdprctl.geometry import kinematics, se3
 from cdprctl.settings.config import RunConfig
+from cdprctl.simulation import lag_factors, lag_response
 
 from . import platform_model
 from .config import SimConfig
@@ -28,24 +29,6 @@ from .pinhole import Pinhole
 #: two plant times closer than this are the same time (the plant lands exactly on asked times,
 #: sums of its steps do not)
 TIME_EPS = 1e-9
-
-
-def lag_response(cmd: np.ndarray, v0: np.ndarray, factors: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and end velocities over a step of a first-order lag from ``v0`` toward ``cmd`` (any shape),
-    ``factors`` from :func:`lag_factors`."""
-    decay, mean_factor = factors
-    lag = v0 - cmd
-    return cmd + lag * mean_factor, cmd + lag * decay
-
-
-def lag_factors(h: float, tau: float) -> tuple[float, float]:
-    """``(e^(−h/τ), τ/h·(1 − e^(−h/τ)))``: a first-order lag followed exactly over ``h`` from ``v0`` to a goal.
-
-    End velocity ``goal + (v0 − goal)·first``, mean over the step
-    ``goal + (v0 − goal)·second`` (the winches here, the emulated drives).
-    """
-    decay = math.exp(-h / tau)
-    return decay, (tau / h) * (1.0 - decay)
 
 
 class TrueView:

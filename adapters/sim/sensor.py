@@ -15,6 +15,7 @@ import numpy as np
 
 from cdprctl.adapter import TagMeasurement
 from cdprctl.geometry import se3
+from cdprctl.simulation import noise_sigmas
 
 from .config import NoiseConfig
 from .plant import SimPlant, TrueView
@@ -70,7 +71,7 @@ class TagSensor:
         self.half_size = 0.5 * robot.tag.size_m
         self.tag_id = robot.tag.id
         n = noise
-        self.sigmas = np.array([n.translation_rel] * 3 + [math.radians(n.rotation_deg)] * 3 + [n.center_px] * 2)
+        self.sigmas = noise_sigmas(n)
         self.noisy = bool(np.any(self.sigmas > 0.0))
         self.rng = rng
         self._noise: list[list[float]] = []

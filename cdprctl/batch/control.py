@@ -136,8 +136,7 @@ def _solver(L: np.ndarray) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
     (:func:`~.kernels.interaction_inverses`) when they all have its block structure, by LU otherwise."""
     if not kernels.block_triangular(L):
         return lambda r: kernels.solve6_checked(L, r)
-    Li, bad = kernels.interaction_inverses(L)
-    return lambda r: ((Li @ r[..., None])[..., 0], bad)
+    return kernels.InteractionSolver(L).solve
 
 
 def shape_progress(

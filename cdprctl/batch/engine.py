@@ -27,12 +27,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdprctl_adapters.sim.config import SimConfig
-
 from ..geometry import kinematics, se3
 from ..servo import controllers, features
 from ..settings.config import RunConfig
 from ..settings.profiles import PerturbationProfile
+from ..simulation import SimSettings, noise_sigmas
 from . import kernels, model
 from .control import BatchController
 from .plant import BatchPlant, KinematicPlant
@@ -83,6 +82,7 @@ def check_supported(base: RunConfig) -> None:
         (cfg.plant != "kinematic", f"adapters.sim.plant '{cfg.plant}' (a BatchPlant of its own is needed)"),
         (cfg.truth is not None, "adapters.sim.truth (a separate true robot)"),
         (cfg.latency_s != 0.0, "adapters.sim.latency_s"),
+        (cfg.command_latency_periods != 0, "adapters.sim.command_latency_periods"),
         (bool(cfg.faults), "adapters.sim.faults"),
         (cfg.render.enabled, "adapters.sim.render"),
         (base.task.estimator != "integrate", f"task estimator '{base.task.estimator}'"),
@@ -93,10 +93,10 @@ def check_supported(base: RunConfig) -> None:
             raise ValueError(f"the batched engine does not simulate {what}")
 
 
-def _sim_config(base: RunConfig) -> SimConfig:
+def _sim_config(base: RunConfig) -> SimSettings:
     """The run's ``adapters.sim`` settings."""
     cfg = base.adapter_config("sim")
-    assert isinstance(cfg, SimConfig)
+    assert isinstance(cfg, SimSettings)
     return cfg
 
 
@@ -146,8 +146,7 @@ class _Batch:
         self.desired_px = np.array([k_int.fx * self.s_fin[3] + k_int.cx, k_int.fy * self.s_fin[4] + k_int.cy])
         bTo = se3.pose_to_matrix(task.tag_pose_base)
         self.goal_cam = (bTo @ se3.inverse(self.cdTo))[:3, 3]
-        noise = sim.noise
-        sigmas = np.array([noise.translation_rel] * 3 + [math.radians(noise.rotation_deg)] * 3 + [noise.center_px] * 2)
+        sigmas = noise_sigmas(sim.noise)
         self.sensor = TagSensor(
             se3.pose_to_matrix(robot.camera.hand_eye),
             bTo,

@@ -208,9 +208,11 @@ def cholesky_solve6(G: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarra
         d = g[j, j].copy()
         for k in range(j):
             d -= L[j][k] * L[j][k]
-        bad |= ~(d > 0.0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            inv.append(1.0 / np.sqrt(d))
+        ok = d > 0.0
+        if not ok.all():  # dpotrf stops there (info > 0): those systems fail, the others go on
+            bad |= ~ok
+            d = np.where(ok, d, 1.0)
+        inv.append(1.0 / np.sqrt(d))
         for i in range(j + 1, 6):
             e = g[i, j].copy()
             for k in range(j):
@@ -235,45 +237,60 @@ def cholesky_solve6(G: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return out, bad
 
 
-def interaction_inverses(L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``L⁻¹`` of N 2½D interaction matrices (N×6×6, upper right block zero): ``(L⁻¹, singular)``.
+class InteractionSolver:
+    """``r ↦ L⁻¹ r`` for N 2½D interaction matrices (N×6×6, upper right block zero), in closed form.
 
-    ``L = [[C, 0], [B, D]]`` (:func:`servo_features`: ``C = c*Rc``, ``B`` the centre's ``L_v``, ``D`` its
-    ``L_ω`` over ``L_θuz``) has ``L⁻¹ = [[C⁻¹, 0], [−D⁻¹ B C⁻¹, D⁻¹]]``, the 3×3 inverses by their
-    adjugates: what LU (:func:`solve6`) gives to rounding, in a fixed number of array operations.
-    ``singular`` marks the runs where a block's determinant is zero or not finite (their rows NaN).
+    ``L = [[C, 0], [B, D]]``: ``x₁ = C⁻¹ r₁``, ``x₂ = D⁻¹ (r₂ − B x₁)``, with the 3×3 inverses by their
+    adjugates over their determinants, every entry an array over the N runs (a fixed number of array
+    operations, no per-matrix LAPACK call). The same solution as LU (:func:`solve6`) to rounding.
+    :attr:`singular` marks the runs where a block's determinant is zero or not finite (their x NaN).
     """
-    Ci, bad_c = _inverses3(L[:, :3, :3])
-    Di, bad_d = _inverses3(L[:, 3:, 3:])
-    out = np.zeros_like(L)
-    out[:, :3, :3] = Ci
-    out[:, 3:, 3:] = Di
-    out[:, 3:, :3] = -(Di @ (L[:, 3:, :3] @ Ci))
-    bad = bad_c | bad_d
-    if bad.any():
-        out[bad] = np.nan
-    return out, bad
+
+    def __init__(self, L: np.ndarray):
+        Lt = np.ascontiguousarray(np.moveaxis(L, 0, -1))  # 6×6×N: each entry contiguous over the runs
+        self.Ci, bad_c = _inverse3(Lt[:3, :3])
+        self.Di, bad_d = _inverse3(Lt[3:, 3:])
+        self.B = Lt[3:, :3]
+        self.singular = bad_c | bad_d
+
+    def solve(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(L⁻¹ r, singular)`` for right-hand sides ``r`` (N×6)."""
+        rt = r.T
+        Ci, Di, B = self.Ci, self.Di, self.B
+        x = np.empty((6, r.shape[0]))
+        r0, r1, r2 = rt[0], rt[1], rt[2]
+        for i in range(3):
+            x[i] = Ci[i][0] * r0 + Ci[i][1] * r1 + Ci[i][2] * r2
+        x0, x1, x2 = x[0], x[1], x[2]
+        q = [rt[3 + i] - (B[i, 0] * x0 + B[i, 1] * x1 + B[i, 2] * x2) for i in range(3)]
+        for i in range(3):
+            x[3 + i] = Di[i][0] * q[0] + Di[i][1] * q[1] + Di[i][2] * q[2]
+        out = x.T
+        if self.singular.any():
+            out = out.copy()
+            out[self.singular] = np.nan
+        return out, self.singular
 
 
-def _inverses3(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverses of N 3×3 matrices by the adjugate over the determinant, and which are singular."""
-    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
-    d, e, f = M[:, 1, 0], M[:, 1, 1], M[:, 1, 2]
-    g, h, i = M[:, 2, 0], M[:, 2, 1], M[:, 2, 2]
-    out = np.empty((len(M), 3, 3))
+def _inverse3(M: np.ndarray) -> tuple[list[list[np.ndarray]], np.ndarray]:
+    """Inverses of N 3×3 matrices given entry by entry (3×3×N) by the adjugate over the determinant:
+    the inverse's entries (3×3 nested lists of N-arrays), and which are singular."""
+    (a, b, c), (d, e, f), (g, h, i) = M[0], M[1], M[2]
     A, B, C = e * i - f * h, f * g - d * i, d * h - e * g  # cofactors of the first row
     det = a * A + b * B + c * C
     bad = ~(np.isfinite(det) & (det != 0.0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = 1.0 / det
-    out[:, 0, 0], out[:, 1, 0], out[:, 2, 0] = A * r, B * r, C * r
-    out[:, 0, 1], out[:, 1, 1], out[:, 2, 1] = (c * h - b * i) * r, (a * i - c * g) * r, (b * g - a * h) * r
-    out[:, 0, 2], out[:, 1, 2], out[:, 2, 2] = (b * f - c * e) * r, (c * d - a * f) * r, (a * e - b * d) * r
-    return out, bad
+    if bad.any():
+        det = np.where(bad, 1.0, det)
+    r = 1.0 / det
+    return [
+        [A * r, (c * h - b * i) * r, (b * f - c * e) * r],
+        [B * r, (a * i - c * g) * r, (c * d - a * f) * r],
+        [C * r, (b * g - a * h) * r, (a * e - b * d) * r],
+    ], bad
 
 
 def block_triangular(L: np.ndarray) -> bool:
-    """Whether every one of the N 6×6 matrices has a zero upper right 3×3 block (:func:`interaction_inverses`)."""
+    """Whether every one of the N 6×6 matrices has a zero upper right 3×3 block (:class:`InteractionSolver`)."""
     return not L[:, :3, 3:].any()
 
 

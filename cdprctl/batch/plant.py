@@ -2,7 +2,7 @@
 
 :class:`KinematicPlant` is ``cdprctl_adapters.sim.plant.SimPlant`` for N
 runs: the drives' speed limit, the winches' first-order lag followed
-exactly over a step (:func:`~cdprctl_adapters.sim.plant.lag_factors`), the
+exactly over a step (:func:`~cdprctl.simulation.lag_factors`), the
 true platform twist ``A⁺ l̇`` at the true pose with the true geometry
 (eq. 16) and the pose integrated by the exponential map. The engine only
 uses :class:`BatchPlant`'s members, so another plant (an elastic one) is a
@@ -16,9 +16,8 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from cdprctl_adapters.sim.plant import lag_factors, lag_response
-
 from ..geometry import kinematics
+from ..simulation import lag_factors, lag_response
 from . import kernels
 
 

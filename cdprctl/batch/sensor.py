@@ -3,9 +3,10 @@
 :class:`TagSensor` is ``cdprctl_adapters.sim.sensor.TagSensor`` (latency 0,
 no faults) for N runs. Each run draws its noise from its own seed's
 measurement-noise stream (:attr:`cdprctl.seeds.RunStream.MEASUREMENT_NOISE`)
-exactly as the per-run sensor does — blocks of 64 frames of 8 standard
-normals scaled by the σs, one row per frame in which the whole tag is seen —
-so a run replayed alone with ``cdprctl run`` sees the same noise.
+as the per-run sensor does — 8 standard normals scaled by the σs per frame
+in which the whole tag is seen, drawn here 128 frames at a time, there 64
+(the same stream) — so a run replayed alone with ``cdprctl run`` sees the
+same noise.
 """
 
 from __future__ import annotations
@@ -14,10 +15,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from cdprctl_adapters.sim.sensor import _NOISE_BLOCK
-
 from .. import seeds
 from . import kernels
+
+#: frames of noise drawn at once per run (a stream drawn in pieces of any size is the same stream; the per-run
+#: sensor draws 64 at a time, and 128 cover most runs with one call)
+_BLOCK = 128
 
 
 class TagSensor:
@@ -45,9 +48,12 @@ class TagSensor:
         self.sigmas = np.asarray(sigmas, dtype=float)
         self.noisy = bool(np.any(self.sigmas > 0.0))
         n = len(run_seeds)
-        self._rngs = [seeds.generator(s, seeds.RunStream.MEASUREMENT_NOISE) for s in run_seeds] if self.noisy else []
-        self._block = np.zeros((n, _NOISE_BLOCK, 8)) if self.noisy else np.zeros((0, _NOISE_BLOCK, 8))
-        self._next = np.full(n, _NOISE_BLOCK)  # the row each run draws next (a full block: refill first)
+        self._seeds = [int(s) for s in run_seeds]
+        self._rngs: list[np.random.Generator | None] = [None] * n
+        # standard normals, scaled by the σs as they are taken (the per-run sensor scales a block as it draws it:
+        # the same products)
+        self._block = np.empty((n if self.noisy else 0, _BLOCK, 8))
+        self._next = np.full(n, _BLOCK)  # the row each run draws next (a full block: refill first)
         self._ids = np.arange(n)  # each current run's index among the ``run_seeds``
         hs = half_size
         self._corners = (np.array([-hs, hs, hs, -hs]), np.array([hs, hs, -hs, -hs]))
@@ -102,16 +108,20 @@ class TagSensor:
         return cT, xy
 
     def _draw(self, rows: np.ndarray) -> np.ndarray:
-        """The next noise row of each run in ``rows`` (refilling a run's block as its sensor does)."""
+        """The next noise row of each run in ``rows`` (refilling a run's block from its own stream)."""
         ids = self._ids[rows]
         nxt = self._next[ids]
-        for i in ids[nxt >= _NOISE_BLOCK].tolist():  # once every 64 frames of a run
-            self._block[i] = self._rngs[i].standard_normal((_NOISE_BLOCK, 8)) * self.sigmas
-            self._next[i] = 0
-        nxt = self._next[ids]
-        out = self._block[ids, nxt]
+        empty = nxt >= _BLOCK
+        if empty.any():
+            for i in ids[empty].tolist():  # once every _BLOCK frames of a run, its generator made on first use
+                rng = self._rngs[i]
+                if rng is None:
+                    rng = self._rngs[i] = seeds.generator(self._seeds[i], seeds.RunStream.MEASUREMENT_NOISE)
+                rng.standard_normal(out=self._block[i])
+            self._next[ids[empty]] = 0
+            nxt = np.where(empty, 0, nxt)
         self._next[ids] = nxt + 1
-        return out
+        return self._block[ids, nxt] * self.sigmas
 
     def keep(self, rows: np.ndarray) -> None:
         """Keep only the runs ``rows`` (indices into the current N), in that order."""
