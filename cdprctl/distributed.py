@@ -15,6 +15,7 @@ identical to the local one (every pose is computed independently).
 
 from __future__ import annotations
 
+import time
 import uuid
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -152,13 +153,14 @@ def block_evaluator(
     return evaluator
 
 
-def convergence_runner(client: Client, retries: int = DEFAULT_RETRIES) -> Callable[..., Any]:
+def convergence_runner(client: Client, retries: int = DEFAULT_RETRIES, stop: Any = None) -> Callable[..., Any]:
     """A block runner for :func:`cdprctl.workspace.convergence.compute` that runs each block as one Dask task.
 
     The blocks are the ones the local runners compute (fixed by the map, not
     by the cluster), their results gathered in order: the map is the same
     byte for byte. The run config, robot model and bounds go to the workers
-    once (scattered); a block that still fails after ``retries`` raises.
+    once (scattered); a block that still fails after ``retries`` raises. Once ``stop`` (a
+    :class:`~cdprctl.runner.loop.StopRequest`) is set, the blocks are cancelled and KeyboardInterrupt is raised.
     """
 
     def run(fn: Callable[..., Any], args: list[tuple[Any, ...]]) -> list[Any]:
@@ -171,6 +173,13 @@ def convergence_runner(client: Client, retries: int = DEFAULT_RETRIES) -> Callab
             for a in args
         ]
         try:
+            if stop is not None:  # wait in short steps, so that a signal's stop request is seen
+                while not all(f.done() for f in futures):
+                    if stop:
+                        raise KeyboardInterrupt(stop.reason)
+                    time.sleep(0.05)
+                if stop:
+                    raise KeyboardInterrupt(stop.reason)
             return list(client.gather(futures))
         finally:
             client.cancel([*futures, *shared])

@@ -376,3 +376,20 @@ def test_the_engine_and_the_sim_adapter_share_the_core_definitions():
     assert simulation.noise_sigmas(cfg.noise).tolist() == [0.01] * 3 + [math.radians(0.5)] * 3 + [0.2] * 2
     decay, mean = simulation.lag_factors(0.05, 0.1)
     assert decay == pytest.approx(math.exp(-0.5)) and mean == pytest.approx(2.0 * (1.0 - math.exp(-0.5)))
+
+
+def test_a_stop_request_ends_the_serial_runner_before_the_next_block():
+    from cdprctl.runner.loop import StopRequest
+
+    stop, calls = StopRequest(), []
+
+    def block(*a):
+        calls.append(a[3])
+        stop.reason = "SIGTERM"  # a signal while the first block runs
+        return a[3]
+
+    run = convergence.serial_runner(None, stop)
+    with pytest.raises(KeyboardInterrupt):
+        run(block, [(None, None, None, [0, 1]), (None, None, None, [2, 3])])
+    assert calls == [[0, 1]]
+    assert convergence.serial_runner(None, StopRequest())(lambda *a: a[3], [(None, None, None, [5])]) == [[5]]

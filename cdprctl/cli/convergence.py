@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -72,6 +73,7 @@ def convergence_map(
     from ..servo import controllers
     from ..settings.config import build
     from ..workspace import convergence
+    from .signals import stop_request
     from .workspace import TenthsProgress, _map_folder, _PoseProgress, _setup, _staging
 
     runs = RUNS_PER_POSE if runs_per_pose is None else runs_per_pose
@@ -131,25 +133,33 @@ def convergence_map(
         bar, report = progress, progress.update
     elif scheduler is None and not curve:  # not a terminal: a line on stderr per tenth of the poses
         report = TenthsProgress().update
-    runner: BlockRunner
     if scheduler is not None:
         from .. import distributed
 
         client = distributed.connect(scheduler)
-        runner = distributed.convergence_runner(client)
-    elif (jobs or 1) > 1:
-        runner = convergence.process_runner(jobs or 1, report)
-    else:
-        runner = convergence.serial_runner(report)
+    stop: Any = None
     with _staging(out) as tmp:
         try:
-            with bar:
+            # while the blocks run a signal only sets the stop request; the runner sees it before the next
+            # block (or while waiting for one) and raises KeyboardInterrupt: exit 130, the staging folder
+            # removed, nothing written (a signal while the files are written interrupts at once, as before)
+            with bar, stop_request() as stop:
+                runner: BlockRunner
+                if client is not None:
+                    runner = distributed.convergence_runner(client, stop=stop)
+                elif (jobs or 1) > 1:
+                    runner = convergence.process_runner(jobs or 1, report, stop)
+                else:
+                    runner = convergence.serial_runner(report, stop)
                 maps = [
                     convergence.compute(
                         base, model, g, o, b, runs, seed=seed or 0, scale=f, samples=samples, runner=runner
                     )
                     for f in scales
                 ]
+        except KeyboardInterrupt:
+            sys.stderr.write(f"cdprctl: convergence map interrupted{_by(stop)}; nothing written\n")
+            raise
         finally:
             if client is not None:
                 client.close()
@@ -162,9 +172,12 @@ def convergence_map(
 
 
 def _tty() -> bool:
-    import sys
-
     return sys.stderr.isatty()
+
+
+def _by(stop: Any) -> str:
+    """`` by SIGTERM`` when a signal's stop request ended the map."""
+    return f" by {stop.reason}" if stop else ""
 
 
 def _write_map(cm: ConvergenceMap, base: Any, bounds: BoundsProfile, tmp: Path, out: Path) -> dict[str, Any]:

@@ -20,7 +20,7 @@ import math
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -32,6 +32,9 @@ from ..settings.config import RunConfig
 from ..settings.profiles import BoundsProfile, OrientationSet, PerturbationProfile
 from .grid import Grid, orientation_set
 from .maps import RobotModel, evaluate
+
+if TYPE_CHECKING:
+    from ..runner.loop import StopRequest
 
 #: Runs simulated together in one block (poses per block = this // runs per pose, at least 1).
 BLOCK_RUNS = 1024
@@ -187,38 +190,77 @@ def concat(parts: Sequence[ConvergenceResults]) -> ConvergenceResults:
 BlockRunner = Callable[[Callable[..., ConvergenceResults], list[tuple[Any, ...]]], list[ConvergenceResults]]
 
 
-def serial_runner(report: Callable[[int, int], None] | None = None) -> BlockRunner:
-    """Blocks one after the other in this process, ``report(done, total)`` poses after each."""
+def serial_runner(report: Callable[[int, int], None] | None = None, stop: StopRequest | None = None) -> BlockRunner:
+    """Blocks one after the other in this process, ``report(done, total)`` poses after each.
+
+    Once ``stop`` is set (a signal, :func:`cdprctl.cli.signals.stop_request`) it raises KeyboardInterrupt
+    before the next block: the map ends within one block, with nothing of it kept.
+    """
 
     def run(fn: Callable[..., ConvergenceResults], args: list[tuple[Any, ...]]) -> list[ConvergenceResults]:
         out, total, done = [], sum(len(a[3]) for a in args), 0
         for a in args:
+            _check_stop(stop)
             out.append(fn(*a))
             done += len(a[3])
             if report is not None:
                 report(done, total)
+        _check_stop(stop)
         return out
 
     return run
 
 
-def process_runner(jobs: int, report: Callable[[int, int], None] | None = None) -> BlockRunner:
-    """Blocks on ``jobs`` worker processes, results in block order (the same map as :func:`serial_runner`)."""
-    from concurrent.futures import ProcessPoolExecutor
+def process_runner(
+    jobs: int, report: Callable[[int, int], None] | None = None, stop: StopRequest | None = None
+) -> BlockRunner:
+    """Blocks on ``jobs`` worker processes, results in block order (the same map as :func:`serial_runner`).
+
+    The workers ignore SIGINT (a terminal's Ctrl-C reaches the whole process group: the parent decides)
+    and die of SIGTERM. Once ``stop`` is set, the blocks not started are cancelled, the ones running
+    finish (within one block) and KeyboardInterrupt is raised.
+    """
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     def run(fn: Callable[..., ConvergenceResults], args: list[tuple[Any, ...]]) -> list[ConvergenceResults]:
         total, done = sum(len(a[3]) for a in args), 0
         out = []
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
+        pool = ProcessPoolExecutor(max_workers=jobs, initializer=_worker_signals)
+        try:
             futures = [pool.submit(fn, *a) for a in args]
             for a, f in zip(args, futures):  # in order: memory holds the finished blocks only
+                while not f.done():
+                    _check_stop(stop)
+                    wait([f], timeout=STOP_POLL_S, return_when=FIRST_COMPLETED)
+                _check_stop(stop)
                 out.append(f.result())
                 done += len(a[3])
                 if report is not None:
                     report(done, total)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
         return out
 
     return run
+
+
+#: How often a runner waiting for blocks looks at its stop request (s).
+STOP_POLL_S = 0.05
+
+
+def _check_stop(stop: StopRequest | None) -> None:
+    """KeyboardInterrupt once ``stop`` is set: the CLI ends the command with 130, its staging folder removed."""
+    if stop:
+        raise KeyboardInterrupt(stop.reason)
+
+
+def _worker_signals() -> None:
+    """A block worker's signal dispositions (a forked worker inherits the CLI's handlers otherwise)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
 
 
 @dataclass
