@@ -32,7 +32,7 @@ from ..servo import controllers, features
 from ..settings.config import RunConfig
 from ..settings.profiles import PerturbationProfile
 from ..simulation import SimSettings, noise_sigmas
-from . import kernels, model
+from . import jit, kernels, model
 from .control import BatchController
 from .plant import BatchPlant, KinematicPlant
 from .sensor import TagSensor
@@ -331,9 +331,12 @@ class _Batch:
             if not len(ci):
                 return
         bTp_hat = self.bTp_hat[ci]
-        A_hat = kinematics.jacobians(self.a_hat[ci], self.b_hat[ci], bTp_hat[:, :3, :3], bTp_hat[:, :3, 3])
-        twist = (self.Ad_hat[ci] @ v_c[:, :, None])[:, :, 0]
-        v = (A_hat @ twist[:, :, None])[:, :, 0]
+        if jit.ENABLED:
+            v, twist = jit.cable_rates(self.a_hat[ci], self.b_hat[ci], bTp_hat, self.Ad_hat[ci], v_c)
+        else:
+            A_hat = kinematics.jacobians(self.a_hat[ci], self.b_hat[ci], bTp_hat[:, :3, :3], bTp_hat[:, :3, 3])
+            twist = (self.Ad_hat[ci] @ v_c[:, :, None])[:, :, 0]
+            v = (A_hat @ twist[:, :, None])[:, :, 0]
         # Winches.command: non-finite refused, a too fast command scaled down uniformly
         ratio = np.abs(v).max(axis=1) * (1.0 / self.max_speed)
         finite = np.isfinite(ratio + v.sum(axis=1))
@@ -344,13 +347,13 @@ class _Batch:
             twist = np.where(clipped[:, None], twist * scale[:, None], twist)  # eq. 33 with the twist actually sent
         if finite.all():
             cmd[ci] = v
-            self.bTp_hat[ci] = bTp_hat @ kernels.exp_maps(twist, self.dt)
+            self.bTp_hat[ci] = _move(bTp_hat, twist, self.dt)
             return
         ci = np.arange(n)[ci] if isinstance(ci, slice) else ci
         _end(ends, aborts, _mask(n, ci[~finite]), ABORTED, NON_FINITE)
         ok = ci[finite]
         cmd[ok] = v[finite]
-        self.bTp_hat[ok] = bTp_hat[finite] @ kernels.exp_maps(twist[finite], self.dt)
+        self.bTp_hat[ok] = _move(bTp_hat[finite], twist[finite], self.dt)
 
     def _finish(self, done: np.ndarray) -> None:
         """Record the metrics of the runs ending now."""
@@ -381,6 +384,13 @@ class _Batch:
         self.plant.keep(keep)
         self.sensor.keep(keep)
         self.ctrl.keep(keep)
+
+
+def _move(T: np.ndarray, twists: np.ndarray, dt: float) -> np.ndarray:
+    """``T_i · exp_map(twist_i, dt)`` for N poses (eq. 33), compiled when :data:`.jit.ENABLED`."""
+    if jit.ENABLED:
+        return jit.move(T, twists, dt)
+    return T @ kernels.exp_maps(twists, dt)
 
 
 def _end(ends: np.ndarray, aborts: np.ndarray, mask: np.ndarray, status: int, abort: int) -> None:

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..geometry import kinematics
 from ..simulation import lag_factors, lag_response
-from . import kernels
+from . import jit, kernels
 
 
 class BatchPlant(ABC):
@@ -73,6 +73,12 @@ class KinematicPlant(BatchPlant):
         """``steps`` plant steps of ``h`` s (``SimPlant._step``)."""
         for _ in range(steps):
             v_mean, v_end = self._cable_velocities(h)
+            if jit.ENABLED:  # the same step, compiled
+                twist, failed = jit.platform_twists(self.a, self.b, self.bTp, v_mean)
+                self.failed |= failed
+                self.bTp = jit.move(self.bTp, twist, h)
+                self.velocities = v_end
+                continue
             A = self.cables.jacobians_and_lengths(self.bTp)[0]
             twist, failed = kernels.platform_twists_checked(A, v_mean)
             if failed.any():  # those runs stop here (platform_twist raises for them alone)
