@@ -78,3 +78,31 @@ def test_the_engine_gives_the_same_runs_with_and_without_the_compiled_kernels(na
     assert fast.abort.tolist() == ref.abort.tolist()
     for key in ("final_error_norm", "image_deviation_px", "camera_deviation_m"):
         assert np.allclose(getattr(fast, key), getattr(ref, key), rtol=1e-9, atol=1e-12, equal_nan=True), key
+
+
+def test_views_noise_and_features_match_the_numpy_kernels():
+    from cdprctl.batch import sensor
+
+    cfg = build(controller="classic")
+    robot, task = cfg.robot, cfg.task
+    k = robot.camera.intrinsics
+    ts = sensor.TagSensor(
+        se3.pose_to_matrix(robot.camera.hand_eye), se3.pose_to_matrix(task.tag_pose_base),
+        (k.fx, k.fy, k.cx, k.cy, k.width_px, k.height_px), 0.5 * robot.tag.size_m, np.ones(8), [0],
+    )  # fmt: skip
+    start = se3.pose_to_matrix(task.initial_platform_pose)
+    bTp = start @ np.array([se3.exp_map(w, 1.0) for w in rng.normal(size=(60, 6)) * 0.15])
+    cTo, center, cam, seen = jit.views(bTp, ts.pTc, ts.bTo, ts._camera, ts.half_size)
+    cTo1, center1, cam1 = ts.views(bTp)
+    assert 0 < seen.sum() < 60 and seen.tolist() == ts.sees(cTo1).tolist()  # some in view, some not
+    for got, ref in ((cTo, cTo1), (center, center1), (cam, cam1)):
+        assert np.allclose(got, ref, rtol=0, atol=1e-9)  # centre in px: 1e-12 relative
+    noise = rng.normal(size=(60, 8)) * np.array([0.01] * 3 + [0.01] * 3 + [0.5] * 2)
+    assert np.allclose(jit.noisy(cTo, noise), sensor._noisy(cTo, noise), rtol=0, atol=TOL)
+    cdTo = se3.pose_to_matrix(task.desired_tag_pose_camera)
+    meas = np.vstack([cTo, cdTo[None], (cdTo @ se3.exp_map(np.array([0, 0, 0, 0, np.pi - 1e-5, 0]), 1.0))[None]])
+    xy = rng.uniform(-0.3, 0.3, (len(meas), 2))
+    s, L, near_pi = jit.servo_features(meas, cdTo, xy)
+    s1, L1 = kernels.servo_features(meas, cdTo, xy)
+    assert near_pi.tolist() == [False] * 61 + [True]  # θu near π: left to the numpy kernel
+    assert np.allclose(s[:61], s1[:61], rtol=0, atol=TOL) and np.allclose(L[:61], L1[:61], rtol=0, atol=TOL)

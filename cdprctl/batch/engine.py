@@ -200,14 +200,13 @@ class _Batch:
         ends = np.full(n, -1)  # the status each run ends with this period (-1: goes on)
         aborts = np.zeros(n, dtype=int)
         # 1. the true view (the truth the metrics use) and the measurement
-        cTo, center, cam = self.sensor.views(self.plant.bTp)
+        cTo, center, cam, seen = self.sensor.views_seen(self.plant.bTp)
         if k == 0:
             self.seg_img = _Segments(center, self.desired_px)
             self.seg_cam = _Segments(cam, self.goal_cam)
         else:
             np.maximum(self.dev_img, self.seg_img.distances(center), out=self.dev_img)
             np.maximum(self.dev_cam, self.seg_cam.distances(cam), out=self.dev_cam)
-        seen = self.sensor.sees(cTo)
         if k == 0:
             self.out.seen_at_start[self.rows] = seen
         meas_cTo, xy = self.sensor.measure(cTo, center, seen)
@@ -220,13 +219,13 @@ class _Batch:
         # 3. the features of the measured runs, the outlier test
         all_seen = bool(seen.all())
         if all_seen:
-            s_all, L_all = kernels.servo_features(meas_cTo, self.cdTo, xy)
+            s_all, L_all = _features(meas_cTo, self.cdTo, xy)
         else:
             vi = np.flatnonzero(seen)
             s_all = np.full((n, 6), math.nan)
             L_all = np.zeros((n, 6, 6))
             if len(vi):
-                s_all[vi], L_all[vi] = kernels.servo_features(meas_cTo, self.cdTo, xy)
+                s_all[vi], L_all[vi] = _features(meas_cTo, self.cdTo, xy)
         jump = np.abs(s_all - self.last_s).max(axis=1)  # NaN where no accepted features yet: not a jump
         valid = seen & (ends < 0) & ~(jump > self.safety.max_feature_jump)
         # 4. hold: no valid measurement (SafetyMonitor.hold, then the timeout)
@@ -384,6 +383,16 @@ class _Batch:
         self.plant.keep(keep)
         self.sensor.keep(keep)
         self.ctrl.keep(keep)
+
+
+def _features(cTo: np.ndarray, cdTo: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`.kernels.servo_features`, compiled when :data:`.jit.ENABLED` (θu near π by the numpy kernel)."""
+    if not jit.ENABLED:
+        return kernels.servo_features(cTo, cdTo, xy)
+    s, L, near_pi = jit.servo_features(cTo, cdTo, xy)
+    if near_pi.any():
+        s[near_pi], L[near_pi] = kernels.servo_features(cTo[near_pi], cdTo, xy[near_pi])
+    return s, L
 
 
 def _move(T: np.ndarray, twists: np.ndarray, dt: float) -> np.ndarray:

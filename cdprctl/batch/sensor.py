@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .. import seeds
-from . import kernels
+from . import jit, kernels
 
 #: frames of noise drawn at once per run (a stream drawn in pieces of any size is the same stream; the per-run
 #: sensor draws 64 at a time, and 128 cover most runs with one call)
@@ -57,6 +57,7 @@ class TagSensor:
         self._ids = np.arange(n)  # each current run's index among the ``run_seeds``
         hs = half_size
         self._corners = (np.array([-hs, hs, hs, -hs]), np.array([hs, hs, -hs, -hs]))
+        self._camera = np.array([self.fx, self.fy, self.cx, self.cy, self.umax, self.vmax], dtype=float)
 
     def views(self, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """True ``(cTo, tag centre px, camera position in F_b)`` at poses ``bTp`` (``SimPlant.view_of``)."""
@@ -68,6 +69,13 @@ class TagSensor:
             center[:, 0] = self.fx * x / z + self.cx
             center[:, 1] = self.fy * y / z + self.cy
         return cTo, center, bTc[:, :3, 3].copy()
+
+    def views_seen(self, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`views` and :meth:`sees` at once: ``(cTo, centre px, camera position, seen)``."""
+        if jit.ENABLED:
+            return jit.views(bTp, self.pTc, self.bTo, self._camera, self.half_size)
+        cTo, center, cam = self.views(bTp)
+        return cTo, center, cam, self.sees(cTo)
 
     def sees(self, cTo: np.ndarray) -> np.ndarray:
         """``Pinhole.sees_square``: all four tag corners in front of the camera and inside the image (N bools)."""
@@ -92,15 +100,7 @@ class TagSensor:
         cT, uv = (cTo, center_px) if every else (cTo[rows], center_px[rows])
         if self.noisy:
             n = self._draw(rows)
-            t = cT[:, :3, 3]
-            Rn = kernels.rotations_from_theta_u(n[:, 3:6])
-            M = np.empty((len(rows), 4, 4))
-            M[:, :3, :3] = Rn
-            x, y, z = t[:, 0], t[:, 1], t[:, 2]
-            for i in range(3):  # t + n·z − Rn·t, summed as the per-run sensor does
-                M[:, i, 3] = t[:, i] + n[:, i] * z - (Rn[:, i, 0] * x + Rn[:, i, 1] * y + Rn[:, i, 2] * z)
-            M[:, 3] = (0.0, 0.0, 0.0, 1.0)
-            cT = M @ cT
+            cT = jit.noisy(np.ascontiguousarray(cT), n) if jit.ENABLED else _noisy(cT, n)
             uv = uv + n[:, 6:8]
         xy = np.empty((len(rows), 2))
         xy[:, 0] = (uv[:, 0] - self.cx) / self.fx
@@ -126,3 +126,16 @@ class TagSensor:
     def keep(self, rows: np.ndarray) -> None:
         """Keep only the runs ``rows`` (indices into the current N), in that order."""
         self._ids = self._ids[rows]  # the noise state stays where it is, by the run's first index
+
+
+def _noisy(cT: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``N·cTo`` of N measurements and their noise rows ``n`` (N×8): ``N = [Rn, t + n·z − Rn·t]``."""
+    t = cT[:, :3, 3]
+    Rn = kernels.rotations_from_theta_u(n[:, 3:6])
+    M = np.empty((len(cT), 4, 4))
+    M[:, :3, :3] = Rn
+    x, y, z = t[:, 0], t[:, 1], t[:, 2]
+    for i in range(3):  # t + n·z − Rn·t, summed as the per-run sensor does
+        M[:, i, 3] = t[:, i] + n[:, i] * z - (Rn[:, i, 0] * x + Rn[:, i, 1] * y + Rn[:, i, 2] * z)
+    M[:, 3] = (0.0, 0.0, 0.0, 1.0)
+    return M @ cT
