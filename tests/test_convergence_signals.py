@@ -16,8 +16,8 @@ pytestmark = [
     pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the worker processes"),
 ]
 
-# 7 × 7 × 7 positions at fig5b's one orientation × 32 runs: 11 blocks of 32 poses (1024 runs, about a second
-# each here), the first progress line after the first block or two
+# 7 × 7 × 7 positions at fig5b's one orientation × 32 runs: 6 blocks of 64 poses (2048 runs, a second or two
+# each here), the first progress line after the first block
 GRID = "-0.3:0.3:7,-0.3:0.3:7,0.2:0.8:7"
 
 
@@ -86,7 +86,7 @@ def test_sigterm_stops_a_serial_map_within_a_block(tmp_path):
     proc.send_signal(signal.SIGTERM)
     rest, elapsed = _stopped(proc, out, t)
     assert "by SIGTERM" in rest
-    assert elapsed < 30.0  # within a block or two (on a loaded machine), not the rest of the map
+    assert elapsed < 30.0  # within a block (on a loaded machine), not the rest of the map
 
 
 def test_ctrl_c_to_the_process_group_stops_a_map_on_two_workers(tmp_path):

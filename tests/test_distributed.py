@@ -245,3 +245,31 @@ def test_convergence_map_in_blocks_is_identical_to_local(cluster, monkeypatch):
     for name in convergence.ConvergenceResults.__dataclass_fields__:
         assert getattr(remote.results, name).tobytes() == getattr(local.results, name).tobytes(), name
     assert remote.summary() == local.summary()
+
+
+@pytest.mark.slow
+def test_a_stop_request_cancels_a_convergence_map_on_the_cluster(cluster):
+    import time
+
+    from cdprctl.runner.loop import StopRequest
+    from cdprctl.settings import profiles
+    from cdprctl.settings.config import build
+    from cdprctl.workspace import convergence
+
+    _, client = cluster
+    b = workspace.load_bounds("fig5b")
+    model = workspace.RobotModel.from_profiles(profiles.load_robot("acrobot"), profiles.load_task("paper"), b)
+    g = workspace.parse_grid("-0.3:0.3:7,-0.3:0.3:7,0.2:0.8:7")  # six blocks of 2048 runs
+    stop = StopRequest()
+    stop.reason = "SIGTERM"  # a signal as the map starts: its blocks are cancelled, not waited for
+    t = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        convergence.compute(
+            build(controller="classic"), model, g, b.orientations, b, 32, samples=16,
+            runner=cd.convergence_runner(client, stop=stop),
+        )  # fmt: skip
+    assert time.monotonic() - t < 10.0
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline and any(client.processing().values()):
+        time.sleep(0.05)
+    assert not any(client.processing().values())  # nothing left running on the workers

@@ -37,7 +37,7 @@ if TYPE_CHECKING:
     from ..runner.loop import StopRequest
 
 #: Runs simulated together in one block (poses per block = this // runs per pose, at least 1).
-BLOCK_RUNS = 1024
+BLOCK_RUNS = 2048
 
 
 def d_box(bounds: BoundsProfile) -> tuple[float, float, float, float, float, float]:
