@@ -95,6 +95,32 @@ def test_platform_twists_and_solve6_match():
     assert np.allclose(x2[0], controllers.solve6(L[0], r[0]), rtol=0, atol=TOL)
 
 
+def test_closed_form_interaction_solve_cholesky_and_stack_products_match_lapack_and_numpy():
+    cdTo = se3.pose_to_matrix([0, 0, 0.09, -180, 0, -180])
+    cTo = _poses(30, 0.5)
+    cTo[:, 2, 3] = rng.uniform(0.1, 1.0, 30)
+    _, L = kernels.servo_features(cTo, cdTo, rng.uniform(-0.3, 0.3, (30, 2)))
+    assert kernels.block_triangular(L)
+    L[3, 3:, 3:] = 0.0  # a singular L_ω block: that run alone is singular
+    r = rng.normal(size=(30, 6))
+    x, bad = kernels.InteractionSolver(L).solve(r)
+    assert bad.tolist() == [i == 3 for i in range(30)] and np.isnan(x[3]).all()
+    for i in range(30):
+        if i != 3:
+            assert np.allclose(x[i], controllers.solve6(L[i], r[i]), rtol=TOL, atol=TOL)  # |x| up to 400
+    A = rng.normal(size=(20, 8, 6))
+    A[5, :, 2] = A[5, :, 1]  # rank 5
+    G = np.swapaxes(A, 1, 2) @ A
+    y, failed = kernels.cholesky_solve6(G, r[:20])
+    assert failed.tolist() == [i == 5 for i in range(20)] and np.isnan(y[5]).all()
+    for i in range(20):
+        if i != 5:
+            assert np.allclose(y[i], np.linalg.solve(G[i], r[i]), rtol=0, atol=1e-10)
+    T, U = _poses(7), _poses(1)[0]
+    assert np.allclose(kernels.rigid_products(T, U), T @ U, rtol=0, atol=TOL)
+    assert np.allclose(kernels.rigid_products(U[:3], T), U[:3] @ T, rtol=0, atol=TOL)
+
+
 def test_cable_geometry_at_many_poses_matches_one_pose_and_jacobians():
     robot = profiles.load_robot("acrobot")
     cg = kinematics.CableGeometry(robot.geometry.exit_points_m, robot.geometry.anchor_points_m)
