@@ -265,9 +265,8 @@ class InteractionSolver:
         q = [rt[3 + i] - (B[i, 0] * x0 + B[i, 1] * x1 + B[i, 2] * x2) for i in range(3)]
         for i in range(3):
             x[3 + i] = Di[i][0] * q[0] + Di[i][1] * q[1] + Di[i][2] * q[2]
-        out = x.T
+        out = np.ascontiguousarray(x.T)  # runs first, as every other N×6 array
         if self.singular.any():
-            out = out.copy()
             out[self.singular] = np.nan
         return out, self.singular
 
