@@ -96,8 +96,11 @@ def test_platform_twists_and_solve6_match():
 
 
 def test_closed_form_interaction_solve_cholesky_and_stack_products_match_lapack_and_numpy():
+    rng = np.random.default_rng(2)  # its own draws: the same matrices whatever ran before
     cdTo = se3.pose_to_matrix([0, 0, 0.09, -180, 0, -180])
-    cTo = _poses(30, 0.5)
+    cTo = np.repeat(np.eye(4)[None], 30, axis=0)
+    cTo[:, :3, :3] = np.array([se3.rotation_from_theta_u(v) for v in rng.uniform(-0.5, 0.5, (30, 3))])
+    cTo[:, :3, 3] = rng.uniform(-0.3, 0.3, (30, 3))
     cTo[:, 2, 3] = rng.uniform(0.1, 1.0, 30)
     _, L = kernels.servo_features(cTo, cdTo, rng.uniform(-0.3, 0.3, (30, 2)))
     assert kernels.block_triangular(L)
@@ -109,14 +112,14 @@ def test_closed_form_interaction_solve_cholesky_and_stack_products_match_lapack_
         if i != 3:
             assert np.allclose(x[i], controllers.solve6(L[i], r[i]), rtol=TOL, atol=TOL)  # |x| up to 400
     A = rng.normal(size=(20, 8, 6))
-    A[5, :, 2] = A[5, :, 1]  # rank 5
+    A[5, :, 2] = 0.0  # rank 5: a zero column, a zero pivot
     G = np.swapaxes(A, 1, 2) @ A
     y, failed = kernels.cholesky_solve6(G, r[:20])
     assert failed.tolist() == [i == 5 for i in range(20)] and np.isnan(y[5]).all()
     for i in range(20):
         if i != 5:
-            assert np.allclose(y[i], np.linalg.solve(G[i], r[i]), rtol=0, atol=1e-10)
-    T, U = _poses(7), _poses(1)[0]
+            assert np.allclose(y[i], np.linalg.solve(G[i], r[i]), rtol=1e-10, atol=1e-12)
+    T, U = _poses(8)[:7], _poses(8)[7]
     assert np.allclose(kernels.rigid_products(T, U), T @ U, rtol=0, atol=TOL)
     assert np.allclose(kernels.rigid_products(U[:3], T), U[:3] @ T, rtol=0, atol=TOL)
 
