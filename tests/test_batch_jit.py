@@ -83,6 +83,8 @@ def test_the_engine_gives_the_same_runs_with_and_without_the_compiled_kernels(na
 def test_views_noise_and_features_match_the_numpy_kernels():
     from cdprctl.batch import sensor
 
+    rng = np.random.default_rng(5)  # its own draws: some poses in view and some not, whatever ran before
+
     cfg = build(controller="classic")
     robot, task = cfg.robot, cfg.task
     k = robot.camera.intrinsics
