@@ -133,7 +133,7 @@ def _norms(e: np.ndarray) -> np.ndarray:
 
 def _solver(L: np.ndarray) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
     """``r ↦ (L⁻¹ r, singular)`` for N matrices: by the closed-form inverse of the 2½D ``L_s``
-    (:func:`~.kernels.interaction_inverses`) when they all have its block structure, by LU otherwise."""
+    (:class:`~.kernels.InteractionSolver`) when they all have its block structure, by LU otherwise."""
     if not kernels.block_triangular(L):
         return lambda r: kernels.solve6_checked(L, r)
     return kernels.InteractionSolver(L).solve
