@@ -37,3 +37,26 @@ def test_the_spawn_indices_are_fixed():
         ("PERTURBATION_DRAW", 4),
     ]
     assert [(s.name, int(s)) for s in seeds.SampleStream] == [("EXIT_POINTS", 0), ("ANCHOR_POINTS", 1)]
+
+
+@pytest.mark.parametrize(
+    "stream", [seeds.RunStream.MODEL_ERRORS, seeds.RunStream.MEASUREMENT_NOISE, seeds.SampleStream.EXIT_POINTS]
+)
+def test_pcg64_states_are_the_generators_states(stream):
+    # SeedSequence's hash vectorised over the seeds: the same draws as each seed's own generator, seeds
+    # beyond 2**32 (through the generator itself) included
+    run_seeds = [
+        0,
+        1,
+        2,
+        12345,
+        2**32 - 1,
+        2**32,
+        2**40 + 7,
+        *np.random.default_rng(3).integers(0, 2**32, 200).tolist(),
+    ]
+    gen = np.random.Generator(np.random.PCG64())
+    for s, state in zip(run_seeds, seeds.pcg64_states(run_seeds, stream)):
+        assert state == seeds.generator(s, stream).bit_generator.state
+        gen.bit_generator.state = state
+        assert np.array_equal(gen.standard_normal(16), seeds.generator(s, stream).standard_normal(16))

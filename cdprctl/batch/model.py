@@ -1,8 +1,8 @@
 """The controller's model of the robot for N runs: :func:`cdprctl.servo.model.controller_model_at`, batched.
 
 Each run draws its geometry errors' directions from its own seed's
-:attr:`~cdprctl.seeds.RunStream.MODEL_ERRORS` stream (one generator per run,
-the same draws as the per-run model); the rest — the perturbed hand-eye and
+:attr:`~cdprctl.seeds.RunStream.MODEL_ERRORS` stream (the same draws as the
+per-run model, by one generator set to each run's stream in turn); the rest — the perturbed hand-eye and
 initial pose estimate, the true initial poses — is computed for all runs at
 once with the per-run formulas.
 """
@@ -73,8 +73,13 @@ def controller_models(
     a = np.array(robot.geometry.exit_points_m, dtype=float)
     b = np.array(robot.geometry.anchor_points_m, dtype=float)
     m = len(a)
-    # random_offsets twice from one generator: the same draws as one call for both (a stream drawn in pieces)
-    d = np.stack([seeds.generator(s, seeds.RunStream.MODEL_ERRORS).normal(size=(2 * m, 3)) for s in run_seeds])
+    # random_offsets twice from one generator: the same draws as one call for both (a stream drawn in pieces);
+    # one generator takes each run's stream state in turn (seeds.pcg64_states: the runs' own generators' draws)
+    gen = np.random.Generator(np.random.PCG64())
+    d = np.empty((len(run_seeds), 2 * m, 3))
+    for i, state in enumerate(seeds.pcg64_states(run_seeds, seeds.RunStream.MODEL_ERRORS)):
+        gen.bit_generator.state = state
+        d[i] = gen.normal(size=(2 * m, 3))
     dist = np.array([[p.geometry.exit_point_m, p.geometry.anchor_point_m] for p in perturbations], dtype=float)
     dist = np.repeat(dist, m, axis=1)[:, :, None]
     offsets = dist * d / np.sqrt((d * d).sum(axis=2))[:, :, None]

@@ -48,8 +48,9 @@ class TagSensor:
         self.sigmas = np.asarray(sigmas, dtype=float)
         self.noisy = bool(np.any(self.sigmas > 0.0))
         n = len(run_seeds)
-        self._seeds = [int(s) for s in run_seeds]
-        self._rngs: list[np.random.Generator | None] = [None] * n
+        # each run's noise stream, as the state of one generator that takes them in turn
+        self._states = seeds.pcg64_states(run_seeds, seeds.RunStream.MEASUREMENT_NOISE) if self.noisy else []
+        self._gen = np.random.Generator(np.random.PCG64())
         # standard normals, scaled by the σs as they are taken (the per-run sensor scales a block as it draws it:
         # the same products)
         self._block = np.empty((n if self.noisy else 0, _BLOCK, 8))
@@ -113,11 +114,11 @@ class TagSensor:
         nxt = self._next[ids]
         empty = nxt >= _BLOCK
         if empty.any():
-            for i in ids[empty].tolist():  # once every _BLOCK frames of a run, its generator made on first use
-                rng = self._rngs[i]
-                if rng is None:
-                    rng = self._rngs[i] = seeds.generator(self._seeds[i], seeds.RunStream.MEASUREMENT_NOISE)
-                rng.standard_normal(out=self._block[i])
+            gen, states = self._gen, self._states
+            for i in ids[empty].tolist():  # once every _BLOCK frames of a run: on from where its stream stopped
+                gen.bit_generator.state = states[i]
+                gen.standard_normal(out=self._block[i])
+                states[i] = gen.bit_generator.state
             self._next[ids[empty]] = 0
             nxt = np.where(empty, 0, nxt)
         self._next[ids] = nxt + 1
