@@ -428,3 +428,21 @@ def test_a_stop_request_ends_the_serial_runner_before_the_next_block():
         run(block, [(None, None, None, [0, 1]), (None, None, None, [2, 3])])
     assert calls == [[0, 1]]
     assert convergence.serial_runner(None, StopRequest())(lambda *a: a[3], [(None, None, None, [5])]) == [[5]]
+
+
+def test_the_models_of_a_batch_are_the_per_run_models():
+    from cdprctl.batch import model
+    from cdprctl.servo.model import controller_model_at
+
+    base = build(controller="classic")
+    specs = _specs(base, 12, "fig5c", seed0=70)
+    poses = np.array([s.initial_pose for s in specs])
+    a, b, pTc, bTp0 = model.controller_models(
+        base.robot, poses, [s.perturbation for s in specs], [s.seed for s in specs]
+    )
+    T = model.poses_to_matrices(poses)
+    for i, spec in enumerate(specs):
+        m = controller_model_at(base.robot, spec.initial_pose, spec.perturbation, spec.seed)
+        for got, ref in ((a[i], m.exit_points), (b[i], m.anchor_points), (pTc[i], m.pTc), (bTp0[i], m.bTp_initial)):
+            assert np.allclose(got, ref, rtol=0, atol=TOL)
+        assert np.allclose(T[i], se3.pose_to_matrix(list(spec.initial_pose)), rtol=0, atol=TOL)
