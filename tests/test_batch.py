@@ -179,7 +179,7 @@ def test_plant_step_matches_sim_plant(compiled, monkeypatch):
     from cdprctl.batch import jit
 
     if compiled and not jit.ENABLED:
-        pytest.skip("numba is not installed")
+        pytest.skip("the compiled kernels are off (numba not installed, or CDPRCTL_NUMBA=0)")
     monkeypatch.setattr(jit, "ENABLED", compiled)
     cfg = build(controller="classic")
     sim = cfg.adapter_config()
