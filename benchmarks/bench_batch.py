@@ -12,7 +12,9 @@ before numpy loads):
 - per-run: :func:`cdprctl.runner.loop.run_loop` on the simulated backend with a
   log that drops every message (no MCAP, no serialisation): the controller,
   safety monitor, estimator and plant of ``cdprctl run``, one run after the other;
-- batched: :func:`cdprctl.batch.simulate` on ``--batch`` runs at once.
+- batched: :func:`cdprctl.batch.simulate` on ``--batch`` runs at once, with the
+  compiled kernels when numba is installed (``CDPRCTL_NUMBA=0``: the NumPy ones;
+  the first line of the output says which).
 
 With ``--replay N`` it checks agreement instead of speed: N random cells —
 a pose within 5 cm and 30° of the task's start, a perturbation drawn from
@@ -151,7 +153,13 @@ def main() -> None:
     b = min((batched(base, large) for _ in range(args.repeat)), key=lambda r: r[0])
     c = min((batched(base, small) for _ in range(args.repeat)), key=lambda r: r[0])
     rate_a, rate_b, rate_c = args.per_run / a[0], args.batch / b[0], args.per_run / c[0]
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; one core")
+    from cdprctl.batch import jit
+
+    kernels = f"compiled kernels (numba {jit.numba.__version__})" if jit.ENABLED else "NumPy kernels"
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"numpy {np.__version__}; one core; batched engine: {kernels}"
+    )
     print(f"controller {args.controller}, fig5b draws near the paper's start, default sim (lag, noise)")
     print(f"  per-run loop, no logging   {args.per_run:6d} runs  {rate_a:9.1f} runs/s  ({a[1]:.0f} iterations/run)")
     print(f"  batched, same runs         {args.per_run:6d} runs  {rate_c:9.1f} runs/s  ({c[1]:.0f} iterations/run)")
