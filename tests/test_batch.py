@@ -95,6 +95,35 @@ def test_platform_twists_and_solve6_match():
     assert np.allclose(x2[0], controllers.solve6(L[0], r[0]), rtol=0, atol=TOL)
 
 
+def test_closed_form_interaction_solve_cholesky_and_stack_products_match_lapack_and_numpy():
+    rng = np.random.default_rng(2)  # its own draws: the same matrices whatever ran before
+    cdTo = se3.pose_to_matrix([0, 0, 0.09, -180, 0, -180])
+    cTo = np.repeat(np.eye(4)[None], 30, axis=0)
+    cTo[:, :3, :3] = np.array([se3.rotation_from_theta_u(v) for v in rng.uniform(-0.5, 0.5, (30, 3))])
+    cTo[:, :3, 3] = rng.uniform(-0.3, 0.3, (30, 3))
+    cTo[:, 2, 3] = rng.uniform(0.1, 1.0, 30)
+    _, L = kernels.servo_features(cTo, cdTo, rng.uniform(-0.3, 0.3, (30, 2)))
+    assert kernels.block_triangular(L)
+    L[3, 3:, 3:] = 0.0  # a singular L_ω block: that run alone is singular
+    r = rng.normal(size=(30, 6))
+    x, bad = kernels.InteractionSolver(L).solve(r)
+    assert bad.tolist() == [i == 3 for i in range(30)] and np.isnan(x[3]).all()
+    for i in range(30):
+        if i != 3:
+            assert np.allclose(x[i], controllers.solve6(L[i], r[i]), rtol=TOL, atol=TOL)  # |x| up to 400
+    A = rng.normal(size=(20, 8, 6))
+    A[5, :, 2] = 0.0  # rank 5: a zero column, a zero pivot
+    G = np.swapaxes(A, 1, 2) @ A
+    y, failed = kernels.cholesky_solve6(G, r[:20])
+    assert failed.tolist() == [i == 5 for i in range(20)] and np.isnan(y[5]).all()
+    for i in range(20):
+        if i != 5:
+            assert np.allclose(y[i], np.linalg.solve(G[i], r[i]), rtol=1e-10, atol=1e-12)
+    T, U = _poses(8)[:7], _poses(8)[7]
+    assert np.allclose(kernels.rigid_products(T, U), T @ U, rtol=0, atol=TOL)
+    assert np.allclose(kernels.rigid_products(U[:3], T), U[:3] @ T, rtol=0, atol=TOL)
+
+
 def test_cable_geometry_at_many_poses_matches_one_pose_and_jacobians():
     robot = profiles.load_robot("acrobot")
     cg = kinematics.CableGeometry(robot.geometry.exit_points_m, robot.geometry.anchor_points_m)
@@ -145,7 +174,13 @@ def test_control_law_matches_visual_servo_step(name):
         ]
 
 
-def test_plant_step_matches_sim_plant():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_plant_step_matches_sim_plant(compiled, monkeypatch):
+    from cdprctl.batch import jit
+
+    if compiled and not jit.ENABLED:
+        pytest.skip("the compiled kernels are off (numba not installed, or CDPRCTL_NUMBA=0)")
+    monkeypatch.setattr(jit, "ENABLED", compiled)
     cfg = build(controller="classic")
     sim = cfg.adapter_config()
     plants = []
@@ -190,7 +225,7 @@ def test_sensor_draws_the_per_run_noise_stream():
         run_seeds,
     )  # fmt: skip
     bTp = np.stack([p.bTp for p in plants])
-    for _ in range(70):  # past one block of 64 frames
+    for _ in range(140):  # past two blocks of 64 frames (one batched block of 128)
         cTo, center, _ = bs.views(bTp)
         seen = bs.sees(cTo)
         assert seen.all()
@@ -353,3 +388,61 @@ def test_what_the_engine_does_not_simulate_is_refused(changes):
 
     with pytest.raises(ValueError, match="does not simulate"):
         check_supported(build(controller="classic").with_adapter_settings("sim", changes))
+
+
+def test_the_engine_and_the_sim_adapter_share_the_core_definitions():
+    # the batched engine imports no adapter module: the lag, the noise σs and the settings it reads are the core's
+    import ast
+
+    import cdprctl_adapters.sim.plant as sim_plant
+    import cdprctl_adapters.sim.sensor as sim_sensor
+    from cdprctl import simulation
+    from cdprctl_adapters.sim.config import SimConfig
+
+    for path in Path(simulation.__file__).parent.joinpath("batch").glob("*.py"):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        imported = [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+        imported += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+        assert not [m for m in imported if m.startswith("cdprctl_adapters")], path
+    assert sim_plant.lag_factors is simulation.lag_factors and sim_plant.lag_response is simulation.lag_response
+    assert sim_sensor.noise_sigmas is simulation.noise_sigmas
+    cfg = SimConfig(noise={"center_px": 0.2, "translation_rel": 0.01, "rotation_deg": 0.5})
+    assert isinstance(cfg, simulation.SimSettings)
+    assert simulation.noise_sigmas(cfg.noise).tolist() == [0.01] * 3 + [math.radians(0.5)] * 3 + [0.2] * 2
+    decay, mean = simulation.lag_factors(0.05, 0.1)
+    assert decay == pytest.approx(math.exp(-0.5)) and mean == pytest.approx(2.0 * (1.0 - math.exp(-0.5)))
+
+
+def test_a_stop_request_ends_the_serial_runner_before_the_next_block():
+    from cdprctl.runner.loop import StopRequest
+
+    stop, calls = StopRequest(), []
+
+    def block(*a):
+        calls.append(a[3])
+        stop.reason = "SIGTERM"  # a signal while the first block runs
+        return a[3]
+
+    run = convergence.serial_runner(None, stop)
+    with pytest.raises(KeyboardInterrupt):
+        run(block, [(None, None, None, [0, 1]), (None, None, None, [2, 3])])
+    assert calls == [[0, 1]]
+    assert convergence.serial_runner(None, StopRequest())(lambda *a: a[3], [(None, None, None, [5])]) == [[5]]
+
+
+def test_the_models_of_a_batch_are_the_per_run_models():
+    from cdprctl.batch import model
+    from cdprctl.servo.model import controller_model_at
+
+    base = build(controller="classic")
+    specs = _specs(base, 12, "fig5c", seed0=70)
+    poses = np.array([s.initial_pose for s in specs])
+    a, b, pTc, bTp0 = model.controller_models(
+        base.robot, poses, [s.perturbation for s in specs], [s.seed for s in specs]
+    )
+    T = model.poses_to_matrices(poses)
+    for i, spec in enumerate(specs):
+        m = controller_model_at(base.robot, spec.initial_pose, spec.perturbation, spec.seed)
+        for got, ref in ((a[i], m.exit_points), (b[i], m.anchor_points), (pTc[i], m.pTc), (bTp0[i], m.bTp_initial)):
+            assert np.allclose(got, ref, rtol=0, atol=TOL)
+        assert np.allclose(T[i], se3.pose_to_matrix(list(spec.initial_pose)), rtol=0, atol=TOL)

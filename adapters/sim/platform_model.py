@@ -33,10 +33,9 @@ if TYPE_CHECKING:
     from .dynamic import DynamicPlatform
     from .plant import SimPlant
 
-#: standard gravity (m/s²), as the statics solver takes it
-GRAVITY = 9.81
-#: residual of the pretension's force and moment balance, relative to the weight, above which it failed
-PRETENSION_TOL = 1e-8
+# the pretension and the weight's wrench are the core's (the batched engine computes them too)
+GRAVITY, PRETENSION_TOL = statics.GRAVITY, statics.PRETENSION_TOL
+pretension, gravity_wrench = statics.pretension, statics.gravity_wrench
 
 
 class KinematicPlatform:
@@ -219,54 +218,6 @@ class ElasticPlatform:
             twist = twist + self._miss
         self._size = size
         return plant.bTp.dot(se3.exp_map(twist, 1.0)), True
-
-
-def pretension(
-    cables: kinematics.CableGeometry,
-    bTp: np.ndarray,
-    mass: float,
-    com_p: np.ndarray,
-    tension_min: float,
-    *,
-    jacobian: np.ndarray | None = None,
-) -> np.ndarray | None:
-    """Least-norm tensions (N) holding the platform still at ``bTp``, each at least ``tension_min``; None if none.
-
-    Equilibrium: ``Aᵀτ = −m g [Rᵀe_z; c × Rᵀe_z]`` (the wrench of the cable
-    tensions, ``W τ = −Aᵀτ``, balances the weight at the centre of mass ``c``,
-    in F_p). The quadratic program ``min ‖τ‖²`` under that equality and the
-    bounds is solved by SLSQP from the least-squares tensions clipped to the
-    bound, and its answer checked: the balance within :data:`PRETENSION_TOL` of
-    the weight and every bound held. ``jacobian``: the cables' ``A`` at ``bTp``
-    where it is not the point exits' (pulleys).
-    """
-    from scipy.optimize import minimize  # here: a run on the kinematic plant never loads it
-
-    A = cables.jacobian(bTp) if jacobian is None else jacobian
-    w = gravity_wrench(bTp, mass, com_p)
-    At = A.T
-    tau0 = np.maximum(np.linalg.lstsq(At, -w, rcond=None)[0], tension_min)
-    scale = mass * GRAVITY
-    result = minimize(
-        lambda t: 0.5 * float(t @ t) / scale,
-        tau0,
-        jac=lambda t: t / scale,
-        method="SLSQP",
-        bounds=[(tension_min, None)] * len(tau0),
-        constraints=[{"type": "eq", "fun": lambda t: (At @ t + w) / scale, "jac": lambda t: At / scale}],
-        options={"ftol": 1e-14, "maxiter": 200},
-    )
-    taus = np.asarray(result.x, dtype=float)
-    if not (np.all(taus >= tension_min - 1e-9) and np.abs(At @ taus + w).max() <= PRETENSION_TOL * scale):
-        return None
-    return np.maximum(taus, tension_min)
-
-
-def gravity_wrench(bTp: np.ndarray, mass: float, com_p: np.ndarray) -> np.ndarray:
-    """``m g [Rᵀe_z; c × Rᵀe_z]`` at ``bTp`` (4×4, or N×4×4 for N poses): what the cables' ``Aᵀτ`` balances
-    (:func:`pretension`), in F_p."""
-    gz = bTp[..., 2, :3]  # e_z in F_p: Rᵀ e_z
-    return mass * GRAVITY * np.concatenate([gz, np.cross(com_p, gz)], axis=-1)
 
 
 def build(robot: RobotProfile, plant: str, section: str) -> KinematicPlatform | ElasticPlatform | DynamicPlatform:

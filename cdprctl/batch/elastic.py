@@ -26,7 +26,7 @@ solve converges to is the per-run solver's to its tolerance (relative wrench
 (speed limit, lag), the free lengths integrated from their mean velocities,
 the per-run plant's warm start (:meth:`ElasticPlatform._guess`: the taut
 cables' least-squares twist plus what that missed at the step before), the
-pretension at the initial pose (:func:`~cdprctl_adapters.sim.platform_model.pretension`:
+pretension at the initial pose (:func:`~cdprctl.geometry.statics.pretension`:
 the least-norm tensions of N runs where they hold every bound, the per-run QP
 elsewhere) and the run loop's tension guard
 (:class:`~cdprctl.runner.safety.TensionGuard`). With exit pulleys
@@ -40,8 +40,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from cdprctl_adapters.sim.platform_model import gravity_wrench, pretension
 
 from ..geometry import kinematics, pulleys, statics
 from ..settings.config import RunConfig
@@ -415,10 +413,10 @@ def least_norm_tensions(
     """The least-norm tensions balancing the weight at N poses, ``τ = A (AᵀA)⁻¹ (−w)`` (N×m), and which of them
     hold every tension at ``tension_min`` or more (N bools).
 
-    :func:`~cdprctl_adapters.sim.platform_model.pretension`'s QP without its bounds: where these hold them, they
+    :func:`~cdprctl.geometry.statics.pretension`'s QP without its bounds: where these hold them, they
     are its answer (its SLSQP starts there and stays); elsewhere the QP decides.
     """
-    w = gravity_wrench(bTp, mass, com)
+    w = statics.gravity_wrench(bTp, mass, com)
     At = np.swapaxes(A, 1, 2)
     lam, singular = kernels.solve6_checked(At @ A, -w)
     taus = np.einsum("nmi,ni->nm", A, lam)
@@ -471,7 +469,7 @@ class ElasticPlant(KinematicPlant):
             taus = (
                 least[i]
                 if holds[i]
-                else pretension(self.cables, self.bTp[i], self.mass, self.com, tension_min, jacobian=A[i])
+                else statics.pretension(self.cables, self.bTp[i], self.mass, self.com, tension_min, jacobian=A[i])
             )
             if taus is None:
                 self.failed[i] = True

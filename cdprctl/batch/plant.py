@@ -2,7 +2,7 @@
 
 :class:`KinematicPlant` is ``cdprctl_adapters.sim.plant.SimPlant`` for N
 runs: the drives' speed limit, the winches' first-order lag followed
-exactly over a step (:func:`~cdprctl_adapters.sim.plant.lag_factors`), the
+exactly over a step (:func:`~cdprctl.simulation.lag_factors`), the
 true platform twist ``A⁺ l̇`` at the true pose with the true geometry
 (eq. 16) and the pose integrated by the exponential map. The engine only
 uses :class:`BatchPlant`'s members; the elastic plant
@@ -16,10 +16,9 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from cdprctl_adapters.sim.plant import lag_factors, lag_response
-
 from ..geometry import kinematics
-from . import kernels
+from ..simulation import lag_factors, lag_response
+from . import jit, kernels
 
 
 class BatchPlant(ABC):
@@ -81,15 +80,17 @@ class KinematicPlant(BatchPlant):
         """``steps`` plant steps of ``h`` s (``SimPlant._step``)."""
         for _ in range(steps):
             v_mean, v_end = self._cable_velocities(h)
+            if jit.ENABLED:  # the same step, compiled
+                twist, failed = jit.platform_twists(self.a, self.b, self.bTp, v_mean)
+                self.failed |= failed
+                self.bTp = jit.move(self.bTp, twist, h)
+                self.velocities = v_end
+                continue
             A = self.cables.jacobians_and_lengths(self.bTp)[0]
-            try:
-                twist = kernels.platform_twists(A, v_mean)
-            except np.linalg.LinAlgError:  # those runs stop here (platform_twist raises for them alone)
-                At = np.swapaxes(A, 1, 2)
-                self.failed |= kernels.singular(At @ A)
-                twist = np.zeros((len(A), 6))
-                ok = np.flatnonzero(~self.failed)
-                twist[ok] = kernels.platform_twists(A[ok], v_mean[ok])
+            twist, failed = kernels.platform_twists_checked(A, v_mean)
+            if failed.any():  # those runs stop here (platform_twist raises for them alone)
+                self.failed |= failed
+                twist[failed] = 0.0
             self.bTp = self.bTp @ kernels.exp_maps(twist, h)
             self.velocities = v_end
 

@@ -3,9 +3,10 @@
 :class:`TagSensor` is ``cdprctl_adapters.sim.sensor.TagSensor`` (latency 0,
 no faults) for N runs. Each run draws its noise from its own seed's
 measurement-noise stream (:attr:`cdprctl.seeds.RunStream.MEASUREMENT_NOISE`)
-exactly as the per-run sensor does — blocks of 64 frames of 8 standard
-normals scaled by the σs, one row per frame in which the whole tag is seen —
-so a run replayed alone with ``cdprctl run`` sees the same noise.
+as the per-run sensor does — 8 standard normals scaled by the σs per frame
+in which the whole tag is seen, drawn here 128 frames at a time, there 64
+(the same stream) — so a run replayed alone with ``cdprctl run`` sees the
+same noise.
 """
 
 from __future__ import annotations
@@ -14,10 +15,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from cdprctl_adapters.sim.sensor import _NOISE_BLOCK
-
 from .. import seeds
-from . import kernels
+from . import jit, kernels
+
+#: frames of noise drawn at once per run (a stream drawn in pieces of any size is the same stream; the per-run
+#: sensor draws 64 at a time, and 128 cover most runs with one call)
+_BLOCK = 128
 
 
 class TagSensor:
@@ -45,31 +48,47 @@ class TagSensor:
         self.sigmas = np.asarray(sigmas, dtype=float)
         self.noisy = bool(np.any(self.sigmas > 0.0))
         n = len(run_seeds)
-        self._rngs = [seeds.generator(s, seeds.RunStream.MEASUREMENT_NOISE) for s in run_seeds] if self.noisy else []
-        self._block = np.zeros((n, _NOISE_BLOCK, 8))
-        self._next = np.full(n, _NOISE_BLOCK)  # the row each run draws next (a full block: refill first)
+        # each run's noise stream, as the state of one generator that takes them in turn
+        self._states = seeds.pcg64_states(run_seeds, seeds.RunStream.MEASUREMENT_NOISE) if self.noisy else []
+        self._gen = np.random.Generator(np.random.PCG64())
+        # standard normals, scaled by the σs as they are taken (the per-run sensor scales a block as it draws it:
+        # the same products)
+        self._block = np.empty((n if self.noisy else 0, _BLOCK, 8))
+        self._next = np.full(n, _BLOCK)  # the row each run draws next (a full block: refill first)
+        self._ids = np.arange(n)  # each current run's index among the ``run_seeds``
+        hs = half_size
+        self._corners = (np.array([-hs, hs, hs, -hs]), np.array([hs, hs, -hs, -hs]))
+        self._camera = np.array([self.fx, self.fy, self.cx, self.cy, self.umax, self.vmax], dtype=float)
 
     def views(self, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """True ``(cTo, tag centre px, camera position in F_b)`` at poses ``bTp`` (``SimPlant.view_of``)."""
-        bTc = bTp @ self.pTc
-        cTo = kernels.inverses(bTc) @ self.bTo
+        bTc = kernels.rigid_products(bTp, self.pTc)
+        cTo = kernels.rigid_products(kernels.inverses(bTc), self.bTo)
         x, y, z = cTo[:, 0, 3], cTo[:, 1, 3], cTo[:, 2, 3]
+        center = np.empty((len(cTo), 2))
         with np.errstate(divide="ignore", invalid="ignore"):  # Pinhole.project: at infinity for z = 0
-            center = np.stack([self.fx * x / z + self.cx, self.fy * y / z + self.cy], axis=1)
+            center[:, 0] = self.fx * x / z + self.cx
+            center[:, 1] = self.fy * y / z + self.cy
         return cTo, center, bTc[:, :3, 3].copy()
+
+    def views_seen(self, bTp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`views` and :meth:`sees` at once: ``(cTo, centre px, camera position, seen)``."""
+        if jit.ENABLED:
+            return jit.views(bTp, self.pTc, self.bTo, self._camera, self.half_size)
+        cTo, center, cam = self.views(bTp)
+        return cTo, center, cam, self.sees(cTo)
 
     def sees(self, cTo: np.ndarray) -> np.ndarray:
         """``Pinhole.sees_square``: all four tag corners in front of the camera and inside the image (N bools)."""
-        h = self.half_size
-        ok = np.ones(len(cTo), dtype=bool)
-        for a, b in ((-h, h), (h, h), (h, -h), (-h, -h)):
-            z = cTo[:, 2, 0] * a + cTo[:, 2, 1] * b + cTo[:, 2, 3]
-            front = z > 1e-6
-            zs = np.where(front, z, 1.0)
-            u = self.fx * (cTo[:, 0, 0] * a + cTo[:, 0, 1] * b + cTo[:, 0, 3]) / zs + self.cx
-            v = self.fy * (cTo[:, 1, 0] * a + cTo[:, 1, 1] * b + cTo[:, 1, 3]) / zs + self.cy
-            ok &= front & (u >= 0.0) & (v >= 0.0) & (u <= self.umax) & (v <= self.vmax)
-        return ok
+        # the four corners (±h, ±h) at once: N×4 arrays
+        ca, cb = self._corners
+        z = cTo[:, 2, 0:1] * ca + cTo[:, 2, 1:2] * cb + cTo[:, 2, 3:4]
+        front = z > 1e-6
+        zs = np.where(front, z, 1.0)
+        u = self.fx * (cTo[:, 0, 0:1] * ca + cTo[:, 0, 1:2] * cb + cTo[:, 0, 3:4]) / zs + self.cx
+        v = self.fy * (cTo[:, 1, 0:1] * ca + cTo[:, 1, 1:2] * cb + cTo[:, 1, 3:4]) / zs + self.cy
+        ok = front & (u >= 0.0) & (v >= 0.0) & (u <= self.umax) & (v <= self.vmax)
+        return ok.all(axis=1)
 
     def measure(self, cTo: np.ndarray, center_px: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Measured ``(cTo, centre xy normalized)`` of the runs that see the tag (rows where ``seen``).
@@ -77,32 +96,47 @@ class TagSensor:
         A noisy sensor takes each seen run's next noise row: ``meas = N·cTo``
         with ``N = [Rn, t + n·z − Rn·t]``, the centre moved by the last two.
         """
-        rows = np.flatnonzero(seen)
-        cT, uv = cTo[rows], center_px[rows]
+        every = bool(seen.all())
+        rows = np.arange(len(seen)) if every else np.flatnonzero(seen)
+        cT, uv = (cTo, center_px) if every else (cTo[rows], center_px[rows])
         if self.noisy:
             n = self._draw(rows)
-            t = cT[:, :3, 3]
-            Rn = kernels.rotations_from_theta_u(n[:, 3:6])
-            M = np.zeros((len(rows), 4, 4))
-            M[:, :3, :3] = Rn
-            M[:, :3, 3] = t + n[:, :3] * t[:, 2:3] - np.einsum("nij,nj->ni", Rn, t)
-            M[:, 3, 3] = 1.0
-            cT = M @ cT
+            cT = jit.noisy(np.ascontiguousarray(cT), n) if jit.ENABLED else _noisy(cT, n)
             uv = uv + n[:, 6:8]
-        xy = np.stack([(uv[:, 0] - self.cx) / self.fx, (uv[:, 1] - self.cy) / self.fy], axis=1)
+        xy = np.empty((len(rows), 2))
+        xy[:, 0] = (uv[:, 0] - self.cx) / self.fx
+        xy[:, 1] = (uv[:, 1] - self.cy) / self.fy
         return cT, xy
 
     def _draw(self, rows: np.ndarray) -> np.ndarray:
-        """The next noise row of each run in ``rows`` (refilling a run's block as its sensor does)."""
-        for i in rows[self._next[rows] >= _NOISE_BLOCK].tolist():  # once every 64 frames of a run
-            self._block[i] = self._rngs[i].standard_normal((_NOISE_BLOCK, 8)) * self.sigmas
-            self._next[i] = 0
-        out = self._block[rows, self._next[rows]]
-        self._next[rows] += 1
-        return out
+        """The next noise row of each run in ``rows`` (refilling a run's block from its own stream)."""
+        ids = self._ids[rows]
+        nxt = self._next[ids]
+        empty = nxt >= _BLOCK
+        if empty.any():
+            gen, states = self._gen, self._states
+            for i in ids[empty].tolist():  # once every _BLOCK frames of a run: on from where its stream stopped
+                gen.bit_generator.state = states[i]
+                gen.standard_normal(out=self._block[i])
+                states[i] = gen.bit_generator.state
+            self._next[ids[empty]] = 0
+            nxt = np.where(empty, 0, nxt)
+        self._next[ids] = nxt + 1
+        return self._block[ids, nxt] * self.sigmas
 
     def keep(self, rows: np.ndarray) -> None:
         """Keep only the runs ``rows`` (indices into the current N), in that order."""
-        if self.noisy:
-            self._rngs = [self._rngs[i] for i in rows.tolist()]
-        self._block, self._next = self._block[rows], self._next[rows]
+        self._ids = self._ids[rows]  # the noise state stays where it is, by the run's first index
+
+
+def _noisy(cT: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``N·cTo`` of N measurements and their noise rows ``n`` (N×8): ``N = [Rn, t + n·z − Rn·t]``."""
+    t = cT[:, :3, 3]
+    Rn = kernels.rotations_from_theta_u(n[:, 3:6])
+    M = np.empty((len(cT), 4, 4))
+    M[:, :3, :3] = Rn
+    x, y, z = t[:, 0], t[:, 1], t[:, 2]
+    for i in range(3):  # t + n·z − Rn·t, summed as the per-run sensor does
+        M[:, i, 3] = t[:, i] + n[:, i] * z - (Rn[:, i, 0] * x + Rn[:, i, 1] * y + Rn[:, i, 2] * z)
+    M[:, 3] = (0.0, 0.0, 0.0, 1.0)
+    return M @ cT

@@ -36,6 +36,8 @@ from .kinematics import CableGeometry
 
 #: standard gravity (m/s²), along −z of the base frame
 GRAVITY = 9.81
+#: residual of the pretension's force and moment balance, relative to the weight, above which it failed
+PRETENSION_TOL = 1e-8
 
 _EPS = float(np.finfo(float).eps)
 _F = TypeVar("_F", float, np.ndarray)  # one value, or one per run
@@ -705,3 +707,51 @@ def _skew(v: np.ndarray) -> np.ndarray:
     """``[v]×``."""
     x, y, z = float(v[0]), float(v[1]), float(v[2])
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def pretension(
+    cables: CableGeometry,
+    bTp: np.ndarray,
+    mass: float,
+    com_p: np.ndarray,
+    tension_min: float,
+    *,
+    jacobian: np.ndarray | None = None,
+) -> np.ndarray | None:
+    """Least-norm tensions (N) holding the platform still at ``bTp``, each at least ``tension_min``; None if none.
+
+    Equilibrium: ``Aᵀτ = −m g [Rᵀe_z; c × Rᵀe_z]`` (the wrench of the cable
+    tensions, ``W τ = −Aᵀτ``, balances the weight at the centre of mass ``c``,
+    in F_p). The quadratic program ``min ‖τ‖²`` under that equality and the
+    bounds is solved by SLSQP from the least-squares tensions clipped to the
+    bound, and its answer checked: the balance within :data:`PRETENSION_TOL` of
+    the weight and every bound held. ``jacobian``: the cables' ``A`` at ``bTp``
+    where it is not the point exits' (pulleys).
+    """
+    from scipy.optimize import minimize  # here: a run on the kinematic plant never loads it
+
+    A = cables.jacobian(bTp) if jacobian is None else jacobian
+    w = gravity_wrench(bTp, mass, com_p)
+    At = A.T
+    tau0 = np.maximum(np.linalg.lstsq(At, -w, rcond=None)[0], tension_min)
+    scale = mass * GRAVITY
+    result = minimize(
+        lambda t: 0.5 * float(t @ t) / scale,
+        tau0,
+        jac=lambda t: t / scale,
+        method="SLSQP",
+        bounds=[(tension_min, None)] * len(tau0),
+        constraints=[{"type": "eq", "fun": lambda t: (At @ t + w) / scale, "jac": lambda t: At / scale}],
+        options={"ftol": 1e-14, "maxiter": 200},
+    )
+    taus = np.asarray(result.x, dtype=float)
+    if not (np.all(taus >= tension_min - 1e-9) and np.abs(At @ taus + w).max() <= PRETENSION_TOL * scale):
+        return None
+    return np.maximum(taus, tension_min)
+
+
+def gravity_wrench(bTp: np.ndarray, mass: float, com_p: np.ndarray) -> np.ndarray:
+    """``m g [Rᵀe_z; c × Rᵀe_z]`` at ``bTp`` (4×4, or N×4×4 for N poses): what the cables' ``Aᵀτ`` balances
+    (:func:`pretension`), in F_p."""
+    gz = bTp[..., 2, :3]  # e_z in F_p: Rᵀ e_z
+    return mass * GRAVITY * np.concatenate([gz, np.cross(com_p, gz)], axis=-1)
