@@ -202,9 +202,15 @@ class LoggedNetwork(canopen.Network):
 
     def connect(self, *args: Any, **kwargs: Any) -> LoggedNetwork:
         """Open the python-can bus as canopen does; a recording network has its own frames echoed back (the
-        module's text)."""
+        module's text). ``interface="udp_multicast"`` (a bus between processes, ``channel`` a multicast group,
+        ``port``) opens :class:`~.multicast.ProcessBus`, which tells its own frames from the others'."""
         if self.record:
             kwargs.setdefault("receive_own_messages", True)
+        if kwargs.get("interface") == "udp_multicast" and self.bus is None:
+            from .multicast import ProcessBus
+
+            options = {k: v for k, v in kwargs.items() if k != "interface"}
+            self.bus = ProcessBus(*args, **options)
         super().connect(*args, **kwargs)
         return self
 

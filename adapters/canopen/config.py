@@ -308,6 +308,7 @@ HIL_OMITTED_AT_DEFAULT: dict[str, object] = {
     "plant": "elastic",
     "durable_log": False,
     "truth": None,
+    "drive_process": "auto",
 }
 
 
@@ -322,7 +323,19 @@ class HilConfig(BusSettings):
     drives: list[DriveConfig] = Field(
         default_factory=_acrobot_drives, min_length=1, description="one emulated drive per cable, in cable order"
     )
-    channel: str | None = Field(default=None, description="virtual bus channel (default: a fresh one per run)")
+    channel: str | None = Field(
+        default=None,
+        description="virtual bus channel of drives in this process (default: a fresh one per run; drives in their "
+        "own process are always on a fresh udp_multicast group and port)",
+    )
+    drive_process: bool | Literal["auto"] = Field(
+        default="auto",
+        description="run the emulated drives in a process of their own, on a CAN bus between processes (python-can's "
+        "udp_multicast, a fresh group and port per run), so that they do not share the control loop's "
+        "interpreter, as on the robot; false: in this process, on a virtual bus; auto: in their own process "
+        "when the run is paced by the wall clock (--realtime), in this one when it is lock-stepped, where "
+        "the child's start (about half a second) would cost more than it brings",
+    )
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
     plant: PlantKind = Field(
         default="elastic",

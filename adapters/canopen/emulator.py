@@ -350,8 +350,9 @@ class EmulatedDrive(canopen.LocalNode):
         self.nmt.stop_heartbeat()
 
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        # the frame's time on the bus (python-can's virtual bus stamps it with time.time() when sent), not
-        # when this process's listener thread gets to it: a real drive's consumer sees the frame on the wire
+        # the frame's time on the bus (python-can's virtual bus stamps it with time.time() when sent, the
+        # udp_multicast bus with the kernel's time.time() of its arrival), not when this process's listener
+        # thread gets to it: a real drive's consumer sees the frame on the wire
         self.master_hb_last = timestamp
 
     def check_master_heartbeat(self, now: float) -> None:
@@ -540,14 +541,20 @@ class DrivesNetwork(LoggedNetwork):
 class DriveBus:
     """Emulated drives on one python-can bus (``virtual`` by default), with a wall-time monitor thread.
 
-    The monitor checks each drive's master-heartbeat consumer.
+    The monitor checks each drive's master-heartbeat consumer. ``bus_options`` go to the bus (``port`` of
+    ``udp_multicast``).
     """
 
     def __init__(
-        self, channel: str, drives: list[EmulatedDrive], interface: str = "virtual", monitor_period_s: float = 0.005
+        self,
+        channel: str,
+        drives: list[EmulatedDrive],
+        interface: str = "virtual",
+        monitor_period_s: float = 0.005,
+        **bus_options: object,
     ):
         self.network = DrivesNetwork()
-        self.network.connect(interface=interface, channel=channel)
+        self.network.connect(interface=interface, channel=channel, **bus_options)
         self.drives = {d.id: d for d in drives}
         for d in drives:
             self.network.add_node(d)

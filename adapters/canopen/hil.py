@@ -24,11 +24,10 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 import time
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import can
 import numpy as np
@@ -45,19 +44,47 @@ from cdprctl_adapters.sim.plant import SimPlant
 from cdprctl_adapters.sim.scene import ScenePublisher
 from cdprctl_adapters.sim.sensor import TagSensor
 
-from . import od
 from .bus import LoggedNetwork
 from .config import TIMED_FAULTS, DriveConfig, FaultSpec, HilConfig
 from .emulator import DriveBus, EmulatedDrive
+from .hil_drives import DRIVE_FAULTS, LocalDrives, build_drives
 from .winches import CanopenWinches, check_cable_count, check_period, quiet_stop
 
-#: Quick stop of an emulated drive: velocity decays with this time constant (s).
-QUICK_STOP_TAU_S = 0.02
-#: Longest wait for the virtual bus to deliver every frame (s); beyond it the run stops.
+#: Longest wait for the bus to deliver every frame (s); beyond it the run stops.
 SETTLE_TIMEOUT_S = 1.0
-#: Rated torque 0x6076 of the emulated drives (mN·m): one per mille of it, 0x6077's unit, is 0.01 N of
-#: cable tension through ACROBOT's 20 mm drum and 10:1 gear (and 32767 ‰ is 327 N)
-EMULATED_RATED_TORQUE_MNM = 20
+
+
+class DriveSide(Protocol):
+    """The emulated drives as the plant and the clock see them: in this process
+    (:class:`~.hil_drives.LocalDrives`) or in their own (:class:`~.drive_process.DriveProcess`)."""
+
+    def boot(self) -> None:
+        """Power every drive on."""
+
+    def advance(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """Integrate every drive over ``h`` s: (mean, end) velocities, counts/s."""
+        ...
+
+    def set_torques(self, torques_nm: list[float]) -> None:
+        """Each drive's motor torque (N·m)."""
+
+    def positions(self) -> list[float]:
+        """Every drive's position (counts)."""
+        ...
+
+    def exchange(self, count: int, timeout: float) -> tuple[bool, int, int]:
+        """Wait until the drives received ``count`` frames: (in time, sent, received)."""
+        ...
+
+    def inject(self, fault: FaultSpec) -> None:
+        """Fire a timed fault of one drive."""
+
+    def states(self) -> list[dict[str, Any] | None]:
+        """Every drive's state."""
+        ...
+
+    def close(self) -> None:
+        """Stop the drives and leave the bus."""
 
 
 class HilPlant(SimPlant):
@@ -72,16 +99,25 @@ class HilPlant(SimPlant):
     def __init__(self, run: Any, cfg: HilConfig):
         # the drives' lag, not the plant's: lag off here
         super().__init__(run, SimConfig(lag=False, substeps=cfg.substeps, plant=cfg.plant), section=run.adapter)
-        self.drives: list[tuple[EmulatedDrive | None, DriveConfig]] = []
+        self.side: DriveSide | None = None
+        self.drive_cfgs: list[DriveConfig] = []
         self.scheduled: list[FaultSpec] = []
         self.on_fault: Any = None
         self._scale = np.zeros(self.m)
 
-    def attach(self, drives: list[tuple[EmulatedDrive | None, DriveConfig]]) -> None:
-        """Use these drives (cable order; None for an absent drive, which then stays still)."""
-        self.drives = drives
-        self._scale = np.array([d.direction * d.m_per_count for _, d in drives])
+    def attach(self, side: DriveSide, drive_cfgs: list[DriveConfig]) -> None:
+        """Use these drives (cable order; an absent drive stays still)."""
+        self.side, self.drive_cfgs = side, drive_cfgs
+        self._scale = np.array([d.direction * d.m_per_count for d in drive_cfgs])
         self._hold_tensions()
+
+    @property
+    def drives(self) -> list[tuple[EmulatedDrive | None, DriveConfig]]:
+        """The (emulated drive, its config) pairs in cable order, None for an absent drive: drives in this process
+        only (those in their own process answer :meth:`~.drive_process.DriveProcess.states`)."""
+        if not isinstance(self.side, LocalDrives):
+            raise RuntimeError("the emulated drives run in their own process (adapters.hil.drive_process)")
+        return list(zip(self.side.drives, self.drive_cfgs, strict=True))
 
     def _step(self, h: float) -> None:
         """A plant step, then the drives' torques for the new tensions."""
@@ -91,10 +127,10 @@ class HilPlant(SimPlant):
     def _hold_tensions(self) -> None:
         """Each drive's motor torque: what holds its cable's tension (elastic plant; friction left out)."""
         taus = self.platform.tensions
-        if taus is not None:
-            for (drive, d), tau in zip(self.drives, taus.tolist(), strict=True):
-                if drive is not None:
-                    drive.torque_nm = -d.direction * tau * d.drum_radius_m / d.gear_ratio
+        if taus is not None and self.side is not None:
+            self.side.set_torques(
+                [-d.direction * tau * d.drum_radius_m / d.gear_ratio for d, tau in zip(self.drive_cfgs, taus.tolist())]
+            )
 
     def _cable_velocities(self, h: float) -> tuple[np.ndarray, np.ndarray]:
         """The drives' mean and end velocities over the next ``h`` s (m/s), after firing the faults now due."""
@@ -103,17 +139,15 @@ class HilPlant(SimPlant):
             for f in due:
                 self.scheduled.remove(f)
                 self.on_fault(f)
-        v_mean, v_end = np.zeros(self.m), np.zeros(self.m)
-        for i, (drive, _) in enumerate(self.drives):
-            if drive is not None:
-                v_mean[i], v_end[i] = drive.advance(h)
+        assert self.side is not None
+        v_mean, v_end = self.side.advance(h)
         return v_mean * self._scale, v_end * self._scale
 
 
 class HilClock(Clock):
     """Simulated time that keeps the bus in step: settle, advance the plant, settle; ``realtime`` paces it."""
 
-    def __init__(self, plant: HilPlant, master: LoggedNetwork, drives: LoggedNetwork, realtime: bool):
+    def __init__(self, plant: HilPlant, master: LoggedNetwork, drives: DriveSide, realtime: bool):
         self.plant, self.master, self.drives, self.realtime = plant, master, drives, realtime
         self._wall0: float | None = None  # pacing starts at the first period (after connect and enable)
 
@@ -122,19 +156,25 @@ class HilClock(Clock):
         return self.plant.t
 
     def settle(self) -> None:
-        """Wait until each side has received every frame the other has sent so far."""
+        """Wait until each side has received every frame the other has sent so far.
+
+        Rounds of: the drives wait for every frame the master sent and say how many they sent; the master waits
+        for those. Settled when a round finds neither side has sent anything since the one before.
+        """
         deadline = time.monotonic() + SETTLE_TIMEOUT_S
         m, d = self.master, self.drives
+        before: tuple[int, int] | None = None
         while True:
-            m_tx, d_tx = m.tx_count, d.tx_count
-            left = deadline - time.monotonic()
-            if not (d.wait_rx(m_tx, max(left, 0.0)) and m.wait_rx(d_tx, max(deadline - time.monotonic(), 0.0))):
-                raise SafetyStop(
-                    f"hil: the virtual bus did not deliver within {SETTLE_TIMEOUT_S:g} s "
-                    f"(sent {m_tx}/{d_tx}, received {d.rx_count}/{m.rx_count})"
-                )
-            if m.tx_count == m_tx and d.tx_count == d_tx:
+            m_tx = m.tx_count
+            ok, d_tx, d_rx = d.exchange(m_tx, max(deadline - time.monotonic(), 0.0))
+            if ok and before == (m_tx, d_tx):
                 return
+            if not (ok and m.wait_rx(d_tx, max(deadline - time.monotonic(), 0.0))):
+                raise SafetyStop(
+                    f"hil: the bus did not deliver within {SETTLE_TIMEOUT_S:g} s "
+                    f"(sent {m_tx}/{d_tx}, received {d_rx}/{m.rx_count})"
+                )
+            before = (m_tx, d_tx)
 
     def lag(self, t: float) -> float:
         """Paced: how far the wall clock is past ``t`` (from the first period); else negative (lock-step)."""
@@ -161,20 +201,10 @@ class HilClock(Clock):
         self.settle()
 
 
-def _inject(fault: FaultSpec, drives: dict[int, EmulatedDrive], master_bus: can.BusABC) -> None:
+def _inject(fault: FaultSpec, drives: DriveSide, master_bus: can.BusABC) -> None:
     """Fire a timed fault."""
-    if fault.kind == "emcy":
-        drives[fault.node_id].inject_emcy(fault.code)
-    elif fault.kind == "heartbeat_stop":
-        drives[fault.node_id].stop_heartbeat()
-    elif fault.kind == "self_quick_stop":
-        drives[fault.node_id].self_quick_stop()
-    elif fault.kind == "nmt_drop":
-        drives[fault.node_id].drop_to_preoperational()
-    elif fault.kind == "winch_stuck":
-        drives[fault.node_id].jammed = True
-    elif fault.kind == "silent_tpdo":
-        drives[fault.node_id].go_silent(fault.code)
+    if fault.kind in DRIVE_FAULTS:
+        drives.inject(fault)
     elif fault.kind == "bus_error":
 
         def broken(msg: can.Message, timeout: float | None = None) -> None:
@@ -231,7 +261,8 @@ def load_state(path: Path, n_cables: int) -> tuple[np.ndarray, list[float], np.n
 
 def save_state(path: Path, plant: HilPlant) -> None:
     """Write the plant's true pose and its drives' positions to ``path`` (atomically)."""
-    counts = [float(dr.position) if dr is not None else 0.0 for dr, _ in plant.drives]
+    assert plant.side is not None
+    counts = plant.side.positions()
     doc: dict[str, Any] = {"version": STATE_VERSION, "platform_pose": plant.bTp.tolist(), "position_counts": counts}
     if plant.elastic:  # the cable each drum has paid out: slack and stretch survive to the next command
         doc["free_lengths"] = plant.lengths.tolist()
@@ -239,8 +270,13 @@ def save_state(path: Path, plant: HilPlant) -> None:
         f.write((json.dumps(doc, indent=1) + "\n").encode("utf-8"))
 
 
+def uses_drive_process(run: Any, cfg: HilConfig) -> bool:
+    """Whether the drives run in their own process: ``drive_process`` true, or ``auto`` in a paced run."""
+    return cfg.drive_process is True or (cfg.drive_process == "auto" and bool(run.realtime))
+
+
 def create(run: Any, cfg: HilConfig) -> Backend:
-    """Build the hil robot for a run: plant, eight emulated drives on a fresh virtual bus, the real winch backend."""
+    """Build the hil robot for a run: plant, eight emulated drives on a fresh bus, the real winch backend."""
     check_cable_count(run, cfg)
     check_period(run, cfg)
     run = true_run(run, None, truth_name=cfg.truth, section=run.adapter)
@@ -249,67 +285,50 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     state = load_state(state_file, plant.m) if state_file is not None else None
     if state is not None:  # the robot where the last command left it (at rest: the cables as they hold it there)
         plant.place(state[0], state[2])
-    channel = cfg.channel or f"cdprctl-hil-{uuid.uuid4().hex[:12]}"
     tau = run.robot.cables.winch_lag_s if cfg.lag else 0.0
-    faults = {(f.kind, f.node_id): f for f in cfg.faults}
-    drives: list[tuple[EmulatedDrive | None, DriveConfig]] = []
-    for i, d in enumerate(cfg.drives):
-        if ("absent", d.node_id) in faults:
-            drives.append((None, d))
-            continue
-        if state is not None:
-            counts = state[1][i]
-        elif cfg.homed:
-            counts = (plant.lengths[i] - d.length_offset_m) * d.direction / d.m_per_count
-        else:  # incremental encoders at power-on
-            counts = 0.0
-        unit = faults.get(("velocity_unit", d.node_id))
-        drive = EmulatedDrive(
-            d.node_id,
-            tau_s=tau,
-            position_counts=counts,
-            counts_per_rev=d.counts_per_rev,
-            si_unit_velocity=None if unit is None else unit.si_unit,
-            rated_torque_mnm=None if ("no_torque", d.node_id) in faults else EMULATED_RATED_TORQUE_MNM,
-        )
-        drive.quick_stop_tau = QUICK_STOP_TAU_S
-        drive.refuse_enable = ("refuse_enable", d.node_id) in faults
-        drive.ignore_mode = ("mode_ignored", d.node_id) in faults
-        slow = faults.get(("slow_transitions", d.node_id))
-        drive.transition_delay_s = slow.delay_s if slow is not None else 0.0
-        slow_stop = faults.get(("slow_quick_stop", d.node_id))
-        drive.slow_quick_stop_s = slow_stop.delay_s if slow_stop is not None else 0.0
-        drive.strict_cob_id = ("strict_cob_id", d.node_id) in faults
-        drive.fixed_mapping = ("fixed_mapping", d.node_id) in faults
-        if ("self_quick_stop", d.node_id) in faults:  # a stop input, and a factory option code that stays in it
-            drive.set_data(od.QUICK_STOP_OPTION, 0, struct.pack("<h", 6))
-        drives.append((drive, d))
-    plant.attach(drives)
-    present = [dr for dr, _ in drives if dr is not None]
-    drive_bus = DriveBus(channel, present)
+    if state is not None:
+        counts = list(state[1])
+    elif cfg.homed:
+        counts = [(plant.lengths[i] - d.length_offset_m) * d.direction / d.m_per_count for i, d in enumerate(cfg.drives)]
+    else:  # incremental encoders at power-on
+        counts = [0.0] * len(cfg.drives)
+    side: DriveSide
+    if uses_drive_process(run, cfg):
+        from .drive_process import DriveProcess
+        from .multicast import fresh_group
+
+        group, port = fresh_group()
+        side = DriveProcess(cfg, tau, counts, group, port)
+        bus: dict[str, Any] = {"interface": "udp_multicast", "channel": group, "port": port}
+    else:
+        channel = cfg.channel or f"cdprctl-hil-{uuid.uuid4().hex[:12]}"
+        drives = build_drives(cfg, tau, counts)
+        side = LocalDrives(drives, DriveBus(channel, [d for d in drives if d is not None]))
+        bus = {"interface": "virtual", "channel": channel}
+    plant.attach(side, cfg.drives)
     try:
         master = LoggedNetwork(time_fn=lambda: plant.t)
-        master.connect(interface="virtual", channel=channel)
+        master.connect(**bus)
     except BaseException:
-        drive_bus.close()
+        side.close()
         raise
-    clock = HilClock(plant, master, drive_bus.network, run.realtime)
+    clock = HilClock(plant, master, side, run.realtime)
     if cfg.wall_clock:
         clock.epoch_ns = time.time_ns()
     plant.scheduled = [f for f in cfg.faults if f.kind in TIMED_FAULTS]
-    plant.on_fault = lambda f: _inject(f, drive_bus.drives, master.bus)
+    plant.on_fault = lambda f: _inject(f, side, master.bus)
     winches = CanopenWinches(cfg, master, clock, run.task.dt_s, run.robot.cables.max_speed_m_s, settle=clock.advance)
     if not run.realtime:  # lock-step: the period senses the drives' replies to its own SYNC
         winches.after_send = clock.settle
-    drive_bus.boot()
     try:
+        side.boot()
         winches.connect()
     except BaseException:
         quiet_stop(winches)
-        drive_bus.close()
+        side.close()
         raise
     camera = SimCamera(TagSensor(plant, run.robot, cfg.noise, generator(run.seed, RunStream.MEASUREMENT_NOISE)))
-    hooks = [drive_bus.close]
+    hooks = [side.close]
     if state_file is not None:  # after the winches' stop, before the drives go away
         hooks.insert(0, lambda: save_state(state_file, plant))
     return Backend(

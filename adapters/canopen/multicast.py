@@ -1,0 +1,74 @@
+"""A CAN bus between the processes of one machine: python-can's ``udp_multicast`` interface, with its own frames told apart.
+
+python-can's ``udp_multicast`` bus sends each frame as one UDP datagram to
+an IP multicast group. On Linux the kernel loops every datagram back to each
+socket of the group on the machine, the sender's own included, and python-can
+4.6 hands those back as frames received from another node (and refuses
+``receive_own_messages``). :class:`ProcessBus` marks every frame it sends with
+a token of its own (the packed frame's ``channel`` field) and, on receipt,
+drops its own frames or, with ``receive_own_messages``, returns them as an
+echo (``is_rx`` false), as the ``virtual`` and ``socketcan`` buses do.
+
+Isolation: Linux delivers a multicast datagram to every socket bound to its
+port that joined *any* group (``IP_MULTICAST_ALL``, on by default), so two
+buses on one port hear each other whatever their groups. :class:`ProcessBus`
+turns that off (IPv4), and :func:`fresh_group` picks a random group in
+239.0.0.0/8 (administratively scoped) and a port free at the time:
+parallel runs (test workers, two rehearsals) never share a bus. The frames
+are sent with a TTL of 0: they never leave the machine.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import random
+import socket
+from typing import Any
+
+import can
+from can.interfaces.udp_multicast import UdpMulticastBus
+
+#: Linux's IP_MULTICAST_ALL socket option (``<linux/in.h>``; Python's socket module does not name it).
+IP_MULTICAST_ALL = 49
+
+
+class ProcessBus(UdpMulticastBus):  # type: ignore[misc]
+    """``udp_multicast`` that knows its own frames: dropped, or echoed with ``is_rx`` false (``receive_own_messages``)."""
+
+    def __init__(self, channel: str, port: int, receive_own_messages: bool = False, **kwargs: Any) -> None:
+        kwargs.pop("bitrate", None)  # canopen passes the drives' bit rate; a datagram has none
+        kwargs.setdefault("hop_limit", 0)  # this machine only
+        super().__init__(channel=channel, port=port, **kwargs)
+        self._echo = receive_own_messages
+        self._token = f"cdprctl-{os.getpid()}-{os.urandom(6).hex()}"
+        sock = self._multicast._socket
+        if sock.family == socket.AF_INET:
+            try:  # only the group this bus joined, not every group joined on its port
+                sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+            except OSError:  # not Linux: the port alone keeps buses apart
+                pass
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send ``msg`` marked as this bus's (a copy: the caller's message is left as it was)."""
+        tagged = copy.copy(msg)
+        tagged.channel = self._token
+        super().send(tagged, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg, filtered = super()._recv_internal(timeout)
+        if msg is not None and msg.channel == self._token:
+            if not self._echo:
+                return None, False
+            msg.is_rx = False
+        return msg, filtered
+
+
+def fresh_group() -> tuple[str, int]:
+    """A random IPv4 multicast group in 239.0.0.0/8 and a UDP port free now: a bus of its own."""
+    rng = random.SystemRandom()
+    group = f"239.{rng.randrange(1, 255)}.{rng.randrange(0, 256)}.{rng.randrange(1, 255)}"
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("", 0))
+        port = int(s.getsockname()[1])
+    return group, port
