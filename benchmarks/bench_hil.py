@@ -3,13 +3,20 @@
     python benchmarks/bench_hil.py [--cycles 1000] [--mode csv|pv] [--json FILE] [--fifo PRIORITY]
                                    [--durable] [--slow-fsync-ms MS]
     python benchmarks/bench_hil.py --live all [--cycles 600] [--rounds 2]
+    python benchmarks/bench_hil.py --drive-process both [--rounds 2] [--durable]
 
 Runs ``cdprctl run --adapter hil --realtime`` in-process at the task's
 Δt = 50 ms (20 Hz) for ``--cycles`` control periods (the stop threshold is
 set out of reach so the run lasts), with the whole CAN path in the loop:
-eight emulated CiA 402 drives on a python-can virtual bus, the real winch
-backend, heartbeats, SYNC and PDOs. Measured at each control step, right
-after its command went out:
+eight emulated CiA 402 drives, the real winch backend, heartbeats, SYNC
+and PDOs. ``--drive-process on`` (what ``auto``, the default, does in a
+paced run) runs the drives in a process of their own on python-can's
+``udp_multicast`` bus (``adapters.hil.drive_process``); ``off`` in the
+benchmark's process on python-can's ``virtual`` bus, sharing its
+interpreter with the loop; ``both`` measures the two side by side,
+``--rounds`` times each in alternating order, and prints each one's figures
+(medians over the rounds, and every round's). Measured at each control
+step, right after its command went out:
 
 - period jitter: |period − n·Δt| between consecutive steps (p50, p99, max;
   n = 1, more after a late period whose next boundaries the period driver
@@ -84,7 +91,15 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="measure with the live view: one variant, or all three side by side",
     )
-    ap.add_argument("--rounds", type=int, default=2, help="with --live all: rounds of the three variants")
+    ap.add_argument(
+        "--rounds", type=int, default=2, help="with --live all or --drive-process both: rounds of the variants"
+    )
+    ap.add_argument(
+        "--drive-process",
+        choices=["auto", "on", "off", "both"],
+        default="auto",
+        help="the emulated drives in their own process (on), in the benchmark's (off), or both side by side",
+    )
     ap.add_argument(
         "--fifo",
         type=int,
@@ -117,8 +132,13 @@ def main(argv: list[str] | None = None) -> int:
         sys.setswitchinterval(args.switch_interval)
     if args.fifo is not None:  # before any thread starts: every thread of the run (and the viewer) inherits it
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo))
-    if args.live != "all":
-        result = measure(args.cycles, args.mode, args.live, durable=args.durable)
+    if args.drive_process == "both":
+        result = compare_drive_process(args.cycles, args.mode, args.rounds, durable=args.durable)
+        result["slow_fsync_ms"] = args.slow_fsync_ms
+    elif args.live != "all":
+        result = measure(
+            args.cycles, args.mode, args.live, durable=args.durable, drive_process=DRIVE_PROCESS[args.drive_process]
+        )
         result["durable_log"] = args.durable
         result["slow_fsync_ms"] = args.slow_fsync_ms
         result["target"] = "p99 jitter <= 2 ms, no missed cycle"
@@ -144,6 +164,67 @@ def slow_fsync(delay_s: float) -> None:
         real(fd)
 
     os.fsync = fsync
+
+
+#: ``--drive-process`` → ``adapters.hil.drive_process``
+DRIVE_PROCESS: dict[str, bool | str] = {"auto": "auto", "on": True, "off": False}
+
+
+def compare_drive_process(cycles: int, mode: str, rounds: int, durable: bool = False) -> dict:
+    """The drives in the benchmark's process and in their own, ``rounds`` times each in alternating order."""
+    variants = ("off", "on")
+    runs: dict[str, list[dict]] = {v: [] for v in variants}
+    load0 = os.getloadavg()
+    for r in range(rounds):
+        for variant in variants if r % 2 == 0 else variants[::-1]:
+            _progress(f"round {r + 1}/{rounds}: drive process {variant}")
+            runs[variant].append(measure(cycles, mode, durable=durable, drive_process=DRIVE_PROCESS[variant]))
+    load1 = os.getloadavg()
+
+    def fig(res: dict, key: str, stat: str) -> float | None:
+        return round(res[key][stat], 3) if key in res else None
+
+    summary = {}
+    for v in variants:
+        done = [res for res in runs[v] if "period_jitter_ms" in res]
+        summary[v] = {
+            f"{key}_{stat}": {
+                "median": float(np.median([res[key][stat] for res in done])) if done else float("nan"),
+                "per_round": [fig(res, key, stat) for res in runs[v]],
+            }
+            for key in ("command_jitter_ms", "period_jitter_ms")
+            for stat in ("p50", "p99", "max")
+        }
+        summary[v]["missed_cycles_per_round"] = [res.get("missed_cycles") for res in runs[v]]
+        summary[v]["late_periods_per_round"] = [res.get("late_periods") for res in runs[v]]
+        summary[v]["loop_thread_cpu_ms_per_period_per_round"] = [
+            res.get("loop_thread_cpu_ms_per_period") for res in runs[v]
+        ]
+        summary[v]["load_average_per_round"] = [res.get("load_average_before_after") for res in runs[v]]
+        summary[v]["ended_early"] = [
+            f"round {i + 1}: {res['status']} ({res['stop_reason']})"
+            for i, res in enumerate(runs[v])
+            if res["status"] != "timeout"
+        ]
+    on = summary["on"]
+    met = (
+        on["command_jitter_ms_p99"]["median"] <= 1.5
+        and on["command_jitter_ms_max"]["median"] <= 5.0
+        and all(n == 0 for n in on["missed_cycles_per_round"])
+    )
+    return {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}",
+        "scheduler": _scheduler(),
+        "mode": mode,
+        "durable_log": durable,
+        "cycles_per_run": cycles,
+        "rounds": rounds,
+        "drive_process": summary,
+        "load_average_before_after": [round(load0[0], 2), round(load1[0], 2)],
+        "target": "drives in their own process: SYNC-interval error p99 <= 1.5 ms, max <= 5 ms, no missed cycle",
+        "target_met": met,
+    }
 
 
 def compare_live(cycles: int, mode: str, rounds: int, durable: bool = False) -> dict:
@@ -265,8 +346,11 @@ def live_cost_us(n: int = 20000, repeat: int = 7) -> dict:
     return out
 
 
-def measure(cycles: int, mode: str, live: str | None = None, durable: bool = False) -> dict:
-    """One hil run of ``cycles`` periods in real time; ``live``: None/"none", "client" or "stalled"."""
+def measure(
+    cycles: int, mode: str, live: str | None = None, durable: bool = False, drive_process: bool | str = "auto"
+) -> dict:
+    """One hil run of ``cycles`` periods in real time; ``live``: None/"none", "client" or "stalled";
+    ``drive_process``: ``adapters.hil.drive_process``."""
     from cdprctl.runlog import read_messages
     from cdprctl.runner import experiment
     from cdprctl.runner.loop import StopRequest
@@ -277,6 +361,8 @@ def measure(cycles: int, mode: str, live: str | None = None, durable: bool = Fal
     settings: dict[str, object] = {"mode": mode}
     if durable:
         settings["durable_log"] = True
+    if drive_process != "auto":
+        settings["drive_process"] = drive_process
     cfg = config.build(adapter="hil", realtime=True).with_adapter_settings("hil", settings)
     dt = cfg.task.dt_s
     cfg.task.stop.threshold = 1e-12  # never converges: the run lasts --cycles periods
@@ -352,6 +438,7 @@ def measure(cycles: int, mode: str, live: str | None = None, durable: bool = Fal
         "scheduler": _scheduler(),
         "mode": mode,
         "live": live or "none",
+        "drive_process": drive_process,
         "cycles": n,
         "status": out.metrics["status"],
         "stop_reason": out.metrics["stop_reason"],

@@ -42,7 +42,7 @@ import time
 import canopen
 from canopen.sdo import SdoAbortedError
 
-from cdprctl_adapters.sim.backend import lag_factors
+from cdprctl_adapters.sim.lag import lag_factors
 
 from . import cia402, od
 from .bus import LoggedNetwork

@@ -1,19 +1,30 @@
-"""The ``hil`` robot: the simulated CDPR whose winches are emulated CiA 402 drives on a virtual CAN bus.
+"""The ``hil`` robot: the simulated CDPR whose winches are emulated CiA 402 drives on a CAN bus.
 
 The run talks to the drives through the real winch backend
-(:class:`~.winches.CanopenWinches`) over python-can's ``virtual`` interface,
-so the whole CAN path — SDO configuration, NMT, the 402 state machine, PDOs,
-SYNC, heartbeats, EMCY — is inside the closed loop. The drives' actual
-velocities move the plant (:class:`HilPlant`, a :class:`SimPlant` whose
-cable velocities come from the drives instead of the command); the truth and
-the camera are the simulation's.
+(:class:`~.winches.CanopenWinches`), so the whole CAN path — SDO
+configuration, NMT, the 402 state machine, PDOs, SYNC, heartbeats, EMCY — is
+inside the closed loop. The drives' actual velocities move the plant
+(:class:`HilPlant`, a :class:`SimPlant` whose cable velocities come from the
+drives instead of the command); the truth and the camera are the
+simulation's.
+
+Where the drives run (``drive_process``): in this process, on python-can's
+``virtual`` bus (:class:`~.hil_drives.LocalDrives`), or in a process of their
+own on python-can's ``udp_multicast`` bus (:class:`~.drive_process.DriveProcess`:
+the control loop then shares its interpreter with no drive, as on the robot).
+The plant and the clock talk to either through :class:`DriveSide`. By default
+(``auto``) they run in their own process when the run is paced by the wall
+clock, in this one when it is lock-stepped.
 
 Time: without ``--realtime`` the run is lock-stepped: each control period,
 :class:`HilClock` waits until both sides have received every frame the other
 sent (``bus settled``), advances the plant — and with it the drives — to the
 next period, and waits again. Heartbeats and their watchdogs run in wall
-time, as on hardware. With ``wall_clock`` the log's times are Unix epoch
-times, as on the robot.
+time, as on hardware. With ``--realtime`` the clock sleeps to each period's
+end; with the drives in this process it still settles the bus around each
+plant step, with the drives in their own process it does not: their frames
+travel on their own, as on the robot's bus. With ``wall_clock`` the log's
+times are Unix epoch times, as on the robot.
 
 Between commands (``state_file``) the robot is kept in a JSON file: the true
 platform pose and every drive's position counts, read when the backend is
@@ -147,8 +158,12 @@ class HilPlant(SimPlant):
 class HilClock(Clock):
     """Simulated time that keeps the bus in step: settle, advance the plant, settle; ``realtime`` paces it."""
 
-    def __init__(self, plant: HilPlant, master: LoggedNetwork, drives: DriveSide, realtime: bool):
+    def __init__(
+        self, plant: HilPlant, master: LoggedNetwork, drives: DriveSide, realtime: bool, lockstep_bus: bool = True
+    ):
         self.plant, self.master, self.drives, self.realtime = plant, master, drives, realtime
+        #: settle the bus around every plant step (false: frames travel on their own, as on the robot's bus)
+        self.lockstep_bus = lockstep_bus
         self._wall0: float | None = None  # pacing starts at the first period (after connect and enable)
 
     def now(self) -> float:
@@ -161,6 +176,8 @@ class HilClock(Clock):
         Rounds of: the drives wait for every frame the master sent and say how many they sent; the master waits
         for those. Settled when a round finds neither side has sent anything since the one before.
         """
+        if not self.lockstep_bus:
+            return
         deadline = time.monotonic() + SETTLE_TIMEOUT_S
         m, d = self.master, self.drives
         before: tuple[int, int] | None = None
@@ -289,11 +306,14 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     if state is not None:
         counts = list(state[1])
     elif cfg.homed:
-        counts = [(plant.lengths[i] - d.length_offset_m) * d.direction / d.m_per_count for i, d in enumerate(cfg.drives)]
+        counts = [
+            (plant.lengths[i] - d.length_offset_m) * d.direction / d.m_per_count for i, d in enumerate(cfg.drives)
+        ]
     else:  # incremental encoders at power-on
         counts = [0.0] * len(cfg.drives)
     side: DriveSide
-    if uses_drive_process(run, cfg):
+    in_process = not uses_drive_process(run, cfg)
+    if not in_process:
         from .drive_process import DriveProcess
         from .multicast import fresh_group
 
@@ -312,7 +332,8 @@ def create(run: Any, cfg: HilConfig) -> Backend:
     except BaseException:
         side.close()
         raise
-    clock = HilClock(plant, master, side, run.realtime)
+    # paced, with the drives in their own process: the bus is not settled, frames travel as on the robot's
+    clock = HilClock(plant, master, side, run.realtime, lockstep_bus=in_process or not run.realtime)
     if cfg.wall_clock:
         clock.epoch_ns = time.time_ns()
     plant.scheduled = [f for f in cfg.faults if f.kind in TIMED_FAULTS]

@@ -23,6 +23,7 @@ from cdprctl.settings.config import RunConfig
 from . import platform_model
 from .config import SimConfig
 from .faults import ReversedWinchesFault, reversal, stuck_cables
+from .lag import lag_factors
 from .pinhole import Pinhole
 
 #: two plant times closer than this are the same time (the plant lands exactly on asked times,
@@ -36,16 +37,6 @@ def lag_response(cmd: np.ndarray, v0: np.ndarray, factors: tuple[float, float]) 
     decay, mean_factor = factors
     lag = v0 - cmd
     return cmd + lag * mean_factor, cmd + lag * decay
-
-
-def lag_factors(h: float, tau: float) -> tuple[float, float]:
-    """``(e^(−h/τ), τ/h·(1 − e^(−h/τ)))``: a first-order lag followed exactly over ``h`` from ``v0`` to a goal.
-
-    End velocity ``goal + (v0 − goal)·first``, mean over the step
-    ``goal + (v0 − goal)·second`` (the winches here, the emulated drives).
-    """
-    decay = math.exp(-h / tau)
-    return decay, (tau / h) * (1.0 - decay)
 
 
 class TrueView:
