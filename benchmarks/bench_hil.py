@@ -195,6 +195,7 @@ def compare_drive_process(cycles: int, mode: str, rounds: int, durable: bool = F
             for key in ("command_jitter_ms", "period_jitter_ms")
             for stat in ("p50", "p99", "max")
         }
+        summary[v]["cycles_per_round"] = [res.get("cycles") for res in runs[v]]
         summary[v]["missed_cycles_per_round"] = [res.get("missed_cycles") for res in runs[v]]
         summary[v]["late_periods_per_round"] = [res.get("late_periods") for res in runs[v]]
         summary[v]["loop_thread_cpu_ms_per_period_per_round"] = [
@@ -211,6 +212,7 @@ def compare_drive_process(cycles: int, mode: str, rounds: int, durable: bool = F
         on["command_jitter_ms_p99"]["median"] <= 1.5
         and on["command_jitter_ms_max"]["median"] <= 5.0
         and all(n == 0 for n in on["missed_cycles_per_round"])
+        and not on["ended_early"]
     )
     return {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "

@@ -183,7 +183,9 @@ class DriveProcess:
         return states
 
     def close(self) -> None:
-        """Have the child stop its drives and leave the bus, then end it (killed if it does not end in time)."""
+        """Have the child stop its drives and leave the bus, then end it (killed if it has not ended within
+        :data:`JOIN_TIMEOUT_S`)."""
+        deadline = time.monotonic() + JOIN_TIMEOUT_S
         try:
             with self._lock:
                 if self.dead is None and self.process.poll() is None:
@@ -196,7 +198,7 @@ class DriveProcess:
                 self.dead = self.dead or f"hil: the emulated drives' process (pid {self.pid}) was closed"
         finally:
             try:
-                self.process.wait(JOIN_TIMEOUT_S)
+                self.process.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait(JOIN_TIMEOUT_S)
