@@ -212,7 +212,8 @@ def _start_without(args: list[str], fd: int, signals: tuple[signal.Signals, ...]
     waits here for the mask to be put back."""
     old = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
     try:
-        return subprocess.Popen(args, pass_fds=(fd,), stdin=subprocess.DEVNULL, close_fds=True)
+        # standard output is the command's (JSON of `hw check --json`): the child writes only errors, to stderr
+        return subprocess.Popen(args, pass_fds=(fd,), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 

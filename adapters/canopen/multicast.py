@@ -28,6 +28,7 @@ from typing import Any
 
 import can
 from can.interfaces.udp_multicast import UdpMulticastBus
+from can.interfaces.udp_multicast.utils import unpack_message
 
 #: Linux's IP_MULTICAST_ALL socket option (``<linux/in.h>``; Python's socket module does not name it).
 IP_MULTICAST_ALL = 49
@@ -42,6 +43,7 @@ class ProcessBus(UdpMulticastBus):  # type: ignore[misc]
         super().__init__(channel=channel, port=port, **kwargs)
         self._echo = receive_own_messages
         self._token = f"cdprctl-{os.getpid()}-{os.urandom(6).hex()}"
+        self._token_bytes = self._token.encode()
         sock = self._multicast._socket
         if sock.family == socket.AF_INET:
             try:  # only the group this bus joined, not every group joined on its port
@@ -56,12 +58,21 @@ class ProcessBus(UdpMulticastBus):  # type: ignore[misc]
         super().send(tagged, timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        msg, filtered = super()._recv_internal(timeout)
-        if msg is not None and msg.channel == self._token:
-            if not self._echo:
-                return None, False
-            msg.is_rx = False
-        return msg, filtered
+        # python-can's, with this bus's own frames recognised before unpacking: dropped at the cost of a bytes
+        # search (the token, 28 bytes, cannot occur in another bus's frame of at most 8 data bytes)
+        result = self._multicast.recv(timeout)
+        if not result:
+            return None, False
+        data, _, timestamp = result
+        own = self._token_bytes in data
+        if own and not self._echo:
+            return None, False
+        try:
+            msg = unpack_message(data, replace={"timestamp": timestamp}, check=True)
+        except Exception as exc:
+            raise can.CanOperationError("could not unpack received message") from exc
+        msg.is_rx = not own
+        return msg, False
 
 
 def fresh_group() -> tuple[str, int]:
