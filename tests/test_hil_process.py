@@ -21,7 +21,16 @@ import time
 import can
 import numpy as np
 import pytest
-from test_hil import assert_safe_stop_within_one_period, capture_backends, checked_log, fault_time, hil_cfg, rpdos
+from test_hil import (
+    _set,
+    assert_safe_stop_within_one_period,
+    capture_backends,
+    checked_log,
+    fault_time,
+    hil_cfg,
+    robot_file,
+    rpdos,
+)
 
 from cdprctl import adapter
 from cdprctl.runlog import read_messages
@@ -63,6 +72,20 @@ def test_two_groups_on_one_port_never_hear_each_other():
 
 
 # -------------------------------------------------------------- the drives' process
+
+
+def test_a_drive_process_setting_neither_true_false_nor_auto_exits_2_naming_it(tmp_path, cli):
+    robot = robot_file(tmp_path, _set(["hil", "drive_process"], "sometimes"))
+    code, _, err = cli("run", "--robot", robot, "--adapter", "hil", "--out", tmp_path / "out")
+    assert code == 2, err
+    assert "adapters.hil.drive_process: 'sometimes' is none of true, false, auto" in err, err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_drive_process_true_is_kept_in_the_run_config_and_auto_left_out():
+    assert hil_cfg(drive_process=True).robot.adapters["hil"].model_dump()["drive_process"] is True
+    assert "drive_process" not in hil_cfg().robot.adapters["hil"].model_dump()
 
 
 def truth_poses(out) -> np.ndarray:

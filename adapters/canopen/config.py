@@ -384,6 +384,13 @@ class HilConfig(BusSettings):
         "emulated drives move nothing that a power cut could leave unrecorded)",
     )
 
+    @field_validator("drive_process", mode="before")
+    @classmethod
+    def _drive_process_choice(cls, v: object) -> object:
+        if isinstance(v, bool) or v == "auto":
+            return v
+        raise ValueError(f"{v!r} is none of true, false, auto")
+
     @model_validator(mode="after")
     def _faults_name_drives(self) -> HilConfig:
         nodes = {d.node_id for d in self.drives}
