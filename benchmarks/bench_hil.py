@@ -207,6 +207,8 @@ def compare_drive_process(cycles: int, mode: str, rounds: int, durable: bool = F
             for i, res in enumerate(runs[v])
             if res["status"] != "timeout"
         ]
+    _progress("the drives' process: start and close, 5 times")
+    start_close = process_start_cost()
     on = summary["on"]
     met = (
         on["command_jitter_ms_p99"]["median"] <= 1.5
@@ -223,9 +225,34 @@ def compare_drive_process(cycles: int, mode: str, rounds: int, durable: bool = F
         "cycles_per_run": cycles,
         "rounds": rounds,
         "drive_process": summary,
+        "drive_process_start_close_s": start_close,
         "load_average_before_after": [round(load0[0], 2), round(load1[0], 2)],
         "target": "drives in their own process: SYNC-interval error p99 <= 1.5 ms, max <= 5 ms, no missed cycle",
         "target_met": met,
+    }
+
+
+def process_start_cost(n: int = 5) -> dict:
+    """What the drives' process costs a backend (s, medians of ``n``): from its start until its eight drives
+    are on the bus, and its close (told to, until it has ended)."""
+    from cdprctl_adapters.canopen.config import HilConfig
+    from cdprctl_adapters.canopen.drive_process import DriveProcess
+    from cdprctl_adapters.canopen.multicast import fresh_group
+
+    cfg = HilConfig()
+    starts, closes = [], []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        proc = DriveProcess(cfg, 0.05, [0.0] * len(cfg.drives), *fresh_group())
+        t1 = time.perf_counter()
+        proc.close()
+        starts.append(t1 - t0)
+        closes.append(time.perf_counter() - t1)
+    return {
+        "start_s": round(float(np.median(starts)), 3),
+        "close_s": round(float(np.median(closes)), 3),
+        "start_range_s": [round(min(starts), 3), round(max(starts), 3)],
+        "load_average": round(os.getloadavg()[0], 2),
     }
 
 

@@ -243,3 +243,23 @@ def test_ctrl_c_to_the_process_group_leaves_the_drives_alive_for_the_safe_stop(t
     stops = [x["message"] for x in msgs["/log"] if "safe stop" in x["message"]]
     assert stops and "failed" not in stops[-1], stops  # every drive answered: stopped and disabled
     assert "drive_process" not in (out / "config.yaml").read_text()  # auto, the default, stays out of config.yaml
+
+
+@pytest.mark.slow
+def test_a_goto_with_the_drives_in_their_own_process_leaves_the_robot_where_in_process_does(tmp_path, cli):
+    """``hw goto`` (lock-stepped): the state file it leaves (true pose, every drive's counts) is the same."""
+    from test_operator_hil import hil_profile
+
+    states = {}
+    for where in (False, True):
+        folder = tmp_path / f"drive-process-{where}"
+        folder.mkdir()
+        robot = hil_profile(folder, homed=True, drive_process=where)
+        code, out, err = cli("hw", "goto", "--robot", robot, "-a", "hil", "--pose", "goal")
+        assert code == 0, (where, out, err)
+        states[where] = json.loads((folder / "state.json").read_text())
+    here, apart = states[False], states[True]
+    np.testing.assert_allclose(apart["platform_pose"], here["platform_pose"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(apart["position_counts"], here["position_counts"], rtol=0, atol=1e-6)
+    assert abs(here["position_counts"][0] - apart["position_counts"][0]) < 1e-6
+    assert max(abs(c) for c in here["position_counts"]) > 1000  # the drives are at their goal counts, not at 0

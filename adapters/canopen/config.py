@@ -313,10 +313,12 @@ HIL_OMITTED_AT_DEFAULT: dict[str, object] = {
 
 
 class HilConfig(BusSettings):
-    """The simulated robot whose winches are emulated CiA 402 drives on a python-can virtual bus.
+    """The simulated robot whose winches are emulated CiA 402 drives on an emulated CAN bus.
 
     The run drives them through the real winch backend; the drives' actual
-    velocities move the simulated plant.
+    velocities move the simulated plant. The drives run in the run's process
+    on a python-can ``virtual`` bus, or in their own on ``udp_multicast``
+    (``drive_process``).
     """
 
     kind: Literal["hil"] = "hil"

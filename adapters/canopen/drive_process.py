@@ -67,12 +67,10 @@ class DriveProcess:
     """
 
     def __init__(self, cfg: HilConfig, tau_s: float, counts: list[float], group: str, port: int):
-        self.n = len(cfg.drives)
         self._positions = [float(c) for c in counts]
         self._lock = threading.Lock()
         self.dead: str | None = None
         ours, theirs = socket.socketpair()
-        t0 = time.perf_counter()
         try:
             self.process = _start_without(
                 [sys.executable, "-m", __name__, str(theirs.fileno())], theirs.fileno(), IGNORED_SIGNALS
@@ -89,7 +87,6 @@ class DriveProcess:
         except BaseException:
             self.close()
             raise
-        self.start_s = time.perf_counter() - t0
 
     @property
     def pid(self) -> int:

@@ -106,11 +106,6 @@ class LocalDrives:
         self._present = [(i, d) for i, d in enumerate(drives) if d is not None]
         self._by_node = {d.id: d for _, d in self._present}
 
-    @property
-    def network(self) -> Any:
-        """The drives' side of the bus."""
-        return self.bus.network
-
     def boot(self) -> None:
         """Power every drive on."""
         self.bus.boot()
