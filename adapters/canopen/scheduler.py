@@ -1,9 +1,9 @@
 """One thread sending the periodic frames of many nodes: the emulated drives' heartbeats.
 
 The master's heartbeat is the bus's (:meth:`~cdprctl_adapters.canopen.bus.LoggedNetwork.send_periodic`,
-python-can's ``send_periodic``). The eight emulated drives of ``hil`` share one network in the master's
-process; python-can's fallback would give each heartbeat a thread of its own, eight more threads
-competing with the control loop for the interpreter every 50 ms. Here one thread sends them all, keeping
+python-can's ``send_periodic``). The eight emulated drives of ``hil`` share one network, in the master's
+process or in one of their own; python-can's fallback would give each heartbeat a thread of its own, eight
+more threads competing for the interpreter (the control loop's, when they share it) every 50 ms. Here one thread sends them all, keeping
 each frame's grid (and skipping ahead when late by more than a period, as a drive's timer would).
 On the robot the drives are hardware and none of this runs.
 """
