@@ -237,8 +237,8 @@ def test_ctrl_c_to_the_process_group_leaves_the_drives_alive_for_the_safe_stop(t
             proc.wait()
     assert proc.returncode == 130, err
     m = json.loads((out / "metrics.json").read_text())
-    assert m["status"] == "aborted" and m["stop_reason"] == "interrupted by SIGINT"
-    assert drives and not _alive(drives[0])  # the run's drives were in their own process, and it ended
+    assert m["status"] == "aborted" and m["stop_reason"] == "interrupted by SIGINT", m["stop_reason"]
+    assert drives and not _alive(drives[0]), drives  # the run's drives were in their own process, and it ended
     msgs = read_messages(out / "log.mcap")
     stops = [x["message"] for x in msgs["/log"] if "safe stop" in x["message"]]
     assert stops and "failed" not in stops[-1], stops  # every drive answered: stopped and disabled

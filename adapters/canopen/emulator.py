@@ -50,6 +50,8 @@ from .cia402 import State
 from .scheduler import FrameScheduler, ScheduledFrame
 
 EMCY_HEARTBEAT = 0x8130  # CiA 301: life guard / heartbeat error
+#: How long after a consumer's deadline its monitor looks (s): the deadline itself is not yet a loss.
+MONITOR_SLACK_S = 0.0005
 EMCY_PROTOCOL = 0x8200
 _ABORT_VALUE_RANGE = 0x06090030
 _ABORT_PDO_LENGTH = 0x06040042
@@ -541,8 +543,11 @@ class DrivesNetwork(LoggedNetwork):
 class DriveBus:
     """Emulated drives on one python-can bus (``virtual`` by default), with a wall-time monitor thread.
 
-    The monitor checks each drive's master-heartbeat consumer. ``bus_options`` go to the bus (``port`` of
-    ``udp_multicast``).
+    The monitor checks each drive's master-heartbeat consumer: it wakes when the earliest consumer would
+    time out (the last heartbeat plus 0x1016's time), at least every quarter of the shortest consumer time
+    (to see one set or started meanwhile) and every ``monitor_period_s``, not every few milliseconds: a
+    thread that wakes less takes the interpreter (and, in the drives' own process, the processor) less.
+    ``bus_options`` go to the bus (``port`` of ``udp_multicast``).
     """
 
     def __init__(
@@ -550,7 +555,7 @@ class DriveBus:
         channel: str,
         drives: list[EmulatedDrive],
         interface: str = "virtual",
-        monitor_period_s: float = 0.005,
+        monitor_period_s: float = 0.05,
         **bus_options: object,
     ):
         self.network = DrivesNetwork()
@@ -569,13 +574,19 @@ class DriveBus:
             d.boot()
 
     def _monitor(self) -> None:
-        while not self._stop.wait(self._period):
+        wait = self._period
+        while not self._stop.wait(wait):
             now = time.time()  # the clock of the frames' timestamps
+            due = now + self._period
             for d in self.drives.values():
                 try:
                     d.check_master_heartbeat(now)
                 except Exception:  # noqa: BLE001 - a send on a closing bus; the drive just goes quiet
                     pass
+                limit, last = d.master_hb_timeout, d.master_hb_last
+                if limit > 0:
+                    due = min(due, now + limit / 4 if last is None else last + limit + MONITOR_SLACK_S)
+            wait = max(MONITOR_SLACK_S, due - time.time())
 
     def close(self) -> None:
         """Stop the monitor, the heartbeats and the bus."""
