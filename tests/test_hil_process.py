@@ -59,6 +59,22 @@ def test_a_process_bus_hears_the_others_and_knows_its_own_frames():
         plain.shutdown()
 
 
+def test_a_process_bus_echoes_only_the_ids_asked_for():
+    group, port = fresh_group()
+    bus, peer = ProcessBus(group, port, receive_own_messages=True), ProcessBus(group, port)
+    bus.echo_ids = {0x77F}
+    try:
+        for can_id in (0x201, 0x77F):
+            bus.send(can.Message(arbitration_id=can_id, data=b"\x05", is_extended_id=False))
+        echo = bus.recv(1.0)
+        assert echo is not None and echo.arbitration_id == 0x77F and not echo.is_rx
+        assert bus.recv(0.1) is None
+        assert [peer.recv(1.0).arbitration_id for _ in range(2)] == [0x201, 0x77F]  # the bus carried both
+    finally:
+        bus.shutdown()
+        peer.shutdown()
+
+
 def test_two_groups_on_one_port_never_hear_each_other():
     group, port = fresh_group()
     other = "239.0.0.7" if group != "239.0.0.7" else "239.0.0.8"

@@ -210,7 +210,8 @@ class LoggedNetwork(canopen.Network):
             from .multicast import ProcessBus
 
             options = {k: v for k, v in kwargs.items() if k != "interface"}
-            self.bus = ProcessBus(*args, **options)
+            self.bus = bus = ProcessBus(*args, **options)
+            bus.echo_ids = self._periodic_ids  # the only echoes recorded: the others are dropped unread
         super().connect(*args, **kwargs)
         return self
 

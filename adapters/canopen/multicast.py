@@ -35,15 +35,22 @@ IP_MULTICAST_ALL = 49
 
 
 class ProcessBus(UdpMulticastBus):  # type: ignore[misc]
-    """``udp_multicast`` that knows its own frames: dropped, or echoed with ``is_rx`` false (``receive_own_messages``)."""
+    """``udp_multicast`` that knows its own frames: dropped, or echoed with ``is_rx`` false (``receive_own_messages``).
+
+    ``echo_ids``, when set, limits the echo to frames with these CAN ids (the others of its own are dropped
+    unread, as without ``receive_own_messages``).
+    """
 
     def __init__(self, channel: str, port: int, receive_own_messages: bool = False, **kwargs: Any) -> None:
         kwargs.pop("bitrate", None)  # canopen passes the drives' bit rate; a datagram has none
         kwargs.setdefault("hop_limit", 0)  # this machine only
         super().__init__(channel=channel, port=port, **kwargs)
         self._echo = receive_own_messages
-        self._token = f"cdprctl-{os.getpid()}-{os.urandom(6).hex()}"
-        self._token_bytes = self._token.encode()
+        self.echo_ids: set[int] | None = None
+        token = f"cdprctl-{os.getpid()}-{os.urandom(6).hex()}"
+        # one token for the frames to echo, one of the same length for the others: neither holds the other
+        self._token_echo, self._token_mute = f"{token}:e", f"{token}:m"
+        self._echo_bytes, self._mute_bytes = self._token_echo.encode(), self._token_mute.encode()
         sock = self._multicast._socket
         if sock.family == socket.AF_INET:
             try:  # only the group this bus joined, not every group joined on its port
@@ -54,19 +61,21 @@ class ProcessBus(UdpMulticastBus):  # type: ignore[misc]
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send ``msg`` marked as this bus's (a copy: the caller's message is left as it was)."""
         tagged = copy.copy(msg)
-        tagged.channel = self._token
+        ids = self.echo_ids
+        echo = self._echo and (ids is None or msg.arbitration_id in ids)
+        tagged.channel = self._token_echo if echo else self._token_mute
         super().send(tagged, timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         # python-can's, with this bus's own frames recognised before unpacking: dropped at the cost of a bytes
-        # search (the token, 28 bytes, cannot occur in another bus's frame of at most 8 data bytes)
+        # search (a token, 30 bytes, cannot occur in another bus's frame of at most 8 data bytes)
         result = self._multicast.recv(timeout)
         if not result:
             return None, False
         data, _, timestamp = result
-        own = self._token_bytes in data
-        if own and not self._echo:
+        if self._mute_bytes in data:
             return None, False
+        own = self._echo_bytes in data
         try:
             msg = unpack_message(data, replace={"timestamp": timestamp}, check=True)
         except Exception as exc:
