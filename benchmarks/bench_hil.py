@@ -30,6 +30,8 @@ step, right after its command went out:
   the run's own count, metrics.json);
 - bunched commands: command instants (SYNCs in csv) less than half a
   period apart, a late period's sent together with the next one's;
+- command send time (csv): from the period's first RPDO to its SYNC having
+  gone out, on the loop thread (what the bus costs the period's start);
 - the loop thread's CPU time per period (``time.thread_time`` between the
   first and the last step, over the periods between);
 - CAN frames per cycle (from the run's ``/can/frames``) and the bus load
@@ -196,6 +198,7 @@ def compare_drive_process(cycles: int, mode: str, rounds: int, durable: bool = F
             for stat in ("p50", "p99", "max")
         }
         summary[v]["cycles_per_round"] = [res.get("cycles") for res in runs[v]]
+        summary[v]["command_send_ms_per_round"] = [res.get("command_send_ms") for res in runs[v]]
         summary[v]["missed_cycles_per_round"] = [res.get("missed_cycles") for res in runs[v]]
         summary[v]["late_periods_per_round"] = [res.get("late_periods") for res in runs[v]]
         summary[v]["loop_thread_cpu_ms_per_period_per_round"] = [
@@ -491,6 +494,11 @@ def measure(
             "max": float(late_ms.max()),
         },
         "missed_cycles": missed,
+        # csv: the loop thread's time to put the period's RPDOs and SYNC on the bus
+        "command_send_ms": {
+            "p50": float(np.percentile(commands.send_s, 50)) * 1e3 if commands.send_s else None,
+            "p99": float(np.percentile(commands.send_s, 99)) * 1e3 if commands.send_s else None,
+        },
         # two command instants closer than half a period: a late period's SYNC sent with the next one's
         "bunched_commands": int(np.sum(np.diff(cmd[cmd <= w[-1]]) < 0.5 * dt)),
         "loop_thread_cpu_ms_per_period": round((cpu[-1] - cpu[0]) / (n - 1) * 1e3, 3),
@@ -526,15 +534,26 @@ class _CommandInstants:
         from cdprctl_adapters.canopen.bus import LoggedNetwork
 
         self.times: list[float] = []
+        #: csv: how long the loop thread took from the period's first RPDO to its SYNC having gone out (s)
+        self.send_s: list[float] = []
         self._cls, self._send = LoggedNetwork, LoggedNetwork.send_message
-        loop_thread, send, times = threading.get_ident(), self._send, self.times
+        loop_thread, send, times, send_s = threading.get_ident(), self._send, self.times, self.send_s
         is_command = (lambda i: i == 0x80) if mode == "csv" else (lambda i: 0x200 < i < 0x280)
         clock, ident = time.perf_counter, threading.get_ident
+        first: list[float] = []
 
         def timed(net: LoggedNetwork, can_id: int, data: bytes, remote: bool = False) -> None:
+            if ident() != loop_thread:
+                send(net, can_id, data, remote)
+                return
+            if mode == "csv" and 0x200 < can_id < 0x280 and not first:
+                first.append(clock())
             send(net, can_id, data, remote)
-            if is_command(can_id) and ident() == loop_thread:
-                times.append(clock())
+            if is_command(can_id):
+                now = clock()
+                times.append(now)
+                if first:
+                    send_s.append(now - first.pop())
 
         LoggedNetwork.send_message = timed  # type: ignore[method-assign]
 
