@@ -6,7 +6,8 @@ groups on one port kept apart. The drives' process: a lock-stepped run and a
 move with it end where the same run with the drives in this process ends; a
 timed fault ends in the safe stop; a killed drive process is a safety stop
 naming it; a Ctrl-C to the whole process group leaves the drives alive for
-the stop; nothing is left running (tests/conftest.py no_leaks checks it too).
+the stop; a killed run's drives' process ends by itself; nothing is left
+running (tests/conftest.py no_leaks checks it too).
 """
 
 from __future__ import annotations
@@ -279,3 +280,33 @@ def test_a_goto_with_the_drives_in_their_own_process_leaves_the_robot_where_in_p
     np.testing.assert_allclose(apart["position_counts"], here["position_counts"], rtol=0, atol=1e-6)
     assert abs(here["position_counts"][0] - apart["position_counts"][0]) < 1e-6
     assert max(abs(c) for c in here["position_counts"]) > 1000  # the drives are at their goal counts, not at 0
+
+
+@pytest.mark.slow
+def test_the_drives_process_ends_when_the_run_is_killed(tmp_path):
+    """SIGKILL to the run (no stop, no close): its end of the socket closes and the drives' process ends itself."""
+    out = tmp_path / "r"
+    env = {k: v for k, v in os.environ.items() if k != "CDPRCTL_DEBUG"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cdprctl", "run", "--adapter", "hil", "--realtime", "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while not (out / "config.yaml").exists():
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.02)
+        drives = _children(proc.pid, "cdprctl_adapters.canopen.drive_process")
+        assert drives
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + 10
+        while _alive(drives[0]) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(drives[0])
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
