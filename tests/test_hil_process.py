@@ -146,6 +146,7 @@ def test_the_process_bus_is_logged_both_ways_with_the_heartbeat_from_its_echo(sh
     assert sent and not [f for f in frames if f["dir"] == "rx" and (f["id"], f["data"]) in sent]
 
 
+@pytest.mark.slow
 def test_a_drive_fault_in_the_drives_process_ends_in_the_safe_stop(tmp_path, monkeypatch):
     backends = capture_backends(monkeypatch)
     cfg = hil_cfg(drive_process=True, faults=[{"kind": "emcy", "node_id": 3, "at_s": 0.5, "code": 0x2310}])
@@ -160,6 +161,7 @@ def test_a_drive_fault_in_the_drives_process_ends_in_the_safe_stop(tmp_path, mon
     assert process.poll() is not None  # closed with the backend
 
 
+@pytest.mark.slow
 def test_the_drives_process_reports_its_drives_and_ends_with_the_backend():
     be = adapter.create(hil_cfg(drive_process=True))
     side = be.truth.__self__.side
