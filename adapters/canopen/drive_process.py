@@ -63,7 +63,7 @@ class DriveProcess:
     """The emulated drives of a ``hil`` section in a child process, joined to the bus ``group``:``port``.
 
     The interface of :class:`~.hil_drives.LocalDrives` (boot, advance,
-    set_torques, positions, exchange, inject, states, close) over the pipe.
+    set_torques, positions, exchange, inject, states, close) over a socket pair.
     """
 
     def __init__(self, cfg: HilConfig, tau_s: float, counts: list[float], group: str, port: int):
