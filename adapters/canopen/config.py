@@ -308,21 +308,37 @@ HIL_OMITTED_AT_DEFAULT: dict[str, object] = {
     "plant": "elastic",
     "durable_log": False,
     "truth": None,
+    "drive_process": False,
 }
 
 
 class HilConfig(BusSettings):
-    """The simulated robot whose winches are emulated CiA 402 drives on a python-can virtual bus.
+    """The simulated robot whose winches are emulated CiA 402 drives on an emulated CAN bus.
 
     The run drives them through the real winch backend; the drives' actual
-    velocities move the simulated plant.
+    velocities move the simulated plant. The drives run in the run's process
+    on a python-can ``virtual`` bus, or in their own on ``udp_multicast``
+    (``drive_process``).
     """
 
     kind: Literal["hil"] = "hil"
     drives: list[DriveConfig] = Field(
         default_factory=_acrobot_drives, min_length=1, description="one emulated drive per cable, in cable order"
     )
-    channel: str | None = Field(default=None, description="virtual bus channel (default: a fresh one per run)")
+    channel: str | None = Field(
+        default=None,
+        description="virtual bus channel of drives in this process (default: a fresh one per run; drives in their "
+        "own process are always on a fresh udp_multicast group and port)",
+    )
+    drive_process: bool | Literal["auto"] = Field(
+        default=False,
+        description="true: the emulated drives in a process of their own, on a CAN bus between processes (python-can's "
+        "udp_multicast, a fresh group and port per run), so that they do not share the control loop's "
+        "interpreter, as on the robot; false (the default): in this process, on a virtual bus, where paced runs "
+        "measured steadier on a shared 2-core machine (docs/hardware.md); auto: in their own process when the "
+        "run is paced by the wall clock (--realtime), in this one when it is lock-stepped, where the child's "
+        "start (about half a second) would cost more than it brings",
+    )
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
     plant: PlantKind = Field(
         default="elastic",
@@ -370,6 +386,13 @@ class HilConfig(BusSettings):
         description="fsync the run log chunk by chunk, as on the real robot (default: not synced, as the "
         "emulated drives move nothing that a power cut could leave unrecorded)",
     )
+
+    @field_validator("drive_process", mode="before")
+    @classmethod
+    def _drive_process_choice(cls, v: object) -> object:
+        if isinstance(v, bool) or v == "auto":
+            return v
+        raise ValueError(f"{v!r} is none of true, false, auto")
 
     @model_validator(mode="after")
     def _faults_name_drives(self) -> HilConfig:
