@@ -11,19 +11,33 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
-from can.interfaces import virtual
-from hypothesis import settings
+# Bytecode caching on for the suite even where PYTHONDONTWRITEBYTECODE is set (as in many CI images): the suite
+# imports the package in every xdist worker and in some sixty `python -m cdprctl` subprocesses, and with no .pyc
+# each of them compiles it from source and pytest rewrites every test module again (13 s of a 100 s run on two
+# cores). Set before anything below imports the package; the children inherit the environment.
+sys.dont_write_bytecode = False
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
-from cdprctl.cli.app import main
-from cdprctl.runner import experiment
-from cdprctl.settings import config
+import pytest  # noqa: E402
+from can.interfaces import virtual  # noqa: E402
+from hypothesis import settings  # noqa: E402
+
+from cdprctl.cli.app import main  # noqa: E402
+from cdprctl.runner import experiment  # noqa: E402
+from cdprctl.settings import config  # noqa: E402
 
 # CI replays a fixed set of fuzzed inputs (a landing must not depend on luck);
 # local runs keep exploring new ones.
 settings.register_profile("ci", derandomize=True, database=None)
 if os.environ.get("CI"):
     settings.load_profile("ci")
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one worker more than the machine has cores. About a fifth of the suite's time is spent waiting
+    (child processes starting, the live view's and the drives' bounded waits, wall-clock pacing): on two cores
+    three workers ended the default run in 78-82 s against 88-90 s with two."""
+    return (os.cpu_count() or 1) + 1
 
 
 def pytest_collection_modifyitems(items):
@@ -51,19 +65,36 @@ LIBRARY_THREADS = ("Dask-Offload",)
 
 
 def _child_processes() -> dict[int, str]:
-    """Live processes below this one: pid → command line (zombies, already ended, are not counted)."""
-    try:
-        import psutil
-    except ImportError:  # direct children only, from /proc
-        out = {}
-        for entry in Path("/proc").iterdir():
+    """Live processes below this one: pid → command line (zombies, already ended, are not counted).
+
+    From Linux's ``/proc/PID/task/TID/children`` lists, walked down (tens of µs when there are none: the guard
+    runs twice per test); psutil where the kernel has no such lists.
+    """
+    if not Path(f"/proc/self/task/{threading.get_native_id()}/children").exists():
+        return _child_processes_psutil()
+    out: dict[int, str] = {}
+    parents = [os.getpid()]
+    while parents:
+        pid = parents.pop()
+        for listing in Path(f"/proc/{pid}/task").glob("*/children"):
             try:
-                stat = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-                if entry.name.isdigit() and int(stat[1]) == os.getpid() and stat[0] != "Z":
-                    out[int(entry.name)] = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except (OSError, IndexError):
+                kids = [int(k) for k in listing.read_text().split()]
+            except OSError:  # the task ended meanwhile
                 continue
-        return out
+            for kid in kids:
+                try:
+                    if (Path(f"/proc/{kid}/stat").read_text().rsplit(")", 1)[1].split() or ["Z"])[0] == "Z":
+                        continue
+                    out[kid] = Path(f"/proc/{kid}/cmdline").read_bytes().replace(b"\0", b" ").decode().strip()
+                except (OSError, IndexError):
+                    continue
+                parents.append(kid)
+    return out
+
+
+def _child_processes_psutil() -> dict[int, str]:
+    import psutil
+
     out = {}
     for p in psutil.Process().children(recursive=True):
         try:

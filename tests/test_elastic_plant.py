@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -366,11 +367,16 @@ def test_hil_keeps_the_free_lengths_between_commands(tmp_path):
 # ------------------------------------------------------------------ the guard on its own
 
 
+@functools.cache
+def _default_config() -> config.RunConfig:
+    return config.build()  # read, never changed: the guards below copy what they change
+
+
 def _guard(**settings: object):
     from cdprctl.geometry.kinematics import CableGeometry
     from cdprctl.runner.safety import TensionGuard
 
-    cfg = config.build()
+    cfg = _default_config()
     geo = CableGeometry(cfg.robot.geometry.exit_points_m, cfg.robot.geometry.anchor_points_m)
     return TensionGuard(cfg.task.safety.model_copy(update=settings), cfg.robot.cables, geo)
 
