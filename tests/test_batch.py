@@ -178,8 +178,8 @@ def test_control_law_matches_visual_servo_step(name):
 def test_plant_step_matches_sim_plant(compiled, monkeypatch):
     from cdprctl.batch import jit
 
-    if compiled and not jit.ENABLED:
-        pytest.skip("the compiled kernels are off (numba not installed, or CDPRCTL_NUMBA=0)")
+    if compiled and jit.numba is None:
+        pytest.skip("numba is not installed")
     monkeypatch.setattr(jit, "ENABLED", compiled)
     cfg = build(controller="classic")
     sim = cfg.adapter_config()

@@ -71,6 +71,7 @@ def test_the_engine_gives_the_same_runs_with_and_without_the_compiled_kernels(na
         convergence.run_spec(b, p0 + np.r_[rng.uniform(-0.05, 0.05, 3), rng.uniform(-20, 20, 3)], 300 + j)
         for j in range(24)
     ]
+    monkeypatch.setattr(jit, "ENABLED", True)  # the suite runs with CDPRCTL_NUMBA=0 (tests/conftest.py)
     fast = simulate(base, specs)
     monkeypatch.setattr(jit, "ENABLED", False)
     ref = simulate(base, specs)

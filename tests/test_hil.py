@@ -500,6 +500,7 @@ def test_ctrl_c_is_a_safe_stop(tmp_path):
     assert {f["node"] for f in frames if f["cw"] == 0x0002 and f["t"] <= t_stop + DT} == set(range(1, 9))
 
 
+@pytest.mark.slow
 def test_sigint_during_a_realtime_hil_run_exits_130_after_a_safe_stop(tmp_path):
     out_dir = tmp_path / "r"
     code, err = interrupt_run(["--adapter", "hil", "--realtime"], out_dir, 0.5)

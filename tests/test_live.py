@@ -251,6 +251,7 @@ def test_can_frames_are_thinned_to_their_rate_by_log_time():
     assert stats.throttled == len(times) - 205
 
 
+@pytest.mark.slow
 def test_a_viewer_that_never_returns_does_not_slow_the_run_loop(tmp_path):
     """The publisher hangs in its first call for the whole run: the loop keeps its periods, the queue drops."""
     cfg = config.build(realtime=True)
@@ -527,6 +528,7 @@ def test_a_viewer_offering_neither_name_is_refused_and_reported_once(capsys):
     ]
 
 
+@pytest.mark.slow
 def test_close_is_bounded_even_when_the_sdks_stop_never_returns():
     server = LiveServer("127.0.0.1:0", None)
     server.sink.add_channel("/cdpr/control", "cdprctl.Control", b'{"type": "object"}')

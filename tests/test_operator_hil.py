@@ -257,6 +257,7 @@ def test_sigint_stops_a_goto_process(tmp_path):
     read_messages(out / "log.mcap")
 
 
+@pytest.mark.slow
 def test_jog_an_axis_and_a_cable(tmp_path, cli):
     robot = hil_profile(tmp_path, homed=True)
     code, out, err = cli(

@@ -86,6 +86,7 @@ def test_sweep_report_tables_equal_summary(sweep_dir, tmp_path):
         assert f"]({fig.name})" in text
 
 
+@pytest.mark.slow
 def test_run_folder_report_and_trajectory_matches_metrics(tmp_path):
     out = experiment.run_experiment(config.build(controller="classic", perturbation="V1", seed=3), tmp_path / "run")
     tr = load_trajectory(out.out_dir)

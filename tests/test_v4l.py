@@ -274,6 +274,7 @@ def test_run_render_flag_needs_a_sim_backend_and_sets_render(tmp_path, capsys):
     assert cfg.robot.adapters["sim"].render.enabled is True
 
 
+@pytest.mark.slow
 def test_detection_and_jpeg_encoding_run_off_the_loop_thread(video, robot, monkeypatch):
     """measure() only takes the detector thread's latest result: a detector that hangs never holds it up."""
     import threading

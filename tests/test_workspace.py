@@ -173,6 +173,7 @@ def test_check_run_poses_paper_task(tmp_path):
 # ------------------------------------------------------------------ CLI
 
 
+@pytest.mark.slow
 def test_map_writes_everything(cli, tmp_path):
     code, out, err = cli(
         "workspace",
@@ -410,7 +411,7 @@ def test_workspace_map_shows_progress_on_a_terminal_only(tmp_path):
         "--kind",
         "csw",
         "--bounds",
-        "fig5c",
+        "fig5b",  # one orientation: 18 poses, enough for ten progress steps
         "--grid",
         "-0.3:0.3:3,-0.3:0.3:3,0.4:0.8:2",
         "--samples",
@@ -440,7 +441,7 @@ def test_workspace_map_shows_progress_on_a_terminal_only(tmp_path):
     piped = subprocess.run([*args, "--out", str(tmp_path / "pipe")], capture_output=True, text=True, timeout=120)
     lines = piped.stderr.splitlines()
     assert piped.returncode == 0 and lines and all(ln.startswith("workspace map: ") for ln in lines)
-    assert lines[-1].startswith("workspace map: 100 % (738 of 738 poses") and "\x1b" not in piped.stderr
+    assert lines[-1].startswith("workspace map: 100 % (18 of 18 poses") and "\x1b" not in piped.stderr
     assert (tmp_path / "tty" / "points.csv").read_bytes() == (tmp_path / "pipe" / "points.csv").read_bytes()
 
 
