@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import alive as _alive
+from conftest import child_pids as _children
 
 pytestmark = [
     pytest.mark.slow,
@@ -19,27 +21,6 @@ pytestmark = [
 # 7 × 7 × 7 positions at fig5b's one orientation × 32 runs: 6 blocks of 64 poses (2048 runs, a second or two
 # each here), the first progress line after the first block
 GRID = "-0.3:0.3:7,-0.3:0.3:7,0.2:0.8:7"
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                out.append(int(entry.name))
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def _start(tmp_path: Path, jobs: int) -> tuple[subprocess.Popen[str], Path]:
