@@ -688,14 +688,14 @@ def test_confirmation_prompt_shows_the_plan_and_a_no_moves_nothing(tmp_path, cli
     monkeypatch.setattr(typer, "confirm", lambda *a, **k: answers.pop(0))
     answers.append(False)
     code, _, err = cli("run", "--robot", robot, "--adapter", "hil", "--out", tmp_path / "no")
-    assert code == 1 and "initial platform pose  [0.107, -0.026, 0.350 m, 20.0, -20.0, 0.0 deg]" in err
-    assert "goal platform pose     [0.300, 0.250, 0.120 m" in err and "0.2 m/s" in err
+    assert code == 1 and "initial platform pose  [0.107, -0.026, 0.350 m, 20.0, -20.0, 0.0 deg]" in err, err
+    assert "goal platform pose     [0.300, 0.250, 0.120 m" in err and "0.2 m/s" in err, err
     assert not (tmp_path / "no").exists()
     answers.append(True)
     code, _, err = cli("run", "--robot", robot, "--adapter", "hil", "--out", tmp_path / "yes")
     assert code == 0, err
-    code, _, _ = cli("run", "--robot", robot, "--adapter", "hil", "--yes", "--out", tmp_path / "y2")
-    assert code == 0 and not answers
+    code, _, err = cli("run", "--robot", robot, "--adapter", "hil", "--yes", "--out", tmp_path / "y2")
+    assert code == 0 and not answers, err
 
 
 # ------------------------------------------------------------ no SDO once running
