@@ -532,13 +532,10 @@ class ElasticPlant(KinematicPlant):
         if len(pi):
             A = self.A[rows[pi]] * taut[pi, :, None]  # the taut rows' least-squares twist: the slack rows zero
             vt = v[pi] * taut[pi]
-            try:
-                twist[pi] = kernels.platform_twists(A, vt) * h
-            except np.linalg.LinAlgError:  # those runs start from the last pose (platform_twist raises for them)
-                bad = kernels.singular(np.swapaxes(A, 1, 2) @ A)
-                predicted[pi[bad]] = False
-                if (~bad).any():
-                    twist[pi[~bad]] = kernels.platform_twists(A[~bad], vt[~bad]) * h
+            # a run whose Cholesky fails (platform_twist raises there, as dposv) starts from its last pose
+            x, bad = kernels.platform_twists_checked(A, vt)
+            predicted[pi[bad]] = False
+            twist[pi[~bad]] = x[~bad] * h
         size = np.sqrt(np.einsum("ni,ni->n", twist, twist))
         r = rows[predicted]
         last = self._size[r]
