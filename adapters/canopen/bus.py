@@ -114,7 +114,7 @@ class PeriodicFrame:
         self._msg = can.Message(
             arbitration_id=can_id, data=bytes(data or b""), is_extended_id=can_id > 0x7FF, is_remote_frame=remote
         )
-        self.stopped = False
+        self.stopped = False  #: set when stopped or when a send failed (the task has ended)
         self.kernel = has_kernel_scheduler(bus)
         # python-can's threaded fallback is made stopped, to share canopen's send lock and report its errors
         task = bus.send_periodic(
@@ -127,7 +127,7 @@ class PeriodicFrame:
             task.start()
 
     def _count(self, msg: can.Message) -> None:
-        self.net.tx_count += 1  # before the send: a peer waiting for it waits until it arrives
+        self.net.count_sent()  # before the send: a peer waiting for it waits until it arrives
 
     def _on_error(self, exc: Exception) -> bool:
         self.stopped = True
@@ -171,6 +171,7 @@ class LoggedNetwork(canopen.Network):
         self.bus_error: str | None = None
         self.tx_count = 0
         self.rx_count = 0
+        self._tx_lock = threading.Lock()  # the loop's sends and the periodic task's thread both count
         self._rx_cond = threading.Condition()
         self.listeners[:] = [_ReceivedOnly(listener) for listener in self.listeners]
         self.listeners.append(_RxListener(self))
@@ -198,7 +199,12 @@ class LoggedNetwork(canopen.Network):
         super().send_message(can_id, data, remote)
         if self.record:
             self.frames.append((self.time_fn(), can_id, bytes(data), "tx"))
-        self.tx_count += 1
+        self.count_sent()
+
+    def count_sent(self) -> None:
+        """One more frame sent (thread-safe: ``+=`` on an attribute is not atomic across threads)."""
+        with self._tx_lock:
+            self.tx_count += 1
 
     def connect(self, *args: Any, **kwargs: Any) -> LoggedNetwork:
         """Open the python-can bus as canopen does; a recording network has its own frames echoed back (the
