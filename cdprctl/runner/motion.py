@@ -36,7 +36,7 @@ from .loop import StopRequest, close_backend, ended_by
 from .moves import MovePlan
 from .period import Period, PeriodDriver
 from .progress import Progress
-from .sensor_log import log_tag, log_winches
+from .sensor_log import log_tag, log_truth, log_winches
 
 #: How a move ends (``MoveResult.status``).
 MOVE_STATUSES: tuple[str, ...] = ("done", "timeout", "aborted")
@@ -104,7 +104,7 @@ class MovePeriod:
         self.dt = plan.dt
         self.targets = plan.lengths
         self.n = len(self.targets) - 1
-        self.feedforward = plan.velocities.tolist()
+        self.feedforward = plan.velocities  # rows are the periods' feed-forward (views, no copy)
         self.latency = self.winches.latency_periods
         self.limits = limits
         self.gain, self.tol = limits.gain_per_s, limits.tolerance_m
@@ -129,16 +129,8 @@ class MovePeriod:
             reading = log_winches(log, tl, self.winches)
             truth_fn = self.backend.truth
             truth = truth_fn() if truth_fn is not None else None
-            if truth is not None:
-                log.truth(
-                    tl,
-                    bTp=pose(truth.bTp),
-                    camera_position_base=truth.bTc[:3, 3].copy(),
-                    tag_center_px=truth.tag_center_px,
-                    cable_lengths=truth.cable_lengths,
-                    tensions=truth.tensions,
-                    free_lengths=truth.free_lengths,
-                )
+            if truth is not None:  # with the dynamic plant's twist, as the servo period logs it
+                log_truth(log, tl, truth)
         else:
             reading = self.winches.read()
         self.lengths = reading.lengths
@@ -177,7 +169,7 @@ class MovePeriod:
                 )
                 return True
         j = k + self.latency  # the period the command is sent in
-        ff = np.asarray(self.feedforward[j]) if j < n else self.zero
+        ff = self.feedforward[j] if j < n else self.zero
         self.sent = self.winches.command(ff + self.gain * self.error)
         self.peak_cmd = max(self.peak_cmd, float(np.abs(self.sent).max()))
         return False

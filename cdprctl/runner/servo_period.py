@@ -38,7 +38,7 @@ from ..settings.config import RunConfig
 from .period import Period
 from .progress import Progress
 from .safety import SafetyMonitor
-from .sensor_log import log_tag, log_winches
+from .sensor_log import log_tag, log_truth, log_winches
 
 
 @dataclass
@@ -288,18 +288,7 @@ def _log_static_frames(
 def _log_truth(log: RunLog, tl: float, est_pose: dict[str, Any], truth: Any, trace: Trace) -> None:
     """The truth where the backend has it (kept in ``trace`` for the metrics), and the poses' frames."""
     if truth is not None:
-        true_pose = pose(truth.bTp)
-        cam_pos = truth.bTc[:3, 3].copy()  # contiguous: logged and kept for the metrics
-        log.truth(
-            tl,
-            bTp=true_pose,
-            camera_position_base=cam_pos,
-            tag_center_px=truth.tag_center_px,
-            cable_lengths=truth.cable_lengths,
-            tensions=truth.tensions,
-            free_lengths=truth.free_lengths,
-            twist=truth.twist,
-        )
+        true_pose, cam_pos = log_truth(log, tl, truth)  # cam_pos: a contiguous copy, kept for the metrics
         if truth.tensions is not None and truth.free_lengths is not None:
             trace.tensions.append(truth.tensions)  # (the truth's arrays are its own: kept, not copied)
             trace.free_lengths.append(truth.free_lengths)
