@@ -23,6 +23,7 @@ from cdprctl.batch import ABORTS, STATUSES, check_supported, elastic, kernels, r
 from cdprctl.cli.app import run_app
 from cdprctl.errors import ProfileError, SafetyStop
 from cdprctl.geometry import kinematics, se3, statics
+from cdprctl.geometry.statics import pretension
 from cdprctl.runner.experiment import run_experiment
 from cdprctl.runner.safety import TensionGuard
 from cdprctl.settings.config import build
@@ -30,7 +31,6 @@ from cdprctl.settings.profiles import shipped_dir
 from cdprctl.workspace import convergence
 from cdprctl_adapters.sim.config import SimConfig
 from cdprctl_adapters.sim.plant import SimPlant
-from cdprctl_adapters.sim.platform_model import pretension
 
 NO_NOISE = {"noise": {"center_px": 0.0, "translation_rel": 0.0, "rotation_deg": 0.0}}
 PULLEY = 0.03  # m, exit pulleys' radius (ACROBOT's closest exit points are 0.074 m apart)

@@ -10,9 +10,9 @@ import pytest
 pytest.importorskip("mujoco")
 
 from cdprctl.geometry import kinematics, se3, statics  # noqa: E402
+from cdprctl.geometry.statics import pretension  # noqa: E402
 from cdprctl.settings import config  # noqa: E402
 from cdprctl_adapters.sim import dynamic  # noqa: E402
-from cdprctl_adapters.sim.platform_model import pretension  # noqa: E402
 
 
 @pytest.fixture(scope="module")

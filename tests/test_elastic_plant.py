@@ -14,12 +14,12 @@ from mcap.reader import make_reader
 from scipy.optimize import minimize
 
 from cdprctl.geometry import se3, statics
+from cdprctl.geometry.statics import GRAVITY, pretension
 from cdprctl.runner.experiment import run_experiment
 from cdprctl.settings import config
 from cdprctl.settings.profiles import shipped_dir
 from cdprctl_adapters.sim.config import SimConfig
 from cdprctl_adapters.sim.plant import SimPlant
-from cdprctl_adapters.sim.platform_model import GRAVITY, pretension
 
 ACROBOT = yaml.safe_load((shipped_dir("robot") / "acrobot.yaml").read_text())
 

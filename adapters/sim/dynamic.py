@@ -292,7 +292,7 @@ class DynamicPlatform:
     """The plant's platform model ``dynamic``: MuJoCo's rigid body on the elastic cables (:class:`MujocoPlatform`).
 
     It starts at rest in the elastic plant's equilibrium at the initial pose
-    (the same pretension, :func:`~adapters.sim.platform_model.pretension`).
+    (the same pretension, :func:`~cdprctl.geometry.statics.pretension`).
     :attr:`tensions` are the spring tensions averaged over the last plant
     step (what a drive's filtered torque reading reports; the instantaneous
     ones ring with the cables); :attr:`twist` the platform's body twist now.

@@ -12,7 +12,7 @@ solved at every plant step from the pose of the step before. Cables paid out
 too long go slack, cables paid out too short stretch.
 
 At the start the elastic platform is in equilibrium at the task's initial pose:
-:func:`pretension` picks the least-norm tensions that hold it there with every
+:func:`cdprctl.geometry.statics.pretension` picks the least-norm tensions that hold it there with every
 cable at ``cables.tension_min_n`` or more, and the free lengths are the
 geometric lengths less each cable's stretch under that tension.
 """
@@ -32,10 +32,6 @@ if TYPE_CHECKING:
 
     from .dynamic import DynamicPlatform
     from .plant import SimPlant
-
-# the pretension and the weight's wrench are the core's (the batched engine computes them too)
-GRAVITY, PRETENSION_TOL = statics.GRAVITY, statics.PRETENSION_TOL
-pretension, gravity_wrench = statics.pretension, statics.gravity_wrench
 
 
 class KinematicPlatform:
@@ -104,7 +100,7 @@ class ElasticPlatform:
     def place(self, plant: SimPlant, bTp: np.ndarray) -> None:
         """Put the platform at ``bTp`` in equilibrium: free lengths from :func:`pretension`."""
         A, lengths = self.geometry(plant.cables, bTp)
-        taus = pretension(plant.cables, bTp, self.mass, self.com, self.tension_min, jacobian=A)
+        taus = statics.pretension(plant.cables, bTp, self.mass, self.com, self.tension_min, jacobian=A)
         if taus is None:
             raise ProfileError(
                 f"elastic plant: the cables cannot hold the platform at the initial pose "

@@ -62,7 +62,7 @@ class Equilibrium:
     iterations: int  # Newton steps taken (0: the start pose already balanced)
     residual: float  # relative net wrench at bTp (see the module docstring)
     jacobian: np.ndarray  # (m, 6) forward Jacobian A at bTp (rows dl_i/dξ; over the pulleys where there are)
-    displacement: np.ndarray  # (6,) body twist from the start pose to bTp: the sum of the Newton steps
+    displacement: np.ndarray  # (6,) the sum of the Newton steps' body twists: to first order the twist from the start pose to bTp (a warm start's correction, not its log map)
 
 
 class EquilibriumError(ValueError):

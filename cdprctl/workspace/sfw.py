@@ -31,8 +31,7 @@ import itertools
 import numpy as np
 
 from ..errors import InputError
-
-GRAVITY = 9.81
+from ..geometry.statics import GRAVITY as GRAVITY  # one constant for the statics and the SFW (re-exported)
 
 
 def gravity_wrench(R: np.ndarray, mass: float, com: np.ndarray) -> np.ndarray:
