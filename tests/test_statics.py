@@ -456,3 +456,21 @@ def test_bad_parameters_are_refused(cables):
         statics.solve(cables, L, 1e5, 0.0, np.zeros(3), T)
     with pytest.raises(ValueError, match="pulley radius"):
         statics.solve(cables, L, 1e5, MASS, np.zeros(3), T, pulley_radius=-0.01)
+
+
+def test_an_equilibriums_jacobian_over_pulleys_is_its_lengths_derivative(cables):
+    """``Equilibrium.jacobian`` over pulleys (what the elastic plant hands on as the true ``A``) against finite
+    differences of the wrapped lengths along body twists, and the lengths it holds against the wrap's."""
+    rng = np.random.default_rng(23)
+    T0 = _random_pose(rng)
+    L = _pulley_lengths(cables, T0) * (1.0 - rng.uniform(0.0, 0.003, 8))
+    eq = statics.solve(cables, L, 3e4, MASS, np.zeros(3), T0, pulley_radius=PULLEY)
+    fd = np.empty((8, 6))
+    for j in range(6):
+        e = np.zeros(6)
+        e[j] = 1e-6
+        fd[:, j] = (
+            _pulley_lengths(cables, eq.bTp @ expm(hat(e))) - _pulley_lengths(cables, eq.bTp @ expm(hat(-e)))
+        ) / 2e-6
+    np.testing.assert_allclose(eq.jacobian, fd, atol=1e-7)
+    np.testing.assert_allclose(eq.lengths, _pulley_lengths(cables, eq.bTp), atol=1e-12)
